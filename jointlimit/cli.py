@@ -1,0 +1,433 @@
+"""The ``jointlimit`` command line.
+
+User mistakes (bad options, unreadable or corrupt files, invalid values) print one line
+to stderr and exit with status 2, without a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from .cone import TWIST_MODES, SwingCone
+from .datasets import test_set, training_swings, uniform_cap_swings
+from .evaluate import evaluate
+from .fit import fit_cone_map
+from .limiter import SOM_MODES, SOMLimiter
+from .maps import MapFileError, default_map_path, load_map, save_map
+from .output import GEOMETRIC_VARIANTS, METHODS, WEIGHTINGS, OutputSpec
+from .som import UPDATES, SOMConfig, quantization_error, topographic_error
+
+__all__ = ["main", "build_parser"]
+
+
+class UserError(Exception):
+    """A mistake in what the user asked for; reported without a traceback."""
+
+
+# ------------------------------------------------------------------------------ helpers
+class ProgressBar:
+    """A one-line progress bar on stderr, drawn only when stderr is a terminal."""
+
+    def __init__(self, label: str, stream=None, width: int = 30):
+        self.stream = sys.stderr if stream is None else stream
+        self.enabled = bool(getattr(self.stream, "isatty", lambda: False)())
+        self.label, self.width, self.t0 = label, width, time.perf_counter()
+
+    def __call__(self, done: int, total: int) -> None:
+        if not self.enabled:
+            return
+        filled = int(self.width * done / max(total, 1))
+        bar = "#" * filled + "-" * (self.width - filled)
+        dt = time.perf_counter() - self.t0
+        self.stream.write(f"\r{self.label} [{bar}] {done}/{total} {dt:5.1f}s")
+        if done >= total:
+            self.stream.write("\n")
+        self.stream.flush()
+
+
+def _finite_float(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False):
+    def parse(s: str) -> float:
+        try:
+            v = float(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not a number") from None
+        if not math.isfinite(v):
+            raise argparse.ArgumentTypeError(f"{s!r} is not finite")
+        if lo is not None and (v < lo or (open_lo and v == lo)):
+            raise argparse.ArgumentTypeError(f"{s} must be {'>' if open_lo else '>='} {lo}")
+        if hi is not None and v > hi:
+            raise argparse.ArgumentTypeError(f"{s} must be <= {hi}")
+        return v
+
+    return parse
+
+
+def _int_at_least(lo: int):
+    def parse(s: str) -> int:
+        try:
+            v = int(s)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"{s} must be >= {lo}")
+        return v
+
+    return parse
+
+
+def _load(path) -> object:
+    try:
+        return load_map(path)
+    except MapFileError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _map_path(arg) -> Path:
+    return Path(arg) if arg is not None else default_map_path()
+
+
+def _fmt(v) -> str:
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "-"
+        if abs(v) < 1e-9:
+            return "0"
+        return f"{v:.3g}" if abs(v) < 1e-3 else f"{v:.4f}"
+    return str(v)
+
+
+def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
+    cells = [[title for _, title in columns]] + [
+        [_fmt(r.get(k, "")) for k, _ in columns] for r in rows
+    ]
+    widths = [max(len(c[i]) for c in cells) for i in range(len(columns))]
+    lines = [
+        "  ".join(
+            c.rjust(w) if j else c.ljust(w)
+            for j, (c, w) in enumerate(zip(row, widths, strict=True))
+        )
+        for row in cells
+    ]
+    lines.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------------ train
+def cmd_train(args) -> int:
+    cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
+    config = SOMConfig(
+        rows=args.grid,
+        cols=args.grid,
+        epochs=args.epochs,
+        batch_size=args.batch_size,
+        update=args.update,
+        seed=args.seed,
+        sigma0=args.sigma0,
+        phi=args.phi,
+    )
+    t0 = time.perf_counter()
+    som = fit_cone_map(
+        cone,
+        patterns=args.patterns,
+        config=config,
+        threshold_quantile=args.threshold_quantile,
+        progress=ProgressBar("training"),
+    )
+    seconds = time.perf_counter() - t0
+    save_map(som, args.output)
+    data = training_swings(cone, args.patterns, seed=som.source["data_seed"])
+    qe = quantization_error(som, data)
+    te = topographic_error(som, data)
+    print(
+        f"trained {args.grid}x{args.grid} map on {args.patterns} swings "
+        f"({cone.half_angle_deg:g}° cone) in {seconds:.2f} s (compile included): "
+        f"quantization error {qe:.5f}, topographic error {te:.3f} -> {args.output}"
+    )
+    return 0
+
+
+# --------------------------------------------------------------------------- evaluate
+_EVAL_COLUMNS = [
+    ("limiter", "limiter"),
+    ("mse", "MSE"),
+    ("mse_valid", "MSE valid"),
+    ("mse_invalid", "MSE invalid"),
+    ("angle_err_deg_mean", "err° mean"),
+    ("angle_err_deg_p95", "err° p95"),
+    ("angle_err_deg_mean_valid", "err° valid"),
+    ("angle_err_deg_mean_invalid", "err° invalid"),
+    ("needless_correction_rate", "needless"),
+    ("residual_violation_deg_max", "residual° max"),
+]
+
+
+def _cone_of(som, args) -> SwingCone:
+    cone = som.cone
+    if args.half_angle is not None:
+        cone = SwingCone(args.half_angle, twist=args.twist or (cone.twist if cone else "zero"))
+    elif cone is None:
+        raise UserError("this map does not describe its cone; pass --half-angle")
+    elif args.twist is not None:
+        cone = SwingCone(cone.half_angle_deg, cone.axis, twist=args.twist)
+    return cone
+
+
+def _specs(args) -> list[OutputSpec]:
+    if args.method != "all":
+        return [
+            OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
+        ]
+    specs = [OutputSpec("discrete")]
+    for n in (1, 2, 4):
+        specs += [OutputSpec("average", n), OutputSpec("weighted", n)]
+        specs += [OutputSpec("geometric", n, geometric=g) for g in GEOMETRIC_VARIANTS]
+    return specs
+
+
+def cmd_evaluate(args) -> int:
+    path = _map_path(args.map)
+    som = _load(path)
+    cone = _cone_of(som, args)
+    test = test_set(cone, args.test_patterns, seed=args.test_seed)
+    rows = []
+    if args.method in ("cone", "all"):
+        rows.append({"limiter": "cone", **evaluate(cone, test)})
+    if args.method != "cone":
+        if args.mode != "target" and som.threshold is None:
+            raise UserError(f"{path}: map has no calibrated threshold; use --mode target")
+        for spec in _specs(args):
+            lim = SOMLimiter(som, spec, mode=args.mode)
+            name = spec.label if args.mode == "target" else f"{spec.label} ({args.mode})"
+            rows.append(
+                {
+                    "limiter": name,
+                    "method": spec.method,
+                    "nodes": spec.n_nodes,
+                    **evaluate(lim, test),
+                }
+            )
+    meta = {
+        "map": str(path),
+        "cone_half_angle_deg": cone.half_angle_deg,
+        "twist": cone.twist,
+        "test_patterns": len(test),
+        "mode": args.mode,
+    }
+    if args.json:
+        out = {**meta, **rows[0]} if len(rows) == 1 else {**meta, "results": rows}
+        print(json.dumps(_json_ready(out), indent=2, allow_nan=False))
+    else:
+        print(
+            f"{path} on {len(test)} test patterns ({test.valid.sum()} valid), "
+            f"{cone.half_angle_deg:g}° half-angle cone, twist {cone.twist}, mode {args.mode}"
+        )
+        print(_table(rows, _EVAL_COLUMNS))
+    return 0
+
+
+def _json_ready(o):
+    """NaN (an empty split) becomes null, so the output is strict JSON."""
+    if isinstance(o, dict):
+        return {k: _json_ready(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_json_ready(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o
+
+
+# ------------------------------------------------------------------------------- plot
+def cmd_plot(args) -> int:
+    path = _map_path(args.map)
+    som = _load(path)
+    cone = _cone_of(som, args)
+    from .plot import plot_map
+
+    # Arrows from inputs a little outside the cone (and a few inside) to their corrections.
+    rng = np.random.default_rng(args.seed)
+    h = cone.half_angle
+    n_out = (3 * args.arrows + 3) // 4
+    inputs = (
+        np.concatenate(
+            [
+                uniform_cap_swings(cone, n_out, 1.1 * h, min(1.8 * h, np.pi), rng),
+                uniform_cap_swings(cone, args.arrows - n_out, 0.3 * h, 0.95 * h, rng),
+            ]
+        )
+        if args.arrows
+        else None
+    )
+    spec = OutputSpec(args.method, args.nodes, geometric=args.variant)
+    limiter = SOMLimiter(som, spec, mode="target")
+    plot_map(
+        som,
+        args.output,
+        cone=cone,
+        limiter=limiter,
+        inputs=inputs,
+        title=f"{path.name}: {som.rows}x{som.cols} map, {cone.half_angle_deg:g}° cone, "
+        f"arrows: {spec.label} corrections",
+    )
+    print(f"wrote {args.output}")
+    return 0
+
+
+# ----------------------------------------------------------------------------- parser
+def _add_cone_options(p, *, default_half_angle):
+    p.add_argument(
+        "--half-angle",
+        type=_finite_float(0, 180, open_lo=True),
+        default=default_half_angle,
+        metavar="DEG",
+        help="cone half-angle in degrees (the paper's 90° range read as the apex angle is 45)",
+    )
+    p.add_argument(
+        "--twist",
+        choices=TWIST_MODES,
+        default="zero" if default_half_angle else None,
+        help="twist held at zero (the paper's model) or free",
+    )
+
+
+def _add_output_options(p):
+    p.add_argument(
+        "--nodes",
+        type=_int_at_least(0),
+        default=2,
+        help="runner-up nodes besides the winner (default 2)",
+    )
+    p.add_argument(
+        "--variant",
+        choices=GEOMETRIC_VARIANTS,
+        default="topological",
+        help="geometric interpolation variant (default topological)",
+    )
+    p.add_argument(
+        "--weighting",
+        choices=WEIGHTINGS,
+        default="normalized",
+        help="eq 7 weights normalised to sum to 1, or as printed",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="jointlimit",
+        description="Ball-joint limits learned with interpolated self-organising maps.",
+    )
+    parser.add_argument("--version", action="version", version=f"jointlimit {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    p = sub.add_parser(
+        "train",
+        help="train a map on a swing cone and save it",
+        description="Train a batch SOM on seeded swings of a cone "
+        "(defaults: the paper's Table I) and save it as .npz.",
+    )
+    _add_cone_options(p, default_half_angle=45.0)
+    p.add_argument("--grid", type=_int_at_least(1), default=25, help="grid side (25)")
+    p.add_argument("--patterns", type=_int_at_least(1), default=1000, help="training swings (1000)")
+    p.add_argument("--epochs", type=_int_at_least(1), default=1000, help="epochs (1000)")
+    p.add_argument(
+        "--batch-size",
+        type=_int_at_least(1),
+        default=512,
+        help="batch size (512; used by --update minibatch)",
+    )
+    p.add_argument(
+        "--update",
+        choices=UPDATES,
+        default="epoch",
+        help="epoch: Lawrence et al.'s batch SOM (default); minibatch: each "
+        "batch replaces the weights",
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed of weights and data (0)")
+    p.add_argument(
+        "--sigma0",
+        type=_finite_float(0, open_lo=True),
+        default=None,
+        help="initial radius (default grid/2)",
+    )
+    p.add_argument(
+        "--phi",
+        type=_finite_float(0, open_lo=True),
+        default=0.5,
+        help="neighbourhood width constant (0.5)",
+    )
+    p.add_argument(
+        "--threshold-quantile",
+        type=_finite_float(0, 1, open_lo=True),
+        default=1.0,
+        help="quantile of training distances used as validity threshold (1.0)",
+    )
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="MAP.npz")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "evaluate",
+        help="score a map's corrections against the exact ideal",
+        description="Score a map (default: the shipped one) on the balanced test set of its cone.",
+    )
+    p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
+    p.add_argument(
+        "--method",
+        choices=METHODS + ("cone", "all"),
+        default="geometric",
+        help="output method, 'cone' for the analytic limiter, 'all' for a "
+        "comparison of every method",
+    )
+    _add_output_options(p)
+    p.add_argument(
+        "--mode",
+        choices=SOM_MODES,
+        default="target",
+        help="target: the map's answer (the paper's usage); threshold/bisect: "
+        "leave inputs within the calibrated threshold alone",
+    )
+    _add_cone_options(p, default_half_angle=None)
+    p.add_argument("--test-patterns", type=_int_at_least(2), default=6000)
+    p.add_argument("--test-seed", type=int, default=1)
+    p.add_argument("--json", action="store_true", help="print JSON")
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("plot", help="draw a map over its cone as a PNG")
+    p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
+    p.add_argument("-o", "--output", required=True, type=Path, metavar="FILE.png")
+    p.add_argument("--method", choices=METHODS, default="geometric")
+    _add_output_options(p)
+    _add_cone_options(p, default_half_angle=None)
+    p.add_argument(
+        "--arrows", type=_int_at_least(0), default=16, help="corrections drawn as arrows (16)"
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_plot)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (
+        UserError,
+        MapFileError,
+        FileNotFoundError,
+        IsADirectoryError,
+        PermissionError,
+        ValueError,
+    ) as exc:
+        print(f"jointlimit {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

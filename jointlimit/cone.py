@@ -1,0 +1,174 @@
+"""The analytic swing cone: the exact valid set the maps learn, and its exact projection.
+
+A limb points along ``axis`` in its own (child) frame. An orientation ``q`` takes it to
+``rotate(q, axis)``; the *swing angle* is the angle between that direction and ``axis``
+itself, so the neutral pose is the identity and the cone is centred on the limb's rest
+direction. Valid orientations swing at most ``half_angle_deg``, in any azimuth.
+
+Twist about the limb is handled in one of two named ways (``TwistMode``):
+
+* ``"zero"``: the paper's model. Valid orientations are pure swings (twist held at zero),
+  as in the training data. The nearest valid orientation drops the twist component and
+  clamps the swing.
+* ``"free"``: twist is unconstrained. ``q = swing * twist``; the swing is clamped and the
+  twist kept. This is exactly the nearest valid rotation: the correction is the smallest
+  rotation that brings the limb back onto the cone.
+
+In both modes the projection is exact in the geodesic metric (tests check it by brute
+force), and a valid input comes back bit-for-bit unchanged.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import numpy as np
+
+from . import quaternion as quat
+
+__all__ = ["SwingCone", "TwistMode", "TWIST_MODES", "orthonormal_basis"]
+
+TwistMode = Literal["zero", "free"]
+TWIST_MODES: tuple[str, ...] = ("zero", "free")
+
+
+def orthonormal_basis(axis) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit vectors ``e1, e2`` with ``(e1, e2, axis)`` right-handed and orthonormal.
+
+    The choice is deterministic, so azimuths measured with it are reproducible.
+    """
+    a = np.asarray(axis, dtype=np.float64)
+    helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    e1 = np.cross(helper, a)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a, e1)
+    return e1, e2
+
+
+@dataclasses.dataclass(frozen=True)
+class SwingCone:
+    """A circular swing cone about a limb axis.
+
+    Attributes:
+        half_angle_deg: largest swing of the limb from ``axis``, degrees, in ``(0, 180]``.
+            The paper's "range of 90°" is read as the apex angle: the default is 45°.
+        axis: the limb axis in the child frame, a unit 3-vector (also the neutral
+            direction). Default ``+z``.
+        twist: ``"zero"`` (the paper's model: twist held at zero) or ``"free"``.
+        tol_deg: violations up to this many degrees count as valid (and are left alone).
+    """
+
+    half_angle_deg: float = 45.0
+    axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    twist: TwistMode = "zero"
+    tol_deg: float = 1e-6
+
+    def __post_init__(self):
+        h = float(self.half_angle_deg)
+        if not np.isfinite(h) or not 0.0 < h <= 180.0:
+            raise ValueError(f"half_angle_deg must be in (0, 180]; got {self.half_angle_deg!r}")
+        object.__setattr__(self, "half_angle_deg", h)
+        a = np.asarray(self.axis, dtype=np.float64)
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
+            raise ValueError(f"axis must be a finite non-zero 3-vector; got {self.axis!r}")
+        a = a / np.linalg.norm(a)
+        object.__setattr__(self, "axis", tuple(float(x) for x in a))
+        if self.twist not in TWIST_MODES:
+            raise ValueError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")
+        t = float(self.tol_deg)
+        if not np.isfinite(t) or t < 0.0:
+            raise ValueError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
+        object.__setattr__(self, "tol_deg", t)
+
+    # -- geometry -----------------------------------------------------------------------
+    @property
+    def half_angle(self) -> float:
+        """Half-angle in radians."""
+        return np.deg2rad(self.half_angle_deg)
+
+    @property
+    def axis_array(self) -> np.ndarray:
+        return np.asarray(self.axis)
+
+    def direction(self, q) -> np.ndarray:
+        """Limb direction ``(..., 3)`` of unit quaternions ``q (..., 4)``."""
+        q = quat.as_unit(q)
+        return quat.rotate(q, np.broadcast_to(self.axis_array, q.shape[:-1] + (3,)))
+
+    def polar(self, q) -> tuple[np.ndarray, np.ndarray]:
+        """Swing angle and azimuth (radians) of the limb direction about ``axis``."""
+        d = self.direction(q)
+        e1, e2 = orthonormal_basis(self.axis_array)
+        a = self.axis_array
+        along = d @ a
+        across = np.linalg.norm(np.cross(a, d), axis=-1)
+        return np.arctan2(across, along), np.arctan2(d @ e2, d @ e1)
+
+    def swing_angle(self, q) -> np.ndarray:
+        """Angle (radians) between the limb direction and the axis."""
+        return self.polar(q)[0]
+
+    def swing_excess_deg(self, q) -> np.ndarray:
+        """Degrees by which the limb lies beyond the cone (0 inside); twist ignored."""
+        return np.maximum(np.rad2deg(self.swing_angle(q)) - self.half_angle_deg, 0.0)
+
+    def from_polar(self, theta, azimuth) -> np.ndarray:
+        """Pure swings (twist 0, ``w >= 0``) taking the limb to polar angle ``theta`` and
+        ``azimuth`` (radians, broadcast together) about ``axis``."""
+        theta = np.asarray(theta, dtype=np.float64)
+        azimuth = np.asarray(azimuth, dtype=np.float64)
+        e1, e2 = orthonormal_basis(self.axis_array)
+        # The rotation axis is axis x direction / sin(theta) = cos(az) e2 - sin(az) e1,
+        # which is defined at every theta, the half-turn included.
+        n = np.cos(azimuth)[..., None] * e2 - np.sin(azimuth)[..., None] * e1
+        half = 0.5 * theta[..., None]
+        return np.concatenate([np.cos(half), np.sin(half) * n], axis=-1)
+
+    # -- the Limiter protocol ------------------------------------------------------------
+    def project(self, q) -> np.ndarray:
+        """The exact nearest valid orientation of each ``q``, in ``q``'s hemisphere.
+
+        Valid inputs (violation within ``tol_deg``) are returned unchanged, bit for bit.
+        """
+        q = quat.as_unit(q)
+        proj = self._nearest(q)
+        viol = np.rad2deg(quat.geodesic_angle(q, proj))
+        return np.where((viol <= self.tol_deg)[..., None], q, proj)
+
+    correct = project
+
+    def violation(self, q) -> np.ndarray:
+        """Geodesic angle (degrees) from ``q`` to the nearest valid orientation."""
+        q = quat.as_unit(q)
+        return np.rad2deg(quat.geodesic_angle(q, self._nearest(q)))
+
+    def is_valid(self, q) -> np.ndarray:
+        """True where the violation is within ``tol_deg``."""
+        return self.violation(q) <= self.tol_deg
+
+    def _nearest(self, q: np.ndarray) -> np.ndarray:
+        a = self.axis_array
+        qc = quat.canonical(q)
+        if self.twist == "free":
+            swing, twist = quat.swing_twist(qc, a)
+        else:
+            # Nearest pure swing: drop the vector part along the axis and renormalise.
+            v = qc[..., 1:]
+            swing = np.concatenate([qc[..., :1], v - (v @ a)[..., None] * a], axis=-1)
+            n = np.linalg.norm(swing, axis=-1, keepdims=True)
+            flat = n < 1e-12  # a half-turn pure twist: every swing is equally near
+            swing = np.where(flat, quat.identity(), swing / np.where(flat, 1.0, n))
+            twist = None
+        sv = swing[..., 1:]
+        s = np.linalg.norm(sv, axis=-1, keepdims=True)
+        theta = 2.0 * np.arctan2(s, swing[..., :1])
+        h = self.half_angle
+        clamp = theta > h
+        unit_axis = sv / np.where(s > 0.0, s, 1.0)
+        clamped = np.concatenate(
+            [np.full_like(s, np.cos(0.5 * h)), np.sin(0.5 * h) * unit_axis], axis=-1
+        )
+        swing = np.where(clamp, clamped, swing)
+        out = swing if twist is None else quat.multiply(swing, twist)
+        return quat.same_hemisphere(out, q)

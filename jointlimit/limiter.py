@@ -1,0 +1,173 @@
+"""The limiter interface shared by the analytic cone and the map-based limiters.
+
+A limiter answers three questions about unit quaternions ``q (..., 4)``:
+
+* ``correct(q)``: a unit quaternion in the same hemisphere as ``q`` (so a simulation's
+  ``qpos`` never flips sign), valid according to the limiter;
+* ``is_valid(q)``: bool ``(...)``;
+* ``violation(q)``: degrees ``(...)``, 0 where valid.
+
+:class:`~jointlimit.cone.SwingCone` is the exact one. :class:`SOMLimiter` answers from a
+trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
+
+``target``
+    every input goes to the map's answer (the paper's usage);
+``threshold``
+    inputs whose distance to the map is within its calibrated threshold count as valid
+    and are left alone; the others go to the map's answer;
+``bisect``
+    as ``threshold``, but an invalid input only moves along the geodesic toward the
+    answer until it is within the threshold (Herda et al.'s correction by dichotomy).
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+from . import quaternion as quat
+from .output import OutputSpec, grid_neighbours, nearest_distance, output
+from .som import SOM
+
+__all__ = ["Limiter", "SOMLimiter", "SOM_MODES", "calibrate_threshold"]
+
+SOM_MODES: tuple[str, ...] = ("target", "threshold", "bisect")
+
+#: Inputs at least this many at once go through the jitted JAX path by default.
+JAX_MIN_BATCH = 2048
+_BISECT_STEPS = 24
+
+
+@runtime_checkable
+class Limiter(Protocol):
+    """Anything that can correct, classify and measure orientations."""
+
+    def correct(self, q) -> np.ndarray: ...
+
+    def is_valid(self, q) -> np.ndarray: ...
+
+    def violation(self, q) -> np.ndarray: ...
+
+
+def calibrate_threshold(som: SOM, data, quantile: float = 1.0) -> float:
+    """Validity threshold: the ``quantile`` of training patterns' distances to the map.
+
+    With ``quantile=1`` every training pattern counts as valid.
+    """
+    if not 0.0 < quantile <= 1.0:
+        raise ValueError(f"quantile must be in (0, 1]; got {quantile!r}")
+    x = quat.canonical(quat.as_unit(data, name="data"))
+    return float(np.quantile(nearest_distance(som.weights, x), quantile))
+
+
+class SOMLimiter:
+    """A trained map used as a joint limiter.
+
+    Args:
+        som: the trained map.
+        spec: how the map answers (default: geometric, bounded, 2 runner-ups).
+        mode: one of :data:`SOM_MODES` (default ``"bisect"``).
+        threshold: validity threshold on the R^4 distance to the map; defaults to the
+            map's calibrated ``som.threshold``. Needed by every mode but ``target`` and
+            by :meth:`is_valid`.
+    """
+
+    def __init__(
+        self,
+        som: SOM,
+        spec: OutputSpec | None = None,
+        *,
+        mode: str = "bisect",
+        threshold: float | None = None,
+    ):
+        if not isinstance(som, SOM):
+            raise TypeError(f"som must be a jointlimit.som.SOM; got {type(som).__name__}")
+        self.som = som
+        self.spec = OutputSpec() if spec is None else spec
+        if not isinstance(self.spec, OutputSpec):
+            raise TypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
+        if mode not in SOM_MODES:
+            raise ValueError(f"mode must be one of {SOM_MODES}; got {mode!r}")
+        self.mode = mode
+        thr = som.threshold if threshold is None else threshold
+        if thr is not None and (not np.isfinite(thr) or thr < 0):
+            raise ValueError(f"threshold must be a finite number >= 0; got {thr!r}")
+        if thr is None and mode != "target":
+            raise ValueError(
+                f"mode {mode!r} needs a validity threshold: this map has none calibrated; "
+                "pass threshold=... or use mode='target'"
+            )
+        self.threshold = None if thr is None else float(thr)
+        self._w = np.asarray(som.weights, dtype=np.float64)
+        self._neighbours = grid_neighbours(som.rows, som.cols)
+
+    def __repr__(self) -> str:
+        return f"SOMLimiter({self.spec.label}, mode={self.mode!r}, threshold={self.threshold})"
+
+    # -- answers ---------------------------------------------------------------------------
+    def target(self, q, *, backend: str | None = None) -> np.ndarray:
+        """The map's answer for each ``q``, in ``q``'s hemisphere."""
+        q = quat.as_unit(q)
+        return quat.same_hemisphere(self._answer(quat.canonical(q), backend), q)
+
+    def _answer(self, x: np.ndarray, backend: str | None) -> np.ndarray:
+        if backend is None:
+            backend = "jax" if x.size // 4 >= JAX_MIN_BATCH else "numpy"
+        return output(
+            self._w, x, self.spec, rows=self.som.rows, cols=self.som.cols, backend=backend
+        )
+
+    def distance(self, q) -> np.ndarray:
+        """R^4 distance from each (sign-canonicalised) ``q`` to its winner."""
+        return nearest_distance(self._w, quat.canonical(quat.as_unit(q)))
+
+    def _need_threshold(self) -> float:
+        if self.threshold is None:
+            raise ValueError("this limiter has no validity threshold (map not calibrated)")
+        return self.threshold
+
+    # -- the Limiter protocol ----------------------------------------------------------
+    def is_valid(self, q) -> np.ndarray:
+        return self.distance(q) <= self._need_threshold()
+
+    def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        q = quat.as_unit(q)
+        x = quat.canonical(q)
+        target = self._answer(x, backend)
+        if self.mode == "target":
+            out = target
+        else:
+            thr = self._need_threshold()
+            valid = nearest_distance(self._w, x) <= thr
+            if self.mode == "bisect":
+                target = self._bisect(x, target, thr)
+            # Valid inputs come back bit for bit.
+            return np.where(valid[..., None], q, quat.same_hemisphere(target, q))
+        return quat.same_hemisphere(out, q)
+
+    def violation(self, q) -> np.ndarray:
+        """Degrees the correction moves an invalid ``q``; 0 where valid."""
+        q = quat.as_unit(q)
+        valid = self.is_valid(q)
+        moved = np.rad2deg(quat.geodesic_angle(q, self.correct(q)))
+        return np.where(valid, 0.0, moved)
+
+    def _bisect(self, x: np.ndarray, target: np.ndarray, thr: float) -> np.ndarray:
+        """Point nearest ``x`` on the arc ``x -> target`` within ``thr`` of the map.
+
+        The normalised chord traces the same great-circle arc as slerp, so bisecting on
+        it finds the same boundary point.
+        """
+        y = quat.same_hemisphere(target, x)
+        lo = np.zeros(x.shape[:-1])
+        hi = np.ones(x.shape[:-1])
+        for _ in range(_BISECT_STEPS):
+            mid = 0.5 * (lo + hi)
+            p = (1.0 - mid)[..., None] * x + mid[..., None] * y
+            p = p / np.linalg.norm(p, axis=-1, keepdims=True)
+            inside = nearest_distance(self._w, p) <= thr
+            hi = np.where(inside, mid, hi)
+            lo = np.where(inside, lo, mid)
+        p = (1.0 - hi)[..., None] * x + hi[..., None] * y
+        return p / np.linalg.norm(p, axis=-1, keepdims=True)

@@ -1,0 +1,217 @@
+"""Saved maps: a pickle-free ``.npz`` holding a trained :class:`~jointlimit.som.SOM`.
+
+Layout (format version 1), every entry a plain array:
+
+==================  =========================================================
+``format``          the string ``"jointlimit-som"``
+``format_version``  integer, 1
+``library_version`` the ``jointlimit`` version that wrote it
+``weights``         ``(rows * cols, 4)`` float node weights
+``grid``            ``(2,)`` integer ``rows, cols``
+``config``          JSON of the :class:`~jointlimit.som.SOMConfig`
+``source``          JSON description of the training data (``{}`` if unknown)
+``threshold``       ``(0,)`` or ``(1,)`` float, the calibrated validity threshold
+``qe_history``      ``(epochs,)`` or ``(0,)`` float, quantization error per epoch
+==================  =========================================================
+
+Writing goes to a temporary file beside the target, then renames it, so a reader never
+sees a half-written map. Loading checks every entry and raises :class:`MapFileError`
+naming the file and the problem.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+from ._io import atomic_output
+from .som import SOM, SOMConfig
+
+__all__ = [
+    "save_map",
+    "load_map",
+    "MapFileError",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "default_map_path",
+    "models_dir",
+]
+
+FORMAT = "jointlimit-som"
+FORMAT_VERSION = 1
+_REQUIRED = (
+    "format",
+    "format_version",
+    "library_version",
+    "weights",
+    "grid",
+    "config",
+    "source",
+    "threshold",
+    "qe_history",
+)
+# Weights of a map trained on unit quaternions lie near the unit sphere (means of nearby
+# unit vectors); far from it the file is not such a map.
+_NORM_RANGE = (0.5, 1.5)
+
+
+class MapFileError(ValueError):
+    """A saved map is missing, corrupt, or does not describe a valid map."""
+
+
+def save_map(som: SOM, path) -> Path:
+    """Write ``som`` to ``path`` (no suffix is added) atomically; return the path."""
+    if not isinstance(som, SOM):
+        raise TypeError(f"som must be a jointlimit.som.SOM; got {type(som).__name__}")
+    path = Path(path)
+    qe = np.zeros(0) if som.qe_history is None else np.asarray(som.qe_history, np.float64)
+    arrays = {
+        "format": np.array(FORMAT),
+        "format_version": np.array(FORMAT_VERSION, dtype=np.int64),
+        "library_version": np.array(__version__),
+        "weights": np.asarray(som.weights, dtype=np.float64),
+        "grid": np.array([som.rows, som.cols], dtype=np.int64),
+        "config": np.array(json.dumps(som.config.to_dict(), sort_keys=True)),
+        "source": np.array(json.dumps(som.source or {}, sort_keys=True)),
+        "threshold": np.zeros(0) if som.threshold is None else np.array([som.threshold]),
+        "qe_history": qe,
+    }
+    with atomic_output(path) as f:
+        np.savez(f, **arrays)
+    return path
+
+
+def _text(z, key: str, err) -> str:
+    a = z[key]
+    if a.shape != () or a.dtype.kind != "U":
+        raise err(f"entry {key!r} must be a string, got dtype {a.dtype} shape {a.shape}")
+    return str(a)
+
+
+def _json(z, key: str, err) -> dict:
+    try:
+        d = json.loads(_text(z, key, err))
+    except json.JSONDecodeError as exc:
+        raise err(f"entry {key!r} is not valid JSON ({exc})") from None
+    if not isinstance(d, dict):
+        raise err(f"entry {key!r} must be a JSON object")
+    return d
+
+
+def _float_array(z, key: str, err, ndim: int) -> np.ndarray:
+    a = z[key]
+    if a.dtype.kind != "f" or a.ndim != ndim:
+        raise err(
+            f"entry {key!r} must be a {ndim}-d float array; got dtype {a.dtype} shape {a.shape}"
+        )
+    if not np.all(np.isfinite(a)):
+        raise err(f"entry {key!r} holds NaN or infinite values")
+    return a
+
+
+def load_map(path) -> SOM:
+    """Read a map written by :func:`save_map`.
+
+    Raises:
+        MapFileError: the file is missing, not an ``.npz``, needs pickle, lacks an entry,
+            or holds values of the wrong type, shape, or range, or that disagree.
+    """
+    path = Path(path)
+
+    def err(msg: str) -> MapFileError:
+        return MapFileError(f"{path}: {msg}")
+
+    if not path.is_file():
+        raise err("no such map file")
+    try:
+        z = np.load(path, allow_pickle=False)
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+        raise err(f"not a readable .npz map ({exc})") from None
+    if not isinstance(z, np.lib.npyio.NpzFile):
+        raise err("not an .npz archive (a single .npy array?)")
+    try:
+        with z:
+            missing = [k for k in _REQUIRED if k not in z.files]
+            if missing:
+                raise err(f"missing entries {missing}; is this a jointlimit map?")
+            return _parse(z, err)
+    except MapFileError:
+        raise
+    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+        raise err(f"corrupt map ({type(exc).__name__}: {exc})") from None
+
+
+def _parse(z, err) -> SOM:
+    if _text(z, "format", err) != FORMAT:
+        raise err(f"format is {str(z['format'])!r}, expected {FORMAT!r}")
+    v = z["format_version"]
+    if v.shape != () or v.dtype.kind not in "iu":
+        raise err("format_version must be an integer")
+    if int(v) != FORMAT_VERSION:
+        raise err(
+            f"format version {int(v)} is not supported (this library reads "
+            f"{FORMAT_VERSION}; written by jointlimit {_text(z, 'library_version', err)})"
+        )
+    grid = z["grid"]
+    if grid.shape != (2,) or grid.dtype.kind not in "iu" or np.any(grid < 1):
+        raise err(f"grid must be two positive integers; got {grid!r}")
+    rows, cols = (int(g) for g in grid)
+    try:
+        config = SOMConfig.from_dict(_json(z, "config", err))
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, MapFileError):
+            raise
+        raise err(f"invalid config: {exc}") from None
+    if (config.rows, config.cols) != (rows, cols):
+        raise err(f"grid {rows}x{cols} disagrees with the config's {config.rows}x{config.cols}")
+    w = _float_array(z, "weights", err, 2)
+    if w.shape != (rows * cols, 4):
+        raise err(
+            f"weights have shape {w.shape}, expected ({rows * cols}, 4) for a {rows}x{cols} grid"
+        )
+    norms = np.linalg.norm(w, axis=-1)
+    lo, hi = _NORM_RANGE
+    if np.any((norms < lo) | (norms > hi)):
+        raise err(
+            f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
+            f"unit quaternions has them near 1"
+        )
+    thr = _float_array(z, "threshold", err, 1)
+    if thr.shape not in ((0,), (1,)) or np.any(thr < 0):
+        raise err(f"threshold must be empty or one number >= 0; got {thr!r}")
+    qe = _float_array(z, "qe_history", err, 1)
+    source = _json(z, "source", err)
+    som = SOM(
+        weights=w,
+        config=config,
+        qe_history=qe if qe.size else None,
+        threshold=float(thr[0]) if thr.size else None,
+        source=source or None,
+    )
+    try:
+        som.cone  # noqa: B018 - validates a cone description
+    except (KeyError, TypeError, ValueError) as exc:
+        raise err(f"invalid source description {source!r}: {exc}") from None
+    return som
+
+
+DEFAULT_MAP_NAME = "default_map.npz"
+
+
+def models_dir() -> Path:
+    """Folder of the shipped models: inside the installed package, or the repository's
+    ``models/`` when running from a checkout."""
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "models", here.parent / "models"):
+        if candidate.is_dir():
+            return candidate
+    raise FileNotFoundError(f"no models folder beside {here}; is the installation complete?")
+
+
+def default_map_path() -> Path:
+    """Path of the shipped default map (45 degree cone, Table I settings)."""
+    return models_dir() / DEFAULT_MAP_NAME

@@ -1,0 +1,264 @@
+"""A map's answer to an input: the winner's weight, or an interpolation (eq 5-10).
+
+Each input ``x`` (sign-canonicalised to ``w >= 0``, the hemisphere the map was trained on)
+is answered from its winner ``w_c`` and ``n`` runner-up nodes ``w_c1 .. w_cn`` (method.md,
+point 4: ``n`` runner-ups *besides* the winner). Methods (:data:`METHODS`):
+
+``discrete``
+    ``w_c``.
+``average`` (eq 5)
+    mean of the ``n + 1`` nodes.
+``weighted`` (eq 6-7)
+    ``sum_i alpha_i w_ci`` with ``alpha_i = (D - d_i) / D``, ``D = sum_j d_j`` and
+    ``d_i = |x - w_ci|``. As printed the weights sum to ``n`` (method.md, point 5), so by
+    default they are divided by ``n``; ``weighting="literal"`` keeps the printed form.
+``geometric`` (eq 8-10)
+    the winner plus the component of ``x - w_c`` along the directions to the runner-ups
+    (method.md, point 6). Variants (:data:`GEOMETRIC_VARIANTS`):
+
+    * ``projection``: eq 8 as printed (with ``|d_xc|`` read as ``|x - w_c|``), the
+      unbounded projection on each line ``w_c -> w_ci``, summed;
+    * ``bounded``: directions Gram-Schmidt orthogonalised in runner-up order, each step
+      clamped to half the spacing ``|w_ci - w_c| / 2``;
+    * ``topological``: ``bounded``, with the runner-ups chosen among the winner's eight
+      grid neighbours (Goppert and Rosenstiel's topological neighbourhood) instead of the
+      whole map.
+
+    The default is ``topological``: on the default map (45 degree cone, 2 runner-ups) it
+    scores nearly the MSE of ``bounded`` while its answers stay much closer to the cone
+    for inputs far outside, where the nearest runner-ups of ``bounded`` can lie across
+    the map (``benchmarks``/note of the core issue give the figures; ``jointlimit
+    evaluate`` reproduces them). ``projection`` extrapolates without bound and is kept to
+    show the printed equation's behaviour.
+
+The result is normalised to a unit quaternion unless ``normalize=False`` (method.md,
+point 7), which gives the raw value the paper's MSE is computed on.
+
+The same function body serves NumPy (one query per physics step) and ``jax.numpy``
+(jitted, for data sets): :func:`output` picks by ``backend``. The tests check that both
+give the same numbers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+__all__ = [
+    "METHODS",
+    "GEOMETRIC_VARIANTS",
+    "WEIGHTINGS",
+    "OutputSpec",
+    "output",
+    "nearest_distance",
+    "grid_neighbours",
+]
+
+Method = Literal["discrete", "average", "weighted", "geometric"]
+METHODS: tuple[str, ...] = ("discrete", "average", "weighted", "geometric")
+GEOMETRIC_VARIANTS: tuple[str, ...] = ("topological", "bounded", "projection")
+WEIGHTINGS: tuple[str, ...] = ("normalized", "literal")
+
+_EPS = 1e-12
+
+
+@dataclasses.dataclass(frozen=True)
+class OutputSpec:
+    """How a map answers.
+
+    Attributes:
+        method: one of :data:`METHODS` (default ``"geometric"``).
+        n_nodes: runner-up nodes besides the winner (Table I: 2). Ignored by ``discrete``.
+        weighting: ``"normalized"`` (default) or ``"literal"`` eq 7.
+        geometric: the geometric variant, one of :data:`GEOMETRIC_VARIANTS` (default
+            ``"topological"``).
+        normalize: return unit quaternions (default) or the raw interpolation.
+    """
+
+    method: Method = "geometric"
+    n_nodes: int = 2
+    weighting: str = "normalized"
+    geometric: str = "topological"
+    normalize: bool = True
+
+    def __post_init__(self):
+        if self.method not in METHODS:
+            raise ValueError(f"method must be one of {METHODS}; got {self.method!r}")
+        n = self.n_nodes
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
+            raise ValueError(f"n_nodes must be an integer >= 0; got {n!r}")
+        object.__setattr__(self, "n_nodes", int(n))
+        if self.weighting not in WEIGHTINGS:
+            raise ValueError(f"weighting must be one of {WEIGHTINGS}; got {self.weighting!r}")
+        if self.geometric not in GEOMETRIC_VARIANTS:
+            raise ValueError(
+                f"geometric must be one of {GEOMETRIC_VARIANTS}; got {self.geometric!r}"
+            )
+        if self.method == "geometric" and self.geometric == "topological" and self.n_nodes > 8:
+            raise ValueError("the topological variant has at most 8 grid neighbours (n_nodes <= 8)")
+
+    @property
+    def label(self) -> str:
+        """Short name such as ``geometric-bounded-2`` for tables and plots."""
+        if self.method == "discrete" or self.n_nodes == 0:
+            return "discrete"
+        extra = {
+            "weighted": f"-{self.weighting}" if self.weighting != "normalized" else "",
+            "geometric": f"-{self.geometric}",
+        }.get(self.method, "")
+        return f"{self.method}{extra}-{self.n_nodes}"
+
+
+def grid_neighbours(rows: int, cols: int) -> np.ndarray:
+    """``(rows * cols, 8)`` indices of each node's 8 grid neighbours, ``-1`` past the edge."""
+    r, c = np.divmod(np.arange(rows * cols), cols)
+    out = []
+    for dr in (-1, 0, 1):
+        for dc in (-1, 0, 1):
+            if dr == 0 and dc == 0:
+                continue
+            rr, cc = r + dr, c + dc
+            inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
+            out.append(np.where(inside, rr * cols + cc, -1))
+    return np.stack(out, axis=-1)
+
+
+# ------------------------------------------------------------------ shared body (np / jnp)
+def _sq_dist(xp, w, x):
+    """``(M, K)`` squared distances from inputs ``x (M, 4)`` to nodes ``w (K, 4)``."""
+    d2 = xp.sum(w * w, axis=-1)[None, :] - 2.0 * (x @ w.T) + xp.sum(x * x, axis=-1)[:, None]
+    return xp.maximum(d2, 0.0)
+
+
+def _smallest(xp, d2, k: int):
+    """Indices ``(M, k)`` of the ``k`` smallest entries of each row, smallest first."""
+    if xp is np:
+        if k < d2.shape[-1]:
+            part = np.argpartition(d2, k - 1, axis=-1)[:, :k]
+        else:
+            part = np.broadcast_to(np.arange(d2.shape[-1]), d2.shape)
+        order = np.argsort(np.take_along_axis(d2, part, axis=-1), axis=-1, kind="stable")
+        return np.take_along_axis(part, order, axis=-1)
+    return jax.lax.top_k(-d2, k)[1]
+
+
+def _nodes(xp, w, x, spec: OutputSpec, neighbours):
+    """Winner first, then runner-ups: indices ``(M, n + 1)`` and distances ``(M, n + 1)``."""
+    d2 = _sq_dist(xp, w, x)
+    n = 0 if spec.method == "discrete" else spec.n_nodes
+    if spec.method == "geometric" and spec.geometric == "topological" and n > 0:
+        c0 = xp.argmin(d2, axis=-1)[:, None]
+        cand = neighbours[c0[:, 0]]  # (M, 8)
+        dc = xp.take_along_axis(d2, xp.maximum(cand, 0), axis=-1)
+        dc = xp.where(cand < 0, xp.inf, dc)
+        pick = _smallest(xp, dc, n)
+        idx = xp.concatenate([c0, xp.take_along_axis(cand, pick, axis=-1)], axis=-1)
+    else:
+        idx = _smallest(xp, d2, n + 1)
+    return idx, xp.sqrt(xp.take_along_axis(d2, idx, axis=-1))
+
+
+def _answer(xp, w, x, spec: OutputSpec, neighbours):
+    idx, d = _nodes(xp, w, x, spec, neighbours)
+    nodes = w[idx]  # (M, n + 1, 4)
+    wc = nodes[:, 0]
+    n = nodes.shape[1] - 1
+    if spec.method == "discrete" or n == 0:
+        out = wc
+    elif spec.method == "average":  # eq 5
+        out = xp.mean(nodes, axis=1)
+    elif spec.method == "weighted":  # eq 6-7
+        total = xp.sum(d, axis=-1, keepdims=True)
+        ok = total > _EPS
+        alpha = (total - d) / xp.where(ok, total, 1.0)
+        if spec.weighting == "normalized":
+            alpha = alpha / n
+        onehot = xp.zeros_like(d)
+        onehot = xp.concatenate([xp.ones_like(d[:, :1]), onehot[:, 1:]], axis=-1)
+        alpha = xp.where(ok, alpha, onehot)  # x sits on every node: answer the winner
+        out = xp.sum(alpha[..., None] * nodes, axis=1)
+    else:  # geometric, eq 8-10
+        e = x - wc
+        out = wc
+        basis = []
+        for i in range(1, n + 1):
+            v = nodes[:, i] - wc
+            spacing = xp.linalg.norm(v, axis=-1, keepdims=True)
+            if spec.geometric != "projection":
+                for u in basis:  # Gram-Schmidt against earlier directions
+                    v = v - xp.sum(v * u, axis=-1, keepdims=True) * u
+            length = xp.linalg.norm(v, axis=-1, keepdims=True)
+            ok = length > _EPS
+            u = xp.where(ok, v / xp.where(ok, length, 1.0), 0.0)
+            t = xp.sum(e * u, axis=-1, keepdims=True)
+            if spec.geometric != "projection":
+                t = xp.clip(t, -0.5 * spacing, 0.5 * spacing)
+            out = out + t * u
+            basis.append(u)
+    if spec.normalize:
+        norm = xp.linalg.norm(out, axis=-1, keepdims=True)
+        ok = norm > _EPS
+        wc_norm = xp.linalg.norm(wc, axis=-1, keepdims=True)
+        out = xp.where(ok, out / xp.where(ok, norm, 1.0), wc / xp.maximum(wc_norm, _EPS))
+    return out
+
+
+@functools.partial(jax.jit, static_argnames=("spec",))
+def _answer_jax(w, x, neighbours, spec):
+    return _answer(jnp, w, x, spec, neighbours)
+
+
+def output(
+    weights,
+    x,
+    spec: OutputSpec = OutputSpec(),
+    *,
+    rows: int | None = None,
+    cols: int | None = None,
+    backend: str = "numpy",
+) -> np.ndarray:
+    """The map's answer for each input.
+
+    Args:
+        weights: ``(K, 4)`` node weights.
+        x: ``(..., 4)`` inputs, already sign-canonicalised (``w >= 0``) and checked.
+        spec: the output method.
+        rows, cols: grid shape, needed by the ``topological`` variant only.
+        backend: ``"numpy"`` (float64) or ``"jax"`` (jitted, float32).
+
+    Returns:
+        ``(..., 4)`` answers (unit quaternions unless ``spec.normalize`` is False).
+    """
+    shape = np.shape(x)
+    flat = np.reshape(np.asarray(x, dtype=np.float64), (-1, 4))
+    neighbours = None
+    if spec.method == "geometric" and spec.geometric == "topological":
+        if rows is None or cols is None or rows * cols != len(weights):
+            raise ValueError("the topological variant needs the grid shape (rows, cols)")
+        neighbours = grid_neighbours(rows, cols)
+    if backend == "numpy":
+        out = _answer(np, np.asarray(weights, dtype=np.float64), flat, spec, neighbours)
+    elif backend == "jax":
+        nb = None if neighbours is None else jnp.asarray(neighbours)
+        out = np.asarray(
+            _answer_jax(
+                jnp.asarray(weights, jnp.float32), jnp.asarray(flat, jnp.float32), nb, spec
+            ),
+            dtype=np.float64,
+        )
+    else:
+        raise ValueError(f"backend must be 'numpy' or 'jax'; got {backend!r}")
+    return out.reshape(shape)
+
+
+def nearest_distance(weights, x) -> np.ndarray:
+    """Euclidean (R^4) distance ``(...)`` from each input ``x (..., 4)`` to its winner."""
+    shape = np.shape(x)[:-1]
+    flat = np.reshape(np.asarray(x, dtype=np.float64), (-1, 4))
+    d2 = _sq_dist(np, np.asarray(weights, dtype=np.float64), flat)
+    return np.sqrt(np.min(d2, axis=-1)).reshape(shape)

@@ -1,0 +1,116 @@
+"""Pictures of a map: its nodes as limb directions over the cone, and corrections.
+
+Two panels: the unit sphere of limb directions seen obliquely, and an azimuthal
+equidistant view around the cone's axis (distance from the centre is the swing angle in
+degrees, so the cone is a circle of radius ``half_angle_deg``). Grid lines join
+neighbouring nodes; arrows go from test inputs to the limiter's corrections.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from . import quaternion as quat
+from ._io import atomic_output
+from .cone import SwingCone, orthonormal_basis
+from .limiter import Limiter
+from .som import SOM
+
+__all__ = ["plot_map", "azimuthal"]
+
+
+def azimuthal(cone: SwingCone, q) -> np.ndarray:
+    """``(..., 2)`` azimuthal-equidistant coordinates (degrees) of the limb direction."""
+    theta, az = cone.polar(q)
+    r = np.rad2deg(theta)
+    return np.stack([r * np.cos(az), r * np.sin(az)], axis=-1)
+
+
+def _figure():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_map(
+    som: SOM,
+    path,
+    *,
+    cone: SwingCone,
+    limiter: Limiter | None = None,
+    inputs=None,
+    title: str | None = None,
+) -> None:
+    """Write a PNG of ``som`` over ``cone`` to ``path``.
+
+    Args:
+        som: the map.
+        path: output PNG (written atomically).
+        cone: the cone to draw and to measure directions against.
+        limiter: draws an arrow from each of ``inputs`` to ``limiter.correct(input)``.
+        inputs: ``(M, 4)`` unit quaternions for the arrows.
+        title: figure title.
+    """
+    plt = _figure()
+    w = quat.normalize(som.weights)
+    grid_xy = azimuthal(cone, w).reshape(som.rows, som.cols, 2)
+    dirs = cone.direction(w).reshape(som.rows, som.cols, 3)
+
+    fig = plt.figure(figsize=(11, 5.2), dpi=100)
+    ax3 = fig.add_subplot(1, 2, 1, projection="3d")
+    ax2 = fig.add_subplot(1, 2, 2)
+
+    # Sphere panel: a faint wireframe, the cone's rim, nodes and grid lines.
+    u, v = np.mgrid[0 : 2 * np.pi : 25j, 0 : np.pi : 13j]
+    ax3.plot_wireframe(
+        np.cos(u) * np.sin(v), np.sin(u) * np.sin(v), np.cos(v), color="0.85", linewidth=0.4
+    )
+    a = cone.axis_array
+    e1, e2 = orthonormal_basis(a)
+    phi = np.linspace(0, 2 * np.pi, 181)
+    h = cone.half_angle
+    rim = np.cos(h) * a + np.sin(h) * (np.cos(phi)[:, None] * e1 + np.sin(phi)[:, None] * e2)
+    ax3.plot(*rim.T, color="crimson", linewidth=2, label=f"cone {cone.half_angle_deg:g}°")
+    for line in list(dirs) + list(dirs.transpose(1, 0, 2)):
+        ax3.plot(*line.T, color="steelblue", linewidth=0.6)
+    ax3.scatter(*dirs.reshape(-1, 3).T, s=4, color="navy")
+    ax3.quiver(0, 0, 0, *a, color="k", linewidth=1.5)
+    ax3.set_box_aspect((1, 1, 1))
+    ax3.set_title("limb directions of the nodes")
+    ax3.legend(loc="upper left", fontsize=8)
+    ax3.set_axis_off()
+
+    # Azimuthal panel.
+    for line in list(grid_xy) + list(grid_xy.transpose(1, 0, 2)):
+        ax2.plot(*line.T, color="steelblue", linewidth=0.4)
+    ax2.scatter(*grid_xy.reshape(-1, 2).T, s=5, color="navy", zorder=3, label="nodes")
+    r = cone.half_angle_deg
+    ax2.plot(r * np.cos(phi), r * np.sin(phi), color="crimson", linewidth=2, label="cone")
+    if limiter is not None and inputs is not None:
+        x = quat.as_unit(inputs, name="inputs")
+        start = azimuthal(cone, x)
+        end = azimuthal(cone, limiter.correct(x))
+        ax2.scatter(*start.T, s=12, color="darkorange", zorder=4, label="inputs")
+        for p0, p1 in zip(start, end, strict=True):
+            ax2.annotate(
+                "", xy=p1, xytext=p0, arrowprops=dict(arrowstyle="->", color="darkorange", lw=1)
+            )
+    lim = max(r * 1.9, np.abs(grid_xy).max() * 1.1)
+    if limiter is not None and inputs is not None:
+        lim = max(lim, np.abs(start).max() * 1.05)
+    ax2.set_xlim(-lim, lim)
+    ax2.set_ylim(-lim, lim)
+    ax2.set_aspect("equal")
+    ax2.set_xlabel("swing (degrees) along e1")
+    ax2.set_ylabel("swing (degrees) along e2")
+    ax2.set_title("azimuthal view: distance from centre = swing angle")
+    ax2.legend(loc="upper right", fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.suptitle(title or f"{som.rows}x{som.cols} map over a {cone.half_angle_deg:g}° swing cone")
+    fig.tight_layout()
+    with atomic_output(path) as f:
+        fig.savefig(f, format="png")
+    plt.close(fig)

@@ -1,0 +1,238 @@
+"""Unit-quaternion geometry over ``(..., 4)`` arrays, scalar first (MuJoCo's order).
+
+Every function is a pure NumPy function that broadcasts over leading axes. A quaternion
+``q = (w, x, y, z)`` and its negative ``-q`` are the same rotation; the distances here
+(:func:`geodesic_angle`) are sign-invariant, and :func:`canonical` picks the
+representative in the ``w >= 0`` hemisphere.
+
+Functions that need a *unit* quaternion say so and check it (:func:`as_unit`); functions
+that make one (:func:`normalize`) refuse zero, NaN and infinite inputs instead of
+returning NaN.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "UNIT_TOL",
+    "as_quat",
+    "as_unit",
+    "normalize",
+    "canonical",
+    "same_hemisphere",
+    "multiply",
+    "conjugate",
+    "rotate",
+    "from_axis_angle",
+    "to_axis_angle",
+    "geodesic_angle",
+    "slerp",
+    "swing_twist",
+    "identity",
+]
+
+#: Largest accepted deviation of ``|q|`` from 1 for an input that must be a unit quaternion.
+UNIT_TOL = 1e-6
+#: Below this norm a quaternion (or a vector) is treated as zero.
+_ZERO_NORM = 1e-12
+
+
+def as_quat(q, *, name: str = "q") -> np.ndarray:
+    """Return ``q`` as a float64 array of shape ``(..., 4)``, checking shape and finiteness.
+
+    Raises:
+        ValueError: if the trailing axis is not 4 long or any entry is NaN or infinite.
+    """
+    try:
+        arr = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name} must be an array of numbers of shape (..., 4): {exc}") from None
+    if arr.ndim == 0 or arr.shape[-1] != 4:
+        raise ValueError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=-1)))
+        raise ValueError(f"{name} has {bad} quaternion(s) with NaN or infinite entries")
+    return arr
+
+
+def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
+    """Return ``q`` as float64 ``(..., 4)`` after checking that every quaternion is unit.
+
+    Raises:
+        ValueError: wrong shape, non-finite entries, or ``| |q| - 1 | > tol``.
+    """
+    arr = as_quat(q, name=name)
+    err = np.abs(np.linalg.norm(arr, axis=-1) - 1.0)
+    if np.any(err > tol):
+        worst = float(np.max(err))
+        n = int(np.count_nonzero(err > tol))
+        raise ValueError(
+            f"{name} must hold unit quaternions: {n} have | |q| - 1 | up to {worst:.3g} "
+            f"(tolerance {tol:g}); call jointlimit.quaternion.normalize first"
+        )
+    return arr
+
+
+def normalize(q, *, name: str = "q") -> np.ndarray:
+    """Scale each quaternion to unit length.
+
+    Raises:
+        ValueError: wrong shape, NaN or infinite entries, or a (near-)zero quaternion.
+    """
+    arr = as_quat(q, name=name)
+    n = np.linalg.norm(arr, axis=-1, keepdims=True)
+    if np.any(n < _ZERO_NORM):
+        raise ValueError(
+            f"{name} has a zero quaternion, which is no rotation and cannot be normalised"
+        )
+    return arr / n
+
+
+def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
+    """The identity rotation ``(1, 0, 0, 0)`` broadcast to ``shape + (4,)``."""
+    out = np.zeros((*shape, 4))
+    out[..., 0] = 1.0
+    return out
+
+
+def canonical(q) -> np.ndarray:
+    """Representative of each rotation with ``w >= 0``.
+
+    Where ``w == 0`` exactly the first non-zero of ``x, y, z`` is made positive, so that
+    the result is a function of the rotation alone.
+    """
+    q = np.asarray(q, dtype=np.float64)
+    key = q[..., 0]
+    for i in (1, 2, 3):
+        key = np.where(key == 0.0, q[..., i], key)
+    return np.where((key < 0.0)[..., None], -q, q)
+
+
+def same_hemisphere(q, ref) -> np.ndarray:
+    """``q`` or ``-q``, whichever has a non-negative dot product with ``ref``."""
+    q = np.asarray(q, dtype=np.float64)
+    d = np.sum(q * np.asarray(ref, dtype=np.float64), axis=-1, keepdims=True)
+    return np.where(d < 0.0, -q, q)
+
+
+def multiply(a, b) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``); like ``mju_mulQuat``."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+def conjugate(q) -> np.ndarray:
+    """``(w, -x, -y, -z)``: the inverse of a unit quaternion."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def rotate(q, v) -> np.ndarray:
+    """Rotate 3-vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` (``mju_rotVecQuat``)."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    if v.shape[-1:] != (3,):
+        raise ValueError(f"v must have shape (..., 3); got shape {v.shape}")
+    w = q[..., :1]
+    u = q[..., 1:]
+    # v' = v + 2 u x (u x v + w v)
+    t = np.cross(u, v) + w * v
+    return v + 2.0 * np.cross(u, t)
+
+
+def from_axis_angle(axis, angle) -> np.ndarray:
+    """Unit quaternion of a rotation by ``angle`` radians about ``axis (..., 3)``.
+
+    The axis is normalised; a zero axis is an error.
+    """
+    axis = np.asarray(axis, dtype=np.float64)
+    angle = np.asarray(angle, dtype=np.float64)
+    if axis.shape[-1:] != (3,):
+        raise ValueError(f"axis must have shape (..., 3); got shape {axis.shape}")
+    if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
+        raise ValueError("axis and angle must be finite")
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    if np.any(n < _ZERO_NORM):
+        raise ValueError("axis must be non-zero")
+    half = 0.5 * angle[..., None]
+    return np.concatenate([np.cos(half), np.sin(half) * axis / n], axis=-1)
+
+
+def to_axis_angle(q) -> tuple[np.ndarray, np.ndarray]:
+    """Axis ``(..., 3)`` and angle ``(...)`` in ``[0, pi]`` of unit quaternions.
+
+    The sign of ``q`` does not matter. For the identity the axis is ``(1, 0, 0)``.
+    """
+    q = canonical(as_unit(q))
+    s = np.linalg.norm(q[..., 1:], axis=-1)
+    angle = 2.0 * np.arctan2(s, q[..., 0])
+    safe = np.where(s > _ZERO_NORM, s, 1.0)[..., None]
+    axis = np.where((s > _ZERO_NORM)[..., None], q[..., 1:] / safe, np.array([1.0, 0.0, 0.0]))
+    return axis, angle
+
+
+def geodesic_angle(a, b) -> np.ndarray:
+    """Rotation angle (radians, in ``[0, pi]``) between rotations ``a`` and ``b``.
+
+    Sign-invariant: ``geodesic_angle(q, -q) == 0``. Uses ``2 atan2(|a* b|_vec, |a . b|)``,
+    which stays accurate for tiny angles where ``2 acos(|a . b|)`` does not.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    rel = multiply(conjugate(a), b)
+    return 2.0 * np.arctan2(np.linalg.norm(rel[..., 1:], axis=-1), np.abs(rel[..., 0]))
+
+
+def slerp(a, b, t) -> np.ndarray:
+    """Spherical linear interpolation from ``a`` (``t = 0``) to ``b`` (``t = 1``).
+
+    Follows the shorter arc (``b`` is flipped into ``a``'s hemisphere). ``t`` broadcasts
+    against the leading axes. Nearly equal inputs fall back to normalised lerp.
+    """
+    a = np.asarray(a, dtype=np.float64)
+    b = same_hemisphere(b, a)
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    d = np.clip(np.sum(a * b, axis=-1, keepdims=True), -1.0, 1.0)
+    theta = np.arccos(d)
+    s = np.sin(theta)
+    small = s < 1e-9
+    s_safe = np.where(small, 1.0, s)
+    wa = np.where(small, 1.0 - t, np.sin((1.0 - t) * theta) / s_safe)
+    wb = np.where(small, t, np.sin(t * theta) / s_safe)
+    out = wa * a + wb * b
+    return out / np.linalg.norm(out, axis=-1, keepdims=True)
+
+
+def swing_twist(q, axis) -> tuple[np.ndarray, np.ndarray]:
+    """Split unit quaternions into ``q = swing * twist`` about a unit ``axis (3,)``.
+
+    ``twist`` is a rotation about ``axis`` (applied first, in the child's frame) and
+    ``swing`` a rotation about an axis perpendicular to ``axis``. Where the twist is
+    undefined (a half-turn swing, ``w = 0`` and the vector part perpendicular to ``axis``)
+    the twist is the identity. Both parts have ``w >= 0``; ``swing * twist`` equals ``q``
+    up to sign.
+    """
+    q = canonical(as_unit(q))
+    a = np.asarray(axis, dtype=np.float64)
+    if a.shape != (3,) or abs(np.linalg.norm(a) - 1.0) > UNIT_TOL:
+        raise ValueError(f"axis must be a unit 3-vector; got {axis!r}")
+    p = np.sum(q[..., 1:] * a, axis=-1, keepdims=True)
+    twist = np.concatenate([q[..., :1], p * a], axis=-1)
+    n = np.linalg.norm(twist, axis=-1, keepdims=True)
+    degenerate = n < _ZERO_NORM
+    twist = np.where(degenerate, identity(), twist / np.where(degenerate, 1.0, n))
+    twist = canonical(twist)
+    swing = canonical(multiply(q, conjugate(twist)))
+    return swing, twist
