@@ -21,6 +21,7 @@ force), and a valid input comes back bit-for-bit unchanged.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Literal
 
 import numpy as np
@@ -123,14 +124,19 @@ class SwingCone:
         # which is defined at every theta, the half-turn included.
         n = np.cos(azimuth)[..., None] * e2 - np.sin(azimuth)[..., None] * e1
         half = 0.5 * theta[..., None]
-        return np.concatenate([np.cos(half), np.sin(half) * n], axis=-1)
+        vec = np.sin(half) * n
+        w = np.broadcast_to(np.cos(half), vec.shape[:-1] + (1,))
+        return np.concatenate([w, vec], axis=-1)
 
     # -- the Limiter protocol ------------------------------------------------------------
     def project(self, q) -> np.ndarray:
         """The exact nearest valid orientation of each ``q``, in ``q``'s hemisphere.
 
         Valid inputs (violation within ``tol_deg``) are returned unchanged, bit for bit.
+        A single ``(4,)`` quaternion takes a scalar path (one call per physics step).
         """
+        if np.shape(q) == (4,):
+            return self._project_one(q)
         q = quat.as_unit(q)
         proj = self._nearest(q)
         viol = np.rad2deg(quat.geodesic_angle(q, proj))
@@ -146,6 +152,56 @@ class SwingCone:
     def is_valid(self, q) -> np.ndarray:
         """True where the violation is within ``tol_deg``."""
         return self.violation(q) <= self.tol_deg
+
+    def _project_one(self, q) -> np.ndarray:
+        """:meth:`project` of one quaternion in plain floats: the same formulas as
+        :meth:`_nearest`, without NumPy's per-call overhead on 4 numbers."""
+        w, x, y, z = _unit_floats(q)
+        sign = 1.0
+        if w < 0.0 or (
+            w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))
+        ):
+            w, x, y, z, sign = -w, -x, -y, -z, -1.0
+        ax, ay, az = self.axis
+        p = x * ax + y * ay + z * az
+        if self.twist == "free":
+            tn = math.hypot(w, p)
+            if tn < 1e-12:
+                tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
+            else:
+                tw, tx, ty, tz = w / tn, p * ax / tn, p * ay / tn, p * az / tn
+                if tw < 0.0 or (
+                    tw == 0.0 and (tx < 0 or (tx == 0 and (ty < 0 or (ty == 0 and tz < 0))))
+                ):
+                    tw, tx, ty, tz = -tw, -tx, -ty, -tz
+            # swing = q * conj(twist)
+            sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
+            if sw < 0.0:
+                sw, sx, sy, sz = -sw, -sx, -sy, -sz
+        else:
+            sw, sx, sy, sz = w, x - p * ax, y - p * ay, z - p * az
+            n = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
+            if n < 1e-12:
+                sw, sx, sy, sz = 1.0, 0.0, 0.0, 0.0
+            else:
+                sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
+        sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+        h = self.half_angle
+        if 2.0 * math.atan2(sn, sw) > h:
+            c, s = math.cos(0.5 * h), math.sin(0.5 * h)
+            k = s / sn if sn > 0.0 else 0.0
+            sw, sx, sy, sz = c, sx * k, sy * k, sz * k
+        out = (sw, sx, sy, sz) if self.twist == "zero" else _mul(sw, sx, sy, sz, tw, tx, ty, tz)
+        ow, ox, oy, oz = (sign * v for v in out)  # back to the input's hemisphere
+        # geodesic angle between input and output, as quat.geodesic_angle computes it
+        iw, ix, iy, iz = sign * w, sign * x, sign * y, sign * z
+        rw, rx, ry, rz = _mul(iw, -ix, -iy, -iz, ow, ox, oy, oz)
+        viol = math.degrees(2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)))
+        if viol <= self.tol_deg:
+            return np.array(q, dtype=np.float64)
+        if iw * ow + ix * ox + iy * oy + iz * oz < 0.0:
+            ow, ox, oy, oz = -ow, -ox, -oy, -oz
+        return np.array([ow, ox, oy, oz])
 
     def _nearest(self, q: np.ndarray) -> np.ndarray:
         a = self.axis_array
@@ -172,3 +228,26 @@ class SwingCone:
         swing = np.where(clamp, clamped, swing)
         out = swing if twist is None else quat.multiply(swing, twist)
         return quat.same_hemisphere(out, q)
+
+
+def _mul(aw, ax, ay, az, bw, bx, by, bz):
+    """Hamilton product of two quaternions given as floats (see quat.multiply)."""
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def _unit_floats(q) -> tuple[float, float, float, float]:
+    """Four floats of one unit quaternion, with the checks of :func:`quat.as_unit`."""
+    try:
+        w, x, y, z = (float(v) for v in (q.tolist() if hasattr(q, "tolist") else q))
+    except (TypeError, ValueError):
+        quat.as_unit(q)  # raises the library's message
+        raise
+    n2 = w * w + x * x + y * y + z * z
+    if not math.isfinite(n2) or abs(math.sqrt(n2) - 1.0) > quat.UNIT_TOL:
+        quat.as_unit(np.array([w, x, y, z]))  # raises the library's message
+    return w, x, y, z

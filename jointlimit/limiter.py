@@ -22,12 +22,13 @@ trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
 
 from __future__ import annotations
 
+import math
 from typing import Protocol, runtime_checkable
 
 import numpy as np
 
 from . import quaternion as quat
-from .output import OutputSpec, grid_neighbours, nearest_distance, output
+from .output import OutputSpec, answer_one, grid_neighbours, nearest_distance, output
 from .som import SOM
 
 __all__ = ["Limiter", "SOMLimiter", "SOM_MODES", "calibrate_threshold"]
@@ -66,7 +67,7 @@ class SOMLimiter:
 
     Args:
         som: the trained map.
-        spec: how the map answers (default: geometric, bounded, 2 runner-ups).
+        spec: how the map answers (default: geometric, topological, 2 runner-ups).
         mode: one of :data:`SOM_MODES` (default ``"bisect"``).
         threshold: validity threshold on the R^4 distance to the map; defaults to the
             map's calibrated ``som.threshold``. Needed by every mode but ``target`` and
@@ -100,6 +101,7 @@ class SOMLimiter:
             )
         self.threshold = None if thr is None else float(thr)
         self._w = np.asarray(som.weights, dtype=np.float64)
+        self._w2 = np.sum(self._w * self._w, axis=-1)
         self._neighbours = grid_neighbours(som.rows, som.cols)
 
     def __repr__(self) -> str:
@@ -132,6 +134,8 @@ class SOMLimiter:
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        if np.shape(q) == (4,) and backend is None:
+            return self._correct_one(q)
         q = quat.as_unit(q)
         x = quat.canonical(q)
         target = self._answer(x, backend)
@@ -145,6 +149,34 @@ class SOMLimiter:
             # Valid inputs come back bit for bit.
             return np.where(valid[..., None], q, quat.same_hemisphere(target, q))
         return quat.same_hemisphere(out, q)
+
+    def _correct_one(self, q) -> np.ndarray:
+        """:meth:`correct` of one quaternion for a physics step: a valid input costs one
+        distance scan of the map; only an invalid one pays for the answer and bisection."""
+        q = quat.as_unit(q)
+        x = q if q[0] > 0.0 else quat.canonical(q)
+        if self.mode != "target":
+            thr2 = self.threshold * self.threshold
+            if self._min_d2(x) <= thr2:
+                return q
+        target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
+        y = target if x @ target >= 0.0 else -target
+        if self.mode == "bisect":
+            lo, hi = 0.0, 1.0
+            for _ in range(_BISECT_STEPS):
+                mid = 0.5 * (lo + hi)
+                p = (1.0 - mid) * x + mid * y
+                if self._min_d2(p / math.sqrt(p @ p)) <= thr2:
+                    hi = mid
+                else:
+                    lo = mid
+            y = (1.0 - hi) * x + hi * y
+            y = y / math.sqrt(y @ y)
+        return y if y @ q >= 0.0 else -y
+
+    def _min_d2(self, x: np.ndarray) -> float:
+        """Squared distance from one unit quaternion to its winner."""
+        return max(float(np.min(self._w2 - 2.0 * (self._w @ x))) + 1.0, 0.0)
 
     def violation(self, q) -> np.ndarray:
         """Degrees the correction moves an invalid ``q``; 0 where valid."""

@@ -127,22 +127,24 @@ def load_map(path) -> SOM:
 
     if not path.is_file():
         raise err("no such map file")
-    try:
-        z = np.load(path, allow_pickle=False)
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-        raise err(f"not a readable .npz map ({exc})") from None
-    if not isinstance(z, np.lib.npyio.NpzFile):
-        raise err("not an .npz archive (a single .npy array?)")
-    try:
-        with z:
-            missing = [k for k in _REQUIRED if k not in z.files]
-            if missing:
-                raise err(f"missing entries {missing}; is this a jointlimit map?")
-            return _parse(z, err)
-    except MapFileError:
-        raise
-    except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
-        raise err(f"corrupt map ({type(exc).__name__}: {exc})") from None
+    # Open the file ourselves so that it is closed even when numpy fails half-way.
+    with open(path, "rb") as f:
+        try:
+            z = np.load(f, allow_pickle=False)
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
+            raise err(f"not a readable .npz map ({exc})") from None
+        if not isinstance(z, np.lib.npyio.NpzFile):
+            raise err("not an .npz archive (a single .npy array?)")
+        try:
+            with z:
+                missing = [k for k in _REQUIRED if k not in z.files]
+                if missing:
+                    raise err(f"missing entries {missing}; is this a jointlimit map?")
+                return _parse(z, err)
+        except MapFileError:
+            raise
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
+            raise err(f"corrupt map ({type(exc).__name__}: {exc})") from None
 
 
 def _parse(z, err) -> SOM:

@@ -57,6 +57,7 @@ __all__ = [
     "output",
     "nearest_distance",
     "grid_neighbours",
+    "answer_one",
 ]
 
 Method = Literal["discrete", "average", "weighted", "geometric"]
@@ -114,8 +115,12 @@ class OutputSpec:
         return f"{self.method}{extra}-{self.n_nodes}"
 
 
+@functools.lru_cache(maxsize=32)
 def grid_neighbours(rows: int, cols: int) -> np.ndarray:
-    """``(rows * cols, 8)`` indices of each node's 8 grid neighbours, ``-1`` past the edge."""
+    """``(rows * cols, 8)`` indices of each node's 8 grid neighbours, ``-1`` past the edge.
+
+    The result is cached and read-only.
+    """
     r, c = np.divmod(np.arange(rows * cols), cols)
     out = []
     for dr in (-1, 0, 1):
@@ -125,7 +130,9 @@ def grid_neighbours(rows: int, cols: int) -> np.ndarray:
             rr, cc = r + dr, c + dc
             inside = (rr >= 0) & (rr < rows) & (cc >= 0) & (cc < cols)
             out.append(np.where(inside, rr * cols + cc, -1))
-    return np.stack(out, axis=-1)
+    table = np.stack(out, axis=-1)
+    table.setflags(write=False)
+    return table
 
 
 # ------------------------------------------------------------------ shared body (np / jnp)
@@ -157,7 +164,12 @@ def _nodes(xp, w, x, spec: OutputSpec, neighbours):
         dc = xp.take_along_axis(d2, xp.maximum(cand, 0), axis=-1)
         dc = xp.where(cand < 0, xp.inf, dc)
         pick = _smallest(xp, dc, n)
-        idx = xp.concatenate([c0, xp.take_along_axis(cand, pick, axis=-1)], axis=-1)
+        picked = xp.take_along_axis(cand, pick, axis=-1)
+        # A winner on an edge or corner has fewer than 8 neighbours: a missing one (-1)
+        # must not index the map from its end; it repeats the winner, whose zero step
+        # adds nothing.
+        picked = xp.where(picked < 0, c0, picked)
+        idx = xp.concatenate([c0, picked], axis=-1)
     else:
         idx = _smallest(xp, d2, n + 1)
     return idx, xp.sqrt(xp.take_along_axis(d2, idx, axis=-1))
@@ -165,7 +177,12 @@ def _nodes(xp, w, x, spec: OutputSpec, neighbours):
 
 def _answer(xp, w, x, spec: OutputSpec, neighbours):
     idx, d = _nodes(xp, w, x, spec, neighbours)
-    nodes = w[idx]  # (M, n + 1, 4)
+    return _combine(xp, w[idx], d, x, spec)
+
+
+def _combine(xp, nodes, d, x, spec: OutputSpec):
+    """The answer from the chosen ``nodes (M, n + 1, 4)`` (winner first), their distances
+    ``d (M, n + 1)`` to the inputs ``x (M, 4)``."""
     wc = nodes[:, 0]
     n = nodes.shape[1] - 1
     if spec.method == "discrete" or n == 0:
@@ -206,6 +223,29 @@ def _answer(xp, w, x, spec: OutputSpec, neighbours):
         wc_norm = xp.linalg.norm(wc, axis=-1, keepdims=True)
         out = xp.where(ok, out / xp.where(ok, norm, 1.0), wc / xp.maximum(wc_norm, _EPS))
     return out
+
+
+def answer_one(w, w2, x, spec: OutputSpec, neighbours=None) -> np.ndarray:
+    """:func:`output` for one input ``x (4,)`` (unit, ``w >= 0``): the same selection
+    and the same :func:`_combine`, without the batch machinery.
+
+    Args:
+        w: ``(K, 4)`` float64 weights; ``w2``: their squared norms ``(K,)``.
+        neighbours: :func:`grid_neighbours` table, for the ``topological`` variant.
+    """
+    d2 = np.maximum(w2 - 2.0 * (w @ x) + x @ x, 0.0)
+    n = 0 if spec.method == "discrete" else spec.n_nodes
+    if n == 0:
+        idx = np.array([np.argmin(d2)])
+    elif spec.method == "geometric" and spec.geometric == "topological":
+        c0 = int(np.argmin(d2))
+        cand = neighbours[c0]
+        dc = np.where(cand < 0, np.inf, d2[np.maximum(cand, 0)])
+        pick = cand[_smallest(np, dc[None], n)[0]]
+        idx = np.concatenate([[c0], np.where(pick < 0, c0, pick)])
+    else:
+        idx = _smallest(np, d2[None], n + 1)[0]
+    return _combine(np, w[idx][None], np.sqrt(d2[idx])[None], x[None], spec)[0]
 
 
 @functools.partial(jax.jit, static_argnames=("spec",))

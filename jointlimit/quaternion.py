@@ -167,7 +167,10 @@ def from_axis_angle(axis, angle) -> np.ndarray:
     if np.any(n < _ZERO_NORM):
         raise ValueError("axis must be non-zero")
     half = 0.5 * angle[..., None]
-    return np.concatenate([np.cos(half), np.sin(half) * axis / n], axis=-1)
+    vec = np.sin(half) * axis / n
+    # Broadcast the scalar part too, so one angle works for many axes.
+    w = np.broadcast_to(np.cos(half), vec.shape[:-1] + (1,))
+    return np.concatenate([w, vec], axis=-1)
 
 
 def to_axis_angle(q) -> tuple[np.ndarray, np.ndarray]:

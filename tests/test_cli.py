@@ -1,0 +1,205 @@
+"""Every command end to end on small settings, and user errors without tracebacks."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from jointlimit.cli import main
+from jointlimit.evaluate import METRIC_KEYS
+from jointlimit.maps import load_map
+
+SMALL = ["--grid", "5", "--epochs", "30", "--patterns", "300"]
+
+
+@pytest.fixture(scope="module")
+def small_map(tmp_path_factory):
+    path = tmp_path_factory.mktemp("cli") / "small.npz"
+    assert main(["train", *SMALL, "--half-angle", "30", "-o", str(path)]) == 0
+    return path
+
+
+def test_train_writes_a_loadable_map_and_summary(tmp_path, capsys):
+    out = tmp_path / "sub" / "m.npz"
+    assert (
+        main(
+            [
+                "train",
+                *SMALL,
+                "--update",
+                "minibatch",
+                "--batch-size",
+                "64",
+                "--seed",
+                "3",
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
+    line = capsys.readouterr().out.strip()
+    assert "quantization error" in line and " s " in line and str(out) in line
+    som = load_map(out)
+    assert (som.rows, som.cols) == (5, 5)
+    assert som.config.update == "minibatch" and som.config.batch_size == 64
+    assert som.config.seed == 3 and som.cone.half_angle_deg == 45.0
+
+
+def test_evaluate_json_has_contract_keys(small_map, capsys):
+    assert main(["evaluate", str(small_map), "--json", "--test-patterns", "400"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    for key in (
+        "mse",
+        "mse_valid",
+        "mse_invalid",
+        "angle_err_deg_mean",
+        "angle_err_deg_p95",
+        "needless_correction_rate",
+        "residual_violation_deg_max",
+    ):
+        assert isinstance(res[key], float) and np.isfinite(res[key]), key
+    assert res["cone_half_angle_deg"] == 30.0
+    assert res["test_patterns"] == 400
+
+
+@pytest.mark.parametrize("method", ["discrete", "average", "weighted", "geometric"])
+def test_evaluate_each_method(small_map, capsys, method):
+    assert (
+        main(
+            [
+                "evaluate",
+                str(small_map),
+                "--method",
+                method,
+                "--nodes",
+                "2",
+                "--test-patterns",
+                "200",
+                "--json",
+            ]
+        )
+        == 0
+    )
+    res = json.loads(capsys.readouterr().out)
+    assert res["method"] == method and res["mse"] > 0
+
+
+def test_evaluate_cone_is_exact(small_map, capsys):
+    assert (
+        main(["evaluate", str(small_map), "--method", "cone", "--json", "--test-patterns", "200"])
+        == 0
+    )
+    res = json.loads(capsys.readouterr().out)
+    assert res["limiter"] == "cone"
+    assert res["mse"] < 1e-20 and res["needless_correction_rate"] == 0.0
+
+
+def test_evaluate_all_table_and_json(small_map, capsys):
+    assert main(["evaluate", str(small_map), "--method", "all", "--test-patterns", "200"]) == 0
+    table = capsys.readouterr().out
+    for name in ("cone", "discrete", "average-2", "weighted-2", "geometric-topological-2"):
+        assert name in table
+    assert (
+        main(
+            [
+                "evaluate",
+                str(small_map),
+                "--method",
+                "all",
+                "--json",
+                "--mode",
+                "bisect",
+                "--test-patterns",
+                "200",
+            ]
+        )
+        == 0
+    )
+    res = json.loads(capsys.readouterr().out)
+    assert {r["limiter"] for r in res["results"]} >= {"cone", "discrete (bisect)"}
+    assert all(set(METRIC_KEYS) <= set(r) for r in res["results"])
+
+
+def test_evaluate_defaults_to_the_shipped_map(capsys):
+    assert main(["evaluate", "--method", "discrete", "--test-patterns", "100", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["map"].endswith("default_map.npz")
+
+
+def test_plot_writes_png(small_map, tmp_path, capsys):
+    out = tmp_path / "map.png"
+    assert main(["plot", str(small_map), "-o", str(out), "--arrows", "5"]) == 0
+    data = out.read_bytes()
+    assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    assert [p.name for p in tmp_path.iterdir()] == ["map.png"]
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["evaluate", "nowhere.npz"], "no such map file"),
+        (["plot", "nowhere.npz", "-o", "x.png"], "no such map file"),
+    ],
+)
+def test_user_errors_are_one_line(argv, message, capsys):
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_corrupt_map_is_a_user_error(tmp_path, capsys):
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(b"garbage")
+    assert main(["evaluate", str(bad)]) == 2
+    assert "not a readable" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--half-angle", "0", "-o", "x.npz"],
+        ["train", "--half-angle", "nan", "-o", "x.npz"],
+        ["train", "--grid", "0", "-o", "x.npz"],
+        ["train", "--update", "sometimes", "-o", "x.npz"],
+        ["train"],
+        ["evaluate", "--method", "magic"],
+        ["evaluate", "--nodes", "-1"],
+    ],
+)
+def test_bad_options_exit_2(argv, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert "error" in capsys.readouterr().err
+
+
+def test_console_entry_point_runs_as_a_module(small_map):
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "jointlimit",
+            "evaluate",
+            str(small_map),
+            "--method",
+            "cone",
+            "--test-patterns",
+            "100",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "cone" in proc.stdout
+    proc = subprocess.run(
+        [sys.executable, "-m", "jointlimit", "evaluate", "missing.npz"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 2 and "Traceback" not in proc.stderr

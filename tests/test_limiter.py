@@ -1,0 +1,251 @@
+"""SOMLimiter (jointlimit.limiter) on a small trained map, and the Limiter protocol."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from jointlimit import SwingCone, test_set, training_swings
+from jointlimit import quaternion as quat
+from jointlimit.limiter import SOM_MODES, Limiter, SOMLimiter, calibrate_threshold
+from jointlimit.output import OutputSpec, nearest_distance
+from jointlimit.som import SOM, SOMConfig, train
+
+CONE = SwingCone(45.0)
+
+
+@pytest.fixture(scope="module")
+def data() -> np.ndarray:
+    return training_swings(CONE, 1000, seed=0)
+
+
+@pytest.fixture(scope="module")
+def som(data) -> SOM:
+    """A small map (10x10, 200 epochs) with its threshold calibrated on the training set."""
+    trained = train(data, SOMConfig(rows=10, cols=10, epochs=200, seed=0))
+    return trained.replace(threshold=calibrate_threshold(trained, data))
+
+
+@pytest.fixture(scope="module")
+def inputs() -> np.ndarray:
+    """Valid and invalid swings, random orientations, and some of them with w < 0."""
+    ts = test_set(CONE, 300, seed=2)
+    rng = np.random.default_rng(3)
+    r = rng.normal(size=(100, 4))
+    r /= np.linalg.norm(r, axis=-1, keepdims=True)
+    q = np.concatenate([ts.inputs, r])
+    flip = rng.random(len(q)) < 0.5
+    return np.where(flip[:, None], -q, q)
+
+
+def limiter(som, mode, **kw) -> SOMLimiter:
+    return SOMLimiter(som, mode=mode, **kw)
+
+
+# ---------------------------------------------------------------------------- correct
+@pytest.mark.parametrize("mode", SOM_MODES)
+def test_correct_returns_unit_quaternions_in_the_inputs_hemisphere(som, inputs, mode):
+    lim = limiter(som, mode)
+    for q in (inputs, -inputs):
+        out = lim.correct(q)
+        assert out.shape == q.shape
+        np.testing.assert_allclose(np.linalg.norm(out, axis=-1), 1.0, atol=1e-9)
+        assert np.all(np.sum(out * q, axis=-1) >= 0.0)
+    # The sign of an input changes only the sign of its correction.
+    np.testing.assert_array_equal(lim.correct(-inputs), -lim.correct(inputs))
+
+
+@pytest.mark.parametrize("mode", SOM_MODES)
+def test_corrections_are_valid(som, inputs, mode):
+    lim = limiter(som, mode)
+    out = lim.correct(inputs)
+    if mode == "target":
+        np.testing.assert_array_equal(out, lim.target(inputs))
+    else:
+        # Valid inputs stay (within the threshold); the others become valid, or reach
+        # the map's answer (which a far-out target may itself miss by a little).
+        d = nearest_distance(som.weights, quat.canonical(out))
+        tgt = lim.target(inputs)
+        on_target = np.all(np.isclose(out, tgt, atol=1e-12), axis=-1)
+        assert np.all((d <= som.threshold + 1e-9) | on_target)
+        assert np.mean(d <= som.threshold + 1e-9) > 0.9
+
+
+@pytest.mark.parametrize("mode", ["threshold", "bisect"])
+def test_valid_inputs_come_back_bit_for_bit(som, inputs, data, mode):
+    lim = limiter(som, mode)
+    for q in (inputs, -inputs, data, -data):
+        valid = lim.is_valid(q)
+        out = lim.correct(q)
+        assert np.array_equal(out[valid], q[valid])
+    assert np.all(lim.is_valid(data))
+    valid = lim.is_valid(inputs)
+    assert 0 < np.count_nonzero(valid) < len(inputs)
+    # One quaternion at a time as well (the physics-step path).
+    for i in np.flatnonzero(valid)[:10]:
+        assert np.array_equal(lim.correct(inputs[i]), inputs[i])
+
+
+def test_threshold_mode_sends_invalid_inputs_to_the_target(som, inputs):
+    lim = limiter(som, "threshold")
+    valid = lim.is_valid(inputs)
+    out = lim.correct(inputs)
+    np.testing.assert_array_equal(out[~valid], lim.target(inputs)[~valid])
+
+
+def test_bisect_lies_on_the_geodesic_to_the_target(som, inputs):
+    lim = limiter(som, "bisect")
+    valid = lim.is_valid(inputs)
+    q = inputs[~valid]
+    assert len(q) > 50
+    out = lim.correct(q)
+    tgt = lim.target(q)
+    a_xo = quat.geodesic_angle(q, out)
+    a_ot = quat.geodesic_angle(out, tgt)
+    a_xt = quat.geodesic_angle(q, tgt)
+    np.testing.assert_allclose(a_xo + a_ot, a_xt, atol=1e-6)
+    assert np.all(a_xo > 0.0)
+    # Within the threshold, or the whole way to the target.
+    d = nearest_distance(som.weights, quat.canonical(out))
+    at_target = np.all(np.isclose(out, tgt, atol=1e-12), axis=-1)
+    assert np.all((d <= som.threshold + 1e-9) | at_target)
+    # It moves no further than threshold mode does.
+    thr_out = limiter(som, "threshold").correct(q)
+    assert np.all(a_xo <= quat.geodesic_angle(q, thr_out) + 1e-9)
+
+
+def test_bisect_stops_near_the_boundary(som, inputs):
+    # Not just inside: a slightly shorter step along the same arc is invalid again.
+    lim = limiter(som, "bisect")
+    q = quat.canonical(inputs[~lim.is_valid(inputs)])
+    out = lim.correct(q)
+    tgt = lim.target(q)
+    inside = nearest_distance(som.weights, quat.canonical(tgt)) <= som.threshold
+    a = quat.geodesic_angle(q, out)
+    a_t = quat.geodesic_angle(q, tgt)
+    back = quat.slerp(q, tgt, np.clip(a / a_t - 1e-4, 0.0, 1.0))
+    assert np.all(nearest_distance(som.weights, back)[inside] > som.threshold)
+
+
+@pytest.mark.parametrize("mode", SOM_MODES)
+def test_single_quaternion_matches_batch(som, inputs, mode):
+    lim = limiter(som, mode)
+    batch = lim.correct(inputs)
+    one = np.stack([lim.correct(q) for q in inputs])
+    np.testing.assert_allclose(one, batch, atol=1e-9, rtol=0)
+
+
+@pytest.mark.parametrize("mode", SOM_MODES)
+def test_numpy_and_jax_paths_agree(som, inputs, mode):
+    lim = limiter(som, mode)
+    a = lim.correct(inputs, backend="numpy")
+    b = lim.correct(inputs, backend="jax")
+    np.testing.assert_allclose(a, b, atol=1e-5)
+
+
+def test_large_batches_default_to_jax(som):
+    from jointlimit.limiter import JAX_MIN_BATCH
+
+    ts = test_set(CONE, JAX_MIN_BATCH, seed=4)
+    lim = limiter(som, "target")
+    np.testing.assert_array_equal(lim.correct(ts.inputs), lim.correct(ts.inputs, backend="jax"))
+
+
+# ------------------------------------------------------------ validity and violation
+def test_calibrate_threshold(som, data):
+    thr = calibrate_threshold(som, data, quantile=1.0)
+    assert thr == pytest.approx(np.max(nearest_distance(som.weights, data)))
+    assert thr == som.threshold
+    lim = limiter(som, "threshold", threshold=thr)
+    assert np.all(lim.is_valid(data))
+    assert np.all(lim.is_valid(-data))
+    half = calibrate_threshold(som, data, quantile=0.5)
+    assert half < thr
+    frac = np.mean(limiter(som, "threshold", threshold=half).is_valid(data))
+    assert 0.45 <= frac <= 0.55
+    for bad in (0.0, -0.1, 1.5):
+        with pytest.raises(ValueError, match="quantile"):
+            calibrate_threshold(som, data, quantile=bad)
+
+
+@pytest.mark.parametrize("mode", SOM_MODES)
+def test_violation(som, inputs, mode):
+    lim = limiter(som, mode)
+    valid = lim.is_valid(inputs)
+    v = lim.violation(inputs)
+    assert v.shape == valid.shape
+    assert np.all(v[valid] == 0.0)
+    assert np.all(v[~valid] > 0.0)
+    moved = np.rad2deg(quat.geodesic_angle(inputs, lim.correct(inputs)))
+    np.testing.assert_allclose(v[~valid], moved[~valid])
+
+
+def test_validity_tracks_the_cone(som):
+    # Deep inside the cone is valid, far outside is not.
+    lim = limiter(som, "bisect")
+    deep = CONE.from_polar(np.deg2rad([0.0, 10.0, 20.0]), np.array([0.0, 1.0, 2.0]))
+    far = CONE.from_polar(np.deg2rad([90.0, 120.0, 170.0]), np.array([0.0, 1.0, 2.0]))
+    assert np.all(lim.is_valid(deep))
+    assert not np.any(lim.is_valid(far))
+    # Corrections of far inputs land near the cone (the map only approximates it).
+    assert np.all(CONE.swing_excess_deg(lim.correct(far)) < 10.0)
+
+
+def test_limiters_follow_the_protocol(som):
+    assert isinstance(CONE, Limiter)
+    for mode in SOM_MODES:
+        assert isinstance(limiter(som, mode), Limiter)
+    assert not isinstance(object(), Limiter)
+
+
+# --------------------------------------------------------------------------- errors
+def test_bad_inputs_raise(som):
+    lim = limiter(som, "bisect")
+    with pytest.raises(ValueError, match="unit"):
+        lim.correct(np.array([[1.0, 1.0, 0.0, 0.0]]))
+    with pytest.raises(ValueError, match="unit"):
+        lim.correct(np.array([2.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="NaN"):
+        lim.correct(np.array([[np.nan, 0.0, 0.0, 1.0]]))
+    with pytest.raises(ValueError, match="NaN"):
+        lim.correct(np.array([np.nan, 0.0, 0.0, 1.0]))
+    with pytest.raises(ValueError, match="shape"):
+        lim.correct(np.array([1.0, 0.0, 0.0]))
+    for method in (lim.is_valid, lim.violation, lim.target, lim.distance):
+        with pytest.raises(ValueError, match="unit"):
+            method(np.array([[0.5, 0.0, 0.0, 0.0]]))
+
+
+def test_bad_arguments_raise(som):
+    with pytest.raises(ValueError, match="mode must be one of"):
+        SOMLimiter(som, mode="foo")
+    bare = som.replace(threshold=None)
+    for mode in ("bisect", "threshold"):
+        with pytest.raises(ValueError, match="threshold"):
+            SOMLimiter(bare, mode=mode)
+    # An explicit threshold makes an uncalibrated map usable.
+    assert SOMLimiter(bare, mode="bisect", threshold=0.05).threshold == 0.05
+    target_only = SOMLimiter(bare, mode="target")
+    with pytest.raises(ValueError, match="threshold"):
+        target_only.is_valid(np.array([1.0, 0.0, 0.0, 0.0]))
+    with pytest.raises(ValueError, match="threshold"):
+        SOMLimiter(som, mode="bisect", threshold=-1.0)
+    with pytest.raises(ValueError, match="threshold"):
+        SOMLimiter(som, mode="bisect", threshold=float("nan"))
+    with pytest.raises(TypeError):
+        SOMLimiter(som.weights)
+    with pytest.raises(TypeError):
+        SOMLimiter(som, spec="geometric")
+    with pytest.raises(ValueError, match="backend"):
+        SOMLimiter(som, mode="target").correct(np.array([[1.0, 0.0, 0.0, 0.0]]), backend="x")
+
+
+def test_spec_is_used(som, inputs):
+    x = quat.canonical(inputs)
+    disc = SOMLimiter(som, OutputSpec(method="discrete"), mode="target")
+    c = np.argmin(np.linalg.norm(x[:, None] - som.weights[None], axis=-1), axis=-1)
+    w = som.weights[c]
+    np.testing.assert_allclose(
+        disc.correct(inputs), quat.same_hemisphere(w / np.linalg.norm(w, axis=-1)[:, None], inputs)
+    )
+    assert "discrete" in repr(disc)

@@ -1,0 +1,200 @@
+"""Saved maps: round trip, every corrupt-file case, atomic writes, the shipped map."""
+
+import json
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from jointlimit import maps
+from jointlimit.cone import SwingCone
+from jointlimit.fit import fit_cone_map
+from jointlimit.maps import MapFileError, load_map, save_map
+from jointlimit.som import SOMConfig
+
+
+@pytest.fixture(scope="module")
+def small_map():
+    return fit_cone_map(SwingCone(30.0), patterns=200, config=SOMConfig(rows=4, cols=3, epochs=20))
+
+
+def _arrays(path):
+    with np.load(path, allow_pickle=False) as z:
+        return {k: z[k] for k in z.files}
+
+
+def _rewrite(path, **changes):
+    arrays = _arrays(path)
+    for k, v in changes.items():
+        if v is None:
+            del arrays[k]
+        else:
+            arrays[k] = v
+    with open(path, "wb") as f:
+        np.savez(f, **arrays)
+
+
+def test_round_trip(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    got = load_map(p)
+    np.testing.assert_array_equal(got.weights, small_map.weights)
+    assert got.config == small_map.config
+    assert got.threshold == small_map.threshold
+    assert got.source == small_map.source
+    assert got.cone == SwingCone(30.0)
+    np.testing.assert_array_equal(got.qe_history, small_map.qe_history)
+
+
+def test_no_suffix_added_and_no_temp_left(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "plainname")
+    assert p.exists() and p.name == "plainname"
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["plainname"]
+
+
+def test_file_is_pickle_free(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    for k, a in _arrays(p).items():
+        assert a.dtype != object, k
+
+
+def test_failed_write_leaves_old_file_and_no_temp(small_map, tmp_path, monkeypatch):
+    p = save_map(small_map, tmp_path / "m.npz")
+    before = p.read_bytes()
+
+    def boom(*a, **k):
+        raise RuntimeError("disk full")
+
+    monkeypatch.setattr(maps.np, "savez", boom)
+    with pytest.raises(RuntimeError):
+        save_map(small_map, p)
+    assert p.read_bytes() == before
+    assert [x.name for x in tmp_path.iterdir()] == ["m.npz"]
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(MapFileError, match="no such map file"):
+        load_map(tmp_path / "absent.npz")
+
+
+def test_not_a_zip(tmp_path):
+    p = tmp_path / "junk.npz"
+    p.write_bytes(b"this is not a map")
+    with pytest.raises(MapFileError, match="not a readable"):
+        load_map(p)
+
+
+def test_truncated(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    data = p.read_bytes()
+    p.write_bytes(data[: len(data) // 2])
+    with pytest.raises(MapFileError):
+        load_map(p)
+
+
+def test_single_npy(tmp_path):
+    p = tmp_path / "w.npy"
+    np.save(p, np.zeros((4, 4)))
+    with pytest.raises(MapFileError, match="not an .npz"):
+        load_map(p)
+
+
+def test_pickled_object_refused(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    arrays = _arrays(p)
+    arrays["config"] = np.array([{"rows": 4}], dtype=object)
+    with open(p, "wb") as f:
+        np.savez(f, **arrays)
+    with pytest.raises(MapFileError):
+        load_map(p)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"weights": None}, "missing entries"),
+        ({"format": np.array("something-else")}, "format is"),
+        ({"format_version": np.array(99)}, "format version 99"),
+        ({"grid": np.array([4, 4])}, "disagrees"),
+        ({"grid": np.array([4.0, 3.0])}, "grid must be"),
+        ({"weights": np.ones((11, 4)) * 0.5}, "shape"),
+        ({"weights": np.full((12, 4), np.nan)}, "NaN"),
+        ({"weights": np.zeros((12, 4))}, "norms"),
+        ({"weights": np.ones((12, 4), dtype=np.int64)}, "float"),
+        ({"config": np.array("{not json")}, "not valid JSON"),
+        ({"config": np.array(json.dumps({"rows": 4, "cols": 3, "colour": 1}))}, "unknown"),
+        ({"config": np.array(json.dumps({"rows": 4, "cols": 3, "phi": -1.0}))}, "phi"),
+        ({"threshold": np.array([-1.0])}, "threshold"),
+        ({"threshold": np.array([1.0, 2.0])}, "threshold"),
+        ({"qe_history": np.array([np.inf])}, "NaN or infinite"),
+        (
+            {
+                "source": np.array(
+                    json.dumps(
+                        {
+                            "kind": "cone",
+                            "half_angle_deg": 500.0,
+                            "axis": [0, 0, 1],
+                            "twist": "zero",
+                        }
+                    )
+                )
+            },
+            "source",
+        ),
+        ({"source": np.array("[1, 2]")}, "JSON object"),
+    ],
+)
+def test_corrupt_entries(small_map, tmp_path, changes, match):
+    p = save_map(small_map, tmp_path / "m.npz")
+    _rewrite(p, **changes)
+    with pytest.raises(MapFileError, match=match) as info:
+        load_map(p)
+    assert str(p) in str(info.value)
+
+
+def test_bad_zip_member(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    with zipfile.ZipFile(p, "a") as z:
+        z.writestr("weights2.npy", b"\x93NUMPY garbage")
+    # an extra, unreadable member is ignored; the map still loads
+    assert load_map(p).weights.shape == (12, 4)
+
+
+def test_save_rejects_non_som(tmp_path):
+    with pytest.raises(TypeError, match="SOM"):
+        save_map(np.zeros((4, 4)), tmp_path / "m.npz")
+
+
+def test_shipped_map_loads():
+    som = load_map(maps.default_map_path())
+    assert (som.rows, som.cols) == (25, 25)
+    assert som.config == SOMConfig()
+    assert som.cone == SwingCone(45.0)
+    assert som.threshold is not None and som.threshold > 0
+
+
+def test_shipped_map_is_reproduced_by_its_command(tmp_path):
+    """The README documents `jointlimit train -o models/default_map.npz`."""
+    from jointlimit.cli import main
+
+    out = tmp_path / "again.npz"
+    assert main(["train", "-o", str(out)]) == 0
+    fresh, shipped = load_map(out), load_map(maps.default_map_path())
+    assert fresh.config == shipped.config and fresh.source == shipped.source
+    np.testing.assert_allclose(fresh.weights, shipped.weights, atol=1e-6)
+    assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-6)
+
+
+def test_models_dir_is_the_repository_folder():
+    assert (maps.models_dir() / maps.DEFAULT_MAP_NAME).is_file()
+    assert Path(maps.default_map_path()).suffix == ".npz"
+
+
+def test_saved_file_has_ordinary_permissions(small_map, tmp_path):
+    import os
+
+    p = save_map(small_map, tmp_path / "m.npz")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert p.stat().st_mode & 0o777 == 0o666 & ~mask
