@@ -1,0 +1,543 @@
+"""Limiters attached to the ball joints of a MuJoCo model.
+
+:class:`JointLimits` binds one limiter to each governed ball joint of an ``MjModel`` and
+corrects the joints' orientations in an ``MjData``, in one of two ways:
+
+* **explicit**: call :meth:`JointLimits.apply` after ``mj_step`` in your own loop (then
+  ``mj_forward`` where derived quantities must match the corrected state), or
+  :meth:`JointLimits.apply_batch` on the ``(nsim, nq)`` / ``(nsim, nv)`` state of many
+  simulations (``mujoco.batch.Batch.bind('qpos')``, rollout states);
+* **callback**: ``with limits.attached(): mujoco.mj_step(m, d)`` installs one process-wide
+  dispatcher on ``mujoco.set_mjcb_control`` that serves every attached model, calls a
+  previously installed callback after the correction, corrects once per step under
+  RK4 too, and restores the previous callback when the last attachment ends.
+
+Frames
+------
+A limiter works in its *map frame*: its limb axis ``a`` (``SwingCone.axis``, or the axis
+the map was trained with) and the identity as the centre of the valid set. A joint has
+its *limb axis* ``l`` in the child body's frame and a *neutral* orientation ``N`` (the
+joint's ``qpos`` at the centre of the cone, in the parent frame). With ``A`` the shortest
+rotation taking ``a`` to ``l`` and ``P = N A``, the joint's ``q`` maps to
+``q_map = P* q A`` and back as ``q = P q_map A*``: the limb's swing from the neutral
+direction ``N l`` is the map's swing from ``a``, and twist about ``l`` is twist about ``a``.
+
+Defaults: the model's custom numerics ``jointlimit:<joint>:limb_axis`` (3 numbers) and
+``jointlimit:<joint>:neutral`` (4, w first) if present (``models/arm.xml`` has them);
+otherwise the limb axis points from the joint to the child body's first child body (or
+its first geom), and the neutral orientation is the identity.
+
+Velocity
+--------
+After a correction the joint's angular velocity loses its component that moves the limb
+*away from the neutral direction* (the outward swing rate at the boundary), and, for a
+limiter that holds twist at zero, its twist rate about the limb. Inward and tangential
+motion is kept. Without this a held push would keep feeding velocity into the joint
+that every step's correction throws away as position error.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+from collections.abc import Iterator, Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from . import quaternion as quat
+from .cone import SwingCone
+from .limiter import Limiter, SOMLimiter
+
+__all__ = [
+    "JointLimit",
+    "JointLimits",
+    "JointLimitError",
+    "attach",
+    "ball_joints",
+    "compiling",
+    "limiter_axis",
+    "holds_twist",
+]
+
+
+class JointLimitError(RuntimeError):
+    """A governed joint could not be corrected (non-finite state, failing limiter)."""
+
+
+def limiter_axis(limiter: Limiter) -> np.ndarray:
+    """The limb axis of a limiter's map frame (``+z`` if it does not say)."""
+    if isinstance(limiter, SwingCone):
+        return limiter.axis_array
+    if isinstance(limiter, SOMLimiter):
+        cone = limiter.som.cone
+        if cone is not None:
+            return cone.axis_array
+    axis = getattr(limiter, "axis", None)
+    return np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, dtype=np.float64)
+
+
+def holds_twist(limiter: Limiter) -> bool:
+    """True if the limiter's valid set has zero twist (the paper's model)."""
+    if isinstance(limiter, SwingCone):
+        return limiter.twist == "zero"
+    if isinstance(limiter, SOMLimiter):
+        cone = limiter.som.cone
+        return cone is None or cone.twist == "zero"
+    return bool(getattr(limiter, "holds_twist", False))
+
+
+def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Unit quaternion of the smallest rotation taking unit ``a`` to unit ``b``."""
+    c = float(a @ b)
+    axis = np.cross(a, b)
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        if c > 0:
+            return quat.identity()
+        # opposite: a half-turn about any axis perpendicular to a
+        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        axis = np.cross(a, helper)
+        return np.concatenate([[0.0], axis / np.linalg.norm(axis)])
+    return quat.from_axis_angle(axis, math.atan2(s, c))
+
+
+def ball_joints(model: mujoco.MjModel) -> list[str]:
+    """Names of the model's ball joints, in joint order (unnamed ones as ``#id``)."""
+    return [
+        _joint_name(model, j)
+        for j in range(model.njnt)
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL
+    ]
+
+
+def _joint_name(model, j: int) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+
+
+def _describe_joints(model) -> str:
+    kinds = {v: k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
+    parts = [
+        f"{_joint_name(model, j)} ({kinds.get(int(model.jnt_type[j]), '?')})"
+        for j in range(model.njnt)
+    ]
+    return ", ".join(parts) if parts else "no joints"
+
+
+def _custom_numeric(model, name: str, size: int):
+    i = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    if i < 0:
+        return None
+    adr, n = model.numeric_adr[i], model.numeric_size[i]
+    if n != size:
+        raise ValueError(f"custom numeric {name!r} has {n} numbers, expected {size}")
+    return np.array(model.numeric_data[adr : adr + n], dtype=np.float64)
+
+
+def _inferred_limb_axis(model, j: int) -> np.ndarray | None:
+    body = model.jnt_bodyid[j]
+    anchor = model.jnt_pos[j]
+    children = np.flatnonzero(model.body_parentid == body)
+    children = children[children != body]
+    if len(children):
+        v = model.body_pos[children[0]] - anchor
+    elif model.body_geomnum[body] > 0:
+        v = model.geom_pos[model.body_geomadr[body]] - anchor
+    else:
+        return None
+    n = np.linalg.norm(v)
+    return v / n if n > 1e-9 else None
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class JointLimit:
+    """One governed ball joint.
+
+    Attributes:
+        joint: the joint's name.
+        limiter: its limiter (a :class:`SwingCone`, a :class:`SOMLimiter`, ...).
+        limb_axis: limb direction in the child body's frame (unit 3-vector).
+        neutral: joint orientation at the centre of the valid set (parent frame).
+    """
+
+    joint: str
+    limiter: Limiter
+    limb_axis: np.ndarray
+    neutral: np.ndarray
+
+    def __post_init__(self):
+        if not isinstance(self.limiter, Limiter):
+            raise TypeError(
+                f"joint {self.joint!r}: limiter must implement correct/is_valid/"
+                f"violation; got {type(self.limiter).__name__}"
+            )
+        la = np.asarray(self.limb_axis, dtype=np.float64)
+        if la.shape != (3,) or not np.all(np.isfinite(la)) or np.linalg.norm(la) < 1e-9:
+            raise ValueError(
+                f"joint {self.joint!r}: limb_axis must be a finite non-zero "
+                f"3-vector; got {self.limb_axis!r}"
+            )
+        object.__setattr__(self, "limb_axis", la / np.linalg.norm(la))
+        object.__setattr__(self, "neutral", quat.normalize(self.neutral, name="neutral"))
+        a = _shortest_arc(limiter_axis(self.limiter), self.limb_axis)
+        object.__setattr__(self, "_a", a)
+        object.__setattr__(self, "_p", quat.multiply(self.neutral, a))
+        object.__setattr__(
+            self,
+            "_identity",
+            bool(
+                np.allclose(a, quat.identity(), atol=0)
+                and np.allclose(self.neutral, quat.identity(), atol=0)
+            ),
+        )
+        object.__setattr__(self, "_holds_twist", holds_twist(self.limiter))
+
+    @property
+    def neutral_direction(self) -> np.ndarray:
+        """The limb's direction at the neutral orientation, in the parent frame."""
+        return quat.rotate(self.neutral, self.limb_axis)
+
+    def to_map(self, q) -> np.ndarray:
+        """Joint orientations ``(..., 4)`` in the limiter's map frame."""
+        if self._identity:
+            return np.asarray(q, dtype=np.float64)
+        return quat.multiply(quat.multiply(quat.conjugate(self._p), q), self._a)
+
+    def from_map(self, q) -> np.ndarray:
+        """Map-frame orientations ``(..., 4)`` back in the joint's frame."""
+        if self._identity:
+            return np.asarray(q, dtype=np.float64)
+        return quat.multiply(quat.multiply(self._p, q), quat.conjugate(self._a))
+
+    def swing_deg(self, q) -> np.ndarray:
+        """Angle (degrees) between the limb and its neutral direction."""
+        d = quat.rotate(q, np.broadcast_to(self.limb_axis, np.shape(q)[:-1] + (3,)))
+        n = self.neutral_direction
+        return np.degrees(np.arctan2(np.linalg.norm(np.cross(d, n), axis=-1), d @ n))
+
+    def correct(self, q) -> np.ndarray:
+        """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
+        qm = self.to_map(q)
+        out = self.limiter.correct(qm)
+        moved = ~np.all(out == qm, axis=-1)
+        if not np.any(moved):
+            return np.asarray(q, dtype=np.float64)
+        back = quat.same_hemisphere(self.from_map(out), q)
+        return np.where(moved[..., None], back, q)
+
+    def clip_velocity(self, q, omega) -> np.ndarray:
+        """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and
+        twist rate, for a limiter that holds twist) at orientation ``q``."""
+        d = quat.rotate(q, np.broadcast_to(self.limb_axis, np.shape(q)[:-1] + (3,)))
+        n = self.neutral_direction
+        w = quat.rotate(q, omega)  # parent frame
+        u = (d @ n)[..., None] * d - n  # away from the neutral direction, tangent at d
+        un = np.linalg.norm(u, axis=-1, keepdims=True)
+        ok = un > 1e-9
+        u = np.where(ok, u / np.where(ok, un, 1.0), 0.0)
+        k = np.cross(d, u)  # rotating about k moves d along u
+        out_rate = np.sum(w * k, axis=-1, keepdims=True)
+        w = w - np.maximum(out_rate, 0.0) * k
+        if self._holds_twist:
+            w = w - np.sum(w * d, axis=-1, keepdims=True) * d
+        return quat.rotate(quat.conjugate(q), w)
+
+
+class JointLimits:
+    """Limiters bound to the ball joints of one model.
+
+    Args:
+        model: the ``MjModel``.
+        limits: a single limiter for every selected joint, or a mapping from joint name
+            to limiter.
+        joints: with a single limiter: the joint names, or ``"all"``/``None`` for every
+            ball joint.
+        limb_axis, neutral: a value for every joint or a mapping per joint name;
+            defaults as the module docstring says.
+        clip_velocity: remove outward velocity after a correction (default True).
+
+    Raises:
+        ValueError: a model without ball joints, an unknown joint name, or a joint that
+            is not a ball joint; the message lists the model's joints.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        limits,
+        *,
+        joints: Sequence[str] | str | None = None,
+        limb_axis=None,
+        neutral=None,
+        clip_velocity: bool = True,
+    ):
+        if not isinstance(model, mujoco.MjModel):
+            raise TypeError(f"model must be a mujoco.MjModel; got {type(model).__name__}")
+        balls = ball_joints(model)
+        if not balls:
+            raise ValueError(
+                f"the model has no ball joints to limit; its joints: {_describe_joints(model)}"
+            )
+        if isinstance(limits, Mapping):
+            if joints is not None:
+                raise ValueError("pass joints= only with a single limiter")
+            pairs = list(limits.items())
+        else:
+            names = (
+                balls
+                if joints in (None, "all")
+                else (
+                    [s.strip() for s in joints.split(",")]
+                    if isinstance(joints, str)
+                    else list(joints)
+                )
+            )
+            if not names:
+                raise ValueError("no joints selected")
+            pairs = [(name, limits) for name in names]
+        self.model = model
+        self.joints: list[JointLimit] = []
+        self._qadr, self._vadr = [], []
+        for name, lim in pairs:
+            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            if j < 0:
+                raise ValueError(
+                    f"unknown joint {name!r}; the model's joints: {_describe_joints(model)}"
+                )
+            if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_BALL:
+                raise ValueError(
+                    f"joint {name!r} is not a ball joint; ball joints: {', '.join(balls)}"
+                )
+            la = _per_joint(limb_axis, name)
+            if la is None:
+                la = _custom_numeric(model, f"jointlimit:{name}:limb_axis", 3)
+            if la is None:
+                la = _inferred_limb_axis(model, j)
+            if la is None:
+                la = limiter_axis(lim)
+            nq = _per_joint(neutral, name)
+            if nq is None:
+                nq = _custom_numeric(model, f"jointlimit:{name}:neutral", 4)
+            if nq is None:
+                nq = quat.identity()
+            self.joints.append(JointLimit(name, lim, la, nq))
+            self._qadr.append(int(model.jnt_qposadr[j]))
+            self._vadr.append(int(model.jnt_dofadr[j]))
+        if len({jl.joint for jl in self.joints}) != len(self.joints):
+            raise ValueError("a joint is named twice")
+        self.clip_velocity = bool(clip_velocity)
+        #: Number of joint corrections made so far.
+        self.corrections = 0
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [jl.joint for jl in self.joints]
+
+    def __repr__(self) -> str:
+        return f"JointLimits({', '.join(self.joint_names)})"
+
+    # -- explicit mode ---------------------------------------------------------------------
+    def joint_quat(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """Current orientation of a governed joint (a copy)."""
+        i = self.joint_names.index(name)
+        return np.array(data.qpos[self._qadr[i] : self._qadr[i] + 4])
+
+    def apply(self, data: mujoco.MjData, *, forward: bool = False) -> int:
+        """Correct every governed joint of ``data`` in place; return how many moved.
+
+        Call it after ``mj_step``; ``forward=True`` then runs ``mj_forward`` so that
+        positions, contacts and sensors describe the corrected state.
+
+        Raises:
+            JointLimitError: a joint's state is not finite (nothing is written).
+        """
+        qpos, qvel = data.qpos, data.qvel
+        moved = 0
+        for jl, qa, va in zip(self.joints, self._qadr, self._vadr, strict=True):
+            q = qpos[qa : qa + 4]
+            qn = _checked_joint_quat(q, jl.joint, data.time)
+            out = jl.correct(qn)
+            if out is qn or np.array_equal(out, qn):
+                continue
+            if not np.all(np.isfinite(out)):
+                raise JointLimitError(
+                    f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
+                    f"non-finite orientation at t={data.time:g}"
+                )
+            if self.clip_velocity:
+                w = qvel[va : va + 3]
+                if not np.all(np.isfinite(w)):
+                    raise JointLimitError(
+                        f"joint {jl.joint!r} has a non-finite angular "
+                        f"velocity {w.tolist()} at t={data.time:g}"
+                    )
+                qvel[va : va + 3] = jl.clip_velocity(out, w)
+            qpos[qa : qa + 4] = out
+            moved += 1
+        self.corrections += moved
+        if forward and moved:
+            mujoco.mj_forward(self.model, data)
+        return moved
+
+    def apply_batch(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
+        """Correct many simulations' states in place, vectorised over simulations.
+
+        Args:
+            qpos: ``(nsim, nq)`` positions, e.g. ``mujoco.batch.Batch.bind('qpos')``.
+            qvel: ``(nsim, nv)`` velocities, or None to leave velocities alone.
+
+        Returns:
+            ``(nsim, njoints)`` bool: which joints were corrected.
+        """
+        qpos = np.asarray(qpos)
+        if qpos.ndim != 2 or qpos.shape[1] != self.model.nq:
+            raise ValueError(f"qpos must have shape (nsim, {self.model.nq}); got {qpos.shape}")
+        if qvel is not None and (
+            np.ndim(qvel) != 2 or np.shape(qvel) != (len(qpos), self.model.nv)
+        ):
+            raise ValueError(
+                f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
+            )
+        moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
+        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
+            q = qpos[:, qa : qa + 4]
+            if not np.all(np.isfinite(q)):
+                bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
+                raise JointLimitError(
+                    f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
+                )
+            qn = quat.normalize(q, name=f"joint {jl.joint!r} orientation")
+            out = jl.correct(qn)
+            moved = ~np.all(out == qn, axis=-1)
+            if not moved.any():
+                continue
+            if qvel is not None and self.clip_velocity:
+                w = qvel[moved, va : va + 3]
+                qvel[moved, va : va + 3] = jl.clip_velocity(out[moved], w)
+            qpos[moved, qa : qa + 4] = out[moved]
+            moved_all[:, i] = moved
+        self.corrections += int(moved_all.sum())
+        return moved_all
+
+    # -- callback mode ---------------------------------------------------------------------
+    @contextlib.contextmanager
+    def attached(self) -> Iterator[JointLimits]:
+        """Correct this model's joints from MuJoCo's control callback while inside."""
+        _DISPATCHER.add(self)
+        try:
+            yield self
+        finally:
+            _DISPATCHER.remove(self)
+
+
+def _per_joint(value, name: str):
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        return value.get(name)
+    return value
+
+
+def _checked_joint_quat(q: np.ndarray, joint: str, t: float) -> np.ndarray:
+    w, x, y, z = q.tolist()
+    n2 = w * w + x * x + y * y + z * z
+    if not math.isfinite(n2):
+        raise JointLimitError(
+            f"joint {joint!r} has a non-finite orientation {q.tolist()} at "
+            f"t={t:g}; the simulation diverged before the correction"
+        )
+    if n2 < 1e-24:
+        raise JointLimitError(f"joint {joint!r} has a zero quaternion in qpos at t={t:g}")
+    if abs(n2 - 1.0) <= 1e-12:
+        return np.array(q, dtype=np.float64)
+    return np.asarray(q, dtype=np.float64) / math.sqrt(n2)
+
+
+def attach(model: mujoco.MjModel, limiter, **kwargs) -> JointLimits:
+    """Shorthand for :class:`JointLimits` (same arguments)."""
+    return JointLimits(model, limiter, **kwargs)
+
+
+# ------------------------------------------------------------------------- the dispatcher
+class _Dispatcher:
+    """The one control callback this library installs, shared by every attachment.
+
+    It keeps the callback that was installed before it and calls it after correcting,
+    and under RK4 it corrects only at the first of the four calls of a step: the other
+    three come at the stage times ``t + h/2, t + h/2, t + h`` and are skipped.
+    """
+
+    def __init__(self):
+        self.limits: dict[int, JointLimits] = {}
+        self.previous = None
+        self.installed = False
+        self._stages: dict[int, list[float]] = {}
+
+    def add(self, limits: JointLimits) -> None:
+        key = id(limits.model)
+        if key in self.limits and self.limits[key] is not limits:
+            raise RuntimeError(
+                "another JointLimits is already attached to this model; "
+                "combine the joints into one JointLimits"
+            )
+        if not self.installed:
+            self.previous = mujoco.get_mjcb_control()
+            mujoco.set_mjcb_control(self)
+            self.installed = True
+        self.limits[key] = limits
+
+    def remove(self, limits: JointLimits) -> None:
+        self.limits.pop(id(limits.model), None)
+        self._stages = {}
+        if not self.limits and self.installed:
+            if mujoco.get_mjcb_control() is self:
+                mujoco.set_mjcb_control(self.previous)
+            self.previous = None
+            self.installed = False
+
+    def __call__(self, m, d) -> None:
+        limits = self.limits.get(id(m))
+        if limits is not None and self._is_step_start(m, d):
+            try:
+                limits.apply(d)
+            except JointLimitError:
+                raise
+            except Exception as exc:  # surface with the joint context, keep state sane
+                raise JointLimitError(
+                    f"jointlimit control callback failed at t={d.time:g}: "
+                    f"{type(exc).__name__}: {exc}"
+                ) from exc
+        if self.previous is not None:
+            self.previous(m, d)
+
+    def _is_step_start(self, m, d) -> bool:
+        if m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
+            return True
+        key = id(d)
+        pending = self._stages.get(key)
+        if pending and d.time == pending[0]:
+            pending.pop(0)
+            return False
+        h = m.opt.timestep
+        self._stages[key] = [d.time + h * 0.5, d.time + h * 0.5, d.time + h * 1.0]
+        return True
+
+
+_DISPATCHER = _Dispatcher()
+
+
+@contextlib.contextmanager
+def compiling() -> Iterator[None]:
+    """Suspend the installed control callback while compiling a model.
+
+    MuJoCo cannot compile a model (``MjModel.from_xml_*``, ``MjSpec.compile``) while a
+    Python control callback is installed ("engine error: Python exception raised");
+    wrap such calls in ``with jointlimit.attach.compiling():``.
+    """
+    current = mujoco.get_mjcb_control()
+    mujoco.set_mjcb_control(None)
+    try:
+        yield
+    finally:
+        mujoco.set_mjcb_control(current)
