@@ -71,9 +71,7 @@ def limiter_axis(limiter: Limiter) -> np.ndarray:
     if isinstance(limiter, SwingCone):
         return limiter.axis_array
     if isinstance(limiter, SOMLimiter):
-        cone = limiter.som.cone
-        if cone is not None:
-            return cone.axis_array
+        return limiter.axis
     axis = getattr(limiter, "axis", None)
     return np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, dtype=np.float64)
 
@@ -83,22 +81,21 @@ def holds_twist(limiter: Limiter) -> bool:
     if isinstance(limiter, SwingCone):
         return limiter.twist == "zero"
     if isinstance(limiter, SOMLimiter):
-        cone = limiter.som.cone
-        return cone is None or cone.twist == "zero"
+        return limiter.twist == "zero"
     return bool(getattr(limiter, "holds_twist", False))
 
 
 def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Unit quaternion of the smallest rotation taking unit ``a`` to unit ``b``."""
     c = float(a @ b)
-    axis = np.cross(a, b)
+    axis = quat.cross(a, b)
     s = float(np.linalg.norm(axis))
     if s < 1e-12:
         if c > 0:
             return quat.identity()
         # opposite: a half-turn about any axis perpendicular to a
         helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        axis = np.cross(a, helper)
+        axis = quat.cross(a, helper)
         return np.concatenate([[0.0], axis / np.linalg.norm(axis)])
     return quat.from_axis_angle(axis, math.atan2(s, c))
 
@@ -192,6 +189,14 @@ class JointLimit:
             ),
         )
         object.__setattr__(self, "_holds_twist", holds_twist(self.limiter))
+        # float copies for the single-quaternion path
+        p = self._p
+        object.__setattr__(self, "_pf", tuple(p.tolist()))
+        object.__setattr__(self, "_pc", (p[0], -p[1], -p[2], -p[3]))
+        object.__setattr__(self, "_af", tuple(a.tolist()))
+        object.__setattr__(self, "_ac", (a[0], -a[1], -a[2], -a[3]))
+        object.__setattr__(self, "_lf", tuple(self.limb_axis.tolist()))
+        object.__setattr__(self, "_nf", tuple(self.neutral_direction.tolist()))
 
     @property
     def neutral_direction(self) -> np.ndarray:
@@ -214,7 +219,7 @@ class JointLimit:
         """Angle (degrees) between the limb and its neutral direction."""
         d = quat.rotate(q, np.broadcast_to(self.limb_axis, np.shape(q)[:-1] + (3,)))
         n = self.neutral_direction
-        return np.degrees(np.arctan2(np.linalg.norm(np.cross(d, n), axis=-1), d @ n))
+        return np.degrees(np.arctan2(np.linalg.norm(quat.cross(d, n), axis=-1), d @ n))
 
     def correct(self, q) -> np.ndarray:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
@@ -236,12 +241,46 @@ class JointLimit:
         un = np.linalg.norm(u, axis=-1, keepdims=True)
         ok = un > 1e-9
         u = np.where(ok, u / np.where(ok, un, 1.0), 0.0)
-        k = np.cross(d, u)  # rotating about k moves d along u
+        k = quat.cross(d, u)  # rotating about k moves d along u
         out_rate = np.sum(w * k, axis=-1, keepdims=True)
         w = w - np.maximum(out_rate, 0.0) * k
         if self._holds_twist:
             w = w - np.sum(w * d, axis=-1, keepdims=True) * d
         return quat.rotate(quat.conjugate(q), w)
+
+    # -- one joint of one simulation, in plain floats (a physics step's path) ------------
+    def correct_one(self, q: tuple) -> tuple | None:
+        """Corrected orientation of one unit quaternion ``q`` (4 floats), or None if the
+        limiter leaves it alone. Same formulas as :meth:`correct`."""
+        qm = q if self._identity else quat.mul_floats(quat.mul_floats(self._pc, q), self._af)
+        out = self.limiter.correct(np.array(qm))
+        o = tuple(out.tolist())
+        if o == tuple(qm):
+            return None
+        if not self._identity:
+            o = quat.mul_floats(quat.mul_floats(self._pf, o), self._ac)
+        if o[0] * q[0] + o[1] * q[1] + o[2] * q[2] + o[3] * q[3] < 0.0:
+            o = (-o[0], -o[1], -o[2], -o[3])
+        return o
+
+    def clip_velocity_one(self, q: tuple, omega: tuple) -> tuple:
+        """:meth:`clip_velocity` for one orientation and angular velocity, as floats."""
+        dx, dy, dz = quat.rotate_floats(q, self._lf)
+        nx, ny, nz = self._nf
+        wx, wy, wz = quat.rotate_floats(q, omega)
+        dn = dx * nx + dy * ny + dz * nz
+        ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
+        un = math.sqrt(ux * ux + uy * uy + uz * uz)
+        if un > 1e-9:
+            ux, uy, uz = ux / un, uy / un, uz / un
+            kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
+            r = wx * kx + wy * ky + wz * kz
+            if r > 0.0:
+                wx, wy, wz = wx - r * kx, wy - r * ky, wz - r * kz
+        if self._holds_twist:
+            r = wx * dx + wy * dy + wz * dz
+            wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
+        return quat.rotate_floats((q[0], -q[1], -q[2], -q[3]), (wx, wy, wz))
 
 
 class JointLimits:
@@ -355,24 +394,23 @@ class JointLimits:
         qpos, qvel = data.qpos, data.qvel
         moved = 0
         for jl, qa, va in zip(self.joints, self._qadr, self._vadr, strict=True):
-            q = qpos[qa : qa + 4]
-            qn = _checked_joint_quat(q, jl.joint, data.time)
-            out = jl.correct(qn)
-            if out is qn or np.array_equal(out, qn):
+            q = _checked_joint_quat(qpos[qa : qa + 4].tolist(), jl.joint, data.time)
+            out = jl.correct_one(q)
+            if out is None:
                 continue
-            if not np.all(np.isfinite(out)):
+            if not all(math.isfinite(v) for v in out):
                 raise JointLimitError(
                     f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
                     f"non-finite orientation at t={data.time:g}"
                 )
             if self.clip_velocity:
-                w = qvel[va : va + 3]
-                if not np.all(np.isfinite(w)):
+                w = qvel[va : va + 3].tolist()
+                if not all(math.isfinite(v) for v in w):
                     raise JointLimitError(
                         f"joint {jl.joint!r} has a non-finite angular "
-                        f"velocity {w.tolist()} at t={data.time:g}"
+                        f"velocity {w} at t={data.time:g}"
                     )
-                qvel[va : va + 3] = jl.clip_velocity(out, w)
+                qvel[va : va + 3] = jl.clip_velocity_one(out, w)
             qpos[qa : qa + 4] = out
             moved += 1
         self.corrections += moved
@@ -439,19 +477,21 @@ def _per_joint(value, name: str):
     return value
 
 
-def _checked_joint_quat(q: np.ndarray, joint: str, t: float) -> np.ndarray:
-    w, x, y, z = q.tolist()
+def _checked_joint_quat(q: list, joint: str, t: float) -> tuple:
+    """Four floats of a joint's qpos quaternion, normalised, or a clear error."""
+    w, x, y, z = q
     n2 = w * w + x * x + y * y + z * z
     if not math.isfinite(n2):
         raise JointLimitError(
-            f"joint {joint!r} has a non-finite orientation {q.tolist()} at "
+            f"joint {joint!r} has a non-finite orientation {q} at "
             f"t={t:g}; the simulation diverged before the correction"
         )
     if n2 < 1e-24:
         raise JointLimitError(f"joint {joint!r} has a zero quaternion in qpos at t={t:g}")
     if abs(n2 - 1.0) <= 1e-12:
-        return np.array(q, dtype=np.float64)
-    return np.asarray(q, dtype=np.float64) / math.sqrt(n2)
+        return (w, x, y, z)
+    n = math.sqrt(n2)
+    return (w / n, x / n, y / n, z / n)
 
 
 def attach(model: mujoco.MjModel, limiter, **kwargs) -> JointLimits:

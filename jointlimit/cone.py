@@ -41,9 +41,9 @@ def orthonormal_basis(axis) -> tuple[np.ndarray, np.ndarray]:
     """
     a = np.asarray(axis, dtype=np.float64)
     helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    e1 = np.cross(helper, a)
+    e1 = quat.cross(helper, a)
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(a, e1)
+    e2 = quat.cross(a, e1)
     return e1, e2
 
 
@@ -103,7 +103,7 @@ class SwingCone:
         e1, e2 = orthonormal_basis(self.axis_array)
         a = self.axis_array
         along = d @ a
-        across = np.linalg.norm(np.cross(a, d), axis=-1)
+        across = np.linalg.norm(quat.cross(a, d), axis=-1)
         return np.arctan2(across, along), np.arctan2(d @ e2, d @ e1)
 
     def swing_angle(self, q) -> np.ndarray:
@@ -175,7 +175,7 @@ class SwingCone:
                 ):
                     tw, tx, ty, tz = -tw, -tx, -ty, -tz
             # swing = q * conj(twist)
-            sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
+            sw, sx, sy, sz = quat.mul_floats((w, x, y, z), (tw, -tx, -ty, -tz))
             if sw < 0.0:
                 sw, sx, sy, sz = -sw, -sx, -sy, -sz
         else:
@@ -191,11 +191,13 @@ class SwingCone:
             c, s = math.cos(0.5 * h), math.sin(0.5 * h)
             k = s / sn if sn > 0.0 else 0.0
             sw, sx, sy, sz = c, sx * k, sy * k, sz * k
-        out = (sw, sx, sy, sz) if self.twist == "zero" else _mul(sw, sx, sy, sz, tw, tx, ty, tz)
+        out = (sw, sx, sy, sz)
+        if self.twist == "free":
+            out = quat.mul_floats(out, (tw, tx, ty, tz))
         ow, ox, oy, oz = (sign * v for v in out)  # back to the input's hemisphere
         # geodesic angle between input and output, as quat.geodesic_angle computes it
         iw, ix, iy, iz = sign * w, sign * x, sign * y, sign * z
-        rw, rx, ry, rz = _mul(iw, -ix, -iy, -iz, ow, ox, oy, oz)
+        rw, rx, ry, rz = quat.mul_floats((iw, -ix, -iy, -iz), (ow, ox, oy, oz))
         viol = math.degrees(2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)))
         if viol <= self.tol_deg:
             return np.array(q, dtype=np.float64)
@@ -228,16 +230,6 @@ class SwingCone:
         swing = np.where(clamp, clamped, swing)
         out = swing if twist is None else quat.multiply(swing, twist)
         return quat.same_hemisphere(out, q)
-
-
-def _mul(aw, ax, ay, az, bw, bx, by, bz):
-    """Hamilton product of two quaternions given as floats (see quat.multiply)."""
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
 
 
 def _unit_floats(q) -> tuple[float, float, float, float]:

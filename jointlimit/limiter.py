@@ -28,6 +28,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 from . import quaternion as quat
+from .cone import TWIST_MODES
 from .output import OutputSpec, answer_one, grid_neighbours, nearest_distance, output
 from .som import SOM
 
@@ -37,7 +38,8 @@ SOM_MODES: tuple[str, ...] = ("target", "threshold", "bisect")
 
 #: Inputs at least this many at once go through the jitted JAX path by default.
 JAX_MIN_BATCH = 2048
-_BISECT_STEPS = 24
+# 16 halvings place the boundary within 2^-16 of the arc (0.001 deg on a 60 deg arc).
+_BISECT_STEPS = 16
 
 
 @runtime_checkable
@@ -72,6 +74,10 @@ class SOMLimiter:
         threshold: validity threshold on the R^4 distance to the map; defaults to the
             map's calibrated ``som.threshold``. Needed by every mode but ``target`` and
             by :meth:`is_valid`.
+        twist: ``"zero"`` (default, the paper's model): the map sees whole quaternions,
+            so twist is pulled toward the training data's zero twist; ``"free"``:
+            ``q = swing * twist`` about the map's limb axis, the map limits the swing
+            and the twist is kept (method.md, point 9), as a simulated ball joint needs.
     """
 
     def __init__(
@@ -81,6 +87,7 @@ class SOMLimiter:
         *,
         mode: str = "bisect",
         threshold: float | None = None,
+        twist: str = "zero",
     ):
         if not isinstance(som, SOM):
             raise TypeError(f"som must be a jointlimit.som.SOM; got {type(som).__name__}")
@@ -100,17 +107,36 @@ class SOMLimiter:
                 "pass threshold=... or use mode='target'"
             )
         self.threshold = None if thr is None else float(thr)
+        if twist not in TWIST_MODES:
+            raise ValueError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
+        self.twist = twist
+        cone = som.cone
+        #: The map's limb axis (the axis its training swings were about).
+        self.axis = cone.axis_array if cone is not None else np.array([0.0, 0.0, 1.0])
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)
         self._neighbours = grid_neighbours(som.rows, som.cols)
 
     def __repr__(self) -> str:
-        return f"SOMLimiter({self.spec.label}, mode={self.mode!r}, threshold={self.threshold})"
+        return (
+            f"SOMLimiter({self.spec.label}, mode={self.mode!r}, twist={self.twist!r}, "
+            f"threshold={self.threshold})"
+        )
+
+    def _swing(self, q) -> np.ndarray:
+        """What the map judges: ``q`` itself, or its swing part when twist is free."""
+        q = quat.as_unit(q)
+        return quat.swing_twist(q, self.axis)[0] if self.twist == "free" else q
 
     # -- answers ---------------------------------------------------------------------------
     def target(self, q, *, backend: str | None = None) -> np.ndarray:
-        """The map's answer for each ``q``, in ``q``'s hemisphere."""
+        """The map's answer for each ``q`` (for its swing, twist kept, when twist is
+        free), in ``q``'s hemisphere."""
         q = quat.as_unit(q)
+        if self.twist == "free":
+            swing, twist = quat.swing_twist(q, self.axis)
+            ans = self._answer(quat.canonical(swing), backend)
+            return quat.same_hemisphere(quat.multiply(ans, twist), q)
         return quat.same_hemisphere(self._answer(quat.canonical(q), backend), q)
 
     def _answer(self, x: np.ndarray, backend: str | None) -> np.ndarray:
@@ -121,8 +147,9 @@ class SOMLimiter:
         )
 
     def distance(self, q) -> np.ndarray:
-        """R^4 distance from each (sign-canonicalised) ``q`` to its winner."""
-        return nearest_distance(self._w, quat.canonical(quat.as_unit(q)))
+        """R^4 distance from each (sign-canonicalised) ``q`` (its swing, with twist
+        free) to its winner."""
+        return nearest_distance(self._w, quat.canonical(self._swing(q)))
 
     def _need_threshold(self) -> float:
         if self.threshold is None:
@@ -134,6 +161,15 @@ class SOMLimiter:
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        if self.twist == "free":
+            q = quat.as_unit(q)
+            swing, twist = quat.swing_twist(q, self.axis)
+            out = self._correct_whole(swing, backend)
+            unchanged = np.all(out == swing, axis=-1)[..., None]
+            return np.where(unchanged, q, quat.same_hemisphere(quat.multiply(out, twist), q))
+        return self._correct_whole(q, backend)
+
+    def _correct_whole(self, q, backend: str | None) -> np.ndarray:
         if np.shape(q) == (4,) and backend is None:
             return self._correct_one(q)
         q = quat.as_unit(q)

@@ -22,6 +22,7 @@ __all__ = [
     "canonical",
     "same_hemisphere",
     "multiply",
+    "cross",
     "conjugate",
     "rotate",
     "from_axis_angle",
@@ -120,8 +121,8 @@ def multiply(a, b) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``); like ``mju_mulQuat``."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
+    bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return np.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
@@ -131,6 +132,16 @@ def multiply(a, b) -> np.ndarray:
         ],
         axis=-1,
     )
+
+
+def cross(a, b) -> np.ndarray:
+    """Cross product of 3-vectors over the last axis (``np.cross``, without its
+    per-call overhead, which dominates for the few vectors of a physics step)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
 def conjugate(q) -> np.ndarray:
@@ -148,8 +159,8 @@ def rotate(q, v) -> np.ndarray:
     w = q[..., :1]
     u = q[..., 1:]
     # v' = v + 2 u x (u x v + w v)
-    t = np.cross(u, v) + w * v
-    return v + 2.0 * np.cross(u, t)
+    t = cross(u, v) + w * v
+    return v + 2.0 * cross(u, t)
 
 
 def from_axis_angle(axis, angle) -> np.ndarray:
@@ -239,3 +250,32 @@ def swing_twist(q, axis) -> tuple[np.ndarray, np.ndarray]:
     twist = canonical(twist)
     swing = canonical(multiply(q, conjugate(twist)))
     return swing, twist
+
+
+# --------------------------------------------------------- one quaternion as plain floats
+# A physics step corrects one joint at a time; on 4 numbers NumPy's per-call overhead
+# dominates, so the single-quaternion paths use these tuple versions of the same formulas.
+def mul_floats(a, b) -> tuple[float, float, float, float]:
+    """:func:`multiply` of two quaternions given as 4 floats each."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def rotate_floats(q, v) -> tuple[float, float, float]:
+    """:func:`rotate` of one 3-vector by one unit quaternion, as floats."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx = y * vz - z * vy + w * vx
+    ty = z * vx - x * vz + w * vy
+    tz = x * vy - y * vx + w * vz
+    return (
+        vx + 2.0 * (y * tz - z * ty),
+        vy + 2.0 * (z * tx - x * tz),
+        vz + 2.0 * (x * ty - y * tx),
+    )

@@ -1,0 +1,1 @@
+"""Scenarios and experiments built on the jointlimit library."""

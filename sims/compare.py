@@ -1,0 +1,91 @@
+"""The comparison: every limiter on every scenario and seed, with tables and pictures."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from .report import (
+    plot_bars,
+    plot_paths,
+    plot_violation,
+    render_worst,
+    summarise,
+    text_table,
+    write_tables,
+)
+from .runner import run_many
+from .scenarios import DEFAULT_SCENARIOS
+from .setups import LIMITERS, arm_model_path, build_setup
+
+__all__ = ["compare", "DEFAULT_STEPS"]
+
+#: 4 s of simulated time at the arm's 2 ms step.
+DEFAULT_STEPS = 2000
+
+
+def compare(
+    out: Path,
+    *,
+    seeds: int = 5,
+    steps: int = DEFAULT_STEPS,
+    scenarios: Sequence[str] = DEFAULT_SCENARIOS,
+    limiters: Sequence[str] = LIMITERS,
+    model=None,
+    som=None,
+    render: bool = True,
+    progress: Callable[[int, int], None] | None = None,
+) -> dict:
+    """Run the comparison and write its files into ``out``.
+
+    Returns:
+        ``{"summary": rows, "table": text, "seconds": s, "files": [...]}``.
+    """
+    if seeds < 1:
+        raise ValueError(f"seeds must be at least 1; got {seeds}")
+    model = arm_model_path() if model is None else Path(model)
+    t0 = time.perf_counter()
+    setups = [build_setup(name, model, som=som) for name in limiters]
+    total = len(setups) * len(scenarios) * seeds
+    done = [0]
+
+    def tick():
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], total)
+
+    rows, runs = run_many(setups, scenarios, list(range(seeds)), steps, progress=tick)
+    summary = summarise(rows)
+    out = Path(out)
+    cone = setups[0].cone
+    meta = {
+        "model": str(model),
+        "joints": setups[0].geometry.joint_names,
+        "half_angle_deg": cone.half_angle_deg,
+        "steps": steps,
+        "dt": setups[0].model.opt.timestep,
+        "seeds": seeds,
+        "scenarios": list(scenarios),
+        "limiters": list(limiters),
+        "description": (
+            f"{len(scenarios)} scenarios x {len(limiters)} limiters x {seeds} seeds, "
+            f"{steps} steps each, on {Path(model).name}; ground truth: a "
+            f"{cone.half_angle_deg:g}° swing cone about each joint's neutral direction. "
+            "MuJoCo's own limit bounds the total rotation angle (twist included) and is soft."
+        ),
+    }
+    write_tables(out, rows, summary, meta)
+    files = ["runs.csv", "summary.csv", "summary.json", "summary.md", "meta.json"]
+    plot_violation(runs, out / "violation_over_time.png")
+    plot_bars(summary, out / "metrics.png")
+    plot_paths(runs, out / "limb_paths.png", scenarios[0])
+    files += ["violation_over_time.png", "metrics.png", "limb_paths.png"]
+    if render and render_worst(runs, out / "worst_poses.png"):
+        files.append("worst_poses.png")
+    return {
+        "summary": summary,
+        "table": text_table(summary),
+        "seconds": time.perf_counter() - t0,
+        "files": files,
+    }

@@ -1,0 +1,212 @@
+"""Run scenarios with limiters and measure them against the analytic cone.
+
+:func:`run` simulates one (setup, scenario, seed) in explicit mode: each step applies the
+scenario's torques to ``qfrc_applied``, calls ``mj_step``, then the limiter's
+``apply``. It records each governed joint's orientation after the step (*pre*) and after
+the correction (*post*). :func:`metrics` turns those into numbers, with the analytic
+cone's swing limit (the limb direction's angle from the neutral direction) as ground
+truth:
+
+``violation_deg_max`` / ``violation_deg_mean``
+    degrees beyond the cone after correction (over steps and joints);
+``outside_fraction``
+    fraction of steps ending more than 0.01° outside;
+``correction_err_deg_mean``
+    on steps that left the cone: angle between the corrected limb direction and the
+    ideal one (the pre-correction direction clamped onto the rim); no correction scores
+    the whole violation;
+``needless_correction_rate``
+    on steps that stayed inside: fraction whose limb moved more than 0.5° by correction;
+``smoothness``
+    mean angular acceleration of the limb direction (rad/s^2), lower is smoother;
+``us_per_step``
+    wall-clock microseconds of ``mj_step`` plus correction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Sequence
+
+import mujoco
+import numpy as np
+
+from jointlimit import quaternion as quat
+
+from .scenarios import SCENARIOS
+from .setups import Setup
+
+__all__ = ["Run", "run", "metrics", "METRICS", "OUTSIDE_TOL_DEG", "NEEDLESS_DEG"]
+
+OUTSIDE_TOL_DEG = 0.01
+NEEDLESS_DEG = 0.5
+METRICS = (
+    "violation_deg_max",
+    "violation_deg_mean",
+    "outside_fraction",
+    "correction_err_deg_mean",
+    "needless_correction_rate",
+    "smoothness",
+    "us_per_step",
+)
+
+
+@dataclasses.dataclass(eq=False)
+class Run:
+    """Recorded states of one run.
+
+    Attributes:
+        scenario, limiter, seed: what ran.
+        dt: timestep (s).
+        pre, post: ``(steps, J, 4)`` joint orientations before and after correction.
+        qpos: ``(steps, nq)`` the model's positions after each step (for rendering).
+        seconds: wall-clock time of stepping and correcting.
+        setup: the setup that ran.
+    """
+
+    scenario: str
+    limiter: str
+    seed: int
+    dt: float
+    pre: np.ndarray
+    post: np.ndarray
+    qpos: np.ndarray
+    seconds: float
+    setup: Setup
+
+    def swing_deg(self, which: str = "post") -> np.ndarray:
+        """``(steps, J)`` limb angle from the neutral direction, degrees."""
+        q = self.pre if which == "pre" else self.post
+        return np.stack(
+            [jl.swing_deg(q[:, i]) for i, jl in enumerate(self.setup.geometry.joints)], axis=-1
+        )
+
+    def violation_deg(self, which: str = "post") -> np.ndarray:
+        return np.maximum(self.swing_deg(which) - self.setup.cone.half_angle_deg, 0.0)
+
+    def directions(self, which: str = "post") -> np.ndarray:
+        """``(steps, J, 3)`` limb directions in the parent frames."""
+        q = self.pre if which == "pre" else self.post
+        limb = np.stack([jl.limb_axis for jl in self.setup.geometry.joints])
+        return quat.rotate(q, np.broadcast_to(limb, q.shape[:-1] + (3,)))
+
+
+def run(
+    setup: Setup,
+    scenario: str,
+    *,
+    seed: int = 0,
+    steps: int = 2000,
+    progress: Callable[[], None] | None = None,
+) -> Run:
+    """Simulate ``scenario`` with ``setup`` for ``steps`` steps (explicit correction).
+
+    Raises:
+        ValueError: unknown scenario or a non-positive step count.
+        jointlimit.attach.JointLimitError: the state became non-finite.
+    """
+    factory = SCENARIOS.get_factory(scenario)
+    if steps < 2:
+        raise ValueError(f"steps must be at least 2; got {steps}")
+    m = setup.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    rng = np.random.default_rng(seed)
+    drive = factory(
+        setup.geometry.joints,
+        half_angle_deg=setup.cone.half_angle_deg,
+        steps=steps,
+        dt=m.opt.timestep,
+        rng=rng,
+    )
+    nj = len(setup.geometry.joints)
+    pre = np.empty((steps, nj, 4))
+    post = np.empty((steps, nj, 4))
+    qpos = np.empty((steps, m.nq))
+    dofs = setup.dof_index()
+    limits = setup.limits
+    seconds = 0.0
+    for k in range(steps):
+        tau = drive(k, setup.joint_quats(d), setup.joint_vels(d))
+        d.qfrc_applied[dofs] = tau
+        t0 = time.perf_counter()
+        mujoco.mj_step(m, d)
+        pre[k] = setup.joint_quats(d)
+        if limits is not None:
+            limits.apply(d)
+        seconds += time.perf_counter() - t0
+        post[k] = setup.joint_quats(d) if limits is not None else pre[k]
+        qpos[k] = d.qpos
+        if not np.all(np.isfinite(d.qpos)):
+            raise FloatingPointError(f"{setup.name}/{scenario}: state diverged at step {k}")
+        if progress is not None and k % 500 == 499:
+            progress()
+    return Run(scenario, setup.name, seed, m.opt.timestep, pre, post, qpos, seconds, setup)
+
+
+def metrics(r: Run) -> dict:
+    """The numbers of one run (see the module docstring)."""
+    h = r.setup.cone.half_angle_deg
+    sw_pre, sw_post = r.swing_deg("pre"), r.swing_deg("post")
+    viol = np.maximum(sw_post - h, 0.0)
+    d_pre, d_post = r.directions("pre"), r.directions("post")
+    outside = sw_pre > h
+    # ideal: the pre-correction direction turned toward the neutral direction onto the rim
+    n = np.stack([jl.neutral_direction for jl in r.setup.geometry.joints])
+    ideal = _clamp_direction(d_pre, np.broadcast_to(n, d_pre.shape), np.deg2rad(h))
+    err = _angle_deg(d_post, ideal)
+    moved = _angle_deg(d_post, d_pre)
+    w = quat.cross(d_post[:-1], d_post[1:]) / r.dt  # direction's angular velocity
+    acc = np.linalg.norm(np.diff(w, axis=0), axis=-1) / r.dt
+    return {
+        "violation_deg_max": float(viol.max()),
+        "violation_deg_mean": float(viol.mean()),
+        "outside_fraction": float(np.mean(viol > OUTSIDE_TOL_DEG)),
+        "correction_err_deg_mean": float(err[outside].mean()) if outside.any() else 0.0,
+        "needless_correction_rate": (
+            float(np.mean(moved[~outside] > NEEDLESS_DEG)) if (~outside).any() else 0.0
+        ),
+        "smoothness": float(acc.mean()),
+        "us_per_step": r.seconds / len(r.pre) * 1e6,
+        "steps_outside_before_correction": float(outside.mean()),
+        "swing_deg_max": float(sw_post.max()),
+    }
+
+
+def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.degrees(np.arctan2(np.linalg.norm(quat.cross(a, b), axis=-1), np.sum(a * b, axis=-1)))
+
+
+def _clamp_direction(d: np.ndarray, n: np.ndarray, h: float) -> np.ndarray:
+    """Unit directions ``d`` rotated toward ``n`` until at most ``h`` radians from it."""
+    c = np.sum(d * n, axis=-1, keepdims=True)
+    perp = d - c * n
+    s = np.linalg.norm(perp, axis=-1, keepdims=True)
+    theta = np.arctan2(s, c)
+    u = np.where(s > 1e-12, perp / np.where(s > 1e-12, s, 1.0), 0.0)
+    rim = np.cos(h) * n + np.sin(h) * u
+    return np.where(theta > h, rim, d)
+
+
+def run_many(
+    setups: Sequence[Setup],
+    scenarios: Sequence[str],
+    seeds: Sequence[int],
+    steps: int,
+    progress: Callable[[], None] | None = None,
+) -> tuple[list[dict], list[Run]]:
+    """Every setup on every scenario and seed: metric rows and the seed-0 runs."""
+    rows, keep = [], []
+    for scenario in scenarios:
+        for setup in setups:
+            for seed in seeds:
+                r = run(setup, scenario, seed=seed, steps=steps)
+                rows.append(
+                    {"scenario": scenario, "limiter": setup.name, "seed": seed, **metrics(r)}
+                )
+                if seed == seeds[0]:
+                    keep.append(r)
+                if progress is not None:
+                    progress()
+    return rows, keep

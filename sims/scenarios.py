@@ -1,0 +1,174 @@
+"""Seeded scenarios that drive the governed ball joints through generalised forces.
+
+A scenario is made by a factory registered in :data:`SCENARIOS`::
+
+    drive = SCENARIOS["random_swings"](joints, half_angle_deg=45, steps=2000, dt=0.002,
+                                       rng=np.random.default_rng(seed))
+    tau = drive(k, q, omega)   # (J, 3) torques in each joint's child frame
+
+``joints`` are :class:`jointlimit.attach.JointLimit` objects (for their limb axis and
+neutral direction), ``q`` the joints' orientations ``(J, 4)`` and ``omega`` their
+angular velocities ``(J, 3)`` (child frame, as MuJoCo's ``qvel``). Every random draw is
+made up front from ``rng``, so a seed gives the same pushes and targets whichever limiter
+is being compared; only the state-feedback part depends on the simulation.
+
+The torques go into ``data.qfrc_applied`` at the joints' dofs, so scenarios run on any
+model, with or without actuators.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+
+from jointlimit import quaternion as quat
+from jointlimit.attach import JointLimit
+from jointlimit.cone import orthonormal_basis
+
+__all__ = ["SCENARIOS", "DEFAULT_SCENARIOS", "Registry", "Drive"]
+
+Drive = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+
+class Registry(dict):
+    """Name -> scenario factory, filled with the :meth:`add` decorator."""
+
+    def add(self, name: str, doc: str):
+        def deco(factory):
+            factory.summary = doc
+            self[name] = factory
+            return factory
+
+        return deco
+
+    def get_factory(self, name: str):
+        if name not in self:
+            raise ValueError(f"unknown scenario {name!r}; choose from {sorted(self)}")
+        return self[name]
+
+
+SCENARIOS = Registry()
+
+
+class _Geometry:
+    """Neutral directions and tangent bases of the governed joints."""
+
+    def __init__(self, joints: Sequence[JointLimit]):
+        self.limb = np.stack([j.limb_axis for j in joints])
+        self.n = np.stack([j.neutral_direction for j in joints])
+        basis = [orthonormal_basis(n) for n in self.n]
+        self.e1 = np.stack([b[0] for b in basis])
+        self.e2 = np.stack([b[1] for b in basis])
+
+    def direction(self, theta, azimuth) -> np.ndarray:
+        """``(..., J, 3)`` limb directions at swing ``theta`` and ``azimuth`` (radians)."""
+        theta = np.asarray(theta)[..., None]
+        az = np.asarray(azimuth)[..., None]
+        return np.cos(theta) * self.n + np.sin(theta) * (
+            np.cos(az) * self.e1 + np.sin(az) * self.e2
+        )
+
+    def limb_direction(self, q) -> np.ndarray:
+        """``(J, 3)`` limb directions (parent frame) of orientations ``q (J, 4)``."""
+        return quat.rotate(q, self.limb)
+
+
+def _swing_pd(geo: _Geometry, q, omega, target, kp: float, kd: float) -> np.ndarray:
+    """Child-frame torque steering each limb toward its ``target`` direction (J, 3)."""
+    d = geo.limb_direction(q)
+    w = quat.rotate(q, omega)  # parent frame
+    axis = quat.cross(d, target)
+    s = np.linalg.norm(axis, axis=-1, keepdims=True)
+    angle = np.arctan2(s, np.sum(d * target, axis=-1, keepdims=True))
+    err = np.where(s > 1e-9, axis / np.where(s > 1e-9, s, 1.0) * angle, 0.0)
+    tau = kp * err - kd * w
+    return quat.rotate(quat.conjugate(q), tau)
+
+
+def _outward_angles(half_angle_deg: float, lo: float, hi: float, size, rng) -> np.ndarray:
+    h = np.deg2rad(half_angle_deg)
+    return np.clip(h + np.deg2rad(rng.uniform(lo, hi, size=size)), 0.0, np.deg2rad(170.0))
+
+
+@SCENARIOS.add(
+    "random_swings",
+    "random target poses 15-60° past the limit, switched every "
+    "0.3-0.6 s, tracked by a stiff PD, plus random torque impulses",
+)
+def random_swings(joints, *, half_angle_deg, steps, dt, rng):
+    geo = _Geometry(joints)
+    nj = len(joints)
+    # A schedule of targets: switch times and target directions per joint.
+    durations = rng.uniform(0.3, 0.6, size=int(steps * dt / 0.3) + 2)
+    switch = np.minimum((np.cumsum(durations) / dt).astype(int), steps)
+    thetas = _outward_angles(half_angle_deg, 15.0, 60.0, (len(switch), nj), rng)
+    az = rng.uniform(-np.pi, np.pi, size=(len(switch), nj))
+    targets = geo.direction(thetas, az)  # (S, J, 3)
+    segment = np.searchsorted(switch, np.arange(steps), side="right")
+    # Impulses: on average one every 0.5 s, 40 ms long, 60 N m, random direction.
+    impulse = np.zeros((steps, nj, 3))
+    starts = np.flatnonzero(rng.random(steps) < dt / 0.5)
+    for s in starts:
+        v = rng.normal(size=(nj, 3))
+        v /= np.linalg.norm(v, axis=-1, keepdims=True)
+        impulse[s : s + int(0.04 / dt)] += 60.0 * v
+
+    def drive(k, q, omega):
+        return _swing_pd(geo, q, omega, targets[segment[k]], kp=120.0, kd=6.0) + impulse[k]
+
+    return drive
+
+
+@SCENARIOS.add("held_push", "a constant 30 N m torque pushing each limb outward, held")
+def held_push(joints, *, half_angle_deg, steps, dt, rng):
+    geo = _Geometry(joints)
+    az = rng.uniform(-np.pi, np.pi, size=len(joints))
+    target = geo.direction(np.full(len(joints), np.deg2rad(150.0)), az)
+
+    def drive(k, q, omega):
+        d = geo.limb_direction(q)
+        axis = quat.cross(d, target)
+        s = np.linalg.norm(axis, axis=-1, keepdims=True)
+        tau = 30.0 * axis / np.maximum(s, 1e-9)
+        return quat.rotate(quat.conjugate(q), tau) - 2.0 * omega
+
+    return drive
+
+
+@SCENARIOS.add(
+    "boundary_sweep",
+    "a target circling the cone 5° outside its rim, one turn per 4 s, tracked by a PD",
+)
+def boundary_sweep(joints, *, half_angle_deg, steps, dt, rng):
+    geo = _Geometry(joints)
+    phase = rng.uniform(-np.pi, np.pi, size=len(joints))
+    theta = np.deg2rad(min(half_angle_deg + 5.0, 170.0))
+    t = np.arange(steps) * dt
+    targets = geo.direction(
+        np.full((steps, len(joints)), theta), phase + 2 * np.pi * t[:, None] / 4.0
+    )
+
+    def drive(k, q, omega):
+        return _swing_pd(geo, q, omega, targets[k], kp=80.0, kd=5.0)
+
+    return drive
+
+
+@SCENARIOS.add(
+    "random_torques",
+    "large random torques (up to 80 N m, any direction, twist "
+    "included), resampled every 50 ms, with gravity",
+)
+def random_torques(joints, *, half_angle_deg, steps, dt, rng):
+    hold = max(1, int(0.05 / dt))
+    n = -(-steps // hold)
+    tau = rng.uniform(-80.0, 80.0, size=(n, len(joints), 3))
+
+    def drive(k, q, omega):
+        return tau[k // hold] - 0.5 * omega
+
+    return drive
+
+
+DEFAULT_SCENARIOS = ("random_swings", "held_push", "boundary_sweep", "random_torques")

@@ -1,0 +1,202 @@
+"""The limiters a comparison runs, each as a ready model plus what corrects it.
+
+Names (:data:`LIMITERS`): ``none``; ``mujoco`` (the same model with MuJoCo's own
+ball-joint limit, ``limited="true" range="0 h"``); ``cone`` (the exact analytic swing
+cone); ``som_discrete``, ``som_average``, ``som_weighted``, ``som_geometric`` (a saved
+map answering with that method and 2 runner-up nodes, in ``bisect`` mode).
+
+By default the analytic cone and the maps limit the *swing* and leave twist free (the
+maps judge the swing part of ``q = swing * twist``), since the metrics are about the
+limb's direction and a simulated ball joint twists; ``twist="zero"`` gives the paper's
+whole-quaternion model to all of them.
+
+MuJoCo's limit bounds the *total* rotation angle of the joint from its reference
+orientation, twist included, and it is soft (a constraint with solref/solimp). To centre
+it on the cone, the ``mujoco`` setup rotates the child body's frame by the neutral
+orientation ``N`` (so that the joint's zero is the cone's centre) and maps its ``qpos``
+back (``q = N q'``) for every measurement, so all setups are measured in one frame.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from jointlimit import quaternion as quat
+from jointlimit.attach import JointLimits, compiling
+from jointlimit.cone import SwingCone
+from jointlimit.limiter import SOMLimiter
+from jointlimit.maps import load_map, models_dir
+from jointlimit.output import OutputSpec
+from jointlimit.som import SOM
+
+__all__ = ["LIMITERS", "SOM_METHODS", "Setup", "build_setup", "arm_model_path", "load_spec"]
+
+SOM_METHODS = {
+    "som_discrete": "discrete",
+    "som_average": "average",
+    "som_weighted": "weighted",
+    "som_geometric": "geometric",
+}
+LIMITERS = ("none", "mujoco", "cone", *SOM_METHODS)
+
+
+def arm_model_path() -> Path:
+    """The shipped MJCF arm."""
+    return models_dir() / "arm.xml"
+
+
+def load_spec(model: str | Path) -> mujoco.MjSpec:
+    """An ``MjSpec`` from an MJCF file, with a clear error for a missing or bad file."""
+    path = Path(model)
+    if not path.is_file():
+        raise FileNotFoundError(f"no such model file: {path}")
+    try:
+        return mujoco.MjSpec.from_file(str(path))
+    except ValueError as exc:
+        raise ValueError(f"{path}: MuJoCo could not parse the model: {exc}") from None
+
+
+def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
+    try:
+        with compiling():
+            return spec.compile()
+    except ValueError as exc:
+        raise ValueError(f"{path}: MuJoCo could not compile the model: {exc}") from None
+
+
+@dataclasses.dataclass(eq=False)
+class Setup:
+    """A model ready to simulate with one limiter.
+
+    Attributes:
+        name: the limiter's name.
+        model: the compiled model (for ``mujoco``, with the joint limit added).
+        limits: what corrects the joints after each step (None for ``none``/``mujoco``).
+        geometry: the governed joints on the *original* model (frames, truth cone).
+        offsets: ``(J, 4)`` rotations ``N`` with ``q = N q'`` from this model's ``qpos``
+            to the original joint orientation (identity but for ``mujoco``).
+        cone: the analytic cone that is the ground truth of every metric.
+    """
+
+    name: str
+    model: mujoco.MjModel
+    limits: JointLimits | None
+    geometry: JointLimits
+    offsets: np.ndarray
+    cone: SwingCone
+
+    def __post_init__(self):
+        ids = [
+            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
+            for n in self.geometry.joint_names
+        ]
+        self.qadr = np.array([self.model.jnt_qposadr[j] for j in ids])
+        self.vadr = np.array([self.model.jnt_dofadr[j] for j in ids])
+        self._qidx = self.qadr[:, None] + np.arange(4)
+        self._vidx = self.vadr[:, None] + np.arange(3)
+
+    def joint_quats(self, data: mujoco.MjData) -> np.ndarray:
+        """``(J, 4)`` governed joint orientations in the original model's frames."""
+        q = data.qpos[self._qidx]
+        return quat.multiply(self.offsets, q) if self.name == "mujoco" else q
+
+    def joint_vels(self, data: mujoco.MjData) -> np.ndarray:
+        """``(J, 3)`` angular velocities (child frame, unchanged by the offsets)."""
+        return data.qvel[self._vidx]
+
+    def dof_index(self) -> np.ndarray:
+        return self._vidx
+
+
+def build_setup(
+    name: str,
+    model_path,
+    *,
+    joints="all",
+    som: SOM | None = None,
+    half_angle_deg: float | None = None,
+    twist: str | None = None,
+    nodes: int = 2,
+    variant: str = "topological",
+    limb_axis=None,
+    neutral=None,
+) -> Setup:
+    """Build one named setup.
+
+    Args:
+        name: one of :data:`LIMITERS`.
+        model_path: MJCF file.
+        joints: ball joints to govern ("all" or names).
+        som: the map for the ``som_*`` limiters (default: the shipped map).
+        half_angle_deg: the cone's half-angle; default the map's.
+        twist: the analytic cone's twist mode (default ``"free"``).
+        nodes, variant: runner-up nodes and geometric variant of the ``som_*`` limiters.
+        limb_axis, neutral: joint frames (see :class:`jointlimit.attach.JointLimits`).
+    """
+    if name not in LIMITERS:
+        raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
+    spec = load_spec(model_path)
+    model = _compile(spec, model_path)
+    if som is None and (name in SOM_METHODS or half_angle_deg is None):
+        som = load_map(models_dir() / "default_map.npz")
+    base_cone = som.cone if som is not None and som.cone is not None else SwingCone()
+    # The analytic limiter bounds the swing and leaves twist free: the metrics are about
+    # the limb's direction, and a twist-holding cone would correct every step's drift.
+    cone = SwingCone(
+        half_angle_deg if half_angle_deg is not None else base_cone.half_angle_deg,
+        base_cone.axis,
+        twist or "free",
+    )
+    geometry = JointLimits(model, cone, joints=joints, limb_axis=limb_axis, neutral=neutral)
+    offsets = np.stack([quat.identity() for _ in geometry.joints])
+    limits = None
+    if name == "cone":
+        limits = JointLimits(
+            model, cone, joints=geometry.joint_names, limb_axis=limb_axis, neutral=neutral
+        )
+    elif name in SOM_METHODS:
+        spec_out = OutputSpec(SOM_METHODS[name], nodes, geometric=variant)
+        limits = JointLimits(
+            model,
+            SOMLimiter(som, spec_out, mode="bisect", twist=cone.twist),
+            joints=geometry.joint_names,
+            limb_axis=limb_axis,
+            neutral=neutral,
+        )
+    elif name == "mujoco":
+        model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
+    return Setup(
+        name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
+    )
+
+
+def _with_mujoco_limit(spec: mujoco.MjSpec, geometry: JointLimits, cone: SwingCone, path):
+    """The model with each governed ball joint limited at the cone's half-angle, its
+    zero moved to the joint's neutral orientation."""
+    offsets = []
+    for jl in geometry.joints:
+        joint = spec.joint(jl.joint)
+        body = _body_of(spec, jl.joint)
+        body.quat = quat.multiply(np.asarray(body.quat, dtype=np.float64), jl.neutral)
+        joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
+        h = cone.half_angle_deg if spec.compiler.degree else cone.half_angle
+        joint.range = [0.0, h]
+        offsets.append(jl.neutral)
+    model = _compile(spec, path)
+    # The original reference pose (qpos0) in the new frame: q' = N* q0.
+    for jl, n in zip(geometry.joints, offsets, strict=True):
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)
+        adr = model.jnt_qposadr[j]
+        model.qpos0[adr : adr + 4] = quat.multiply(quat.conjugate(n), model.qpos0[adr : adr + 4])
+    return model, np.stack(offsets)
+
+
+def _body_of(spec: mujoco.MjSpec, joint_name: str):
+    for body in spec.bodies:
+        if any(j.name == joint_name for j in body.joints):
+            return body
+    raise ValueError(f"joint {joint_name!r} not found in the model's bodies")
