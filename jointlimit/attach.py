@@ -48,6 +48,7 @@ import numpy as np
 
 from . import quaternion as quat
 from .cone import SwingCone
+from .errors import SimulationFailure
 from .limiter import Limiter, SOMLimiter
 
 __all__ = [
@@ -62,7 +63,7 @@ __all__ = [
 ]
 
 
-class JointLimitError(RuntimeError):
+class JointLimitError(SimulationFailure):
     """A governed joint could not be corrected (non-finite state, failing limiter)."""
 
 
@@ -392,7 +393,8 @@ class JointLimits:
             JointLimitError: a joint's state is not finite (nothing is written).
         """
         qpos, qvel = data.qpos, data.qvel
-        moved = 0
+        # Check and correct every joint first, then write: an error leaves data untouched.
+        writes = []
         for jl, qa, va in zip(self.joints, self._qadr, self._vadr, strict=True):
             q = _checked_joint_quat(qpos[qa : qa + 4].tolist(), jl.joint, data.time)
             out = jl.correct_one(q)
@@ -403,6 +405,7 @@ class JointLimits:
                     f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
                     f"non-finite orientation at t={data.time:g}"
                 )
+            w = None
             if self.clip_velocity:
                 w = qvel[va : va + 3].tolist()
                 if not all(math.isfinite(v) for v in w):
@@ -410,9 +413,13 @@ class JointLimits:
                         f"joint {jl.joint!r} has a non-finite angular "
                         f"velocity {w} at t={data.time:g}"
                     )
-                qvel[va : va + 3] = jl.clip_velocity_one(out, w)
+                w = jl.clip_velocity_one(out, w)
+            writes.append((qa, va, out, w))
+        for qa, va, out, w in writes:
+            if w is not None:
+                qvel[va : va + 3] = w
             qpos[qa : qa + 4] = out
-            moved += 1
+        moved = len(writes)
         self.corrections += moved
         if forward and moved:
             mujoco.mj_forward(self.model, data)

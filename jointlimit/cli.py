@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -18,6 +19,7 @@ import numpy as np
 from . import __version__
 from .cone import TWIST_MODES, SwingCone
 from .datasets import test_set, training_swings, uniform_cap_swings
+from .errors import SimulationFailure
 from .evaluate import evaluate
 from .fit import fit_cone_map
 from .limiter import SOM_MODES, SOMLimiter
@@ -280,6 +282,161 @@ def cmd_plot(args) -> int:
     return 0
 
 
+# ---------------------------------------------------------------- compare and simulate
+def _headless_gl() -> None:
+    """Use EGL for offscreen rendering where there is no display (before mujoco loads)."""
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"
+
+
+def _names(arg: str | None, allowed, what: str) -> list[str]:
+    if arg is None:
+        return list(allowed)
+    names = [s.strip() for s in arg.split(",") if s.strip()]
+    unknown = [n for n in names if n not in allowed]
+    if unknown or not names:
+        raise UserError(f"unknown {what} {unknown or arg!r}; choose from {', '.join(allowed)}")
+    return names
+
+
+def cmd_compare(args) -> int:
+    _headless_gl()
+    from sims.compare import compare
+    from sims.scenarios import DEFAULT_SCENARIOS, SCENARIOS
+    from sims.setups import LIMITERS
+
+    scenarios = (
+        _names(args.scenarios, SCENARIOS, "scenario") if args.scenarios else list(DEFAULT_SCENARIOS)
+    )
+    limiters = _names(args.limiters, LIMITERS, "limiter")
+    som = _load(args.map) if args.map else None
+    res = compare(
+        args.out,
+        seeds=args.seeds,
+        steps=args.steps,
+        scenarios=scenarios,
+        limiters=limiters,
+        model=args.model,
+        som=som,
+        render=not args.no_render,
+        progress=ProgressBar("simulating"),
+    )
+    print(res["table"])
+    print(
+        f"\n{len(res['summary'])} rows in {res['seconds']:.1f} s; wrote "
+        f"{', '.join(res['files'])} to {args.out}"
+    )
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    from sims.reproduce import FULL, QUICK, reproduce, write_outputs
+
+    preset = QUICK if args.quick else FULL
+    res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))
+    files = write_outputs(res, args.out)
+    for c in res["claims"]:
+        print(f"  {'holds ' if c['holds'] else 'fails '} {c['claim']}")
+    print(
+        f"{len(res['points'])} points in {res['seconds']:.1f} s; wrote {', '.join(files)} "
+        f"to {args.out}"
+    )
+    return 0
+
+
+def _floats(s: str | None, n: int, what: str):
+    if s is None:
+        return None
+    try:
+        v = [float(x) for x in s.split(",")]
+    except ValueError:
+        raise UserError(f"{what} must be {n} comma-separated numbers; got {s!r}") from None
+    if len(v) != n or not all(math.isfinite(x) for x in v):
+        raise UserError(f"{what} must be {n} finite comma-separated numbers; got {s!r}")
+    return np.array(v)
+
+
+def cmd_simulate(args) -> int:
+    _headless_gl()
+    from sims.report import render_worst
+    from sims.runner import metrics, run
+    from sims.scenarios import SCENARIOS
+    from sims.setups import arm_model_path, build_setup
+
+    if args.scenario not in SCENARIOS:
+        raise UserError(f"unknown scenario {args.scenario!r}; choose from {', '.join(SCENARIOS)}")
+    model = Path(args.model) if args.model else arm_model_path()
+    som = None
+    name = args.limiter
+    if name not in ("none", "mujoco", "cone"):
+        som = _load(Path(name))
+        name = f"som_{args.method}"
+    setup = build_setup(
+        name,
+        model,
+        joints=args.joints,
+        som=som,
+        half_angle_deg=args.half_angle,
+        nodes=args.nodes,
+        variant=args.variant,
+        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
+        neutral=_floats(args.neutral, 4, "--neutral"),
+    )
+    r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
+    res = {
+        "model": str(model),
+        "joints": setup.geometry.joint_names,
+        "limiter": args.limiter,
+        "scenario": args.scenario,
+        "seed": args.seed,
+        "steps": args.steps,
+        "half_angle_deg": setup.cone.half_angle_deg,
+        **metrics(r),
+    }
+    if args.render:
+        if not render_worst([r], Path(args.render)):
+            raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
+        res["render"] = str(args.render)
+    if args.json:
+        print(json.dumps(_json_ready(res), indent=2, allow_nan=False))
+    else:
+        print(
+            f"{model.name}: {args.scenario} with limiter {args.limiter} on "
+            f"{', '.join(res['joints'])} ({args.steps} steps, seed {args.seed}, "
+            f"{res['half_angle_deg']:g}° cone)"
+        )
+        for k in (
+            "violation_deg_max",
+            "violation_deg_mean",
+            "outside_fraction",
+            "correction_err_deg_mean",
+            "needless_correction_rate",
+            "smoothness",
+            "us_per_step",
+        ):
+            print(f"  {k:26s} {_fmt(res[k])}")
+    if args.viewer:
+        _replay(setup.model, r.qpos, r.dt)
+    return 0
+
+
+def _replay(model, qpos, dt) -> None:
+    if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
+        raise UserError("--viewer needs a display (DISPLAY is not set)")
+    import mujoco
+    import mujoco.viewer
+
+    data = mujoco.MjData(model)
+    with mujoco.viewer.launch_passive(model, data) as viewer:
+        for q in qpos:
+            if not viewer.is_running():
+                break
+            data.qpos[:] = q
+            mujoco.mj_forward(model, data)
+            viewer.sync()
+            time.sleep(dt)
+
+
 # ----------------------------------------------------------------------------- parser
 def _add_cone_options(p, *, default_half_angle):
     p.add_argument(
@@ -409,6 +566,85 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_plot)
+
+    p = sub.add_parser(
+        "compare",
+        help="the main job: every limiter on every scenario",
+        description="Run the default scenarios with every limiter on the "
+        "shipped arm and map; print the table and write CSV, "
+        "JSON, Markdown and PNG files.",
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=Path("out/compare"),
+        metavar="DIR",
+        help="output folder (out/compare)",
+    )
+    p.add_argument("--seeds", type=_int_at_least(1), default=5, help="seeds per scenario (5)")
+    p.add_argument(
+        "--steps", type=_int_at_least(2), default=2000, help="steps per run (2000 = 4 s)"
+    )
+    p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
+    p.add_argument("--limiters", default=None, help="comma-separated (default: all)")
+    p.add_argument("--model", default=None, metavar="FILE.xml", help="MJCF (default: the arm)")
+    p.add_argument("--map", default=None, metavar="MAP.npz", help="map (default: shipped)")
+    p.add_argument("--no-render", action="store_true", help="skip the rendered frames")
+    p.set_defaults(func=cmd_compare)
+
+    p = sub.add_parser("simulate", help="one scenario with one limiter on any MJCF model")
+    p.add_argument(
+        "--model", default=None, metavar="FILE.xml", help="MJCF model (default: the shipped arm)"
+    )
+    p.add_argument("--joints", default="all", help="ball joints to govern: a,b or all")
+    p.add_argument("--limiter", default="cone", metavar="none|mujoco|cone|MAP.npz")
+    p.add_argument(
+        "--half-angle",
+        type=_finite_float(0, 180, open_lo=True),
+        default=None,
+        metavar="DEG",
+        help="cone half-angle (default: the map's, 45)",
+    )
+    p.add_argument(
+        "--method", choices=METHODS, default="geometric", help="output method of a map limiter"
+    )
+    _add_output_options(p)
+    p.add_argument("--scenario", default="random_swings")
+    p.add_argument("--steps", type=_int_at_least(2), default=2000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--limb-axis",
+        default=None,
+        metavar="X,Y,Z",
+        help="limb axis in the child body's frame (default: toward its child)",
+    )
+    p.add_argument(
+        "--neutral",
+        default=None,
+        metavar="W,X,Y,Z",
+        help="joint orientation at the cone's centre (default: identity)",
+    )
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--render", default=None, metavar="FILE.png", help="render the worst pose")
+    p.add_argument("--viewer", action="store_true", help="replay in MuJoCo's passive viewer")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "reproduce",
+        help="rerun the paper's Figure 2 and check its claims",
+        description="Every sweep of Figure 2 (and the output-grid sweep) "
+        "over seeds; writes CSV, claims.json, PNGs and a report.",
+    )
+    p.add_argument(
+        "--quick",
+        action="store_true",
+        help="fewer points and epochs (a smoke run of under a minute)",
+    )
+    p.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
+    p.add_argument(
+        "--seeds", type=_int_at_least(1), default=None, help="seeds per point (5; --quick: 2)"
+    )
+    p.set_defaults(func=cmd_reproduce)
     return parser
 
 
@@ -418,6 +654,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (
+        SimulationFailure,
         UserError,
         MapFileError,
         FileNotFoundError,

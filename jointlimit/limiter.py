@@ -113,6 +113,7 @@ class SOMLimiter:
         cone = som.cone
         #: The map's limb axis (the axis its training swings were about).
         self.axis = cone.axis_array if cone is not None else np.array([0.0, 0.0, 1.0])
+        self._axis_f = tuple(self.axis.tolist())
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)
         self._neighbours = grid_neighbours(som.rows, som.cols)
@@ -163,11 +164,23 @@ class SOMLimiter:
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
         if self.twist == "free":
             q = quat.as_unit(q)
+            if q.shape == (4,) and backend is None:
+                return self._correct_free_one(q)
             swing, twist = quat.swing_twist(q, self.axis)
             out = self._correct_whole(swing, backend)
             unchanged = np.all(out == swing, axis=-1)[..., None]
             return np.where(unchanged, q, quat.same_hemisphere(quat.multiply(out, twist), q))
         return self._correct_whole(q, backend)
+
+    def _correct_free_one(self, q: np.ndarray) -> np.ndarray:
+        """The twist-free correction of one quaternion, swing-twist done in floats."""
+        swing, twist = quat.swing_twist_floats(q.tolist(), self._axis_f)
+        s = np.array(swing)
+        out = self._correct_one(s)
+        if out is s:
+            return q
+        r = np.array(quat.mul_floats(out.tolist(), twist))
+        return r if r @ q >= 0.0 else -r
 
     def _correct_whole(self, q, backend: str | None) -> np.ndarray:
         if np.shape(q) == (4,) and backend is None:
@@ -191,18 +204,26 @@ class SOMLimiter:
         distance scan of the map; only an invalid one pays for the answer and bisection."""
         q = quat.as_unit(q)
         x = q if q[0] > 0.0 else quat.canonical(q)
+        d2 = np.maximum(self._w2 - 2.0 * (self._w @ x) + 1.0, 0.0)
         if self.mode != "target":
             thr2 = self.threshold * self.threshold
-            if self._min_d2(x) <= thr2:
+            if float(d2.min()) <= thr2:
                 return q
         target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
         y = target if x @ target >= 0.0 else -target
         if self.mode == "bisect":
+            # Only nodes within d(x) + 2|x - y| of x can be the winner of a point on the
+            # arc x -> y (triangle inequality), so the halvings scan just those: exact.
+            chord = math.sqrt(max(float((x - y) @ (x - y)), 0.0))
+            reach = math.sqrt(float(d2.min())) + 2.0 * chord
+            near = d2 <= reach * reach
+            w, w2 = self._w[near], self._w2[near]
             lo, hi = 0.0, 1.0
             for _ in range(_BISECT_STEPS):
                 mid = 0.5 * (lo + hi)
                 p = (1.0 - mid) * x + mid * y
-                if self._min_d2(p / math.sqrt(p @ p)) <= thr2:
+                p = p / math.sqrt(p @ p)
+                if float(np.min(w2 - 2.0 * (w @ p))) + 1.0 <= thr2:
                     hi = mid
                 else:
                     lo = mid

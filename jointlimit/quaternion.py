@@ -12,6 +12,8 @@ returning NaN.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = [
@@ -31,6 +33,9 @@ __all__ = [
     "slerp",
     "swing_twist",
     "identity",
+    "mul_floats",
+    "rotate_floats",
+    "swing_twist_floats",
 ]
 
 #: Largest accepted deviation of ``|q|`` from 1 for an input that must be a unit quaternion.
@@ -279,3 +284,35 @@ def rotate_floats(q, v) -> tuple[float, float, float]:
         vy + 2.0 * (z * tx - x * tz),
         vz + 2.0 * (x * ty - y * tx),
     )
+
+
+def swing_twist_floats(q, axis) -> tuple[tuple, tuple]:
+    """:func:`swing_twist` of one unit quaternion about a unit axis, as floats.
+
+    Same conventions: both parts have ``w >= 0`` and an undefined twist is the identity.
+    """
+    w, x, y, z = q
+    if w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))):
+        w, x, y, z = -w, -x, -y, -z
+    ax, ay, az = axis
+    p = x * ax + y * ay + z * az
+    n = math.sqrt(w * w + p * p)
+    if n < _ZERO_NORM:
+        twist = (1.0, 0.0, 0.0, 0.0)
+    else:
+        twist = (w / n, p * ax / n, p * ay / n, p * az / n)
+        tw, tx, ty, tz = twist
+        if tw < 0.0 or (tw == 0.0 and (tx < 0 or (tx == 0 and (ty < 0 or (ty == 0 and tz < 0))))):
+            twist = (-tw, -tx, -ty, -tz)
+    tw, tx, ty, tz = twist
+    swing = mul_floats((w, x, y, z), (tw, -tx, -ty, -tz))
+    if swing[0] < 0.0 or (swing[0] == 0.0 and _first_nonzero_negative(swing)):
+        swing = tuple(-v for v in swing)
+    return swing, twist
+
+
+def _first_nonzero_negative(q) -> bool:
+    for v in q[1:]:
+        if v != 0.0:
+            return v < 0.0
+    return False

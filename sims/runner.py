@@ -33,11 +33,12 @@ import mujoco
 import numpy as np
 
 from jointlimit import quaternion as quat
+from jointlimit.errors import SimulationFailure
 
 from .scenarios import SCENARIOS
 from .setups import Setup
 
-__all__ = ["Run", "run", "metrics", "METRICS", "OUTSIDE_TOL_DEG", "NEEDLESS_DEG"]
+__all__ = ["SimulationError", "Run", "run", "metrics", "METRICS", "OUTSIDE_TOL_DEG", "NEEDLESS_DEG"]
 
 OUTSIDE_TOL_DEG = 0.01
 NEEDLESS_DEG = 0.5
@@ -50,6 +51,17 @@ METRICS = (
     "smoothness",
     "us_per_step",
 )
+
+
+_DIVERGED = (
+    mujoco.mjtWarning.mjWARN_BADQPOS,
+    mujoco.mjtWarning.mjWARN_BADQVEL,
+    mujoco.mjtWarning.mjWARN_BADQACC,
+)
+
+
+class SimulationError(SimulationFailure):
+    """A run's simulation diverged."""
 
 
 @dataclasses.dataclass(eq=False)
@@ -104,7 +116,8 @@ def run(
 
     Raises:
         ValueError: unknown scenario or a non-positive step count.
-        jointlimit.attach.JointLimitError: the state became non-finite.
+        SimulationError: MuJoCo reported a diverged state (bad accelerations).
+        jointlimit.attach.JointLimitError: a governed joint's state became non-finite.
     """
     factory = SCENARIOS.get_factory(scenario)
     if steps < 2:
@@ -138,8 +151,12 @@ def run(
         seconds += time.perf_counter() - t0
         post[k] = setup.joint_quats(d) if limits is not None else pre[k]
         qpos[k] = d.qpos
-        if not np.all(np.isfinite(d.qpos)):
-            raise FloatingPointError(f"{setup.name}/{scenario}: state diverged at step {k}")
+        if any(d.warning[w].number for w in _DIVERGED) or not np.all(np.isfinite(d.qpos)):
+            # MuJoCo resets a diverged simulation itself; measuring on would hide it.
+            raise SimulationError(
+                f"{setup.name}/{scenario} (seed {seed}): the simulation "
+                f"diverged at step {k} (t={d.time:.3f} s)"
+            )
         if progress is not None and k % 500 == 499:
             progress()
     return Run(scenario, setup.name, seed, m.opt.timestep, pre, post, qpos, seconds, setup)
@@ -167,7 +184,7 @@ def metrics(r: Run) -> dict:
         "needless_correction_rate": (
             float(np.mean(moved[~outside] > NEEDLESS_DEG)) if (~outside).any() else 0.0
         ),
-        "smoothness": float(acc.mean()),
+        "smoothness": float(acc.mean()) if acc.size else 0.0,
         "us_per_step": r.seconds / len(r.pre) * 1e6,
         "steps_outside_before_correction": float(outside.mean()),
         "swing_deg_max": float(sw_post.max()),

@@ -57,7 +57,12 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     try:
         return mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
-        raise ValueError(f"{path}: MuJoCo could not parse the model: {exc}") from None
+        raise ValueError(f"{path}: MuJoCo could not parse the model: {_one_line(exc)}") from None
+
+
+def _one_line(exc: Exception) -> str:
+    """MuJoCo's message on one line (its XML errors span several)."""
+    return " ".join(str(exc).split())
 
 
 def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
@@ -65,7 +70,7 @@ def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
         with compiling():
             return spec.compile()
     except ValueError as exc:
-        raise ValueError(f"{path}: MuJoCo could not compile the model: {exc}") from None
+        raise ValueError(f"{path}: MuJoCo could not compile the model: {_one_line(exc)}") from None
 
 
 @dataclasses.dataclass(eq=False)
@@ -177,11 +182,24 @@ def build_setup(
 def _with_mujoco_limit(spec: mujoco.MjSpec, geometry: JointLimits, cone: SwingCone, path):
     """The model with each governed ball joint limited at the cone's half-angle, its
     zero moved to the joint's neutral orientation."""
+    # A body's orientation may be given as euler/axisangle/xyaxes/zaxis (which override
+    # its quat) and inside <frame>s; the compiled body_quat is frame * own orientation.
+    # Compile once with the bodies' own orientations set to identity to get the frames'.
+    m0 = geometry.model
+    ids = [
+        m0.jnt_bodyid[mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)]
+        for jl in geometry.joints
+    ]
+    bodies = [_body_of(spec, jl.joint) for jl in geometry.joints]
+    for body in bodies:
+        body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
+        body.quat = quat.identity()
+    framed = _compile(spec, path)
     offsets = []
-    for jl in geometry.joints:
+    for jl, body, b in zip(geometry.joints, bodies, ids, strict=True):
         joint = spec.joint(jl.joint)
-        body = _body_of(spec, jl.joint)
-        body.quat = quat.multiply(np.asarray(body.quat, dtype=np.float64), jl.neutral)
+        own = quat.multiply(quat.conjugate(framed.body_quat[b]), m0.body_quat[b])
+        body.quat = quat.multiply(own, jl.neutral)
         joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
         h = cone.half_angle_deg if spec.compiler.degree else cone.half_angle
         joint.range = [0.0, h]

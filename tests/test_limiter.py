@@ -249,3 +249,44 @@ def test_spec_is_used(som, inputs):
         disc.correct(inputs), quat.same_hemisphere(w / np.linalg.norm(w, axis=-1)[:, None], inputs)
     )
     assert "discrete" in repr(disc)
+
+
+@pytest.fixture(scope="module")
+def free_limiter():
+    from jointlimit.maps import default_map_path, load_map
+
+    return SOMLimiter(load_map(default_map_path()), mode="bisect", twist="free")
+
+
+def test_twist_free_keeps_twist_and_limits_swing(free_limiter):
+    lim = free_limiter
+    cone = lim.som.cone
+    rng = np.random.default_rng(8)
+    swings = cone.from_polar(rng.uniform(0, np.pi * 0.9, 300), rng.uniform(-np.pi, np.pi, 300))
+    twists = quat.from_axis_angle(np.broadcast_to(lim.axis, (300, 3)), rng.uniform(-2, 2, 300))
+    q = quat.multiply(swings, twists)
+    out = lim.correct(q)
+    _, t_in = quat.swing_twist(q, lim.axis)
+    s_out, t_out = quat.swing_twist(out, lim.axis)
+    np.testing.assert_allclose(np.abs(np.sum(t_in * t_out, -1)), 1.0, atol=1e-9)
+    # the swing is judged and corrected exactly as the twist-zero limiter would
+    zero = SOMLimiter(lim.som, lim.spec, mode="bisect", twist="zero")
+    np.testing.assert_allclose(
+        quat.canonical(s_out), quat.canonical(zero.correct(swings)), atol=1e-9
+    )
+    assert np.array_equal(lim.is_valid(q), zero.is_valid(swings))
+
+
+def test_twist_free_single_path_equals_batch(free_limiter):
+    rng = np.random.default_rng(9)
+    q = quat.normalize(rng.normal(size=(400, 4)))
+    batch = free_limiter.correct(q, backend="numpy")
+    single = np.array([free_limiter.correct(x) for x in q])
+    np.testing.assert_allclose(single, batch, atol=1e-12)
+    untouched = np.all(batch == q, axis=-1)
+    assert untouched.any() and np.array_equal(np.all(single == q, axis=-1), untouched)
+
+
+def test_twist_mode_is_checked(free_limiter):
+    with pytest.raises(ValueError, match="twist"):
+        SOMLimiter(free_limiter.som, twist="sideways")

@@ -548,3 +548,33 @@ def test_functions_needing_unit_input_check_it(q, match):
         quat.to_axis_angle(q)
     with pytest.raises(ValueError, match=match):
         quat.swing_twist(q, np.array([0.0, 0.0, 1.0]))
+
+
+def test_swing_twist_floats_equals_swing_twist():
+    """The plain-float path of a physics step uses the same conventions."""
+    rng = np.random.default_rng(4)
+    q = quat.normalize(rng.normal(size=(500, 4)))
+    q[:5, 0] = 0.0  # w = 0 edge cases
+    q = quat.normalize(q)
+    for axis in (np.array([0.0, 0.0, 1.0]), np.array([0.48, -0.6, 0.64])):
+        swing, twist = quat.swing_twist(q, axis)
+        pairs = [quat.swing_twist_floats(x.tolist(), tuple(axis)) for x in q]
+        np.testing.assert_allclose(np.array([p[0] for p in pairs]), swing, atol=1e-14)
+        np.testing.assert_allclose(np.array([p[1] for p in pairs]), twist, atol=1e-14)
+
+
+def test_float_helpers_equal_array_versions():
+    rng = np.random.default_rng(5)
+    a, b = quat.normalize(rng.normal(size=(2, 200, 4)))
+    v = rng.normal(size=(200, 3))
+    np.testing.assert_allclose(
+        np.array([quat.mul_floats(x.tolist(), y.tolist()) for x, y in zip(a, b, strict=True)]),
+        quat.multiply(a, b),
+        atol=1e-15,
+    )
+    np.testing.assert_allclose(
+        np.array([quat.rotate_floats(x.tolist(), u.tolist()) for x, u in zip(a, v, strict=True)]),
+        quat.rotate(a, v),
+        atol=1e-14,
+    )
+    np.testing.assert_allclose(quat.cross(v[:-1], v[1:]), np.cross(v[:-1], v[1:]), atol=1e-15)

@@ -1,0 +1,607 @@
+"""Reproduce the paper's Figure 2 (a-d), the output-grid sweep, and check its six claims.
+
+Each point is the MSE (R^4, ``w >= 0``, mean over the test patterns of ``|out - ideal|^2``)
+of the map's answer against the exact ideal correction, on the balanced test set, as
+mean and standard deviation over seeds. Maps of equal shape are trained together with
+:func:`jointlimit.som.train_many`.
+
+Sweeps (method.md, "Claims to reproduce"):
+
+(a) MSE against interpolation nodes 0..6 for average, weighted and geometric, with the
+    discrete SOM as reference, at the default 45° cone;
+(b) MSE against the cone's half-angle (15°..90°; the paper's "range" read as the apex
+    angle is twice the half-angle, so both readings fall in the sweep) for discrete and
+    each method with 2 nodes;
+(c) MSE against training patterns;
+(d) MSE against batch size, once for each update semantics;
+plus the output grid (2x2 .. 26x26).
+
+Interpretations (method.md points 1, 3, 5, 6, 7) that change a curve are run both ways:
+eq 7 normalised or literal, eq 8 bounded/topological or as printed (projection), the
+answer normalised or raw, and both batch semantics.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from jointlimit import quaternion as quat
+from jointlimit.cone import SwingCone
+from jointlimit.datasets import test_set, training_swings
+from jointlimit.output import OutputSpec, output
+from jointlimit.som import SOM, SOMConfig, train_many
+
+__all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse"]
+
+
+@dataclasses.dataclass(frozen=True)
+class Preset:
+    """Which points to run. ``FULL`` is the paper's; ``QUICK`` is a smoke run."""
+
+    seeds: int = 5
+    epochs: int = 1000
+    nodes: tuple[int, ...] = (0, 1, 2, 3, 4, 5, 6)
+    half_angles: tuple[float, ...] = (15.0, 30.0, 45.0, 60.0, 75.0, 90.0)
+    patterns: tuple[int, ...] = (500, 1000, 2000, 3000, 4000, 5000, 6000)
+    batch_sizes: tuple[int, ...] = (8, 16, 32, 64, 128, 256, 512, 1024)
+    grids: tuple[int, ...] = (2, 4, 6, 8, 10, 12, 14, 16, 18, 20, 22, 24, 26)
+    test_patterns: int = 6000
+    default_patterns: int = 1000
+    default_half_angle: float = 45.0
+    default_grid: int = 25
+
+
+FULL = Preset()
+QUICK = Preset(
+    seeds=2,
+    epochs=40,
+    nodes=(0, 1, 2, 3),
+    half_angles=(15.0, 45.0, 90.0),
+    patterns=(500, 2000),
+    batch_sizes=(8, 128, 1024),
+    grids=(2, 8, 25),
+    test_patterns=1200,
+)
+
+# The series of each sweep: label -> output spec.
+_METHODS_2 = {
+    "discrete": OutputSpec("discrete"),
+    "average": OutputSpec("average", 2),
+    "weighted": OutputSpec("weighted", 2),
+    "geometric": OutputSpec("geometric", 2),
+    "geometric-bounded": OutputSpec("geometric", 2, geometric="bounded"),
+}
+
+
+def _node_series(n: int) -> dict[str, OutputSpec]:
+    return {
+        "average": OutputSpec("average", n),
+        "weighted": OutputSpec("weighted", n),
+        "weighted-literal": OutputSpec("weighted", n, weighting="literal"),
+        "geometric": OutputSpec("geometric", n),
+        "geometric-bounded": OutputSpec("geometric", n, geometric="bounded"),
+        "geometric-projection": OutputSpec("geometric", n, geometric="projection"),
+    }
+
+
+def mse(out: np.ndarray, ideal: np.ndarray) -> float:
+    """The paper's MSE: mean over patterns of ``|out - ideal|^2`` on ``w >= 0``."""
+    return float(np.mean(np.sum((quat.canonical(out) - quat.canonical(ideal)) ** 2, axis=-1)))
+
+
+def _score(som: SOM, test, spec: OutputSpec) -> dict:
+    raw = output(
+        som.weights,
+        test.inputs,
+        dataclasses.replace(spec, normalize=False),
+        rows=som.rows,
+        cols=som.cols,
+        backend="jax",
+    )
+    norm = raw / np.maximum(np.linalg.norm(raw, axis=-1, keepdims=True), 1e-12)
+    return {"mse": mse(norm, test.ideal), "mse_raw": mse(raw, test.ideal)}
+
+
+def _train(
+    cones: Sequence[SwingCone], patterns: int, config: SOMConfig, seeds: Sequence[int]
+) -> list[SOM]:
+    """One map per (cone, seed) pair, all of equal shape, in one call."""
+    data = np.stack(
+        [training_swings(c, patterns, seed=s) for c, s in zip(cones, seeds, strict=True)]
+    )
+    return train_many(data, config, seeds=list(seeds))
+
+
+class _Points:
+    def __init__(self):
+        self.rows: list[dict] = []
+
+    def add(self, sweep: str, x, series: str, seed: int, scores: dict, **extra) -> None:
+        self.rows.append(
+            {"sweep": sweep, "x": x, "series": series, "seed": seed, **scores, **extra}
+        )
+
+
+def reproduce(
+    preset: Preset = FULL,
+    *,
+    progress: Callable[[int, int], None] | None = None,
+    seeds: int | None = None,
+) -> dict:
+    """Run every sweep of ``preset``.
+
+    Returns:
+        ``{"points": per-seed rows, "curves": mean/std rows, "claims": [...],
+        "seconds": s, "preset": preset}``.
+    """
+    if seeds is not None:
+        preset = dataclasses.replace(preset, seeds=seeds)
+    t0 = time.perf_counter()
+    seed_list = list(range(preset.seeds))
+    base = SOMConfig(rows=preset.default_grid, cols=preset.default_grid, epochs=preset.epochs)
+    pts = _Points()
+    stages = (
+        4
+        + len(preset.half_angles)
+        + len(preset.patterns)
+        + len(preset.grids)
+        + len(preset.batch_sizes)
+    )
+    done = [0]
+
+    def tick():
+        done[0] += 1
+        if progress is not None:
+            progress(done[0], stages)
+
+    cone = SwingCone(preset.default_half_angle)
+    test = test_set(cone, preset.test_patterns)
+    # (a) nodes
+    maps = _train([cone] * preset.seeds, preset.default_patterns, base, seed_list)
+    tick()
+    for s, som in zip(seed_list, maps, strict=True):
+        d = _score(som, test, OutputSpec("discrete"))
+        for n in preset.nodes:
+            pts.add("nodes", n, "discrete", s, d)
+            for label, spec in _node_series(n).items():
+                pts.add("nodes", n, label, s, d if n == 0 else _score(som, test, spec))
+    tick()
+    # (b) range
+    for h in preset.half_angles:
+        c = SwingCone(h)
+        t = test_set(c, preset.test_patterns)
+        for s, som in zip(
+            seed_list,
+            _train([c] * preset.seeds, preset.default_patterns, base, seed_list),
+            strict=True,
+        ):
+            for label, spec in _METHODS_2.items():
+                pts.add("range", h, label, s, _score(som, t, spec), apex_deg=2 * h)
+        tick()
+    # (c) patterns
+    for n in preset.patterns:
+        for s, som in zip(
+            seed_list, _train([cone] * preset.seeds, n, base, seed_list), strict=True
+        ):
+            for label, spec in _METHODS_2.items():
+                pts.add("patterns", n, label, s, _score(som, test, spec))
+        tick()
+    # (d) batch size, both semantics. In "epoch" mode the batch size changes nothing in
+    # the arithmetic (tests check it), so its maps are trained once and scored per size.
+    epoch_maps = maps
+    for b in preset.batch_sizes:
+        cfg = dataclasses.replace(base, update="minibatch", batch_size=b)
+        mb = _train([cone] * preset.seeds, preset.default_patterns, cfg, seed_list)
+        for s, som_mb, som_ep in zip(seed_list, mb, epoch_maps, strict=True):
+            for label in ("discrete", "geometric"):
+                spec = _METHODS_2[label]
+                pts.add("batch", b, f"{label} (minibatch)", s, _score(som_mb, test, spec))
+                pts.add("batch", b, f"{label} (epoch)", s, _score(som_ep, test, spec))
+        tick()
+    # output grid
+    for g in preset.grids:
+        cfg = dataclasses.replace(base, rows=g, cols=g, sigma0=None)
+        for s, som in zip(
+            seed_list,
+            _train([cone] * preset.seeds, preset.default_patterns, cfg, seed_list),
+            strict=True,
+        ):
+            for label in ("discrete", "geometric", "weighted"):
+                pts.add("grid", g, label, s, _score(som, test, _METHODS_2[label]))
+        tick()
+    curves = _curves(pts.rows)
+    claims = evaluate_claims(curves, preset)
+    tick()
+    tick()
+    return {
+        "points": pts.rows,
+        "curves": curves,
+        "claims": claims,
+        "seconds": time.perf_counter() - t0,
+        "preset": dataclasses.asdict(preset),
+    }
+
+
+def _curves(rows: Sequence[dict]) -> list[dict]:
+    groups: dict[tuple, list[dict]] = {}
+    for r in rows:
+        groups.setdefault((r["sweep"], r["x"], r["series"]), []).append(r)
+    out = []
+    for (sweep, x, series), rs in groups.items():
+        m = np.array([r["mse"] for r in rs])
+        raw = np.array([r["mse_raw"] for r in rs])
+        out.append(
+            {
+                "sweep": sweep,
+                "x": x,
+                "series": series,
+                "n": len(rs),
+                "mse": float(m.mean()),
+                "mse_std": float(m.std()),
+                "mse_raw": float(raw.mean()),
+                "mse_raw_std": float(raw.std()),
+            }
+        )
+    return out
+
+
+def _curve(curves, sweep: str, series: str, key: str = "mse") -> tuple[np.ndarray, np.ndarray]:
+    pts = sorted((c["x"], c[key]) for c in curves if c["sweep"] == sweep and c["series"] == series)
+    if not pts:
+        return np.zeros(0), np.zeros(0)
+    x, y = zip(*pts, strict=True)
+    return np.array(x, dtype=float), np.array(y)
+
+
+def _at(curves, sweep, series, x, key="mse") -> float:
+    xs, ys = _curve(curves, sweep, series, key)
+    hit = np.flatnonzero(xs == x)
+    return float(ys[hit[0]]) if len(hit) else math.nan
+
+
+def _spearman(x: np.ndarray, y: np.ndarray) -> float:
+    if len(x) < 2:
+        return math.nan
+    rx, ry = np.argsort(np.argsort(x)), np.argsort(np.argsort(y))
+    return float(np.corrcoef(rx, ry)[0, 1])
+
+
+def evaluate_claims(curves: Sequence[dict], preset: Preset, key: str = "mse") -> list[dict]:
+    """Each of the paper's six claims with ``holds`` and the numbers that decide it.
+
+    The decision rules are stated in each claim's ``rule``.
+    """
+    c = curves
+    few = [n for n in preset.nodes if 1 <= n <= 2]
+    disc = _at(c, "nodes", "discrete", 0, key)
+    methods = ("average", "weighted", "geometric")
+    claims = []
+
+    at_few = {m: {n: _at(c, "nodes", m, n, key) for n in few} for m in methods}
+    claims.append(
+        {
+            "claim": "(1) every interpolation beats the discrete SOM with few nodes",
+            "rule": "MSE of average, weighted and geometric at 1 and 2 nodes < discrete MSE",
+            "holds": bool(all(v < disc for d in at_few.values() for v in d.values())),
+            "numbers": {"discrete": disc, **{m: at_few[m] for m in methods}},
+        }
+    )
+    n2 = 2 if 2 in preset.nodes else max(few, default=1)
+    g, w, a = (_at(c, "nodes", m, n2, key) for m in ("geometric", "weighted", "average"))
+    claims.append(
+        {
+            "claim": "(2) geometric < weighted < average in MSE",
+            "rule": f"at {n2} nodes: MSE geometric < weighted < average",
+            "holds": bool(g < w < a),
+            "numbers": {"geometric": g, "weighted": w, "average": a, "nodes": n2},
+        }
+    )
+    slopes = {}
+    for m in ("average", "weighted"):
+        x, y = _curve(c, "nodes", m, key)
+        sel = x >= 1
+        slopes[m] = float(np.polyfit(x[sel], y[sel], 1)[0]) if sel.sum() >= 2 else math.nan
+    xg, yg = _curve(c, "nodes", "geometric", key)
+    g_by_n = dict(zip(xg.tolist(), yg.tolist(), strict=True))
+    g_improves = g_by_n.get(2, math.nan) < min(g_by_n.get(1, math.inf), g_by_n.get(0, math.inf))
+    beyond = [v for n, v in g_by_n.items() if n > 2]
+    g_flat = bool(beyond) and all(abs(v - g_by_n[2]) <= 0.1 * g_by_n[2] for v in beyond)
+    claims.append(
+        {
+            "claim": "(3) average and weighted get worse as nodes are added; geometric improves "
+            "up to two nodes and is flat after",
+            "rule": "least-squares slope of MSE over nodes >= 1 is > 0 for average and weighted; "
+            "geometric MSE at 2 nodes < at 0 and 1; geometric at every n > 2 within 10% "
+            "of its value at 2",
+            "holds": bool(
+                slopes["average"] > 0 and slopes["weighted"] > 0 and g_improves and g_flat
+            ),
+            "numbers": {
+                "slope_average": slopes["average"],
+                "slope_weighted": slopes["weighted"],
+                "geometric_by_nodes": g_by_n,
+                "geometric_improves_to_2": bool(g_improves),
+                "geometric_flat_after_2": bool(g_flat),
+            },
+        }
+    )
+    xr, dr = _curve(c, "range", "discrete", key)
+    _, gr = _curve(c, "range", "geometric", key)
+    rho = _spearman(xr, dr)
+    gain = (dr - gr) / dr if len(dr) else np.zeros(0)
+    claims.append(
+        {
+            "claim": "(4) MSE grows with the range, and interpolation (geometric most) helps more "
+            "at larger ranges",
+            "rule": "Spearman rank correlation of discrete MSE with half-angle > 0.8, and the "
+            "relative gain of geometric over discrete at the largest half-angle > at the "
+            "smallest",
+            "holds": bool(rho > 0.8 and len(gain) >= 2 and gain[-1] > gain[0]),
+            "numbers": {
+                "half_angles": xr.tolist(),
+                "discrete": dr.tolist(),
+                "geometric": gr.tolist(),
+                "spearman": rho,
+                "relative_gain": gain.tolist(),
+            },
+        }
+    )
+    xp, dp = _curve(c, "patterns", "discrete", key)
+    spread = float((dp.max() - dp.min()) / dp.mean()) if len(dp) else math.nan
+    claims.append(
+        {
+            "claim": "(5) training-set size matters little",
+            "rule": "(max - min) / mean of discrete MSE over the pattern counts < 0.25",
+            "holds": bool(spread < 0.25),
+            "numbers": {
+                "patterns": xp.tolist(),
+                "discrete": dp.tolist(),
+                "relative_spread": spread,
+            },
+        }
+    )
+    res = {}
+    for sem in ("minibatch", "epoch"):
+        xb, yb = _curve(c, "batch", f"discrete ({sem})", key)
+        half = preset.default_patterns // 2
+        small = yb[0] if len(yb) else math.nan
+        at_half = float(np.interp(half, xb, yb)) if len(yb) else math.nan
+        last = yb[-1] if len(yb) else math.nan
+        drop = small - at_half
+        res[sem] = {
+            "batch_sizes": xb.tolist(),
+            "discrete": yb.tolist(),
+            "improves": bool(drop > 0.05 * small),
+            "levels_off": bool(abs(last - at_half) <= max(0.25 * abs(drop), 0.02 * at_half)),
+        }
+    claims.append(
+        {
+            "claim": "(6) larger batches help, levelling off as the batch approaches half the data "
+            "set",
+            "rule": "with minibatch semantics: discrete MSE at the smallest batch exceeds that at "
+            "N/2 by > 5%, and from N/2 to the largest batch it changes by <= 25% of that "
+            "drop; reported for epoch semantics too, where batch size changes nothing",
+            "holds": bool(res["minibatch"]["improves"] and res["minibatch"]["levels_off"]),
+            "numbers": res,
+        }
+    )
+    return claims
+
+
+# ------------------------------------------------------------------------------ outputs
+_PANELS = {
+    "nodes": (
+        "(a) interpolation nodes",
+        "runner-up nodes",
+        False,
+        ["discrete", "average", "weighted", "geometric"],
+    ),
+    "range": (
+        "(b) cone half-angle (apex = 2x)",
+        "half-angle (degrees)",
+        False,
+        ["discrete", "average", "weighted", "geometric"],
+    ),
+    "patterns": (
+        "(c) training patterns",
+        "patterns",
+        False,
+        ["discrete", "average", "weighted", "geometric"],
+    ),
+    "batch": (
+        "(d) batch size",
+        "batch size",
+        True,
+        ["discrete (minibatch)", "geometric (minibatch)", "discrete (epoch)", "geometric (epoch)"],
+    ),
+}
+
+
+def _plt():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path: Path) -> None:
+    from jointlimit._io import atomic_output
+
+    with atomic_output(path) as f:
+        fig.savefig(f, format="png", dpi=80)
+    _plt().close(fig)
+
+
+def _draw(ax, curves, sweep, series, key="mse", **kw):
+    pts = sorted(
+        (c["x"], c[key], c[f"{key}_std"])
+        for c in curves
+        if c["sweep"] == sweep and c["series"] == series
+    )
+    if not pts:
+        return
+    x, y, e = (np.array(v, dtype=float) for v in zip(*pts, strict=True))
+    ax.errorbar(x, y, yerr=e, capsize=2, marker="o", ms=3, lw=1.2, label=series, **kw)
+
+
+def plot_figure2(curves, path: Path, key: str = "mse") -> None:
+    """Four panels laid out like the paper's Figure 2."""
+    plt = _plt()
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
+    for ax, (sweep, (title, xlabel, logx, series)) in zip(axes.flat, _PANELS.items(), strict=True):
+        for s in series:
+            _draw(ax, curves, sweep, s, key, ls="--" if "(epoch)" in s else "-")
+        ax.set_title(title, fontsize=10)
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel("MSE" if key == "mse" else "MSE (raw output)")
+        if logx:
+            ax.set_xscale("log", base=2)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.suptitle(
+        "Figure 2 reproduced: mean ± s.d. over seeds, 6000-pattern test set"
+        if key == "mse"
+        else "Figure 2 on the unnormalised output"
+    )
+    fig.tight_layout()
+    _save(fig, path)
+
+
+def plot_interpretations(curves, out: Path) -> list[str]:
+    """One PNG per interpretation choice, both readings side by side."""
+    plt = _plt()
+    files = []
+    fig, axes = plt.subplots(1, 3, figsize=(14, 4))
+    for s in ("weighted", "weighted-literal"):
+        _draw(axes[0], curves, "nodes", s)
+    axes[0].set_title("eq 7: normalised weights vs as printed")
+    for s in ("geometric", "geometric-bounded", "geometric-projection"):
+        _draw(axes[1], curves, "nodes", s)
+    axes[1].set_title("eq 8: topological / bounded vs as printed")
+    axes[1].set_yscale("log")
+    for s in ("average", "weighted", "geometric"):
+        _draw(axes[2], curves, "nodes", s, key="mse")
+        _draw(axes[2], curves, "nodes", s, key="mse_raw", ls=":")
+    axes[2].set_title("output normalised (solid) vs raw (dotted)")
+    for ax in axes:
+        ax.set_xlabel("runner-up nodes")
+        ax.set_ylabel("MSE")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, out / "interpretations_nodes.png")
+    files.append("interpretations_nodes.png")
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for s in ("discrete", "weighted", "geometric"):
+        _draw(axes[0], curves, "grid", s)
+    axes[0].set_title("output grid sweep (side x side nodes)")
+    axes[0].set_xlabel("grid side")
+    axes[0].set_yscale("log")
+    for s in ("discrete", "geometric", "geometric-bounded"):
+        _draw(axes[1], curves, "range", s)
+    axes[1].set_title("range: half-angle (bottom) and apex angle (top) readings")
+    axes[1].set_xlabel("half-angle (degrees)")
+    sec = axes[1].secondary_xaxis("top", functions=(lambda h: 2 * h, lambda a: a / 2))
+    sec.set_xlabel("apex angle (degrees)")
+    for ax in axes:
+        ax.set_ylabel("MSE")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    _save(fig, out / "grid_and_range.png")
+    files.append("grid_and_range.png")
+    return files
+
+
+def write_outputs(result: dict, out: Path) -> list[str]:
+    """CSV of every point, claims.json, the PNGs and reproduction.md, into ``out``."""
+    import csv
+    import io
+    import json
+
+    from jointlimit._io import atomic_output
+
+    out = Path(out)
+    files = []
+    for name, rows in (("points.csv", result["points"]), ("curves.csv", result["curves"])):
+        buf = io.StringIO()
+        keys = list(dict.fromkeys(k for r in rows for k in r))
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(rows)
+        with atomic_output(out / name, "w") as f:
+            f.write(buf.getvalue())
+        files.append(name)
+    with atomic_output(out / "claims.json", "w") as f:
+        json.dump(_finite(result["claims"]), f, indent=2, allow_nan=False)
+    files.append("claims.json")
+    plot_figure2(result["curves"], out / "figure2.png")
+    plot_figure2(result["curves"], out / "figure2_raw.png", key="mse_raw")
+    files += ["figure2.png", "figure2_raw.png"]
+    files += plot_interpretations(result["curves"], out)
+    with atomic_output(out / "reproduction.md", "w") as f:
+        f.write(report_markdown(result))
+    files.append("reproduction.md")
+    return files
+
+
+def _finite(o):
+    if isinstance(o, dict):
+        return {str(k): _finite(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_finite(v) for v in o]
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    if isinstance(o, (np.floating, np.integer)):
+        return _finite(o.item())
+    return o
+
+
+def claims_table(claims) -> str:
+    lines = ["| claim | holds | rule |", "|---|---|---|"]
+    for c in claims:
+        lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {c['rule']} |")
+    return "\n".join(lines)
+
+
+def report_markdown(result: dict) -> str:
+    """The report: settings, the figures, the claims table (the discussion is added to the
+    committed copy in docs/ by hand, from the numbers here)."""
+    p = result["preset"]
+    raw_claims = evaluate_claims(
+        result["curves"],
+        Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()}),
+        key="mse_raw",
+    )
+    return f"""# Reproduction of Figure 2
+
+Settings: {p["seeds"]} seeds per point, {p["epochs"]} epochs, {p["default_grid"]}x\
+{p["default_grid"]} grid, {p["default_patterns"]} training patterns, a {p["test_patterns"]}-\
+pattern test set, {p["default_half_angle"]:g}° half-angle where not varied. Run time
+{result["seconds"]:.0f} s.
+
+![Figure 2](figure2.png)
+
+![Figure 2, raw output](figure2_raw.png)
+
+![Interpretations over the node sweep](interpretations_nodes.png)
+
+![Grid sweep and range readings](grid_and_range.png)
+
+## Claims (normalised output)
+
+{claims_table(result["claims"])}
+
+## Claims (raw, unnormalised output)
+
+{claims_table(raw_claims)}
+"""
