@@ -42,9 +42,11 @@ def main() -> None:
 
     som = load_map(default_map_path())
     cone = som.cone
-    inputs = test_set(cone, 2000, seed=7).inputs
+    test = test_set(cone, 2000, seed=7)
     rng = np.random.default_rng(0)
-    rng.shuffle(inputs)
+    sets = {"valid": test.inputs[test.valid], "invalid": test.inputs[~test.valid]}
+    for x in sets.values():
+        rng.shuffle(x)
     limiters = {"cone": cone}
     for spec in (
         OutputSpec("discrete"),
@@ -55,15 +57,20 @@ def main() -> None:
     ):
         for mode in ("target", "bisect"):
             limiters[f"{spec.label} ({mode})"] = SOMLimiter(som, spec, mode=mode)
-    us = {name: per_call_us(lim.correct, inputs, args.calls) for name, lim in limiters.items()}
-    base = us["cone"]
+    us = {
+        kind: {name: per_call_us(lim.correct, x, args.calls) for name, lim in limiters.items()}
+        for kind, x in sets.items()
+    }
     result = {
         "per_query_us": us,
-        "ratio_to_cone": {k: v / base for k, v in us.items()},
+        "ratio_to_cone": {k: {n: v / us[k]["cone"] for n, v in d.items()} for k, d in us.items()},
         "machine": machine(),
     }
     lines = [f"one correct(q) call, NumPy path, median of 5 blocks of {args.calls} calls:"]
-    lines += [f"  {k:40s} {v:8.1f} µs   x{v / base:5.2f} of cone" for k, v in us.items()]
+    lines.append(f"  {'limiter':40s} {'valid input':>14s} {'invalid input':>14s}")
+    for name in limiters:
+        v, i = us["valid"][name], us["invalid"][name]
+        lines.append(f"  {name:40s} {v:11.1f} µs {i:11.1f} µs")
     emit(result, args.json, lines)
 
 
