@@ -76,6 +76,17 @@ _METHODS_2 = {
     "weighted": OutputSpec("weighted", 2),
     "geometric": OutputSpec("geometric", 2),
     "geometric-bounded": OutputSpec("geometric", 2, geometric="bounded"),
+    "geometric-projection": OutputSpec("geometric", 2, geometric="projection"),
+    "weighted-literal": OutputSpec("weighted", 2, weighting="literal"),
+}
+
+#: Readings of the paper that change a curve: name -> (series substitutions, MSE key).
+INTERPRETATIONS = {
+    "default": ({}, "mse"),
+    "eq 8 bounded": ({"geometric": "geometric-bounded"}, "mse"),
+    "eq 8 as printed": ({"geometric": "geometric-projection"}, "mse"),
+    "eq 7 as printed": ({"weighted": "weighted-literal"}, "mse"),
+    "raw output": ({}, "mse_raw"),
 }
 
 
@@ -272,12 +283,22 @@ def _spearman(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.corrcoef(rx, ry)[0, 1])
 
 
-def evaluate_claims(curves: Sequence[dict], preset: Preset, key: str = "mse") -> list[dict]:
+def evaluate_claims(
+    curves: Sequence[dict],
+    preset: Preset,
+    key: str = "mse",
+    substitute: dict[str, str] | None = None,
+) -> list[dict]:
     """Each of the paper's six claims with ``holds`` and the numbers that decide it.
 
-    The decision rules are stated in each claim's ``rule``.
+    The decision rules are stated in each claim's ``rule``. ``substitute`` reads another
+    series in place of one (``{"geometric": "geometric-bounded"}``), for the
+    interpretations of :data:`INTERPRETATIONS`; ``key`` picks normalised or raw MSE.
     """
-    c = curves
+    c = list(curves)
+    for name, other in (substitute or {}).items():
+        c = [r for r in c if r["series"] != name]
+        c += [dict(r, series=name) for r in curves if r["series"] == other]
     few = [n for n in preset.nodes if 1 <= n <= 2]
     disc = _at(c, "nodes", "discrete", 0, key)
     methods = ("average", "weighted", "geometric")
@@ -566,6 +587,24 @@ def _finite(o):
     return o
 
 
+def claims_matrix(curves, preset: Preset) -> dict[str, list[bool]]:
+    """Whether each claim holds under each reading of :data:`INTERPRETATIONS`."""
+    return {
+        name: [c["holds"] for c in evaluate_claims(curves, preset, key, subs)]
+        for name, (subs, key) in INTERPRETATIONS.items()
+    }
+
+
+def matrix_table(matrix: dict[str, list[bool]]) -> str:
+    names = list(matrix)
+    lines = ["| claim | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
+    for i in range(6):
+        lines.append(
+            f"| ({i + 1}) | " + " | ".join("yes" if matrix[n][i] else "no" for n in names) + " |"
+        )
+    return "\n".join(lines)
+
+
 def claims_table(claims) -> str:
     lines = ["| claim | holds | rule |", "|---|---|---|"]
     for c in claims:
@@ -577,11 +616,8 @@ def report_markdown(result: dict) -> str:
     """The report: settings, the figures, the claims table (the discussion is added to the
     committed copy in docs/ by hand, from the numbers here)."""
     p = result["preset"]
-    raw_claims = evaluate_claims(
-        result["curves"],
-        Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()}),
-        key="mse_raw",
-    )
+    preset = Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()})
+    matrix = claims_matrix(result["curves"], preset)
     return f"""# Reproduction of Figure 2
 
 Settings: {p["seeds"]} seeds per point, {p["epochs"]} epochs, {p["default_grid"]}x\
@@ -601,7 +637,13 @@ pattern test set, {p["default_half_angle"]:g}° half-angle where not varied. Run
 
 {claims_table(result["claims"])}
 
-## Claims (raw, unnormalised output)
+## Which readings change a claim
 
-{claims_table(raw_claims)}
+Each column re-decides the six claims with one of the paper's ambiguous points read the
+other way (method.md): the geometric series taken as the bounded variant or as eq 8 is
+printed, the weighted series as eq 7 is printed, or the MSE taken on the raw
+(unnormalised) output. Batch semantics are inside claim 6 (its numbers give both), and
+the range reading only relabels the x axis of (b) (apex = 2 x half-angle).
+
+{matrix_table(matrix)}
 """
