@@ -135,6 +135,8 @@ def cmd_train(args) -> int:
         sigma0=args.sigma0,
         phi=args.phi,
     )
+    if args.from_file is not None:
+        return _train_recorded(args, config)
     t0 = time.perf_counter()
     som = fit_cone_map(
         cone,
@@ -154,6 +156,116 @@ def cmd_train(args) -> int:
         f"quantization error {qe:.5f}, topographic error {te:.3f} -> {args.output}"
     )
     return 0
+
+
+def _load_poses(path, joint):
+    from .poses import PoseFileError, load_poses
+
+    try:
+        return load_poses(path, joint)
+    except PoseFileError as exc:
+        raise UserError(str(exc)) from None
+
+
+def _train_recorded(args, config) -> int:
+    from .fit import fit_recorded_map
+
+    poses = _load_poses(args.from_file, args.joint)
+    t0 = time.perf_counter()
+    som, rep = fit_recorded_map(
+        poses,
+        config=config,
+        holdout=args.holdout,
+        threshold_quantile=args.threshold_quantile,
+        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
+        progress=ProgressBar("training"),
+    )
+    seconds = time.perf_counter() - t0
+    save_map(som, args.output)
+    held = (
+        f"held-out {rep['holdout_frames']} frames: needless-correction rate "
+        f"{rep['needless_correction_rate_holdout']:.3f}, quantization error "
+        f"{rep['qe_holdout']:.5f}; "
+        if rep["holdout_frames"]
+        else ""
+    )
+    print(
+        f"trained {args.grid}x{args.grid} map on {rep['train_frames']} recorded frames of "
+        f"{poses.joint or args.from_file} in {seconds:.2f} s: {held}training quantization "
+        f"error {rep['qe_train']:.5f} -> {args.output}"
+    )
+    return 0
+
+
+# ----------------------------------------------------------------------------- poses
+def cmd_poses(args) -> int:
+    from .assess import assess
+
+    poses = _load_poses(args.file, args.joint)
+    if (args.map is None) == (args.cone is None):
+        raise UserError("give exactly one of --map MAP.npz or --cone DEG")
+    if args.map is not None:
+        som = _load(args.map)
+        twist = "zero" if (som.source or {}).get("kind") == "recorded" else args.twist
+        limiter = SOMLimiter(
+            som,
+            OutputSpec(args.method, args.nodes, geometric=args.variant),
+            mode="bisect",
+            twist=twist,
+        )
+        name = f"map {Path(args.map).name}"
+    else:
+        limiter = SwingCone(args.cone, twist=args.twist)
+        name = f"{args.cone:g}° cone"
+    rep = assess(
+        limiter,
+        poses,
+        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
+        neutral=_floats(args.neutral, 4, "--neutral"),
+    )
+    out = {"file": str(args.file), "joint": poses.joint, "limiter": name, **rep.summary}
+    if args.out is not None:
+        out["files"] = _write_pose_outputs(Path(args.out), rep, poses, limiter, args)
+    if args.json:
+        print(json.dumps(_json_ready(out), indent=2, allow_nan=False))
+    else:
+        s = rep.summary
+        longest = (
+            f"{s['longest_invalid_s']:.3f} s"
+            if s["longest_invalid_s"] is not None
+            else f"{s['longest_invalid_frames']} frames"
+        )
+        print(
+            f"{args.file} ({poses.joint or 'poses'}), {s['n_poses']} poses against {name}: "
+            f"{s['invalid_fraction']:.1%} invalid, violation max {s['violation_deg_max']:.2f}° "
+            f"mean {s['violation_deg_mean']:.3f}°, longest invalid stretch {longest}"
+        )
+    return 0
+
+
+def _write_pose_outputs(out: Path, rep, poses, limiter, args) -> list[str]:
+    import csv
+    import io
+
+    from ._io import atomic_output
+    from .plot import plot_pose_report
+
+    rows = rep.rows()
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=list(rows[0]), lineterminator="\n")
+    w.writeheader()
+    w.writerows(rows)
+    with atomic_output(out / "poses.csv", "w") as f:
+        f.write(buf.getvalue())
+    plot_pose_report(
+        rep,
+        poses,
+        out,
+        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
+        neutral=_floats(args.neutral, 4, "--neutral"),
+        limiter=limiter,
+    )
+    return ["poses.csv", "violation.png", "directions.png"]
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -250,6 +362,8 @@ def _json_ready(o):
 def cmd_plot(args) -> int:
     path = _map_path(args.map)
     som = _load(path)
+    if som.cone is None and args.half_angle is None:
+        return _plot_recorded(som, path, args)
     cone = _cone_of(som, args)
     from .plot import plot_map
 
@@ -329,6 +443,28 @@ def cmd_compare(args) -> int:
     return 0
 
 
+def cmd_assist(args) -> int:
+    """The assistive-dressing scenario on its own: none, the cone and a map."""
+    _headless_gl()
+    from sims.compare import compare
+
+    som = _load(args.map) if args.map else None
+    res = compare(
+        args.out,
+        seeds=args.seeds,
+        steps=args.steps,
+        scenarios=["assistive_dressing"],
+        limiters=["none", "cone", "som_geometric"],
+        model=args.model,
+        som=som,
+        render=not args.no_render,
+        progress=ProgressBar("simulating"),
+    )
+    print(res["table"])
+    print(f"wrote {', '.join(res['files'])} to {args.out}")
+    return 0
+
+
 def cmd_reproduce(args) -> int:
     from sims.reproduce import FULL, QUICK, reproduce, write_outputs
 
@@ -393,6 +529,26 @@ def cmd_simulate(args) -> int:
         "half_angle_deg": setup.cone.half_angle_deg,
         **metrics(r),
     }
+    if args.log:
+        from .poses import save_qpos_log
+
+        qpos = np.array(r.qpos)
+        for i, a in enumerate(setup.qadr):  # the governed joints in the original frames
+            qpos[:, a : a + 4] = r.post[:, i]
+        save_qpos_log(
+            args.log,
+            (np.arange(len(qpos)) + 1) * r.dt,
+            qpos,
+            {jl.joint: int(a) for jl, a in zip(setup.geometry.joints, setup.qadr, strict=True)},
+            meta={
+                "model": str(model),
+                "limiter": args.limiter,
+                "scenario": args.scenario,
+                "limb_axis": {jl.joint: jl.limb_axis.tolist() for jl in setup.geometry.joints},
+                "neutral": {jl.joint: jl.neutral.tolist() for jl in setup.geometry.joints},
+            },
+        )
+        res["log"] = str(args.log)
     if args.render:
         if not render_worst([r], Path(args.render)):
             raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
@@ -435,6 +591,32 @@ def _replay(model, qpos, dt) -> None:
             mujoco.mj_forward(model, data)
             viewer.sync()
             time.sleep(dt)
+
+
+def _plot_recorded(som, path: Path, args) -> int:
+    """A map learned from recordings: the recorded limb directions, valid or not, over
+    the map's nodes and their hull."""
+    from .assess import assess
+    from .plot import plot_pose_directions
+
+    src = som.source or {}
+    data = args.data or src.get("file")
+    if not data:
+        raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
+    poses = _load_poses(data, args.joint or src.get("joint") or None)
+    limiter = SOMLimiter(
+        som, OutputSpec(args.method, args.nodes, geometric=args.variant), mode="bisect"
+    )
+    rep = assess(limiter, poses)
+    plot_pose_directions(
+        rep,
+        poses,
+        args.output,
+        limiter=limiter,
+        title=f"{path.name}: {poses.joint} recorded directions over the map",
+    )
+    print(f"wrote {args.output}")
+    return 0
 
 
 # ----------------------------------------------------------------------------- parser
@@ -525,8 +707,60 @@ def build_parser() -> argparse.ArgumentParser:
         default=1.0,
         help="quantile of training distances used as validity threshold (1.0)",
     )
+    p.add_argument(
+        "--from",
+        dest="from_file",
+        default=None,
+        metavar="FILE",
+        help="train on recorded orientations (.bvh, .csv, .npy, qpos log .npz) instead of a cone",
+    )
+    p.add_argument("--joint", default=None, help="the joint to read from FILE")
+    p.add_argument(
+        "--holdout",
+        type=_finite_float(0, 0.95),
+        default=0.2,
+        help="fraction of the recording held out, as its last frames (0.2)",
+    )
+    p.add_argument(
+        "--limb-axis",
+        default=None,
+        metavar="X,Y,Z",
+        help="limb axis in the joint's frame (BVH: toward the first child)",
+    )
     p.add_argument("-o", "--output", required=True, type=Path, metavar="MAP.npz")
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser(
+        "poses", help="judge recorded poses: valid or not, by how much, and the nearest valid pose"
+    )
+    p.add_argument("file", type=Path, metavar="FILE", help=".bvh, .csv, .npy or qpos log")
+    p.add_argument("--map", default=None, metavar="MAP.npz", help="a map limiter")
+    p.add_argument(
+        "--cone",
+        type=_finite_float(0, 180, open_lo=True),
+        default=None,
+        metavar="DEG",
+        help="the analytic cone of this half-angle",
+    )
+    p.add_argument("--joint", default=None)
+    p.add_argument(
+        "--twist",
+        choices=TWIST_MODES,
+        default="free",
+        help="free: limit the swing only (default); zero: the paper's model",
+    )
+    p.add_argument("--method", choices=METHODS, default="geometric")
+    _add_output_options(p)
+    p.add_argument("--limb-axis", default=None, metavar="X,Y,Z")
+    p.add_argument("--neutral", default=None, metavar="W,X,Y,Z")
+    p.add_argument("--json", action="store_true")
+    p.add_argument(
+        "--out",
+        default=None,
+        metavar="DIR",
+        help="write poses.csv, violation.png and directions.png",
+    )
+    p.set_defaults(func=cmd_poses)
 
     p = sub.add_parser(
         "evaluate",
@@ -564,6 +798,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--arrows", type=_int_at_least(0), default=16, help="corrections drawn as arrows (16)"
     )
+    p.add_argument(
+        "--data",
+        default=None,
+        metavar="FILE",
+        help="recording to draw with a map learned from one (default: its own)",
+    )
+    p.add_argument("--joint", default=None, help="joint of --data")
     p.add_argument("--seed", type=int, default=0)
     p.set_defaults(func=cmd_plot)
 
@@ -626,8 +867,27 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--json", action="store_true")
     p.add_argument("--render", default=None, metavar="FILE.png", help="render the worst pose")
+    p.add_argument(
+        "--log",
+        default=None,
+        metavar="FILE.npz",
+        help="write the trajectory (time, qpos) for `jointlimit poses`",
+    )
     p.add_argument("--viewer", action="store_true", help="replay in MuJoCo's passive viewer")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser(
+        "assist",
+        help="a robot dressing the arm: shoulder validity over the "
+        "task with no limiter, the cone and a map",
+    )
+    p.add_argument("--out", type=Path, default=Path("out/assist"), metavar="DIR")
+    p.add_argument("--seeds", type=_int_at_least(1), default=1)
+    p.add_argument("--steps", type=_int_at_least(2), default=2000)
+    p.add_argument("--model", default=None, metavar="FILE.xml")
+    p.add_argument("--map", default=None, metavar="MAP.npz")
+    p.add_argument("--no-render", action="store_true")
+    p.set_defaults(func=cmd_assist)
 
     p = sub.add_parser(
         "reproduce",

@@ -4,12 +4,17 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
+from . import quaternion as quat
 from .cone import SwingCone
 from .datasets import training_swings
 from .limiter import calibrate_threshold
-from .som import SOM, SOMConfig, train
+from .output import nearest_distance
+from .poses import PoseSeries
+from .som import SOM, SOMConfig, quantization_error, train
 
-__all__ = ["fit_cone_map"]
+__all__ = ["fit_cone_map", "fit_recorded_map"]
 
 
 def fit_cone_map(
@@ -46,3 +51,63 @@ def fit_cone_map(
         "threshold_quantile": threshold_quantile,
     }
     return som.replace(threshold=calibrate_threshold(som, data, threshold_quantile), source=source)
+
+
+def fit_recorded_map(
+    poses: PoseSeries,
+    *,
+    config: SOMConfig | None = None,
+    holdout: float = 0.2,
+    threshold_quantile: float = 1.0,
+    limb_axis=None,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[SOM, dict]:
+    """Train a map on recorded orientations (swing and twist as recorded, no cone).
+
+    The last ``holdout`` fraction of the recording is held out as one contiguous block:
+    neighbouring frames of a 120 Hz recording are near copies of each other, so frames
+    drawn at random would test the map on poses it has all but seen. The validity
+    threshold is calibrated on the training frames only.
+
+    Returns:
+        The map (its ``source`` describes the recording) and a report with, on the
+        held-out frames, the needless-correction rate (valid recorded frames the limiter
+        would move: those beyond the threshold) and the quantization error.
+    """
+    if not isinstance(poses, PoseSeries):
+        raise TypeError(f"poses must be a PoseSeries; got {type(poses).__name__}")
+    if not 0.0 <= holdout < 1.0:
+        raise ValueError(f"holdout must be in [0, 1); got {holdout!r}")
+    config = SOMConfig() if config is None else config
+    n = len(poses)
+    n_test = int(round(n * holdout))
+    if n - n_test < 2:
+        raise ValueError(f"{n} frames leave too few to train on with holdout {holdout:g}")
+    train_q, test_q = poses.quats[: n - n_test], poses.quats[n - n_test :]
+    som = train(train_q, config, progress=progress)
+    axis = limb_axis if limb_axis is not None else poses.limb_axis
+    source = {
+        "kind": "recorded",
+        "file": poses.source,
+        "joint": poses.joint,
+        "frames": n,
+        "train_frames": n - n_test,
+        "holdout": holdout,
+        "threshold_quantile": threshold_quantile,
+        "limb_axis": None if axis is None else [float(v) for v in np.asarray(axis)],
+    }
+    som = som.replace(
+        threshold=calibrate_threshold(som, train_q, threshold_quantile), source=source
+    )
+    report = {
+        "frames": n,
+        "train_frames": n - n_test,
+        "holdout_frames": n_test,
+        "threshold": som.threshold,
+        "qe_train": quantization_error(som, train_q),
+    }
+    if n_test:
+        d = nearest_distance(som.weights, quat.canonical(test_q))
+        report["qe_holdout"] = float(d.mean())
+        report["needless_correction_rate_holdout"] = float(np.mean(d > som.threshold))
+    return som, report

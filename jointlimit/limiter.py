@@ -112,7 +112,13 @@ class SOMLimiter:
         self.twist = twist
         cone = som.cone
         #: The map's limb axis (the axis its training swings were about).
-        self.axis = cone.axis_array if cone is not None else np.array([0.0, 0.0, 1.0])
+        if cone is not None:
+            self.axis = cone.axis_array
+        elif som.source and som.source.get("limb_axis") is not None:
+            a = np.asarray(som.source["limb_axis"], dtype=np.float64)
+            self.axis = a / np.linalg.norm(a)
+        else:
+            self.axis = np.array([0.0, 0.0, 1.0])
         self._axis_f = tuple(self.axis.tolist())
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)

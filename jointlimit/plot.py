@@ -16,7 +16,13 @@ from .cone import SwingCone, orthonormal_basis
 from .limiter import Limiter
 from .som import SOM
 
-__all__ = ["plot_map", "azimuthal"]
+__all__ = [
+    "plot_map",
+    "azimuthal",
+    "plot_pose_report",
+    "plot_pose_violation",
+    "plot_pose_directions",
+]
 
 
 def azimuthal(cone: SwingCone, q) -> np.ndarray:
@@ -113,4 +119,130 @@ def plot_map(
     fig.tight_layout()
     with atomic_output(path) as f:
         fig.savefig(f, format="png")
+    plt.close(fig)
+
+
+def _azimuthal_about(directions: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """``(..., 2)`` azimuthal-equidistant coordinates (degrees) of unit ``directions``
+    about the unit ``centre`` direction."""
+    e1, e2 = orthonormal_basis(centre)
+    along = directions @ centre
+    across = np.linalg.norm(np.cross(directions, centre), axis=-1)
+    r = np.degrees(np.arctan2(across, along))
+    az = np.arctan2(directions @ e2, directions @ e1)
+    return np.stack([r * np.cos(az), r * np.sin(az)], axis=-1)
+
+
+def _hull(xy: np.ndarray) -> np.ndarray:
+    """Closed convex hull (Andrew's monotone chain) of 2-D points."""
+    pts = sorted(map(tuple, np.asarray(xy, dtype=float)))
+    if len(pts) < 3:
+        return np.array(pts + pts[:1])
+
+    def half(points):
+        out = []
+        for p in points:
+            while (
+                len(out) >= 2
+                and (
+                    (out[-1][0] - out[-2][0]) * (p[1] - out[-2][1])
+                    - (out[-1][1] - out[-2][1]) * (p[0] - out[-2][0])
+                )
+                <= 0
+            ):
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = half(pts), half(pts[::-1])
+    ring = lower[:-1] + upper[:-1]
+    return np.array(ring + ring[:1])
+
+
+def plot_pose_report(report, poses, out, *, limiter, limb_axis=None, neutral=None) -> None:
+    """``violation.png`` (over time) and ``directions.png`` (limb directions, valid or
+    not, with the boundary) for a :class:`~jointlimit.assess.PoseReport`."""
+    from pathlib import Path
+
+    out = Path(out)
+    plot_pose_violation(report, out / "violation.png")
+    plot_pose_directions(
+        report, poses, out / "directions.png", limiter=limiter, limb_axis=limb_axis, neutral=neutral
+    )
+
+
+def plot_pose_violation(report, path) -> None:
+    """Violation over time of a :class:`~jointlimit.assess.PoseReport`, as a PNG."""
+    plt = _figure()
+    t = report.times if report.times is not None else np.arange(len(report.valid))
+    fig, ax = plt.subplots(figsize=(9, 3.2))
+    ax.plot(t, report.violation_deg, lw=1, color="crimson")
+    ax.fill_between(
+        t,
+        0,
+        report.violation_deg.max() or 1.0,
+        where=~report.valid,
+        color="crimson",
+        alpha=0.1,
+        step="mid",
+        label="invalid",
+    )
+    ax.set_xlabel("time (s)" if report.times is not None else "frame")
+    ax.set_ylabel("violation (°)")
+    ax.set_title(
+        f"{report.summary['invalid_fraction']:.1%} of {report.summary['n_poses']} "
+        f"poses invalid; max {report.summary['violation_deg_max']:.2f}°"
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path) as f:
+        fig.savefig(f, format="png", dpi=90)
+    plt.close(fig)
+
+
+def plot_pose_directions(
+    report, poses, path, *, limiter, limb_axis=None, neutral=None, title: str | None = None
+) -> None:
+    """Recorded limb directions about the neutral direction, green where valid and red
+    where not, with the boundary: the cone's rim, or the map's nodes and their hull."""
+    from .attach import limiter_axis
+    from .limiter import SOMLimiter
+
+    plt = _figure()
+    la = poses.limb_axis if limb_axis is None else np.asarray(limb_axis, dtype=float)
+    if la is None:
+        la = limiter_axis(limiter)
+    la = la / np.linalg.norm(la)
+    if neutral is None:
+        neutral = poses.neutral
+    n_q = quat.identity() if neutral is None else quat.normalize(neutral)
+    centre = quat.rotate(n_q, la)
+    d = quat.rotate(poses.quats, np.broadcast_to(la, poses.quats.shape[:-1] + (3,)))
+    xy = _azimuthal_about(d, centre)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    ax.scatter(*xy[report.valid].T, s=4, color="seagreen", label="valid")
+    ax.scatter(*xy[~report.valid].T, s=6, color="crimson", label="invalid")
+    phi = np.linspace(0, 2 * np.pi, 200)
+    if isinstance(limiter, SwingCone):
+        h = limiter.half_angle_deg
+        ax.plot(h * np.cos(phi), h * np.sin(phi), color="k", lw=1.5, label="cone")
+    elif isinstance(limiter, SOMLimiter):
+        nodes = quat.normalize(limiter.som.weights)
+        nd = quat.rotate(quat.multiply(n_q, nodes), np.broadcast_to(la, nodes.shape[:-1] + (3,)))
+        nxy = _azimuthal_about(nd, centre)
+        ax.scatter(*nxy.T, s=3, color="navy", alpha=0.5, label="map nodes")
+        ax.plot(*_hull(nxy).T, color="k", lw=1.2, label="boundary estimate (hull of nodes)")
+    lim = max(np.abs(xy).max(), 10.0) * 1.1
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.3)
+    ax.set_xlabel("swing (°)")
+    ax.set_ylabel("swing (°)")
+    ax.set_title(title or "limb directions about the neutral direction")
+    ax.legend(loc="upper right", fontsize=8)
+    fig.tight_layout()
+    with atomic_output(path) as f:
+        fig.savefig(f, format="png", dpi=90)
     plt.close(fig)

@@ -62,7 +62,7 @@ def _fmt(v) -> str:
     if isinstance(v, float):
         if not math.isfinite(v):
             return "-"
-        if v == 0:
+        if abs(v) < 1e-9:  # rounding-level residue of an exact limiter
             return "0"
         return f"{v:.3g}" if abs(v) < 0.01 or abs(v) >= 1000 else f"{v:.3f}".rstrip("0").rstrip(".")
     return str(v)

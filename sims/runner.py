@@ -126,13 +126,16 @@ def run(
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     rng = np.random.default_rng(seed)
+    extra = {"model": m, "data": d} if getattr(factory, "needs_data", False) else {}
     drive = factory(
         setup.geometry.joints,
         half_angle_deg=setup.cone.half_angle_deg,
         steps=steps,
         dt=m.opt.timestep,
         rng=rng,
+        **extra,
     )
+    whole = bool(extra)  # such a drive returns generalised forces for every dof
     nj = len(setup.geometry.joints)
     pre = np.empty((steps, nj, 4))
     post = np.empty((steps, nj, 4))
@@ -142,7 +145,10 @@ def run(
     seconds = 0.0
     for k in range(steps):
         tau = drive(k, setup.joint_quats(d), setup.joint_vels(d))
-        d.qfrc_applied[dofs] = tau
+        if whole:
+            d.qfrc_applied[:] = tau
+        else:
+            d.qfrc_applied[dofs] = tau
         t0 = time.perf_counter()
         mujoco.mj_step(m, d)
         pre[k] = setup.joint_quats(d)
@@ -187,6 +193,8 @@ def metrics(r: Run) -> dict:
         "smoothness": float(acc.mean()) if acc.size else 0.0,
         "us_per_step": r.seconds / len(r.pre) * 1e6,
         "steps_outside_before_correction": float(outside.mean()),
+        "correction_deg_max": float(moved.max()),
+        "correction_deg_mean": float(moved[moved > 0].mean()) if np.any(moved > 0) else 0.0,
         "swing_deg_max": float(sw_post.max()),
     }
 

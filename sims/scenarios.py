@@ -171,4 +171,77 @@ def random_torques(joints, *, half_angle_deg, steps, dt, rng):
     return drive
 
 
-DEFAULT_SCENARIOS = ("random_swings", "held_push", "boundary_sweep", "random_torques")
+def _chain_leaf(model, body: int) -> int:
+    """The deepest body below ``body`` (the hand of an arm), first in body order on ties."""
+    depth = {body: 0}
+    best = body
+    for b in range(body + 1, model.nbody):
+        p = int(model.body_parentid[b])
+        if p in depth:
+            depth[b] = depth[p] + 1
+            if depth[b] > depth[best]:
+                best = b
+    return best
+
+
+@SCENARIOS.add(
+    "assistive_dressing",
+    "a robot pulls the hand through a sleeve-dressing path "
+    "(forward and up, then out and back) with a soft spring, 4 s, with gravity",
+)
+def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
+    """The robot is a driven spring on the hand: ``F = k (target - hand) - c v`` turned into
+    generalised forces by the hand's Jacobian, so it acts on the whole arm (any model).
+    The first governed joint is the shoulder; its deepest descendant body is the hand."""
+    import mujoco
+
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joints[0].joint)
+    body = int(model.jnt_bodyid[j])
+    hand = _chain_leaf(model, body)
+    mujoco.mj_forward(model, data)
+    shoulder = data.xanchor[j].copy()
+    start = data.xpos[hand].copy()
+    reach = float(np.linalg.norm(start - shoulder))
+    # Waypoints from the neutral limb direction (in the parent's frame, turned to world):
+    # a dressing motion lifts the arm 100 degrees from it, then swings it 110 degrees
+    # out and back, past any plausible shoulder cone, and lowers it.
+    parent = int(model.body_parentid[body])
+    rot = data.xmat[parent].reshape(3, 3)
+    geo = _Geometry(joints)
+    down = np.array([0.0, 0.0, -1.0])
+    forward_up = rot @ geo.direction(np.deg2rad(100.0), 0.0)[0]
+    out_back = rot @ geo.direction(np.deg2rad(110.0), np.deg2rad(120.0))[0]
+    way = np.array(
+        [
+            start,
+            shoulder + reach * forward_up,
+            shoulder + reach * out_back,
+            shoulder + reach * (0.5 * out_back + 0.5 * down),
+        ]
+    )
+    t_way = np.array([0.0, 1.5, 3.0, 4.0]) * (steps * dt / 4.0)
+    t = np.arange(steps) * dt
+    targets = np.stack([np.interp(t, t_way, way[:, i]) for i in range(3)], axis=-1)
+    jacp = np.zeros((3, model.nv))
+    k_spring, c_damp = 300.0, 30.0
+
+    def drive(k, q, omega):
+        mujoco.mj_jacBody(model, data, jacp, None, hand)
+        v = jacp @ data.qvel
+        force = k_spring * (targets[k] - data.xpos[hand]) - c_damp * v
+        return jacp.T @ force
+
+    drive.hand_body = hand
+    drive.targets = targets
+    return drive
+
+
+assistive_dressing.needs_data = True
+
+DEFAULT_SCENARIOS = (
+    "random_swings",
+    "held_push",
+    "boundary_sweep",
+    "random_torques",
+    "assistive_dressing",
+)

@@ -176,7 +176,10 @@ def test_runs_are_seeded(limiter):
     assert not np.allclose(a.qpos, c.qpos)
 
 
-@pytest.mark.parametrize("scenario", list(SCENARIOS))
+RANDOM_SCENARIOS = [s for s in SCENARIOS if not getattr(SCENARIOS[s], "needs_data", False)]
+
+
+@pytest.mark.parametrize("scenario", RANDOM_SCENARIOS)
 def test_random_draws_do_not_depend_on_the_limiter(scenario, monkeypatch):
     """The factory each run builds draws the same numbers and gives the same drive."""
     rng = np.random.default_rng(123)
@@ -751,3 +754,16 @@ def test_a_diverged_simulation_is_an_error_not_data(monkeypatch, tmp_path):
     setup = build_setup("none", arm_model_path())
     with pytest.raises(runner_mod.SimulationError, match="diverged at step 5"):
         runner_mod.run(setup, "nan_push", steps=50)
+
+
+def test_assistive_dressing_is_the_same_task_for_every_limiter():
+    """The robot's path is fixed from the arm's reset pose, not from the limiter."""
+    runs = {name: run(_setup(name), "assistive_dressing", steps=400)
+            for name in ("none", "cone", "som_geometric")}
+    # the same start, and the path drives the unlimited shoulder out of the cone
+    starts = {name: r.pre[0] for name, r in runs.items()}
+    assert all(np.allclose(v, starts["none"], atol=1e-3) for v in starts.values())
+    assert metrics(runs["none"])["violation_deg_max"] > 10.0
+    assert metrics(runs["cone"])["violation_deg_max"] <= 1e-6
+    again = run(_setup("none"), "assistive_dressing", steps=400)
+    assert np.array_equal(again.qpos, runs["none"].qpos)

@@ -1,0 +1,131 @@
+"""Say of each recorded arm pose whether it is anatomically valid, by how much it is not,
+and what the nearest valid pose is.
+
+:func:`assess` takes a limiter (an analytic :class:`~jointlimit.cone.SwingCone` or a
+:class:`~jointlimit.limiter.SOMLimiter`, for instance one learned from recordings) and a
+joint's local orientations, expressed in the joint's frame; ``limb_axis`` and ``neutral``
+place the limiter's map frame in it exactly as :class:`jointlimit.attach.JointLimit`
+does for a simulation.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from . import quaternion as quat
+from .attach import JointLimit, limiter_axis
+from .limiter import Limiter
+from .poses import PoseSeries
+
+__all__ = ["PoseReport", "assess", "longest_run"]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PoseReport:
+    """Per-pose verdicts and their summary.
+
+    Attributes:
+        valid: ``(N,)`` bool.
+        violation_deg: ``(N,)`` degrees beyond the limiter's boundary (0 where valid).
+        corrected: ``(N, 4)`` nearest valid orientation (the pose itself where valid).
+        correction_deg: ``(N,)`` rotation angle from each pose to its correction.
+        times: ``(N,)`` seconds, or None.
+        summary: ``n_poses``, ``invalid_fraction``, ``violation_deg_max``,
+            ``violation_deg_mean``, ``longest_invalid_frames`` and ``longest_invalid_s``
+            (None without times).
+    """
+
+    valid: np.ndarray
+    violation_deg: np.ndarray
+    corrected: np.ndarray
+    correction_deg: np.ndarray
+    times: np.ndarray | None
+    summary: dict
+
+    def rows(self) -> list[dict]:
+        """One dict per pose, for CSV."""
+        out = []
+        for i in range(len(self.valid)):
+            out.append(
+                {
+                    "frame": i,
+                    "time": None if self.times is None else float(self.times[i]),
+                    "valid": bool(self.valid[i]),
+                    "violation_deg": float(self.violation_deg[i]),
+                    "correction_deg": float(self.correction_deg[i]),
+                    **{
+                        f"corrected_{c}": float(v)
+                        for c, v in zip("wxyz", self.corrected[i], strict=True)
+                    },
+                }
+            )
+        return out
+
+
+def longest_run(mask: np.ndarray) -> tuple[int, int]:
+    """Length and start index of the longest run of True in a 1-D bool array."""
+    best, start, cur, cur_start = 0, 0, 0, 0
+    for i, v in enumerate(np.asarray(mask, dtype=bool)):
+        if v:
+            if cur == 0:
+                cur_start = i
+            cur += 1
+            if cur > best:
+                best, start = cur, cur_start
+        else:
+            cur = 0
+    return best, start
+
+
+def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None) -> PoseReport:
+    """Judge each pose with ``limiter``.
+
+    Args:
+        limiter: the limiter (its ``violation`` is the distance beyond its boundary).
+        poses: ``(N, 4)`` unit quaternions or a :class:`~jointlimit.poses.PoseSeries`.
+        times: ``(N,)`` seconds (taken from the series if omitted).
+        limb_axis: the limb's direction in the joint's frame (default: the series' limb
+            axis, else the limiter's own axis).
+        neutral: the joint orientation at the centre of the valid set (default: the
+            series' neutral, else the identity).
+    """
+    if isinstance(poses, PoseSeries):
+        times = poses.times if times is None else times
+        limb_axis = poses.limb_axis if limb_axis is None else limb_axis
+        neutral = poses.neutral if neutral is None else neutral
+        poses = poses.quats
+    q = quat.as_unit(poses, name="poses")
+    if q.ndim != 2 or len(q) == 0:
+        raise ValueError(f"poses must have shape (N, 4) with N >= 1; got {q.shape}")
+    if times is not None:
+        times = np.asarray(times, dtype=np.float64)
+        if times.shape != (len(q),) or not np.all(np.isfinite(times)):
+            raise ValueError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
+        if np.any(np.diff(times) < 0):
+            raise ValueError("times must not decrease")
+    frame = JointLimit(
+        "pose",
+        limiter,
+        limiter_axis(limiter) if limb_axis is None else limb_axis,
+        quat.identity() if neutral is None else neutral,
+    )
+    qm = frame.to_map(q)
+    valid = np.asarray(limiter.is_valid(qm), dtype=bool)
+    violation = np.where(valid, 0.0, np.asarray(limiter.violation(qm), dtype=np.float64))
+    corrected = frame.correct(q)
+    moved = np.rad2deg(quat.geodesic_angle(q, corrected))
+    n_bad, _ = longest_run(~valid)
+    dt = None
+    if times is not None and len(times) > 1:
+        dt = float(np.median(np.diff(times)))
+    summary = {
+        "n_poses": int(len(q)),
+        "invalid_fraction": float(np.mean(~valid)),
+        "violation_deg_max": float(violation.max()),
+        "violation_deg_mean": float(violation.mean()),
+        "longest_invalid_frames": int(n_bad),
+        "longest_invalid_s": None if dt is None else n_bad * dt,
+    }
+    return PoseReport(valid, violation, corrected, moved, times, summary)
