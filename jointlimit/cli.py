@@ -469,14 +469,19 @@ def cmd_reproduce(args) -> int:
     from sims.reproduce import FULL, QUICK, reproduce, write_outputs
 
     preset = QUICK if args.quick else FULL
-    res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))
+    if args.from_points is not None:
+        from sims.reproduce import from_points
+
+        if not Path(args.from_points).is_file():
+            raise UserError(f"no such points file: {args.from_points}")
+        res = from_points(Path(args.from_points))
+    else:
+        res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))
     files = write_outputs(res, args.out)
     for c in res["claims"]:
         print(f"  {'holds ' if c['holds'] else 'fails '} {c['claim']}")
-    print(
-        f"{len(res['points'])} points in {res['seconds']:.1f} s; wrote {', '.join(files)} "
-        f"to {args.out}"
-    )
+    took = f"in {res['seconds']:.1f} s" if math.isfinite(res["seconds"]) else "re-derived"
+    print(f"{len(res['points'])} points {took}; wrote {', '.join(files)} to {args.out}")
     return 0
 
 
@@ -903,6 +908,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
     p.add_argument(
         "--seeds", type=_int_at_least(1), default=None, help="seeds per point (5; --quick: 2)"
+    )
+    p.add_argument(
+        "--from-points",
+        default=None,
+        metavar="points.csv",
+        help="re-derive curves, claims and report from an earlier run's points",
     )
     p.set_defaults(func=cmd_reproduce)
     return parser

@@ -383,7 +383,11 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
             bad = next(v for v in parts if not _is_float(v))
             raise _err(path, f"line {k}: non-numeric value {bad!r}") from None
     if len(rows) != frames:
-        raise _err(path, f"the file declares {frames} frames but has {len(rows)} (truncated?)")
+        raise _err(
+            path,
+            f"line {motion_line + 1}: the file declares {frames} frames but has {len(rows)} "
+            "(truncated?)",
+        )
     motion = np.array(rows)
     if not np.all(np.isfinite(motion)):
         raise _err(path, "non-finite channel value in the motion")
@@ -435,8 +439,13 @@ def _load_bvh(path: Path, joint: str | None) -> PoseSeries:
 def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
     try:
         with np.load(path, allow_pickle=False) as z:
-            if "qpos" not in z.files or "joints" not in z.files:
-                raise _err(path, "not a qpos log (needs 'qpos', 'joints', 'qposadr', 'time')")
+            missing = [k for k in ("qpos", "joints", "qposadr", "time") if k not in z.files]
+            if missing:
+                raise _err(
+                    path,
+                    "not a qpos log (needs 'qpos', 'joints', 'qposadr', 'time'; "
+                    f"missing {', '.join(repr(k) for k in missing)})",
+                )
             qpos, names = z["qpos"], [str(n) for n in z["joints"]]
             adr, times = z["qposadr"], z["time"]
             meta = json.loads(str(z["meta"])) if "meta" in z.files else {}

@@ -37,7 +37,7 @@ from jointlimit.datasets import test_set, training_swings
 from jointlimit.output import OutputSpec, output
 from jointlimit.som import SOM, SOMConfig, train_many
 
-__all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse"]
+__all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse", "from_points"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -85,7 +85,9 @@ INTERPRETATIONS = {
     "default": ({}, "mse"),
     "eq 8 bounded": ({"geometric": "geometric-bounded"}, "mse"),
     "eq 8 as printed": ({"geometric": "geometric-projection"}, "mse"),
-    "eq 7 as printed": ({"weighted": "weighted-literal"}, "mse"),
+    # Literal eq 7 only scales the answer (its weights sum to n), so it shows on the raw
+    # output alone.
+    "eq 7 as printed": ({"weighted": "weighted-literal"}, "mse_raw"),
     "raw output": ({}, "mse_raw"),
 }
 
@@ -235,6 +237,37 @@ def reproduce(
         "curves": curves,
         "claims": claims,
         "seconds": time.perf_counter() - t0,
+        "preset": dataclasses.asdict(preset),
+    }
+
+
+def from_points(path: Path, seconds: float | None = None) -> dict:
+    """Rebuild a result (curves, claims) from a run's ``points.csv``, without training."""
+    import csv
+
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            x = float(r["x"])
+            rows.append(
+                {
+                    **r,
+                    "x": int(x) if x.is_integer() else x,
+                    "seed": int(r["seed"]),
+                    "mse": float(r["mse"]),
+                    "mse_raw": float(r["mse_raw"]),
+                }
+            )
+    if not rows:
+        raise ValueError(f"{path}: no points")
+    seeds = len({r["seed"] for r in rows})
+    preset = dataclasses.replace(FULL, seeds=seeds)
+    curves = _curves(rows)
+    return {
+        "points": rows,
+        "curves": curves,
+        "claims": evaluate_claims(curves, preset),
+        "seconds": math.nan if seconds is None else seconds,
         "preset": dataclasses.asdict(preset),
     }
 
@@ -502,8 +535,9 @@ def plot_interpretations(curves, out: Path) -> list[str]:
     files = []
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
     for s in ("weighted", "weighted-literal"):
-        _draw(axes[0], curves, "nodes", s)
-    axes[0].set_title("eq 7: normalised weights vs as printed")
+        _draw(axes[0], curves, "nodes", s, key="mse_raw")
+    axes[0].set_title("eq 7 on the raw output: normalised vs as printed")
+    axes[0].set_yscale("log")
     for s in ("geometric", "geometric-bounded", "geometric-projection"):
         _draw(axes[1], curves, "nodes", s)
     axes[1].set_title("eq 8: topological / bounded vs as printed")
@@ -618,12 +652,17 @@ def report_markdown(result: dict) -> str:
     p = result["preset"]
     preset = Preset(**{k: tuple(v) if isinstance(v, list) else v for k, v in p.items()})
     matrix = claims_matrix(result["curves"], preset)
+    secs = result["seconds"]
+    run_time = (
+        f"Run time {secs:.0f} s."
+        if math.isfinite(secs)
+        else "Re-derived from an earlier run's points."
+    )
     return f"""# Reproduction of Figure 2
 
 Settings: {p["seeds"]} seeds per point, {p["epochs"]} epochs, {p["default_grid"]}x\
 {p["default_grid"]} grid, {p["default_patterns"]} training patterns, a {p["test_patterns"]}-\
-pattern test set, {p["default_half_angle"]:g}° half-angle where not varied. Run time
-{result["seconds"]:.0f} s.
+pattern test set, {p["default_half_angle"]:g}° half-angle where not varied. {run_time}
 
 ![Figure 2](figure2.png)
 

@@ -98,3 +98,16 @@ def test_cli_quick(tmp_path, capsys):
     text = capsys.readouterr().out
     assert text.count("(1)") == 1 and "points in" in text
     assert len(json.loads((tmp_path / "claims.json").read_text())) == 6
+
+
+def test_from_points_rederives_the_same_claims(quick, tmp_path):
+    from sims.reproduce import from_points
+
+    res, out, _ = quick
+    again = from_points(out / "points.csv")
+    by_key = {(c["sweep"], c["x"], c["series"]): c["mse"] for c in res["curves"]}
+    for c in again["curves"]:
+        assert c["mse"] == pytest.approx(by_key[(c["sweep"], c["x"], c["series"])], rel=1e-12)
+    assert not math.isfinite(again["seconds"])
+    files = write_outputs(again, tmp_path)
+    assert "Re-derived" in (tmp_path / "reproduction.md").read_text() and files

@@ -758,8 +758,10 @@ def test_a_diverged_simulation_is_an_error_not_data(monkeypatch, tmp_path):
 
 def test_assistive_dressing_is_the_same_task_for_every_limiter():
     """The robot's path is fixed from the arm's reset pose, not from the limiter."""
-    runs = {name: run(_setup(name), "assistive_dressing", steps=400)
-            for name in ("none", "cone", "som_geometric")}
+    runs = {
+        name: run(_setup(name), "assistive_dressing", steps=400)
+        for name in ("none", "cone", "som_geometric")
+    }
     # the same start, and the path drives the unlimited shoulder out of the cone
     starts = {name: r.pre[0] for name, r in runs.items()}
     assert all(np.allclose(v, starts["none"], atol=1e-3) for v in starts.values())
