@@ -123,8 +123,23 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
 
 
 # ------------------------------------------------------------------------------ train
+def _recorded_grid(frames: int, holdout: float) -> int:
+    """Grid side for a recording: about 8 training frames per node, 4 to 25 a side.
+
+    A 25x25 map on a few hundred frames puts a node on nearly every frame, so its
+    calibrated threshold hugs the training frames and rejects new ones (on the CMU
+    walking clip: 66% of held-out frames against 2.5% for 10x10).
+    """
+    n_train = max(1, round(frames * (1.0 - holdout)))
+    return int(min(25, max(4, round((n_train / 8) ** 0.5))))
+
+
 def cmd_train(args) -> int:
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
+    if args.grid is None:
+        args.grid = 25
+        if args.from_file is not None:
+            args.grid = _recorded_grid(len(_load_poses(args.from_file, args.joint)), args.holdout)
     config = SOMConfig(
         rows=args.grid,
         cols=args.grid,
@@ -677,7 +692,12 @@ def build_parser() -> argparse.ArgumentParser:
         "(defaults: the paper's Table I) and save it as .npz.",
     )
     _add_cone_options(p, default_half_angle=45.0)
-    p.add_argument("--grid", type=_int_at_least(1), default=25, help="grid side (25)")
+    p.add_argument(
+        "--grid",
+        type=_int_at_least(1),
+        default=None,
+        help="grid side (25; with --from: about 8 training frames per node)",
+    )
     p.add_argument("--patterns", type=_int_at_least(1), default=1000, help="training swings (1000)")
     p.add_argument("--epochs", type=_int_at_least(1), default=1000, help="epochs (1000)")
     p.add_argument(

@@ -453,6 +453,8 @@ def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
         if isinstance(exc, PoseFileError):
             raise
         raise _err(path, f"not a readable .npz ({exc})") from None
+    if adr.shape != (len(names),):
+        raise _err(path, f"{len(names)} joints but {adr.size} qpos addresses")
     name = _pick_joint(path, joint, names)
     a = int(adr[names.index(name)])
     if qpos.ndim != 2 or qpos.shape[1] < a + 4 or times.shape != (len(qpos),):
