@@ -37,3 +37,20 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def json_ready(o):
+    """``o`` with NaN and infinities as None, NumPy scalars as Python numbers, tuples as
+    lists and keys as strings, so that ``json.dumps(..., allow_nan=False)`` gives strict
+    JSON."""
+    import math
+
+    if isinstance(o, dict):
+        return {str(k): json_ready(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [json_ready(v) for v in o]
+    if hasattr(o, "item") and not isinstance(o, (str, bytes)):  # NumPy scalar
+        o = o.item()
+    if isinstance(o, float) and not math.isfinite(o):
+        return None
+    return o

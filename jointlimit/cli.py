@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from ._io import json_ready
 from .cone import TWIST_MODES, SwingCone
 from .datasets import test_set, training_swings, uniform_cap_swings
 from .errors import SimulationFailure
@@ -242,7 +243,7 @@ def cmd_poses(args) -> int:
     if args.out is not None:
         out["files"] = _write_pose_outputs(Path(args.out), rep, poses, limiter, args)
     if args.json:
-        print(json.dumps(_json_ready(out), indent=2, allow_nan=False))
+        print(json.dumps(json_ready(out), indent=2, allow_nan=False))
     else:
         s = rep.summary
         longest = (
@@ -352,7 +353,7 @@ def cmd_evaluate(args) -> int:
     }
     if args.json:
         out = {**meta, **rows[0]} if len(rows) == 1 else {**meta, "results": rows}
-        print(json.dumps(_json_ready(out), indent=2, allow_nan=False))
+        print(json.dumps(json_ready(out), indent=2, allow_nan=False))
     else:
         print(
             f"{path} on {len(test)} test patterns ({test.valid.sum()} valid), "
@@ -360,17 +361,6 @@ def cmd_evaluate(args) -> int:
         )
         print(_table(rows, _EVAL_COLUMNS))
     return 0
-
-
-def _json_ready(o):
-    """NaN (an empty split) becomes null, so the output is strict JSON."""
-    if isinstance(o, dict):
-        return {k: _json_ready(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [_json_ready(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
 
 
 # ------------------------------------------------------------------------------- plot
@@ -574,7 +564,7 @@ def cmd_simulate(args) -> int:
             raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
         res["render"] = str(args.render)
     if args.json:
-        print(json.dumps(_json_ready(res), indent=2, allow_nan=False))
+        print(json.dumps(json_ready(res), indent=2, allow_nan=False))
     else:
         print(
             f"{model.name}: {args.scenario} with limiter {args.limiter} on "

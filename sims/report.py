@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jointlimit._io import atomic_output
+from jointlimit._io import atomic_output, json_ready
 
 from .runner import METRICS, Run
 
@@ -91,16 +91,6 @@ def text_table(summary: Sequence[dict]) -> str:
     return "\n".join(lines)
 
 
-def _json_ready(o):
-    if isinstance(o, dict):
-        return {k: _json_ready(v) for k, v in o.items()}
-    if isinstance(o, list):
-        return [_json_ready(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    return o
-
-
 def _write_text(path: Path, text: str) -> None:
     with atomic_output(path, "w") as f:
         f.write(text)
@@ -120,9 +110,9 @@ def write_tables(out: Path, rows: Sequence[dict], summary: Sequence[dict], meta:
     _write_text(out / "summary.csv", _csv(summary))
     _write_text(
         out / "summary.json",
-        json.dumps(_json_ready(list(summary)), indent=2, allow_nan=False) + "\n",
+        json.dumps(json_ready(list(summary)), indent=2, allow_nan=False) + "\n",
     )
-    _write_text(out / "meta.json", json.dumps(_json_ready(meta), indent=2) + "\n")
+    _write_text(out / "meta.json", json.dumps(json_ready(meta), indent=2) + "\n")
     _write_text(
         out / "summary.md",
         f"# Comparison\n\n{meta.get('description', '')}\n\n{markdown_table(summary)}\n",

@@ -583,7 +583,7 @@ def write_outputs(result: dict, out: Path) -> list[str]:
     import io
     import json
 
-    from jointlimit._io import atomic_output
+    from jointlimit._io import atomic_output, json_ready
 
     out = Path(out)
     files = []
@@ -597,7 +597,7 @@ def write_outputs(result: dict, out: Path) -> list[str]:
             f.write(buf.getvalue())
         files.append(name)
     with atomic_output(out / "claims.json", "w") as f:
-        json.dump(_finite(result["claims"]), f, indent=2, allow_nan=False)
+        json.dump(json_ready(result["claims"]), f, indent=2, allow_nan=False)
     files.append("claims.json")
     plot_figure2(result["curves"], out / "figure2.png")
     plot_figure2(result["curves"], out / "figure2_raw.png", key="mse_raw")
@@ -607,18 +607,6 @@ def write_outputs(result: dict, out: Path) -> list[str]:
         f.write(report_markdown(result))
     files.append("reproduction.md")
     return files
-
-
-def _finite(o):
-    if isinstance(o, dict):
-        return {str(k): _finite(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_finite(v) for v in o]
-    if isinstance(o, float) and not math.isfinite(o):
-        return None
-    if isinstance(o, (np.floating, np.integer)):
-        return _finite(o.item())
-    return o
 
 
 def claims_matrix(curves, preset: Preset) -> dict[str, list[bool]]:
