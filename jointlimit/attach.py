@@ -296,10 +296,17 @@ class JointLimits:
         limb_axis, neutral: a value for every joint or a mapping per joint name;
             defaults as the module docstring says.
         clip_velocity: remove outward velocity after a correction (default True).
+        engine: how :meth:`apply` runs: ``"python"``, ``"numba"`` (the compiled kernels
+            of :mod:`jointlimit.kernels`, for :class:`SwingCone` and :class:`SOMLimiter`
+            only; compiled on the first ``apply``) or ``"auto"`` (default: numba when it
+            is importable and supports every limiter, else python). The limiters'
+            parameters are read once, here.
 
     Raises:
         ValueError: a model without ball joints, an unknown joint name, or a joint that
-            is not a ball joint; the message lists the model's joints.
+            is not a ball joint; the message lists the model's joints; an unknown
+            engine, or ``engine="numba"`` with a limiter the kernels do not support.
+        ImportError: ``engine="numba"`` without numba installed.
     """
 
     def __init__(
@@ -311,7 +318,10 @@ class JointLimits:
         limb_axis=None,
         neutral=None,
         clip_velocity: bool = True,
+        engine: str = "auto",
     ):
+        if engine not in ENGINES:
+            raise ValueError(f"engine must be one of {ENGINES}; got {engine!r}")
         if not isinstance(model, mujoco.MjModel):
             raise TypeError(f"model must be a mujoco.MjModel; got {type(model).__name__}")
         balls = ball_joints(model)
@@ -366,9 +376,32 @@ class JointLimits:
             self._vadr.append(int(model.jnt_dofadr[j]))
         if len({jl.joint for jl in self.joints}) != len(self.joints):
             raise ValueError("a joint is named twice")
-        self.clip_velocity = bool(clip_velocity)
         #: Number of joint corrections made so far.
         self.corrections = 0
+        self._kernel_params = None  # (fpar, ipar) when apply() runs the numba kernel
+        self._kernels = _numba_kernels(engine, self.joints)
+        if self._kernels is not None:
+            self._kernel_params = self._kernels.pack(
+                self.joints, self._qadr, self._vadr, clip_velocity
+            )
+        self.clip_velocity = bool(clip_velocity)
+        self._arrays = (None, None, None)  # (data, qpos, qvel) of the last apply()
+
+    @property
+    def engine(self) -> str:
+        """``"numba"`` or ``"python"``: what :meth:`apply` runs."""
+        return "python" if self._kernel_params is None else "numba"
+
+    @property
+    def clip_velocity(self) -> bool:
+        """Remove outward velocity after a correction."""
+        return self._clip_velocity
+
+    @clip_velocity.setter
+    def clip_velocity(self, value: bool) -> None:
+        self._clip_velocity = bool(value)
+        if self._kernel_params is not None:
+            self._kernel_params[1][1] = int(self._clip_velocity)
 
     @property
     def joint_names(self) -> list[str]:
@@ -392,6 +425,46 @@ class JointLimits:
         Raises:
             JointLimitError: a joint's state is not finite (nothing is written).
         """
+        if self._kernel_params is not None:
+            moved = self._apply_kernel(data)
+        else:
+            moved = self._apply_python(data)
+        self.corrections += moved
+        if forward and moved:
+            mujoco.mj_forward(self.model, data)
+        return moved
+
+    def _apply_kernel(self, data: mujoco.MjData) -> int:
+        cached, qpos, qvel = self._arrays
+        if cached is not data:  # an MjData's arrays never move: keep the views
+            qpos, qvel = data.qpos, data.qvel
+            self._arrays = (data, qpos, qvel)
+        fpar, ipar = self._kernel_params
+        moved = self._kernels.apply_kernel(qpos, qvel, fpar, ipar)
+        if moved < 0:
+            self._raise_kernel_error(data, -moved)
+        return moved
+
+    def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
+        """The JointLimitError of the Python path for a kernel's error code."""
+        i, code = divmod(encoded, 8)
+        jl, qa, va = self.joints[i], self._qadr[i], self._vadr[i]
+        k = self._kernels
+        if code in (k.ERR_NONFINITE_Q, k.ERR_ZERO_Q):
+            _checked_joint_quat(data.qpos[qa : qa + 4].tolist(), jl.joint, data.time)
+        elif code == k.ERR_NONFINITE_OUT:
+            raise JointLimitError(
+                f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
+                f"non-finite orientation at t={data.time:g}"
+            )
+        elif code == k.ERR_NONFINITE_W:
+            w = data.qvel[va : va + 3].tolist()
+            raise JointLimitError(
+                f"joint {jl.joint!r} has a non-finite angular velocity {w} at t={data.time:g}"
+            )
+        raise JointLimitError(f"joint {jl.joint!r}: kernel error code {code}")
+
+    def _apply_python(self, data: mujoco.MjData) -> int:
         qpos, qvel = data.qpos, data.qvel
         # Check and correct every joint first, then write: an error leaves data untouched.
         writes = []
@@ -419,11 +492,7 @@ class JointLimits:
             if w is not None:
                 qvel[va : va + 3] = w
             qpos[qa : qa + 4] = out
-        moved = len(writes)
-        self.corrections += moved
-        if forward and moved:
-            mujoco.mj_forward(self.model, data)
-        return moved
+        return len(writes)
 
     def apply_batch(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
         """Correct many simulations' states in place, vectorised over simulations.
@@ -474,6 +543,33 @@ class JointLimits:
             yield self
         finally:
             _DISPATCHER.remove(self)
+
+
+ENGINES: tuple[str, ...] = ("auto", "python", "numba")
+
+
+def _numba_kernels(engine: str, joints: list[JointLimit]):
+    """The :mod:`jointlimit.kernels` module if ``apply`` should use it, else None."""
+    if engine == "python":
+        return None
+    try:
+        from . import kernels
+    except ImportError as exc:
+        if engine == "auto":
+            return None
+        raise ImportError(
+            f"engine='numba' needs numba (pip install numba); importing it failed: {exc}"
+        ) from exc
+    unsupported = [jl for jl in joints if not kernels.supported(jl.limiter)]
+    if not unsupported:
+        return kernels
+    if engine == "auto":
+        return None
+    names = ", ".join(f"{jl.joint!r} ({type(jl.limiter).__name__})" for jl in unsupported)
+    raise ValueError(
+        "engine='numba' supports SwingCone and SOMLimiter limiters only; "
+        f"unsupported: {names}; use engine='python' or 'auto'"
+    )
 
 
 def _per_joint(value, name: str):

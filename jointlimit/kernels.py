@@ -1,0 +1,566 @@
+"""Compiled (numba) per-step correction: :meth:`JointLimits.apply` for one simulation.
+
+:func:`apply_kernel` does, for every governed joint of one ``MjData``, what the Python
+path of :meth:`jointlimit.attach.JointLimits.apply` does, with the same formulas in the
+same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
+
+* the normalisation and finite checks of ``attach._checked_joint_quat`` (an error code
+  instead of an exception; the Python wrapper raises the same :class:`JointLimitError`);
+* the frame change of :meth:`JointLimit.correct_one` (``q_map = P* q A`` and back
+  ``q = P q_map A*``) and its hemisphere rule;
+* :meth:`SwingCone._project_one` (both twist modes, ``tol_deg``);
+* :meth:`SOMLimiter._correct_one` / ``_correct_free_one`` (modes target / threshold /
+  bisect, the exact candidate pruning of the bisection, twist zero and free) with
+  :func:`output.answer_one` and :func:`output._combine` (every method and variant);
+* :meth:`JointLimit.clip_velocity_one`.
+
+All joints are checked and corrected first, and only then written, so an error leaves
+``qpos`` and ``qvel`` untouched; a joint the limiter leaves alone is never written.
+
+Every parameter lives in two flat arrays built once by :func:`pack` (few arguments keep
+numba's per-call dispatch cheap, which matters at ~4 us per physics step):
+
+``ipar`` (int64)
+    ``[nj, clip_velocity]``, then one block of ``NI`` ints per joint (the ``I_*``
+    offsets), then the grid-neighbour tables of the maps (``K * 8`` each, local indices).
+``fpar`` (float64)
+    one block of ``NF`` floats per joint (the ``F_*`` offsets; ``F_OUT`` / ``F_WOUT`` are
+    scratch for the pending writes), then the maps' weights as rows ``(w, x, y, z, |w|^2)``.
+
+The kernels compile lazily on the first call (``cache=False``: numba's on-disk cache
+warns when it cannot write, and the test suite turns warnings into errors).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+from .cone import SwingCone
+from .limiter import _BISECT_STEPS, SOMLimiter
+from .output import _EPS, grid_neighbours
+
+__all__ = ["apply_kernel", "pack", "supported", "ERROR_CODES"]
+
+# Error codes returned (encoded as -(8 * joint + code)) by apply_kernel.
+ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
+ERR_ZERO_Q = 2  # zero quaternion in qpos
+ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation
+ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
+ERROR_CODES = (ERR_NONFINITE_Q, ERR_ZERO_Q, ERR_NONFINITE_OUT, ERR_NONFINITE_W)
+
+KIND_CONE, KIND_SOM = 0, 1
+MODE_TARGET, MODE_THRESHOLD, MODE_BISECT = 0, 1, 2
+_MODES = {"target": MODE_TARGET, "threshold": MODE_THRESHOLD, "bisect": MODE_BISECT}
+METHOD_DISCRETE, METHOD_AVERAGE, METHOD_WEIGHTED, METHOD_GEOMETRIC = 0, 1, 2, 3
+_METHODS = {
+    "discrete": METHOD_DISCRETE,
+    "average": METHOD_AVERAGE,
+    "weighted": METHOD_WEIGHTED,
+    "geometric": METHOD_GEOMETRIC,
+}
+GEOM_TOPOLOGICAL, GEOM_BOUNDED, GEOM_PROJECTION = 0, 1, 2
+_GEOMS = {"topological": GEOM_TOPOLOGICAL, "bounded": GEOM_BOUNDED, "projection": GEOM_PROJECTION}
+
+# ipar: header, then per-joint blocks
+HEADER = 2
+I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
+I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
+I_WOFF, I_K, I_NBOFF, I_MOVED = 12, 13, 14, 15
+NI = 16
+# fpar: per-joint blocks, then weights
+F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
+F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
+F_OUT, F_WOUT = 22, 26
+NF = 29
+WROW = 5  # weights row: w, x, y, z, squared norm
+
+_RAD2DEG = 180.0 / math.pi  # math.degrees' factor
+
+
+def supported(limiter) -> bool:
+    """True if :func:`apply_kernel` implements this limiter exactly (subclasses may
+    override ``correct``, so only the exact types count)."""
+    return type(limiter) in (SwingCone, SOMLimiter)
+
+
+def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, np.ndarray]:
+    """``(fpar, ipar)`` for :func:`apply_kernel` from :class:`JointLimit` objects and their
+    ``qpos`` / ``qvel`` addresses. Limiter parameters are read once, here."""
+    nj = len(joints)
+    maps: dict[int, tuple[int, int, int]] = {}  # id(limiter) -> (woff, K, nboff)
+    weights, tables = [], []
+    fsize, isize = nj * NF, HEADER + nj * NI
+    for jl in joints:
+        lim = jl.limiter
+        if isinstance(lim, SOMLimiter) and id(lim) not in maps:
+            w = np.asarray(lim._w, dtype=np.float64)
+            k = len(w)
+            rows = np.empty((k, WROW))
+            rows[:, :4] = w
+            rows[:, 4] = lim._w2
+            nb = grid_neighbours(lim.som.rows, lim.som.cols)
+            if nb.shape[0] != k:  # no grid: only the topological variant needs one
+                nb = np.full((k, 8), -1, dtype=np.int64)
+            maps[id(lim)] = (fsize, k, isize)
+            weights.append(rows.ravel())
+            tables.append(np.asarray(nb, dtype=np.int64).ravel())
+            fsize += k * WROW
+            isize += k * 8
+    fpar = np.zeros(fsize)
+    ipar = np.zeros(isize, dtype=np.int64)
+    ipar[0], ipar[1] = nj, int(bool(clip_velocity))
+    for j, jl in enumerate(joints):
+        lim = jl.limiter
+        ib, fb = HEADER + j * NI, j * NF
+        ipar[ib + I_QADR], ipar[ib + I_VADR] = qadr[j], vadr[j]
+        ipar[ib + I_IDENT] = int(jl._identity)
+        ipar[ib + I_HOLDS] = int(jl._holds_twist)
+        ipar[ib + I_FREE] = int(lim.twist == "free")
+        fpar[fb + F_P : fb + F_P + 4] = jl._pf
+        fpar[fb + F_A : fb + F_A + 4] = jl._af
+        fpar[fb + F_L : fb + F_L + 3] = jl._lf
+        fpar[fb + F_N : fb + F_N + 3] = jl._nf
+        if isinstance(lim, SwingCone):
+            ipar[ib + I_KIND] = KIND_CONE
+            h = float(lim.half_angle)
+            fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim.axis
+            fpar[fb + F_HALF] = h
+            fpar[fb + F_COS], fpar[fb + F_SIN] = math.cos(0.5 * h), math.sin(0.5 * h)
+            fpar[fb + F_TOL] = lim.tol_deg
+        else:
+            spec = lim.spec
+            ipar[ib + I_KIND] = KIND_SOM
+            ipar[ib + I_MODE] = _MODES[lim.mode]
+            ipar[ib + I_METHOD] = _METHODS[spec.method]
+            ipar[ib + I_NNODES] = spec.n_nodes
+            ipar[ib + I_LITERAL] = int(spec.weighting == "literal")
+            ipar[ib + I_GEOM] = _GEOMS[spec.geometric]
+            ipar[ib + I_NORMALIZE] = int(spec.normalize)
+            woff, k, nboff = maps[id(lim)]
+            ipar[ib + I_WOFF], ipar[ib + I_K], ipar[ib + I_NBOFF] = woff, k, nboff
+            fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim._axis_f
+            if lim.threshold is not None:
+                fpar[fb + F_THR2] = lim.threshold * lim.threshold
+    for rows, (woff, k, _) in zip(weights, [maps[i] for i in maps], strict=True):
+        fpar[woff : woff + k * WROW] = rows
+    for nb, (_, k, nboff) in zip(tables, [maps[i] for i in maps], strict=True):
+        ipar[nboff : nboff + k * 8] = nb
+    return fpar, ipar
+
+
+# ------------------------------------------------------------------ quaternion helpers
+@numba.njit(cache=False, inline="always")
+def _mul(aw, ax, ay, az, bw, bx, by, bz):
+    """quaternion.mul_floats"""
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+@numba.njit(cache=False, inline="always")
+def _rotate(w, x, y, z, vx, vy, vz):
+    """quaternion.rotate_floats"""
+    tx = y * vz - z * vy + w * vx
+    ty = z * vx - x * vz + w * vy
+    tz = x * vy - y * vx + w * vz
+    return (
+        vx + 2.0 * (y * tz - z * ty),
+        vy + 2.0 * (z * tx - x * tz),
+        vz + 2.0 * (x * ty - y * tx),
+    )
+
+
+@numba.njit(cache=False, inline="always")
+def _negative_key(w, x, y, z):
+    """True where quaternion.canonical flips the sign (first non-zero entry < 0)."""
+    return w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0)))))
+
+
+@numba.njit(cache=False)
+def _swing_twist(w, x, y, z, ax, ay, az):
+    """quaternion.swing_twist_floats: ``(swing, twist)``, both canonical."""
+    if _negative_key(w, x, y, z):
+        w, x, y, z = -w, -x, -y, -z
+    p = x * ax + y * ay + z * az
+    n = math.sqrt(w * w + p * p)
+    if n < 1e-12:
+        tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
+    else:
+        tw, tx, ty, tz = w / n, p * ax / n, p * ay / n, p * az / n
+        if _negative_key(tw, tx, ty, tz):
+            tw, tx, ty, tz = -tw, -tx, -ty, -tz
+    sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
+    if _negative_key(sw, sx, sy, sz):
+        sw, sx, sy, sz = -sw, -sx, -sy, -sz
+    return sw, sx, sy, sz, tw, tx, ty, tz
+
+
+# ------------------------------------------------------------------------- the cone
+@numba.njit(cache=False)
+def _cone_project(w0, x0, y0, z0, ax, ay, az, free, h, ch, sh, tol):
+    """SwingCone._project_one: ``(moved, w, x, y, z)``; moved False means "valid, leave
+    the input alone" (the Python version returns the input array unchanged)."""
+    w, x, y, z = w0, x0, y0, z0
+    sign = 1.0
+    if _negative_key(w, x, y, z):
+        w, x, y, z, sign = -w, -x, -y, -z, -1.0
+    p = x * ax + y * ay + z * az
+    tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
+    if free:
+        tn = math.hypot(w, p)
+        if tn >= 1e-12:
+            tw, tx, ty, tz = w / tn, p * ax / tn, p * ay / tn, p * az / tn
+            if _negative_key(tw, tx, ty, tz):
+                tw, tx, ty, tz = -tw, -tx, -ty, -tz
+        sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
+        if sw < 0.0:
+            sw, sx, sy, sz = -sw, -sx, -sy, -sz
+    else:
+        sw, sx, sy, sz = w, x - p * ax, y - p * ay, z - p * az
+        n = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
+        if n < 1e-12:
+            sw, sx, sy, sz = 1.0, 0.0, 0.0, 0.0
+        else:
+            sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
+    sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+    if 2.0 * math.atan2(sn, sw) > h:
+        k = sh / sn if sn > 0.0 else 0.0
+        sw, sx, sy, sz = ch, sx * k, sy * k, sz * k
+    if free:
+        sw, sx, sy, sz = _mul(sw, sx, sy, sz, tw, tx, ty, tz)
+    ow, ox, oy, oz = sign * sw, sign * sx, sign * sy, sign * sz
+    iw, ix, iy, iz = sign * w, sign * x, sign * y, sign * z
+    rw, rx, ry, rz = _mul(iw, -ix, -iy, -iz, ow, ox, oy, oz)
+    viol = 2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)) * _RAD2DEG
+    if viol <= tol:
+        return False, w0, x0, y0, z0
+    if iw * ow + ix * ox + iy * oy + iz * oz < 0.0:
+        ow, ox, oy, oz = -ow, -ox, -oy, -oz
+    return True, ow, ox, oy, oz
+
+
+# -------------------------------------------------------------------------- the maps
+@numba.njit(cache=False)
+def _smallest(vals, k):
+    """output._smallest for one row: indices of the ``k`` smallest values, smallest
+    first (ties: lower index first)."""
+    n = len(vals)
+    k = min(k, n)
+    idx = np.empty(k, dtype=np.int64)
+    m = 0
+    for i in range(n):
+        v = vals[i]
+        if m < k:
+            pos = m
+            m += 1
+        elif v < vals[idx[k - 1]]:
+            pos = k - 1
+        else:
+            continue
+        while pos > 0 and v < vals[idx[pos - 1]]:
+            idx[pos] = idx[pos - 1]
+            pos -= 1
+        idx[pos] = i
+    return idx
+
+
+@numba.njit(cache=False)
+def _combine(nodes, d, x, method, literal, geom, normalize):
+    """output._combine for one input: ``nodes (n + 1, 4)`` winner first, distances
+    ``d (n + 1,)``, input ``x (4,)``."""
+    n = nodes.shape[0] - 1
+    out = nodes[0].copy()
+    if method == METHOD_DISCRETE or n == 0:
+        pass
+    elif method == METHOD_AVERAGE:  # eq 5
+        for i in range(1, n + 1):
+            out += nodes[i]
+        out /= n + 1
+    elif method == METHOD_WEIGHTED:  # eq 6-7
+        total = 0.0
+        for i in range(n + 1):
+            total += d[i]
+        out[:] = 0.0
+        for i in range(n + 1):
+            if total > _EPS:
+                alpha = (total - d[i]) / total
+                if not literal:
+                    alpha = alpha / n
+            else:  # x sits on every node: answer the winner
+                alpha = 1.0 if i == 0 else 0.0
+            out += alpha * nodes[i]
+    else:  # geometric, eq 8-10
+        e = x - nodes[0]
+        basis = np.zeros((n, 4))
+        for i in range(1, n + 1):
+            v = nodes[i] - nodes[0]
+            spacing = math.sqrt(np.sum(v * v))
+            if geom != GEOM_PROJECTION:
+                for b in range(i - 1):  # Gram-Schmidt against earlier directions
+                    v = v - np.sum(v * basis[b]) * basis[b]
+            length = math.sqrt(np.sum(v * v))
+            if length > _EPS:
+                basis[i - 1] = v / length
+            t = np.sum(e * basis[i - 1])
+            if geom != GEOM_PROJECTION:
+                t = min(max(t, -0.5 * spacing), 0.5 * spacing)
+            out = out + t * basis[i - 1]
+    if normalize:
+        norm = math.sqrt(np.sum(out * out))
+        if norm > _EPS:
+            out = out / norm
+        else:
+            out = nodes[0] / max(math.sqrt(np.sum(nodes[0] * nodes[0])), _EPS)
+    return out
+
+
+@numba.njit(cache=False, inline="always")
+def _wdot(wt, i, a0, a1, a2, a3):
+    """``w_i . a`` for weight row ``i``, summed as NumPy's matrix-vector product
+    (``w @ x``, OpenBLAS) sums four terms, so that distances agree to the last bit where
+    the BLAS does; any order is correct to rounding."""
+    return (wt[i, 0] * a0 + wt[i, 2] * a2) + (wt[i, 1] * a1 + wt[i, 3] * a3)
+
+
+@numba.njit(cache=False)
+def _answer(wt, nb, x, method, n_nodes, literal, geom, normalize):
+    """output.answer_one: the map's answer for one canonical unit ``x``.
+    ``wt (K, 5)`` weight rows with squared norms, ``nb (K, 8)`` grid neighbours."""
+    k = wt.shape[0]
+    xx = x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3]
+    d2 = np.empty(k)
+    for i in range(k):
+        dot = _wdot(wt, i, x[0], x[1], x[2], x[3])
+        d2[i] = max(wt[i, 4] - 2.0 * dot + xx, 0.0)
+    n = 0 if method == METHOD_DISCRETE else n_nodes
+    if n == 0:
+        idx = np.empty(1, dtype=np.int64)
+        idx[0] = np.argmin(d2)
+    elif method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL:
+        c0 = np.argmin(d2)
+        dc = np.empty(8)
+        for i in range(8):
+            c = nb[c0, i]
+            dc[i] = np.inf if c < 0 else d2[c]
+        pick = _smallest(dc, n)
+        idx = np.empty(len(pick) + 1, dtype=np.int64)
+        idx[0] = c0
+        for i in range(len(pick)):
+            c = nb[c0, pick[i]]
+            idx[i + 1] = c0 if c < 0 else c
+    else:
+        idx = _smallest(d2, n + 1)
+    m = len(idx)
+    nodes = np.empty((m, 4))
+    d = np.empty(m)
+    for i in range(m):
+        nodes[i] = wt[idx[i], :4]
+        d[i] = math.sqrt(d2[idx[i]])
+    return _combine(nodes, d, x, method, literal, geom, normalize)
+
+
+@numba.njit(cache=False)
+def _min_d2(wt, xw, xx, xy, xz):
+    """Smallest ``|w|^2 - 2 w.x + 1`` over the map (SOMLimiter's winner distance)."""
+    best = np.inf
+    for i in range(wt.shape[0]):
+        v = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+        if v < best:
+            best = v
+    return best + 1.0
+
+
+@numba.njit(cache=False)
+def _som_correct(qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize):
+    """SOMLimiter._correct_one for one unit quaternion: ``(moved, w, x, y, z)``; moved
+    False means "valid, leave the input alone". A valid input costs one scan of the map."""
+    if qw > 0.0 or not _negative_key(qw, qx, qy, qz):
+        xw, xx, xy, xz = qw, qx, qy, qz
+    else:
+        xw, xx, xy, xz = -qw, -qx, -qy, -qz
+    dmin = max(_min_d2(wt, xw, xx, xy, xz), 0.0)
+    if mode != MODE_TARGET and dmin <= thr2:
+        return False, qw, qx, qy, qz
+    x = np.array([xw, xx, xy, xz])
+    target = _answer(wt, nb, x, method, n_nodes, literal, geom, normalize)
+    y = target if np.sum(x * target) >= 0.0 else -target
+    if mode == MODE_BISECT:
+        # Only nodes within d(x) + 2|x - y| of x can be the winner of a point on the
+        # arc x -> y (triangle inequality), so the halvings scan just those: exact.
+        chord = math.sqrt(max(np.sum((x - y) * (x - y)), 0.0))
+        reach = math.sqrt(dmin) + 2.0 * chord
+        r2 = reach * reach
+        k = wt.shape[0]
+        near = np.empty(k, dtype=np.int64)
+        m = 0
+        for i in range(k):
+            dot = _wdot(wt, i, xw, xx, xy, xz)
+            if max(wt[i, 4] - 2.0 * dot + 1.0, 0.0) <= r2:
+                near[m] = i
+                m += 1
+        # the halvings in scalars (no temporary arrays in the loop)
+        x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
+        y0, y1, y2, y3 = y[0], y[1], y[2], y[3]
+        lo, hi = 0.0, 1.0
+        for _ in range(_BISECT_STEPS):
+            mid = 0.5 * (lo + hi)
+            p0, p1 = (1.0 - mid) * x0 + mid * y0, (1.0 - mid) * x1 + mid * y1
+            p2, p3 = (1.0 - mid) * x2 + mid * y2, (1.0 - mid) * x3 + mid * y3
+            pn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
+            p0, p1, p2, p3 = p0 / pn, p1 / pn, p2 / pn, p3 / pn
+            best = np.inf
+            for jj in range(m):
+                v = wt[near[jj], 4] - 2.0 * _wdot(wt, near[jj], p0, p1, p2, p3)
+                if v < best:
+                    best = v
+            if best + 1.0 <= thr2:
+                hi = mid
+            else:
+                lo = mid
+        y = (1.0 - hi) * x + hi * y
+        y = y / math.sqrt(np.sum(y * y))
+    if y[0] * qw + y[1] * qx + y[2] * qy + y[3] * qz < 0.0:
+        y = -y
+    return True, y[0], y[1], y[2], y[3]
+
+
+@numba.njit(cache=False)
+def _som_limit(w, x, y, z, fpar, ipar, ib, fb):
+    """SOMLimiter.correct of one quaternion (twist zero: _correct_one; twist free:
+    _correct_free_one): ``(moved, w, x, y, z)``."""
+    woff, k, nboff = ipar[ib + I_WOFF], ipar[ib + I_K], ipar[ib + I_NBOFF]
+    wt = fpar[woff : woff + k * WROW].reshape((k, WROW))
+    nb = ipar[nboff : nboff + k * 8].reshape((k, 8))
+    mode, thr2 = ipar[ib + I_MODE], fpar[fb + F_THR2]
+    method, n_nodes = ipar[ib + I_METHOD], ipar[ib + I_NNODES]
+    literal, geom, normalize = ipar[ib + I_LITERAL], ipar[ib + I_GEOM], ipar[ib + I_NORMALIZE]
+    if not ipar[ib + I_FREE]:
+        return _som_correct(
+            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize
+        )
+    ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
+    sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
+    moved, ow, ox, oy, oz = _som_correct(
+        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize
+    )
+    if not moved:
+        return False, w, x, y, z
+    rw, rx, ry, rz = _mul(ow, ox, oy, oz, tw, tx, ty, tz)
+    if rw * w + rx * x + ry * y + rz * z < 0.0:
+        return True, -rw, -rx, -ry, -rz
+    return True, rw, rx, ry, rz
+
+
+# ------------------------------------------------------------------------ one step
+@numba.njit(cache=False)
+def _clip_velocity(fpar, fb, holds, qw, qx, qy, qz, vx, vy, vz):
+    """JointLimit.clip_velocity_one."""
+    dx, dy, dz = _rotate(qw, qx, qy, qz, fpar[fb + F_L], fpar[fb + F_L + 1], fpar[fb + F_L + 2])
+    nx, ny, nz = fpar[fb + F_N], fpar[fb + F_N + 1], fpar[fb + F_N + 2]
+    wx, wy, wz = _rotate(qw, qx, qy, qz, vx, vy, vz)
+    dn = dx * nx + dy * ny + dz * nz
+    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
+    un = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if un > 1e-9:
+        ux, uy, uz = ux / un, uy / un, uz / un
+        kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
+        r = wx * kx + wy * ky + wz * kz
+        if r > 0.0:
+            wx, wy, wz = wx - r * kx, wy - r * ky, wz - r * kz
+    if holds:
+        r = wx * dx + wy * dy + wz * dz
+        wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
+    return _rotate(qw, -qx, -qy, -qz, wx, wy, wz)
+
+
+@numba.njit(cache=False)
+def _finite(a, b, c, d):
+    return math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)
+
+
+@numba.njit(cache=False)
+def apply_kernel(qpos, qvel, fpar, ipar):
+    """JointLimits.apply for one simulation (without ``forward``): the number of joints
+    corrected, or ``-(8 * joint + code)`` for the first joint that fails (nothing is
+    written then); codes are the ``ERR_*`` constants."""
+    nj, clip = ipar[0], ipar[1]
+    moved = 0
+    for j in range(nj):
+        ib, fb = HEADER + j * NI, j * NF
+        ipar[ib + I_MOVED] = 0
+        qa = ipar[ib + I_QADR]
+        # attach._checked_joint_quat
+        w, x, y, z = qpos[qa], qpos[qa + 1], qpos[qa + 2], qpos[qa + 3]
+        n2 = w * w + x * x + y * y + z * z
+        if not math.isfinite(n2):
+            return -(8 * j + ERR_NONFINITE_Q)
+        if n2 < 1e-24:
+            return -(8 * j + ERR_ZERO_Q)
+        if abs(n2 - 1.0) > 1e-12:
+            n = math.sqrt(n2)
+            w, x, y, z = w / n, x / n, y / n, z / n
+        # JointLimit.correct_one
+        ident = ipar[ib + I_IDENT]
+        p = fpar[fb + F_P : fb + F_P + 4]
+        a = fpar[fb + F_A : fb + F_A + 4]
+        if ident:
+            mw, mx, my, mz = w, x, y, z
+        else:
+            mw, mx, my, mz = _mul(p[0], -p[1], -p[2], -p[3], w, x, y, z)
+            mw, mx, my, mz = _mul(mw, mx, my, mz, a[0], a[1], a[2], a[3])
+        if ipar[ib + I_KIND] == KIND_CONE:
+            changed, ow, ox, oy, oz = _cone_project(
+                mw,
+                mx,
+                my,
+                mz,
+                fpar[fb + F_AXIS],
+                fpar[fb + F_AXIS + 1],
+                fpar[fb + F_AXIS + 2],
+                ipar[ib + I_FREE],
+                fpar[fb + F_HALF],
+                fpar[fb + F_COS],
+                fpar[fb + F_SIN],
+                fpar[fb + F_TOL],
+            )
+        else:
+            changed, ow, ox, oy, oz = _som_limit(mw, mx, my, mz, fpar, ipar, ib, fb)
+        if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
+            continue
+        if not ident:
+            ow, ox, oy, oz = _mul(p[0], p[1], p[2], p[3], ow, ox, oy, oz)
+            ow, ox, oy, oz = _mul(ow, ox, oy, oz, a[0], -a[1], -a[2], -a[3])
+        if ow * w + ox * x + oy * y + oz * z < 0.0:
+            ow, ox, oy, oz = -ow, -ox, -oy, -oz
+        if not _finite(ow, ox, oy, oz):
+            return -(8 * j + ERR_NONFINITE_OUT)
+        if clip:
+            va = ipar[ib + I_VADR]
+            vx, vy, vz = qvel[va], qvel[va + 1], qvel[va + 2]
+            if not _finite(vx, vy, vz, 0.0):
+                return -(8 * j + ERR_NONFINITE_W)
+            cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)
+            fpar[fb + F_WOUT], fpar[fb + F_WOUT + 1], fpar[fb + F_WOUT + 2] = cx, cy, cz
+        fpar[fb + F_OUT], fpar[fb + F_OUT + 1] = ow, ox
+        fpar[fb + F_OUT + 2], fpar[fb + F_OUT + 3] = oy, oz
+        ipar[ib + I_MOVED] = 1
+        moved += 1
+    # every joint checked: now write
+    for j in range(nj):
+        ib, fb = HEADER + j * NI, j * NF
+        if not ipar[ib + I_MOVED]:
+            continue
+        if clip:
+            va = ipar[ib + I_VADR]
+            for i in range(3):
+                qvel[va + i] = fpar[fb + F_WOUT + i]
+        qa = ipar[ib + I_QADR]
+        for i in range(4):
+            qpos[qa + i] = fpar[fb + F_OUT + i]
+    return moved

@@ -1,0 +1,343 @@
+"""The numba engine of JointLimits.apply (jointlimit.kernels) against the Python path.
+
+Both engines must give the same qpos and qvel (to 1e-12; the kernels use the same
+formulas, so the differences are rounding in the map's distance scans) and the same
+number of moved joints, leave a joint the limiter accepts untouched bit for bit, raise
+the same JointLimitError without writing anything, and follow the same trajectory.
+"""
+
+from __future__ import annotations
+
+import sys
+import zlib
+
+import mujoco
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+import jointlimit  # noqa: E402
+from jointlimit import SOMLimiter, SwingCone, maps  # noqa: E402
+from jointlimit import quaternion as quat  # noqa: E402
+from jointlimit.attach import JointLimitError, JointLimits  # noqa: E402
+from jointlimit.output import OutputSpec  # noqa: E402
+
+ARM_PATH = maps.models_dir() / "arm.xml"
+
+TWO_BALLS_XML = """
+<mujoco model="two_balls">
+  <option timestep="0.002"/>
+  <default>
+    <joint damping="0.5" armature="0.01"/>
+    <geom type="capsule" size="0.04" contype="0" conaffinity="0"/>
+  </default>
+  <worldbody>
+    <body name="base" pos="0 0 1">
+      <body name="limb_a" pos="-0.3 0 0">
+        <joint name="hip_a" type="ball"/>
+        <geom fromto="0 0 0 0 0 -0.3" mass="1"/>
+      </body>
+      <body name="limb_b" pos="0.3 0 0">
+        <joint name="hip_b" type="ball"/>
+        <geom fromto="0 0 0 0 0 -0.3" mass="1"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+SPECS = {
+    "discrete": OutputSpec("discrete", 2),
+    "average": OutputSpec("average", 2),
+    "weighted-normalized": OutputSpec("weighted", 2, weighting="normalized"),
+    "weighted-literal": OutputSpec("weighted", 2, weighting="literal"),
+    "geometric-topological": OutputSpec("geometric", 2, geometric="topological"),
+    "geometric-bounded": OutputSpec("geometric", 2, geometric="bounded"),
+    "geometric-projection": OutputSpec("geometric", 2, geometric="projection"),
+}
+MODES = ("target", "threshold", "bisect")
+TWISTS = ("zero", "free")
+
+
+@pytest.fixture(autouse=True)
+def no_callback_left():
+    assert mujoco.get_mjcb_control() is None
+    yield
+    mujoco.set_mjcb_control(None)
+
+
+@pytest.fixture(scope="module")
+def arm():
+    return mujoco.MjModel.from_xml_path(str(ARM_PATH))
+
+
+@pytest.fixture(scope="module")
+def two_balls():
+    return mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+
+
+@pytest.fixture(scope="module")
+def som():
+    return jointlimit.load_map(jointlimit.default_map_path())
+
+
+def _limiter(som, name: str):
+    """A limiter by test id: ``cone-<twist>`` or ``<spec>/<mode>/<twist>``."""
+    if name.startswith("cone-"):
+        return SwingCone(45.0, twist=name.removeprefix("cone-"))
+    spec, mode, twist = name.split("/")
+    return SOMLimiter(som, SPECS[spec], mode=mode, twist=twist)
+
+
+LIMITERS = ["cone-free", "cone-zero"] + [
+    f"{s}/{m}/{t}" for s in SPECS for m in MODES for t in TWISTS
+]
+
+
+def _map_states(rng, n: int, axis) -> np.ndarray:
+    """Map-frame orientations: a third inside the 45 deg cone, a third just outside,
+    a third far outside; random azimuth, and twist (zero for half of them)."""
+    theta = np.concatenate(
+        [
+            rng.uniform(0.0, 40.0, n // 3),
+            rng.uniform(45.01, 48.0, n // 3),
+            rng.uniform(60.0, 179.0, n - 2 * (n // 3)),
+        ]
+    )
+    cone = SwingCone(45.0, axis=tuple(axis))
+    swing = cone.from_polar(np.radians(theta), rng.uniform(-np.pi, np.pi, n))
+    tw = np.where(rng.random(n) < 0.5, 0.0, rng.uniform(-np.pi, np.pi, n))
+    twist = quat.from_axis_angle(np.broadcast_to(axis, (n, 3)), tw)
+    return quat.multiply(swing, twist)
+
+
+def _joint_states(rng, limits: JointLimits, n: int) -> np.ndarray:
+    """``(n, njoints, 4)`` joint quaternions around each joint's limiter, with random
+    sign and, for some, a non-unit scale (apply normalises)."""
+    out = []
+    for jl in limits.joints:
+        axis = jointlimit.attach.limiter_axis(jl.limiter)
+        q = jl.from_map(_map_states(rng, n, axis))
+        q = q * rng.choice([-1.0, 1.0], size=(n, 1))
+        q = q * np.where(rng.random((n, 1)) < 0.2, rng.uniform(0.5, 2.0, (n, 1)), 1.0)
+        out.append(q[rng.permutation(n)])
+    return np.stack(out, axis=1)
+
+
+def _pair(model, limits, **kw):
+    py = JointLimits(model, limits, engine="python", **kw)
+    nb = JointLimits(model, limits, engine="numba", **kw)
+    assert py.engine == "python" and nb.engine == "numba"
+    return py, nb
+
+
+def _compare(model, py, nb, states, rng):
+    """Apply both engines to each state; check equality and untouched joints."""
+    dp, dn = mujoco.MjData(model), mujoco.MjData(model)
+    moved_total = 0
+    for qs in states:
+        qpos0 = rng.normal(size=model.nq)
+        qvel0 = rng.normal(size=model.nv) * 3.0
+        for qa, q in zip(py._qadr, qs, strict=True):
+            qpos0[qa : qa + 4] = q
+        for d in (dp, dn):
+            d.qpos[:] = qpos0
+            d.qvel[:] = qvel0
+        mp, mn = py.apply(dp), nb.apply(dn)
+        assert mp == mn
+        moved_total += mp
+        np.testing.assert_allclose(dn.qpos, dp.qpos, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(dn.qvel, dp.qvel, rtol=0, atol=1e-12)
+        for qa, va in zip(py._qadr, py._vadr, strict=True):
+            if np.array_equal(dp.qpos[qa : qa + 4], qpos0[qa : qa + 4]):  # left alone
+                assert np.array_equal(dn.qpos[qa : qa + 4], qpos0[qa : qa + 4])
+                assert np.array_equal(dn.qvel[va : va + 3], qvel0[va : va + 3])
+    return moved_total
+
+
+@pytest.mark.parametrize("name", LIMITERS)
+def test_arm_matches_python(arm, som, name):
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    py, nb = _pair(arm, _limiter(som, name), joints="shoulder")
+    moved = _compare(arm, py, nb, _joint_states(rng, py, 150), rng)
+    assert moved > 0
+    assert nb.corrections == py.corrections == moved
+
+
+@pytest.mark.parametrize("name", LIMITERS)
+def test_two_balls_match_python(two_balls, som, name):
+    rng = np.random.default_rng(zlib.crc32(name.encode()) + 1)
+    other = "cone-zero" if name != "cone-zero" else "cone-free"
+    limits = {"hip_a": _limiter(som, name), "hip_b": _limiter(som, other)}
+    neutral = {"hip_b": quat.normalize(np.array([0.9, 0.2, -0.3, 0.1]))}
+    py, nb = _pair(two_balls, limits, neutral=neutral)
+    assert _compare(two_balls, py, nb, _joint_states(rng, py, 100), rng) > 0
+
+
+def test_shared_limiter_and_no_clip(two_balls, som):
+    rng = np.random.default_rng(5)
+    lim = SOMLimiter(som, mode="bisect", twist="free")
+    py, nb = _pair(two_balls, lim, clip_velocity=False)
+    _compare(two_balls, py, nb, _joint_states(rng, py, 60), rng)
+    # switching the clip afterwards reaches the kernel too
+    py.clip_velocity = nb.clip_velocity = True
+    _compare(two_balls, py, nb, _joint_states(rng, py, 60), rng)
+
+
+@pytest.mark.parametrize("method", ["weighted", "average", "geometric"])
+def test_not_normalized_output(arm, som, method):
+    """normalize=False answers are not unit quaternions: compare relative to size."""
+    spec = OutputSpec(method, 2, "literal", normalize=False)
+    py, nb = _pair(arm, SOMLimiter(som, spec, mode="threshold"))
+    rng = np.random.default_rng(9)
+    dp, dn = mujoco.MjData(arm), mujoco.MjData(arm)
+    for qs in _joint_states(rng, py, 60):
+        for d in (dp, dn):
+            d.qpos[:4] = qs[0]
+            d.qvel[:] = 1.0
+        assert py.apply(dp) == nb.apply(dn)
+        np.testing.assert_allclose(dn.qpos, dp.qpos, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(dn.qvel, dp.qvel, rtol=1e-12, atol=1e-12)
+
+
+def test_inside_the_cone_untouched(arm):
+    rng = np.random.default_rng(3)
+    for twist in TWISTS:
+        nb = JointLimits(arm, SwingCone(45.0, twist=twist), engine="numba")
+        jl = nb.joints[0]
+        d = mujoco.MjData(arm)
+        inside = _map_states(rng, 90, np.array([0.0, 0.0, 1.0]))[:30]
+        if twist == "zero":  # pure swings: twist held at zero
+            inside = quat.swing_twist(inside, np.array([0.0, 0.0, 1.0]))[0]
+        for q in jl.from_map(inside):
+            d.qpos[:4] = q * 1.5  # not unit: untouched means not normalised either
+            d.qvel[:] = rng.normal(size=arm.nv)
+            before = (d.qpos.copy(), d.qvel.copy())
+            assert nb.apply(d) == 0
+            assert np.array_equal(d.qpos, before[0]) and np.array_equal(d.qvel, before[1])
+
+
+@pytest.mark.parametrize(
+    "bad",
+    [
+        [np.nan, 0.0, 0.0, 1.0],
+        [np.inf, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 0.0, 0.0],
+        [1e-13, 0.0, 0.0, 0.0],
+    ],
+)
+@pytest.mark.parametrize("which", ["cone", "som"])
+def test_bad_quaternion_raises_and_writes_nothing(two_balls, som, bad, which):
+    lim = SwingCone(30.0) if which == "cone" else SOMLimiter(som, twist="free")
+    messages = []
+    for engine in ("python", "numba"):
+        limits = JointLimits(two_balls, lim, engine=engine)
+        d = mujoco.MjData(two_balls)
+        d.time = 0.25
+        d.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], 2.0)  # would be corrected
+        d.qpos[4:] = bad
+        d.qvel[:] = 1.0
+        before = (d.qpos.copy(), d.qvel.copy())
+        with pytest.raises(JointLimitError) as err:
+            limits.apply(d)
+        messages.append(str(err.value))
+        np.testing.assert_array_equal(d.qpos, before[0])
+        np.testing.assert_array_equal(d.qvel, before[1])
+        assert limits.corrections == 0
+    assert messages[0] == messages[1]
+    assert "hip_b" in messages[1]
+
+
+def test_bad_velocity_raises_and_writes_nothing(two_balls):
+    messages = []
+    for engine in ("python", "numba"):
+        limits = JointLimits(two_balls, SwingCone(30.0), engine=engine)
+        d = mujoco.MjData(two_balls)
+        d.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], 2.0)
+        d.qpos[4:] = quat.from_axis_angle([0.0, 1.0, 0.0], 2.0)
+        d.qvel[:] = 1.0
+        d.qvel[4] = np.nan
+        before = (d.qpos.copy(), d.qvel.copy())
+        with pytest.raises(JointLimitError, match="non-finite angular velocity") as err:
+            limits.apply(d)
+        messages.append(str(err.value))
+        np.testing.assert_array_equal(d.qpos, before[0])
+        np.testing.assert_array_equal(d.qvel, before[1], strict=True)
+    assert messages[0] == messages[1]
+
+
+class _Custom:
+    """A limiter the kernels do not know."""
+
+    def correct(self, q):
+        return np.asarray(q, dtype=np.float64)
+
+    def is_valid(self, q):
+        return np.ones(np.shape(q)[:-1], dtype=bool)
+
+    def violation(self, q):
+        return np.zeros(np.shape(q)[:-1])
+
+
+class _SubCone(SwingCone):
+    pass
+
+
+def test_engine_selection(arm, two_balls, monkeypatch):
+    assert JointLimits(arm, SwingCone(45.0)).engine == "numba"
+    assert JointLimits(arm, SwingCone(45.0), engine="python").engine == "python"
+    assert JointLimits(arm, _Custom()).engine == "python"
+    mixed = {"hip_a": SwingCone(45.0), "hip_b": _SubCone(30.0)}
+    assert JointLimits(two_balls, mixed).engine == "python"
+    with pytest.raises(ValueError, match="SwingCone and SOMLimiter.*'hip_b' \\(_SubCone\\)"):
+        JointLimits(two_balls, mixed, engine="numba")
+    with pytest.raises(ValueError, match="unsupported: 'shoulder' \\(_Custom\\)"):
+        JointLimits(arm, _Custom(), engine="numba")
+    with pytest.raises(ValueError, match="engine must be one of"):
+        JointLimits(arm, SwingCone(45.0), engine="fast")
+    # without numba: auto falls back silently, numba says what is missing
+    monkeypatch.delattr(jointlimit, "kernels", raising=False)
+    monkeypatch.setitem(sys.modules, "jointlimit.kernels", None)
+    assert JointLimits(arm, SwingCone(45.0)).engine == "python"
+    with pytest.raises(ImportError, match="engine='numba' needs numba"):
+        JointLimits(arm, SwingCone(45.0), engine="numba")
+
+
+def _run(model, limits, steps: int, callback: bool = False):
+    rng = np.random.default_rng(11)
+    torques = rng.uniform(-40.0, 40.0, size=(steps // 50 + 1, 3))
+    d = mujoco.MjData(model)
+    qpos, qvel, moved = [], [], 0
+    for k in range(steps):
+        d.qfrc_applied[:3] = torques[k // 50]
+        if callback:
+            with limits.attached():
+                mujoco.mj_step(model, d)
+        else:
+            mujoco.mj_step(model, d)
+            moved += limits.apply(d)
+        qpos.append(d.qpos.copy())
+        qvel.append(d.qvel.copy())
+    return np.array(qpos), np.array(qvel), moved + limits.corrections * callback
+
+
+@pytest.mark.parametrize(
+    "name,callback",
+    [
+        ("cone-free", False),
+        ("cone-zero", False),
+        ("geometric-topological/bisect/free", False),
+        ("weighted-normalized/threshold/zero", False),
+        ("geometric-topological/bisect/free", True),
+    ],
+)
+def test_trajectory_matches_python(arm, som, name, callback):
+    runs = [
+        _run(arm, JointLimits(arm, _limiter(som, name), engine=e), 2000, callback)
+        for e in ("python", "numba")
+    ]
+    (qp, vp, mp), (qn, vn, mn) = runs
+    assert mp == mn and mp > 50  # the drive keeps hitting the limit
+    np.testing.assert_allclose(qn, qp, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(vn, vp, rtol=0, atol=1e-9)
