@@ -445,6 +445,35 @@ class JointLimits:
             self._raise_kernel_error(data, -moved)
         return moved
 
+    def _apply_batch_kernel(self, qpos: np.ndarray, qvel: np.ndarray | None) -> np.ndarray:
+        """apply_batch through the compiled kernel, one simulation after another."""
+        fpar, ipar = self._kernel_params
+        clip = ipar[1]
+        if qvel is None:  # nothing to clip: a scratch velocity array and no clipping
+            qvel = np.zeros((len(qpos), self.model.nv))
+            ipar[1] = 0
+        moved = np.zeros((len(qpos), len(self.joints)), dtype=np.bool_)
+        try:
+            sim, code = self._kernels.apply_batch_kernel(qpos, qvel, fpar, ipar, moved)
+        finally:
+            ipar[1] = clip
+        if sim:
+            k = self._kernels
+            what = {
+                k.ERR_NONFINITE_Q: "non-finite orientation",
+                k.ERR_ZERO_Q: "zero quaternion in qpos",
+                k.ERR_NONFINITE_OUT: "the limiter returned a non-finite orientation",
+                k.ERR_NONFINITE_W: "non-finite angular velocity",
+            }
+            j, c = divmod(-code, 8)
+            raise JointLimitError(
+                f"joint {self.joints[j].joint!r}, simulation {sim - 1}: "
+                f"{what.get(c, f'kernel error code {c}')} (the simulations before it were "
+                "corrected)"
+            )
+        self.corrections += int(moved.sum())
+        return moved
+
     def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
         """The JointLimitError of the Python path for a kernel's error code."""
         i, code = divmod(encoded, 8)
@@ -513,6 +542,8 @@ class JointLimits:
             raise ValueError(
                 f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
             )
+        if self._kernel_params is not None and _kernel_ready(qpos, qvel):
+            return self._apply_batch_kernel(qpos, qvel)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
         for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
             q = qpos[:, qa : qa + 4]
@@ -546,6 +577,15 @@ class JointLimits:
 
 
 ENGINES: tuple[str, ...] = ("auto", "python", "numba")
+
+
+def _kernel_ready(qpos: np.ndarray, qvel) -> bool:
+    """Arrays the batch kernel can write in place: float64, rows contiguous."""
+    ok = qpos.dtype == np.float64 and qpos.strides[1] == 8 and qpos.flags.writeable
+    if qvel is not None:
+        qvel = np.asarray(qvel)
+        ok = ok and qvel.dtype == np.float64 and qvel.strides[1] == 8 and qvel.flags.writeable
+    return bool(ok)
 
 
 def _numba_kernels(engine: str, joints: list[JointLimit]):

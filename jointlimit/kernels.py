@@ -564,3 +564,19 @@ def apply_kernel(qpos, qvel, fpar, ipar):
         for i in range(4):
             qpos[qa + i] = fpar[fb + F_OUT + i]
     return moved
+
+
+@numba.njit(cache=False)
+def apply_batch_kernel(qpos, qvel, fpar, ipar, moved):
+    """:func:`apply_kernel` over the rows of ``(nsim, nq)`` / ``(nsim, nv)`` states, one
+    simulation after another (the per-joint scratch in ``fpar``/``ipar`` is shared).
+    Fills ``moved (nsim, njoints)``; returns ``(0, 0)``, or ``(sim + 1, code)`` for the
+    first simulation that fails (the simulations before it are already corrected)."""
+    nj = ipar[0]
+    for s in range(qpos.shape[0]):
+        r = apply_kernel(qpos[s], qvel[s], fpar, ipar)
+        if r < 0:
+            return s + 1, r
+        for j in range(nj):
+            moved[s, j] = ipar[HEADER + j * NI + I_MOVED] != 0
+    return 0, 0

@@ -341,3 +341,33 @@ def test_trajectory_matches_python(arm, som, name, callback):
     assert mp == mn and mp > 50  # the drive keeps hitting the limit
     np.testing.assert_allclose(qn, qp, rtol=0, atol=1e-9)
     np.testing.assert_allclose(vn, vp, rtol=0, atol=1e-9)
+
+
+def test_batch_kernel_equals_python_batch():
+    """apply_batch through the kernel equals the vectorised Python path."""
+    jl = jointlimit
+    model = mujoco.MjModel.from_xml_path(str(maps.models_dir() / "arm.xml"))
+    som = jl.load_map(jl.default_map_path())
+    rng = np.random.default_rng(21)
+    for limiter in (
+        jl.SwingCone(45.0, twist="free"),
+        jl.SOMLimiter(som, jl.OutputSpec("geometric", 2), mode="bisect", twist="free"),
+    ):
+        qpos = np.tile(model.qpos0, (300, 1))
+        qpos[:, :4] = jl.quaternion.normalize(rng.normal(size=(300, 4)))
+        qvel = rng.normal(size=(300, model.nv))
+        a_q, a_v, b_q, b_v = qpos.copy(), qvel.copy(), qpos.copy(), qvel.copy()
+        fast = JointLimits(model, limiter, engine="numba")
+        slow = JointLimits(model, limiter, engine="python")
+        m_fast = fast.apply_batch(a_q, a_v)
+        m_slow = slow.apply_batch(b_q, b_v)
+        assert np.array_equal(m_fast, m_slow) and m_fast.any() and not m_fast.all()
+        np.testing.assert_allclose(a_q, b_q, atol=1e-12)
+        np.testing.assert_allclose(a_v, b_v, atol=1e-12)
+        c_q = qpos.copy()
+        assert np.array_equal(fast.apply_batch(c_q), m_slow)  # without velocities
+        np.testing.assert_allclose(c_q, b_q, atol=1e-12)
+    bad = np.tile(model.qpos0, (3, 1))
+    bad[1, :4] = np.nan
+    with pytest.raises(JointLimitError, match="simulation 1"):
+        JointLimits(model, jl.SwingCone(45.0), engine="numba").apply_batch(bad)
