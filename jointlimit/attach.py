@@ -542,16 +542,18 @@ class JointLimits:
             raise ValueError(
                 f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
             )
-        if self._kernel_params is not None and _kernel_ready(qpos, qvel):
-            return self._apply_batch_kernel(qpos, qvel)
-        moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
-        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
+        for jl, qa in zip(self.joints, self._qadr, strict=True):  # nothing written if bad
             q = qpos[:, qa : qa + 4]
             if not np.all(np.isfinite(q)):
                 bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
                 raise JointLimitError(
                     f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
                 )
+        if self._kernel_params is not None and _kernel_ready(qpos, qvel):
+            return self._apply_batch_kernel(qpos, qvel)
+        moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
+        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
+            q = qpos[:, qa : qa + 4]
             qn = quat.normalize(q, name=f"joint {jl.joint!r} orientation")
             out = jl.correct(qn)
             moved = ~np.all(out == qn, axis=-1)

@@ -369,5 +369,5 @@ def test_batch_kernel_equals_python_batch():
         np.testing.assert_allclose(c_q, b_q, atol=1e-12)
     bad = np.tile(model.qpos0, (3, 1))
     bad[1, :4] = np.nan
-    with pytest.raises(JointLimitError, match="simulation 1"):
+    with pytest.raises(JointLimitError, match=r"simulations \[1\]"):
         JointLimits(model, jl.SwingCone(45.0), engine="numba").apply_batch(bad)
