@@ -549,6 +549,7 @@ class JointLimits:
                 raise JointLimitError(
                     f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
                 )
+            quat.normalize(q, name=f"joint {jl.joint!r} orientation")  # refuses zeros
         if self._kernel_params is not None and _kernel_ready(qpos, qvel):
             return self._apply_batch_kernel(qpos, qvel)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
