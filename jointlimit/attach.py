@@ -542,20 +542,20 @@ class JointLimits:
             raise ValueError(
                 f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
             )
-        for jl, qa in zip(self.joints, self._qadr, strict=True):  # nothing written if bad
+        normalised = []  # every joint is checked before anything is written
+        for jl, qa in zip(self.joints, self._qadr, strict=True):
             q = qpos[:, qa : qa + 4]
             if not np.all(np.isfinite(q)):
                 bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
                 raise JointLimitError(
                     f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
                 )
-            quat.normalize(q, name=f"joint {jl.joint!r} orientation")  # refuses zeros
+            normalised.append(quat.normalize(q, name=f"joint {jl.joint!r} orientation"))
         if self._kernel_params is not None and _kernel_ready(qpos, qvel):
             return self._apply_batch_kernel(qpos, qvel)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
         for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
-            q = qpos[:, qa : qa + 4]
-            qn = quat.normalize(q, name=f"joint {jl.joint!r} orientation")
+            qn = normalised[i]
             out = jl.correct(qn)
             moved = ~np.all(out == qn, axis=-1)
             if not moved.any():
