@@ -21,6 +21,13 @@ grid position ``(k // cols, k % cols)``. Training follows the paper's Table I:
 The Gaussian on a grid is separable, ``h = h_row * h_col``, so the sums are two small
 matrix products over the grid's axes rather than one dense ``K x K`` one; this is exact,
 and the tests compare it with a dense NumPy reference.
+
+The winner search is most of the work. It scores nodes along the first axis (a minimum
+across rows vectorises; an argmin along the last axis did not), and for ``"epoch"``
+updates on a CPU it searches a window around each pattern's previous winner, with a
+proof (a lower bound on the distance to every other node) that nothing outside the
+window wins, else the full search. Both give the winners of the plain ``argmin`` bit for
+bit, ties included (tests/test_som_speed.py).
 """
 
 from __future__ import annotations
@@ -242,20 +249,78 @@ def _neighbourhood_1d(n: int, sigma, phi):
     return jnp.exp(-((i[:, None] - i[None, :]) ** 2) / (phi * sigma**2))
 
 
+def _node_table(w):
+    """``(K, 5)`` rows ``[-2 w_k, |w_k|^2]``: what the winner search needs of each node."""
+    return jnp.concatenate([-2.0 * w, jnp.sum(w * w, axis=-1, keepdims=True)], axis=-1)
+
+
+def _score(t, x):
+    """``|w|^2 - 2 x . w`` from node columns ``t[0..4]`` and pattern columns ``x[0..3]``.
+
+    Every winner search evaluates this one expression, written out over the 4 components
+    in a fixed order (not a matmul), so that a score rounds the same wherever it is
+    computed: full or local search, vmapped or not. ``(-2 w_i) x_i`` rounds exactly as
+    ``-2 (w_i x_i)`` (a power-of-two scaling), so the score is bit for bit
+    ``|w|^2 - 2 (x . w)`` summed in component order.
+    """
+    return t[4] + (((t[0] * x[0] + t[1] * x[1]) + t[2] * x[2]) + t[3] * x[3])
+
+
+def _scores(table, x):
+    """``(K', M)`` scores of the nodes ``table`` ``(K', 5)`` for the patterns ``x`` ``(M, 4)``.
+
+    Nodes run along the first axis so that the minimum over them is an elementwise one
+    across rows, which XLA vectorises along the patterns (an argmin reduction along the
+    last axis was 3-5x slower on a CPU).
+    """
+    return _score([table[:, i : i + 1] for i in range(5)], [x[:, i] for i in range(4)])
+
+
+def _first_min(d):
+    """Index (the first on ties, as ``argmin``) and value of the minimum of each column."""
+    m = jnp.min(d, axis=0)
+    rows = jax.lax.broadcasted_iota(jnp.int32, d.shape, 0)
+    c = jnp.min(jnp.where(d == m[None, :], rows, d.shape[0] - 1), axis=0)
+    return c, m
+
+
+# A full search over more than _BLOCK_ABOVE scores runs over blocks of _BLOCK_SCORES
+# scores (whole patterns): 100k patterns x 625 nodes in one (K, N) array ran 3x slower
+# than in blocks, while up to ~10M scores one array was faster (measured, 2 cores).
+_BLOCK_ABOVE = 2**24
+_BLOCK_SCORES = 2**20
+
+
+def _by_blocks(fn, n_nodes: int, *cols):
+    """``fn(*cols)`` on blocks of patterns (axis 0 of each of ``cols``), joined.
+
+    Each pattern's result depends on that pattern alone, so this is exact; the padding
+    patterns (zeros) of the last block are dropped.
+    """
+    n = cols[0].shape[0]
+    if n * n_nodes <= _BLOCK_ABOVE:
+        return fn(*cols)
+    m = max(128, _BLOCK_SCORES // n_nodes)
+    nb = -(-n // m)
+    blocks = [
+        jnp.concatenate([a, jnp.zeros((nb * m - n, *a.shape[1:]), a.dtype)]).reshape(
+            nb, m, *a.shape[1:]
+        )
+        for a in cols
+    ]
+    out = jax.lax.map(lambda b: fn(*b), blocks)
+    return jax.tree.map(lambda o: o.reshape(nb * m, *o.shape[2:])[:n], out)
+
+
 def _bmu(x, w):
     """Winners ``(N,)`` and squared distances ``(N,)`` of patterns ``x`` to weights ``w``."""
-    # Written out over the 4 components (not a matmul) so that the rounding, and so the
-    # winners, are the same whether or not the call is vmapped.
-    xw = sum(x[:, i, None] * w[None, :, i] for i in range(4))
-    d2 = jnp.sum(w * w, axis=-1)[None, :] - 2.0 * xw
-    c = jnp.argmin(d2, axis=-1)
-    dmin = jnp.take_along_axis(d2, c[:, None], axis=-1)[:, 0] + jnp.sum(x * x, axis=-1)
-    return c, jnp.maximum(dmin, 0.0)
+    table = _node_table(w)
+    c, m = _by_blocks(lambda xs: _first_min(_scores(table, xs)), table.shape[0], x)
+    return c, jnp.maximum(m + jnp.sum(x * x, axis=-1), 0.0)
 
 
-def _batch_update(x, w, sigma, phi, rows: int, cols: int):
-    """One batch-SOM update of ``w`` from patterns ``x``; returns new weights and QE."""
-    c, d2 = _bmu(x, w)
+def _apply(x, w, c, d2, sigma, phi, rows: int, cols: int):
+    """The batch update of ``w`` from patterns ``x`` with winners ``c``; new weights and QE."""
     k = rows * cols
     sums = jax.ops.segment_sum(x, c, num_segments=k).reshape(rows, cols, 4)
     counts = jax.ops.segment_sum(jnp.ones_like(d2), c, num_segments=k).reshape(rows, cols)
@@ -269,17 +334,149 @@ def _batch_update(x, w, sigma, phi, rows: int, cols: int):
     return w_new, jnp.mean(jnp.sqrt(d2))
 
 
-@functools.partial(jax.jit, static_argnames=("rows", "cols", "update", "batch_size"))
-def _train_chunk(x, w, shuffle_key, epoch_ids, sigmas, phi, *, rows, cols, update, batch_size):
-    """Run the epochs ``epoch_ids`` (with radii ``sigmas``) from weights ``w``."""
+def _batch_update(x, w, sigma, phi, rows: int, cols: int):
+    """One batch-SOM update of ``w`` from patterns ``x``; returns new weights and QE."""
+    c, d2 = _bmu(x, w)
+    return _apply(x, w, c, d2, sigma, phi, rows, cols)
+
+
+# Local winner search. Late in training a pattern's winner stays at or next to its previous
+# winner, so each search first scores only the (2r+1) x (2r+1) grid window around that
+# winner and falls back to the full search where it cannot prove the window's best is the
+# best of the whole map. The proof is a lower bound ``lb`` on the distance from the pattern
+# to every node outside its window (Hamerly's bound for k-means, per window): it is set by
+# the last search that scored those nodes and lowered after each update by the largest
+# distance any node moved (triangle inequality). If the window's best squared distance,
+# plus a margin larger than twice the float32 rounding of a score, is below ``lb^2``, no
+# outside node can score lower or tie, so the full search would pick the same node: the
+# winners, and so the map, are those of the full search bit for bit. Patterns that fail the
+# test (near a cell boundary, or after large moves early in training) get the full search,
+# packed into ``capacity`` rows when there are few, else all patterns at once.
+# It compiles to a larger program (about 0.7 s more XLA compile time on 2 cores) and saves
+# little on small grids (1000 patterns, 1000 epochs: none at 10x10, 0.06 s at 15x15,
+# ~0.25 s at 25x25, ~1 s at 50x50), hence the size threshold.
+_LOCAL_RADIUS = 1
+_LOCAL_MIN_PACK = 32
+
+
+def _local_capacity(n: int) -> int:
+    """Patterns that the packed full search of a local search takes (1/32 of them)."""
+    return max(_LOCAL_MIN_PACK, n // 32)
+
+
+_LOCAL_MIN_NODES = 400
+
+
+def _local_search(rows: int, cols: int, radius: int, capacity: int):
+    """``search(x, w, c_prev, lb) -> (c, d2, lb)`` for a ``rows x cols`` grid (see above)."""
+    s = 2 * radius + 1
+    node_r, node_c = np.divmod(np.arange(rows * cols), cols)
+    top = np.clip(node_r - radius, 0, rows - s)
+    left = np.clip(node_c - radius, 0, cols - s)
+    corner = jnp.asarray(top * cols + left, jnp.int32)  # first node of each node's window
+    top, left = jnp.asarray(top, jnp.int32), jnp.asarray(left, jnp.int32)
+    # Window nodes in row-major order, i.e. in increasing node index: the first minimum in
+    # the window is then the one argmin would pick among them.
+    offsets = jnp.asarray((np.arange(s)[:, None] * cols + np.arange(s)).ravel(), jnp.int32)
+    grid_r = jnp.asarray(node_r, jnp.int32)[:, None]
+    grid_c = jnp.asarray(node_c, jnp.int32)[:, None]
+
+    def outside(r, c, winner):
+        a, b = top[winner], left[winner]
+        return (r < a) | (r >= a + s) | (c < b) | (c >= b + s)
+
+    def bound(e, margin):  # a lower bound on the distance of a computed squared distance e
+        return jnp.sqrt(jnp.maximum(e - margin, 0.0))
+
+    def search(x, w, c_prev, lb):
+        n = x.shape[0]
+        table = _node_table(w)
+        xx = jnp.sum(x * x, axis=-1)
+        # Rounding of a squared distance |w|^2 - 2 x.w + |x|^2 in float32 is below
+        # 16 u (|x| + |w|)^2 (u = 2^-24); the margin is 4 times that.
+        scale = jnp.sqrt(jnp.max(table[:, 4])) + jnp.sqrt(jnp.max(xx))
+        margin = 2.0**-18 * scale * scale
+        win = offsets[:, None] + corner[c_prev][None, :]  # (S, N) window nodes
+        t = table[win]  # (S, N, 5)
+        d = _score([t[..., i] for i in range(5)], [x[:, i] for i in range(4)])
+        j, m_loc = _first_min(d)
+        c_loc = jnp.take_along_axis(win, j[None, :], axis=0)[0]
+        ok = (lb > 0) & (m_loc + xx + margin < lb * lb)
+        # Nodes of the old window outside the new one join the new window's outside.
+        gone = outside(win // cols, win % cols, c_loc[None, :])
+        lb_loc = jnp.minimum(lb, bound(jnp.min(jnp.where(gone, d, jnp.inf), axis=0) + xx, margin))
+        fail = ~ok
+        n_fail = jnp.sum(fail, dtype=jnp.int32)
+
+        def full_block(xs, xxs):
+            d = _scores(table, xs)  # (K, M)
+            c, m = _first_min(d)
+            out = outside(grid_r, grid_c, c[None, :])
+            # min_k fl(d_k + xx) = fl(min_k d_k + xx): rounding is monotone.
+            return c, m, bound(jnp.min(jnp.where(out, d, jnp.inf), axis=0) + xxs, margin)
+
+        def full(xs, xxs):
+            return _by_blocks(full_block, table.shape[0], xs, xxs)
+
+        def nobody(_):
+            return c_loc, m_loc, lb_loc
+
+        def packed(_):
+            # The first ``capacity`` failing patterns, padded with passing ones (which the
+            # full search gets right too): top_k of a key that is larger for failing
+            # patterns and, among them, for earlier ones.
+            key = jnp.where(fail, 2 * n - jnp.arange(n), n - jnp.arange(n))
+            _, idx = jax.lax.top_k(key, capacity)
+            c, m, lbf = full(x[idx], xx[idx])
+            return c_loc.at[idx].set(c), m_loc.at[idx].set(m), lb_loc.at[idx].set(lbf)
+
+        def everyone(_):
+            return full(x, xx)
+
+        if capacity < n:
+            branch = (n_fail > 0).astype(jnp.int32) + (n_fail > capacity).astype(jnp.int32)
+            branches = [nobody, packed, everyone]
+        else:
+            branch, branches = (n_fail > 0).astype(jnp.int32), [nobody, everyone]
+        c, m, lb = jax.lax.switch(branch, branches, None)
+        return c, jnp.maximum(m + xx, 0.0), lb
+
+    return search
+
+
+def _lower(lb, w_old, w_new):
+    """Lower the bounds ``lb`` by the largest move of a node (rounding outward)."""
+    move = jnp.sqrt(jnp.max(jnp.sum((w_new - w_old) ** 2, axis=-1)))
+    return lb * (1.0 - 2.0**-22) - (move * (1.0 + 2.0**-12) + 1e-30)
+
+
+@functools.partial(jax.jit, static_argnames=("rows", "cols", "update", "batch_size", "search"))
+def _train_chunk(
+    x, w, shuffle_key, epoch_ids, sigmas, phi, *, rows, cols, update, batch_size, search="full"
+):
+    """Run the epochs ``epoch_ids`` (with radii ``sigmas``) from weights ``w``.
+
+    ``search="local"`` finds the same winners as ``"full"`` with the local search above.
+    """
     n = x.shape[0]
     b = min(batch_size, n)
     n_batches = max(n // b, 1)
+    local = search == "local"
+    if local and update != "epoch":
+        raise ValueError('the local search is for update="epoch" only')
+    if local:
+        find = _local_search(rows, cols, _LOCAL_RADIUS, _local_capacity(n))
 
-    def epoch(w, inputs):
+    def epoch(carry, inputs):
         t, sigma = inputs
+        w, c, lb = carry
+        if update == "epoch" and local:
+            c, d2, lb = find(x, w, c, lb)
+            w_new, qe = _apply(x, w, c, d2, sigma, phi, rows, cols)
+            return (w_new, c, _lower(lb, w, w_new)), qe
         if update == "epoch":
-            return _batch_update(x, w, sigma, phi, rows, cols)
+            w, qe = _batch_update(x, w, sigma, phi, rows, cols)
+            return (w, c, lb), qe
         perm = jax.random.permutation(jax.random.fold_in(shuffle_key, t), n)
         batches = x[perm[: n_batches * b]].reshape(n_batches, b, 4)
 
@@ -287,16 +484,44 @@ def _train_chunk(x, w, shuffle_key, epoch_ids, sigmas, phi, *, rows, cols, updat
             return _batch_update(xb, w, sigma, phi, rows, cols)
 
         w, qes = jax.lax.scan(one, w, batches)
-        return w, jnp.mean(qes)
+        return (w, c, lb), jnp.mean(qes)
 
-    return jax.lax.scan(epoch, w, (epoch_ids, sigmas))
+    state = (jnp.zeros(n, jnp.int32), jnp.full(n, -1.0, jnp.float32)) if local else (0, 0)
+    (w, _, _), qe = jax.lax.scan(epoch, (w, *state), (epoch_ids, sigmas))
+    return w, qe
 
 
-def _run(x, w0, keys, config: SOMConfig, progress, batched: bool):
+def _search_mode(config: SOMConfig, batched: bool) -> str:
+    """The winner search to use: the local one where it was measured faster, else full.
+
+    Both give the same winners; the local search is used for ``update="epoch"`` only (a
+    mini-batch update moves the nodes so much between batches that most bounds fail: it
+    was measured slower), on grids of at least ``_LOCAL_MIN_NODES`` nodes, unbatched
+    (under ``vmap`` its fallback's branch becomes a select that always runs the full
+    search too), and on a CPU (elsewhere the full search is cheap, and the bit-for-bit
+    agreement was checked on XLA's CPU backend only).
+    """
+    s = 2 * _LOCAL_RADIUS + 1
+    if (
+        batched
+        or config.update != "epoch"
+        or jax.default_backend() != "cpu"
+        or min(config.rows, config.cols) < s
+        or config.n_nodes < _LOCAL_MIN_NODES
+    ):
+        return "full"
+    return "local"
+
+
+def _run(x, w0, keys, config: SOMConfig, progress, batched: bool, search: str | None = None):
     sig = sigma_schedule(config).astype(np.float32)
     ids = np.arange(config.epochs, dtype=np.int32)
     static = dict(
-        rows=config.rows, cols=config.cols, update=config.update, batch_size=config.batch_size
+        rows=config.rows,
+        cols=config.cols,
+        update=config.update,
+        batch_size=config.batch_size,
+        search=_search_mode(config, batched) if search is None else search,
     )
     fn = functools.partial(_train_chunk, **static)
     if batched:
@@ -305,7 +530,8 @@ def _run(x, w0, keys, config: SOMConfig, progress, batched: bool):
     if progress is None:
         w, qe = fn(x, w0, keys, ids, sig, phi)
         return np.asarray(w), np.asarray(qe)
-    # Chunks of epochs so that a progress bar can move; the arithmetic is the same.
+    # Chunks of epochs so that a progress bar can move; the arithmetic is the same (a local
+    # search starts each chunk from a full one).
     step = max(1, -(-config.epochs // 20))
     w, parts = w0, []
     for start in range(0, config.epochs, step):
@@ -373,7 +599,8 @@ def train_many(
         vectorize: ``True`` runs every map in one ``jax.vmap``-ed program; ``False`` runs
             the same jitted program once per map. ``None`` (default) vectorises on an
             accelerator and not on a CPU, where the vmapped program was measured slower
-            (5 Table I maps on 2 cores: 8.7 s vmapped, 6.0 s one after another).
+            (5 Table I maps on 2 cores: 4.0 s vmapped, 1.4 s one after another, the
+            latter with the local winner search).
         progress: optional ``callback(epochs_done, epochs_total)`` (vectorised runs only).
 
     Returns:
