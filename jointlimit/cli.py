@@ -505,7 +505,7 @@ def _floats(s: str | None, n: int, what: str):
 def cmd_simulate(args) -> int:
     _headless_gl()
     from sims.report import render_worst
-    from sims.runner import metrics, run
+    from sims.runner import METRICS, metrics, run
     from sims.scenarios import SCENARIOS
     from sims.setups import arm_model_path, build_setup
 
@@ -571,15 +571,7 @@ def cmd_simulate(args) -> int:
             f"{', '.join(res['joints'])} ({args.steps} steps, seed {args.seed}, "
             f"{res['half_angle_deg']:g}° cone)"
         )
-        for k in (
-            "violation_deg_max",
-            "violation_deg_mean",
-            "outside_fraction",
-            "correction_err_deg_mean",
-            "needless_correction_rate",
-            "smoothness",
-            "us_per_step",
-        ):
+        for k in METRICS:
             print(f"  {k:26s} {_fmt(res[k])}")
     if args.viewer:
         _replay(setup.model, r.qpos, r.dt)

@@ -25,27 +25,10 @@ from jointlimit.output import OutputSpec  # noqa: E402
 
 ARM_PATH = maps.models_dir() / "arm.xml"
 
-TWO_BALLS_XML = """
-<mujoco model="two_balls">
-  <option timestep="0.002"/>
-  <default>
-    <joint damping="0.5" armature="0.01"/>
-    <geom type="capsule" size="0.04" contype="0" conaffinity="0"/>
-  </default>
-  <worldbody>
-    <body name="base" pos="0 0 1">
-      <body name="limb_a" pos="-0.3 0 0">
-        <joint name="hip_a" type="ball"/>
-        <geom fromto="0 0 0 0 0 -0.3" mass="1"/>
-      </body>
-      <body name="limb_b" pos="0.3 0 0">
-        <joint name="hip_b" type="ball"/>
-        <geom fromto="0 0 0 0 0 -0.3" mass="1"/>
-      </body>
-    </body>
-  </worldbody>
-</mujoco>
-"""
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from models_for_tests import TWO_BALLS_XML
+except ImportError:  # tests/ imported as a package
+    from tests.models_for_tests import TWO_BALLS_XML
 
 SPECS = {
     "discrete": OutputSpec("discrete", 2),
