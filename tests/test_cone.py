@@ -11,7 +11,6 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
-from scipy.spatial.transform import Rotation
 
 from jointlimit import quaternion as quat
 from jointlimit.cone import TWIST_MODES, SwingCone, orthonormal_basis
@@ -32,22 +31,10 @@ BRUTE_CONES = [
 ]
 
 
-def _scipy_has_scalar_first() -> bool:
-    try:
-        Rotation.from_quat([1.0, 0.0, 0.0, 0.0], scalar_first=True)
-    except TypeError:
-        return False
-    return True
-
-
-_SCALAR_FIRST = _scipy_has_scalar_first()
-
-
-def rot_from_wxyz(q) -> Rotation:
-    q = np.asarray(q, dtype=np.float64).reshape(-1, 4)
-    if _SCALAR_FIRST:
-        return Rotation.from_quat(q, scalar_first=True)
-    return Rotation.from_quat(q[:, [1, 2, 3, 0]])
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from scipy_wxyz import rot_from_wxyz
+except ImportError:  # tests/ imported as a package
+    from tests.scipy_wxyz import rot_from_wxyz
 
 
 # -- strategies -----------------------------------------------------------------------

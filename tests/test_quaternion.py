@@ -22,28 +22,10 @@ TOL = 1e-12
 
 
 # -- SciPy in MuJoCo's (w, x, y, z) order ----------------------------------------------
-def _scipy_has_scalar_first() -> bool:
-    try:
-        Rotation.from_quat([1.0, 0.0, 0.0, 0.0], scalar_first=True)
-    except TypeError:
-        return False
-    return True
-
-
-_SCALAR_FIRST = _scipy_has_scalar_first()
-
-
-def rot_from_wxyz(q) -> Rotation:
-    q = np.asarray(q, dtype=np.float64)
-    if _SCALAR_FIRST:
-        return Rotation.from_quat(q, scalar_first=True)
-    return Rotation.from_quat(q[..., [1, 2, 3, 0]])
-
-
-def rot_to_wxyz(r: Rotation) -> np.ndarray:
-    if _SCALAR_FIRST:
-        return r.as_quat(scalar_first=True)
-    return r.as_quat()[..., [3, 0, 1, 2]]
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from scipy_wxyz import rot_from_wxyz, rot_to_wxyz
+except ImportError:  # tests/ imported as a package
+    from tests.scipy_wxyz import rot_from_wxyz, rot_to_wxyz
 
 
 # -- strategies -----------------------------------------------------------------------
