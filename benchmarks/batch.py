@@ -64,13 +64,14 @@ def main() -> None:
             model, SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect", twist="free")
         ),
     }
-    rates = {}
-    for name, limits in cases.items():
-        run(model, limits, args.nsim, 10, args.nthread, torques)  # warm-up (and JIT)
-        rates[name] = statistics.median(
-            run(model, limits, args.nsim, args.steps, args.nthread, torques)
-            for _ in range(args.repeats)
-        )
+    for limits in cases.values():  # warm-up (and JIT)
+        run(model, limits, args.nsim, 10, args.nthread, torques)
+    # rounds over all cases, so that a slow spell of the machine hits every case alike
+    samples: dict[str, list[float]] = {name: [] for name in cases}
+    for _ in range(args.repeats):
+        for name, limits in cases.items():
+            samples[name].append(run(model, limits, args.nsim, args.steps, args.nthread, torques))
+    rates = {name: statistics.median(v) for name, v in samples.items()}
     base = rates["none"]
     result = {
         "nsim": args.nsim,

@@ -1,11 +1,14 @@
 """Simulation steps per second of the shipped arm with each limiter, side by side.
 
 Each limiter runs the same seeded random-torque drive (torques resampled every 50 steps,
-so the arm keeps hitting its limit) in two modes: *explicit* (``apply`` after every
-``mj_step``) with each engine (``python``, ``numba``: rows ``<limiter>/explicit/<engine>``)
-and *callback* (``mujoco.set_mjcb_control`` through ``attached()``) with the default
-engine (``auto``). The baseline is the same loop with no limiter. Ratios are steps/s
-relative to it. The numba kernels are compiled before timing (``compile_seconds``).
+so the arm keeps hitting its limit) in three modes: *explicit* (``apply`` after every
+``mj_step``) with each engine (``python``, ``numba``: rows ``<limiter>/explicit/<engine>``),
+*callback* (the Python dispatcher of ``attached()``, default engine) and *compiled*
+(``attached(compiled=True)``: the C callback). The baseline is the same loop with no
+limiter. Ratios are steps/s relative to it; the runs go in rounds over every case, so
+that a slow spell of the machine hits them alike. The numba kernels and the C callback
+are compiled before timing (``compile_seconds``). ``steps_per_s`` / ``ratios`` give the
+headline figures: ``cone`` and ``som_geometric`` in compiled-callback mode.
 
     python benchmarks/step.py [--steps 20000] [--repeats 3] [--json]
 """
@@ -42,8 +45,8 @@ def loop(model, limits, steps: int, mode: str, torques) -> float:
     data = mujoco.MjData(model)
     hold = 50
     t0 = time.perf_counter()
-    if mode == "callback" and limits is not None:
-        with limits.attached():
+    if mode in ("callback", "compiled") and limits is not None:
+        with limits.attached(compiled=mode == "compiled"):
             for k in range(steps):
                 data.qfrc_applied[:3] = torques[k // hold]
                 mujoco.mj_step(model, data)
@@ -70,21 +73,37 @@ def main() -> None:
     compile_seconds = None
     if have_numba:  # compile the kernels once, outside the timings
         t0 = time.perf_counter()
-        JointLimits(model, limiters()["cone"], engine="numba").apply(mujoco.MjData(model))
+        limits = JointLimits(model, limiters()["cone"], engine="numba")
+        limits.apply(mujoco.MjData(model))
+        with limits.attached(compiled=True):
+            mujoco.mj_step(model, mujoco.MjData(model))
         compile_seconds = time.perf_counter() - t0
     runs = [("none", None, "explicit", "python")]
     for name, lim in limiters().items():
         if lim is not None:
             runs += [(f"{name}/explicit/{e}", lim, "explicit", e) for e in engines]
             runs.append((f"{name}/callback/auto", lim, "callback", "auto"))
-    results = {}
+            if have_numba:
+                runs.append((f"{name}/compiled/numba", lim, "compiled", "numba"))
+    cases = {}
     for key, lim, mode, engine in runs:
         limits = None if lim is None else JointLimits(model, lim, engine=engine)
         loop(model, limits, 500, mode, torques)  # warm-up
-        rates = [loop(model, limits, args.steps, mode, torques) for _ in range(args.repeats)]
-        results[key] = statistics.median(rates)
+        cases[key] = (limits, mode)
+    samples: dict[str, list[float]] = {key: [] for key in cases}
+    for _ in range(args.repeats):
+        for key, (limits, mode) in cases.items():
+            samples[key].append(loop(model, limits, args.steps, mode, torques))
+    results = {key: statistics.median(v) for key, v in samples.items()}
     base = results["none"]
+    head = "compiled/numba" if have_numba else "callback/auto"
+    headline = {"none": base} | {
+        name: results[f"{name}/{head}"] for name in ("cone", "som_geometric")
+    }
     result = {
+        "steps_per_s": headline,
+        "ratios": {k: v / base for k, v in headline.items()},
+        "headline_mode": head,
         "steps_per_second": results,
         "ratio_to_none": {k: v / base for k, v in results.items()},
         "steps": args.steps,

@@ -376,16 +376,23 @@ class JointLimits:
             self._vadr.append(int(model.jnt_dofadr[j]))
         if len({jl.joint for jl in self.joints}) != len(self.joints):
             raise ValueError("a joint is named twice")
-        #: Number of joint corrections made so far.
-        self.corrections = 0
-        self._kernel_params = None  # (fpar, ipar) when apply() runs the numba kernel
+        self._corrections = 0  # see the corrections property
+        self._compiled_row = None  # (ccallback dispatcher, registry row) while attached
+        self._kernel_params = None  # (fpar, ipar, wts, nbs) when apply() runs the kernel
         self._kernels = _numba_kernels(engine, self.joints)
         if self._kernels is not None:
             self._kernel_params = self._kernels.pack(
                 self.joints, self._qadr, self._vadr, clip_velocity
             )
+            # per-call state of the kernels (pending writes, map-node hints)
+            self._state = self._kernels.new_state(self._kernel_params[1])
+            self._descriptor = self._kernels.descriptor(
+                self._kernel_params, *self._state, model.nq, model.nv
+            )
+            self._descriptor_addr = int(self._descriptor.ctypes.data)
+            self._batch_state = None
         self.clip_velocity = bool(clip_velocity)
-        self._arrays = (None, None, None)  # (data, qpos, qvel) of the last apply()
+        self._arrays = (None, 0, 0)  # (data, qpos address, qvel address) of the last apply()
 
     @property
     def engine(self) -> str:
@@ -436,41 +443,46 @@ class JointLimits:
 
     def _apply_kernel(self, data: mujoco.MjData) -> int:
         cached, qpos, qvel = self._arrays
-        if cached is not data:  # an MjData's arrays never move: keep the views
-            qpos, qvel = data.qpos, data.qvel
+        if cached is not data:  # an MjData's arrays never move: keep their addresses
+            qpos, qvel = data.qpos.ctypes.data, data.qvel.ctypes.data
             self._arrays = (data, qpos, qvel)
-        fpar, ipar = self._kernel_params
-        moved = self._kernels.apply_kernel(qpos, qvel, fpar, ipar)
+        moved = self._kernels.apply_ptrs(self._descriptor_addr, qpos, qvel)
         if moved < 0:
             self._raise_kernel_error(data, -moved)
         return moved
 
     def _apply_batch_kernel(self, qpos: np.ndarray, qvel: np.ndarray | None) -> np.ndarray:
-        """apply_batch through the compiled kernel, one simulation after another."""
-        fpar, ipar = self._kernel_params
+        """apply_batch through the compiled kernel (one simulation after another, each
+        with its own state row: pending writes and map-node hints)."""
+        k = self._kernels
+        ipar = self._kernel_params[1]
+        nsim = len(qpos)
+        if self._batch_state is None or len(self._batch_state[0]) != nsim:
+            self._batch_state = k.new_state(ipar, nsim)
+        state, scratch = self._batch_state
         clip = ipar[1]
         if qvel is None:  # nothing to clip: a scratch velocity array and no clipping
-            qvel = np.zeros((len(qpos), self.model.nv))
+            qvel = np.zeros((nsim, self.model.nv))
             ipar[1] = 0
-        moved = np.zeros((len(qpos), len(self.joints)), dtype=np.bool_)
         try:
-            sim, code = self._kernels.apply_batch_kernel(qpos, qvel, fpar, ipar, moved)
+            sim, code = k.apply_batch_kernel(qpos, qvel, *self._kernel_params, state, scratch)
         finally:
             ipar[1] = clip
         if sim:
-            k = self._kernels
+            j, c = divmod(-code, 8)
+            if c in (k.ERR_NONFINITE_Q, k.ERR_ZERO_Q):  # the Python path's message
+                self._checked_batch(qpos)
             what = {
                 k.ERR_NONFINITE_Q: "non-finite orientation",
                 k.ERR_ZERO_Q: "zero quaternion in qpos",
                 k.ERR_NONFINITE_OUT: "the limiter returned a non-finite orientation",
                 k.ERR_NONFINITE_W: "non-finite angular velocity",
             }
-            j, c = divmod(-code, 8)
             raise JointLimitError(
                 f"joint {self.joints[j].joint!r}, simulation {sim - 1}: "
-                f"{what.get(c, f'kernel error code {c}')} (the simulations before it were "
-                "corrected)"
+                f"{what.get(c, f'kernel error code {c}')} (nothing was written)"
             )
+        moved = state[:, k.S_MOVED :: k.SI] != 0
         self.corrections += int(moved.sum())
         return moved
 
@@ -542,17 +554,10 @@ class JointLimits:
             raise ValueError(
                 f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
             )
-        normalised = []  # every joint is checked before anything is written
-        for jl, qa in zip(self.joints, self._qadr, strict=True):
-            q = qpos[:, qa : qa + 4]
-            if not np.all(np.isfinite(q)):
-                bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
-                raise JointLimitError(
-                    f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
-                )
-            normalised.append(quat.normalize(q, name=f"joint {jl.joint!r} orientation"))
         if self._kernel_params is not None and _kernel_ready(qpos, qvel):
+            # the kernel checks every simulation before it writes anything
             return self._apply_batch_kernel(qpos, qvel)
+        normalised = self._checked_batch(qpos)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
         for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
             qn = normalised[i]
@@ -568,15 +573,112 @@ class JointLimits:
         self.corrections += int(moved_all.sum())
         return moved_all
 
+    def _checked_batch(self, qpos: np.ndarray) -> list[np.ndarray]:
+        """Every governed joint's orientations in ``qpos``, checked and normalised."""
+        normalised = []
+        for jl, qa in zip(self.joints, self._qadr, strict=True):
+            q = qpos[:, qa : qa + 4]
+            if not np.all(np.isfinite(q)):
+                bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
+                raise JointLimitError(
+                    f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
+                )
+            normalised.append(quat.normalize(q, name=f"joint {jl.joint!r} orientation"))
+        return normalised
+
     # -- callback mode ---------------------------------------------------------------------
     @contextlib.contextmanager
-    def attached(self) -> Iterator[JointLimits]:
-        """Correct this model's joints from MuJoCo's control callback while inside."""
-        _DISPATCHER.add(self)
+    def attached(self, *, compiled: bool = False) -> Iterator[JointLimits]:
+        """Correct this model's joints from MuJoCo's control callback while inside.
+
+        Args:
+            compiled: install the compiled C callback of :mod:`jointlimit.ccallback`
+                instead of the Python dispatcher: no Python call per step, and compiling
+                models works while it is installed. Needs the numba engine and no other
+                control callback installed. A state that fails a check is left alone
+                and the first failure is raised when the block ends (the Python
+                dispatcher raises it from ``mj_step`` at once).
+
+        Raises:
+            ValueError: ``compiled=True`` without the numba engine.
+            RuntimeError: ``compiled=True`` with another control callback installed, or a
+                MuJoCo whose struct layout does not check out; another ``JointLimits``
+                already attached to the same model.
+            JointLimitError: (``compiled=True``, at the end of the block) a step's state
+                failed a check; that step was left uncorrected.
+        """
+        if not compiled:
+            if _compiled_installed():
+                raise RuntimeError(
+                    "the compiled callback is installed (another attached(compiled=True) "
+                    "block): nest attached(compiled=True) blocks instead"
+                )
+            _DISPATCHER.add(self)
+            try:
+                yield self
+            finally:
+                _DISPATCHER.remove(self)
+            return
+        if self._kernel_params is None:
+            raise ValueError(
+                "attached(compiled=True) needs the numba engine (numba installed, "
+                "SwingCone/SOMLimiter limiters); this JointLimits runs the python engine"
+            )
+        if _DISPATCHER.installed:
+            raise RuntimeError(
+                "the Python dispatcher is installed (another attached() block): "
+                "use compiled=True for every block, or for none"
+            )
+        from . import ccallback
+
+        cc = ccallback.dispatcher()
+        row = cc.add(self)
+        self._compiled_row = (cc, row)
+        failed = False
         try:
             yield self
+        except BaseException:
+            failed = True
+            raise
         finally:
-            _DISPATCHER.remove(self)
+            self._compiled_row = None
+            count, code, t = cc.remove(row)
+            self._corrections += count
+            if code and not failed:
+                self._raise_compiled_error(code, t)
+
+    def _raise_compiled_error(self, encoded: int, t: float) -> None:
+        i, code = divmod(encoded, 8)
+        k = self._kernels
+        what = {
+            k.ERR_NONFINITE_Q: "has a non-finite orientation",
+            k.ERR_ZERO_Q: "has a zero quaternion",
+            k.ERR_NONFINITE_OUT: "got a non-finite orientation from its limiter",
+            k.ERR_NONFINITE_W: "has a non-finite angular velocity",
+        }.get(code, f"failed with kernel error code {code}")
+        raise JointLimitError(
+            f"joint {self.joints[i].joint!r} {what} at t={t:g} (compiled callback; "
+            "that step was left uncorrected)"
+        )
+
+    @property
+    def corrections(self) -> int:
+        """Number of joint corrections made so far (by every mode)."""
+        live = self._compiled_row
+        return self._corrections + (live[0].counts(live[1]) if live else 0)
+
+    @corrections.setter
+    def corrections(self, value: int) -> None:
+        self._corrections = int(value) - (
+            self._compiled_row[0].counts(self._compiled_row[1]) if self._compiled_row else 0
+        )
+
+
+def _compiled_installed() -> bool:
+    import sys
+
+    cc = sys.modules.get(__package__ + ".ccallback")
+    return bool(cc is not None and cc._COMPILED is not None and cc._COMPILED.installed)
 
 
 ENGINES: tuple[str, ...] = ("auto", "python", "numba")

@@ -22,10 +22,25 @@ numba's per-call dispatch cheap, which matters at ~4 us per physics step):
 
 ``ipar`` (int64)
     ``[nj, clip_velocity]``, then one block of ``NI`` ints per joint (the ``I_*``
-    offsets), then the grid-neighbour tables of the maps (``K * 8`` each, local indices).
+    offsets; a map's first row in the tables below and its node count).
 ``fpar`` (float64)
-    one block of ``NF`` floats per joint (the ``F_*`` offsets; ``F_OUT`` / ``F_WOUT`` are
-    scratch for the pending writes), then the maps' weights as rows ``(w, x, y, z, |w|^2)``.
+    one block of ``NF`` floats per joint (the ``F_*`` offsets).
+``wts`` (float64, ``(N, 5)``) and ``nbs`` (int64, ``(N, 8)``)
+    every map's weight rows ``(w, x, y, z, |w|^2)`` and grid-neighbour table (local
+    indices), stacked. (Slicing rows of 2-D tables is cheap in numba; reshaping a flat
+    parameter array per call measured ~100 ns, a third of a hinted step.)
+
+All four are read-only in the kernels. What changes from call to call lives in a per-
+simulation ``state`` (int64, ``SI`` per joint, from :func:`new_state`): the pending
+write's flag and the *hint*, the map node that last showed the joint valid. A valid
+orientation only needs some node within the threshold, so checking the hint and its
+grid neighbours first answers most steps with nine distances instead of a scan of the
+map; when that fails the full scan runs, and the decision is the same as without the
+hint, bit for bit (the threshold test is monotonic in the rounding). ``scratch``
+(float64, ``SF`` per joint) holds the pending writes.
+
+:func:`apply_batch_kernel` gives every simulation its own ``state`` and ``scratch``
+rows, and writes nothing unless every simulation passed its checks.
 
 The kernels compile lazily on the first call (``cache=False``: numba's on-disk cache
 warns when it cannot write, and the test suite turns warnings into errors).
@@ -37,12 +52,24 @@ import math
 
 import numba
 import numpy as np
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from .cone import SwingCone
 from .limiter import _BISECT_STEPS, SOMLimiter
 from .output import _EPS, grid_neighbours
 
-__all__ = ["apply_kernel", "pack", "supported", "ERROR_CODES"]
+__all__ = [
+    "ERROR_CODES",
+    "apply_batch_kernel",
+    "apply_kernel",
+    "apply_ptrs",
+    "descriptor",
+    "new_state",
+    "pack",
+    "supported",
+]
 
 # Error codes returned (encoded as -(8 * joint + code)) by apply_kernel.
 ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
@@ -68,13 +95,18 @@ _GEOMS = {"topological": GEOM_TOPOLOGICAL, "bounded": GEOM_BOUNDED, "projection"
 HEADER = 2
 I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
 I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
-I_WOFF, I_K, I_NBOFF, I_MOVED = 12, 13, 14, 15
-NI = 16
+I_WOFF, I_K = 12, 13
+NI = 14
 # fpar: per-joint blocks, then weights
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
-F_OUT, F_WOUT = 22, 26
-NF = 29
+NF = 22
+# state (int64, per simulation): per joint [moved, hint]
+S_MOVED, S_HINT = 0, 1
+SI = 2
+# scratch (float64, per simulation): per joint the pending write [q (4), omega (3)]
+S_OUT, S_WOUT = 0, 4
+SF = 7
 WROW = 5  # weights row: w, x, y, z, squared norm
 
 _RAD2DEG = 180.0 / math.pi  # math.degrees' factor
@@ -86,13 +118,16 @@ def supported(limiter) -> bool:
     return type(limiter) in (SwingCone, SOMLimiter)
 
 
-def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, np.ndarray]:
-    """``(fpar, ipar)`` for :func:`apply_kernel` from :class:`JointLimit` objects and their
-    ``qpos`` / ``qvel`` addresses. Limiter parameters are read once, here."""
+def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
+    """``(fpar, ipar, wts, nbs)`` for :func:`apply_kernel` from :class:`JointLimit`
+    objects and their ``qpos`` / ``qvel`` addresses: the parameter blocks, then every
+    map's weight rows ``(w, x, y, z, |w|^2)`` stacked in ``wts (N, 5)`` and its grid
+    neighbours (local indices) in ``nbs (N, 8)``. Limiter parameters are read once, here.
+    """
     nj = len(joints)
-    maps: dict[int, tuple[int, int, int]] = {}  # id(limiter) -> (woff, K, nboff)
+    maps: dict[int, tuple[int, int]] = {}  # id(limiter) -> (first row, K)
     weights, tables = [], []
-    fsize, isize = nj * NF, HEADER + nj * NI
+    nrows = 0
     for jl in joints:
         lim = jl.limiter
         if isinstance(lim, SOMLimiter) and id(lim) not in maps:
@@ -104,11 +139,13 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, np.ndarra
             nb = grid_neighbours(lim.som.rows, lim.som.cols)
             if nb.shape[0] != k:  # no grid: only the topological variant needs one
                 nb = np.full((k, 8), -1, dtype=np.int64)
-            maps[id(lim)] = (fsize, k, isize)
-            weights.append(rows.ravel())
-            tables.append(np.asarray(nb, dtype=np.int64).ravel())
-            fsize += k * WROW
-            isize += k * 8
+            maps[id(lim)] = (nrows, k)
+            weights.append(rows)
+            tables.append(np.asarray(nb, dtype=np.int64))
+            nrows += k
+    wts = np.concatenate(weights) if weights else np.zeros((0, WROW))
+    nbs = np.concatenate(tables) if tables else np.zeros((0, 8), dtype=np.int64)
+    fsize, isize = nj * NF, HEADER + nj * NI
     fpar = np.zeros(fsize)
     ipar = np.zeros(isize, dtype=np.int64)
     ipar[0], ipar[1] = nj, int(bool(clip_velocity))
@@ -139,16 +176,21 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, np.ndarra
             ipar[ib + I_LITERAL] = int(spec.weighting == "literal")
             ipar[ib + I_GEOM] = _GEOMS[spec.geometric]
             ipar[ib + I_NORMALIZE] = int(spec.normalize)
-            woff, k, nboff = maps[id(lim)]
-            ipar[ib + I_WOFF], ipar[ib + I_K], ipar[ib + I_NBOFF] = woff, k, nboff
+            ipar[ib + I_WOFF], ipar[ib + I_K] = maps[id(lim)]
             fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim._axis_f
             if lim.threshold is not None:
                 fpar[fb + F_THR2] = lim.threshold * lim.threshold
-    for rows, (woff, k, _) in zip(weights, [maps[i] for i in maps], strict=True):
-        fpar[woff : woff + k * WROW] = rows
-    for nb, (_, k, nboff) in zip(tables, [maps[i] for i in maps], strict=True):
-        ipar[nboff : nboff + k * 8] = nb
-    return fpar, ipar
+    return fpar, ipar, np.ascontiguousarray(wts), np.ascontiguousarray(nbs)
+
+
+def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """``(state, scratch)`` for ``nsim`` simulations, a row each; hints start unset
+    (-1)."""
+    nj = int(ipar[0])
+    state = np.zeros((nsim, nj * SI), dtype=np.int64)
+    state[:, S_HINT::SI] = -1
+    scratch = np.zeros((nsim, nj * SF))
+    return state, scratch
 
 
 # ------------------------------------------------------------------ quaternion helpers
@@ -329,33 +371,45 @@ def _wdot(wt, i, a0, a1, a2, a3):
 
 
 @numba.njit(cache=False)
-def _answer(wt, nb, x, method, n_nodes, literal, geom, normalize):
-    """output.answer_one: the map's answer for one canonical unit ``x``.
+def _answer(wt, nb, x, v, vmin, method, n_nodes, literal, geom, normalize):
+    """output.answer_one: the map's answer for one canonical unit ``x``, given
+    ``v[i] = |w_i|^2 - 2 w_i.x`` and its minimum ``vmin`` (from the winner scan).
     ``wt (K, 5)`` weight rows with squared norms, ``nb (K, 8)`` grid neighbours."""
-    k = wt.shape[0]
     xx = x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3]
-    d2 = np.empty(k)
-    for i in range(k):
-        dot = _wdot(wt, i, x[0], x[1], x[2], x[3])
-        d2[i] = max(wt[i, 4] - 2.0 * dot + xx, 0.0)
     n = 0 if method == METHOD_DISCRETE else n_nodes
-    if n == 0:
-        idx = np.empty(1, dtype=np.int64)
-        idx[0] = np.argmin(d2)
-    elif method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL:
-        c0 = np.argmin(d2)
+    if n == 0 or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL):
+        # np.argmin of d2 = max(v + xx, 0), without the array: d2 is monotonic in v, so
+        # its minimum is max(vmin + xx, 0), and the first index reaching it is the
+        # argmin (rounding can tie nodes that v tells apart; argmin takes the first)
+        dbest = max(vmin + xx, 0.0)
+        c0 = 0
+        while c0 < len(v) - 1 and max(v[c0] + xx, 0.0) != dbest:
+            c0 += 1
+        if n == 0:
+            nodes = wt[c0 : c0 + 1, :4].copy()
+            d = np.array([math.sqrt(dbest)])
+            return _combine(nodes, d, x, method, literal, geom, normalize)
         dc = np.empty(8)
         for i in range(8):
             c = nb[c0, i]
-            dc[i] = np.inf if c < 0 else d2[c]
+            dc[i] = np.inf if c < 0 else max(v[c] + xx, 0.0)
         pick = _smallest(dc, n)
-        idx = np.empty(len(pick) + 1, dtype=np.int64)
-        idx[0] = c0
-        for i in range(len(pick)):
+        m = len(pick) + 1
+        nodes = np.empty((m, 4))
+        d = np.empty(m)
+        nodes[0] = wt[c0, :4]
+        d[0] = math.sqrt(dbest)
+        for i in range(m - 1):
             c = nb[c0, pick[i]]
-            idx[i + 1] = c0 if c < 0 else c
-    else:
-        idx = _smallest(d2, n + 1)
+            c = c0 if c < 0 else c
+            nodes[i + 1] = wt[c, :4]
+            d[i + 1] = math.sqrt(max(v[c] + xx, 0.0))
+        return _combine(nodes, d, x, method, literal, geom, normalize)
+    k = wt.shape[0]
+    d2 = np.empty(k)
+    for i in range(k):
+        d2[i] = max(v[i] + xx, 0.0)
+    idx = _smallest(d2, n + 1)
     m = len(idx)
     nodes = np.empty((m, 4))
     d = np.empty(m)
@@ -365,43 +419,69 @@ def _answer(wt, nb, x, method, n_nodes, literal, geom, normalize):
     return _combine(nodes, d, x, method, literal, geom, normalize)
 
 
-@numba.njit(cache=False)
-def _min_d2(wt, xw, xx, xy, xz):
-    """Smallest ``|w|^2 - 2 w.x + 1`` over the map (SOMLimiter's winner distance)."""
-    best = np.inf
-    for i in range(wt.shape[0]):
-        v = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
-        if v < best:
-            best = v
-    return best + 1.0
+@numba.njit(cache=False, inline="always")
+def _within(wt, i, thr2, xw, xx, xy, xz):
+    """Node ``i`` within the threshold of ``x``, computed as the winner scan computes it
+    (so that a hit here means the scan's minimum passes the same test)."""
+    return max(wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz) + 1.0, 0.0) <= thr2
 
 
 @numba.njit(cache=False)
-def _som_correct(qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize):
-    """SOMLimiter._correct_one for one unit quaternion: ``(moved, w, x, y, z)``; moved
-    False means "valid, leave the input alone". A valid input costs one scan of the map."""
+def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
+    """A node within the threshold among the hint and its grid neighbours, or -1."""
+    if hint < 0 or hint >= wt.shape[0]:
+        return -1
+    if _within(wt, hint, thr2, xw, xx, xy, xz):
+        return hint
+    for i in range(8):
+        c = nb[hint, i]
+        if c >= 0 and _within(wt, c, thr2, xw, xx, xy, xz):
+            return c
+    return -1
+
+
+@numba.njit(cache=False)
+def _som_correct(
+    qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
+):
+    """SOMLimiter._correct_one for one unit quaternion: ``(moved, w, x, y, z, hint)``;
+    moved False means "valid, leave the input alone". ``hint`` is a node to try first
+    (-1: none); the returned one is the node that showed validity, or the winner."""
     if qw > 0.0 or not _negative_key(qw, qx, qy, qz):
         xw, xx, xy, xz = qw, qx, qy, qz
     else:
         xw, xx, xy, xz = -qw, -qx, -qy, -qz
-    dmin = max(_min_d2(wt, xw, xx, xy, xz), 0.0)
+    if mode != MODE_TARGET:
+        h = _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
+        if h >= 0:
+            return False, qw, qx, qy, qz, h
+    # one scan: v[i] = |w_i|^2 - 2 w_i.x serves the winner, the answer and the pruning
+    k = wt.shape[0]
+    v = np.empty(k)
+    best, win = np.inf, 0
+    for i in range(k):
+        vi = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+        v[i] = vi
+        if vi < best:
+            best, win = vi, i
+    dmin = max(best + 1.0, 0.0)
     if mode != MODE_TARGET and dmin <= thr2:
-        return False, qw, qx, qy, qz
+        return False, qw, qx, qy, qz, win
     x = np.array([xw, xx, xy, xz])
-    target = _answer(wt, nb, x, method, n_nodes, literal, geom, normalize)
+    target = _answer(wt, nb, x, v, best, method, n_nodes, literal, geom, normalize)
     y = target if np.sum(x * target) >= 0.0 else -target
     if mode == MODE_BISECT:
-        # Only nodes within d(x) + 2|x - y| of x can be the winner of a point on the
-        # arc x -> y (triangle inequality), so the halvings scan just those: exact.
+        # A halving asks only whether some node lies within the threshold of a point p on
+        # the arc x -> y. Such a node is within thr + |x - y| of x (triangle inequality),
+        # so just those are scanned (a margin far above rounding keeps the answers exact),
+        # and a scan stops at the first node inside.
         chord = math.sqrt(max(np.sum((x - y) * (x - y)), 0.0))
-        reach = math.sqrt(dmin) + 2.0 * chord
+        reach = min(math.sqrt(dmin) + 2.0 * chord, math.sqrt(thr2) + chord + 1e-9)
         r2 = reach * reach
-        k = wt.shape[0]
         near = np.empty(k, dtype=np.int64)
         m = 0
         for i in range(k):
-            dot = _wdot(wt, i, xw, xx, xy, xz)
-            if max(wt[i, 4] - 2.0 * dot + 1.0, 0.0) <= r2:
+            if max(v[i] + 1.0, 0.0) <= r2:
                 near[m] = i
                 m += 1
         # the halvings in scalars (no temporary arrays in the loop)
@@ -414,12 +494,12 @@ def _som_correct(qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, g
             p2, p3 = (1.0 - mid) * x2 + mid * y2, (1.0 - mid) * x3 + mid * y3
             pn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
             p0, p1, p2, p3 = p0 / pn, p1 / pn, p2 / pn, p3 / pn
-            best = np.inf
+            inside = False
             for jj in range(m):
-                v = wt[near[jj], 4] - 2.0 * _wdot(wt, near[jj], p0, p1, p2, p3)
-                if v < best:
-                    best = v
-            if best + 1.0 <= thr2:
+                if _within(wt, near[jj], thr2, p0, p1, p2, p3):
+                    inside = True
+                    break
+            if inside:
                 hi = mid
             else:
                 lo = mid
@@ -427,34 +507,34 @@ def _som_correct(qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, g
         y = y / math.sqrt(np.sum(y * y))
     if y[0] * qw + y[1] * qx + y[2] * qy + y[3] * qz < 0.0:
         y = -y
-    return True, y[0], y[1], y[2], y[3]
+    return True, y[0], y[1], y[2], y[3], win
 
 
-@numba.njit(cache=False)
-def _som_limit(w, x, y, z, fpar, ipar, ib, fb):
+@numba.njit(cache=False, inline="always")
+def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     """SOMLimiter.correct of one quaternion (twist zero: _correct_one; twist free:
-    _correct_free_one): ``(moved, w, x, y, z)``."""
-    woff, k, nboff = ipar[ib + I_WOFF], ipar[ib + I_K], ipar[ib + I_NBOFF]
-    wt = fpar[woff : woff + k * WROW].reshape((k, WROW))
-    nb = ipar[nboff : nboff + k * 8].reshape((k, 8))
+    _correct_free_one): ``(moved, w, x, y, z, hint)``."""
+    woff, k = ipar[ib + I_WOFF], ipar[ib + I_K]
+    wt = wts[woff : woff + k]
+    nb = nbs[woff : woff + k]
     mode, thr2 = ipar[ib + I_MODE], fpar[fb + F_THR2]
     method, n_nodes = ipar[ib + I_METHOD], ipar[ib + I_NNODES]
     literal, geom, normalize = ipar[ib + I_LITERAL], ipar[ib + I_GEOM], ipar[ib + I_NORMALIZE]
     if not ipar[ib + I_FREE]:
         return _som_correct(
-            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize
+            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
         )
     ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
     sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
-    moved, ow, ox, oy, oz = _som_correct(
-        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize
+    moved, ow, ox, oy, oz, hint = _som_correct(
+        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
     )
     if not moved:
-        return False, w, x, y, z
+        return False, w, x, y, z, hint
     rw, rx, ry, rz = _mul(ow, ox, oy, oz, tw, tx, ty, tz)
     if rw * w + rx * x + ry * y + rz * z < 0.0:
-        return True, -rw, -rx, -ry, -rz
-    return True, rw, rx, ry, rz
+        return True, -rw, -rx, -ry, -rz, hint
+    return True, rw, rx, ry, rz, hint
 
 
 # ------------------------------------------------------------------------ one step
@@ -484,19 +564,19 @@ def _finite(a, b, c, d):
     return math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)
 
 
-@numba.njit(cache=False)
-def apply_kernel(qpos, qvel, fpar, ipar):
-    """JointLimits.apply for one simulation (without ``forward``): the number of joints
-    corrected, or ``-(8 * joint + code)`` for the first joint that fails (nothing is
-    written then); codes are the ``ERR_*`` constants."""
+@numba.njit(cache=False, inline="always")
+def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
+    """Check and correct every joint of one simulation into ``scratch``/``state``
+    without writing ``qpos``/``qvel``: the number of joints to write, or
+    ``-(8 * joint + code)`` for the first joint that fails (codes: ``ERR_*``)."""
     nj, clip = ipar[0], ipar[1]
     moved = 0
     for j in range(nj):
-        ib, fb = HEADER + j * NI, j * NF
-        ipar[ib + I_MOVED] = 0
+        ib, fb, sb, ob = HEADER + j * NI, j * NF, j * SI, j * SF
+        state[r, sb + S_MOVED] = 0
         qa = ipar[ib + I_QADR]
         # attach._checked_joint_quat
-        w, x, y, z = qpos[qa], qpos[qa + 1], qpos[qa + 2], qpos[qa + 3]
+        w, x, y, z = qpos[r, qa], qpos[r, qa + 1], qpos[r, qa + 2], qpos[r, qa + 3]
         n2 = w * w + x * x + y * y + z * z
         if not math.isfinite(n2):
             return -(8 * j + ERR_NONFINITE_Q)
@@ -507,13 +587,13 @@ def apply_kernel(qpos, qvel, fpar, ipar):
             w, x, y, z = w / n, x / n, y / n, z / n
         # JointLimit.correct_one
         ident = ipar[ib + I_IDENT]
-        p = fpar[fb + F_P : fb + F_P + 4]
-        a = fpar[fb + F_A : fb + F_A + 4]
+        p0, p1, p2, p3 = fpar[fb + F_P], fpar[fb + F_P + 1], fpar[fb + F_P + 2], fpar[fb + F_P + 3]
+        a0, a1, a2, a3 = fpar[fb + F_A], fpar[fb + F_A + 1], fpar[fb + F_A + 2], fpar[fb + F_A + 3]
         if ident:
             mw, mx, my, mz = w, x, y, z
         else:
-            mw, mx, my, mz = _mul(p[0], -p[1], -p[2], -p[3], w, x, y, z)
-            mw, mx, my, mz = _mul(mw, mx, my, mz, a[0], a[1], a[2], a[3])
+            mw, mx, my, mz = _mul(p0, -p1, -p2, -p3, w, x, y, z)
+            mw, mx, my, mz = _mul(mw, mx, my, mz, a0, a1, a2, a3)
         if ipar[ib + I_KIND] == KIND_CONE:
             changed, ow, ox, oy, oz = _cone_project(
                 mw,
@@ -530,53 +610,157 @@ def apply_kernel(qpos, qvel, fpar, ipar):
                 fpar[fb + F_TOL],
             )
         else:
-            changed, ow, ox, oy, oz = _som_limit(mw, mx, my, mz, fpar, ipar, ib, fb)
+            changed, ow, ox, oy, oz, hint = _som_limit(
+                mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, state[r, sb + S_HINT]
+            )
+            state[r, sb + S_HINT] = hint
         if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
             continue
         if not ident:
-            ow, ox, oy, oz = _mul(p[0], p[1], p[2], p[3], ow, ox, oy, oz)
-            ow, ox, oy, oz = _mul(ow, ox, oy, oz, a[0], -a[1], -a[2], -a[3])
+            ow, ox, oy, oz = _mul(p0, p1, p2, p3, ow, ox, oy, oz)
+            ow, ox, oy, oz = _mul(ow, ox, oy, oz, a0, -a1, -a2, -a3)
         if ow * w + ox * x + oy * y + oz * z < 0.0:
             ow, ox, oy, oz = -ow, -ox, -oy, -oz
         if not _finite(ow, ox, oy, oz):
             return -(8 * j + ERR_NONFINITE_OUT)
         if clip:
             va = ipar[ib + I_VADR]
-            vx, vy, vz = qvel[va], qvel[va + 1], qvel[va + 2]
+            vx, vy, vz = qvel[r, va], qvel[r, va + 1], qvel[r, va + 2]
             if not _finite(vx, vy, vz, 0.0):
                 return -(8 * j + ERR_NONFINITE_W)
             cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)
-            fpar[fb + F_WOUT], fpar[fb + F_WOUT + 1], fpar[fb + F_WOUT + 2] = cx, cy, cz
-        fpar[fb + F_OUT], fpar[fb + F_OUT + 1] = ow, ox
-        fpar[fb + F_OUT + 2], fpar[fb + F_OUT + 3] = oy, oz
-        ipar[ib + I_MOVED] = 1
+            scratch[r, ob + S_WOUT], scratch[r, ob + S_WOUT + 1] = cx, cy
+            scratch[r, ob + S_WOUT + 2] = cz
+        scratch[r, ob + S_OUT], scratch[r, ob + S_OUT + 1] = ow, ox
+        scratch[r, ob + S_OUT + 2], scratch[r, ob + S_OUT + 3] = oy, oz
+        state[r, sb + S_MOVED] = 1
         moved += 1
-    # every joint checked: now write
-    for j in range(nj):
-        ib, fb = HEADER + j * NI, j * NF
-        if not ipar[ib + I_MOVED]:
-            continue
-        if clip:
-            va = ipar[ib + I_VADR]
-            for i in range(3):
-                qvel[va + i] = fpar[fb + F_WOUT + i]
-        qa = ipar[ib + I_QADR]
-        for i in range(4):
-            qpos[qa + i] = fpar[fb + F_OUT + i]
     return moved
 
 
 @numba.njit(cache=False)
-def apply_batch_kernel(qpos, qvel, fpar, ipar, moved):
-    """:func:`apply_kernel` over the rows of ``(nsim, nq)`` / ``(nsim, nv)`` states, one
-    simulation after another (the per-joint scratch in ``fpar``/``ipar`` is shared).
-    Fills ``moved (nsim, njoints)``; returns ``(0, 0)``, or ``(sim + 1, code)`` for the
-    first simulation that fails (the simulations before it are already corrected)."""
-    nj = ipar[0]
-    for s in range(qpos.shape[0]):
-        r = apply_kernel(qpos[s], qvel[s], fpar, ipar)
-        if r < 0:
-            return s + 1, r
-        for j in range(nj):
-            moved[s, j] = ipar[HEADER + j * NI + I_MOVED] != 0
+def _write(qpos, qvel, r, ipar, state, scratch):
+    """Write the corrections :func:`_correct` left in ``scratch``."""
+    nj, clip = ipar[0], ipar[1]
+    for j in range(nj):
+        if not state[r, j * SI + S_MOVED]:
+            continue
+        ib, ob = HEADER + j * NI, j * SF
+        if clip:
+            va = ipar[ib + I_VADR]
+            for i in range(3):
+                qvel[r, va + i] = scratch[r, ob + S_WOUT + i]
+        qa = ipar[ib + I_QADR]
+        for i in range(4):
+            qpos[r, qa + i] = scratch[r, ob + S_OUT + i]
+
+
+@numba.njit(cache=False)
+def apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
+    """JointLimits.apply for one simulation (without ``forward``): the number of joints
+    corrected, or ``-(8 * joint + code)`` for the first joint that fails (nothing is
+    written then); codes are the ``ERR_*`` constants. ``qpos (1, nq)``, ``qvel (1, nv)``
+    (views of ``MjData.qpos``/``qvel``), ``state``/``scratch`` from :func:`new_state`;
+    ``state[0, j * SI + S_MOVED]`` tells afterwards whether joint ``j`` moved.
+
+    The kernels index rows of 2-D arrays rather than take 1-D row views: a view per
+    simulation measured tens of nanoseconds, a sizeable part of a ~200 ns step."""
+    moved = _correct(qpos, qvel, 0, fpar, ipar, wts, nbs, state, scratch)
+    if moved > 0:
+        _write(qpos, qvel, 0, ipar, state, scratch)
+    return moved
+
+
+@numba.njit(cache=False)
+def apply_batch_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
+    """:func:`apply_kernel` over the rows of ``(nsim, nq)`` / ``(nsim, nv)`` states, each
+    simulation with its row of ``state``/``scratch`` (:func:`new_state` with ``nsim``).
+    Returns ``(0, 0)``, or ``(sim + 1, code)`` for the first simulation that fails, and
+    then nothing is written.
+
+    One thread: numba's parallel loop measured slower here, its threads competing with
+    the idle-spinning ones of ``mujoco.batch`` for the cores."""
+    nsim = qpos.shape[0]
+    for s in range(nsim):
+        code = _correct(qpos, qvel, s, fpar, ipar, wts, nbs, state, scratch)
+        if code < 0:
+            return s + 1, code
+    for s in range(nsim):
+        _write(qpos, qvel, s, ipar, state, scratch)
     return 0, 0
+
+
+# ------------------------------------------------------- calls by address (descriptor)
+# A descriptor (int64) holds the addresses and sizes of one JointLimits' kernel arrays, so
+# that a call passes a few integers instead of eight arrays: numba checks the type of
+# every array argument at each call, ~0.1-0.2 us apiece, a third of a physics step of a
+# small arm. The arrays stay owned (and alive) by their JointLimits.
+D_FPAR, D_NF, D_IPAR, D_NI, D_WTS, D_NW, D_NBS, D_STATE, D_NS, D_SCRATCH, D_NSC = range(11)
+D_NQ, D_NV = 11, 12
+ND = 13
+
+
+def descriptor(params, state, scratch, nq: int, nv: int) -> np.ndarray:
+    """The descriptor of :func:`pack`'s ``params`` and :func:`new_state`'s one-simulation
+    ``state``/``scratch`` for a model with ``nq``/``nv``."""
+    fpar, ipar, wts, nbs = params
+    for a in (fpar, ipar, wts, nbs, state, scratch):
+        if not a.flags.c_contiguous:
+            raise ValueError("kernel arrays must be C-contiguous")
+    d = np.zeros(ND, dtype=np.int64)
+    d[[D_FPAR, D_NF, D_IPAR, D_NI]] = fpar.ctypes.data, fpar.size, ipar.ctypes.data, ipar.size
+    d[[D_WTS, D_NW, D_NBS]] = wts.ctypes.data, len(wts), nbs.ctypes.data
+    d[[D_STATE, D_NS, D_SCRATCH, D_NSC]] = (
+        state.ctypes.data,
+        state.shape[1],
+        scratch.ctypes.data,
+        scratch.shape[1],
+    )
+    d[[D_NQ, D_NV]] = nq, nv
+    return d
+
+
+@intrinsic
+def as_pointer(typingctx, addr, dtype):
+    """An int64 address as a typed pointer (``dtype``: a numba type, e.g. ``numba.float64``)."""
+    ty = dtype.dtype if isinstance(dtype, types.DType) else dtype.instance_type
+    sig = types.CPointer(ty)(addr, dtype)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], context.get_value_type(types.CPointer(ty)))
+
+    return sig, codegen
+
+
+@intrinsic
+def address(typingctx, p):
+    """A pointer's address as int64."""
+    sig = types.int64(p)
+
+    def codegen(context, builder, signature, args):
+        return builder.ptrtoint(args[0], cgutils.ir.IntType(64))
+
+    return sig, codegen
+
+
+@numba.njit(cache=False, inline="always")
+def params_at(desc):
+    """``(fpar, ipar, wts, nbs)`` of a descriptor, as arrays over the same memory."""
+    fpar = numba.carray(as_pointer(desc[D_FPAR], numba.float64), desc[D_NF])
+    ipar = numba.carray(as_pointer(desc[D_IPAR], numba.int64), desc[D_NI])
+    wts = numba.carray(as_pointer(desc[D_WTS], numba.float64), (desc[D_NW], WROW))
+    nbs = numba.carray(as_pointer(desc[D_NBS], numba.int64), (desc[D_NW], 8))
+    return fpar, ipar, wts, nbs
+
+
+@numba.njit(cache=False)
+def apply_ptrs(desc_addr, qpos_addr, qvel_addr):
+    """:func:`apply_kernel` on the arrays of the descriptor at ``desc_addr`` and the
+    ``qpos``/``qvel`` at those addresses (an ``MjData``'s)."""
+    desc = numba.carray(as_pointer(desc_addr, numba.int64), ND)
+    fpar, ipar, wts, nbs = params_at(desc)
+    state = numba.carray(as_pointer(desc[D_STATE], numba.int64), (1, desc[D_NS]))
+    scratch = numba.carray(as_pointer(desc[D_SCRATCH], numba.float64), (1, desc[D_NSC]))
+    qpos = numba.carray(as_pointer(qpos_addr, numba.float64), (1, desc[D_NQ]))
+    qvel = numba.carray(as_pointer(qvel_addr, numba.float64), (1, desc[D_NV]))
+    return apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)

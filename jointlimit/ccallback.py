@@ -1,0 +1,327 @@
+"""A compiled MuJoCo control callback: :meth:`JointLimits.attached` with ``compiled=True``.
+
+The Python dispatcher of :mod:`jointlimit.attach` costs a Python call per physics step,
+which is as long as the step of a small arm. Here the same correction runs as a C
+function (a numba ``cfunc``) installed with ``mujoco.set_mjcb_control``: MuJoCo calls it
+with its ``mjModel*`` and ``mjData*``, and it corrects ``d->qpos`` / ``d->qvel`` in place
+with :func:`jointlimit.kernels.apply_kernel`, the kernel of the explicit numba engine.
+
+How it finds things
+-------------------
+* **Which limits**: a registry (one int64 row per attached :class:`JointLimits`, at most
+  :data:`MAX_ATTACHED`) holds the ``mjModel`` address and the addresses and sizes of the
+  kernel's parameter and state arrays. The callback compares the model pointer it gets
+  with each row. The arrays stay owned by their ``JointLimits``, which the registry keeps
+  alive while attached.
+* **Where qpos is**: the byte offsets of ``qpos``, ``qvel`` and ``time`` in ``mjData``
+  and of ``opt.timestep`` / ``opt.integrator`` in ``mjModel`` come from MuJoCo's own
+  struct descriptions (``mujoco.introspect``), laid out with ctypes, and are checked
+  against a live ``MjData``/``MjModel`` before anything is installed (the pointers
+  read at those offsets must be the arrays' addresses, and so on). A MuJoCo whose
+  layout does not check out raises :class:`RuntimeError`; nothing is ever written
+  through an unchecked offset.
+
+Semantics (the Python dispatcher's, except for errors)
+------------------------------------------------------
+* it corrects at every call, and under RK4 only at the first of a step's four calls
+  (the next three come at ``t + h/2, t + h/2, t + h``); the integrator and timestep
+  are read from the model at each call;
+* a step whose state fails a check (a non-finite or zero quaternion, a non-finite
+  velocity) is left untouched, the first such failure is recorded, and
+  :meth:`JointLimits.attached` raises it as :class:`JointLimitError` when its block
+  ends (a C callback cannot raise into Python). MuJoCo's own ``mj_checkPos`` /
+  ``mj_checkVel`` reset a non-finite state at the start of ``mj_step`` anyway;
+* it cannot chain a callback installed before it: attaching refuses then;
+* compiling a model (``MjModel.from_xml_*``) works while it is installed: MuJoCo's
+  restriction is on Python callbacks only.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import threading
+
+import mujoco
+import numba
+import numpy as np
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic
+
+from . import kernels
+from .kernels import address, as_pointer, params_at
+
+__all__ = ["MAX_ATTACHED", "available", "layout"]
+
+#: How many JointLimits (models) the compiled callback serves at once.
+MAX_ATTACHED = 16
+
+# Registry row: int64 fields
+R_MODEL, R_DESC = 0, 1  # mjModel address; the JointLimits' kernels.descriptor address
+R_LAST_D, R_PENDING, R_T0 = 2, 3, 4  # RK4 stage tracking (R_T0 holds float bits)
+R_COUNT, R_ERR, R_ERR_T = 5, 6, 7  # corrections; first error code and its time (bits)
+NR = 8
+
+_RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
+
+
+# -------------------------------------------------------------------- struct layout
+_SCALARS = {
+    "mjtNum": ctypes.c_double,
+    "mjtSize": ctypes.c_int64,
+    "mjtBool": ctypes.c_uint8,
+    "mjtByte": ctypes.c_uint8,
+    "int": ctypes.c_int,
+    "size_t": ctypes.c_size_t,
+    "uintptr_t": ctypes.c_size_t,
+    "float": ctypes.c_float,
+}
+
+
+def _ctype(t, structs):
+    from mujoco.introspect import ast_nodes as ast
+
+    if isinstance(t, ast.PointerType):
+        return ctypes.c_void_p
+    if isinstance(t, ast.ArrayType):
+        inner = _ctype(t.inner_type, structs)
+        for n in reversed(t.extents):
+            inner = inner * n
+        return inner
+    if isinstance(t, ast.ValueType):
+        if t.name in _SCALARS:
+            return _SCALARS[t.name]
+        if t.name in structs:
+            return _struct(t.name, structs, None)
+    raise TypeError(f"cannot lay out {t!r}")
+
+
+def _struct(name: str, structs, stop: str | None):
+    """A ctypes Structure of MuJoCo's struct ``name``, up to field ``stop`` inclusive."""
+    fields = []
+    for f in structs[name].fields:
+        if not hasattr(f, "type"):  # an anonymous union: only before the fields we need
+            raise TypeError(f"cannot lay out an anonymous member of {name}")
+        fields.append((f.name, _ctype(f.type, structs)))
+        if f.name == stop:
+            break
+    return type(f"_{name}", (ctypes.Structure,), {"_fields_": fields})
+
+
+_LAYOUT: dict | None = None
+_LOCK = threading.Lock()
+
+
+def layout() -> dict[str, int]:
+    """Byte offsets ``{"qpos", "qvel", "time", "timestep", "integrator"}``, checked
+    against live MuJoCo objects (once per process).
+
+    Raises:
+        RuntimeError: this MuJoCo's layout could not be derived or did not check out.
+    """
+    global _LAYOUT
+    with _LOCK:
+        if _LAYOUT is None:
+            _LAYOUT = _derive_layout()
+        return dict(_LAYOUT)
+
+
+def _derive_layout() -> dict[str, int]:
+    try:
+        from mujoco.introspect import structs as intro
+
+        s = intro.STRUCTS
+        data_t = _struct("mjData", s, "qvel")
+        model_t = _struct("mjModel", s, "opt")
+        opt_t = _struct("mjOption", s, None)
+        off = {
+            "qpos": data_t.qpos.offset,
+            "qvel": data_t.qvel.offset,
+            "time": data_t.time.offset,
+            "timestep": model_t.opt.offset + opt_t.timestep.offset,
+            "integrator": model_t.opt.offset + opt_t.integrator.offset,
+        }
+    except Exception as exc:  # an unexpected introspection format
+        raise RuntimeError(
+            f"compiled callback: cannot derive MuJoCo {mujoco.__version__}'s struct layout "
+            f"({type(exc).__name__}: {exc}); use attached() without compiled=True"
+        ) from exc
+    # check on two live models of different sizes
+    for xml in (_PROBE_A, _PROBE_B):
+        m = mujoco.MjModel.from_xml_string(xml)
+        d = mujoco.MjData(m)
+        d.time = 0.123456789
+        m.opt.timestep = 0.00123
+        checks = [
+            ctypes.c_void_p.from_address(d._address + off["qpos"]).value == d.qpos.ctypes.data,
+            ctypes.c_void_p.from_address(d._address + off["qvel"]).value == d.qvel.ctypes.data,
+            ctypes.c_double.from_address(d._address + off["time"]).value == d.time,
+            ctypes.c_double.from_address(m._address + off["timestep"]).value == 0.00123,
+            ctypes.c_int.from_address(m._address + off["integrator"]).value
+            == int(m.opt.integrator),
+        ]
+        m.opt.integrator = mujoco.mjtIntegrator.mjINT_RK4
+        checks.append(ctypes.c_int.from_address(m._address + off["integrator"]).value == _RK4)
+        if not all(checks):
+            raise RuntimeError(
+                f"compiled callback: MuJoCo {mujoco.__version__}'s struct layout did not "
+                "check out against a live MjData; use attached() without compiled=True"
+            )
+    return off
+
+
+_PROBE_A = """<mujoco><worldbody><body><joint type="ball"/><geom size=".1"/>
+<body pos="0 0 -.3"><joint type="hinge"/><geom size=".1"/></body></body></worldbody></mujoco>"""
+_PROBE_B = """<mujoco><worldbody><body><freejoint/><geom size=".1"/></body>
+<body pos="1 0 0"><joint type="ball"/><joint type="slide"/><geom size=".1"/></body>
+</worldbody></mujoco>"""
+
+
+def available() -> bool:
+    """True if the compiled callback can run with this MuJoCo."""
+    try:
+        layout()
+    except RuntimeError:
+        return False
+    return True
+
+
+# ------------------------------------------------------------------------ the cfunc
+@intrinsic
+def _bits_to_float(typingctx, x):
+    """Reinterpret int64 bits as float64."""
+    sig = types.float64(types.int64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], cgutils.ir.DoubleType())
+
+    return sig, codegen
+
+
+@intrinsic
+def _float_to_bits(typingctx, x):
+    """Reinterpret float64 bits as int64."""
+    sig = types.int64(types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], cgutils.ir.IntType(64))
+
+    return sig, codegen
+
+
+class _Compiled:
+    """The registry and the cfunc (built on first use: numba compiles it, ~seconds)."""
+
+    def __init__(self):
+        off = layout()
+        self.registry = np.zeros((MAX_ATTACHED, NR), dtype=np.int64)
+        self.limits: list = [None] * MAX_ATTACHED
+        self.installed = False
+        reg_addr = self.registry.ctypes.data
+        o_qpos, o_qvel, o_time = off["qpos"], off["qvel"], off["time"]
+        o_step, o_integ = off["timestep"], off["integrator"]
+        apply_kernel = kernels.apply_kernel
+
+        @numba.cfunc(types.void(types.voidptr, types.voidptr), cache=False)
+        def control(m, d):
+            reg = numba.carray(as_pointer(reg_addr, numba.int64), (MAX_ATTACHED, NR))
+            maddr = address(m)
+            for r in range(MAX_ATTACHED):
+                if reg[r, R_MODEL] != maddr:
+                    continue
+                daddr = address(d)
+                t = numba.carray(as_pointer(daddr + o_time, numba.float64), 1)[0]
+                if numba.carray(as_pointer(maddr + o_integ, numba.int32), 1)[0] == _RK4:
+                    h = numba.carray(as_pointer(maddr + o_step, numba.float64), 1)[0]
+                    left = reg[r, R_PENDING]
+                    t0 = _bits_to_float(reg[r, R_T0])
+                    if reg[r, R_LAST_D] == daddr and left > 0:
+                        stage = t0 + h * 0.5 if left > 1 else t0 + h * 1.0
+                        if t == stage:
+                            reg[r, R_PENDING] = left - 1
+                            return
+                    reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
+                    reg[r, R_T0] = _float_to_bits(t)
+                desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+                fpar, ipar, wts, nbs = params_at(desc)
+                qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
+                qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
+                qpos = numba.carray(as_pointer(qpos_p, numba.float64), (1, desc[kernels.D_NQ]))
+                qvel = numba.carray(as_pointer(qvel_p, numba.float64), (1, desc[kernels.D_NV]))
+                # Pending writes in this call's own arrays: MuJoCo may call from several
+                # threads at once (rollout). The hints are shared: a stale one only costs
+                # a scan of the map.
+                ns = desc[kernels.D_NS]
+                hints = numba.carray(as_pointer(desc[kernels.D_STATE], numba.int64), (1, ns))
+                state = hints.copy()
+                scratch = np.empty((1, desc[kernels.D_NSC]))
+                moved = apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
+                for i in range(kernels.S_HINT, ns, kernels.SI):
+                    hints[0, i] = state[0, i]
+                if moved >= 0:
+                    reg[r, R_COUNT] += moved
+                elif reg[r, R_ERR] == 0:
+                    reg[r, R_ERR] = -moved
+                    reg[r, R_ERR_T] = _float_to_bits(t)
+                return
+
+        self.cfunc = control
+
+    def add(self, limits) -> int:
+        """Register ``limits``; install the callback if it is the first. Returns the row."""
+        key = limits.model._address
+        rows = [r for r in range(MAX_ATTACHED) if self.limits[r] is not None]
+        if any(self.registry[r, R_MODEL] == key for r in rows):
+            raise RuntimeError(
+                "another JointLimits is already attached to this model; "
+                "combine the joints into one JointLimits"
+            )
+        if not self.installed:
+            current = mujoco.get_mjcb_control()
+            if current is not None:
+                raise RuntimeError(
+                    f"a control callback is already installed ({current!r}); the compiled "
+                    "callback cannot chain it: use attached() without compiled=True"
+                )
+        free = [r for r in range(MAX_ATTACHED) if self.limits[r] is None]
+        if not free:
+            raise RuntimeError(f"the compiled callback serves at most {MAX_ATTACHED} models")
+        r = free[0]
+        self.registry[r, :] = 0
+        self.registry[r, R_DESC] = limits._descriptor_addr
+        self.registry[r, R_MODEL] = key  # last: the row goes live with it
+        self.limits[r] = limits
+        if not self.installed:
+            mujoco.set_mjcb_control(self.cfunc.ctypes)
+            self.installed = True
+        return r
+
+    def remove(self, r: int) -> tuple[int, int, float]:
+        """Unregister row ``r``: ``(corrections, error code, error time)``."""
+        self.registry[r, R_MODEL] = 0  # first: the row goes dead with it
+        row = self.registry[r].copy()
+        self.registry[r, :] = 0
+        self.limits[r] = None
+        if all(x is None for x in self.limits) and self.installed:
+            mujoco.set_mjcb_control(None)
+            self.installed = False
+        t = float(np.array([row[R_ERR_T]], dtype=np.int64).view(np.float64)[0])
+        return int(row[R_COUNT]), int(row[R_ERR]), t
+
+    def counts(self, r: int) -> int:
+        return int(self.registry[r, R_COUNT])
+
+
+_COMPILED: _Compiled | None = None
+
+
+def dispatcher() -> _Compiled:
+    """The process's compiled dispatcher (built, and its cfunc compiled, on first use).
+
+    Raises:
+        RuntimeError: see :func:`layout`.
+    """
+    global _COMPILED
+    if _COMPILED is None:
+        _COMPILED = _Compiled()
+    return _COMPILED

@@ -1,0 +1,209 @@
+"""The compiled control callback (``JointLimits.attached(compiled=True)``).
+
+Its trajectories must equal the Python dispatcher's (the same kernel at the same point
+of the step; RK4 once per step), it must serve several models at once and several
+threads of ``mujoco.rollout``, let models compile while installed, refuse what it cannot
+do, and never write a state that failed a check.
+"""
+
+from __future__ import annotations
+
+import ctypes
+
+import mujoco
+import mujoco.rollout
+import numpy as np
+import pytest
+
+pytest.importorskip("numba")
+
+import jointlimit  # noqa: E402
+from jointlimit import SOMLimiter, SwingCone, ccallback, maps  # noqa: E402
+from jointlimit.attach import JointLimitError, JointLimits  # noqa: E402
+from jointlimit.output import OutputSpec  # noqa: E402
+
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from models_for_tests import TWO_BALLS_XML
+except ImportError:  # tests/ imported as a package
+    from tests.models_for_tests import TWO_BALLS_XML
+
+
+@pytest.fixture(autouse=True)
+def no_callback_left():
+    assert mujoco.get_mjcb_control() is None
+    yield
+    assert mujoco.get_mjcb_control() is None
+    mujoco.set_mjcb_control(None)
+
+
+@pytest.fixture
+def arm():  # per test: tests change the integrator
+    return mujoco.MjModel.from_xml_path(str(maps.models_dir() / "arm.xml"))
+
+
+@pytest.fixture(scope="module")
+def som():
+    return jointlimit.load_map(jointlimit.default_map_path())
+
+
+LIMITERS = {
+    "cone-free": lambda som: SwingCone(45.0, twist="free"),
+    "cone-zero": lambda som: SwingCone(40.0),
+    "som-bisect-free": lambda som: SOMLimiter(
+        som, OutputSpec("geometric", 2), mode="bisect", twist="free"
+    ),
+    "som-threshold-zero": lambda som: SOMLimiter(som, OutputSpec("weighted", 3), mode="threshold"),
+}
+
+
+def _drive(model, datas, limits, steps, compiled, seed=3):
+    """Step every data under seeded random torques inside one attached block; return the
+    qpos/qvel histories."""
+    rng = np.random.default_rng(seed)
+    torques = rng.uniform(-40.0, 40.0, size=(len(datas), steps // 50 + 1, 3))
+    hist = [[] for _ in datas]
+    with limits.attached(compiled=compiled):
+        for k in range(steps):
+            for i, d in enumerate(datas):
+                d.qfrc_applied[:3] = torques[i, k // 50]
+                mujoco.mj_step(model, d)
+                hist[i].append(np.concatenate([d.qpos, d.qvel]))
+    return np.array(hist)
+
+
+def test_layout_checks_out():
+    off = ccallback.layout()
+    assert set(off) == {"qpos", "qvel", "time", "timestep", "integrator"}
+    m = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    d = mujoco.MjData(m)
+    read = ctypes.c_void_p.from_address(d._address + off["qvel"]).value
+    assert read == d.qvel.ctypes.data
+    assert ccallback.available()
+
+
+@pytest.mark.parametrize("name", sorted(LIMITERS))
+@pytest.mark.parametrize("integrator", ["implicitfast", "RK4"])
+def test_trajectory_equals_python_dispatcher(arm, som, name, integrator):
+    arm.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{integrator.upper()}")
+    runs = {}
+    for compiled in (False, True):
+        limits = JointLimits(arm, LIMITERS[name](som), engine="numba")
+        datas = [mujoco.MjData(arm), mujoco.MjData(arm)]  # interleaved, as RK4 must handle
+        runs[compiled] = (_drive(arm, datas, limits, 600, compiled), limits.corrections)
+    (hp, cp), (hc, cc) = runs[False], runs[True]
+    assert cp == cc and cc > 20  # the torques keep hitting the limit
+    np.testing.assert_array_equal(hc, hp)
+
+
+def test_corrections_count_live_and_after(arm):
+    limits = JointLimits(arm, SwingCone(30.0, twist="free"))
+    d = mujoco.MjData(arm)
+    d.qfrc_applied[:3] = [40.0, 0.0, 0.0]
+    with limits.attached(compiled=True):
+        for _ in range(300):
+            mujoco.mj_step(arm, d)
+        during = limits.corrections
+        assert during > 0
+        assert isinstance(mujoco.get_mjcb_control(), ctypes._CFuncPtr)
+    assert limits.corrections == during
+    jl = limits.joints[0]
+    # corrected in mj_step1; the step's integration then moves it a little on
+    assert float(jl.swing_deg(d.qpos[:4])) <= 30.0 + 0.5
+    limits.corrections = 0
+    assert limits.corrections == 0
+
+
+def test_two_models_at_once(arm, som):
+    two = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    a = JointLimits(arm, SwingCone(30.0, twist="free"))
+    b = JointLimits(two, SOMLimiter(som, OutputSpec("geometric", 2), twist="free"))
+    da, db = mujoco.MjData(arm), mujoco.MjData(two)
+    da.qfrc_applied[:3] = [40.0, 10.0, 0.0]
+    db.qfrc_applied[:] = 30.0
+    with a.attached(compiled=True), b.attached(compiled=True):
+        for _ in range(300):
+            mujoco.mj_step(arm, da)
+            mujoco.mj_step(two, db)
+        with pytest.raises(RuntimeError, match="already attached to this model"):
+            with JointLimits(arm, SwingCone(20.0)).attached(compiled=True):
+                pass
+        mujoco.mj_forward(arm, da)  # the callback corrects in forward too
+        mujoco.mj_forward(two, db)
+        assert float(a.joints[0].swing_deg(da.qpos[:4])) <= 30.0 + 1e-6
+        for jl, adr in zip(b.joints, (0, 4), strict=True):
+            assert bool(jl.limiter.is_valid(jl.to_map(db.qpos[adr : adr + 4])))
+    assert a.corrections > 0 and b.corrections > 0
+
+
+def test_models_compile_while_installed(arm):
+    limits = JointLimits(arm, SwingCone(45.0))
+    with limits.attached(compiled=True):
+        m = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)  # fails with a Python callback
+        assert m.nq == 8
+
+
+def test_rollout_threads_equal_sequential(arm):
+    """Two rollout threads call the callback at once: each trajectory equals its
+    sequential run (the pending writes are per call)."""
+    nroll, nstep = 6, 300
+    rng = np.random.default_rng(5)
+    ctrl = rng.uniform(-60.0, 60.0, size=(nroll, nstep, arm.nu))
+    state0 = np.zeros(mujoco.mj_stateSize(arm, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    d = mujoco.MjData(arm)
+    mujoco.mj_getState(arm, d, state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    init = np.tile(state0, (nroll, 1))
+    limits = JointLimits(arm, SwingCone(35.0, twist="free"))
+    with limits.attached(compiled=True):
+        with mujoco.rollout.Rollout(nthread=2) as pool:
+            par, _ = pool.rollout([arm] * nroll, [mujoco.MjData(arm) for _ in range(2)], init, ctrl)
+        seq, _ = mujoco.rollout.rollout(arm, mujoco.MjData(arm), init, ctrl)
+    assert limits.corrections > 0
+    np.testing.assert_array_equal(par, seq)
+
+
+def test_bad_state_is_left_alone_and_raised_at_the_end(arm):
+    limits = JointLimits(arm, SwingCone(30.0))
+    d = mujoco.MjData(arm)
+    with pytest.raises(JointLimitError, match=r"'shoulder' has a zero quaternion at t=0"):
+        with limits.attached(compiled=True):
+            d.qpos[:4] = 0.0
+            d.qpos[4] = 0.25
+            before = d.qpos.copy()
+            mujoco.mj_forward(arm, d)  # no mj_checkPos here: the callback meets it
+            np.testing.assert_array_equal(d.qpos, before)
+    with pytest.raises(JointLimitError, match="non-finite angular velocity"):
+        with limits.attached(compiled=True):
+            d.qpos[:] = arm.qpos0
+            d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # far outside: it would be corrected
+            d.qvel[:3] = np.nan
+            before = d.qpos.copy()
+            mujoco.mj_forward(arm, d)
+            np.testing.assert_array_equal(d.qpos, before)
+    # an exception from the block itself wins, and the callback is removed
+    with pytest.raises(KeyError):
+        with limits.attached(compiled=True):
+            mujoco.mj_forward(arm, d)
+            raise KeyError("mine")
+
+
+def test_refusals(arm):
+    with pytest.raises(ValueError, match="needs the numba engine"):
+        with JointLimits(arm, SwingCone(45.0), engine="python").attached(compiled=True):
+            pass
+    other = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(lambda m, d: None)
+    mujoco.set_mjcb_control(other)
+    try:
+        with pytest.raises(RuntimeError, match="already installed"):
+            with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
+                pass
+    finally:
+        mujoco.set_mjcb_control(None)
+    two = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    with JointLimits(arm, SwingCone(45.0)).attached():
+        with pytest.raises(RuntimeError, match="Python dispatcher is installed"):
+            with JointLimits(two, SwingCone(45.0)).attached(compiled=True):
+                pass
+    with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
+        with pytest.raises(RuntimeError, match="compiled callback is installed"):
+            with JointLimits(two, SwingCone(45.0)).attached():
+                pass
