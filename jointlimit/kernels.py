@@ -25,10 +25,10 @@ numba's per-call dispatch cheap, which matters at ~4 us per physics step):
     offsets; a map's first row in the tables below and its node count).
 ``fpar`` (float64)
     one block of ``NF`` floats per joint (the ``F_*`` offsets).
-``wts`` (float64, ``(N, 5)``) and ``nbs`` (int64, ``(N, 8)``)
-    every map's weight rows ``(w, x, y, z, |w|^2)`` and grid-neighbour table (local
-    indices), stacked. (Slicing rows of 2-D tables is cheap in numba; reshaping a flat
-    parameter array per call measured ~100 ns, a third of a hinted step.)
+``wts`` (float64, ``(N, WROW)``) and ``nbs`` (int64, ``(N, 8 + BALL)``)
+    every map's weight rows ``(w, x, y, z, |w|^2, ball radius)`` and its grid-neighbour
+    and nearest-node tables (local indices), stacked. (Slicing rows of 2-D tables is
+    cheap in numba; reshaping a flat parameter array per call measured ~100 ns.)
 
 All four are read-only in the kernels. What changes from call to call lives in a per-
 simulation ``state`` (int64, ``SI`` per joint, from :func:`new_state`): the pending
@@ -107,7 +107,13 @@ SI = 2
 # scratch (float64, per simulation): per joint the pending write [q (4), omega (3)]
 S_OUT, S_WOUT = 0, 4
 SF = 7
-WROW = 5  # weights row: w, x, y, z, squared norm
+WROW = 6  # weights row: w, x, y, z, squared norm, ball radius (see BALL)
+W_R = 5
+# nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself first): every
+# node nearer than the row's ball radius (the distance of the nearest node left out) is
+# in the list, so a winner search around a nearby node can stop there, exactly.
+NB_BALL = 8
+BALL = 40
 
 _RAD2DEG = 180.0 / math.pi  # math.degrees' factor
 
@@ -139,12 +145,14 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             nb = grid_neighbours(lim.som.rows, lim.som.cols)
             if nb.shape[0] != k:  # no grid: only the topological variant needs one
                 nb = np.full((k, 8), -1, dtype=np.int64)
+            ball, rows[:, W_R] = _balls(w)
+            nb = np.concatenate([np.asarray(nb, dtype=np.int64), ball], axis=1)
             maps[id(lim)] = (nrows, k)
             weights.append(rows)
-            tables.append(np.asarray(nb, dtype=np.int64))
+            tables.append(nb)
             nrows += k
     wts = np.concatenate(weights) if weights else np.zeros((0, WROW))
-    nbs = np.concatenate(tables) if tables else np.zeros((0, 8), dtype=np.int64)
+    nbs = np.concatenate(tables) if tables else np.zeros((0, NB_BALL + BALL), dtype=np.int64)
     fsize, isize = nj * NF, HEADER + nj * NI
     fpar = np.zeros(fsize)
     ipar = np.zeros(isize, dtype=np.int64)
@@ -181,6 +189,22 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             if lim.threshold is not None:
                 fpar[fb + F_THR2] = lim.threshold * lim.threshold
     return fpar, ipar, np.ascontiguousarray(wts), np.ascontiguousarray(nbs)
+
+
+def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(ball (K, BALL), radius (K,))``: each node's BALL nearest nodes (-1 padded when
+    the map is smaller) and the distance of the nearest node not listed (inf if none),
+    less a margin far above rounding."""
+    k = len(w)
+    dist = np.sqrt(np.maximum(((w[:, None, :] - w[None, :, :]) ** 2).sum(-1), 0.0))
+    order = np.argsort(dist, axis=1, kind="stable")
+    ball = np.full((k, BALL), -1, dtype=np.int64)
+    m = min(BALL, k)
+    ball[:, :m] = order[:, :m]
+    radius = np.full(k, np.inf)
+    if k > BALL:
+        radius = np.take_along_axis(dist, order[:, BALL : BALL + 1], axis=1)[:, 0] - 1e-9
+    return ball, radius
 
 
 def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -337,28 +361,52 @@ def _combine(nodes, d, x, method, literal, geom, normalize):
             else:  # x sits on every node: answer the winner
                 alpha = 1.0 if i == 0 else 0.0
             out += alpha * nodes[i]
-    else:  # geometric, eq 8-10
-        e = x - nodes[0]
+    else:  # geometric, eq 8-10, in loops over the 4 components (no temporary arrays;
+        # the sums run in np.sum's order, from 0 upwards)
         basis = np.zeros((n, 4))
+        v = np.empty(4)
         for i in range(1, n + 1):
-            v = nodes[i] - nodes[0]
-            spacing = math.sqrt(np.sum(v * v))
+            ss = 0.0
+            for c in range(4):
+                v[c] = nodes[i, c] - nodes[0, c]
+                ss += v[c] * v[c]
+            spacing = math.sqrt(ss)
             if geom != GEOM_PROJECTION:
                 for b in range(i - 1):  # Gram-Schmidt against earlier directions
-                    v = v - np.sum(v * basis[b]) * basis[b]
-            length = math.sqrt(np.sum(v * v))
+                    dot = 0.0
+                    for c in range(4):
+                        dot += v[c] * basis[b, c]
+                    for c in range(4):
+                        v[c] = v[c] - dot * basis[b, c]
+            ss = 0.0
+            for c in range(4):
+                ss += v[c] * v[c]
+            length = math.sqrt(ss)
             if length > _EPS:
-                basis[i - 1] = v / length
-            t = np.sum(e * basis[i - 1])
+                for c in range(4):
+                    basis[i - 1, c] = v[c] / length
+            t = 0.0
+            for c in range(4):
+                t += (x[c] - nodes[0, c]) * basis[i - 1, c]
             if geom != GEOM_PROJECTION:
                 t = min(max(t, -0.5 * spacing), 0.5 * spacing)
-            out = out + t * basis[i - 1]
+            for c in range(4):
+                out[c] = out[c] + t * basis[i - 1, c]
     if normalize:
-        norm = math.sqrt(np.sum(out * out))
+        ss = 0.0
+        for c in range(4):
+            ss += out[c] * out[c]
+        norm = math.sqrt(ss)
         if norm > _EPS:
-            out = out / norm
+            for c in range(4):
+                out[c] = out[c] / norm
         else:
-            out = nodes[0] / max(math.sqrt(np.sum(nodes[0] * nodes[0])), _EPS)
+            ss = 0.0
+            for c in range(4):
+                ss += nodes[0, c] * nodes[0, c]
+            w0 = max(math.sqrt(ss), _EPS)
+            for c in range(4):
+                out[c] = nodes[0, c] / w0
     return out
 
 
@@ -371,20 +419,25 @@ def _wdot(wt, i, a0, a1, a2, a3):
 
 
 @numba.njit(cache=False)
-def _answer(wt, nb, x, v, vmin, method, n_nodes, literal, geom, normalize):
+def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normalize):
     """output.answer_one: the map's answer for one canonical unit ``x``, given
-    ``v[i] = |w_i|^2 - 2 w_i.x`` and its minimum ``vmin`` (from the winner scan).
-    ``wt (K, 5)`` weight rows with squared norms, ``nb (K, 8)`` grid neighbours."""
+    ``v[i] = |w_i|^2 - 2 w_i.x`` for the nodes ``cand[:m]`` and its minimum ``vmin``
+    (from the winner scan). ``cand[:m]`` holds every node that can be the winner; the
+    methods that rank more nodes than the winner's grid neighbours need all of them.
+    ``wt (K, WROW)`` weight rows with squared norms, ``nb (K, 8 + BALL)`` tables."""
     xx = x[0] * x[0] + x[1] * x[1] + x[2] * x[2] + x[3] * x[3]
     n = 0 if method == METHOD_DISCRETE else n_nodes
     if n == 0 or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL):
         # np.argmin of d2 = max(v + xx, 0), without the array: d2 is monotonic in v, so
-        # its minimum is max(vmin + xx, 0), and the first index reaching it is the
+        # its minimum is max(vmin + xx, 0), and the lowest index reaching it is the
         # argmin (rounding can tie nodes that v tells apart; argmin takes the first)
         dbest = max(vmin + xx, 0.0)
-        c0 = 0
-        while c0 < len(v) - 1 and max(v[c0] + xx, 0.0) != dbest:
-            c0 += 1
+        c0 = -1
+        for jj in range(m):
+            i = cand[jj]
+            if (c0 < 0 or i < c0) and max(v[i] + xx, 0.0) == dbest:
+                c0 = i
+        c0 = max(c0, 0)
         if n == 0:
             nodes = wt[c0 : c0 + 1, :4].copy()
             d = np.array([math.sqrt(dbest)])
@@ -392,28 +445,31 @@ def _answer(wt, nb, x, v, vmin, method, n_nodes, literal, geom, normalize):
         dc = np.empty(8)
         for i in range(8):
             c = nb[c0, i]
-            dc[i] = np.inf if c < 0 else max(v[c] + xx, 0.0)
+            dc[i] = (
+                np.inf
+                if c < 0
+                else max(wt[c, 4] - 2.0 * _wdot(wt, c, x[0], x[1], x[2], x[3]) + xx, 0.0)
+            )
         pick = _smallest(dc, n)
-        m = len(pick) + 1
-        nodes = np.empty((m, 4))
-        d = np.empty(m)
+        mm = len(pick) + 1
+        nodes = np.empty((mm, 4))
+        d = np.empty(mm)
         nodes[0] = wt[c0, :4]
         d[0] = math.sqrt(dbest)
-        for i in range(m - 1):
+        for i in range(mm - 1):
             c = nb[c0, pick[i]]
-            c = c0 if c < 0 else c
-            nodes[i + 1] = wt[c, :4]
-            d[i + 1] = math.sqrt(max(v[c] + xx, 0.0))
+            nodes[i + 1] = wt[c0 if c < 0 else c, :4]
+            d[i + 1] = math.sqrt(dc[pick[i]]) if c >= 0 else d[0]
         return _combine(nodes, d, x, method, literal, geom, normalize)
     k = wt.shape[0]
     d2 = np.empty(k)
     for i in range(k):
         d2[i] = max(v[i] + xx, 0.0)
     idx = _smallest(d2, n + 1)
-    m = len(idx)
-    nodes = np.empty((m, 4))
-    d = np.empty(m)
-    for i in range(m):
+    mm = len(idx)
+    nodes = np.empty((mm, 4))
+    d = np.empty(mm)
+    for i in range(mm):
         nodes[i] = wt[idx[i], :4]
         d[i] = math.sqrt(d2[idx[i]])
     return _combine(nodes, d, x, method, literal, geom, normalize)
@@ -455,20 +511,43 @@ def _som_correct(
         h = _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
         if h >= 0:
             return False, qw, qx, qy, qz, h
-    # one scan: v[i] = |w_i|^2 - 2 w_i.x serves the winner, the answer and the pruning
+    # v[i] = |w_i|^2 - 2 w_i.x serves the winner, the answer and the pruning. Around a
+    # hint h at distance dh from x, the winner is within dh of x, so within 2 dh of h:
+    # if that is inside h's ball, the ball's nodes are all the scan needs (exact).
     k = wt.shape[0]
     v = np.empty(k)
+    cand = np.empty(k, dtype=np.int64)
+    local = False
+    dh = 0.0
+    if 0 <= hint < k and (
+        method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
+    ):
+        dh = math.sqrt(max(wt[hint, 4] - 2.0 * _wdot(wt, hint, xw, xx, xy, xz) + 1.0, 0.0))
+        local = 2.0 * dh < wt[hint, W_R]
+    m = 0
+    if local:
+        for jj in range(BALL):
+            i = nb[hint, NB_BALL + jj]
+            if i < 0:
+                break
+            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            cand[m] = i
+            m += 1
+    else:
+        for i in range(k):
+            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            cand[i] = i
+        m = k
     best, win = np.inf, 0
-    for i in range(k):
-        vi = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
-        v[i] = vi
-        if vi < best:
-            best, win = vi, i
+    for jj in range(m):
+        i = cand[jj]
+        if v[i] < best or (v[i] == best and i < win):
+            best, win = v[i], i
     dmin = max(best + 1.0, 0.0)
     if mode != MODE_TARGET and dmin <= thr2:
         return False, qw, qx, qy, qz, win
     x = np.array([xw, xx, xy, xz])
-    target = _answer(wt, nb, x, v, best, method, n_nodes, literal, geom, normalize)
+    target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
     y = target if np.sum(x * target) >= 0.0 else -target
     if mode == MODE_BISECT:
         # A halving asks only whether some node lies within the threshold of a point p on
@@ -478,12 +557,18 @@ def _som_correct(
         chord = math.sqrt(max(np.sum((x - y) * (x - y)), 0.0))
         reach = min(math.sqrt(dmin) + 2.0 * chord, math.sqrt(thr2) + chord + 1e-9)
         r2 = reach * reach
-        near = np.empty(k, dtype=np.int64)
-        m = 0
-        for i in range(k):
+        if local and not reach + dh < wt[hint, W_R]:  # the ball is too small: scan all
+            for i in range(k):
+                v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+                cand[i] = i
+            m = k
+        near = np.empty(m, dtype=np.int64)
+        mn = 0
+        for jj in range(m):
+            i = cand[jj]
             if max(v[i] + 1.0, 0.0) <= r2:
-                near[m] = i
-                m += 1
+                near[mn] = i
+                mn += 1
         # the halvings in scalars (no temporary arrays in the loop)
         x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
         y0, y1, y2, y3 = y[0], y[1], y[2], y[3]
@@ -495,7 +580,7 @@ def _som_correct(
             pn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
             p0, p1, p2, p3 = p0 / pn, p1 / pn, p2 / pn, p3 / pn
             inside = False
-            for jj in range(m):
+            for jj in range(mn):
                 if _within(wt, near[jj], thr2, p0, p1, p2, p3):
                     inside = True
                     break
@@ -564,6 +649,35 @@ def _finite(a, b, c, d):
     return math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)
 
 
+@numba.njit(cache=False)
+def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
+    """The rest of :func:`_correct` for a joint its limiter moved: back from the map frame
+    (``ow..oz``) to the joint's, checks, velocity clipping, and the pending write into
+    ``scratch``; 0 or an error code. (Apart, so that the loop over the joints that stay
+    valid, most of them, stays small.)"""
+    ib, fb, ob = HEADER + j * NI, j * NF, j * SF
+    if not ipar[ib + I_IDENT]:
+        p0, p1, p2, p3 = fpar[fb + F_P], fpar[fb + F_P + 1], fpar[fb + F_P + 2], fpar[fb + F_P + 3]
+        a0, a1, a2, a3 = fpar[fb + F_A], fpar[fb + F_A + 1], fpar[fb + F_A + 2], fpar[fb + F_A + 3]
+        ow, ox, oy, oz = _mul(p0, p1, p2, p3, ow, ox, oy, oz)
+        ow, ox, oy, oz = _mul(ow, ox, oy, oz, a0, -a1, -a2, -a3)
+    if ow * w + ox * x + oy * y + oz * z < 0.0:
+        ow, ox, oy, oz = -ow, -ox, -oy, -oz
+    if not _finite(ow, ox, oy, oz):
+        return -(8 * j + ERR_NONFINITE_OUT)
+    if clip:
+        va = ipar[ib + I_VADR]
+        vx, vy, vz = qvel[r, va], qvel[r, va + 1], qvel[r, va + 2]
+        if not _finite(vx, vy, vz, 0.0):
+            return -(8 * j + ERR_NONFINITE_W)
+        cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)
+        scratch[r, ob + S_WOUT], scratch[r, ob + S_WOUT + 1] = cx, cy
+        scratch[r, ob + S_WOUT + 2] = cz
+    scratch[r, ob + S_OUT], scratch[r, ob + S_OUT + 1] = ow, ox
+    scratch[r, ob + S_OUT + 2], scratch[r, ob + S_OUT + 3] = oy, oz
+    return 0
+
+
 @numba.njit(cache=False, inline="always")
 def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
     """Check and correct every joint of one simulation into ``scratch``/``state``
@@ -572,7 +686,7 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
     nj, clip = ipar[0], ipar[1]
     moved = 0
     for j in range(nj):
-        ib, fb, sb, ob = HEADER + j * NI, j * NF, j * SI, j * SF
+        ib, fb, sb = HEADER + j * NI, j * NF, j * SI
         state[r, sb + S_MOVED] = 0
         qa = ipar[ib + I_QADR]
         # attach._checked_joint_quat
@@ -616,23 +730,9 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
             state[r, sb + S_HINT] = hint
         if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
             continue
-        if not ident:
-            ow, ox, oy, oz = _mul(p0, p1, p2, p3, ow, ox, oy, oz)
-            ow, ox, oy, oz = _mul(ow, ox, oy, oz, a0, -a1, -a2, -a3)
-        if ow * w + ox * x + oy * y + oz * z < 0.0:
-            ow, ox, oy, oz = -ow, -ox, -oy, -oz
-        if not _finite(ow, ox, oy, oz):
-            return -(8 * j + ERR_NONFINITE_OUT)
-        if clip:
-            va = ipar[ib + I_VADR]
-            vx, vy, vz = qvel[r, va], qvel[r, va + 1], qvel[r, va + 2]
-            if not _finite(vx, vy, vz, 0.0):
-                return -(8 * j + ERR_NONFINITE_W)
-            cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)
-            scratch[r, ob + S_WOUT], scratch[r, ob + S_WOUT + 1] = cx, cy
-            scratch[r, ob + S_WOUT + 2] = cz
-        scratch[r, ob + S_OUT], scratch[r, ob + S_OUT + 1] = ow, ox
-        scratch[r, ob + S_OUT + 2], scratch[r, ob + S_OUT + 3] = oy, oz
+        code = _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip)
+        if code < 0:
+            return code
         state[r, sb + S_MOVED] = 1
         moved += 1
     return moved
@@ -749,7 +849,7 @@ def params_at(desc):
     fpar = numba.carray(as_pointer(desc[D_FPAR], numba.float64), desc[D_NF])
     ipar = numba.carray(as_pointer(desc[D_IPAR], numba.int64), desc[D_NI])
     wts = numba.carray(as_pointer(desc[D_WTS], numba.float64), (desc[D_NW], WROW))
-    nbs = numba.carray(as_pointer(desc[D_NBS], numba.int64), (desc[D_NW], 8))
+    nbs = numba.carray(as_pointer(desc[D_NBS], numba.int64), (desc[D_NW], NB_BALL + BALL))
     return fpar, ipar, wts, nbs
 
 

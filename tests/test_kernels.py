@@ -354,3 +354,78 @@ def test_batch_kernel_equals_python_batch():
     bad[1, :4] = np.nan
     with pytest.raises(JointLimitError, match=r"simulations \[1\]"):
         JointLimits(model, jl.SwingCone(45.0), engine="numba").apply_batch(bad)
+
+
+def _near_rim(rng, n: int, model) -> np.ndarray:
+    """Shoulder states with swings of 35-55 degrees (the maps' rim is at 45) and random
+    twist, in qpos rows."""
+    jl = jointlimit
+    phi = rng.uniform(0.0, 2.0 * np.pi, n)
+    axis = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], axis=-1)
+    swing = jl.quaternion.from_axis_angle(axis, np.radians(rng.uniform(35.0, 55.0, n)))
+    twist = jl.quaternion.from_axis_angle([0.0, 0.0, 1.0], rng.uniform(-1.0, 1.0, n))
+    qpos = np.tile(model.qpos0, (n, 1))
+    qpos[:, :4] = jl.quaternion.multiply(swing, twist)
+    return qpos
+
+
+@pytest.mark.parametrize(
+    "name",
+    [
+        "geometric-topological/bisect/free",
+        "geometric-topological/threshold/zero",
+        "weighted-normalized/bisect/zero",
+        "discrete/threshold/free",
+    ],
+)
+def test_hints_change_nothing(arm, som, name):
+    """The node hints only shortcut the search: with no hints (full scans), with random
+    (even out-of-range) hints and with the hints a call on nearby states left (the
+    validity shortcut and the winner search within the hint's ball), every output is
+    the same bit for bit."""
+    from jointlimit import kernels as k
+
+    limits = JointLimits(arm, _limiter(som, name), engine="numba")
+    params = limits._kernel_params
+    rng = np.random.default_rng(zlib.crc32(name.encode()))
+    qpos = _near_rim(rng, 400, arm)
+    qvel = rng.normal(size=(400, arm.nv))
+    nodes = len(params[2])
+    outs = []
+    for hints in ("none", "random", "left"):
+        state, scratch = k.new_state(params[1], len(qpos))
+        if hints == "random":
+            state[:, k.S_HINT :: k.SI] = rng.integers(-3, nodes + 3, size=(len(qpos), 1))
+        elif hints == "left":  # from a call on states 0-1 degree away: the local search
+            nudge = jointlimit.quaternion.from_axis_angle(
+                rng.normal(size=(len(qpos), 3)), np.radians(rng.uniform(0, 1, len(qpos)))
+            )
+            near = qpos.copy()
+            near[:, :4] = jointlimit.quaternion.multiply(qpos[:, :4], nudge)
+            k.apply_batch_kernel(near, qvel.copy(), *params, state, scratch)
+        q, v = qpos.copy(), qvel.copy()
+        assert k.apply_batch_kernel(q, v, *params, state, scratch) == (0, 0)
+        outs.append((q, v, state[:, k.S_MOVED :: k.SI].copy()))
+    moved = outs[0][2]
+    assert moved.any() and not moved.all()
+    for q, v, m in outs[1:]:
+        np.testing.assert_array_equal(m, moved)
+        np.testing.assert_array_equal(q, outs[0][0])
+        np.testing.assert_array_equal(v, outs[0][1])
+
+
+def test_batch_error_writes_nothing(arm):
+    limits = JointLimits(arm, SwingCone(30.0, twist="free"), engine="numba")
+    rng = np.random.default_rng(4)
+    qpos = _near_rim(rng, 50, arm)
+    qvel = rng.normal(size=(50, arm.nv))
+    qvel[37, :3] = np.inf  # a joint that needs correcting, with a bad velocity
+    qpos[37, :4] = [0.5, 0.5, 0.5, 0.5]
+    before = qpos.copy(), qvel.copy()
+    with pytest.raises(JointLimitError, match="simulation 37: non-finite angular velocity"):
+        limits.apply_batch(qpos, qvel)
+    np.testing.assert_array_equal(qpos, before[0])
+    np.testing.assert_array_equal(qvel, before[1])
+    assert limits.corrections == 0
+    qvel[37, :3] = 0.0
+    assert limits.apply_batch(qpos, qvel).sum() > 10  # the others did need correcting
