@@ -11,6 +11,8 @@ corrects the joints' orientations in an ``MjData``, in one of two ways:
   dispatcher on ``mujoco.set_mjcb_control`` that serves every attached model, calls a
   previously installed callback after the correction, corrects once per step under
   RK4 too, and restores the previous callback when the last attachment ends.
+  ``attached(compiled=True)`` installs a C callback instead (:mod:`jointlimit.ccallback`):
+  the same corrections without a Python call per step.
 
 Frames
 ------

@@ -25,7 +25,10 @@ Semantics (the Python dispatcher's, except for errors)
 ------------------------------------------------------
 * it corrects at every call, and under RK4 only at the first of a step's four calls
   (the next three come at ``t + h/2, t + h/2, t + h``); the integrator and timestep
-  are read from the model at each call;
+  are read from the model at each call. The RK4 bookkeeping is per model and assumes
+  that one thread at a time steps that model's data (``mj_step`` in a loop, with any
+  number of ``MjData``); ``mujoco.rollout`` on several threads is served correctly
+  with the other integrators, not with RK4;
 * a step whose state fails a check (a non-finite or zero quaternion, a non-finite
   velocity) is left untouched, the first such failure is recorded, and
   :meth:`JointLimits.attached` raises it as :class:`JointLimitError` when its block

@@ -42,8 +42,10 @@ hint, bit for bit (the threshold test is monotonic in the rounding). ``scratch``
 :func:`apply_batch_kernel` gives every simulation its own ``state`` and ``scratch``
 rows, and writes nothing unless every simulation passed its checks.
 
-The kernels compile lazily on the first call (``cache=False``: numba's on-disk cache
-warns when it cannot write, and the test suite turns warnings into errors).
+The kernels compile lazily on the first call and numba caches the machine code on disk
+(``cache=True``: in the package's ``__pycache__``, or numba's user-wide cache directory
+when that is not writable), so only the first process pays the ~10 s: later ones load
+the kernels in ~0.2 s.
 """
 
 from __future__ import annotations
@@ -52,6 +54,7 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -218,7 +221,7 @@ def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------ quaternion helpers
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _mul(aw, ax, ay, az, bw, bx, by, bz):
     """quaternion.mul_floats"""
     return (
@@ -229,7 +232,7 @@ def _mul(aw, ax, ay, az, bw, bx, by, bz):
     )
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _rotate(w, x, y, z, vx, vy, vz):
     """quaternion.rotate_floats"""
     tx = y * vz - z * vy + w * vx
@@ -242,13 +245,13 @@ def _rotate(w, x, y, z, vx, vy, vz):
     )
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _negative_key(w, x, y, z):
     """True where quaternion.canonical flips the sign (first non-zero entry < 0)."""
     return w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0)))))
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _swing_twist(w, x, y, z, ax, ay, az):
     """quaternion.swing_twist_floats: ``(swing, twist)``, both canonical."""
     if _negative_key(w, x, y, z):
@@ -268,7 +271,7 @@ def _swing_twist(w, x, y, z, ax, ay, az):
 
 
 # ------------------------------------------------------------------------- the cone
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _cone_project(w0, x0, y0, z0, ax, ay, az, free, h, ch, sh, tol):
     """SwingCone._project_one: ``(moved, w, x, y, z)``; moved False means "valid, leave
     the input alone" (the Python version returns the input array unchanged)."""
@@ -312,7 +315,7 @@ def _cone_project(w0, x0, y0, z0, ax, ay, az, free, h, ch, sh, tol):
 
 
 # -------------------------------------------------------------------------- the maps
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _smallest(vals, k):
     """output._smallest for one row: indices of the ``k`` smallest values, smallest
     first (ties: lower index first)."""
@@ -336,7 +339,7 @@ def _smallest(vals, k):
     return idx
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _combine(nodes, d, x, method, literal, geom, normalize):
     """output._combine for one input: ``nodes (n + 1, 4)`` winner first, distances
     ``d (n + 1,)``, input ``x (4,)``."""
@@ -410,7 +413,7 @@ def _combine(nodes, d, x, method, literal, geom, normalize):
     return out
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _wdot(wt, i, a0, a1, a2, a3):
     """``w_i . a`` for weight row ``i``, summed as NumPy's matrix-vector product
     (``w @ x``, OpenBLAS) sums four terms, so that distances agree to the last bit where
@@ -418,7 +421,7 @@ def _wdot(wt, i, a0, a1, a2, a3):
     return (wt[i, 0] * a0 + wt[i, 2] * a2) + (wt[i, 1] * a1 + wt[i, 3] * a3)
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normalize):
     """output.answer_one: the map's answer for one canonical unit ``x``, given
     ``v[i] = |w_i|^2 - 2 w_i.x`` for the nodes ``cand[:m]`` and its minimum ``vmin``
@@ -475,14 +478,14 @@ def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normali
     return _combine(nodes, d, x, method, literal, geom, normalize)
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _within(wt, i, thr2, xw, xx, xy, xz):
     """Node ``i`` within the threshold of ``x``, computed as the winner scan computes it
     (so that a hit here means the scan's minimum passes the same test)."""
     return max(wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz) + 1.0, 0.0) <= thr2
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
     """A node within the threshold among the hint and its grid neighbours, or -1."""
     if hint < 0 or hint >= wt.shape[0]:
@@ -496,7 +499,7 @@ def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
     return -1
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _som_correct(
     qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
 ):
@@ -595,7 +598,7 @@ def _som_correct(
     return True, y[0], y[1], y[2], y[3], win
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     """SOMLimiter.correct of one quaternion (twist zero: _correct_one; twist free:
     _correct_free_one): ``(moved, w, x, y, z, hint)``."""
@@ -623,7 +626,7 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
 
 
 # ------------------------------------------------------------------------ one step
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _clip_velocity(fpar, fb, holds, qw, qx, qy, qz, vx, vy, vz):
     """JointLimit.clip_velocity_one."""
     dx, dy, dz = _rotate(qw, qx, qy, qz, fpar[fb + F_L], fpar[fb + F_L + 1], fpar[fb + F_L + 2])
@@ -644,12 +647,12 @@ def _clip_velocity(fpar, fb, holds, qw, qx, qy, qz, vx, vy, vz):
     return _rotate(qw, -qx, -qy, -qz, wx, wy, wz)
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _finite(a, b, c, d):
     return math.isfinite(a) and math.isfinite(b) and math.isfinite(c) and math.isfinite(d)
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
     """The rest of :func:`_correct` for a joint its limiter moved: back from the map frame
     (``ow..oz``) to the joint's, checks, velocity clipping, and the pending write into
@@ -678,7 +681,7 @@ def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
     return 0
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
     """Check and correct every joint of one simulation into ``scratch``/``state``
     without writing ``qpos``/``qvel``: the number of joints to write, or
@@ -738,7 +741,7 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
     return moved
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def _write(qpos, qvel, r, ipar, state, scratch):
     """Write the corrections :func:`_correct` left in ``scratch``."""
     nj, clip = ipar[0], ipar[1]
@@ -755,7 +758,7 @@ def _write(qpos, qvel, r, ipar, state, scratch):
             qpos[r, qa + i] = scratch[r, ob + S_OUT + i]
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
     """JointLimits.apply for one simulation (without ``forward``): the number of joints
     corrected, or ``-(8 * joint + code)`` for the first joint that fails (nothing is
@@ -771,7 +774,44 @@ def apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
     return moved
 
 
-@numba.njit(cache=False)
+@intrinsic
+def _prefetch(typingctx, arr, i, j):
+    """Hint the CPU to fetch ``arr[i, j]``'s cache line (LLVM's prefetch; no effect on
+    results)."""
+    sig = types.void(arr, i, j)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
+        i8p, i32 = ir.IntType(8).as_pointer(), ir.IntType(32)
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i32, i32, i32])
+        fn = cgutils.get_or_insert_function(builder.module, fnty, "llvm.prefetch.p0")
+        builder.call(fn, [builder.bitcast(ptr, i8p), i32(0), i32(3), i32(1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _prefetch_sim(qpos, ipar, wts, nbs, state, s):
+    """Prefetch what simulation ``s`` will read first: its joints' qpos and, for a map,
+    the hint's weight row and neighbour table. MuJoCo's step between two corrections
+    evicts them, and the hints point all over the map."""
+    for j in range(ipar[0]):
+        ib = HEADER + j * NI
+        _prefetch(qpos, s, ipar[ib + I_QADR])
+        if ipar[ib + I_KIND] != KIND_CONE:
+            h = state[s, j * SI + S_HINT]
+            if 0 <= h < ipar[ib + I_K]:
+                _prefetch(wts, ipar[ib + I_WOFF] + h, 0)
+                _prefetch(nbs, ipar[ib + I_WOFF] + h, 0)
+
+
+_AHEAD = 4  # simulations prefetched ahead
+
+
+@numba.njit(cache=True)
 def apply_batch_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
     """:func:`apply_kernel` over the rows of ``(nsim, nq)`` / ``(nsim, nv)`` states, each
     simulation with its row of ``state``/``scratch`` (:func:`new_state` with ``nsim``).
@@ -781,7 +821,11 @@ def apply_batch_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch):
     One thread: numba's parallel loop measured slower here, its threads competing with
     the idle-spinning ones of ``mujoco.batch`` for the cores."""
     nsim = qpos.shape[0]
+    for s in range(min(_AHEAD, nsim)):
+        _prefetch_sim(qpos, ipar, wts, nbs, state, s)
     for s in range(nsim):
+        if s + _AHEAD < nsim:
+            _prefetch_sim(qpos, ipar, wts, nbs, state, s + _AHEAD)
         code = _correct(qpos, qvel, s, fpar, ipar, wts, nbs, state, scratch)
         if code < 0:
             return s + 1, code
@@ -843,7 +887,7 @@ def address(typingctx, p):
     return sig, codegen
 
 
-@numba.njit(cache=False, inline="always")
+@numba.njit(cache=True, inline="always")
 def params_at(desc):
     """``(fpar, ipar, wts, nbs)`` of a descriptor, as arrays over the same memory."""
     fpar = numba.carray(as_pointer(desc[D_FPAR], numba.float64), desc[D_NF])
@@ -853,7 +897,7 @@ def params_at(desc):
     return fpar, ipar, wts, nbs
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)
 def apply_ptrs(desc_addr, qpos_addr, qvel_addr):
     """:func:`apply_kernel` on the arrays of the descriptor at ``desc_addr`` and the
     ``qpos``/``qvel`` at those addresses (an ``MjData``'s)."""

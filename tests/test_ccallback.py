@@ -136,10 +136,17 @@ def test_two_models_at_once(arm, som):
 
 
 def test_models_compile_while_installed(arm):
-    limits = JointLimits(arm, SwingCone(45.0))
+    limits = JointLimits(arm, SwingCone(30.0))
+    d = mujoco.MjData(arm)
+    d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # far outside
     with limits.attached(compiled=True):
         m = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)  # fails with a Python callback
         assert m.nq == 8
+        with jointlimit.attach.compiling():  # harmless here, and restores the callback
+            mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+        mujoco.mj_forward(arm, d)
+    assert limits.corrections == 1
+    assert float(limits.joints[0].swing_deg(d.qpos[:4])) == pytest.approx(30.0, abs=1e-6)
 
 
 def test_rollout_threads_equal_sequential(arm):
