@@ -1,20 +1,31 @@
-"""Many arms at once: ``mujoco.batch`` stepping with vectorised correction.
+"""Many arms at once: ``mujoco.batch`` stepping with limited shoulders.
 
 1024 copies of the shipped arm under seeded random torques are stepped together by
-``mujoco.batch.Batch``; between steps ``JointLimits.apply_batch`` corrects every
-shoulder on the live ``bind('qpos')``/``bind('qvel')`` arrays. The baseline is the same
-loop without correction (its arms swing free, so its MuJoCo steps differ a little from
-the limited ones'); each line also gives the share of the wall time spent inside
-``apply_batch``. OpenBLAS runs single-threaded (``OPENBLAS_NUM_THREADS=1``,
-set here before NumPy loads): its threads fight MuJoCo's for the two cores, which
-measured 3-10x slower (``../shared/docs/mujoco.md``).
+``mujoco.batch.Batch`` (``persistent=True``), with the limiter applied two ways:
 
-    python benchmarks/batch.py [--nsim 1024] [--steps 200] [--nthread 2] [--json]
+* ``cone``, ``som_geometric``: between steps ``JointLimits.apply_batch`` corrects every
+  shoulder on the live ``bind('qpos')``/``bind('qvel')`` arrays (vectorised correction,
+  on the calling thread); each line also gives the share of the wall time spent inside
+  ``apply_batch``;
+* ``*/compiled``: ``attached(compiled=True)`` with ``batch.set_models(model)``, so that
+  the batch's own threads call the C callback inside every simulation's step.
+
+The baseline ``none`` is the same loop without correction; ``none/set_models`` adds
+``set_models`` alone (the batch then reads the caller's model), the fair baseline of the
+compiled rows. Ratios are each round's rate over that round's ``none``, median over
+rounds. Even an idle gap between two ``batch.step()`` calls slows the next steps (a
+200 us busy-wait there measured 5-15%: MuJoCo's pool threads go idle), so some of an
+explicit correction's cost is paid inside MuJoCo's steps. OpenBLAS runs single-threaded
+(``OPENBLAS_NUM_THREADS=1``, set here before NumPy loads): its threads fight MuJoCo's for
+the two cores, which measured 3-10x slower (``../shared/docs/mujoco.md``).
+
+    python benchmarks/batch.py [--nsim 1024] [--steps 400] [--nthread 2] [--repeats 7] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -33,30 +44,36 @@ from jointlimit.maps import default_map_path, load_map, models_dir  # noqa: E402
 from jointlimit.output import OutputSpec  # noqa: E402
 
 
-def run(model, limits, nsim: int, steps: int, nthread: int, torques) -> tuple[float, float]:
-    """``(sim-steps per second, seconds spent in apply_batch)`` of one run."""
+def run(model, case, nsim: int, steps: int, nthread: int, torques) -> tuple[float, float]:
+    """``(sim-steps per second, share of the time spent in apply_batch)`` of one run.
+    ``case``: ``(JointLimits or None, mode)``, mode ``"explicit"`` (apply_batch between
+    steps) or ``"compiled"`` (the C callback inside the batch's own threads)."""
+    limits, mode = case
     batch = mujoco.batch.Batch(model, nsim, nthread=nthread, persistent=True)
+    if mode in ("compiled", "set_models"):
+        batch.set_models(model)  # the simulations run on `model`, which the callback knows
     qpos, qvel = batch.bind("qpos"), batch.bind("qvel")
     qfrc = batch.bind("qfrc_applied")
     inside = 0.0
-    t0 = time.perf_counter()
-    for k in range(steps):
-        qfrc[:, :3] = torques[k // 20]
-        batch.step()
-        if limits is not None:
-            t1 = time.perf_counter()
-            limits.apply_batch(qpos, qvel)
-            inside += time.perf_counter() - t1
-    total = time.perf_counter() - t0
+    with limits.attached(compiled=True) if mode == "compiled" else contextlib.nullcontext():
+        t0 = time.perf_counter()
+        for k in range(steps):
+            qfrc[:, :3] = torques[k // 20]
+            batch.step()
+            if limits is not None and mode == "explicit":
+                t1 = time.perf_counter()
+                limits.apply_batch(qpos, qvel)
+                inside += time.perf_counter() - t1
+        total = time.perf_counter() - t0
     return nsim * steps / total, inside / total
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--nsim", type=int, default=1024)
-    ap.add_argument("--steps", type=int, default=200)
+    ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--nthread", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -64,39 +81,56 @@ def main() -> None:
     rng = np.random.default_rng(0)
     torques = rng.uniform(-40, 40, size=(args.steps // 20 + 1, args.nsim, 3))
     som = load_map(default_map_path())
+    cone = JointLimits(model, SwingCone(45.0, twist="free"))
+    som_geometric = JointLimits(
+        model, SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect", twist="free")
+    )
     cases = {
-        "none": None,
-        "cone": JointLimits(model, SwingCone(45.0, twist="free")),
-        "som_geometric": JointLimits(
-            model, SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect", twist="free")
-        ),
+        "none": (None, "explicit"),
+        "cone": (cone, "explicit"),
+        "som_geometric": (som_geometric, "explicit"),
+        "none/set_models": (None, "set_models"),
+        "cone/compiled": (cone, "compiled"),
+        "som_geometric/compiled": (som_geometric, "compiled"),
     }
-    for limits in cases.values():  # warm-up (and JIT)
-        run(model, limits, args.nsim, 10, args.nthread, torques)
-    # rounds over all cases, so that a slow spell of the machine hits every case alike
+    for case in cases.values():  # warm-up (and JIT)
+        run(model, case, args.nsim, 10, args.nthread, torques)
+    # Rounds over all cases, the order rotated each round; each round's limited rates are
+    # divided by that round's unlimited one, so a slow spell of the shared machine
+    # (other jobs) shifts a round's cases together instead of one case alone.
+    names = list(cases)
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name in cases}
-    for _ in range(args.repeats):
-        for name, limits in cases.items():
-            samples[name].append(run(model, limits, args.nsim, args.steps, args.nthread, torques))
+    per_round: list[dict[str, float]] = []
+    for r in range(args.repeats):
+        order = names[r % len(names) :] + names[: r % len(names)]
+        got = {
+            name: run(model, cases[name], args.nsim, args.steps, args.nthread, torques)
+            for name in order
+        }
+        for name, v in got.items():
+            samples[name].append(v)
+        per_round.append({name: got[name][0] / got["none"][0] for name in names})
     rates = {name: statistics.median(r for r, _ in v) for name, v in samples.items()}
     share = {name: statistics.median(f for _, f in v) for name, v in samples.items()}
-    base = rates["none"]
+    ratios = {name: statistics.median(p[name] for p in per_round) for name in names}
     result = {
         "nsim": args.nsim,
         "steps": args.steps,
         "nthread": args.nthread,
         "steps_per_s": rates,
-        "ratios": {k: v / base for k, v in rates.items()},
-        "limiter_cost_fraction": {k: 1.0 - v / base for k, v in rates.items()},
+        "ratios": ratios,
+        "limiter_cost_fraction": {k: 1.0 - v for k, v in ratios.items()},
         "apply_batch_time_fraction": share,
+        "ratios_per_round": per_round,
         "machine": machine(),
     }
     lines = [
-        f"{args.nsim} arms, {args.steps} steps, {args.nthread} threads, median of {args.repeats}:"
+        f"{args.nsim} arms, {args.steps} steps, {args.nthread} threads, median of "
+        f"{args.repeats} rounds (ratios: median of each round's ratio):"
     ]
     lines += [
-        f"  {k:15s} {v:12.0f} sim-steps/s   {v / base:6.1%} of none"
-        f"   ({share[k]:5.1%} of the time in apply_batch)"
+        f"  {k:24s} {v:10.0f} sim-steps/s  {ratios[k]:6.1%} of none"
+        + (f"  ({share[k]:5.1%} of the time in apply_batch)" if share[k] else "")
         for k, v in rates.items()
     ]
     emit(result, args.json, lines)

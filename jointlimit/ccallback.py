@@ -9,10 +9,17 @@ with :func:`jointlimit.kernels.apply_kernel`, the kernel of the explicit numba e
 How it finds things
 -------------------
 * **Which limits**: a registry (one int64 row per attached :class:`JointLimits`, at most
-  :data:`MAX_ATTACHED`) holds the ``mjModel`` address and the addresses and sizes of the
-  kernel's parameter and state arrays. The callback compares the model pointer it gets
-  with each row. The arrays stay owned by their ``JointLimits``, which the registry keeps
-  alive while attached.
+  :data:`MAX_ATTACHED`) holds the ``mjModel`` address and the address of the limits'
+  :func:`jointlimit.kernels.descriptor` (its parameter arrays). The callback compares
+  the model pointer it gets with each row. The arrays stay owned by their
+  ``JointLimits``, which the registry keeps alive while attached. ``mujoco.batch`` runs
+  its simulations on a copy of the model unless told ``batch.set_models(model)``; with
+  that, the batch's threads call this callback inside every simulation's step.
+* **Per-MjData state**: each call keeps its pending writes on its own stack (MuJoCo's
+  threads may call at once: ``mujoco.rollout``, ``mujoco.batch``), and the map-node
+  hints of an ``MjData`` live in the row of a :data:`HINT_ROWS`-row table that its
+  address hashes to; two MjData sharing a row only cost each other map scans, never a
+  different result.
 * **Where qpos is**: the byte offsets of ``qpos``, ``qvel`` and ``time`` in ``mjData``
   and of ``opt.timestep`` / ``opt.integrator`` in ``mjModel`` come from MuJoCo's own
   struct descriptions (``mujoco.introspect``), laid out with ctypes, and are checked
@@ -63,7 +70,12 @@ MAX_ATTACHED = 16
 R_MODEL, R_DESC = 0, 1  # mjModel address; the JointLimits' kernels.descriptor address
 R_LAST_D, R_PENDING, R_T0 = 2, 3, 4  # RK4 stage tracking (R_T0 holds float bits)
 R_COUNT, R_ERR, R_ERR_T = 5, 6, 7  # corrections; first error code and its time (bits)
-NR = 8
+R_HINTS = 8  # address of the JointLimits' per-MjData hint table (HINT_ROWS rows)
+NR = 16  # (a row per cache line: the rows of two models never share one)
+
+#: Rows of the per-MjData hint tables: an MjData's hints live in the row its address
+#: hashes to (two MjData sharing a row only cost each other map scans).
+HINT_ROWS = 8192
 
 _RK4 = int(mujoco.mjtIntegrator.mjINT_RK4)
 
@@ -212,6 +224,59 @@ def _float_to_bits(typingctx, x):
     return sig, codegen
 
 
+# Pending writes of up to 64 joints live on the callback's stack: a heap allocation per
+# call (numba's allocator, shared by MuJoCo's threads) measured slower than the step.
+_STACK_NS = 64 * kernels.SI
+_STACK_NSC = 64 * kernels.SF
+
+
+def _stack_buffer(ty):
+    @intrinsic
+    def stack(typingctx, n):
+        """A pointer to ``n`` (a literal) elements in the calling function's frame."""
+        if not isinstance(n, types.IntegerLiteral):
+            return None
+        sig = types.CPointer(ty)(n)
+
+        def codegen(context, builder, signature, args):
+            lty = context.get_value_type(ty)
+            return cgutils.alloca_once(builder, lty, size=n.literal_value)
+
+        return sig, codegen
+
+    return stack
+
+
+_stack_i64 = _stack_buffer(types.int64)
+_stack_f64 = _stack_buffer(types.float64)
+
+
+@numba.njit(cache=False, inline="always")
+def _hash_row(addr):
+    """A well-mixed row of the hint table for an address (MjData are allocated at
+    regular spacings, which a plain modulus would fold onto few rows)."""
+    h = addr >> 4
+    h = ((h >> 16) ^ h) * 0x45D9F3B
+    h = ((h >> 16) ^ h) * 0x45D9F3B
+    h = (h >> 16) ^ h
+    return h & (HINT_ROWS - 1)
+
+
+@intrinsic
+def _atomic_add(typingctx, arr, i, j, v):
+    """``arr[i, j] += v`` atomically (MuJoCo's threads may count at once)."""
+    sig = types.void(arr, i, j, v)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
+        builder.atomic_rmw("add", ptr, args[3], "monotonic")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 class _Compiled:
     """The registry and the cfunc (built on first use: numba compiles it, ~seconds)."""
 
@@ -219,6 +284,7 @@ class _Compiled:
         off = layout()
         self.registry = np.zeros((MAX_ATTACHED, NR), dtype=np.int64)
         self.limits: list = [None] * MAX_ATTACHED
+        self.tables: list = [None] * MAX_ATTACHED
         self.installed = False
         reg_addr = self.registry.ctypes.data
         o_qpos, o_qvel, o_time = off["qpos"], off["qvel"], off["time"]
@@ -255,15 +321,23 @@ class _Compiled:
                 # threads at once (rollout). The hints are shared: a stale one only costs
                 # a scan of the map.
                 ns = desc[kernels.D_NS]
-                hints = numba.carray(as_pointer(desc[kernels.D_STATE], numba.int64), (1, ns))
-                state = hints.copy()
-                scratch = np.empty((1, desc[kernels.D_NSC]))
+                table = numba.carray(as_pointer(reg[r, R_HINTS], numba.int64), (HINT_ROWS, ns))
+                hints = table[_hash_row(daddr) : _hash_row(daddr) + 1]
+                nsc = desc[kernels.D_NSC]
+                if ns <= _STACK_NS and nsc <= _STACK_NSC:  # on this call's stack
+                    state = numba.carray(_stack_i64(_STACK_NS), (1, ns))
+                    scratch = numba.carray(_stack_f64(_STACK_NSC), (1, nsc))
+                else:
+                    state = np.empty((1, ns), dtype=np.int64)
+                    scratch = np.empty((1, nsc))
+                state[0, :] = hints[0, :]
                 moved = apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
                 for i in range(kernels.S_HINT, ns, kernels.SI):
-                    hints[0, i] = state[0, i]
-                if moved >= 0:
-                    reg[r, R_COUNT] += moved
-                elif reg[r, R_ERR] == 0:
+                    if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
+                        hints[0, i] = state[0, i]
+                if moved > 0:
+                    _atomic_add(reg, r, R_COUNT, moved)
+                elif moved < 0 and reg[r, R_ERR] == 0:
                     reg[r, R_ERR] = -moved
                     reg[r, R_ERR_T] = _float_to_bits(t)
                 return
@@ -290,8 +364,11 @@ class _Compiled:
         if not free:
             raise RuntimeError(f"the compiled callback serves at most {MAX_ATTACHED} models")
         r = free[0]
+        hints = np.full((HINT_ROWS, limits._state[0].shape[1]), -1, dtype=np.int64)
+        self.tables[r] = hints  # alive while registered
         self.registry[r, :] = 0
         self.registry[r, R_DESC] = limits._descriptor_addr
+        self.registry[r, R_HINTS] = hints.ctypes.data
         self.registry[r, R_MODEL] = key  # last: the row goes live with it
         self.limits[r] = limits
         if not self.installed:
@@ -305,6 +382,7 @@ class _Compiled:
         row = self.registry[r].copy()
         self.registry[r, :] = 0
         self.limits[r] = None
+        self.tables[r] = None
         if all(x is None for x in self.limits) and self.installed:
             mujoco.set_mjcb_control(None)
             self.installed = False

@@ -98,8 +98,8 @@ _GEOMS = {"topological": GEOM_TOPOLOGICAL, "bounded": GEOM_BOUNDED, "projection"
 HEADER = 2
 I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
 I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
-I_WOFF, I_K = 12, 13
-NI = 14
+I_WOFF, I_K, I_COLS = 12, 13, 14  # I_COLS: the map's grid columns (0: no grid)
+NI = 15
 # fpar: per-joint blocks, then weights
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
@@ -188,6 +188,8 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             ipar[ib + I_GEOM] = _GEOMS[spec.geometric]
             ipar[ib + I_NORMALIZE] = int(spec.normalize)
             ipar[ib + I_WOFF], ipar[ib + I_K] = maps[id(lim)]
+            grid = lim.som.rows * lim.som.cols == ipar[ib + I_K]
+            ipar[ib + I_COLS] = lim.som.cols if grid else 0
             fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim._axis_f
             if lim.threshold is not None:
                 fpar[fb + F_THR2] = lim.threshold * lim.threshold
@@ -802,10 +804,17 @@ def _prefetch_sim(qpos, ipar, wts, nbs, state, s):
         ib = HEADER + j * NI
         _prefetch(qpos, s, ipar[ib + I_QADR])
         if ipar[ib + I_KIND] != KIND_CONE:
-            h = state[s, j * SI + S_HINT]
-            if 0 <= h < ipar[ib + I_K]:
-                _prefetch(wts, ipar[ib + I_WOFF] + h, 0)
-                _prefetch(nbs, ipar[ib + I_WOFF] + h, 0)
+            h, k, off = state[s, j * SI + S_HINT], ipar[ib + I_K], ipar[ib + I_WOFF]
+            if 0 <= h < k:
+                _prefetch(wts, off + h, 0)
+                _prefetch(nbs, off + h, 0)
+                # the grid neighbours (row-major: h +- 1, h +- cols), which the hint
+                # test reads when the hint itself fails (one step in six)
+                cols = ipar[ib + I_COLS]
+                if cols > 0:
+                    for c in (h - cols - 1, h - cols + 1, h - 1, h + 1, h + cols - 1, h + cols + 1):
+                        if 0 <= c < k:
+                            _prefetch(wts, off + c, 0)
 
 
 _AHEAD = 4  # simulations prefetched ahead

@@ -11,6 +11,7 @@ from __future__ import annotations
 import ctypes
 
 import mujoco
+import mujoco.batch
 import mujoco.rollout
 import numpy as np
 import pytest
@@ -214,3 +215,33 @@ def test_refusals(arm):
         with pytest.raises(RuntimeError, match="compiled callback is installed"):
             with JointLimits(two, SwingCone(45.0)).attached():
                 pass
+
+
+def test_batch_threads_equal_sequential(arm, som):
+    """mujoco.batch on two threads, running on the caller's model (set_models), calls the
+    compiled callback inside each simulation's step: every simulation equals its own
+    sequential run, with the per-MjData hints in use."""
+    nsim, steps = 12, 300
+    rng = np.random.default_rng(8)
+    torques = rng.uniform(-40.0, 40.0, size=(steps // 25 + 1, nsim, 3))
+    limits = JointLimits(arm, SOMLimiter(som, OutputSpec("geometric", 2), twist="free"))
+    batch = mujoco.batch.Batch(arm, nsim, nthread=2, persistent=True)
+    batch.set_models(arm)
+    qfrc = batch.bind("qfrc_applied")
+    with limits.attached(compiled=True):
+        for k in range(steps):
+            qfrc[:, :3] = torques[k // 25]
+            batch.step()
+        assert not batch.status.any()
+    moved = limits.corrections
+    assert moved > 50
+    final = np.array(batch.bind("qpos"))
+    seq = JointLimits(arm, SOMLimiter(som, OutputSpec("geometric", 2), twist="free"))
+    datas = [mujoco.MjData(arm) for _ in range(nsim)]
+    with seq.attached(compiled=True):
+        for k in range(steps):
+            for i, d in enumerate(datas):
+                d.qfrc_applied[:3] = torques[k // 25, i]
+                mujoco.mj_step(arm, d)
+    np.testing.assert_array_equal(final, np.array([d.qpos for d in datas]))
+    assert seq.corrections == moved
