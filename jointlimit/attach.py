@@ -631,6 +631,12 @@ class JointLimits:
                 "the Python dispatcher is installed (another attached() block): "
                 "use compiled=True for every block, or for none"
             )
+        current = mujoco.get_mjcb_control()
+        if current is not None and not _compiled_installed():  # before any probe compiles
+            raise RuntimeError(
+                f"a control callback is already installed ({current!r}); the compiled "
+                "callback cannot chain it: use attached() without compiled=True"
+            )
         from . import ccallback
 
         cc = ccallback.dispatcher()

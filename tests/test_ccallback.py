@@ -206,6 +206,13 @@ def test_refusals(arm):
                 pass
     finally:
         mujoco.set_mjcb_control(None)
+    mujoco.set_mjcb_control(lambda m, d: None)  # a Python one: no model compiles now
+    try:
+        with pytest.raises(RuntimeError, match="already installed"):
+            with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
+                pass
+    finally:
+        mujoco.set_mjcb_control(None)
     two = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
     with JointLimits(arm, SwingCone(45.0)).attached():
         with pytest.raises(RuntimeError, match="Python dispatcher is installed"):
