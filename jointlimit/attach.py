@@ -561,17 +561,26 @@ class JointLimits:
             return self._apply_batch_kernel(qpos, qvel)
         normalised = self._checked_batch(qpos)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
+        writes = []  # every joint is checked before anything is written
         for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
             qn = normalised[i]
             out = jl.correct(qn)
             moved = ~np.all(out == qn, axis=-1)
             if not moved.any():
                 continue
+            rows = np.flatnonzero(moved)
+            _first_bad(jl, rows, out[moved], "the limiter returned a non-finite orientation")
+            w = None
             if qvel is not None and self.clip_velocity:
-                w = qvel[moved, va : va + 3]
-                qvel[moved, va : va + 3] = jl.clip_velocity(out[moved], w)
-            qpos[moved, qa : qa + 4] = out[moved]
+                w = np.asarray(qvel[moved, va : va + 3], dtype=np.float64)
+                _first_bad(jl, rows, w, "non-finite angular velocity")
+                w = jl.clip_velocity(out[moved], w)
+            writes.append((qa, va, moved, out[moved], w))
             moved_all[:, i] = moved
+        for qa, va, moved, q, w in writes:
+            if w is not None:
+                qvel[moved, va : va + 3] = w
+            qpos[moved, qa : qa + 4] = q
         self.corrections += int(moved_all.sum())
         return moved_all
 
@@ -690,6 +699,15 @@ def _compiled_installed() -> bool:
 
 
 ENGINES: tuple[str, ...] = ("auto", "python", "numba")
+
+
+def _first_bad(jl: JointLimit, rows: np.ndarray, values: np.ndarray, what: str) -> None:
+    """Raise the batch kernel's error for the first non-finite row of ``values``, whose
+    rows belong to the simulations ``rows``."""
+    bad = ~np.all(np.isfinite(values), axis=-1)
+    if bad.any():
+        sim = int(rows[np.argmax(bad)])
+        raise JointLimitError(f"joint {jl.joint!r}, simulation {sim}: {what} (nothing was written)")
 
 
 def _kernel_ready(qpos: np.ndarray, qvel) -> bool:

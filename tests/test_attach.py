@@ -954,3 +954,25 @@ def test_attach_shorthand(arm):
     assert isinstance(limits, JointLimits)
     assert limits.joint_names == ["shoulder"]
     assert repr(limits) == "JointLimits(shoulder)"
+
+
+class NaNLimiter(CountingLimiter):
+    """A broken limiter: NaN for every orientation outside its cone."""
+
+    def correct(self, q):
+        out = self.cone.correct(q)
+        return np.where(self.cone.is_valid(q)[..., None], out, np.nan)
+
+
+def test_apply_batch_refuses_a_limiter_that_returns_nan(arm):
+    limits = JointLimits(arm, NaNLimiter(SwingCone(30.0, twist="free")))
+    assert limits.engine == "python"
+    qpos = np.tile(arm.qpos0, (5, 1))
+    qpos[:, :4] = limits.joints[0].neutral  # the cone's centre
+    qpos[3, :4] = [0.5, 0.5, 0.5, 0.5]  # outside: the limiter answers NaN
+    qvel = np.zeros((5, arm.nv))
+    before = qpos.copy()
+    with pytest.raises(JointLimitError, match="simulation 3: the limiter returned a non-finite"):
+        limits.apply_batch(qpos, qvel)
+    np.testing.assert_array_equal(qpos, before)
+    assert np.all(np.isfinite(qvel))

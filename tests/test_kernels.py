@@ -414,15 +414,18 @@ def test_hints_change_nothing(arm, som, name):
         np.testing.assert_array_equal(v, outs[0][1])
 
 
-def test_batch_error_writes_nothing(arm):
-    limits = JointLimits(arm, SwingCone(30.0, twist="free"), engine="numba")
+@pytest.mark.parametrize("engine", ["numba", "python"])
+def test_batch_error_writes_nothing(arm, engine):
+    limits = JointLimits(arm, SwingCone(30.0, twist="free"), engine=engine)
     rng = np.random.default_rng(4)
     qpos = _near_rim(rng, 50, arm)
     qvel = rng.normal(size=(50, arm.nv))
     qvel[37, :3] = np.inf  # a joint that needs correcting, with a bad velocity
     qpos[37, :4] = [0.5, 0.5, 0.5, 0.5]
     before = qpos.copy(), qvel.copy()
-    with pytest.raises(JointLimitError, match="simulation 37: non-finite angular velocity"):
+    with pytest.raises(
+        JointLimitError, match="'shoulder', simulation 37: non-finite angular velocity"
+    ):
         limits.apply_batch(qpos, qvel)
     np.testing.assert_array_equal(qpos, before[0])
     np.testing.assert_array_equal(qvel, before[1])
