@@ -1,7 +1,16 @@
-"""Time of one correction query (a single quaternion, NumPy path), per limiter.
+"""Time of one correction query, per limiter: the NumPy path and the compiled kernel.
 
 This is the cost a physics step pays per governed joint. The analytic cone is the
 baseline; the figures are medians of many calls after a warm-up.
+
+* NumPy path: ``limiter.correct(q)`` on one quaternion.
+* Kernel (numba, ``jointlimit.kernels``, what ``JointLimits.apply``/``apply_batch`` and
+  the compiled callback run): the batch kernel over the test set placed on the arm's
+  shoulder, per joint; ``valid, hinted`` has the map-node hints a previous step on the
+  same states left (a steady simulation), ``valid, no hint`` starts without hints (a
+  scan of the map), ``outside ...`` (split by how far outside the cone) has the hints of
+  states 0.5 degrees away (the next step of a simulation pushing outward; in the
+  simulations most corrections are of the first kind).
 
     python benchmarks/query.py [--calls 2000] [--json]
 """
@@ -15,6 +24,7 @@ import time
 import numpy as np
 from _common import emit, machine
 
+from jointlimit import quaternion as quat
 from jointlimit.datasets import test_set
 from jointlimit.limiter import SOMLimiter
 from jointlimit.maps import default_map_path, load_map
@@ -32,6 +42,60 @@ def per_call_us(fn, inputs, calls: int) -> float:
             fn(inputs[(b * calls + i) % n])
         blocks.append((time.perf_counter() - t0) / calls * 1e6)
     return statistics.median(blocks)
+
+
+def kernel_ns(limiter, sets, cone, repeats: int = 5) -> dict[str, float] | None:
+    """Nanoseconds per joint of the batch kernel for each input kind (None without
+    numba); ``cone``: the cone whose test set ``sets`` is."""
+    try:
+        from jointlimit import kernels
+    except ImportError:
+        return None
+    import mujoco
+
+    from jointlimit.attach import JointLimits
+    from jointlimit.maps import models_dir
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, limiter, engine="numba")
+    jl, params = limits.joints[0], limits._kernel_params
+    rng = np.random.default_rng(1)
+
+    def rows(q):
+        out = np.tile(model.qpos0, (len(q), 1))
+        out[:, :4] = jl.from_map(q)
+        return out
+
+    def timed(qpos, state, scratch):
+        best = []
+        for _ in range(repeats):
+            q, v = qpos.copy(), np.zeros((len(qpos), model.nv))
+            st = state.copy()
+            t0 = time.perf_counter()
+            kernels.apply_batch_kernel(q, v, *params, st, scratch)
+            best.append((time.perf_counter() - t0) / len(qpos) * 1e9)
+        return statistics.median(best)
+
+    out = {}
+    valid = rows(sets["valid"])
+    state, scratch = kernels.new_state(params[1], len(valid))
+    timed(valid, state, scratch)  # compiles
+    kernels.apply_batch_kernel(
+        valid.copy(), np.zeros((len(valid), model.nv)), *params, state, scratch
+    )
+    out["valid, hinted"] = timed(valid, state, scratch)
+    out["valid, no hint"] = timed(valid, *kernels.new_state(params[1], len(valid)))
+    outside = sets["invalid"]
+    by = cone.violation(outside)  # degrees outside the cone the map was trained on
+    for kind, pick in (("outside < 3 deg", by < 3.0), ("outside >= 3 deg", by >= 3.0)):
+        invalid = rows(outside[pick])
+        nudge = quat.from_axis_angle(rng.normal(size=(len(invalid), 3)), np.radians(0.5))
+        near = invalid.copy()
+        near[:, :4] = quat.multiply(invalid[:, :4], nudge)
+        state, scratch = kernels.new_state(params[1], len(invalid))
+        kernels.apply_batch_kernel(near, np.zeros((len(near), model.nv)), *params, state, scratch)
+        out[kind] = timed(invalid, state, scratch)
+    return out
 
 
 def main() -> None:
@@ -71,6 +135,18 @@ def main() -> None:
     for name in limiters:
         v, i = us["valid"][name], us["invalid"][name]
         lines.append(f"  {name:40s} {v:11.1f} µs {i:11.1f} µs")
+    compiled = {
+        "cone": cone,
+        "geometric-2 (bisect)": SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect"),
+    }
+    ns = {name: kernel_ns(lim, sets, cone) for name, lim in compiled.items()}
+    if all(v is not None for v in ns.values()):
+        result["kernel_ns_per_joint"] = ns
+        kinds = list(next(iter(ns.values())))
+        lines.append("compiled kernel, per joint, median of 5 passes over the set:")
+        lines.append(f"  {'limiter':24s}" + "".join(f"{k:>18s}" for k in kinds))
+        for name, d in ns.items():
+            lines.append(f"  {name:24s}" + "".join(f"{d[k]:15.0f} ns" for k in kinds))
     emit(result, args.json, lines)
 
 
