@@ -17,8 +17,10 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
 All joints are checked and corrected first, and only then written, so an error leaves
 ``qpos`` and ``qvel`` untouched; a joint the limiter leaves alone is never written.
 
-Every parameter lives in two flat arrays built once by :func:`pack` (few arguments keep
-numba's per-call dispatch cheap, which matters at ~4 us per physics step):
+Every parameter lives in four arrays built once by :func:`pack`; a call from Python
+passes only their :func:`descriptor` (addresses and sizes) and the state's addresses to
+:func:`apply_ptrs`, because numba checks the type of every array argument at each call
+and that matters at ~4 us per physics step:
 
 ``ipar`` (int64)
     ``[nj, clip_velocity]``, then one block of ``NI`` ints per joint (the ``I_*``
@@ -36,7 +38,10 @@ write's flag and the *hint*, the map node that last showed the joint valid. A va
 orientation only needs some node within the threshold, so checking the hint and its
 grid neighbours first answers most steps with nine distances instead of a scan of the
 map; when that fails the full scan runs, and the decision is the same as without the
-hint, bit for bit (the threshold test is monotonic in the rounding). ``scratch``
+hint, bit for bit (the threshold test is monotonic in the rounding). For an orientation
+outside, the winner lies within twice the hint's distance of the hint, so when that
+radius fits inside the hint's list of ``BALL`` nearest nodes only those are scanned
+(exact, by the triangle inequality; so is the bisection's candidate set). ``scratch``
 (float64, ``SF`` per joint) holds the pending writes.
 
 :func:`apply_batch_kernel` gives every simulation its own ``state`` and ``scratch``
