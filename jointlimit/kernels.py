@@ -64,6 +64,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
+from . import quaternion as quat
 from .cone import SwingCone
 from .limiter import _BISECT_STEPS, SOMLimiter
 from .output import _EPS, grid_neighbours
@@ -105,7 +106,7 @@ I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
 I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
 I_WOFF, I_K, I_COLS = 12, 13, 14  # I_COLS: the map's grid columns (0: no grid)
 NI = 15
-# fpar: per-joint blocks, then weights
+# fpar: per-joint blocks
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
 NF = 22
@@ -117,9 +118,9 @@ S_OUT, S_WOUT = 0, 4
 SF = 7
 WROW = 6  # weights row: w, x, y, z, squared norm, ball radius (see BALL)
 W_R = 5
-# nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself first): every
-# node nearer than the row's ball radius (the distance of the nearest node left out) is
-# in the list, so a winner search around a nearby node can stop there, exactly.
+# nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself among them):
+# every node nearer than the row's ball radius (the distance of the nearest node left
+# out) is in the list, so a winner search around a nearby node can stop there, exactly.
 NB_BALL = 8
 BALL = 40
 
@@ -135,8 +136,9 @@ def supported(limiter) -> bool:
 def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
     """``(fpar, ipar, wts, nbs)`` for :func:`apply_kernel` from :class:`JointLimit`
     objects and their ``qpos`` / ``qvel`` addresses: the parameter blocks, then every
-    map's weight rows ``(w, x, y, z, |w|^2)`` stacked in ``wts (N, 5)`` and its grid
-    neighbours (local indices) in ``nbs (N, 8)``. Limiter parameters are read once, here.
+    map's weight rows ``(w, x, y, z, |w|^2, ball radius)`` stacked in ``wts (N, WROW)``
+    and its grid neighbours and nearest nodes (local indices) in ``nbs (N, 8 + BALL)``.
+    Limiter parameters are read once, here.
     """
     nj = len(joints)
     maps: dict[int, tuple[int, int]] = {}  # id(limiter) -> (first row, K)
@@ -202,18 +204,22 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
 
 
 def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(ball (K, BALL), radius (K,))``: each node's BALL nearest nodes (-1 padded when
-    the map is smaller) and the distance of the nearest node not listed (inf if none),
-    less a margin far above rounding."""
+    """``(ball (K, BALL), radius (K,))``: each node's BALL nearest nodes, in no particular
+    order (-1 padded when the map is smaller), and the distance of the nearest node not
+    listed (inf if none), less a margin far above rounding."""
     k = len(w)
-    dist = np.sqrt(np.maximum(((w[:, None, :] - w[None, :, :]) ** 2).sum(-1), 0.0))
-    order = np.argsort(dist, axis=1, kind="stable")
     ball = np.full((k, BALL), -1, dtype=np.int64)
-    m = min(BALL, k)
-    ball[:, :m] = order[:, :m]
-    radius = np.full(k, np.inf)
-    if k > BALL:
-        radius = np.take_along_axis(dist, order[:, BALL : BALL + 1], axis=1)[:, 0] - 1e-9
+    if k <= BALL:
+        ball[:, :k] = np.arange(k)
+        return ball, np.full(k, np.inf)
+    d2 = np.zeros((k, k))
+    for c in range(w.shape[1]):  # component by component: no (K, K, 4) temporary
+        diff = w[:, None, c] - w[None, :, c]
+        d2 += diff * diff
+    dist = np.sqrt(d2)
+    part = np.argpartition(dist, BALL, axis=1)  # the BALL nearest, then the next one
+    ball[:] = part[:, :BALL]
+    radius = np.take_along_axis(dist, part[:, BALL : BALL + 1], axis=1)[:, 0] - 1e-9
     return ball, radius
 
 
@@ -228,28 +234,22 @@ def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------ quaternion helpers
+# quaternion.mul_floats / rotate_floats compiled as they are (one copy of the formulas),
+# with flat-argument wrappers for the kernels' unpacked floats
+_mul_floats = numba.njit(cache=True, inline="always")(quat.mul_floats)
+_rotate_floats = numba.njit(cache=True, inline="always")(quat.rotate_floats)
+
+
 @numba.njit(cache=True, inline="always")
 def _mul(aw, ax, ay, az, bw, bx, by, bz):
     """quaternion.mul_floats"""
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
+    return _mul_floats((aw, ax, ay, az), (bw, bx, by, bz))
 
 
 @numba.njit(cache=True, inline="always")
 def _rotate(w, x, y, z, vx, vy, vz):
     """quaternion.rotate_floats"""
-    tx = y * vz - z * vy + w * vx
-    ty = z * vx - x * vz + w * vy
-    tz = x * vy - y * vx + w * vz
-    return (
-        vx + 2.0 * (y * tz - z * ty),
-        vy + 2.0 * (z * tx - x * tz),
-        vz + 2.0 * (x * ty - y * tx),
-    )
+    return _rotate_floats((w, x, y, z), (vx, vy, vz))
 
 
 @numba.njit(cache=True, inline="always")
