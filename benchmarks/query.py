@@ -4,7 +4,7 @@ This is the cost a physics step pays per governed joint. The analytic cone is th
 baseline; the figures are medians of many calls after a warm-up.
 
 * NumPy path: ``limiter.correct(q)`` on one quaternion.
-* Kernel (numba, ``jointlimit.kernels``, what ``JointLimits.apply``/``apply_batch`` and
+* Kernel (numba, ``jointlimit.runtime.kernels``, what ``JointLimits.apply``/``apply_batch`` and
   the compiled callback run): the batch kernel over the test set placed on the arm's
   shoulder, per joint; ``valid, hinted`` has the map-node hints a previous step on the
   same states left (a steady simulation), ``valid, no hint`` starts without hints (a
@@ -24,11 +24,11 @@ import time
 import numpy as np
 from _common import emit, machine
 
-from jointlimit import quaternion as quat
-from jointlimit.datasets import test_set
-from jointlimit.limiter import SOMLimiter
-from jointlimit.maps import default_map_path, load_map
-from jointlimit.output import OutputSpec
+from jointlimit.geometry import quaternion as quat
+from jointlimit.som.datasets import test_set
+from jointlimit.som.limiter import SOMLimiter
+from jointlimit.som.maps import default_map_path, load_map
+from jointlimit.som.output import OutputSpec
 
 
 def per_call_us(fn, inputs, calls: int) -> float:
@@ -48,13 +48,13 @@ def kernel_ns(limiter, sets, cone, repeats: int = 5) -> dict[str, float] | None:
     """Nanoseconds per joint of the batch kernel for each input kind (None without
     numba); ``cone``: the cone whose test set ``sets`` is."""
     try:
-        from jointlimit import kernels
+        from jointlimit.runtime import kernels
     except ImportError:
         return None
     import mujoco
 
-    from jointlimit.attach import JointLimits
-    from jointlimit.maps import models_dir
+    from jointlimit.runtime.attach import JointLimits
+    from jointlimit.som.maps import models_dir
 
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     limits = JointLimits(model, limiter, engine="numba")

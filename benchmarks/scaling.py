@@ -26,9 +26,9 @@ import numpy as np
 from _common import emit, machine
 from train import PEERS, QE_TOLERANCE, time_jointlimit, time_peer
 
-from jointlimit.cone import SwingCone
-from jointlimit.datasets import training_swings
-from jointlimit.som import SOMConfig, initial_weights
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.som.datasets import training_swings
+from jointlimit.som.network import SOMConfig, initial_weights
 
 GRIDS = (5, 10, 25, 50)
 PATTERNS = (1_000, 10_000, 100_000)

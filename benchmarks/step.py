@@ -26,10 +26,10 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import emit, machine  # noqa: E402
 
-from jointlimit.attach import JointLimits, _numba_kernels  # noqa: E402
-from jointlimit.limiter import SOMLimiter  # noqa: E402
-from jointlimit.maps import default_map_path, load_map, models_dir  # noqa: E402
-from jointlimit.output import OutputSpec  # noqa: E402
+from jointlimit.runtime.attach import JointLimits, _numba_kernels  # noqa: E402
+from jointlimit.som.limiter import SOMLimiter  # noqa: E402
+from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
+from jointlimit.som.output import OutputSpec  # noqa: E402
 
 
 def limiters():

@@ -13,7 +13,7 @@ import time
 
 from _common import emit, machine
 
-from sims.reproduce import FULL, QUICK, reproduce
+from jointlimit.experiments.reproduce import FULL, QUICK, reproduce
 
 
 def main() -> None:

@@ -6,7 +6,7 @@ once per epoch, and one initial codebook (``initial_weights(SOMConfig())``) for 
 library. jointlimit's first call includes XLA compilation and is the warm-up; each peer
 is warmed up with a short run of the same setup. Reported: the median of ``--repeats``
 runs after the warm-up, and the quantization error of each library's codebook computed by
-the same function (``jointlimit.som.quantization_error``). A peer whose QE differs from
+the same function (``jointlimit.som.network.quantization_error``). A peer whose QE differs from
 jointlimit's by more than 1% is flagged: its run is not the same computation.
 
     python benchmarks/train.py [--repeats 3] [--quick] [--peers xpysom,somoclu,minisom]
@@ -28,10 +28,10 @@ import time
 import numpy as np
 from _common import emit, machine, median_time
 
-from jointlimit import quaternion as quat
-from jointlimit.cone import SwingCone
-from jointlimit.datasets import training_swings
-from jointlimit.som import (
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.som.datasets import training_swings
+from jointlimit.som.network import (
     SOMConfig,
     initial_weights,
     quantization_error,

@@ -17,16 +17,16 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
-from ._io import json_ready
-from .cone import TWIST_MODES, SwingCone
-from .datasets import test_set, training_swings, uniform_cap_swings
 from .errors import SimulationFailure
-from .evaluate import evaluate
-from .fit import fit_cone_map
-from .limiter import SOM_MODES, SOMLimiter
-from .maps import MapFileError, default_map_path, load_map, save_map
-from .output import GEOMETRIC_VARIANTS, METHODS, WEIGHTINGS, OutputSpec
-from .som import UPDATES, SOMConfig, quantization_error, topographic_error
+from .files import json_ready
+from .geometry.cone import TWIST_MODES, SwingCone
+from .som.datasets import test_set, training_swings, uniform_cap_swings
+from .som.evaluate import evaluate
+from .som.fit import fit_cone_map
+from .som.limiter import SOM_MODES, SOMLimiter
+from .som.maps import MapFileError, default_map_path, load_map, save_map
+from .som.network import UPDATES, SOMConfig, quantization_error, topographic_error
+from .som.output import GEOMETRIC_VARIANTS, METHODS, WEIGHTINGS, OutputSpec
 
 __all__ = ["main", "build_parser"]
 
@@ -175,7 +175,7 @@ def cmd_train(args) -> int:
 
 
 def _load_poses(path, joint):
-    from .poses import PoseFileError, load_poses
+    from .poses.recordings import PoseFileError, load_poses
 
     try:
         return load_poses(path, joint)
@@ -184,7 +184,7 @@ def _load_poses(path, joint):
 
 
 def _train_recorded(args, config) -> int:
-    from .fit import fit_recorded_map
+    from .poses.learn import fit_recorded_map
 
     poses = _load_poses(args.from_file, args.joint)
     t0 = time.perf_counter()
@@ -215,7 +215,7 @@ def _train_recorded(args, config) -> int:
 
 # ----------------------------------------------------------------------------- poses
 def cmd_poses(args) -> int:
-    from .assess import assess
+    from .poses.assess import assess
 
     poses = _load_poses(args.file, args.joint)
     if (args.map is None) == (args.cone is None):
@@ -263,7 +263,7 @@ def _write_pose_outputs(out: Path, rep, poses, limiter, args) -> list[str]:
     import csv
     import io
 
-    from ._io import atomic_output
+    from .files import atomic_output
     from .plot import plot_pose_report
 
     rows = rep.rows()
@@ -420,9 +420,9 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
 
 def cmd_compare(args) -> int:
     _headless_gl()
-    from sims.compare import compare
-    from sims.scenarios import DEFAULT_SCENARIOS, SCENARIOS
-    from sims.setups import LIMITERS
+    from .experiments.compare import compare
+    from .experiments.scenarios import DEFAULT_SCENARIOS, SCENARIOS
+    from .experiments.setups import LIMITERS
 
     scenarios = (
         _names(args.scenarios, SCENARIOS, "scenario") if args.scenarios else list(DEFAULT_SCENARIOS)
@@ -451,7 +451,7 @@ def cmd_compare(args) -> int:
 def cmd_assist(args) -> int:
     """The assistive-dressing scenario on its own: none, the cone and a map."""
     _headless_gl()
-    from sims.compare import compare
+    from .experiments.compare import compare
 
     som = _load(args.map) if args.map else None
     res = compare(
@@ -471,11 +471,11 @@ def cmd_assist(args) -> int:
 
 
 def cmd_reproduce(args) -> int:
-    from sims.reproduce import FULL, QUICK, reproduce, write_outputs
+    from .experiments.reproduce import FULL, QUICK, reproduce, write_outputs
 
     preset = QUICK if args.quick else FULL
     if args.from_points is not None:
-        from sims.reproduce import from_points
+        from .experiments.reproduce import from_points
 
         if not Path(args.from_points).is_file():
             raise UserError(f"no such points file: {args.from_points}")
@@ -504,10 +504,10 @@ def _floats(s: str | None, n: int, what: str):
 
 def cmd_simulate(args) -> int:
     _headless_gl()
-    from sims.report import render_worst
-    from sims.runner import METRICS, metrics, run
-    from sims.scenarios import SCENARIOS
-    from sims.setups import arm_model_path, build_setup
+    from .experiments.report import render_worst
+    from .experiments.runner import METRICS, metrics, run
+    from .experiments.scenarios import SCENARIOS
+    from .experiments.setups import arm_model_path, build_setup
 
     if args.scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {args.scenario!r}; choose from {', '.join(SCENARIOS)}")
@@ -540,7 +540,7 @@ def cmd_simulate(args) -> int:
         **metrics(r),
     }
     if args.log:
-        from .poses import save_qpos_log
+        from .poses.recordings import save_qpos_log
 
         qpos = np.array(r.qpos)
         for i, a in enumerate(setup.qadr):  # the governed joints in the original frames
@@ -598,8 +598,8 @@ def _replay(model, qpos, dt) -> None:
 def _plot_recorded(som, path: Path, args) -> int:
     """A map learned from recordings: the recorded limb directions, valid or not, over
     the map's nodes and their hull."""
-    from .assess import assess
     from .plot import plot_pose_directions
+    from .poses.assess import assess
 
     src = som.source or {}
     data = args.data or src.get("file")

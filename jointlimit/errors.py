@@ -1,11 +1,21 @@
-"""Exceptions shared by the library, the scenarios and the command line."""
+"""The root of the project's exceptions.
+
+Every error the library raises on purpose derives from :class:`Error`, so a caller (and
+the command line) can catch the project's own failures and let a bug show as a bug.
+Each area's error keeps the built-in base it had (``ValueError`` for a bad file,
+``RuntimeError`` for a failed simulation), so existing ``except`` clauses still work.
+"""
 
 from __future__ import annotations
 
-__all__ = ["SimulationFailure"]
+__all__ = ["Error", "SimulationFailure"]
 
 
-class SimulationFailure(RuntimeError):
+class Error(Exception):
+    """Root of every exception that jointlimit raises on purpose."""
+
+
+class SimulationFailure(Error, RuntimeError):
     """A simulation could not go on: a diverged state or a failing joint correction.
 
     The command line reports these in one line; subclasses say which.

@@ -10,11 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from . import quaternion as quat
-from ._io import atomic_output
-from .cone import SwingCone, orthonormal_basis
-from .limiter import Limiter
-from .som import SOM
+from .files import atomic_output
+from .geometry import quaternion as quat
+from .geometry.cone import SwingCone, orthonormal_basis
+from .som.limiter import Limiter
+from .som.network import SOM
 
 __all__ = [
     "plot_map",
@@ -161,7 +161,7 @@ def _hull(xy: np.ndarray) -> np.ndarray:
 
 def plot_pose_report(report, poses, out, *, limiter, limb_axis=None, neutral=None) -> None:
     """``violation.png`` (over time) and ``directions.png`` (limb directions, valid or
-    not, with the boundary) for a :class:`~jointlimit.assess.PoseReport`."""
+    not, with the boundary) for a :class:`~jointlimit.poses.assess.PoseReport`."""
     from pathlib import Path
 
     out = Path(out)
@@ -172,7 +172,7 @@ def plot_pose_report(report, poses, out, *, limiter, limb_axis=None, neutral=Non
 
 
 def plot_pose_violation(report, path) -> None:
-    """Violation over time of a :class:`~jointlimit.assess.PoseReport`, as a PNG."""
+    """Violation over time of a :class:`~jointlimit.poses.assess.PoseReport`, as a PNG."""
     plt = _figure()
     t = report.times if report.times is not None else np.arange(len(report.valid))
     fig, ax = plt.subplots(figsize=(9, 3.2))
@@ -206,8 +206,8 @@ def plot_pose_directions(
 ) -> None:
     """Recorded limb directions about the neutral direction, green where valid and red
     where not, with the boundary: the cone's rim, or the map's nodes and their hull."""
-    from .attach import limiter_axis
-    from .limiter import SOMLimiter
+    from .runtime.attach import limiter_axis
+    from .som.limiter import SOMLimiter
 
     plt = _figure()
     la = poses.limb_axis if limb_axis is None else np.asarray(limb_axis, dtype=float)

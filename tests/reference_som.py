@@ -1,7 +1,7 @@
 """A slow, obvious NumPy reference for the batch SOM (float64, loops, dense neighbourhood).
 
 It follows ``docs/method.md`` and the paper's eq 1-4 literally, with none of the tricks of
-:mod:`jointlimit.som` (no separable Gaussian, no segment sums, no matmul winner search):
+:mod:`jointlimit.som.network` (no separable Gaussian, no segment sums, no matmul winner search):
 
 * winner ``c(p) = argmin_k |x_p - w_k|^2`` (first index on ties);
 * neighbourhood ``h_kc = exp(-|r_k - r_c|^2 / (phi sigma^2))`` as a dense ``K x K`` matrix;
@@ -11,7 +11,7 @@ It follows ``docs/method.md`` and the paper's eq 1-4 literally, with none of the
 * ``update="epoch"``: winners of every pattern from the start-of-epoch weights, sums over
   all patterns, applied once per epoch;
 * ``update="minibatch"``: the patterns of epoch ``t`` are taken in the order
-  ``jointlimit.som.minibatch_order(seed, t, n)``, cut into ``n // b`` batches of
+  ``jointlimit.som.network.minibatch_order(seed, t, n)``, cut into ``n // b`` batches of
   ``b = min(batch_size, n)`` (the remainder is dropped), and each batch replaces the
   weights with its own neighbourhood-weighted mean.
 
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jointlimit.som import SOMConfig, minibatch_order
+from jointlimit.som.network import SOMConfig, minibatch_order
 
 DEN_EPS = 1e-30
 
@@ -98,7 +98,7 @@ def reference_batch_update(
 def reference_train(data, config: SOMConfig, init) -> tuple[np.ndarray, np.ndarray]:
     """Train from ``init`` with ``config``'s settings; returns weights and per-epoch QE.
 
-    ``data`` must already be unit quaternions with ``w >= 0`` (as :func:`jointlimit.som.train`
+    ``data`` must already be unit quaternions with ``w >= 0`` (as :func:`jointlimit.train`
     makes them). The QE of an epoch is the mean winner distance seen by its update(s), the
     mean over batches for ``"minibatch"``.
     """

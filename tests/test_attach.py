@@ -1,4 +1,4 @@
-"""MuJoCo integration (jointlimit.attach): explicit, batch and control-callback modes.
+"""MuJoCo integration (jointlimit.runtime.attach): explicit, batch and control-callback modes.
 
 Every test leaves MuJoCo's process-global control callback as it found it (None): the
 autouse fixture below checks that and cleans up after a failing test.
@@ -26,10 +26,11 @@ import numpy as np
 import pytest
 
 import jointlimit
-from jointlimit import SOMLimiter, SwingCone, maps
-from jointlimit import attach as attach_mod
-from jointlimit import quaternion as quat
-from jointlimit.attach import JointLimit, JointLimitError, JointLimits, compiling
+from jointlimit import SOMLimiter, SwingCone
+from jointlimit.geometry import quaternion as quat
+from jointlimit.runtime import attach as attach_mod
+from jointlimit.runtime.attach import JointLimit, JointLimitError, JointLimits, compiling
+from jointlimit.som import maps
 
 ARM_PATH = maps.models_dir() / "arm.xml"
 ARM_NEUTRAL_DIRECTION = np.array([-0.433, -0.25, -0.866])

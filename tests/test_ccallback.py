@@ -19,9 +19,11 @@ import pytest
 pytest.importorskip("numba")
 
 import jointlimit  # noqa: E402
-from jointlimit import SOMLimiter, SwingCone, ccallback, maps  # noqa: E402
-from jointlimit.attach import JointLimitError, JointLimits  # noqa: E402
-from jointlimit.output import OutputSpec  # noqa: E402
+from jointlimit import SOMLimiter, SwingCone  # noqa: E402
+from jointlimit.runtime import ccallback  # noqa: E402
+from jointlimit.runtime.attach import JointLimitError, JointLimits  # noqa: E402
+from jointlimit.som import maps  # noqa: E402
+from jointlimit.som.output import OutputSpec  # noqa: E402
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from models_for_tests import TWO_BALLS_XML
@@ -143,7 +145,7 @@ def test_models_compile_while_installed(arm):
     with limits.attached(compiled=True):
         m = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)  # fails with a Python callback
         assert m.nq == 8
-        with jointlimit.attach.compiling():  # harmless here, and restores the callback
+        with jointlimit.runtime.attach.compiling():  # harmless here, and restores the callback
             mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
         mujoco.mj_forward(arm, d)
     assert limits.corrections == 1

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from jointlimit.cli import main
-from jointlimit.evaluate import METRIC_KEYS
-from jointlimit.maps import load_map
+from jointlimit.som.evaluate import METRIC_KEYS
+from jointlimit.som.maps import load_map
 
 SMALL = ["--grid", "5", "--epochs", "30", "--patterns", "300"]
 

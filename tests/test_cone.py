@@ -12,9 +12,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 
-from jointlimit import quaternion as quat
-from jointlimit.cone import TWIST_MODES, SwingCone, orthonormal_basis
-from jointlimit.datasets import test_set, training_swings
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import TWIST_MODES, SwingCone, orthonormal_basis
+from jointlimit.som.datasets import test_set, training_swings
 
 SETTINGS = settings(max_examples=50, deadline=None)
 BATCH_SHAPES = [(), (5,), (3, 2)]

@@ -3,14 +3,14 @@
 import numpy as np
 import pytest
 
-from jointlimit import quaternion as quat
-from jointlimit.cone import SwingCone
-from jointlimit.datasets import test_set
-from jointlimit.evaluate import METRIC_KEYS, NEEDLESS_DEG, evaluate
-from jointlimit.fit import fit_cone_map
-from jointlimit.limiter import SOMLimiter
-from jointlimit.output import OutputSpec
-from jointlimit.som import SOMConfig
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.som.datasets import test_set
+from jointlimit.som.evaluate import METRIC_KEYS, NEEDLESS_DEG, evaluate
+from jointlimit.som.fit import fit_cone_map
+from jointlimit.som.limiter import SOMLimiter
+from jointlimit.som.network import SOMConfig
+from jointlimit.som.output import OutputSpec
 
 CONE = SwingCone(40.0)
 TEST = test_set(CONE, 1000, seed=5)

@@ -1,4 +1,4 @@
-"""The numba engine of JointLimits.apply (jointlimit.kernels) against the Python path.
+"""The numba engine of JointLimits.apply (jointlimit.runtime.kernels) against the Python path.
 
 Both engines must give the same qpos and qvel (to 1e-12; the kernels use the same
 formulas, so the differences are rounding in the map's distance scans) and the same
@@ -18,10 +18,11 @@ import pytest
 pytest.importorskip("numba")
 
 import jointlimit  # noqa: E402
-from jointlimit import SOMLimiter, SwingCone, maps  # noqa: E402
-from jointlimit import quaternion as quat  # noqa: E402
-from jointlimit.attach import JointLimitError, JointLimits  # noqa: E402
-from jointlimit.output import OutputSpec  # noqa: E402
+from jointlimit import SOMLimiter, SwingCone  # noqa: E402
+from jointlimit.geometry import quaternion as quat  # noqa: E402
+from jointlimit.runtime.attach import JointLimitError, JointLimits  # noqa: E402
+from jointlimit.som import maps  # noqa: E402
+from jointlimit.som.output import OutputSpec  # noqa: E402
 
 ARM_PATH = maps.models_dir() / "arm.xml"
 
@@ -100,7 +101,7 @@ def _joint_states(rng, limits: JointLimits, n: int) -> np.ndarray:
     sign and, for some, a non-unit scale (apply normalises)."""
     out = []
     for jl in limits.joints:
-        axis = jointlimit.attach.limiter_axis(jl.limiter)
+        axis = jointlimit.runtime.attach.limiter_axis(jl.limiter)
         q = jl.from_map(_map_states(rng, n, axis))
         q = q * rng.choice([-1.0, 1.0], size=(n, 1))
         q = q * np.where(rng.random((n, 1)) < 0.2, rng.uniform(0.5, 2.0, (n, 1)), 1.0)
@@ -280,8 +281,8 @@ def test_engine_selection(arm, two_balls, monkeypatch):
     with pytest.raises(ValueError, match="engine must be one of"):
         JointLimits(arm, SwingCone(45.0), engine="fast")
     # without numba: auto falls back silently, numba says what is missing
-    monkeypatch.delattr(jointlimit, "kernels", raising=False)
-    monkeypatch.setitem(sys.modules, "jointlimit.kernels", None)
+    monkeypatch.delattr(jointlimit.runtime, "kernels", raising=False)
+    monkeypatch.setitem(sys.modules, "jointlimit.runtime.kernels", None)
     assert JointLimits(arm, SwingCone(45.0)).engine == "python"
     with pytest.raises(ImportError, match="engine='numba' needs numba"):
         JointLimits(arm, SwingCone(45.0), engine="numba")
@@ -383,7 +384,7 @@ def test_hints_change_nothing(arm, som, name):
     (even out-of-range) hints and with the hints a call on nearby states left (the
     validity shortcut and the winner search within the hint's ball), every output is
     the same bit for bit."""
-    from jointlimit import kernels as k
+    from jointlimit.runtime import kernels as k
 
     limits = JointLimits(arm, _limiter(som, name), engine="numba")
     params = limits._kernel_params
@@ -397,11 +398,11 @@ def test_hints_change_nothing(arm, som, name):
         if hints == "random":
             state[:, k.S_HINT :: k.SI] = rng.integers(-3, nodes + 3, size=(len(qpos), 1))
         elif hints == "left":  # from a call on states 0-1 degree away: the local search
-            nudge = jointlimit.quaternion.from_axis_angle(
+            nudge = jointlimit.geometry.quaternion.from_axis_angle(
                 rng.normal(size=(len(qpos), 3)), np.radians(rng.uniform(0, 1, len(qpos)))
             )
             near = qpos.copy()
-            near[:, :4] = jointlimit.quaternion.multiply(qpos[:, :4], nudge)
+            near[:, :4] = jointlimit.geometry.quaternion.multiply(qpos[:, :4], nudge)
             k.apply_batch_kernel(near, qvel.copy(), *params, state, scratch)
         q, v = qpos.copy(), qvel.copy()
         assert k.apply_batch_kernel(q, v, *params, state, scratch) == (0, 0)

@@ -1,4 +1,4 @@
-"""SOMLimiter (jointlimit.limiter) on a small trained map, and the Limiter protocol."""
+"""SOMLimiter (jointlimit.som.limiter) on a small trained map, and the Limiter protocol."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 
 from jointlimit import SwingCone, test_set, training_swings
-from jointlimit import quaternion as quat
-from jointlimit.limiter import SOM_MODES, Limiter, SOMLimiter, calibrate_threshold
-from jointlimit.output import OutputSpec, nearest_distance
-from jointlimit.som import SOM, SOMConfig, train
+from jointlimit.geometry import quaternion as quat
+from jointlimit.som.limiter import SOM_MODES, Limiter, SOMLimiter, calibrate_threshold
+from jointlimit.som.network import SOM, SOMConfig, train
+from jointlimit.som.output import OutputSpec, nearest_distance
 
 CONE = SwingCone(45.0)
 
@@ -144,7 +144,7 @@ def test_numpy_and_jax_paths_agree(som, inputs, mode):
 
 
 def test_large_batches_default_to_jax(som):
-    from jointlimit.limiter import JAX_MIN_BATCH
+    from jointlimit.som.limiter import JAX_MIN_BATCH
 
     ts = test_set(CONE, JAX_MIN_BATCH, seed=4)
     lim = limiter(som, "target")
@@ -253,7 +253,7 @@ def test_spec_is_used(som, inputs):
 
 @pytest.fixture(scope="module")
 def free_limiter():
-    from jointlimit.maps import default_map_path, load_map
+    from jointlimit.som.maps import default_map_path, load_map
 
     return SOMLimiter(load_map(default_map_path()), mode="bisect", twist="free")
 

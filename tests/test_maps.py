@@ -7,11 +7,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from jointlimit import maps
-from jointlimit.cone import SwingCone
-from jointlimit.fit import fit_cone_map
-from jointlimit.maps import MapFileError, load_map, save_map
-from jointlimit.som import SOMConfig
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.som.fit import fit_cone_map
+from jointlimit.som.maps import MapFileError, load_map, save_map
+from jointlimit.som import maps
+from jointlimit.som.network import SOMConfig
 
 
 @pytest.fixture(scope="module")

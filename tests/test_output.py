@@ -1,4 +1,4 @@
-"""The map's answer (jointlimit.output) against slow per-input implementations."""
+"""The map's answer (jointlimit.som.output) against slow per-input implementations."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from jointlimit import SwingCone, test_set
-from jointlimit.output import (
+from jointlimit.som.output import (
     GEOMETRIC_VARIANTS,
     METHODS,
     OutputSpec,

@@ -13,14 +13,12 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jointlimit import quaternion as quat
-from jointlimit.assess import PoseReport, assess, longest_run
 from jointlimit.cli import main
-from jointlimit.cone import SwingCone
-from jointlimit.fit import fit_cone_map, fit_recorded_map
-from jointlimit.limiter import SOMLimiter
-from jointlimit.maps import load_map, save_map
-from jointlimit.poses import (
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.poses.assess import PoseReport, assess, longest_run
+from jointlimit.poses.learn import fit_recorded_map
+from jointlimit.poses.recordings import (
     BVH_TO_MUJOCO,
     UNIT_TOLERANCE,
     PoseFileError,
@@ -31,7 +29,10 @@ from jointlimit.poses import (
     save_poses_csv,
     save_qpos_log,
 )
-from jointlimit.som import SOMConfig
+from jointlimit.som.fit import fit_cone_map
+from jointlimit.som.limiter import SOMLimiter
+from jointlimit.som.maps import load_map, save_map
+from jointlimit.som.network import SOMConfig
 
 CMU = Path(__file__).resolve().parents[2] / "shared/data/mocap/cmu_131_01.bvh"
 needs_cmu = pytest.mark.skipif(not CMU.is_file(), reason=f"CMU sample {CMU} absent")

@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 from hypothesis.extra import numpy as hnp
 from scipy.spatial.transform import Rotation, Slerp
 
-from jointlimit import quaternion as quat
+from jointlimit.geometry import quaternion as quat
 
 SETTINGS = settings(max_examples=50, deadline=None)
 BATCH_SHAPES = [(), (5,), (3, 2)]

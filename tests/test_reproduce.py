@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from sims.reproduce import FULL, QUICK, evaluate_claims, reproduce, write_outputs
+from jointlimit.experiments.reproduce import FULL, QUICK, evaluate_claims, reproduce, write_outputs
 
 
 @pytest.fixture(scope="module")
@@ -101,7 +101,7 @@ def test_cli_quick(tmp_path, capsys):
 
 
 def test_from_points_rederives_the_same_claims(quick, tmp_path):
-    from sims.reproduce import from_points
+    from jointlimit.experiments.reproduce import from_points
 
     res, out, _ = quick
     again = from_points(out / "points.csv")

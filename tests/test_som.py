@@ -1,4 +1,4 @@
-"""Batch SOM training (jointlimit.som) against a slow dense NumPy reference."""
+"""Batch SOM training (jointlimit.som.network) against a slow dense NumPy reference."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from jointlimit import SwingCone, training_swings
-from jointlimit.som import (
+from jointlimit.som.network import (
     SOM,
     SOMConfig,
     _batch_update,

@@ -1,4 +1,4 @@
-"""The optimised trainer (jointlimit.som) against plain implementations.
+"""The optimised trainer (jointlimit.som.network) against plain implementations.
 
 The trainer finds winners with a node-major full search and, for ``update="epoch"`` on a
 CPU, with an exact local search (a window around the previous winner plus a lower bound
@@ -20,8 +20,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jointlimit import SwingCone, som, training_swings
-from jointlimit.som import SOMConfig, train, train_many
+from jointlimit import SwingCone, training_swings
+from jointlimit.som.network import SOMConfig, train, train_many
+from jointlimit.som import network as som
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from reference_som import reference_train

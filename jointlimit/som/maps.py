@@ -1,4 +1,4 @@
-"""Saved maps: a pickle-free ``.npz`` holding a trained :class:`~jointlimit.som.SOM`.
+"""Saved maps: a pickle-free ``.npz`` holding a trained :class:`~jointlimit.som.network.SOM`.
 
 Layout (format version 1), every entry a plain array:
 
@@ -8,7 +8,7 @@ Layout (format version 1), every entry a plain array:
 ``library_version`` the ``jointlimit`` version that wrote it
 ``weights``         ``(rows * cols, 4)`` float node weights
 ``grid``            ``(2,)`` integer ``rows, cols``
-``config``          JSON of the :class:`~jointlimit.som.SOMConfig`
+``config``          JSON of the :class:`~jointlimit.som.network.SOMConfig`
 ``source``          JSON description of the training data (``{}`` if unknown)
 ``threshold``       ``(0,)`` or ``(1,)`` float, the calibrated validity threshold
 ``qe_history``      ``(epochs,)`` or ``(0,)`` float, quantization error per epoch
@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from ._io import atomic_output
-from .som import SOM, SOMConfig
+from .. import __version__
+from ..errors import Error
+from ..files import atomic_output
+from .network import SOM, SOMConfig
 
 __all__ = [
     "save_map",
@@ -59,14 +60,14 @@ _REQUIRED = (
 _NORM_RANGE = (0.5, 1.5)
 
 
-class MapFileError(ValueError):
+class MapFileError(Error, ValueError):
     """A saved map is missing, corrupt, or does not describe a valid map."""
 
 
 def save_map(som: SOM, path) -> Path:
     """Write ``som`` to ``path`` (no suffix is added) atomically; return the path."""
     if not isinstance(som, SOM):
-        raise TypeError(f"som must be a jointlimit.som.SOM; got {type(som).__name__}")
+        raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
     path = Path(path)
     qe = np.zeros(0) if som.qe_history is None else np.asarray(som.qe_history, np.float64)
     arrays = {
@@ -207,7 +208,7 @@ DEFAULT_MAP_NAME = "default_map.npz"
 def models_dir() -> Path:
     """Folder of the shipped models: inside the installed package, or the repository's
     ``models/`` when running from a checkout."""
-    here = Path(__file__).resolve().parent
+    here = Path(__file__).resolve().parents[1]  # the jointlimit package
     for candidate in (here / "models", here.parent / "models"):
         if candidate.is_dir():
             return candidate

@@ -1,4 +1,4 @@
-"""From a cone to a ready map: data, training, threshold calibration, description."""
+"""A map learned from a recording: held-out frames, threshold calibration, description."""
 
 from __future__ import annotations
 
@@ -6,51 +6,13 @@ from collections.abc import Callable
 
 import numpy as np
 
-from . import quaternion as quat
-from .cone import SwingCone
-from .datasets import training_swings
-from .limiter import calibrate_threshold
-from .output import nearest_distance
-from .poses import PoseSeries
-from .som import SOM, SOMConfig, quantization_error, train
+from ..geometry import quaternion as quat
+from ..som.limiter import calibrate_threshold
+from ..som.network import SOM, SOMConfig, quantization_error, train
+from ..som.output import nearest_distance
+from .recordings import PoseSeries
 
-__all__ = ["fit_cone_map", "fit_recorded_map"]
-
-
-def fit_cone_map(
-    cone: SwingCone | None = None,
-    *,
-    patterns: int = 1000,
-    config: SOMConfig | None = None,
-    data_seed: int | None = None,
-    threshold_quantile: float = 1.0,
-    progress: Callable[[int, int], None] | None = None,
-) -> SOM:
-    """Train a map on ``patterns`` seeded swings of ``cone`` and calibrate its threshold.
-
-    Args:
-        cone: the valid set (default: 45 degree half-angle, twist zero).
-        patterns: number of training swings (Table I: 1000).
-        config: SOM settings (Table I defaults).
-        data_seed: seed of the training swings (default: the config's seed).
-        threshold_quantile: quantile of training distances used as validity threshold.
-        progress: optional ``callback(epochs_done, epochs_total)``.
-    """
-    cone = SwingCone() if cone is None else cone
-    config = SOMConfig() if config is None else config
-    seed = config.seed if data_seed is None else data_seed
-    data = training_swings(cone, patterns, seed=seed)
-    som = train(data, config, progress=progress)
-    source = {
-        "kind": "cone",
-        "half_angle_deg": cone.half_angle_deg,
-        "axis": list(cone.axis),
-        "twist": cone.twist,
-        "patterns": patterns,
-        "data_seed": seed,
-        "threshold_quantile": threshold_quantile,
-    }
-    return som.replace(threshold=calibrate_threshold(som, data, threshold_quantile), source=source)
+__all__ = ["fit_recorded_map"]
 
 
 def fit_recorded_map(

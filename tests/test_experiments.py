@@ -1,4 +1,4 @@
-"""The scenario runner in sims/: runs, metrics, the MuJoCo-limit setup, reports, the
+"""The scenario runner (jointlimit.experiments): runs, metrics, the MuJoCo-limit setup, reports, the
 comparison and the compare/simulate commands, on short runs."""
 
 import csv
@@ -12,14 +12,14 @@ import mujoco
 import numpy as np
 import pytest
 
-from jointlimit import quaternion as quat
 from jointlimit.cli import main
-from jointlimit.maps import models_dir
-from sims.compare import compare
-from sims.report import summarise, write_tables
-from sims.runner import METRICS, NEEDLESS_DEG, OUTSIDE_TOL_DEG, Run, metrics, run
-from sims.scenarios import DEFAULT_SCENARIOS, SCENARIOS
-from sims.setups import LIMITERS, arm_model_path, build_setup
+from jointlimit.experiments.compare import compare
+from jointlimit.experiments.report import summarise, write_tables
+from jointlimit.experiments.runner import METRICS, NEEDLESS_DEG, OUTSIDE_TOL_DEG, Run, metrics, run
+from jointlimit.experiments.scenarios import DEFAULT_SCENARIOS, SCENARIOS
+from jointlimit.experiments.setups import LIMITERS, arm_model_path, build_setup
+from jointlimit.geometry import quaternion as quat
+from jointlimit.som.maps import models_dir
 
 ARM = arm_model_path()
 MAP = models_dir() / "default_map.npz"
@@ -743,8 +743,9 @@ def test_cli_simulate_governs_every_ball_joint(two_balls, capsys):
 
 def test_a_diverged_simulation_is_an_error_not_data(monkeypatch, tmp_path):
     """MuJoCo resets a diverged state by itself; run() must not measure on silently."""
-    from sims import runner as runner_mod
-    from sims.scenarios import SCENARIOS
+    from jointlimit.experiments import runner as runner_mod
+
+    from jointlimit.experiments.scenarios import SCENARIOS
 
     def nan_drive(joints, *, half_angle_deg, steps, dt, rng):
         return lambda k, q, omega: np.full((len(joints), 3), np.nan if k == 5 else 0.0)

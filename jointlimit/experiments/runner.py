@@ -32,9 +32,8 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
-from jointlimit import quaternion as quat
-from jointlimit.errors import SimulationFailure
-
+from ..errors import SimulationFailure
+from ..geometry import quaternion as quat
 from .scenarios import SCENARIOS
 from .setups import Setup
 
@@ -117,7 +116,7 @@ def run(
     Raises:
         ValueError: unknown scenario or a non-positive step count.
         SimulationError: MuJoCo reported a diverged state (bad accelerations).
-        jointlimit.attach.JointLimitError: a governed joint's state became non-finite.
+        jointlimit.runtime.attach.JointLimitError: a governed joint's state became non-finite.
     """
     factory = SCENARIOS.get_factory(scenario)
     if steps < 2:

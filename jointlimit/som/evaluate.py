@@ -13,7 +13,7 @@ import dataclasses
 
 import numpy as np
 
-from . import quaternion as quat
+from ..geometry import quaternion as quat
 from .datasets import TestSet
 from .limiter import Limiter, SOMLimiter
 
@@ -51,7 +51,9 @@ def evaluate(limiter: Limiter, test: TestSet) -> dict:
         output is normalised, ``mse_raw``: the paper's MSE on the unnormalised answer.
     """
     if not isinstance(test, TestSet):
-        raise TypeError(f"test must be a jointlimit.datasets.TestSet; got {type(test).__name__}")
+        raise TypeError(
+            f"test must be a jointlimit.som.datasets.TestSet; got {type(test).__name__}"
+        )
     if not isinstance(limiter, Limiter):
         raise TypeError(f"limiter must implement correct/is_valid/violation; got {limiter!r}")
     x, ideal, valid = test.inputs, test.ideal, test.valid

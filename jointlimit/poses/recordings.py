@@ -38,8 +38,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import quaternion as quat
-from ._io import atomic_output
+from ..errors import Error
+from ..files import atomic_output
+from ..geometry import quaternion as quat
 
 __all__ = [
     "PoseSeries",
@@ -59,7 +60,7 @@ UNIT_TOLERANCE = 1e-3
 BVH_TO_MUJOCO = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
 
 
-class PoseFileError(ValueError):
+class PoseFileError(Error, ValueError):
     """A pose file is missing, malformed, or lacks the requested joint."""
 
 

@@ -11,7 +11,7 @@ corrects the joints' orientations in an ``MjData``, in one of two ways:
   dispatcher on ``mujoco.set_mjcb_control`` that serves every attached model, calls a
   previously installed callback after the correction, corrects once per step under
   RK4 too, and restores the previous callback when the last attachment ends.
-  ``attached(compiled=True)`` installs a C callback instead (:mod:`jointlimit.ccallback`):
+  ``attached(compiled=True)`` installs a C callback instead (:mod:`jointlimit.runtime.ccallback`):
   the same corrections without a Python call per step.
 
 Frames
@@ -48,10 +48,10 @@ from collections.abc import Iterator, Mapping, Sequence
 import mujoco
 import numpy as np
 
-from . import quaternion as quat
-from .cone import SwingCone
-from .errors import SimulationFailure
-from .limiter import Limiter, SOMLimiter
+from ..errors import SimulationFailure
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
+from ..som.limiter import Limiter, SOMLimiter
 
 __all__ = [
     "JointLimit",
@@ -299,7 +299,7 @@ class JointLimits:
             defaults as the module docstring says.
         clip_velocity: remove outward velocity after a correction (default True).
         engine: how :meth:`apply` runs: ``"python"``, ``"numba"`` (the compiled kernels
-            of :mod:`jointlimit.kernels`, for :class:`SwingCone` and :class:`SOMLimiter`
+            of :mod:`jointlimit.runtime.kernels`, for :class:`SwingCone` and :class:`SOMLimiter`
             only; compiled on the first ``apply``) or ``"auto"`` (default: numba when it
             is importable and supports every limiter, else python). The limiters'
             parameters are read once, here.
@@ -603,7 +603,7 @@ class JointLimits:
         """Correct this model's joints from MuJoCo's control callback while inside.
 
         Args:
-            compiled: install the compiled C callback of :mod:`jointlimit.ccallback`
+            compiled: install the compiled C callback of :mod:`jointlimit.runtime.ccallback`
                 instead of the Python dispatcher: no Python call per step, and compiling
                 models works while it is installed. Needs the numba engine and no other
                 control callback installed. A state that fails a check is left alone
@@ -720,7 +720,7 @@ def _kernel_ready(qpos: np.ndarray, qvel) -> bool:
 
 
 def _numba_kernels(engine: str, joints: list[JointLimit]):
-    """The :mod:`jointlimit.kernels` module if ``apply`` should use it, else None."""
+    """The :mod:`jointlimit.runtime.kernels` module if ``apply`` should use it, else None."""
     if engine == "python":
         return None
     try:
@@ -847,7 +847,7 @@ def compiling() -> Iterator[None]:
 
     MuJoCo cannot compile a model (``MjModel.from_xml_*``, ``MjSpec.compile``) while a
     Python control callback is installed ("engine error: Python exception raised");
-    wrap such calls in ``with jointlimit.attach.compiling():``.
+    wrap such calls in ``with jointlimit.runtime.attach.compiling():``.
     """
     current = mujoco.get_mjcb_control()
     mujoco.set_mjcb_control(None)

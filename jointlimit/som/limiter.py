@@ -7,7 +7,7 @@ A limiter answers three questions about unit quaternions ``q (..., 4)``:
 * ``is_valid(q)``: bool ``(...)``;
 * ``violation(q)``: degrees ``(...)``, 0 where valid.
 
-:class:`~jointlimit.cone.SwingCone` is the exact one. :class:`SOMLimiter` answers from a
+:class:`~jointlimit.geometry.cone.SwingCone` is the exact one. :class:`SOMLimiter` answers from a
 trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
 
 ``target``
@@ -27,10 +27,10 @@ from typing import Protocol, runtime_checkable
 
 import numpy as np
 
-from . import quaternion as quat
-from .cone import TWIST_MODES
+from ..geometry import quaternion as quat
+from ..geometry.cone import TWIST_MODES
+from .network import SOM
 from .output import OutputSpec, answer_one, grid_neighbours, nearest_distance, output
-from .som import SOM
 
 __all__ = ["Limiter", "SOMLimiter", "SOM_MODES", "calibrate_threshold"]
 
@@ -90,7 +90,7 @@ class SOMLimiter:
         twist: str = "zero",
     ):
         if not isinstance(som, SOM):
-            raise TypeError(f"som must be a jointlimit.som.SOM; got {type(som).__name__}")
+            raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
         self.som = som
         self.spec = OutputSpec() if spec is None else spec
         if not isinstance(self.spec, OutputSpec):

@@ -25,13 +25,13 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from jointlimit import quaternion as quat
-from jointlimit.attach import JointLimits, compiling
-from jointlimit.cone import SwingCone
-from jointlimit.limiter import SOMLimiter
-from jointlimit.maps import load_map, models_dir
-from jointlimit.output import OutputSpec
-from jointlimit.som import SOM
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
+from ..runtime.attach import JointLimits, compiling
+from ..som.limiter import SOMLimiter
+from ..som.maps import load_map, models_dir
+from ..som.network import SOM
+from ..som.output import OutputSpec
 
 __all__ = ["LIMITERS", "SOM_METHODS", "Setup", "build_setup", "arm_model_path", "load_spec"]
 
@@ -140,7 +140,7 @@ def build_setup(
         half_angle_deg: the cone's half-angle; default the map's.
         twist: the analytic cone's twist mode (default ``"free"``).
         nodes, variant: runner-up nodes and geometric variant of the ``som_*`` limiters.
-        limb_axis, neutral: joint frames (see :class:`jointlimit.attach.JointLimits`).
+        limb_axis, neutral: joint frames (see :class:`jointlimit.runtime.attach.JointLimits`).
     """
     if name not in LIMITERS:
         raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")

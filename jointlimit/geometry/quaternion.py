@@ -75,7 +75,7 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
         n = int(np.count_nonzero(err > tol))
         raise ValueError(
             f"{name} must hold unit quaternions: {n} have | |q| - 1 | up to {worst:.3g} "
-            f"(tolerance {tol:g}); call jointlimit.quaternion.normalize first"
+            f"(tolerance {tol:g}); call jointlimit.geometry.quaternion.normalize first"
         )
     return arr
 

@@ -1,16 +1,16 @@
 """A compiled MuJoCo control callback: :meth:`JointLimits.attached` with ``compiled=True``.
 
-The Python dispatcher of :mod:`jointlimit.attach` costs a Python call per physics step,
+The Python dispatcher of :mod:`jointlimit.runtime.attach` costs a Python call per physics step,
 which is as long as the step of a small arm. Here the same correction runs as a C
 function (a numba ``cfunc``) installed with ``mujoco.set_mjcb_control``: MuJoCo calls it
 with its ``mjModel*`` and ``mjData*``, and it corrects ``d->qpos`` / ``d->qvel`` in place
-with :func:`jointlimit.kernels.apply_kernel`, the kernel of the explicit numba engine.
+with :func:`jointlimit.runtime.kernels.apply_kernel`, the kernel of the explicit numba engine.
 
 How it finds things
 -------------------
 * **Which limits**: a registry (one int64 row per attached :class:`JointLimits`, at most
   :data:`MAX_ATTACHED`) holds the ``mjModel`` address and the address of the limits'
-  :func:`jointlimit.kernels.descriptor` (its parameter arrays). The callback compares
+  :func:`jointlimit.runtime.kernels.descriptor` (its parameter arrays). The callback compares
   the model pointer it gets with each row. The arrays stay owned by their
   ``JointLimits``, which the registry keeps alive while attached. ``mujoco.batch`` runs
   its simulations on a copy of the model unless told ``batch.set_models(model)``; with

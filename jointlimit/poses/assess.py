@@ -1,10 +1,10 @@
 """Say of each recorded arm pose whether it is anatomically valid, by how much it is not,
 and what the nearest valid pose is.
 
-:func:`assess` takes a limiter (an analytic :class:`~jointlimit.cone.SwingCone` or a
-:class:`~jointlimit.limiter.SOMLimiter`, for instance one learned from recordings) and a
+:func:`assess` takes a limiter (an analytic :class:`~jointlimit.geometry.cone.SwingCone` or a
+:class:`~jointlimit.som.limiter.SOMLimiter`, for instance one learned from recordings) and a
 joint's local orientations, expressed in the joint's frame; ``limb_axis`` and ``neutral``
-place the limiter's map frame in it exactly as :class:`jointlimit.attach.JointLimit`
+place the limiter's map frame in it exactly as :class:`jointlimit.runtime.attach.JointLimit`
 does for a simulation.
 """
 
@@ -14,10 +14,10 @@ import dataclasses
 
 import numpy as np
 
-from . import quaternion as quat
-from .attach import JointLimit, limiter_axis
-from .limiter import Limiter
-from .poses import PoseSeries
+from ..geometry import quaternion as quat
+from ..runtime.attach import JointLimit, limiter_axis
+from ..som.limiter import Limiter
+from .recordings import PoseSeries
 
 __all__ = ["PoseReport", "assess", "longest_run"]
 

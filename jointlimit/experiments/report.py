@@ -15,8 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jointlimit._io import atomic_output, json_ready
-
+from ..files import atomic_output, json_ready
 from .runner import METRICS, Run
 
 __all__ = [
@@ -195,7 +194,7 @@ def plot_paths(runs: Sequence[Run], path: Path, scenario: str) -> None:
     cols = min(4, len(sel))
     rows = -(-len(sel) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.6 * rows), squeeze=False)
-    from jointlimit.cone import orthonormal_basis
+    from ..geometry.cone import orthonormal_basis
 
     for ax, r in zip(axes.flat, sel, strict=False):
         jl = r.setup.geometry.joints[0]

@@ -1,7 +1,7 @@
 """Compiled (numba) per-step correction: :meth:`JointLimits.apply` for one simulation.
 
 :func:`apply_kernel` does, for every governed joint of one ``MjData``, what the Python
-path of :meth:`jointlimit.attach.JointLimits.apply` does, with the same formulas in the
+path of :meth:`jointlimit.runtime.attach.JointLimits.apply` does, with the same formulas in the
 same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
 
 * the normalisation and finite checks of ``attach._checked_joint_quat`` (an error code
@@ -64,10 +64,10 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from . import quaternion as quat
-from .cone import SwingCone
-from .limiter import _BISECT_STEPS, SOMLimiter
-from .output import _EPS, grid_neighbours
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
+from ..som.limiter import _BISECT_STEPS, SOMLimiter
+from ..som.output import _EPS, grid_neighbours
 
 __all__ = [
     "ERROR_CODES",

@@ -6,7 +6,7 @@ A scenario is made by a factory registered in :data:`SCENARIOS`::
                                        rng=np.random.default_rng(seed))
     tau = drive(k, q, omega)   # (J, 3) torques in each joint's child frame
 
-``joints`` are :class:`jointlimit.attach.JointLimit` objects (for their limb axis and
+``joints`` are :class:`jointlimit.runtime.attach.JointLimit` objects (for their limb axis and
 neutral direction), ``q`` the joints' orientations ``(J, 4)`` and ``omega`` their
 angular velocities ``(J, 3)`` (child frame, as MuJoCo's ``qvel``). Every random draw is
 made up front from ``rng``, so a seed gives the same pushes and targets whichever limiter
@@ -22,9 +22,9 @@ from collections.abc import Callable, Sequence
 
 import numpy as np
 
-from jointlimit import quaternion as quat
-from jointlimit.attach import JointLimit
-from jointlimit.cone import orthonormal_basis
+from ..geometry import quaternion as quat
+from ..geometry.cone import orthonormal_basis
+from ..runtime.attach import JointLimit
 
 __all__ = ["SCENARIOS", "DEFAULT_SCENARIOS", "Registry", "Drive"]
 

@@ -3,7 +3,7 @@
 Each point is the MSE (R^4, ``w >= 0``, mean over the test patterns of ``|out - ideal|^2``)
 of the map's answer against the exact ideal correction, on the balanced test set, as
 mean and standard deviation over seeds. Maps of equal shape are trained together with
-:func:`jointlimit.som.train_many`.
+:func:`jointlimit.som.network.train_many`.
 
 Sweeps (method.md, "Claims to reproduce"):
 
@@ -31,11 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
-from jointlimit import quaternion as quat
-from jointlimit.cone import SwingCone
-from jointlimit.datasets import test_set, training_swings
-from jointlimit.output import OutputSpec, output
-from jointlimit.som import SOM, SOMConfig, train_many
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
+from ..som.datasets import test_set, training_swings
+from ..som.network import SOM, SOMConfig, train_many
+from ..som.output import OutputSpec, output
 
 __all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse", "from_points"]
 
@@ -487,7 +487,7 @@ def _plt():
 
 
 def _save(fig, path: Path) -> None:
-    from jointlimit._io import atomic_output
+    from ..files import atomic_output
 
     with atomic_output(path) as f:
         fig.savefig(f, format="png", dpi=80)
@@ -583,7 +583,7 @@ def write_outputs(result: dict, out: Path) -> list[str]:
     import io
     import json
 
-    from jointlimit._io import atomic_output, json_ready
+    from ..files import atomic_output, json_ready
 
     out = Path(out)
     files = []

@@ -15,7 +15,7 @@ import dataclasses
 
 import numpy as np
 
-from .cone import SwingCone
+from ..geometry.cone import SwingCone
 
 __all__ = ["TestSet", "training_swings", "test_set", "uniform_cap_swings"]
 

@@ -41,8 +41,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from . import quaternion as quat
-from .cone import SwingCone
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
 
 __all__ = [
     "SOMConfig",
@@ -149,7 +149,7 @@ class SOM:
         config: the settings it was trained with.
         qe_history: ``(epochs,)`` quantization error seen during each epoch, if recorded.
         threshold: validity threshold on the distance to the map, if calibrated
-            (:func:`jointlimit.limiter.calibrate_threshold`).
+            (:func:`jointlimit.som.limiter.calibrate_threshold`).
         source: JSON-able description of the training data, e.g. the cone's
             ``{"kind": "cone", "half_angle_deg": 45, ...}``.
     """
@@ -183,7 +183,7 @@ class SOM:
 
     @property
     def cone(self):
-        """The :class:`~jointlimit.cone.SwingCone` the map was trained on, or None."""
+        """The :class:`~jointlimit.geometry.cone.SwingCone` the map was trained on, or None."""
         src = self.source or {}
         if src.get("kind") != "cone":
             return None

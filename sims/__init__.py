@@ -1,1 +1,0 @@
-"""Scenarios and experiments built on the jointlimit library."""
