@@ -34,8 +34,8 @@ from jointlimit.som.limiter import SOMLimiter
 from jointlimit.som.maps import load_map, save_map
 from jointlimit.som.network import SOMConfig
 
-CMU = Path(__file__).resolve().parents[2] / "shared/data/mocap/cmu_131_01.bvh"
-needs_cmu = pytest.mark.skipif(not CMU.is_file(), reason=f"CMU sample {CMU} absent")
+# CMU Graphics Lab Motion Capture Database, subject 131 trial 01 (tests/data/README.md)
+CMU = Path(__file__).resolve().parent / "data" / "cmu_131_01.bvh"
 PNG = b"\x89PNG\r\n\x1a\n"
 
 
@@ -336,7 +336,6 @@ def test_bvh_zero_angles_are_identity(tmp_path):
 
 
 # ---------------------------------------------------------------------- the CMU sample
-@needs_cmu
 @pytest.mark.parametrize("joint", ["LeftShoulder", "RightShoulder"])
 def test_cmu_shoulders(joint):
     s = load_poses(CMU, joint=joint)
@@ -359,7 +358,6 @@ def test_cmu_shoulders(joint):
     assert swing.max() - swing.min() >= 20.0
 
 
-@needs_cmu
 def test_cmu_unknown_joint_lists_every_joint():
     bvh = parse_bvh(CMU.read_text(), CMU)
     assert len(bvh.order) > 20 and "LeftShoulder" in bvh.order
@@ -925,7 +923,6 @@ def test_cli_simulate_log_then_poses(tmp_path, capsys):
     assert results["cone"]["violation_deg_max"] == 0.0
 
 
-@needs_cmu
 def test_cli_poses_cmu(capsys):
     code, text, _ = run_cli(
         capsys, "poses", CMU, "--joint", "LeftShoulder", "--cone", "30", "--json"
