@@ -27,7 +27,7 @@ across rows vectorises; an argmin along the last axis did not), and for ``"epoch
 updates on a CPU it searches a window around each pattern's previous winner, with a
 proof (a lower bound on the distance to every other node) that nothing outside the
 window wins, else the full search. Both give the winners of the plain ``argmin`` bit for
-bit, ties included (tests/test_som_speed.py).
+bit, ties included (tests/test_som_equivalence.py).
 """
 
 from __future__ import annotations
