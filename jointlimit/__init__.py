@@ -9,8 +9,6 @@ The public names are re-exported here; each lives in the subpackage of its layer
 * :mod:`jointlimit.experiments`: the scenarios and comparisons the command line runs.
 """
 
-__version__ = "0.1.0"
-
 from .errors import Error as Error
 from .errors import SimulationFailure as SimulationFailure
 from .geometry import quaternion as quaternion
@@ -45,6 +43,7 @@ from .som import topographic_error as topographic_error
 from .som import train as train
 from .som import train_many as train_many
 from .som import training_swings as training_swings
+from .version import __version__ as __version__
 
 __all__ = [
     "__version__",

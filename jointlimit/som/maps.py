@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import __version__
+from ..version import __version__
 from ..errors import Error
 from ..files import atomic_output
 from .network import SOM, SOMConfig
