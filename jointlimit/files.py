@@ -1,36 +1,305 @@
-"""Atomic file output: write beside the target, then rename over it."""
+"""Files in and out: bounded readers for every format the project reads, and one writer.
+
+Reading
+    Every reader refuses, with the caller's error type and the file named, what would
+    otherwise end in an unrelated exception or an unbounded allocation:
+
+    * :func:`read_text`: a regular file of at most ``max_bytes`` (default
+      :data:`MAX_TEXT_BYTES`), decoded as UTF-8.
+    * :func:`load_json`: at most :data:`MAX_JSON_BYTES` of text nested at most
+      :data:`MAX_JSON_DEPTH` deep (checked before parsing, so deep nesting never reaches
+      the recursive parser), strict JSON (no NaN).
+    * :func:`read_npy` / :func:`read_npz`: the ``.npy`` header of every array is read and
+      checked before any data is allocated: no object dtype, no more than ``max_bytes``
+      (default :data:`MAX_ARRAY_BYTES`) per array, no more bytes than the file (or the
+      archive member) holds. An archive is refused when its members inflate to more than
+      :data:`MAX_INFLATION` times the file's size (plus 1 MiB), when it has more than
+      :data:`MAX_MEMBERS` members, and when its content is not what its suffix says (an
+      ``.npz`` named ``.npy`` or the other way round).
+    * :func:`read_csv`: no field longer than :data:`MAX_CSV_FIELD` characters, required
+      columns present, each row's line number kept for messages.
+
+Writing
+    :func:`atomic_output` writes a temporary file beside the target and renames it over
+    the target when the block ends without an exception; on any exception, including the
+    ``KeyboardInterrupt`` or :class:`Interrupted` the command line raises on SIGINT and
+    SIGTERM, the temporary file is removed and the target is left as it was. It refuses
+    an empty path, a target that exists but is not a regular file (folder, FIFO, device,
+    socket), a read-only target, a parent that is not a folder, and (with ``suffixes``) a
+    name whose suffix does not match the format. A symbolic link to a regular file is
+    followed: the file it points to is replaced and the link stays. An existing target's
+    permission bits are kept; a new file gets ``0666 & ~umask``. Temporary names fit in
+    the file system's name limit whatever the target's name length.
+
+    Inside :func:`output_set`, every :func:`atomic_output` of the block is committed
+    together when the block ends: all files are first written to temporary files, then
+    all renamed; an exception before the renames leaves every old file untouched.
+"""
 
 from __future__ import annotations
 
 import contextlib
+import contextvars
+import csv
+import io
+import json
+import math
 import os
-import tempfile
-from collections.abc import Iterator
+import re
+import secrets
+import stat
+import zipfile
+import zlib
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+
+import numpy as np
+
+from .errors import Error
+
+__all__ = [
+    "OutputError",
+    "Interrupted",
+    "atomic_output",
+    "output_set",
+    "remove_pending",
+    "check_suffix",
+    "json_ready",
+    "read_text",
+    "load_json",
+    "read_npy",
+    "read_npz",
+    "read_csv",
+    "MAX_TEXT_BYTES",
+    "MAX_JSON_BYTES",
+    "MAX_JSON_DEPTH",
+    "MAX_ARRAY_BYTES",
+    "MAX_INFLATION",
+    "MAX_MEMBERS",
+    "MAX_CSV_FIELD",
+]
+
+#: Largest text file read (BVH, CSV): 256 MiB.
+MAX_TEXT_BYTES = 256 << 20
+#: Largest JSON document inside a file (a map's ``config``/``source``, a log's ``meta``).
+MAX_JSON_BYTES = 1 << 20
+#: Deepest nesting of JSON arrays and objects accepted.
+MAX_JSON_DEPTH = 32
+#: Largest single array read from a ``.npy`` or ``.npz``: 1 GiB.
+MAX_ARRAY_BYTES = 1 << 30
+#: Largest ratio of an archive's inflated members to its size on disk.
+MAX_INFLATION = 100
+#: Most members accepted in an ``.npz``.
+MAX_MEMBERS = 64
+#: Longest CSV field accepted, in characters (numbers and joint names are far shorter).
+MAX_CSV_FIELD = 4096
+
+ErrorFactory = Callable[[str], Exception]
+
+
+class OutputError(Error, ValueError):
+    """An output path that cannot be written as asked (the message names it)."""
+
+
+class Interrupted(BaseException):  # noqa: N818 - like KeyboardInterrupt
+    """Raised by the command line's SIGTERM handler so that ``finally`` blocks and the
+    writer's clean-up run; ``signum`` is the signal received."""
+
+    def __init__(self, signum: int):
+        super().__init__(signum)
+        self.signum = signum
+
+
+# ------------------------------------------------------------------------------ writing
+_PENDING: set[str] = set()  # temporary files not yet renamed or removed
+_GROUP: contextvars.ContextVar[_OutputSet | None] = contextvars.ContextVar(
+    "jointlimit_output_set", default=None
+)
+
+
+def check_suffix(path, suffixes: Sequence[str]) -> None:
+    """Raise :class:`OutputError` unless ``path`` ends in one of ``suffixes``
+    (compared without case, e.g. ``(".png", ".pdf")``)."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in tuple(s.lower() for s in suffixes):
+        raise OutputError(
+            f"{path}: the file name must end in {' or '.join(suffixes)} for this output"
+        )
+
+
+def _target(path) -> Path:
+    """The regular file to replace for ``path``, after the writer's checks."""
+    if isinstance(path, str) and not path.strip():
+        raise OutputError("empty output path")
+    path = Path(path)
+    if str(path) in ("", "."):
+        raise OutputError("empty output path")
+    if path.is_symlink():
+        try:
+            path = path.resolve(strict=True)
+        except (OSError, RuntimeError):
+            raise OutputError(f"{path}: a symbolic link to nothing; not following it") from None
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        st = None
+    except NotADirectoryError:
+        raise OutputError(f"{path}: a parent of the output is a file, not a folder") from None
+    if st is not None:
+        if not stat.S_ISREG(st.st_mode):
+            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+            raise OutputError(f"{path}: {kind}; not replacing it")
+        if not os.access(path, os.W_OK):
+            raise OutputError(f"{path}: read-only; not replacing it")
+    parent = path.parent
+    for p in (parent, *parent.parents):
+        if p.exists() or p.is_symlink():
+            if not p.is_dir():
+                raise OutputError(f"{path}: {p} is not a folder")
+            break
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
+    return path
+
+
+def _name_max(folder: Path) -> int:
+    try:
+        return int(os.pathconf(folder, "PC_NAME_MAX"))
+    except (OSError, ValueError, AttributeError):
+        return 255
+
+
+def _temp_name(path: Path) -> str:
+    """``.NAME.RANDOM.tmp`` beside ``path``, NAME shortened to fit the name limit."""
+    tail = f".{secrets.token_hex(4)}.tmp"
+    room = _name_max(path.parent) - len(tail) - 1
+    name = path.name
+    while len(os.fsencode(name)) > room:
+        name = name[:-1]
+    return str(path.parent / f".{name}{tail}")
+
+
+def _open_temp(path: Path, keep_mode: int | None) -> tuple[int, str]:
+    for _ in range(100):
+        tmp = _temp_name(path)
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        except FileExistsError:
+            continue
+        except OSError as exc:
+            raise OutputError(f"{path}: cannot write beside it ({exc.strerror or exc})") from None
+        _PENDING.add(tmp)
+        mode = keep_mode if keep_mode is not None else 0o666 & ~_umask()
+        os.fchmod(fd, mode)
+        return fd, tmp
+    raise OutputError(f"{path}: no free temporary name beside it")
+
+
+def _discard(tmp: str) -> None:
+    with contextlib.suppress(OSError):
+        os.unlink(tmp)
+    _PENDING.discard(tmp)
 
 
 @contextlib.contextmanager
-def atomic_output(path, mode: str = "wb") -> Iterator:
-    """Open a temporary file beside ``path``; on success rename it to ``path``.
+def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = None) -> Iterator:
+    """Open a temporary file beside ``path``; when the block succeeds, rename it over
+    ``path`` (or, inside :func:`output_set`, when the set commits).
 
-    On any exception the temporary file is removed and ``path`` is left as it was, so a
-    reader never sees a partly written file.
+    Args:
+        path: the target (see the module docstring for what is refused).
+        mode: ``"wb"`` or ``"w"`` (UTF-8 text).
+        suffixes: the suffixes the format allows, e.g. ``(".npz",)``; None: any.
+
+    Raises:
+        OutputError: the target cannot be written as asked.
     """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    if mode not in ("wb", "w"):
+        raise ValueError(f"mode must be 'wb' or 'w'; got {mode!r}")
+    target = _target(path)
+    if suffixes is not None:
+        check_suffix(path, suffixes)
+    keep = stat.S_IMODE(os.stat(target).st_mode) if target.exists() else None
+    fd, tmp = _open_temp(target, keep)
     try:
-        # mkstemp makes the file private (0600); give it the permissions a plain open() would.
-        os.chmod(tmp, 0o666 & ~_umask())
-        with os.fdopen(fd, mode) as f:
+        kw = {"encoding": "utf-8", "newline": ""} if mode == "w" else {}
+        with os.fdopen(fd, mode, **kw) as f:
             yield f
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, path)
+        group = _GROUP.get()
+        if group is not None:
+            group.add(tmp, target)
+        else:
+            os.replace(tmp, target)
+            _PENDING.discard(tmp)
     except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
+        _discard(tmp)
         raise
+
+
+class _OutputSet:
+    def __init__(self):
+        self.items: dict[Path, str] = {}
+
+    def add(self, tmp: str, target: Path) -> None:
+        old = self.items.pop(target, None)
+        if old is not None:
+            _discard(old)
+        self.items[target] = tmp
+
+    def discard(self) -> None:
+        for tmp in self.items.values():
+            _discard(tmp)
+        self.items.clear()
+
+    def commit(self) -> None:
+        done: list[Path] = []
+        try:
+            for target, tmp in self.items.items():
+                os.replace(tmp, target)
+                _PENDING.discard(tmp)
+                done.append(target)
+        except OSError as exc:
+            self.discard()
+            raise OutputError(
+                f"{exc.filename or 'output'}: renaming failed ({exc.strerror or exc}); "
+                f"already replaced: {', '.join(map(str, done)) or 'none'}"
+            ) from None
+        self.items.clear()
+
+
+@contextlib.contextmanager
+def output_set() -> Iterator[None]:
+    """Commit every :func:`atomic_output` inside the block at once, when it ends.
+
+    Nested sets join the outermost one. On an exception in the block no target changes.
+    """
+    if _GROUP.get() is not None:
+        yield
+        return
+    group = _OutputSet()
+    token = _GROUP.set(group)
+    try:
+        yield
+    except BaseException:
+        group.discard()
+        raise
+    finally:
+        _GROUP.reset(token)
+    group.commit()
+
+
+def remove_pending() -> int:
+    """Remove every temporary file this process has open and not yet committed (for a
+    signal handler about to exit); return how many."""
+    n = 0
+    for tmp in list(_PENDING):
+        _discard(tmp)
+        n += 1
+    return n
 
 
 def _umask() -> int:
@@ -43,8 +312,6 @@ def json_ready(o):
     """``o`` with NaN and infinities as None, NumPy scalars as Python numbers, tuples as
     lists and keys as strings, so that ``json.dumps(..., allow_nan=False)`` gives strict
     JSON."""
-    import math
-
     if isinstance(o, dict):
         return {str(k): json_ready(v) for k, v in o.items()}
     if isinstance(o, (list, tuple)):
@@ -54,3 +321,290 @@ def json_ready(o):
     if isinstance(o, float) and not math.isfinite(o):
         return None
     return o
+
+
+# ------------------------------------------------------------------------------ reading
+def _regular_size(path: Path, error: ErrorFactory) -> int:
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise error("no such file") from None
+    except OSError as exc:
+        raise error(f"cannot read ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(st.st_mode):
+        raise error("not a regular file")
+    return st.st_size
+
+
+def read_text(path, error: ErrorFactory, *, max_bytes: int = MAX_TEXT_BYTES) -> str:
+    """The UTF-8 text of the regular file ``path``, at most ``max_bytes`` long.
+
+    ``error(message)`` builds the exception raised (it should name the file).
+    """
+    path = Path(path)
+    size = _regular_size(path, error)
+    if size > max_bytes:
+        raise error(f"{size} bytes, over the {max_bytes}-byte limit for this format")
+    try:
+        with open(path, "rb") as f:
+            data = f.read(max_bytes + 1)
+    except OSError as exc:
+        raise error(f"cannot read ({exc.strerror or exc})") from None
+    if len(data) > max_bytes:
+        raise error(f"over the {max_bytes}-byte limit for this format")
+    if b"\x00" in data:
+        raise error("binary data (a NUL byte) in a text format")
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        line = data[: exc.start].count(b"\n") + 1
+        raise error(f"line {line}: not UTF-8 text") from None
+
+
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"', re.DOTALL)
+
+
+def _json_depth(text: str) -> int:
+    brackets = re.sub(r"[^\[\]{}]", "", _STRING.sub("", text))
+    if not brackets:
+        return 0
+    steps = np.frombuffer(brackets.encode("ascii"), dtype=np.uint8)
+    depth = np.cumsum(np.where((steps == ord("[")) | (steps == ord("{")), 1, -1))
+    return int(depth.max())
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not valid JSON")
+
+
+def load_json(
+    text: str,
+    error: ErrorFactory,
+    *,
+    what: str = "JSON",
+    max_bytes: int = MAX_JSON_BYTES,
+    max_depth: int = MAX_JSON_DEPTH,
+    kind: type | None = dict,
+):
+    """Parse ``text`` as strict JSON of bounded size and depth.
+
+    Args:
+        error: builds the exception raised; ``what`` names the entry in its message.
+        kind: the type the document must have (``dict`` by default; None: any).
+    """
+    if not isinstance(text, str):
+        raise error(f"{what} must be text")
+    if len(text) > max_bytes:
+        raise error(f"{what} is {len(text)} characters, over the {max_bytes} limit")
+    depth = _json_depth(text)
+    if depth > max_depth:
+        raise error(f"{what} is nested {depth} deep, over the {max_depth} limit")
+    try:
+        value = json.loads(text, parse_constant=_no_constant)
+    except (ValueError, RecursionError) as exc:
+        msg = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise error(f"{what} is not valid JSON ({msg})") from None
+    if kind is not None and not isinstance(value, kind):
+        raise error(f"{what} must be a JSON {'object' if kind is dict else kind.__name__}")
+    return value
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc)
+    return text.splitlines()[0] if text else type(exc).__name__
+
+
+_NPY_MAGIC = b"\x93NUMPY"
+_ZIP_MAGIC = (b"PK\x03\x04", b"PK\x05\x06")
+
+
+def _npy_header(f, error: ErrorFactory, where: str, available: int, max_bytes: int):
+    """Read and check an ``.npy`` header from ``f``; return (shape, fortran, dtype)."""
+    fmt = np.lib.format
+    try:
+        version = fmt.read_magic(f)
+        if version == (1, 0):
+            shape, fortran, dtype = fmt.read_array_header_1_0(f)
+        elif version in ((2, 0), (3, 0)):
+            shape, fortran, dtype = fmt.read_array_header_2_0(f)
+        else:
+            raise ValueError(f"unsupported .npy version {version}")
+    except (ValueError, OSError, EOFError, SyntaxError, TypeError, zipfile.BadZipFile) as exc:
+        raise error(f"{where}: unreadable .npy header ({str(exc).splitlines()[0]})") from None
+    if dtype.hasobject or dtype.names is not None or dtype.subdtype is not None:
+        raise error(
+            f"{where}: not a readable .npy array (dtype {dtype} is not a plain number or "
+            "string type; object arrays would need pickle)"
+        )
+    if dtype.itemsize == 0 and dtype.kind != "U":
+        raise error(f"{where}: dtype {dtype} has no size")
+    if any(not isinstance(n, int) or n < 0 for n in shape):
+        raise error(f"{where}: invalid shape {shape}")
+    nbytes = math.prod(shape) * dtype.itemsize
+    if nbytes > max_bytes:
+        raise error(
+            f"{where}: declares {shape} {dtype} ({nbytes} bytes), over the {max_bytes} limit"
+        )
+    if nbytes > available:
+        raise error(
+            f"{where}: declares {shape} {dtype} ({nbytes} bytes) but holds fewer (truncated?)"
+        )
+    return shape, fortran, dtype
+
+
+def _read_body(f, shape, fortran, dtype, error: ErrorFactory, where: str) -> np.ndarray:
+    n = math.prod(shape)
+    data = f.read(n * dtype.itemsize)
+    if len(data) != n * dtype.itemsize:
+        raise error(f"{where}: data ends early (truncated?)")
+    a = np.frombuffer(data, dtype=dtype, count=n).copy() if n else np.zeros(0, dtype=dtype)
+    if fortran:
+        return a.reshape(shape[::-1]).transpose()
+    return a.reshape(shape)
+
+
+def _magic(path: Path, error: ErrorFactory) -> bytes:
+    try:
+        with open(path, "rb") as f:
+            return f.read(6)
+    except OSError as exc:
+        raise error(f"cannot read ({exc.strerror or exc})") from None
+
+
+def read_npy(path, error: ErrorFactory, *, max_bytes: int = MAX_ARRAY_BYTES) -> np.ndarray:
+    """The array in the ``.npy`` file ``path``; header checked before allocation."""
+    path = Path(path)
+    size = _regular_size(path, error)
+    head = _magic(path, error)
+    if head[:4] in _ZIP_MAGIC:
+        raise error("an .npz archive, not a single .npy array")
+    if head != _NPY_MAGIC:
+        raise error("not a readable .npy array (no NUMPY header)")
+    try:
+        with open(path, "rb") as f:
+            shape, fortran, dtype = _npy_header(f, error, "array", size, max_bytes)
+            return _read_body(f, shape, fortran, dtype, error, "array")
+    except OSError as exc:
+        raise error(f"cannot read ({exc.strerror or exc})") from None
+
+
+def read_npz(
+    path,
+    error: ErrorFactory,
+    *,
+    max_bytes: int = MAX_ARRAY_BYTES,
+    max_members: int = MAX_MEMBERS,
+    keys: Sequence[str] | None = None,
+) -> dict[str, np.ndarray]:
+    """Every array of the ``.npz`` archive ``path`` by name (without ``.npy``).
+
+    Each member's header is checked before its data is read; the members together may
+    not inflate to more than :data:`MAX_INFLATION` times the file's size (plus 1 MiB).
+
+    Args:
+        keys: the entries the caller needs. A problem in one of them raises; any other
+            member that is not a readable array is left out of the result (so a format
+            can grow optional entries). None: every member must be readable.
+    """
+    path = Path(path)
+    size = _regular_size(path, error)
+    head = _magic(path, error)
+    if head == _NPY_MAGIC:
+        raise error("a single .npy array, not an .npz archive")
+    if head[:4] not in _ZIP_MAGIC:
+        raise error("not a readable .npz archive (no zip header)")
+    budget = MAX_INFLATION * size + (1 << 20)
+    out: dict[str, np.ndarray] = {}
+    try:
+        with zipfile.ZipFile(path) as z:
+            infos = z.infolist()
+            if len(infos) > max_members:
+                raise error(f"{len(infos)} members, over the {max_members} limit")
+            total = sum(i.file_size for i in infos)
+            if total > budget:
+                raise error(
+                    f"members inflate to {total} bytes from a {size}-byte file, over the "
+                    f"{MAX_INFLATION}x limit"
+                )
+            seen: set[str] = set()
+            for info in infos:
+                name = info.filename
+                key = name[:-4] if name.endswith(".npy") else name
+                if key in seen:
+                    raise error(f"entry {key!r} appears twice")
+                seen.add(key)
+                try:
+                    out[key] = _npz_member(z, info, key, error, max_bytes)
+                except Error:
+                    if keys is None or key in keys:
+                        raise
+    except (
+        zlib.error,
+        zipfile.BadZipFile,
+        zipfile.LargeZipFile,
+        EOFError,
+        ValueError,
+        NotImplementedError,
+    ) as exc:
+        if isinstance(exc, Error):
+            raise
+        raise error(f"corrupt .npz archive ({type(exc).__name__}: {_first_line(exc)})") from None
+    except OSError as exc:
+        raise error(f"cannot read ({exc.strerror or exc})") from None
+    return out
+
+
+def _npz_member(z: zipfile.ZipFile, info, key: str, error: ErrorFactory, max_bytes: int):
+    where = f"entry {key!r}"
+    if not info.filename.endswith(".npy") or "/" in info.filename:
+        raise error(f"member {info.filename!r} is not an .npy array")
+    with z.open(info) as f:
+        if f.read(6) != _NPY_MAGIC:
+            raise error(f"{where}: not an .npy array")
+    with z.open(info) as f:
+        shape, fortran, dtype = _npy_header(f, error, where, info.file_size, max_bytes)
+        return _read_body(f, shape, fortran, dtype, error, where)
+
+
+def read_csv(
+    path,
+    error: ErrorFactory,
+    *,
+    required: Sequence[str] = (),
+    max_bytes: int = MAX_TEXT_BYTES,
+    max_field: int = MAX_CSV_FIELD,
+) -> tuple[list[str], list[tuple[int, list[str]]]]:
+    """The header and the non-blank rows (with their line numbers) of a CSV file.
+
+    Raises the caller's error for a missing required column, a field over ``max_field``
+    characters, or malformed quoting, naming the line.
+    """
+    text = read_text(path, error, max_bytes=max_bytes)
+    reader = csv.reader(io.StringIO(text, newline=""))
+    rows: list[tuple[int, list[str]]] = []
+    header: list[str] | None = None
+    try:
+        for row in reader:
+            line = reader.line_num
+            long = [len(c) for c in row if len(c) > max_field]
+            if long:
+                raise error(
+                    f"line {line}: a field of {long[0]} characters, over the {max_field} limit"
+                )
+            if header is None:
+                header = [c.strip() for c in row]
+                continue
+            if not row or all(not c.strip() for c in row):
+                continue
+            rows.append((line, row))
+    except csv.Error as exc:
+        raise error(
+            f"line {reader.line_num + 1}: malformed CSV ({_first_line(exc)}); fields are "
+            f"limited to {max_field} characters"
+        ) from None
+    if header is None:
+        raise error("empty file")
+    missing = [c for c in required if c not in header]
+    if missing:
+        raise error(f"line 1: missing columns {', '.join(missing)}")
+    return header, rows

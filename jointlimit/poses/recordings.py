@@ -23,8 +23,11 @@ Formats (by file suffix):
     MuJoCo ``qpos`` over time with the governed ball joints' addresses.
 
 Quaternions more than :data:`UNIT_TOLERANCE` from unit length are errors naming the row;
-within it they are normalised. Malformed files raise :class:`PoseFileError` naming the
-file and the line or joint.
+within it they are normalised. Every format is read through the bounded readers of
+:mod:`jointlimit.files` (headers checked before allocation, content checked against the
+suffix, no more than :data:`MAX_POSE_BYTES` of poses, JSON depth- and size-limited, CSV
+fields of at most :data:`jointlimit.files.MAX_CSV_FIELD` characters). Malformed files
+raise :class:`PoseFileError` naming the file and the line, entry or joint.
 """
 
 from __future__ import annotations
@@ -39,7 +42,15 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Error
-from ..files import atomic_output
+from ..files import (
+    MAX_TEXT_BYTES,
+    atomic_output,
+    load_json,
+    read_csv,
+    read_npy,
+    read_npz,
+    read_text,
+)
 from ..geometry import quaternion as quat
 
 __all__ = [
@@ -51,11 +62,18 @@ __all__ = [
     "save_poses_csv",
     "parse_bvh",
     "BVH",
+    "read_bvh",
     "euler_to_quat",
+    "MAX_POSE_BYTES",
 ]
 
 #: Largest accepted | |q| - 1 | in a recorded quaternion (rounded files are normal).
 UNIT_TOLERANCE = 1e-3
+#: Largest array of poses (or qpos) read from a file: 512 MiB (16 million quaternions).
+MAX_POSE_BYTES = 512 << 20
+#: Most frames a BVH file may declare, and most channels per joint (BVH has at most 6).
+MAX_BVH_FRAMES = 10_000_000
+MAX_BVH_CHANNELS = 6
 #: The change of basis from BVH's Y-up to MuJoCo's Z-up: +90 degrees about x.
 BVH_TO_MUJOCO = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
 
@@ -124,10 +142,7 @@ def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
 
 # ---------------------------------------------------------------------------------- NPY
 def _load_npy(path: Path) -> PoseSeries:
-    try:
-        a = np.load(path, allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise _err(path, f"not a readable .npy array ({exc})") from None
+    a = read_npy(path, lambda m: _err(path, m), max_bytes=MAX_POSE_BYTES)
     if a.dtype.kind not in "fiu":
         raise _err(path, f"expected a numeric (N, 4) array; got dtype {a.dtype}")
     return PoseSeries(_checked_quats(np.asarray(a, dtype=np.float64), path), source=str(path))
@@ -138,17 +153,11 @@ CSV_HEADER = ("time", "joint", "w", "x", "y", "z")
 
 
 def _load_csv(path: Path, joint: str | None) -> PoseSeries:
-    text = path.read_text()
-    rows = list(csv.reader(io.StringIO(text)))
-    if not rows:
-        raise _err(path, "empty file")
-    header = tuple(c.strip() for c in rows[0])
-    if header != CSV_HEADER:
+    header, rows = read_csv(path, lambda m: _err(path, m))
+    if tuple(header) != CSV_HEADER:
         raise _err(path, f"line 1: header must be {','.join(CSV_HEADER)}; got {','.join(header)}")
     data: dict[str, list] = {}
-    for lineno, row in enumerate(rows[1:], start=2):
-        if not row or all(not c.strip() for c in row):
-            continue
+    for lineno, row in rows:
         if len(row) != 6:
             raise _err(path, f"line {lineno}: expected 6 fields, got {len(row)}")
         try:
@@ -332,6 +341,10 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
                 count = int(count_tok[1])
             except ValueError:
                 raise _err(path, f"line {count_tok[0]}: channel count must be an integer") from None
+            if not 0 <= count <= MAX_BVH_CHANNELS:
+                raise _err(
+                    path, f"line {count_tok[0]}: channel count must be 0 to {MAX_BVH_CHANNELS}"
+                )
             chans = [take()[1] for _ in range(count)]
             unknown = [c for c in chans if c not in _AXES and c not in _POS]
             if unknown:
@@ -367,8 +380,15 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
         raise _err(path, f"line {motion_line + 1}: MOTION needs 'Frames:' and 'Frame Time:'")
     frames = _header_value(rest[0], "Frames:", path, motion_line + 1, int)
     frame_time = _header_value(rest[1], "Frame Time:", path, motion_line + 2, float)
-    if frames < 1 or not frame_time > 0:
-        raise _err(path, f"line {motion_line + 1}: need at least one frame and a positive time")
+    if not 1 <= frames <= MAX_BVH_FRAMES:
+        raise _err(
+            path, f"line {motion_line + 1}: Frames must be 1 to {MAX_BVH_FRAMES}; got {frames}"
+        )
+    if not (math.isfinite(frame_time) and frame_time > 0):
+        raise _err(
+            path,
+            f"line {motion_line + 2}: Frame Time must be a finite number > 0; got {frame_time}",
+        )
     rows = []
     for k, line in enumerate(rest[2:], start=motion_line + 3):
         if not line.strip():
@@ -420,8 +440,14 @@ def bvh_to_mujoco(q: np.ndarray) -> np.ndarray:
     return quat.multiply(quat.multiply(BVH_TO_MUJOCO, q), quat.conjugate(BVH_TO_MUJOCO))
 
 
+def read_bvh(path) -> BVH:
+    """Parse the BVH file ``path`` (bounded in size; errors name the file and line)."""
+    path = Path(path)
+    return parse_bvh(read_text(path, lambda m: _err(path, m), max_bytes=MAX_TEXT_BYTES), path)
+
+
 def _load_bvh(path: Path, joint: str | None) -> PoseSeries:
-    bvh = parse_bvh(path.read_text(), path)
+    bvh = read_bvh(path)
     if joint is None:
         raise _err(path, f"a BVH file holds many joints; choose one of {', '.join(bvh.order)}")
     try:
@@ -437,39 +463,72 @@ def _load_bvh(path: Path, joint: str | None) -> PoseSeries:
 
 
 # ------------------------------------------------------------------------ qpos log (npz)
+_LOG_KEYS = ("qpos", "joints", "qposadr", "time", "meta")
+
+
 def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
-    try:
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in ("qpos", "joints", "qposadr", "time") if k not in z.files]
-            if missing:
-                raise _err(
-                    path,
-                    "not a qpos log (needs 'qpos', 'joints', 'qposadr', 'time'; "
-                    f"missing {', '.join(repr(k) for k in missing)})",
-                )
-            qpos, names = z["qpos"], [str(n) for n in z["joints"]]
-            adr, times = z["qposadr"], z["time"]
-            meta = json.loads(str(z["meta"])) if "meta" in z.files else {}
-    except (ValueError, OSError, EOFError) as exc:
-        if isinstance(exc, PoseFileError):
-            raise
-        raise _err(path, f"not a readable .npz ({exc})") from None
+    def err(m: str) -> PoseFileError:
+        return _err(path, m)
+
+    z = read_npz(path, err, max_bytes=MAX_POSE_BYTES, keys=_LOG_KEYS)
+    missing = [k for k in ("qpos", "joints", "qposadr", "time") if k not in z]
+    if missing:
+        raise err(
+            "not a qpos log (needs 'qpos', 'joints', 'qposadr', 'time'; "
+            f"missing {', '.join(repr(k) for k in missing)})"
+        )
+    qpos, joints, adr, times = z["qpos"], z["joints"], z["qposadr"], z["time"]
+    if joints.ndim != 1 or joints.dtype.kind != "U":
+        raise err(f"entry 'joints' must be a 1-d array of names; got {joints.dtype} {joints.shape}")
+    if adr.ndim != 1 or adr.dtype.kind not in "iu":
+        raise err(f"entry 'qposadr' must be a 1-d integer array; got {adr.dtype} {adr.shape}")
+    if qpos.ndim != 2 or qpos.dtype.kind not in "fiu":
+        raise err(f"entry 'qpos' must be a 2-d numeric array; got {qpos.dtype} {qpos.shape}")
+    if times.ndim != 1 or times.dtype.kind not in "fiu" or not np.all(np.isfinite(times)):
+        raise err(f"entry 'time' must be a 1-d array of finite numbers; got {times.shape}")
+    names = [str(n) for n in joints]
+    meta: dict = {}
+    if "meta" in z:
+        m = z["meta"]
+        if m.shape != () or m.dtype.kind != "U":
+            raise err(f"entry 'meta' must be a string; got dtype {m.dtype} shape {m.shape}")
+        meta = load_json(str(m), err, what="entry 'meta'")
     if adr.shape != (len(names),):
-        raise _err(path, f"{len(names)} joints but {adr.size} qpos addresses")
+        raise err(f"{len(names)} joints but {adr.size} qpos addresses")
     name = _pick_joint(path, joint, names)
     a = int(adr[names.index(name)])
-    if qpos.ndim != 2 or qpos.shape[1] < a + 4 or times.shape != (len(qpos),):
-        raise _err(path, f"qpos {qpos.shape} and time {times.shape} do not fit joint {name!r}")
-    axis = meta.get("limb_axis", {}).get(name)
-    neutral = meta.get("neutral", {}).get(name)
+    if a < 0 or qpos.shape[1] < a + 4 or times.shape != (len(qpos),):
+        raise err(f"qpos {qpos.shape} and time {times.shape} do not fit joint {name!r}")
+    axis = _meta_vector(meta, "limb_axis", name, 3, err)
+    neutral = _meta_vector(meta, "neutral", name, 4, err)
     return PoseSeries(
         _checked_quats(np.asarray(qpos[:, a : a + 4], dtype=np.float64), path),
         np.asarray(times, dtype=np.float64),
         name,
-        None if axis is None else np.asarray(axis, dtype=np.float64),
+        axis,
         str(path),
-        None if neutral is None else np.asarray(neutral, dtype=np.float64),
+        neutral,
     )
+
+
+def _meta_vector(meta: dict, key: str, joint: str, n: int, err) -> np.ndarray | None:
+    table = meta.get(key, {})
+    if not isinstance(table, dict):
+        raise err(f"meta {key!r} must be an object of joint names")
+    v = table.get(joint)
+    if v is None:
+        return None
+    ok = (
+        isinstance(v, list)
+        and len(v) == n
+        and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+    )
+    if not ok or not all(math.isfinite(x) for x in v):
+        raise err(f"meta {key!r} of joint {joint!r} must be {n} finite numbers; got {v!r}")
+    a = np.asarray(v, dtype=np.float64)
+    if np.linalg.norm(a) < 1e-9:
+        raise err(f"meta {key!r} of joint {joint!r} is a zero vector")
+    return a
 
 
 def save_qpos_log(path, times, qpos, joints: dict[str, int], meta: dict | None = None) -> Path:

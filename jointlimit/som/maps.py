@@ -15,21 +15,24 @@ Layout (format version 1), every entry a plain array:
 ==================  =========================================================
 
 Writing goes to a temporary file beside the target, then renames it, so a reader never
-sees a half-written map. Loading checks every entry and raises :class:`MapFileError`
-naming the file and the problem.
+sees a half-written map. Loading goes through the bounded reader
+:func:`jointlimit.files.read_npz` (every header checked before allocation, no entry over
+:data:`MAX_ENTRY_BYTES`, no archive inflating far beyond its size, JSON depth- and
+size-limited), checks every entry, and raises :class:`MapFileError` naming the file and
+the problem. Entries besides the required ones are read too (and ignored by this
+version), so a later version may add fields.
 """
 
 from __future__ import annotations
 
 import json
-import zipfile
 from pathlib import Path
 
 import numpy as np
 
-from ..version import __version__
 from ..errors import Error
-from ..files import atomic_output
+from ..files import atomic_output, load_json, read_npz
+from ..version import __version__
 from .network import SOM, SOMConfig
 
 __all__ = [
@@ -58,6 +61,8 @@ _REQUIRED = (
 # Weights of a map trained on unit quaternions lie near the unit sphere (means of nearby
 # unit vectors); far from it the file is not such a map.
 _NORM_RANGE = (0.5, 1.5)
+#: Largest array accepted in a map file (64 MiB: a 1000 x 1000 grid's weights are 32 MB).
+MAX_ENTRY_BYTES = 64 << 20
 
 
 class MapFileError(Error, ValueError):
@@ -94,13 +99,7 @@ def _text(z, key: str, err) -> str:
 
 
 def _json(z, key: str, err) -> dict:
-    try:
-        d = json.loads(_text(z, key, err))
-    except json.JSONDecodeError as exc:
-        raise err(f"entry {key!r} is not valid JSON ({exc})") from None
-    if not isinstance(d, dict):
-        raise err(f"entry {key!r} must be a JSON object")
-    return d
+    return load_json(_text(z, key, err), err, what=f"entry {key!r}")
 
 
 def _float_array(z, key: str, err, ndim: int) -> np.ndarray:
@@ -128,24 +127,11 @@ def load_map(path) -> SOM:
 
     if not path.is_file():
         raise err("no such map file")
-    # Open the file ourselves so that it is closed even when numpy fails half-way.
-    with open(path, "rb") as f:
-        try:
-            z = np.load(f, allow_pickle=False)
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as exc:
-            raise err(f"not a readable .npz map ({exc})") from None
-        if not isinstance(z, np.lib.npyio.NpzFile):
-            raise err("not an .npz archive (a single .npy array?)")
-        try:
-            with z:
-                missing = [k for k in _REQUIRED if k not in z.files]
-                if missing:
-                    raise err(f"missing entries {missing}; is this a jointlimit map?")
-                return _parse(z, err)
-        except MapFileError:
-            raise
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError, KeyError) as exc:
-            raise err(f"corrupt map ({type(exc).__name__}: {exc})") from None
+    z = read_npz(path, err, max_bytes=MAX_ENTRY_BYTES, keys=_REQUIRED)
+    missing = [k for k in _REQUIRED if k not in z]
+    if missing:
+        raise err(f"missing entries {missing}; is this a jointlimit map?")
+    return _parse(z, err)
 
 
 def _parse(z, err) -> SOM:
