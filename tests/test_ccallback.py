@@ -76,11 +76,14 @@ def _drive(model, datas, limits, steps, compiled, seed=3):
 
 def test_layout_checks_out():
     off = ccallback.layout()
-    assert set(off) == {"qpos", "qvel", "time", "timestep", "integrator"}
+    assert set(off) == {"qpos", "qvel", "time", "nq", "nv", "size_bytes", "timestep", "integrator"}
     m = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
     d = mujoco.MjData(m)
     read = ctypes.c_void_p.from_address(d._address + off["qvel"]).value
     assert read == d.qvel.ctypes.data
+    size_t = ctypes.c_int64 if off["size_bytes"] == 8 else ctypes.c_int32
+    assert size_t.from_address(m._address + off["nq"]).value == m.nq == 8
+    assert size_t.from_address(m._address + off["nv"]).value == m.nv == 6
     assert ccallback.available()
 
 

@@ -21,12 +21,17 @@ How it finds things
   address hashes to; two MjData sharing a row only cost each other map scans, never a
   different result.
 * **Where qpos is**: the byte offsets of ``qpos``, ``qvel`` and ``time`` in ``mjData``
-  and of ``opt.timestep`` / ``opt.integrator`` in ``mjModel`` come from MuJoCo's own
+  and of ``nq``, ``nv``, ``opt.timestep`` / ``opt.integrator`` in ``mjModel`` come from MuJoCo's own
   struct descriptions (``mujoco.introspect``), laid out with ctypes, and are checked
   against a live ``MjData``/``MjModel`` before anything is installed (the pointers
   read at those offsets must be the arrays' addresses, and so on). A MuJoCo whose
   layout does not check out raises :class:`RuntimeError`; nothing is ever written
   through an unchecked offset.
+* **What it writes**: only the ``qpos``/``qvel`` of a call whose ``mjModel`` is a
+  registered one and whose ``nq``/``nv`` equal the sizes the limits were built for (a
+  mismatch is recorded as a failure and nothing is written). An ``mjData`` carries no
+  sizes of its own: ``mj_step(m, d)`` with a ``d`` of another model is MuJoCo's own
+  out-of-bounds access before this callback runs (the Python bindings do not check it).
 
 Semantics (the Python dispatcher's, except for errors)
 ------------------------------------------------------
@@ -60,6 +65,7 @@ from numba.extending import intrinsic
 
 from . import kernels
 from .kernels import address, as_pointer, params_at
+from .status import ERR_MODEL_SIZE
 
 __all__ = ["MAX_ATTACHED", "available", "layout"]
 
@@ -128,8 +134,9 @@ _LOCK = threading.Lock()
 
 
 def layout() -> dict[str, int]:
-    """Byte offsets ``{"qpos", "qvel", "time", "timestep", "integrator"}``, checked
-    against live MuJoCo objects (once per process).
+    """Byte offsets ``{"qpos", "qvel", "time", "nq", "nv", "timestep", "integrator"}``
+    and ``"size_bytes"`` (the width of ``nq``/``nv``: 4 or 8), checked against live
+    MuJoCo objects (once per process).
 
     Raises:
         RuntimeError: this MuJoCo's layout could not be derived or did not check out.
@@ -153,9 +160,14 @@ def _derive_layout() -> dict[str, int]:
             "qpos": data_t.qpos.offset,
             "qvel": data_t.qvel.offset,
             "time": data_t.time.offset,
+            "nq": model_t.nq.offset,
+            "nv": model_t.nv.offset,
+            "size_bytes": model_t.nq.size,
             "timestep": model_t.opt.offset + opt_t.timestep.offset,
             "integrator": model_t.opt.offset + opt_t.integrator.offset,
         }
+        if model_t.nv.size != off["size_bytes"] or off["size_bytes"] not in (4, 8):
+            raise TypeError(f"nq/nv of {model_t.nq.size}/{model_t.nv.size} bytes")
     except Exception as exc:  # an unexpected introspection format
         raise RuntimeError(
             f"compiled callback: cannot derive MuJoCo {mujoco.__version__}'s struct layout "
@@ -167,7 +179,10 @@ def _derive_layout() -> dict[str, int]:
         d = mujoco.MjData(m)
         d.time = 0.123456789
         m.opt.timestep = 0.00123
+        size_t = ctypes.c_int64 if off["size_bytes"] == 8 else ctypes.c_int32
         checks = [
+            size_t.from_address(m._address + off["nq"]).value == m.nq,
+            size_t.from_address(m._address + off["nv"]).value == m.nv,
             ctypes.c_void_p.from_address(d._address + off["qpos"]).value == d.qpos.ctypes.data,
             ctypes.c_void_p.from_address(d._address + off["qvel"]).value == d.qvel.ctypes.data,
             ctypes.c_double.from_address(d._address + off["time"]).value == d.time,
@@ -289,6 +304,7 @@ class _Compiled:
         reg_addr = self.registry.ctypes.data
         o_qpos, o_qvel, o_time = off["qpos"], off["qvel"], off["time"]
         o_step, o_integ = off["timestep"], off["integrator"]
+        o_nq, o_nv, wide = off["nq"], off["nv"], off["size_bytes"] == 8
         apply_kernel = kernels.apply_kernel
 
         @numba.cfunc(types.void(types.voidptr, types.voidptr), cache=False)
@@ -312,6 +328,17 @@ class _Compiled:
                     reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
                     reg[r, R_T0] = _float_to_bits(t)
                 desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+                if wide:
+                    nq = numba.carray(as_pointer(maddr + o_nq, numba.int64), 1)[0]
+                    nv = numba.carray(as_pointer(maddr + o_nv, numba.int64), 1)[0]
+                else:
+                    nq = numba.carray(as_pointer(maddr + o_nq, numba.int32), 1)[0]
+                    nv = numba.carray(as_pointer(maddr + o_nv, numba.int32), 1)[0]
+                if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
+                    if reg[r, R_ERR] == 0:  # never write through the limits' addresses
+                        reg[r, R_ERR] = ERR_MODEL_SIZE
+                        reg[r, R_ERR_T] = _float_to_bits(t)
+                    return
                 fpar, ipar, wts, nbs = params_at(desc)
                 qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
                 qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
@@ -348,6 +375,15 @@ class _Compiled:
         """Register ``limits``; install the callback if it is the first. Returns the row."""
         key = limits.model._address
         rows = [r for r in range(MAX_ATTACHED) if self.limits[r] is not None]
+        if any(self.limits[r] is limits for r in rows):
+            raise RuntimeError(
+                "these limits are already attached with compiled=True: nested "
+                "attached(compiled=True) blocks of the same limits are refused (keep "
+                "the outer block open instead)"
+            )
+        desc = limits._descriptor
+        if (desc[kernels.D_NQ], desc[kernels.D_NV]) != (limits.model.nq, limits.model.nv):
+            raise RuntimeError("the limits' kernel descriptor does not match their model")
         if any(self.registry[r, R_MODEL] == key for r in rows):
             raise RuntimeError(
                 "another JointLimits is already attached to this model; "
