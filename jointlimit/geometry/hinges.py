@@ -1,0 +1,481 @@
+"""Chains of two or three hinges composed as one orientation, and back.
+
+A shoulder built from hinges (dm_control's and gymnasium's humanoids, the CMU humanoid,
+most robot arms) is a chain: hinge ``k`` turns about its axis ``a_k`` in its own body's
+frame, and fixed rotations ``C_k`` (the bodies' ``body_quat``; the identity where two
+hinges share a body) sit between consecutive hinges. Offsets between the bodies move the
+limb but do not change its orientation, so the chain's orientation (the last hinge's
+body relative to the first hinge's body at rest) is
+
+    R(t) = H(a_0, t_0) C_1 H(a_1, t_1) C_2 H(a_2, t_2)
+         = H(n_0, t_0) H(n_1, t_1) H(n_2, t_2) D,
+
+with ``n_k = (C_1 ... C_k) a_k`` the axes expressed in the first frame at rest and
+``D = C_1 ... C_{n-1}``. Angles are measured from the hinges' reference (MuJoCo's
+``qpos - qpos0``).
+
+Back from an orientation ``r`` to angles (:meth:`HingeChain.decompose`,
+:meth:`HingeChain.nearest`): the angles maximise ``|<R(t), r>|``, i.e. minimise the
+geodesic angle between ``R(t)`` and ``r``. With ``u_k = (cos t_k/2, sin t_k/2)`` that
+inner product is multilinear in the ``u_k``, which gives closed forms:
+
+* **two hinges**: ``<R, r> = u_0^T M u_1`` with a 2x2 ``M``; the nearest reachable
+  orientation is ``M``'s top singular pair (exact; two hinges reach a 2-D surface of the
+  3-D rotation group, so most orientations are not reachable at all);
+* **three hinges**: the middle angle solves ``n_0^T G n_2 = n_0^T Rot(n_1, t_1) n_2``
+  (``G`` the rotation of ``r D*``; Davenport's generalisation of Euler angles), two
+  solutions, and for each the outer two come from the two-hinge problem with the middle
+  one fixed. Where ``n_0 ⊥ n_1 ⊥ n_2`` (every Euler order) this reaches every
+  orientation exactly; at gimbal lock (``Rot(n_1, t_1) n_2`` parallel to ``n_0``) only
+  ``t_0 + t_2`` matters and the split nearest the ``near`` angles is kept. Oblique axes
+  reach only part of the group; beyond it the middle equation is solved at its bound and
+  block coordinate ascent (each pair of angles by the exact two-hinge step) polishes
+  the result.
+
+Ranges (:meth:`HingeChain.nearest`): each hinge stays in ``[lower, upper]``. The answer
+is the nearest orientation *reachable within the ranges*, not a clamp of the
+unconstrained angles (clamping one angle of an orientation whose other angles then no
+longer fit can land far from it). A box's maximum lies inside (the unconstrained
+solution, kept when in range) or on a face; on a face one angle sits at a bound and the
+other two solve the two-hinge problem over their own box, which is exact (its interior
+optimum is the top singular pair, else an edge, where one angle left has a closed form
+too). Three hinges try both middle solutions, then every face, and polish the best by
+block coordinate ascent; a local maximum inside the box other than the global one is
+not searched for (none turned up in the tests against brute force).
+
+The scalar functions below (``_compose``, ``_nearest`` ...) take plain floats and small
+arrays so that one copy serves Python and compiled code.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+
+from . import quaternion as quat
+
+__all__ = ["HingeChain", "MAX_HINGES"]
+
+#: Most hinges one chain composes (three reach every orientation).
+MAX_HINGES = 3
+
+_TWO_PI = 2.0 * math.pi
+# Angles this far outside a range (radians) count as on its bound (then clamped).
+_RANGE_EPS = 1e-9
+# Squared norms below this count as zero; singular values closer than this are equal.
+_TINY = 1e-24
+_DEGENERATE = 1e-12
+# Block coordinate ascent: sweeps over the three pairs, and "exact" inner product.
+_SWEEPS = 4
+_EXACT = 1.0 - 1e-15
+
+_mul = quat.mul_floats
+_rot = quat.rotate_floats
+
+
+# --------------------------------------------------------------------- scalar core
+def _wrap(t):
+    """``t`` wrapped into ``[-pi, pi)``."""
+    return t - _TWO_PI * math.floor((t + math.pi) / _TWO_PI)
+
+
+def _rep(t, lo, hi, near):
+    """The angle equivalent to ``t`` (mod 2 pi) inside ``[lo, hi]`` nearest ``near``, or
+    NaN if none is."""
+    x = near + _wrap(t - near)
+    for c in (x, x - _TWO_PI, x + _TWO_PI):
+        if lo - _RANGE_EPS <= c <= hi + _RANGE_EPS:
+            return min(max(c, lo), hi)
+    return math.nan
+
+
+def _factor(nax, k, c, s):
+    """The quaternion ``c + s n_k``."""
+    return (c, s * nax[k, 0], s * nax[k, 1], s * nax[k, 2])
+
+
+def _product(nax, n, cs):
+    """``prod_k (c_k + s_k n_k)`` with ``(c_k, s_k) = cs[k]``."""
+    q = _factor(nax, 0, cs[0, 0], cs[0, 1])
+    for k in range(1, n):
+        q = _mul(q, _factor(nax, k, cs[k, 0], cs[k, 1]))
+    return q
+
+
+def _inner(nax, n, cs, g):
+    q = _product(nax, n, cs)
+    return q[0] * g[0] + q[1] * g[1] + q[2] * g[2] + q[3] * g[3]
+
+
+def _set_half(cs, k, t):
+    cs[k, 0] = math.cos(0.5 * t)
+    cs[k, 1] = math.sin(0.5 * t)
+
+
+def _compose(nax, n, d, t):
+    """``R(t)`` as 4 floats: the hinge rotations about the first-frame axes, then ``D``."""
+    cs = np.empty((n, 2))
+    for k in range(n):
+        _set_half(cs, k, t[k])
+    return _mul(_product(nax, n, cs), d)
+
+
+def _pair_matrix(nax, n, cs, g, a, b):
+    """``M`` with ``<prod, g> = u_a^T M u_b`` while the other slot of ``cs`` is fixed."""
+    keep = (cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1])
+    m = np.empty(4)
+    for i in range(2):
+        for j in range(2):
+            cs[a, 0], cs[a, 1] = 1.0 - i, float(i)
+            cs[b, 0], cs[b, 1] = 1.0 - j, float(j)
+            m[2 * i + j] = _inner(nax, n, cs, g)
+    cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1] = keep
+    return m
+
+
+def _slot_coefficients(nax, n, cs, g, k):
+    """``(c0, c1)`` with ``<prod, g> = c0 cos(t_k/2) + c1 sin(t_k/2)``, others fixed."""
+    keep0, keep1 = cs[k, 0], cs[k, 1]
+    cs[k, 0], cs[k, 1] = 1.0, 0.0
+    c0 = _inner(nax, n, cs, g)
+    cs[k, 0], cs[k, 1] = 0.0, 1.0
+    c1 = _inner(nax, n, cs, g)
+    cs[k, 0], cs[k, 1] = keep0, keep1
+    return c0, c1
+
+
+def _best1(c0, c1, lo, hi, near):
+    """``t`` in ``[lo, hi]`` maximising ``|c0 cos(t/2) + c1 sin(t/2)|``, and the maximum."""
+    r = math.hypot(c0, c1)
+    if r * r < _TINY:
+        return min(max(near, lo), hi), 0.0
+    t = _rep(2.0 * math.atan2(c1, c0), lo, hi, near)
+    if t == t:
+        return t, r
+    # no maximum inside: |cos| has no other local maximum, so it is at an end
+    vlo = abs(c0 * math.cos(0.5 * lo) + c1 * math.sin(0.5 * lo))
+    vhi = abs(c0 * math.cos(0.5 * hi) + c1 * math.sin(0.5 * hi))
+    return (lo, vlo) if vlo >= vhi else (hi, vhi)
+
+
+def _best2(m, lo_a, hi_a, lo_b, hi_b, near_a, near_b):
+    """``(t_a, t_b, value)`` maximising ``|u_a^T M u_b|`` over the box; ``m`` is ``M``
+    row-major."""
+    m00, m01, m10, m11 = m[0], m[1], m[2], m[3]
+    # top singular pair of M from the eigenvectors of M^T M
+    p = m00 * m00 + m10 * m10
+    q = m00 * m01 + m10 * m11
+    r = m01 * m01 + m11 * m11
+    mid = 0.5 * (p + r)
+    rad = math.hypot(0.5 * (p - r), q)
+    if rad <= _DEGENERATE * max(mid, 1.0):
+        # equal singular values (gimbal lock, or M = 0): every u_a has a partner; keep
+        # the one at near_a
+        ua0, ua1 = math.cos(0.5 * near_a), math.sin(0.5 * near_a)
+        ub0, ub1 = m00 * ua0 + m10 * ua1, m01 * ua0 + m11 * ua1
+    else:
+        phi = 0.5 * math.atan2(2.0 * q, p - r)
+        ub0, ub1 = math.cos(phi), math.sin(phi)
+        ua0, ua1 = m00 * ub0 + m01 * ub1, m10 * ub0 + m11 * ub1
+        if ua0 * ua0 + ua1 * ua1 < _TINY:
+            ua0, ua1 = math.cos(0.5 * near_a), math.sin(0.5 * near_a)
+    ta = _rep(2.0 * math.atan2(ua1, ua0), lo_a, hi_a, near_a)
+    tb = _rep(2.0 * math.atan2(ub1, ub0), lo_b, hi_b, near_b)
+    if ub0 * ub0 + ub1 * ub1 < _TINY:
+        tb = min(max(near_b, lo_b), hi_b)
+    if ta == ta and tb == tb:
+        return ta, tb, math.sqrt(mid + rad)
+    best_a, best_b, best = math.nan, math.nan, -1.0
+    for bound in (lo_a, hi_a):  # edges where t_a sits at a bound
+        if math.isfinite(bound):
+            c, s = math.cos(0.5 * bound), math.sin(0.5 * bound)
+            t, v = _best1(m00 * c + m10 * s, m01 * c + m11 * s, lo_b, hi_b, near_b)
+            if v > best:
+                best_a, best_b, best = bound, t, v
+    for bound in (lo_b, hi_b):  # edges where t_b sits at a bound
+        if math.isfinite(bound):
+            c, s = math.cos(0.5 * bound), math.sin(0.5 * bound)
+            t, v = _best1(m00 * c + m01 * s, m10 * c + m11 * s, lo_a, hi_a, near_a)
+            if v > best:
+                best_a, best_b, best = t, bound, v
+    return best_a, best_b, best
+
+
+def _solve_pair(nax, n, cs, g, t, a, b, lo, hi, near):
+    """Best ``t[a], t[b]`` over their box with the other angle fixed (in ``cs``)."""
+    m = _pair_matrix(nax, n, cs, g, a, b)
+    return _best2(m, lo[a], hi[a], lo[b], hi[b], near[a], near[b])
+
+
+def _distance2(t, near, n):
+    s = 0.0
+    for k in range(n):
+        e = _wrap(t[k] - near[k])
+        s += e * e
+    return s
+
+
+def _nearest(nax, n, d, q, lo, hi, near, out):
+    """Angles (written to ``out``) whose ``R`` is nearest ``q`` within ``[lo, hi]``.
+
+    Returns ``|<R(out), q>|`` (1 where ``q`` is reached exactly).
+    """
+    g = _mul(q, (d[0], -d[1], -d[2], -d[3]))
+    cs = np.empty((n, 2))
+    if n == 2:
+        cs[0, 0], cs[0, 1], cs[1, 0], cs[1, 1] = 1.0, 0.0, 1.0, 0.0
+        ta, tb, v = _solve_pair(nax, n, cs, g, out, 0, 1, lo, hi, near)
+        out[0], out[1] = ta, tb
+        return v
+    # three hinges: the middle angle from n0^T G n2 = n0^T Rot(n1, t1) n2
+    best = -1.0
+    trial = np.empty(3)
+    n0 = (nax[0, 0], nax[0, 1], nax[0, 2])
+    n1 = (nax[1, 0], nax[1, 1], nax[1, 2])
+    n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
+    d01 = n0[0] * n1[0] + n0[1] * n1[1] + n0[2] * n1[2]
+    d12 = n1[0] * n2[0] + n1[1] * n2[1] + n1[2] * n2[2]
+    d02 = n0[0] * n2[0] + n0[1] * n2[1] + n0[2] * n2[2]
+    c12 = (
+        n1[1] * n2[2] - n1[2] * n2[1],
+        n1[2] * n2[0] - n1[0] * n2[2],
+        n1[0] * n2[1] - n1[1] * n2[0],
+    )
+    aa = d02 - d01 * d12
+    bb = n0[0] * c12[0] + n0[1] * c12[1] + n0[2] * c12[2]
+    w = _rot(g, n2)
+    cc = n0[0] * w[0] + n0[1] * w[1] + n0[2] * w[2] - d01 * d12
+    rr = math.hypot(aa, bb)
+    if rr * rr < _TINY:  # n1 parallel to n0 or n2: the chain spans less; start near
+        middles = (near[1], near[1])
+    else:
+        base = math.atan2(bb, aa)
+        spread = math.acos(min(max(cc / rr, -1.0), 1.0))
+        middles = (base + spread, base - spread)
+    for t1 in middles:
+        r1 = _rep(t1, lo[1], hi[1], near[1])
+        if r1 != r1:
+            continue
+        _set_half(cs, 1, r1)
+        ta, tb, v = _solve_pair(nax, n, cs, g, trial, 0, 2, lo, hi, near)
+        trial[0], trial[1], trial[2] = ta, r1, tb
+        if v > best + 1e-15 or (
+            v > best - 1e-15 and _distance2(trial, near, 3) < _distance2(out, near, 3)
+        ):
+            best = v
+            out[0], out[1], out[2] = ta, r1, tb
+    if best >= 0.0:
+        # the middle equation is ill-conditioned near gimbal lock (acos near +-1): one
+        # exact 1-D step on the middle angle, then the outer pair again
+        _set_half(cs, 0, out[0])
+        _set_half(cs, 2, out[2])
+        c0, c1 = _slot_coefficients(nax, n, cs, g, 1)
+        t1, _ = _best1(c0, c1, lo[1], hi[1], out[1])
+        _set_half(cs, 1, t1)
+        ta, tb, v = _solve_pair(nax, n, cs, g, trial, 0, 2, lo, hi, out)
+        if v >= best - 1e-15:
+            best = max(best, v)
+            out[0], out[1], out[2] = ta, t1, tb
+    if best < _EXACT:  # not reached inside the box: every face
+        for k in range(3):
+            a, b = (1, 2) if k == 0 else ((0, 2) if k == 1 else (0, 1))
+            for bound in (lo[k], hi[k]):
+                if not math.isfinite(bound):
+                    continue
+                _set_half(cs, k, bound)
+                ta, tb, v = _solve_pair(nax, n, cs, g, trial, a, b, lo, hi, near)
+                if v > best:
+                    best = v
+                    out[k], out[a], out[b] = bound, ta, tb
+        if best < 0.0:  # no limits and no middle solution in reach: start from near
+            for k in range(3):
+                out[k] = near[k]
+            _set_half(cs, 0, out[0])
+            _set_half(cs, 1, out[1])
+            _set_half(cs, 2, out[2])
+            best = abs(_inner(nax, n, cs, g))
+        for _ in range(_SWEEPS):  # block coordinate ascent, each step exact
+            start = best
+            for k in range(3):
+                a, b = (1, 2) if k == 0 else ((0, 2) if k == 1 else (0, 1))
+                _set_half(cs, 0, out[0])
+                _set_half(cs, 1, out[1])
+                _set_half(cs, 2, out[2])
+                ta, tb, v = _solve_pair(nax, n, cs, g, trial, a, b, lo, hi, out)
+                if v > best:
+                    best = v
+                    out[a], out[b] = ta, tb
+            if best - start < 1e-15:
+                break
+    return best
+
+
+def _rates(nax, n, d, t, out):
+    """Angular velocity (child frame) per unit rate of each hinge at angles ``t``:
+    ``out[:, k]`` (a 3 x n array)."""
+    q = (1.0, 0.0, 0.0, 0.0)
+    cols = np.empty((n, 3))
+    for k in range(n):
+        v = _rot(q, (nax[k, 0], nax[k, 1], nax[k, 2]))
+        cols[k, 0], cols[k, 1], cols[k, 2] = v
+        c, s = math.cos(0.5 * t[k]), math.sin(0.5 * t[k])
+        q = _mul(q, _factor(nax, k, c, s))
+    r = _mul(q, d)
+    rc = (r[0], -r[1], -r[2], -r[3])
+    for k in range(n):
+        v = _rot(rc, (cols[k, 0], cols[k, 1], cols[k, 2]))
+        out[0, k], out[1, k], out[2, k] = v
+
+
+# ------------------------------------------------------------------------ the class
+@dataclasses.dataclass(frozen=True, eq=False)
+class HingeChain:
+    """A chain of 2 or 3 hinges composed as one orientation.
+
+    Attributes:
+        axes: ``(n, 3)`` each hinge's axis in its own body's frame (normalised here).
+        between: ``(n - 1, 4)`` the fixed rotation from hinge ``k - 1``'s body frame to
+            hinge ``k``'s (the product of the ``body_quat`` between them; the identity
+            where both sit on one body). Default: identities.
+        lower, upper: ``(n,)`` each hinge's range in radians (default unlimited:
+            ``-inf``, ``inf``).
+    """
+
+    axes: np.ndarray
+    between: np.ndarray | None = None
+    lower: np.ndarray | None = None
+    upper: np.ndarray | None = None
+
+    def __post_init__(self):
+        ax = np.array(self.axes, dtype=np.float64)
+        if ax.ndim != 2 or ax.shape[1] != 3 or not 2 <= len(ax) <= MAX_HINGES:
+            raise ValueError(f"axes must have shape (2, 3) or (3, 3); got {np.shape(self.axes)}")
+        norms = np.linalg.norm(ax, axis=1)
+        if not np.all(np.isfinite(ax)) or np.any(norms < 1e-9):
+            raise ValueError(f"axes must be finite non-zero 3-vectors; got {ax.tolist()}")
+        ax = ax / norms[:, None]
+        n = len(ax)
+        if self.between is None:
+            between = np.tile(quat.identity(), (n - 1, 1))
+        else:
+            between = np.array(self.between, dtype=np.float64)
+            if between.shape != (n - 1, 4):
+                raise ValueError(
+                    f"between must have shape ({n - 1}, 4) for {n} hinges; got {between.shape}"
+                )
+            between = quat.normalize(between, name="between")
+        lo = np.full(n, -np.inf) if self.lower is None else np.array(self.lower, dtype=float)
+        hi = np.full(n, np.inf) if self.upper is None else np.array(self.upper, dtype=float)
+        if lo.shape != (n,) or hi.shape != (n,):
+            raise ValueError(f"lower and upper must have shape ({n},)")
+        if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
+            raise ValueError(f"ranges must satisfy lower <= upper; got {lo}, {hi}")
+        for name, value in (("axes", ax), ("between", between), ("lower", lo), ("upper", hi)):
+            value.flags.writeable = False
+            object.__setattr__(self, name, value)
+        # the axes in the first frame at rest, and D
+        c = quat.identity()
+        nax = np.zeros((n, 3))
+        nax[0] = ax[0]
+        for k in range(1, n):
+            c = quat.multiply(c, between[k - 1])
+            nax[k] = quat.rotate(c, ax[k])
+        object.__setattr__(self, "_nax", nax)
+        object.__setattr__(self, "_d", tuple(float(v) for v in c))
+
+    @property
+    def size(self) -> int:
+        """Number of hinges."""
+        return len(self.axes)
+
+    @property
+    def first_frame_axes(self) -> np.ndarray:
+        """``(n, 3)``: the axes ``n_k`` in the first hinge's frame at rest."""
+        return self._nax.copy()
+
+    @property
+    def fixed(self) -> np.ndarray:
+        """``D``: the chain's orientation with every angle at zero."""
+        return np.array(self._d)
+
+    @property
+    def spans(self) -> bool:
+        """True for three hinges with ``n_0 ⊥ n_1 ⊥ n_2``: every orientation is reached."""
+        if self.size < 3:
+            return False
+        n = self._nax
+        return bool(abs(n[0] @ n[1]) < 1e-9 and abs(n[1] @ n[2]) < 1e-9)
+
+    def _angles(self, angles, name: str) -> np.ndarray:
+        t = np.asarray(angles, dtype=np.float64)
+        if t.ndim < 1 or t.shape[-1] != self.size or not np.all(np.isfinite(t)):
+            raise ValueError(
+                f"{name} must be finite with trailing axis {self.size}; got shape {t.shape}"
+            )
+        return t
+
+    def compose(self, angles) -> np.ndarray:
+        """Orientations ``(..., 4)`` of angles ``(..., n)`` (radians from the reference).
+
+        Built body by body (``H(a_0) C_1 H(a_1) ...``), not through the first-frame
+        axes that :meth:`decompose` uses.
+        """
+        t = self._angles(angles, "angles")
+        q = quat.from_axis_angle(self.axes[0], t[..., 0])
+        for k in range(1, self.size):
+            q = quat.multiply(q, self.between[k - 1])
+            q = quat.multiply(q, quat.from_axis_angle(self.axes[k], t[..., k]))
+        return q
+
+    def clamp(self, angles) -> np.ndarray:
+        """Angles clipped into each hinge's range."""
+        return np.clip(self._angles(angles, "angles"), self.lower, self.upper)
+
+    def in_range(self, angles, *, tol: float = 0.0) -> np.ndarray:
+        """Bool ``(...)``: every angle inside its range (within ``tol`` radians)."""
+        t = self._angles(angles, "angles")
+        return np.all((t >= self.lower - tol) & (t <= self.upper + tol), axis=-1)
+
+    def decompose(self, q, *, near=None) -> np.ndarray:
+        """Angles ``(..., n)`` whose orientation is nearest ``q (..., 4)``, ranges ignored.
+
+        Exact (``compose(decompose(q)) == ±q``) wherever ``q`` is reachable, which for a
+        spanning chain (:attr:`spans`) is everywhere. Of equivalent answers (angles mod
+        2 pi, the two branches of three hinges, a gimbal lock's family) the one nearest
+        ``near`` (default: zeros) is returned.
+        """
+        inf = np.full(self.size, np.inf)
+        return self._solve(q, near, -inf, inf)
+
+    def nearest(self, q, *, near=None) -> np.ndarray:
+        """Angles ``(..., n)`` within the ranges whose orientation is nearest ``q``
+        (the module docstring says how).
+        """
+        return self._solve(q, near, self.lower, self.upper)
+
+    def _solve(self, q, near, lo, hi) -> np.ndarray:
+        q = quat.as_unit(q)
+        lead = q.shape[:-1]
+        near = np.zeros(lead + (self.size,)) if near is None else self._angles(near, "near")
+        near = np.broadcast_to(near, lead + (self.size,))
+        flat_q = q.reshape(-1, 4)
+        flat_near = near.reshape(-1, self.size)
+        out = np.empty((len(flat_q), self.size))
+        lo, hi = np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+        for i in range(len(flat_q)):
+            row = np.array(flat_near[i])
+            out[i] = row
+            _nearest(self._nax, self.size, self._d, tuple(flat_q[i]), lo, hi, row, out[i])
+        return out.reshape(lead + (self.size,))
+
+    def rate_jacobian(self, angles) -> np.ndarray:
+        """``(..., 3, n)``: the last body's angular velocity, in its own frame, per unit
+        rate of each hinge (``omega = J @ rates``)."""
+        t = self._angles(angles, "angles")
+        flat = t.reshape(-1, self.size)
+        out = np.empty((len(flat), 3, self.size))
+        for i in range(len(flat)):
+            _rates(self._nax, self.size, self._d, flat[i], out[i])
+        return out.reshape(t.shape[:-1] + (3, self.size))
