@@ -1,24 +1,42 @@
 """The ``jointlimit`` command line.
 
-User mistakes (bad options, unreadable or corrupt files, invalid values) print one line
-to stderr and exit with status 2, without a traceback.
+User mistakes (bad options, unreadable or corrupt files, invalid values, output paths
+that cannot be written) print one line to stderr and exit with status 2, without a
+traceback. Only the project's own errors (:class:`jointlimit.Error`), argparse's and
+``OSError`` on a named path count as user mistakes: anything else is a bug and shows its
+traceback (exit 1).
+
+SIGINT exits with status 130 and SIGTERM with 143, each with one line on stderr and no
+traceback; temporary files of unfinished outputs are removed, and outputs already in
+place are left as they were.
+
+Option bounds are defined once, in :data:`BOUNDS`, and enforced while parsing; shared
+option blocks are parent parsers (``_cone_options``, ``_method_options``, ...), and each
+subcommand is added by one ``_add_<name>`` function listed in :data:`COMMANDS`.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
+import signal
 import sys
 import time
 from pathlib import Path
 
 import numpy as np
 
-from . import __version__
-from .errors import SimulationFailure
-from .files import json_ready
+from .errors import Error
+from .files import (
+    Interrupted,
+    check_output,
+    json_ready,
+    output_set,
+    remove_pending,
+)
 from .geometry.cone import TWIST_MODES, SwingCone
 from .som.datasets import test_set, training_swings, uniform_cap_swings
 from .som.evaluate import evaluate
@@ -27,11 +45,12 @@ from .som.limiter import SOM_MODES, SOMLimiter
 from .som.maps import MapFileError, default_map_path, load_map, save_map
 from .som.network import UPDATES, SOMConfig, quantization_error, topographic_error
 from .som.output import GEOMETRIC_VARIANTS, METHODS, WEIGHTINGS, OutputSpec
+from .version import __version__
 
-__all__ = ["main", "build_parser"]
+__all__ = ["main", "build_parser", "BOUNDS", "COMMANDS", "UserError"]
 
 
-class UserError(Exception):
+class UserError(Error):
     """A mistake in what the user asked for; reported without a traceback."""
 
 
@@ -56,6 +75,7 @@ class ProgressBar:
         self.stream.flush()
 
 
+# ------------------------------------------------------------------- option validators
 def _finite_float(lo: float | None = None, hi: float | None = None, *, open_lo: bool = False):
     def parse(s: str) -> float:
         try:
@@ -65,27 +85,97 @@ def _finite_float(lo: float | None = None, hi: float | None = None, *, open_lo: 
         if not math.isfinite(v):
             raise argparse.ArgumentTypeError(f"{s!r} is not finite")
         if lo is not None and (v < lo or (open_lo and v == lo)):
-            raise argparse.ArgumentTypeError(f"{s} must be {'>' if open_lo else '>='} {lo}")
+            raise argparse.ArgumentTypeError(f"{s} must be {'>' if open_lo else '>='} {lo:g}")
         if hi is not None and v > hi:
-            raise argparse.ArgumentTypeError(f"{s} must be <= {hi}")
+            raise argparse.ArgumentTypeError(f"{s} must be <= {hi:g}")
         return v
 
     return parse
 
 
-def _int_at_least(lo: int):
+def _int_range(lo: int, hi: int):
     def parse(s: str) -> int:
         try:
             v = int(s)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{s!r} is not an integer") from None
-        if v < lo:
-            raise argparse.ArgumentTypeError(f"{s} must be >= {lo}")
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"{s} must be from {lo} to {hi}")
         return v
 
     return parse
 
 
+def _vector(n: int, what: str):
+    """``n`` finite comma-separated numbers, not all zero, as an array."""
+
+    def parse(s: str) -> np.ndarray:
+        try:
+            v = [float(x) for x in s.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{s!r}: {what} must be {n} comma-separated numbers"
+            ) from None
+        if len(v) != n or not all(math.isfinite(x) for x in v):
+            raise argparse.ArgumentTypeError(
+                f"{s!r}: {what} must be {n} finite comma-separated numbers"
+            )
+        a = np.array(v)
+        if np.linalg.norm(a) < 1e-9:
+            raise argparse.ArgumentTypeError(f"{s!r}: {what} must not be zero")
+        return a
+
+    return parse
+
+
+def _path(s: str) -> Path:
+    if not s.strip():
+        raise argparse.ArgumentTypeError("empty path")
+    if "\x00" in s:
+        raise argparse.ArgumentTypeError("a path cannot hold a NUL character")
+    return Path(s)
+
+
+_SEED_MAX = 2**32 - 1
+
+#: Every bounded option, by its destination: the validator argparse applies. Sizes are
+#: capped where a larger value would only exhaust memory or time (a 100 x 100 map has
+#: 10,000 nodes; a run keeps every step's state).
+BOUNDS = {
+    "grid": _int_range(1, 100),
+    "patterns": _int_range(1, 200_000),
+    "epochs": _int_range(1, 100_000),
+    "batch_size": _int_range(1, 200_000),
+    "seed": _int_range(0, _SEED_MAX),
+    "test_seed": _int_range(0, _SEED_MAX),
+    "test_patterns": _int_range(2, 200_000),
+    "arrows": _int_range(0, 10_000),
+    "steps": _int_range(2, 1_000_000),
+    "seeds": _int_range(1, 100),
+    "nodes": _int_range(0, 64),
+    "half_angle": _finite_float(0, 180, open_lo=True),
+    "cone": _finite_float(0, 180, open_lo=True),
+    "sigma0": _finite_float(0, 1000, open_lo=True),
+    "phi": _finite_float(0, 1000, open_lo=True),
+    "threshold_quantile": _finite_float(0, 1, open_lo=True),
+    "holdout": _finite_float(0, 0.95),
+    "limb_axis": _vector(3, "the limb axis"),
+    "neutral": _vector(4, "the neutral orientation"),
+    "path": _path,
+}
+
+
+def _opt(p, *flags, bound: str | None = None, **kw):
+    """``p.add_argument`` with the validator of :data:`BOUNDS` named by ``bound``
+    (default: the option's destination)."""
+    dest = kw.get("dest") or flags[-1].lstrip("-").replace("-", "_")
+    key = bound or dest
+    if key in BOUNDS and "type" not in kw and "action" not in kw:
+        kw["type"] = BOUNDS[key]
+    return p.add_argument(*flags, **kw)
+
+
+# --------------------------------------------------------------------------- utilities
 def _load(path) -> object:
     try:
         return load_map(path)
@@ -123,27 +213,17 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
     return "\n".join(lines)
 
 
+def _load_poses(path, joint):
+    from .poses.recordings import load_poses
+
+    return load_poses(path, joint)
+
+
 # ------------------------------------------------------------------------------ train
-def _recorded_grid(frames: int, holdout: float) -> int:
-    """Grid side for a recording: about 8 training frames per node, 4 to 25 a side.
-
-    A 25x25 map on a few hundred frames puts a node on nearly every frame, so its
-    calibrated threshold hugs the training frames and rejects new ones (on the CMU
-    walking clip: 66% of held-out frames against 2.5% for 10x10).
-    """
-    n_train = max(1, round(frames * (1.0 - holdout)))
-    return int(min(25, max(4, round((n_train / 8) ** 0.5))))
-
-
 def cmd_train(args) -> int:
+    check_output(args.output, (".npz",))
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
-    if args.grid is None:
-        args.grid = 25
-        if args.from_file is not None:
-            args.grid = _recorded_grid(len(_load_poses(args.from_file, args.joint)), args.holdout)
-    config = SOMConfig(
-        rows=args.grid,
-        cols=args.grid,
+    fields = dict(
         epochs=args.epochs,
         batch_size=args.batch_size,
         update=args.update,
@@ -151,8 +231,13 @@ def cmd_train(args) -> int:
         sigma0=args.sigma0,
         phi=args.phi,
     )
+    if args.grid is not None:
+        fields.update(rows=args.grid, cols=args.grid)
     if args.from_file is not None:
-        return _train_recorded(args, config)
+        return _train_recorded(args, fields)
+    fields.setdefault("rows", 25)
+    fields.setdefault("cols", 25)
+    config = SOMConfig(**fields)
     t0 = time.perf_counter()
     som = fit_cone_map(
         cone,
@@ -167,33 +252,24 @@ def cmd_train(args) -> int:
     qe = quantization_error(som, data)
     te = topographic_error(som, data)
     print(
-        f"trained {args.grid}x{args.grid} map on {args.patterns} swings "
+        f"trained {som.rows}x{som.cols} map on {args.patterns} swings "
         f"({cone.half_angle_deg:g}° cone) in {seconds:.2f} s (compile included): "
         f"quantization error {qe:.5f}, topographic error {te:.3f} -> {args.output}"
     )
     return 0
 
 
-def _load_poses(path, joint):
-    from .poses.recordings import PoseFileError, load_poses
-
-    try:
-        return load_poses(path, joint)
-    except PoseFileError as exc:
-        raise UserError(str(exc)) from None
-
-
-def _train_recorded(args, config) -> int:
+def _train_recorded(args, fields: dict) -> int:
     from .poses.learn import fit_recorded_map
 
     poses = _load_poses(args.from_file, args.joint)
     t0 = time.perf_counter()
     som, rep = fit_recorded_map(
         poses,
-        config=config,
+        config=fields,
         holdout=args.holdout,
         threshold_quantile=args.threshold_quantile,
-        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
+        limb_axis=args.limb_axis,
         progress=ProgressBar("training"),
     )
     seconds = time.perf_counter() - t0
@@ -206,7 +282,7 @@ def _train_recorded(args, config) -> int:
         else ""
     )
     print(
-        f"trained {args.grid}x{args.grid} map on {rep['train_frames']} recorded frames of "
+        f"trained {som.rows}x{som.cols} map on {rep['train_frames']} recorded frames of "
         f"{poses.joint or args.from_file} in {seconds:.2f} s: {held}training quantization "
         f"error {rep['qe_train']:.5f} -> {args.output}"
     )
@@ -217,9 +293,12 @@ def _train_recorded(args, config) -> int:
 def cmd_poses(args) -> int:
     from .poses.assess import assess
 
-    poses = _load_poses(args.file, args.joint)
     if (args.map is None) == (args.cone is None):
         raise UserError("give exactly one of --map MAP.npz or --cone DEG")
+    if args.out is not None:
+        for name in _POSE_OUTPUTS:
+            check_output(args.out / name)
+    poses = _load_poses(args.file, args.joint)
     if args.map is not None:
         som = _load(args.map)
         twist = "zero" if (som.source or {}).get("kind") == "recorded" else args.twist
@@ -233,15 +312,11 @@ def cmd_poses(args) -> int:
     else:
         limiter = SwingCone(args.cone, twist=args.twist)
         name = f"{args.cone:g}° cone"
-    rep = assess(
-        limiter,
-        poses,
-        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
-        neutral=_floats(args.neutral, 4, "--neutral"),
-    )
+    rep = assess(limiter, poses, limb_axis=args.limb_axis, neutral=args.neutral)
     out = {"file": str(args.file), "joint": poses.joint, "limiter": name, **rep.summary}
     if args.out is not None:
-        out["files"] = _write_pose_outputs(Path(args.out), rep, poses, limiter, args)
+        with output_set():
+            out["files"] = _write_pose_outputs(args.out, rep, poses, limiter, args)
     if args.json:
         print(json.dumps(json_ready(out), indent=2, allow_nan=False))
     else:
@@ -259,7 +334,11 @@ def cmd_poses(args) -> int:
     return 0
 
 
+_POSE_OUTPUTS = ("poses.csv", "violation.png", "directions.png")
+
+
 def _write_pose_outputs(out: Path, rep, poses, limiter, args) -> list[str]:
+    """``poses.csv`` and the two PNGs; the caller commits them together."""
     import csv
     import io
 
@@ -274,14 +353,9 @@ def _write_pose_outputs(out: Path, rep, poses, limiter, args) -> list[str]:
     with atomic_output(out / "poses.csv", "w") as f:
         f.write(buf.getvalue())
     plot_pose_report(
-        rep,
-        poses,
-        out,
-        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
-        neutral=_floats(args.neutral, 4, "--neutral"),
-        limiter=limiter,
+        rep, poses, out, limb_axis=args.limb_axis, neutral=args.neutral, limiter=limiter
     )
-    return ["poses.csv", "violation.png", "directions.png"]
+    return list(_POSE_OUTPUTS)
 
 
 # --------------------------------------------------------------------------- evaluate
@@ -364,7 +438,12 @@ def cmd_evaluate(args) -> int:
 
 
 # ------------------------------------------------------------------------------- plot
+#: Picture formats ``plot -o`` writes (the format follows the suffix).
+PLOT_SUFFIXES = (".png", ".pdf", ".svg")
+
+
 def cmd_plot(args) -> int:
+    check_output(args.output, PLOT_SUFFIXES)
     path = _map_path(args.map)
     som = _load(path)
     if som.cone is None and args.half_angle is None:
@@ -401,6 +480,32 @@ def cmd_plot(args) -> int:
     return 0
 
 
+def _plot_recorded(som, path: Path, args) -> int:
+    """A map learned from recordings: the recorded limb directions, valid or not, over
+    the map's nodes and their hull."""
+    from .plot import plot_pose_directions
+    from .poses.assess import assess
+
+    src = som.source or {}
+    data = args.data or src.get("file")
+    if not data:
+        raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
+    poses = _load_poses(data, args.joint or src.get("joint") or None)
+    limiter = SOMLimiter(
+        som, OutputSpec(args.method, args.nodes, geometric=args.variant), mode="bisect"
+    )
+    rep = assess(limiter, poses)
+    plot_pose_directions(
+        rep,
+        poses,
+        args.output,
+        limiter=limiter,
+        title=f"{path.name}: {poses.joint} recorded directions over the map",
+    )
+    print(f"wrote {args.output}")
+    return 0
+
+
 # ---------------------------------------------------------------- compare and simulate
 def _headless_gl() -> None:
     """Use EGL for offscreen rendering where there is no display (before mujoco loads)."""
@@ -418,9 +523,28 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     return names
 
 
+def _run_comparison(args, *, scenarios, limiters) -> dict:
+    """``compare`` into ``args.out``, every file committed together at the end."""
+    from .experiments.compare import compare
+
+    check_output(args.out / "summary.csv")
+    som = _load(args.map) if args.map else None
+    with output_set():
+        return compare(
+            args.out,
+            seeds=args.seeds,
+            steps=args.steps,
+            scenarios=scenarios,
+            limiters=limiters,
+            model=args.model,
+            som=som,
+            render=not args.no_render,
+            progress=ProgressBar("simulating"),
+        )
+
+
 def cmd_compare(args) -> int:
     _headless_gl()
-    from .experiments.compare import compare
     from .experiments.scenarios import DEFAULT_SCENARIOS, SCENARIOS
     from .experiments.setups import LIMITERS
 
@@ -428,18 +552,7 @@ def cmd_compare(args) -> int:
         _names(args.scenarios, SCENARIOS, "scenario") if args.scenarios else list(DEFAULT_SCENARIOS)
     )
     limiters = _names(args.limiters, LIMITERS, "limiter")
-    som = _load(args.map) if args.map else None
-    res = compare(
-        args.out,
-        seeds=args.seeds,
-        steps=args.steps,
-        scenarios=scenarios,
-        limiters=limiters,
-        model=args.model,
-        som=som,
-        render=not args.no_render,
-        progress=ProgressBar("simulating"),
-    )
+    res = _run_comparison(args, scenarios=scenarios, limiters=limiters)
     print(res["table"])
     print(
         f"\n{len(res['summary'])} rows in {res['seconds']:.1f} s; wrote "
@@ -451,19 +564,8 @@ def cmd_compare(args) -> int:
 def cmd_assist(args) -> int:
     """The assistive-dressing scenario on its own: none, the cone and a map."""
     _headless_gl()
-    from .experiments.compare import compare
-
-    som = _load(args.map) if args.map else None
-    res = compare(
-        args.out,
-        seeds=args.seeds,
-        steps=args.steps,
-        scenarios=["assistive_dressing"],
-        limiters=["none", "cone", "som_geometric"],
-        model=args.model,
-        som=som,
-        render=not args.no_render,
-        progress=ProgressBar("simulating"),
+    res = _run_comparison(
+        args, scenarios=["assistive_dressing"], limiters=["none", "cone", "som_geometric"]
     )
     print(res["table"])
     print(f"wrote {', '.join(res['files'])} to {args.out}")
@@ -473,6 +575,7 @@ def cmd_assist(args) -> int:
 def cmd_reproduce(args) -> int:
     from .experiments.reproduce import FULL, QUICK, reproduce, write_outputs
 
+    check_output(args.out / "points.csv")
     preset = QUICK if args.quick else FULL
     if args.from_points is not None:
         from .experiments.reproduce import from_points
@@ -482,7 +585,8 @@ def cmd_reproduce(args) -> int:
         res = from_points(Path(args.from_points))
     else:
         res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))
-    files = write_outputs(res, args.out)
+    with output_set():
+        files = write_outputs(res, args.out)
     for c in res["claims"]:
         print(f"  {'holds ' if c['holds'] else 'fails '} {c['claim']}")
     took = f"in {res['seconds']:.1f} s" if math.isfinite(res["seconds"]) else "re-derived"
@@ -490,16 +594,8 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
-def _floats(s: str | None, n: int, what: str):
-    if s is None:
-        return None
-    try:
-        v = [float(x) for x in s.split(",")]
-    except ValueError:
-        raise UserError(f"{what} must be {n} comma-separated numbers; got {s!r}") from None
-    if len(v) != n or not all(math.isfinite(x) for x in v):
-        raise UserError(f"{what} must be {n} finite comma-separated numbers; got {s!r}")
-    return np.array(v)
+#: ``simulate --limiter`` names that are not map files.
+SIMULATE_LIMITERS = ("none", "mujoco", "cone")
 
 
 def cmd_simulate(args) -> int:
@@ -511,10 +607,14 @@ def cmd_simulate(args) -> int:
 
     if args.scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {args.scenario!r}; choose from {', '.join(SCENARIOS)}")
+    if args.log is not None:
+        check_output(args.log, (".npz",))
+    if args.render is not None:
+        check_output(args.render, (".png",))
     model = Path(args.model) if args.model else arm_model_path()
     som = None
     name = args.limiter
-    if name not in ("none", "mujoco", "cone"):
+    if name not in SIMULATE_LIMITERS:
         som = _load(Path(name))
         name = f"som_{args.method}"
     setup = build_setup(
@@ -525,8 +625,8 @@ def cmd_simulate(args) -> int:
         half_angle_deg=args.half_angle,
         nodes=args.nodes,
         variant=args.variant,
-        limb_axis=_floats(args.limb_axis, 3, "--limb-axis"),
-        neutral=_floats(args.neutral, 4, "--neutral"),
+        limb_axis=args.limb_axis,
+        neutral=args.neutral,
     )
     r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
     res = {
@@ -539,30 +639,32 @@ def cmd_simulate(args) -> int:
         "half_angle_deg": setup.cone.half_angle_deg,
         **metrics(r),
     }
-    if args.log:
-        from .poses.recordings import save_qpos_log
+    with output_set():  # the log and the picture together, or neither
+        if args.log:
+            from .poses.recordings import save_qpos_log
 
-        qpos = np.array(r.qpos)
-        for i, a in enumerate(setup.qadr):  # the governed joints in the original frames
-            qpos[:, a : a + 4] = r.post[:, i]
-        save_qpos_log(
-            args.log,
-            (np.arange(len(qpos)) + 1) * r.dt,
-            qpos,
-            {jl.joint: int(a) for jl, a in zip(setup.geometry.joints, setup.qadr, strict=True)},
-            meta={
-                "model": str(model),
-                "limiter": args.limiter,
-                "scenario": args.scenario,
-                "limb_axis": {jl.joint: jl.limb_axis.tolist() for jl in setup.geometry.joints},
-                "neutral": {jl.joint: jl.neutral.tolist() for jl in setup.geometry.joints},
-            },
-        )
-        res["log"] = str(args.log)
-    if args.render:
-        if not render_worst([r], Path(args.render)):
-            raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
-        res["render"] = str(args.render)
+            qpos = np.array(r.qpos)
+            for i, a in enumerate(setup.qadr):  # the governed joints in the original frames
+                qpos[:, a : a + 4] = r.post[:, i]
+            joints = setup.geometry.joints
+            save_qpos_log(
+                args.log,
+                (np.arange(len(qpos)) + 1) * r.dt,
+                qpos,
+                {jl.joint: int(a) for jl, a in zip(joints, setup.qadr, strict=True)},
+                meta={
+                    "model": str(model),
+                    "limiter": args.limiter,
+                    "scenario": args.scenario,
+                    "limb_axis": {jl.joint: jl.limb_axis.tolist() for jl in joints},
+                    "neutral": {jl.joint: jl.neutral.tolist() for jl in joints},
+                },
+            )
+            res["log"] = str(args.log)
+        if args.render:
+            if not render_worst([r], Path(args.render)):
+                raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
+            res["render"] = str(args.render)
     if args.json:
         print(json.dumps(json_ready(res), indent=2, allow_nan=False))
     else:
@@ -595,37 +697,23 @@ def _replay(model, qpos, dt) -> None:
             time.sleep(dt)
 
 
-def _plot_recorded(som, path: Path, args) -> int:
-    """A map learned from recordings: the recorded limb directions, valid or not, over
-    the map's nodes and their hull."""
-    from .plot import plot_pose_directions
-    from .poses.assess import assess
-
-    src = som.source or {}
-    data = args.data or src.get("file")
-    if not data:
-        raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
-    poses = _load_poses(data, args.joint or src.get("joint") or None)
-    limiter = SOMLimiter(
-        som, OutputSpec(args.method, args.nodes, geometric=args.variant), mode="bisect"
-    )
-    rep = assess(limiter, poses)
-    plot_pose_directions(
-        rep,
-        poses,
-        args.output,
-        limiter=limiter,
-        title=f"{path.name}: {poses.joint} recorded directions over the map",
-    )
-    print(f"wrote {args.output}")
-    return 0
-
-
 # ----------------------------------------------------------------------------- parser
-def _add_cone_options(p, *, default_half_angle):
-    p.add_argument(
+class _Parser(argparse.ArgumentParser):
+    """An argument parser whose errors are one line on stderr (exit status 2)."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see --help)\n")
+
+
+def _block(**kw) -> argparse.ArgumentParser:
+    return argparse.ArgumentParser(add_help=False, **kw)
+
+
+def _cone_options(default_half_angle: float | None) -> argparse.ArgumentParser:
+    p = _block()
+    _opt(
+        p,
         "--half-angle",
-        type=_finite_float(0, 180, open_lo=True),
         default=default_half_angle,
         metavar="DEG",
         help="cone half-angle in degrees (the paper's 90° range read as the apex angle is 45)",
@@ -636,15 +724,14 @@ def _add_cone_options(p, *, default_half_angle):
         default="zero" if default_half_angle else None,
         help="twist held at zero (the paper's model) or free",
     )
+    return p
 
 
-def _add_output_options(p):
-    p.add_argument(
-        "--nodes",
-        type=_int_at_least(0),
-        default=2,
-        help="runner-up nodes besides the winner (default 2)",
-    )
+def _method_options(methods=METHODS, default: str = "geometric", help=None):
+    """How a map answers: the method, its runner-up nodes, variant and weighting."""
+    p = _block()
+    p.add_argument("--method", choices=methods, default=default, help=help)
+    _opt(p, "--nodes", default=2, help="runner-up nodes besides the winner (default 2)")
     p.add_argument(
         "--variant",
         choices=GEOMETRIC_VARIANTS,
@@ -657,37 +744,66 @@ def _add_output_options(p):
         default="normalized",
         help="eq 7 weights normalised to sum to 1, or as printed",
     )
+    return p
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
-        prog="jointlimit",
-        description="Ball-joint limits learned with interpolated self-organising maps.",
+def _run_options(*, seeds: int, model_help: str = "MJCF (default: the arm)"):
+    """A batch of simulations: seeds, steps, model, map and rendering."""
+    p = _block()
+    _opt(p, "--seeds", default=seeds, help=f"seeds per scenario ({seeds})")
+    _opt(p, "--steps", default=2000, help="steps per run (2000 = 4 s)")
+    p.add_argument("--model", default=None, metavar="FILE.xml", help=model_help)
+    p.add_argument("--map", default=None, metavar="MAP.npz", help="map (default: shipped)")
+    p.add_argument("--no-render", action="store_true", help="skip the rendered frames")
+    return p
+
+
+def _out_dir(default: str) -> argparse.ArgumentParser:
+    p = _block()
+    _opt(
+        p,
+        "--out",
+        bound="path",
+        default=Path(default),
+        metavar="DIR",
+        help=f"output folder ({default}); its files are replaced together",
     )
-    parser.add_argument("--version", action="version", version=f"jointlimit {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    return p
 
+
+def _frame_options(limb_help: str, neutral_help: str | None) -> argparse.ArgumentParser:
+    """A joint's frame: its limb axis and (optionally) its neutral orientation."""
+    p = _block()
+    _opt(p, "--limb-axis", default=None, metavar="X,Y,Z", help=limb_help)
+    if neutral_help is not None:
+        _opt(p, "--neutral", default=None, metavar="W,X,Y,Z", help=neutral_help)
+    return p
+
+
+def _map_arg(p) -> None:
+    p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
+
+
+def _add_train(sub) -> None:
     p = sub.add_parser(
         "train",
+        parents=[
+            _cone_options(45.0),
+            _frame_options("limb axis in the joint's frame (BVH: toward the first child)", None),
+        ],
         help="train a map on a swing cone and save it",
         description="Train a batch SOM on seeded swings of a cone "
         "(defaults: the paper's Table I) and save it as .npz.",
     )
-    _add_cone_options(p, default_half_angle=45.0)
-    p.add_argument(
+    _opt(
+        p,
         "--grid",
-        type=_int_at_least(1),
         default=None,
         help="grid side (25; with --from: about 8 training frames per node)",
     )
-    p.add_argument("--patterns", type=_int_at_least(1), default=1000, help="training swings (1000)")
-    p.add_argument("--epochs", type=_int_at_least(1), default=1000, help="epochs (1000)")
-    p.add_argument(
-        "--batch-size",
-        type=_int_at_least(1),
-        default=512,
-        help="batch size (512; used by --update minibatch)",
-    )
+    _opt(p, "--patterns", default=1000, help="training swings (1000)")
+    _opt(p, "--epochs", default=1000, help="epochs (1000)")
+    _opt(p, "--batch-size", default=512, help="batch size (512; used by --update minibatch)")
     p.add_argument(
         "--update",
         choices=UPDATES,
@@ -695,22 +811,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="epoch: Lawrence et al.'s batch SOM (default); minibatch: each "
         "batch replaces the weights",
     )
-    p.add_argument("--seed", type=int, default=0, help="seed of weights and data (0)")
-    p.add_argument(
-        "--sigma0",
-        type=_finite_float(0, open_lo=True),
-        default=None,
-        help="initial radius (default grid/2)",
-    )
-    p.add_argument(
-        "--phi",
-        type=_finite_float(0, open_lo=True),
-        default=0.5,
-        help="neighbourhood width constant (0.5)",
-    )
-    p.add_argument(
+    _opt(p, "--seed", default=0, help="seed of weights and data (0)")
+    _opt(p, "--sigma0", default=None, help="initial radius (default grid/2)")
+    _opt(p, "--phi", default=0.5, help="neighbourhood width constant (0.5)")
+    _opt(
+        p,
         "--threshold-quantile",
-        type=_finite_float(0, 1, open_lo=True),
         default=1.0,
         help="quantile of training distances used as validity threshold (1.0)",
     )
@@ -722,33 +828,30 @@ def build_parser() -> argparse.ArgumentParser:
         help="train on recorded orientations (.bvh, .csv, .npy, qpos log .npz) instead of a cone",
     )
     p.add_argument("--joint", default=None, help="the joint to read from FILE")
-    p.add_argument(
+    _opt(
+        p,
         "--holdout",
-        type=_finite_float(0, 0.95),
         default=0.2,
         help="fraction of the recording held out, as its last frames (0.2)",
     )
-    p.add_argument(
-        "--limb-axis",
-        default=None,
-        metavar="X,Y,Z",
-        help="limb axis in the joint's frame (BVH: toward the first child)",
-    )
-    p.add_argument("-o", "--output", required=True, type=Path, metavar="MAP.npz")
+    _opt(p, "-o", "--output", bound="path", required=True, metavar="MAP.npz")
     p.set_defaults(func=cmd_train)
 
+
+def _add_poses(sub) -> None:
     p = sub.add_parser(
-        "poses", help="judge recorded poses: valid or not, by how much, and the nearest valid pose"
+        "poses",
+        parents=[
+            _method_options(),
+            _frame_options(
+                "limb axis in the joint's frame", "joint orientation at the cone's centre"
+            ),
+        ],
+        help="judge recorded poses: valid or not, by how much, and the nearest valid pose",
     )
-    p.add_argument("file", type=Path, metavar="FILE", help=".bvh, .csv, .npy or qpos log")
+    p.add_argument("file", type=_path, metavar="FILE", help=".bvh, .csv, .npy or qpos log")
     p.add_argument("--map", default=None, metavar="MAP.npz", help="a map limiter")
-    p.add_argument(
-        "--cone",
-        type=_finite_float(0, 180, open_lo=True),
-        default=None,
-        metavar="DEG",
-        help="the analytic cone of this half-angle",
-    )
+    _opt(p, "--cone", default=None, metavar="DEG", help="the analytic cone of this half-angle")
     p.add_argument("--joint", default=None)
     p.add_argument(
         "--twist",
@@ -756,33 +859,33 @@ def build_parser() -> argparse.ArgumentParser:
         default="free",
         help="free: limit the swing only (default); zero: the paper's model",
     )
-    p.add_argument("--method", choices=METHODS, default="geometric")
-    _add_output_options(p)
-    p.add_argument("--limb-axis", default=None, metavar="X,Y,Z")
-    p.add_argument("--neutral", default=None, metavar="W,X,Y,Z")
     p.add_argument("--json", action="store_true")
-    p.add_argument(
+    _opt(
+        p,
         "--out",
+        bound="path",
         default=None,
         metavar="DIR",
-        help="write poses.csv, violation.png and directions.png",
+        help="write poses.csv, violation.png and directions.png (all three, or none)",
     )
     p.set_defaults(func=cmd_poses)
 
+
+def _add_evaluate(sub) -> None:
     p = sub.add_parser(
         "evaluate",
+        parents=[
+            _method_options(
+                METHODS + ("cone", "all"),
+                help="output method, 'cone' for the analytic limiter, 'all' for a "
+                "comparison of every method",
+            ),
+            _cone_options(None),
+        ],
         help="score a map's corrections against the exact ideal",
         description="Score a map (default: the shipped one) on the balanced test set of its cone.",
     )
-    p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
-    p.add_argument(
-        "--method",
-        choices=METHODS + ("cone", "all"),
-        default="geometric",
-        help="output method, 'cone' for the analytic limiter, 'all' for a "
-        "comparison of every method",
-    )
-    _add_output_options(p)
+    _map_arg(p)
     p.add_argument(
         "--mode",
         choices=SOM_MODES,
@@ -790,21 +893,21 @@ def build_parser() -> argparse.ArgumentParser:
         help="target: the map's answer (the paper's usage); threshold/bisect: "
         "leave inputs within the calibrated threshold alone",
     )
-    _add_cone_options(p, default_half_angle=None)
-    p.add_argument("--test-patterns", type=_int_at_least(2), default=6000)
-    p.add_argument("--test-seed", type=int, default=1)
+    _opt(p, "--test-patterns", default=6000)
+    _opt(p, "--test-seed", default=1)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("plot", help="draw a map over its cone as a PNG")
-    p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
-    p.add_argument("-o", "--output", required=True, type=Path, metavar="FILE.png")
-    p.add_argument("--method", choices=METHODS, default="geometric")
-    _add_output_options(p)
-    _add_cone_options(p, default_half_angle=None)
-    p.add_argument(
-        "--arrows", type=_int_at_least(0), default=16, help="corrections drawn as arrows (16)"
+
+def _add_plot(sub) -> None:
+    p = sub.add_parser(
+        "plot",
+        parents=[_method_options(), _cone_options(None)],
+        help="draw a map over its cone (PNG, PDF or SVG, from the suffix)",
     )
+    _map_arg(p)
+    _opt(p, "-o", "--output", bound="path", required=True, metavar="FILE.png")
+    _opt(p, "--arrows", default=16, help="corrections drawn as arrows (16)")
     p.add_argument(
         "--data",
         default=None,
@@ -812,70 +915,59 @@ def build_parser() -> argparse.ArgumentParser:
         help="recording to draw with a map learned from one (default: its own)",
     )
     p.add_argument("--joint", default=None, help="joint of --data")
-    p.add_argument("--seed", type=int, default=0)
+    _opt(p, "--seed", default=0)
     p.set_defaults(func=cmd_plot)
 
+
+def _add_compare(sub) -> None:
     p = sub.add_parser(
         "compare",
+        parents=[_out_dir("out/compare"), _run_options(seeds=5)],
         help="the main job: every limiter on every scenario",
         description="Run the default scenarios with every limiter on the "
         "shipped arm and map; print the table and write CSV, "
         "JSON, Markdown and PNG files.",
     )
-    p.add_argument(
-        "--out",
-        type=Path,
-        default=Path("out/compare"),
-        metavar="DIR",
-        help="output folder (out/compare)",
-    )
-    p.add_argument("--seeds", type=_int_at_least(1), default=5, help="seeds per scenario (5)")
-    p.add_argument(
-        "--steps", type=_int_at_least(2), default=2000, help="steps per run (2000 = 4 s)"
-    )
     p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
     p.add_argument("--limiters", default=None, help="comma-separated (default: all)")
-    p.add_argument("--model", default=None, metavar="FILE.xml", help="MJCF (default: the arm)")
-    p.add_argument("--map", default=None, metavar="MAP.npz", help="map (default: shipped)")
-    p.add_argument("--no-render", action="store_true", help="skip the rendered frames")
     p.set_defaults(func=cmd_compare)
 
-    p = sub.add_parser("simulate", help="one scenario with one limiter on any MJCF model")
+
+def _add_simulate(sub) -> None:
+    p = sub.add_parser(
+        "simulate",
+        parents=[
+            _method_options(help="output method of a map limiter"),
+            _frame_options(
+                "limb axis in the child body's frame (default: toward its child)",
+                "joint orientation at the cone's centre (default: identity)",
+            ),
+        ],
+        help="one scenario with one limiter on any MJCF model",
+    )
     p.add_argument(
         "--model", default=None, metavar="FILE.xml", help="MJCF model (default: the shipped arm)"
     )
     p.add_argument("--joints", default="all", help="ball joints to govern: a,b or all")
-    p.add_argument("--limiter", default="cone", metavar="none|mujoco|cone|MAP.npz")
-    p.add_argument(
+    p.add_argument("--limiter", default="cone", metavar="|".join((*SIMULATE_LIMITERS, "MAP.npz")))
+    _opt(
+        p,
         "--half-angle",
-        type=_finite_float(0, 180, open_lo=True),
         default=None,
         metavar="DEG",
         help="cone half-angle (default: the map's, 45)",
     )
-    p.add_argument(
-        "--method", choices=METHODS, default="geometric", help="output method of a map limiter"
-    )
-    _add_output_options(p)
     p.add_argument("--scenario", default="random_swings")
-    p.add_argument("--steps", type=_int_at_least(2), default=2000)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument(
-        "--limb-axis",
-        default=None,
-        metavar="X,Y,Z",
-        help="limb axis in the child body's frame (default: toward its child)",
-    )
-    p.add_argument(
-        "--neutral",
-        default=None,
-        metavar="W,X,Y,Z",
-        help="joint orientation at the cone's centre (default: identity)",
-    )
+    _opt(p, "--steps", default=2000)
+    _opt(p, "--seed", default=0)
     p.add_argument("--json", action="store_true")
-    p.add_argument("--render", default=None, metavar="FILE.png", help="render the worst pose")
-    p.add_argument(
+    _opt(
+        p, "--render", bound="path", default=None, metavar="FILE.png", help="render the worst pose"
+    )
+    _opt(
+        p,
         "--log",
+        bound="path",
         default=None,
         metavar="FILE.npz",
         help="write the trajectory (time, qpos) for `jointlimit poses`",
@@ -883,21 +975,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--viewer", action="store_true", help="replay in MuJoCo's passive viewer")
     p.set_defaults(func=cmd_simulate)
 
+
+def _add_assist(sub) -> None:
     p = sub.add_parser(
         "assist",
+        parents=[_out_dir("out/assist"), _run_options(seeds=1)],
         help="a robot dressing the arm: shoulder validity over the "
         "task with no limiter, the cone and a map",
     )
-    p.add_argument("--out", type=Path, default=Path("out/assist"), metavar="DIR")
-    p.add_argument("--seeds", type=_int_at_least(1), default=1)
-    p.add_argument("--steps", type=_int_at_least(2), default=2000)
-    p.add_argument("--model", default=None, metavar="FILE.xml")
-    p.add_argument("--map", default=None, metavar="MAP.npz")
-    p.add_argument("--no-render", action="store_true")
     p.set_defaults(func=cmd_assist)
 
+
+def _add_reproduce(sub) -> None:
     p = sub.add_parser(
         "reproduce",
+        parents=[_out_dir("out/reproduce")],
         help="rerun the paper's Figure 2 and check its claims",
         description="Every sweep of Figure 2 (and the output-grid sweep) "
         "over seeds; writes CSV, claims.json, PNGs and a report.",
@@ -907,10 +999,7 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="fewer points and epochs (a smoke run of under a minute)",
     )
-    p.add_argument("--out", type=Path, default=Path("out/reproduce"), metavar="DIR")
-    p.add_argument(
-        "--seeds", type=_int_at_least(1), default=None, help="seeds per point (5; --quick: 2)"
-    )
+    _opt(p, "--seeds", default=None, help="seeds per point (5; --quick: 2)")
     p.add_argument(
         "--from-points",
         default=None,
@@ -918,25 +1007,89 @@ def build_parser() -> argparse.ArgumentParser:
         help="re-derive curves, claims and report from an earlier run's points",
     )
     p.set_defaults(func=cmd_reproduce)
+
+
+#: The subcommands, in the order ``--help`` lists them: each adds its parser.
+COMMANDS = [
+    _add_train,
+    _add_poses,
+    _add_evaluate,
+    _add_plot,
+    _add_compare,
+    _add_simulate,
+    _add_assist,
+    _add_reproduce,
+]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = _Parser(
+        prog="jointlimit",
+        description="Ball-joint limits learned with interpolated self-organising maps.",
+    )
+    parser.add_argument("--version", action="version", version=f"jointlimit {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for add in COMMANDS:
+        add(sub)
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+# ------------------------------------------------------------------------------- main
+def _on_sigterm(signum, frame):
+    raise Interrupted(signum)
+
+
+@contextlib.contextmanager
+def _signals():
+    """SIGTERM raises :class:`Interrupted` (SIGINT raises KeyboardInterrupt as usual), so
+    that clean-up runs; the previous handlers come back afterwards."""
     try:
-        return args.func(args)
-    except (
-        SimulationFailure,
-        UserError,
-        MapFileError,
-        FileNotFoundError,
-        IsADirectoryError,
-        PermissionError,
-        ValueError,
-    ) as exc:
-        print(f"jointlimit {args.command}: error: {exc}", file=sys.stderr)
-        return 2
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
+    except ValueError:  # not the main thread: leave signals alone
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+def _user_path_error(exc: OSError) -> bool:
+    return exc.filename is not None or isinstance(exc, (FileNotFoundError, PermissionError))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line; return its exit status (0 success, 2 user error, 130/143
+    interrupted). Called with no arguments (the installed ``jointlimit`` command), an
+    interruption ends the process at once after its clean-up, so that no library
+    thread (JAX compiling, say) runs on into interpreter shutdown."""
+    command = "jointlimit"
+    code: int | None = None
+    try:
+        with _signals():
+            try:
+                args = build_parser().parse_args(argv)
+                command = f"jointlimit {args.command}"
+                return args.func(args)
+            except (Error, OSError) as exc:
+                if isinstance(exc, OSError) and not _user_path_error(exc):
+                    raise
+                print(f"{command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+                return 2
+    except KeyboardInterrupt:
+        code, what = 130, "interrupted (SIGINT)"
+    except Interrupted as exc:
+        code, what = 128 + exc.signum, f"terminated (signal {exc.signum})"
+    finally:
+        remove_pending()
+    # Only interruptions reach here.
+    with contextlib.suppress(Exception):
+        print(f"{command}: {what}; unfinished outputs removed", file=sys.stderr, flush=True)
+    if argv is None:
+        with contextlib.suppress(Exception):
+            sys.stdout.flush()
+        os._exit(code)
+    return code
 
 
 if __name__ == "__main__":

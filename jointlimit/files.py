@@ -64,6 +64,7 @@ __all__ = [
     "output_set",
     "remove_pending",
     "check_suffix",
+    "check_output",
     "json_ready",
     "read_text",
     "load_json",
@@ -127,7 +128,16 @@ def check_suffix(path, suffixes: Sequence[str]) -> None:
         )
 
 
-def _target(path) -> Path:
+def check_output(path, suffixes: Sequence[str] | None = None) -> Path:
+    """Check, without writing anything, that :func:`atomic_output` would accept ``path``
+    (so that a long computation can fail before it starts); return the file to replace."""
+    target = _target(path, create=False)
+    if suffixes is not None:
+        check_suffix(path, suffixes)
+    return target
+
+
+def _target(path, create: bool = True) -> Path:
     """The regular file to replace for ``path``, after the writer's checks."""
     if isinstance(path, str) and not path.strip():
         raise OutputError("empty output path")
@@ -157,6 +167,8 @@ def _target(path) -> Path:
             if not p.is_dir():
                 raise OutputError(f"{path}: {p} is not a folder")
             break
+    if not create:
+        return path
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:

@@ -22,6 +22,8 @@ __all__ = [
     "plot_pose_report",
     "plot_pose_violation",
     "plot_pose_directions",
+    "save_figure",
+    "FIGURE_FORMATS",
 ]
 
 
@@ -30,6 +32,23 @@ def azimuthal(cone: SwingCone, q) -> np.ndarray:
     theta, az = cone.polar(q)
     r = np.rad2deg(theta)
     return np.stack([r * np.cos(az), r * np.sin(az)], axis=-1)
+
+
+#: Formats a figure is written in, by the target's suffix.
+FIGURE_FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
+
+
+def save_figure(fig, path, *, dpi=None) -> None:
+    """Write ``fig`` to ``path`` atomically in the format its suffix names (PNG, PDF or
+    SVG; any other suffix is refused), and close it."""
+    from pathlib import Path
+
+    try:
+        fmt = FIGURE_FORMATS.get(Path(path).suffix.lower())
+        with atomic_output(path, suffixes=tuple(FIGURE_FORMATS)) as f:
+            fig.savefig(f, format=fmt, **({} if dpi is None else {"dpi": dpi}))
+    finally:
+        _figure().close(fig)
 
 
 def _figure():
@@ -50,11 +69,11 @@ def plot_map(
     inputs=None,
     title: str | None = None,
 ) -> None:
-    """Write a PNG of ``som`` over ``cone`` to ``path``.
+    """Draw ``som`` over ``cone`` into ``path`` (PNG, PDF or SVG, by its suffix).
 
     Args:
         som: the map.
-        path: output PNG (written atomically).
+        path: output picture (written atomically, see :func:`save_figure`).
         cone: the cone to draw and to measure directions against.
         limiter: draws an arrow from each of ``inputs`` to ``limiter.correct(input)``.
         inputs: ``(M, 4)`` unit quaternions for the arrows.
@@ -117,9 +136,7 @@ def plot_map(
     ax2.grid(alpha=0.3)
     fig.suptitle(title or f"{som.rows}x{som.cols} map over a {cone.half_angle_deg:g}° swing cone")
     fig.tight_layout()
-    with atomic_output(path) as f:
-        fig.savefig(f, format="png")
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def _azimuthal_about(directions: np.ndarray, centre: np.ndarray) -> np.ndarray:
@@ -196,9 +213,7 @@ def plot_pose_violation(report, path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    with atomic_output(path) as f:
-        fig.savefig(f, format="png", dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)
 
 
 def plot_pose_directions(
@@ -243,6 +258,4 @@ def plot_pose_directions(
     ax.set_title(title or "limb directions about the neutral direction")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
-    with atomic_output(path) as f:
-        fig.savefig(f, format="png", dpi=90)
-    plt.close(fig)
+    save_figure(fig, path, dpi=90)

@@ -962,11 +962,32 @@ def test_cli_poses_errors(recorded, bvh_file, tmp_path, capsys):
 
 
 def test_recorded_grid_default_scales_with_the_recording():
-    from jointlimit.cli import _recorded_grid
+    from jointlimit.poses.learn import recorded_grid
 
-    assert _recorded_grid(994, 0.2) == 10  # 795 training frames, ~8 per node
-    assert _recorded_grid(20, 0.2) == 4  # never below 4 a side
-    assert _recorded_grid(100_000, 0.2) == 25  # never above the paper's grid
+    assert recorded_grid(994, 0.2) == 10  # 795 training frames, ~8 per node
+    assert recorded_grid(20, 0.2) == 4  # never below 4 a side
+    assert recorded_grid(100_000, 0.2) == 25  # never above the paper's grid
+
+
+def test_library_callers_get_the_recorded_grid():
+    """fit_recorded_map sizes the grid itself unless the caller names one."""
+    from jointlimit.poses.learn import recorded_grid
+
+    rng = np.random.default_rng(0)
+    q = quat.from_axis_angle(
+        np.array([1.0, 0.0, 0.0]), rng.uniform(-0.5, 0.5, 300)
+    )  # 300 frames: 240 to train on
+    series = PoseSeries(q, joint="j")
+    som, rep = fit_recorded_map(series, config={"epochs": 5})
+    side = recorded_grid(300, 0.2)
+    assert side == round((240 / 8) ** 0.5) and (som.rows, som.cols) == (side, side)
+    assert rep["grid"] == (side, side)
+    som, _ = fit_recorded_map(series, config={"epochs": 5, "rows": 3})
+    assert (som.rows, som.cols) == (3, 3)
+    som, _ = fit_recorded_map(series, config=SOMConfig(rows=2, cols=7, epochs=5))
+    assert (som.rows, som.cols) == (2, 7)
+    with pytest.raises(ValueError, match="limb_axis"):
+        fit_recorded_map(series, config={"epochs": 5}, limb_axis=[0, 0, 0])
 
 
 def test_qpos_log_with_mismatched_addresses_is_refused(tmp_path):

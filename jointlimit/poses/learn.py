@@ -12,13 +12,24 @@ from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
 from .recordings import PoseSeries
 
-__all__ = ["fit_recorded_map"]
+__all__ = ["fit_recorded_map", "recorded_grid"]
+
+
+def recorded_grid(frames: int, holdout: float) -> int:
+    """Grid side for a recording: about 8 training frames per node, 4 to 25 a side.
+
+    A 25x25 map on a few hundred frames puts a node on nearly every frame, so its
+    calibrated threshold hugs the training frames and rejects new ones (on the CMU
+    walking clip: 66% of held-out frames against 2.5% for 10x10).
+    """
+    n_train = max(1, round(frames * (1.0 - holdout)))
+    return int(min(25, max(4, round((n_train / 8) ** 0.5))))
 
 
 def fit_recorded_map(
     poses: PoseSeries,
     *,
-    config: SOMConfig | None = None,
+    config: SOMConfig | dict | None = None,
     holdout: float = 0.2,
     threshold_quantile: float = 1.0,
     limb_axis=None,
@@ -31,6 +42,12 @@ def fit_recorded_map(
     drawn at random would test the map on poses it has all but seen. The validity
     threshold is calibrated on the training frames only.
 
+    Args:
+        config: the training settings; a dict of :class:`SOMConfig` fields (or None)
+            takes the grid from :func:`recorded_grid` unless it names ``rows``/``cols``.
+        limb_axis: the limb's direction in the joint's frame (3 finite numbers, not
+            zero); default: the recording's own, if any.
+
     Returns:
         The map (its ``source`` describes the recording) and a report with, on the
         held-out frames, the needless-correction rate (valid recorded frames the limiter
@@ -40,8 +57,23 @@ def fit_recorded_map(
         raise TypeError(f"poses must be a PoseSeries; got {type(poses).__name__}")
     if not 0.0 <= holdout < 1.0:
         raise ValueError(f"holdout must be in [0, 1); got {holdout!r}")
-    config = SOMConfig() if config is None else config
     n = len(poses)
+    if config is None or isinstance(config, dict):
+        fields = dict(config or {})
+        side = recorded_grid(n, holdout)
+        fields.setdefault("rows", fields.get("cols", side))
+        fields.setdefault("cols", fields["rows"])
+        config = SOMConfig(**fields)
+    elif not isinstance(config, SOMConfig):
+        raise TypeError(f"config must be a SOMConfig, a dict or None; got {type(config).__name__}")
+    if limb_axis is not None:
+        limb_axis = np.asarray(limb_axis, dtype=np.float64)
+        if (
+            limb_axis.shape != (3,)
+            or not np.all(np.isfinite(limb_axis))
+            or np.linalg.norm(limb_axis) < 1e-9
+        ):
+            raise ValueError(f"limb_axis must be 3 finite numbers, not all zero; got {limb_axis}")
     n_test = int(round(n * holdout))
     if n - n_test < 2:
         raise ValueError(f"{n} frames leave too few to train on with holdout {holdout:g}")
@@ -65,6 +97,7 @@ def fit_recorded_map(
         "frames": n,
         "train_frames": n - n_test,
         "holdout_frames": n_test,
+        "grid": (config.rows, config.cols),
         "threshold": som.threshold,
         "qe_train": quantization_error(som, train_q),
     }
