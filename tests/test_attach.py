@@ -73,6 +73,7 @@ def _restore_control_callback():
     stale = list(disp.limits.values())
     installed = disp.installed
     disp.limits.clear()
+    disp.depth.clear()
     disp.previous = None
     disp.installed = False
     disp._stages = {}
@@ -708,7 +709,7 @@ def test_apply_batch_checks_shapes_and_values(arm):
     with pytest.raises(JointLimitError, match=r"'shoulder'.*simulations \[1\]"):
         limits.apply_batch(bad)
     bad[1, :4] = 0.0
-    with pytest.raises(ValueError, match="zero quaternion"):
+    with pytest.raises(JointLimitError, match=r"'shoulder', simulations \[1\]: zero quaternion"):
         limits.apply_batch(bad)
 
 
@@ -973,7 +974,7 @@ def test_apply_batch_refuses_a_limiter_that_returns_nan(arm):
     qpos[3, :4] = [0.5, 0.5, 0.5, 0.5]  # outside: the limiter answers NaN
     qvel = np.zeros((5, arm.nv))
     before = qpos.copy()
-    with pytest.raises(JointLimitError, match="simulation 3: the limiter returned a non-finite"):
+    with pytest.raises(JointLimitError, match="simulation 3: non-finite orientation from its limiter"):
         limits.apply_batch(qpos, qvel)
     np.testing.assert_array_equal(qpos, before)
     assert np.all(np.isfinite(qvel))

@@ -20,7 +20,13 @@ truth:
 ``smoothness``
     mean angular acceleration of the limb direction (rad/s^2), lower is smoother;
 ``us_per_step``
-    wall-clock microseconds of ``mj_step`` plus correction.
+    wall-clock microseconds of ``mj_step`` plus correction, measured after a warm-up
+    (:data:`WARMUP_STEPS` steps on a scratch ``MjData``, which load the compiled
+    kernels and fill the caches), so that it is the steady per-step cost that
+    ``benchmarks/step.py`` measures too;
+``setup_s``
+    seconds of that warm-up (the one-time kernel load or compile included), reported
+    apart and not part of ``us_per_step``.
 """
 
 from __future__ import annotations
@@ -37,8 +43,19 @@ from ..geometry import quaternion as quat
 from .scenarios import SCENARIOS
 from .setups import Setup
 
-__all__ = ["SimulationError", "Run", "run", "metrics", "METRICS", "OUTSIDE_TOL_DEG", "NEEDLESS_DEG"]
+__all__ = [
+    "SimulationError",
+    "Run",
+    "run",
+    "metrics",
+    "METRICS",
+    "OUTSIDE_TOL_DEG",
+    "NEEDLESS_DEG",
+    "WARMUP_STEPS",
+]
 
+#: Steps simulated (and corrected) on a scratch MjData before a run's timed steps.
+WARMUP_STEPS = 200
 OUTSIDE_TOL_DEG = 0.01
 NEEDLESS_DEG = 0.5
 METRICS = (
@@ -72,8 +89,9 @@ class Run:
         dt: timestep (s).
         pre, post: ``(steps, J, 4)`` joint orientations before and after correction.
         qpos: ``(steps, nq)`` the model's positions after each step (for rendering).
-        seconds: wall-clock time of stepping and correcting.
+        seconds: wall-clock time of stepping and correcting (after the warm-up).
         setup: the setup that ran.
+        setup_seconds: wall-clock time of the warm-up (kernel load included).
     """
 
     scenario: str
@@ -85,6 +103,7 @@ class Run:
     qpos: np.ndarray
     seconds: float
     setup: Setup
+    setup_seconds: float = 0.0
 
     def swing_deg(self, which: str = "post") -> np.ndarray:
         """``(steps, J)`` limb angle from the neutral direction, degrees."""
@@ -122,6 +141,8 @@ def run(
     if steps < 2:
         raise ValueError(f"steps must be at least 2; got {steps}")
     m = setup.model
+    limits = setup.limits
+    setup_seconds = _warm_up(m, limits)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     rng = np.random.default_rng(seed)
@@ -140,20 +161,23 @@ def run(
     post = np.empty((steps, nj, 4))
     qpos = np.empty((steps, m.nq))
     dofs = setup.dof_index()
-    limits = setup.limits
     seconds = 0.0
+    clock = time.perf_counter
     for k in range(steps):
         tau = drive(k, setup.joint_quats(d), setup.joint_vels(d))
         if whole:
             d.qfrc_applied[:] = tau
         else:
             d.qfrc_applied[dofs] = tau
-        t0 = time.perf_counter()
+        t0 = clock()
         mujoco.mj_step(m, d)
-        pre[k] = setup.joint_quats(d)
+        t1 = clock()
+        pre[k] = setup.joint_quats(d)  # (recording, not timed)
         if limits is not None:
+            t2 = clock()
             limits.apply(d)
-        seconds += time.perf_counter() - t0
+            t1 += clock() - t2
+        seconds += t1 - t0
         post[k] = setup.joint_quats(d) if limits is not None else pre[k]
         qpos[k] = d.qpos
         if any(d.warning[w].number for w in _DIVERGED) or not np.all(np.isfinite(d.qpos)):
@@ -164,7 +188,33 @@ def run(
             )
         if progress is not None and k % 500 == 499:
             progress()
-    return Run(scenario, setup.name, seed, m.opt.timestep, pre, post, qpos, seconds, setup)
+    return Run(
+        scenario, setup.name, seed, m.opt.timestep, pre, post, qpos, seconds, setup, setup_seconds
+    )
+
+
+def _warm_up(m: mujoco.MjModel, limits) -> float:
+    """Step and correct a scratch MjData (the model at rest under gravity)
+    :data:`WARMUP_STEPS` times; return the seconds taken. The first call of the compiled
+    kernels loads (or compiles) them whichever branch it takes. The limits' correction
+    count is left as it was and the run's own MjData starts fresh, so nothing of this
+    reaches the run's numbers (the kernels' map-node hints only speed up a search whose
+    result does not depend on them). A warm-up state that fails a check ends the
+    warm-up: the run itself reports what is wrong."""
+    t0 = time.perf_counter()
+    d = mujoco.MjData(m)
+    before = None if limits is None else limits.corrections
+    try:
+        for _ in range(WARMUP_STEPS):
+            mujoco.mj_step(m, d)
+            if limits is not None:
+                limits.apply(d)
+    except SimulationFailure:
+        pass
+    finally:
+        if limits is not None:
+            limits.corrections = before
+    return time.perf_counter() - t0
 
 
 def metrics(r: Run) -> dict:
@@ -191,6 +241,7 @@ def metrics(r: Run) -> dict:
         ),
         "smoothness": float(acc.mean()) if acc.size else 0.0,
         "us_per_step": r.seconds / len(r.pre) * 1e6,
+        "setup_s": float(r.setup_seconds),
         "steps_outside_before_correction": float(outside.mean()),
         "correction_deg_max": float(moved.max()),
         "correction_deg_mean": float(moved[moved > 0].mean()) if np.any(moved > 0) else 0.0,

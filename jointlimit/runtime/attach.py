@@ -52,6 +52,7 @@ from ..errors import SimulationFailure
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..som.limiter import Limiter, SOMLimiter
+from . import status
 
 __all__ = [
     "JointLimit",
@@ -66,7 +67,8 @@ __all__ = [
 
 
 class JointLimitError(SimulationFailure):
-    """A governed joint could not be corrected (non-finite state, failing limiter)."""
+    """A governed joint could not be corrected (non-finite state, failing limiter), or
+    an ``MjData`` of another model was handed to the limits."""
 
 
 def limiter_axis(limiter: Limiter) -> np.ndarray:
@@ -429,13 +431,23 @@ class JointLimits:
         """Correct every governed joint of ``data`` in place; return how many moved.
 
         Call it after ``mj_step``; ``forward=True`` then runs ``mj_forward`` so that
-        positions, contacts and sensors describe the corrected state.
+        positions, contacts and sensors describe the corrected state. ``data`` must be
+        an ``MjData`` of this model (or of a model with the same joints, e.g. a copy);
+        it is checked the first time it is seen, before any engine touches it.
 
         Raises:
-            JointLimitError: a joint's state is not finite (nothing is written).
+            TypeError: ``data`` is not an ``MjData``.
+            JointLimitError: ``data`` belongs to a model of other sizes or joints
+                (nothing is read or written through these limits' addresses), or a
+                joint's state is not finite (nothing is written).
         """
+        if data is not self._arrays[0]:
+            self._admit(data)
         if self._kernel_params is not None:
-            moved = self._apply_kernel(data)
+            _, qpos, qvel = self._arrays
+            moved = self._kernels.apply_ptrs(self._descriptor_addr, qpos, qvel)
+            if moved < 0:
+                self._raise_kernel_error(data, -moved)
         else:
             moved = self._apply_python(data)
         self.corrections += moved
@@ -443,15 +455,132 @@ class JointLimits:
             mujoco.mj_forward(self.model, data)
         return moved
 
-    def _apply_kernel(self, data: mujoco.MjData) -> int:
-        cached, qpos, qvel = self._arrays
-        if cached is not data:  # an MjData's arrays never move: keep their addresses
-            qpos, qvel = data.qpos.ctypes.data, data.qvel.ctypes.data
-            self._arrays = (data, qpos, qvel)
-        moved = self._kernels.apply_ptrs(self._descriptor_addr, qpos, qvel)
-        if moved < 0:
-            self._raise_kernel_error(data, -moved)
-        return moved
+    def _admit(self, data) -> None:
+        """The one entry of an ``MjData`` into the engines: check that it is one of this
+        model's (or of a model with the same joints) with float64, contiguous, writable
+        ``qpos``/``qvel`` of the model's sizes, then keep it with its arrays' addresses
+        (an MjData's arrays never move)."""
+        if not isinstance(data, mujoco.MjData):
+            raise TypeError(f"data must be a mujoco.MjData; got {type(data).__name__}")
+        m = self.model
+        qpos, qvel = data.qpos, data.qvel
+        other = getattr(data, "model", None)  # the MjData's own model, where exposed
+        fits = (
+            qpos.shape == (m.nq,)
+            and qvel.shape == (m.nv,)
+            and (other is None or other is m or _same_joints(other, m))
+        )
+        if not fits:
+            theirs = (
+                _sizes(other)
+                if other is not None
+                else f"qpos of {qpos.shape[0]}, qvel of {qvel.shape[0]}"
+            )
+            raise JointLimitError(
+                f"data is an MjData of another model ({theirs}); these limits govern a "
+                f"model with {_sizes(m)}: make the MjData with mujoco.MjData(model) "
+                "from the limits' model"
+            )
+        for name, a in (("qpos", qpos), ("qvel", qvel)):
+            if a.dtype != np.float64 or not a.flags.c_contiguous or not a.flags.writeable:
+                raise JointLimitError(
+                    f"data.{name} is not a writable contiguous float64 array "
+                    f"({a.dtype}, strides {a.strides}); it cannot be corrected in place"
+                )
+        self._arrays = (data, int(qpos.ctypes.data), int(qvel.ctypes.data))
+
+    def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
+        """The JointLimitError of a kernel's failure code (the Python engine's message)."""
+        i, code = status.decode(encoded)
+        qa, va = self._qadr[i], self._vadr[i]
+        if code in (status.ERR_NONFINITE_Q, status.ERR_ZERO_Q):
+            _checked_joint_quat(data.qpos[qa : qa + 4].tolist(), self.joints[i].joint, data.time)
+        values = data.qvel[va : va + 3].tolist() if code == status.ERR_NONFINITE_W else None
+        raise self._error(i, code, t=data.time, values=values)
+
+    def _error(self, i: int, code: int, **where) -> JointLimitError:
+        """:func:`status.message` for governed joint ``i`` (with its limiter for a
+        failing limiter's output)."""
+        if code == status.ERR_NONFINITE_OUT and where.get("values") is None:
+            where["values"] = repr(self.joints[i].limiter)
+        return JointLimitError(status.message(self.joints[i].joint, code, **where))
+
+    def _apply_python(self, data: mujoco.MjData) -> int:
+        qpos, qvel = data.qpos, data.qvel
+        # Check and correct every joint first, then write: an error leaves data untouched.
+        writes = []
+        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
+            q = _checked_joint_quat(qpos[qa : qa + 4].tolist(), jl.joint, data.time)
+            out = jl.correct_one(q)
+            if out is None:
+                continue
+            if not all(math.isfinite(v) for v in out):
+                raise self._error(i, status.ERR_NONFINITE_OUT, t=data.time)
+            w = None
+            if self.clip_velocity:
+                w = qvel[va : va + 3].tolist()
+                if not all(math.isfinite(v) for v in w):
+                    raise self._error(i, status.ERR_NONFINITE_W, t=data.time, values=w)
+                w = jl.clip_velocity_one(out, w)
+            writes.append((qa, va, out, w))
+        for qa, va, out, w in writes:
+            if w is not None:
+                qvel[va : va + 3] = w
+            qpos[qa : qa + 4] = out
+        return len(writes)
+
+    def apply_batch(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
+        """Correct many simulations' states in place, vectorised over simulations.
+
+        Args:
+            qpos: ``(nsim, nq)`` float64 positions, e.g. ``mujoco.batch.Batch.bind('qpos')``.
+            qvel: ``(nsim, nv)`` float64 velocities, or None to leave velocities alone.
+
+        Both must be writable NumPy float64 arrays whose rows are contiguous (any row
+        spacing, as ``Batch.bind`` gives): anything else (a list, an int or bool array,
+        a read-only view) is refused rather than corrected in a private copy that the
+        caller would never see.
+
+        Returns:
+            ``(nsim, njoints)`` bool: which joints were corrected.
+
+        Raises:
+            TypeError: not a NumPy array, or not float64.
+            ValueError: a wrong shape, a read-only array, rows that are not contiguous
+                or that overlap.
+            JointLimitError: a governed joint's state is not finite or is a zero
+                quaternion (nothing is written).
+        """
+        qpos = _state_array(qpos, "qpos", None, self.model.nq)
+        if qvel is not None:
+            qvel = _state_array(qvel, "qvel", len(qpos), self.model.nv)
+        if self._kernel_params is not None:
+            # the kernel checks every simulation before it writes anything
+            return self._apply_batch_kernel(qpos, qvel)
+        normalised = self._checked_batch(qpos)
+        moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
+        writes = []  # every joint is checked before anything is written
+        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
+            qn = normalised[i]
+            out = jl.correct(qn)
+            moved = ~np.all(out == qn, axis=-1)
+            if not moved.any():
+                continue
+            rows = np.flatnonzero(moved)
+            self._first_bad(i, rows, out[moved], status.ERR_NONFINITE_OUT)
+            w = None
+            if qvel is not None and self.clip_velocity:
+                w = np.asarray(qvel[moved, va : va + 3], dtype=np.float64)
+                self._first_bad(i, rows, w, status.ERR_NONFINITE_W)
+                w = jl.clip_velocity(out[moved], w)
+            writes.append((qa, va, moved, out[moved], w))
+            moved_all[:, i] = moved
+        for qa, va, moved, q, w in writes:
+            if w is not None:
+                qvel[moved, va : va + 3] = w
+            qpos[moved, qa : qa + 4] = q
+        self.corrections += int(moved_all.sum())
+        return moved_all
 
     def _apply_batch_kernel(self, qpos: np.ndarray, qvel: np.ndarray | None) -> np.ndarray:
         """apply_batch through the compiled kernel (one simulation after another, each
@@ -471,130 +600,35 @@ class JointLimits:
         finally:
             ipar[1] = clip
         if sim:
-            j, c = divmod(-code, 8)
-            if c in (k.ERR_NONFINITE_Q, k.ERR_ZERO_Q):  # the Python path's message
+            j, c = status.decode(-code)
+            if c in (status.ERR_NONFINITE_Q, status.ERR_ZERO_Q):  # every bad simulation
                 self._checked_batch(qpos)
-            what = {
-                k.ERR_NONFINITE_Q: "non-finite orientation",
-                k.ERR_ZERO_Q: "zero quaternion in qpos",
-                k.ERR_NONFINITE_OUT: "the limiter returned a non-finite orientation",
-                k.ERR_NONFINITE_W: "non-finite angular velocity",
-            }
-            raise JointLimitError(
-                f"joint {self.joints[j].joint!r}, simulation {sim - 1}: "
-                f"{what.get(c, f'kernel error code {c}')} (nothing was written)"
-            )
+            raise self._error(j, c, sims=int(sim - 1), note="nothing was written")
         moved = state[:, k.S_MOVED :: k.SI] != 0
         self.corrections += int(moved.sum())
         return moved
 
-    def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
-        """The JointLimitError of the Python path for a kernel's error code."""
-        i, code = divmod(encoded, 8)
-        jl, qa, va = self.joints[i], self._qadr[i], self._vadr[i]
-        k = self._kernels
-        if code in (k.ERR_NONFINITE_Q, k.ERR_ZERO_Q):
-            _checked_joint_quat(data.qpos[qa : qa + 4].tolist(), jl.joint, data.time)
-        elif code == k.ERR_NONFINITE_OUT:
-            raise JointLimitError(
-                f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
-                f"non-finite orientation at t={data.time:g}"
-            )
-        elif code == k.ERR_NONFINITE_W:
-            w = data.qvel[va : va + 3].tolist()
-            raise JointLimitError(
-                f"joint {jl.joint!r} has a non-finite angular velocity {w} at t={data.time:g}"
-            )
-        raise JointLimitError(f"joint {jl.joint!r}: kernel error code {code}")
-
-    def _apply_python(self, data: mujoco.MjData) -> int:
-        qpos, qvel = data.qpos, data.qvel
-        # Check and correct every joint first, then write: an error leaves data untouched.
-        writes = []
-        for jl, qa, va in zip(self.joints, self._qadr, self._vadr, strict=True):
-            q = _checked_joint_quat(qpos[qa : qa + 4].tolist(), jl.joint, data.time)
-            out = jl.correct_one(q)
-            if out is None:
-                continue
-            if not all(math.isfinite(v) for v in out):
-                raise JointLimitError(
-                    f"joint {jl.joint!r}: limiter {jl.limiter!r} returned a "
-                    f"non-finite orientation at t={data.time:g}"
-                )
-            w = None
-            if self.clip_velocity:
-                w = qvel[va : va + 3].tolist()
-                if not all(math.isfinite(v) for v in w):
-                    raise JointLimitError(
-                        f"joint {jl.joint!r} has a non-finite angular "
-                        f"velocity {w} at t={data.time:g}"
-                    )
-                w = jl.clip_velocity_one(out, w)
-            writes.append((qa, va, out, w))
-        for qa, va, out, w in writes:
-            if w is not None:
-                qvel[va : va + 3] = w
-            qpos[qa : qa + 4] = out
-        return len(writes)
-
-    def apply_batch(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
-        """Correct many simulations' states in place, vectorised over simulations.
-
-        Args:
-            qpos: ``(nsim, nq)`` positions, e.g. ``mujoco.batch.Batch.bind('qpos')``.
-            qvel: ``(nsim, nv)`` velocities, or None to leave velocities alone.
-
-        Returns:
-            ``(nsim, njoints)`` bool: which joints were corrected.
-        """
-        qpos = np.asarray(qpos)
-        if qpos.ndim != 2 or qpos.shape[1] != self.model.nq:
-            raise ValueError(f"qpos must have shape (nsim, {self.model.nq}); got {qpos.shape}")
-        if qvel is not None and (
-            np.ndim(qvel) != 2 or np.shape(qvel) != (len(qpos), self.model.nv)
-        ):
-            raise ValueError(
-                f"qvel must have shape ({len(qpos)}, {self.model.nv}); got {np.shape(qvel)}"
-            )
-        if self._kernel_params is not None and _kernel_ready(qpos, qvel):
-            # the kernel checks every simulation before it writes anything
-            return self._apply_batch_kernel(qpos, qvel)
-        normalised = self._checked_batch(qpos)
-        moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
-        writes = []  # every joint is checked before anything is written
-        for i, (jl, qa, va) in enumerate(zip(self.joints, self._qadr, self._vadr, strict=True)):
-            qn = normalised[i]
-            out = jl.correct(qn)
-            moved = ~np.all(out == qn, axis=-1)
-            if not moved.any():
-                continue
-            rows = np.flatnonzero(moved)
-            _first_bad(jl, rows, out[moved], "the limiter returned a non-finite orientation")
-            w = None
-            if qvel is not None and self.clip_velocity:
-                w = np.asarray(qvel[moved, va : va + 3], dtype=np.float64)
-                _first_bad(jl, rows, w, "non-finite angular velocity")
-                w = jl.clip_velocity(out[moved], w)
-            writes.append((qa, va, moved, out[moved], w))
-            moved_all[:, i] = moved
-        for qa, va, moved, q, w in writes:
-            if w is not None:
-                qvel[moved, va : va + 3] = w
-            qpos[moved, qa : qa + 4] = q
-        self.corrections += int(moved_all.sum())
-        return moved_all
+    def _first_bad(self, i: int, rows: np.ndarray, values: np.ndarray, code: int) -> None:
+        """Raise the batch kernel's error for the first non-finite row of ``values``,
+        whose rows belong to the simulations ``rows``."""
+        bad = ~np.all(np.isfinite(values), axis=-1)
+        if bad.any():
+            raise self._error(i, code, sims=int(rows[np.argmax(bad)]), note="nothing was written")
 
     def _checked_batch(self, qpos: np.ndarray) -> list[np.ndarray]:
         """Every governed joint's orientations in ``qpos``, checked and normalised."""
         normalised = []
-        for jl, qa in zip(self.joints, self._qadr, strict=True):
+        for i, qa in enumerate(self._qadr):
             q = qpos[:, qa : qa + 4]
-            if not np.all(np.isfinite(q)):
-                bad = np.flatnonzero(~np.isfinite(q).all(axis=-1))
-                raise JointLimitError(
-                    f"joint {jl.joint!r}: non-finite orientation in simulations {bad[:10].tolist()}"
-                )
-            normalised.append(quat.normalize(q, name=f"joint {jl.joint!r} orientation"))
+            n2 = np.einsum("ij,ij->i", q, q)
+            for code, bad in (
+                (status.ERR_NONFINITE_Q, ~np.isfinite(n2)),
+                (status.ERR_ZERO_Q, n2 < 1e-24),
+            ):
+                if bad.any():
+                    sims = np.flatnonzero(bad).tolist()
+                    raise self._error(i, code, sims=sims, note="nothing was written")
+            normalised.append(quat.normalize(q, name=f"joint {self.joints[i].joint!r}"))
         return normalised
 
     # -- callback mode ---------------------------------------------------------------------
@@ -665,17 +699,9 @@ class JointLimits:
                 self._raise_compiled_error(code, t)
 
     def _raise_compiled_error(self, encoded: int, t: float) -> None:
-        i, code = divmod(encoded, 8)
-        k = self._kernels
-        what = {
-            k.ERR_NONFINITE_Q: "has a non-finite orientation",
-            k.ERR_ZERO_Q: "has a zero quaternion",
-            k.ERR_NONFINITE_OUT: "got a non-finite orientation from its limiter",
-            k.ERR_NONFINITE_W: "has a non-finite angular velocity",
-        }.get(code, f"failed with kernel error code {code}")
-        raise JointLimitError(
-            f"joint {self.joints[i].joint!r} {what} at t={t:g} (compiled callback; "
-            "that step was left uncorrected)"
+        i, code = status.decode(encoded)
+        raise self._error(
+            i, code, t=t, note="in the compiled callback; that step was left uncorrected"
         )
 
     @property
@@ -701,22 +727,49 @@ def _compiled_installed() -> bool:
 ENGINES: tuple[str, ...] = ("auto", "python", "numba")
 
 
-def _first_bad(jl: JointLimit, rows: np.ndarray, values: np.ndarray, what: str) -> None:
-    """Raise the batch kernel's error for the first non-finite row of ``values``, whose
-    rows belong to the simulations ``rows``."""
-    bad = ~np.all(np.isfinite(values), axis=-1)
-    if bad.any():
-        sim = int(rows[np.argmax(bad)])
-        raise JointLimitError(f"joint {jl.joint!r}, simulation {sim}: {what} (nothing was written)")
+def _sizes(model) -> str:
+    return f"nq={model.nq}, nv={model.nv}, {model.njnt} joints"
 
 
-def _kernel_ready(qpos: np.ndarray, qvel) -> bool:
-    """Arrays the batch kernel can write in place: float64, rows contiguous."""
-    ok = qpos.dtype == np.float64 and qpos.strides[1] == 8 and qpos.flags.writeable
-    if qvel is not None:
-        qvel = np.asarray(qvel)
-        ok = ok and qvel.dtype == np.float64 and qvel.strides[1] == 8 and qvel.flags.writeable
-    return bool(ok)
+def _same_joints(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
+    """True if two models lay out the same joints at the same qpos/qvel addresses (a
+    model and its copy, or one file compiled twice)."""
+    if a._address == b._address:
+        return True
+    return bool(
+        (a.nq, a.nv, a.njnt) == (b.nq, b.nv, b.njnt)
+        and np.array_equal(a.jnt_type, b.jnt_type)
+        and np.array_equal(a.jnt_qposadr, b.jnt_qposadr)
+        and np.array_equal(a.jnt_dofadr, b.jnt_dofadr)
+    )
+
+
+def _state_array(a, name: str, nsim: int | None, n: int) -> np.ndarray:
+    """The one check of a batch state array before an engine writes it in place."""
+    shape = f"({'nsim' if nsim is None else nsim}, {n})"
+    if not isinstance(a, np.ndarray):
+        raise TypeError(
+            f"{name} must be a NumPy float64 array of shape {shape}, corrected in place; "
+            f"got a {type(a).__name__} (a copy would be corrected and the caller's state "
+            "left as it was)"
+        )
+    if a.ndim != 2 or a.shape[1] != n or (nsim is not None and a.shape[0] != nsim):
+        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
+    if a.dtype != np.float64:
+        raise TypeError(
+            f"{name} must be float64; got {a.dtype} (it would hold truncated "
+            "orientations): convert it with np.asarray(x, dtype=np.float64) and pass that"
+        )
+    if not a.flags.writeable:
+        raise ValueError(f"{name} is read-only; the correction is made in place")
+    if a.shape[0] and a.shape[1] and a.strides[1] != a.itemsize:
+        raise ValueError(
+            f"{name}'s rows must be contiguous (strides {a.strides}); pass "
+            "np.ascontiguousarray(x) and copy the result back"
+        )
+    if a.shape[0] > 1 and abs(a.strides[0]) < n * a.itemsize:
+        raise ValueError(f"{name}'s rows overlap in memory (strides {a.strides})")
+    return a
 
 
 def _numba_kernels(engine: str, joints: list[JointLimit]):
@@ -757,11 +810,16 @@ def _checked_joint_quat(q: list, joint: str, t: float) -> tuple:
     n2 = w * w + x * x + y * y + z * z
     if not math.isfinite(n2):
         raise JointLimitError(
-            f"joint {joint!r} has a non-finite orientation {q} at "
-            f"t={t:g}; the simulation diverged before the correction"
+            status.message(
+                joint,
+                status.ERR_NONFINITE_Q,
+                values=q,
+                t=t,
+                note="the simulation diverged before the correction",
+            )
         )
     if n2 < 1e-24:
-        raise JointLimitError(f"joint {joint!r} has a zero quaternion in qpos at t={t:g}")
+        raise JointLimitError(status.message(joint, status.ERR_ZERO_Q, values=q, t=t))
     if abs(n2 - 1.0) <= 1e-12:
         return (w, x, y, z)
     n = math.sqrt(n2)
@@ -780,29 +838,43 @@ class _Dispatcher:
     It keeps the callback that was installed before it and calls it after correcting,
     and under RK4 it corrects only at the first of the four calls of a step: the other
     three come at the stage times ``t + h/2, t + h/2, t + h`` and are skipped.
+
+    Nested ``attached()`` blocks of the same limits are counted: the limits stay
+    attached until the outermost block ends.
     """
 
     def __init__(self):
         self.limits: dict[int, JointLimits] = {}
+        self.depth: dict[int, int] = {}  # open attached() blocks per model
         self.previous = None
         self.installed = False
         self._stages: dict[int, list[float]] = {}
 
     def add(self, limits: JointLimits) -> None:
         key = id(limits.model)
-        if key in self.limits and self.limits[key] is not limits:
-            raise RuntimeError(
-                "another JointLimits is already attached to this model; "
-                "combine the joints into one JointLimits"
-            )
+        if key in self.limits:
+            if self.limits[key] is not limits:
+                raise RuntimeError(
+                    "another JointLimits is already attached to this model; "
+                    "combine the joints into one JointLimits"
+                )
+            self.depth[key] += 1  # a nested block of the same limits
+            return
         if not self.installed:
             self.previous = mujoco.get_mjcb_control()
             mujoco.set_mjcb_control(self)
             self.installed = True
         self.limits[key] = limits
+        self.depth[key] = 1
 
     def remove(self, limits: JointLimits) -> None:
-        self.limits.pop(id(limits.model), None)
+        key = id(limits.model)
+        if self.limits.get(key) is not limits:
+            return
+        self.depth[key] -= 1
+        if self.depth[key] > 0:  # an outer block of the same limits is still open
+            return
+        del self.limits[key], self.depth[key]
         self._stages = {}
         if not self.limits and self.installed:
             if mujoco.get_mjcb_control() is self:
