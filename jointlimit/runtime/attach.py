@@ -396,7 +396,9 @@ class JointLimits:
             self._descriptor_addr = int(self._descriptor.ctypes.data)
             self._batch_state = None
         self.clip_velocity = bool(clip_velocity)
-        self._arrays = (None, 0, 0)  # (data, qpos address, qvel address) of the last apply()
+        # (data, qpos address, qvel address) of the last checked MjData; no data at first
+        # (a sentinel, so that apply(None) is checked too)
+        self._arrays = (_NO_DATA, 0, 0)
 
     @property
     def engine(self) -> str:
@@ -725,6 +727,9 @@ def _compiled_installed() -> bool:
 
 
 ENGINES: tuple[str, ...] = ("auto", "python", "numba")
+
+
+_NO_DATA = object()
 
 
 def _sizes(model) -> str:
