@@ -16,22 +16,138 @@ Twist about the limb is handled in one of two named ways (``TwistMode``):
 
 In both modes the projection is exact in the geodesic metric (tests check it by brute
 force), and a valid input comes back bit-for-bit unchanged.
+
+The projection is written once per execution model: :func:`cone_project_floats` for one
+quaternion in plain floats (the per-step Python path calls it, and the numba kernels
+compile it as it is), and :func:`cone_nearest` for arrays, with an ``xp`` argument so
+that NumPy and ``jax.numpy`` share the body.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from typing import Literal
+from typing import ClassVar, Literal
 
 import numpy as np
 
 from . import quaternion as quat
 
-__all__ = ["SwingCone", "TwistMode", "TWIST_MODES", "orthonormal_basis"]
+__all__ = [
+    "SwingCone",
+    "ConeParams",
+    "TwistMode",
+    "TWIST_MODES",
+    "orthonormal_basis",
+    "cone_nearest",
+    "cone_project_floats",
+]
 
 TwistMode = Literal["zero", "free"]
 TWIST_MODES: tuple[str, ...] = ("zero", "free")
+
+
+_RAD2DEG = 180.0 / math.pi  # math.degrees' factor
+
+
+def cone_project_floats(q, axis, free, half, cos_half, sin_half, tol_deg):
+    """The cone's projection of one unit quaternion, in plain floats: ``(moved, out)``.
+
+    Args:
+        q: 4 floats (w first), unit.
+        axis: the cone's unit axis, 3 floats.
+        free: True for ``twist="free"`` (keep the twist), False for ``"zero"``.
+        half, cos_half, sin_half: the half-angle (radians), ``cos(half / 2)`` and
+            ``sin(half / 2)``.
+        tol_deg: violations up to this many degrees count as valid.
+
+    Returns:
+        ``(False, q)`` where ``q`` is valid (within ``tol_deg``), else ``(True, p)`` with
+        ``p`` the nearest valid orientation in ``q``'s hemisphere, as 4 floats.
+
+    Arithmetic, ``math`` and tuples only, so that numba compiles it as it is.
+    """
+    sign = -1.0 if quat.flips_floats(q) else 1.0
+    w, x, y, z = sign * q[0], sign * q[1], sign * q[2], sign * q[3]
+    if free:
+        swing, twist = quat.swing_twist_floats((w, x, y, z), axis)
+        sw, sx, sy, sz = swing
+    else:
+        twist = (1.0, 0.0, 0.0, 0.0)
+        ax, ay, az = axis
+        p = x * ax + y * ay + z * az
+        sw, sx, sy, sz = w, x - p * ax, y - p * ay, z - p * az
+        n = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
+        if n < 1e-12:  # a half-turn pure twist: every swing is equally near
+            sw, sx, sy, sz = 1.0, 0.0, 0.0, 0.0
+        else:
+            sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
+    sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+    if 2.0 * math.atan2(sn, sw) > half:
+        k = sin_half / sn if sn > 0.0 else 0.0
+        sw, sx, sy, sz = cos_half, sx * k, sy * k, sz * k
+    if free:
+        sw, sx, sy, sz = quat.mul_floats((sw, sx, sy, sz), twist)
+    ow, ox, oy, oz = sign * sw, sign * sx, sign * sy, sign * sz  # the input's hemisphere
+    # the geodesic angle between input and output, as quat.geodesic_angle computes it
+    iw, ix, iy, iz = q
+    rw, rx, ry, rz = quat.mul_floats((iw, -ix, -iy, -iz), (ow, ox, oy, oz))
+    viol = 2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)) * _RAD2DEG
+    if viol <= tol_deg:
+        return False, (iw, ix, iy, iz)
+    if iw * ow + ix * ox + iy * oy + iz * oz < 0.0:
+        ow, ox, oy, oz = -ow, -ox, -oy, -oz
+    return True, (ow, ox, oy, oz)
+
+
+def cone_nearest(q, axis, free: bool, half, *, xp=np):
+    """The nearest valid orientation of each unit ``q (..., 4)`` for the cone of unit
+    ``axis (3,)`` and half-angle ``half`` (radians), in ``q``'s hemisphere, without the
+    validity tolerance (:meth:`SwingCone.project` applies it). ``xp``: NumPy or
+    ``jax.numpy``; the array form of :func:`cone_project_floats`."""
+    a = xp.asarray(axis)
+    qc = quat.canonical(q, xp=xp)
+    if free:
+        swing, twist = quat.swing_twist(qc, a, xp=xp)
+    else:
+        # Nearest pure swing: drop the vector part along the axis and renormalise.
+        v = qc[..., 1:]
+        swing = xp.concatenate([qc[..., :1], v - (v @ a)[..., None] * a], axis=-1)
+        n = xp.linalg.norm(swing, axis=-1, keepdims=True)
+        flat = n < 1e-12  # a half-turn pure twist: every swing is equally near
+        one = xp.asarray([1.0, 0.0, 0.0, 0.0], dtype=swing.dtype)
+        swing = xp.where(flat, one, swing / xp.where(flat, 1.0, n))
+        twist = None
+    sv = swing[..., 1:]
+    s = xp.linalg.norm(sv, axis=-1, keepdims=True)
+    theta = 2.0 * xp.arctan2(s, swing[..., :1])
+    clamp = theta > half
+    unit_axis = sv / xp.where(s > 0.0, s, 1.0)
+    clamped = xp.concatenate(
+        [xp.full_like(s, np.cos(0.5 * half)), np.sin(0.5 * half) * unit_axis], axis=-1
+    )
+    swing = xp.where(clamp, clamped, swing)
+    out = swing if twist is None else quat.multiply(swing, twist, xp=xp)
+    return quat.same_hemisphere(out, q, xp=xp)
+
+
+@dataclasses.dataclass(frozen=True)
+class ConeParams:
+    """What an engine needs to run a :class:`SwingCone` (:meth:`SwingCone.engine_params`).
+
+    Attributes:
+        axis: unit 3-vector, float64 (read-only).
+        half_angle: radians; ``cos_half``, ``sin_half``: of half of it.
+        free_twist: True for ``twist="free"``.
+        tol_deg: violations up to this many degrees count as valid.
+    """
+
+    axis: np.ndarray
+    half_angle: float
+    cos_half: float
+    sin_half: float
+    free_twist: bool
+    tol_deg: float
 
 
 def orthonormal_basis(axis) -> tuple[np.ndarray, np.ndarray]:
@@ -65,6 +181,10 @@ class SwingCone:
     twist: TwistMode = "zero"
     tol_deg: float = 1e-6
 
+    #: The engine kind (see :mod:`jointlimit.som.limiter`): engines run a cone from
+    #: :meth:`engine_params` alone.
+    kind: ClassVar[str] = "cone"
+
     def __post_init__(self):
         h = float(self.half_angle_deg)
         if not np.isfinite(h) or not 0.0 < h <= 180.0:
@@ -90,7 +210,27 @@ class SwingCone:
 
     @property
     def axis_array(self) -> np.ndarray:
+        """:attr:`axis` as a float64 array."""
         return np.asarray(self.axis)
+
+    @property
+    def holds_twist(self) -> bool:
+        """True where valid orientations have zero twist (``twist="zero"``)."""
+        return self.twist == "zero"
+
+    def engine_params(self) -> ConeParams:
+        """The cone's parameters for an engine (numba, JAX): see :class:`ConeParams`."""
+        h = float(self.half_angle)
+        axis = np.array(self.axis, dtype=np.float64)
+        axis.setflags(write=False)
+        return ConeParams(
+            axis=axis,
+            half_angle=h,
+            cos_half=math.cos(0.5 * h),
+            sin_half=math.sin(0.5 * h),
+            free_twist=self.twist == "free",
+            tol_deg=self.tol_deg,
+        )
 
     def direction(self, q) -> np.ndarray:
         """Limb direction ``(..., 3)`` of unit quaternions ``q (..., 4)``."""
@@ -154,82 +294,22 @@ class SwingCone:
         return self.violation(q) <= self.tol_deg
 
     def _project_one(self, q) -> np.ndarray:
-        """:meth:`project` of one quaternion in plain floats: the same formulas as
-        :meth:`_nearest`, without NumPy's per-call overhead on 4 numbers."""
-        w, x, y, z = _unit_floats(q)
-        sign = 1.0
-        if w < 0.0 or (
-            w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))
-        ):
-            w, x, y, z, sign = -w, -x, -y, -z, -1.0
-        ax, ay, az = self.axis
-        p = x * ax + y * ay + z * az
-        if self.twist == "free":
-            tn = math.hypot(w, p)
-            if tn < 1e-12:
-                tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
-            else:
-                tw, tx, ty, tz = w / tn, p * ax / tn, p * ay / tn, p * az / tn
-                if tw < 0.0 or (
-                    tw == 0.0 and (tx < 0 or (tx == 0 and (ty < 0 or (ty == 0 and tz < 0))))
-                ):
-                    tw, tx, ty, tz = -tw, -tx, -ty, -tz
-            # swing = q * conj(twist)
-            sw, sx, sy, sz = quat.mul_floats((w, x, y, z), (tw, -tx, -ty, -tz))
-            if sw < 0.0:
-                sw, sx, sy, sz = -sw, -sx, -sy, -sz
-        else:
-            sw, sx, sy, sz = w, x - p * ax, y - p * ay, z - p * az
-            n = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
-            if n < 1e-12:
-                sw, sx, sy, sz = 1.0, 0.0, 0.0, 0.0
-            else:
-                sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
-        sn = math.sqrt(sx * sx + sy * sy + sz * sz)
+        """:meth:`project` of one quaternion: :func:`cone_project_floats`, without
+        NumPy's per-call overhead on 4 numbers."""
         h = self.half_angle
-        if 2.0 * math.atan2(sn, sw) > h:
-            c, s = math.cos(0.5 * h), math.sin(0.5 * h)
-            k = s / sn if sn > 0.0 else 0.0
-            sw, sx, sy, sz = c, sx * k, sy * k, sz * k
-        out = (sw, sx, sy, sz)
-        if self.twist == "free":
-            out = quat.mul_floats(out, (tw, tx, ty, tz))
-        ow, ox, oy, oz = (sign * v for v in out)  # back to the input's hemisphere
-        # geodesic angle between input and output, as quat.geodesic_angle computes it
-        iw, ix, iy, iz = sign * w, sign * x, sign * y, sign * z
-        rw, rx, ry, rz = quat.mul_floats((iw, -ix, -iy, -iz), (ow, ox, oy, oz))
-        viol = math.degrees(2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)))
-        if viol <= self.tol_deg:
-            return np.array(q, dtype=np.float64)
-        if iw * ow + ix * ox + iy * oy + iz * oz < 0.0:
-            ow, ox, oy, oz = -ow, -ox, -oy, -oz
-        return np.array([ow, ox, oy, oz])
+        moved, out = cone_project_floats(
+            _unit_floats(q),
+            self.axis,
+            self.twist == "free",
+            h,
+            math.cos(0.5 * h),
+            math.sin(0.5 * h),
+            self.tol_deg,
+        )
+        return np.array(out) if moved else np.array(q, dtype=np.float64)
 
     def _nearest(self, q: np.ndarray) -> np.ndarray:
-        a = self.axis_array
-        qc = quat.canonical(q)
-        if self.twist == "free":
-            swing, twist = quat.swing_twist(qc, a)
-        else:
-            # Nearest pure swing: drop the vector part along the axis and renormalise.
-            v = qc[..., 1:]
-            swing = np.concatenate([qc[..., :1], v - (v @ a)[..., None] * a], axis=-1)
-            n = np.linalg.norm(swing, axis=-1, keepdims=True)
-            flat = n < 1e-12  # a half-turn pure twist: every swing is equally near
-            swing = np.where(flat, quat.identity(), swing / np.where(flat, 1.0, n))
-            twist = None
-        sv = swing[..., 1:]
-        s = np.linalg.norm(sv, axis=-1, keepdims=True)
-        theta = 2.0 * np.arctan2(s, swing[..., :1])
-        h = self.half_angle
-        clamp = theta > h
-        unit_axis = sv / np.where(s > 0.0, s, 1.0)
-        clamped = np.concatenate(
-            [np.full_like(s, np.cos(0.5 * h)), np.sin(0.5 * h) * unit_axis], axis=-1
-        )
-        swing = np.where(clamp, clamped, swing)
-        out = swing if twist is None else quat.multiply(swing, twist)
-        return quat.same_hemisphere(out, q)
+        return cone_nearest(q, self.axis_array, self.twist == "free", self.half_angle)
 
 
 def _unit_floats(q) -> tuple[float, float, float, float]:

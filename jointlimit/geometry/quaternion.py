@@ -8,6 +8,13 @@ representative in the ``w >= 0`` hemisphere.
 Functions that need a *unit* quaternion say so and check it (:func:`as_unit`); functions
 that make one (:func:`normalize`) refuse zero, NaN and infinite inputs instead of
 returning NaN.
+
+The array formulas (:func:`canonical`, :func:`same_hemisphere`, :func:`multiply`,
+:func:`cross`, :func:`conjugate`, :func:`rotate`, :func:`swing_twist`) take an array
+namespace ``xp`` (NumPy by default, ``jax.numpy`` for traced code): one body serves both.
+With ``xp`` other than NumPy the input checks are left out (they cannot run on traced
+values). The ``*_floats`` functions are the same formulas for one quaternion as plain
+floats, for the per-step path and the numba kernels.
 """
 
 from __future__ import annotations
@@ -33,6 +40,8 @@ __all__ = [
     "slerp",
     "swing_twist",
     "identity",
+    "flips_floats",
+    "canonical_floats",
     "mul_floats",
     "rotate_floats",
     "swing_twist_floats",
@@ -102,33 +111,38 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     return out
 
 
-def canonical(q) -> np.ndarray:
+def _array(xp, a):
+    """``a`` as an array of ``xp``: float64 for NumPy, the input's own dtype otherwise."""
+    return np.asarray(a, dtype=np.float64) if xp is np else xp.asarray(a)
+
+
+def canonical(q, *, xp=np) -> np.ndarray:
     """Representative of each rotation with ``w >= 0``.
 
     Where ``w == 0`` exactly the first non-zero of ``x, y, z`` is made positive, so that
-    the result is a function of the rotation alone.
+    the result is a function of the rotation alone (:func:`flips_floats` for one).
     """
-    q = np.asarray(q, dtype=np.float64)
+    q = _array(xp, q)
     key = q[..., 0]
     for i in (1, 2, 3):
-        key = np.where(key == 0.0, q[..., i], key)
-    return np.where((key < 0.0)[..., None], -q, q)
+        key = xp.where(key == 0.0, q[..., i], key)
+    return xp.where((key < 0.0)[..., None], -q, q)
 
 
-def same_hemisphere(q, ref) -> np.ndarray:
+def same_hemisphere(q, ref, *, xp=np) -> np.ndarray:
     """``q`` or ``-q``, whichever has a non-negative dot product with ``ref``."""
-    q = np.asarray(q, dtype=np.float64)
-    d = np.sum(q * np.asarray(ref, dtype=np.float64), axis=-1, keepdims=True)
-    return np.where(d < 0.0, -q, q)
+    q = _array(xp, q)
+    d = xp.sum(q * _array(xp, ref), axis=-1, keepdims=True)
+    return xp.where(d < 0.0, -q, q)
 
 
-def multiply(a, b) -> np.ndarray:
+def multiply(a, b, *, xp=np) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``); like ``mju_mulQuat``."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a = _array(xp, a)
+    b = _array(xp, b)
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return np.stack(
+    return xp.stack(
         [
             aw * bw - ax * bx - ay * by - az * bz,
             aw * bx + ax * bw + ay * bz - az * by,
@@ -139,33 +153,33 @@ def multiply(a, b) -> np.ndarray:
     )
 
 
-def cross(a, b) -> np.ndarray:
+def cross(a, b, *, xp=np) -> np.ndarray:
     """Cross product of 3-vectors over the last axis (``np.cross``, without its
     per-call overhead, which dominates for the few vectors of a physics step)."""
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a = _array(xp, a)
+    b = _array(xp, b)
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
     bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
 
 
-def conjugate(q) -> np.ndarray:
+def conjugate(q, *, xp=np) -> np.ndarray:
     """``(w, -x, -y, -z)``: the inverse of a unit quaternion."""
-    q = np.asarray(q, dtype=np.float64)
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
+    q = _array(xp, q)
+    return xp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
-def rotate(q, v) -> np.ndarray:
+def rotate(q, v, *, xp=np) -> np.ndarray:
     """Rotate 3-vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` (``mju_rotVecQuat``)."""
-    q = np.asarray(q, dtype=np.float64)
-    v = np.asarray(v, dtype=np.float64)
+    q = _array(xp, q)
+    v = _array(xp, v)
     if v.shape[-1:] != (3,):
         raise ValueError(f"v must have shape (..., 3); got shape {v.shape}")
     w = q[..., :1]
     u = q[..., 1:]
     # v' = v + 2 u x (u x v + w v)
-    t = cross(u, v) + w * v
-    return v + 2.0 * cross(u, t)
+    t = cross(u, v, xp=xp) + w * v
+    return v + 2.0 * cross(u, t, xp=xp)
 
 
 def from_axis_angle(axis, angle) -> np.ndarray:
@@ -234,32 +248,54 @@ def slerp(a, b, t) -> np.ndarray:
     return out / np.linalg.norm(out, axis=-1, keepdims=True)
 
 
-def swing_twist(q, axis) -> tuple[np.ndarray, np.ndarray]:
+def swing_twist(q, axis, *, xp=np) -> tuple[np.ndarray, np.ndarray]:
     """Split unit quaternions into ``q = swing * twist`` about a unit ``axis (3,)``.
 
     ``twist`` is a rotation about ``axis`` (applied first, in the child's frame) and
     ``swing`` a rotation about an axis perpendicular to ``axis``. Where the twist is
     undefined (a half-turn swing, ``w = 0`` and the vector part perpendicular to ``axis``)
     the twist is the identity. Both parts have ``w >= 0``; ``swing * twist`` equals ``q``
-    up to sign.
+    up to sign. :func:`swing_twist_floats` is the same for one quaternion.
     """
-    q = canonical(as_unit(q))
-    a = np.asarray(axis, dtype=np.float64)
-    if a.shape != (3,) or abs(np.linalg.norm(a) - 1.0) > UNIT_TOL:
-        raise ValueError(f"axis must be a unit 3-vector; got {axis!r}")
-    p = np.sum(q[..., 1:] * a, axis=-1, keepdims=True)
-    twist = np.concatenate([q[..., :1], p * a], axis=-1)
-    n = np.linalg.norm(twist, axis=-1, keepdims=True)
+    if xp is np:
+        q = as_unit(q)
+        a = np.asarray(axis, dtype=np.float64)
+        if a.shape != (3,) or abs(np.linalg.norm(a) - 1.0) > UNIT_TOL:
+            raise ValueError(f"axis must be a unit 3-vector; got {axis!r}")
+    else:
+        a = xp.asarray(axis)
+    q = canonical(q, xp=xp)
+    p = xp.sum(q[..., 1:] * a, axis=-1, keepdims=True)
+    twist = xp.concatenate([q[..., :1], p * a], axis=-1)
+    n = xp.linalg.norm(twist, axis=-1, keepdims=True)
     degenerate = n < _ZERO_NORM
-    twist = np.where(degenerate, identity(), twist / np.where(degenerate, 1.0, n))
-    twist = canonical(twist)
-    swing = canonical(multiply(q, conjugate(twist)))
+    one = xp.asarray([1.0, 0.0, 0.0, 0.0], dtype=twist.dtype)
+    twist = xp.where(degenerate, one, twist / xp.where(degenerate, 1.0, n))
+    twist = canonical(twist, xp=xp)
+    swing = canonical(multiply(q, conjugate(twist, xp=xp), xp=xp), xp=xp)
     return swing, twist
 
 
 # --------------------------------------------------------- one quaternion as plain floats
 # A physics step corrects one joint at a time; on 4 numbers NumPy's per-call overhead
 # dominates, so the single-quaternion paths use these tuple versions of the same formulas.
+# They use only arithmetic, ``math`` and tuples, so numba compiles them as they are
+# (``numba.njit(fn)``: jointlimit.runtime.kernels does): one source for both paths.
+def flips_floats(q) -> bool:
+    """True where :func:`canonical` negates ``q`` (4 floats): the first non-zero of
+    ``w, x, y, z`` is negative. The sign rule of every single-quaternion path."""
+    w, x, y, z = q
+    return w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0)))))
+
+
+def canonical_floats(q) -> tuple[float, float, float, float]:
+    """:func:`canonical` of one quaternion given as 4 floats."""
+    w, x, y, z = q
+    if flips_floats(q):
+        return (-w, -x, -y, -z)
+    return (w, x, y, z)
+
+
 def mul_floats(a, b) -> tuple[float, float, float, float]:
     """:func:`multiply` of two quaternions given as 4 floats each."""
     aw, ax, ay, az = a
@@ -287,32 +323,20 @@ def rotate_floats(q, v) -> tuple[float, float, float]:
 
 
 def swing_twist_floats(q, axis) -> tuple[tuple, tuple]:
-    """:func:`swing_twist` of one unit quaternion about a unit axis, as floats.
+    """:func:`swing_twist` of one unit quaternion about a unit axis, as floats:
+    ``((sw, sx, sy, sz), (tw, tx, ty, tz))``.
 
-    Same conventions: both parts have ``w >= 0`` and an undefined twist is the identity.
+    Same conventions: both parts canonical (``w >= 0``) and an undefined twist is the
+    identity.
     """
-    w, x, y, z = q
-    if w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0))))):
-        w, x, y, z = -w, -x, -y, -z
+    w, x, y, z = canonical_floats(q)
     ax, ay, az = axis
     p = x * ax + y * ay + z * az
     n = math.sqrt(w * w + p * p)
     if n < _ZERO_NORM:
         twist = (1.0, 0.0, 0.0, 0.0)
     else:
-        twist = (w / n, p * ax / n, p * ay / n, p * az / n)
-        tw, tx, ty, tz = twist
-        if tw < 0.0 or (tw == 0.0 and (tx < 0 or (tx == 0 and (ty < 0 or (ty == 0 and tz < 0))))):
-            twist = (-tw, -tx, -ty, -tz)
+        twist = canonical_floats((w / n, p * ax / n, p * ay / n, p * az / n))
     tw, tx, ty, tz = twist
-    swing = mul_floats((w, x, y, z), (tw, -tx, -ty, -tz))
-    if swing[0] < 0.0 or (swing[0] == 0.0 and _first_nonzero_negative(swing)):
-        swing = tuple(-v for v in swing)
+    swing = canonical_floats(mul_floats((w, x, y, z), (tw, -tx, -ty, -tz)))
     return swing, twist
-
-
-def _first_nonzero_negative(q) -> bool:
-    for v in q[1:]:
-        if v != 0.0:
-            return v < 0.0
-    return False

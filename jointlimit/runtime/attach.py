@@ -50,8 +50,8 @@ import numpy as np
 
 from ..errors import SimulationFailure
 from ..geometry import quaternion as quat
-from ..geometry.cone import SwingCone
-from ..som.limiter import Limiter, SOMLimiter
+from ..geometry.frames import JointFrame
+from ..som.limiter import Limiter
 from . import status
 
 __all__ = [
@@ -72,37 +72,32 @@ class JointLimitError(SimulationFailure):
 
 
 def limiter_axis(limiter: Limiter) -> np.ndarray:
-    """The limb axis of a limiter's map frame (``+z`` if it does not say)."""
-    if isinstance(limiter, SwingCone):
-        return limiter.axis_array
-    if isinstance(limiter, SOMLimiter):
-        return limiter.axis
+    """The unit limb axis of a limiter's map frame, float64 ``(3,)``: its ``axis``
+    attribute (the limiter protocol, :mod:`jointlimit.som.limiter`), ``+z`` if it has
+    none.
+
+    Raises:
+        ValueError: an ``axis`` that is not a finite non-zero 3-vector.
+    """
     axis = getattr(limiter, "axis", None)
-    return np.array([0.0, 0.0, 1.0]) if axis is None else np.asarray(axis, dtype=np.float64)
+    if axis is None:
+        return np.array([0.0, 0.0, 1.0])
+    try:
+        a = np.array(axis, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
+        raise ValueError(
+            f"limiter {type(limiter).__name__}: axis must be a finite non-zero 3-vector; "
+            f"got {axis!r}"
+        )
+    return a / np.linalg.norm(a)
 
 
 def holds_twist(limiter: Limiter) -> bool:
-    """True if the limiter's valid set has zero twist (the paper's model)."""
-    if isinstance(limiter, SwingCone):
-        return limiter.twist == "zero"
-    if isinstance(limiter, SOMLimiter):
-        return limiter.twist == "zero"
+    """True if the limiter's valid set has zero twist (the paper's model): its
+    ``holds_twist`` attribute (the limiter protocol), False if it has none."""
     return bool(getattr(limiter, "holds_twist", False))
-
-
-def _shortest_arc(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Unit quaternion of the smallest rotation taking unit ``a`` to unit ``b``."""
-    c = float(a @ b)
-    axis = quat.cross(a, b)
-    s = float(np.linalg.norm(axis))
-    if s < 1e-12:
-        if c > 0:
-            return quat.identity()
-        # opposite: a half-turn about any axis perpendicular to a
-        helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-        axis = quat.cross(a, helper)
-        return np.concatenate([[0.0], axis / np.linalg.norm(axis)])
-    return quat.from_axis_angle(axis, math.atan2(s, c))
 
 
 def ball_joints(model: mujoco.MjModel) -> list[str]:
@@ -174,57 +169,37 @@ class JointLimit:
                 f"joint {self.joint!r}: limiter must implement correct/is_valid/"
                 f"violation; got {type(self.limiter).__name__}"
             )
-        la = np.asarray(self.limb_axis, dtype=np.float64)
-        if la.shape != (3,) or not np.all(np.isfinite(la)) or np.linalg.norm(la) < 1e-9:
-            raise ValueError(
-                f"joint {self.joint!r}: limb_axis must be a finite non-zero "
-                f"3-vector; got {self.limb_axis!r}"
-            )
-        object.__setattr__(self, "limb_axis", la / np.linalg.norm(la))
-        object.__setattr__(self, "neutral", quat.normalize(self.neutral, name="neutral"))
-        a = _shortest_arc(limiter_axis(self.limiter), self.limb_axis)
-        object.__setattr__(self, "_a", a)
-        object.__setattr__(self, "_p", quat.multiply(self.neutral, a))
-        object.__setattr__(
-            self,
-            "_identity",
-            bool(
-                np.allclose(a, quat.identity(), atol=0)
-                and np.allclose(self.neutral, quat.identity(), atol=0)
-            ),
-        )
+        try:
+            frame = JointFrame(self.limb_axis, self.neutral, limiter_axis(self.limiter))
+        except ValueError as exc:
+            raise ValueError(f"joint {self.joint!r}: {exc}") from None
+        #: The joint's frame (:class:`jointlimit.geometry.frames.JointFrame`).
+        object.__setattr__(self, "frame", frame)
+        object.__setattr__(self, "limb_axis", frame.limb_axis)
+        object.__setattr__(self, "neutral", frame.neutral)
         object.__setattr__(self, "_holds_twist", holds_twist(self.limiter))
-        # float copies for the single-quaternion path
-        p = self._p
-        object.__setattr__(self, "_pf", tuple(p.tolist()))
-        object.__setattr__(self, "_pc", (p[0], -p[1], -p[2], -p[3]))
-        object.__setattr__(self, "_af", tuple(a.tolist()))
-        object.__setattr__(self, "_ac", (a[0], -a[1], -a[2], -a[3]))
-        object.__setattr__(self, "_lf", tuple(self.limb_axis.tolist()))
-        object.__setattr__(self, "_nf", tuple(self.neutral_direction.tolist()))
+
+    @property
+    def holds_twist(self) -> bool:
+        """True if the limiter holds twist at zero (velocity clipping removes twist rate)."""
+        return self._holds_twist
 
     @property
     def neutral_direction(self) -> np.ndarray:
         """The limb's direction at the neutral orientation, in the parent frame."""
-        return quat.rotate(self.neutral, self.limb_axis)
+        return self.frame.neutral_direction
 
     def to_map(self, q) -> np.ndarray:
         """Joint orientations ``(..., 4)`` in the limiter's map frame."""
-        if self._identity:
-            return np.asarray(q, dtype=np.float64)
-        return quat.multiply(quat.multiply(quat.conjugate(self._p), q), self._a)
+        return self.frame.to_map(q)
 
     def from_map(self, q) -> np.ndarray:
         """Map-frame orientations ``(..., 4)`` back in the joint's frame."""
-        if self._identity:
-            return np.asarray(q, dtype=np.float64)
-        return quat.multiply(quat.multiply(self._p, q), quat.conjugate(self._a))
+        return self.frame.from_map(q)
 
     def swing_deg(self, q) -> np.ndarray:
         """Angle (degrees) between the limb and its neutral direction."""
-        d = quat.rotate(q, np.broadcast_to(self.limb_axis, np.shape(q)[:-1] + (3,)))
-        n = self.neutral_direction
-        return np.degrees(np.arctan2(np.linalg.norm(quat.cross(d, n), axis=-1), d @ n))
+        return self.frame.swing_deg(q)
 
     def correct(self, q) -> np.ndarray:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
@@ -239,53 +214,25 @@ class JointLimit:
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and
         twist rate, for a limiter that holds twist) at orientation ``q``."""
-        d = quat.rotate(q, np.broadcast_to(self.limb_axis, np.shape(q)[:-1] + (3,)))
-        n = self.neutral_direction
-        w = quat.rotate(q, omega)  # parent frame
-        u = (d @ n)[..., None] * d - n  # away from the neutral direction, tangent at d
-        un = np.linalg.norm(u, axis=-1, keepdims=True)
-        ok = un > 1e-9
-        u = np.where(ok, u / np.where(ok, un, 1.0), 0.0)
-        k = quat.cross(d, u)  # rotating about k moves d along u
-        out_rate = np.sum(w * k, axis=-1, keepdims=True)
-        w = w - np.maximum(out_rate, 0.0) * k
-        if self._holds_twist:
-            w = w - np.sum(w * d, axis=-1, keepdims=True) * d
-        return quat.rotate(quat.conjugate(q), w)
+        return self.frame.clip_velocity(q, omega, self._holds_twist)
 
     # -- one joint of one simulation, in plain floats (a physics step's path) ------------
     def correct_one(self, q: tuple) -> tuple | None:
         """Corrected orientation of one unit quaternion ``q`` (4 floats), or None if the
         limiter leaves it alone. Same formulas as :meth:`correct`."""
-        qm = q if self._identity else quat.mul_floats(quat.mul_floats(self._pc, q), self._af)
+        qm = self.frame.to_map_one(q)
         out = self.limiter.correct(np.array(qm))
         o = tuple(out.tolist())
-        if o == tuple(qm):
+        if o == qm:
             return None
-        if not self._identity:
-            o = quat.mul_floats(quat.mul_floats(self._pf, o), self._ac)
+        o = self.frame.from_map_one(o)
         if o[0] * q[0] + o[1] * q[1] + o[2] * q[2] + o[3] * q[3] < 0.0:
             o = (-o[0], -o[1], -o[2], -o[3])
         return o
 
     def clip_velocity_one(self, q: tuple, omega: tuple) -> tuple:
         """:meth:`clip_velocity` for one orientation and angular velocity, as floats."""
-        dx, dy, dz = quat.rotate_floats(q, self._lf)
-        nx, ny, nz = self._nf
-        wx, wy, wz = quat.rotate_floats(q, omega)
-        dn = dx * nx + dy * ny + dz * nz
-        ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
-        un = math.sqrt(ux * ux + uy * uy + uz * uz)
-        if un > 1e-9:
-            ux, uy, uz = ux / un, uy / un, uz / un
-            kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
-            r = wx * kx + wy * ky + wz * kz
-            if r > 0.0:
-                wx, wy, wz = wx - r * kx, wy - r * ky, wz - r * kz
-        if self._holds_twist:
-            r = wx * dx + wy * dy + wz * dz
-            wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
-        return quat.rotate_floats((q[0], -q[1], -q[2], -q[3]), (wx, wy, wz))
+        return self.frame.clip_velocity_one(q, omega, self._holds_twist)
 
 
 class JointLimits:
@@ -796,7 +743,8 @@ def _numba_kernels(engine: str, joints: list[JointLimit]):
         return None
     names = ", ".join(f"{jl.joint!r} ({type(jl.limiter).__name__})" for jl in unsupported)
     raise ValueError(
-        "engine='numba' supports SwingCone and SOMLimiter limiters only; "
+        "engine='numba' supports SwingCone and SOMLimiter limiters only (limiters whose "
+        f"own class declares a kind in {kernels.KINDS} and has engine_params()); "
         f"unsupported: {names}; use engine='python' or 'auto'"
     )
 

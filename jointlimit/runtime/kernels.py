@@ -6,13 +6,19 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
 
 * the normalisation and finite checks of ``attach._checked_joint_quat`` (an error code
   instead of an exception; the Python wrapper raises the same :class:`JointLimitError`);
-* the frame change of :meth:`JointLimit.correct_one` (``q_map = P* q A`` and back
-  ``q = P q_map A*``) and its hemisphere rule;
-* :meth:`SwingCone._project_one` (both twist modes, ``tol_deg``);
+* the frame change of :mod:`jointlimit.geometry.frames` (``q_map = P* q A`` and back
+  ``q = P q_map A*``) and :meth:`JointLimit.correct_one`'s hemisphere rule;
+* :func:`jointlimit.geometry.cone.cone_project_floats` (both twist modes, ``tol_deg``);
 * :meth:`SOMLimiter._correct_one` / ``_correct_free_one`` (modes target / threshold /
   bisect, the exact candidate pruning of the bisection, twist zero and free) with
   :func:`output.answer_one` and :func:`output._combine` (every method and variant);
-* :meth:`JointLimit.clip_velocity_one`.
+* :func:`jointlimit.geometry.frames.clip_velocity_floats`.
+
+The geometry's plain-float functions (the sign rule, swing-twist, the frame change, the
+cone's projection, the velocity clip) are compiled as they are, not copied: the Python
+per-step path runs the very same source. The limiters' numbers come from the limiter
+protocol alone (``kind``, ``engine_params()``: :mod:`jointlimit.som.limiter`) and the
+joints' :class:`~jointlimit.geometry.frames.JointFrame`.
 
 All joints are checked and corrected first, and only then written, so an error leaves
 ``qpos`` and ``qvel`` untouched; a joint the limiter leaves alone is never written.
@@ -62,12 +68,13 @@ import numpy as np
 from llvmlite import ir
 from numba import types
 from numba.core import cgutils
-from numba.extending import intrinsic
+from numba.extending import intrinsic, register_jitable
 
+from ..geometry import cone as cone_geometry
+from ..geometry import frames
 from ..geometry import quaternion as quat
-from ..geometry.cone import SwingCone
-from ..som.limiter import _BISECT_STEPS, SOMLimiter
-from ..som.output import _EPS, grid_neighbours
+from ..som.limiter import SOM_MODES
+from ..som.output import _EPS, GEOMETRIC_VARIANTS, METHODS
 
 __all__ = [
     "ERROR_CODES",
@@ -78,6 +85,7 @@ __all__ = [
     "new_state",
     "pack",
     "supported",
+    "KINDS",
 ]
 
 # Error codes returned (encoded as -(8 * joint + code)) by apply_kernel.
@@ -87,25 +95,25 @@ ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation
 ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
 ERROR_CODES = (ERR_NONFINITE_Q, ERR_ZERO_Q, ERR_NONFINITE_OUT, ERR_NONFINITE_W)
 
-KIND_CONE, KIND_SOM = 0, 1
-MODE_TARGET, MODE_THRESHOLD, MODE_BISECT = 0, 1, 2
-_MODES = {"target": MODE_TARGET, "threshold": MODE_THRESHOLD, "bisect": MODE_BISECT}
-METHOD_DISCRETE, METHOD_AVERAGE, METHOD_WEIGHTED, METHOD_GEOMETRIC = 0, 1, 2, 3
-_METHODS = {
-    "discrete": METHOD_DISCRETE,
-    "average": METHOD_AVERAGE,
-    "weighted": METHOD_WEIGHTED,
-    "geometric": METHOD_GEOMETRIC,
-}
-GEOM_TOPOLOGICAL, GEOM_BOUNDED, GEOM_PROJECTION = 0, 1, 2
-_GEOMS = {"topological": GEOM_TOPOLOGICAL, "bounded": GEOM_BOUNDED, "projection": GEOM_PROJECTION}
+#: The limiter kinds (the limiter protocol's ``kind``) these kernels run.
+KINDS: tuple[str, ...] = ("cone", "som")
+KIND_CONE, KIND_SOM = KINDS.index("cone"), KINDS.index("som")
+# The ids of named choices are their index in the public tuples (as engine_params gives).
+MODE_TARGET, MODE_THRESHOLD, MODE_BISECT = (SOM_MODES.index(m) for m in SOM_MODES)
+METHOD_DISCRETE, METHOD_AVERAGE, METHOD_WEIGHTED, METHOD_GEOMETRIC = (
+    METHODS.index(m) for m in ("discrete", "average", "weighted", "geometric")
+)
+GEOM_TOPOLOGICAL, GEOM_BOUNDED, GEOM_PROJECTION = (
+    GEOMETRIC_VARIANTS.index(g) for g in ("topological", "bounded", "projection")
+)
 
 # ipar: header, then per-joint blocks
 HEADER = 2
 I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
 I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
 I_WOFF, I_K, I_COLS = 12, 13, 14  # I_COLS: the map's grid columns (0: no grid)
-NI = 15
+I_STEPS = 15  # the bisection's halvings
+NI = 16
 # fpar: per-joint blocks
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
@@ -124,13 +132,22 @@ W_R = 5
 NB_BALL = 8
 BALL = 40
 
-_RAD2DEG = 180.0 / math.pi  # math.degrees' factor
+
+def engine_kind(limiter) -> str | None:
+    """The limiter's ``kind`` (the limiter protocol of :mod:`jointlimit.som.limiter`)
+    where its own class (or the object itself) declares one, else None. An inherited
+    kind does not count: a subclass may change ``correct``, so it opts in by declaring
+    ``kind`` again."""
+    if "kind" in vars(type(limiter)) or "kind" in getattr(limiter, "__dict__", {}):
+        kind = getattr(limiter, "kind", None)
+        return kind if isinstance(kind, str) else None
+    return None
 
 
 def supported(limiter) -> bool:
-    """True if :func:`apply_kernel` implements this limiter exactly (subclasses may
-    override ``correct``, so only the exact types count)."""
-    return type(limiter) in (SwingCone, SOMLimiter)
+    """True if :func:`apply_kernel` runs this limiter: a declared :data:`KINDS` kind and
+    an ``engine_params()`` method."""
+    return engine_kind(limiter) in KINDS and callable(getattr(limiter, "engine_params", None))
 
 
 def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
@@ -141,22 +158,26 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
     Limiter parameters are read once, here.
     """
     nj = len(joints)
+    for jl in joints:
+        if not supported(jl.limiter):
+            raise ValueError(
+                f"joint {jl.joint!r}: the kernels run limiters of kind {KINDS} only; "
+                f"got {type(jl.limiter).__name__} (kind {engine_kind(jl.limiter)!r})"
+            )
+    params = [jl.limiter.engine_params() for jl in joints]
     maps: dict[int, tuple[int, int]] = {}  # id(limiter) -> (first row, K)
     weights, tables = [], []
     nrows = 0
-    for jl in joints:
+    for jl, prm in zip(joints, params, strict=True):
         lim = jl.limiter
-        if isinstance(lim, SOMLimiter) and id(lim) not in maps:
-            w = np.asarray(lim._w, dtype=np.float64)
+        if lim.kind == "som" and id(lim) not in maps:
+            w = np.asarray(prm.weights, dtype=np.float64)
             k = len(w)
             rows = np.empty((k, WROW))
             rows[:, :4] = w
-            rows[:, 4] = lim._w2
-            nb = grid_neighbours(lim.som.rows, lim.som.cols)
-            if nb.shape[0] != k:  # no grid: only the topological variant needs one
-                nb = np.full((k, 8), -1, dtype=np.int64)
+            rows[:, 4] = prm.sq_norms
             ball, rows[:, W_R] = _balls(w)
-            nb = np.concatenate([np.asarray(nb, dtype=np.int64), ball], axis=1)
+            nb = np.concatenate([np.asarray(prm.neighbours, dtype=np.int64), ball], axis=1)
             maps[id(lim)] = (nrows, k)
             weights.append(rows)
             tables.append(nb)
@@ -167,39 +188,36 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
     fpar = np.zeros(fsize)
     ipar = np.zeros(isize, dtype=np.int64)
     ipar[0], ipar[1] = nj, int(bool(clip_velocity))
-    for j, jl in enumerate(joints):
-        lim = jl.limiter
+    for j, (jl, prm) in enumerate(zip(joints, params, strict=True)):
+        frame = jl.frame
         ib, fb = HEADER + j * NI, j * NF
         ipar[ib + I_QADR], ipar[ib + I_VADR] = qadr[j], vadr[j]
-        ipar[ib + I_IDENT] = int(jl._identity)
-        ipar[ib + I_HOLDS] = int(jl._holds_twist)
-        ipar[ib + I_FREE] = int(lim.twist == "free")
-        fpar[fb + F_P : fb + F_P + 4] = jl._pf
-        fpar[fb + F_A : fb + F_A + 4] = jl._af
-        fpar[fb + F_L : fb + F_L + 3] = jl._lf
-        fpar[fb + F_N : fb + F_N + 3] = jl._nf
-        if isinstance(lim, SwingCone):
+        ipar[ib + I_IDENT] = int(frame.is_identity)
+        ipar[ib + I_HOLDS] = int(jl.holds_twist)
+        ipar[ib + I_FREE] = int(prm.free_twist)
+        fpar[fb + F_P : fb + F_P + 4] = frame.offset_floats
+        fpar[fb + F_A : fb + F_A + 4] = frame.arc_floats
+        fpar[fb + F_L : fb + F_L + 3] = frame.limb_floats
+        fpar[fb + F_N : fb + F_N + 3] = frame.neutral_direction_floats
+        fpar[fb + F_AXIS : fb + F_AXIS + 3] = prm.axis
+        if jl.limiter.kind == "cone":
             ipar[ib + I_KIND] = KIND_CONE
-            h = float(lim.half_angle)
-            fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim.axis
-            fpar[fb + F_HALF] = h
-            fpar[fb + F_COS], fpar[fb + F_SIN] = math.cos(0.5 * h), math.sin(0.5 * h)
-            fpar[fb + F_TOL] = lim.tol_deg
+            fpar[fb + F_HALF] = prm.half_angle
+            fpar[fb + F_COS], fpar[fb + F_SIN] = prm.cos_half, prm.sin_half
+            fpar[fb + F_TOL] = prm.tol_deg
         else:
-            spec = lim.spec
             ipar[ib + I_KIND] = KIND_SOM
-            ipar[ib + I_MODE] = _MODES[lim.mode]
-            ipar[ib + I_METHOD] = _METHODS[spec.method]
-            ipar[ib + I_NNODES] = spec.n_nodes
-            ipar[ib + I_LITERAL] = int(spec.weighting == "literal")
-            ipar[ib + I_GEOM] = _GEOMS[spec.geometric]
-            ipar[ib + I_NORMALIZE] = int(spec.normalize)
-            ipar[ib + I_WOFF], ipar[ib + I_K] = maps[id(lim)]
-            grid = lim.som.rows * lim.som.cols == ipar[ib + I_K]
-            ipar[ib + I_COLS] = lim.som.cols if grid else 0
-            fpar[fb + F_AXIS : fb + F_AXIS + 3] = lim._axis_f
-            if lim.threshold is not None:
-                fpar[fb + F_THR2] = lim.threshold * lim.threshold
+            ipar[ib + I_MODE] = prm.mode_id
+            ipar[ib + I_METHOD] = prm.method_id
+            ipar[ib + I_NNODES] = prm.n_nodes
+            ipar[ib + I_LITERAL] = int(prm.literal)
+            ipar[ib + I_GEOM] = prm.geometric_id
+            ipar[ib + I_NORMALIZE] = int(prm.normalize)
+            ipar[ib + I_WOFF], ipar[ib + I_K] = maps[id(jl.limiter)]
+            ipar[ib + I_COLS] = prm.cols
+            ipar[ib + I_STEPS] = prm.bisect_steps
+            if prm.threshold is not None:
+                fpar[fb + F_THR2] = prm.threshold * prm.threshold
     return fpar, ipar, np.ascontiguousarray(wts), np.ascontiguousarray(nbs)
 
 
@@ -234,91 +252,57 @@ def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
 
 
 # ------------------------------------------------------------------ quaternion helpers
-# quaternion.mul_floats / rotate_floats compiled as they are (one copy of the formulas),
-# with flat-argument wrappers for the kernels' unpacked floats
-_mul_floats = numba.njit(cache=True, inline="always")(quat.mul_floats)
-_rotate_floats = numba.njit(cache=True, inline="always")(quat.rotate_floats)
+# The plain-float formulas of jointlimit.geometry compiled as they are (one copy of each):
+# registered so that numba compiles a call to them inside a kernel, plus flat-argument
+# wrappers for the kernels' unpacked floats.
+for _fn in (
+    quat.flips_floats,
+    quat.canonical_floats,
+    quat.mul_floats,
+    quat.rotate_floats,
+    quat.swing_twist_floats,
+    frames.to_map_floats,
+    frames.from_map_floats,
+    frames.clip_velocity_floats,
+    cone_geometry.cone_project_floats,
+):
+    register_jitable(_fn)
 
 
 @numba.njit(cache=True, inline="always")
 def _mul(aw, ax, ay, az, bw, bx, by, bz):
     """quaternion.mul_floats"""
-    return _mul_floats((aw, ax, ay, az), (bw, bx, by, bz))
+    return quat.mul_floats((aw, ax, ay, az), (bw, bx, by, bz))
 
 
 @numba.njit(cache=True, inline="always")
 def _rotate(w, x, y, z, vx, vy, vz):
     """quaternion.rotate_floats"""
-    return _rotate_floats((w, x, y, z), (vx, vy, vz))
+    return quat.rotate_floats((w, x, y, z), (vx, vy, vz))
 
 
 @numba.njit(cache=True, inline="always")
 def _negative_key(w, x, y, z):
-    """True where quaternion.canonical flips the sign (first non-zero entry < 0)."""
-    return w < 0.0 or (w == 0.0 and (x < 0.0 or (x == 0.0 and (y < 0.0 or (y == 0.0 and z < 0.0)))))
+    """quaternion.flips_floats: True where quaternion.canonical flips the sign."""
+    return quat.flips_floats((w, x, y, z))
 
 
 @numba.njit(cache=True)
 def _swing_twist(w, x, y, z, ax, ay, az):
-    """quaternion.swing_twist_floats: ``(swing, twist)``, both canonical."""
-    if _negative_key(w, x, y, z):
-        w, x, y, z = -w, -x, -y, -z
-    p = x * ax + y * ay + z * az
-    n = math.sqrt(w * w + p * p)
-    if n < 1e-12:
-        tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
-    else:
-        tw, tx, ty, tz = w / n, p * ax / n, p * ay / n, p * az / n
-        if _negative_key(tw, tx, ty, tz):
-            tw, tx, ty, tz = -tw, -tx, -ty, -tz
-    sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
-    if _negative_key(sw, sx, sy, sz):
-        sw, sx, sy, sz = -sw, -sx, -sy, -sz
-    return sw, sx, sy, sz, tw, tx, ty, tz
+    """quaternion.swing_twist_floats: ``(swing, twist)`` flat, both canonical."""
+    s, t = quat.swing_twist_floats((w, x, y, z), (ax, ay, az))
+    return s[0], s[1], s[2], s[3], t[0], t[1], t[2], t[3]
 
 
 # ------------------------------------------------------------------------- the cone
 @numba.njit(cache=True)
 def _cone_project(w0, x0, y0, z0, ax, ay, az, free, h, ch, sh, tol):
-    """SwingCone._project_one: ``(moved, w, x, y, z)``; moved False means "valid, leave
-    the input alone" (the Python version returns the input array unchanged)."""
-    w, x, y, z = w0, x0, y0, z0
-    sign = 1.0
-    if _negative_key(w, x, y, z):
-        w, x, y, z, sign = -w, -x, -y, -z, -1.0
-    p = x * ax + y * ay + z * az
-    tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
-    if free:
-        tn = math.hypot(w, p)
-        if tn >= 1e-12:
-            tw, tx, ty, tz = w / tn, p * ax / tn, p * ay / tn, p * az / tn
-            if _negative_key(tw, tx, ty, tz):
-                tw, tx, ty, tz = -tw, -tx, -ty, -tz
-        sw, sx, sy, sz = _mul(w, x, y, z, tw, -tx, -ty, -tz)
-        if sw < 0.0:
-            sw, sx, sy, sz = -sw, -sx, -sy, -sz
-    else:
-        sw, sx, sy, sz = w, x - p * ax, y - p * ay, z - p * az
-        n = math.sqrt(sw * sw + sx * sx + sy * sy + sz * sz)
-        if n < 1e-12:
-            sw, sx, sy, sz = 1.0, 0.0, 0.0, 0.0
-        else:
-            sw, sx, sy, sz = sw / n, sx / n, sy / n, sz / n
-    sn = math.sqrt(sx * sx + sy * sy + sz * sz)
-    if 2.0 * math.atan2(sn, sw) > h:
-        k = sh / sn if sn > 0.0 else 0.0
-        sw, sx, sy, sz = ch, sx * k, sy * k, sz * k
-    if free:
-        sw, sx, sy, sz = _mul(sw, sx, sy, sz, tw, tx, ty, tz)
-    ow, ox, oy, oz = sign * sw, sign * sx, sign * sy, sign * sz
-    iw, ix, iy, iz = sign * w, sign * x, sign * y, sign * z
-    rw, rx, ry, rz = _mul(iw, -ix, -iy, -iz, ow, ox, oy, oz)
-    viol = 2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(rw)) * _RAD2DEG
-    if viol <= tol:
-        return False, w0, x0, y0, z0
-    if iw * ow + ix * ox + iy * oy + iz * oz < 0.0:
-        ow, ox, oy, oz = -ow, -ox, -oy, -oz
-    return True, ow, ox, oy, oz
+    """cone.cone_project_floats: ``(moved, w, x, y, z)``; moved False means "valid,
+    leave the input alone"."""
+    moved, out = cone_geometry.cone_project_floats(
+        (w0, x0, y0, z0), (ax, ay, az), free, h, ch, sh, tol
+    )
+    return moved, out[0], out[1], out[2], out[3]
 
 
 # -------------------------------------------------------------------------- the maps
@@ -508,7 +492,7 @@ def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
 
 @numba.njit(cache=True)
 def _som_correct(
-    qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
+    qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
 ):
     """SOMLimiter._correct_one for one unit quaternion: ``(moved, w, x, y, z, hint)``;
     moved False means "valid, leave the input alone". ``hint`` is a node to try first
@@ -583,7 +567,7 @@ def _som_correct(
         x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
         y0, y1, y2, y3 = y[0], y[1], y[2], y[3]
         lo, hi = 0.0, 1.0
-        for _ in range(_BISECT_STEPS):
+        for _ in range(steps):
             mid = 0.5 * (lo + hi)
             p0, p1 = (1.0 - mid) * x0 + mid * y0, (1.0 - mid) * x1 + mid * y1
             p2, p3 = (1.0 - mid) * x2 + mid * y2, (1.0 - mid) * x3 + mid * y3
@@ -615,14 +599,15 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     mode, thr2 = ipar[ib + I_MODE], fpar[fb + F_THR2]
     method, n_nodes = ipar[ib + I_METHOD], ipar[ib + I_NNODES]
     literal, geom, normalize = ipar[ib + I_LITERAL], ipar[ib + I_GEOM], ipar[ib + I_NORMALIZE]
+    steps = ipar[ib + I_STEPS]
     if not ipar[ib + I_FREE]:
         return _som_correct(
-            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
+            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
         )
     ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
     sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
     moved, ow, ox, oy, oz, hint = _som_correct(
-        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint
+        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
     )
     if not moved:
         return False, w, x, y, z, hint
@@ -635,23 +620,10 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
 # ------------------------------------------------------------------------ one step
 @numba.njit(cache=True)
 def _clip_velocity(fpar, fb, holds, qw, qx, qy, qz, vx, vy, vz):
-    """JointLimit.clip_velocity_one."""
-    dx, dy, dz = _rotate(qw, qx, qy, qz, fpar[fb + F_L], fpar[fb + F_L + 1], fpar[fb + F_L + 2])
-    nx, ny, nz = fpar[fb + F_N], fpar[fb + F_N + 1], fpar[fb + F_N + 2]
-    wx, wy, wz = _rotate(qw, qx, qy, qz, vx, vy, vz)
-    dn = dx * nx + dy * ny + dz * nz
-    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
-    un = math.sqrt(ux * ux + uy * uy + uz * uz)
-    if un > 1e-9:
-        ux, uy, uz = ux / un, uy / un, uz / un
-        kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
-        r = wx * kx + wy * ky + wz * kz
-        if r > 0.0:
-            wx, wy, wz = wx - r * kx, wy - r * ky, wz - r * kz
-    if holds:
-        r = wx * dx + wy * dy + wz * dz
-        wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
-    return _rotate(qw, -qx, -qy, -qz, wx, wy, wz)
+    """frames.clip_velocity_floats with the joint's limb axis and neutral direction."""
+    limb = (fpar[fb + F_L], fpar[fb + F_L + 1], fpar[fb + F_L + 2])
+    ndir = (fpar[fb + F_N], fpar[fb + F_N + 1], fpar[fb + F_N + 2])
+    return frames.clip_velocity_floats((qw, qx, qy, qz), (vx, vy, vz), limb, ndir, holds)
 
 
 @numba.njit(cache=True)
@@ -669,8 +641,9 @@ def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
     if not ipar[ib + I_IDENT]:
         p0, p1, p2, p3 = fpar[fb + F_P], fpar[fb + F_P + 1], fpar[fb + F_P + 2], fpar[fb + F_P + 3]
         a0, a1, a2, a3 = fpar[fb + F_A], fpar[fb + F_A + 1], fpar[fb + F_A + 2], fpar[fb + F_A + 3]
-        ow, ox, oy, oz = _mul(p0, p1, p2, p3, ow, ox, oy, oz)
-        ow, ox, oy, oz = _mul(ow, ox, oy, oz, a0, -a1, -a2, -a3)
+        ow, ox, oy, oz = frames.from_map_floats(
+            (p0, p1, p2, p3), (a0, a1, a2, a3), (ow, ox, oy, oz)
+        )
     if ow * w + ox * x + oy * y + oz * z < 0.0:
         ow, ox, oy, oz = -ow, -ox, -oy, -oz
     if not _finite(ow, ox, oy, oz):
@@ -716,8 +689,7 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
         if ident:
             mw, mx, my, mz = w, x, y, z
         else:
-            mw, mx, my, mz = _mul(p0, -p1, -p2, -p3, w, x, y, z)
-            mw, mx, my, mz = _mul(mw, mx, my, mz, a0, a1, a2, a3)
+            mw, mx, my, mz = frames.to_map_floats((p0, p1, p2, p3), (a0, a1, a2, a3), (w, x, y, z))
         if ipar[ib + I_KIND] == KIND_CONE:
             changed, ow, ox, oy, oz = _cone_project(
                 mw,

@@ -1,11 +1,44 @@
-"""The limiter interface shared by the analytic cone and the map-based limiters.
+"""The limiter protocol shared by the analytic limiters and the map-based ones.
 
-A limiter answers three questions about unit quaternions ``q (..., 4)``:
+The limiter protocol
+--------------------
+A limiter answers three questions about unit quaternions ``q (..., 4)`` (w first) in its
+*map frame* (:mod:`jointlimit.geometry.frames` places that frame in a joint):
 
 * ``correct(q)``: a unit quaternion in the same hemisphere as ``q`` (so a simulation's
-  ``qpos`` never flips sign), valid according to the limiter;
+  ``qpos`` never flips sign), valid according to the limiter; a valid input comes back
+  unchanged, bit for bit;
 * ``is_valid(q)``: bool ``(...)``;
 * ``violation(q)``: degrees ``(...)``, 0 where valid.
+
+That is all :class:`Limiter` requires, and all the Python engine needs. Two attributes
+are optional and read where present (:func:`jointlimit.runtime.attach.limiter_axis`,
+:func:`~jointlimit.runtime.attach.holds_twist`):
+
+* ``axis``: the limb axis of the map frame, a unit 3-vector (any sequence of 3 floats:
+  a tuple for :class:`~jointlimit.geometry.cone.SwingCone`, a float64 array for
+  :class:`SOMLimiter`); ``+z`` where absent;
+* ``holds_twist``: bool, True where the valid set has zero twist about ``axis`` (the
+  velocity clip then removes the twist rate as well); False where absent.
+
+The compiled engines (the numba kernels, the JAX limiters) run a limiter from numbers,
+not by calling it. A limiter they can run (:class:`EngineLimiter`) also has
+
+* ``kind``: a string naming the formula the engine runs: ``"cone"``
+  (:class:`~jointlimit.geometry.cone.SwingCone`), ``"som"`` (:class:`SOMLimiter`),
+  ``"swingtwist"`` (the analytic swing-twist limit). A limiter whose ``kind`` is one of
+  these promises that its ``correct`` is that formula with the parameters below; a
+  subclass that changes ``correct`` must set ``kind = None``, and then the compiled
+  engines refuse it;
+* ``engine_params()``: a frozen dataclass of plain arrays, floats, ints and bools, all
+  the engine reads: :class:`~jointlimit.geometry.cone.ConeParams` for a cone,
+  :class:`SOMParams` for a map. The engines read nothing else from the limiter (no
+  private attributes); ids of named choices are their index in the public tuples
+  (:data:`SOM_MODES`, :data:`~jointlimit.som.output.METHODS`,
+  :data:`~jointlimit.som.output.GEOMETRIC_VARIANTS`).
+
+A limiter without ``kind`` (or with another one) runs on the Python engine only;
+``engine="numba"`` refuses it with an error naming it, and ``engine="auto"`` picks Python.
 
 :class:`~jointlimit.geometry.cone.SwingCone` is the exact one. :class:`SOMLimiter` answers from a
 trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
@@ -22,17 +55,37 @@ trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import Protocol, runtime_checkable
+from typing import ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..geometry import quaternion as quat
 from ..geometry.cone import TWIST_MODES
 from .network import SOM
-from .output import OutputSpec, answer_one, grid_neighbours, nearest_distance, output
+from .output import (
+    GEOMETRIC_VARIANTS,
+    METHODS,
+    OutputSpec,
+    answer_one,
+    grid_neighbours,
+    nearest_distance,
+    output,
+)
 
-__all__ = ["Limiter", "SOMLimiter", "SOM_MODES", "calibrate_threshold"]
+__all__ = [
+    "ENGINE_KINDS",
+    "EngineLimiter",
+    "Limiter",
+    "SOMLimiter",
+    "SOMParams",
+    "SOM_MODES",
+    "calibrate_threshold",
+]
+
+#: The ``kind`` strings of the limiter protocol (the formulas compiled engines know).
+ENGINE_KINDS: tuple[str, ...] = ("cone", "som", "swingtwist")
 
 SOM_MODES: tuple[str, ...] = ("target", "threshold", "bisect")
 
@@ -44,13 +97,60 @@ _BISECT_STEPS = 16
 
 @runtime_checkable
 class Limiter(Protocol):
-    """Anything that can correct, classify and measure orientations."""
+    """Anything that can correct, classify and measure orientations (the module
+    docstring gives the contract and the optional ``axis`` / ``holds_twist``)."""
 
     def correct(self, q) -> np.ndarray: ...
 
     def is_valid(self, q) -> np.ndarray: ...
 
     def violation(self, q) -> np.ndarray: ...
+
+
+@runtime_checkable
+class EngineLimiter(Limiter, Protocol):
+    """A :class:`Limiter` that the compiled engines can run from its numbers alone."""
+
+    kind: str | None
+    axis: object
+    holds_twist: bool
+
+    def engine_params(self): ...
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class SOMParams:
+    """What an engine needs to run a :class:`SOMLimiter` (:meth:`SOMLimiter.engine_params`).
+
+    Arrays are float64 / int64 and read-only.
+
+    Attributes:
+        weights: ``(K, 4)`` node weights; ``sq_norms``: ``(K,)`` their squared norms.
+        rows, cols: the grid; ``cols`` is 0 where ``rows * cols != K`` (no grid).
+        neighbours: ``(K, 8)`` grid neighbours (-1 past the edge, all -1 with no grid).
+        threshold: the validity threshold (R^4 distance), or None (mode ``target``).
+        mode_id: index in :data:`SOM_MODES`; ``method_id`` in ``output.METHODS``;
+            ``geometric_id`` in ``output.GEOMETRIC_VARIANTS``.
+        n_nodes: runner-ups; ``literal``: eq 7 as printed; ``normalize``: unit answers.
+        free_twist: True for ``twist="free"``; ``axis``: the limb axis ``(3,)``.
+        bisect_steps: halvings of the bisection (mode ``bisect``).
+    """
+
+    weights: np.ndarray
+    sq_norms: np.ndarray
+    rows: int
+    cols: int
+    neighbours: np.ndarray
+    threshold: float | None
+    mode_id: int
+    method_id: int
+    geometric_id: int
+    n_nodes: int
+    literal: bool
+    normalize: bool
+    free_twist: bool
+    axis: np.ndarray
+    bisect_steps: int
 
 
 def calibrate_threshold(som: SOM, data, quantile: float = 1.0) -> float:
@@ -123,6 +223,47 @@ class SOMLimiter:
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)
         self._neighbours = grid_neighbours(som.rows, som.cols)
+
+    #: The engine kind (see the module docstring).
+    kind: ClassVar[str | None] = "som"
+
+    @property
+    def holds_twist(self) -> bool:
+        """True where the map judges whole quaternions (``twist="zero"``): valid
+        orientations have the training data's zero twist."""
+        return self.twist == "zero"
+
+    def engine_params(self) -> SOMParams:
+        """The map's parameters for an engine (numba, JAX): see :class:`SOMParams`."""
+        k = len(self._w)
+        grid = self.som.rows * self.som.cols == k
+        nb = grid_neighbours(self.som.rows, self.som.cols)
+        if not grid:
+            nb = np.full((k, 8), -1, dtype=np.int64)
+        spec = self.spec
+
+        def frozen(a, dtype):
+            a = np.array(a, dtype=dtype)
+            a.setflags(write=False)
+            return a
+
+        return SOMParams(
+            weights=frozen(self._w, np.float64),
+            sq_norms=frozen(self._w2, np.float64),
+            rows=int(self.som.rows),
+            cols=int(self.som.cols) if grid else 0,
+            neighbours=frozen(nb, np.int64),
+            threshold=self.threshold,
+            mode_id=SOM_MODES.index(self.mode),
+            method_id=METHODS.index(spec.method),
+            geometric_id=GEOMETRIC_VARIANTS.index(spec.geometric),
+            n_nodes=spec.n_nodes,
+            literal=spec.weighting == "literal",
+            normalize=bool(spec.normalize),
+            free_twist=self.twist == "free",
+            axis=frozen(self.axis, np.float64),
+            bisect_steps=_BISECT_STEPS,
+        )
 
     def __repr__(self) -> str:
         return (
