@@ -1068,7 +1068,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with _signals():
             try:
-                args = build_parser().parse_args(argv)
+                try:
+                    args = build_parser().parse_args(argv)
+                except SystemExit as exc:  # --help, --version, or a usage error (printed)
+                    return exc.code if isinstance(exc.code, int) else 2
                 command = f"jointlimit {args.command}"
                 return args.func(args)
             except (Error, OSError) as exc:

@@ -159,7 +159,7 @@ def _target(path, create: bool = True) -> Path:
         if not stat.S_ISREG(st.st_mode):
             kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
             raise OutputError(f"{path}: {kind}; not replacing it")
-        if not os.access(path, os.W_OK):
+        if not st.st_mode & 0o222 or not os.access(path, os.W_OK):
             raise OutputError(f"{path}: read-only; not replacing it")
     parent = path.parent
     for p in (parent, *parent.parents):
@@ -611,7 +611,7 @@ def read_csv(
             rows.append((line, row))
     except csv.Error as exc:
         raise error(
-            f"line {reader.line_num + 1}: malformed CSV ({_first_line(exc)}); fields are "
+            f"line {reader.line_num}: malformed CSV ({_first_line(exc)}); fields are "
             f"limited to {max_field} characters"
         ) from None
     if header is None:

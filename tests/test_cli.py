@@ -169,10 +169,9 @@ def test_corrupt_map_is_a_user_error(tmp_path, capsys):
     ],
 )
 def test_bad_options_exit_2(argv, capsys):
-    with pytest.raises(SystemExit) as info:
-        main(argv)
-    assert info.value.code == 2
-    assert "error" in capsys.readouterr().err
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "error" in err and err.count("\n") == 1 and "Traceback" not in err
 
 
 def test_console_entry_point_runs_as_a_module(small_map):

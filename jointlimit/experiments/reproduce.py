@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..som.datasets import test_set, training_swings
@@ -38,6 +39,14 @@ from ..som.network import SOM, SOMConfig, train_many
 from ..som.output import OutputSpec, output
 
 __all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse", "from_points"]
+
+
+#: Columns ``from_points`` needs in a ``points.csv``.
+POINT_COLUMNS = ("sweep", "x", "series", "seed", "mse", "mse_raw")
+
+
+class PointsFileError(Error, ValueError):
+    """A ``points.csv`` that cannot be read back (missing columns, bad numbers)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -243,23 +252,35 @@ def reproduce(
 
 def from_points(path: Path, seconds: float | None = None) -> dict:
     """Rebuild a result (curves, claims) from a run's ``points.csv``, without training."""
-    import csv
+    from ..files import read_csv
 
+    def err(msg: str) -> PointsFileError:
+        return PointsFileError(f"{path}: {msg}")
+
+    header, lines = read_csv(path, err, required=POINT_COLUMNS)
     rows = []
-    with open(path, newline="") as f:
-        for r in csv.DictReader(f):
-            x = float(r["x"])
-            rows.append(
-                {
-                    **r,
-                    "x": int(x) if x.is_integer() else x,
-                    "seed": int(r["seed"]),
-                    "mse": float(r["mse"]),
-                    "mse_raw": float(r["mse_raw"]),
-                }
-            )
+    for line, fields in lines:
+        if len(fields) != len(header):
+            raise err(f"line {line}: {len(fields)} fields, the header has {len(header)}")
+        r = dict(zip(header, fields, strict=True))
+        try:
+            x, seed = float(r["x"]), int(r["seed"])
+            mse, mse_raw = float(r["mse"]), float(r["mse_raw"])
+        except ValueError:
+            raise err(f"line {line}: x, seed, mse and mse_raw must be numbers") from None
+        if not math.isfinite(x):
+            raise err(f"line {line}: x must be finite")
+        rows.append(
+            {
+                **r,
+                "x": int(x) if x.is_integer() else x,
+                "seed": seed,
+                "mse": mse,
+                "mse_raw": mse_raw,
+            }
+        )
     if not rows:
-        raise ValueError(f"{path}: no points")
+        raise err("no points")
     seeds = len({r["seed"] for r in rows})
     preset = dataclasses.replace(FULL, seeds=seeds)
     curves = _curves(rows)

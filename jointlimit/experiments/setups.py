@@ -20,11 +20,13 @@ back (``q = N q'``) for every measurement, so all setups are measured in one fra
 from __future__ import annotations
 
 import dataclasses
+import errno
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling
@@ -33,7 +35,15 @@ from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
 
-__all__ = ["LIMITERS", "SOM_METHODS", "Setup", "build_setup", "arm_model_path", "load_spec"]
+__all__ = [
+    "LIMITERS",
+    "SOM_METHODS",
+    "ModelError",
+    "Setup",
+    "build_setup",
+    "arm_model_path",
+    "load_spec",
+]
 
 SOM_METHODS = {
     "som_discrete": "discrete",
@@ -42,6 +52,10 @@ SOM_METHODS = {
     "som_geometric": "geometric",
 }
 LIMITERS = ("none", "mujoco", "cone", *SOM_METHODS)
+
+
+class ModelError(Error, ValueError):
+    """A model file MuJoCo cannot load, or whose joints cannot take the limiter asked."""
 
 
 def arm_model_path() -> Path:
@@ -53,11 +67,11 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     """An ``MjSpec`` from an MJCF file, with a clear error for a missing or bad file."""
     path = Path(model)
     if not path.is_file():
-        raise FileNotFoundError(f"no such model file: {path}")
+        raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
     try:
         return mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
-        raise ValueError(f"{path}: MuJoCo could not parse the model: {_one_line(exc)}") from None
+        raise ModelError(f"{path}: MuJoCo could not parse the model: {_one_line(exc)}") from None
 
 
 def _one_line(exc: Exception) -> str:
@@ -70,7 +84,7 @@ def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
         with compiling():
             return spec.compile()
     except ValueError as exc:
-        raise ValueError(f"{path}: MuJoCo could not compile the model: {_one_line(exc)}") from None
+        raise ModelError(f"{path}: MuJoCo could not compile the model: {_one_line(exc)}") from None
 
 
 @dataclasses.dataclass(eq=False)
@@ -156,7 +170,10 @@ def build_setup(
         base_cone.axis,
         twist or "free",
     )
-    geometry = JointLimits(model, cone, joints=joints, limb_axis=limb_axis, neutral=neutral)
+    try:
+        geometry = JointLimits(model, cone, joints=joints, limb_axis=limb_axis, neutral=neutral)
+    except ValueError as exc:  # the joints asked for, or their frames, do not fit the model
+        raise ModelError(f"{model_path}: {_one_line(exc)}") from None
     offsets = np.stack([quat.identity() for _ in geometry.joints])
     limits = None
     if name == "cone":
