@@ -1,0 +1,260 @@
+"""The swing-twist limit: membership, the exact projection against a constrained optimiser,
+the scalar and array paths, the fits, and its place in JointLimits."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
+from scipy_wxyz import rot_from_wxyz
+
+import jointlimit
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.geometry.swingtwist import (
+    SwingTwistError,
+    SwingTwistLimit,
+    ellipse_solid_angle,
+    fit_cone,
+    fit_swingtwist,
+    from_swing_twist_angles,
+    swing_frame,
+    swing_twist_angles,
+)
+
+SHAPES = [
+    SwingTwistLimit((60.0, 20.0), (-30.0, 50.0)),
+    SwingTwistLimit((10.0, 80.0), (-5.0, 5.0), axis=(0.0, -1.0, 0.0)),
+    SwingTwistLimit((120.0, 45.0), (-90.0, -20.0), axis=(1.0, 1.0, 0.0), swing_axis=(0, 0, 1)),
+]
+
+
+def random_quats(n, seed):
+    return quat.normalize(np.random.default_rng(seed).normal(size=(n, 4)))
+
+
+def scipy_angles(lim: SwingTwistLimit, q):
+    """Swing vector and twist (radians) by SciPy: the shortest arc to the limb's
+    direction, then what remains."""
+    e1, e2, a = (np.asarray(v) for v in swing_frame(lim.axis, lim.swing_axis))
+    r = rot_from_wxyz(q)
+    d = r.apply(a)
+    c = np.cross(a, d)
+    s = np.linalg.norm(c, axis=-1)
+    ang = np.arctan2(s, d @ a)
+    swing = Rotation.from_rotvec(c / s[:, None] * ang[:, None])
+    twist = (swing.inv() * r).as_rotvec()
+    return swing.as_rotvec() @ e1, swing.as_rotvec() @ e2, twist @ a
+
+
+def scipy_inside(lim, q):
+    s1, s2, ph = scipy_angles(lim, q)
+    a, b, lo, hi = lim.params()
+    return ((s1 / a) ** 2 + (s2 / b) ** 2 <= 1.0) & (ph >= lo) & (ph <= hi)
+
+
+def brute_distance(lim: SwingTwistLimit, q, starts=20, seed=0):
+    """Geodesic distance (degrees) from ``q`` to the valid set by L-BFGS-B over the
+    set's parameters (radius fraction, ellipse angle, twist), from many starts; the
+    candidates are built with SciPy's Rotation."""
+    e1, e2, ax = (np.asarray(v) for v in swing_frame(lim.axis, lim.swing_axis))
+    a, b, lo, hi = lim.params()
+    rq = rot_from_wxyz(q)
+    rng = np.random.default_rng(seed)
+
+    def f(z):
+        r, psi, phi = z
+        sv = r * a * math.cos(psi) * e1 + r * b * math.sin(psi) * e2
+        p = Rotation.from_rotvec(sv) * Rotation.from_rotvec(phi * ax)
+        return math.degrees((rq.inv() * p).magnitude())
+
+    best = math.inf
+    for _ in range(starts):
+        z0 = [rng.uniform(0, 1), rng.uniform(-math.pi, math.pi), rng.uniform(lo, hi)]
+        res = minimize(f, z0, method="L-BFGS-B", bounds=[(0, 1), (-10, 10), (lo, hi)])
+        best = min(best, float(res.fun))
+    return best
+
+
+@pytest.mark.parametrize("lim", SHAPES)
+def test_membership_matches_scipy(lim):
+    q = random_quats(4000, 1)
+    s1, s2, ph = swing_twist_angles(q, lim.axis, lim.swing_axis)
+    r1, r2, rp = scipy_angles(lim, q)
+    np.testing.assert_allclose(s1, r1, atol=1e-9)
+    np.testing.assert_allclose(s2, r2, atol=1e-9)
+    np.testing.assert_allclose(ph, rp, atol=1e-9)
+    expect = scipy_inside(lim, q)
+    assert 0 < expect.sum() < len(q) or lim.swing_deg[0] < 20
+    np.testing.assert_array_equal(lim.is_valid(q), expect)
+    # valid ones come back bit for bit, in bulk and one at a time
+    inside = q[expect]
+    assert np.array_equal(lim.correct(inside), inside)
+    for x in inside[:5]:
+        assert np.array_equal(lim.correct(x), x)
+
+
+def test_angles_round_trip():
+    lim = SHAPES[2]
+    rng = np.random.default_rng(3)
+    s = rng.uniform(-1.2, 1.2, size=(500, 2))
+    ph = rng.uniform(-3, 3, size=500)
+    q = from_swing_twist_angles(s[:, 0], s[:, 1], ph, lim.axis, lim.swing_axis)
+    s1, s2, p2 = swing_twist_angles(q, lim.axis, lim.swing_axis)
+    np.testing.assert_allclose(np.stack([s1, s2], -1), s, atol=1e-9)
+    np.testing.assert_allclose(p2, ph, atol=1e-9)
+
+
+@pytest.mark.parametrize("k", range(len(SHAPES)))
+def test_projection_matches_constrained_optimiser(k):
+    """The exact nearest point is within 1e-4 degrees of the best of 20 L-BFGS-B runs
+    and never farther than any of them (it is the optimum, not a local one)."""
+    lim = SHAPES[k]
+    q = random_quats(400, 10 + k)
+    q = q[~lim.is_valid(q)][:12]
+    mine = lim.violation(q)
+    for x, d in zip(q, mine, strict=True):
+        ref = brute_distance(lim, x, seed=k)
+        assert d <= ref + 1e-6
+        assert d == pytest.approx(ref, abs=1e-4)
+
+
+@pytest.mark.parametrize("lim", SHAPES)
+def test_corrected_poses_are_valid_same_hemisphere_and_at_the_violation(lim):
+    q = random_quats(1000, 5)
+    p = lim.correct(q)
+    assert np.all(lim.is_valid(p))
+    assert np.all(scipy_inside(lim, p) | (lim.violation(p) < 1e-6))
+    assert np.all(np.sum(p * q, axis=-1) >= 0.0)
+    np.testing.assert_allclose(np.linalg.norm(p, axis=-1), 1.0, atol=1e-12)
+    moved = np.rad2deg(quat.geodesic_angle(q, p))
+    np.testing.assert_allclose(moved, lim.violation(q), atol=1e-9)
+    # the plain-float path gives the same quaternions
+    one = np.array([lim.correct(x) for x in q[:60]])
+    np.testing.assert_allclose(one, p[:60], atol=1e-6)
+
+
+def test_clamping_swing_and_twist_apart_is_not_the_nearest():
+    """Clamp the swing vector to the rim along its ray, then the twist: a valid rotation,
+    but farther than the exact nearest for poses off the ellipse's axes."""
+    lim = SwingTwistLimit((70.0, 15.0), (-10.0, 10.0))
+    a, b, lo, hi = lim.params()
+    rng = np.random.default_rng(2)
+    q = from_swing_twist_angles(
+        rng.uniform(-2, 2, 300), rng.uniform(-2, 2, 300), rng.uniform(-0.15, 0.15, 300)
+    )
+    q = q[~lim.is_valid(q)]
+    s1, s2, ph = swing_twist_angles(q)
+    k = np.minimum(1.0, 1.0 / np.sqrt((s1 / a) ** 2 + (s2 / b) ** 2))
+    naive = from_swing_twist_angles(k * s1, k * s2, np.clip(ph, lo, hi))
+    assert np.all(lim.is_valid(naive))
+    d_naive = np.rad2deg(quat.geodesic_angle(q, naive))
+    d = lim.violation(q)
+    assert np.all(d <= d_naive + 1e-9)
+    assert np.mean(d_naive - d) > 1.0
+
+
+def test_circular_whole_twist_equals_the_free_cone():
+    q = random_quats(3000, 7)
+    for h, axis in ((40.0, (0, 0, 1)), (100.0, (0.3, -1.0, 0.2))):
+        cone = SwingCone(h, axis, twist="free")
+        lim = SwingTwistLimit((h, h), (-180.0, 180.0), axis=axis)
+        np.testing.assert_allclose(lim.violation(q), cone.violation(q), atol=1e-6)
+        p, c = lim.correct(q), cone.correct(q)
+        np.testing.assert_allclose(quat.geodesic_angle(p, c), 0.0, atol=1e-6)
+
+
+def test_twist_only_violation_is_the_twist_excess():
+    lim = SwingTwistLimit((30.0, 50.0), (-20.0, 40.0))
+    phi = np.radians([60.0, -35.0, 100.0])
+    q = from_swing_twist_angles(np.zeros(3), np.zeros(3), phi)
+    np.testing.assert_allclose(lim.violation(q), [20.0, 15.0, 60.0], atol=1e-9)
+
+
+def test_inputs_are_checked():
+    with pytest.raises(SwingTwistError, match="swing_deg"):
+        SwingTwistLimit((0.0, 20.0))
+    with pytest.raises(SwingTwistError, match="twist_deg"):
+        SwingTwistLimit((20.0, 20.0), (30.0, 10.0))
+    with pytest.raises(SwingTwistError, match="two numbers"):
+        SwingTwistLimit((20.0,))
+    with pytest.raises(SwingTwistError, match="parallel"):
+        SwingTwistLimit(axis=(0, 0, 1), swing_axis=(0, 0, 2))
+    with pytest.raises(SwingTwistError, match="axis"):
+        SwingTwistLimit(axis=(0, 0, 0))
+    with pytest.raises(ValueError, match="unit"):
+        SwingTwistLimit().correct([1.0, 1.0, 0.0, 0.0])
+    assert issubclass(SwingTwistError, jointlimit.Error)
+    with pytest.raises(SwingTwistError, match="coverage"):
+        fit_swingtwist(random_quats(10, 0), coverage=0.0)
+    with pytest.raises(SwingTwistError, match="quats"):
+        fit_cone(np.zeros((0, 4)))
+
+
+def test_default_swing_axes_are_documented():
+    e1, e2, a = swing_frame((0, 0, 1))
+    np.testing.assert_allclose(e1, [1, 0, 0])
+    np.testing.assert_allclose(e2, [0, 1, 0])
+    e1, e2, a = swing_frame((1, 0, 0))
+    np.testing.assert_allclose(e1, [0, 1, 0])
+    np.testing.assert_allclose(np.cross(e1, e2), a)
+    # a swing about e1 moves the limb toward -e2
+    q = from_swing_twist_angles(0.3, 0.0, 0.0)
+    d = rot_from_wxyz(q).apply([0, 0, 1])
+    assert d[1] < 0 and abs(d[0]) < 1e-12
+
+
+def test_solid_angle_of_a_circle():
+    h = math.radians(50.0)
+    assert ellipse_solid_angle(h, h) == pytest.approx(2 * math.pi * (1 - math.cos(h)))
+    assert ellipse_solid_angle(0.3, 0.6) < ellipse_solid_angle(0.6, 0.6)
+
+
+def test_fit_recovers_a_shape_and_holds_the_share():
+    truth = SwingTwistLimit((50.0, 20.0), (-25.0, 35.0), swing_axis=(1.0, 1.0, 0.0))
+    rng = np.random.default_rng(4)
+    a, b, lo, hi = truth.params()
+    s = rng.uniform(-1.0, 1.0, size=(20000, 2))
+    s = s[np.sum(s * s, axis=-1) <= 1.0][:3000] * [a, b]
+    e1 = truth.frame[0]
+    q = from_swing_twist_angles(s[:, 0], s[:, 1], rng.uniform(lo, hi, 3000), swing_axis=e1)
+    assert np.all(truth.is_valid(q))
+    fit = fit_swingtwist(q, coverage=1.0)
+    assert np.all(fit.is_valid(q))
+    a, b = sorted(fit.swing_deg)
+    assert a == pytest.approx(20.0, abs=1.5) and b == pytest.approx(50.0, abs=2.0)
+    assert fit.twist_deg[0] == pytest.approx(-25.0, abs=1.0)
+    assert fit.twist_deg[1] == pytest.approx(35.0, abs=1.0)
+    # the major swing axis found is the truth's (e1 rotated by 45 degrees about z)
+    big = fit.frame[0] if fit.swing_deg[0] > fit.swing_deg[1] else fit.frame[1]
+    assert abs(big @ truth.frame[0]) > math.cos(math.radians(5))
+    part = fit_swingtwist(q, coverage=0.9)
+    share = np.mean(part.is_valid(q))
+    assert 0.9 <= share <= 0.93
+    assert part.solid_angle() * np.ptp(part.twist_deg) < fit.solid_angle() * np.ptp(fit.twist_deg)
+
+
+def test_fit_cone_holds_the_share():
+    q = random_quats(2000, 8)
+    cone = fit_cone(q, coverage=0.5)
+    assert np.mean(cone.is_valid(q)) == pytest.approx(0.5, abs=1e-3)
+    assert cone.twist == "free"
+
+
+def test_limit_in_joint_limits_python_engine():
+    import mujoco
+    from models_for_tests import TWO_BALLS_XML
+
+    model = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    lim = SwingTwistLimit((30.0, 10.0), (-5.0, 5.0))
+    jl = jointlimit.JointLimits(model, lim, engine="python")
+    data = mujoco.MjData(model)
+    names = jl.joint_names
+    bad = from_swing_twist_angles(0.9, 0.4, 0.5)
+    adr = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, names[0])]
+    data.qpos[adr : adr + 4] = bad
+    assert jl.apply(data) >= 1
+    fixed = jl.joint_quat(data, names[0])
+    jl0 = jl.joints[0]
+    assert lim.is_valid(jl0.to_map(fixed))
