@@ -276,7 +276,7 @@ class JointLimits:
         if not isinstance(model, mujoco.MjModel):
             raise TypeError(f"model must be a mujoco.MjModel; got {type(model).__name__}")
         balls = ball_joints(model)
-        if not balls:
+        if not balls and joints in (None, "all") and not isinstance(limits, Mapping):
             raise ValueError(
                 f"the model has no ball joints to limit; its joints: {_describe_joints(model)}"
             )
@@ -297,6 +297,10 @@ class JointLimits:
             if not names:
                 raise ValueError("no joints selected")
             pairs = [(name, limits) for name in names]
+        from . import composite  # groups of hinges governed as one orientation
+
+        self._composite = composite
+        pairs, groups = composite.split_pairs(model, pairs)
         self.model = model
         self.joints: list[JointLimit] = []
         self._qadr, self._vadr = [], []
@@ -327,6 +331,7 @@ class JointLimits:
             self._vadr.append(int(model.jnt_dofadr[j]))
         if len({jl.joint for jl in self.joints}) != len(self.joints):
             raise ValueError("a joint is named twice")
+        self.composites = composite.bind_all(model, groups, limb_axis=limb_axis, neutral=neutral)
         self._corrections = 0  # see the corrections property
         self._compiled_row = None  # (ccallback dispatcher, registry row) while attached
         self._kernel_params = None  # (fpar, ipar, wts, nbs) when apply() runs the kernel
@@ -365,7 +370,8 @@ class JointLimits:
 
     @property
     def joint_names(self) -> list[str]:
-        return [jl.joint for jl in self.joints]
+        """The ball joints' names, then each composite joint's ``"a+b"``."""
+        return [jl.joint for jl in self.joints] + [cj.name for cj in self.composites]
 
     def __repr__(self) -> str:
         return f"JointLimits({', '.join(self.joint_names)})"
@@ -374,6 +380,8 @@ class JointLimits:
     def joint_quat(self, data: mujoco.MjData, name: str) -> np.ndarray:
         """Current orientation of a governed joint (a copy)."""
         i = self.joint_names.index(name)
+        if i >= len(self.joints):  # a composite joint: its hinges' composed orientation
+            return self.composites[i - len(self.joints)].orientation(data.qpos)
         return np.array(data.qpos[self._qadr[i] : self._qadr[i] + 4])
 
     def apply(self, data: mujoco.MjData, *, forward: bool = False) -> int:
@@ -392,6 +400,7 @@ class JointLimits:
         """
         if data is not self._arrays[0]:
             self._admit(data)
+        pending = self._composite.prepare(self, data) if self.composites else None
         if self._kernel_params is not None:
             _, qpos, qvel = self._arrays
             moved = self._kernels.apply_ptrs(self._descriptor_addr, qpos, qvel)
@@ -399,6 +408,8 @@ class JointLimits:
                 self._raise_kernel_error(data, -moved)
         else:
             moved = self._apply_python(data)
+        if pending:
+            moved += self._composite.commit(pending, data)
         self.corrections += moved
         if forward and moved:
             mujoco.mj_forward(self.model, data)
@@ -503,9 +514,11 @@ class JointLimits:
         qpos = _state_array(qpos, "qpos", None, self.model.nq)
         if qvel is not None:
             qvel = _state_array(qvel, "qvel", len(qpos), self.model.nv)
+        pending = self._composite.prepare_batch(self, qpos, qvel) if self.composites else None
         if self._kernel_params is not None:
             # the kernel checks every simulation before it writes anything
-            return self._apply_batch_kernel(qpos, qvel)
+            moved = self._apply_batch_kernel(qpos, qvel)
+            return self._composite.commit_batch(self, pending, moved, qpos, qvel)
         normalised = self._checked_batch(qpos)
         moved_all = np.zeros((len(qpos), len(self.joints)), dtype=bool)
         writes = []  # every joint is checked before anything is written
@@ -529,7 +542,7 @@ class JointLimits:
                 qvel[moved, va : va + 3] = w
             qpos[moved, qa : qa + 4] = q
         self.corrections += int(moved_all.sum())
-        return moved_all
+        return self._composite.commit_batch(self, pending, moved_all, qpos, qvel)
 
     def _apply_batch_kernel(self, qpos: np.ndarray, qvel: np.ndarray | None) -> np.ndarray:
         """apply_batch through the compiled kernel (one simulation after another, each

@@ -1,0 +1,505 @@
+"""Composite joints: two or three hinges along one chain governed as one orientation.
+
+Almost no humanoid that MuJoCo users run has a ball-joint shoulder: dm_control's and
+gymnasium's humanoids use two hinges on oblique axes, the CMU humanoid three (z, y, x),
+robot arms pitch/roll/yaw hinges on separate bodies. :class:`JointLimits` governs such a
+group when ``joints=`` names it as a tuple (``("r_humerus_rz", "r_humerus_ry",
+"r_humerus_rx")``), as ``"a+b+c"``, or as ``"shoulders"`` (:func:`find_shoulders`).
+
+What the limiter judges is the chain's orientation (:class:`~jointlimit.geometry.hinges.
+HingeChain`: the last hinge's body relative to the first hinge's body at rest; offsets
+between bodies do not matter), in the same frames as a ball joint (limb axis in the last
+hinge's body, neutral orientation in the first's). A correction:
+
+1. the limiter's corrected orientation is mapped back to hinge angles: the nearest
+   orientation the hinges reach *within their own ranges*
+   (:meth:`HingeChain.nearest`; exact where three hinges span the rotation group);
+   For a limiter that leaves twist free only the limb's direction matters, so the
+   target's twist about the limb is free too: angles and twist alternate
+   (:data:`TWIST_STEPS`, each step lowering the same distance) toward the in-range
+   orientation nearest *any* twist of the corrected one;
+2. two hinges reach only a surface of orientations, and the ranges cut it, so the
+   orientation reached may still lie a little outside the limiter's set: step 1 repeats
+   (alternating projections) up to :data:`ROUNDS` times, until the limiter accepts it;
+3. where the rounds end outside (the limiter's set and the in-range orientations meet
+   at a shallow angle, or near a singular direction of two hinges), a last resort
+   bisects the straight segment in angle space from there to the neutral orientation's
+   angles, keeping the accepted end (:data:`BISECT_STEPS`): accepted and in range, not
+   necessarily the nearest such state;
+4. velocities as for a ball joint: the hinge rates give the last body's angular velocity
+   ``omega = J rates``; its outward swing rate (and twist rate, for a twist-holding
+   limiter) is removed (:meth:`JointLimit.clip_velocity_one`) and the rates come back by
+   (damped) least squares, which never adds speed (``|J rates'| <= |omega'| <=
+   |omega|``; ``omega`` is the angular velocity before the correction, kept across it
+   as a ball joint's is).
+
+Defaults: the limb axis points from the last hinge to its body's first child body (or
+first geom), as for a ball joint; the neutral orientation is the chain's orientation at
+the middle of each limited hinge's range (the reference for an unlimited one), so a cone
+sits in the middle of the box the model's author allowed. Both are overridable per
+group (keys: the tuple or ``"a+b"``) and read from custom numerics
+``jointlimit:a+b:limb_axis`` / ``:neutral`` like a ball joint's.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+
+import mujoco
+import numpy as np
+
+from ..errors import Error
+from ..geometry import hinges
+from ..geometry import quaternion as quat
+from ..geometry.hinges import HingeChain
+from .attach import JointLimit, JointLimitError
+
+__all__ = [
+    "CompositeJoint",
+    "CompositeJointError",
+    "ROUNDS",
+    "bind",
+    "find_shoulders",
+    "group_name",
+    "hinge_joints",
+    "split_names",
+    "split_pairs",
+]
+
+#: Most projection rounds of one correction (step 2 of the module docstring).
+ROUNDS = 4
+#: For a limiter that leaves twist free: steps alternating the hinge angles and the
+#: twist about the limb they reach best, per round.
+TWIST_STEPS = 3
+#: Halvings of the last resort (step 3 of the module docstring): 2^-20 of the segment.
+BISECT_STEPS = 20
+_HINGE = mujoco.mjtJoint.mjJNT_HINGE
+_SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
+_SHOULDER_WORDS = ("shoulder", "humerus")
+# Damping of the rates' least squares (rad^2/s^2 scale; far below any J^T J entry away
+# from gimbal lock, where it keeps the rates bounded).
+_DAMPING = 1e-9
+
+
+class CompositeJointError(Error, ValueError):
+    """A group of joints cannot be governed as one orientation."""
+
+
+def _joint_name(model, j: int) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+
+
+def hinge_joints(model: mujoco.MjModel) -> list[str]:
+    """Names of the model's hinge joints, in joint order."""
+    return [_joint_name(model, j) for j in range(model.njnt) if model.jnt_type[j] == _HINGE]
+
+
+def group_name(hinges_: Sequence[str]) -> str:
+    """``"a+b+c"``: the name a composite joint goes by."""
+    return "+".join(hinges_)
+
+
+def is_group(name) -> bool:
+    """True for a tuple/list of names or a ``"a+b"`` string."""
+    return isinstance(name, (tuple, list)) or (isinstance(name, str) and "+" in name)
+
+
+def split_names(model: mujoco.MjModel, names) -> list:
+    """``names`` with ``"shoulders"`` expanded (:func:`find_shoulders`) and every group
+    (``"a+b"`` or a sequence) as a tuple of stripped hinge names."""
+    out = []
+    for name in names:
+        if isinstance(name, str) and name.strip() == "shoulders":
+            out.extend(find_shoulders(model))
+        elif isinstance(name, str) and "+" in name:
+            out.append(tuple(s.strip() for s in name.split("+")))
+        elif isinstance(name, (tuple, list)):
+            out.append(tuple(name))
+        else:
+            out.append(name)
+    return out
+
+
+def _ancestors(model, body: int) -> list[int]:
+    """``body`` and its ancestors up to (not including) the world, nearest first."""
+    chain = []
+    while body > 0:
+        chain.append(body)
+        body = int(model.body_parentid[body])
+    return chain
+
+
+def _rotational(model, j: int) -> bool:
+    return model.jnt_type[j] != _SLIDE
+
+
+def _link(model, a: int, b: int) -> np.ndarray:
+    """The fixed rotation from joint ``a``'s body frame to joint ``b``'s (``b`` after ``a``
+    on one chain, no rotational joint between them), or a CompositeJointError."""
+    name_a, name_b = _joint_name(model, a), _joint_name(model, b)
+    ba, bb = int(model.jnt_bodyid[a]), int(model.jnt_bodyid[b])
+    up = _ancestors(model, bb)
+    if ba not in up:
+        raise CompositeJointError(
+            f"hinges {name_a!r} and {name_b!r} are not on one chain: body "
+            f"{_body_name(model, bb)!r} does not descend from {_body_name(model, ba)!r}"
+        )
+    path = up[: up.index(ba)][::-1]  # bodies below ba down to bb, top first
+    # every joint moving the chain between a and b: later joints of ba, joints of the
+    # bodies between, earlier joints of bb
+    between = [j for j in range(a + 1, model.njnt) if model.jnt_bodyid[j] == ba and j < b]
+    for body in path:
+        start = int(model.body_jntadr[body])
+        for j in range(start, start + int(model.body_jntnum[body])):
+            if j < b or body != bb:
+                between.append(j)
+    for j in between:
+        if _rotational(model, j):
+            raise CompositeJointError(
+                f"joint {_joint_name(model, j)!r} turns the chain between hinges "
+                f"{name_a!r} and {name_b!r}: name the hinges of one group consecutively"
+            )
+    c = quat.identity()
+    for body in path:
+        c = quat.multiply(c, model.body_quat[body])
+    return c
+
+
+def _body_name(model, b: int) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or f"#{b}"
+
+
+def _hinge_ids(model, names: Sequence[str]) -> list[int]:
+    """Joint ids of a group, checked, in kinematic order."""
+    label = group_name(names)
+    if not 2 <= len(names) <= hinges.MAX_HINGES:
+        raise CompositeJointError(
+            f"composite joint {label!r}: a group takes 2 or 3 hinges; got {len(names)}"
+        )
+    if len(set(names)) != len(names):
+        raise CompositeJointError(f"composite joint {label!r} names a hinge twice")
+    ids = []
+    kinds = {v: k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
+    for name in names:
+        if not isinstance(name, str):
+            raise CompositeJointError(
+                f"composite joint {label!r}: hinge names must be strings; got {name!r}"
+            )
+        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        if j < 0:
+            raise CompositeJointError(
+                f"composite joint {label!r}: unknown joint {name!r}; the model's hinges: "
+                f"{', '.join(hinge_joints(model)) or 'none'}"
+            )
+        if model.jnt_type[j] != _HINGE:
+            raise CompositeJointError(
+                f"composite joint {label!r}: joint {name!r} is a "
+                f"{kinds.get(int(model.jnt_type[j]), '?')} joint, not a hinge"
+            )
+        ids.append(int(j))
+    return sorted(ids)  # tree order: a descendant's joints come after its ancestors'
+
+
+@dataclasses.dataclass(eq=False)
+class CompositeJoint:
+    """A governed group of hinges (see the module docstring).
+
+    Attributes:
+        hinges: the hinge names in kinematic order.
+        chain: their :class:`HingeChain` (angles from the reference ``qpos0``).
+        limit: a :class:`JointLimit` named ``"a+b"`` holding the limiter, limb axis and
+            neutral orientation: the same frame maths as a ball joint's.
+        qadr, vadr: each hinge's ``qpos`` / ``qvel`` address.
+        ref: each hinge's reference angle (``qpos0``).
+        centre: in-range angles the limiter accepts (those of the neutral orientation),
+            the far end of the last resort's bisection; None where there are none.
+    """
+
+    hinges: tuple[str, ...]
+    chain: HingeChain
+    limit: JointLimit
+    qadr: np.ndarray
+    vadr: np.ndarray
+    ref: np.ndarray
+    centre: np.ndarray | None = None
+
+    @property
+    def name(self) -> str:
+        return group_name(self.hinges)
+
+    @property
+    def limiter(self):
+        return self.limit.limiter
+
+    def angles(self, qpos) -> np.ndarray:
+        """``(..., n)`` hinge angles from the reference, from ``qpos (..., nq)``."""
+        return np.asarray(qpos)[..., self.qadr] - self.ref
+
+    def orientation(self, qpos) -> np.ndarray:
+        """``(..., 4)`` the chain's orientation from ``qpos (..., nq)``."""
+        return self.chain.compose(self.angles(qpos))
+
+    def angular_velocity(self, qpos, qvel) -> np.ndarray:
+        """``(..., 3)`` the last body's angular velocity in its own frame."""
+        jac = self.chain.rate_jacobian(self.angles(qpos))
+        return np.einsum("...ij,...j->...i", jac, np.asarray(qvel)[..., self.vadr])
+
+    def torques(self, qpos, tau) -> np.ndarray:
+        """``(..., n)`` hinge torques doing the work of a body torque ``tau (..., 3)``
+        (last body's frame): ``J^T tau``."""
+        jac = self.chain.rate_jacobian(self.angles(qpos))
+        return np.einsum("...ij,...i->...j", jac, tau)
+
+    def violation(self, qpos) -> np.ndarray:
+        """Degrees ``(...)`` by which the chain's orientation is outside the limiter."""
+        return self.limiter.violation(self.limit.to_map(self.orientation(qpos)))
+
+    def _bisect(self, t: np.ndarray):
+        """``(angles, orientation)``: the accepted end of a bisection on the segment
+        from the angles ``t`` (in range, not accepted) to :attr:`centre` (in range and
+        accepted; the box is convex, so the segment stays in range)."""
+        bad, good = 0.0, 1.0
+        step = self.centre - t
+        q = _valid(self, self.centre)
+        for _ in range(BISECT_STEPS):
+            mid = 0.5 * (bad + good)
+            qm = _valid(self, t + mid * step)
+            if qm is None:
+                bad = mid
+            else:
+                good, q = mid, qm
+        return t + good * step, q
+
+    def correct_one(self, qpos, qvel, clip_velocity: bool, t: float):
+        """The corrected ``(angles + ref, rates)`` of one simulation, or None if the
+        limiter accepts the current orientation. Nothing is written."""
+        ang = [float(qpos[a]) for a in self.qadr]
+        if not all(math.isfinite(v) for v in ang):
+            raise JointLimitError(
+                f"joint {self.name!r} has non-finite hinge angles {ang} at t={t:g}; "
+                "the simulation diverged before the correction"
+            )
+        c = self.chain
+        t0 = np.array(ang) - self.ref
+        q = hinges._compose(c._nax, c.size, c._d, t0)
+        out = self.limit.correct_one(q)
+        if out is None:
+            return None
+        new = t0.copy()
+        free = not self.limit.holds_twist
+        limb = tuple(self.limit.limb_axis.tolist())
+        for _ in range(ROUNDS):
+            if not all(math.isfinite(v) for v in out):
+                raise JointLimitError(
+                    f"joint {self.name!r}: limiter {self.limiter!r} returned a "
+                    f"non-finite orientation at t={t:g}"
+                )
+            target = out
+            for _ in range(TWIST_STEPS if free else 1):
+                row = new.copy()
+                hinges._nearest(c._nax, c.size, c._d, target, c.lower, c.upper, row, new)
+                if free:  # the twist about the limb that the hinges reach best
+                    q = hinges._compose(c._nax, c.size, c._d, new)
+                    oc = (out[0], -out[1], -out[2], -out[3])
+                    twist = quat.swing_twist_floats(quat.mul_floats(oc, q), limb)[1]
+                    target = quat.mul_floats(out, twist)
+            q = hinges._compose(c._nax, c.size, c._d, new)
+            out = self.limit.correct_one(q)
+            if out is None:
+                break
+        if out is not None and self.centre is not None:
+            new, q = self._bisect(new)
+        rates = None
+        if clip_velocity:
+            r = np.array([float(qvel[v]) for v in self.vadr])
+            if not np.all(np.isfinite(r)):
+                raise JointLimitError(
+                    f"joint {self.name!r} has non-finite hinge rates {r.tolist()} at t={t:g}"
+                )
+            # the limb's angular velocity before the correction, kept across it as a
+            # ball joint's is, clipped at the corrected orientation, and the new angles'
+            # rates that give it best (damped least squares: bounded at gimbal lock)
+            jac = np.empty((3, c.size))
+            hinges._rates(c._nax, c.size, c._d, t0, jac)
+            w = self.limit.clip_velocity_one(q, tuple((jac @ r).tolist()))
+            hinges._rates(c._nax, c.size, c._d, new, jac)
+            jtj = jac.T @ jac + _DAMPING * np.eye(c.size)
+            rates = np.linalg.solve(jtj, jac.T @ np.array(w))
+        return new + self.ref, rates
+
+
+def _valid(cj: CompositeJoint, t: np.ndarray):
+    """The orientation at angles ``t`` if the limiter accepts it, else None."""
+    c = cj.chain
+    q = hinges._compose(c._nax, c.size, c._d, t)
+    return q if cj.limit.correct_one(q) is None else None
+
+
+def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None, neutral=None):
+    """A :class:`CompositeJoint` for the hinges ``names`` of ``model``.
+
+    Raises:
+        CompositeJointError: fewer than 2 or more than 3 names, a repeated name, an
+            unknown joint, a joint that is not a hinge, hinges not on one chain (or with
+            another rotational joint between them).
+    """
+    from .attach import _custom_numeric, _inferred_limb_axis, limiter_axis
+
+    names = tuple(names)
+    ids = _hinge_ids(model, names)
+    ordered = tuple(_joint_name(model, j) for j in ids)
+    between = [_link(model, a, b) for a, b in zip(ids[:-1], ids[1:], strict=True)]
+    ref = np.array([model.qpos0[model.jnt_qposadr[j]] for j in ids])
+    limited = np.array([bool(model.jnt_limited[j]) for j in ids])
+    rng = np.array([model.jnt_range[j] for j in ids])
+    lower = np.where(limited, rng[:, 0] - ref, -np.inf)
+    upper = np.where(limited, rng[:, 1] - ref, np.inf)
+    chain = HingeChain(
+        np.array([model.jnt_axis[j] for j in ids]), between=between, lower=lower, upper=upper
+    )
+    label = group_name(ordered)
+    la = _per_group(limb_axis, names, ordered)
+    if la is None:
+        la = _custom_numeric(model, f"jointlimit:{label}:limb_axis", 3)
+    if la is None:
+        la = _inferred_limb_axis(model, ids[-1])
+    if la is None:
+        la = limiter_axis(limiter)
+    nq = _per_group(neutral, names, ordered)
+    if nq is None:
+        nq = _custom_numeric(model, f"jointlimit:{label}:neutral", 4)
+    if nq is None:
+        nq = chain.compose(np.where(limited, 0.5 * (lower + upper), 0.0))
+    limit = JointLimit(label, limiter, la, nq)
+    cj = CompositeJoint(
+        hinges=ordered,
+        chain=chain,
+        limit=limit,
+        qadr=np.array([model.jnt_qposadr[j] for j in ids]),
+        vadr=np.array([model.jnt_dofadr[j] for j in ids]),
+        ref=ref,
+    )
+    centre = chain.nearest(limit.neutral, near=np.where(limited, 0.5 * (lower + upper), 0.0))
+    if _valid(cj, centre) is not None:
+        cj.centre = centre
+    return cj
+
+
+def _per_group(value, names, ordered):
+    if value is None:
+        return None
+    if isinstance(value, Mapping):
+        for key in (names, ordered, group_name(names), group_name(ordered)):
+            if key in value:
+                return value[key]
+        return None
+    return value
+
+
+def find_shoulders(model: mujoco.MjModel) -> list[tuple[str, ...]]:
+    """The model's shoulder groups: consecutive hinges along one chain whose names
+    contain ``shoulder`` or ``humerus`` (dm_control's and gymnasium's humanoids,
+    the CMU humanoid, Menagerie's H1/G1 arms), 2 or 3 per group.
+
+    Raises:
+        CompositeJointError: no such group in the model.
+    """
+    found: list[list[int]] = []
+    for j in range(model.njnt):
+        name = _joint_name(model, j).lower()
+        if model.jnt_type[j] != _HINGE or not any(w in name for w in _SHOULDER_WORDS):
+            continue
+        if found and len(found[-1]) < hinges.MAX_HINGES:
+            try:
+                _link(model, found[-1][-1], j)
+            except CompositeJointError:
+                pass
+            else:
+                found[-1].append(j)
+                continue
+        found.append([j])
+    groups = [tuple(_joint_name(model, j) for j in g) for g in found if len(g) >= 2]
+    if not groups:
+        raise CompositeJointError(
+            "no shoulder groups found (2-3 hinges on one chain named *shoulder* or "
+            f"*humerus*); the model's hinges: {', '.join(hinge_joints(model)) or 'none'}"
+        )
+    return groups
+
+
+# ------------------------------------------------------------ JointLimits' engines
+def split_pairs(model: mujoco.MjModel, pairs: list) -> tuple[list, list]:
+    """``(name, limiter)`` pairs split into ball joints and groups of hinges
+    (``"shoulders"`` expanded)."""
+    balls, groups = [], []
+    for name, lim in pairs:
+        for item in split_names(model, [name]):
+            (groups if isinstance(item, tuple) else balls).append((item, lim))
+    return balls, groups
+
+
+def bind_all(model, groups: list, *, limb_axis=None, neutral=None) -> list[CompositeJoint]:
+    """:func:`bind` for each ``(names, limiter)``; a hinge may be in one group only."""
+    out = [bind(model, g, lim, limb_axis=limb_axis, neutral=neutral) for g, lim in groups]
+    seen: dict[str, str] = {}
+    for cj in out:
+        for h in cj.hinges:
+            if h in seen:
+                raise CompositeJointError(
+                    f"hinge {h!r} is in two composite joints ({seen[h]!r} and {cj.name!r})"
+                )
+            seen[h] = cj.name
+    return out
+
+
+def prepare(limits, data) -> list:
+    """Every group's correction of one ``MjData``, checked; nothing written."""
+    writes = []
+    for cj in limits.composites:
+        out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, data.time)
+        if out is not None:
+            writes.append((cj, *out))
+    return writes
+
+
+def commit(writes: list, data) -> int:
+    """Write :func:`prepare`'s corrections; return how many groups moved."""
+    for cj, angles, rates in writes:
+        data.qpos[cj.qadr] = angles
+        if rates is not None:
+            data.qvel[cj.vadr] = rates
+    return len(writes)
+
+
+def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple[np.ndarray, list]:
+    """:func:`prepare` for each simulation row: ``(moved (nsim, ngroups), writes)``."""
+    moved = np.zeros((len(qpos), len(limits.composites)), dtype=bool)
+    writes = []
+    clip = limits.clip_velocity and qvel is not None
+    for s in range(len(qpos)):
+        row_v = qvel[s] if qvel is not None else None
+        for i, cj in enumerate(limits.composites):
+            try:
+                out = cj.correct_one(qpos[s], row_v, clip, math.nan)
+            except JointLimitError as exc:
+                raise JointLimitError(f"simulation {s}: {exc} (nothing was written)") from None
+            if out is not None:
+                writes.append((s, cj, *out))
+                moved[s, i] = True
+    return moved, writes
+
+
+def commit_batch(limits, pending, moved_balls: np.ndarray, qpos, qvel) -> np.ndarray:
+    """Write :func:`prepare_batch`'s corrections; the ball joints' ``moved`` columns
+    followed by the groups'."""
+    if pending is None:
+        return moved_balls
+    moved, writes = pending
+    for s, cj, angles, rates in writes:
+        qpos[s, cj.qadr] = angles
+        if rates is not None:
+            qvel[s, cj.vadr] = rates
+    limits.corrections += len(writes)
+    return np.concatenate([moved_balls, moved], axis=1)

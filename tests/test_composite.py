@@ -1,0 +1,272 @@
+"""Composite joints: groups of hinges governed as one orientation by JointLimits."""
+
+import mujoco
+import numpy as np
+import pytest
+
+import jointlimit
+from jointlimit import JointLimits, SwingCone
+from jointlimit.geometry import quaternion as quat
+from jointlimit.runtime import composite
+from jointlimit.runtime.composite import CompositeJointError, find_shoulders
+
+# A welded torso with: a three-hinge shoulder on one body (z, y, x, turned body frame), a
+# two-hinge shoulder on two bodies a few cm apart with a turned second body, and joints
+# for the refusals (a slide, a ball, an elbow below a hinge of the first arm).
+XML = """
+<mujoco model="hinge_arms">
+  <option timestep="0.002"/>
+  <default>
+    <joint damping="0.2" armature="0.01" limited="true"/>
+    <geom type="capsule" size="0.03" contype="0" conaffinity="0" mass="1"/>
+  </default>
+  <worldbody>
+    <body name="torso" pos="0 0 1">
+      <geom type="box" size="0.1 0.1 0.2"/>
+      <body name="r_arm" pos="0 -0.2 0.15" quat="0.9 0.1 0.3 0.2">
+        <joint name="r_rz" type="hinge" axis="0 0 1" range="-90 90"/>
+        <joint name="r_ry" type="hinge" axis="0 1 0" range="-90 90"/>
+        <joint name="r_rx" type="hinge" axis="1 0 0" range="-60 90"/>
+        <geom fromto="0 0 0 0 0 -0.3"/>
+        <body name="r_fore" pos="0 0 -0.3">
+          <joint name="r_elbow" type="hinge" axis="1 0 0" range="0 150"/>
+          <geom fromto="0 0 0 0 0 -0.25"/>
+        </body>
+      </body>
+      <body name="l_link" pos="0 0.2 0.15">
+        <joint name="l_pitch" type="hinge" axis="0 1 0" range="-120 60"/>
+        <geom type="sphere" size="0.02"/>
+        <body name="l_arm" pos="0 0.04 0" quat="0.7071068 0.7071068 0 0">
+          <joint name="l_roll" type="hinge" axis="1 0 0" range="-30 150"/>
+          <geom fromto="0 0 0 0 0.3 0"/>
+        </body>
+      </body>
+      <body name="extra" pos="0 0 -0.3">
+        <joint name="slider" type="slide" axis="0 0 1" range="-0.1 0.1"/>
+        <geom type="sphere" size="0.02"/>
+        <body name="extra2">
+          <joint name="knob" type="ball" range="0 60"/>
+          <geom type="sphere" size="0.02"/>
+        </body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+R3 = ("r_rz", "r_ry", "r_rx")
+L2 = ("l_pitch", "l_roll")
+
+
+@pytest.fixture(scope="module")
+def model():
+    return mujoco.MjModel.from_xml_string(XML)
+
+
+def _body(m, name):
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def _random_state(m, rng, groups):
+    d = mujoco.MjData(m)
+    for cj in groups:
+        lo, hi = cj.chain.lower, cj.chain.upper
+        d.qpos[cj.qadr] = rng.uniform(lo - 0.6, hi + 0.6)
+        d.qvel[cj.vadr] = rng.normal(0.0, 3.0, len(cj.vadr))
+    return d
+
+
+def _relative(m, d, first_body, last_body):
+    """MuJoCo's orientation of last_body relative to first_body's frame at rest."""
+    parent = m.body_parentid[first_body]
+    rest = quat.multiply(d.xquat[parent], m.body_quat[first_body])
+    return quat.multiply(quat.conjugate(rest), d.xquat[last_body])
+
+
+@pytest.mark.parametrize(
+    ("names", "first", "last"), [(R3, "r_arm", "r_arm"), (L2, "l_link", "l_arm")]
+)
+def test_orientation_matches_mujoco_kinematics(model, names, first, last):
+    cj = composite.bind(model, names, SwingCone(45.0))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        d = _random_state(model, rng, [cj])
+        mujoco.mj_kinematics(model, d)
+        ref = _relative(model, d, _body(model, first), _body(model, last))
+        assert np.degrees(quat.geodesic_angle(cj.orientation(d.qpos), ref)) < 1e-9
+
+
+@pytest.mark.parametrize(("names", "last"), [(R3, "r_arm"), (L2, "l_arm")])
+def test_angular_velocity_matches_mujoco(model, names, last):
+    cj = composite.bind(model, names, SwingCone(45.0))
+    rng = np.random.default_rng(1)
+    res = np.zeros(6)
+    for _ in range(10):
+        d = _random_state(model, rng, [cj])
+        mujoco.mj_forward(model, d)
+        mujoco.mj_objectVelocity(model, d, mujoco.mjtObj.mjOBJ_XBODY, _body(model, last), res, 1)
+        assert np.allclose(cj.angular_velocity(d.qpos, d.qvel), res[:3], atol=1e-9)
+
+
+def test_hinge_order_is_kinematic_and_defaults(model):
+    limits = JointLimits(model, SwingCone(40.0), joints=[("r_rx", "r_rz", "r_ry")])
+    (cj,) = limits.composites
+    assert cj.hinges == R3 and limits.joint_names == ["r_rz+r_ry+r_rx"]
+    # limb axis: toward the child body r_fore; neutral: the middle of the ranges
+    assert np.allclose(cj.limit.limb_axis, [0, 0, -1])
+    mid = cj.chain.compose(np.radians([0.0, 0.0, 15.0]))
+    assert np.degrees(quat.geodesic_angle(cj.limit.neutral, mid)) < 1e-9
+
+
+def test_overrides_per_group(model):
+    axis = {"l_pitch+l_roll": [0.0, 1.0, 0.0]}
+    neutral = {L2: quat.identity()}
+    limits = JointLimits(
+        model, SwingCone(40.0), joints=["l_pitch+l_roll"], limb_axis=axis, neutral=neutral
+    )
+    cj = limits.composites[0]
+    assert np.allclose(cj.limit.limb_axis, [0, 1, 0]) and np.allclose(
+        cj.limit.neutral, [1, 0, 0, 0]
+    )
+
+
+def test_mapping_of_limiters_with_group_keys(model):
+    limits = JointLimits(model, {R3: SwingCone(30.0), "knob": SwingCone(50.0), L2: SwingCone(20.0)})
+    assert limits.joint_names == ["knob", "r_rz+r_ry+r_rx", "l_pitch+l_roll"]
+    assert [cj.limiter.half_angle_deg for cj in limits.composites] == [30.0, 20.0]
+
+
+@pytest.mark.parametrize(
+    ("joints", "match"),
+    [
+        ([("r_rz",)], "2 or 3 hinges; got 1"),
+        ([("r_rz", "r_ry", "r_rx", "r_elbow")], "2 or 3 hinges; got 4"),
+        ([("r_rz", "r_rz")], "names a hinge twice"),
+        ([("r_rz", "knob")], "is a ball joint, not a hinge"),
+        ([("slider", "l_pitch")], "is a slide joint, not a hinge"),
+        ([("r_rz", "nope")], "unknown joint 'nope'"),
+        ([("r_rx", "l_roll")], "not on one chain"),
+        ([("r_rz", "r_rx")], "turns the chain between"),
+        ([("r_rz", "r_ry"), ("r_ry", "r_rx")], "in two composite joints"),
+    ],
+)
+def test_refusals(model, joints, match):
+    with pytest.raises(CompositeJointError, match=match) as info:
+        JointLimits(model, SwingCone(40.0), joints=joints)
+    assert isinstance(info.value, jointlimit.Error)
+
+
+def test_find_shoulders_by_name_and_structure(model):
+    m = mujoco.MjModel.from_xml_string(
+        XML.replace('"r_rz"', '"r_shoulder_rz"')
+        .replace('"r_ry"', '"r_shoulder_ry"')
+        .replace('"r_rx"', '"r_shoulder_rx"')
+        .replace('"l_pitch"', '"l_shoulder_pitch"')
+        .replace('"l_roll"', '"l_shoulder_roll"')
+    )
+    assert find_shoulders(m) == [
+        ("r_shoulder_rz", "r_shoulder_ry", "r_shoulder_rx"),
+        ("l_shoulder_pitch", "l_shoulder_roll"),
+    ]
+    with pytest.raises(CompositeJointError, match="no shoulder groups"):
+        find_shoulders(model)
+
+
+@pytest.mark.parametrize("twist", ["free", "zero"])
+def test_correction_holds_the_cone_inside_the_ranges_without_adding_speed(model, twist):
+    cone = SwingCone(35.0, twist=twist)
+    limits = JointLimits(model, cone, joints=[R3], engine="python")
+    (cj,) = limits.composites
+    rng = np.random.default_rng(2)
+    moved = 0
+    for _ in range(40):
+        d = _random_state(model, rng, [cj])
+        w_before = cj.angular_velocity(d.qpos, d.qvel)
+        if limits.apply(d):
+            moved += 1
+            # three hinges reach the cone exactly where the ranges allow; a hinge at its
+            # bound leaves the alternating rounds a small remainder
+            assert cj.violation(d.qpos) < 0.01
+            assert cj.chain.in_range(cj.angles(d.qpos))
+            w = cj.angular_velocity(d.qpos, d.qvel)
+            assert np.linalg.norm(w) <= np.linalg.norm(w_before) + 1e-9
+            # no outward swing rate at the corrected orientation
+            q = cj.orientation(d.qpos)
+            dirn = quat.rotate(q, cj.limit.limb_axis)
+            n = cj.limit.neutral_direction
+            u = dirn * (dirn @ n) - n
+            if np.linalg.norm(u) > 1e-6:
+                k = np.cross(dirn, u / np.linalg.norm(u))
+                assert quat.rotate(q, w) @ k <= 1e-9
+        else:
+            assert cj.violation(d.qpos) <= cone.tol_deg + 1e-9
+    assert moved > 10
+
+
+def test_two_hinges_nearest_reachable_orientation_in_range(model):
+    limits = JointLimits(model, SwingCone(30.0, twist="free"), joints=[L2], engine="python")
+    (cj,) = limits.composites
+    rng = np.random.default_rng(3)
+    worst = 0.0
+    for _ in range(40):
+        d = _random_state(model, rng, [cj])
+        if limits.apply(d):
+            assert cj.chain.in_range(cj.angles(d.qpos))
+            worst = max(worst, float(cj.violation(d.qpos)))
+    assert worst < 0.1
+
+
+def test_valid_states_are_left_alone(model):
+    limits = JointLimits(model, SwingCone(60.0, twist="free"), joints=[R3, L2], engine="python")
+    d = mujoco.MjData(model)
+    for cj in limits.composites:  # near the neutral orientations
+        d.qpos[cj.qadr] = cj.centre + cj.ref + 0.1
+    before = d.qpos.copy(), d.qvel.copy()
+    assert limits.apply(d) == 0
+    assert np.array_equal(d.qpos, before[0]) and np.array_equal(d.qvel, before[1])
+
+
+def test_apply_batch_matches_apply_and_checks_everything_first(model):
+    limits = JointLimits(model, SwingCone(35.0, twist="free"), joints=[R3, L2, "knob"])
+    rng = np.random.default_rng(4)
+    datas = [_random_state(model, rng, limits.composites) for _ in range(12)]
+    qpos = np.stack([d.qpos for d in datas])
+    qvel = np.stack([d.qvel for d in datas])
+    moved = limits.apply_batch(qpos, qvel)
+    assert moved.shape == (12, 3) and moved[:, 1:].any()
+    for i, d in enumerate(datas):
+        assert limits.apply(d) == moved[i].sum()
+        assert np.allclose(qpos[i], d.qpos, atol=1e-12) and np.allclose(qvel[i], d.qvel, atol=1e-12)
+    bad = np.stack([d.qpos for d in datas])
+    bad[5, limits.composites[1].qadr[0]] = np.nan
+    keep = bad.copy()
+    with pytest.raises(jointlimit.JointLimitError, match="simulation 5"):
+        limits.apply_batch(bad, qvel.copy())
+    assert np.array_equal(bad, keep, equal_nan=True)
+
+
+def test_non_finite_hinge_angles_are_reported_and_nothing_is_written(model):
+    limits = JointLimits(model, SwingCone(35.0), joints=[R3, L2], engine="python")
+    d = _random_state(model, np.random.default_rng(5), limits.composites)
+    d.qpos[limits.composites[1].qadr[1]] = np.inf
+    keep = d.qpos.copy()
+    with pytest.raises(jointlimit.JointLimitError, match="non-finite hinge angles"):
+        limits.apply(d)
+    assert np.array_equal(d.qpos, keep)
+
+
+def test_dispatcher_corrects_composites_every_step(model):
+    limits = JointLimits(model, SwingCone(25.0, twist="free"), joints=[R3], engine="python")
+    (cj,) = limits.composites
+    d = mujoco.MjData(model)
+    d.qfrc_applied[cj.vadr] = [0.0, 30.0, 30.0]
+    free = mujoco.MjData(model)
+    free.qfrc_applied[:] = d.qfrc_applied
+    with limits.attached():
+        for _ in range(300):
+            mujoco.mj_step(model, d)
+            # corrected at the start of each step: at most one step's motion outside
+            assert cj.violation(d.qpos) < 0.5
+    assert limits.corrections > 0
+    for _ in range(300):
+        mujoco.mj_step(model, free)
+    assert cj.violation(free.qpos) > 5.0  # without the limits the push goes far out
