@@ -258,3 +258,16 @@ def test_limit_in_joint_limits_python_engine():
     fixed = jl.joint_quat(data, names[0])
     jl0 = jl.joints[0]
     assert lim.is_valid(jl0.to_map(fixed))
+
+
+def test_engine_protocol():
+    from jointlimit.som.limiter import ENGINE_KINDS, EngineLimiter
+
+    lim = SwingTwistLimit((30.0, 20.0), (-10.0, 15.0), axis=(0, -1, 0))
+    assert isinstance(lim, EngineLimiter)
+    assert lim.kind in ENGINE_KINDS and lim.holds_twist is False
+    p = lim.engine_params()
+    np.testing.assert_allclose(p.basis, np.stack(lim.frame))
+    assert (p.swing_a, p.twist_hi) == pytest.approx((math.radians(30), math.radians(15)))
+    with pytest.raises(ValueError):
+        p.basis[0, 0] = 2.0

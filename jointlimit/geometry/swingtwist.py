@@ -51,6 +51,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import ClassVar
 
 import numpy as np
 
@@ -60,6 +61,7 @@ from .cone import SwingCone
 
 __all__ = [
     "SwingTwistLimit",
+    "SwingTwistParams",
     "SwingTwistError",
     "swing_frame",
     "swing_twist_angles",
@@ -381,6 +383,25 @@ def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> 
 
 
 @dataclasses.dataclass(frozen=True)
+class SwingTwistParams:
+    """What an engine needs to run a :class:`SwingTwistLimit` (its ``engine_params()``).
+
+    Attributes:
+        basis: ``(3, 3)`` float64 rows ``e1, e2, axis`` (read-only).
+        swing_a, swing_b: the half-angles about ``e1`` and ``e2``, radians.
+        twist_lo, twist_hi: the twist range, radians.
+        tol_deg: violations up to this many degrees count as valid.
+    """
+
+    basis: np.ndarray
+    swing_a: float
+    swing_b: float
+    twist_lo: float
+    twist_hi: float
+    tol_deg: float
+
+
+@dataclasses.dataclass(frozen=True)
 class SwingTwistLimit:
     """An elliptical swing cone and a twist range about a limb axis (module docstring).
 
@@ -400,10 +421,8 @@ class SwingTwistLimit:
     swing_axis: tuple[float, float, float] | None = None
     tol_deg: float = 1e-6
 
-    #: The engine protocol's name of this limiter.
-    kind = "swingtwist"
-    #: The valid set does not pin twist at zero (clip_velocity keeps the twist rate).
-    holds_twist = False
+    #: The engine kind (see :mod:`jointlimit.som.limiter`).
+    kind: ClassVar[str] = "swingtwist"
 
     def __post_init__(self):
         sw = _pair(self.swing_deg, "swing_deg")
@@ -438,18 +457,17 @@ class SwingTwistLimit:
         lo, hi = self.twist_deg
         return math.radians(a), math.radians(b), math.radians(lo), math.radians(hi)
 
-    def engine_params(self) -> dict:
-        """Plain numbers for a compiled engine: the limb-frame basis (rows ``e1, e2,
-        axis``), the half-angles and the twist range in radians, the tolerance."""
-        e1, e2, a = self.frame
+    @property
+    def holds_twist(self) -> bool:
+        """False: the valid set has a twist range, not zero twist."""
+        return False
+
+    def engine_params(self) -> SwingTwistParams:
+        """The limit's numbers for an engine: see :class:`SwingTwistParams`."""
+        basis = np.stack(self.frame)
+        basis.setflags(write=False)
         sa, sb, lo, hi = self.params()
-        return {
-            "kind": self.kind,
-            "basis": np.stack([e1, e2, a]),
-            "swing": np.array([sa, sb]),
-            "twist": np.array([lo, hi]),
-            "tol_deg": self.tol_deg,
-        }
+        return SwingTwistParams(basis, sa, sb, lo, hi, self.tol_deg)
 
     def angles(self, q):
         """``(sigma1, sigma2, phi)`` in degrees (see the module docstring)."""
