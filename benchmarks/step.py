@@ -8,9 +8,17 @@ so the arm keeps hitting its limit) in three modes: *explicit* (``apply`` after 
 limiter. Ratios are steps/s relative to it; the runs go in rounds over every case, so
 that a slow spell of the machine hits them alike. The numba kernels and the C callback
 are compiled before timing (``compile_seconds``). ``steps_per_s`` / ``ratios`` give the
-headline figures: ``cone`` and ``som_geometric`` in compiled-callback mode.
+headline figures: ``cone`` and ``som_geometric`` in compiled-callback mode;
+``us_per_step`` the same rates as microseconds per step.
 
-    python benchmarks/step.py [--steps 20000] [--repeats 3] [--json]
+In the same rounds, ``jointlimit simulate``'s own timing (``runner.run``: ``mj_step``
+plus ``apply`` after a warm-up, the scenario's drive and recording left out of the
+clock) runs the ``--scenario`` for ``none``, ``cone`` and ``som_geometric`` (numba
+engine): ``simulate_us_per_step``, and its ratio to this script's
+``<limiter>/explicit/numba`` figure in ``simulate_vs_step`` (the drives differ, so
+``none``'s ratio says how much of a difference is the physics').
+
+    python benchmarks/step.py [--steps 20000] [--repeats 3] [--scenario random_torques] [--json]
 """
 
 from __future__ import annotations
@@ -26,6 +34,8 @@ import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import emit, machine  # noqa: E402
 
+from jointlimit.experiments.runner import metrics, run  # noqa: E402
+from jointlimit.experiments.setups import build_setup  # noqa: E402
 from jointlimit.runtime.attach import JointLimits, _numba_kernels  # noqa: E402
 from jointlimit.som.limiter import SOMLimiter  # noqa: E402
 from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
@@ -63,6 +73,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--scenario", default="random_torques", help="simulate's scenario")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
@@ -90,11 +101,25 @@ def main() -> None:
         limits = None if lim is None else JointLimits(model, lim, engine=engine)
         loop(model, limits, 500, mode, torques)  # warm-up
         cases[key] = (limits, mode)
+    sims = (
+        {n: build_setup(n, models_dir() / "arm.xml") for n in ("none", "cone", "som_geometric")}
+        if have_numba
+        else {}
+    )
     samples: dict[str, list[float]] = {key: [] for key in cases}
+    sim_samples: dict[str, list[float]] = {n: [] for n in sims}
     for _ in range(args.repeats):
         for key, (limits, mode) in cases.items():
             samples[key].append(loop(model, limits, args.steps, mode, torques))
+        for n, setup in sims.items():
+            r = run(setup, args.scenario, seed=0, steps=args.steps)
+            sim_samples[n].append(metrics(r)["us_per_step"])
     results = {key: statistics.median(v) for key, v in samples.items()}
+    simulate = {n: statistics.median(v) for n, v in sim_samples.items()}
+    vs_step = {
+        n: v / (1e6 / results["none" if n == "none" else f"{n}/explicit/numba"])
+        for n, v in simulate.items()
+    }
     base = results["none"]
     head = "compiled/numba" if have_numba else "callback/auto"
     headline = {"none": base} | {
@@ -106,14 +131,28 @@ def main() -> None:
         "headline_mode": head,
         "steps_per_second": results,
         "ratio_to_none": {k: v / base for k, v in results.items()},
+        # the per-step cost, comparable with `jointlimit simulate`'s us_per_step
+        "us_per_step": {k: 1e6 / v for k, v in results.items()},
         "steps": args.steps,
         "compile_seconds": compile_seconds,
+        "simulate_scenario": args.scenario,
+        "simulate_us_per_step": simulate,
+        "simulate_vs_step": vs_step,
         "machine": machine(),
     }
     lines = [f"arm steps per second, median of {args.repeats} runs of {args.steps} steps:"]
-    lines += [f"  {k:32s} {v:10.0f} /s   {v / base:6.1%} of none" for k, v in results.items()]
+    lines += [
+        f"  {k:32s} {v:10.0f} /s   {v / base:6.1%} of none   {1e6 / v:7.2f} us/step"
+        for k, v in results.items()
+    ]
     if compile_seconds is not None:
         lines.append(f"numba kernels compiled in {compile_seconds:.1f} s (first apply)")
+    if simulate:
+        lines.append(f"simulate's us_per_step ({args.scenario}, numba), same rounds:")
+        lines += [
+            f"  {n:32s} {v:7.2f} us/step   {vs_step[n]:5.2f} x this script's explicit figure"
+            for n, v in simulate.items()
+        ]
     emit(result, args.json, lines)
 
 
