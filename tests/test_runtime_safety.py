@@ -9,7 +9,7 @@
   private copy, and raises :class:`JointLimitError` for a zero quaternion in both engines;
 * the compiled callback writes only the data of a registered model whose sizes match;
 * nested ``attached()`` blocks of the same limits keep limiting until the outer one ends;
-* in callback mode the post-step state may lie far outside under huge torques, and an
+* in callback mode the post-step state may lie far outside under large torques, and an
   explicit ``apply`` after the step gives the limited state;
 * every engine status code has one message, and the kernels use the same codes.
 """
@@ -341,11 +341,14 @@ def test_nesting_of_other_limits_on_the_same_model_is_still_refused(arm):
 
 
 # ---------------------------------------------------------- post-step state (callback)
+@pytest.mark.parametrize("torque", [3e3, 1e6])
 @pytest.mark.parametrize("compiled", [False, True], ids=["dispatcher", "compiled"])
-def test_explicit_apply_after_the_step_gives_the_limited_state(arm, compiled):
-    """At 1e6 N m the state after mj_step in callback mode lies far outside the cone
-    (the correction happens inside the step, before integration); apply() after the
-    step, inside the same block, gives the limited state."""
+def test_explicit_apply_after_the_step_gives_the_limited_state(arm, compiled, torque):
+    """Under large torques the state after mj_step in callback mode lies far outside the
+    cone (the correction happens inside the step, before integration); apply() after
+    the step, inside the same block, gives the limited state. At 3e3 N m MuJoCo stays
+    stable; at 1e6 N m it reports bad accelerations and resets, and the explicit
+    state still holds."""
     if compiled:
         pytest.importorskip("numba")
     arm.opt.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
@@ -353,9 +356,9 @@ def test_explicit_apply_after_the_step_gives_the_limited_state(arm, compiled):
     jl = limits.joints[0]
     rng = np.random.default_rng(2)
     pushes = rng.normal(size=(20, 3))
-    pushes *= 1e6 / np.linalg.norm(pushes, axis=-1, keepdims=True)
+    pushes *= torque / np.linalg.norm(pushes, axis=-1, keepdims=True)
 
-    def run(explicit: bool) -> float:
+    def run(explicit: bool) -> tuple[float, int]:
         d = mujoco.MjData(arm)
         worst = 0.0
         with limits.attached(compiled=compiled):
@@ -365,11 +368,12 @@ def test_explicit_apply_after_the_step_gives_the_limited_state(arm, compiled):
                 if explicit:
                     limits.apply(d)
                 worst = max(worst, float(jl.swing_deg(d.qpos[:4])) - 45.0)
-        return worst
+        return worst, d.warning[mujoco.mjtWarning.mjWARN_BADQACC].number
 
-    callback_only = run(False)
+    callback_only, unstable = run(False)
     assert callback_only > 10.0  # degrees past the cone after the step
-    assert run(True) <= 1e-6
+    assert (unstable == 0) == (torque < 1e4)
+    assert run(True)[0] <= 1e-6
 
 
 # --------------------------------------------------------------------------- status
