@@ -9,41 +9,49 @@ The public names are re-exported here; each lives in the subpackage of its layer
 * :mod:`jointlimit.experiments`: the scenarios and comparisons the command line runs.
 """
 
+import importlib
+
 from .errors import Error as Error
 from .errors import SimulationFailure as SimulationFailure
 from .geometry import quaternion as quaternion
 from .geometry.cone import SwingCone as SwingCone
-from .poses import PoseFileError as PoseFileError
-from .poses import PoseReport as PoseReport
-from .poses import PoseSeries as PoseSeries
-from .poses import assess as assess
-from .poses import fit_recorded_map as fit_recorded_map
-from .poses import load_poses as load_poses
 from .runtime import JointLimit as JointLimit
 from .runtime import JointLimitError as JointLimitError
 from .runtime import JointLimits as JointLimits
 from .runtime import ball_joints as ball_joints
 from .runtime import compiling as compiling
-from .som import SOM as SOM
 from .som import Limiter as Limiter
-from .som import MapFileError as MapFileError
 from .som import OutputSpec as OutputSpec
-from .som import SOMConfig as SOMConfig
 from .som import SOMLimiter as SOMLimiter
 from .som import TestSet as TestSet
 from .som import calibrate_threshold as calibrate_threshold
-from .som import default_map_path as default_map_path
 from .som import evaluate as evaluate
-from .som import fit_cone_map as fit_cone_map
-from .som import load_map as load_map
-from .som import quantization_error as quantization_error
-from .som import save_map as save_map
 from .som import test_set as test_set
-from .som import topographic_error as topographic_error
-from .som import train as train
-from .som import train_many as train_many
 from .som import training_swings as training_swings
 from .version import __version__ as __version__
+
+# Names whose modules load JAX (training, saved maps, recordings' maps) are imported on
+# first use (PEP 562): a simulation's per-step path (``jointlimit.runtime``, the limiter)
+# then never loads JAX.
+_LAZY = {
+    "PoseFileError": ".poses",
+    "PoseReport": ".poses",
+    "PoseSeries": ".poses",
+    "assess": ".poses",
+    "fit_recorded_map": ".poses",
+    "load_poses": ".poses",
+    "SOM": ".som",
+    "MapFileError": ".som",
+    "SOMConfig": ".som",
+    "default_map_path": ".som",
+    "fit_cone_map": ".som",
+    "load_map": ".som",
+    "quantization_error": ".som",
+    "save_map": ".som",
+    "topographic_error": ".som",
+    "train": ".som",
+    "train_many": ".som",
+}
 
 __all__ = [
     "__version__",
@@ -82,3 +90,16 @@ __all__ = [
     "train_many",
     "training_swings",
 ]
+
+
+def __getattr__(name: str):
+    home = _LAZY.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(home, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

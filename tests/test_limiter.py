@@ -290,3 +290,154 @@ def test_twist_free_single_path_equals_batch(free_limiter):
 def test_twist_mode_is_checked(free_limiter):
     with pytest.raises(ValueError, match="twist"):
         SOMLimiter(free_limiter.som, twist="sideways")
+
+
+# ------------------------------------------------------------------- the limiter protocol
+# (kind, axis, holds_twist, engine_params: what the engines read; jointlimit.som.limiter)
+class _ThirdParty:
+    """A limiter from outside the library: only the three protocol methods, an axis and
+    a twist mode. It clamps the rotation angle (a ball limit of 30 degrees)."""
+
+    axis = (0.0, 1.0, 0.0)
+    holds_twist = True
+
+    def correct(self, q):
+        q = np.asarray(q, dtype=np.float64)
+        axis, angle = quat.to_axis_angle(q)
+        out = quat.same_hemisphere(quat.from_axis_angle(axis, np.minimum(angle, np.pi / 6)), q)
+        return np.where((angle <= np.pi / 6)[..., None], q, out)
+
+    def is_valid(self, q):
+        return quat.to_axis_angle(q)[1] <= np.pi / 6 + 1e-12
+
+    def violation(self, q):
+        return np.rad2deg(np.maximum(quat.to_axis_angle(q)[1] - np.pi / 6, 0.0))
+
+
+def test_protocol_of_the_library_limiters(som):
+    from jointlimit.geometry.cone import ConeParams
+    from jointlimit.som.limiter import EngineLimiter, holds_twist, limiter_axis
+
+    cone = SwingCone(40.0, axis=(0.0, 0.0, 2.0), twist="free", tol_deg=0.01)
+    assert cone.kind == "cone" and cone.axis == (0.0, 0.0, 1.0)  # a tuple, as before
+    assert not cone.holds_twist and SwingCone(40.0).holds_twist
+    p = cone.engine_params()
+    assert isinstance(p, ConeParams) and p.free_twist and p.tol_deg == 0.01
+    np.testing.assert_array_equal(p.axis, [0.0, 0.0, 1.0])
+    assert p.axis.dtype == np.float64 and not p.axis.flags.writeable
+    np.testing.assert_allclose(p.half_angle, np.deg2rad(40.0), rtol=1e-15)
+    half = np.deg2rad(20.0)
+    np.testing.assert_allclose([p.cos_half, p.sin_half], [np.cos(half), np.sin(half)], rtol=1e-15)
+    for twist in ("zero", "free"):
+        lim = SOMLimiter(som, twist=twist)
+        assert lim.kind == "som" and lim.holds_twist == (twist == "zero")
+        assert isinstance(lim, EngineLimiter) and holds_twist(lim) == lim.holds_twist
+        np.testing.assert_array_equal(limiter_axis(lim), lim.axis)
+    assert isinstance(cone, EngineLimiter) and not isinstance(_ThirdParty(), EngineLimiter)
+    np.testing.assert_array_equal(limiter_axis(_ThirdParty()), [0.0, 1.0, 0.0])
+    assert holds_twist(_ThirdParty()) and not holds_twist(object())
+    np.testing.assert_array_equal(limiter_axis(object()), [0.0, 0.0, 1.0])
+    bad = _ThirdParty()
+    bad.axis = (0.0, 0.0, 0.0)
+    with pytest.raises(ValueError, match="_ThirdParty: axis must be a finite non-zero"):
+        limiter_axis(bad)
+
+
+def test_som_engine_params_carry_the_map(som):
+    from jointlimit.som.limiter import SOMParams
+    from jointlimit.som.output import GEOMETRIC_VARIANTS, METHODS, grid_neighbours
+
+    spec = OutputSpec("weighted", 3, weighting="literal", geometric="bounded", normalize=False)
+    lim = SOMLimiter(som, spec, mode="threshold", twist="free")
+    p = lim.engine_params()
+    assert isinstance(p, SOMParams)
+    np.testing.assert_array_equal(p.weights, som.weights)
+    np.testing.assert_allclose(p.sq_norms, np.sum(np.asarray(som.weights) ** 2, -1), rtol=1e-15)
+    np.testing.assert_array_equal(p.neighbours, grid_neighbours(som.rows, som.cols))
+    assert (p.rows, p.cols) == (som.rows, som.cols) and p.threshold == lim.threshold
+    assert SOM_MODES[p.mode_id] == "threshold" and METHODS[p.method_id] == "weighted"
+    assert GEOMETRIC_VARIANTS[p.geometric_id] == "bounded"
+    assert p.n_nodes == 3 and p.literal and not p.normalize and p.free_twist
+    assert p.bisect_steps >= 1
+    for a in (p.weights, p.sq_norms, p.neighbours, p.axis):
+        assert not a.flags.writeable
+
+
+def _arm():
+    import mujoco
+
+    from jointlimit.som.maps import models_dir
+
+    return mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+
+
+def test_third_party_limiter_runs_on_the_python_engine_only():
+    import mujoco
+
+    from jointlimit.runtime.attach import JointLimits
+
+    model = _arm()
+    limits = JointLimits(model, _ThirdParty())  # engine="auto" picks Python
+    assert limits.engine == "python"
+    jl = limits.joints[0]
+    np.testing.assert_allclose(jl.frame.limiter_axis, [0.0, 1.0, 0.0])
+    assert jl.holds_twist
+    data = mujoco.MjData(model)
+    q = quat.from_axis_angle(np.array([0.0, 1.0, 0.0]), 1.2)  # outside the 30 degrees
+    qa = model.jnt_qposadr[0]
+    data.qpos[qa : qa + 4] = jl.frame.from_map(q)
+    data.qvel[:] = 1.0
+    assert limits.apply(data) == 1
+    out = jl.frame.to_map(np.array(data.qpos[qa : qa + 4]))
+    np.testing.assert_allclose(quat.to_axis_angle(out)[1], np.pi / 6, atol=1e-12)
+    pytest.importorskip("numba")
+    with pytest.raises(ValueError, match=r"unsupported: 'shoulder' \(_ThirdParty\)"):
+        JointLimits(model, _ThirdParty(), engine="numba")
+
+
+def test_kind_must_be_declared_by_the_class():
+    """An inherited kind does not count (a subclass may change correct); declaring it
+    again opts in, and the kernels then read engine_params() alone."""
+    pytest.importorskip("numba")
+    from jointlimit.runtime import kernels
+
+    class Sub(SwingCone):
+        pass
+
+    class Declared(SwingCone):
+        kind = "cone"
+
+    assert kernels.supported(SwingCone(30.0)) and kernels.supported(Declared(30.0))
+    assert not kernels.supported(Sub(30.0)) and not kernels.supported(_ThirdParty())
+
+    class Claims:  # a kind without engine_params is not enough
+        kind = "cone"
+
+    assert not kernels.supported(Claims())
+
+
+def test_per_step_path_does_not_load_jax():
+    """import jointlimit.runtime.attach and one apply with a cone, in a fresh process."""
+    import subprocess
+    import sys
+
+    from jointlimit.som.maps import models_dir
+
+    code = (
+        "import sys, mujoco\n"
+        "from jointlimit.runtime.attach import JointLimits\n"
+        "from jointlimit.geometry.cone import SwingCone\n"
+        "m = mujoco.MjModel.from_xml_path(sys.argv[1])\n"
+        "for engine in ('python', 'auto'):\n"
+        "    limits = JointLimits(m, SwingCone(30.0), engine=engine)\n"
+        "    d = mujoco.MjData(m)\n"
+        "    d.qpos[:4] = [0.6, 0.8, 0.0, 0.0]\n"
+        "    assert limits.apply(d) == 1\n"
+        "print(sorted(k for k in sys.modules if k == 'jax' or k.startswith('jax.')))\n"
+    )
+    arm = str(models_dir() / "arm.xml")
+    out = subprocess.run(
+        [sys.executable, "-c", code, arm], capture_output=True, text=True, timeout=300
+    )
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

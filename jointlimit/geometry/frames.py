@@ -45,7 +45,10 @@ _TINY = 1e-9
 
 
 def _unit3(v, name: str) -> np.ndarray:
-    a = np.asarray(v, dtype=np.float64)
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
     if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < _TINY:
         raise ValueError(f"{name} must be a finite non-zero 3-vector; got {v!r}")
     return a / np.linalg.norm(a)
@@ -217,6 +220,18 @@ class JointFrame:
         if self.is_identity:
             return tuple(q)
         return from_map_floats(self.offset_floats, self.arc_floats, q)
+
+    def correct(self, limiter, q) -> np.ndarray:
+        """Orientations ``q (..., 4)`` corrected by ``limiter`` (anything with the
+        limiter protocol's ``correct``, which works in the map frame), back in the
+        joint's frame and ``q``'s hemisphere; those it leaves alone come back unchanged."""
+        qm = self.to_map(q)
+        out = limiter.correct(qm)
+        moved = ~np.all(out == qm, axis=-1)
+        if not np.any(moved):
+            return np.asarray(q, dtype=np.float64)
+        back = quat.same_hemisphere(self.from_map(out), q)
+        return np.where(moved[..., None], back, q)
 
     def swing_deg(self, q) -> np.ndarray:
         """Angle (degrees) between the limb at orientations ``q (..., 4)`` and its

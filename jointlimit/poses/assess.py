@@ -4,8 +4,8 @@ and what the nearest valid pose is.
 :func:`assess` takes a limiter (an analytic :class:`~jointlimit.geometry.cone.SwingCone` or a
 :class:`~jointlimit.som.limiter.SOMLimiter`, for instance one learned from recordings) and a
 joint's local orientations, expressed in the joint's frame; ``limb_axis`` and ``neutral``
-place the limiter's map frame in it exactly as :class:`jointlimit.runtime.attach.JointLimit`
-does for a simulation.
+place the limiter's map frame in it with :class:`jointlimit.geometry.frames.JointFrame`,
+as :class:`jointlimit.runtime.attach.JointLimit` does for a simulation.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import dataclasses
 import numpy as np
 
 from ..geometry import quaternion as quat
-from ..runtime.attach import JointLimit, limiter_axis
-from ..som.limiter import Limiter
+from ..geometry.frames import JointFrame
+from ..som.limiter import Limiter, limiter_axis
 from .recordings import PoseSeries
 
 __all__ = ["PoseReport", "assess", "longest_run"]
@@ -105,16 +105,20 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
             raise ValueError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
         if np.any(np.diff(times) < 0):
             raise ValueError("times must not decrease")
-    frame = JointLimit(
-        "pose",
-        limiter,
-        limiter_axis(limiter) if limb_axis is None else limb_axis,
+    if not isinstance(limiter, Limiter):
+        raise TypeError(
+            f"limiter must implement correct/is_valid/violation; got {type(limiter).__name__}"
+        )
+    axis = limiter_axis(limiter)
+    frame = JointFrame(
+        axis if limb_axis is None else limb_axis,
         quat.identity() if neutral is None else neutral,
+        axis,
     )
     qm = frame.to_map(q)
     valid = np.asarray(limiter.is_valid(qm), dtype=bool)
     violation = np.where(valid, 0.0, np.asarray(limiter.violation(qm), dtype=np.float64))
-    corrected = frame.correct(q)
+    corrected = frame.correct(limiter, q)
     moved = np.rad2deg(quat.geodesic_angle(q, corrected))
     n_bad, _ = longest_run(~valid)
     dt = None

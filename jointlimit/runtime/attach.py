@@ -51,7 +51,7 @@ import numpy as np
 from ..errors import SimulationFailure
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
-from ..som.limiter import Limiter
+from ..som.limiter import Limiter, holds_twist, limiter_axis
 from . import status
 
 __all__ = [
@@ -69,35 +69,6 @@ __all__ = [
 class JointLimitError(SimulationFailure):
     """A governed joint could not be corrected (non-finite state, failing limiter), or
     an ``MjData`` of another model was handed to the limits."""
-
-
-def limiter_axis(limiter: Limiter) -> np.ndarray:
-    """The unit limb axis of a limiter's map frame, float64 ``(3,)``: its ``axis``
-    attribute (the limiter protocol, :mod:`jointlimit.som.limiter`), ``+z`` if it has
-    none.
-
-    Raises:
-        ValueError: an ``axis`` that is not a finite non-zero 3-vector.
-    """
-    axis = getattr(limiter, "axis", None)
-    if axis is None:
-        return np.array([0.0, 0.0, 1.0])
-    try:
-        a = np.array(axis, dtype=np.float64)
-    except (TypeError, ValueError):
-        a = np.zeros(0)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
-        raise ValueError(
-            f"limiter {type(limiter).__name__}: axis must be a finite non-zero 3-vector; "
-            f"got {axis!r}"
-        )
-    return a / np.linalg.norm(a)
-
-
-def holds_twist(limiter: Limiter) -> bool:
-    """True if the limiter's valid set has zero twist (the paper's model): its
-    ``holds_twist`` attribute (the limiter protocol), False if it has none."""
-    return bool(getattr(limiter, "holds_twist", False))
 
 
 def ball_joints(model: mujoco.MjModel) -> list[str]:
@@ -203,13 +174,7 @@ class JointLimit:
 
     def correct(self, q) -> np.ndarray:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
-        qm = self.to_map(q)
-        out = self.limiter.correct(qm)
-        moved = ~np.all(out == qm, axis=-1)
-        if not np.any(moved):
-            return np.asarray(q, dtype=np.float64)
-        back = quat.same_hemisphere(self.from_map(out), q)
-        return np.where(moved[..., None], back, q)
+        return self.frame.correct(self.limiter, q)
 
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and

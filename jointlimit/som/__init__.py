@@ -1,25 +1,35 @@
-"""The self-organising map: training, its answer, the limiter, saved maps, fit, evaluate."""
+"""The self-organising map: training, its answer, the limiter, saved maps, fit, evaluate.
+
+The names of the training modules (``network``, ``maps``, ``fit``: they load JAX) are
+imported on first use (PEP 562), so that the limiter and the map's answer, which a
+simulation's per-step path uses, do not load JAX.
+"""
+
+import importlib
 
 from .datasets import TestSet as TestSet
 from .datasets import test_set as test_set
 from .datasets import training_swings as training_swings
 from .evaluate import evaluate as evaluate
-from .fit import fit_cone_map as fit_cone_map
 from .limiter import SOM_MODES as SOM_MODES
 from .limiter import Limiter as Limiter
 from .limiter import SOMLimiter as SOMLimiter
 from .limiter import calibrate_threshold as calibrate_threshold
-from .maps import MapFileError as MapFileError
-from .maps import default_map_path as default_map_path
-from .maps import load_map as load_map
-from .maps import save_map as save_map
-from .network import SOM as SOM
-from .network import SOMConfig as SOMConfig
-from .network import quantization_error as quantization_error
-from .network import topographic_error as topographic_error
-from .network import train as train
-from .network import train_many as train_many
 from .output import OutputSpec as OutputSpec
+
+_LAZY = {
+    "fit_cone_map": ".fit",
+    "MapFileError": ".maps",
+    "default_map_path": ".maps",
+    "load_map": ".maps",
+    "save_map": ".maps",
+    "SOM": ".network",
+    "SOMConfig": ".network",
+    "quantization_error": ".network",
+    "topographic_error": ".network",
+    "train": ".network",
+    "train_many": ".network",
+}
 
 __all__ = [
     "TestSet",
@@ -43,3 +53,16 @@ __all__ = [
     "train_many",
     "OutputSpec",
 ]
+
+
+def __getattr__(name: str):
+    home = _LAZY.get(name)
+    if home is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(home, __name__), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(__all__))

@@ -57,13 +57,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import ClassVar, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
 from ..geometry import quaternion as quat
 from ..geometry.cone import TWIST_MODES
-from .network import SOM
 from .output import (
     GEOMETRIC_VARIANTS,
     METHODS,
@@ -74,6 +73,9 @@ from .output import (
     output,
 )
 
+if TYPE_CHECKING:  # the training module loads JAX, which the per-step path must not
+    from .network import SOM
+
 __all__ = [
     "ENGINE_KINDS",
     "EngineLimiter",
@@ -82,6 +84,8 @@ __all__ = [
     "SOMParams",
     "SOM_MODES",
     "calibrate_threshold",
+    "holds_twist",
+    "limiter_axis",
 ]
 
 #: The ``kind`` strings of the limiter protocol (the formulas compiled engines know).
@@ -116,6 +120,34 @@ class EngineLimiter(Limiter, Protocol):
     holds_twist: bool
 
     def engine_params(self): ...
+
+
+def limiter_axis(limiter) -> np.ndarray:
+    """The unit limb axis of a limiter's map frame, float64 ``(3,)``: its ``axis``
+    attribute (the limiter protocol), ``+z`` if it has none.
+
+    Raises:
+        ValueError: an ``axis`` that is not a finite non-zero 3-vector.
+    """
+    axis = getattr(limiter, "axis", None)
+    if axis is None:
+        return np.array([0.0, 0.0, 1.0])
+    try:
+        a = np.array(axis, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = np.zeros(0)
+    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
+        raise ValueError(
+            f"limiter {type(limiter).__name__}: axis must be a finite non-zero 3-vector; "
+            f"got {axis!r}"
+        )
+    return a / np.linalg.norm(a)
+
+
+def holds_twist(limiter) -> bool:
+    """True if the limiter's valid set has zero twist (the paper's model): its
+    ``holds_twist`` attribute (the limiter protocol), False if it has none."""
+    return bool(getattr(limiter, "holds_twist", False))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -189,6 +221,8 @@ class SOMLimiter:
         threshold: float | None = None,
         twist: str = "zero",
     ):
+        from .network import SOM  # a SOM exists, so its module (and JAX) is loaded
+
         if not isinstance(som, SOM):
             raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
         self.som = som

@@ -36,7 +36,8 @@ point 7), which gives the raw value the paper's MSE is computed on.
 
 The same function body serves NumPy (one query per physics step) and ``jax.numpy``
 (jitted, for data sets): :func:`output` picks by ``backend``. The tests check that both
-give the same numbers.
+give the same numbers. JAX is imported only when the ``jax`` backend is first used, so
+the per-step path does not load it.
 """
 
 from __future__ import annotations
@@ -45,8 +46,6 @@ import dataclasses
 import functools
 from typing import Literal
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 __all__ = [
@@ -151,6 +150,8 @@ def _smallest(xp, d2, k: int):
             part = np.broadcast_to(np.arange(d2.shape[-1]), d2.shape)
         order = np.argsort(np.take_along_axis(d2, part, axis=-1), axis=-1, kind="stable")
         return np.take_along_axis(part, order, axis=-1)
+    import jax  # only traced code gets here
+
     return jax.lax.top_k(-d2, k)[1]
 
 
@@ -248,9 +249,16 @@ def answer_one(w, w2, x, spec: OutputSpec, neighbours=None) -> np.ndarray:
     return _combine(np, w[idx][None], np.sqrt(d2[idx])[None], x[None], spec)[0]
 
 
-@functools.partial(jax.jit, static_argnames=("spec",))
-def _answer_jax(w, x, neighbours, spec):
-    return _answer(jnp, w, x, spec, neighbours)
+@functools.cache
+def _answer_jax():
+    """The jitted JAX form of :func:`_answer`, made on first use (JAX loads then)."""
+    import jax
+    import jax.numpy as jnp
+
+    def answer(w, x, neighbours, spec):
+        return _answer(jnp, w, x, spec, neighbours)
+
+    return jax.jit(answer, static_argnames=("spec",))
 
 
 def output(
@@ -284,9 +292,11 @@ def output(
     if backend == "numpy":
         out = _answer(np, np.asarray(weights, dtype=np.float64), flat, spec, neighbours)
     elif backend == "jax":
+        import jax.numpy as jnp
+
         nb = None if neighbours is None else jnp.asarray(neighbours)
         out = np.asarray(
-            _answer_jax(
+            _answer_jax()(
                 jnp.asarray(weights, jnp.float32), jnp.asarray(flat, jnp.float32), nb, spec
             ),
             dtype=np.float64,
