@@ -49,7 +49,6 @@ import re
 import secrets
 import stat
 import zipfile
-import zlib
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -441,8 +440,8 @@ def _npy_header(f, error: ErrorFactory, where: str, available: int, max_bytes: i
             shape, fortran, dtype = fmt.read_array_header_2_0(f)
         else:
             raise ValueError(f"unsupported .npy version {version}")
-    except (ValueError, OSError, EOFError, SyntaxError, TypeError, zipfile.BadZipFile) as exc:
-        raise error(f"{where}: unreadable .npy header ({str(exc).splitlines()[0]})") from None
+    except Exception as exc:  # noqa: BLE001 - numpy's header parser raises many kinds on junk
+        raise error(f"{where}: unreadable .npy header ({_first_line(exc)})") from None
     if dtype.hasobject or dtype.names is not None or dtype.subdtype is not None:
         raise error(
             f"{where}: not a readable .npy array (dtype {dtype} is not a plain number or "
@@ -453,7 +452,7 @@ def _npy_header(f, error: ErrorFactory, where: str, available: int, max_bytes: i
     if any(not isinstance(n, int) or n < 0 for n in shape):
         raise error(f"{where}: invalid shape {shape}")
     nbytes = math.prod(shape) * dtype.itemsize
-    if nbytes > max_bytes:
+    if math.prod(max(n, 1) for n in shape) * max(dtype.itemsize, 1) > max_bytes:
         raise error(
             f"{where}: declares {shape} {dtype} ({nbytes} bytes), over the {max_bytes} limit"
         )
@@ -550,19 +549,12 @@ def read_npz(
                 except Error:
                     if keys is None or key in keys:
                         raise
-    except (
-        zlib.error,
-        zipfile.BadZipFile,
-        zipfile.LargeZipFile,
-        EOFError,
-        ValueError,
-        NotImplementedError,
-    ) as exc:
-        if isinstance(exc, Error):
-            raise
-        raise error(f"corrupt .npz archive ({type(exc).__name__}: {_first_line(exc)})") from None
+    except Error:
+        raise
     except OSError as exc:
         raise error(f"cannot read ({exc.strerror or exc})") from None
+    except Exception as exc:  # noqa: BLE001 - zipfile and zlib raise many kinds on junk
+        raise error(f"corrupt .npz archive ({type(exc).__name__}: {_first_line(exc)})") from None
     return out
 
 

@@ -74,6 +74,10 @@ MAX_POSE_BYTES = 512 << 20
 #: Most frames a BVH file may declare, and most channels per joint (BVH has at most 6).
 MAX_BVH_FRAMES = 10_000_000
 MAX_BVH_CHANNELS = 6
+#: Longest BVH frame time accepted, in seconds.
+MAX_FRAME_TIME = 60.0
+#: Largest magnitude of a BVH number (offsets, positions, angles in degrees).
+MAX_BVH_VALUE = 1e9
 #: The change of basis from BVH's Y-up to MuJoCo's Z-up: +90 degrees about x.
 BVH_TO_MUJOCO = np.array([math.cos(math.pi / 4), math.sin(math.pi / 4), 0.0, 0.0])
 
@@ -320,6 +324,8 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
             raise _err(path, f"line {tok[0]}: expected a number, got {tok[1]!r}") from None
         if not math.isfinite(v):
             raise _err(path, f"line {tok[0]}: non-finite number {tok[1]!r}")
+        if abs(v) > MAX_BVH_VALUE:
+            raise _err(path, f"line {tok[0]}: {tok[1]!r} is beyond +-{MAX_BVH_VALUE:g}")
         return v
 
     while pos < len(tokens):
@@ -384,10 +390,11 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
         raise _err(
             path, f"line {motion_line + 1}: Frames must be 1 to {MAX_BVH_FRAMES}; got {frames}"
         )
-    if not (math.isfinite(frame_time) and frame_time > 0):
+    if not (math.isfinite(frame_time) and 0 < frame_time <= MAX_FRAME_TIME):
         raise _err(
             path,
-            f"line {motion_line + 2}: Frame Time must be a finite number > 0; got {frame_time}",
+            f"line {motion_line + 2}: Frame Time must be a number > 0 and <= "
+            f"{MAX_FRAME_TIME:g} s; got {frame_time}",
         )
     rows = []
     for k, line in enumerate(rest[2:], start=motion_line + 3):
@@ -412,6 +419,9 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
     motion = np.array(rows)
     if not np.all(np.isfinite(motion)):
         raise _err(path, "non-finite channel value in the motion")
+    if np.any(np.abs(motion) > MAX_BVH_VALUE):
+        k = int(np.flatnonzero(np.any(np.abs(motion) > MAX_BVH_VALUE, axis=1))[0])
+        raise _err(path, f"frame {k + 1}: a channel value beyond +-{MAX_BVH_VALUE:g}")
     return BVH(joints, order, motion, frame_time)
 
 
