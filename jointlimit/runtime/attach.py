@@ -363,12 +363,12 @@ class JointLimits:
                 (nothing is read or written through these limits' addresses), or a
                 joint's state is not finite (nothing is written).
         """
-        if data is not self._arrays[0]:
-            self._admit(data)
+        checked = self._arrays  # (read once: a thread may switch it meanwhile)
+        if checked[0] is not data:
+            checked = self._admit(data)
         pending = self._composite.prepare(self, data) if self.composites else None
         if self._kernel_params is not None:
-            _, qpos, qvel = self._arrays
-            moved = self._kernels.apply_ptrs(self._descriptor_addr, qpos, qvel)
+            moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
             if moved < 0:
                 self._raise_kernel_error(data, -moved)
         else:
@@ -380,11 +380,12 @@ class JointLimits:
             mujoco.mj_forward(self.model, data)
         return moved
 
-    def _admit(self, data) -> None:
+    def _admit(self, data) -> tuple:
         """The one entry of an ``MjData`` into the engines: check that it is one of this
         model's (or of a model with the same joints) with float64, contiguous, writable
         ``qpos``/``qvel`` of the model's sizes, then keep it with its arrays' addresses
-        (an MjData's arrays never move)."""
+        (an MjData's arrays never move) and return ``(data, qpos address, qvel
+        address)``."""
         if not isinstance(data, mujoco.MjData):
             raise TypeError(f"data must be a mujoco.MjData; got {type(data).__name__}")
         m = self.model
@@ -412,7 +413,8 @@ class JointLimits:
                     f"data.{name} is not a writable contiguous float64 array "
                     f"({a.dtype}, strides {a.strides}); it cannot be corrected in place"
                 )
-        self._arrays = (data, int(qpos.ctypes.data), int(qvel.ctypes.data))
+        self._arrays = checked = (data, int(qpos.ctypes.data), int(qvel.ctypes.data))
+        return checked
 
     def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
         """The JointLimitError of a kernel's failure code (the Python engine's message)."""
