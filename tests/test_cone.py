@@ -526,3 +526,47 @@ def test_single_quaternion_path_equals_batch_path(twist, axis):
         cone.project(np.array([1.0, 1.0, 0.0, 0.0]))
     with pytest.raises(ValueError, match="NaN"):
         cone.project(np.array([np.nan, 0.0, 0.0, 1.0]))
+
+
+# --------------------------------------- one projection: the float form and the xp form
+@pytest.mark.parametrize("cone", CONES, ids=str)
+def test_float_projection_equals_array_projection(cone):
+    """cone_project_floats (the per-step path and the numba kernels) against
+    cone_nearest (arrays) on inputs inside, near and far outside, both signs."""
+    from jointlimit.geometry.cone import cone_nearest, cone_project_floats
+
+    rng = np.random.default_rng(12)
+    n = 300
+    theta = rng.uniform(0.0, np.pi, n)
+    q = cone.from_polar(theta, rng.uniform(-np.pi, np.pi, n))
+    tw = quat.from_axis_angle(np.broadcast_to(cone.axis_array, (n, 3)), rng.uniform(-3, 3, n))
+    q = quat.multiply(q, tw) * rng.choice([-1.0, 1.0], size=(n, 1))
+    h = cone.half_angle
+    near = cone_nearest(q, cone.axis_array, cone.twist == "free", h)
+    for qi, ni in zip(q, near, strict=True):
+        moved, out = cone_project_floats(
+            tuple(qi.tolist()),
+            cone.axis,
+            cone.twist == "free",
+            h,
+            np.cos(0.5 * h),
+            np.sin(0.5 * h),
+            cone.tol_deg,
+        )
+        if moved:
+            np.testing.assert_allclose(out, ni, rtol=0, atol=1e-12)
+        else:
+            assert out == tuple(qi.tolist())
+            assert np.degrees(quat.geodesic_angle(qi, ni)) <= cone.tol_deg + 1e-9
+
+
+def test_cone_nearest_runs_on_jax_numpy():
+    jnp = pytest.importorskip("jax.numpy")
+    from jointlimit.geometry.cone import cone_nearest
+
+    rng = np.random.default_rng(13)
+    q = quat.normalize(rng.normal(size=(200, 4)))
+    for cone in (SwingCone(30.0, (0.0, 0.6, 0.8), "free"), SwingCone(60.0)):
+        args = (cone.axis_array, cone.twist == "free", cone.half_angle)
+        got = np.asarray(cone_nearest(jnp.asarray(q, jnp.float32), *args, xp=jnp))
+        np.testing.assert_allclose(got, cone_nearest(q, *args), atol=2e-5)

@@ -159,6 +159,42 @@ def test_two_balls_match_python(two_balls, som, name):
     assert _compare(two_balls, py, nb, _joint_states(rng, py, 100), rng) > 0
 
 
+class _DeclaredCone:
+    """A limiter from outside the library that declares the cone kind: the kernels run
+    it from its engine_params() alone (the limiter protocol), the Python engine from its
+    correct()."""
+
+    kind = "cone"
+
+    def __init__(self, cone: SwingCone):
+        self._cone = cone
+        self.axis = cone.axis_array * 3.0  # any length: read through limiter_axis
+        self.holds_twist = cone.holds_twist
+
+    def correct(self, q):
+        return self._cone.correct(q)
+
+    def is_valid(self, q):
+        return self._cone.is_valid(q)
+
+    def violation(self, q):
+        return self._cone.violation(q)
+
+    def engine_params(self):
+        return self._cone.engine_params()
+
+
+@pytest.mark.parametrize("twist", TWISTS)
+def test_kernels_read_only_the_protocol(two_balls, twist):
+    rng = np.random.default_rng(31)
+    limits = {
+        "hip_a": _DeclaredCone(SwingCone(35.0, axis=(0.0, 0.6, 0.8), twist=twist)),
+        "hip_b": _DeclaredCone(SwingCone(50.0, twist=twist, tol_deg=0.5)),
+    }
+    py, nb = _pair(two_balls, limits, neutral={"hip_a": [0.9, 0.1, 0.3, -0.2]})
+    assert _compare(two_balls, py, nb, _joint_states(rng, py, 100), rng) > 0
+
+
 def test_shared_limiter_and_no_clip(two_balls, som):
     rng = np.random.default_rng(5)
     lim = SOMLimiter(som, mode="bisect", twist="free")

@@ -560,3 +560,45 @@ def test_float_helpers_equal_array_versions():
         atol=1e-14,
     )
     np.testing.assert_allclose(quat.cross(v[:-1], v[1:]), np.cross(v[:-1], v[1:]), atol=1e-15)
+
+
+# ------------------------------------------------- the sign rule and the xp array bodies
+def test_flips_floats_is_the_sign_rule_of_canonical():
+    """Edge cases where w (and x, y) are zero, both zero signs, and random quaternions."""
+    rng = np.random.default_rng(6)
+    cases = [
+        (0.0, 0.0, 0.0, -1.0),
+        (0.0, 0.0, -0.0, 1.0),
+        (-0.0, 0.0, -1.0, 0.0),
+        (0.0, -0.5, 0.5, 0.0),
+        (0.0, 0.0, 0.0, 0.0),
+        (-0.0, -0.0, -0.0, -0.0),
+        (-1.0, 0.0, 0.0, 0.0),
+    ] + [tuple(x) for x in rng.normal(size=(200, 4)).tolist()]
+    for q in cases:
+        want = quat.canonical(np.array(q))
+        assert quat.flips_floats(q) == bool(np.any(want != np.array(q)))
+        np.testing.assert_array_equal(np.array(quat.canonical_floats(q)), want)
+
+
+def test_array_bodies_on_jax_numpy_match_numpy():
+    """The xp bodies are the same formulas on jax.numpy (float32 here)."""
+    jnp = pytest.importorskip("jax.numpy")
+    rng = np.random.default_rng(7)
+    a, b = quat.normalize(rng.normal(size=(2, 100, 4)))
+    a[:5, 0] = 0.0
+    a = quat.normalize(a)
+    v = rng.normal(size=(100, 3))
+    axis = np.array([0.48, -0.6, 0.64])
+    aj, bj, vj = (jnp.asarray(x, jnp.float32) for x in (a, b, v))
+    for got, want in [
+        (quat.canonical(aj, xp=jnp), quat.canonical(a)),
+        (quat.same_hemisphere(aj, bj, xp=jnp), quat.same_hemisphere(a, b)),
+        (quat.multiply(aj, bj, xp=jnp), quat.multiply(a, b)),
+        (quat.conjugate(aj, xp=jnp), quat.conjugate(a)),
+        (quat.cross(vj, vj[::-1], xp=jnp), np.cross(v, v[::-1])),
+        (quat.rotate(aj, vj, xp=jnp), quat.rotate(a, v)),
+        (quat.swing_twist(aj, axis, xp=jnp)[0], quat.swing_twist(a, axis)[0]),
+        (quat.swing_twist(aj, axis, xp=jnp)[1], quat.swing_twist(a, axis)[1]),
+    ]:
+        np.testing.assert_allclose(np.asarray(got), want, atol=2e-5)
