@@ -40,7 +40,7 @@ import numpy as np
 
 from ..errors import SimulationFailure
 from ..geometry import quaternion as quat
-from .scenarios import SCENARIOS
+from .scenarios import SCENARIOS, scaled_drive
 from .setups import Setup
 
 __all__ = [
@@ -156,11 +156,12 @@ def run(
         **extra,
     )
     whole = bool(extra)  # such a drive returns generalised forces for every dof
+    if not whole:  # torques scaled to each joint's own inertia and the time step
+        drive = scaled_drive(drive, setup.drive_scale)
     nj = len(setup.geometry.joints)
     pre = np.empty((steps, nj, 4))
     post = np.empty((steps, nj, 4))
     qpos = np.empty((steps, m.nq))
-    dofs = setup.dof_index()
     seconds = 0.0
     clock = time.perf_counter
     for k in range(steps):
@@ -168,7 +169,8 @@ def run(
         if whole:
             d.qfrc_applied[:] = tau
         else:
-            d.qfrc_applied[dofs] = tau
+            setup.apply_torques(d, tau)
+        reached = d.time + m.opt.timestep  # MuJoCo resets the time of a diverged state
         t0 = clock()
         mujoco.mj_step(m, d)
         t1 = clock()
@@ -184,7 +186,7 @@ def run(
             # MuJoCo resets a diverged simulation itself; measuring on would hide it.
             raise SimulationError(
                 f"{setup.name}/{scenario} (seed {seed}): the simulation "
-                f"diverged at step {k} (t={d.time:.3f} s)"
+                f"diverged at step {k} (t={reached:.3f} s)"
             )
         if progress is not None and k % 500 == 499:
             progress()

@@ -26,7 +26,7 @@ from ..geometry import quaternion as quat
 from ..geometry.cone import orthonormal_basis
 from ..runtime.attach import JointLimit
 
-__all__ = ["SCENARIOS", "DEFAULT_SCENARIOS", "Registry", "Drive"]
+__all__ = ["SCENARIOS", "DEFAULT_SCENARIOS", "Registry", "Drive", "scaled_drive"]
 
 Drive = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
 
@@ -171,6 +171,22 @@ def random_torques(joints, *, half_angle_deg, steps, dt, rng):
     return drive
 
 
+def scaled_drive(drive: Drive, scale) -> Drive:
+    """``drive`` with each joint's torques multiplied by ``scale (J,)`` (the setups'
+    :func:`~jointlimit.experiments.setups.drive_scales`: the joint's inertia over the
+    shipped arm's shoulder's, capped for the time step). The drives' gains and torques
+    are written for that arm; scaled so, they give every limb its accelerations."""
+    s = np.asarray(scale, dtype=np.float64)[:, None]
+    if np.all(s == 1.0):
+        return drive
+
+    def scaled(k, q, omega):
+        return s * drive(k, q, omega)
+
+    scaled.unscaled = drive
+    return scaled
+
+
 def _chain_leaf(model, body: int) -> int:
     """The deepest body below ``body`` (the hand of an arm), first in body order on ties."""
     depth = {body: 0}
@@ -195,7 +211,8 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     The first governed joint is the shoulder; its deepest descendant body is the hand."""
     import mujoco
 
-    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joints[0].joint)
+    first = joints[0].joint.split("+")[0]  # a composite joint "a+b": its first hinge
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, first)
     body = int(model.jnt_bodyid[j])
     hand = _chain_leaf(model, body)
     mujoco.mj_forward(model, data)

@@ -109,23 +109,43 @@ class Setup:
     cone: SwingCone
 
     def __post_init__(self):
+        #: composite joints (groups of hinges), governed after the ball joints
+        self.composites = list(getattr(self.geometry, "composites", []))
+        nb = len(self.geometry.joints) - len(self.composites)
         ids = [
             mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
-            for n in self.geometry.joint_names
+            for n in self.geometry.joint_names[:nb]
         ]
-        self.qadr = np.array([self.model.jnt_qposadr[j] for j in ids])
-        self.vadr = np.array([self.model.jnt_dofadr[j] for j in ids])
+        self.qadr = np.array([self.model.jnt_qposadr[j] for j in ids], dtype=int)
+        self.vadr = np.array([self.model.jnt_dofadr[j] for j in ids], dtype=int)
         self._qidx = self.qadr[:, None] + np.arange(4)
         self._vidx = self.vadr[:, None] + np.arange(3)
+        #: (J,) factor of each governed joint's drive torques (:func:`drive_scales`)
+        self.drive_scale = drive_scales(self.model, self._vidx, self.composites)
 
     def joint_quats(self, data: mujoco.MjData) -> np.ndarray:
         """``(J, 4)`` governed joint orientations in the original model's frames."""
         q = data.qpos[self._qidx]
+        if self.composites:
+            q = np.concatenate([q, [cj.orientation(data.qpos) for cj in self.composites]])
         return quat.multiply(self.offsets, q) if self.name == "mujoco" else q
+
+    def apply_torques(self, data: mujoco.MjData, tau: np.ndarray) -> None:
+        """Put ``(J, 3)`` child-frame torques on the governed joints' dofs (a composite
+        joint's hinges get ``J^T tau``, the same work)."""
+        nb = len(self.qadr)
+        data.qfrc_applied[self._vidx] = tau[:nb]
+        for cj, t in zip(self.composites, tau[nb:], strict=True):
+            data.qfrc_applied[cj.vadr] = cj.torques(data.qpos, t)
 
     def joint_vels(self, data: mujoco.MjData) -> np.ndarray:
         """``(J, 3)`` angular velocities (child frame, unchanged by the offsets)."""
-        return data.qvel[self._vidx]
+        w = data.qvel[self._vidx]
+        if self.composites:
+            w = np.concatenate(
+                [w, [cj.angular_velocity(data.qpos, data.qvel) for cj in self.composites]]
+            )
+        return w
 
     def dof_index(self) -> np.ndarray:
         return self._vidx
@@ -174,6 +194,8 @@ def build_setup(
         geometry = JointLimits(model, cone, joints=joints, limb_axis=limb_axis, neutral=neutral)
     except ValueError as exc:  # the joints asked for, or their frames, do not fit the model
         raise ModelError(f"{model_path}: {_one_line(exc)}") from None
+    if geometry.composites:  # one frame per governed joint, composite joints last
+        geometry = Governed(geometry)
     offsets = np.stack([quat.identity() for _ in geometry.joints])
     limits = None
     if name == "cone":
@@ -189,8 +211,11 @@ def build_setup(
             limb_axis=limb_axis,
             neutral=neutral,
         )
-    elif name == "mujoco":
-        model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
+    elif name == "mujoco" and len(geometry.joints) > len(geometry.composites):
+        # ball joints get MuJoCo's limit; composite joints keep their hinges' own ranges
+        balls = geometry.limits if isinstance(geometry, Governed) else geometry
+        model, offsets = _with_mujoco_limit(spec, balls, cone, model_path)
+        offsets = np.concatenate([offsets, np.tile(quat.identity(), (len(geometry.composites), 1))])
     return Setup(
         name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
     )
@@ -235,3 +260,52 @@ def _body_of(spec: mujoco.MjSpec, joint_name: str):
         if any(j.name == joint_name for j in body.joints):
             return body
     raise ValueError(f"joint {joint_name!r} not found in the model's bodies")
+
+
+class Governed:
+    """The governed joints of a :class:`JointLimits` with composite joints, one frame
+    each (what the scenarios and metrics read): the ball joints' :class:`JointLimit`,
+    then each composite joint's (named ``"a+b"``).
+
+    Attributes:
+        limits: the JointLimits; joints, joint_names, composites, model: as above.
+    """
+
+    def __init__(self, limits: JointLimits):
+        self.limits = limits
+        self.model = limits.model
+        self.composites = list(limits.composites)
+        self.joints = list(limits.joints) + [cj.limit for cj in self.composites]
+        self.joint_names = limits.joint_names
+
+
+_REFERENCE: list[float] = []
+
+
+def _swing_inertia(model: mujoco.MjModel, dofs) -> float:
+    """A joint's largest diagonal inertia at ``qpos0`` (``dof_M0``, its subtree included):
+    about a swing axis for a limb."""
+    return float(np.max(model.dof_M0[np.asarray(dofs, dtype=int)]))
+
+
+def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
+    """``(J,)`` factors for the scenarios' torques: each joint's own inertia over the
+    shipped arm's shoulder's (so a drive gives every limb the accelerations it gives the
+    arm; 1 on the arm itself), lowered where the model's time step could not integrate
+    the drive's feedback stably (the drives' stiffest gain, ``kp = 120``, ``kd = 6`` on
+    the arm, must keep ``kd dt / I <= 1`` and ``kp dt^2 / I <= 0.1`` on each joint's
+    lightest dof; the arm's twist dof has 0.52 and 0.02)."""
+    if not _REFERENCE:
+        arm = mujoco.MjModel.from_xml_path(str(arm_model_path()))
+        _REFERENCE.append(_swing_inertia(arm, arm.jnt_dofadr[0] + np.arange(3)))
+    ref = _REFERENCE[0]
+    groups = [np.asarray(d, dtype=int) for d in ball_dofs] + [cj.vadr for cj in composites]
+    out = np.empty(len(groups))
+    dt = model.opt.timestep
+    for i, dofs in enumerate(groups):
+        s = _swing_inertia(model, dofs) / ref
+        light = float(np.min(model.dof_M0[dofs]))
+        kp, kd = 120.0 * s, 6.0 * s
+        cap = min(1.0, light / (kd * dt), 0.1 * light / (kp * dt * dt))
+        out[i] = s * cap
+    return out
