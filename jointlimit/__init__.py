@@ -9,12 +9,11 @@ The public names are re-exported here; each lives in the subpackage of its layer
 * :mod:`jointlimit.experiments`: the scenarios and comparisons the command line runs.
 """
 
-import importlib
-
 from .errors import Error as Error
 from .errors import SimulationFailure as SimulationFailure
 from .geometry import quaternion as quaternion
 from .geometry.cone import SwingCone as SwingCone
+from .lazy import lazy_names
 from .runtime import JointLimit as JointLimit
 from .runtime import JointLimitError as JointLimitError
 from .runtime import JointLimits as JointLimits
@@ -92,14 +91,5 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    home = _LAZY.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(home, __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, __all__)
+del lazy_names

@@ -221,8 +221,7 @@ def plot_pose_directions(
 ) -> None:
     """Recorded limb directions about the neutral direction, green where valid and red
     where not, with the boundary: the cone's rim, or the map's nodes and their hull."""
-    from .runtime.attach import limiter_axis
-    from .som.limiter import SOMLimiter
+    from .som.limiter import SOMLimiter, limiter_axis
 
     plt = _figure()
     la = poses.limb_axis if limb_axis is None else np.asarray(limb_axis, dtype=float)

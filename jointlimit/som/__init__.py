@@ -5,8 +5,7 @@ imported on first use (PEP 562), so that the limiter and the map's answer, which
 simulation's per-step path uses, do not load JAX.
 """
 
-import importlib
-
+from ..lazy import lazy_names
 from .datasets import TestSet as TestSet
 from .datasets import test_set as test_set
 from .datasets import training_swings as training_swings
@@ -55,14 +54,5 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str):
-    home = _LAZY.get(name)
-    if home is None:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    value = getattr(importlib.import_module(home, __name__), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list[str]:
-    return sorted(set(globals()) | set(__all__))
+__getattr__, __dir__ = lazy_names(__name__, _LAZY, __all__)
+del lazy_names

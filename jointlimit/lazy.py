@@ -1,0 +1,31 @@
+"""Names of a package imported on first use (PEP 562), for the packages' ``__init__``.
+
+A package lists the names whose modules are costly to import (the training modules load
+JAX) with the submodule that holds each, and :func:`lazy_names` gives the module-level
+``__getattr__`` and ``__dir__`` that import them when first asked for.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable, Mapping
+
+
+def lazy_names(package: str, homes: Mapping[str, str], public) -> tuple[Callable, Callable]:
+    """``(__getattr__, __dir__)`` for ``package`` (its ``__name__``): each name of
+    ``homes`` is imported from its (relative) submodule when first asked for and kept in
+    the package's namespace; ``public`` is the package's ``__all__``."""
+
+    def __getattr__(name: str):
+        home = homes.get(name)
+        if home is None:
+            raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        module = importlib.import_module(package)
+        value = getattr(importlib.import_module(home, package), name)
+        setattr(module, name, value)
+        return value
+
+    def __dir__() -> list[str]:
+        return sorted(set(vars(importlib.import_module(package))) | set(public))
+
+    return __getattr__, __dir__
