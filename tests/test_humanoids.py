@@ -1,0 +1,105 @@
+"""The standard humanoids (from their packages): shoulders found, limits held, no divergence."""
+
+import mujoco
+import numpy as np
+import pytest
+
+from jointlimit.experiments.models import HUMANOIDS, ModelNotInstalled, humanoid_path
+from jointlimit.experiments.runner import run
+from jointlimit.experiments.setups import build_setup
+from jointlimit.runtime.composite import find_shoulders
+
+SHOULDERS = {
+    "gymnasium_humanoid": [
+        ("right_shoulder1", "right_shoulder2"),
+        ("left_shoulder1", "left_shoulder2"),
+    ],
+    "dm_control_humanoid": [
+        ("right_shoulder1", "right_shoulder2"),
+        ("left_shoulder1", "left_shoulder2"),
+    ],
+    "dm_control_cmu": [
+        ("lhumerusrz", "lhumerusry", "lhumerusrx"),
+        ("rhumerusrz", "rhumerusry", "rhumerusrx"),
+    ],
+}
+STEPS = 600
+VIOLATION_MAX_DEG = 0.1
+
+
+def _path(name):
+    try:
+        return humanoid_path(name)
+    except ModelNotInstalled as exc:
+        pytest.skip(str(exc))
+
+
+@pytest.mark.parametrize("name", sorted(HUMANOIDS))
+def test_shoulders_found(name):
+    m = mujoco.MjModel.from_xml_path(str(_path(name)))
+    assert find_shoulders(m) == SHOULDERS[name]
+
+
+def test_unknown_humanoid_is_refused():
+    with pytest.raises(ValueError, match="choose from"):
+        humanoid_path("nao")
+
+
+def _check_run(r, setup):
+    """Cone held on every step, hinges in range after every correction, finite."""
+    assert np.all(np.isfinite(r.qpos))
+    assert r.violation_deg("post").max() <= VIOLATION_MAX_DEG
+    corrected = np.any(r.post != r.pre, axis=-1)  # (steps, J)
+    assert corrected.any()
+    for i, cj in enumerate(setup.composites):
+        rows = corrected[:, len(setup.qadr) + i]
+        angles = cj.angles(r.qpos[rows])
+        assert cj.chain.in_range(angles, tol=1e-9).all()
+
+
+@pytest.mark.parametrize("scenario", ["random_swings", "random_torques"])
+@pytest.mark.parametrize("name", sorted(HUMANOIDS))
+def test_cone_holds_both_shoulders(name, scenario):
+    setup = build_setup("cone", _path(name), joints="shoulders")
+    assert [cj.hinges for cj in setup.composites] == SHOULDERS[name]
+    r = run(setup, scenario, seed=1, steps=STEPS)
+    _check_run(r, setup)
+    # without a limiter the same drive leaves the cone: the test can fail
+    free = run(build_setup("none", _path(name), joints="shoulders"), scenario, seed=1, steps=STEPS)
+    assert free.violation_deg("post").max() > 5.0
+
+
+@pytest.mark.parametrize("name", ["gymnasium_humanoid", "dm_control_cmu"])
+def test_map_limiter_runs_on_the_shoulders(name):
+    setup = build_setup("som_geometric", _path(name), joints="shoulders")
+    r = run(setup, "random_swings", seed=2, steps=300)
+    assert np.all(np.isfinite(r.qpos))
+    corrected = np.any(r.post != r.pre, axis=-1)
+    for i, cj in enumerate(setup.composites):
+        assert cj.chain.in_range(cj.angles(r.qpos[corrected[:, i]]), tol=1e-9).all()
+    # the map's boundary lies within a few degrees of the cone it learned
+    assert r.violation_deg("post").max() < 5.0
+
+
+@pytest.mark.parametrize("limiter", ["none", "mujoco"])
+def test_unlimited_setups_do_not_diverge(limiter):
+    setup = build_setup(limiter, _path("dm_control_cmu"), joints="shoulders")
+    r = run(setup, "random_torques", seed=3, steps=STEPS)
+    assert np.all(np.isfinite(r.qpos))
+
+
+def test_drives_scale_with_each_joints_inertia():
+    from jointlimit.experiments.setups import arm_model_path
+
+    arm = build_setup("cone", arm_model_path())
+    assert np.all(arm.drive_scale == 1.0)  # the drives were written for this arm
+    arm_inertia = arm.model.dof_M0[arm.vadr[0] : arm.vadr[0] + 3].max()
+    setup = build_setup("cone", _path("gymnasium_humanoid"), joints="shoulders")
+    dt = setup.model.opt.timestep
+    for cj, s in zip(setup.composites, setup.drive_scale, strict=True):
+        inertia = setup.model.dof_M0[cj.vadr]
+        expected = inertia.max() / arm_inertia
+        # capped only where the time step could not integrate the drive's damping
+        cap = min(1.0, inertia.min() / (6.0 * expected * dt))
+        assert s == pytest.approx(expected * min(cap, 1.0), rel=1e-12)
+        assert s < 1.0  # a lighter arm than the shipped one
