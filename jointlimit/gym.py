@@ -1,0 +1,174 @@
+"""Joint limits for gymnasium's MuJoCo environments.
+
+:class:`JointLimitWrapper` wraps any MuJoCo gymnasium env (one whose ``env.unwrapped``
+has ``model`` and ``data``: every ``gymnasium.envs.mujoco`` env and most third-party
+ones) and corrects the governed joints in the env's own ``MjData`` after every
+``step`` (and ``reset``), then runs ``mj_forward`` and recomputes the observation, so
+what the agent sees is the corrected state::
+
+    import gymnasium as gym
+    from jointlimit import SwingCone
+    from jointlimit.gym import JointLimitWrapper
+
+    env = JointLimitWrapper(gym.make("Humanoid-v5"), SwingCone(45.0, twist="free"),
+                            joints="shoulders")
+    obs, info = env.reset(seed=0)
+    obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
+    info["jointlimit"]  # {"corrections": 1, "violation_deg": 3.2, ...}
+
+``info["jointlimit"]`` holds ``corrections`` (joints corrected by this step),
+``violation_deg`` (the largest violation the step produced, before the correction; 0
+when nothing was corrected) and ``violations_deg`` (per governed joint, in
+``limits.joint_names`` order). The reward is the env's own, computed before the
+correction. Vector envs: wrap each env, e.g.
+``gymnasium.vector.SyncVectorEnv([lambda: JointLimitWrapper(gym.make(...), cone)] * 4)``
+(the infos of the envs are stacked as usual).
+
+The observation is recomputed with the env's ``_get_obs()`` (gymnasium's MuJoCo envs
+have it) and passed through the observation wrappers *between* this wrapper and the env;
+an env without ``_get_obs`` keeps the observation it returned, and
+``info["jointlimit"]["observation_stale"]`` says so on a corrected step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+
+from .errors import Error
+from .geometry import quaternion as quat
+from .runtime.attach import JointLimits
+
+try:
+    import gymnasium
+except ImportError as exc:  # pragma: no cover - gymnasium is an optional dependency
+    raise ImportError(
+        f"jointlimit.gym needs gymnasium (pip install 'gymnasium[mujoco]'): {exc}"
+    ) from exc
+
+__all__ = ["JointLimitWrapper", "WrapperError"]
+
+
+class WrapperError(Error, TypeError):
+    """The env is not a MuJoCo env this wrapper can reach."""
+
+
+def _mujoco_parts(env) -> tuple[mujoco.MjModel, mujoco.MjData]:
+    inner = getattr(env, "unwrapped", env)
+    model, data = getattr(inner, "model", None), getattr(inner, "data", None)
+    if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
+        raise WrapperError(
+            f"{type(inner).__name__} is not a MuJoCo env: env.unwrapped must have an "
+            f"MjModel 'model' and an MjData 'data' (got {type(model).__name__}, "
+            f"{type(data).__name__})"
+        )
+    return model, data
+
+
+class JointLimitWrapper(gymnasium.Wrapper):
+    """Apply joint limits to a MuJoCo gymnasium env after every step.
+
+    Args:
+        env: the env (any wrappers around a MuJoCo env).
+        limiter: one limiter for every governed joint, or a mapping name -> limiter (as
+            :class:`~jointlimit.runtime.attach.JointLimits` takes).
+        joints: the governed joints: ball joint names, composite joints (``("a", "b")``
+            or ``"a+b"``), ``"shoulders"`` (default) or ``"all"`` (every ball joint);
+            None with a mapping.
+        engine, limb_axis, neutral, clip_velocity: as for ``JointLimits``.
+
+    Attributes:
+        limits: the :class:`JointLimits` on the env's model.
+
+    Raises:
+        WrapperError: the env has no MuJoCo model and data.
+        ValueError: the joints do not fit the model (JointLimits' errors).
+    """
+
+    def __init__(
+        self,
+        env,
+        limiter,
+        *,
+        joints="shoulders",
+        engine: str = "auto",
+        limb_axis=None,
+        neutral=None,
+        clip_velocity: bool = True,
+    ):
+        if not isinstance(env, gymnasium.Env):
+            raise WrapperError(f"env must be a gymnasium.Env; got {type(env).__name__}")
+        super().__init__(env)
+        model, _ = _mujoco_parts(env)
+        self.limits = JointLimits(
+            model,
+            limiter,
+            joints=None if isinstance(limiter, dict) else joints,
+            limb_axis=limb_axis,
+            neutral=neutral,
+            clip_velocity=clip_velocity,
+            engine=engine,
+        )
+        self._observers = _observation_wrappers(env)
+        self._get_obs = getattr(env.unwrapped, "_get_obs", None)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        obs, report = self._limit(obs)
+        info = dict(info)
+        info["jointlimit"] = report
+        return obs, reward, terminated, truncated, info
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        obs, report = self._limit(obs)
+        info = dict(info)
+        info["jointlimit"] = report
+        return obs, info
+
+    def _limit(self, obs):
+        model, data = _mujoco_parts(self.env)
+        before = data.qpos.copy()
+        moved = self.limits.apply(data, forward=True)
+        nj = len(self.limits.joint_names)
+        report = {"corrections": int(moved), "violation_deg": 0.0}
+        if not moved:
+            report["violations_deg"] = np.zeros(nj)
+            return obs, report
+        v = violations(self.limits, before)
+        report["violation_deg"] = float(v.max())
+        report["violations_deg"] = v
+        if self._get_obs is None:
+            report["observation_stale"] = True
+            return obs, report
+        obs = self._get_obs()
+        for w in self._observers:
+            obs = w.observation(obs)
+        return obs, report
+
+
+def _observation_wrappers(env) -> list:
+    """The observation wrappers between ``env`` and its innermost env, innermost first."""
+    found = []
+    while isinstance(env, gymnasium.Wrapper):
+        if isinstance(env, gymnasium.ObservationWrapper):
+            found.append(env)
+        env = env.env
+    return found[::-1]
+
+
+def violations(limits: JointLimits, qpos) -> np.ndarray:
+    """Degrees ``(J,)`` by which each governed joint of ``limits`` is outside its
+    limiter at ``qpos (nq,)`` (``limits.joint_names`` order)."""
+    qpos = np.asarray(qpos, dtype=np.float64)
+    out = []
+    for jl, qa in zip(limits.joints, limits._qadr, strict=True):
+        q = qpos[qa : qa + 4]
+        n = math.sqrt(float(q @ q))
+        q = q / n if n > 0 else quat.identity()
+        out.append(float(jl.limiter.violation(jl.to_map(q))))
+    for cj in limits.composites:
+        out.append(float(cj.violation(qpos)))
+    return np.array(out)

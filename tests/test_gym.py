@@ -1,0 +1,103 @@
+"""The gymnasium wrapper on Humanoid-v5 with random actions, alone and in a vector env."""
+
+import numpy as np
+import pytest
+
+gym = pytest.importorskip("gymnasium")
+pytest.importorskip("gymnasium.envs.mujoco")
+
+import jointlimit  # noqa: E402
+from jointlimit import SwingCone  # noqa: E402
+from jointlimit.gym import JointLimitWrapper, WrapperError, violations  # noqa: E402
+
+CONE = SwingCone(30.0, twist="free")
+STEPS = 150
+
+
+def _make(cone=CONE, **kwargs):
+    return JointLimitWrapper(gym.make("Humanoid-v5"), cone, **kwargs)
+
+
+def test_random_actions_stay_inside_with_corrections_reported():
+    env = _make()
+    env.action_space.seed(0)
+    obs, info = env.reset(seed=0)
+    assert info["jointlimit"]["corrections"] == 0
+    data = env.unwrapped.data
+    total = 0
+    for _ in range(STEPS):
+        obs, _, terminated, truncated, info = env.step(env.action_space.sample())
+        report = info["jointlimit"]
+        total += report["corrections"]
+        now = violations(env.limits, data.qpos)
+        assert now.max() <= 0.01  # the corrected state is inside
+        assert report["violations_deg"].shape == (2,)
+        if report["corrections"]:
+            assert report["violation_deg"] > 0.0
+            for cj in env.limits.composites:
+                assert cj.chain.in_range(cj.angles(data.qpos), tol=1e-9)
+        # what the agent sees is the corrected state
+        assert np.array_equal(obs, env.unwrapped._get_obs())
+        if terminated or truncated:
+            env.reset()
+    assert total > 0
+
+
+def test_unwrapped_env_leaves_the_cone():
+    env = gym.make("Humanoid-v5")
+    env.action_space.seed(0)
+    env.reset(seed=0)
+    limits = _make().limits  # the same joints on an identical model
+    worst = 0.0
+    for _ in range(STEPS):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        worst = max(worst, violations(limits, env.unwrapped.data.qpos).max())
+        if terminated or truncated:
+            env.reset()
+    assert worst > 1.0  # so the wrapper's test above can fail
+
+
+def test_observation_wrappers_below_are_reapplied():
+    inner = gym.make("Humanoid-v5")
+    doubled = gym.wrappers.TransformObservation(inner, lambda o: 2.0 * o, inner.observation_space)
+    env = JointLimitWrapper(doubled, SwingCone(10.0, twist="free"))
+    env.reset(seed=1)
+    env.action_space.seed(1)
+    for _ in range(40):
+        obs, _, _, _, info = env.step(env.action_space.sample())
+        assert np.allclose(obs, 2.0 * env.unwrapped._get_obs())
+    assert env.limits.corrections > 0
+
+
+def test_vector_env_of_wrapped_envs():
+    n = 3
+    venv = gym.vector.SyncVectorEnv([lambda: _make() for _ in range(n)])
+    venv.action_space.seed(2)
+    venv.reset(seed=2)
+    seen = 0
+    for _ in range(60):
+        obs, _, _, _, info = venv.step(venv.action_space.sample())
+        assert obs.shape[0] == n
+        assert info["jointlimit"]["corrections"].shape == (n,)
+        seen += int(info["jointlimit"]["corrections"].sum())
+        for sub in venv.envs:
+            assert violations(sub.limits, sub.unwrapped.data.qpos).max() <= 0.01
+    assert seen > 0
+    venv.close()
+
+
+def test_ball_joint_names_and_mappings_pass_through():
+    env = _make(joints=["right_shoulder1+right_shoulder2"])
+    assert env.limits.joint_names == ["right_shoulder1+right_shoulder2"]
+    env = JointLimitWrapper(
+        gym.make("Humanoid-v5"), {("left_shoulder1", "left_shoulder2"): SwingCone(20.0)}
+    )
+    assert env.limits.joint_names == ["left_shoulder1+left_shoulder2"]
+
+
+def test_non_mujoco_env_is_refused():
+    with pytest.raises(WrapperError, match="not a MuJoCo env") as info:
+        JointLimitWrapper(gym.make("CartPole-v1"), CONE)
+    assert isinstance(info.value, jointlimit.Error)
+    with pytest.raises(WrapperError, match="gymnasium.Env"):
+        JointLimitWrapper(object(), CONE)
