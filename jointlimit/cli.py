@@ -8,7 +8,8 @@ traceback (exit 1).
 
 SIGINT exits with status 130 and SIGTERM with 143, each with one line on stderr and no
 traceback; temporary files of unfinished outputs are removed, and outputs already in
-place are left as they were.
+place are left as they were (a multi-file output is renamed into place with the signals
+held back, so it is never half replaced).
 
 Option bounds are defined once, in :data:`BOUNDS`, and enforced while parsing; shared
 option blocks are parent parsers (``_cone_options``, ``_method_options``, ...), and each
@@ -31,7 +32,6 @@ import numpy as np
 
 from .errors import Error
 from .files import (
-    Interrupted,
     check_output,
     json_ready,
     output_set,
@@ -40,10 +40,7 @@ from .files import (
 from .geometry.cone import TWIST_MODES, SwingCone
 from .som.datasets import test_set, training_swings, uniform_cap_swings
 from .som.evaluate import evaluate
-from .som.fit import fit_cone_map
 from .som.limiter import SOM_MODES, SOMLimiter
-from .som.maps import MapFileError, default_map_path, load_map, save_map
-from .som.network import UPDATES, SOMConfig, quantization_error, topographic_error
 from .som.output import GEOMETRIC_VARIANTS, METHODS, WEIGHTINGS, OutputSpec
 from .version import __version__
 
@@ -176,14 +173,17 @@ def _opt(p, *flags, bound: str | None = None, **kw):
 
 
 # --------------------------------------------------------------------------- utilities
+# Modules that load JAX (training, saved maps) are imported where they are used, so that
+# the signal handling of `main` is in place while they load.
 def _load(path) -> object:
-    try:
-        return load_map(path)
-    except MapFileError as exc:
-        raise UserError(str(exc)) from None
+    from .som.maps import load_map
+
+    return load_map(path)
 
 
 def _map_path(arg) -> Path:
+    from .som.maps import default_map_path
+
     return Path(arg) if arg is not None else default_map_path()
 
 
@@ -221,6 +221,10 @@ def _load_poses(path, joint):
 
 # ------------------------------------------------------------------------------ train
 def cmd_train(args) -> int:
+    from .som.fit import fit_cone_map
+    from .som.maps import save_map
+    from .som.network import SOMConfig, quantization_error, topographic_error
+
     check_output(args.output, (".npz",))
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
     fields = dict(
@@ -261,6 +265,7 @@ def cmd_train(args) -> int:
 
 def _train_recorded(args, fields: dict) -> int:
     from .poses.learn import fit_recorded_map
+    from .som.maps import save_map
 
     poses = _load_poses(args.from_file, args.joint)
     t0 = time.perf_counter()
@@ -785,6 +790,8 @@ def _map_arg(p) -> None:
 
 
 def _add_train(sub) -> None:
+    from .som.network import UPDATES
+
     p = sub.add_parser(
         "train",
         parents=[
@@ -1035,23 +1042,39 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 # ------------------------------------------------------------------------------- main
-def _on_sigterm(signum, frame):
-    raise Interrupted(signum)
+_RUNNING = ["jointlimit"]  # the command being run, for the interruption message
+
+
+def _exit_on_signal(signum, frame):
+    """Remove unfinished outputs, say so in one line, and end the process at once.
+
+    Exiting from the handler (rather than raising an exception that unwinds through
+    whatever was running, a JAX compilation or a garbage-collector callback, say) means
+    no library thread runs on into interpreter shutdown, and no callback can swallow the
+    interruption.
+    """
+    remove_pending()
+    name = signal.Signals(signum).name
+    with contextlib.suppress(OSError):
+        os.write(2, f"{_RUNNING[0]}: interrupted ({name}); unfinished outputs removed\n".encode())
+    os._exit(128 + signum)
 
 
 @contextlib.contextmanager
 def _signals():
-    """SIGTERM raises :class:`Interrupted` (SIGINT raises KeyboardInterrupt as usual), so
-    that clean-up runs; the previous handlers come back afterwards."""
+    """SIGINT (exit 130) and SIGTERM (exit 143) end the run through
+    :func:`_exit_on_signal`; the previous handlers come back afterwards."""
+    old = {}
     try:
-        old = signal.signal(signal.SIGTERM, _on_sigterm)
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, _exit_on_signal)
     except ValueError:  # not the main thread: leave signals alone
-        yield
-        return
+        pass
     try:
         yield
     finally:
-        signal.signal(signal.SIGTERM, old)
+        for s, handler in old.items():
+            signal.signal(s, handler)
 
 
 def _user_path_error(exc: OSError) -> bool:
@@ -1059,40 +1082,28 @@ def _user_path_error(exc: OSError) -> bool:
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the command line; return its exit status (0 success, 2 user error, 130/143
-    interrupted). Called with no arguments (the installed ``jointlimit`` command), an
-    interruption ends the process at once after its clean-up, so that no library
-    thread (JAX compiling, say) runs on into interpreter shutdown."""
-    command = "jointlimit"
-    code: int | None = None
-    try:
-        with _signals():
-            try:
-                try:
-                    args = build_parser().parse_args(argv)
-                except SystemExit as exc:  # --help, --version, or a usage error (printed)
-                    return exc.code if isinstance(exc.code, int) else 2
-                command = f"jointlimit {args.command}"
-                return args.func(args)
-            except (Error, OSError) as exc:
-                if isinstance(exc, OSError) and not _user_path_error(exc):
-                    raise
-                print(f"{command}: error: {' '.join(str(exc).split())}", file=sys.stderr)
-                return 2
-    except KeyboardInterrupt:
-        code, what = 130, "interrupted (SIGINT)"
-    except Interrupted as exc:
-        code, what = 128 + exc.signum, f"terminated (signal {exc.signum})"
-    finally:
-        remove_pending()
-    # Only interruptions reach here.
-    with contextlib.suppress(Exception):
-        print(f"{command}: {what}; unfinished outputs removed", file=sys.stderr, flush=True)
-    if argv is None:
-        with contextlib.suppress(Exception):
-            sys.stdout.flush()
-        os._exit(code)
-    return code
+    """Run the command line; return its exit status (0 success, 2 user error; SIGINT
+    and SIGTERM end the process with 130 and 143)."""
+    words = sys.argv[1:] if argv is None else list(argv)
+    with _signals():
+        first = words[0] if words and not str(words[0]).startswith("-") else None
+        _RUNNING[0] = "jointlimit" + (f" {first}" if first else "")
+        try:
+            args = build_parser().parse_args(argv)
+        except SystemExit as exc:  # --help, --version, or a usage error (printed)
+            return exc.code if isinstance(exc.code, int) else 2
+        _RUNNING[0] = f"jointlimit {args.command}"
+        try:
+            return args.func(args)
+        except (Error, OSError) as exc:
+            if isinstance(exc, OSError) and not _user_path_error(exc):
+                raise
+            print(f"{_RUNNING[0]}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            return 2
+        except KeyboardInterrupt:  # where the handler could not be installed
+            remove_pending()
+            print(f"{_RUNNING[0]}: interrupted (SIGINT)", file=sys.stderr)
+            return 130
 
 
 if __name__ == "__main__":

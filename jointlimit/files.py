@@ -21,9 +21,10 @@ Reading
 
 Writing
     :func:`atomic_output` writes a temporary file beside the target and renames it over
-    the target when the block ends without an exception; on any exception, including the
-    ``KeyboardInterrupt`` or :class:`Interrupted` the command line raises on SIGINT and
-    SIGTERM, the temporary file is removed and the target is left as it was. It refuses
+    the target when the block ends without an exception; on any exception (including
+    ``KeyboardInterrupt``) the temporary file is removed and the target is left as it
+    was, and :func:`remove_pending` removes every unfinished one (the command line's
+    SIGINT/SIGTERM handler calls it before exiting). It refuses
     an empty path, a target that exists but is not a regular file (folder, FIFO, device,
     socket), a read-only target, a parent that is not a folder, and (with ``suffixes``) a
     name whose suffix does not match the format. A symbolic link to a regular file is
@@ -33,7 +34,8 @@ Writing
 
     Inside :func:`output_set`, every :func:`atomic_output` of the block is committed
     together when the block ends: all files are first written to temporary files, then
-    all renamed; an exception before the renames leaves every old file untouched.
+    all renamed, with SIGINT and SIGTERM held back during the renames; an exception
+    before the renames leaves every old file untouched.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ import math
 import os
 import re
 import secrets
+import signal
 import stat
 import zipfile
 from collections.abc import Callable, Iterator, Sequence
@@ -58,7 +61,6 @@ from .errors import Error
 
 __all__ = [
     "OutputError",
-    "Interrupted",
     "atomic_output",
     "output_set",
     "remove_pending",
@@ -99,15 +101,6 @@ ErrorFactory = Callable[[str], Exception]
 
 class OutputError(Error, ValueError):
     """An output path that cannot be written as asked (the message names it)."""
-
-
-class Interrupted(BaseException):  # noqa: N818 - like KeyboardInterrupt
-    """Raised by the command line's SIGTERM handler so that ``finally`` blocks and the
-    writer's clean-up run; ``signum`` is the signal received."""
-
-    def __init__(self, signum: int):
-        super().__init__(signum)
-        self.signum = signum
 
 
 # ------------------------------------------------------------------------------ writing
@@ -269,10 +262,11 @@ class _OutputSet:
     def commit(self) -> None:
         done: list[Path] = []
         try:
-            for target, tmp in self.items.items():
-                os.replace(tmp, target)
-                _PENDING.discard(tmp)
-                done.append(target)
+            with _signals_held():  # a SIGINT/SIGTERM waits until every file is renamed
+                for target, tmp in self.items.items():
+                    os.replace(tmp, target)
+                    _PENDING.discard(tmp)
+                    done.append(target)
         except OSError as exc:
             self.discard()
             raise OutputError(
@@ -301,6 +295,21 @@ def output_set() -> Iterator[None]:
     finally:
         _GROUP.reset(token)
     group.commit()
+
+
+@contextlib.contextmanager
+def _signals_held() -> Iterator[None]:
+    """Hold SIGINT and SIGTERM back (they are delivered when the block ends)."""
+    held = {signal.SIGINT, signal.SIGTERM}
+    try:
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    except (AttributeError, OSError, ValueError):  # no POSIX signal masks here
+        yield
+        return
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 def remove_pending() -> int:

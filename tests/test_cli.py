@@ -1,8 +1,12 @@
 """Every command end to end on small settings, and user errors without tracebacks."""
 
 import json
+import os
+import signal
 import subprocess
 import sys
+import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -202,3 +206,85 @@ def test_console_entry_point_runs_as_a_module(small_map):
         check=False,
     )
     assert proc.returncode == 2 and "Traceback" not in proc.stderr
+
+
+# ------------------------------------------------------------------ signals (subprocess)
+def _handlers_installed(pid: int) -> bool:
+    """True once the command's own handlers are in place: SIGTERM is caught (bit 15 of
+    SigCgt), which plain Python start-up does not do."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            for line in f:
+                if line.startswith("SigCgt:"):
+                    return bool(int(line.split()[1], 16) >> (signal.SIGTERM - 1) & 1)
+    except OSError:
+        pass
+    return False
+
+
+def _interrupted_train(folder, delay: float, signum: int) -> dict:
+    out = folder / "m.npz"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "jointlimit", "train", *SMALL, "-o", str(out)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    t0 = time.monotonic()
+    while proc.poll() is None and not _handlers_installed(proc.pid):
+        if time.monotonic() - t0 > 120:
+            break
+        time.sleep(0.005)
+    sent = False
+    try:
+        proc.wait(timeout=delay)
+    except subprocess.TimeoutExpired:
+        proc.send_signal(signum)
+        sent = True
+    _, err = proc.communicate(timeout=180)
+    return {
+        "sent": sent,
+        "code": proc.returncode,
+        "err": err,
+        "tmp": [p.name for p in folder.iterdir() if p.name.endswith(".tmp")],
+        "out": out,
+    }
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs Linux /proc")
+def test_random_sigints_during_train_exit_130_cleanly(tmp_path):
+    """SIGINT at seeded random times (start-up, JAX compiling, training, saving): exit
+    130, one line on stderr, no traceback, no temporary file, no half-written map."""
+    import concurrent.futures
+
+    n = int(os.environ.get("JOINTLIMIT_SIGINT_RUNS", "20"))
+    rng = np.random.default_rng(2026)
+    delays = rng.uniform(0.0, 6.0, n)
+    folders = [tmp_path / f"run{i}" for i in range(n)]
+    for f in folders:
+        f.mkdir()
+    with concurrent.futures.ThreadPoolExecutor(4) as ex:
+        runs = list(
+            ex.map(
+                lambda a: _interrupted_train(*a, signal.SIGINT), zip(folders, delays, strict=True)
+            )
+        )
+    interrupted = [r for r in runs if r["sent"]]
+    assert len(interrupted) >= n // 2, "most signals should land before the run ends"
+    for r in runs:
+        assert r["tmp"] == [], r
+        assert "Traceback" not in r["err"], r["err"]
+        if r["out"].exists():  # the map was renamed into place before the signal
+            load_map(r["out"])
+    for r in interrupted:
+        assert r["code"] in (130, 0), r  # 0: the run ended between the wait and the signal
+        if r["code"] == 130:
+            assert r["err"].count("\n") == 1 and "interrupted (SIGINT)" in r["err"], r["err"]
+    assert sum(r["code"] == 130 for r in interrupted) >= n // 2
+
+
+def test_sigterm_exits_143_and_removes_temporaries(tmp_path):
+    r = _interrupted_train(tmp_path, 0.5, signal.SIGTERM)
+    assert r["sent"] and r["code"] == 143, r
+    assert r["err"].strip() == "jointlimit train: interrupted (SIGTERM); unfinished outputs removed"
+    assert r["tmp"] == [] and not r["out"].exists()
