@@ -155,6 +155,28 @@ def test_a_copy_of_the_model_is_served_like_the_model(arm, engine):
 
 
 @pytest.mark.parametrize("engine", ENGINES)
+def test_a_refused_data_stays_refused_and_checked_data_are_not_kept_alive(arm, engine):
+    import gc
+    import weakref
+
+    small = mujoco.MjModel.from_xml_string(SMALL_BALL_XML)
+    limits = JointLimits(arm, SwingCone(45.0), engine=engine)
+    foreign = mujoco.MjData(small)
+    for _ in range(2):
+        with pytest.raises(JointLimitError, match="another model"):
+            limits.apply(foreign)
+    keep, drop = mujoco.MjData(arm), mujoco.MjData(arm)
+    for d in (keep, drop, keep, drop):  # alternating between two data: both corrected
+        d.qpos[:4] = _outside(limits.joints[0])
+        assert limits.apply(d) == 1
+    limits.apply(keep)
+    gone = weakref.ref(drop)
+    del drop, d
+    gc.collect()
+    assert gone() is None
+
+
+@pytest.mark.parametrize("engine", ENGINES)
 def test_data_that_is_not_an_mjdata_is_refused(arm, engine):
     limits = JointLimits(arm, SwingCone(45.0), engine=engine)
     with pytest.raises(TypeError, match="data must be a mujoco.MjData; got ndarray"):

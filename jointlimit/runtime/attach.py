@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import weakref
 from collections.abc import Iterator, Mapping, Sequence
 
 import mujoco
@@ -316,6 +317,9 @@ class JointLimits:
         # (data, qpos address, qvel address) of the last checked MjData; no data at first
         # (a sentinel, so that apply(None) is checked too)
         self._arrays = (_NO_DATA, 0, 0)
+        # every MjData checked so far (weakly: a dropped MjData leaves), for callers that
+        # alternate between several
+        self._checked: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
 
     @property
     def engine(self) -> str:
@@ -365,7 +369,9 @@ class JointLimits:
         """
         checked = self._arrays  # (read once: a thread may switch it meanwhile)
         if checked[0] is not data:
-            checked = self._admit(data)
+            known = self._checked.get(data) if type(data) is mujoco.MjData else None
+            checked = (data, *known) if known is not None else self._admit(data)
+            self._arrays = checked
         pending = self._composite.prepare(self, data) if self.composites else None
         if self._kernel_params is not None:
             moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
@@ -413,8 +419,9 @@ class JointLimits:
                     f"data.{name} is not a writable contiguous float64 array "
                     f"({a.dtype}, strides {a.strides}); it cannot be corrected in place"
                 )
-        self._arrays = checked = (data, int(qpos.ctypes.data), int(qvel.ctypes.data))
-        return checked
+        addresses = (int(qpos.ctypes.data), int(qvel.ctypes.data))
+        self._checked[data] = addresses  # (the value must not refer to data)
+        return (data, *addresses)
 
     def _raise_kernel_error(self, data: mujoco.MjData, encoded: int) -> None:
         """The JointLimitError of a kernel's failure code (the Python engine's message)."""
