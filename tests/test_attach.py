@@ -974,7 +974,9 @@ def test_apply_batch_refuses_a_limiter_that_returns_nan(arm):
     qpos[3, :4] = [0.5, 0.5, 0.5, 0.5]  # outside: the limiter answers NaN
     qvel = np.zeros((5, arm.nv))
     before = qpos.copy()
-    with pytest.raises(JointLimitError, match="simulation 3: non-finite orientation from its limiter"):
+    with pytest.raises(
+        JointLimitError, match="simulation 3: non-finite orientation from its limiter"
+    ):
         limits.apply_batch(qpos, qvel)
     np.testing.assert_array_equal(qpos, before)
     assert np.all(np.isfinite(qvel))
