@@ -36,6 +36,19 @@ After a correction the joint's angular velocity loses its component that moves t
 limiter that holds twist at zero, its twist rate about the limb. Inward and tangential
 motion is kept. Without this a held push would keep feeding velocity into the joint
 that every step's correction throws away as position error.
+
+Checks
+------
+No engine reads or writes an array it has not checked first. An ``MjData`` must belong
+to the limits' model (or to a model with the same joints at the same addresses: a copy,
+the same file compiled twice); it is checked the first time :meth:`JointLimits.apply`
+sees it (the Python dispatcher calls ``apply``), and another model's data raises
+:class:`JointLimitError` naming both models' sizes. :meth:`JointLimits.apply_batch`
+takes writable float64 NumPy arrays with contiguous rows only, so that the correction
+always lands in the caller's arrays. The compiled callback writes only for a
+registered model whose ``nq``/``nv`` match (:mod:`jointlimit.runtime.ccallback`). A
+failed check of a state is one of the codes of :mod:`jointlimit.runtime.status`, and
+every path words it with :func:`jointlimit.runtime.status.message`.
 """
 
 from __future__ import annotations
