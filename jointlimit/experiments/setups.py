@@ -2,7 +2,9 @@
 
 Names (:data:`LIMITERS`): ``none``; ``mujoco`` (the same model with MuJoCo's own
 ball-joint limit, ``limited="true" range="0 h"``); ``cone`` (the exact analytic swing
-cone); ``som_discrete``, ``som_average``, ``som_weighted``, ``som_geometric`` (a saved
+cone); ``swingtwist`` (the analytic swing-twist limit,
+:class:`~jointlimit.geometry.swingtwist.SwingTwistLimit`: by default the cone's
+half-angle about both swing axes and the whole twist range); ``som_discrete``, ``som_average``, ``som_weighted``, ``som_geometric`` (a saved
 map answering with that method and 2 runner-up nodes, in ``bisect`` mode).
 
 By default the analytic cone and the maps limit the *swing* and leave twist free (the
@@ -51,7 +53,7 @@ SOM_METHODS = {
     "som_weighted": "weighted",
     "som_geometric": "geometric",
 }
-LIMITERS = ("none", "mujoco", "cone", *SOM_METHODS)
+LIMITERS = ("none", "mujoco", "cone", "swingtwist", *SOM_METHODS)
 
 
 class ModelError(Error, ValueError):
@@ -163,6 +165,8 @@ def build_setup(
     variant: str = "topological",
     limb_axis=None,
     neutral=None,
+    swing_deg=None,
+    twist_range_deg=None,
 ) -> Setup:
     """Build one named setup.
 
@@ -175,6 +179,9 @@ def build_setup(
         twist: the analytic cone's twist mode (default ``"free"``).
         nodes, variant: runner-up nodes and geometric variant of the ``som_*`` limiters.
         limb_axis, neutral: joint frames (see :class:`jointlimit.runtime.attach.JointLimits`).
+        swing_deg, twist_range_deg: the ``swingtwist`` limiter's half-angles about its two
+            swing axes (default: the cone's half-angle for both) and twist range (default
+            the whole turn), degrees.
     """
     if name not in LIMITERS:
         raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
@@ -201,6 +208,18 @@ def build_setup(
     if name == "cone":
         limits = JointLimits(
             model, cone, joints=geometry.joint_names, limb_axis=limb_axis, neutral=neutral
+        )
+    elif name == "swingtwist":
+        from ..geometry.swingtwist import SwingTwistLimit
+
+        h = cone.half_angle_deg
+        st = SwingTwistLimit(
+            (h, h) if swing_deg is None else tuple(swing_deg),
+            (-180.0, 180.0) if twist_range_deg is None else tuple(twist_range_deg),
+            axis=cone.axis,
+        )
+        limits = JointLimits(
+            model, st, joints=geometry.joint_names, limb_axis=limb_axis, neutral=neutral
         )
     elif name in SOM_METHODS:
         spec_out = OutputSpec(SOM_METHODS[name], nodes, geometric=variant)
