@@ -1001,3 +1001,72 @@ def test_qpos_log_with_mismatched_addresses_is_refused(tmp_path):
     )
     with pytest.raises(PoseFileError, match="addresses"):
         load_poses(p, "a")
+
+
+def test_cli_poses_out_is_all_or_nothing(recorded, tmp_path, capsys):
+    """A failing PNG leaves the old poses.csv as it was (no file of the set replaced)."""
+    csv_path, _ = recorded
+    out = tmp_path / "report"
+    out.mkdir()
+    (out / "poses.csv").write_text("old\n")
+    (out / "directions.png").mkdir()  # a folder where a picture should go
+    assert_user_error(
+        capsys, "poses", csv_path, "--cone", "30", "--out", out, contains="directions.png"
+    )
+    assert (out / "poses.csv").read_text() == "old\n"
+    assert sorted(p.name for p in out.iterdir()) == ["directions.png", "poses.csv"]
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    assert_user_error(
+        capsys, "poses", csv_path, "--cone", "30", "--out", blocker, contains="folder"
+    )
+
+
+def test_bvh_frame_time_refused_alike_by_poses_and_train(tmp_path, capsys):
+    """One reader: `poses` and `train --from` refuse the same bad BVH with one message."""
+    text = (
+        "HIERARCHY\nROOT Hips\n{\n OFFSET 0 0 0\n CHANNELS 3 Zrotation Xrotation Yrotation\n"
+        " End Site\n {\n  OFFSET 0 1 0\n }\n}\nMOTION\nFrames: 2\nFrame Time: {ft}\n"
+        "0 0 0\n1 2 3\n"
+    )
+    for ft in ("inf", "nan", "0", "-0.01", "1e308"):
+        p = tmp_path / "bad.bvh"
+        p.write_text(text.replace("{ft}", ft))
+        with pytest.raises(PoseFileError, match="line 13: Frame Time"):
+            load_poses(p, "Hips")
+        a = assert_user_error(capsys, "poses", p, "--joint", "Hips", "--cone", "30")
+        b = assert_user_error(
+            capsys, "train", "--from", p, "--joint", "Hips", "-o", tmp_path / "m.npz"
+        )
+        assert a.split(": error: ", 1)[1] == b.split(": error: ", 1)[1]
+    assert not (tmp_path / "m.npz").exists()
+
+
+def test_qpos_log_entries_of_the_wrong_kind_are_refused(tmp_path):
+    base = dict(
+        time=np.arange(3.0),
+        qpos=np.tile([1.0, 0, 0, 0], (3, 1)),
+        joints=np.array(["a"]),
+        qposadr=np.array([0]),
+    )
+    cases = [
+        ({"joints": np.array("a")}, "'joints' must be a 1-d array"),
+        ({"meta": np.array("[1, 2]")}, "must be a JSON object"),
+        ({"meta": np.array("[" * 10_000 + "]" * 10_000)}, "nested"),
+        ({"meta": np.array(json.dumps({"limb_axis": {"a": [0, 0, 0]}}))}, "zero vector"),
+        ({"meta": np.array(json.dumps({"neutral": {"a": [1, 0]}}))}, "4 finite numbers"),
+        ({"meta": np.array(3.0)}, "'meta' must be a string"),
+        ({"qpos": np.ones(4)}, "'qpos' must be a 2-d"),
+        ({"time": np.array([0, np.inf, 1])}, "'time'"),
+        ({"qposadr": np.array([-4])}, "do not fit"),
+    ]
+    for change, message in cases:
+        p = tmp_path / "log.npz"
+        np.savez(p, **{**base, **change})
+        with pytest.raises(PoseFileError, match=message):
+            load_poses(p, "a")
+    npy = tmp_path / "log.npy"
+    with open(npy, "wb") as f:
+        np.savez(f, **base)
+    with pytest.raises(PoseFileError, match="an .npz archive, not a single .npy"):
+        load_poses(npy)
