@@ -593,11 +593,18 @@ class JointLimits:
                 and the first failure is raised when the block ends (the Python
                 dispatcher raises it from ``mj_step`` at once).
 
+        Blocks of the same limits may nest with the Python dispatcher: the limits stay
+        attached until the outermost block ends. In either mode the correction happens
+        inside ``mj_step`` before MuJoCo integrates, so ``data.qpos`` after the step is
+        the corrected state moved on by one step; call :meth:`apply` after ``mj_step``
+        where that post-step state must itself be limited.
+
         Raises:
             ValueError: ``compiled=True`` without the numba engine.
             RuntimeError: ``compiled=True`` with another control callback installed, or a
                 MuJoCo whose struct layout does not check out; another ``JointLimits``
-                already attached to the same model.
+                already attached to the same model; a nested ``compiled=True`` block of
+                the same limits.
             JointLimitError: (``compiled=True``, at the end of the block) a step's state
                 failed a check; that step was left uncorrected.
         """
@@ -613,6 +620,12 @@ class JointLimits:
             finally:
                 _DISPATCHER.remove(self)
             return
+        if self.composites:
+            raise ValueError(
+                "attached(compiled=True) does not govern composite joints yet "
+                f"({', '.join(cj.name for cj in self.composites)}): use attached() or "
+                "apply() after each step"
+            )
         if self._kernel_params is None:
             raise ValueError(
                 "attached(compiled=True) needs the numba engine (numba installed, "
