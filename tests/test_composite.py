@@ -270,3 +270,47 @@ def test_dispatcher_corrects_composites_every_step(model):
     for _ in range(300):
         mujoco.mj_step(model, free)
     assert cj.violation(free.qpos) > 5.0  # without the limits the push goes far out
+
+
+def test_compiled_engine_equals_the_python_engine(model):
+    pytest.importorskip("numba")
+    joints = [R3, L2, "knob"]
+    for cone in (SwingCone(35.0, twist="free"), SwingCone(30.0)):
+        fast = JointLimits(model, cone, joints=joints, engine="numba")
+        slow = JointLimits(model, cone, joints=joints, engine="python")
+        rng = np.random.default_rng(6)
+        datas = [_random_state(model, rng, slow.composites) for _ in range(20)]
+        qpos = np.stack([d.qpos for d in datas])
+        qvel = np.stack([d.qvel for d in datas])
+        q2, v2 = qpos.copy(), qvel.copy()
+        assert np.array_equal(fast.apply_batch(qpos, qvel), slow.apply_batch(q2, v2))
+        assert np.array_equal(qpos, q2) and np.array_equal(qvel, v2)
+        for d in datas:  # one MjData at a time
+            e = mujoco.MjData(model)
+            e.qpos[:], e.qvel[:] = d.qpos, d.qvel
+            d.qpos[:] = d.qpos + 0.3
+            e.qpos[:] = d.qpos
+            assert fast.apply(d) == slow.apply(e)
+            assert np.array_equal(d.qpos, e.qpos) and np.array_equal(d.qvel, e.qvel)
+        assert fast.corrections == slow.corrections > 0
+
+
+def test_compiled_engine_reports_non_finite_angles_and_writes_nothing(model):
+    pytest.importorskip("numba")
+    limits = JointLimits(model, SwingCone(35.0), joints=[R3, L2], engine="numba")
+    d = _random_state(model, np.random.default_rng(7), limits.composites)
+    d.qpos[limits.composites[1].qadr[0]] = np.nan
+    keep = d.qpos.copy()
+    with pytest.raises(jointlimit.JointLimitError, match="l_pitch\\+l_roll.*non-finite hinge"):
+        limits.apply(d)
+    assert np.array_equal(d.qpos, keep, equal_nan=True)
+    qpos = np.stack([keep, keep])
+    with pytest.raises(jointlimit.JointLimitError, match="simulation 0"):
+        limits.apply_batch(qpos)
+
+
+def test_compiled_callback_refuses_composite_joints(model):
+    limits = JointLimits(model, SwingCone(35.0), joints=[R3])
+    with pytest.raises(ValueError, match="composite joints"):
+        with limits.attached(compiled=True):
+            pass

@@ -51,7 +51,7 @@ import mujoco
 import numpy as np
 
 from ..errors import Error
-from ..geometry import hinges
+from ..geometry import frames, hinges
 from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
 from .attach import JointLimit, JointLimitError
@@ -256,22 +256,6 @@ class CompositeJoint:
         """Degrees ``(...)`` by which the chain's orientation is outside the limiter."""
         return self.limiter.violation(self.limit.to_map(self.orientation(qpos)))
 
-    def _bisect(self, t: np.ndarray):
-        """``(angles, orientation)``: the accepted end of a bisection on the segment
-        from the angles ``t`` (in range, not accepted) to :attr:`centre` (in range and
-        accepted; the box is convex, so the segment stays in range)."""
-        bad, good = 0.0, 1.0
-        step = self.centre - t
-        q = _valid(self, self.centre)
-        for _ in range(BISECT_STEPS):
-            mid = 0.5 * (bad + good)
-            qm = _valid(self, t + mid * step)
-            if qm is None:
-                bad = mid
-            else:
-                good, q = mid, qm
-        return t + good * step, q
-
     def correct_one(self, qpos, qvel, clip_velocity: bool, t: float):
         """The corrected ``(angles + ref, rates)`` of one simulation, or None if the
         limiter accepts the current orientation. Nothing is written."""
@@ -281,36 +265,23 @@ class CompositeJoint:
                 f"joint {self.name!r} has non-finite hinge angles {ang} at t={t:g}; "
                 "the simulation diverged before the correction"
             )
-        c = self.chain
+        c, lim = self.chain, self.limit
         t0 = np.array(ang) - self.ref
-        q = hinges._compose(c._nax, c.size, c._d, t0)
-        out = self.limit.correct_one(q)
-        if out is None:
+        new = np.empty(c.size)
+        has_centre = self.centre is not None
+        centre = self.centre if has_centre else t0
+        limb = tuple(lim.limb_axis.tolist())
+        status, q = correct_angles(
+            c._nax, c.size, c._d, c.lower, c.upper, t0, centre, has_centre, limb,
+            not lim.holds_twist, _python_limit, lim, new,
+        )  # fmt: skip
+        if status == 0:
             return None
-        new = t0.copy()
-        free = not self.limit.holds_twist
-        limb = tuple(self.limit.limb_axis.tolist())
-        for _ in range(ROUNDS):
-            if not all(math.isfinite(v) for v in out):
-                raise JointLimitError(
-                    f"joint {self.name!r}: limiter {self.limiter!r} returned a "
-                    f"non-finite orientation at t={t:g}"
-                )
-            target = out
-            for _ in range(TWIST_STEPS if free else 1):
-                row = new.copy()
-                hinges._nearest(c._nax, c.size, c._d, target, c.lower, c.upper, row, new)
-                if free:  # the twist about the limb that the hinges reach best
-                    q = hinges._compose(c._nax, c.size, c._d, new)
-                    oc = (out[0], -out[1], -out[2], -out[3])
-                    twist = quat.swing_twist_floats(quat.mul_floats(oc, q), limb)[1]
-                    target = quat.mul_floats(out, twist)
-            q = hinges._compose(c._nax, c.size, c._d, new)
-            out = self.limit.correct_one(q)
-            if out is None:
-                break
-        if out is not None and self.centre is not None:
-            new, q = self._bisect(new)
+        if status < 0:
+            raise JointLimitError(
+                f"joint {self.name!r}: limiter {self.limiter!r} returned a "
+                f"non-finite orientation at t={t:g}"
+            )
         rates = None
         if clip_velocity:
             r = np.array([float(qvel[v]) for v in self.vadr])
@@ -318,16 +289,106 @@ class CompositeJoint:
                 raise JointLimitError(
                     f"joint {self.name!r} has non-finite hinge rates {r.tolist()} at t={t:g}"
                 )
-            # the limb's angular velocity before the correction, kept across it as a
-            # ball joint's is, clipped at the corrected orientation, and the new angles'
-            # rates that give it best (damped least squares: bounded at gimbal lock)
-            jac = np.empty((3, c.size))
-            hinges._rates(c._nax, c.size, c._d, t0, jac)
-            w = self.limit.clip_velocity_one(q, tuple((jac @ r).tolist()))
-            hinges._rates(c._nax, c.size, c._d, new, jac)
-            jtj = jac.T @ jac + _DAMPING * np.eye(c.size)
-            rates = np.linalg.solve(jtj, jac.T @ np.array(w))
+            rates = np.empty(c.size)
+            ndir = tuple(lim.neutral_direction.tolist())
+            clip_rates(c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates)
         return new + self.ref, rates
+
+
+# ----------------------------------------- one group's correction, in plain floats
+# Shared by the Python path (limit = _python_limit, ctx = the JointLimit) and the
+# compiled one (jointlimit.runtime.hinge_kernels: a compiled limit and its parameters).
+def _python_limit(q, ctx):
+    """``(moved, orientation)``: the JointLimit ``ctx``'s correction of ``q``."""
+    out = ctx.correct_one(q)
+    if out is None:
+        return False, q
+    return True, out
+
+
+def _finite4(q) -> bool:
+    return (
+        math.isfinite(q[0]) and math.isfinite(q[1]) and math.isfinite(q[2]) and math.isfinite(q[3])
+    )
+
+
+def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new):
+    """Steps 1-3 of the module docstring for angles ``t0``: ``(status, orientation)``,
+    the corrected angles in ``new``. Status 0: the limiter accepts ``t0`` (``new``
+    untouched); 1: corrected; -1: the limiter returned a non-finite orientation."""
+    q = hinges._compose(nax, n, d, t0)
+    moved, out = limit(q, ctx)
+    if not moved:
+        return 0, q
+    row = np.empty(n)
+    for k in range(n):
+        new[k] = t0[k]
+    for _ in range(ROUNDS):
+        if not _finite4(out):
+            return -1, q
+        target = out
+        for _ in range(TWIST_STEPS if free else 1):
+            for k in range(n):
+                row[k] = new[k]
+            hinges._nearest(nax, n, d, target, lo, hi, row, new)
+            if free:  # the twist about the limb that the hinges reach best
+                q = hinges._compose(nax, n, d, new)
+                oc = (out[0], -out[1], -out[2], -out[3])
+                twist = quat.swing_twist_floats(quat.mul_floats(oc, q), limb)[1]
+                target = quat.mul_floats(out, twist)
+        q = hinges._compose(nax, n, d, new)
+        moved, out = limit(q, ctx)
+        if not moved:
+            return 1, q
+    if has_centre:
+        # the accepted end of a bisection from the angles reached (in range, not
+        # accepted) to the centre's (in range, accepted; the box is convex)
+        bad, good = 0.0, 1.0
+        q = hinges._compose(nax, n, d, centre)
+        for _ in range(BISECT_STEPS):
+            mid = 0.5 * (bad + good)
+            for k in range(n):
+                row[k] = new[k] + mid * (centre[k] - new[k])
+            qm = hinges._compose(nax, n, d, row)
+            moved, out = limit(qm, ctx)
+            if moved:
+                bad = mid
+            else:
+                good, q = mid, qm
+        for k in range(n):
+            new[k] = new[k] + good * (centre[k] - new[k])
+    return 1, q
+
+
+def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out):
+    """Step 4 of the module docstring: the hinge rates (into ``out``) after a
+    correction from angles ``t0`` to ``new`` (orientation ``q``)."""
+    jac = np.empty((3, n))
+    hinges._rates(nax, n, d, t0, jac)
+    w0, w1, w2 = 0.0, 0.0, 0.0
+    for k in range(n):
+        w0 += jac[0, k] * rates[k]
+        w1 += jac[1, k] * rates[k]
+        w2 += jac[2, k] * rates[k]
+    w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
+    hinges._rates(nax, n, d, new, jac)
+    # damped least squares (J^T J + damping) x = J^T w, by elimination (n <= 3)
+    a = np.empty((n, n + 1))
+    for i in range(n):
+        for k in range(n):
+            a[i, k] = jac[0, i] * jac[0, k] + jac[1, i] * jac[1, k] + jac[2, i] * jac[2, k]
+        a[i, i] += _DAMPING
+        a[i, n] = jac[0, i] * w[0] + jac[1, i] * w[1] + jac[2, i] * w[2]
+    for col in range(n):  # symmetric positive definite: no pivoting needed
+        for i in range(col + 1, n):
+            f = a[i, col] / a[col, col]
+            for k in range(col, n + 1):
+                a[i, k] -= f * a[col, k]
+    for i in range(n - 1, -1, -1):
+        acc = a[i, n]
+        for k in range(i + 1, n):
+            acc -= a[i, k] * out[k]
+        out[i] = acc / a[i, i]
 
 
 def _valid(cj: CompositeJoint, t: np.ndarray):
@@ -454,8 +515,40 @@ def bind_all(model, groups: list, *, limb_axis=None, neutral=None) -> list[Compo
     return out
 
 
-def prepare(limits, data) -> list:
+def _engine(limits):
+    """The compiled engine of ``limits``' composite joints (built on first use), or None
+    where ``limits`` runs the python engine."""
+    eng = getattr(limits, "_groups_engine", None)
+    if eng is None and limits.engine == "numba":
+        from .hinge_kernels import CompiledGroups
+
+        eng = limits._groups_engine = CompiledGroups(limits.composites, limits.clip_velocity)
+    return eng
+
+
+_COMPILED_ERRORS = {
+    1: "has non-finite hinge angles; the simulation diverged before the correction",
+    3: "got a non-finite orientation from its limiter",
+    4: "has non-finite hinge rates",
+}
+
+
+def _compiled_error(limits, eng, code: int, where: str) -> JointLimitError:
+    row, group, err = eng.decode(code)
+    what = _COMPILED_ERRORS.get(err, f"failed with error code {err}")
+    at = where.format(row=row)
+    return JointLimitError(f"joint {limits.composites[group].name!r} {what} ({at})")
+
+
+def prepare(limits, data):
     """Every group's correction of one ``MjData``, checked; nothing written."""
+    eng = _engine(limits)
+    if eng is not None:
+        qpos, qvel = data.qpos.reshape(1, -1), data.qvel.reshape(1, -1)
+        code = eng.correct(qpos, qvel, limits.clip_velocity)
+        if code:
+            raise _compiled_error(limits, eng, code, f"t={data.time:g}; nothing was written")
+        return (eng, qpos, qvel)
     writes = []
     for cj in limits.composites:
         out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, data.time)
@@ -464,8 +557,12 @@ def prepare(limits, data) -> list:
     return writes
 
 
-def commit(writes: list, data) -> int:
+def commit(writes, data) -> int:
     """Write :func:`prepare`'s corrections; return how many groups moved."""
+    if isinstance(writes, tuple):  # the compiled engine's
+        eng, qpos, qvel = writes
+        eng.write(qpos, qvel)
+        return int(eng.moved.sum())
     for cj, angles, rates in writes:
         data.qpos[cj.qadr] = angles
         if rates is not None:
@@ -473,8 +570,16 @@ def commit(writes: list, data) -> int:
     return len(writes)
 
 
-def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple[np.ndarray, list]:
+def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple:
     """:func:`prepare` for each simulation row: ``(moved (nsim, ngroups), writes)``."""
+    eng = _engine(limits)
+    if eng is not None:
+        clip = limits.clip_velocity and qvel is not None
+        v = qvel if qvel is not None else np.zeros((len(qpos), limits.model.nv))
+        code = eng.correct(qpos, v, clip)
+        if code:
+            raise _compiled_error(limits, eng, code, "simulation {row}; nothing was written")
+        return eng.moved.astype(bool), (eng, v)
     moved = np.zeros((len(qpos), len(limits.composites)), dtype=bool)
     writes = []
     clip = limits.clip_velocity and qvel is not None
@@ -497,9 +602,13 @@ def commit_batch(limits, pending, moved_balls: np.ndarray, qpos, qvel) -> np.nda
     if pending is None:
         return moved_balls
     moved, writes = pending
-    for s, cj, angles, rates in writes:
-        qpos[s, cj.qadr] = angles
-        if rates is not None:
-            qvel[s, cj.vadr] = rates
-    limits.corrections += len(writes)
+    if isinstance(writes, tuple):  # the compiled engine's
+        eng, v = writes
+        eng.write(qpos, v)
+    else:
+        for s, cj, angles, rates in writes:
+            qpos[s, cj.qadr] = angles
+            if rates is not None:
+                qvel[s, cj.vadr] = rates
+    limits.corrections += int(moved.sum())
     return np.concatenate([moved_balls, moved], axis=1)

@@ -1,0 +1,260 @@
+"""Compiled (numba) corrections of composite joints (:mod:`jointlimit.runtime.composite`).
+
+:func:`correct_groups` does for every composite joint of every simulation row what
+:meth:`CompositeJoint.correct_one` does, through the same plain-float functions
+(:func:`composite.correct_angles`, :func:`composite.clip_rates`, the hinge geometry of
+:mod:`jointlimit.geometry.hinges`), compiled as they are: only the limiter call differs
+(:func:`_limit`: the ball-joint kernels' cone and map corrections on the group's frame,
+with parameters from :func:`jointlimit.runtime.kernels.pack`), checking and correcting
+without writing; :func:`write_groups` writes once everything (ball joints included)
+passed. The results equal the Python path's bit for bit (tests compare them).
+
+Numba cannot cache these kernels on disk (the limiter is passed to the shared
+correction as a compiled function, which it keeps as a dynamic global), so each process
+compiles them on first use (about 10 s).
+
+Parameters (:func:`pack`): ``cf`` (float64) a block of :data:`CF` per group (first-frame
+axes, ``D``, ranges, reference angles, centre, limb axis, neutral direction); ``ci``
+(int64) a header ``[ngroups, clip_velocity]`` and a block of :data:`CI` per group.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+from numba.extending import register_jitable
+
+from ..geometry import frames, hinges
+from . import composite, kernels
+from .kernels import F_A, F_AXIS, F_P, HEADER, I_FREE, I_IDENT, I_KIND, KIND_CONE, NF, NI
+
+__all__ = [
+    "CF",
+    "CI",
+    "CompiledGroups",
+    "ERR_NONFINITE_ANGLES",
+    "correct_groups",
+    "new_hints",
+    "pack",
+    "write_groups",
+]
+
+# the plain-float formulas, compiled as they are where a kernel calls them
+for _fn in (
+    hinges._wrap,
+    hinges._rep,
+    hinges._factor,
+    hinges._product,
+    hinges._inner,
+    hinges._set_half,
+    hinges._compose,
+    hinges._pair_matrix,
+    hinges._slot_coefficients,
+    hinges._best1,
+    hinges._best2,
+    hinges._solve_pair,
+    hinges._distance2,
+    hinges._nearest,
+    hinges._rates,
+    composite._finite4,
+    composite.correct_angles,
+    composite.clip_rates,
+):
+    register_jitable(_fn)
+
+# cf block: first-frame axes (3 x 3), D, lower, upper, reference, centre, limb, ndir
+C_NAX, C_D, C_LO, C_HI, C_REF, C_CENTRE, C_LIMB, C_NDIR = 0, 9, 13, 16, 19, 22, 25, 28
+CF = 31
+# ci block: hinges, qpos addresses, dof addresses, has centre, twist free, holds twist
+C_N, C_QADR, C_VADR, C_HAS_CENTRE, C_FREE, C_HOLDS = 0, 1, 4, 7, 8, 9
+CI = 10
+CI_HEADER = 2
+# error codes (encoded as 1 + 8 * (row * ngroups + group) + code)
+ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
+
+
+def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
+    """``(cf, ci, fpar, ipar, wts, nbs)`` for :func:`correct_groups`."""
+    ng = len(composites)
+    cf = np.zeros(ng * CF)
+    ci = np.zeros(CI_HEADER + ng * CI, dtype=np.int64)
+    ci[0], ci[1] = ng, int(bool(clip_velocity))
+    for g, cj in enumerate(composites):
+        c, lim, b, ib = cj.chain, cj.limit, g * CF, CI_HEADER + g * CI
+        n = c.size
+        cf[b + C_NAX : b + C_NAX + 3 * n] = c._nax.ravel()
+        cf[b + C_D : b + C_D + 4] = c._d
+        cf[b + C_LO : b + C_LO + n] = c.lower
+        cf[b + C_HI : b + C_HI + n] = c.upper
+        cf[b + C_REF : b + C_REF + n] = cj.ref
+        if cj.centre is not None:
+            cf[b + C_CENTRE : b + C_CENTRE + n] = cj.centre
+        cf[b + C_LIMB : b + C_LIMB + 3] = lim.limb_axis
+        cf[b + C_NDIR : b + C_NDIR + 3] = lim.neutral_direction
+        ci[ib + C_N] = n
+        ci[ib + C_QADR : ib + C_QADR + n] = cj.qadr
+        ci[ib + C_VADR : ib + C_VADR + n] = cj.vadr
+        ci[ib + C_HAS_CENTRE] = int(cj.centre is not None)
+        ci[ib + C_FREE] = int(not lim.holds_twist)
+        ci[ib + C_HOLDS] = int(lim.holds_twist)
+    zeros = [0] * ng
+    fpar, ipar, wts, nbs = kernels.pack([cj.limit for cj in composites], zeros, zeros, False)
+    return cf, ci, fpar, ipar, wts, nbs
+
+
+def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
+    """Map-node hints ``(nsim, ngroups)``, unset (-1)."""
+    return np.full((nsim, int(ci[0])), -1, dtype=np.int64)
+
+
+@numba.njit(cache=True)
+def _limit(q, ctx):
+    """JointLimit.correct_one for group ``j`` with the ball-joint kernels' limiters:
+    ``(moved, orientation)``."""
+    fpar, ipar, wts, nbs, j, hints = ctx
+    ib, fb = HEADER + j * NI, j * NF
+    ident = ipar[ib + I_IDENT]
+    p = (fpar[fb + F_P], fpar[fb + F_P + 1], fpar[fb + F_P + 2], fpar[fb + F_P + 3])
+    a = (fpar[fb + F_A], fpar[fb + F_A + 1], fpar[fb + F_A + 2], fpar[fb + F_A + 3])
+    if ident:
+        mw, mx, my, mz = q
+    else:
+        mw, mx, my, mz = frames.to_map_floats(p, a, q)
+    if ipar[ib + I_KIND] == KIND_CONE:
+        changed, ow, ox, oy, oz = kernels._cone_project(
+            mw,
+            mx,
+            my,
+            mz,
+            fpar[fb + F_AXIS],
+            fpar[fb + F_AXIS + 1],
+            fpar[fb + F_AXIS + 2],
+            ipar[ib + I_FREE],
+            fpar[fb + kernels.F_HALF],
+            fpar[fb + kernels.F_COS],
+            fpar[fb + kernels.F_SIN],
+            fpar[fb + kernels.F_TOL],
+        )
+    else:
+        changed, ow, ox, oy, oz, hint = kernels._som_limit(
+            mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hints[j]
+        )
+        hints[j] = hint
+    if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
+        return False, q
+    o = (ow, ox, oy, oz)
+    if not ident:
+        o = frames.from_map_floats(p, a, o)
+    if o[0] * q[0] + o[1] * q[1] + o[2] * q[2] + o[3] * q[3] < 0.0:
+        o = (-o[0], -o[1], -o[2], -o[3])
+    return True, o
+
+
+@numba.njit(cache=False)  # not cacheable: see the module docstring
+def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
+    """Check and correct every group of every row of ``qpos (nsim, nq)`` / ``qvel
+    (nsim, nv)`` without writing: ``moved (nsim, ngroups)`` (int64) says which moved,
+    ``out_q`` / ``out_v (nsim, ngroups, 3)`` hold their new angles and rates. Returns 0,
+    or an encoded error."""
+    nsim, ng, clip = qpos.shape[0], ci[0], ci[1]
+    t0 = np.empty(3)
+    new = np.empty(3)
+    rates = np.empty(3)
+    for s in range(nsim):
+        for g in range(ng):
+            b, ib = g * CF, CI_HEADER + g * CI
+            n = ci[ib + C_N]
+            moved[s, g] = 0
+            for k in range(n):
+                t0[k] = qpos[s, ci[ib + C_QADR + k]] - cf[b + C_REF + k]
+                if not math.isfinite(t0[k]):
+                    return 1 + 8 * (s * ng + g) + ERR_NONFINITE_ANGLES
+            nax = cf[b + C_NAX : b + C_NAX + 9].reshape((3, 3))
+            d = (cf[b + C_D], cf[b + C_D + 1], cf[b + C_D + 2], cf[b + C_D + 3])
+            lo = cf[b + C_LO : b + C_LO + n]
+            hi = cf[b + C_HI : b + C_HI + n]
+            centre = cf[b + C_CENTRE : b + C_CENTRE + n]
+            limb = (cf[b + C_LIMB], cf[b + C_LIMB + 1], cf[b + C_LIMB + 2])
+            ctx = (fpar, ipar, wts, nbs, g, hints[s])
+            status, q = composite.correct_angles(
+                nax,
+                n,
+                d,
+                lo,
+                hi,
+                t0,
+                centre,
+                ci[ib + C_HAS_CENTRE] != 0,
+                limb,
+                ci[ib + C_FREE] != 0,
+                _limit,
+                ctx,
+                new,
+            )
+            if status == 0:
+                continue
+            if status < 0:
+                return 1 + 8 * (s * ng + g) + ERR_NONFINITE_OUT
+            for k in range(n):
+                out_q[s, g, k] = new[k] + cf[b + C_REF + k]
+            if clip:
+                for k in range(n):
+                    rates[k] = qvel[s, ci[ib + C_VADR + k]]
+                    if not math.isfinite(rates[k]):
+                        return 1 + 8 * (s * ng + g) + ERR_NONFINITE_RATES
+                ndir = (cf[b + C_NDIR], cf[b + C_NDIR + 1], cf[b + C_NDIR + 2])
+                composite.clip_rates(
+                    nax, n, d, t0, new, q, rates, limb, ndir, ci[ib + C_HOLDS] != 0, out_v[s, g]
+                )
+            moved[s, g] = 1
+    return 0
+
+
+@numba.njit(cache=True)
+def write_groups(qpos, qvel, ci, moved, out_q, out_v):
+    """Write what :func:`correct_groups` left in ``out_q`` / ``out_v``."""
+    ng, clip = ci[0], ci[1]
+    for s in range(qpos.shape[0]):
+        for g in range(ng):
+            if moved[s, g]:
+                ib = CI_HEADER + g * CI
+                for k in range(ci[ib + C_N]):
+                    qpos[s, ci[ib + C_QADR + k]] = out_q[s, g, k]
+                    if clip:
+                        qvel[s, ci[ib + C_VADR + k]] = out_v[s, g, k]
+
+
+class CompiledGroups:
+    """The compiled engine of one JointLimits' composite joints: parameters, per-row
+    map-node hints and output buffers."""
+
+    def __init__(self, composites, clip_velocity: bool):
+        self.composites = list(composites)
+        self.params = pack(self.composites, clip_velocity)
+        self._rows = 0
+
+    def _buffers(self, nsim: int):
+        if self._rows != nsim:
+            ng = len(self.composites)
+            self.hints = new_hints(self.params[1], nsim)
+            self.moved = np.zeros((nsim, ng), dtype=np.int64)
+            self.out_q = np.zeros((nsim, ng, 3))
+            self.out_v = np.zeros((nsim, ng, 3))
+            self._rows = nsim
+        return self.hints, self.moved, self.out_q, self.out_v
+
+    def correct(self, qpos2, qvel2, clip: bool) -> int:
+        """:func:`correct_groups` on ``(nsim, nq)`` / ``(nsim, nv)`` rows; the error code."""
+        self.params[1][1] = int(clip)
+        return correct_groups(qpos2, qvel2, *self.params, *self._buffers(len(qpos2)))
+
+    def write(self, qpos2, qvel2) -> None:
+        write_groups(qpos2, qvel2, self.params[1], self.moved, self.out_q, self.out_v)
+
+    def decode(self, code: int) -> tuple[int, int, int]:
+        """``(row, group, error)`` of :meth:`correct`'s code."""
+        rest, err = divmod(code - 1, 8)
+        row, group = divmod(rest, len(self.composites))
+        return row, group, err
