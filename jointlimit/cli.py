@@ -295,11 +295,102 @@ def _train_recorded(args, fields: dict) -> int:
 
 
 # ----------------------------------------------------------------------------- poses
+def _degree_pair(what: str, lo: float, hi: float):
+    """Two finite comma-separated degrees within ``[lo, hi]``."""
+
+    def parse(s: str) -> tuple[float, float]:
+        try:
+            v = [float(x) for x in s.split(",")]
+        except ValueError:
+            raise argparse.ArgumentTypeError(
+                f"{s!r}: {what} must be two comma-separated numbers (degrees)"
+            ) from None
+        if len(v) != 2 or not all(math.isfinite(x) and lo <= x <= hi for x in v):
+            raise argparse.ArgumentTypeError(
+                f"{s!r}: {what} must be two comma-separated degrees in [{lo:g}, {hi:g}]"
+            )
+        return v[0], v[1]
+
+    return parse
+
+
+def _add_swingtwist_options(p, *, fit: bool) -> None:
+    p.add_argument(
+        "--swing",
+        type=_degree_pair("--swing", 0.0, 180.0),
+        default=None,
+        metavar="DEG,DEG",
+        help="swingtwist: half-angles about the two swing axes (default: the cone's)",
+    )
+    p.add_argument(
+        "--twist-range",
+        type=_degree_pair("--twist-range", -180.0, 180.0),
+        default=None,
+        metavar="LO,HI",
+        help="swingtwist: twist range about the limb, degrees (default: -180,180); "
+        "write a negative LO as --twist-range=-30,45",
+    )
+    if fit:
+        p.add_argument(
+            "--fit",
+            action="store_true",
+            help="swingtwist: fit the smallest limit holding 99%% of the file's poses",
+        )
+
+
+def _check_swingtwist_options(args, *, fit_allowed: bool) -> None:
+    """The swing-twist options only with ``--limiter swingtwist``, and sound."""
+    limiter = getattr(args, "limiter", None)
+    is_st = limiter == "swingtwist"
+    given = [f for f, v in (("--swing", args.swing), ("--twist-range", args.twist_range)) if v]
+    if fit_allowed and getattr(args, "fit", False):
+        given.append("--fit")
+    if given and not is_st:
+        raise UserError(f"{', '.join(given)}: only with --limiter swingtwist")
+    if fit_allowed and limiter is not None and not is_st:
+        raise UserError(f"poses --limiter takes swingtwist only; got {limiter!r}")
+    if args.swing is not None and not all(v > 0.0 for v in args.swing):
+        raise UserError(f"--swing half-angles must be in (0, 180]; got {args.swing}")
+    if args.twist_range is not None and args.twist_range[0] > args.twist_range[1]:
+        raise UserError(f"--twist-range must have LO <= HI; got {args.twist_range}")
+    if getattr(args, "fit", False) and (args.swing or args.twist_range):
+        raise UserError(
+            "--fit chooses the swing and twist range itself; drop --swing/--twist-range"
+        )
+
+
+def _swingtwist_name(lim) -> str:
+    a, b = lim.swing_deg
+    lo, hi = lim.twist_deg
+    return f"swing-twist limit {a:.3g}°x{b:.3g}°, twist [{lo:.3g}°, {hi:.3g}°]"
+
+
+def _pose_swingtwist(args, poses):
+    """The swing-twist limiter of ``poses --limiter swingtwist`` (fitted with ``--fit``),
+    about the poses' limb axis."""
+    from .geometry import quaternion as quat
+    from .geometry.swingtwist import SwingTwistLimit, fit_swingtwist
+
+    axis = args.limb_axis if args.limb_axis is not None else poses.limb_axis
+    axis = (0.0, 0.0, 1.0) if axis is None else tuple(float(v) for v in axis)
+    if args.fit:
+        neutral = args.neutral if args.neutral is not None else poses.neutral
+        q = poses.quats
+        if neutral is not None:  # into the limiter's frame: q' = neutral* q
+            q = quat.multiply(quat.conjugate(quat.normalize(neutral)), q)
+        return fit_swingtwist(q, coverage=0.99, axis=axis)
+    swing = args.swing if args.swing is not None else (45.0, 45.0)
+    twist = args.twist_range if args.twist_range is not None else (-180.0, 180.0)
+    return SwingTwistLimit(swing, twist, axis=axis)
+
+
 def cmd_poses(args) -> int:
     from .poses.assess import assess
 
-    if (args.map is None) == (args.cone is None):
-        raise UserError("give exactly one of --map MAP.npz or --cone DEG")
+    chosen = [args.map is not None, args.cone is not None, args.limiter is not None]
+    if sum(chosen) != 1:
+        raise UserError("give exactly one of --map MAP.npz, --cone DEG or --limiter swingtwist")
+    _check_swingtwist_options(args, fit_allowed=True)
     if args.out is not None:
         for name in _POSE_OUTPUTS:
             check_output(args.out / name)
@@ -314,6 +405,9 @@ def cmd_poses(args) -> int:
             twist=twist,
         )
         name = f"map {Path(args.map).name}"
+    elif args.limiter is not None:
+        limiter = _pose_swingtwist(args, poses)
+        name = _swingtwist_name(limiter)
     else:
         limiter = SwingCone(args.cone, twist=args.twist)
         name = f"{args.cone:g}° cone"
@@ -556,7 +650,9 @@ def cmd_compare(args) -> int:
     scenarios = (
         _names(args.scenarios, SCENARIOS, "scenario") if args.scenarios else list(DEFAULT_SCENARIOS)
     )
-    limiters = _names(args.limiters, LIMITERS, "limiter")
+    # swingtwist is asked for by name: by default it is the cone again
+    default = [n for n in LIMITERS if n != "swingtwist"]
+    limiters = _names(args.limiters, LIMITERS, "limiter") if args.limiters else default
     res = _run_comparison(args, scenarios=scenarios, limiters=limiters)
     print(res["table"])
     print(
@@ -600,7 +696,7 @@ def cmd_reproduce(args) -> int:
 
 
 #: ``simulate --limiter`` names that are not map files.
-SIMULATE_LIMITERS = ("none", "mujoco", "cone")
+SIMULATE_LIMITERS = ("none", "mujoco", "cone", "swingtwist")
 
 
 def cmd_simulate(args) -> int:
@@ -617,6 +713,7 @@ def cmd_simulate(args) -> int:
     if args.render is not None:
         check_output(args.render, (".png",))
     model = Path(args.model) if args.model else arm_model_path()
+    _check_swingtwist_options(args, fit_allowed=False)
     som = None
     name = args.limiter
     if name not in SIMULATE_LIMITERS:
@@ -632,6 +729,8 @@ def cmd_simulate(args) -> int:
         variant=args.variant,
         limb_axis=args.limb_axis,
         neutral=args.neutral,
+        swing_deg=args.swing,
+        twist_range_deg=args.twist_range,
     )
     r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
     res = {
@@ -859,6 +958,13 @@ def _add_poses(sub) -> None:
     p.add_argument("file", type=_path, metavar="FILE", help=".bvh, .csv, .npy or qpos log")
     p.add_argument("--map", default=None, metavar="MAP.npz", help="a map limiter")
     _opt(p, "--cone", default=None, metavar="DEG", help="the analytic cone of this half-angle")
+    p.add_argument(
+        "--limiter",
+        default=None,
+        metavar="swingtwist",
+        help="the analytic swing-twist limit (with --swing, --twist-range or --fit)",
+    )
+    _add_swingtwist_options(p, fit=True)
     p.add_argument("--joint", default=None)
     p.add_argument(
         "--twist",
@@ -936,7 +1042,11 @@ def _add_compare(sub) -> None:
         "JSON, Markdown and PNG files.",
     )
     p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
-    p.add_argument("--limiters", default=None, help="comma-separated (default: all)")
+    p.add_argument(
+        "--limiters",
+        default=None,
+        help="comma-separated (default: all but swingtwist, which is the cone by default)",
+    )
     p.set_defaults(func=cmd_compare)
 
 
@@ -964,6 +1074,7 @@ def _add_simulate(sub) -> None:
         metavar="DEG",
         help="cone half-angle (default: the map's, 45)",
     )
+    _add_swingtwist_options(p, fit=False)
     p.add_argument("--scenario", default="random_swings")
     _opt(p, "--steps", default=2000)
     _opt(p, "--seed", default=0)
@@ -1017,6 +1128,76 @@ def _add_reproduce(sub) -> None:
 
 
 #: The subcommands, in the order ``--help`` lists them: each adds its parser.
+def cmd_ranges(args) -> int:
+    """The reference ranges: map, circular cone and swing-twist limit side by side."""
+    from .experiments import ranges
+
+    if args.make_shoulder_maps is not None:
+        with output_set():
+            paths = ranges.make_shoulder_maps(
+                args.make_shoulder_maps, samples=args.samples, seed=args.seed
+            )
+        print(f"wrote {', '.join(str(p) for p in paths)}")
+        return 0
+    check_output(args.out / "ranges.json")
+    t0 = time.perf_counter()
+    rows, fitted = ranges.compare_ranges(
+        samples=args.samples,
+        seed=args.seed,
+        progress=None if args.json else (lambda n, s: print(f"  {n}: {s:.1f} s", flush=True)),
+    )
+    meta = {
+        "command": "jointlimit ranges",
+        "samples": args.samples,
+        "seed": args.seed,
+        "seconds": time.perf_counter() - t0,
+        "ranges": {r.name: r.description for r in ranges.reference_ranges()},
+        "fits": ranges.fit_summary(fitted),
+    }
+    with output_set():
+        files = ranges.write_ranges(args.out, rows, fitted, meta, plots=not args.no_plots)
+    if args.json:
+        print(json.dumps(json_ready(rows), indent=2, allow_nan=False))
+    else:
+        print(ranges.markdown_table(rows))
+        print(
+            f"{len(rows)} rows in {meta['seconds']:.1f} s; wrote {len(files)} files to {args.out}"
+        )
+    return 0
+
+
+def _add_ranges(sub) -> None:
+    p = sub.add_parser(
+        "ranges",
+        parents=[_out_dir("out/ranges")],
+        help="irregular reference ranges: a learned map against the fitted cone and "
+        "swing-twist limit",
+        description="For each reference range (a narrowing ellipse, a concave sinus, an "
+        "AAOS shoulder) train a map and fit the circular cone and the swing-twist limit "
+        "to the same valid samples, then measure them on held-out valid poses and on "
+        "poses 1-30 degrees outside; write ranges.json, ranges.md, ranges.csv and PNGs.",
+    )
+    p.add_argument(
+        "--samples",
+        type=_int_range(50, 100_000),
+        default=5000,
+        help="valid samples to train and fit on (5000)",
+    )
+    _opt(p, "--seed", default=0)
+    p.add_argument("--json", action="store_true", help="print the rows as JSON")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
+    _opt(
+        p,
+        "--make-shoulder-maps",
+        bound="path",
+        default=None,
+        metavar="DIR",
+        help="instead: train the AAOS shoulder map and write DIR/shoulder_right.npz and "
+        "its mirror image DIR/shoulder_left.npz",
+    )
+    p.set_defaults(func=cmd_ranges)
+
+
 COMMANDS = [
     _add_train,
     _add_poses,
@@ -1026,6 +1207,7 @@ COMMANDS = [
     _add_simulate,
     _add_assist,
     _add_reproduce,
+    _add_ranges,
 ]
 
 
