@@ -662,6 +662,11 @@ class JointLimits:
 
     def _raise_compiled_error(self, encoded: int, t: float) -> None:
         i, code = status.decode(encoded)
+        if code == status.ERR_MODEL_SIZE:  # about the model, not a joint
+            raise JointLimitError(
+                f"the compiled callback met a {status.PROBLEMS[code]} "
+                f"({_sizes(self.model)}) at t={t:g}; nothing was written"
+            )
         raise self._error(
             i, code, t=t, note="in the compiled callback; that step was left uncorrected"
         )
