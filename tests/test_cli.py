@@ -288,3 +288,112 @@ def test_sigterm_exits_143_and_removes_temporaries(tmp_path):
     assert r["sent"] and r["code"] == 143, r
     assert r["err"].strip() == "jointlimit train: interrupted (SIGTERM); unfinished outputs removed"
     assert r["tmp"] == [] and not r["out"].exists()
+
+
+# ------------------------------------------------------------------ bounded options
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["train", "--grid", "3000", "-o", "x.npz"],
+        ["train", "--seed", str(2**63), "-o", "x.npz"],
+        ["train", "--seed", "-1", "-o", "x.npz"],
+        ["train", "--patterns", "10000000000", "-o", "x.npz"],
+        ["train", "--epochs", "10000000000", "-o", "x.npz"],
+        ["train", "--sigma0", "1e308", "-o", "x.npz"],
+        ["train", "--from", "r.csv", "--limb-axis", "0,0,0", "-o", "x.npz"],
+        ["train", "--limb-axis", "1,2", "-o", "x.npz"],
+        ["train", "-o", ""],
+        ["evaluate", "--test-patterns", "10000000000"],
+        ["plot", "--arrows", "10000000000", "-o", "x.png"],
+        ["plot", "-o", ""],
+        ["simulate", "--steps", "10000000000"],
+        ["simulate", "--neutral", "0,0,0,0"],
+        ["simulate", "--log", ""],
+        ["compare", "--seeds", "10000000000"],
+        ["compare", "--steps", "1"],
+        ["assist", "--out", ""],
+        ["poses", "x.csv", "--cone", "1e308"],
+        ["poses", ""],
+    ],
+)
+def test_out_of_bound_options_are_one_line_errors(argv, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "error: argument" in err and "Traceback" not in err, err
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_bounds_table_is_what_the_parser_applies():
+    from jointlimit import cli
+
+    train = cli.build_parser()._subparsers._group_actions[0].choices["train"]
+    by_dest = {a.dest: a for a in train._actions}
+    for dest in ("grid", "patterns", "epochs", "seed", "sigma0", "holdout", "limb_axis"):
+        assert by_dest[dest].type is cli.BOUNDS[dest], dest
+    assert by_dest["output"].type is cli.BOUNDS["path"]
+
+
+# ------------------------------------------------------------------ outputs
+def test_plot_writes_the_format_its_suffix_names(small_map, tmp_path, capsys):
+    pdf, svg = tmp_path / "map.pdf", tmp_path / "map.svg"
+    assert main(["plot", str(small_map), "-o", str(pdf), "--arrows", "2"]) == 0
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    assert main(["plot", str(small_map), "-o", str(svg), "--arrows", "2"]) == 0
+    assert b"<svg" in svg.read_bytes()[:2000]
+    assert main(["plot", str(small_map), "-o", str(tmp_path / "map.txt")]) == 2
+    assert "must end in .png or .pdf or .svg" in capsys.readouterr().err
+    assert not (tmp_path / "map.txt").exists()
+
+
+def test_output_paths_that_cannot_be_written_are_refused_before_work(tmp_path, capsys):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    fifo = tmp_path / "fifo.npz"
+    os.mkfifo(fifo)
+    cases = [
+        (["train", *SMALL, "-o", str(blocker / "m.npz")], "not a folder"),
+        (["train", *SMALL, "-o", str(tmp_path)], "folder"),
+        (["train", *SMALL, "-o", str(fifo)], "not a regular file"),
+        (["train", *SMALL, "-o", str(tmp_path / "m.png")], "must end in .npz"),
+        (["compare", "--out", str(blocker), "--steps", "20", "--seeds", "1"], "not a folder"),
+        (["simulate", "--log", str(tmp_path / "l.npz"), "--render", str(blocker / "r.png")], ""),
+        (["reproduce", "--out", str(blocker), "--from-points", str(blocker)], "not a folder"),
+    ]
+    for argv, message in cases:
+        t0 = time.monotonic()
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+        assert time.monotonic() - t0 < 60  # refused up front, not after the work
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["fifo.npz", "file"]
+
+
+def test_a_249_character_map_name_is_written(tmp_path, capsys):
+    out = tmp_path / ("m" * 245 + ".npz")
+    assert main(["train", "--grid", "3", "--epochs", "3", "--patterns", "50", "-o", str(out)]) == 0
+    assert load_map(out).rows == 3
+    assert [p.name for p in tmp_path.iterdir()] == [out.name]
+
+
+def test_points_file_missing_columns_is_a_user_error(tmp_path, capsys):
+    p = tmp_path / "points.csv"
+    p.write_text("sweep,x,series\na,1,b\n")
+    assert main(["reproduce", "--from-points", str(p), "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err
+    assert "missing columns seed, mse, mse_raw" in err and err.count("\n") == 1
+    assert not (tmp_path / "r").exists()
+
+
+def test_an_internal_bug_is_not_reported_as_a_user_error(monkeypatch, capsys):
+    from jointlimit import cli
+
+    def broken(args):
+        raise ValueError("a bug, not the user's mistake")
+
+    monkeypatch.setattr(cli, "cmd_evaluate", broken)
+    with pytest.raises(ValueError, match="a bug"):
+        main(["evaluate"])
+    monkeypatch.setattr(cli, "cmd_evaluate", lambda args: open("/nonexistent/x.npz"))
+    assert main(["evaluate"]) == 2  # OSError on a named path: the user's
+    assert "/nonexistent/x.npz" in capsys.readouterr().err
