@@ -1144,11 +1144,15 @@ def cmd_ranges(args) -> int:
     rows, fitted = ranges.compare_ranges(
         samples=args.samples,
         seed=args.seed,
+        held_out=args.held_out,
+        outside=args.outside,
         progress=None if args.json else (lambda n, s: print(f"  {n}: {s:.1f} s", flush=True)),
     )
     meta = {
         "command": "jointlimit ranges",
         "samples": args.samples,
+        "held_out": args.held_out,
+        "outside": args.outside,
         "seed": args.seed,
         "seconds": time.perf_counter() - t0,
         "ranges": {r.name: r.description for r in ranges.reference_ranges()},
@@ -1184,6 +1188,18 @@ def _add_ranges(sub) -> None:
         help="valid samples to train and fit on (5000)",
     )
     _opt(p, "--seed", default=0)
+    p.add_argument(
+        "--held-out",
+        type=_int_range(10, 100_000),
+        default=2000,
+        help="held-out valid poses per range (2000)",
+    )
+    p.add_argument(
+        "--outside",
+        type=_int_range(10, 100_000),
+        default=2000,
+        help="poses 1-30 degrees outside per range (2000)",
+    )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     _opt(
