@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from jointlimit.geometry.cone import SwingCone
+from jointlimit.som import maps
 from jointlimit.som.fit import fit_cone_map
 from jointlimit.som.maps import MapFileError, load_map, save_map
-from jointlimit.som import maps
 from jointlimit.som.network import SOMConfig
 
 
@@ -198,3 +198,69 @@ def test_saved_file_has_ordinary_permissions(small_map, tmp_path):
     mask = os.umask(0)
     os.umask(mask)
     assert p.stat().st_mode & 0o777 == 0o666 & ~mask
+
+
+def _with_entry(src: Path, dst: Path, key: str, data: bytes, method=zipfile.ZIP_STORED) -> Path:
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", method) as zout:
+        for info in zin.infolist():
+            if info.filename != f"{key}.npy":
+                zout.writestr(info.filename, zin.read(info))
+        zout.writestr(f"{key}.npy", data)
+    return dst
+
+
+def _npy(a) -> bytes:
+    import io
+
+    buf = io.BytesIO()
+    np.save(buf, a)
+    return buf.getvalue()
+
+
+def test_nested_json_in_config_or_source_is_refused(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    for key in ("config", "source"):
+        bad = _with_entry(
+            p, tmp_path / f"{key}.npz", key, _npy(np.array("[" * 50_000 + "]" * 50_000))
+        )
+        with pytest.raises(MapFileError, match=f"entry '{key}' is nested 50000 deep"):
+            load_map(bad)
+
+
+def test_inflated_qe_history_is_refused(small_map, tmp_path):
+    """A small file whose qe_history inflates to 400 MB: refused before it is read."""
+    import io
+
+    p = save_map(small_map, tmp_path / "m.npz")
+
+    buf = io.BytesIO()
+    np.lib.format.write_array_header_1_0(
+        buf, {"descr": "<f8", "fortran_order": False, "shape": (50_000_000,)}
+    )
+    bomb = tmp_path / "bomb.npz"
+    with zipfile.ZipFile(p) as zin, zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            if info.filename != "qe_history.npy":
+                zout.writestr(info.filename, zin.read(info))
+        with zout.open("qe_history.npy", "w") as f:
+            f.write(buf.getvalue())
+            for _ in range(400):
+                f.write(b"\0" * 1_000_000)
+    assert bomb.stat().st_size < 3_000_000
+    with pytest.raises(MapFileError, match="inflate"):
+        load_map(bomb)
+
+
+def test_zero_d_and_wrong_shape_entries_are_refused(small_map, tmp_path):
+    p = save_map(small_map, tmp_path / "m.npz")
+    cases = [
+        ("weights", np.array(1.0), "2-d float array"),
+        ("grid", np.array(5), "grid must be two positive integers"),
+        ("threshold", np.array([[0.1]]), "1-d float array"),
+        ("config", np.array(["{}"]), "must be a string"),
+        ("source", np.array("[1]"), "JSON object"),
+    ]
+    for key, value, message in cases:
+        bad = _with_entry(p, tmp_path / f"{key}.npz", key, _npy(value))
+        with pytest.raises(MapFileError, match=message):
+            load_map(bad)
