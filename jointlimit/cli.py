@@ -387,10 +387,10 @@ def _pose_swingtwist(args, poses):
 def cmd_poses(args) -> int:
     from .poses.assess import assess
 
+    _check_swingtwist_options(args, fit_allowed=True)
     chosen = [args.map is not None, args.cone is not None, args.limiter is not None]
     if sum(chosen) != 1:
         raise UserError("give exactly one of --map MAP.npz, --cone DEG or --limiter swingtwist")
-    _check_swingtwist_options(args, fit_allowed=True)
     if args.out is not None:
         for name in _POSE_OUTPUTS:
             check_output(args.out / name)
@@ -636,6 +636,7 @@ def _run_comparison(args, *, scenarios, limiters) -> dict:
             scenarios=scenarios,
             limiters=limiters,
             model=args.model,
+            joints=getattr(args, "joints", "all"),
             som=som,
             render=not args.no_render,
             progress=ProgressBar("simulating"),
@@ -695,6 +696,13 @@ def cmd_reproduce(args) -> int:
     return 0
 
 
+#: ``--joints``: ball joints and composite joints (hinges joined by ``+``).
+JOINTS_HELP = (
+    "joints to govern, comma-separated: ball joints, composite joints as 2-3 hinges "
+    "joined by + (right_shoulder1+right_shoulder2), 'shoulders' (each shoulder group "
+    "found by name and structure), or all (every ball joint; default)"
+)
+
 #: ``simulate --limiter`` names that are not map files.
 SIMULATE_LIMITERS = ("none", "mujoco", "cone", "swingtwist")
 
@@ -744,6 +752,11 @@ def cmd_simulate(args) -> int:
         **metrics(r),
     }
     with output_set():  # the log and the picture together, or neither
+        if args.log and setup.composites:
+            raise UserError(
+                "--log records ball joints; composite joints "
+                f"({', '.join(cj.name for cj in setup.composites)}) are not logged yet"
+            )
         if args.log:
             from .poses.recordings import save_qpos_log
 
@@ -1042,6 +1055,7 @@ def _add_compare(sub) -> None:
         "JSON, Markdown and PNG files.",
     )
     p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
+    p.add_argument("--joints", default="all", help=JOINTS_HELP)
     p.add_argument(
         "--limiters",
         default=None,
@@ -1065,7 +1079,7 @@ def _add_simulate(sub) -> None:
     p.add_argument(
         "--model", default=None, metavar="FILE.xml", help="MJCF model (default: the shipped arm)"
     )
-    p.add_argument("--joints", default="all", help="ball joints to govern: a,b or all")
+    p.add_argument("--joints", default="all", help=JOINTS_HELP)
     p.add_argument("--limiter", default="cone", metavar="|".join((*SIMULATE_LIMITERS, "MAP.npz")))
     _opt(
         p,
@@ -1265,7 +1279,8 @@ def _signals():
     old = {}
     try:
         for s in (signal.SIGINT, signal.SIGTERM):
-            old[s] = signal.signal(s, _exit_on_signal)
+            if signal.getsignal(s) is not signal.SIG_IGN:  # ignored (a background job): stay so
+                old[s] = signal.signal(s, _exit_on_signal)
     except ValueError:  # not the main thread: leave signals alone
         pass
     try:

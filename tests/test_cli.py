@@ -229,6 +229,8 @@ def _interrupted_train(folder, delay: float, signum: int) -> dict:
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
+        # as from a terminal: a run started in the background inherits SIGINT ignored
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     t0 = time.monotonic()
     while proc.poll() is None and not _handlers_installed(proc.pid):

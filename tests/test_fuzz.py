@@ -2,10 +2,11 @@
 
 Each case mutates a valid file (truncation, bit flips, crafted ``.npy`` headers, huge
 declared sizes, random text or JSON) and checks that reading it either succeeds or
-raises that format's own error (``MapFileError`` for maps, ``PoseFileError`` for BVH,
-CSV, NPY and qpos logs, ``PointsFileError`` for ``points.csv``): never another
-exception. A few cases go through the installed command (a subprocess) and must end
-with exit status 2 and one line on stderr.
+raises that format's own error (``MapFileError`` for maps, ``BVHFileError``,
+``CSVFileError``, ``NPYFileError`` and ``QposLogError`` for recordings, ``PointsFileError``
+for ``points.csv``; all derive from ``jointlimit.Error``): never another exception.
+A few cases go through the installed command (a subprocess) and must end with exit
+status 2 and one line on stderr.
 """
 
 from __future__ import annotations
@@ -25,8 +26,11 @@ from hypothesis import strategies as st
 
 from jointlimit.experiments.reproduce import PointsFileError, from_points
 from jointlimit.poses.recordings import (
-    PoseFileError,
+    BVHFileError,
+    CSVFileError,
+    NPYFileError,
     PoseSeries,
+    QposLogError,
     load_poses,
     save_poses_csv,
     save_qpos_log,
@@ -123,10 +127,10 @@ def _read(kind: str, path: Path):
 
 ALLOWED = {
     "map": MapFileError,
-    "npy": PoseFileError,
-    "csv": PoseFileError,
-    "bvh": PoseFileError,
-    "log": PoseFileError,
+    "npy": NPYFileError,
+    "csv": CSVFileError,
+    "bvh": BVHFileError,
+    "log": QposLogError,
     "points": PointsFileError,
 }
 SUFFIX = {"map": ".npz", "npy": ".npy", "csv": ".csv", "bvh": ".bvh", "log": ".npz"}

@@ -27,7 +27,9 @@ within it they are normalised. Every format is read through the bounded readers 
 :mod:`jointlimit.files` (headers checked before allocation, content checked against the
 suffix, no more than :data:`MAX_POSE_BYTES` of poses, JSON depth- and size-limited, CSV
 fields of at most :data:`jointlimit.files.MAX_CSV_FIELD` characters). Malformed files
-raise :class:`PoseFileError` naming the file and the line, entry or joint.
+raise the format's subclass of :class:`PoseFileError` (:class:`NPYFileError`,
+:class:`CSVFileError`, :class:`BVHFileError`, :class:`QposLogError`) naming the file and
+the line, entry or joint.
 """
 
 from __future__ import annotations
@@ -56,6 +58,10 @@ from ..geometry import quaternion as quat
 __all__ = [
     "PoseSeries",
     "PoseFileError",
+    "NPYFileError",
+    "CSVFileError",
+    "BVHFileError",
+    "QposLogError",
     "UNIT_TOLERANCE",
     "BVH_TO_MUJOCO",
     "load_poses",
@@ -119,8 +125,30 @@ class PoseSeries:
         return float(np.median(np.diff(self.times)))
 
 
+class NPYFileError(PoseFileError):
+    """An ``.npy`` pose file that cannot be read as ``(N, 4)`` quaternions."""
+
+
+class CSVFileError(PoseFileError):
+    """A pose ``.csv`` that cannot be read (header, fields, numbers, times)."""
+
+
+class BVHFileError(PoseFileError):
+    """A ``.bvh`` file that cannot be parsed (hierarchy, motion, frame time)."""
+
+
+class QposLogError(PoseFileError):
+    """A qpos log ``.npz`` (``jointlimit simulate --log``) that cannot be read."""
+
+
+_FORMAT_ERRORS = {".npy": NPYFileError, ".csv": CSVFileError, ".bvh": BVHFileError}
+_FORMAT_ERRORS[".npz"] = QposLogError
+
+
 def _err(path, msg: str) -> PoseFileError:
-    return PoseFileError(f"{path}: {msg}")
+    """The error of ``path``'s format (by suffix; BVH text without a file is BVH)."""
+    suffix = ".bvh" if str(path) == "<bvh>" else Path(str(path)).suffix.lower()
+    return _FORMAT_ERRORS.get(suffix, PoseFileError)(f"{path}: {msg}")
 
 
 def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
