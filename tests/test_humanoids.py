@@ -103,3 +103,53 @@ def test_drives_scale_with_each_joints_inertia():
         cap = min(1.0, inertia.min() / (6.0 * expected * dt))
         assert s == pytest.approx(expected * min(cap, 1.0), rel=1e-12)
         assert s < 1.0  # a lighter arm than the shipped one
+
+
+def test_cli_simulate_with_composite_joints(capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    path = str(_path("gymnasium_humanoid"))
+    pair = "right_shoulder1+right_shoulder2,left_shoulder1+left_shoulder2"
+    argv = ["simulate", "--model", path, "--steps", "200", "--json"]
+    assert main([*argv, "--joints", pair]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["joints"] == pair.split(",")
+    assert res["violation_deg_max"] <= VIOLATION_MAX_DEG
+    assert main([*argv, "--joints", "shoulders"]) == 0
+    assert json.loads(capsys.readouterr().out)["joints"] == pair.split(",")
+
+
+@pytest.mark.parametrize(
+    ("joints", "message"),
+    [
+        ("all", "no ball joints"),
+        ("right_shoulder1+left_shoulder1", "not on one chain"),
+        ("right_shoulder1+right_elbow+right_shoulder2+left_elbow", "2 or 3 hinges"),
+        ("root+right_shoulder1", "is a free joint, not a hinge"),
+    ],
+)
+def test_cli_refuses_bad_groups_in_one_line(joints, message, capsys):
+    from jointlimit.cli import main
+
+    path = str(_path("gymnasium_humanoid"))
+    assert main(["simulate", "--model", path, "--joints", joints, "--steps", "20"]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_compare_on_any_model(tmp_path, capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    argv = ["compare", "--model", str(_path("dm_control_humanoid")), "--joints", "shoulders"]
+    argv += ["--seeds", "1", "--steps", "150", "--scenarios", "random_torques"]
+    argv += ["--limiters", "none,cone", "--out", str(tmp_path), "--no-render"]
+    assert main(argv) == 0
+    meta = json.loads((tmp_path / "meta.json").read_text())
+    assert meta["joints"] == [g[0] + "+" + g[1] for g in SHOULDERS["dm_control_humanoid"]]
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    cone = [r for r in (rows if isinstance(rows, list) else rows["rows"]) if r["limiter"] == "cone"]
+    assert cone and all(r["violation_deg_max"] <= VIOLATION_MAX_DEG for r in cone)

@@ -33,11 +33,15 @@ def compare(
     scenarios: Sequence[str] = DEFAULT_SCENARIOS,
     limiters: Sequence[str] = LIMITERS,
     model=None,
+    joints="all",
     som=None,
     render: bool = True,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Run the comparison and write its files into ``out``.
+
+    ``joints`` are the governed joints of every setup (as ``build_setup`` takes them:
+    ball joints, composite joints ``"a+b"``, ``"shoulders"``, ``"all"``).
 
     Returns:
         ``{"summary": rows, "table": text, "seconds": s, "files": [...]}``.
@@ -46,7 +50,7 @@ def compare(
         raise ValueError(f"seeds must be at least 1; got {seeds}")
     model = arm_model_path() if model is None else Path(model)
     t0 = time.perf_counter()
-    setups = [build_setup(name, model, som=som) for name in limiters]
+    setups = [build_setup(name, model, som=som, joints=joints) for name in limiters]
     total = len(setups) * len(scenarios) * seeds
     done = [0]
 
