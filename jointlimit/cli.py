@@ -703,13 +703,6 @@ JOINTS_HELP = (
     "found by name and structure), or all (every ball joint; default)"
 )
 
-#: ``--joints``: ball joints and composite joints (hinges joined by ``+``).
-JOINTS_HELP = (
-    "joints to govern, comma-separated: ball joints, composite joints as 2-3 hinges "
-    "joined by + (right_shoulder1+right_shoulder2), 'shoulders' (each shoulder group "
-    "found by name and structure), or all (every ball joint; default)"
-)
-
 #: ``simulate --limiter`` names that are not map files.
 SIMULATE_LIMITERS = ("none", "mujoco", "cone", "swingtwist")
 

@@ -271,3 +271,100 @@ def test_engine_protocol():
     assert (p.swing_a, p.twist_hi) == pytest.approx((math.radians(30), math.radians(15)))
     with pytest.raises(ValueError):
         p.basis[0, 0] = 2.0
+
+
+# ------------------------------------------------------------------ the command line
+def _npy(tmp_path, q):
+    path = tmp_path / "poses.npy"
+    np.save(path, q)
+    return path
+
+
+def test_poses_fit_and_given_limits(tmp_path, capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    truth = SwingTwistLimit((50.0, 25.0), (-20.0, 30.0), axis=(0, 0, -1))
+    rng = np.random.default_rng(0)
+    s = rng.uniform(-1, 1, size=(6000, 2))
+    s = s[np.sum(s * s, -1) <= 1][:2000] * np.radians([50.0, 25.0])
+    q = from_swing_twist_angles(s[:, 0], s[:, 1], rng.uniform(-0.34, 0.52, 2000), (0, 0, -1))
+    path = _npy(tmp_path, q)
+    argv = ["poses", str(path), "--limiter", "swingtwist", "--limb-axis", "0,0,-1", "--json"]
+    assert main([*argv, "--fit"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["invalid_fraction"] == pytest.approx(0.01, abs=0.003)
+    assert "swing-twist" in out["limiter"]
+    assert main([*argv, "--swing", "50,25", "--twist-range=-20,30"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["invalid_fraction"] == 0.0 and np.all(truth.is_valid(q))
+    assert main([*argv, "--swing", "20,20", "--twist-range=-5,5"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    expect = np.mean(~SwingTwistLimit((20, 20), (-5, 5), axis=(0, 0, -1)).is_valid(q))
+    assert out["invalid_fraction"] == pytest.approx(expect)
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--swing", "30,20"], "only with --limiter swingtwist"),
+        (["--cone", "30", "--fit"], "only with --limiter swingtwist"),
+        (["--limiter", "cone"], "swingtwist only"),
+        (["--limiter", "swingtwist", "--swing", "0,20"], "--swing"),
+        (["--limiter", "swingtwist", "--swing", "30"], "--swing"),
+        (["--limiter", "swingtwist", "--twist-range=20,10"], "LO <= HI"),
+        (["--limiter", "swingtwist", "--fit", "--swing", "30,30"], "--fit"),
+        (["--limiter", "swingtwist", "--cone", "30"], "exactly one"),
+    ],
+)
+def test_poses_refuses_bad_swingtwist_options(tmp_path, capsys, extra, message):
+    from jointlimit.cli import main
+
+    path = _npy(tmp_path, random_quats(20, 0))
+    assert main(["poses", str(path), *extra]) == 2
+    err = capsys.readouterr().err
+    assert message in err and "Traceback" not in err
+
+
+def test_simulate_with_the_swingtwist_limiter(capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    argv = ["simulate", "--limiter", "swingtwist", "--steps", "60", "--json"]
+    assert main([*argv, "--swing", "40,20", "--twist-range=-30,30"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["limiter"] == "swingtwist" and out["steps"] == 60
+    assert main(["simulate", "--limiter", "cone", "--swing", "40,20", "--steps", "10"]) == 2
+    assert "only with --limiter swingtwist" in capsys.readouterr().err
+
+
+def test_setup_swingtwist_defaults_to_the_cone():
+    from jointlimit.experiments.setups import LIMITERS, arm_model_path, build_setup
+
+    assert "swingtwist" in LIMITERS
+    s = build_setup("swingtwist", arm_model_path(), half_angle_deg=40.0)
+    lim = s.limits.joints[0].limiter
+    assert isinstance(lim, SwingTwistLimit)
+    assert lim.swing_deg == (40.0, 40.0) and lim.twist_deg == (-180.0, 180.0)
+    s = build_setup("swingtwist", arm_model_path(), swing_deg=(30, 10), twist_range_deg=(-5, 5))
+    assert s.limits.joints[0].limiter.swing_deg == (30.0, 10.0)
+
+
+# a short run may leave a log-scaled panel of the report with nothing above zero
+@pytest.mark.filterwarnings("ignore:Data has no positive values")
+def test_compare_takes_swingtwist_by_name(tmp_path, capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    argv = ["compare", "--out", str(tmp_path), "--seeds", "1", "--steps", "40"]
+    argv += ["--scenarios", "random_swings", "--limiters", "cone,swingtwist", "--no-render"]
+    assert main(argv) == 0
+    rows = json.loads((tmp_path / "summary.json").read_text())
+    by = {r["limiter"]: r for r in rows}
+    assert set(by) == {"cone", "swingtwist"}
+    # by default the swing-twist limit is the free cone: the same simulation
+    for k in ("violation_deg_max", "outside_fraction", "smoothness"):
+        assert by["swingtwist"][k] == pytest.approx(by["cone"][k], rel=1e-6, abs=1e-6)
