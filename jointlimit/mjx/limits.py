@@ -1,0 +1,695 @@
+"""The cone and the maps as pure JAX functions of a simulation's ``qpos`` and ``qvel``.
+
+:func:`limit_params` reads a :class:`jointlimit.JointLimits` once (its joints' frames,
+limiters and addresses) into a :class:`LimitParams` pytree; :func:`limit` then corrects
+``qpos``/``qvel`` the way ``JointLimits.apply_batch`` does with the numba engine, with
+the same formulas in the same order, in static shapes:
+
+* the joint's quaternion normalised where ``| |q|^2 - 1 | > 1e-12``; the frame change
+  ``q_map = P* q A`` and back ``P q_map A*``, flipped into the input's hemisphere;
+* the cone's exact projection (twist ``"zero"`` and ``"free"``, ``tol_deg``);
+* a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free,
+  for every output method (the answer is :func:`jointlimit.som.output._combine`, the
+  NumPy/JAX body the library already shares); the bisection is a fixed-step
+  ``lax.fori_loop`` of the library's 16 halvings;
+* the velocity rule: a corrected joint loses its outward swing rate (and its twist rate
+  where the limiter holds twist at zero); other joints are not touched.
+
+Valid joints come back bit for bit. There is no exception inside a jitted function: a
+world whose governed joint holds a non-finite or zero quaternion, or whose correction is
+not finite, is left unchanged and flagged in ``info["failed"]``.
+
+Candidate pruning (maps)
+------------------------
+The winner of each input is found by one scan of the map. A bisection halving asks only
+whether some node lies within the threshold of a point ``p`` on the arc ``x -> y`` from
+the input to the answer; such a node lies within ``thr + max(|x - c|, |y - c|)`` of the
+winner ``c`` (the distance to ``c`` along an arc shorter than a quarter turn is largest at
+an end). Each node carries its ``candidates`` nearest nodes and the distance of the
+nearest node left out, so where that bound fits inside the winner's ball the halvings
+test those nodes only: the result is exact. Where it does not (an input far outside),
+``exact=True`` (default) runs the halvings over the whole map for the batch in a
+``lax.cond``; under ``vmap`` such a ``cond`` computes both branches, so a batch of worlds
+is best passed as one ``(nworld, nq)`` array (``jointlimit.mjx.step`` does), not vmapped.
+``info["exact"]`` says where the ball alone sufficed.
+
+Distances are computed as ``|x - w|^2`` (not ``|w|^2 - 2 w.x + |x|^2``), which keeps the
+winner and threshold decisions accurate in float32.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..errors import Error
+from ..geometry import quaternion as quat
+from ..geometry.cone import SwingCone
+from ..som.limiter import _BISECT_STEPS, SOM_MODES, SOMLimiter
+from ..som.output import GEOMETRIC_VARIANTS, METHODS, OutputSpec, _combine, grid_neighbours
+
+__all__ = [
+    "JointParams",
+    "LimitParams",
+    "MJXLimitError",
+    "limit",
+    "limit_params",
+    "stack_params",
+    "DEFAULT_CANDIDATES",
+]
+
+#: Nearest nodes each map node carries for the bisection's candidate search.
+DEFAULT_CANDIDATES = 48
+_RAD2DEG = 180.0 / math.pi  # math.degrees' factor, as the numba kernels use it
+
+
+class MJXLimitError(Error, ValueError):
+    """Limits that the JAX limiter cannot express, or inputs of the wrong shape."""
+
+
+# ------------------------------------------------------------------ the parameter pytree
+@dataclasses.dataclass(frozen=True)
+class JointParams:
+    """One governed ball joint: arrays (pytree leaves) and static data.
+
+    Leaves: ``p``, ``a`` (the frame change ``q_map = p* q a``), ``limb`` (limb axis,
+    child frame), ``ndir`` (neutral limb direction, parent frame), ``axis`` (the
+    limiter's limb axis), ``half`` (cone half-angle, radians), ``tol`` (cone tolerance,
+    degrees), ``thr2`` (map threshold squared), ``weights`` ``(K, 4)``, ``neighbours``
+    ``(K, 8)`` grid neighbours (``-1`` past the edge), ``ball`` ``(K, C)`` each node's
+    ``C`` nearest nodes, ``radius`` ``(K,)`` the distance of the nearest node left out.
+    Static: ``name``, ``qadr``, ``vadr``, ``kind`` (``"cone"``/``"map"``), ``twist``,
+    ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``.
+    """
+
+    p: jax.Array
+    a: jax.Array
+    limb: jax.Array
+    ndir: jax.Array
+    axis: jax.Array
+    half: jax.Array
+    tol: jax.Array
+    thr2: jax.Array
+    weights: jax.Array
+    neighbours: jax.Array
+    ball: jax.Array
+    radius: jax.Array
+    name: str = ""
+    qadr: int = 0
+    vadr: int = 0
+    kind: str = "cone"
+    twist: str = "zero"
+    mode: str = "bisect"
+    spec: object = None
+    holds_twist: bool = True
+    steps: int = _BISECT_STEPS
+
+
+_JOINT_DATA = (
+    "p",
+    "a",
+    "limb",
+    "ndir",
+    "axis",
+    "half",
+    "tol",
+    "thr2",
+    "weights",
+    "neighbours",
+    "ball",
+    "radius",
+)
+_JOINT_META = ("name", "qadr", "vadr", "kind", "twist", "mode", "spec", "holds_twist", "steps")
+jax.tree_util.register_dataclass(JointParams, data_fields=_JOINT_DATA, meta_fields=_JOINT_META)
+
+
+@dataclasses.dataclass(frozen=True)
+class LimitParams:
+    """Every governed joint of one model (:func:`limit_params`); a pytree whose leaves
+    may carry a leading world axis (:func:`stack_params`) for ``vmap``."""
+
+    joints: tuple
+    nq: int = 0
+    nv: int = 0
+    clip_velocity: bool = True
+    exact: bool = True
+
+    @property
+    def joint_names(self) -> list[str]:
+        return [j.name for j in self.joints]
+
+
+jax.tree_util.register_dataclass(
+    LimitParams, data_fields=("joints",), meta_fields=("nq", "nv", "clip_velocity", "exact")
+)
+
+
+def _engine_parts(lim) -> dict:
+    """The limiter's parameters: from its ``engine_params()`` (the limiter protocol's
+    engine side) where it has one, else from the public attributes of the two types."""
+    kind = getattr(lim, "kind", None)
+    ep = getattr(lim, "engine_params", None)
+    if kind == "cone" and ep is not None:
+        c = ep()
+        return {
+            "kind": "cone",
+            "axis": np.asarray(c.axis, dtype=np.float64),
+            "half": float(c.half_angle),
+            "tol": float(c.tol_deg),
+            "twist": "free" if c.free_twist else "zero",
+        }
+    if kind == "som" and ep is not None:
+        s = ep()
+        if s.mode_id != SOM_MODES.index("target") and s.threshold is None:
+            raise MJXLimitError(f"{lim!r} has no validity threshold")
+        spec = OutputSpec(
+            method=METHODS[s.method_id],
+            n_nodes=s.n_nodes,
+            weighting="literal" if s.literal else "normalized",
+            geometric=GEOMETRIC_VARIANTS[s.geometric_id],
+            normalize=bool(s.normalize),
+        )
+        return {
+            "kind": "map",
+            "axis": np.asarray(s.axis, dtype=np.float64),
+            "twist": "free" if s.free_twist else "zero",
+            "mode": SOM_MODES[s.mode_id],
+            "spec": spec,
+            "weights": np.asarray(s.weights, dtype=np.float64),
+            "neighbours": np.asarray(s.neighbours),
+            "thr": 0.0 if s.threshold is None else float(s.threshold),
+            "steps": int(s.bisect_steps),
+        }
+    if kind is None and ep is None and type(lim) is SwingCone:
+        return {
+            "kind": "cone",
+            "axis": np.asarray(lim.axis_array, dtype=np.float64),
+            "half": float(lim.half_angle),
+            "tol": float(lim.tol_deg),
+            "twist": lim.twist,
+        }
+    if kind is None and ep is None and type(lim) is SOMLimiter:
+        if lim.mode != "target" and lim.threshold is None:
+            raise MJXLimitError(f"{lim!r} has no validity threshold")
+        w = np.asarray(lim.som.weights, dtype=np.float64)
+        nb = grid_neighbours(lim.som.rows, lim.som.cols)
+        return {
+            "kind": "map",
+            "axis": np.asarray(lim.axis, dtype=np.float64),
+            "twist": lim.twist,
+            "mode": lim.mode,
+            "spec": lim.spec,
+            "weights": w,
+            "neighbours": nb if nb.shape[0] == len(w) else np.full((len(w), 8), -1),
+            "thr": 0.0 if lim.threshold is None else float(lim.threshold),
+            "steps": _BISECT_STEPS,
+        }
+    raise MJXLimitError(
+        "the JAX limiter runs cone and map limiters (SwingCone, SOMLimiter: kind 'cone' "
+        f"or 'som'); got {type(lim).__name__} with kind {kind!r}"
+    )
+
+
+def _frame(jl) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(P, A, limb axis, neutral direction)`` of a governed joint, float64."""
+    fr = getattr(jl, "frame", None)
+    if fr is not None:
+        p, a = fr.offset, fr.arc
+    else:
+        p, a = jl._p, jl._a
+    f64 = np.float64
+    return (
+        np.asarray(p, dtype=f64),
+        np.asarray(a, dtype=f64),
+        np.asarray(jl.limb_axis, dtype=f64),
+        np.asarray(jl.neutral_direction, dtype=f64),
+    )
+
+
+def _balls(w: np.ndarray, c: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each node's ``c`` nearest nodes (itself first) and the distance of the nearest
+    node left out, less a margin far above rounding (inf when none is left out)."""
+    k = len(w)
+    d2 = np.zeros((k, k))
+    for i in range(w.shape[1]):  # component by component: no (K, K, 4) temporary
+        diff = w[:, None, i] - w[None, :, i]
+        d2 += diff * diff
+    order = np.argsort(d2, axis=1, kind="stable")
+    if c >= k:
+        return order.astype(np.int32), np.full(k, np.inf)
+    radius = np.sqrt(np.take_along_axis(d2, order[:, c : c + 1], axis=1)[:, 0]) - 1e-9
+    return order[:, :c].astype(np.int32), radius
+
+
+def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = True):
+    """A :class:`LimitParams` pytree from a :class:`jointlimit.JointLimits`.
+
+    Args:
+        limits: the joints, limiters, frames and ``clip_velocity`` setting (read once).
+        candidates: nearest nodes each map node keeps for the bisection's search (static;
+            the whole map when it has no more nodes).
+        exact: where an input lies too far out for the winner's ball to be sure, run
+            the halvings over the whole map (see the module docstring).
+
+    Leaves get the default float type of JAX at the time of the call (float64 with
+    ``jax_enable_x64``); :func:`limit` computes in the dtype of ``qpos``.
+
+    Raises:
+        MJXLimitError: a limiter other than SwingCone/SOMLimiter, a bad ``candidates``.
+    """
+    joints = getattr(limits, "joints", None)
+    model = getattr(limits, "model", None)
+    if joints is None or model is None:
+        raise MJXLimitError(f"limits must be a jointlimit.JointLimits; got {type(limits).__name__}")
+    if isinstance(candidates, bool) or not isinstance(candidates, (int, np.integer)):
+        raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
+    if candidates < 1:
+        raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
+    import mujoco  # the JointLimits' model is a MuJoCo model: mujoco is there
+
+    out = []
+    for jl in joints:
+        parts = _engine_parts(jl.limiter)
+        jid = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)
+        if jid < 0:
+            raise MJXLimitError(f"joint {jl.joint!r} is not in the model")
+        f = jnp.asarray
+        if parts["kind"] == "map":
+            w, nb = parts["weights"], parts["neighbours"]
+            ball, radius = _balls(w, int(candidates))
+            thr = parts["thr"]
+        else:
+            w, nb = np.zeros((0, 4)), np.zeros((0, 8))
+            ball, radius, thr = np.zeros((0, 1)), np.zeros(0), 0.0
+        p, a, limb, ndir = _frame(jl)
+        out.append(
+            JointParams(
+                p=f(p),
+                a=f(a),
+                limb=f(limb),
+                ndir=f(ndir),
+                axis=f(parts["axis"]),
+                half=f(parts.get("half", 0.0)),
+                tol=f(parts.get("tol", 0.0)),
+                thr2=f(thr * thr),
+                weights=f(w),
+                neighbours=jnp.asarray(nb, dtype=jnp.int32),
+                ball=jnp.asarray(ball, dtype=jnp.int32),
+                radius=f(radius),
+                name=jl.joint,
+                qadr=int(model.jnt_qposadr[jid]),
+                vadr=int(model.jnt_dofadr[jid]),
+                kind=parts["kind"],
+                twist=parts["twist"],
+                mode=parts.get("mode", "bisect"),
+                spec=parts.get("spec"),
+                holds_twist=bool(getattr(jl.limiter, "holds_twist", parts["twist"] == "zero")),
+                steps=parts.get("steps", _BISECT_STEPS),
+            )
+        )
+    return LimitParams(
+        joints=tuple(out),
+        nq=int(model.nq),
+        nv=int(model.nv),
+        clip_velocity=bool(limits.clip_velocity),
+        exact=bool(exact),
+    )
+
+
+def stack_params(params_list) -> LimitParams:
+    """Per-world parameters: the leaves of several :class:`LimitParams` of the same
+    structure (same joints and limiter kinds, e.g. cones of different half-angles)
+    stacked on a leading world axis, for ``jax.vmap(limit)``.
+
+    Raises:
+        MJXLimitError: an empty list, or parameters of different structure.
+    """
+    params_list = list(params_list)
+    if not params_list:
+        raise MJXLimitError("stack_params needs at least one LimitParams")
+    first = jax.tree_util.tree_structure(params_list[0])
+    for i, p in enumerate(params_list[1:], start=1):
+        if jax.tree_util.tree_structure(p) != first:
+            raise MJXLimitError(
+                f"params {i} differ in structure from params 0 (joints, limiter kinds, "
+                "modes and addresses must match)"
+            )
+        shapes = [np.shape(x) for x in jax.tree_util.tree_leaves(p)]
+        if shapes != [np.shape(x) for x in jax.tree_util.tree_leaves(params_list[0])]:
+            raise MJXLimitError(f"params {i} differ in array shapes from params 0")
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *params_list)
+
+
+# ------------------------------------------------------------ quaternions in components
+# A quaternion is a tuple of 4 arrays; quaternion.mul_floats / rotate_floats are plain
+# arithmetic, so the library's one copy of each formula runs on them unchanged.
+_mul = quat.mul_floats
+_rotate = quat.rotate_floats
+
+
+def _conj(q):
+    return (q[0], -q[1], -q[2], -q[3])
+
+
+def _neg(q):
+    return (-q[0], -q[1], -q[2], -q[3])
+
+
+def _where(c, a, b):
+    return tuple(jnp.where(c, u, v) for u, v in zip(a, b, strict=True))
+
+
+def _columns(cols):
+    """``(M, len(cols))`` from columns ``(M,)``, written one at a time: XLA on CPU
+    compiles ``jnp.stack`` of computed columns into a loop that recomputes them
+    (measured 10-40x slower than these in-place column writes)."""
+    out = jnp.zeros(cols[0].shape + (len(cols),), cols[0].dtype)
+    for i, c in enumerate(cols):
+        out = out.at[:, i].set(c)
+    return out
+
+
+def _finite(cols):
+    ok = jnp.isfinite(cols[0])
+    for c in cols[1:]:
+        ok = ok & jnp.isfinite(c)
+    return ok
+
+
+def _dot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+
+
+def _negative_key(q):
+    """Where quaternion.canonical flips the sign (first non-zero entry < 0)."""
+    w, x, y, z = q
+    return (w < 0.0) | (
+        (w == 0.0) & ((x < 0.0) | ((x == 0.0) & ((y < 0.0) | ((y == 0.0) & (z < 0.0)))))
+    )
+
+
+def _ident_like(q):
+    one = jnp.ones_like(q[0])
+    zero = jnp.zeros_like(q[0])
+    return (one, zero, zero, zero)
+
+
+def _swing_twist(q, axis):
+    """quaternion.swing_twist_floats: ``(swing, twist)``, both canonical."""
+    q = _where(_negative_key(q), _neg(q), q)
+    w, x, y, z = q
+    ax, ay, az = axis
+    p = x * ax + y * ay + z * az
+    n = jnp.sqrt(w * w + p * p)
+    ok = n >= 1e-12
+    ns = jnp.where(ok, n, 1.0)
+    t = (w / ns, p * ax / ns, p * ay / ns, p * az / ns)
+    t = _where(_negative_key(t), _neg(t), t)
+    t = _where(ok, t, _ident_like(q))
+    s = _mul(q, _conj(t))
+    s = _where(_negative_key(s), _neg(s), s)
+    return s, t
+
+
+# -------------------------------------------------------------------------- the cone
+def _tol_floor(dtype) -> float:
+    """Smallest cone tolerance (degrees) a dtype can resolve: float32's rounding puts
+    ~1e-5 degrees of noise on the violation of a valid orientation, so in float32 a
+    violation below 5e-4 degrees (a 4e-6 change to a quaternion) counts as valid and
+    the orientation comes back unchanged; float64 keeps the limiter's own tolerance."""
+    return 0.0 if jnp.finfo(dtype).eps < 1e-10 else 5e-4
+
+
+def _cone(q, jp: JointParams):
+    """SwingCone._project_one (the numba kernels' _cone_project): ``(moved, out)``."""
+    axis = (jp.axis[0], jp.axis[1], jp.axis[2])
+    ax, ay, az = axis
+    neg = _negative_key(q)
+    sign = jnp.where(neg, -1.0, 1.0).astype(q[0].dtype)
+    c = _where(neg, _neg(q), q)
+    w, x, y, z = c
+    p = x * ax + y * ay + z * az
+    if jp.twist == "free":
+        tn = jnp.hypot(w, p)
+        ok = tn >= 1e-12
+        tns = jnp.where(ok, tn, 1.0)
+        t = (w / tns, p * ax / tns, p * ay / tns, p * az / tns)
+        t = _where(ok, _where(_negative_key(t), _neg(t), t), _ident_like(q))
+        s = _mul(c, _conj(t))
+        s = _where(s[0] < 0.0, _neg(s), s)
+    else:
+        s = (w, x - p * ax, y - p * ay, z - p * az)
+        n = jnp.sqrt(_dot(s, s))
+        flat = n < 1e-12
+        ns = jnp.where(flat, 1.0, n)
+        s = _where(flat, _ident_like(q), tuple(v / ns for v in s))
+    sw, sx, sy, sz = s
+    sn = jnp.sqrt(sx * sx + sy * sy + sz * sz)
+    h = jp.half
+    ch, sh = jnp.cos(0.5 * h), jnp.sin(0.5 * h)
+    k = jnp.where(sn > 0.0, sh / jnp.where(sn > 0.0, sn, 1.0), 0.0)
+    clamp = 2.0 * jnp.arctan2(sn, sw) > h
+    s = _where(clamp, (jnp.broadcast_to(ch, sw.shape), sx * k, sy * k, sz * k), s)
+    if jp.twist == "free":
+        s = _mul(s, t)
+    o = tuple(sign * v for v in s)
+    i = tuple(sign * v for v in c)
+    rw, rx, ry, rz = _mul(_conj(i), o)
+    viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
+    moved = ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
+    o = _where(_dot(i, o) < 0.0, _neg(o), o)
+    return moved, o, jnp.ones_like(moved)
+
+
+# -------------------------------------------------------------------------- the maps
+def _sq_dist(x, w):
+    """Squared distances ``|x - w|^2``, summed component by component: ``x`` 4 arrays
+    ``(M,)``, ``w`` 4 arrays ``(K,)`` (every node) or ``(M, K)`` (nodes per input);
+    ``(M, K)``. (Differences over a trailing axis of 4 measured ~10x slower in XLA.)"""
+    out = None
+    for xi, wi in zip(x, w, strict=True):
+        t = xi[:, None] - (wi[None, :] if wi.ndim == 1 else wi)
+        out = t * t if out is None else out + t * t
+    return out
+
+
+def _argmin(d2, dmin):
+    """``jnp.argmin`` along the last axis (ties: lowest index) as two plain reductions
+    (XLA's variadic argmin reduction measured ~3x slower on CPU)."""
+    k = d2.shape[-1]
+    iota = jnp.arange(k, dtype=jnp.int32)
+    return jnp.min(jnp.where(d2 == dmin[..., None], iota, k), axis=-1)
+
+
+def _nodes(d2, c0, jp: JointParams):
+    """Winner first, then runner-ups: indices ``(M, n + 1)`` as output._nodes chooses
+    them (ties: lower index first), and their distances."""
+    spec = jp.spec
+    n = 0 if spec.method == "discrete" else spec.n_nodes
+    if n == 0:
+        idx = c0[:, None]
+    elif spec.method == "geometric" and spec.geometric == "topological":
+        cand = jp.neighbours[c0]  # (M, 8)
+        dc = jnp.take_along_axis(d2, jnp.maximum(cand, 0), axis=-1)
+        dc = jnp.where(cand < 0, jnp.inf, dc)
+        pick = jax.lax.top_k(-dc, n)[1]
+        picked = jnp.take_along_axis(cand, pick, axis=-1)
+        picked = jnp.where(picked < 0, c0[:, None], picked)
+        idx = jnp.concatenate([c0[:, None], picked], axis=-1)
+    else:
+        idx = jax.lax.top_k(-d2, min(n + 1, d2.shape[-1]))[1]
+    return idx, jnp.sqrt(jnp.take_along_axis(d2, idx, axis=-1))
+
+
+def _map_correct(q, jp: JointParams, exact: bool):
+    """SOMLimiter._correct_one (the kernels' _som_correct) on unit ``q`` (4 arrays
+    ``(M,)``): ``(moved (M,), out (4 arrays), exact (M,))``."""
+    w = jp.weights
+    wc = tuple(w[:, i] for i in range(4))
+    thr2 = jp.thr2
+    x = _where(_negative_key(q), _neg(q), q)
+    d2 = _sq_dist(x, wc)
+    dmin = jnp.min(d2, axis=-1)
+    c0 = _argmin(d2, dmin)
+    if jp.mode == "target":
+        valid = jnp.zeros(dmin.shape, dtype=bool)
+    else:
+        valid = dmin <= thr2
+    idx, d = _nodes(d2, c0, jp)
+    target = _combine(jnp, w[idx], d, _columns(x), jp.spec)
+    t = tuple(target[:, i] for i in range(4))
+    y = _where(_dot(x, t) >= 0.0, t, _neg(t))
+    sure = jnp.ones_like(valid)
+    if jp.mode == "bisect":
+        centre = tuple(c[c0] for c in wc)
+        dy = jnp.sqrt(sum((a - b) ** 2 for a, b in zip(y, centre, strict=True)))
+        reach = jnp.sqrt(thr2) + jnp.maximum(jnp.sqrt(dmin), dy)
+        sure = valid | (reach < jp.radius[c0])
+
+        def halvings(nodes):
+            def body(_, lohi):
+                lo, hi = lohi
+                mid = 0.5 * (lo + hi)
+                p = tuple((1.0 - mid) * a + mid * b for a, b in zip(x, y, strict=True))
+                pn = jnp.sqrt(_dot(p, p))
+                p = tuple(v / pn for v in p)
+                inside = jnp.min(_sq_dist(p, nodes), axis=-1) <= thr2
+                return jnp.where(inside, lo, mid), jnp.where(inside, mid, hi)
+
+            lo0 = jnp.zeros(dmin.shape, dmin.dtype)
+            return jax.lax.fori_loop(0, jp.steps, body, (lo0, jnp.ones_like(lo0)))[1]
+
+        if jp.ball.shape[-1] >= w.shape[0]:  # the ball is the whole map
+            hi = halvings(wc)
+            sure = jnp.ones_like(valid)
+        else:
+            cand = jp.ball[c0]  # (M, C)
+
+            def pruned():
+                return halvings(tuple(c[cand] for c in wc))
+
+            if exact:
+                hi = jax.lax.cond(jnp.all(sure), pruned, lambda: halvings(wc))
+            else:
+                hi = pruned()
+        y = tuple((1.0 - hi) * a + hi * b for a, b in zip(x, y, strict=True))
+        yn = jnp.sqrt(_dot(y, y))
+        y = tuple(v / yn for v in y)
+    y = _where(_dot(y, q) < 0.0, _neg(y), y)
+    return ~valid, y, sure
+
+
+def _map(q, jp: JointParams, exact: bool):
+    """SOMLimiter.correct for one joint (twist zero, or free about the map's axis)."""
+    if jp.twist != "free":
+        return _map_correct(q, jp, exact)
+    axis = (jp.axis[0], jp.axis[1], jp.axis[2])
+    s, t = _swing_twist(q, axis)
+    moved, out, sure = _map_correct(s, jp, exact)
+    r = _mul(out, t)
+    r = _where(_dot(r, q) < 0.0, _neg(r), r)
+    return moved, r, sure
+
+
+# ------------------------------------------------------------------------ velocities
+def _clip_velocity(jp: JointParams, q, omega):
+    """JointLimit.clip_velocity_one: ``omega`` (child frame) without its outward swing
+    rate (and twist rate where the limiter holds twist) at orientation ``q``."""
+    dx, dy, dz = _rotate(q, (jp.limb[0], jp.limb[1], jp.limb[2]))
+    nx, ny, nz = jp.ndir[0], jp.ndir[1], jp.ndir[2]
+    wx, wy, wz = _rotate(q, omega)
+    dn = dx * nx + dy * ny + dz * nz
+    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
+    un = jnp.sqrt(ux * ux + uy * uy + uz * uz)
+    ok = un > 1e-9
+    uns = jnp.where(ok, un, 1.0)
+    ux, uy, uz = ux / uns, uy / uns, uz / uns
+    kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
+    r = wx * kx + wy * ky + wz * kz
+    cut = ok & (r > 0.0)
+    wx, wy, wz = (jnp.where(cut, a - r * b, a) for a, b in ((wx, kx), (wy, ky), (wz, kz)))
+    if jp.holds_twist:
+        r = wx * dx + wy * dy + wz * dz
+        wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
+    return _rotate(_conj(q), (wx, wy, wz))
+
+
+# ------------------------------------------------------------------------- the limit
+def limit(params: LimitParams, qpos, qvel):
+    """Correct the governed joints of ``qpos (..., nq)`` and ``qvel (..., nv)``.
+
+    Pure and static-shaped: safe under ``jax.jit`` and ``jax.vmap`` (over the states, and
+    over the parameters for per-world limits, :func:`stack_params`). Computes in the
+    dtype of ``qpos`` (float32, or float64 with ``jax_enable_x64``).
+
+    Returns:
+        ``(qpos, qvel, info)``; ``info`` holds ``moved (..., nj)`` (joints corrected),
+        ``correction_deg (..., nj)`` (the rotation each correction made, 0 where none),
+        ``exact (..., nj)`` (False where a map's bisection could not be sure from the
+        winner's ball alone; with ``params.exact`` the whole map was searched then) and
+        ``failed (...)`` (a non-finite or zero joint quaternion, or a non-finite
+        correction: that world was left unchanged).
+
+    Raises:
+        MJXLimitError: (at trace time) ``qpos``/``qvel`` of the wrong shape or dtype.
+    """
+    if not isinstance(params, LimitParams):
+        raise MJXLimitError(f"params must be a LimitParams; got {type(params).__name__}")
+    qpos = jnp.asarray(qpos)
+    qvel = jnp.asarray(qvel)
+    if qpos.ndim < 1 or qpos.shape[-1] != params.nq:
+        raise MJXLimitError(f"qpos must have shape (..., {params.nq}); got {qpos.shape}")
+    if qvel.shape != qpos.shape[:-1] + (params.nv,):
+        raise MJXLimitError(
+            f"qvel must have shape {qpos.shape[:-1] + (params.nv,)}; got {qvel.shape}"
+        )
+    if not jnp.issubdtype(qpos.dtype, jnp.floating):
+        raise MJXLimitError(f"qpos must hold floats; got {qpos.dtype}")
+    lead = qpos.shape[:-1]
+    qp = qpos.reshape(-1, params.nq)
+    qv = qvel.reshape(-1, params.nv).astype(qpos.dtype)
+    dt = qp.dtype
+    new_q, new_v = qp, qv
+    moved_all, angle_all, sure_all = [], [], []
+    failed = jnp.zeros(qp.shape[:1], dtype=bool)
+    for jp in params.joints:
+        qa, va = jp.qadr, jp.vadr
+        q0 = tuple(qp[:, qa + i] for i in range(4))
+        n2 = _dot(q0, q0)
+        bad = ~jnp.isfinite(n2) | (n2 < 1e-24)
+        # attach._checked_joint_quat: normalised only where needed (unit inputs keep
+        # their bits); a bad one is replaced to keep NaN out, and its world flagged
+        need = (jnp.abs(n2 - 1.0) > 1e-12) & ~bad
+        scale = jnp.where(need, jnp.sqrt(n2), 1.0)
+        q = _where(need, tuple(v / scale for v in q0), q0)
+        q = _where(bad, _ident_like(q0), q)
+        p = tuple(jp.p[i].astype(dt) for i in range(4))
+        a = tuple(jp.a[i].astype(dt) for i in range(4))
+        qm = _mul(_mul(_conj(p), q), a)
+        if jp.kind == "cone":
+            moved, o, sure = _cone(qm, _cast(jp, dt))
+        else:
+            moved, o, sure = _map(qm, _cast(jp, dt), params.exact)
+        same = (o[0] == qm[0]) & (o[1] == qm[1]) & (o[2] == qm[2]) & (o[3] == qm[3])
+        moved = moved & ~same & ~bad
+        o = _mul(_mul(p, o), _conj(a))
+        o = _where(_dot(o, q) < 0.0, _neg(o), o)
+        bad = bad | (moved & ~_finite(o))
+        rel = _mul(_conj(q), o)
+        ang = 2.0 * jnp.arctan2(jnp.sqrt(rel[1] ** 2 + rel[2] ** 2 + rel[3] ** 2), jnp.abs(rel[0]))
+        angle_all.append(jnp.where(moved, ang * _RAD2DEG, 0.0))
+        failed = failed | bad
+        for i in range(4):
+            new_q = new_q.at[:, qa + i].set(jnp.where(moved, o[i], new_q[:, qa + i]))
+        if params.clip_velocity:
+            om = tuple(qv[:, va + i] for i in range(3))
+            bad = bad | (moved & ~_finite(om))
+            failed = failed | bad
+            cw = _clip_velocity(_cast(jp, dt), o, om)
+            for i in range(3):
+                new_v = new_v.at[:, va + i].set(jnp.where(moved, cw[i], new_v[:, va + i]))
+        moved_all.append(moved)
+        sure_all.append(sure | ~moved)
+    new_q = jnp.where(failed[:, None], qp, new_q)
+    new_v = jnp.where(failed[:, None], qv, new_v)
+    moved = jnp.stack(moved_all, axis=-1) & ~failed[:, None]
+    info = {
+        "moved": moved.reshape(lead + (len(params.joints),)),
+        "correction_deg": jnp.where(moved, jnp.stack(angle_all, axis=-1), 0.0).reshape(
+            lead + (len(params.joints),)
+        ),
+        "exact": jnp.stack(sure_all, axis=-1).reshape(lead + (len(params.joints),)),
+        "failed": failed.reshape(lead),
+    }
+    return new_q.reshape(qpos.shape), new_v.reshape(qvel.shape), info
+
+
+def _cast(jp: JointParams, dt) -> JointParams:
+    """The joint's float leaves in the computation's dtype (indices left alone)."""
+    return jax.tree_util.tree_map(
+        lambda v: v.astype(dt) if jnp.issubdtype(v.dtype, jnp.floating) else v, jp
+    )

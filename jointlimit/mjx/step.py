@@ -1,0 +1,187 @@
+"""``mjx.step`` followed by the joint limit, for batched rollouts.
+
+``mujoco.mjx`` is imported on first use (after :func:`check_versions`), never at import
+time, so the limiter itself works without ``mujoco-mjx``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import importlib.metadata
+import io
+import re
+
+from ..errors import Error
+from .limits import LimitParams, MJXLimitError, limit
+
+__all__ = ["MIN_MJX", "MJXUnavailableError", "check_versions", "limited_step", "unlimited_step"]
+
+#: The oldest mujoco-mjx this subpackage is tested with (the ``[mjx]`` extra's floor).
+MIN_MJX = "3.17"
+
+
+class MJXUnavailableError(Error, ImportError):
+    """``mujoco-mjx`` is missing, too old, or does not go with the installed ``mujoco``."""
+
+
+def _version_tuple(text: str) -> tuple[int, ...]:
+    """The leading numeric release of a version string: ``"3.17.0.dev0"`` -> (3, 17, 0)."""
+    m = re.match(r"\s*(\d+(?:\.\d+)*)", text)
+    if not m:
+        raise MJXUnavailableError(f"cannot read the version {text!r}")
+    return tuple(int(p) for p in m.group(1).split("."))
+
+
+def _mujoco_floor(requires) -> str | None:
+    """The ``mujoco>=X`` floor among a distribution's requirements (no extra marker)."""
+    for req in requires or ():
+        head = req.split(";")[0].replace(" ", "")
+        m = re.fullmatch(r"mujoco(?:\[[^\]]*\])?((?:[<>=!~]=?[^,]+,?)*)", head)
+        if m:
+            floor = re.search(r">=([^,]+)", m.group(1))
+            return floor.group(1) if floor else None
+    return None
+
+
+def check_versions(mjx_version=None, mujoco_version=None, requires=None) -> tuple[str, str]:
+    """Check that ``mujoco-mjx`` is installed, at least :data:`MIN_MJX`, and that the
+    installed ``mujoco`` satisfies the ``mujoco>=`` floor that ``mujoco-mjx`` declares.
+
+    The arguments replace what is read from the installed distributions (for tests).
+
+    Returns:
+        ``(mujoco version, mujoco-mjx version)``.
+
+    Raises:
+        MJXUnavailableError: with what to install.
+    """
+    hint = "pip install 'jointlimit[mjx]'"
+    if mjx_version is None:
+        try:
+            dist = importlib.metadata.distribution("mujoco-mjx")
+        except importlib.metadata.PackageNotFoundError:
+            raise MJXUnavailableError(
+                f"jointlimit.mjx's simulation step needs mujoco-mjx, which is not installed: {hint}"
+            ) from None
+        mjx_version, requires = dist.version, dist.requires
+    if mujoco_version is None:
+        try:
+            mujoco_version = importlib.metadata.version("mujoco")
+        except importlib.metadata.PackageNotFoundError:
+            raise MJXUnavailableError("mujoco is not installed: pip install mujoco") from None
+    if _version_tuple(mjx_version) < _version_tuple(MIN_MJX):
+        raise MJXUnavailableError(
+            f"mujoco-mjx {mjx_version} is older than {MIN_MJX}, the oldest jointlimit.mjx "
+            f"supports: {hint}"
+        )
+    floor = _mujoco_floor(requires)
+    if floor is not None and _version_tuple(mujoco_version) < _version_tuple(floor):
+        raise MJXUnavailableError(
+            f"mujoco-mjx {mjx_version} needs mujoco>={floor}, but mujoco {mujoco_version} is "
+            f"installed: install matching versions (pip install 'mujoco>={floor}')"
+        )
+    return mujoco_version, mjx_version
+
+
+@functools.lru_cache(maxsize=1)
+def _mjx():
+    """``mujoco.mjx``, imported once after the version check. (Its optional Warp
+    backend prints a line when Warp is missing; that line is kept out of the output.)"""
+    check_versions()
+    with contextlib.redirect_stdout(io.StringIO()):
+        try:
+            from mujoco import mjx
+        except ImportError as exc:
+            raise MJXUnavailableError(f"importing mujoco.mjx failed: {exc}") from exc
+    return mjx
+
+
+def _device_model(model):
+    mjx = _mjx()
+    import mujoco
+
+    if isinstance(model, mujoco.MjModel):
+        try:
+            return mjx.put_model(model)
+        except Exception as exc:  # an incompatible pair shows here first
+            raise MJXUnavailableError(
+                f"mujoco.mjx could not take this model ({type(exc).__name__}: {exc}); "
+                "check that mujoco and mujoco-mjx go together (check_versions())"
+            ) from exc
+    if isinstance(model, mjx.Model):
+        return model
+    raise MJXLimitError(f"model must be a mujoco.MjModel or mjx.Model; got {type(model).__name__}")
+
+
+def unlimited_step(model):
+    """``step(data, ctrl=None) -> data``: ``mjx.step`` over batched ``mjx.Data`` (a
+    leading world axis on every field), the reference :func:`limited_step` is measured
+    against."""
+    import jax
+
+    mx = _device_model(model)
+    mjx = _mjx()
+    batched = jax.vmap(lambda d: mjx.step(mx, d))
+
+    def step(data, ctrl=None):
+        if ctrl is not None:
+            data = data.replace(ctrl=ctrl)
+        return batched(data)
+
+    return step
+
+
+def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False, forward=False):
+    """``step(data, ctrl=None) -> (data, info)``: ``mjx.step`` over batched ``mjx.Data``,
+    then :func:`~jointlimit.mjx.limit` on every world's ``qpos``/``qvel``.
+
+    Jit it, or scan it: ``jax.lax.scan(lambda d, u: step(d, u), data, ctrls)``.
+
+    The limit corrects the state after the step, as ``JointLimits.apply`` does after
+    ``mj_step``: derived quantities (``xpos``, contacts, sensors) describe the state
+    before the correction until the next step, unless ``forward=True`` runs
+    ``mjx.forward`` after it (at about the cost of another step).
+
+    Args:
+        model: a ``mujoco.MjModel`` (put on the device here) or an ``mjx.Model``.
+        limiter_params: from :func:`~jointlimit.mjx.limit_params`, for the same model.
+        per_world: the params' leaves carry a leading world axis
+            (:func:`~jointlimit.mjx.stack_params`); the limit is then vmapped over worlds,
+            where a map's whole-map fallback is computed for every step (see
+            :mod:`jointlimit.mjx.limits`).
+        forward: run ``mjx.forward`` after the correction.
+
+    Raises:
+        MJXUnavailableError: mujoco-mjx missing or not matching mujoco.
+        MJXLimitError: params for another model shape.
+    """
+    import jax
+
+    if not isinstance(limiter_params, LimitParams):
+        raise MJXLimitError(
+            f"limiter_params must be a LimitParams (jointlimit.mjx.limit_params); "
+            f"got {type(limiter_params).__name__}"
+        )
+    mx = _device_model(model)
+    if (int(mx.nq), int(mx.nv)) != (limiter_params.nq, limiter_params.nv):
+        raise MJXLimitError(
+            f"limiter_params were made for a model with nq={limiter_params.nq}, "
+            f"nv={limiter_params.nv}; this model has nq={mx.nq}, nv={mx.nv}"
+        )
+    mjx = _mjx()
+    physics = jax.vmap(lambda d: mjx.step(mx, d))
+    refresh = jax.vmap(lambda d: mjx.forward(mx, d))
+    apply = jax.vmap(limit) if per_world else limit
+
+    def step(data, ctrl=None):
+        if ctrl is not None:
+            data = data.replace(ctrl=ctrl)
+        data = physics(data)
+        qpos, qvel, info = apply(limiter_params, data.qpos, data.qvel)
+        data = data.replace(qpos=qpos, qvel=qvel)
+        if forward:
+            data = refresh(data)
+        return data, info
+
+    return step
