@@ -13,6 +13,8 @@ from .errors import Error as Error
 from .errors import SimulationFailure as SimulationFailure
 from .geometry import quaternion as quaternion
 from .geometry.cone import SwingCone as SwingCone
+from .geometry.swingtwist import SwingTwistLimit as SwingTwistLimit
+from .geometry.swingtwist import fit_swingtwist as fit_swingtwist
 from .lazy import lazy_names
 from .runtime import JointLimit as JointLimit
 from .runtime import JointLimitError as JointLimitError
@@ -58,6 +60,8 @@ __all__ = [
     "SimulationFailure",
     "quaternion",
     "SwingCone",
+    "SwingTwistLimit",
+    "fit_swingtwist",
     "PoseFileError",
     "PoseReport",
     "PoseSeries",

@@ -1,8 +1,20 @@
-"""Rotation geometry with no simulator in it: quaternions, the swing cone, joint frames."""
+"""Rotation geometry with no simulator in it: quaternions, the swing cone, the swing-twist
+limit, joint frames."""
 
 from . import quaternion as quaternion
 from .cone import TWIST_MODES as TWIST_MODES
 from .cone import SwingCone as SwingCone
 from .cone import orthonormal_basis as orthonormal_basis
+from .swingtwist import SwingTwistLimit as SwingTwistLimit
+from .swingtwist import fit_cone as fit_cone
+from .swingtwist import fit_swingtwist as fit_swingtwist
 
-__all__ = ["quaternion", "TWIST_MODES", "SwingCone", "orthonormal_basis"]
+__all__ = [
+    "quaternion",
+    "TWIST_MODES",
+    "SwingCone",
+    "orthonormal_basis",
+    "SwingTwistLimit",
+    "fit_cone",
+    "fit_swingtwist",
+]
