@@ -23,6 +23,10 @@ joint's ``qpos`` at the centre of the cone, in the parent frame). With ``A`` the
 rotation taking ``a`` to ``l`` and ``P = N A``, the joint's ``q`` maps to
 ``q_map = P* q A`` and back as ``q = P q_map A*``: the limb's swing from the neutral
 direction ``N l`` is the map's swing from ``a``, and twist about ``l`` is twist about ``a``.
+The maths lives in :mod:`jointlimit.geometry.frames` (no MuJoCo); each
+:class:`JointLimit` holds its :class:`~jointlimit.geometry.frames.JointFrame` as
+``frame``. The limiter's axis and twist mode come from the limiter protocol
+(:mod:`jointlimit.som.limiter`: ``axis``, ``holds_twist``).
 
 Defaults: the model's custom numerics ``jointlimit:<joint>:limb_axis`` (3 numbers) and
 ``jointlimit:<joint>:neutral`` (4, w first) if present (``models/arm.xml`` has them);
@@ -141,6 +145,9 @@ class JointLimit:
         limiter: its limiter (a :class:`SwingCone`, a :class:`SOMLimiter`, ...).
         limb_axis: limb direction in the child body's frame (unit 3-vector).
         neutral: joint orientation at the centre of the valid set (parent frame).
+
+    Derived: ``frame``, the joint's :class:`~jointlimit.geometry.frames.JointFrame`
+    (limb axis, neutral and the limiter's axis), and :attr:`holds_twist`.
     """
 
     joint: str
