@@ -204,7 +204,7 @@ class ReferenceRange:
 
     def _search(self, ql: np.ndarray) -> np.ndarray:
         g1, g2 = self._coarse()
-        v = self._values(ql[:, None, :], g1[None, :], g2[None, :])  # (M, G)
+        v = self._values(ql[:, None, :], g1[None, :], g2[None, :], check=False)  # inside
         k = min(_KEEP, v.shape[1])
         top = np.argpartition(-v, k - 1, axis=1)[:, :k]
         best = np.max(v, axis=1)
