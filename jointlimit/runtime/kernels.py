@@ -73,8 +73,10 @@ from numba.extending import intrinsic, register_jitable
 from ..geometry import cone as cone_geometry
 from ..geometry import frames
 from ..geometry import quaternion as quat
+from ..som import boundary as som_boundary
 from ..som.limiter import SOM_MODES
-from ..som.output import _EPS, GEOMETRIC_VARIANTS, METHODS
+from ..som.output import EPS as _EPS
+from ..som.output import GEOMETRIC_VARIANTS, METHODS
 
 __all__ = [
     "ERROR_CODES",

@@ -27,9 +27,10 @@ not by calling it. A limiter they can run (:class:`EngineLimiter`) also has
 * ``kind``: a string naming the formula the engine runs: ``"cone"``
   (:class:`~jointlimit.geometry.cone.SwingCone`), ``"som"`` (:class:`SOMLimiter`),
   ``"swingtwist"`` (the analytic swing-twist limit). A limiter whose ``kind`` is one of
-  these promises that its ``correct`` is that formula with the parameters below; a
-  subclass that changes ``correct`` must set ``kind = None``, and then the compiled
-  engines refuse it;
+  these promises that its ``correct`` is that formula with the parameters below. The
+  engines count a kind only where the limiter's own class (or the object) declares it:
+  a subclass inherits no kind, since it may change ``correct``; one that keeps the
+  formula opts in by declaring ``kind`` again;
 * ``engine_params()``: a frozen dataclass of plain arrays, floats, ints and bools, all
   the engine reads: :class:`~jointlimit.geometry.cone.ConeParams` for a cone,
   :class:`SOMParams` for a map. The engines read nothing else from the limiter (no

@@ -57,6 +57,7 @@ __all__ = [
     "nearest_distance",
     "grid_neighbours",
     "answer_one",
+    "EPS",
 ]
 
 Method = Literal["discrete", "average", "weighted", "geometric"]
@@ -64,7 +65,10 @@ METHODS: tuple[str, ...] = ("discrete", "average", "weighted", "geometric")
 GEOMETRIC_VARIANTS: tuple[str, ...] = ("topological", "bounded", "projection")
 WEIGHTINGS: tuple[str, ...] = ("normalized", "literal")
 
-_EPS = 1e-12
+#: Below this a length or a sum of distances counts as zero in the answer's formulas
+#: (the compiled engines use the same value).
+EPS = 1e-12
+_EPS = EPS
 
 
 @dataclasses.dataclass(frozen=True)
