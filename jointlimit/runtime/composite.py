@@ -78,9 +78,11 @@ BISECT_STEPS = 20
 _HINGE = mujoco.mjtJoint.mjJNT_HINGE
 _SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
 _SHOULDER_WORDS = ("shoulder", "humerus")
-# Damping of the rates' least squares (rad^2/s^2 scale; far below any J^T J entry away
-# from gimbal lock, where it keeps the rates bounded).
-_DAMPING = 1e-9
+# Damping of the rates' least squares. J's columns are unit vectors, so J^T J is O(1):
+# 1e-3 changes well-conditioned rates by 0.1-0.4 % and bounds every hinge rate by
+# |omega| / (2 sqrt(1e-3)) = 16 |omega| near gimbal lock (1e-9 let the CMU humerus spin
+# up to 1e4 rad/s there and the simulation diverge).
+_DAMPING = 1e-3
 
 
 class CompositeJointError(Error, ValueError):
