@@ -368,3 +368,23 @@ def test_compare_takes_swingtwist_by_name(tmp_path, capsys):
     # by default the swing-twist limit is the free cone: the same simulation
     for k in ("violation_deg_max", "outside_fraction", "smoothness"):
         assert by["swingtwist"][k] == pytest.approx(by["cone"][k], rel=1e-6, abs=1e-6)
+
+
+def test_scalar_formulas_compile_with_numba():
+    """The plain-float functions are the ones a compiled engine would run: numba compiles
+    them as they are and gets the Python path's answer."""
+    numba = pytest.importorskip("numba")
+    from numba.extending import register_jitable
+
+    from jointlimit.geometry import swingtwist as st
+
+    for f in (st.twist_best, st.rim_pq, st.interior_candidate, st.compose_local):
+        register_jitable(f)
+    nearest = numba.njit(st.nearest_floats)
+    inside = numba.njit(st.inside_local)
+    lim = SwingTwistLimit((60.0, 20.0), (-30.0, 50.0))
+    a, b, lo, hi = lim.params()
+    for q in random_quats(20, 3):
+        got = nearest(*q, a, b, lo, hi)
+        np.testing.assert_allclose(got, st.nearest_floats(*q, a, b, lo, hi), atol=1e-12)
+        assert inside(*q, a, b, lo, hi) == st.inside_local(*q, a, b, lo, hi)
