@@ -224,13 +224,17 @@ def _handlers_installed(pid: int) -> bool:
 
 def _interrupted_train(folder, delay: float, signum: int) -> dict:
     out = folder / "m.npz"
+    # `python -m jointlimit train ...` with SIGINT handled as from a terminal (a test run
+    # started in the background inherits SIGINT ignored, which the command respects)
+    start = (
+        "import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+        "sys.argv[0] = 'jointlimit'; runpy.run_module('jointlimit', run_name='__main__')"
+    )
     proc = subprocess.Popen(
-        [sys.executable, "-m", "jointlimit", "train", *SMALL, "-o", str(out)],
+        [sys.executable, "-c", start, "train", *SMALL, "-o", str(out)],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
-        # as from a terminal: a run started in the background inherits SIGINT ignored
-        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     t0 = time.monotonic()
     while proc.poll() is None and not _handlers_installed(proc.pid):
