@@ -78,11 +78,13 @@ BISECT_STEPS = 20
 _HINGE = mujoco.mjtJoint.mjJNT_HINGE
 _SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
 _SHOULDER_WORDS = ("shoulder", "humerus")
-# Damping of the rates' least squares. J's columns are unit vectors, so J^T J is O(1):
-# 1e-3 changes well-conditioned rates by 0.1-0.4 % and bounds every hinge rate by
-# |omega| / (2 sqrt(1e-3)) = 16 |omega| near gimbal lock (1e-9 let the CMU humerus spin
-# up to 1e4 rad/s there and the simulation diverge).
+# The rates' least squares: plain (a 1e-12 guard) unless the rates come out above
+# _RATE_BOUND |omega| (near gimbal lock), then damped by 1e-3: J's columns are unit
+# vectors, so J^T J is O(1), and the damped rates stay below |omega| / (2 sqrt(1e-3)),
+# 16 |omega|. (Undamped, the CMU humerus spun up to 1e4 rad/s there and diverged.)
+_EXACT_DAMPING = 1e-12
 _DAMPING = 1e-3
+_RATE_BOUND = 16.0
 
 
 class CompositeJointError(Error, ValueError):
@@ -374,12 +376,23 @@ def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out):
         w2 += jac[2, k] * rates[k]
     w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
     hinges._rates(nax, n, d, new, jac)
-    # damped least squares (J^T J + damping) x = J^T w, by elimination (n <= 3)
+    # least squares; near gimbal lock, where it would ask for huge rates, damped
+    _solve_rates(jac, w, n, _EXACT_DAMPING, out)
+    big = (_RATE_BOUND * _RATE_BOUND) * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
+    norm2 = 0.0
+    for k in range(n):
+        norm2 += out[k] * out[k]
+    if norm2 > big:
+        _solve_rates(jac, w, n, _DAMPING, out)
+
+
+def _solve_rates(jac, w, n, damping, out):
+    """``(J^T J + damping) x = J^T w`` into ``out``, by elimination (n <= 3)."""
     a = np.empty((n, n + 1))
     for i in range(n):
         for k in range(n):
             a[i, k] = jac[0, i] * jac[0, k] + jac[1, i] * jac[1, k] + jac[2, i] * jac[2, k]
-        a[i, i] += _DAMPING
+        a[i, i] += damping
         a[i, n] = jac[0, i] * w[0] + jac[1, i] * w[1] + jac[2, i] * w[2]
     for col in range(n):  # symmetric positive definite: no pivoting needed
         for i in range(col + 1, n):

@@ -61,6 +61,7 @@ for _fn in (
     composite._finite4,
     composite.correct_angles,
     composite.clip_rates,
+    composite._solve_rates,
 ):
     register_jitable(_fn)
 
