@@ -274,3 +274,17 @@ def test_make_shoulder_maps_command(tmp_path, capsys):
     b = load_map(tmp_path / "shoulder_left.npz")
     np.testing.assert_allclose(b.weights, a.weights * [1, -1, 1, -1])
     assert "shoulder_right.npz" in capsys.readouterr().out
+
+
+def test_bad_arguments_raise_the_project_error():
+    import jointlimit
+
+    with pytest.raises(ranges.RangeError, match="side"):
+        shoulder_range("middle")
+    with pytest.raises(ranges.RangeError, match="n must be"):
+        Sinus().sample(0)
+    with pytest.raises(ranges.RangeError, match="lo_deg"):
+        Sinus().outside(5, lo_deg=10, hi_deg=5)
+    with pytest.raises(ranges.RangeError, match="samples"):
+        compare_ranges(samples=-1)
+    assert issubclass(ranges.RangeError, jointlimit.Error)

@@ -51,6 +51,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import Error
 from ..files import atomic_output, json_ready
 from ..geometry import quaternion as quat
 from ..geometry.swingtwist import (
@@ -69,6 +70,7 @@ from ..som.maps import save_map
 from ..som.network import SOM, SOMConfig
 
 __all__ = [
+    "RangeError",
     "ReferenceRange",
     "EllipseNarrowing",
     "Sinus",
@@ -108,6 +110,10 @@ _ZOOM = 5
 _MOVES = 8
 _RIM = 1440
 _CHUNK = 64
+
+
+class RangeError(Error, ValueError):
+    """A bad argument to a reference range or the comparison."""
 
 
 class ReferenceRange:
@@ -291,7 +297,7 @@ class ReferenceRange:
         their distance falls in the band."""
         n = _count(n, "n")
         if not 0.0 <= lo_deg < hi_deg <= 180.0:
-            raise ValueError(f"need 0 <= lo_deg < hi_deg <= 180; got {lo_deg}, {hi_deg}")
+            raise RangeError(f"need 0 <= lo_deg < hi_deg <= 180; got {lo_deg}, {hi_deg}")
         rng = np.random.default_rng(seed)
         qs: list[np.ndarray] = []
         ds: list[np.ndarray] = []
@@ -313,7 +319,7 @@ class ReferenceRange:
 
 def _count(n, name: str) -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"{name} must be a positive integer; got {n!r}")
+        raise RangeError(f"{name} must be a positive integer; got {n!r}")
     return int(n)
 
 
@@ -510,7 +516,7 @@ def shoulder_range(side: str = "right") -> ReferenceRange:
         return Shoulder()
     if side == "left":
         return Mirrored(Shoulder(), "shoulder_left")
-    raise ValueError(f"side must be 'right' or 'left'; got {side!r}")
+    raise RangeError(f"side must be 'right' or 'left'; got {side!r}")
 
 
 def reference_ranges() -> list[ReferenceRange]:
