@@ -157,8 +157,14 @@ def test_bad_zip_member(small_map, tmp_path):
     p = save_map(small_map, tmp_path / "m.npz")
     with zipfile.ZipFile(p, "a") as z:
         z.writestr("weights2.npy", b"\x93NUMPY garbage")
-    # an extra, unreadable member is ignored; the map still loads
-    assert load_map(p).weights.shape == (12, 4)
+    # an unreadable member makes the file corrupt: refused, never silently dropped
+    with pytest.raises(MapFileError, match="entry 'weights2'"):
+        load_map(p)
+    # an extra readable entry (from a later version, say) is ignored
+    q = save_map(small_map, tmp_path / "n.npz")
+    with zipfile.ZipFile(q, "a") as z:
+        z.writestr("later.npy", _npy(np.arange(3.0)))
+    assert load_map(q).weights.shape == (12, 4)
 
 
 def test_save_rejects_non_som(tmp_path):

@@ -501,14 +501,11 @@ def _load_bvh(path: Path, joint: str | None) -> PoseSeries:
 
 
 # ------------------------------------------------------------------------ qpos log (npz)
-_LOG_KEYS = ("qpos", "joints", "qposadr", "time", "meta")
-
-
 def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
     def err(m: str) -> PoseFileError:
         return _err(path, m)
 
-    z = read_npz(path, err, max_bytes=MAX_POSE_BYTES, keys=_LOG_KEYS)
+    z = read_npz(path, err, max_bytes=MAX_POSE_BYTES)
     missing = [k for k in ("qpos", "joints", "qposadr", "time") if k not in z]
     if missing:
         raise err(

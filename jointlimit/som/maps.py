@@ -19,8 +19,9 @@ sees a half-written map. Loading goes through the bounded reader
 :func:`jointlimit.files.read_npz` (every header checked before allocation, no entry over
 :data:`MAX_ENTRY_BYTES`, no archive inflating far beyond its size, JSON depth- and
 size-limited), checks every entry, and raises :class:`MapFileError` naming the file and
-the problem. Entries besides the required ones are read too (and ignored by this
-version), so a later version may add fields.
+the problem. Every member must be a readable array (a corrupt optional entry is an
+error, never silently dropped); readable entries this version does not know are
+ignored, so a later version may add fields.
 """
 
 from __future__ import annotations
@@ -127,7 +128,7 @@ def load_map(path) -> SOM:
 
     if not path.is_file():
         raise err("no such map file")
-    z = read_npz(path, err, max_bytes=MAX_ENTRY_BYTES, keys=_REQUIRED)
+    z = read_npz(path, err, max_bytes=MAX_ENTRY_BYTES)  # every member must be readable
     missing = [k for k in _REQUIRED if k not in z]
     if missing:
         raise err(f"missing entries {missing}; is this a jointlimit map?")
