@@ -395,12 +395,13 @@ def test_batch_kernel_equals_python_batch():
 
 def _near_rim(rng, n: int, model) -> np.ndarray:
     """Shoulder states with swings of 35-55 degrees (the maps' rim is at 45) and random
-    twist, in qpos rows."""
+    twist (zero for half of them: a twist-zero map's valid set), in qpos rows."""
     jl = jointlimit
     phi = rng.uniform(0.0, 2.0 * np.pi, n)
     axis = np.stack([np.cos(phi), np.sin(phi), np.zeros(n)], axis=-1)
     swing = jl.quaternion.from_axis_angle(axis, np.radians(rng.uniform(35.0, 55.0, n)))
-    twist = jl.quaternion.from_axis_angle([0.0, 0.0, 1.0], rng.uniform(-1.0, 1.0, n))
+    tw = np.where(np.arange(n) % 2 == 0, 0.0, rng.uniform(-1.0, 1.0, n))
+    twist = jl.quaternion.from_axis_angle([0.0, 0.0, 1.0], tw)
     qpos = np.tile(model.qpos0, (n, 1))
     qpos[:, :4] = jl.quaternion.multiply(swing, twist)
     return qpos

@@ -115,7 +115,8 @@ I_QADR, I_VADR, I_KIND, I_IDENT, I_HOLDS, I_FREE = 0, 1, 2, 3, 4, 5
 I_MODE, I_METHOD, I_NNODES, I_LITERAL, I_GEOM, I_NORMALIZE = 6, 7, 8, 9, 10, 11
 I_WOFF, I_K, I_COLS = 12, 13, 14  # I_COLS: the map's grid columns (0: no grid)
 I_STEPS = 15  # the bisection's halvings
-NI = 16
+I_BND = 16  # 1: the map judges by its learned boundary (columns W_B: of its weight rows)
+NI = 17
 # fpar: per-joint blocks
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
@@ -126,8 +127,11 @@ SI = 2
 # scratch (float64, per simulation): per joint the pending write [q (4), omega (3)]
 S_OUT, S_WOUT = 0, 4
 SF = 7
-WROW = 6  # weights row: w, x, y, z, squared norm, ball radius (see BALL)
+# weights row: w, x, y, z, squared norm, ball radius (see BALL), then the node's row of
+# the learned boundary's table (som.boundary; zeros for a map without one)
 W_R = 5
+W_B = 6
+WROW = W_B + som_boundary.ROW
 # nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself among them):
 # every node nearer than the row's ball radius (the distance of the nearest node left
 # out) is in the list, so a winner search around a nearby node can stop there, exactly.
@@ -175,7 +179,9 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
         if lim.kind == "som" and id(lim) not in maps:
             w = np.asarray(prm.weights, dtype=np.float64)
             k = len(w)
-            rows = np.empty((k, WROW))
+            rows = np.zeros((k, WROW))
+            if prm.boundary is not None:
+                rows[:, W_B:] = prm.boundary
             rows[:, :4] = w
             rows[:, 4] = prm.sq_norms
             ball, rows[:, W_R] = _balls(w)
@@ -218,9 +224,13 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             ipar[ib + I_WOFF], ipar[ib + I_K] = maps[id(jl.limiter)]
             ipar[ib + I_COLS] = prm.cols
             ipar[ib + I_STEPS] = prm.bisect_steps
+            ipar[ib + I_BND] = int(prm.boundary is not None)
             if prm.threshold is not None:
                 fpar[fb + F_THR2] = prm.threshold * prm.threshold
     return fpar, ipar, np.ascontiguousarray(wts), np.ascontiguousarray(nbs)
+
+
+_BALL_CHUNK = 1 << 20  # distances computed at once by _balls (8 MiB)
 
 
 def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -232,15 +242,19 @@ def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     if k <= BALL:
         ball[:, :k] = np.arange(k)
         return ball, np.full(k, np.inf)
-    d2 = np.zeros((k, k))
-    for c in range(w.shape[1]):  # component by component: no (K, K, 4) temporary
-        diff = w[:, None, c] - w[None, :, c]
-        d2 += diff * diff
-    dist = np.sqrt(d2)
-    part = np.argpartition(dist, BALL, axis=1)  # the BALL nearest, then the next one
-    ball[:] = part[:, :BALL]
-    radius = np.take_along_axis(dist, part[:, BALL : BALL + 1], axis=1)[:, 0] - 1e-9
-    return ball, radius
+    radius = np.empty(k)
+    step = max(1, _BALL_CHUNK // k)  # rows at a time: memory O(K * chunk), not O(K^2)
+    for r0 in range(0, k, step):
+        r1 = min(k, r0 + step)
+        d2 = np.zeros((r1 - r0, k))
+        for c in range(w.shape[1]):  # component by component: no (n, K, 4) temporary
+            diff = w[r0:r1, None, c] - w[None, :, c]
+            d2 += diff * diff
+        dist = np.sqrt(d2)
+        part = np.argpartition(dist, BALL, axis=1)  # the BALL nearest, then the next one
+        ball[r0:r1] = part[:, :BALL]
+        radius[r0:r1] = np.take_along_axis(dist, part[:, BALL : BALL + 1], axis=1)[:, 0]
+    return ball, radius - 1e-9
 
 
 def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
@@ -267,6 +281,11 @@ for _fn in (
     frames.from_map_floats,
     frames.clip_velocity_floats,
     cone_geometry.cone_project_floats,
+    som_boundary.piece_holds,
+    som_boundary.holding_piece,
+    som_boundary.near_pieces,
+    som_boundary._project_piece,
+    som_boundary.correct_outside,
 ):
     register_jitable(_fn)
 
@@ -494,15 +513,52 @@ def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
 
 @numba.njit(cache=True)
 def _som_correct(
-    qw, qx, qy, qz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
+    qw,
+    qx,
+    qy,
+    qz,
+    wt,
+    nb,
+    mode,
+    thr2,
+    method,
+    n_nodes,
+    literal,
+    geom,
+    normalize,
+    hint,
+    steps,
+    bnd,
 ):
     """SOMLimiter._correct_one for one unit quaternion: ``(moved, w, x, y, z, hint)``;
     moved False means "valid, leave the input alone". ``hint`` is a node to try first
-    (-1: none); the returned one is the node that showed validity, or the winner."""
+    (-1: none); the returned one is the node that showed validity, or the winner.
+    ``bnd``: judge by the learned boundary (columns ``W_B:`` of ``wt``); the hint is then
+    the piece that last held the input."""
     if qw > 0.0 or not _negative_key(qw, qx, qy, qz):
         xw, xx, xy, xz = qw, qx, qy, qz
     else:
         xw, xx, xy, xz = -qw, -qx, -qy, -qz
+    if bnd:
+        return _bnd_correct(
+            qw,
+            qx,
+            qy,
+            qz,
+            xw,
+            xx,
+            xy,
+            xz,
+            wt,
+            nb,
+            mode,
+            method,
+            n_nodes,
+            literal,
+            geom,
+            normalize,
+            hint,
+        )
     if mode != MODE_TARGET:
         h = _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
         if h >= 0:
@@ -591,6 +647,53 @@ def _som_correct(
     return True, y[0], y[1], y[2], y[3], win
 
 
+@numba.njit(cache=True)
+def _bnd_correct(
+    qw, qx, qy, qz, xw, xx, xy, xz, wt, nb, mode, method, n_nodes, literal, geom, normalize, hint
+):
+    """The boundary branch of :func:`_som_correct` (SOMLimiter._correct_one and
+    _outside_one): the hint's piece and its grid neighbours' first, then every piece;
+    an invalid input goes to som.boundary.correct_outside (mode bisect) or the answer."""
+    tab = wt[:, W_B:]
+    k = wt.shape[0]
+    if 0 <= hint < k:
+        if som_boundary.piece_holds(tab, hint, xw, xx, xy, xz):
+            return False, qw, qx, qy, qz, hint
+        for i in range(8):
+            c = nb[hint, i]
+            if c >= 0 and som_boundary.piece_holds(tab, c, xw, xx, xy, xz):
+                return False, qw, qx, qy, qz, c
+    for j in range(k):
+        if som_boundary.piece_holds(tab, j, xw, xx, xy, xz):
+            return False, qw, qx, qy, qz, j
+    v = np.empty(k)
+    cand = np.empty(k, dtype=np.int64)
+    best, win = np.inf, 0
+    for i in range(k):
+        v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+        cand[i] = i
+        if v[i] < best:
+            best, win = v[i], i
+    x = np.array([xw, xx, xy, xz])
+    target = _answer(wt, nb, x, v, cand, k, best, method, n_nodes, literal, geom, normalize)
+    y0, y1, y2, y3 = target[0], target[1], target[2], target[3]
+    if xw * y0 + xx * y1 + xy * y2 + xz * y3 < 0.0:
+        y0, y1, y2, y3 = -y0, -y1, -y2, -y3
+    piece = win
+    if mode == MODE_BISECT:
+        d0, d1, d2, d3 = y0 - xw, y1 - xx, y2 - xy, y3 - xz
+        chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+        m = som_boundary.near_pieces(tab, xw, xx, xy, xz, chord, cand)
+        y0, y1, y2, y3, piece = som_boundary.correct_outside(
+            tab, cand, m, xw, xx, xy, xz, y0, y1, y2, y3
+        )
+        if piece < 0:
+            piece = win
+    if y0 * qw + y1 * qx + y2 * qy + y3 * qz < 0.0:
+        y0, y1, y2, y3 = -y0, -y1, -y2, -y3
+    return True, y0, y1, y2, y3, piece
+
+
 @numba.njit(cache=True, inline="always")
 def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     """SOMLimiter.correct of one quaternion (twist zero: _correct_one; twist free:
@@ -601,15 +704,45 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     mode, thr2 = ipar[ib + I_MODE], fpar[fb + F_THR2]
     method, n_nodes = ipar[ib + I_METHOD], ipar[ib + I_NNODES]
     literal, geom, normalize = ipar[ib + I_LITERAL], ipar[ib + I_GEOM], ipar[ib + I_NORMALIZE]
-    steps = ipar[ib + I_STEPS]
+    steps, bnd = ipar[ib + I_STEPS], ipar[ib + I_BND]
     if not ipar[ib + I_FREE]:
         return _som_correct(
-            w, x, y, z, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
+            w,
+            x,
+            y,
+            z,
+            wt,
+            nb,
+            mode,
+            thr2,
+            method,
+            n_nodes,
+            literal,
+            geom,
+            normalize,
+            hint,
+            steps,
+            bnd,
         )
     ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
     sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
     moved, ow, ox, oy, oz, hint = _som_correct(
-        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint, steps
+        sw,
+        sx,
+        sy,
+        sz,
+        wt,
+        nb,
+        mode,
+        thr2,
+        method,
+        n_nodes,
+        literal,
+        geom,
+        normalize,
+        hint,
+        steps,
+        bnd,
     )
     if not moved:
         return False, w, x, y, z, hint

@@ -1,10 +1,11 @@
-"""From a cone to a ready map: data, training, threshold calibration, description."""
+"""From a cone to a ready map: data, training, threshold and boundary calibration, description."""
 
 from __future__ import annotations
 
 from collections.abc import Callable
 
 from ..geometry.cone import SwingCone
+from .boundary import fit_boundary
 from .datasets import training_swings
 from .limiter import calibrate_threshold
 from .network import SOM, SOMConfig, train
@@ -19,6 +20,8 @@ def fit_cone_map(
     config: SOMConfig | None = None,
     data_seed: int | None = None,
     threshold_quantile: float = 1.0,
+    patch: int = 32,
+    margin_deg: float = 0.4,
     progress: Callable[[int, int], None] | None = None,
 ) -> SOM:
     """Train a map on ``patterns`` seeded swings of ``cone`` and calibrate its threshold.
@@ -29,6 +32,8 @@ def fit_cone_map(
         config: SOM settings (Table I defaults).
         data_seed: seed of the training swings (default: the config's seed).
         threshold_quantile: quantile of training distances used as validity threshold.
+        patch, margin_deg: the learned boundary's patch size and outward margin
+            (:func:`~jointlimit.som.boundary.fit_boundary`).
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     cone = SwingCone() if cone is None else cone
@@ -45,4 +50,8 @@ def fit_cone_map(
         "data_seed": seed,
         "threshold_quantile": threshold_quantile,
     }
-    return som.replace(threshold=calibrate_threshold(som, data, threshold_quantile), source=source)
+    return som.replace(
+        threshold=calibrate_threshold(som, data, threshold_quantile),
+        source=source,
+        boundary=fit_boundary(som.weights, data, patch=patch, margin_deg=margin_deg),
+    )

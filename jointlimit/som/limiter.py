@@ -52,6 +52,12 @@ trained map (method.md, point 8) in one of three modes (:data:`SOM_MODES`):
 ``bisect``
     as ``threshold``, but an invalid input only moves along the geodesic toward the
     answer until it is within the threshold (Herda et al.'s correction by dichotomy).
+
+A map with a learned boundary (:mod:`jointlimit.som.boundary`, fitted with the map by
+:func:`~jointlimit.som.fit.fit_cone_map`) replaces the threshold in ``threshold`` and
+``bisect``: an orientation is valid when one of the map's pieces holds it, and ``bisect``
+moves an invalid one to the nearest accepted orientation it finds
+(:func:`~jointlimit.som.boundary.correct_outside`). ``boundary=False`` keeps the threshold.
 """
 
 from __future__ import annotations
@@ -64,6 +70,7 @@ import numpy as np
 
 from ..geometry import quaternion as quat
 from ..geometry.cone import TWIST_MODES
+from . import boundary as bnd
 from .output import (
     GEOMETRIC_VARIANTS,
     METHODS,
@@ -167,6 +174,8 @@ class SOMParams:
         n_nodes: runner-ups; ``literal``: eq 7 as printed; ``normalize``: unit answers.
         free_twist: True for ``twist="free"``; ``axis``: the limb axis ``(3,)``.
         bisect_steps: halvings of the bisection (mode ``bisect``).
+        boundary: the learned boundary's table ``(K, boundary.ROW)`` where the limiter
+            judges by it (modes ``threshold``/``bisect``), else None.
     """
 
     weights: np.ndarray
@@ -184,6 +193,7 @@ class SOMParams:
     free_twist: bool
     axis: np.ndarray
     bisect_steps: int
+    boundary: np.ndarray | None = None
 
 
 def calibrate_threshold(som: SOM, data, quantile: float = 1.0) -> float:
@@ -211,6 +221,9 @@ class SOMLimiter:
             so twist is pulled toward the training data's zero twist; ``"free"``:
             ``q = swing * twist`` about the map's limb axis, the map limits the swing
             and the twist is kept (method.md, point 9), as a simulated ball joint needs.
+        boundary: the learned boundary to judge by (modes ``threshold``/``bisect``):
+            None (default) takes the map's own (``som.boundary``) where it has one;
+            False keeps the global threshold.
     """
 
     def __init__(
@@ -221,6 +234,7 @@ class SOMLimiter:
         mode: str = "bisect",
         threshold: float | None = None,
         twist: str = "zero",
+        boundary=None,
     ):
         from .network import SOM  # a SOM exists, so its module (and JAX) is loaded
 
@@ -236,12 +250,24 @@ class SOMLimiter:
         thr = som.threshold if threshold is None else threshold
         if thr is not None and (not np.isfinite(thr) or thr < 0):
             raise ValueError(f"threshold must be a finite number >= 0; got {thr!r}")
-        if thr is None and mode != "target":
+        if thr is None and mode != "target" and not getattr(som, "boundary", None):
             raise ValueError(
                 f"mode {mode!r} needs a validity threshold: this map has none calibrated; "
                 "pass threshold=... or use mode='target'"
             )
         self.threshold = None if thr is None else float(thr)
+        if boundary is None:
+            boundary = getattr(som, "boundary", None)
+        elif boundary is False:
+            boundary = None
+        elif not isinstance(boundary, bnd.Boundary) or boundary.n_nodes != len(som.weights):
+            raise ValueError(
+                f"boundary must be None, False or a Boundary of {len(som.weights)} nodes; "
+                f"got {boundary!r}"
+            )
+        #: The learned boundary judged by (None: the threshold, or mode ``target``).
+        self.boundary = None if mode == "target" else boundary
+        self._tab = None if self.boundary is None else self.boundary.table
         if twist not in TWIST_MODES:
             raise ValueError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
         self.twist = twist
@@ -298,6 +324,7 @@ class SOMLimiter:
             free_twist=self.twist == "free",
             axis=frozen(self.axis, np.float64),
             bisect_steps=_BISECT_STEPS,
+            boundary=None if self._tab is None else frozen(self._tab, np.float64),
         )
 
     def __repr__(self) -> str:
@@ -341,6 +368,9 @@ class SOMLimiter:
 
     # -- the Limiter protocol ----------------------------------------------------------
     def is_valid(self, q) -> np.ndarray:
+        if self._tab is not None:
+            x = quat.canonical(self._swing(q))
+            return bnd.holds_batch(self._tab, x.reshape(-1, 4)).reshape(x.shape[:-1])
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
@@ -372,6 +402,15 @@ class SOMLimiter:
         target = self._answer(x, backend)
         if self.mode == "target":
             out = target
+        elif self._tab is not None:
+            flat_x, flat_t = x.reshape(-1, 4), target.reshape(-1, 4)
+            valid = bnd.holds_batch(self._tab, flat_x)
+            out = flat_t.copy()
+            if self.mode == "bisect":
+                for i in np.nonzero(~valid)[0]:
+                    out[i] = self._outside_one(flat_x[i], flat_t[i])
+            valid = valid.reshape(x.shape[:-1])
+            return np.where(valid[..., None], q, quat.same_hemisphere(out.reshape(x.shape), q))
         else:
             thr = self._need_threshold()
             valid = nearest_distance(self._w, x) <= thr
@@ -386,6 +425,15 @@ class SOMLimiter:
         distance scan of the map; only an invalid one pays for the answer and bisection."""
         q = quat.as_unit(q)
         x = q if q[0] > 0.0 else quat.canonical(q)
+        if self._tab is not None:
+            tab = self._tab
+            cand = np.nonzero(tab[:, :4] @ x >= tab[:, bnd.T_REACH] - 1e-12)[0]
+            if bnd.holding_piece(tab, cand, len(cand), x[0], x[1], x[2], x[3]) >= 0:
+                return q
+            target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
+            y = target if self.mode == "threshold" else self._outside_one(x, target)
+            y = y if x @ y >= 0.0 else -y
+            return y if y @ q >= 0.0 else -y
         d2 = np.maximum(self._w2 - 2.0 * (self._w @ x) + 1.0, 0.0)
         if self.mode != "target":
             thr2 = self.threshold * self.threshold
@@ -412,6 +460,21 @@ class SOMLimiter:
             y = (1.0 - hi) * x + hi * y
             y = y / math.sqrt(y @ y)
         return y if y @ q >= 0.0 else -y
+
+    def _outside_one(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """The nearest accepted orientation to the canonical ``x`` that no piece holds
+        (:func:`~jointlimit.som.boundary.correct_outside`, candidates found as
+        :func:`~jointlimit.som.boundary.near_pieces` finds them, a superset by 1e-12)."""
+        tab = self._tab
+        y = target if x @ target >= 0.0 else -target
+        d = y - x
+        chord = math.sqrt(float(d @ d))
+        cx = np.sqrt(np.maximum(2.0 - 2.0 * (tab[:, :4] @ x), 0.0))
+        cand = np.nonzero(cx <= tab[:, bnd.T_CHORD] + chord + 1e-9 + 1e-12)[0]
+        p0, p1, p2, p3, _ = bnd.correct_outside(
+            tab, cand, len(cand), x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3]
+        )
+        return np.array([p0, p1, p2, p3])
 
     def _min_d2(self, x: np.ndarray) -> float:
         """Squared distance from one unit quaternion to its winner."""

@@ -12,7 +12,13 @@ Layout (format version 1), every entry a plain array:
 ``source``          JSON description of the training data (``{}`` if unknown)
 ``threshold``       ``(0,)`` or ``(1,)`` float, the calibrated validity threshold
 ``qe_history``      ``(epochs,)`` or ``(0,)`` float, quantization error per epoch
+``boundary``        optional: ``(rows * cols, C)`` float, the learned boundary's table
+                    (:mod:`jointlimit.som.boundary`) cut after its last used facet
+``boundary_params`` optional, with ``boundary``: ``(2,)`` float ``margin_deg, patch``
 ==================  =========================================================
+
+A map without the optional entries (as written before they existed) loads with no
+boundary, and its limiters judge by the threshold.
 
 Writing goes to a temporary file beside the target, then renames it, so a reader never
 sees a half-written map. Loading goes through the bounded reader
@@ -34,6 +40,7 @@ import numpy as np
 from ..errors import Error
 from ..files import atomic_output, load_json, read_npz
 from ..version import __version__
+from .boundary import ROW, T_NF, T_PLANES, Boundary
 from .network import SOM, SOMConfig
 
 __all__ = [
@@ -87,6 +94,11 @@ def save_map(som: SOM, path) -> Path:
         "threshold": np.zeros(0) if som.threshold is None else np.array([som.threshold]),
         "qe_history": qe,
     }
+    if som.boundary is not None:
+        t = som.boundary.table
+        used = T_PLANES + 4 * int(t[:, T_NF].max(initial=0))
+        arrays["boundary"] = np.array(t[:, :used])
+        arrays["boundary_params"] = np.array([som.boundary.margin_deg, float(som.boundary.patch)])
     with atomic_output(path) as f:
         np.savez(f, **arrays)
     return path
@@ -175,18 +187,43 @@ def _parse(z, err) -> SOM:
         raise err(f"threshold must be empty or one number >= 0; got {thr!r}")
     qe = _float_array(z, "qe_history", err, 1)
     source = _json(z, "source", err)
+    boundary = _boundary(z, err, rows * cols)
     som = SOM(
         weights=w,
         config=config,
         qe_history=qe if qe.size else None,
         threshold=float(thr[0]) if thr.size else None,
         source=source or None,
+        boundary=boundary,
     )
     try:
         som.cone  # noqa: B018 - validates a cone description
     except (KeyError, TypeError, ValueError) as exc:
         raise err(f"invalid source description {source!r}: {exc}") from None
     return som
+
+
+def _boundary(z, err, k: int) -> Boundary | None:
+    """The optional learned boundary, or None where the file has none."""
+    if "boundary" not in z:
+        return None
+    t = _float_array(z, "boundary", err, 2)
+    if t.shape[0] != k or not T_PLANES <= t.shape[1] <= ROW or (t.shape[1] - T_PLANES) % 4:
+        raise err(f"boundary has shape {t.shape}; expected ({k}, {T_PLANES} + 4 n) up to {ROW}")
+    if "boundary_params" not in z:
+        raise err("boundary without boundary_params")
+    prm = _float_array(z, "boundary_params", err, 1)
+    if prm.shape != (2,):
+        raise err(f"boundary_params must hold 2 numbers; got shape {prm.shape}")
+    table = np.zeros((k, ROW))
+    table[:, : t.shape[1]] = t
+    nf = t[:, T_NF]
+    if np.any(T_PLANES + 4 * nf > t.shape[1]):
+        raise err("boundary facet counts exceed the stored facets")
+    try:
+        return Boundary(table, margin_deg=float(prm[0]), patch=int(prm[1]))
+    except ValueError as exc:
+        raise err(f"invalid boundary: {exc}") from None
 
 
 DEFAULT_MAP_NAME = "default_map.npz"

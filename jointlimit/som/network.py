@@ -43,6 +43,7 @@ import numpy as np
 
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
+from .boundary import Boundary
 
 __all__ = [
     "SOMConfig",
@@ -159,8 +160,14 @@ class SOM:
     qe_history: np.ndarray | None = None
     threshold: float | None = None
     source: dict | None = None
+    #: the learned boundary (:mod:`jointlimit.som.boundary`), if fitted
+    boundary: Boundary | None = None
 
     def __post_init__(self):
+        if self.boundary is not None and (
+            not isinstance(self.boundary, Boundary) or self.boundary.n_nodes != self.config.n_nodes
+        ):
+            raise ValueError(f"boundary must be a Boundary of {self.config.n_nodes} nodes")
         w = np.asarray(self.weights, dtype=np.float64)
         if w.shape != (self.config.n_nodes, 4):
             raise ValueError(

@@ -1,0 +1,210 @@
+"""The learned boundary (jointlimit.som.boundary) against the global threshold, brute
+force, and the shipped map's own data."""
+
+from __future__ import annotations
+
+import tracemalloc
+
+import numpy as np
+import pytest
+
+from jointlimit.geometry import quaternion as quat
+from jointlimit.geometry.cone import SwingCone
+from jointlimit.som import boundary as bnd
+from jointlimit.som.datasets import training_swings, uniform_cap_swings
+from jointlimit.som.limiter import SOMLimiter
+from jointlimit.som.maps import MapFileError, default_map_path, load_map, save_map
+
+
+@pytest.fixture(scope="module")
+def shipped():
+    return load_map(default_map_path())
+
+
+@pytest.fixture(scope="module")
+def data(shipped):
+    return training_swings(SwingCone(), 1000, seed=shipped.source["data_seed"])
+
+
+def _holds_reference(table, x):
+    """Brute force: some piece's ball and every facet hold x (matrix products)."""
+    x = quat.canonical(x)
+    ok = np.zeros(len(x), dtype=bool)
+    for row in table:
+        nf = int(row[bnd.T_NF])
+        planes = row[bnd.T_PLANES : bnd.T_PLANES + 4 * nf].reshape(nf, 4)
+        inside = x @ row[:4] >= row[bnd.T_REACH]
+        if nf:
+            inside &= np.all(x @ planes.T <= 1e-12, axis=1)
+        ok |= inside
+    return ok
+
+
+def test_shipped_map_carries_its_boundary(shipped, data):
+    assert shipped.boundary is not None
+    fresh = bnd.fit_boundary(shipped.weights, data, margin_deg=shipped.boundary.margin_deg)
+    np.testing.assert_allclose(fresh.table, shipped.boundary.table, atol=1e-12)
+
+
+def test_every_training_sample_is_held(shipped, data):
+    assert shipped.boundary.holds(data).all()
+
+
+def test_holds_matches_brute_force(shipped):
+    rng = np.random.default_rng(3)
+    cone = SwingCone()
+    x = np.concatenate(
+        [
+            uniform_cap_swings(cone, 800, 0.0, np.deg2rad(50), rng),
+            quat.normalize(rng.normal(size=(400, 4))),
+        ]
+    )
+    got = shipped.boundary.holds(x)
+    ref = _holds_reference(shipped.boundary.table, x)
+    # the reference allows 1e-12 of rounding on each facet: disagreements only there
+    assert np.mean(got != ref) < 0.002
+
+
+def test_boundary_beats_threshold_on_held_out(shipped):
+    """Held-out valid swings mostly accepted; corrections end within a margin of the
+    true 45 deg rim, where the threshold's stop 2-3 deg outside."""
+    rng = np.random.default_rng(11)
+    cone = SwingCone()
+    valid = uniform_cap_swings(cone, 2000, 0.0, cone.half_angle, rng)
+    outside = uniform_cap_swings(cone, 400, cone.half_angle, np.deg2rad(70), rng)
+    new = SOMLimiter(shipped, mode="bisect")
+    old = SOMLimiter(shipped, mode="bisect", boundary=False)
+    assert np.mean(~new.is_valid(valid)) < 0.04
+    far = uniform_cap_swings(cone, 400, np.deg2rad(50), np.pi, rng)
+    assert not new.is_valid(far).any()
+    res_new = cone.swing_excess_deg(new.correct(outside))
+    res_old = cone.swing_excess_deg(old.correct(outside))
+    assert res_new.max() < 0.6 < 2.0 < res_old.max()
+    exact = np.rad2deg(quat.geodesic_angle(outside, quat.identity())) - 45.0
+    moved = np.rad2deg(quat.geodesic_angle(outside, new.correct(outside)))
+    assert np.mean(moved[exact > 0.5] / exact[exact > 0.5]) < 1.2
+
+
+def test_correction_is_held_and_no_farther_than_the_bisection(shipped):
+    rng = np.random.default_rng(5)
+    lim = SOMLimiter(shipped, mode="bisect")
+    tab = shipped.boundary.table
+    x = quat.canonical(uniform_cap_swings(SwingCone(), 60, np.deg2rad(46), np.pi / 2, rng))
+    for xi in x:
+        out = lim.correct(xi)
+        assert shipped.boundary.holds(out)
+        y = quat.same_hemisphere(lim.target(xi), xi)
+        # the plain bisection toward the answer, by brute force on a fine arc
+        t = np.linspace(0.0, 1.0, 4001)[:, None]
+        arc = quat.normalize((1 - t) * xi + t * y)
+        held = _holds_reference(tab, arc)
+        if not held.any():  # the answer itself outside: the bisection heads for a node
+            continue
+        first = arc[np.argmax(held)]
+        assert abs(xi @ out) >= abs(xi @ first) - 1e-6
+
+
+def test_valid_inputs_come_back_bit_for_bit(shipped):
+    rng = np.random.default_rng(8)
+    lim = SOMLimiter(shipped, mode="bisect", twist="free")
+    q = uniform_cap_swings(SwingCone(), 300, 0.0, np.deg2rad(40), rng)
+    twist = quat.from_axis_angle([0.0, 0.0, 1.0], rng.uniform(-1, 1, 300))
+    q = quat.multiply(q, twist) * rng.choice([-1.0, 1.0], (300, 1))
+    held = lim.is_valid(q)
+    assert held.mean() > 0.95
+    out = lim.correct(q)
+    assert np.array_equal(out[held], q[held])
+    for qi, ok in zip(q[:40], held[:40], strict=True):
+        one = lim.correct(qi)
+        assert np.array_equal(one, qi) == bool(ok)
+
+
+def test_single_and_batch_paths_agree(shipped):
+    rng = np.random.default_rng(9)
+    for twist in ("zero", "free"):
+        lim = SOMLimiter(shipped, mode="bisect", twist=twist)
+        q = quat.normalize(rng.normal(size=(40, 4)) * [1.0, 0.5, 0.5, 0.2])
+        batch = lim.correct(q)
+        one = np.array([lim.correct(qi) for qi in q])
+        np.testing.assert_allclose(one, batch, atol=1e-12)
+
+
+def test_threshold_mode_sends_the_invalid_to_the_answer(shipped):
+    rng = np.random.default_rng(4)
+    lim = SOMLimiter(shipped, mode="threshold")
+    x = uniform_cap_swings(SwingCone(), 50, np.deg2rad(55), np.pi / 2, rng)
+    np.testing.assert_allclose(lim.correct(x), lim.target(x), atol=1e-12)
+
+
+def test_fit_checks_its_inputs(shipped, data):
+    with pytest.raises(ValueError, match="patch"):
+        bnd.fit_boundary(shipped.weights, data, patch=2)
+    with pytest.raises(ValueError, match="fewer"):
+        bnd.fit_boundary(shipped.weights, data[:10])
+    with pytest.raises(ValueError, match="margin_deg"):
+        bnd.fit_boundary(shipped.weights, data, margin_deg=-1.0)
+    with pytest.raises(ValueError, match="weights"):
+        bnd.fit_boundary(np.zeros((3, 3)), data)
+    with pytest.raises(ValueError, match="boundary"):
+        SOMLimiter(shipped, boundary="yes")
+    with pytest.raises(ValueError, match="shape"):
+        bnd.Boundary(np.zeros((4, 5)))
+
+
+def test_solid_data_keeps_the_edge_facets():
+    """Swing and twist (a 3-D patch): the fit holds its samples and rejects far poses."""
+    rng = np.random.default_rng(2)
+    cone = SwingCone(40.0)
+    swing = uniform_cap_swings(cone, 1500, 0.0, cone.half_angle, rng)
+    twist = quat.from_axis_angle([0.0, 0.0, 1.0], rng.uniform(-0.4, 0.4, 1500))
+    data = quat.multiply(swing, twist)
+    w = data[rng.choice(len(data), 64, replace=False)]
+    b = bnd.fit_boundary(w, data, patch=24)
+    assert b.holds(data).all()
+    far_twist = quat.multiply(swing[:200], quat.from_axis_angle([0, 0, 1.0], np.full(200, 0.8)))
+    assert np.mean(b.holds(far_twist)) < 0.05
+
+
+def test_saved_boundary_round_trips_and_old_maps_load(shipped, tmp_path):
+    path = save_map(shipped, tmp_path / "m.npz")
+    again = load_map(path)
+    np.testing.assert_array_equal(again.boundary.table, shipped.boundary.table)
+    assert again.boundary.margin_deg == shipped.boundary.margin_deg
+    old = save_map(shipped.replace(boundary=None), tmp_path / "old.npz")
+    som = load_map(old)
+    assert som.boundary is None
+    lim = SOMLimiter(som, mode="bisect")
+    assert lim.boundary is None and lim.threshold == shipped.threshold
+
+
+def test_malformed_boundary_entry_is_refused(shipped, tmp_path):
+    path = save_map(shipped, tmp_path / "m.npz")
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays["boundary"] = arrays["boundary"][:, :5]
+    bad = tmp_path / "bad.npz"
+    np.savez(bad, **arrays)
+    with pytest.raises(MapFileError, match="boundary"):
+        load_map(bad)
+    arrays["boundary"] = np.full((3, 11), 0.5)
+    np.savez(bad, **arrays)
+    with pytest.raises(MapFileError, match="boundary"):
+        load_map(bad)
+
+
+def test_engine_ball_tables_use_memory_linear_in_nodes():
+    """A 100x100 map's nearest-node tables: far less than K^2 floats at any moment."""
+    kernels = pytest.importorskip("jointlimit.runtime.kernels")
+    rng = np.random.default_rng(0)
+    k = 10_000
+    w = quat.normalize(rng.normal(size=(k, 4)))
+    tracemalloc.start()
+    ball, radius = kernels._balls(w)
+    _, peak = tracemalloc.get_traced_memory()
+    tracemalloc.stop()
+    assert peak < 0.1 * k * k * 8  # K^2 float64 would be 800 MB
+    # against brute force on a few rows
+    for i in (0, 4321, k - 1):
+        d = np.linalg.norm(w - w[i], axis=1)
+        assert set(ball[i]) == set(np.argsort(d, kind="stable")[: kernels.BALL])
+        assert radius[i] == pytest.approx(np.sort(d)[kernels.BALL] - 1e-9, abs=1e-12)
