@@ -388,3 +388,31 @@ def test_scalar_formulas_compile_with_numba():
         got = nearest(*q, a, b, lo, hi)
         np.testing.assert_allclose(got, st.nearest_floats(*q, a, b, lo, hi), atol=1e-12)
         assert inside(*q, a, b, lo, hi) == st.inside_local(*q, a, b, lo, hi)
+
+
+def test_joint_limits_pick_the_python_engine_and_batch():
+    import mujoco
+    from models_for_tests import TWO_BALLS_XML
+
+    model = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    lim = SwingTwistLimit((30.0, 20.0), (-10.0, 10.0))
+    jl = jointlimit.JointLimits(model, lim)
+    assert jl.engine == "python"
+    with pytest.raises(ValueError, match="SwingTwistLimit"):
+        jointlimit.JointLimits(model, lim, engine="numba")
+    qpos = np.tile(model.qpos0, (5, 1))
+    bad = from_swing_twist_angles(np.full(5, 0.9), np.full(5, -0.2), np.linspace(-1, 1, 5))
+    adr = [
+        model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)]
+        for n in jl.joint_names
+    ]
+    qpos[:, adr[0] : adr[0] + 4] = bad
+    jl.apply_batch(qpos)
+    fixed = qpos[:, adr[0] : adr[0] + 4]
+    mapped = jl.joints[0].to_map(fixed)
+    assert np.all(lim.is_valid(mapped))
+    np.testing.assert_allclose(
+        np.rad2deg(quat.geodesic_angle(bad, fixed)),
+        lim.violation(jl.joints[0].to_map(bad)),
+        atol=1e-6,
+    )
