@@ -12,8 +12,8 @@ A limiter answers three questions about unit quaternions ``q (..., 4)`` (w first
 * ``violation(q)``: degrees ``(...)``, 0 where valid.
 
 That is all :class:`Limiter` requires, and all the Python engine needs. Two attributes
-are optional and read where present (:func:`jointlimit.runtime.attach.limiter_axis`,
-:func:`~jointlimit.runtime.attach.holds_twist`):
+are optional and read where present (:func:`limiter_axis`, :func:`holds_twist`, which
+``jointlimit.runtime.attach`` re-exports):
 
 * ``axis``: the limb axis of the map frame, a unit 3-vector (any sequence of 3 floats:
   a tuple for :class:`~jointlimit.geometry.cone.SwingCone`, a float64 array for
