@@ -403,3 +403,19 @@ def test_an_internal_bug_is_not_reported_as_a_user_error(monkeypatch, capsys):
     monkeypatch.setattr(cli, "cmd_evaluate", lambda args: open("/nonexistent/x.npz"))
     assert main(["evaluate"]) == 2  # OSError on a named path: the user's
     assert "/nonexistent/x.npz" in capsys.readouterr().err
+
+
+def test_simulate_log_and_render_are_committed_together(tmp_path, monkeypatch, capsys):
+    """A render that fails leaves the old log as it was: both files, or neither."""
+    from jointlimit.experiments import report
+
+    log, png = tmp_path / "run.npz", tmp_path / "worst.png"
+    log.write_bytes(b"old log")
+    monkeypatch.setattr(report, "render_worst", lambda runs, path: False)
+    argv = ["simulate", "--steps", "20", "--log", str(log), "--render", str(png)]
+    assert main(argv) == 2
+    assert "could not render" in capsys.readouterr().err
+    assert log.read_bytes() == b"old log" and not png.exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]
+    assert main(["simulate", "--steps", "20", "--log", str(log)]) == 0
+    assert log.read_bytes() != b"old log"
