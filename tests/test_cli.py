@@ -419,3 +419,38 @@ def test_simulate_log_and_render_are_committed_together(tmp_path, monkeypatch, c
     assert sorted(p.name for p in tmp_path.iterdir()) == ["run.npz"]
     assert main(["simulate", "--steps", "20", "--log", str(log)]) == 0
     assert log.read_bytes() != b"old log"
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_in_the_middle_of_a_save_removes_its_temporary(tmp_path, signum):
+    """The signal lands while a map's temporary file is half written (deterministic)."""
+    code = f"""
+import os, signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
+from jointlimit import cli
+from jointlimit.files import atomic_output, output_set
+cli._RUNNING[0] = "jointlimit train"
+with cli._signals(), output_set():
+    with atomic_output(sys.argv[1] + "/a.npz") as f:
+        f.write(b"complete")
+    with atomic_output(sys.argv[1] + "/m.npz") as f:
+        f.write(b"half")
+        f.flush()
+        os.kill(os.getpid(), {int(signum)})
+        time.sleep(30)
+print("not reached")
+"""
+    (tmp_path / "m.npz").write_bytes(b"old map")
+    proc = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
+    assert proc.returncode == 128 + signum, proc.stderr
+    name = signal.Signals(signum).name
+    assert proc.stderr == f"jointlimit train: interrupted ({name}); unfinished outputs removed\n"
+    assert proc.stdout == ""
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]  # no temporaries, no a.npz
+    assert (tmp_path / "m.npz").read_bytes() == b"old map"
