@@ -189,7 +189,8 @@ def test_compare_rows_have_the_contract_keys():
         assert r["range"] == "ellipse_narrowing"
         for k in ("valid_flagged", "outside_flagged", "balanced_accuracy"):
             assert 0.0 <= r[k] <= 1.0
-        assert 0.0 <= r["residual_deg_mean"] <= r["residual_deg_p95"] <= r["residual_deg_max"]
+        assert 0.0 <= r["residual_deg_mean"] <= r["residual_deg_max"]
+        assert 0.0 <= r["residual_deg_p95"] <= r["residual_deg_max"]
         assert r["residual_deg_max"] <= 30.0 + 1e-6
     by = {r["limiter"]: r for r in rows}
     # the fitted shapes hold every training sample, so few held-out ones are flagged
