@@ -1,0 +1,108 @@
+"""One joint's recorded orientations (:class:`PoseSeries`) and the errors of the pose
+formats: :class:`PoseFileError` and one subclass per format."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import Error
+
+__all__ = [
+    "PoseSeries",
+    "PoseFileError",
+    "NPYFileError",
+    "CSVFileError",
+    "BVHFileError",
+    "QposLogError",
+    "UNIT_TOLERANCE",
+]
+
+#: Largest accepted | |q| - 1 | in a recorded quaternion (rounded files are normal).
+UNIT_TOLERANCE = 1e-3
+
+
+class PoseFileError(Error, ValueError):
+    """A pose file is missing, malformed, or lacks the requested joint."""
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PoseSeries:
+    """One joint's recorded local orientations.
+
+    Attributes:
+        quats: ``(N, 4)`` unit quaternions, w first, MuJoCo's Z-up convention.
+        times: ``(N,)`` seconds, or None where the format has no times.
+        joint: the joint's name ("" if the format has none).
+        limb_axis: the limb's direction in the joint's (child) frame, where the format
+            tells it (BVH: toward the first child), else None.
+        source: the file it came from.
+        neutral: the joint orientation at the centre of its valid set, where the file
+            tells it (a qpos log of a model with jointlimit's custom numerics), else None.
+    """
+
+    quats: np.ndarray
+    times: np.ndarray | None = None
+    joint: str = ""
+    limb_axis: np.ndarray | None = None
+    source: str = ""
+    neutral: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.quats)
+
+    @property
+    def frame_time(self) -> float | None:
+        """Median spacing of the times (s), or None."""
+        if self.times is None or len(self.times) < 2:
+            return None
+        return float(np.median(np.diff(self.times)))
+
+
+class NPYFileError(PoseFileError):
+    """An ``.npy`` pose file that cannot be read as ``(N, 4)`` quaternions."""
+
+
+class CSVFileError(PoseFileError):
+    """A pose ``.csv`` that cannot be read (header, fields, numbers, times)."""
+
+
+class BVHFileError(PoseFileError):
+    """A ``.bvh`` file that cannot be parsed (hierarchy, motion, frame time)."""
+
+
+class QposLogError(PoseFileError):
+    """A qpos log ``.npz`` (``jointlimit simulate --log``) that cannot be read."""
+
+
+_FORMAT_ERRORS = {".npy": NPYFileError, ".csv": CSVFileError, ".bvh": BVHFileError}
+_FORMAT_ERRORS[".npz"] = QposLogError
+
+
+def _err(path, msg: str) -> PoseFileError:
+    """The error of ``path``'s format (by suffix; BVH text without a file is BVH)."""
+    suffix = ".bvh" if str(path) == "<bvh>" else Path(str(path)).suffix.lower()
+    return _FORMAT_ERRORS.get(suffix, PoseFileError)(f"{path}: {msg}")
+
+
+def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
+    """Normalise near-unit quaternions; refuse non-finite or far-from-unit ones."""
+    if q.ndim != 2 or q.shape[1] != 4:
+        raise _err(path, f"quaternions must have shape (N, 4); got {q.shape}")
+    if len(q) == 0:
+        raise _err(path, "no poses in the file")
+    bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
+    if len(bad):
+        raise _err(path, f"non-finite quaternion at {where} {bad[0] + 1}")
+    n = np.linalg.norm(q, axis=1)
+    off = np.flatnonzero(np.abs(n - 1.0) > UNIT_TOLERANCE)
+    if len(off):
+        i = off[0]
+        raise _err(
+            path,
+            f"{where} {i + 1}: quaternion {q[i].tolist()} has norm {n[i]:.6g}, "
+            f"not unit within {UNIT_TOLERANCE:g}",
+        )
+    return q / n[:, None]
