@@ -390,16 +390,52 @@ def test_scalar_formulas_compile_with_numba():
         assert inside(*q, a, b, lo, hi) == st.inside_local(*q, a, b, lo, hi)
 
 
-def test_joint_limits_pick_the_python_engine_and_batch():
+def test_joint_limits_numba_engine_equals_the_python_engine():
+    pytest.importorskip("numba")
+    import mujoco
+    from models_for_tests import TWO_BALLS_XML
+
+    model = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    lims = {
+        "hip_a": SwingTwistLimit((30.0, 20.0), (-10.0, 10.0)),
+        "hip_b": SwingTwistLimit((50.0, 15.0), (-40.0, 5.0), axis=(0, 0, 1), swing_axis=(1, 1, 0)),
+    }
+    fast = jointlimit.JointLimits(model, lims, engine="numba")
+    slow = jointlimit.JointLimits(model, lims, engine="python")
+    assert fast.engine == "numba"
+    adr = [model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, n)] for n in lims]
+    rng = np.random.default_rng(9)
+    qpos = np.tile(model.qpos0, (40, 1))
+    qvel = rng.normal(size=(40, model.nv))
+    for a in adr:
+        qpos[:, a : a + 4] = random_quats(40, int(a) + 1)
+    # a few valid ones stay as they are
+    qpos[:5, adr[0] : adr[0] + 4] = from_swing_twist_angles(np.zeros(5), np.zeros(5), np.zeros(5))
+    q1, v1 = qpos.copy(), qvel.copy()
+    q2, v2 = qpos.copy(), qvel.copy()
+    fast.apply_batch(q1, v1)
+    slow.apply_batch(q2, v2)
+    # the optimum is flat to ~1e-8 along the rim: the paths agree to that
+    np.testing.assert_allclose(q1, q2, atol=1e-6)
+    np.testing.assert_allclose(v1, v2, atol=1e-6)
+    assert np.array_equal(q1[:5, adr[0] : adr[0] + 4], qpos[:5, adr[0] : adr[0] + 4])
+    for name, a in zip(lims, adr, strict=True):
+        jl0 = next(j for j in fast.joints if j.joint == name)
+        assert np.all(lims[name].is_valid(jl0.to_map(q1[:, a : a + 4])))
+    # one MjData through apply
+    data = mujoco.MjData(model)
+    data.qpos[:] = qpos[7]
+    fast.apply(data)
+    np.testing.assert_allclose(data.qpos, q2[7], atol=1e-6)
+
+
+def test_joint_limits_batch_on_the_python_engine():
     import mujoco
     from models_for_tests import TWO_BALLS_XML
 
     model = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
     lim = SwingTwistLimit((30.0, 20.0), (-10.0, 10.0))
-    jl = jointlimit.JointLimits(model, lim)
-    assert jl.engine == "python"
-    with pytest.raises(ValueError, match="SwingTwistLimit"):
-        jointlimit.JointLimits(model, lim, engine="numba")
+    jl = jointlimit.JointLimits(model, lim, engine="python")
     qpos = np.tile(model.qpos0, (5, 1))
     bad = from_swing_twist_angles(np.full(5, 0.9), np.full(5, -0.2), np.linspace(-1, 1, 5))
     adr = [

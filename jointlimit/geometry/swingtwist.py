@@ -314,6 +314,44 @@ def nearest_floats(w, x, y, z, a, b, lo, hi):
     return out
 
 
+def project_floats(q, e1, e2, axis, a, b, lo, hi, tol_deg):
+    """The limit's correction of one unit quaternion, in plain floats: ``(moved, out)``.
+
+    Args:
+        q: 4 floats (w first), unit, in the joint's map frame.
+        e1, e2, axis: the swing axes and the limb axis (3 floats each, right-handed).
+        a, b: the half-angles about ``e1`` and ``e2``; ``lo, hi``: the twist range
+            (radians).
+        tol_deg: violations up to this many degrees count as valid.
+
+    Returns:
+        ``(False, q)`` where ``q`` is valid (within ``tol_deg``), else ``(True, p)`` with
+        ``p`` the nearest valid orientation in ``q``'s hemisphere.
+    """
+    w = q[0]
+    x = q[1] * e1[0] + q[2] * e1[1] + q[3] * e1[2]
+    y = q[1] * e2[0] + q[2] * e2[1] + q[3] * e2[2]
+    z = q[1] * axis[0] + q[2] * axis[1] + q[3] * axis[2]
+    if inside_local(w, x, y, z, a, b, lo, hi) > 0.5:
+        return False, (q[0], q[1], q[2], q[3])
+    pw, px, py, pz = nearest_floats(w, x, y, z, a, b, lo, hi)
+    ow = pw
+    ox = px * e1[0] + py * e2[0] + pz * axis[0]
+    oy = px * e1[1] + py * e2[1] + pz * axis[1]
+    oz = px * e1[2] + py * e2[2] + pz * axis[2]
+    d = ow * q[0] + ox * q[1] + oy * q[2] + oz * q[3]
+    if d < 0.0:
+        ow, ox, oy, oz, d = -ow, -ox, -oy, -oz, -d
+    # the geodesic angle from q, as quaternion.geodesic_angle computes it
+    rx = q[0] * ox - q[1] * ow - q[2] * oz + q[3] * oy
+    ry = q[0] * oy + q[1] * oz - q[2] * ow - q[3] * ox
+    rz = q[0] * oz - q[1] * oy + q[2] * ox - q[3] * ow
+    angle = 2.0 * math.atan2(math.sqrt(rx * rx + ry * ry + rz * rz), abs(d))
+    if math.degrees(angle) <= tol_deg:
+        return False, (q[0], q[1], q[2], q[3])
+    return True, (ow, ox, oy, oz)
+
+
 # ------------------------------------------------------------------ many quaternions, NumPy
 def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> np.ndarray:
     """:func:`nearest_floats` over ``(M, 4)`` limb-frame quaternions."""
@@ -391,6 +429,8 @@ class SwingTwistParams:
         swing_a, swing_b: the half-angles about ``e1`` and ``e2``, radians.
         twist_lo, twist_hi: the twist range, radians.
         tol_deg: violations up to this many degrees count as valid.
+        axis: the limb axis (the basis' last row); ``free_twist``: True (the twist is
+            limited, not held at zero), as a cone's parameters say it.
     """
 
     basis: np.ndarray
@@ -399,6 +439,8 @@ class SwingTwistParams:
     twist_lo: float
     twist_hi: float
     tol_deg: float
+    axis: np.ndarray
+    free_twist: bool = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -467,7 +509,9 @@ class SwingTwistLimit:
         basis = np.stack(self.frame)
         basis.setflags(write=False)
         sa, sb, lo, hi = self.params()
-        return SwingTwistParams(basis, sa, sb, lo, hi, self.tol_deg)
+        axis = basis[2].copy()
+        axis.setflags(write=False)
+        return SwingTwistParams(basis, sa, sb, lo, hi, self.tol_deg, axis)
 
     def angles(self, q):
         """``(sigma1, sigma2, phi)`` in degrees (see the module docstring)."""
@@ -526,20 +570,10 @@ class SwingTwistLimit:
 
     def _correct_one(self, q) -> np.ndarray:
         q = quat.as_unit(q)
-        e1, e2, ax = self.frame
+        e1, e2, ax = (tuple(v.tolist()) for v in self.frame)
         a, b, lo, hi = self.params()
-        w = float(q[0])
-        v = q[1:]
-        x, y, z = float(v @ e1), float(v @ e2), float(v @ ax)
-        if inside_local(w, x, y, z, a, b, lo, hi) > 0.5:
-            return q
-        pw, px, py, pz = nearest_floats(w, x, y, z, a, b, lo, hi)
-        p = np.concatenate([[pw], px * e1 + py * e2 + pz * ax])
-        if p @ q < 0.0:
-            p = -p
-        if math.degrees(float(quat.geodesic_angle(q, p))) <= self.tol_deg:
-            return q
-        return p
+        moved, p = project_floats(tuple(q.tolist()), e1, e2, ax, a, b, lo, hi, self.tol_deg)
+        return np.array(p) if moved else q
 
 
 def _pair(v, name: str) -> tuple[float, float]:

@@ -73,6 +73,7 @@ from numba.extending import intrinsic, register_jitable
 from ..geometry import cone as cone_geometry
 from ..geometry import frames
 from ..geometry import quaternion as quat
+from ..geometry import swingtwist as st_geometry
 from ..som import boundary as som_boundary
 from ..som.limiter import SOM_MODES
 from ..som.output import EPS as _EPS
@@ -98,8 +99,8 @@ ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
 ERROR_CODES = (ERR_NONFINITE_Q, ERR_ZERO_Q, ERR_NONFINITE_OUT, ERR_NONFINITE_W)
 
 #: The limiter kinds (the limiter protocol's ``kind``) these kernels run.
-KINDS: tuple[str, ...] = ("cone", "som")
-KIND_CONE, KIND_SOM = KINDS.index("cone"), KINDS.index("som")
+KINDS: tuple[str, ...] = ("cone", "som", "swingtwist")
+KIND_CONE, KIND_SOM, KIND_ST = (KINDS.index(k) for k in KINDS)
 # The ids of named choices are their index in the public tuples (as engine_params gives).
 MODE_TARGET, MODE_THRESHOLD, MODE_BISECT = (SOM_MODES.index(m) for m in SOM_MODES)
 METHOD_DISCRETE, METHOD_AVERAGE, METHOD_WEIGHTED, METHOD_GEOMETRIC = (
@@ -120,7 +121,9 @@ NI = 17
 # fpar: per-joint blocks
 F_P, F_A, F_L, F_N, F_AXIS = 0, 4, 8, 11, 14
 F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
-NF = 22
+# the swing-twist limit: its swing axes, half-angles and twist range (F_AXIS, F_TOL shared)
+F_E1, F_E2, F_SA, F_SB, F_LO, F_HI = 22, 25, 28, 29, 30, 31
+NF = 32
 # state (int64, per simulation): per joint [moved, hint]
 S_MOVED, S_HINT = 0, 1
 SI = 2
@@ -213,6 +216,13 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             fpar[fb + F_HALF] = prm.half_angle
             fpar[fb + F_COS], fpar[fb + F_SIN] = prm.cos_half, prm.sin_half
             fpar[fb + F_TOL] = prm.tol_deg
+        elif jl.limiter.kind == "swingtwist":
+            ipar[ib + I_KIND] = KIND_ST
+            fpar[fb + F_E1 : fb + F_E1 + 3] = prm.basis[0]
+            fpar[fb + F_E2 : fb + F_E2 + 3] = prm.basis[1]
+            fpar[fb + F_SA], fpar[fb + F_SB] = prm.swing_a, prm.swing_b
+            fpar[fb + F_LO], fpar[fb + F_HI] = prm.twist_lo, prm.twist_hi
+            fpar[fb + F_TOL] = prm.tol_deg
         else:
             ipar[ib + I_KIND] = KIND_SOM
             ipar[ib + I_MODE] = prm.mode_id
@@ -286,6 +296,13 @@ for _fn in (
     som_boundary.near_pieces,
     som_boundary._project_piece,
     som_boundary.correct_outside,
+    st_geometry.twist_best,
+    st_geometry.rim_pq,
+    st_geometry.interior_candidate,
+    st_geometry.compose_local,
+    st_geometry.inside_local,
+    st_geometry.nearest_floats,
+    st_geometry.project_floats,
 ):
     register_jitable(_fn)
 
@@ -322,6 +339,24 @@ def _cone_project(w0, x0, y0, z0, ax, ay, az, free, h, ch, sh, tol):
     leave the input alone"."""
     moved, out = cone_geometry.cone_project_floats(
         (w0, x0, y0, z0), (ax, ay, az), free, h, ch, sh, tol
+    )
+    return moved, out[0], out[1], out[2], out[3]
+
+
+# ------------------------------------------------------------- the swing-twist limit
+@numba.njit(cache=True)
+def _swingtwist_project(w0, x0, y0, z0, fpar, fb):
+    """swingtwist.project_floats: ``(moved, w, x, y, z)``."""
+    moved, out = st_geometry.project_floats(
+        (w0, x0, y0, z0),
+        (fpar[fb + F_E1], fpar[fb + F_E1 + 1], fpar[fb + F_E1 + 2]),
+        (fpar[fb + F_E2], fpar[fb + F_E2 + 1], fpar[fb + F_E2 + 2]),
+        (fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]),
+        fpar[fb + F_SA],
+        fpar[fb + F_SB],
+        fpar[fb + F_LO],
+        fpar[fb + F_HI],
+        fpar[fb + F_TOL],
     )
     return moved, out[0], out[1], out[2], out[3]
 
@@ -840,6 +875,8 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
                 fpar[fb + F_SIN],
                 fpar[fb + F_TOL],
             )
+        elif ipar[ib + I_KIND] == KIND_ST:
+            changed, ow, ox, oy, oz = _swingtwist_project(mw, mx, my, mz, fpar, fb)
         else:
             changed, ow, ox, oy, oz, hint = _som_limit(
                 mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, state[r, sb + S_HINT]
