@@ -123,16 +123,19 @@ def _compose(nax, n, d, t):
 
 
 def _pair_matrix(nax, n, cs, g, a, b):
-    """``M`` with ``<prod, g> = u_a^T M u_b`` while the other slot of ``cs`` is fixed."""
+    """``M`` (row-major, 4 floats) with ``<prod, g> = u_a^T M u_b`` while the other slot
+    of ``cs`` is fixed."""
     keep = (cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1])
-    m = np.empty(4)
-    for i in range(2):
-        for j in range(2):
-            cs[a, 0], cs[a, 1] = 1.0 - i, float(i)
-            cs[b, 0], cs[b, 1] = 1.0 - j, float(j)
-            m[2 * i + j] = _inner(nax, n, cs, g)
+    cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1] = 1.0, 0.0, 1.0, 0.0
+    m00 = _inner(nax, n, cs, g)
+    cs[b, 0], cs[b, 1] = 0.0, 1.0
+    m01 = _inner(nax, n, cs, g)
+    cs[a, 0], cs[a, 1] = 0.0, 1.0
+    m11 = _inner(nax, n, cs, g)
+    cs[b, 0], cs[b, 1] = 1.0, 0.0
+    m10 = _inner(nax, n, cs, g)
     cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1] = keep
-    return m
+    return (m00, m01, m10, m11)
 
 
 def _slot_coefficients(nax, n, cs, g, k):

@@ -334,7 +334,8 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
         for _ in range(TWIST_STEPS if free else 1):
             for k in range(n):
                 row[k] = new[k]
-            hinges._nearest(nax, n, d, target, lo, hi, row, new)
+            if hinges._nearest(nax, n, d, target, lo, hi, row, new) >= hinges._EXACT:
+                break  # reached exactly: its twist is the target's
             if free:  # the twist about the limb that the hinges reach best
                 q = hinges._compose(nax, n, d, new)
                 oc = (out[0], -out[1], -out[2], -out[3])
@@ -558,6 +559,11 @@ def _compiled_error(limits, eng, code: int, where: str) -> JointLimitError:
 def prepare(limits, data):
     """Every group's correction of one ``MjData``, checked; nothing written."""
     eng = _engine(limits)
+    if eng is not None and not limits.joints:  # nothing else to write: one call
+        n = eng.apply_data(data, limits.clip_velocity)
+        if n < 0:
+            raise _compiled_error(limits, eng, -n, f"t={data.time:g}; nothing was written")
+        return int(n)
     if eng is not None:
         qpos, qvel = data.qpos.reshape(1, -1), data.qvel.reshape(1, -1)
         code = eng.correct(qpos, qvel, limits.clip_velocity)
@@ -574,6 +580,8 @@ def prepare(limits, data):
 
 def commit(writes, data) -> int:
     """Write :func:`prepare`'s corrections; return how many groups moved."""
+    if isinstance(writes, int):  # written already (the compiled engine, no ball joints)
+        return writes
     if isinstance(writes, tuple):  # the compiled engine's
         eng, qpos, qvel = writes
         eng.write(qpos, qvel)

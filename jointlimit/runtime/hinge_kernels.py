@@ -34,6 +34,7 @@ __all__ = [
     "CF",
     "CI",
     "CompiledGroups",
+    "apply_rows",
     "ERR_NONFINITE_ANGLES",
     "correct_groups",
     "new_hints",
@@ -110,7 +111,7 @@ def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
     return np.full((nsim, int(ci[0])), -1, dtype=np.int64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=False)  # reads kernels' layout constants: never from a stale cache
 def _limit(q, ctx):
     """JointLimit.correct_one for group ``j`` with the ball-joint kernels' limiters:
     ``(moved, orientation)``."""
@@ -227,6 +228,17 @@ def write_groups(qpos, qvel, ci, moved, out_q, out_v):
                         qvel[s, ci[ib + C_VADR + k]] = out_v[s, g, k]
 
 
+@numba.njit(cache=False)  # calls correct_groups
+def apply_rows(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
+    """:func:`correct_groups`, then (all passed) :func:`write_groups`, in one call:
+    the number of groups moved, or minus the encoded error (nothing written)."""
+    code = correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v)
+    if code:
+        return -code
+    write_groups(qpos, qvel, ci, moved, out_q, out_v)
+    return moved.sum()
+
+
 class CompiledGroups:
     """The compiled engine of one JointLimits' composite joints: parameters, per-row
     map-node hints and output buffers."""
@@ -235,6 +247,8 @@ class CompiledGroups:
         self.composites = list(composites)
         self.params = pack(self.composites, clip_velocity)
         self._rows = 0
+        self._data = None  # the last MjData of apply_data, and its (1, n) views
+        self._views = None
 
     def _buffers(self, nsim: int):
         if self._rows != nsim:
@@ -250,6 +264,16 @@ class CompiledGroups:
         """:func:`correct_groups` on ``(nsim, nq)`` / ``(nsim, nv)`` rows; the error code."""
         self.params[1][1] = int(clip)
         return correct_groups(qpos2, qvel2, *self.params, *self._buffers(len(qpos2)))
+
+    def apply_data(self, data, clip: bool) -> int:
+        """:func:`apply_rows` on one ``MjData`` (its arrays never move: their 2-D views
+        are kept): the number of groups moved, or minus the encoded error."""
+        if data is not self._data:
+            self._data = data
+            self._views = (data.qpos.reshape(1, -1), data.qvel.reshape(1, -1))
+        qpos2, qvel2 = self._views
+        self.params[1][1] = int(clip)
+        return apply_rows(qpos2, qvel2, *self.params, *self._buffers(1))
 
     def write(self, qpos2, qvel2) -> None:
         write_groups(qpos2, qvel2, self.params[1], self.moved, self.out_q, self.out_v)
