@@ -189,13 +189,14 @@ def _open_temp(path: Path, keep_mode: int | None) -> tuple[int, str]:
     for _ in range(100):
         tmp = _temp_name(path)
         try:
-            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+            with _signals_held():  # created and registered for clean-up, or neither
+                fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+                _PENDING.add(tmp)
+                mode = keep_mode if keep_mode is not None else 0o666 & ~_umask()
         except FileExistsError:
             continue
         except OSError as exc:
             raise OutputError(f"{path}: cannot write beside it ({exc.strerror or exc})") from None
-        _PENDING.add(tmp)
-        mode = keep_mode if keep_mode is not None else 0o666 & ~_umask()
         os.fchmod(fd, mode)
         return fd, tmp
     raise OutputError(f"{path}: no free temporary name beside it")
