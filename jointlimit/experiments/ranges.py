@@ -753,7 +753,8 @@ def make_shoulder_maps(out, *, samples: int = SHOULDER_SAMPLES, seed: int = SHOU
     ``out/shoulder_right.npz`` and ``out/shoulder_left.npz``; return the paths.
 
     The left map is the right one's nodes mirrored (``(w, x, y, z) -> (w, -x, y, -z)``),
-    so the two are exact mirror images with the same threshold.
+    so the two are exact mirror images with the same threshold; a learned boundary is
+    fitted again to the mirrored nodes and samples.
     """
     truth = Shoulder()
     train = truth.sample(_count(samples, "samples"), seed=seed)
@@ -773,9 +774,18 @@ def make_shoulder_maps(out, *, samples: int = SHOULDER_SAMPLES, seed: int = SHOU
         "command": f"jointlimit ranges --make-shoulder-maps DIR --samples {samples} --seed {seed}",
     }
     right = som.replace(source=src)
+    left_w = Mirrored.mirror(som.weights)
+    changes = {}
+    if getattr(som, "boundary", None) is not None:
+        # the learned boundary of the mirrored nodes over the mirrored samples (built as
+        # the right map's was)
+        from ..som.boundary import fit_boundary
+
+        changes["boundary"] = fit_boundary(left_w, Mirrored.mirror(train))
     left = som.replace(
-        weights=Mirrored.mirror(som.weights),
+        weights=left_w,
         source={**src, "joint": "shoulder_left", "side": "left (mirror of the right map)"},
+        **changes,
     )
     out = Path(out)
     return [save_map(right, out / "shoulder_right.npz"), save_map(left, out / "shoulder_left.npz")]
