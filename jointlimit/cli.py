@@ -751,6 +751,9 @@ def cmd_simulate(args) -> int:
         "half_angle_deg": setup.cone.half_angle_deg,
         **metrics(r),
     }
+    if args.limiter == "swingtwist":
+        st = setup.limits.joints[0].limiter
+        res["swing_deg"], res["twist_range_deg"] = list(st.swing_deg), list(st.twist_deg)
     with output_set():  # the log and the picture together, or neither
         if args.log and setup.composites:
             raise UserError(

@@ -336,6 +336,7 @@ def test_simulate_with_the_swingtwist_limiter(capsys):
     assert main([*argv, "--swing", "40,20", "--twist-range=-30,30"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["limiter"] == "swingtwist" and out["steps"] == 60
+    assert out["swing_deg"] == [40.0, 20.0] and out["twist_range_deg"] == [-30.0, 30.0]
     assert main(["simulate", "--limiter", "cone", "--swing", "40,20", "--steps", "10"]) == 2
     assert "only with --limiter swingtwist" in capsys.readouterr().err
 
