@@ -17,10 +17,11 @@ what the agent sees is the corrected state::
     info["jointlimit"]  # {"corrections": 1, "violation_deg": 3.2, ...}
 
 ``info["jointlimit"]`` holds ``corrections`` (joints corrected by this step),
-``violation_deg`` (the largest violation the step produced, before the correction; 0
-when nothing was corrected) and ``violations_deg`` (per governed joint, in
-``limits.joint_names`` order). The reward is the env's own, computed before the
-correction. Vector envs: wrap each env, e.g.
+``violation_deg`` (the largest violation the step produced: how far the correction
+turned a joint back, :func:`correction_angles`; 0 when nothing was corrected) and
+``violations_deg`` (per governed joint, in ``limits.joint_names`` order).
+:func:`violations` measures any state against the limiters (slower: NumPy). The
+reward is the env's own, computed before the correction. Vector envs: wrap each env, e.g.
 ``gymnasium.vector.SyncVectorEnv([lambda: JointLimitWrapper(gym.make(...), cone)] * 4)``
 (the infos of the envs are stacked as usual).
 
@@ -38,6 +39,7 @@ import mujoco
 import numpy as np
 
 from .errors import Error
+from .geometry import hinges
 from .geometry import quaternion as quat
 from .runtime.attach import JointLimits
 
@@ -48,7 +50,7 @@ except ImportError as exc:  # pragma: no cover - gymnasium is an optional depend
         f"jointlimit.gym needs gymnasium (pip install 'gymnasium[mujoco]'): {exc}"
     ) from exc
 
-__all__ = ["JointLimitWrapper", "WrapperError"]
+__all__ = ["JointLimitWrapper", "WrapperError", "correction_angles", "violations"]
 
 
 class WrapperError(Error, TypeError):
@@ -137,7 +139,7 @@ class JointLimitWrapper(gymnasium.Wrapper):
         if not moved:
             report["violations_deg"] = np.zeros(nj)
             return obs, report
-        v = violations(self.limits, before)
+        v = correction_angles(self.limits, before, data.qpos)
         report["violation_deg"] = float(v.max())
         report["violations_deg"] = v
         if self._get_obs is None:
@@ -157,6 +159,25 @@ def _observation_wrappers(env) -> list:
             found.append(env)
         env = env.env
     return found[::-1]
+
+
+def correction_angles(limits: JointLimits, before, after) -> np.ndarray:
+    """Degrees ``(J,)`` each governed joint turned between ``qpos`` ``before`` and
+    ``after`` a correction (``limits.joint_names`` order): how far outside the step had
+    taken it (exactly its violation for the cone, whose correction is the nearest valid
+    orientation; for a composite joint, the nearest valid one its hinges reach)."""
+    out = []
+    for qa in limits._qadr:
+        a, b = before[qa : qa + 4], after[qa : qa + 4]
+        dot = abs(float(a @ b)) / math.sqrt(float(a @ a) * float(b @ b))
+        out.append(2.0 * math.degrees(math.acos(min(1.0, dot))))
+    for cj in limits.composites:
+        c = cj.chain
+        qa = hinges._compose(c._nax, c.size, c._d, before[cj.qadr] - cj.ref)
+        qb = hinges._compose(c._nax, c.size, c._d, after[cj.qadr] - cj.ref)
+        dot = abs(qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3])
+        out.append(2.0 * math.degrees(math.acos(min(1.0, dot))))
+    return np.array(out)
 
 
 def violations(limits: JointLimits, qpos) -> np.ndarray:

@@ -101,3 +101,28 @@ def test_non_mujoco_env_is_refused():
     assert isinstance(info.value, jointlimit.Error)
     with pytest.raises(WrapperError, match="gymnasium.Env"):
         JointLimitWrapper(object(), CONE)
+
+
+def test_reported_violation_is_the_angle_the_correction_turned():
+    from jointlimit.gym import correction_angles
+
+    env = _make()
+    limits, data = env.limits, env.unwrapped.data
+    rng = np.random.default_rng(3)
+    checked = 0
+    for _ in range(30):
+        before = data.qpos.copy()
+        for cj in limits.composites:
+            before[cj.qadr] = rng.uniform(cj.chain.lower, cj.chain.upper)
+        data.qpos[:] = before
+        if not limits.apply(data):
+            continue
+        turned = correction_angles(limits, before, data.qpos)
+        outside = violations(limits, before)
+        # at least the violation (the nearest valid orientation is that far), and zero
+        # where nothing was outside (beyond the cone's tolerance)
+        assert np.all(turned >= outside - 1e-6)
+        assert np.all(turned[outside <= CONE.tol_deg] == 0.0)
+        assert np.all(turned[outside > 1e-3] > 0.0)
+        checked += 1
+    assert checked > 5
