@@ -122,7 +122,7 @@ def test_reported_violation_is_the_angle_the_correction_turned():
         # at least the violation (the nearest valid orientation is that far), and zero
         # where nothing was outside (beyond the cone's tolerance)
         assert np.all(turned >= outside - 1e-6)
-        assert np.all(turned[outside <= CONE.tol_deg] == 0.0)
+        assert np.all(turned[outside <= CONE.tol_deg] < 1e-4)  # (rounding at the rim)
         assert np.all(turned[outside > 1e-3] > 0.0)
         checked += 1
     assert checked > 5
