@@ -165,6 +165,17 @@ def test_circular_whole_twist_equals_the_free_cone():
         np.testing.assert_allclose(quat.geodesic_angle(p, c), 0.0, atol=1e-6)
 
 
+def test_circular_zero_twist_equals_the_paper_cone():
+    q = random_quats(2000, 8)
+    for h in (30.0, 100.0):
+        cone = SwingCone(h, twist="zero")
+        lim = SwingTwistLimit((h, h), (0.0, 0.0))
+        np.testing.assert_allclose(lim.violation(q), cone.violation(q), atol=1e-6)
+        np.testing.assert_allclose(
+            np.degrees(quat.geodesic_angle(lim.correct(q), cone.correct(q))), 0.0, atol=1e-4
+        )
+
+
 def test_twist_only_violation_is_the_twist_excess():
     lim = SwingTwistLimit((30.0, 50.0), (-20.0, 40.0))
     phi = np.radians([60.0, -35.0, 100.0])

@@ -630,7 +630,8 @@ def fit_swingtwist(
     search runs over the swing axes' orientation about ``axis`` (when
     ``fit_swing_axes``; else ``swing_axis`` is kept), the ratio ``b / a`` (1/8 to 8) and
     the scale; for each candidate cone the twist range is the narrowest interval holding
-    enough of the orientations inside it.
+    enough of the orientations inside it. The twist interval does not wrap through
+    ±180° (data twisting across the half-turn gets a range that spans the turn).
     """
     q = _check_fit_input(quats, coverage)
     e1, e2, a = swing_frame(axis, swing_axis)
