@@ -4,8 +4,9 @@ Names (:data:`LIMITERS`): ``none``; ``mujoco`` (the same model with MuJoCo's own
 ball-joint limit, ``limited="true" range="0 h"``); ``cone`` (the exact analytic swing
 cone); ``swingtwist`` (the analytic swing-twist limit,
 :class:`~jointlimit.geometry.swingtwist.SwingTwistLimit`: by default the cone's
-half-angle about both swing axes and the whole twist range); ``som_discrete``, ``som_average``, ``som_weighted``, ``som_geometric`` (a saved
-map answering with that method and 2 runner-up nodes, in ``bisect`` mode).
+half-angle about both swing axes and the whole twist range); ``som_discrete``,
+``som_average``, ``som_weighted``, ``som_geometric`` (a saved map answering with that
+method and 2 runner-up nodes, in ``bisect`` mode).
 
 By default the analytic cone and the maps limit the *swing* and leave twist free (the
 maps judge the swing part of ``q = swing * twist``), since the metrics are about the
