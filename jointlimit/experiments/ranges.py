@@ -31,9 +31,13 @@ about ``e2 = axis x e1``), with a twist range that may depend on the swing. The 
 
 Every range has an exact :meth:`ReferenceRange.is_valid`, a seeded uniform sampler of
 valid orientations (rejection from the uniform distribution on SO(3)), and a brute-force
-nearest-valid distance (:meth:`ReferenceRange.distance`): a grid over the swing vectors
-inside the reach, each with its best twist in closed form, refined around the best cells
-to ~0.01°.
+nearest-valid distance (:meth:`ReferenceRange.distance`): for a fixed swing the best twist
+in the range is closed-form (:func:`jointlimit.geometry.swingtwist.twist_best`), so the
+search runs over swing vectors only: a 3° grid inside the reach refined by a pattern
+search around its best cells, and a dense sampling of the reach's rim refined by golden
+section (the optimum of a pose outside usually lies on the rim, which a grid cannot get
+closer to than its spacing). On a range with a constant twist it agrees with the exact
+projection of :class:`~jointlimit.geometry.swingtwist.SwingTwistLimit` to 1e-9°.
 
 :func:`compare_ranges` trains a map on valid samples of each range, fits the circular
 cone and the swing-twist limit to the same samples, and measures all three on held-out
@@ -196,7 +200,8 @@ class ReferenceRange:
 
     def distance(self, q) -> np.ndarray:
         """Geodesic distance (degrees) from each ``q`` to the valid set: 0 inside, else by
-        the brute-force search of the module docstring (an upper bound, within ~0.02°)."""
+        the brute-force search of the module docstring (the distance to a valid pose it
+        found: an upper bound, tight where the search finds the best basin)."""
         q = quat.as_unit(q)
         flat = q.reshape(-1, 4)
         out = np.zeros(len(flat))
