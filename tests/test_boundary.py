@@ -42,7 +42,8 @@ def _holds_reference(table, x):
 
 def test_shipped_map_carries_its_boundary(shipped, data):
     assert shipped.boundary is not None
-    fresh = bnd.fit_boundary(shipped.weights, data, margin_deg=shipped.boundary.margin_deg)
+    b = shipped.boundary
+    fresh = bnd.fit_boundary(shipped.weights, data, margin_deg=b.margin_deg, patch=b.patch)
     np.testing.assert_allclose(fresh.table, shipped.boundary.table, atol=1e-12)
 
 

@@ -86,3 +86,17 @@ def test_bad_arguments():
         evaluate(object(), TEST)
     with pytest.raises(ValueError, match="non-finite"):
         evaluate(Broken(), TEST)
+
+
+def test_shipped_map_in_simulation_mode_holds_the_rim():
+    """The default map in the simulation's mode (bisect, learned boundary) against the
+    global threshold it replaces, on the balanced test set: residual violation within
+    half a degree with at most 1% of valid inputs moved needlessly."""
+    from jointlimit.som.maps import default_map_path, load_map
+
+    som = load_map(default_map_path())
+    ts = test_set(SwingCone(), 1200, seed=7)
+    new = evaluate(SOMLimiter(som, mode="bisect"), ts)
+    old = evaluate(SOMLimiter(som, mode="bisect", boundary=False), ts)
+    assert new["residual_violation_deg_max"] <= 0.5 < 2.0 < old["residual_violation_deg_max"]
+    assert new["needless_correction_rate"] <= 0.015

@@ -7,6 +7,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..geometry import quaternion as quat
+from ..som.boundary import fit_boundary
 from ..som.limiter import calibrate_threshold
 from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
@@ -91,7 +92,12 @@ def fit_recorded_map(
         "limb_axis": None if axis is None else [float(v) for v in np.asarray(axis)],
     }
     som = som.replace(
-        threshold=calibrate_threshold(som, train_q, threshold_quantile), source=source
+        threshold=calibrate_threshold(som, train_q, threshold_quantile),
+        source=source,
+        # the learned boundary: patches of 64 frames, a margin calibrated on held-out ones
+        boundary=fit_boundary(som.weights, train_q, margin_deg=None)
+        if len(train_q) >= 640
+        else None,
     )
     report = {
         "frames": n,
@@ -104,5 +110,6 @@ def fit_recorded_map(
     if n_test:
         d = nearest_distance(som.weights, quat.canonical(test_q))
         report["qe_holdout"] = float(d.mean())
-        report["needless_correction_rate_holdout"] = float(np.mean(d > som.threshold))
+        rejected = ~som.boundary.holds(test_q) if som.boundary else d > som.threshold
+        report["needless_correction_rate_holdout"] = float(np.mean(rejected))
     return som, report

@@ -68,8 +68,8 @@ class Boundary:
     it was fitted with (rotation degrees) and the patch size."""
 
     table: np.ndarray
-    margin_deg: float = 0.4
-    patch: int = 32
+    margin_deg: float = 0.3
+    patch: int = 64
 
     def __post_init__(self):
         t = np.ascontiguousarray(self.table, dtype=np.float64)
@@ -150,14 +150,20 @@ def _facets(p, nrm, h, cen, rad, tol):
     return n, off, cen, rad
 
 
-def fit_boundary(weights, data, *, patch: int = 32, margin_deg: float = 0.4) -> Boundary:
+def fit_boundary(
+    weights, data, *, patch: int = 64, margin_deg: float | None = 0.3, seed: int = 0
+) -> Boundary:
     """Fit the learned boundary of a map with node ``weights (K, 4)`` to its training
     orientations ``data (N, 4)`` (unit quaternions).
 
     Args:
         patch: training samples in each node's patch (its nearest ones; every sample the
             node wins is added).
-        margin_deg: how far (rotation degrees) every facet is moved outward.
+        margin_deg: how far (rotation degrees) every facet is moved outward; None
+            calibrates it on the data: a boundary fitted without a random tenth of the
+            samples is measured against them, and the margin is the 98th percentile of
+            how far outside they fall (:data:`HOLDOUT`, :data:`MARGIN_QUANTILE`).
+        seed: the random tenth's seed (``margin_deg=None``).
     """
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
@@ -167,8 +173,43 @@ def fit_boundary(weights, data, *, patch: int = 32, margin_deg: float = 0.4) -> 
         raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
     if len(x) < patch:
         raise ValueError(f"{len(x)} training orientations are fewer than patch={patch}")
+    if margin_deg is None:
+        rng = np.random.default_rng(seed)
+        out = rng.random(len(x)) < HOLDOUT
+        if len(x) - out.sum() < patch or not out.any():
+            raise ValueError(f"{len(x)} orientations are too few to calibrate the margin")
+        probe = _fit_table(w, x[~out], int(patch), 0.0)
+        excess = _excess(probe, x[out])
+        margin_deg = 2.0 * math.degrees(float(np.quantile(excess, MARGIN_QUANTILE)))
+        margin_deg = max(margin_deg, 0.0)
     if not (math.isfinite(margin_deg) and margin_deg >= 0):
         raise ValueError(f"margin_deg must be a finite number >= 0; got {margin_deg!r}")
+    table = _fit_table(w, x, int(patch), float(margin_deg))
+    return Boundary(table, margin_deg=float(margin_deg), patch=int(patch))
+
+
+#: Share of the samples held out to calibrate the margin, and the quantile taken.
+HOLDOUT = 0.1
+MARGIN_QUANTILE = 0.98
+
+
+def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """How far (quaternion radians, about) each ``x`` lies outside the nearest piece of a
+    boundary fitted with no margin: the smallest margin that would accept it."""
+    best = np.full(len(x), np.inf)
+    for row in table:
+        nf = int(row[T_NF])
+        ball = np.arccos(np.clip(x @ row[:4], -1.0, 1.0)) - math.acos(min(row[T_REACH], 1.0))
+        e = np.maximum(ball, 0.0)
+        if nf:
+            planes = row[T_PLANES : T_PLANES + 4 * nf].reshape(nf, 4)
+            e = np.maximum(e, np.arcsin(np.clip((x @ planes.T).max(axis=1), -1.0, 1.0)))
+        best = np.minimum(best, e)
+    return np.maximum(best, 0.0)
+
+
+def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> np.ndarray:
+    """The table of :class:`Boundary` for canonical unit ``x``."""
     m = math.tan(math.radians(margin_deg) / 2.0)  # chart units: tan of the quaternion angle
     c = w / np.linalg.norm(w, axis=1, keepdims=True)
     table = np.zeros((len(c), ROW))
@@ -214,7 +255,7 @@ def fit_boundary(weights, data, *, patch: int = 32, margin_deg: float = 0.4) -> 
         table[j, T_CHORD] = 2.0 * math.sin(0.5 * min(angle, math.pi))
         table[j, T_NF] = len(a)
         table[j, T_PLANES : T_PLANES + 4 * len(a)] = a.reshape(-1)
-    return Boundary(table, margin_deg=float(margin_deg), patch=int(patch))
+    return table
 
 
 # ------------------------------------------------------------------ per-query formulas

@@ -20,8 +20,8 @@ def fit_cone_map(
     config: SOMConfig | None = None,
     data_seed: int | None = None,
     threshold_quantile: float = 1.0,
-    patch: int = 32,
-    margin_deg: float = 0.4,
+    patch: int = 64,
+    margin_deg: float = 0.3,
     progress: Callable[[int, int], None] | None = None,
 ) -> SOM:
     """Train a map on ``patterns`` seeded swings of ``cone`` and calibrate its threshold.
