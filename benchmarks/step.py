@@ -33,6 +33,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import emit, machine  # noqa: E402
+from composite import correction_costs  # noqa: E402
 
 from jointlimit.experiments.runner import metrics, run  # noqa: E402
 from jointlimit.experiments.setups import build_setup  # noqa: E402
@@ -138,6 +139,8 @@ def main() -> None:
         "simulate_scenario": args.scenario,
         "simulate_us_per_step": simulate,
         "simulate_vs_step": vs_step,
+        # one composite joint's correction beside a ball joint's (benchmarks/composite.py)
+        "composite_vs_ball": correction_costs(repeats=args.repeats) if have_numba else None,
         "machine": machine(),
     }
     lines = [f"arm steps per second, median of {args.repeats} runs of {args.steps} steps:"]
@@ -147,6 +150,12 @@ def main() -> None:
     ]
     if compile_seconds is not None:
         lines.append(f"numba kernels compiled in {compile_seconds:.1f} s (first apply)")
+    if result["composite_vs_ball"]:
+        lines.append("one correction, compiled engine (benchmarks/composite.py):")
+        lines += [
+            f"  {k:32s} {v:8.2f} us   x{result['composite_vs_ball']['ratio'][k]:.2f} of the ball"
+            for k, v in result["composite_vs_ball"]["us_per_correction"].items()
+        ]
     if simulate:
         lines.append(f"simulate's us_per_step ({args.scenario}, numba), same rounds:")
         lines += [
