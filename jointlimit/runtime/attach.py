@@ -229,7 +229,12 @@ class JointLimits:
         limits: a single limiter for every selected joint, or a mapping from joint name
             to limiter.
         joints: with a single limiter: the joint names, or ``"all"``/``None`` for every
-            ball joint.
+            ball joint. A *composite joint* (2-3 hinges along one chain governed as one
+            orientation, :mod:`jointlimit.runtime.composite`) is named as a tuple of
+            hinge names or ``"a+b"``; ``"shoulders"`` finds the model's shoulder groups.
+            With a mapping of limiters, composite joints are its tuple (or ``"a+b"``)
+            keys. They come after the ball joints in :attr:`joint_names` (as ``"a+b"``)
+            and in ``apply_batch``'s columns; :attr:`composites` holds them.
         limb_axis, neutral: a value for every joint or a mapping per joint name;
             defaults as the module docstring says.
         clip_velocity: remove outward velocity after a correction (default True).
