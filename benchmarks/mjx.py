@@ -8,7 +8,8 @@ driven by seeded random shoulder and elbow torques (a new draw every step, unifo
 * ``cone``: the same, then :func:`jointlimit.mjx.limit` with ``SwingCone(45,
   twist="free")`` (:func:`jointlimit.mjx.limited_step`);
 * ``map``: the same with the default map, ``SOMLimiter(geometric-topological-2,
-  mode="bisect", twist="free")``, its bisection searching each winner's
+  mode="bisect", twist="free", boundary=False)`` (judged by its threshold: the JAX
+  limiter does not run a learned boundary), its bisection searching each winner's
   ``--candidates`` nearest nodes.
 
 Each is jitted as a ``lax.scan`` of ``--steps`` steps; compile time is reported apart,
@@ -66,7 +67,9 @@ def build(worlds: int, candidates: int):
     som = load_map(default_map_path())
     limiters = {
         "cone": SwingCone(HALF_ANGLE, twist="free"),
-        "map": SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect", twist="free"),
+        "map": SOMLimiter(
+            som, OutputSpec("geometric", 2), mode="bisect", twist="free", boundary=False
+        ),
     }
     steps = {"none": unlimited_step(mx)}
     params = {}
@@ -177,9 +180,7 @@ def main(argv=None) -> int:
     ]
     for name in fns:
         med = statistics.median(rounds[name])
-        ratio = statistics.median(
-            t / b for t, b in zip(rounds[name], rounds["none"], strict=True)
-        )
+        ratio = statistics.median(t / b for t, b in zip(rounds[name], rounds["none"], strict=True))
         entry = {
             "compile_and_first_run_s": round(compile_s[name], 2),
             "rollout_s_median": med,

@@ -164,6 +164,12 @@ def _engine_parts(lim) -> dict:
         }
     if kind == "som" and ep is not None:
         s = ep()
+        if getattr(s, "boundary", None) is not None:
+            raise MJXLimitError(
+                f"{lim!r} judges by the map's learned boundary, which the JAX limiter does "
+                "not run yet; build the limiter with SOMLimiter(..., boundary=False) to "
+                "judge by the threshold"
+            )
         if s.mode_id != SOM_MODES.index("target") and s.threshold is None:
             raise MJXLimitError(f"{lim!r} has no validity threshold")
         spec = OutputSpec(
@@ -193,6 +199,8 @@ def _engine_parts(lim) -> dict:
             "twist": lim.twist,
         }
     if kind is None and ep is None and type(lim) is SOMLimiter:
+        if getattr(lim, "boundary", None) is not None:
+            raise MJXLimitError(f"{lim!r} judges by a learned boundary; use boundary=False")
         if lim.mode != "target" and lim.threshold is None:
             raise MJXLimitError(f"{lim!r} has no validity threshold")
         w = np.asarray(lim.som.weights, dtype=np.float64)

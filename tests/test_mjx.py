@@ -1,0 +1,389 @@
+"""jointlimit.mjx: the JAX limiters against the numba engine, and the limited MJX step.
+
+The reference is ``JointLimits(model, limits, engine="numba").apply_batch`` on the same
+states. One model carries seven ball joints, each with another limiter (both cone twist
+modes; maps in modes target / threshold / bisect, twist zero and free, several output
+methods) and its own frame, so that one compilation covers every case.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("mujoco.mjx") is None, reason="mujoco-mjx is not installed"
+)
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+from jointlimit.geometry import quaternion as quat  # noqa: E402
+from jointlimit.geometry.cone import SwingCone  # noqa: E402
+from jointlimit.runtime.attach import JointLimits  # noqa: E402
+from jointlimit.som.limiter import SOMLimiter  # noqa: E402
+from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
+from jointlimit.som.output import OutputSpec  # noqa: E402
+
+N_BALLS = 7
+
+
+def _chain_xml(n: int) -> str:
+    """A slide joint (so that the balls' addresses are not 0), then ``n`` ball joints in
+    a chain."""
+    body = ""
+    for i in reversed(range(n)):
+        body = (
+            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
+            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
+        )
+    return (
+        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
+        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
+    )
+
+
+def _map(som, spec, **kw):
+    """A map limiter judged by its threshold (the JAX limiter does not run a learned
+    boundary)."""
+    return SOMLimiter(som, spec, boundary=False, **kw)
+
+
+@pytest.fixture(scope="module")
+def som():
+    return load_map(default_map_path())
+
+
+@pytest.fixture(scope="module")
+def chain(som):
+    """``(model, limits)``: seven governed joints, each with its own limiter and frame."""
+    model = mujoco.MjModel.from_xml_string(_chain_xml(N_BALLS))
+    geo = OutputSpec()  # geometric, topological, 2 runner-ups
+    lims = {
+        "b0": SwingCone(45.0),
+        "b1": SwingCone(60.0, axis=(1.0, 0.0, 0.0), twist="free"),
+        "b2": _map(som, OutputSpec("discrete"), mode="threshold"),
+        "b3": _map(som, OutputSpec(geometric="bounded"), mode="threshold", twist="free"),
+        "b4": _map(som, OutputSpec("weighted", 2), mode="bisect"),
+        "b5": _map(som, geo, mode="bisect", twist="free"),
+        "b6": _map(som, OutputSpec("average", 3), mode="target"),
+    }
+    rng = np.random.default_rng(7)
+    limb = {f"b{i}": rng.normal(size=3) for i in range(1, N_BALLS, 2)}
+    neutral = {f"b{i}": quat.normalize(rng.normal(size=4) + [3, 0, 0, 0]) for i in range(N_BALLS)}
+    neutral["b0"] = quat.identity()  # one joint whose map frame is the joint's
+    limits = JointLimits(model, lims, limb_axis=limb, neutral=neutral, engine="numba")
+    return model, limits
+
+
+def _states(limits, n: int, seed: int, far: bool):
+    """``(qpos, qvel)`` of ``n`` simulations: per joint, a third valid-looking (pure
+    swings up to 30 degrees in the map frame), a third up to 100 degrees from the
+    neutral orientation, and (``far``) a third uniformly random orientations."""
+    rng = np.random.default_rng(seed)
+    m = limits.model
+    qpos = rng.normal(size=(n, m.nq))
+    qvel = rng.normal(size=(n, m.nv))
+    for jl in limits.joints:
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)
+        qa = m.jnt_qposadr[j]
+        axis = np.asarray(getattr(jl.limiter, "axis", (0, 0, 1)), dtype=float)
+        k = n // 3
+        # pure swings in the map frame, taken to the joint's frame
+        perp = np.cross(rng.normal(size=(k, 3)), axis)
+        swing = quat.from_axis_angle(perp, rng.uniform(0, np.deg2rad(30), k))
+        near = quat.from_axis_angle(rng.normal(size=(k, 3)), rng.uniform(0, np.deg2rad(100), k))
+        rest = n - 2 * k
+        if far:
+            other = quat.normalize(rng.normal(size=(rest, 4)))
+        else:
+            other = quat.from_axis_angle(
+                rng.normal(size=(rest, 3)), rng.uniform(0, np.deg2rad(60), rest)
+            )
+        q = np.concatenate([jl.from_map(swing), quat.multiply(jl.neutral, near), other])
+        q *= rng.choice([-1.0, 1.0], size=(n, 1))  # both hemispheres
+        qpos[:, qa : qa + 4] = q
+    return qpos, qvel
+
+
+def _numba(limits, qpos, qvel):
+    qn, vn = qpos.copy(), qvel.copy()
+    moved = limits.apply_batch(qn, vn)
+    return qn, vn, moved
+
+
+@pytest.fixture
+def x64():
+    """float64 JAX for one test, restored afterwards."""
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
+def _limb_off_neutral_deg(limits, qpos):
+    """Per simulation and joint, the angle (degrees) of the limb from its neutral
+    direction at orientations ``qpos``."""
+    m = limits.model
+    out = []
+    for jl in limits.joints:
+        j = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)
+        qa = m.jnt_qposadr[j]
+        out.append(jl.swing_deg(quat.normalize(qpos[:, qa : qa + 4])))
+    return np.stack(out, axis=-1)
+
+
+def test_float64_equals_numba_engine(chain, x64):
+    from jointlimit.mjx import limit, limit_params
+
+    _, limits = chain
+    qpos, qvel = _states(limits, 300, seed=1, far=True)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    params = limit_params(limits)
+    qj, vj, info = jax.jit(limit)(params, qpos, qvel)
+    qj, vj = np.asarray(qj), np.asarray(vj)
+    assert qj.dtype == np.float64
+    np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+    # every joint saw corrections and valid states
+    assert moved.any(axis=0).all()
+    assert (~moved).any(axis=0)[:-1].all()  # b6 (mode target) moves everything
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(vj, vn, rtol=0, atol=1e-10)
+    # unmoved joints (and everything that is not a governed joint) bit for bit
+    np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
+    np.testing.assert_array_equal(vj[:, 0], qvel[:, 0])
+    for i in range(N_BALLS):
+        qa, va = 1 + 4 * i, 1 + 3 * i
+        keep = ~moved[:, i]
+        assert limits.joints[i].joint == f"b{i}"
+        np.testing.assert_array_equal(qj[keep, qa : qa + 4], qpos[keep, qa : qa + 4])
+        np.testing.assert_array_equal(vj[keep, va : va + 3], qvel[keep, va : va + 3])
+    assert not np.asarray(info["failed"]).any()
+    # the corrections' size as info reports it: the geodesic angle moved
+    ang = np.asarray(info["correction_deg"])
+    for i in range(N_BALLS):
+        qa = 1 + 4 * i
+        ref = np.rad2deg(
+            quat.geodesic_angle(quat.normalize(qpos[:, qa : qa + 4]), qn[:, qa : qa + 4])
+        )
+        np.testing.assert_allclose(ang[:, i], np.where(moved[:, i], ref, 0.0), atol=1e-8)
+
+
+def test_float32_equals_numba_engine(chain):
+    from jointlimit.mjx import limit, limit_params
+
+    _, limits = chain
+    qpos, qvel = _states(limits, 300, seed=2, far=False)
+    # both engines see the same (float32) numbers
+    qpos = qpos.astype(np.float32).astype(np.float64)
+    qvel = qvel.astype(np.float32).astype(np.float64)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
+    assert qj.dtype == jnp.float32
+    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    jmoved = np.asarray(info["moved"])
+    np.testing.assert_array_equal(jmoved, moved)
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-5)
+    np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
+    # Velocities: the outward direction is undefined at the neutral direction itself, so
+    # near it float32 rounding turns it by ~eps / sin(angle); 10 degrees off it, 1e-5.
+    off = _limb_off_neutral_deg(limits, qn)
+    for i in range(N_BALLS):
+        va = 1 + 3 * i
+        keep = ~moved[:, i]
+        np.testing.assert_array_equal(vj[keep, va : va + 3], qvel[keep, va : va + 3])
+        np.testing.assert_array_equal(
+            qj[keep, 1 + 4 * i : 5 + 4 * i], qpos[keep, 1 + 4 * i : 5 + 4 * i]
+        )
+        well = moved[:, i] & (off[:, i] > 10.0)
+        np.testing.assert_allclose(vj[well, va : va + 3], vn[well, va : va + 3], atol=1e-5)
+        np.testing.assert_allclose(vj[:, va : va + 3], vn[:, va : va + 3], atol=1e-3)
+    assert (moved & (off > 10.0)).sum() > 100
+
+
+def test_pruned_search_falls_back_exactly(som, x64):
+    """A ball too small for inputs far outside: with exact=True the halvings search the
+    whole map and still equal the engine; exact=False says where it could not be sure."""
+    from jointlimit.mjx import limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, _map(som, OutputSpec(), mode="bisect"), engine="numba")
+    qpos, qvel = _states(limits, 120, seed=3, far=True)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    small = limit_params(limits, candidates=4)
+    qj, vj, info = jax.jit(limit)(small, qpos, qvel)
+    assert not np.asarray(info["exact"]).all()
+    np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)
+    loose = limit_params(limits, candidates=4, exact=False)
+    ql, _, info_l = jax.jit(limit)(loose, qpos, qvel)
+    sure = np.asarray(info_l["exact"])[:, 0]
+    assert sure.sum() > 40
+    np.testing.assert_allclose(np.asarray(ql)[sure], qn[sure], rtol=0, atol=1e-10)
+
+
+def test_vmap_and_per_world_params(x64):
+    from jointlimit.mjx import limit, limit_params, stack_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    halves = [30.0, 45.0, 60.0]
+    limits = [JointLimits(model, SwingCone(h, twist="free"), engine="numba") for h in halves]
+    rng = np.random.default_rng(4)
+    qpos = np.tile(model.qpos0, (3, 1))
+    # 50 degree swings of the limb (its axis is -z in the child frame) from neutral
+    axes = np.cross(rng.normal(size=(3, 3)), [0.0, 0.0, 1.0])
+    qpos[:, :4] = quat.multiply(
+        limits[0].joints[0].neutral, quat.from_axis_angle(axes, np.deg2rad(50.0))
+    )
+    qvel = rng.normal(size=(3, model.nv))
+    stacked = stack_params([limit_params(lim) for lim in limits])
+    qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
+    for w, lim in enumerate(limits):
+        qn, vn, moved = _numba(lim, qpos[w : w + 1], qvel[w : w + 1])
+        np.testing.assert_allclose(np.asarray(qj)[w], qn[0], atol=1e-10)
+        np.testing.assert_allclose(np.asarray(vj)[w], vn[0], atol=1e-10)
+        assert bool(np.asarray(info["moved"])[w, 0]) == bool(moved[0, 0])
+    # 50 degrees of rotation: outside 30 and 45, inside 60
+    assert np.asarray(info["moved"])[:, 0].tolist() == [True, True, False]
+    # vmap over states with shared params is the batch call
+    p = limit_params(limits[1])
+    qa, va, _ = jax.jit(jax.vmap(limit, in_axes=(None, 0, 0)))(p, qpos, qvel)
+    qb, vb, _ = jax.jit(limit)(p, qpos, qvel)
+    np.testing.assert_array_equal(np.asarray(qa), np.asarray(qb))
+    np.testing.assert_array_equal(np.asarray(va), np.asarray(vb))
+
+
+def test_bad_states_leave_their_world_alone():
+    from jointlimit.mjx import limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, SwingCone(45.0))
+    qpos = np.tile(model.qpos0, (3, 1)).astype(np.float32)
+    qpos[:, :4] = [0.0, 1.0, 0.0, 0.0]  # a half turn: far outside
+    qpos[1, :4] = np.nan
+    qpos[2, :4] = 0.0
+    qvel = np.ones((3, model.nv), np.float32)
+    qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    assert np.asarray(info["failed"]).tolist() == [False, True, True]
+    assert np.asarray(info["moved"])[:, 0].tolist() == [True, False, False]
+    np.testing.assert_array_equal(np.asarray(qj)[1:], qpos[1:])
+    np.testing.assert_array_equal(np.asarray(vj)[1:], qvel[1:])
+
+
+def test_input_errors(chain):
+    from jointlimit import Error
+    from jointlimit.mjx import MJXLimitError, limit, limit_params, stack_params
+
+    model, limits = chain
+    with pytest.raises(MJXLimitError, match="JointLimits"):
+        limit_params(object())
+    with pytest.raises(MJXLimitError, match="candidates"):
+        limit_params(limits, candidates=0)
+    params = limit_params(limits)
+    with pytest.raises(MJXLimitError, match="qpos must have shape"):
+        limit(params, np.zeros((2, model.nq + 1)), np.zeros((2, model.nv)))
+    with pytest.raises(MJXLimitError, match="qvel must have shape"):
+        limit(params, np.zeros((2, model.nq)), np.zeros((3, model.nv)))
+    with pytest.raises(MJXLimitError, match="LimitParams"):
+        limit({}, np.zeros(model.nq), np.zeros(model.nv))
+    arm = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    with pytest.raises(MJXLimitError, match="structure"):
+        stack_params(
+            [
+                limit_params(JointLimits(arm, SwingCone())),
+                limit_params(JointLimits(arm, SwingCone(twist="free"))),
+            ]
+        )
+    assert issubclass(MJXLimitError, Error)
+
+    class Custom:  # a Limiter the compiled engines do not know
+        def correct(self, q):
+            return q
+
+        def is_valid(self, q):
+            return np.ones(np.shape(q)[:-1], bool)
+
+        def violation(self, q):
+            return np.zeros(np.shape(q)[:-1])
+
+    with pytest.raises(MJXLimitError, match="Custom"):
+        limit_params(JointLimits(arm, Custom(), engine="python"))
+    som = load_map(default_map_path())
+    if getattr(som, "boundary", None) is not None:
+        with pytest.raises(MJXLimitError, match="boundary=False"):
+            limit_params(JointLimits(arm, SOMLimiter(som)))
+
+
+def test_check_versions():
+    from jointlimit import Error
+    from jointlimit.mjx import MJXUnavailableError, check_versions
+
+    mujoco_v, mjx_v = check_versions()  # the installed pair goes together
+    assert mujoco_v == mujoco.__version__
+    assert check_versions("3.17.0", "4.0.1", ["mujoco>=3.17.0.dev0", "jax"]) == ("4.0.1", "3.17.0")
+    with pytest.raises(MJXUnavailableError, match="older than"):
+        check_versions("3.1.0", "4.0.1", [])
+    with pytest.raises(MJXUnavailableError, match=r"needs mujoco>=3\.18"):
+        check_versions("3.18.0", "3.17.2", ["mujoco>=3.18.0", 'warp-lang; extra == "warp"'])
+    assert issubclass(MJXUnavailableError, Error) and issubclass(MJXUnavailableError, ImportError)
+
+
+def test_limited_step_rollout_keeps_the_cone():
+    """A scan of limited MJX steps, the arms starting at the cone's edge and swinging
+    outward under large torques: the limit corrects them and every step ends inside."""
+    import contextlib
+    import io
+
+    from jointlimit.mjx import limit_params, limited_step
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, SwingCone(45.0, twist="free"))
+    jl = limits.joints[0]
+    worlds, steps = 4, 20
+    rng = np.random.default_rng(5)
+    # 44 degree swings of the limb (-z in the child frame) from neutral, moving outward
+    axes = np.cross(rng.normal(size=(worlds, 3)), [0.0, 0.0, 1.0])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    qpos = np.tile(model.qpos0, (worlds, 1))
+    qpos[:, :4] = quat.multiply(jl.neutral, quat.from_axis_angle(axes, np.deg2rad(44.0)))
+    qvel = np.zeros((worlds, model.nv))
+    qvel[:, :3] = 6.0 * axes  # rad/s about the swing axis: away from neutral
+    d0 = mjx.make_data(mjx.put_model(model))
+    data = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (worlds,) + x.shape), d0)
+    data = data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
+    ctrls = jnp.asarray(rng.uniform(-60, 60, size=(steps, worlds, model.nu)), jnp.float32)
+    step = limited_step(model, limit_params(limits))
+
+    def body(d, u):
+        d, info = step(d, u)
+        return d, (d.qpos, info["moved"][:, 0], info["correction_deg"][:, 0])
+
+    _, (qs, moved, deg) = jax.jit(lambda d, u: jax.lax.scan(body, d, u))(data, ctrls)
+    qs = np.asarray(qs, np.float64).reshape(steps * worlds, -1)
+    excess = jl.swing_deg(quat.normalize(qs[:, :4])) - 45.0
+    assert excess.max() < 1e-3  # float32
+    moved, deg = np.asarray(moved), np.asarray(deg)
+    assert moved.any(axis=0).all()  # every arm crossed the edge and was brought back
+    assert (deg.max(axis=0) > 0.1).all()
+    assert (deg[~moved] == 0.0).all()
+    with pytest.raises(Exception, match="nq=5"):
+        limited_step(mujoco.MjModel.from_xml_string(_chain_xml(2)), limit_params(limits))
+
+
+def test_imports_stay_lazy():
+    code = (
+        "import sys, jointlimit\n"
+        "assert 'jointlimit.mjx' not in sys.modules and 'mujoco.mjx' not in sys.modules\n"
+        "import jointlimit.mjx\n"
+        "assert 'mujoco.mjx' not in sys.modules, 'jointlimit.mjx imported mujoco.mjx'\n"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True)
