@@ -270,6 +270,8 @@ class JointLimits:
         if not balls and joints in (None, "all") and not isinstance(limits, Mapping):
             raise ValueError(
                 f"the model has no ball joints to limit; its joints: {_describe_joints(model)}"
+                " (name 2-3 hinges as one composite joint: joints=[('a', 'b')], 'a+b', or "
+                "'shoulders')"
             )
         if isinstance(limits, Mapping):
             if joints is not None:
