@@ -124,7 +124,7 @@ def cone_nearest(q, axis, free: bool, half, *, xp=np):
     clamp = theta > half
     unit_axis = sv / xp.where(s > 0.0, s, 1.0)
     clamped = xp.concatenate(
-        [xp.full_like(s, np.cos(0.5 * half)), np.sin(0.5 * half) * unit_axis], axis=-1
+        [xp.full_like(s, xp.cos(0.5 * half)), xp.sin(0.5 * half) * unit_axis], axis=-1
     )
     swing = xp.where(clamp, clamped, swing)
     out = swing if twist is None else quat.multiply(swing, twist, xp=xp)

@@ -47,8 +47,9 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..errors import Error
+from ..geometry import frames
 from ..geometry import quaternion as quat
-from ..geometry.cone import SwingCone
+from ..geometry.cone import SwingCone, cone_nearest
 from ..som.limiter import _BISECT_STEPS, SOM_MODES, SOMLimiter
 from ..som.output import GEOMETRIC_VARIANTS, METHODS, OutputSpec, _combine, grid_neighbours
 
@@ -406,23 +407,6 @@ def _ident_like(q):
     return (one, zero, zero, zero)
 
 
-def _swing_twist(q, axis):
-    """quaternion.swing_twist_floats: ``(swing, twist)``, both canonical."""
-    q = _where(_negative_key(q), _neg(q), q)
-    w, x, y, z = q
-    ax, ay, az = axis
-    p = x * ax + y * ay + z * az
-    n = jnp.sqrt(w * w + p * p)
-    ok = n >= 1e-12
-    ns = jnp.where(ok, n, 1.0)
-    t = (w / ns, p * ax / ns, p * ay / ns, p * az / ns)
-    t = _where(_negative_key(t), _neg(t), t)
-    t = _where(ok, t, _ident_like(q))
-    s = _mul(q, _conj(t))
-    s = _where(_negative_key(s), _neg(s), s)
-    return s, t
-
-
 # -------------------------------------------------------------------------- the cone
 def _tol_floor(dtype) -> float:
     """Smallest cone tolerance (degrees) a dtype can resolve: float32's rounding puts
@@ -433,43 +417,14 @@ def _tol_floor(dtype) -> float:
 
 
 def _cone(q, jp: JointParams):
-    """SwingCone._project_one (the numba kernels' _cone_project): ``(moved, out)``."""
-    axis = (jp.axis[0], jp.axis[1], jp.axis[2])
-    ax, ay, az = axis
-    neg = _negative_key(q)
-    sign = jnp.where(neg, -1.0, 1.0).astype(q[0].dtype)
-    c = _where(neg, _neg(q), q)
-    w, x, y, z = c
-    p = x * ax + y * ay + z * az
-    if jp.twist == "free":
-        tn = jnp.hypot(w, p)
-        ok = tn >= 1e-12
-        tns = jnp.where(ok, tn, 1.0)
-        t = (w / tns, p * ax / tns, p * ay / tns, p * az / tns)
-        t = _where(ok, _where(_negative_key(t), _neg(t), t), _ident_like(q))
-        s = _mul(c, _conj(t))
-        s = _where(s[0] < 0.0, _neg(s), s)
-    else:
-        s = (w, x - p * ax, y - p * ay, z - p * az)
-        n = jnp.sqrt(_dot(s, s))
-        flat = n < 1e-12
-        ns = jnp.where(flat, 1.0, n)
-        s = _where(flat, _ident_like(q), tuple(v / ns for v in s))
-    sw, sx, sy, sz = s
-    sn = jnp.sqrt(sx * sx + sy * sy + sz * sz)
-    h = jp.half
-    ch, sh = jnp.cos(0.5 * h), jnp.sin(0.5 * h)
-    k = jnp.where(sn > 0.0, sh / jnp.where(sn > 0.0, sn, 1.0), 0.0)
-    clamp = 2.0 * jnp.arctan2(sn, sw) > h
-    s = _where(clamp, (jnp.broadcast_to(ch, sw.shape), sx * k, sy * k, sz * k), s)
-    if jp.twist == "free":
-        s = _mul(s, t)
-    o = tuple(sign * v for v in s)
-    i = tuple(sign * v for v in c)
-    rw, rx, ry, rz = _mul(_conj(i), o)
+    """SwingCone.project: ``(moved, out, exact)``, the nearest valid orientation by the
+    library's array formula (:func:`~jointlimit.geometry.cone.cone_nearest`), the
+    tolerance applied as :func:`~jointlimit.geometry.cone.cone_project_floats` does."""
+    out = cone_nearest(_columns(q), jp.axis, jp.twist == "free", jp.half, xp=jnp)
+    o = tuple(out[:, i] for i in range(4))
+    rw, rx, ry, rz = _mul(_conj(q), o)
     viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
     moved = ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
-    o = _where(_dot(i, o) < 0.0, _neg(o), o)
     return moved, o, jnp.ones_like(moved)
 
 
@@ -575,35 +530,13 @@ def _map(q, jp: JointParams, exact: bool):
     """SOMLimiter.correct for one joint (twist zero, or free about the map's axis)."""
     if jp.twist != "free":
         return _map_correct(q, jp, exact)
-    axis = (jp.axis[0], jp.axis[1], jp.axis[2])
-    s, t = _swing_twist(q, axis)
+    swing, twist = quat.swing_twist(_columns(q), jp.axis, xp=jnp)
+    s = tuple(swing[:, i] for i in range(4))
+    t = tuple(twist[:, i] for i in range(4))
     moved, out, sure = _map_correct(s, jp, exact)
     r = _mul(out, t)
     r = _where(_dot(r, q) < 0.0, _neg(r), r)
     return moved, r, sure
-
-
-# ------------------------------------------------------------------------ velocities
-def _clip_velocity(jp: JointParams, q, omega):
-    """JointLimit.clip_velocity_one: ``omega`` (child frame) without its outward swing
-    rate (and twist rate where the limiter holds twist) at orientation ``q``."""
-    dx, dy, dz = _rotate(q, (jp.limb[0], jp.limb[1], jp.limb[2]))
-    nx, ny, nz = jp.ndir[0], jp.ndir[1], jp.ndir[2]
-    wx, wy, wz = _rotate(q, omega)
-    dn = dx * nx + dy * ny + dz * nz
-    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
-    un = jnp.sqrt(ux * ux + uy * uy + uz * uz)
-    ok = un > 1e-9
-    uns = jnp.where(ok, un, 1.0)
-    ux, uy, uz = ux / uns, uy / uns, uz / uns
-    kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
-    r = wx * kx + wy * ky + wz * kz
-    cut = ok & (r > 0.0)
-    wx, wy, wz = (jnp.where(cut, a - r * b, a) for a, b in ((wx, kx), (wy, ky), (wz, kz)))
-    if jp.holds_twist:
-        r = wx * dx + wy * dy + wz * dz
-        wx, wy, wz = wx - r * dx, wy - r * dy, wz - r * dz
-    return _rotate(_conj(q), (wx, wy, wz))
 
 
 # ------------------------------------------------------------------------- the limit
@@ -657,14 +590,14 @@ def limit(params: LimitParams, qpos, qvel):
         q = _where(bad, _ident_like(q0), q)
         p = tuple(jp.p[i].astype(dt) for i in range(4))
         a = tuple(jp.a[i].astype(dt) for i in range(4))
-        qm = _mul(_mul(_conj(p), q), a)
+        qm = frames.to_map_floats(p, a, q)  # plain arithmetic: it runs on columns
         if jp.kind == "cone":
             moved, o, sure = _cone(qm, _cast(jp, dt))
         else:
             moved, o, sure = _map(qm, _cast(jp, dt), params.exact)
         same = (o[0] == qm[0]) & (o[1] == qm[1]) & (o[2] == qm[2]) & (o[3] == qm[3])
         moved = moved & ~same & ~bad
-        o = _mul(_mul(p, o), _conj(a))
+        o = frames.from_map_floats(p, a, o)
         o = _where(_dot(o, q) < 0.0, _neg(o), o)
         bad = bad | (moved & ~_finite(o))
         rel = _mul(_conj(q), o)
@@ -677,9 +610,12 @@ def limit(params: LimitParams, qpos, qvel):
             om = tuple(qv[:, va + i] for i in range(3))
             bad = bad | (moved & ~_finite(om))
             failed = failed | bad
-            cw = _clip_velocity(_cast(jp, dt), o, om)
+            jc = _cast(jp, dt)
+            cw = frames.clip_velocity(
+                _columns(o), _columns(om), jc.limb, jc.ndir, jp.holds_twist, xp=jnp
+            )
             for i in range(3):
-                new_v = new_v.at[:, va + i].set(jnp.where(moved, cw[i], new_v[:, va + i]))
+                new_v = new_v.at[:, va + i].set(jnp.where(moved, cw[:, i], new_v[:, va + i]))
         moved_all.append(moved)
         sure_all.append(sure | ~moved)
     new_q = jnp.where(failed[:, None], qp, new_q)
