@@ -12,6 +12,8 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
 * :meth:`SOMLimiter._correct_one` / ``_correct_free_one`` (modes target / threshold /
   bisect, the exact candidate pruning of the bisection, twist zero and free) with
   :func:`output.answer_one` and :func:`output._combine` (every method and variant);
+  for a map with a learned boundary, :mod:`jointlimit.som.boundary`'s plain-float
+  ``piece_holds`` / ``near_pieces`` / ``correct_outside`` compiled as they are;
 * :func:`jointlimit.geometry.frames.clip_velocity_floats`.
 
 The geometry's plain-float functions (the sign rule, swing-twist, the frame change, the
@@ -34,9 +36,12 @@ and that matters at ~4 us per physics step:
 ``fpar`` (float64)
     one block of ``NF`` floats per joint (the ``F_*`` offsets).
 ``wts`` (float64, ``(N, WROW)``) and ``nbs`` (int64, ``(N, 8 + BALL)``)
-    every map's weight rows ``(w, x, y, z, |w|^2, ball radius)`` and its grid-neighbour
-    and nearest-node tables (local indices), stacked. (Slicing rows of 2-D tables is
-    cheap in numba; reshaping a flat parameter array per call measured ~100 ns.)
+    every map's weight rows ``(w, x, y, z, |w|^2, ball radius)`` followed by the node's
+    row of the learned boundary's table (columns ``W_B:``, zeros without one), and its
+    grid-neighbour and nearest-node tables (local indices), stacked: memory linear in
+    the nodes (the nearest-node lists are built a block of rows at a time). (Slicing
+    rows of 2-D tables is cheap in numba; reshaping a flat parameter array per call
+    measured ~100 ns.)
 
 All four are read-only in the kernels. What changes from call to call lives in a per-
 simulation ``state`` (int64, ``SI`` per joint, from :func:`new_state`): the pending
@@ -47,7 +52,9 @@ map; when that fails the full scan runs, and the decision is the same as without
 hint, bit for bit (the threshold test is monotonic in the rounding). For an orientation
 outside, the winner lies within twice the hint's distance of the hint, so when that
 radius fits inside the hint's list of ``BALL`` nearest nodes only those are scanned
-(exact, by the triangle inequality; so is the bisection's candidate set). ``scratch``
+(exact, by the triangle inequality; so is the bisection's candidate set). With a
+learned boundary the hint is the piece that last held the joint: its piece and its grid
+neighbours' are tried first, then every piece (the same decision either way). ``scratch``
 (float64, ``SF`` per joint) holds the pending writes.
 
 :func:`apply_batch_kernel` gives every simulation its own ``state`` and ``scratch``

@@ -53,5 +53,10 @@ def fit_cone_map(
     return som.replace(
         threshold=calibrate_threshold(som, data, threshold_quantile),
         source=source,
-        boundary=fit_boundary(som.weights, data, patch=patch, margin_deg=margin_deg),
+        # a handful of patterns gives patches of all of them (fewer than 8: no boundary)
+        boundary=(
+            fit_boundary(som.weights, data, patch=min(patch, patterns), margin_deg=margin_deg)
+            if patterns >= 8
+            else None
+        ),
     )
