@@ -275,7 +275,14 @@ def test_dispatcher_corrects_composites_every_step(model):
 def test_compiled_engine_equals_the_python_engine(model):
     pytest.importorskip("numba")
     joints = [R3, L2, "knob"]
-    for cone in (SwingCone(35.0, twist="free"), SwingCone(30.0)):
+    from jointlimit.geometry.swingtwist import SwingTwistLimit
+
+    limiters = (
+        SwingCone(35.0, twist="free"),
+        SwingCone(30.0),
+        SwingTwistLimit(swing_deg=(40.0, 25.0), twist_deg=(-30.0, 50.0)),
+    )
+    for cone in limiters:
         fast = JointLimits(model, cone, joints=joints, engine="numba")
         slow = JointLimits(model, cone, joints=joints, engine="python")
         rng = np.random.default_rng(6)

@@ -69,16 +69,18 @@ def test_cone_holds_both_shoulders(name, scenario):
     assert free.violation_deg("post").max() > 5.0
 
 
+@pytest.mark.parametrize("limiter", ["som_geometric", "swingtwist"])
 @pytest.mark.parametrize("name", ["gymnasium_humanoid", "dm_control_cmu"])
-def test_map_limiter_runs_on_the_shoulders(name):
-    setup = build_setup("som_geometric", _path(name), joints="shoulders")
+def test_map_and_swingtwist_limiters_run_on_the_shoulders(name, limiter):
+    setup = build_setup(limiter, _path(name), joints="shoulders")
     r = run(setup, "random_swings", seed=2, steps=300)
     assert np.all(np.isfinite(r.qpos))
     corrected = np.any(r.post != r.pre, axis=-1)
     for i, cj in enumerate(setup.composites):
         assert cj.chain.in_range(cj.angles(r.qpos[corrected[:, i]]), tol=1e-9).all()
-    # the map's boundary lies within a few degrees of the cone it learned
-    assert r.violation_deg("post").max() < 5.0
+    # the map's boundary lies within a few degrees of the cone it learned; the
+    # swing-twist limit is that cone by default
+    assert r.violation_deg("post").max() < (5.0 if limiter.startswith("som") else 0.1)
 
 
 @pytest.mark.parametrize("limiter", ["none", "mujoco"])

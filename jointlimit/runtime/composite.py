@@ -533,10 +533,14 @@ def bind_all(model, groups: list, *, limb_axis=None, neutral=None) -> list[Compo
 
 def _engine(limits):
     """The compiled engine of ``limits``' composite joints (built on first use), or None
-    where ``limits`` runs the python engine."""
+    where ``limits`` runs the python engine or a group's limiter has no kernel."""
     eng = getattr(limits, "_groups_engine", None)
     if eng is None and limits.engine == "numba":
+        from . import kernels
         from .hinge_kernels import CompiledGroups
+
+        if not all(kernels.supported(cj.limiter) for cj in limits.composites):
+            return None  # a limiter the kernels do not implement: the Python path
 
         eng = limits._groups_engine = CompiledGroups(limits.composites, limits.clip_velocity)
     return eng

@@ -4,7 +4,8 @@
 :meth:`CompositeJoint.correct_one` does, through the same plain-float functions
 (:func:`composite.correct_angles`, :func:`composite.clip_rates`, the hinge geometry of
 :mod:`jointlimit.geometry.hinges`), compiled as they are: only the limiter call differs
-(:func:`_limit`: the ball-joint kernels' cone and map corrections on the group's frame,
+(:func:`_limit`: the ball-joint kernels' cone, swing-twist and map corrections on the
+group's frame,
 with parameters from :func:`jointlimit.runtime.kernels.pack`), checking and correcting
 without writing; :func:`write_groups` writes once everything (ball joints included)
 passed. The results equal the Python path's bit for bit (tests compare them).
@@ -139,6 +140,8 @@ def _limit(q, ctx):
             fpar[fb + kernels.F_SIN],
             fpar[fb + kernels.F_TOL],
         )
+    elif ipar[ib + I_KIND] == kernels.KIND_ST:
+        changed, ow, ox, oy, oz = kernels._swingtwist_project(mw, mx, my, mz, fpar, fb)
     else:
         changed, ow, ox, oy, oz, hint = kernels._som_limit(
             mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hints[j]
