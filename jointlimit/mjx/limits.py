@@ -1,19 +1,25 @@
 """The cone and the maps as pure JAX functions of a simulation's ``qpos`` and ``qvel``.
 
 :func:`limit_params` reads a :class:`jointlimit.JointLimits` once (its joints' frames,
-limiters and addresses) into a :class:`LimitParams` pytree; :func:`limit` then corrects
-``qpos``/``qvel`` the way ``JointLimits.apply_batch`` does with the numba engine, with
-the same formulas in the same order, in static shapes:
+the limiters' ``engine_params()``, the joints' addresses) into a :class:`LimitParams`
+pytree; :func:`limit` then corrects ``qpos``/``qvel`` as ``JointLimits.apply_batch``
+does with the numba engine, in static shapes, by the library's own formulas:
 
 * the joint's quaternion normalised where ``| |q|^2 - 1 | > 1e-12``; the frame change
-  ``q_map = P* q A`` and back ``P q_map A*``, flipped into the input's hemisphere;
-* the cone's exact projection (twist ``"zero"`` and ``"free"``, ``tol_deg``);
-* a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free,
-  for every output method (the answer is :func:`jointlimit.som.output._combine`, the
-  NumPy/JAX body the library already shares); the bisection is a fixed-step
-  ``lax.fori_loop`` of the library's 16 halvings;
-* the velocity rule: a corrected joint loses its outward swing rate (and its twist rate
-  where the limiter holds twist at zero); other joints are not touched.
+  :func:`~jointlimit.geometry.frames.to_map_floats` / ``from_map_floats`` (plain
+  arithmetic, so it runs on arrays of components), flipped into the input's hemisphere;
+* the cone's :func:`~jointlimit.geometry.cone.cone_nearest` (``xp=jax.numpy``; twist
+  ``"zero"`` and ``"free"``) with the tolerance of ``cone_project_floats``;
+* a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free
+  (:func:`~jointlimit.geometry.quaternion.swing_twist`), for every output method (the
+  answer is :func:`jointlimit.som.output._combine`); the bisection is a fixed-step
+  ``lax.fori_loop`` of the limiter's halvings;
+* :func:`~jointlimit.geometry.frames.clip_velocity`: a corrected joint loses its
+  outward swing rate (and its twist rate where the limiter holds twist at zero).
+
+Not run: a map judged by a learned boundary (:mod:`jointlimit.som.boundary`);
+:func:`limit_params` refuses it with a clear error (``SOMLimiter(..., boundary=False)``
+judges the same map by its threshold), and limiters of other kinds.
 
 Valid joints come back bit for bit. There is no exception inside a jitted function: a
 world whose governed joint holds a non-finite or zero quaternion, or whose correction is
@@ -30,11 +36,14 @@ nearest node left out, so where that bound fits inside the winner's ball the hal
 test those nodes only: the result is exact. Where it does not (an input far outside),
 ``exact=True`` (default) runs the halvings over the whole map for the batch in a
 ``lax.cond``; under ``vmap`` such a ``cond`` computes both branches, so a batch of worlds
-is best passed as one ``(nworld, nq)`` array (``jointlimit.mjx.step`` does), not vmapped.
+is best passed as one ``(nworld, nq)`` array (:func:`jointlimit.mjx.limited_step` does),
+not vmapped.
 ``info["exact"]`` says where the ball alone sufficed.
 
-Distances are computed as ``|x - w|^2`` (not ``|w|^2 - 2 w.x + |x|^2``), which keeps the
-winner and threshold decisions accurate in float32.
+Precision: distances are computed as ``|x - w|^2`` (not ``|w|^2 - 2 w.x + |x|^2``),
+which keeps the winner and threshold decisions accurate in float32. In float32 a cone
+violation below 5e-4 degrees counts as valid (rounding alone puts ~1e-5 degrees on a
+valid orientation), so valid joints still come back bit for bit.
 """
 
 from __future__ import annotations
@@ -357,7 +366,6 @@ def stack_params(params_list) -> LimitParams:
 # A quaternion is a tuple of 4 arrays; quaternion.mul_floats / rotate_floats are plain
 # arithmetic, so the library's one copy of each formula runs on them unchanged.
 _mul = quat.mul_floats
-_rotate = quat.rotate_floats
 
 
 def _conj(q):
@@ -391,14 +399,6 @@ def _finite(cols):
 
 def _dot(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-
-
-def _negative_key(q):
-    """Where quaternion.canonical flips the sign (first non-zero entry < 0)."""
-    w, x, y, z = q
-    return (w < 0.0) | (
-        (w == 0.0) & ((x < 0.0) | ((x == 0.0) & ((y < 0.0) | ((y == 0.0) & (z < 0.0)))))
-    )
 
 
 def _ident_like(q):
@@ -474,7 +474,8 @@ def _map_correct(q, jp: JointParams, exact: bool):
     w = jp.weights
     wc = tuple(w[:, i] for i in range(4))
     thr2 = jp.thr2
-    x = _where(_negative_key(q), _neg(q), q)
+    xc = quat.canonical(_columns(q), xp=jnp)
+    x = tuple(xc[:, i] for i in range(4))
     d2 = _sq_dist(x, wc)
     dmin = jnp.min(d2, axis=-1)
     c0 = _argmin(d2, dmin)
