@@ -209,3 +209,13 @@ def test_engine_ball_tables_use_memory_linear_in_nodes():
         d = np.linalg.norm(w - w[i], axis=1)
         assert set(ball[i]) == set(np.argsort(d, kind="stable")[: kernels.BALL])
         assert radius[i] == pytest.approx(np.sort(d)[kernels.BALL] - 1e-9, abs=1e-12)
+
+
+def test_a_boundary_stands_in_for_the_threshold(shipped):
+    bare = shipped.replace(threshold=None)
+    lim = SOMLimiter(bare, mode="bisect")
+    assert lim.is_valid(np.array([1.0, 0.0, 0.0, 0.0]))
+    assert "boundary=True" in repr(lim)
+    with pytest.raises(ValueError, match="threshold or a learned boundary"):
+        SOMLimiter(bare, mode="bisect", boundary=False)
+    assert SOMLimiter(shipped, mode="target").boundary is None

@@ -250,12 +250,6 @@ class SOMLimiter:
         thr = som.threshold if threshold is None else threshold
         if thr is not None and (not np.isfinite(thr) or thr < 0):
             raise ValueError(f"threshold must be a finite number >= 0; got {thr!r}")
-        if thr is None and mode != "target" and not getattr(som, "boundary", None):
-            raise ValueError(
-                f"mode {mode!r} needs a validity threshold: this map has none calibrated; "
-                "pass threshold=... or use mode='target'"
-            )
-        self.threshold = None if thr is None else float(thr)
         if boundary is None:
             boundary = getattr(som, "boundary", None)
         elif boundary is False:
@@ -265,6 +259,12 @@ class SOMLimiter:
                 f"boundary must be None, False or a Boundary of {len(som.weights)} nodes; "
                 f"got {boundary!r}"
             )
+        if thr is None and mode != "target" and boundary is None:
+            raise ValueError(
+                f"mode {mode!r} needs a validity threshold or a learned boundary: this map "
+                "has neither; pass threshold=... or use mode='target'"
+            )
+        self.threshold = None if thr is None else float(thr)
         #: The learned boundary judged by (None: the threshold, or mode ``target``).
         self.boundary = None if mode == "target" else boundary
         self._tab = None if self.boundary is None else self.boundary.table
@@ -330,7 +330,7 @@ class SOMLimiter:
     def __repr__(self) -> str:
         return (
             f"SOMLimiter({self.spec.label}, mode={self.mode!r}, twist={self.twist!r}, "
-            f"threshold={self.threshold})"
+            f"threshold={self.threshold}, boundary={self.boundary is not None})"
         )
 
     def _swing(self, q) -> np.ndarray:
