@@ -490,7 +490,9 @@ def _map_correct(q, jp: JointParams, exact: bool):
     sure = jnp.ones_like(valid)
     if jp.mode == "bisect":
         centre = tuple(c[c0] for c in wc)
-        dy = jnp.sqrt(sum((a - b) ** 2 for a, b in zip(y, centre, strict=True)))
+        # the arc ends at y / |y| (an answer need not be unit, OutputSpec.normalize)
+        yn = jnp.sqrt(_dot(y, y))
+        dy = jnp.sqrt(sum((a / yn - b) ** 2 for a, b in zip(y, centre, strict=True)))
         reach = jnp.sqrt(thr2) + jnp.maximum(jnp.sqrt(dmin), dy)
         sure = valid | (reach < jp.radius[c0])
 
