@@ -189,23 +189,35 @@ def test_float32_equals_numba_engine(chain):
     assert qj.dtype == jnp.float32
     qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
     jmoved = np.asarray(info["moved"])
-    np.testing.assert_array_equal(jmoved, moved)
+    # What the engine leaves alone, so does JAX; what the engine moves by more than
+    # float32 can resolve (the cone's 5e-4 degree floor), JAX moves too.
+    assert not (jmoved & ~moved).any()
+    ang = np.stack(
+        [
+            np.rad2deg(
+                quat.geodesic_angle(qpos[:, 1 + 4 * i : 5 + 4 * i], qn[:, 1 + 4 * i : 5 + 4 * i])
+            )
+            for i in range(N_BALLS)
+        ],
+        axis=-1,
+    )
+    assert jmoved[ang > 1e-3].all()
     np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-5)
     np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
     # Velocities: the outward direction is undefined at the neutral direction itself, so
     # near it float32 rounding turns it by ~eps / sin(angle); 10 degrees off it, 1e-5.
     off = _limb_off_neutral_deg(limits, qn)
     for i in range(N_BALLS):
-        va = 1 + 3 * i
-        keep = ~moved[:, i]
+        qa, va = 1 + 4 * i, 1 + 3 * i
+        keep = ~jmoved[:, i]  # bit for bit
         np.testing.assert_array_equal(vj[keep, va : va + 3], qvel[keep, va : va + 3])
-        np.testing.assert_array_equal(
-            qj[keep, 1 + 4 * i : 5 + 4 * i], qpos[keep, 1 + 4 * i : 5 + 4 * i]
-        )
-        well = moved[:, i] & (off[:, i] > 10.0)
+        np.testing.assert_array_equal(qj[keep, qa : qa + 4], qpos[keep, qa : qa + 4])
+        both = jmoved[:, i]
+        well = both & (off[:, i] > 10.0)
         np.testing.assert_allclose(vj[well, va : va + 3], vn[well, va : va + 3], atol=1e-5)
-        np.testing.assert_allclose(vj[:, va : va + 3], vn[:, va : va + 3], atol=1e-3)
-    assert (moved & (off > 10.0)).sum() > 100
+        np.testing.assert_allclose(vj[both, va : va + 3], vn[both, va : va + 3], atol=1e-3)
+    assert (jmoved & (off > 10.0)).sum() > 100
+    assert (jmoved == moved).mean() > 0.99
 
 
 def test_pruned_search_falls_back_exactly(som, x64):
