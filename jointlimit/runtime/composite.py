@@ -39,6 +39,12 @@ the middle of each limited hinge's range (the reference for an unlimited one), s
 sits in the middle of the box the model's author allowed. Both are overridable per
 group (keys: the tuple or ``"a+b"``) and read from custom numerics
 ``jointlimit:a+b:limb_axis`` / ``:neutral`` like a ball joint's.
+
+Engines: the Python path (:meth:`CompositeJoint.correct_one`) and the numba engine
+(:mod:`jointlimit.runtime.hinge_kernels`, where ``JointLimits`` runs numba and the
+limiter has a kernel) share one plain-float copy of steps 1-4 (:func:`correct_angles`,
+:func:`clip_rates`) and agree bit for bit. ``attached()`` (the Python dispatcher) runs
+them; ``attached(compiled=True)`` refuses composite joints.
 """
 
 from __future__ import annotations
