@@ -219,3 +219,17 @@ def test_a_boundary_stands_in_for_the_threshold(shipped):
     with pytest.raises(ValueError, match="threshold or a learned boundary"):
         SOMLimiter(bare, mode="bisect", boundary=False)
     assert SOMLimiter(shipped, mode="target").boundary is None
+
+
+def test_an_answer_far_outside_falls_back_on_the_nearest_node(shipped):
+    """The printed eq 8 (projection) extrapolates: inputs far outside get answers far
+    outside, near themselves; the correction still ends on the learned boundary."""
+    from jointlimit.som.output import OutputSpec
+
+    rng = np.random.default_rng(12)
+    cone = SwingCone()
+    lim = SOMLimiter(shipped, OutputSpec("geometric", 4, geometric="projection"), mode="bisect")
+    x = uniform_cap_swings(cone, 200, np.deg2rad(60), np.pi, rng)
+    out = lim.correct(x)
+    assert shipped.boundary.holds(out).all()
+    assert cone.swing_excess_deg(out).max() < 0.6

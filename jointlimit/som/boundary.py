@@ -284,8 +284,15 @@ def holding_piece(tab, cand, m, x0, x1, x2, x3):
 
 
 def near_pieces(tab, x0, x1, x2, x3, radius, out):
-    """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``
-    (every piece that can hold a point that near); return how many."""
+    """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``, or
+    of the nearest node's chord if that is farther (every piece that can hold a point
+    that near, and the nearest node's piece, which :func:`correct_outside` falls back
+    on); return how many."""
+    top = -2.0
+    for j in range(tab.shape[0]):
+        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+        top = max(top, d)
+    radius = max(radius, math.sqrt(max(2.0 - 2.0 * top, 0.0)))
     m = 0
     for j in range(tab.shape[0]):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)

@@ -470,6 +470,7 @@ class SOMLimiter:
         d = y - x
         chord = math.sqrt(float(d @ d))
         cx = np.sqrt(np.maximum(2.0 - 2.0 * (tab[:, :4] @ x), 0.0))
+        chord = max(chord, float(cx.min()))
         cand = np.nonzero(cx <= tab[:, bnd.T_CHORD] + chord + 1e-9 + 1e-12)[0]
         p0, p1, p2, p3, _ = bnd.correct_outside(
             tab, cand, len(cand), x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3]
