@@ -1163,12 +1163,14 @@ def cmd_ranges(args) -> int:
         seed=args.seed,
         held_out=args.held_out,
         outside=args.outside,
+        grid=args.grid,
         progress=None if args.json else (lambda n, s: print(f"  {n}: {s:.1f} s", flush=True)),
     )
     meta = {
         "command": "jointlimit ranges",
         "samples": args.samples,
         "held_out": args.held_out,
+        "grid": args.grid,
         "outside": args.outside,
         "seed": args.seed,
         "seconds": time.perf_counter() - t0,
@@ -1216,6 +1218,13 @@ def _add_ranges(sub) -> None:
         type=_int_range(10, 100_000),
         default=2000,
         help="poses 1-30 degrees outside per range (2000)",
+    )
+    p.add_argument(
+        "--grid",
+        type=_int_range(2, 100),
+        default=None,
+        help="side of the maps (default: about 8 samples a node, at most 16; a 25x25 "
+        "map's learned boundary takes minutes to fit)",
     )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")

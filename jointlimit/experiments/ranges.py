@@ -535,10 +535,17 @@ def map_grid(samples: int) -> int:
     return int(min(25, max(4, round((samples / 8) ** 0.5))))
 
 
-def fit_map(samples: np.ndarray, *, axis, seed: int = 0, epochs: int = 1000) -> SOM:
-    """A map trained on valid samples through the recorded-map fit (threshold
-    calibrated on all of them)."""
-    side = map_grid(len(samples))
+#: Grid side of the comparison's maps: smaller than :func:`map_grid`'s 25 for 5000
+#: samples, since fitting the learned boundary of a 25x25 map takes minutes.
+COMPARE_GRID = 16
+
+
+def fit_map(
+    samples: np.ndarray, *, axis, seed: int = 0, epochs: int = 1000, grid: int | None = None
+) -> SOM:
+    """A map trained on valid samples through the recorded-map fit (threshold and
+    boundary calibrated on all of them); ``grid`` its side (default :func:`map_grid`)."""
+    side = map_grid(len(samples)) if grid is None else _count(grid, "grid")
     poses = PoseSeries(quats=np.asarray(samples), limb_axis=np.asarray(axis, dtype=float))
     som, _ = fit_recorded_map(
         poses,
@@ -583,17 +590,20 @@ def compare_ranges(
     outside: int = 2000,
     ranges: list[ReferenceRange] | None = None,
     epochs: int = 1000,
+    grid: int | None = None,
     progress=None,
 ) -> tuple[list[dict], dict]:
     """Rows (:data:`ROW_KEYS`) for each range and limiter, and the fitted objects.
 
     For each range: ``samples`` valid orientations train the map and fit the circular
     cone and the swing-twist limit (each holding all of them); ``held_out`` other valid
-    ones and ``outside`` ones 1-30° outside measure them. ``valid_flagged`` is the share
-    of held-out valid ones a limiter rejects, ``outside_flagged`` the share of those 5° or
-    more outside it rejects, ``balanced_accuracy`` their mean of hits; the residual is
-    the distance of every outside pose, corrected, to the true range; the ratio is the
-    correction's length over the exact distance, over the poses the limiter moves.
+    ones and ``outside`` ones 1-30° outside measure them. The maps are ``grid`` x ``grid``
+    (None: :func:`map_grid` of the samples, at most :data:`COMPARE_GRID`).
+    ``valid_flagged`` is the share of held-out valid ones a limiter rejects,
+    ``outside_flagged`` the share of those 5° or more outside it rejects,
+    ``balanced_accuracy`` their mean of hits; the residual is the distance of every
+    outside pose, corrected, to the true range; the ratio is the correction's length over
+    the exact distance, over the poses the limiter moves.
     """
     samples, held_out, outside = (
         _count(samples, "samples"),
@@ -611,7 +621,8 @@ def compare_ranges(
         out_q, out_d = truth.outside(outside, seed=s + 2)
         cone = fit_cone(train, coverage=1.0, axis=truth.axis)
         st = fit_swingtwist(train, coverage=1.0, axis=truth.axis, swing_axis=truth.swing_axis)
-        som = fit_map(train, axis=truth.axis, seed=seed, epochs=epochs)
+        side = min(COMPARE_GRID, map_grid(len(train))) if grid is None else grid
+        som = fit_map(train, axis=truth.axis, seed=seed, epochs=epochs, grid=side)
         lims = {"cone": cone, "swingtwist": st, "map": map_limiter(som)}
         for name, lim in lims.items():
             rows.append(_row(truth.name, name, lim, truth, held, out_q, out_d))
