@@ -980,3 +980,48 @@ def test_apply_batch_refuses_a_limiter_that_returns_nan(arm):
         limits.apply_batch(qpos, qvel)
     np.testing.assert_array_equal(qpos, before)
     assert np.all(np.isfinite(qvel))
+
+
+# -------------------------------------------- overflowing frames, overflowing orientations
+def test_an_overflowing_neutral_or_limb_axis_still_limits(arm):
+    """Neutral orientations and limb axes with entries near 1e308 give the frame of the
+    same direction at ordinary size (they used to normalise to zeros: no limiting)."""
+    n = quat.from_axis_angle([0.3, -0.5, 0.8], 0.7)
+    la = np.array([0.2, -0.4, -0.9])
+    big = 1e308 / np.max(np.abs(n))
+    ref = JointLimits(arm, SwingCone(30.0), neutral={"shoulder": n}, limb_axis=la)
+    huge = JointLimits(
+        arm, SwingCone(30.0), neutral={"shoulder": n * big}, limb_axis=la * (1e308 / 0.9)
+    )
+    np.testing.assert_allclose(huge.joints[0].neutral, n, atol=1e-15)
+    np.testing.assert_allclose(huge.joints[0].limb_axis, la / np.linalg.norm(la), atol=1e-15)
+    rng = np.random.default_rng(40)
+    for _ in range(20):
+        d, e = mujoco.MjData(arm), mujoco.MjData(arm)
+        d.qpos[:4] = e.qpos[:4] = quat.normalize(rng.normal(size=4))
+        assert huge.apply(d) == ref.apply(e)
+        np.testing.assert_allclose(d.qpos, e.qpos, atol=1e-12)
+        assert swing_of(huge.joints[0], d.qpos[:4]) <= 30.0 + 1e-6
+    assert huge.corrections > 0
+    for bad in ({"neutral": [np.inf, 0, 0, 0]}, {"neutral": [0.0] * 4}, {"limb_axis": [0.0] * 3}):
+        with pytest.raises(jointlimit.Error, match="joint 'shoulder': ") as ei:
+            JointLimits(arm, SwingCone(30.0), **bad)
+        assert isinstance(ei.value, ValueError)
+
+
+@pytest.mark.parametrize("engine", ["python", "numba"])
+def test_a_huge_finite_orientation_is_not_called_non_finite(arm, engine):
+    if engine == "numba":
+        pytest.importorskip("numba")
+    limits = JointLimits(arm, SwingCone(45.0), engine=engine)
+    d = mujoco.MjData(arm)
+    d.qpos[:4] = [1e200, 1e200, 0.0, 0.0]
+    keep = d.qpos.copy()
+    with pytest.raises(JointLimitError, match=r"'shoulder' has a diverged orientation \(finite"):
+        limits.apply(d)
+    with pytest.raises(JointLimitError, match=r"simulations \[1\]: diverged orientation"):
+        limits.apply_batch(np.stack([arm.qpos0, keep]))
+    np.testing.assert_array_equal(d.qpos, keep)
+    d.qpos[:4] = [1e200, np.inf, 0.0, 0.0]
+    with pytest.raises(JointLimitError, match="'shoulder' has a non-finite orientation"):
+        limits.apply(d)

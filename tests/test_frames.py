@@ -198,3 +198,72 @@ def test_array_bodies_run_on_jax_numpy():
             qj, jnp.asarray(w, jnp.float32), f.limb_axis, f.neutral_direction, holds, xp=jnp
         )
         np.testing.assert_allclose(np.asarray(got), f.clip_velocity(q, w, holds), atol=1e-5)
+
+
+# ------------------------------------------------- overflow-safe normalisation, refusals
+def test_normalize_and_unit_vector_survive_entries_near_the_float64_limit():
+    import warnings
+
+    import jointlimit
+
+    rng = np.random.default_rng(RNG_SEED + 5)
+    q = rng.normal(size=(16, 4))
+    v = rng.normal(size=3)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # no overflow warning either
+        for scale in (1.7e308 / np.max(np.abs(q)), 1e200, 1e160):
+            # the unit result does not depend on the scale: the plain formula at scale 1
+            np.testing.assert_allclose(
+                quat.normalize(q * scale), q / np.linalg.norm(q, axis=-1)[:, None], atol=1e-15
+            )
+        np.testing.assert_allclose(
+            quat.normalize([1e308, 1e308, 0.0, 0.0]), [2**-0.5, 2**-0.5, 0.0, 0.0], atol=1e-16
+        )
+        np.testing.assert_allclose(
+            quat.unit_vector([1e308, 1e308, 1e308]), np.full(3, 3**-0.5), atol=1e-16
+        )
+        np.testing.assert_allclose(
+            quat.unit_vector(v * 1.7e308 / np.max(np.abs(v))), v / np.linalg.norm(v), atol=1e-15
+        )
+    # ordinary inputs take the plain formula, bit for bit
+    assert np.array_equal(quat.normalize(q), q / np.linalg.norm(q, axis=-1, keepdims=True))
+    assert np.array_equal(quat.unit_vector(v), v / np.linalg.norm(v))
+    # a huge quaternion is not a unit one
+    with pytest.raises(quat.GeometryError, match="unit quaternions"):
+        quat.as_unit([1e200, 0.0, 0.0, 0.0])
+    for bad, what in (
+        ([0.0, 0.0, 0.0, 0.0], "zero quaternion"),
+        ([1e-300, 0.0, 0.0, 0.0], "zero quaternion"),
+        ([np.inf, 0.0, 0.0, 0.0], "NaN or infinite"),
+        ([np.nan, 1.0, 0.0, 0.0], "NaN or infinite"),
+    ):
+        with pytest.raises(jointlimit.Error, match=what) as ei:
+            quat.normalize(bad)
+        assert isinstance(ei.value, ValueError)  # existing except clauses still work
+    for bad in ([0.0, 0.0, 0.0], [1e-300, 0.0, 0.0], [np.inf, 0.0, 0.0], [1.0, 2.0], "abc"):
+        with pytest.raises(quat.GeometryError, match="v must be"):
+            quat.unit_vector(bad)
+
+
+def test_joint_frame_with_huge_axes_and_neutral_equals_the_scaled_down_frame():
+    """An overflowing limb axis or neutral orientation normalises to the same frame as
+    the same direction at ordinary size (it used to come out zero: no limiting at all)."""
+    import jointlimit
+
+    rng = np.random.default_rng(RNG_SEED + 6)
+    for la, lim, neutral in zip(_unit(rng, 5, 3), _unit(rng, 5, 3), _unit(rng, 5, 4), strict=True):
+        ref = JointFrame(la, neutral, lim)
+        big = JointFrame(la * 1e308, neutral * 1e308, lim * 1e308)
+        for name in ("limb_axis", "neutral", "limiter_axis", "offset", "neutral_direction"):
+            np.testing.assert_allclose(getattr(big, name), getattr(ref, name), atol=1e-15)
+        assert abs(np.linalg.norm(big.neutral) - 1.0) < 1e-15
+    for kwargs, what in (
+        ({"limb_axis": [np.inf, 0.0, 0.0]}, "limb_axis must be a finite non-zero"),
+        ({"limb_axis": [0.0, 0.0, 0.0]}, "limb_axis must be a finite non-zero"),
+        ({"limb_axis": [0.0, 0.0, 1.0], "neutral": [0.0] * 4}, "neutral has a zero"),
+        ({"limb_axis": [0.0, 0.0, 1.0], "neutral": [np.nan, 1, 0, 0]}, "neutral has 1"),
+        ({"limb_axis": [0.0, 0.0, 1.0], "neutral": np.eye(4)}, r"neutral must be one"),
+    ):
+        with pytest.raises(jointlimit.Error, match=what) as ei:
+            JointFrame(**kwargs)
+        assert isinstance(ei.value, ValueError)

@@ -45,13 +45,11 @@ _TINY = 1e-9
 
 
 def _unit3(v, name: str) -> np.ndarray:
+    """``v`` as a unit 3-vector (overflow-safe: :func:`quaternion.unit_vector`)."""
     try:
-        a = np.asarray(v, dtype=np.float64)
-    except (TypeError, ValueError):
-        a = np.zeros(0)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < _TINY:
-        raise ValueError(f"{name} must be a finite non-zero 3-vector; got {v!r}")
-    return a / np.linalg.norm(a)
+        return quat.unit_vector(v, name=name)
+    except quat.GeometryError:
+        raise quat.GeometryError(f"{name} must be a finite non-zero 3-vector; got {v!r}") from None
 
 
 def shortest_arc(a, b) -> np.ndarray:
@@ -61,7 +59,7 @@ def shortest_arc(a, b) -> np.ndarray:
     half-turn about an axis perpendicular to ``a``, chosen deterministically.
 
     Raises:
-        ValueError: a vector that is not a finite non-zero 3-vector.
+        GeometryError: a vector that is not a finite non-zero 3-vector.
     """
     a = _unit3(a, "a")
     b = _unit3(b, "b")
@@ -163,8 +161,9 @@ class JointFrame:
     ``arc_floats``, ``offset_floats``, ``limb_floats``, ``neutral_direction_floats``.
 
     Raises:
-        ValueError: an axis that is not a finite non-zero 3-vector, or a zero, NaN or
-            infinite ``neutral``.
+        GeometryError: (a ``jointlimit.Error`` and ``ValueError``) an axis that is not a
+            finite non-zero 3-vector, or a zero, NaN or infinite ``neutral`` (any
+            finite size normalises, ``1e308`` entries included).
     """
 
     limb_axis: np.ndarray
@@ -176,7 +175,9 @@ class JointFrame:
         lim = _unit3(self.limiter_axis, "limiter_axis")
         neutral = quat.normalize(self.neutral, name="neutral")
         if neutral.shape != (4,):
-            raise ValueError(f"neutral must be one quaternion (4,); got shape {neutral.shape}")
+            raise quat.GeometryError(
+                f"neutral must be one quaternion (4,); got shape {neutral.shape}"
+            )
         arc = shortest_arc(lim, limb)
         offset = quat.multiply(neutral, arc)
         ndir = quat.rotate(neutral, limb)

@@ -6,8 +6,11 @@ Every function is a pure NumPy function that broadcasts over leading axes. A qua
 representative in the ``w >= 0`` hemisphere.
 
 Functions that need a *unit* quaternion say so and check it (:func:`as_unit`); functions
-that make one (:func:`normalize`) refuse zero, NaN and infinite inputs instead of
-returning NaN.
+that make one (:func:`normalize`, :func:`unit_vector`) refuse zero, NaN and infinite
+inputs instead of returning NaN, and divide by the largest entry first where a plain
+norm would overflow, so that entries near the float64 limit (``1e308``) normalise
+instead of giving a zero or NaN result. Their refusals are :class:`GeometryError` (a
+:class:`jointlimit.Error` and a ``ValueError``).
 
 The array formulas (:func:`canonical`, :func:`same_hemisphere`, :func:`multiply`,
 :func:`cross`, :func:`conjugate`, :func:`rotate`, :func:`swing_twist`) take an array
@@ -23,11 +26,15 @@ import math
 
 import numpy as np
 
+from ..errors import Error
+
 __all__ = [
+    "GeometryError",
     "UNIT_TOL",
     "as_quat",
     "as_unit",
     "normalize",
+    "unit_vector",
     "canonical",
     "same_hemisphere",
     "multiply",
@@ -53,6 +60,30 @@ UNIT_TOL = 1e-6
 _ZERO_NORM = 1e-12
 
 
+class GeometryError(Error, ValueError):
+    """A quaternion or vector that is not what a geometric function needs (wrong shape,
+    NaN or infinite entries, zero length)."""
+
+
+def _unit_rows(arr: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(arr / |arr|, |arr|)`` along the last axis of finite ``arr``, without overflow or
+    underflow: rows whose plain norm overflows (entries near 1e308) or underflows are
+    first divided by their largest absolute entry, so they still give a unit result
+    (their norm may read ``inf``). Ordinary rows take the plain formula, bit for bit.
+    An all-zero row gives a norm of 0 (and NaN: the callers refuse it first)."""
+    with np.errstate(over="ignore", under="ignore"):
+        n = np.linalg.norm(arr, axis=-1, keepdims=True)
+    odd = ~np.isfinite(n) | (n < 1e-150)
+    if not np.any(odd):
+        return arr / n, n
+    m = np.max(np.abs(arr), axis=-1, keepdims=True)
+    with np.errstate(over="ignore", invalid="ignore", divide="ignore"):
+        s = arr / np.where(odd, m, 1.0)
+        sn = np.linalg.norm(s, axis=-1, keepdims=True)
+        n = np.where(odd, m * sn, n)
+        return np.where(odd, s / sn, arr / np.where(odd, 1.0, n)), n
+
+
 def as_quat(q, *, name: str = "q") -> np.ndarray:
     """Return ``q`` as a float64 array of shape ``(..., 4)``, checking shape and finiteness.
 
@@ -62,12 +93,14 @@ def as_quat(q, *, name: str = "q") -> np.ndarray:
     try:
         arr = np.asarray(q, dtype=np.float64)
     except (TypeError, ValueError) as exc:
-        raise ValueError(f"{name} must be an array of numbers of shape (..., 4): {exc}") from None
+        raise GeometryError(
+            f"{name} must be an array of numbers of shape (..., 4): {exc}"
+        ) from None
     if arr.ndim == 0 or arr.shape[-1] != 4:
-        raise ValueError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
+        raise GeometryError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=-1)))
-        raise ValueError(f"{name} has {bad} quaternion(s) with NaN or infinite entries")
+        raise GeometryError(f"{name} has {bad} quaternion(s) with NaN or infinite entries")
     return arr
 
 
@@ -75,14 +108,14 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
     """Return ``q`` as float64 ``(..., 4)`` after checking that every quaternion is unit.
 
     Raises:
-        ValueError: wrong shape, non-finite entries, or ``| |q| - 1 | > tol``.
+        GeometryError: wrong shape, non-finite entries, or ``| |q| - 1 | > tol``.
     """
     arr = as_quat(q, name=name)
-    err = np.abs(np.linalg.norm(arr, axis=-1) - 1.0)
+    err = np.abs(_unit_rows(arr)[1][..., 0] - 1.0)  # inf for a huge one: not unit
     if np.any(err > tol):
         worst = float(np.max(err))
         n = int(np.count_nonzero(err > tol))
-        raise ValueError(
+        raise GeometryError(
             f"{name} must hold unit quaternions: {n} have | |q| - 1 | up to {worst:.3g} "
             f"(tolerance {tol:g}); call jointlimit.geometry.quaternion.normalize first"
         )
@@ -90,18 +123,48 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
 
 
 def normalize(q, *, name: str = "q") -> np.ndarray:
-    """Scale each quaternion to unit length.
+    """Scale each quaternion to unit length (any finite size: ``(1e308, 1e308, 0, 0)``
+    gives ``(0.7071, 0.7071, 0, 0)``).
 
     Raises:
-        ValueError: wrong shape, NaN or infinite entries, or a (near-)zero quaternion.
+        GeometryError: wrong shape, NaN or infinite entries, or a (near-)zero quaternion
+            (norm below 1e-12).
     """
     arr = as_quat(q, name=name)
-    n = np.linalg.norm(arr, axis=-1, keepdims=True)
-    if np.any(n < _ZERO_NORM):
-        raise ValueError(
+    if arr.size and np.any(np.max(np.abs(arr), axis=-1) < _ZERO_NORM / 2.0):
+        raise GeometryError(
             f"{name} has a zero quaternion, which is no rotation and cannot be normalised"
         )
-    return arr / n
+    unit, n = _unit_rows(arr)
+    if np.any(n < _ZERO_NORM):
+        raise GeometryError(
+            f"{name} has a zero quaternion, which is no rotation and cannot be normalised"
+        )
+    return unit
+
+
+def unit_vector(v, *, name: str = "v", size: int = 3) -> np.ndarray:
+    """One vector of ``size`` finite numbers scaled to unit length, overflow-safe as
+    :func:`normalize` (``(1e308, 1e308, 1e308)`` gives ``(1, 1, 1) / sqrt(3)``).
+
+    Raises:
+        GeometryError: not ``size`` numbers, a NaN or infinite entry, or a (near-)zero
+            vector (norm below 1e-9), each named by ``name``.
+    """
+    try:
+        a = np.asarray(v, dtype=np.float64)
+    except (TypeError, ValueError):
+        a = None
+    if a is None or a.shape != (size,):
+        raise GeometryError(f"{name} must be {size} numbers; got {v!r}")
+    if not np.all(np.isfinite(a)):
+        raise GeometryError(f"{name} must be finite; got {v!r}")
+    if not np.any(a):
+        raise GeometryError(f"{name} must be non-zero (a direction); got {v!r}")
+    unit, n = _unit_rows(a)
+    if float(n[0]) < 1e-9:
+        raise GeometryError(f"{name} must be non-zero (a direction); got {v!r}")
+    return unit
 
 
 def identity(shape: tuple[int, ...] = ()) -> np.ndarray:

@@ -132,8 +132,10 @@ def _inferred_limb_axis(model, j: int) -> np.ndarray | None:
         v = model.geom_pos[model.body_geomadr[body]] - anchor
     else:
         return None
-    n = np.linalg.norm(v)
-    return v / n if n > 1e-9 else None
+    try:
+        return quat.unit_vector(v, name="limb axis")
+    except quat.GeometryError:  # the child sits at the joint: no direction to infer
+        return None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -163,8 +165,8 @@ class JointLimit:
             )
         try:
             frame = JointFrame(self.limb_axis, self.neutral, limiter_axis(self.limiter))
-        except ValueError as exc:
-            raise ValueError(f"joint {self.joint!r}: {exc}") from None
+        except ValueError as exc:  # one project error (also a ValueError) naming the joint
+            raise quat.GeometryError(f"joint {self.joint!r}: {exc}") from None
         #: The joint's frame (:class:`jointlimit.geometry.frames.JointFrame`).
         object.__setattr__(self, "frame", frame)
         object.__setattr__(self, "limb_axis", frame.limb_axis)
@@ -583,9 +585,12 @@ class JointLimits:
         normalised = []
         for i, qa in enumerate(self._qadr):
             q = qpos[:, qa : qa + 4]
-            n2 = np.einsum("ij,ij->i", q, q)
+            with np.errstate(over="ignore", invalid="ignore"):
+                n2 = np.einsum("ij,ij->i", q, q)
+            finite = np.isfinite(q).all(axis=1)
             for code, bad in (
-                (status.ERR_NONFINITE_Q, ~np.isfinite(n2)),
+                (status.ERR_NONFINITE_Q, ~finite),
+                (status.ERR_HUGE_Q, finite & ~np.isfinite(n2)),
                 (status.ERR_ZERO_Q, n2 < 1e-24),
             ):
                 if bad.any():
@@ -794,10 +799,11 @@ def _checked_joint_quat(q: list, joint: str, t: float) -> tuple:
     w, x, y, z = q
     n2 = w * w + x * x + y * y + z * z
     if not math.isfinite(n2):
+        finite = all(math.isfinite(v) for v in q)  # finite entries whose square overflows
         raise JointLimitError(
             status.message(
                 joint,
-                status.ERR_NONFINITE_Q,
+                status.ERR_HUGE_Q if finite else status.ERR_NONFINITE_Q,
                 values=q,
                 t=t,
                 note="the simulation diverged before the correction",

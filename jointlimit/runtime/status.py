@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 __all__ = [
+    "ERR_HUGE_Q",
     "ERR_MODEL_SIZE",
     "ERR_NONFINITE_OUT",
     "ERR_NONFINITE_Q",
@@ -29,6 +30,9 @@ ERR_ZERO_Q = 2  # zero quaternion in qpos
 ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation
 ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
 ERR_MODEL_SIZE = 5  # (compiled callback) the model's nq/nv differ from the limits' model
+# (Python checks) a finite quaternion too large to normalise (|q|^2 overflows); the
+# kernels, which test |q|^2, report it as ERR_NONFINITE_Q and their callers reword it
+ERR_HUGE_Q = 6
 
 #: What each code means, as the noun phrase of the message.
 PROBLEMS: dict[int, str] = {
@@ -37,6 +41,7 @@ PROBLEMS: dict[int, str] = {
     ERR_NONFINITE_OUT: "non-finite orientation from its limiter",
     ERR_NONFINITE_W: "non-finite angular velocity",
     ERR_MODEL_SIZE: "model whose sizes (nq, nv) differ from the limits' model",
+    ERR_HUGE_Q: "diverged orientation (finite, but too large to normalise)",
 }
 
 _STRIDE = 8  # a failure of joint j is encoded as 8 * j + code
