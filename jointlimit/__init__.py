@@ -9,32 +9,33 @@ The public names are re-exported here; each lives in the subpackage of its layer
 * :mod:`jointlimit.experiments`: the scenarios and comparisons the command line runs.
 """
 
-from .errors import Error as Error
-from .errors import SimulationFailure as SimulationFailure
-from .geometry import quaternion as quaternion
-from .geometry.cone import SwingCone as SwingCone
-from .geometry.swingtwist import SwingTwistLimit as SwingTwistLimit
-from .geometry.swingtwist import fit_swingtwist as fit_swingtwist
 from .lazy import lazy_names
-from .runtime import JointLimit as JointLimit
-from .runtime import JointLimitError as JointLimitError
-from .runtime import JointLimits as JointLimits
-from .runtime import ball_joints as ball_joints
-from .runtime import compiling as compiling
-from .som import Limiter as Limiter
-from .som import OutputSpec as OutputSpec
-from .som import SOMLimiter as SOMLimiter
-from .som import TestSet as TestSet
-from .som import calibrate_threshold as calibrate_threshold
-from .som import evaluate as evaluate
-from .som import test_set as test_set
-from .som import training_swings as training_swings
 from .version import __version__ as __version__
 
-# Names whose modules load JAX (training, saved maps, recordings' maps) are imported on
-# first use (PEP 562): a simulation's per-step path (``jointlimit.runtime``, the limiter)
-# then never loads JAX.
+# Every public name is imported on first use (PEP 562), so that ``import jointlimit``
+# loads nothing but this file (no NumPy, MuJoCo or JAX): the command line's signal
+# handlers are then in place before any costly import, and a simulation's per-step path
+# (``jointlimit.runtime``, the limiter) never loads JAX.
 _LAZY = {
+    "Error": ".errors",
+    "SimulationFailure": ".errors",
+    "quaternion": ".geometry",
+    "SwingCone": ".geometry",
+    "SwingTwistLimit": ".geometry",
+    "fit_swingtwist": ".geometry",
+    "JointLimit": ".runtime",
+    "JointLimitError": ".runtime",
+    "JointLimits": ".runtime",
+    "ball_joints": ".runtime",
+    "compiling": ".runtime",
+    "Limiter": ".som",
+    "OutputSpec": ".som",
+    "SOMLimiter": ".som",
+    "TestSet": ".som",
+    "calibrate_threshold": ".som",
+    "evaluate": ".som",
+    "test_set": ".som",
+    "training_swings": ".som",
     "PoseFileError": ".poses",
     "PoseReport": ".poses",
     "PoseSeries": ".poses",

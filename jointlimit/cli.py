@@ -24,6 +24,7 @@ import json
 import math
 import os
 import signal
+import stat
 import sys
 import time
 from pathlib import Path
@@ -104,7 +105,8 @@ def _int_range(lo: int, hi: int):
 
 
 def _vector(n: int, what: str):
-    """``n`` finite comma-separated numbers, not all zero, as an array."""
+    """``n`` finite comma-separated numbers whose length is at least 1e-9 and whose
+    squared length is finite (so any normalisation of them is exact), as an array."""
 
     def parse(s: str) -> np.ndarray:
         try:
@@ -117,10 +119,16 @@ def _vector(n: int, what: str):
             raise argparse.ArgumentTypeError(
                 f"{s!r}: {what} must be {n} finite comma-separated numbers"
             )
-        a = np.array(v)
-        if np.linalg.norm(a) < 1e-9:
-            raise argparse.ArgumentTypeError(f"{s!r}: {what} must not be zero")
-        return a
+        # normalisable as written: the squared length neither overflows nor vanishes
+        length = math.sqrt(math.fsum(x * x for x in v))
+        if not math.isfinite(length):
+            raise argparse.ArgumentTypeError(
+                f"{s!r}: {what} is too long to normalise (its squared length overflows); "
+                "give smaller numbers (only its direction counts)"
+            )
+        if length < 1e-9:
+            raise argparse.ArgumentTypeError(f"{s!r}: {what} must not be zero (length < 1e-9)")
+        return np.array(v)
 
     return parse
 
@@ -139,7 +147,7 @@ _SEED_MAX = 2**32 - 1
 #: capped where a larger value would only exhaust memory or time (a 100 x 100 map has
 #: 10,000 nodes; a run keeps every step's state).
 BOUNDS = {
-    "grid": _int_range(1, 100),
+    "grid": _int_range(2, 100),  # one node is no map (its weight is not an orientation)
     "patterns": _int_range(1, 200_000),
     "epochs": _int_range(1, 100_000),
     "batch_size": _int_range(1, 200_000),
@@ -175,16 +183,44 @@ def _opt(p, *flags, bound: str | None = None, **kw):
 # --------------------------------------------------------------------------- utilities
 # Modules that load JAX (training, saved maps) are imported where they are used, so that
 # the signal handling of `main` is in place while they load.
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _input_file(path, what: str) -> Path:
+    """``path`` if it names a regular file (a link to one counts); else a one-line
+    :class:`UserError` saying what is there instead."""
+    if not str(path).strip():
+        raise UserError(f"empty {what} path")
+    p = Path(path)
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        link = " (a broken symbolic link)" if p.is_symlink() else ""
+        raise UserError(f"{p}: no such {what} file{link}") from None
+    except OSError as exc:
+        raise UserError(f"{p}: cannot read the {what} file ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+        raise UserError(f"{p}: is {kind}, not a {what} file")
+    return p
+
+
 def _load(path) -> object:
     from .som.maps import load_map
 
-    return load_map(path)
+    return load_map(_input_file(path, "map"))
 
 
 def _map_path(arg) -> Path:
     from .som.maps import default_map_path
 
-    return Path(arg) if arg is not None else default_map_path()
+    return _input_file(arg, "map") if arg is not None else default_map_path()
 
 
 def _fmt(v) -> str:
@@ -216,7 +252,12 @@ def _table(rows: list[dict], columns: list[tuple[str, str]]) -> str:
 def _load_poses(path, joint):
     from .poses.recordings import load_poses
 
-    return load_poses(path, joint)
+    return load_poses(_input_file(path, "pose"), joint)
+
+
+def _model_path(arg) -> Path | None:
+    """``--model``, checked to be a regular file (None: the shipped arm)."""
+    return None if arg is None else _input_file(arg, "model")
 
 
 # ------------------------------------------------------------------------------ train
@@ -226,6 +267,8 @@ def cmd_train(args) -> int:
     from .som.network import SOMConfig, quantization_error, topographic_error
 
     check_output(args.output, (".npz",))
+    if args.from_file is None and args.limb_axis is not None:
+        raise UserError("--limb-axis: only with --from (a cone map is trained about its cone)")
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
     fields = dict(
         epochs=args.epochs,
@@ -547,6 +590,12 @@ def cmd_plot(args) -> int:
     som = _load(path)
     if som.cone is None and args.half_angle is None:
         return _plot_recorded(som, path, args)
+    given = [f for f, v in (("--data", args.data), ("--joint", args.joint)) if v is not None]
+    if given:
+        raise UserError(
+            f"{', '.join(given)}: only for a map learned from a recording; {path} is "
+            "drawn over its cone"
+        )
     cone = _cone_of(som, args)
     from .plot import plot_map
 
@@ -607,17 +656,23 @@ def _plot_recorded(som, path: Path, args) -> int:
 
 # ---------------------------------------------------------------- compare and simulate
 def _headless_gl() -> None:
-    """Use EGL for offscreen rendering where there is no display (before mujoco loads)."""
-    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-        os.environ["MUJOCO_GL"] = "egl"
+    """Use EGL for offscreen rendering where ``MUJOCO_GL`` is unset and there is no
+    display (neither X11's ``DISPLAY`` nor ``WAYLAND_DISPLAY``). MuJoCo reads the
+    variable when it is first imported, so :func:`main` calls this before any command
+    runs."""
+    if sys.platform.startswith("linux") and "MUJOCO_GL" not in os.environ:
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+            os.environ["MUJOCO_GL"] = "egl"
 
 
 def _names(arg: str | None, allowed, what: str) -> list[str]:
     if arg is None:
         return list(allowed)
     names = [s.strip() for s in arg.split(",") if s.strip()]
+    if not names:
+        raise UserError(f"no {what} named in {arg!r}; choose from {', '.join(allowed)}")
     unknown = [n for n in names if n not in allowed]
-    if unknown or not names:
+    if unknown:
         raise UserError(f"unknown {what} {unknown or arg!r}; choose from {', '.join(allowed)}")
     return names
 
@@ -635,7 +690,7 @@ def _run_comparison(args, *, scenarios, limiters) -> dict:
             steps=args.steps,
             scenarios=scenarios,
             limiters=limiters,
-            model=args.model,
+            model=_model_path(args.model),
             joints=getattr(args, "joints", "all"),
             som=som,
             render=not args.no_render,
@@ -644,16 +699,17 @@ def _run_comparison(args, *, scenarios, limiters) -> dict:
 
 
 def cmd_compare(args) -> int:
-    _headless_gl()
     from .experiments.scenarios import DEFAULT_SCENARIOS, SCENARIOS
     from .experiments.setups import LIMITERS
 
     scenarios = (
-        _names(args.scenarios, SCENARIOS, "scenario") if args.scenarios else list(DEFAULT_SCENARIOS)
+        _names(args.scenarios, SCENARIOS, "scenario")
+        if args.scenarios is not None
+        else list(DEFAULT_SCENARIOS)
     )
     # swingtwist is asked for by name: by default it is the cone again
     default = [n for n in LIMITERS if n != "swingtwist"]
-    limiters = _names(args.limiters, LIMITERS, "limiter") if args.limiters else default
+    limiters = _names(args.limiters, LIMITERS, "limiter") if args.limiters is not None else default
     res = _run_comparison(args, scenarios=scenarios, limiters=limiters)
     print(res["table"])
     print(
@@ -665,7 +721,6 @@ def cmd_compare(args) -> int:
 
 def cmd_assist(args) -> int:
     """The assistive-dressing scenario on its own: none, the cone and a map."""
-    _headless_gl()
     res = _run_comparison(
         args, scenarios=["assistive_dressing"], limiters=["none", "cone", "som_geometric"]
     )
@@ -682,9 +737,7 @@ def cmd_reproduce(args) -> int:
     if args.from_points is not None:
         from .experiments.reproduce import from_points
 
-        if not Path(args.from_points).is_file():
-            raise UserError(f"no such points file: {args.from_points}")
-        res = from_points(Path(args.from_points))
+        res = from_points(_input_file(args.from_points, "points"))
     else:
         res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))
     with output_set():
@@ -703,12 +756,29 @@ JOINTS_HELP = (
     "found by name and structure), or all (every ball joint; default)"
 )
 
+
+def _joints_arg(s: str) -> str:
+    """``--joints``: comma-separated names, each a joint or 2-3 hinges joined by ``+``,
+    none of them empty."""
+    items = [item.strip() for item in s.split(",")]
+    if not any(items):
+        raise argparse.ArgumentTypeError(f"{s!r} names no joint")
+    for item in items:
+        if not item:
+            raise argparse.ArgumentTypeError(f"{s!r}: an empty name between commas")
+        if "+" in item and not all(h.strip() for h in item.split("+")):
+            raise argparse.ArgumentTypeError(
+                f"{item!r}: a composite joint is 2-3 hinge names joined by +, "
+                "none of them empty (right_shoulder1+right_shoulder2)"
+            )
+    return s
+
+
 #: ``simulate --limiter`` names that are not map files.
 SIMULATE_LIMITERS = ("none", "mujoco", "cone", "swingtwist")
 
 
 def cmd_simulate(args) -> int:
-    _headless_gl()
     from .experiments.report import render_worst
     from .experiments.runner import METRICS, metrics, run
     from .experiments.scenarios import SCENARIOS
@@ -720,12 +790,19 @@ def cmd_simulate(args) -> int:
         check_output(args.log, (".npz",))
     if args.render is not None:
         check_output(args.render, (".png",))
-    model = Path(args.model) if args.model else arm_model_path()
+        from .experiments.report import render_problem
+
+        problem = render_problem()  # before the run, which would be wasted
+        if problem is not None:
+            raise UserError(f"--render: {problem}; try MUJOCO_GL=egl or osmesa")
+    model = _model_path(args.model) or arm_model_path()
     _check_swingtwist_options(args, fit_allowed=False)
     som = None
     name = args.limiter
+    if not name.strip():
+        raise UserError(f"--limiter: empty; give {', '.join(SIMULATE_LIMITERS)} or a MAP.npz")
     if name not in SIMULATE_LIMITERS:
-        som = _load(Path(name))
+        som = _load(name)
         name = f"som_{args.method}"
     setup = build_setup(
         name,
@@ -740,6 +817,11 @@ def cmd_simulate(args) -> int:
         swing_deg=args.swing,
         twist_range_deg=args.twist_range,
     )
+    if args.log and setup.composites:
+        raise UserError(
+            "--log records ball joints; composite joints "
+            f"({', '.join(cj.name for cj in setup.composites)}) are not logged yet"
+        )
     r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
     res = {
         "model": str(model),
@@ -755,11 +837,6 @@ def cmd_simulate(args) -> int:
         st = setup.limits.joints[0].limiter
         res["swing_deg"], res["twist_range_deg"] = list(st.swing_deg), list(st.twist_deg)
     with output_set():  # the log and the picture together, or neither
-        if args.log and setup.composites:
-            raise UserError(
-                "--log records ball joints; composite joints "
-                f"({', '.join(cj.name for cj in setup.composites)}) are not logged yet"
-            )
         if args.log:
             from .poses.recordings import save_qpos_log
 
@@ -1058,7 +1135,7 @@ def _add_compare(sub) -> None:
         "JSON, Markdown and PNG files.",
     )
     p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
-    p.add_argument("--joints", default="all", help=JOINTS_HELP)
+    p.add_argument("--joints", type=_joints_arg, default="all", help=JOINTS_HELP)
     p.add_argument(
         "--limiters",
         default=None,
@@ -1082,7 +1159,7 @@ def _add_simulate(sub) -> None:
     p.add_argument(
         "--model", default=None, metavar="FILE.xml", help="MJCF model (default: the shipped arm)"
     )
-    p.add_argument("--joints", default="all", help=JOINTS_HELP)
+    p.add_argument("--joints", type=_joints_arg, default="all", help=JOINTS_HELP)
     p.add_argument("--limiter", default="cone", metavar="|".join((*SIMULATE_LIMITERS, "MAP.npz")))
     _opt(
         p,
@@ -1150,12 +1227,20 @@ def cmd_ranges(args) -> int:
     from .experiments import ranges
 
     if args.make_shoulder_maps is not None:
+        if args.out is not None:
+            raise UserError(
+                "--make-shoulder-maps DIR writes only the two maps, into DIR; drop --out"
+            )
+        for side in ("right", "left"):  # before the training, not after it
+            check_output(args.make_shoulder_maps / f"shoulder_{side}.npz", (".npz",))
         with output_set():
             paths = ranges.make_shoulder_maps(
                 args.make_shoulder_maps, samples=args.samples, seed=args.seed
             )
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
+    if args.out is None:
+        args.out = Path(_RANGES_OUT)
     check_output(args.out / "ranges.json")
     t0 = time.perf_counter()
     rows, fitted = ranges.compare_ranges(
@@ -1189,10 +1274,13 @@ def cmd_ranges(args) -> int:
     return 0
 
 
+_RANGES_OUT = "out/ranges"
+
+
 def _add_ranges(sub) -> None:
     p = sub.add_parser(
         "ranges",
-        parents=[_out_dir("out/ranges")],
+        parents=[_out_dir(_RANGES_OUT)],
         help="irregular reference ranges: a learned map against the fitted cone and "
         "swing-twist limit",
         description="For each reference range (a narrowing ellipse, a concave sinus, an "
@@ -1237,7 +1325,8 @@ def _add_ranges(sub) -> None:
         help="instead: train the AAOS shoulder map and write DIR/shoulder_right.npz and "
         "its mirror image DIR/shoulder_left.npz",
     )
-    p.set_defaults(func=cmd_ranges)
+    # None: --out not given (it does not go with --make-shoulder-maps)
+    p.set_defaults(func=cmd_ranges, out=None)
 
 
 COMMANDS = [
@@ -1318,6 +1407,7 @@ def main(argv: list[str] | None = None) -> int:
         except SystemExit as exc:  # --help, --version, or a usage error (printed)
             return exc.code if isinstance(exc.code, int) else 2
         _RUNNING[0] = f"jointlimit {args.command}"
+        _headless_gl()
         try:
             return args.func(args)
         except (Error, OSError) as exc:

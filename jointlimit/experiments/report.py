@@ -6,10 +6,13 @@ run never leaves a half-written result.
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import math
+import os
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -26,6 +29,7 @@ __all__ = [
     "plot_bars",
     "plot_paths",
     "render_worst",
+    "render_problem",
 ]
 
 _TABLE_COLUMNS = [
@@ -171,7 +175,8 @@ def plot_bars(summary: Sequence[dict], path: Path) -> None:
             ax.bar(x + (i - (len(scenarios) - 1) / 2) * width, vals, width, label=sc)
         ax.set_title(key, fontsize=10)
         ax.set_xticks(x, limiters, rotation=45, ha="right", fontsize=8)
-        if key in ("violation_deg_max", "us_per_step", "smoothness", "correction_err_deg_mean"):
+        logged = ("violation_deg_max", "us_per_step", "smoothness", "correction_err_deg_mean")
+        if key in logged and any(r[key] > 0 for r in summary):  # a log axis needs a value
             ax.set_yscale("log")
         ax.grid(alpha=0.3, axis="y")
     axes.flat[-1].axis("off")
@@ -220,27 +225,67 @@ def plot_paths(runs: Sequence[Run], path: Path, scenario: str) -> None:
     _save(fig, path)
 
 
+@contextlib.contextmanager
+def _quiet_gl():
+    """GLFW's complaints (no display, not initialised) become no output: whether
+    rendering works is what :func:`render_worst` and :func:`render_problem` return."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        yield
+
+
+def render_problem() -> str | None:
+    """Why MuJoCo cannot render offscreen here (one line), or None where it can.
+
+    Renders one frame of a one-geom model (a GL context is made and freed); the command
+    line asks before simulating, so that a run is not wasted on a picture that cannot be
+    made.
+    """
+    import mujoco
+
+    with _quiet_gl():
+        try:
+            m = mujoco.MjModel.from_xml_string(
+                "<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>"
+            )
+            d = mujoco.MjData(m)
+            mujoco.mj_forward(m, d)
+            with mujoco.Renderer(m, 8, 8) as renderer:
+                renderer.update_scene(d)
+                renderer.render()
+        except Exception as exc:  # noqa: BLE001 - any GL failure means no rendering
+            gl = os.environ.get("MUJOCO_GL") or "glfw"
+            msg = " ".join(str(exc).split()) or type(exc).__name__
+            return f"MuJoCo cannot render with MUJOCO_GL={gl} ({msg[:200]})"
+    return None
+
+
 def render_worst(runs: Sequence[Run], path: Path, *, width: int = 360, height: int = 300) -> bool:
     """Render each limiter's worst pose (largest swing after correction) of its runs.
 
-    Returns False (writing nothing) where MuJoCo cannot render (no GL context): set
-    ``MUJOCO_GL=egl`` on a machine without a display.
+    One renderer per model serves every limiter on it, and each is closed before this
+    returns. Returns False (writing nothing) where MuJoCo cannot render (no GL context):
+    set ``MUJOCO_GL=egl`` on a machine without a display.
     """
     import mujoco
 
     plt = _plt()
     limiters = list(dict.fromkeys(r.limiter for r in runs))
     frames = []
+    renderers: dict[int, object] = {}
     try:
-        for lim in limiters:
-            rs = [r for r in runs if r.limiter == lim]
-            best = max(rs, key=lambda r: r.swing_deg("post").max())
-            k = int(np.argmax(best.swing_deg("post").max(axis=-1)))
-            m = best.setup.model
-            d = mujoco.MjData(m)
-            d.qpos[:] = best.qpos[k]
-            mujoco.mj_forward(m, d)
-            with mujoco.Renderer(m, height, width) as renderer:
+        with _quiet_gl():
+            for lim in limiters:
+                rs = [r for r in runs if r.limiter == lim]
+                best = max(rs, key=lambda r: r.swing_deg("post").max())
+                k = int(np.argmax(best.swing_deg("post").max(axis=-1)))
+                m = best.setup.model
+                d = mujoco.MjData(m)
+                d.qpos[:] = best.qpos[k]
+                mujoco.mj_forward(m, d)
+                renderer = renderers.get(id(m))
+                if renderer is None:
+                    renderer = renderers[id(m)] = mujoco.Renderer(m, height, width)
                 opt = mujoco.MjvOption()
                 opt.geomgroup[2] = 1  # the cone marker
                 cam = (
@@ -257,8 +302,13 @@ def render_worst(runs: Sequence[Run], path: Path, *, width: int = 360, height: i
                         renderer.render().copy(),
                     )
                 )
-    except Exception:  # no usable GL context on this machine
+    except Exception:  # noqa: BLE001 - no usable GL context on this machine
         return False
+    finally:
+        with _quiet_gl():
+            for renderer in renderers.values():
+                with contextlib.suppress(Exception):
+                    renderer.close()
     cols = min(4, len(frames))
     rows = -(-len(frames) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.4 * cols, 3.0 * rows), squeeze=False)

@@ -1,0 +1,73 @@
+"""The console script's entry: signal handlers first, then the command line.
+
+Importing :mod:`jointlimit.cli` loads NumPy, and running a command loads MuJoCo, JAX and
+numba: a second or more in which a Ctrl-C would otherwise land inside an import and end
+in a traceback (or leave an extension module half initialised). :func:`main` installs
+handlers for SIGINT and SIGTERM before anything costly is imported; each writes one line
+to stderr and ends the process at once with 130 or 143. :func:`jointlimit.cli.main`
+replaces them with its own while a command runs (those also remove unfinished outputs)
+and puts these back when it returns, so a signal landing after the outputs are in place
+still ends the process with one line and the signal's status.
+
+This module imports nothing but the standard library's ``atexit``, ``os``, ``signal`` and
+``sys``, and ``jointlimit/__init__`` imports nothing costly either.
+"""
+
+from __future__ import annotations
+
+import atexit
+import os
+import signal
+import sys
+
+__all__ = ["main"]
+
+
+_COMMAND = ["jointlimit"]  # the command being run, for the line
+
+
+def _interrupted(signum, frame) -> None:
+    name = "SIGINT" if signum == signal.SIGINT else "SIGTERM"
+    try:
+        os.write(2, f"{_COMMAND[0]}: interrupted ({name})\n".encode())
+    except OSError:
+        pass
+    os._exit(128 + signum)
+
+
+def install() -> None:
+    """Install the start-up handlers (where the signals are not ignored, and only in the
+    main thread)."""
+    words = sys.argv[1:2]
+    if words and not words[0].startswith("-"):
+        _COMMAND[0] = f"jointlimit {words[0]}"
+    for s in (signal.SIGINT, signal.SIGTERM):
+        try:
+            if signal.getsignal(s) is not signal.SIG_IGN:  # a background job stays so
+                signal.signal(s, _interrupted)
+        except ValueError:  # not the main thread
+            return
+
+
+def main() -> None:
+    """Run the ``jointlimit`` command line with the signals handled from the start, and
+    end the process with its exit status."""
+    install()
+    from .cli import main as cli_main
+
+    rc = cli_main()
+    # The process ends here, with the handlers still in place: first what was printed
+    # goes out and the exit functions run, then the process exits without the
+    # interpreter's teardown of JAX, numba and MuJoCo (a few tenths of a second in
+    # which a signal would find no handler and end the process with no line).
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe: nothing more can be said
+            pass
+    atexit._run_exitfuncs()
+    os._exit(rc if isinstance(rc, int) else 1)
+
+
+if __name__ == "__main__":
+    main()
