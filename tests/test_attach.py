@@ -1025,3 +1025,55 @@ def test_a_huge_finite_orientation_is_not_called_non_finite(arm, engine):
     d.qpos[:4] = [1e200, np.inf, 0.0, 0.0]
     with pytest.raises(JointLimitError, match="'shoulder' has a non-finite orientation"):
         limits.apply(d)
+
+
+# --------------------------------------------------------------- unnamed joints ("#id")
+UNNAMED_XML = """
+<mujoco>
+  <worldbody>
+    <body name="named" pos="0 0 1">
+      <joint name="first" type="ball" damping="0.5"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+      <body pos="0 0 -0.3">
+        <joint type="ball" damping="0.5"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+        <body pos="0 0 -0.3"><geom size="0.05" mass="0.5"/></body>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_unnamed_ball_joints_are_governed_by_their_hash_id(tmp_path):
+    m = mujoco.MjModel.from_xml_string(UNNAMED_XML)
+    assert attach_mod.ball_joints(m) == ["first", "#1"]
+    assert attach_mod.joint_id(m, "#1") == 1 and attach_mod.joint_id(m, "first") == 0
+    # "#0" is not the named joint 0, and no spelling but "#<id>" names an unnamed one
+    for bad in ("#0", "#01", "# 1", "#2", "#-1", "#", 1):
+        assert attach_mod.joint_id(m, bad) == -1
+    limits = JointLimits(m, SwingCone(20.0))
+    assert limits.joint_names == ["first", "#1"]
+    only = JointLimits(m, SwingCone(20.0), joints="#1")
+    assert only.joint_names == ["#1"] and only._qadr == [4]
+    assert JointLimits(m, {"#1": SwingCone(20.0)}).joint_names == ["#1"]
+    with pytest.raises(ValueError, match="unknown joint '#0'; the model's joints: first"):
+        JointLimits(m, SwingCone(20.0), joints="#0")
+    d = mujoco.MjData(m)
+    d.qpos[4:8] = quat.from_axis_angle([1.0, 0.0, 0.0], math.radians(60.0))
+    assert only.apply(d) == 1
+    assert swing_of(only.joints[0], d.qpos[4:8]) == pytest.approx(20.0, abs=1e-6)
+    np.testing.assert_array_equal(d.qpos[:4], [1.0, 0.0, 0.0, 0.0])  # the other one
+    # the comparison setups take it too, MuJoCo's own limit included
+    from jointlimit.experiments.runner import run
+    from jointlimit.experiments.setups import build_setup
+
+    path = tmp_path / "unnamed.xml"
+    path.write_text(UNNAMED_XML)
+    for name in ("cone", "mujoco"):
+        setup = build_setup(name, path, joints="#1", half_angle_deg=30.0)
+        assert setup.geometry.joint_names == ["#1"] and list(setup.qadr) == [4]
+        r = run(setup, "held_push", seed=0, steps=300)
+        assert r.violation_deg("post").max() < (1e-6 if name == "cone" else 5.0)
+    limited = build_setup("mujoco", path, joints="#1").model
+    assert limited.jnt_limited.tolist() == [0, 1]  # the unnamed joint got the limit

@@ -321,3 +321,89 @@ def test_compiled_callback_refuses_composite_joints(model):
     with pytest.raises(ValueError, match="composite joints"):
         with limits.attached(compiled=True):
             pass
+
+
+# A gymnasium-style shoulder (two hinges on oblique axes, -85..60 deg) and, in the same
+# model, unnamed hinges and a ball joint.
+OBLIQUE_XML = """
+<mujoco>
+  <option timestep="0.002"/>
+  <worldbody>
+    <body name="torso" pos="0 0 1">
+      <geom type="box" size=".1 .1 .2" mass="10"/>
+      <body name="ua" pos="0.15 0 0.15">
+        <joint name="right_shoulder1" type="hinge" axis="2 1 1" range="-85 60" damping="0.5"/>
+        <joint name="right_shoulder2" type="hinge" axis="0 -1 1" range="-85 60" damping="0.5"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="2"/>
+        <body pos="0 0 -0.3"><geom type="sphere" size="0.03" mass="1"/></body>
+      </body>
+      <body pos="-0.15 0 0.15">
+        <joint type="hinge" axis="0 1 0" range="-90 90" damping="0.5"/>
+        <joint type="hinge" axis="1 0 0" range="-90 90" damping="0.5"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="2"/>
+        <body pos="0 0 -0.3"><geom type="sphere" size="0.03" mass="1"/></body>
+      </body>
+      <body name="neck" pos="0 0 .25">
+        <joint name="neck" type="ball" damping="0.3"/>
+        <geom type="sphere" size=".08" pos="0 0 .1" mass="3"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+OBLIQUE = ("right_shoulder1", "right_shoulder2")
+
+
+def test_swing_twist_on_an_oblique_hinge_shoulder_in_both_engines():
+    """The swing-twist limit on a gymnasium-style shoulder: the numba engine used to
+    report a non-finite orientation from its limiter at the first state (the group's
+    limiter ran the map kernel); it must move the hinges as the Python engine does."""
+    pytest.importorskip("numba")
+    from jointlimit.geometry.swingtwist import SwingTwistLimit
+
+    m = mujoco.MjModel.from_xml_string(OBLIQUE_XML)
+    st = SwingTwistLimit((30.0, 20.0), (-10.0, 10.0))
+    fast = JointLimits(m, st, joints=[OBLIQUE], engine="numba")
+    slow = JointLimits(m, st, joints=[OBLIQUE], engine="python")
+    d, e = mujoco.MjData(m), mujoco.MjData(m)
+    assert fast.apply(d) == slow.apply(e) == 1  # the rest pose lies outside the limit
+    assert np.array_equal(d.qpos, e.qpos) and np.all(np.isfinite(d.qpos))
+    cj = slow.composites[0]
+    assert (
+        cj.violation(d.qpos) < 1e-6 and cj.chain.in_range(cj.angles(d.qpos[None]), tol=1e-9).all()
+    )
+    rng = np.random.default_rng(11)
+    for _ in range(30):
+        d.qpos[cj.qadr] = e.qpos[cj.qadr] = rng.uniform(cj.chain.lower, cj.chain.upper)
+        d.qvel[cj.vadr] = e.qvel[cj.vadr] = rng.normal(0.0, 3.0, 2)
+        assert fast.apply(d) == slow.apply(e)
+        assert np.array_equal(d.qpos, e.qpos) and np.array_equal(d.qvel, e.qvel)
+
+
+def test_unnamed_hinges_form_a_composite_joint():
+    m = mujoco.MjModel.from_xml_string(OBLIQUE_XML)
+    assert composite.hinge_joints(m) == [*OBLIQUE, "#2", "#3"]
+    limits = JointLimits(m, SwingCone(30.0), joints=["#2+#3", "neck"])
+    assert limits.joint_names == ["neck", "#2+#3"]
+    assert JointLimits(m, SwingCone(30.0), joints=[("#2", "#3")]).joint_names == ["#2+#3"]
+    d = mujoco.MjData(m)
+    d.qpos[limits.composites[0].qadr] = np.radians([70.0, 40.0])
+    assert limits.apply(d) == 1
+    assert limits.composites[0].violation(d.qpos) < 1e-6
+    with pytest.raises(CompositeJointError, match="unknown joint '#4'"):
+        JointLimits(m, SwingCone(30.0), joints="#2+#4")
+
+
+def test_mujoco_limiter_refuses_composite_joints(tmp_path):
+    """MuJoCo's own limit is a ball joint's: asked for composite joints it used to run
+    unlimited (as 'none') without a word."""
+    from jointlimit.experiments.setups import ModelError, build_setup
+
+    path = tmp_path / "oblique.xml"
+    path.write_text(OBLIQUE_XML)
+    for joints in ("right_shoulder1+right_shoulder2", "neck,#2+#3", "shoulders"):
+        with pytest.raises(ModelError, match="the mujoco limiter is MuJoCo's own ball-joint") as ei:
+            build_setup("mujoco", path, joints=joints)
+        assert "\n" not in str(ei.value) and isinstance(ei.value, jointlimit.Error)
+    assert build_setup("mujoco", path, joints="neck").model.jnt_limited[-1]  # a ball: fine
+    assert build_setup("none", path, joints="shoulders").limits is None

@@ -1,7 +1,8 @@
 """The limiters a comparison runs, each as a ready model plus what corrects it.
 
 Names (:data:`LIMITERS`): ``none``; ``mujoco`` (the same model with MuJoCo's own
-ball-joint limit, ``limited="true" range="0 h"``); ``cone`` (the exact analytic swing
+ball-joint limit, ``limited="true" range="0 h"``; ball joints only, composite joints are
+refused); ``cone`` (the exact analytic swing
 cone); ``swingtwist`` (the analytic swing-twist limit,
 :class:`~jointlimit.geometry.swingtwist.SwingTwistLimit`: by default the cone's
 half-angle about both swing axes and the whole twist range); ``som_discrete``,
@@ -32,7 +33,7 @@ import numpy as np
 from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
-from ..runtime.attach import JointLimits, compiling
+from ..runtime.attach import JointLimits, compiling, joint_id
 from ..som.limiter import SOMLimiter
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
@@ -115,10 +116,7 @@ class Setup:
         #: composite joints (groups of hinges), governed after the ball joints
         self.composites = list(getattr(self.geometry, "composites", []))
         nb = len(self.geometry.joints) - len(self.composites)
-        ids = [
-            mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_JOINT, n)
-            for n in self.geometry.joint_names[:nb]
-        ]
+        ids = [joint_id(self.model, n) for n in self.geometry.joint_names[:nb]]
         self.qadr = np.array([self.model.jnt_qposadr[j] for j in ids], dtype=int)
         self.vadr = np.array([self.model.jnt_dofadr[j] for j in ids], dtype=int)
         self._qidx = self.qadr[:, None] + np.arange(4)
@@ -183,6 +181,10 @@ def build_setup(
         swing_deg, twist_range_deg: the ``swingtwist`` limiter's half-angles about its two
             swing axes (default: the cone's half-angle for both) and twist range (default
             the whole turn), degrees.
+
+    Raises:
+        ModelError: a model MuJoCo cannot load, joints or frames that do not fit it, or
+            ``mujoco`` asked for composite joints (MuJoCo has no limit of their own).
     """
     if name not in LIMITERS:
         raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
@@ -202,6 +204,14 @@ def build_setup(
         geometry = JointLimits(model, cone, joints=joints, limb_axis=limb_axis, neutral=neutral)
     except ValueError as exc:  # the joints asked for, or their frames, do not fit the model
         raise ModelError(f"{model_path}: {_one_line(exc)}") from None
+    if geometry.composites and name == "mujoco":
+        raise ModelError(
+            f"{model_path}: the mujoco limiter is MuJoCo's own ball-joint limit, which "
+            "composite joints "
+            f"({', '.join(cj.name for cj in geometry.composites)}) do not have: their "
+            "hinges keep their own ranges in every setup, so it would run as 'none'; "
+            "limit them with cone, swingtwist or a som_* limiter"
+        )
     if geometry.composites:  # one frame per governed joint, composite joints last
         geometry = Governed(geometry)
     offsets = np.stack([quat.identity() for _ in geometry.joints])
@@ -231,11 +241,8 @@ def build_setup(
             limb_axis=limb_axis,
             neutral=neutral,
         )
-    elif name == "mujoco" and len(geometry.joints) > len(geometry.composites):
-        # ball joints get MuJoCo's limit; composite joints keep their hinges' own ranges
-        balls = geometry.limits if isinstance(geometry, Governed) else geometry
-        model, offsets = _with_mujoco_limit(spec, balls, cone, model_path)
-        offsets = np.concatenate([offsets, np.tile(quat.identity(), (len(geometry.composites), 1))])
+    elif name == "mujoco":  # ball joints only (composite joints are refused above)
+        model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
     return Setup(
         name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
     )
@@ -248,18 +255,15 @@ def _with_mujoco_limit(spec: mujoco.MjSpec, geometry: JointLimits, cone: SwingCo
     # its quat) and inside <frame>s; the compiled body_quat is frame * own orientation.
     # Compile once with the bodies' own orientations set to identity to get the frames'.
     m0 = geometry.model
-    ids = [
-        m0.jnt_bodyid[mujoco.mj_name2id(m0, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)]
-        for jl in geometry.joints
-    ]
-    bodies = [_body_of(spec, jl.joint) for jl in geometry.joints]
+    ids = [m0.jnt_bodyid[joint_id(m0, jl.joint)] for jl in geometry.joints]
+    joints = [_spec_joint(spec, m0, jl.joint) for jl in geometry.joints]
+    bodies = [_body_of(spec, joint) for joint in joints]
     for body in bodies:
         body.alt.type = mujoco.mjtOrientation.mjORIENTATION_QUAT
         body.quat = quat.identity()
     framed = _compile(spec, path)
     offsets = []
-    for jl, body, b in zip(geometry.joints, bodies, ids, strict=True):
-        joint = spec.joint(jl.joint)
+    for jl, joint, body, b in zip(geometry.joints, joints, bodies, ids, strict=True):
         own = quat.multiply(quat.conjugate(framed.body_quat[b]), m0.body_quat[b])
         body.quat = quat.multiply(own, jl.neutral)
         joint.limited = mujoco.mjtLimited.mjLIMITED_TRUE
@@ -269,17 +273,27 @@ def _with_mujoco_limit(spec: mujoco.MjSpec, geometry: JointLimits, cone: SwingCo
     model = _compile(spec, path)
     # The original reference pose (qpos0) in the new frame: q' = N* q0.
     for jl, n in zip(geometry.joints, offsets, strict=True):
-        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, jl.joint)
+        j = joint_id(model, jl.joint)
         adr = model.jnt_qposadr[j]
         model.qpos0[adr : adr + 4] = quat.multiply(quat.conjugate(n), model.qpos0[adr : adr + 4])
     return model, np.stack(offsets)
 
 
-def _body_of(spec: mujoco.MjSpec, joint_name: str):
+def _spec_joint(spec: mujoco.MjSpec, model: mujoco.MjModel, name: str):
+    """The spec's joint of ``model``'s joint ``name`` (``"#id"`` for an unnamed one), by
+    its id in the model compiled from ``spec``."""
+    j = joint_id(model, name)
+    for joint in spec.joints:
+        if joint.id == j:
+            return joint
+    raise ValueError(f"joint {name!r} not found in the model's spec")
+
+
+def _body_of(spec: mujoco.MjSpec, joint):
     for body in spec.bodies:
-        if any(j.name == joint_name for j in body.joints):
+        if any(j.id == joint.id for j in body.joints):
             return body
-    raise ValueError(f"joint {joint_name!r} not found in the model's bodies")
+    raise ValueError(f"joint {joint.name or joint.id!r} not found in the model's bodies")
 
 
 class Governed:

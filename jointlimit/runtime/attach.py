@@ -79,6 +79,7 @@ __all__ = [
     "attach",
     "ball_joints",
     "compiling",
+    "joint_id",
     "limiter_axis",
     "holds_twist",
 ]
@@ -100,6 +101,20 @@ def ball_joints(model: mujoco.MjModel) -> list[str]:
 
 def _joint_name(model, j: int) -> str:
     return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j) or f"#{j}"
+
+
+def joint_id(model: mujoco.MjModel, name) -> int:
+    """The id of the joint called ``name``, or of the *unnamed* joint ``"#<id>"`` (the
+    name :func:`ball_joints` gives it); -1 if there is none. ``"#3"`` never means a
+    joint that has a name of its own (it is that name or nothing)."""
+    if not isinstance(name, str):
+        return -1
+    j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+    if j >= 0 or not name.startswith("#") or not name[1:].isdigit() or not name[1:].isascii():
+        return j
+    j = int(name[1:])
+    unnamed = j < model.njnt and not mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, j)
+    return j if unnamed and f"#{j}" == name else -1
 
 
 def _describe_joints(model) -> str:
@@ -300,7 +315,7 @@ class JointLimits:
         self.joints: list[JointLimit] = []
         self._qadr, self._vadr = [], []
         for name, lim in pairs:
-            j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+            j = joint_id(model, name)
             if j < 0:
                 raise ValueError(
                     f"unknown joint {name!r}; the model's joints: {_describe_joints(model)}"

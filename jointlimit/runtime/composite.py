@@ -60,7 +60,7 @@ from ..errors import Error
 from ..geometry import frames, hinges
 from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
-from .attach import JointLimit, JointLimitError
+from .attach import JointLimit, JointLimitError, joint_id
 
 __all__ = [
     "CompositeJoint",
@@ -197,7 +197,7 @@ def _hinge_ids(model, names: Sequence[str]) -> list[int]:
             raise CompositeJointError(
                 f"composite joint {label!r}: hinge names must be strings; got {name!r}"
             )
-        j = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, name)
+        j = joint_id(model, name)
         if j < 0:
             raise CompositeJointError(
                 f"composite joint {label!r}: unknown joint {name!r}; the model's hinges: "
