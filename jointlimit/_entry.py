@@ -9,15 +9,15 @@ replaces them with its own while a command runs (those also remove unfinished ou
 and puts these back when it returns, so a signal landing after the outputs are in place
 still ends the process with one line and the signal's status.
 
-This module imports nothing but the standard library's ``atexit``, ``os``, ``signal`` and
-``sys``, and ``jointlimit/__init__`` imports nothing costly either.
+Before the handlers are in place this module imports only ``os``, ``sys`` and
+``_signal`` (loaded at every Python start; ``signal`` itself would import ``enum``), and
+``jointlimit/__init__`` imports nothing costly either.
 """
 
 from __future__ import annotations
 
-import atexit
+import _signal
 import os
-import signal
 import sys
 
 __all__ = ["main"]
@@ -27,7 +27,7 @@ _COMMAND = ["jointlimit"]  # the command being run, for the line
 
 
 def _interrupted(signum, frame) -> None:
-    name = "SIGINT" if signum == signal.SIGINT else "SIGTERM"
+    name = "SIGINT" if signum == _signal.SIGINT else "SIGTERM"
     try:
         os.write(2, f"{_COMMAND[0]}: interrupted ({name})\n".encode())
     except OSError:
@@ -41,10 +41,10 @@ def install() -> None:
     words = sys.argv[1:2]
     if words and not words[0].startswith("-"):
         _COMMAND[0] = f"jointlimit {words[0]}"
-    for s in (signal.SIGINT, signal.SIGTERM):
+    for s in (_signal.SIGINT, _signal.SIGTERM):
         try:
-            if signal.getsignal(s) is not signal.SIG_IGN:  # a background job stays so
-                signal.signal(s, _interrupted)
+            if _signal.getsignal(s) is not _signal.SIG_IGN:  # a background job stays so
+                _signal.signal(s, _interrupted)
         except ValueError:  # not the main thread
             return
 
@@ -53,6 +53,8 @@ def main() -> None:
     """Run the ``jointlimit`` command line with the signals handled from the start, and
     end the process with its exit status."""
     install()
+    import atexit
+
     from .cli import main as cli_main
 
     rc = cli_main()

@@ -7,11 +7,11 @@ JAX) with the submodule that holds each, and :func:`lazy_names` gives the module
 
 from __future__ import annotations
 
-import importlib
-from collections.abc import Callable, Mapping
+# Nothing is imported here at module level (``importlib`` and ``collections`` cost a few
+# milliseconds): ``import jointlimit`` must stay quick for the command line's start-up.
 
 
-def lazy_names(package: str, homes: Mapping[str, str], public) -> tuple[Callable, Callable]:
+def lazy_names(package: str, homes: dict[str, str], public) -> tuple[object, object]:
     """``(__getattr__, __dir__)`` for ``package`` (its ``__name__``): each name of
     ``homes`` is imported from its (relative) submodule when first asked for and kept in
     the package's namespace; ``public`` is the package's ``__all__``."""
@@ -20,12 +20,16 @@ def lazy_names(package: str, homes: Mapping[str, str], public) -> tuple[Callable
         home = homes.get(name)
         if home is None:
             raise AttributeError(f"module {package!r} has no attribute {name!r}")
+        import importlib
+
         module = importlib.import_module(package)
         value = getattr(importlib.import_module(home, package), name)
         setattr(module, name, value)
         return value
 
     def __dir__() -> list[str]:
+        import importlib
+
         return sorted(set(vars(importlib.import_module(package))) | set(public))
 
     return __getattr__, __dir__

@@ -454,3 +454,93 @@ print("not reached")
     assert proc.stdout == ""
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz"]  # no temporaries, no a.npz
     assert (tmp_path / "m.npz").read_bytes() == b"old map"
+
+
+# ------------------------------------------------------- signals from the very start
+#: The console script exactly as pip writes it (``[project.scripts]``).
+_CONSOLE = "import sys; from jointlimit._entry import main; sys.exit(main())"
+
+
+def _interpreter_start_up(code: int, err: str) -> bool:
+    """A signal that landed before Python ran any of the project's code: no handler yet
+    (killed by the signal, nothing said), inside Python's own ``site`` import, or on the
+    console script's first line, before its import of ``jointlimit`` began (the
+    traceback has no frame in the package)."""
+    if "init_import_site" in err:
+        return True
+    return code == -signal.SIGINT and f"jointlimit{os.sep}" not in err
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="POSIX signals")
+def test_sigint_in_the_first_moments_of_start_up_is_one_line(tmp_path):
+    """Seeded SIGINTs in the first 0.7 s of ``jointlimit train`` (imports of NumPy, JAX
+    and the project; no waiting for handlers): each run ends 130 (or 0) with one line and
+    no traceback. The interpreter's own first ~20 ms, before any project code runs, are
+    beyond any program's reach and not counted, but must be rare."""
+    rng = np.random.default_rng(20261215)
+    delays = rng.uniform(0.0, 0.7, 20)
+    counted = 0
+    for i, delay in enumerate(delays):
+        folder = tmp_path / f"run{i}"
+        folder.mkdir()
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _CONSOLE, "train", "--grid", "10", "--epochs", "200"]
+            + ["-o", str(folder / "x.npz")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            # SIGINT as from a terminal, whatever this test run inherited
+            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+        )
+        time.sleep(delay)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=180)
+        if _interpreter_start_up(proc.returncode, err):
+            continue
+        counted += 1
+        assert proc.returncode in (130, 0), (delay, proc.returncode, err)
+        assert "Traceback" not in err, (delay, err)
+        if proc.returncode == 130:
+            assert err.count("\n") == 1 and "interrupted (SIGINT)" in err, (delay, err)
+        assert not [p for p in folder.iterdir() if p.name.endswith(".tmp")]
+    assert counted >= 15
+
+
+def test_importing_the_package_loads_nothing_costly():
+    code = (
+        "import sys, jointlimit as jl; heavy = [m for m in ('numpy', 'mujoco', 'jax', "
+        "'numba', 'matplotlib') if m in sys.modules]; print(heavy); "
+        "jl.JointLimits, jl.SwingCone, jl.quaternion.multiply; "
+        "[getattr(jl, n) for n in jl.__all__]; "
+        "exec(''.join(f'from jointlimit import {n}\\n' for n in jl.__all__)); print('ok')"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=120, check=False
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split("\n")[:2] == ["[]", "ok"]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
+def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path, signum):
+    """The map is in place and the command has returned; the signal lands while the
+    process ends (an exit function sends it): the status is the signal's, with one line."""
+    code = (
+        "import atexit, os, signal, sys, time; "
+        "signal.signal(signal.SIGINT, signal.default_int_handler); "
+        f"atexit.register(lambda: (os.kill(os.getpid(), {int(signum)}), time.sleep(30))); "
+        "from jointlimit._entry import main; main()"
+    )
+    out = tmp_path / "m.npz"
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "train", *SMALL, "-o", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        check=False,
+    )
+    assert proc.returncode == 128 + signum, proc.stderr
+    name = signal.Signals(signum).name
+    assert proc.stderr == f"jointlimit train: interrupted ({name})\n"
+    assert "trained 5x5 map" in proc.stdout
+    load_map(out)

@@ -14,12 +14,18 @@ import dataclasses
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, limiter_axis
 from .recordings import PoseSeries
 
-__all__ = ["PoseReport", "assess", "longest_run"]
+__all__ = ["PoseReport", "assess", "longest_run", "AssessError"]
+
+
+class AssessError(Error, ValueError):
+    """Poses or times that cannot be judged (wrong shape, none, non-finite or decreasing
+    times)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -98,13 +104,14 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
         poses = poses.quats
     q = quat.as_unit(poses, name="poses")
     if q.ndim != 2 or len(q) == 0:
-        raise ValueError(f"poses must have shape (N, 4) with N >= 1; got {q.shape}")
+        raise AssessError(f"poses must have shape (N, 4) with N >= 1; got {q.shape}")
     if times is not None:
         times = np.asarray(times, dtype=np.float64)
         if times.shape != (len(q),) or not np.all(np.isfinite(times)):
-            raise ValueError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
-        if np.any(np.diff(times) < 0):
-            raise ValueError("times must not decrease")
+            raise AssessError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
+        back = np.flatnonzero(np.diff(times) < 0)
+        if len(back):
+            raise AssessError(f"times must not decrease; frame {int(back[0]) + 2} goes back")
     if not isinstance(limiter, Limiter):
         raise TypeError(
             f"limiter must implement correct/is_valid/violation; got {type(limiter).__name__}"

@@ -6,6 +6,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..som.boundary import fit_boundary
 from ..som.limiter import calibrate_threshold
@@ -13,7 +14,36 @@ from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
 from .recordings import PoseSeries
 
-__all__ = ["fit_recorded_map", "recorded_grid"]
+__all__ = [
+    "fit_recorded_map",
+    "recorded_grid",
+    "distinct_orientations",
+    "RecordingTrainingError",
+    "MIN_DISTINCT_ORIENTATIONS",
+]
+
+#: Fewest distinct orientations (see :func:`distinct_orientations`) among a recording's
+#: training frames that a map is trained on. A handful of poses is no range of motion: a
+#: map on them is a few points with nodes between them, and a still recording (every frame
+#: the same pose) would give a map whose threshold is zero, calling every other pose
+#: invalid. Eight is twice the nodes of the smallest grid (2x2).
+MIN_DISTINCT_ORIENTATIONS = 8
+
+#: Two orientations closer than about this many degrees count as one (quaternion
+#: components, sign made canonical, are compared to 4 decimals: 1e-4 is 0.011°).
+DISTINCT_RESOLUTION_DEG = 0.011
+
+
+class RecordingTrainingError(Error, ValueError):
+    """A recording, or the training asked of it, that cannot give a map: too few frames
+    or distinct orientations, a grid of one node, a bad holdout or limb axis."""
+
+
+def distinct_orientations(q: np.ndarray) -> int:
+    """How many orientations of ``(N, 4)`` unit quaternions differ by more than about
+    :data:`DISTINCT_RESOLUTION_DEG` (q and -q are one orientation)."""
+    c = np.round(quat.canonical(np.asarray(q, dtype=np.float64)), 4) + 0.0  # -0.0 -> 0.0
+    return int(len(np.unique(c, axis=0))) if len(c) else 0
 
 
 def recorded_grid(frames: int, holdout: float) -> int:
@@ -49,6 +79,11 @@ def fit_recorded_map(
         limb_axis: the limb's direction in the joint's frame (3 finite numbers, not
             zero); default: the recording's own, if any.
 
+    Raises:
+        RecordingTrainingError: a bad ``holdout`` or ``limb_axis``, a grid side under 2,
+            fewer than 2 training frames, or fewer than :data:`MIN_DISTINCT_ORIENTATIONS`
+            distinct orientations among them.
+
     Returns:
         The map (its ``source`` describes the recording) and a report with, on the
         held-out frames, the needless-correction rate (valid recorded frames the limiter
@@ -57,7 +92,7 @@ def fit_recorded_map(
     if not isinstance(poses, PoseSeries):
         raise TypeError(f"poses must be a PoseSeries; got {type(poses).__name__}")
     if not 0.0 <= holdout < 1.0:
-        raise ValueError(f"holdout must be in [0, 1); got {holdout!r}")
+        raise RecordingTrainingError(f"holdout must be in [0, 1); got {holdout!r}")
     n = len(poses)
     if config is None or isinstance(config, dict):
         fields = dict(config or {})
@@ -74,11 +109,28 @@ def fit_recorded_map(
             or not np.all(np.isfinite(limb_axis))
             or np.linalg.norm(limb_axis) < 1e-9
         ):
-            raise ValueError(f"limb_axis must be 3 finite numbers, not all zero; got {limb_axis}")
+            raise RecordingTrainingError(
+                f"limb_axis must be 3 finite numbers, not all zero; got {limb_axis}"
+            )
+    if config.rows < 2 or config.cols < 2:
+        raise RecordingTrainingError(
+            f"a {config.rows}x{config.cols} grid is no map; give each side at least 2 nodes"
+        )
     n_test = int(round(n * holdout))
     if n - n_test < 2:
-        raise ValueError(f"{n} frames leave too few to train on with holdout {holdout:g}")
+        raise RecordingTrainingError(
+            f"{poses.source or 'the recording'}: {n} frame{'s leave' if n != 1 else ' leaves'} "
+            f"too few to train on with holdout {holdout:g}"
+        )
     train_q, test_q = poses.quats[: n - n_test], poses.quats[n - n_test :]
+    distinct = distinct_orientations(train_q)
+    if distinct < MIN_DISTINCT_ORIENTATIONS:
+        raise RecordingTrainingError(
+            f"{poses.source or 'the recording'}: its {len(train_q)} training frames hold "
+            f"{distinct} distinct orientation{'s' * (distinct != 1)}, fewer than the "
+            f"{MIN_DISTINCT_ORIENTATIONS} a map needs (a still or near-still recording "
+            "describes no range of motion)"
+        )
     som = train(train_q, config, progress=progress)
     axis = limb_axis if limb_axis is not None else poses.limb_axis
     source = {

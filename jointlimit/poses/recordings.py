@@ -189,6 +189,13 @@ def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
         raise err(f"entry 'qpos' must be a 2-d numeric array; got {qpos.dtype} {qpos.shape}")
     if times.ndim != 1 or times.dtype.kind not in "fiu" or not np.all(np.isfinite(times)):
         raise err(f"entry 'time' must be a 1-d array of finite numbers; got {times.shape}")
+    back = np.flatnonzero(np.diff(np.asarray(times, dtype=np.float64)) < 0)
+    if len(back):
+        i = int(back[0]) + 1
+        raise err(
+            f"entry 'time' goes backwards at frame {i + 1} ({float(times[i - 1]):g} s, then "
+            f"{float(times[i]):g} s)"
+        )
     names = [str(n) for n in joints]
     meta: dict = {}
     if "meta" in z:
@@ -228,10 +235,12 @@ def _meta_vector(meta: dict, key: str, joint: str, n: int, err) -> np.ndarray | 
     )
     if not ok or not all(math.isfinite(x) for x in v):
         raise err(f"meta {key!r} of joint {joint!r} must be {n} finite numbers; got {v!r}")
-    a = np.asarray(v, dtype=np.float64)
-    if np.linalg.norm(a) < 1e-9:
+    length = math.sqrt(math.fsum(float(x) * float(x) for x in v))
+    if not math.isfinite(length):
+        raise err(f"meta {key!r} of joint {joint!r} is too long to normalise; got {v!r}")
+    if length < 1e-9:
         raise err(f"meta {key!r} of joint {joint!r} is a zero vector")
-    return a
+    return np.asarray(v, dtype=np.float64)
 
 
 def save_qpos_log(path, times, qpos, joints: dict[str, int], meta: dict | None = None) -> Path:

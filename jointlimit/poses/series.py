@@ -96,8 +96,9 @@ def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
     bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
     if len(bad):
         raise _err(path, f"non-finite quaternion at {where} {bad[0] + 1}")
-    n = np.linalg.norm(q, axis=1)
-    off = np.flatnonzero(np.abs(n - 1.0) > UNIT_TOLERANCE)
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge quaternion: norm inf
+        n = np.linalg.norm(q, axis=1)
+    off = np.flatnonzero(~(np.abs(n - 1.0) <= UNIT_TOLERANCE))
     if len(off):
         i = off[0]
         raise _err(
