@@ -31,6 +31,7 @@ truth:
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import time
 from collections.abc import Callable, Sequence
@@ -140,9 +141,28 @@ def run(
     factory = SCENARIOS.get_factory(scenario)
     if steps < 2:
         raise ValueError(f"steps must be at least 2; got {steps}")
+    with _mujoco_warnings() as heard:
+        return _run(setup, scenario, factory, seed, steps, progress, heard)
+
+
+@contextlib.contextmanager
+def _mujoco_warnings():
+    """MuJoCo's warnings, kept in a list instead of printed on stderr (and written to
+    ``MUJOCO_LOG.TXT``): a diverged run is reported by one :class:`SimulationError`."""
+    heard: list[str] = []
+    before = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(heard.append)
+    try:
+        yield heard
+    finally:
+        mujoco.set_mju_user_warning(before)
+
+
+def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
     m = setup.model
     limits = setup.limits
     setup_seconds = _warm_up(m, limits)
+    heard.clear()  # (a passive warm-up that fails is the run's to report)
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     rng = np.random.default_rng(seed)
@@ -184,9 +204,10 @@ def run(
         qpos[k] = d.qpos
         if any(d.warning[w].number for w in _DIVERGED) or not np.all(np.isfinite(d.qpos)):
             # MuJoCo resets a diverged simulation itself; measuring on would hide it.
+            said = heard[0].split(". ")[0] if heard else ""  # (its time is MuJoCo's reset)
             raise SimulationError(
                 f"{setup.name}/{scenario} (seed {seed}): the simulation "
-                f"diverged at step {k} (t={reached:.3f} s)"
+                f"diverged at step {k} (t={reached:.3f} s)" + (f"; MuJoCo: {said}" if said else "")
             )
         if progress is not None and k % 500 == 499:
             progress()

@@ -20,15 +20,67 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 
+import mujoco
 import numpy as np
 
 from ..geometry import quaternion as quat
 from ..geometry.cone import orthonormal_basis
 from ..runtime.attach import JointLimit
 
-__all__ = ["SCENARIOS", "DEFAULT_SCENARIOS", "Registry", "Drive", "scaled_drive"]
+__all__ = [
+    "SCENARIOS",
+    "DEFAULT_SCENARIOS",
+    "Registry",
+    "Drive",
+    "scaled_drive",
+    "mobility",
+    "FEEDBACK_BOUNDS",
+    "STIFFEST_KP",
+    "STIFFEST_KD",
+    "TORQUE_CAP",
+]
 
 Drive = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
+
+#: The stiffest feedback gains of the drives (``random_swings``' PD, on the shipped arm),
+#: which :func:`~jointlimit.experiments.setups.drive_scales` keeps stable.
+STIFFEST_KP = 120.0
+STIFFEST_KD = 6.0
+#: The largest torque a drive puts on a joint, N m on the shipped arm (times the joint's
+#: factor elsewhere): about 1800 rad/s^2 on the arm's shoulder, 2.8 times the most any
+#: scenario asks there (360 N m), so a feedback that runs away is bounded.
+TORQUE_CAP = 1000.0
+
+#: Bounds on the drives' feedback per time step, ``kd dt / I`` and ``kp dt^2 / I`` (see
+#: :func:`~jointlimit.experiments.setups.drive_scales`), by integrator: half of where
+#: the integration turns unstable.
+FEEDBACK_BOUNDS = {
+    int(mujoco.mjtIntegrator.mjINT_EULER): (1.0, 1.0),
+    int(mujoco.mjtIntegrator.mjINT_IMPLICIT): (1.0, 1.0),
+    int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): (1.0, 1.0),
+    int(mujoco.mjtIntegrator.mjINT_RK4): (1.3, 1.69),
+}
+
+
+def mobility(model: mujoco.MjModel) -> np.ndarray:
+    """``(nv, nv)`` the inverse of the inertia that one step of the model's integrator
+    meets at ``qpos0``: ``(M + dt D)^-1`` with ``D`` the dofs' damping where the
+    integrator takes damping implicitly (Euler unless disabled, implicit, implicitfast),
+    ``M^-1`` for RK4. Its diagonal is each dof's *apparent* inverse inertia with every
+    other dof free (a free root, the rest of the chain): ``1 / mobility[d, d] <= dof_M0[d]``."""
+    d = mujoco.MjData(model)
+    d.qpos[:] = model.qpos0
+    mujoco.mj_forward(model, d)
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, d, full)
+    integ = model.opt.integrator
+    implicit = integ != mujoco.mjtIntegrator.mjINT_RK4 and not (
+        integ == mujoco.mjtIntegrator.mjINT_EULER
+        and model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    )
+    if implicit:
+        full[np.diag_indices(model.nv)] += model.opt.timestep * model.dof_damping
+    return np.linalg.inv(full)
 
 
 class Registry(dict):
@@ -115,7 +167,10 @@ def random_swings(joints, *, half_angle_deg, steps, dt, rng):
         impulse[s : s + int(0.04 / dt)] += 60.0 * v
 
     def drive(k, q, omega):
-        return _swing_pd(geo, q, omega, targets[segment[k]], kp=120.0, kd=6.0) + impulse[k]
+        return (
+            _swing_pd(geo, q, omega, targets[segment[k]], kp=STIFFEST_KP, kd=STIFFEST_KD)
+            + impulse[k]
+        )
 
     return drive
 
@@ -175,13 +230,17 @@ def scaled_drive(drive: Drive, scale) -> Drive:
     """``drive`` with each joint's torques multiplied by ``scale (J,)`` (the setups'
     :func:`~jointlimit.experiments.setups.drive_scales`: the joint's inertia over the
     shipped arm's shoulder's, capped for the time step). The drives' gains and torques
-    are written for that arm; scaled so, they give every limb its accelerations."""
+    are written for that arm; scaled so, they give every limb its accelerations. Each
+    joint's torque is first bounded to :data:`TORQUE_CAP` (its norm; so, scaled, to a
+    bound relative to the joint's inertia), which no scenario reaches on the arm."""
     s = np.asarray(scale, dtype=np.float64)[:, None]
-    if np.all(s == 1.0):
-        return drive
 
     def scaled(k, q, omega):
-        return s * drive(k, q, omega)
+        tau = drive(k, q, omega)
+        norm = np.linalg.norm(tau, axis=-1, keepdims=True)
+        if np.any(norm > TORQUE_CAP):  # (never on the arm: its drives stay well below)
+            tau = tau * np.minimum(1.0, TORQUE_CAP / np.where(norm > 0, norm, 1.0))
+        return tau if np.all(s == 1.0) else s * tau
 
     scaled.unscaled = drive
     return scaled
@@ -240,16 +299,54 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     t = np.arange(steps) * dt
     targets = np.stack([np.interp(t, t_way, way[:, i]) for i in range(3)], axis=-1)
     jacp = np.zeros((3, model.nv))
+    # The spring acts through the rotational joints from the shoulder to the hand only
+    # (a free root and slides are left to themselves). Where the shoulder's parent
+    # moves (a free or jointed torso), the path and the hand's velocity are taken in
+    # the parent's frame, so the spring is one between torso and hand, not a pull from
+    # the world that joint torques alone cannot answer. It is lowered where the time
+    # step could not integrate it: the hand's mobility under forces on those dofs,
+    # ``mu = lambda_max(J W J^T)`` (``W`` the :func:`mobility` there), keeps
+    # ``c mu dt`` and ``k mu dt^2`` within :data:`FEEDBACK_BOUNDS` (the shipped arm:
+    # its torso welded, everything as written).
+    below = np.zeros(model.nbody, dtype=bool)
+    below[body] = True
+    for b in range(body + 1, model.nbody):
+        below[b] = below[model.body_parentid[b]]
+    own = below[model.dof_bodyid] & np.isin(
+        model.jnt_type[model.dof_jntid],
+        (mujoco.mjtJoint.mjJNT_BALL, mujoco.mjtJoint.mjJNT_HINGE),
+    )
+    carried = False  # does the shoulder's parent move?
+    b = parent
+    while b > 0:
+        carried |= bool(model.body_dofnum[b]) or bool(model.body_mocapid[b] >= 0)
+        b = int(model.body_parentid[b])
+    local = (targets - data.xpos[parent]) @ rot  # the path in the parent's frame
+    mujoco.mj_jacBody(model, data, jacp, None, hand)
+    jm = jacp[:, own]
+    mu = float(np.linalg.eigvalsh(jm @ mobility(model)[np.ix_(own, own)] @ jm.T)[-1])
+    b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
     k_spring, c_damp = 300.0, 30.0
+    if mu > 0:
+        s = min(1.0, b_max / (c_damp * mu * dt), a_max / (k_spring * mu * dt * dt))
+        k_spring, c_damp = s * k_spring, s * c_damp
 
     def drive(k, q, omega):
         mujoco.mj_jacBody(model, data, jacp, None, hand)
-        v = jacp @ data.qvel
-        force = k_spring * (targets[k] - data.xpos[hand]) - c_damp * v
-        return jacp.T @ force
+        if own.all() and not carried:  # every dof turns the arm, from a fixed torso
+            v = jacp @ data.qvel
+            force = k_spring * (targets[k] - data.xpos[hand]) - c_damp * v
+            return jacp.T @ force
+        v = jacp[:, own] @ data.qvel[own]
+        target = targets[k]
+        if carried:
+            target = data.xpos[parent] + data.xmat[parent].reshape(3, 3) @ local[k]
+        force = k_spring * (target - data.xpos[hand]) - c_damp * v
+        return np.where(own, jacp.T @ force, 0.0)
 
     drive.hand_body = hand
     drive.targets = targets
+    drive.spring = (k_spring, c_damp)
     return drive
 
 

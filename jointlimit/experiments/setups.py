@@ -38,6 +38,7 @@ from ..som.limiter import SOMLimiter
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
+from .scenarios import FEEDBACK_BOUNDS, STIFFEST_KD, STIFFEST_KP, mobility
 
 __all__ = [
     "LIMITERS",
@@ -121,8 +122,9 @@ class Setup:
         self.vadr = np.array([self.model.jnt_dofadr[j] for j in ids], dtype=int)
         self._qidx = self.qadr[:, None] + np.arange(4)
         self._vidx = self.vadr[:, None] + np.arange(3)
-        #: (J,) factor of each governed joint's drive torques (:func:`drive_scales`)
-        self.drive_scale = drive_scales(self.model, self._vidx, self.composites)
+        #: (J,) factor of each governed joint's drive torques (:func:`drive_scales`), from
+        #: the original model, so that every limiter's run gets the same drives
+        self.drive_scale = drive_scales(self.geometry.model, self._vidx, self.composites)
 
     def joint_quats(self, data: mujoco.MjData) -> np.ndarray:
         """``(J, 4)`` governed joint orientations in the original model's frames."""
@@ -324,22 +326,58 @@ def _swing_inertia(model: mujoco.MjModel, dofs) -> float:
 
 def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
     """``(J,)`` factors for the scenarios' torques: each joint's own inertia over the
-    shipped arm's shoulder's (so a drive gives every limb the accelerations it gives the
-    arm; 1 on the arm itself), lowered where the model's time step could not integrate
-    the drive's feedback stably (the drives' stiffest gain, ``kp = 120``, ``kd = 6`` on
-    the arm, must keep ``kd dt / I <= 1`` and ``kp dt^2 / I <= 0.1`` on each joint's
-    lightest dof; the arm's twist dof has 0.52 and 0.02)."""
+    shipped arm's shoulder's (``dof_M0``, the subtree it moves included; so a drive gives
+    every limb the accelerations it gives the arm; 1 on the arm itself), lowered where the
+    model's time step could not integrate the drive's feedback stably.
+
+    The rule. The drives' stiffest feedback (``kp = 120``, ``kd = 6`` on the arm, times the
+    factor) is explicit: MuJoCo adds ``qfrc_applied`` to the step as a given force, so with
+    ``I`` an inertia the feedback meets, ``a = kp dt^2 / I`` and ``b = kd dt / I`` must lie
+    in the integrator's stability region. Semi-implicit Euler (``Euler``, ``implicit``,
+    ``implicitfast``: velocity first, then position with the new velocity) is stable for
+    ``b < 2`` and ``a < 4 - 2 b``; RK4 for ``|lambda dt| < 2.6`` in the left half-plane,
+    and ``|lambda dt| <= max(b, sqrt(a))``. The factor keeps ``b <= 1`` and ``a <= 1``
+    (RK4: ``b <= 1.3``, ``a <= 1.69``), half of each bound, for
+
+    * each joint's lightest *apparent* inertia, ``1 / lambda_max`` of :func:`mobility`
+      restricted to its dofs (every other dof free: a free root recoils, a chain's other
+      links move; joint damping taken implicitly counts as ``dt D``);
+    * every joint driven at once: ``lambda_max`` of ``S^1/2 W S^1/2`` with ``W`` the
+      mobility on all driven dofs and ``S`` their factors (joints coupled through light
+      links); where it is over, all factors are lowered by the same ratio;
+    * and, as before, ``kd dt / dof_M0 <= 1`` on each joint's lightest dof.
+
+    The arm's twist dof has ``b = 0.47``, ``a = 0.02``: its factor stays exactly 1.
+    """
     if not _REFERENCE:
         arm = mujoco.MjModel.from_xml_path(str(arm_model_path()))
         _REFERENCE.append(_swing_inertia(arm, arm.jnt_dofadr[0] + np.arange(3)))
     ref = _REFERENCE[0]
-    groups = [np.asarray(d, dtype=int) for d in ball_dofs] + [cj.vadr for cj in composites]
+    groups = [np.asarray(d, dtype=int) for d in ball_dofs] + [
+        np.asarray(cj.vadr, dtype=int) for cj in composites
+    ]
     out = np.empty(len(groups))
+    if not groups:
+        return out
     dt = model.opt.timestep
+    b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
+    w = mobility(model)
+
+    def cap(lam: float, s: float) -> float:
+        return min(
+            1.0, b_max / (STIFFEST_KD * s * dt * lam), a_max / (STIFFEST_KP * s * dt * dt * lam)
+        )
+
     for i, dofs in enumerate(groups):
         s = _swing_inertia(model, dofs) / ref
         light = float(np.min(model.dof_M0[dofs]))
-        kp, kd = 120.0 * s, 6.0 * s
-        cap = min(1.0, light / (kd * dt), 0.1 * light / (kp * dt * dt))
-        out[i] = s * cap
+        kp, kd = STIFFEST_KP * s, STIFFEST_KD * s
+        old = min(1.0, light / (kd * dt), 0.1 * light / (kp * dt * dt))
+        lam = float(np.linalg.eigvalsh(w[np.ix_(dofs, dofs)])[-1])
+        out[i] = s * min(old, cap(lam, s))
+    if len(groups) > 1:
+        dofs = np.concatenate(groups)
+        root = np.sqrt(np.repeat(out, [len(g) for g in groups]))
+        lam = float(np.linalg.eigvalsh(root[:, None] * w[np.ix_(dofs, dofs)] * root[None, :])[-1])
+        out *= cap(lam, 1.0)
     return out
