@@ -544,3 +544,73 @@ def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path, signum):
     assert proc.stderr == f"jointlimit train: interrupted ({name})\n"
     assert "trained 5x5 map" in proc.stdout
     load_map(out)
+
+
+# ------------------------------------------------- values and paths refused up front
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (
+            ["train", "--from", "r.npy", "--limb-axis", "1e308,1e308,1e308", "-o", "m.npz"],
+            "too long to normalise",
+        ),
+        (["poses", "r.npy", "--cone", "45", "--limb-axis", "1e200,0,0"], "too long"),
+        (["simulate", "--limb-axis", "1e308,1e308,1e308"], "the limb axis is too long"),
+        (["simulate", "--neutral", "1e308,1e308,0,0"], "neutral orientation is too long"),
+        (["simulate", "--neutral", "1e-10,0,0,0"], "must not be zero"),
+        (["train", "--limb-axis", "1,0,0", "-o", "m.npz"], "--limb-axis: only with --from"),
+        (["train", "--grid", "1", "-o", "m.npz"], "--grid: 1 must be from 2"),
+        (["simulate", "--joints", "+"], "2-3 hinge names joined by +"),
+        (["compare", "--joints", "a,,b"], "an empty name between commas"),
+        (["simulate", "--limiter", ""], "--limiter: empty"),
+        (["simulate", "--limiter", "{tmp}"], "is a folder, not a map file"),
+        (["evaluate", "/dev/zero"], "/dev/zero: is a character device, not a map file"),
+        (["simulate", "--model", "/dev/null"], "is a character device, not a model file"),
+        (["simulate", "--model", "{tmp}"], "is a folder, not a model file"),
+        (["poses", "{tmp}", "--cone", "45"], "is a folder, not a pose file"),
+        (["compare", "--scenarios", "", "--out", "{tmp}/c"], "no scenario named in ''"),
+        (["compare", "--limiters", " , ", "--out", "{tmp}/c"], "no limiter named"),
+        (["ranges", "--make-shoulder-maps", "{tmp}/d", "--out", "{tmp}/e"], "drop --out"),
+        (["ranges", "--make-shoulder-maps", "{tmp}/afile"], "is a file, not a folder"),
+    ],
+)
+def test_bad_values_and_paths_are_refused_in_one_line(argv, message, tmp_path, capsys, monkeypatch):
+    """Each is refused before any work (no training, no simulation), in one line."""
+    from jointlimit.experiments import ranges, runner
+
+    monkeypatch.chdir(tmp_path)
+    np.save(tmp_path / "r.npy", np.tile([1.0, 0.0, 0.0, 0.0], (20, 1)))
+    (tmp_path / "afile").write_text("x")
+    monkeypatch.setattr(runner, "run", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(ranges, "make_shoulder_maps", lambda *a, **k: pytest.fail("trained"))
+    assert main([a.replace("{tmp}", str(tmp_path)) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1 and "Traceback" not in err, err
+    assert "[Errno" not in err and "no such" not in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile", "r.npy"]
+
+
+def test_plot_refuses_data_for_a_cone_map(small_map, tmp_path, capsys):
+    out = tmp_path / "p.png"
+    argv = ["plot", str(small_map), "-o", str(out), "--data", str(tmp_path / "nosuch.npy")]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "--data: only for a map learned from a recording" in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_simulate_refuses_a_log_of_composite_joints_before_simulating(
+    monkeypatch, capsys, tmp_path
+):
+    from jointlimit import cli
+    from jointlimit.experiments import runner
+
+    class Setup:  # what build_setup gives for a hinge shoulder group
+        composites = [type("CJ", (), {"name": "s1+s2"})()]
+
+    monkeypatch.setattr("jointlimit.experiments.setups.build_setup", lambda *a, **k: Setup())
+    monkeypatch.setattr(runner, "run", lambda *a, **k: pytest.fail("simulated"))
+    log = tmp_path / "x.npz"
+    assert cli.main(["simulate", "--joints", "s1+s2", "--log", str(log)]) == 2
+    err = capsys.readouterr().err
+    assert "composite joints (s1+s2) are not logged" in err and not log.exists()

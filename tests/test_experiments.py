@@ -5,8 +5,11 @@ import csv
 import functools
 import json
 import math
+import os
 import re
 import struct
+import subprocess
+import sys
 
 import mujoco
 import numpy as np
@@ -744,7 +747,6 @@ def test_cli_simulate_governs_every_ball_joint(two_balls, capsys):
 def test_a_diverged_simulation_is_an_error_not_data(monkeypatch, tmp_path):
     """MuJoCo resets a diverged state by itself; run() must not measure on silently."""
     from jointlimit.experiments import runner as runner_mod
-
     from jointlimit.experiments.scenarios import SCENARIOS
 
     def nan_drive(joints, *, half_angle_deg, steps, dt, rng):
@@ -770,3 +772,75 @@ def test_assistive_dressing_is_the_same_task_for_every_limiter():
     assert metrics(runs["cone"])["violation_deg_max"] <= 1e-6
     again = run(_setup("none"), "assistive_dressing", steps=400)
     assert np.array_equal(again.qpos, runs["none"].qpos)
+
+
+# ------------------------------------------------------------- headless rendering
+def _fresh_python(code: str, env: dict) -> subprocess.CompletedProcess:
+    full = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
+    full.pop("WAYLAND_DISPLAY", None)
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+        env={**full, **env},
+    )
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="EGL rendering is Linux's")
+def test_two_rendered_comparisons_in_one_process(tmp_path):
+    """Two ``compare`` runs with rendering in one fresh process (MUJOCO_GL=egl): both
+    write their worst-pose picture, nothing aborts, and stderr stays empty (no GLFW or
+    matplotlib warnings)."""
+    code = f"""
+import sys
+from jointlimit.cli import main
+for i in range(2):
+    argv = ["compare", "--steps", "30", "--seeds", "1", "--scenarios", "random_swings",
+            "--limiters", "none,cone", "--out", r"{tmp_path}/c" + str(i)]
+    assert main(argv) == 0
+"""
+    proc = _fresh_python(code, {"MUJOCO_GL": "egl"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stderr == ""
+    if "worst_poses.png" not in proc.stdout:
+        pytest.skip("EGL cannot render on this machine")
+    for i in range(2):
+        assert (tmp_path / f"c{i}" / "worst_poses.png").read_bytes()[:4] == b"\x89PNG"
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="X11/Wayland are Linux's")
+def test_without_a_display_the_command_line_chooses_egl(tmp_path):
+    """MUJOCO_GL unset and no display: the command line sets egl before MuJoCo loads, so
+    rendering works (where EGL does) and GLFW never complains on stderr."""
+    code = f"""
+import os
+from jointlimit.cli import main
+rc = main(["simulate", "--steps", "20", "--render", r"{tmp_path}/w.png"])
+print("GL", os.environ.get("MUJOCO_GL"), rc)
+"""
+    proc = _fresh_python(code, {})
+    assert "GL egl" in proc.stdout, proc.stderr
+    assert "GLFW" not in proc.stderr
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.stdout.strip().endswith(" 0") or len(lines) == 1, proc.stderr
+
+
+def test_simulate_render_that_cannot_work_fails_before_simulating(tmp_path):
+    """A GL backend that cannot render here (GLFW without a display) is found before the
+    run: one line, exit 2, no GLFW warning, nothing written."""
+    code = f"""
+import sys
+from jointlimit.experiments import runner
+def no_run(*a, **k):
+    raise SystemExit("simulated before checking the renderer")
+runner.run = no_run
+from jointlimit.cli import main
+sys.exit(main(["simulate", "--steps", "20", "--render", r"{tmp_path}/w.png"]))
+"""
+    proc = _fresh_python(code, {"MUJOCO_GL": "glfw"})
+    assert proc.returncode == 2, proc.stderr
+    assert proc.stderr.count("\n") == 1 and "--render: MuJoCo cannot render" in proc.stderr
+    assert "GLFW" not in proc.stderr.replace("MUJOCO_GL=glfw", "")
+    assert list(tmp_path.iterdir()) == []

@@ -1070,3 +1070,90 @@ def test_qpos_log_entries_of_the_wrong_kind_are_refused(tmp_path):
         np.savez(f, **base)
     with pytest.raises(PoseFileError, match="an .npz archive, not a single .npy"):
         load_poses(npy)
+
+
+# ------------------------------------------------- degenerate recordings and readers
+def test_a_qpos_log_whose_time_goes_back_is_refused_by_every_reader(tmp_path, capsys):
+    from jointlimit.poses.recordings import QposLogError
+
+    q = random_unit_quats(30, seed=4)
+    times = np.arange(30) * 0.01
+    times[12] = times[10]  # frame 13 is earlier than frame 12
+    path = save_qpos_log(tmp_path / "back.npz", times, q, {"ball": 0})
+    with pytest.raises(QposLogError, match="'time' goes backwards at frame 13"):
+        load_poses(path)
+    for argv in (
+        ["poses", str(path), "--cone", "45"],
+        ["train", "--from", str(path), "--epochs", "2", "-o", str(tmp_path / "m.npz")],
+    ):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "goes backwards at frame 13" in err, err
+    assert not (tmp_path / "m.npz").exists()
+    # equal times (a paused recording) are fine
+    times[12] = times[11]
+    assert len(load_poses(save_qpos_log(tmp_path / "same.npz", times, q, {"ball": 0}))) == 30
+
+
+def test_assess_errors_are_project_errors():
+    import jointlimit as jl
+    from jointlimit.poses.assess import AssessError
+
+    q = random_unit_quats(5)
+    with pytest.raises(AssessError, match="must not decrease; frame 3"):
+        assess(SwingCone(45), q, times=[0.0, 0.2, 0.1, 0.3, 0.4])
+    with pytest.raises(jl.Error):
+        assess(SwingCone(45), q, times=[0.0, 0.1])
+    assert issubclass(AssessError, ValueError)
+
+
+def test_too_short_or_still_recordings_train_no_map(tmp_path, capsys):
+    """One frame, two frames, and 300 copies of one pose (or of one pose and its
+    negative, the same orientation) are refused with a project error; the CLI says so in
+    one line and writes nothing."""
+    import jointlimit as jl
+    from jointlimit.poses.learn import (
+        MIN_DISTINCT_ORIENTATIONS,
+        RecordingTrainingError,
+        distinct_orientations,
+    )
+
+    q0 = random_unit_quats(1, seed=9)
+    still = np.repeat(q0, 300, axis=0)
+    still[::2] *= -1.0
+    assert distinct_orientations(still) == 1
+    assert distinct_orientations(random_unit_quats(50)) == 50
+    cfg = SOMConfig(rows=3, cols=3, epochs=2)
+    with pytest.raises(RecordingTrainingError, match="1 frame leaves too few"):
+        fit_recorded_map(PoseSeries(q0, source="one"), config=cfg)
+    with pytest.raises(RecordingTrainingError, match="1 distinct orientation, fewer than"):
+        fit_recorded_map(PoseSeries(still), config=cfg)
+    few = random_unit_quats(MIN_DISTINCT_ORIENTATIONS - 1, seed=2)
+    with pytest.raises(RecordingTrainingError, match="distinct"):
+        fit_recorded_map(PoseSeries(np.repeat(few, 10, axis=0)), config=cfg, holdout=0.0)
+    with pytest.raises(jl.Error, match="1x3 grid is no map"):
+        fit_recorded_map(PoseSeries(random_unit_quats(50)), config=SOMConfig(rows=1, cols=3))
+    # just enough distinct orientations train
+    ok = random_unit_quats(MIN_DISTINCT_ORIENTATIONS, seed=2)
+    fit_recorded_map(PoseSeries(ok), config=cfg, holdout=0.0)
+    for name, arr in (("one.npy", q0), ("still.npy", still)):
+        np.save(tmp_path / name, arr)
+        out = tmp_path / f"{name}.npz"
+        assert main(["train", "--from", str(tmp_path / name), "-o", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "Traceback" not in err and "jointlimit train" in err
+        assert not out.exists()
+
+
+def test_a_huge_quaternion_file_is_one_line_without_warnings(tmp_path, capsys):
+    """np.save(q * 1e300): the norm overflows to inf inside the reader, silently (the test
+    run turns any warning into an error), and the file is refused in one line."""
+    from jointlimit.poses.recordings import NPYFileError
+
+    path = tmp_path / "huge.npy"
+    np.save(path, random_unit_quats(10) * 1e300)
+    with pytest.raises(NPYFileError, match="row 1: .* has norm inf, not unit"):
+        load_poses(path)
+    assert main(["poses", str(path), "--cone", "45"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "norm inf" in err
