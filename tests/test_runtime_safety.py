@@ -411,3 +411,90 @@ def test_every_kernel_code_has_one_message():
     assert one == "joint 'hip' has a zero quaternion [0, 0, 0, 0] at t=0.5"
     many = status.message("hip", status.ERR_NONFINITE_W, sims=7, note="nothing was written")
     assert many == "joint 'hip', simulation 7: non-finite angular velocity (nothing was written)"
+
+
+# ------------------------------------------------ a copy of the model stepped while attached
+def _push_steps(m, d, steps: int = 200, jl=None) -> float:
+    """Push the arm's shoulder for ``steps`` steps; the largest swing of ``jl`` seen."""
+    most = 0.0
+    for _ in range(steps):
+        d.qfrc_applied[:3] = [0.0, 60.0, 20.0]
+        mujoco.mj_step(m, d)
+        if jl is not None:
+            most = max(most, float(jl.swing_deg(d.qpos[:4])))
+    return most
+
+
+def _like_models(arm):
+    return {
+        "copy": copy.copy(arm),
+        "deepcopy": copy.deepcopy(arm),
+        "reloaded": mujoco.MjModel.from_xml_path(str(ARM_PATH)),
+    }
+
+
+@pytest.mark.parametrize("kind", ["copy", "deepcopy", "reloaded"])
+@pytest.mark.parametrize("engine", ENGINES)
+def test_the_dispatcher_governs_a_copy_of_the_model_as_the_model(arm, engine, kind):
+    """copy.copy(model), or the same file loaded again, stepped inside attached(): it
+    used to run uncorrected without a word; it is corrected as the model itself is."""
+    if engine == "numba":
+        pytest.importorskip("numba")
+    other = _like_models(arm)[kind]
+    ref_limits = JointLimits(arm, SwingCone(30.0), engine=engine)
+    limits = JointLimits(arm, SwingCone(30.0), engine=engine)
+    ref, d = mujoco.MjData(arm), mujoco.MjData(other)
+    with ref_limits.attached():
+        _push_steps(arm, ref)
+    jl = limits.joints[0]
+    with limits.attached():
+        held = _push_steps(other, d, jl=jl)
+    assert limits.corrections == ref_limits.corrections > 100
+    np.testing.assert_array_equal(d.qpos, ref.qpos)
+    # without the limits the push goes far out
+    assert _push_steps(other, mujoco.MjData(other), jl=jl) > 60.0
+    assert held < 35.0  # corrected at each step's start: one step's motion past the rim
+
+
+def test_the_dispatcher_reports_a_copy_it_cannot_attribute(arm):
+    """A model laid out like two attached models (two limits, one on the arm, one on
+    its copy) is left alone and reported when each block ends."""
+    twin = copy.copy(arm)
+    third = copy.copy(arm)
+    a, b = JointLimits(arm, SwingCone(30.0)), JointLimits(twin, SwingCone(40.0))
+    d = mujoco.MjData(third)
+    with pytest.raises(JointLimitError, match="same joints as the models of .* ambiguous"):
+        with a.attached():
+            with pytest.raises(JointLimitError, match="was not corrected"):
+                with b.attached():
+                    _push_steps(third, d, 20)
+    assert a.corrections == b.corrections == 0
+    # an unrelated model stepped inside a block is none of the limits' business
+    small = mujoco.MjModel.from_xml_string(SMALL_BALL_XML)
+    s = mujoco.MjData(small)
+    s.qpos[:4] = [0.5, 0.5, 0.5, 0.5]
+    with a.attached():
+        for _ in range(20):
+            mujoco.mj_step(small, s)
+    assert a.corrections == 0
+
+
+@pytest.mark.parametrize("kind", ["copy", "reloaded"])
+def test_the_compiled_callback_reports_a_copy_it_does_not_govern(arm, kind):
+    """The compiled callback serves the limits' own mjModel only; a copy stepped inside
+    its block is left alone and reported when the block ends (it used to go unnoticed)."""
+    pytest.importorskip("numba")
+    other = _like_models(arm)[kind]
+    limits = JointLimits(arm, SwingCone(30.0))
+    d, ref = mujoco.MjData(other), mujoco.MjData(other)
+    _push_steps(other, ref, 50)
+    with pytest.raises(JointLimitError, match=r"stepped 50 time\(s\) inside attached\(compiled"):
+        with limits.attached(compiled=True):
+            _push_steps(other, d, 50)
+    np.testing.assert_array_equal(d.qpos, ref.qpos)  # nothing was written
+    assert limits.corrections == 0
+    # the model itself in the same block is governed, and nothing is reported
+    e = mujoco.MjData(arm)
+    with limits.attached(compiled=True):
+        _push_steps(arm, e, 50)
+    assert limits.corrections > 0

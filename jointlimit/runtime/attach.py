@@ -628,7 +628,15 @@ class JointLimits:
                 dispatcher raises it from ``mj_step`` at once).
 
         Blocks of the same limits may nest with the Python dispatcher: the limits stay
-        attached until the outermost block ends. In either mode the correction happens
+        attached until the outermost block ends.
+
+        Which models: the Python dispatcher governs the limits' model and any other
+        ``MjModel`` with the same joints at the same addresses (a ``copy.copy`` of it,
+        the same file loaded again), as :meth:`apply` takes their data; a model that
+        matches the joints of several attached limits is left alone and reported when
+        the block ends. The compiled callback governs the limits' own ``MjModel``
+        only: another one with its sizes stepped inside the block (most likely a copy)
+        is left alone and reported when the block ends. In either mode the correction happens
         inside ``mj_step`` before MuJoCo integrates, so ``data.qpos`` after the step is
         the corrected state moved on by one step; call :meth:`apply` after ``mj_step``
         where that post-step state must itself be limited.
@@ -640,7 +648,9 @@ class JointLimits:
                 already attached to the same model; a nested ``compiled=True`` block of
                 the same limits.
             JointLimitError: (``compiled=True``, at the end of the block) a step's state
-                failed a check; that step was left uncorrected.
+                failed a check; that step was left uncorrected. (Either mode, at the end
+                of the block) a model like the limits' was stepped and not governed, as
+                above.
         """
         if not compiled:
             if _compiled_installed():
@@ -649,10 +659,16 @@ class JointLimits:
                     "block): nest attached(compiled=True) blocks instead"
                 )
             _DISPATCHER.add(self)
+            failed = False
             try:
                 yield self
+            except BaseException:
+                failed = True
+                raise
             finally:
-                _DISPATCHER.remove(self)
+                missed = _DISPATCHER.remove(self)
+                if missed and not failed:
+                    raise JointLimitError(missed)
             return
         if self.composites:
             raise ValueError(
@@ -689,10 +705,19 @@ class JointLimits:
             raise
         finally:
             self._compiled_row = None
-            count, code, t = cc.remove(row)
+            count, code, t, others, t_other = cc.remove(row)
             self._corrections += count
             if code and not failed:
                 self._raise_compiled_error(code, t)
+            if others and not failed:
+                raise JointLimitError(
+                    f"another MjModel with the sizes of the limits' model ({_sizes(self.model)};"
+                    " a copy of it, or the same file loaded again?) was stepped "
+                    f"{others} time(s) inside attached(compiled=True), first at "
+                    f"t={t_other:g}, and was not corrected: the compiled callback governs "
+                    "the limits' own MjModel only; step that one, build a JointLimits on "
+                    "the other, or use attached() (which governs a same-layout model)"
+                )
 
     def _raise_compiled_error(self, encoded: int, t: float) -> None:
         i, code = status.decode(encoded)
@@ -847,6 +872,11 @@ class _Dispatcher:
 
     Nested ``attached()`` blocks of the same limits are counted: the limits stay
     attached until the outermost block ends.
+
+    A model stepped that is none of the attached limits' models but lays out the same
+    joints (:func:`_same_joints`: a copy, the same file compiled again) is governed by
+    the limits whose model it matches; where it matches several, it is left alone and
+    each of them reports it when its block ends (:meth:`remove`).
     """
 
     def __init__(self):
@@ -855,6 +885,10 @@ class _Dispatcher:
         self.previous = None
         self.installed = False
         self._stages: dict[int, list[float]] = {}
+        # id of a model that is none of the attached ones -> (weak reference to it, the
+        # limits that govern it or None); cleared whenever the attachments change
+        self._others: dict[int, tuple] = {}
+        self._missed: dict[int, str] = {}  # model key -> why a like model went ungoverned
 
     def add(self, limits: JointLimits) -> None:
         key = id(limits.model)
@@ -872,24 +906,58 @@ class _Dispatcher:
             self.installed = True
         self.limits[key] = limits
         self.depth[key] = 1
+        self._others = {}
 
-    def remove(self, limits: JointLimits) -> None:
+    def remove(self, limits: JointLimits) -> str | None:
+        """End one block of ``limits``; at the outermost, detach them and return why a
+        model like theirs went ungoverned meanwhile (None if none did)."""
         key = id(limits.model)
         if self.limits.get(key) is not limits:
-            return
+            return None
         self.depth[key] -= 1
         if self.depth[key] > 0:  # an outer block of the same limits is still open
-            return
+            return None
         del self.limits[key], self.depth[key]
+        missed = self._missed.pop(key, None)
         self._stages = {}
+        self._others = {}
+        if not self.limits:
+            self._missed = {}
         if not self.limits and self.installed:
             if mujoco.get_mjcb_control() is self:
                 mujoco.set_mjcb_control(self.previous)
             self.previous = None
             self.installed = False
+        return missed
+
+    def _governing(self, m) -> JointLimits | None:
+        """The limits that govern model ``m``: its own, else those of the one attached
+        model with the same joints (a copy), else None."""
+        limits = self.limits.get(id(m))
+        if limits is not None or not self.limits:
+            return limits
+        known = self._others.get(id(m))
+        if known is not None and known[0]() is m:
+            return known[1]
+        like = [lim for lim in self.limits.values() if _same_joints(m, lim.model)]
+        found = like[0] if len(like) == 1 else None
+        if len(like) > 1:
+            names = " and ".join(repr(lim) for lim in like)
+            for lim in like:
+                self._missed.setdefault(
+                    id(lim.model),
+                    f"a model stepped inside attached() lays out the same joints as the "
+                    f"models of {names} and was not corrected (which limits it should take "
+                    "is ambiguous): build a JointLimits on that model, or step the limits' "
+                    "own models",
+                )
+        if len(self._others) > 256:  # models made and dropped inside a long block
+            self._others = {k: v for k, v in self._others.items() if v[0]() is not None}
+        self._others[id(m)] = (weakref.ref(m), found)
+        return found
 
     def __call__(self, m, d) -> None:
-        limits = self.limits.get(id(m))
+        limits = self._governing(m)
         if limits is not None and self._is_step_start(m, d):
             try:
                 limits.apply(d)

@@ -29,7 +29,11 @@ How it finds things
   through an unchecked offset.
 * **What it writes**: only the ``qpos``/``qvel`` of a call whose ``mjModel`` is a
   registered one and whose ``nq``/``nv`` equal the sizes the limits were built for (a
-  mismatch is recorded as a failure and nothing is written). An ``mjData`` carries no
+  mismatch is recorded as a failure and nothing is written). A call for an
+  unregistered ``mjModel`` with a registered one's ``nq``/``nv`` (a copy of it, the
+  same file loaded again: its joint layout cannot be checked from here) writes
+  nothing and is counted in that row, and :meth:`JointLimits.attached` reports it
+  when its block ends. An ``mjData`` carries no
   sizes of its own: ``mj_step(m, d)`` with a ``d`` of another model is MuJoCo's own
   out-of-bounds access before this callback runs (the Python bindings do not check it).
 
@@ -77,6 +81,8 @@ R_MODEL, R_DESC = 0, 1  # mjModel address; the JointLimits' kernels.descriptor a
 R_LAST_D, R_PENDING, R_T0 = 2, 3, 4  # RK4 stage tracking (R_T0 holds float bits)
 R_COUNT, R_ERR, R_ERR_T = 5, 6, 7  # corrections; first error code and its time (bits)
 R_HINTS = 8  # address of the JointLimits' per-MjData hint table (HINT_ROWS rows)
+# calls for an unregistered mjModel with this row's nq/nv (a copy?), the first one's time
+R_OTHER, R_OTHER_T = 9, 10
 NR = 16  # (a row per cache line: the rows of two models never share one)
 
 #: Rows of the per-MjData hint tables: an MjData's hints live in the row its address
@@ -368,6 +374,22 @@ class _Compiled:
                     reg[r, R_ERR] = -moved
                     reg[r, R_ERR_T] = _float_to_bits(t)
                 return
+            # no registered model: count it where it has a registered one's sizes
+            if wide:
+                nq = numba.carray(as_pointer(maddr + o_nq, numba.int64), 1)[0]
+                nv = numba.carray(as_pointer(maddr + o_nv, numba.int64), 1)[0]
+            else:
+                nq = numba.carray(as_pointer(maddr + o_nq, numba.int32), 1)[0]
+                nv = numba.carray(as_pointer(maddr + o_nv, numba.int32), 1)[0]
+            for r in range(MAX_ATTACHED):
+                if reg[r, R_MODEL] == 0:
+                    continue
+                desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+                if nq == desc[kernels.D_NQ] and nv == desc[kernels.D_NV]:
+                    if reg[r, R_OTHER] == 0:
+                        t = numba.carray(as_pointer(address(d) + o_time, numba.float64), 1)[0]
+                        reg[r, R_OTHER_T] = _float_to_bits(t)
+                    _atomic_add(reg, r, R_OTHER, 1)
 
         self.cfunc = control
 
@@ -412,8 +434,9 @@ class _Compiled:
             self.installed = True
         return r
 
-    def remove(self, r: int) -> tuple[int, int, float]:
-        """Unregister row ``r``: ``(corrections, error code, error time)``."""
+    def remove(self, r: int) -> tuple[int, int, float, int, float]:
+        """Unregister row ``r``: ``(corrections, error code, error time, calls for
+        another model of its sizes, the first such call's time)``."""
         self.registry[r, R_MODEL] = 0  # first: the row goes dead with it
         row = self.registry[r].copy()
         self.registry[r, :] = 0
@@ -422,8 +445,8 @@ class _Compiled:
         if all(x is None for x in self.limits) and self.installed:
             mujoco.set_mjcb_control(None)
             self.installed = False
-        t = float(np.array([row[R_ERR_T]], dtype=np.int64).view(np.float64)[0])
-        return int(row[R_COUNT]), int(row[R_ERR]), t
+        t, t_other = (float(x) for x in row[[R_ERR_T, R_OTHER_T]].view(np.float64))
+        return int(row[R_COUNT]), int(row[R_ERR]), t, int(row[R_OTHER]), t_other
 
     def counts(self, r: int) -> int:
         return int(self.registry[r, R_COUNT])
