@@ -694,7 +694,8 @@ def _bnd_correct(
     qw, qx, qy, qz, xw, xx, xy, xz, wt, nb, mode, method, n_nodes, literal, geom, normalize, hint
 ):
     """The boundary branch of :func:`_som_correct` (SOMLimiter._correct_one and
-    _outside_one): the hint's piece and its grid neighbours' first, then every piece;
+    _outside_one): the hint's piece, its grid neighbours' and its nearest nodes' first
+    (any piece that holds the input decides), then every piece;
     an invalid input goes to som.boundary.correct_outside (mode bisect) or the answer."""
     tab = wt[:, W_B:]
     k = wt.shape[0]
@@ -703,6 +704,10 @@ def _bnd_correct(
             return False, qw, qx, qy, qz, hint
         for i in range(8):
             c = nb[hint, i]
+            if c >= 0 and som_boundary.piece_holds(tab, c, xw, xx, xy, xz):
+                return False, qw, qx, qy, qz, c
+        for i in range(BALL):  # then the hint's nearest nodes' pieces
+            c = nb[hint, NB_BALL + i]
             if c >= 0 and som_boundary.piece_holds(tab, c, xw, xx, xy, xz):
                 return False, qw, qx, qy, qz, c
     for j in range(k):
