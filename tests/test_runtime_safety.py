@@ -498,3 +498,28 @@ def test_the_compiled_callback_reports_a_copy_it_does_not_govern(arm, kind):
     with limits.attached(compiled=True):
         _push_steps(arm, e, 50)
     assert limits.corrections > 0
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_apply_batch_argument_errors_are_project_errors(arm, engine):
+    """Each refusal of apply_batch is a jointlimit.Error (so the CLI and callers catch
+    the project's own failures) and still the TypeError / ValueError it was."""
+    import jointlimit
+
+    if engine == "numba":
+        pytest.importorskip("numba")
+    limits = JointLimits(arm, SwingCone(45.0), engine=engine)
+    qpos = np.tile(arm.qpos0, (2, 1))
+    ro = qpos.copy()
+    ro.flags.writeable = False
+    typed = [qpos.tolist(), qpos.astype(np.float32), qpos.astype(bool)]
+    valued = [np.zeros((2, arm.nq + 1)), np.zeros(arm.nq), ro, np.asfortranarray(qpos)]
+    for bad, base, cls in [(a, TypeError, attach_mod.StateArrayTypeError) for a in typed] + [
+        (a, ValueError, attach_mod.StateArrayError) for a in valued
+    ]:
+        with pytest.raises(cls) as ei:
+            limits.apply_batch(bad)
+        assert isinstance(ei.value, jointlimit.Error) and isinstance(ei.value, base)
+        assert "\n" not in str(ei.value)
+    with pytest.raises(attach_mod.StateArrayError, match=r"qvel must have shape \(2, 4\)"):
+        limits.apply_batch(qpos.copy(), np.zeros((3, arm.nv)))

@@ -66,7 +66,7 @@ from collections.abc import Iterator, Mapping, Sequence
 import mujoco
 import numpy as np
 
-from ..errors import SimulationFailure
+from ..errors import Error, SimulationFailure
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, holds_twist, limiter_axis
@@ -76,6 +76,8 @@ __all__ = [
     "JointLimit",
     "JointLimits",
     "JointLimitError",
+    "StateArrayError",
+    "StateArrayTypeError",
     "attach",
     "ball_joints",
     "compiling",
@@ -88,6 +90,16 @@ __all__ = [
 class JointLimitError(SimulationFailure):
     """A governed joint could not be corrected (non-finite state, failing limiter), or
     an ``MjData`` of another model was handed to the limits."""
+
+
+class StateArrayError(Error, ValueError):
+    """A state array handed to :meth:`JointLimits.apply_batch` that cannot be corrected
+    in place: a wrong shape, read-only, rows that are not contiguous or overlap."""
+
+
+class StateArrayTypeError(Error, TypeError):
+    """A state array handed to :meth:`JointLimits.apply_batch` that is not a NumPy
+    float64 array (a list, an int or bool array)."""
 
 
 def ball_joints(model: mujoco.MjModel) -> list[str]:
@@ -523,9 +535,9 @@ class JointLimits:
             ``(nsim, njoints)`` bool: which joints were corrected.
 
         Raises:
-            TypeError: not a NumPy array, or not float64.
-            ValueError: a wrong shape, a read-only array, rows that are not contiguous
-                or that overlap.
+            StateArrayTypeError: (a ``TypeError``) not a NumPy array, or not float64.
+            StateArrayError: (a ``ValueError``) a wrong shape, a read-only array, rows
+                that are not contiguous or that overlap.
             JointLimitError: a governed joint's state is not finite or is a zero
                 quaternion (nothing is written).
         """
@@ -777,27 +789,27 @@ def _state_array(a, name: str, nsim: int | None, n: int) -> np.ndarray:
     """The one check of a batch state array before an engine writes it in place."""
     shape = f"({'nsim' if nsim is None else nsim}, {n})"
     if not isinstance(a, np.ndarray):
-        raise TypeError(
+        raise StateArrayTypeError(
             f"{name} must be a NumPy float64 array of shape {shape}, corrected in place; "
             f"got a {type(a).__name__} (a copy would be corrected and the caller's state "
             "left as it was)"
         )
     if a.ndim != 2 or a.shape[1] != n or (nsim is not None and a.shape[0] != nsim):
-        raise ValueError(f"{name} must have shape {shape}; got {a.shape}")
+        raise StateArrayError(f"{name} must have shape {shape}; got {a.shape}")
     if a.dtype != np.float64:
-        raise TypeError(
+        raise StateArrayTypeError(
             f"{name} must be float64; got {a.dtype} (it would hold truncated "
             "orientations): convert it with np.asarray(x, dtype=np.float64) and pass that"
         )
     if not a.flags.writeable:
-        raise ValueError(f"{name} is read-only; the correction is made in place")
+        raise StateArrayError(f"{name} is read-only; the correction is made in place")
     if a.shape[0] and a.shape[1] and a.strides[1] != a.itemsize:
-        raise ValueError(
+        raise StateArrayError(
             f"{name}'s rows must be contiguous (strides {a.strides}); pass "
             "np.ascontiguousarray(x) and copy the result back"
         )
     if a.shape[0] > 1 and abs(a.strides[0]) < n * a.itemsize:
-        raise ValueError(f"{name}'s rows overlap in memory (strides {a.strides})")
+        raise StateArrayError(f"{name}'s rows overlap in memory (strides {a.strides})")
     return a
 
 
