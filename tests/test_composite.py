@@ -397,7 +397,7 @@ def test_unnamed_hinges_form_a_composite_joint():
 def test_mujoco_limiter_refuses_composite_joints(tmp_path):
     """MuJoCo's own limit is a ball joint's: asked for composite joints it used to run
     unlimited (as 'none') without a word."""
-    from jointlimit.experiments.setups import ModelError, build_setup
+    from jointlimit.experiments.setups import LimiterNotApplicable, ModelError, build_setup
 
     path = tmp_path / "oblique.xml"
     path.write_text(OBLIQUE_XML)
@@ -405,5 +405,6 @@ def test_mujoco_limiter_refuses_composite_joints(tmp_path):
         with pytest.raises(ModelError, match="the mujoco limiter is MuJoCo's own ball-joint") as ei:
             build_setup("mujoco", path, joints=joints)
         assert "\n" not in str(ei.value) and isinstance(ei.value, jointlimit.Error)
+        assert isinstance(ei.value, LimiterNotApplicable)  # a default set may skip it
     assert build_setup("mujoco", path, joints="neck").model.jnt_limited[-1]  # a ball: fine
     assert build_setup("none", path, joints="shoulders").limits is None

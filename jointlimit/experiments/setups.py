@@ -43,6 +43,7 @@ from .scenarios import FEEDBACK_BOUNDS, STIFFEST_KD, STIFFEST_KP, mobility
 __all__ = [
     "LIMITERS",
     "SOM_METHODS",
+    "LimiterNotApplicable",
     "ModelError",
     "Setup",
     "build_setup",
@@ -61,6 +62,11 @@ LIMITERS = ("none", "mujoco", "cone", "swingtwist", *SOM_METHODS)
 
 class ModelError(Error, ValueError):
     """A model file MuJoCo cannot load, or whose joints cannot take the limiter asked."""
+
+
+class LimiterNotApplicable(ModelError):
+    """A limiter that has nothing to limit on the joints asked (``mujoco`` on composite
+    joints): a caller running a default set of limiters may leave it out."""
 
 
 def arm_model_path() -> Path:
@@ -185,8 +191,9 @@ def build_setup(
             the whole turn), degrees.
 
     Raises:
-        ModelError: a model MuJoCo cannot load, joints or frames that do not fit it, or
-            ``mujoco`` asked for composite joints (MuJoCo has no limit of their own).
+        ModelError: a model MuJoCo cannot load, joints or frames that do not fit it;
+            (:class:`LimiterNotApplicable`) ``mujoco`` asked for composite joints
+            (MuJoCo has no limit of their own).
     """
     if name not in LIMITERS:
         raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
@@ -207,7 +214,7 @@ def build_setup(
     except ValueError as exc:  # the joints asked for, or their frames, do not fit the model
         raise ModelError(f"{model_path}: {_one_line(exc)}") from None
     if geometry.composites and name == "mujoco":
-        raise ModelError(
+        raise LimiterNotApplicable(
             f"{model_path}: the mujoco limiter is MuJoCo's own ball-joint limit, which "
             "composite joints "
             f"({', '.join(cj.name for cj in geometry.composites)}) do not have: their "
