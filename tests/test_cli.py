@@ -6,6 +6,7 @@ import signal
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -483,15 +484,17 @@ def test_sigint_in_the_first_moments_of_start_up_is_one_line(tmp_path):
     for i, delay in enumerate(delays):
         folder = tmp_path / f"run{i}"
         folder.mkdir()
-        proc = subprocess.Popen(
-            [sys.executable, "-c", _CONSOLE, "train", "--grid", "10", "--epochs", "200"]
-            + ["-o", str(folder / "x.npz")],
-            stdout=subprocess.PIPE,
-            stderr=subprocess.PIPE,
-            text=True,
-            # SIGINT as from a terminal, whatever this test run inherited
-            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-        )
+        with warnings.catch_warnings():  # JAX (loaded here) warns of every fork
+            warnings.simplefilter("ignore")
+            proc = subprocess.Popen(
+                [sys.executable, "-c", _CONSOLE, "train", "--grid", "10", "--epochs", "200"]
+                + ["-o", str(folder / "x.npz")],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+                # SIGINT as from a terminal, whatever this test run inherited
+                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
+            )
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=180)
