@@ -365,6 +365,7 @@ def test_swing_twist_on_an_oblique_hinge_shoulder_in_both_engines():
     st = SwingTwistLimit((30.0, 20.0), (-10.0, 10.0))
     fast = JointLimits(m, st, joints=[OBLIQUE], engine="numba")
     slow = JointLimits(m, st, joints=[OBLIQUE], engine="python")
+    assert composite._engine(fast) is not None  # the compiled kernels, not a fallback
     d, e = mujoco.MjData(m), mujoco.MjData(m)
     assert fast.apply(d) == slow.apply(e) == 1  # the rest pose lies outside the limit
     assert np.array_equal(d.qpos, e.qpos) and np.all(np.isfinite(d.qpos))
