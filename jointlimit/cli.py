@@ -714,9 +714,17 @@ def cmd_compare(args) -> int:
     print(res["table"])
     print(
         f"\n{len(res['summary'])} rows in {res['seconds']:.1f} s; wrote "
-        f"{', '.join(res['files'])} to {args.out}"
+        f"{', '.join(res['files'])} to {args.out}{_unrendered(args, res)}"
     )
     return 0
+
+
+def _unrendered(args, res) -> str:
+    """What the summary line says where the worst poses were asked for but not drawn."""
+    if args.no_render or "worst_poses.png" in res["files"]:
+        return ""
+    gl = os.environ.get("MUJOCO_GL") or "glfw"
+    return f" (no worst_poses.png: MuJoCo cannot render here with MUJOCO_GL={gl})"
 
 
 def cmd_assist(args) -> int:
@@ -725,7 +733,7 @@ def cmd_assist(args) -> int:
         args, scenarios=["assistive_dressing"], limiters=["none", "cone", "som_geometric"]
     )
     print(res["table"])
-    print(f"wrote {', '.join(res['files'])} to {args.out}")
+    print(f"wrote {', '.join(res['files'])} to {args.out}{_unrendered(args, res)}")
     return 0
 
 

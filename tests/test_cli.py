@@ -617,3 +617,13 @@ def test_simulate_refuses_a_log_of_composite_joints_before_simulating(
     assert cli.main(["simulate", "--joints", "s1+s2", "--log", str(log)]) == 2
     err = capsys.readouterr().err
     assert "composite joints (s1+s2) are not logged" in err and not log.exists()
+
+
+def test_compare_says_when_it_could_not_render(tmp_path, monkeypatch, capsys):
+    from jointlimit.experiments import compare
+
+    monkeypatch.setattr(compare, "render_worst", lambda runs, path: False)
+    argv = ["compare", "--steps", "20", "--seeds", "1", "--scenarios", "random_swings"]
+    assert main([*argv, "--limiters", "none", "--out", str(tmp_path / "c")]) == 0
+    out = capsys.readouterr()
+    assert "(no worst_poses.png: MuJoCo cannot render here" in out.out and out.err == ""

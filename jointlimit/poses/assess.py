@@ -109,7 +109,7 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
         times = np.asarray(times, dtype=np.float64)
         if times.shape != (len(q),) or not np.all(np.isfinite(times)):
             raise AssessError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
-        back = np.flatnonzero(np.diff(times) < 0)
+        back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted
         if len(back):
             raise AssessError(f"times must not decrease; frame {int(back[0]) + 2} goes back")
     if not isinstance(limiter, Limiter):
@@ -130,7 +130,8 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
     n_bad, _ = longest_run(~valid)
     dt = None
     if times is not None and len(times) > 1:
-        dt = float(np.median(np.diff(times)))
+        with np.errstate(over="ignore", invalid="ignore"):  # times near 1e308
+            dt = float(np.median(np.diff(times)))
     summary = {
         "n_poses": int(len(q)),
         "invalid_fraction": float(np.mean(~valid)),

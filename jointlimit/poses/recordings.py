@@ -128,8 +128,9 @@ def _load_csv(path: Path, joint: str | None) -> PoseSeries:
     times = rec[:, 1]
     if not np.all(np.isfinite(times)):
         raise _err(path, "non-finite time")
-    if np.any(np.diff(times) < 0):
-        i = int(np.flatnonzero(np.diff(times) < 0)[0]) + 1
+    back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted (no overflow)
+    if len(back):
+        i = int(back[0]) + 1
         raise _err(path, f"line {int(rec[i, 0])}: time goes backwards for joint {name!r}")
     q = rec[:, 2:]
     try:
@@ -189,7 +190,8 @@ def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
         raise err(f"entry 'qpos' must be a 2-d numeric array; got {qpos.dtype} {qpos.shape}")
     if times.ndim != 1 or times.dtype.kind not in "fiu" or not np.all(np.isfinite(times)):
         raise err(f"entry 'time' must be a 1-d array of finite numbers; got {times.shape}")
-    back = np.flatnonzero(np.diff(np.asarray(times, dtype=np.float64)) < 0)
+    t = np.asarray(times, dtype=np.float64)
+    back = np.flatnonzero(t[1:] < t[:-1])  # compared, not subtracted (no overflow)
     if len(back):
         i = int(back[0]) + 1
         raise err(

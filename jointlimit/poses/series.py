@@ -58,7 +58,8 @@ class PoseSeries:
         """Median spacing of the times (s), or None."""
         if self.times is None or len(self.times) < 2:
             return None
-        return float(np.median(np.diff(self.times)))
+        with np.errstate(over="ignore", invalid="ignore"):  # times near +-1e308
+            return float(np.median(np.diff(self.times)))
 
 
 class NPYFileError(PoseFileError):
