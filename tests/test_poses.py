@@ -1157,3 +1157,13 @@ def test_a_huge_quaternion_file_is_one_line_without_warnings(tmp_path, capsys):
     assert main(["poses", str(path), "--cone", "45"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "norm inf" in err
+
+
+def test_a_qpos_log_limb_axis_too_long_to_normalise_is_refused(tmp_path):
+    from jointlimit.poses.recordings import QposLogError
+
+    q = random_unit_quats(5, seed=3)
+    meta = {"limb_axis": {"ball": [1e308, 1e308, 1e308]}}
+    path = save_qpos_log(tmp_path / "m.npz", np.arange(5) * 0.1, q, {"ball": 0}, meta=meta)
+    with pytest.raises(QposLogError, match="'limb_axis' of joint 'ball' is too long"):
+        load_poses(path)
