@@ -177,7 +177,7 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
     )
     whole = bool(extra)  # such a drive returns generalised forces for every dof
     if not whole:  # torques scaled to each joint's own inertia and the time step
-        drive = scaled_drive(drive, setup.drive_scale)
+        drive = scaled_drive(drive, setup.drive_scale, m.opt.timestep)
     nj = len(setup.geometry.joints)
     pre = np.empty((steps, nj, 4))
     post = np.empty((steps, nj, 4))
@@ -189,7 +189,8 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
         if whole:
             d.qfrc_applied[:] = tau
         else:
-            setup.apply_torques(d, tau)
+            limit = setup.drive_limit(d)  # (1 on the arm: its drives are as written)
+            setup.apply_torques(d, tau if limit >= 1.0 else limit * tau)
         reached = d.time + m.opt.timestep  # MuJoCo resets the time of a diverged state
         t0 = clock()
         mujoco.mj_step(m, d)

@@ -38,6 +38,7 @@ __all__ = [
     "STIFFEST_KP",
     "STIFFEST_KD",
     "TORQUE_CAP",
+    "SPEED_CAP",
 ]
 
 Drive = Callable[[int, np.ndarray, np.ndarray], np.ndarray]
@@ -50,6 +51,11 @@ STIFFEST_KD = 6.0
 #: factor elsewhere): about 1800 rad/s^2 on the arm's shoulder, 2.8 times the most any
 #: scenario asks there (360 N m), so a feedback that runs away is bounded.
 TORQUE_CAP = 1000.0
+#: The fastest a driven joint turns, radians per time step, before the drive brakes it
+#: (with the damping gain :data:`STIFFEST_KD` on the excess): 2.3 times the most any
+#: scenario reaches on the arm (66 rad/s, 0.13 rad a step), so never there. Faster, a
+#: light chain's passive links whip and the explicit step turns unstable.
+SPEED_CAP = 0.3
 
 #: Bounds on the drives' feedback per time step, ``kd dt / I`` and ``kp dt^2 / I`` (see
 #: :func:`~jointlimit.experiments.setups.drive_scales`), by integrator: half of where
@@ -60,6 +66,15 @@ FEEDBACK_BOUNDS = {
     int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): (1.0, 1.0),
     int(mujoco.mjtIntegrator.mjINT_RK4): (1.3, 1.69),
 }
+
+
+def _damps_implicitly(model: mujoco.MjModel) -> bool:
+    """Whether the model's integrator takes the dofs' damping into the step's inertia."""
+    integ = model.opt.integrator
+    return integ != mujoco.mjtIntegrator.mjINT_RK4 and not (
+        integ == mujoco.mjtIntegrator.mjINT_EULER
+        and model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
+    )
 
 
 def mobility(model: mujoco.MjModel) -> np.ndarray:
@@ -73,12 +88,7 @@ def mobility(model: mujoco.MjModel) -> np.ndarray:
     mujoco.mj_forward(model, d)
     full = np.zeros((model.nv, model.nv))
     mujoco.mj_fullM(model, d, full)
-    integ = model.opt.integrator
-    implicit = integ != mujoco.mjtIntegrator.mjINT_RK4 and not (
-        integ == mujoco.mjtIntegrator.mjINT_EULER
-        and model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP
-    )
-    if implicit:
+    if _damps_implicitly(model):
         full[np.diag_indices(model.nv)] += model.opt.timestep * model.dof_damping
     return np.linalg.inv(full)
 
@@ -226,20 +236,28 @@ def random_torques(joints, *, half_angle_deg, steps, dt, rng):
     return drive
 
 
-def scaled_drive(drive: Drive, scale) -> Drive:
+def scaled_drive(drive: Drive, scale, dt: float | None = None) -> Drive:
     """``drive`` with each joint's torques multiplied by ``scale (J,)`` (the setups'
     :func:`~jointlimit.experiments.setups.drive_scales`: the joint's inertia over the
     shipped arm's shoulder's, capped for the time step). The drives' gains and torques
     are written for that arm; scaled so, they give every limb its accelerations. Each
     joint's torque is first bounded to :data:`TORQUE_CAP` (its norm; so, scaled, to a
-    bound relative to the joint's inertia), which no scenario reaches on the arm."""
+    bound relative to the joint's inertia), which no scenario reaches on the arm; given
+    the time step ``dt``, a joint turning faster than :data:`SPEED_CAP` radians a step is
+    braked (``STIFFEST_KD`` times the excess speed, within the stable feedback)."""
     s = np.asarray(scale, dtype=np.float64)[:, None]
+    top = None if dt is None else SPEED_CAP / float(dt)
 
     def scaled(k, q, omega):
         tau = drive(k, q, omega)
         norm = np.linalg.norm(tau, axis=-1, keepdims=True)
         if np.any(norm > TORQUE_CAP):  # (never on the arm: its drives stay well below)
             tau = tau * np.minimum(1.0, TORQUE_CAP / np.where(norm > 0, norm, 1.0))
+        if top is not None:
+            speed = np.linalg.norm(omega, axis=-1, keepdims=True)
+            if np.any(speed > top):  # (never on the arm either)
+                over = np.maximum(speed - top, 0.0) / np.where(speed > 0, speed, 1.0)
+                tau = tau - STIFFEST_KD * over * omega
         return tau if np.all(s == 1.0) else s * tau
 
     scaled.unscaled = drive

@@ -38,7 +38,7 @@ from ..som.limiter import SOMLimiter
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
-from .scenarios import FEEDBACK_BOUNDS, STIFFEST_KD, STIFFEST_KP, mobility
+from .scenarios import FEEDBACK_BOUNDS, STIFFEST_KD, STIFFEST_KP, _damps_implicitly, mobility
 
 __all__ = [
     "LIMITERS",
@@ -158,6 +158,35 @@ class Setup:
 
     def dof_index(self) -> np.ndarray:
         return self._vidx
+
+    def drive_limit(self, data: mujoco.MjData) -> float:
+        """The factor (at most 1) that keeps the drives' stiffest feedback, with the
+        joints' :attr:`drive_scale`, inside the stability bounds of :func:`drive_scales`
+        *at the current state* (its inertia ``data.qM``, from the last step): the factors
+        are set at the reset pose, and a chain that folds, or a slide that runs out, can
+        make a driven mode lighter than it was there. 1 on the shipped arm at every state
+        its scenarios reach."""
+        if not hasattr(self, "_driven"):
+            groups = [*self._vidx, *(np.asarray(cj.vadr, dtype=int) for cj in self.composites)]
+            self._driven = np.concatenate(groups) if groups else np.zeros(0, dtype=int)
+            self._root = np.sqrt(np.repeat(self.drive_scale, [len(g) for g in groups]))
+            self._full = np.zeros((self.model.nv, self.model.nv))
+            self._unit = np.zeros((self.model.nv, len(self._driven)))
+            self._unit[self._driven, np.arange(len(self._driven))] = 1.0
+        if not len(self._driven):
+            return 1.0
+        m = self.model
+        mujoco.mj_fullM(m, data, self._full)
+        if _damps_implicitly(m):
+            self._full[np.diag_indices(m.nv)] += m.opt.timestep * m.dof_damping
+        try:
+            w = np.linalg.solve(self._full, self._unit)[self._driven]
+        except np.linalg.LinAlgError:
+            return 1.0
+        lam = float(np.linalg.eigvalsh(self._root[:, None] * w * self._root[None, :])[-1])
+        if not np.isfinite(lam) or lam <= 0.0:
+            return 1.0
+        return _feedback_cap(m, lam, 1.0)
 
 
 def build_setup(
@@ -331,6 +360,14 @@ def _swing_inertia(model: mujoco.MjModel, dofs) -> float:
     return float(np.max(model.dof_M0[np.asarray(dofs, dtype=int)]))
 
 
+def _feedback_cap(model: mujoco.MjModel, lam: float, s: float) -> float:
+    """The factor (at most 1) on a drive of factor ``s`` that keeps ``kd dt lam`` and
+    ``kp dt^2 lam`` within :data:`FEEDBACK_BOUNDS` (``lam``: an inverse inertia)."""
+    b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
+    dt = model.opt.timestep
+    return min(1.0, b_max / (STIFFEST_KD * s * dt * lam), a_max / (STIFFEST_KP * s * dt * dt * lam))
+
+
 def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
     """``(J,)`` factors for the scenarios' torques: each joint's own inertia over the
     shipped arm's shoulder's (``dof_M0``, the subtree it moves included; so a drive gives
@@ -371,9 +408,7 @@ def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
     w = mobility(model)
 
     def cap(lam: float, s: float) -> float:
-        return min(
-            1.0, b_max / (STIFFEST_KD * s * dt * lam), a_max / (STIFFEST_KP * s * dt * dt * lam)
-        )
+        return _feedback_cap(model, lam, s)
 
     for i, dofs in enumerate(groups):
         s = _swing_inertia(model, dofs) / ref
