@@ -192,6 +192,15 @@ def test_bad_state_is_left_alone_and_raised_at_the_end(arm):
             before = d.qpos.copy()
             mujoco.mj_forward(arm, d)
             np.testing.assert_array_equal(d.qpos, before)
+    # a huge finite orientation: the message does not call it only non-finite
+    with pytest.raises(JointLimitError, match="non-finite orientation at t=0; NaN, infinite or"):
+        with limits.attached(compiled=True):
+            d.qpos[:] = arm.qpos0
+            d.qvel[:] = 0.0
+            d.qpos[:4] = [1e200, 1e200, 0.0, 0.0]
+            before = d.qpos.copy()
+            mujoco.mj_forward(arm, d)
+            np.testing.assert_array_equal(d.qpos, before)
     # an exception from the block itself wins, and the callback is removed
     with pytest.raises(KeyError):
         with limits.attached(compiled=True):

@@ -738,9 +738,10 @@ class JointLimits:
                 f"the compiled callback met a {status.PROBLEMS[code]} "
                 f"({_sizes(self.model)}) at t={t:g}; nothing was written"
             )
-        raise self._error(
-            i, code, t=t, note="in the compiled callback; that step was left uncorrected"
-        )
+        note = "in the compiled callback; that step was left uncorrected"
+        if code == status.ERR_NONFINITE_Q:  # the kernel tests |q|^2: say what that covers
+            note = f"NaN, infinite or too large to normalise; {note}"
+        raise self._error(i, code, t=t, note=note)
 
     @property
     def corrections(self) -> int:
