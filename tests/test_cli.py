@@ -6,7 +6,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -460,6 +459,7 @@ print("not reached")
 # ------------------------------------------------------- signals from the very start
 #: The console script exactly as pip writes it (``[project.scripts]``).
 _CONSOLE = "import sys; from jointlimit._entry import main; sys.exit(main())"
+_SIGINT_DEFAULT = "import _signal; _signal.signal(_signal.SIGINT, _signal.SIG_DFL); "
 
 
 def _interpreter_start_up(code: int, err: str) -> bool:
@@ -484,17 +484,16 @@ def test_sigint_in_the_first_moments_of_start_up_is_one_line(tmp_path):
     for i, delay in enumerate(delays):
         folder = tmp_path / f"run{i}"
         folder.mkdir()
-        with warnings.catch_warnings():  # JAX (loaded here) warns of every fork
-            warnings.simplefilter("ignore")
-            proc = subprocess.Popen(
-                [sys.executable, "-c", _CONSOLE, "train", "--grid", "10", "--epochs", "200"]
-                + ["-o", str(folder / "x.npz")],
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-                # SIGINT as from a terminal, whatever this test run inherited
-                preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
-            )
+        # SIGINT as from a terminal, whatever this test run inherited: the child resets it
+        # itself (a preexec_fn would fork through JAX's fork hook, which this process may
+        # have loaded)
+        proc = subprocess.Popen(
+            [sys.executable, "-c", _SIGINT_DEFAULT + _CONSOLE, "train", "--grid", "10"]
+            + ["--epochs", "200", "-o", str(folder / "x.npz")],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
         time.sleep(delay)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=180)
