@@ -677,7 +677,7 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     return names
 
 
-def _run_comparison(args, *, scenarios, limiters) -> dict:
+def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
     """``compare`` into ``args.out``, every file committed together at the end."""
     from .experiments.compare import compare
 
@@ -694,6 +694,7 @@ def _run_comparison(args, *, scenarios, limiters) -> dict:
             joints=getattr(args, "joints", "all"),
             som=som,
             render=not args.no_render,
+            skip_inapplicable=defaulted,
             progress=ProgressBar("simulating"),
         )
 
@@ -710,8 +711,12 @@ def cmd_compare(args) -> int:
     # swingtwist is asked for by name: by default it is the cone again
     default = [n for n in LIMITERS if n != "swingtwist"]
     limiters = _names(args.limiters, LIMITERS, "limiter") if args.limiters is not None else default
-    res = _run_comparison(args, scenarios=scenarios, limiters=limiters)
+    res = _run_comparison(
+        args, scenarios=scenarios, limiters=limiters, defaulted=args.limiters is None
+    )
     print(res["table"])
+    if res["skipped"]:
+        print(f"left out (nothing to limit on these joints): {', '.join(res['skipped'])}")
     print(
         f"\n{len(res['summary'])} rows in {res['seconds']:.1f} s; wrote "
         f"{', '.join(res['files'])} to {args.out}{_unrendered(args, res)}"
@@ -842,7 +847,7 @@ def cmd_simulate(args) -> int:
         **metrics(r),
     }
     if args.limiter == "swingtwist":
-        st = setup.limits.joints[0].limiter
+        st = (setup.limits.joints or setup.limits.composites)[0].limiter
         res["swing_deg"], res["twist_range_deg"] = list(st.swing_deg), list(st.twist_deg)
     with output_set():  # the log and the picture together, or neither
         if args.log:

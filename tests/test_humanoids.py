@@ -83,7 +83,14 @@ def test_map_and_swingtwist_limiters_run_on_the_shoulders(name, limiter):
     assert r.violation_deg("post").max() < (5.0 if limiter.startswith("som") else 0.1)
 
 
-@pytest.mark.parametrize("limiter", ["none", "mujoco"])
+def test_mujoco_limit_is_refused_on_hinge_shoulders():
+    from jointlimit.experiments.setups import LimiterNotApplicable
+
+    with pytest.raises(LimiterNotApplicable, match="composite"):
+        build_setup("mujoco", _path("dm_control_cmu"), joints="shoulders")
+
+
+@pytest.mark.parametrize("limiter", ["none"])
 def test_unlimited_setups_do_not_diverge(limiter):
     setup = build_setup(limiter, _path("dm_control_cmu"), joints="shoulders")
     r = run(setup, "random_torques", seed=3, steps=STEPS)
@@ -155,3 +162,39 @@ def test_cli_compare_on_any_model(tmp_path, capsys):
     rows = json.loads((tmp_path / "summary.json").read_text())
     cone = [r for r in (rows if isinstance(rows, list) else rows["rows"]) if r["limiter"] == "cone"]
     assert cone and all(r["violation_deg_max"] <= VIOLATION_MAX_DEG for r in cone)
+
+
+def test_cli_swingtwist_on_hinge_shoulders(capsys):
+    import json
+
+    from jointlimit.cli import main
+
+    path = str(_path("gymnasium_humanoid"))
+    argv = ["simulate", "--model", path, "--joints", "right_shoulder1+right_shoulder2"]
+    argv += ["--limiter", "swingtwist", "--swing", "30,20", "--twist-range=-10,10"]
+    assert main([*argv, "--steps", "200", "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert res["swing_deg"] == [30.0, 20.0] and res["twist_range_deg"] == [-10.0, 10.0]
+    assert res["violation_deg_max"] <= VIOLATION_MAX_DEG
+
+
+def test_cli_compare_defaults_leave_out_the_mujoco_limit_on_hinges(tmp_path, capsys):
+    """The default limiter list on hinge shoulders runs without MuJoCo's ball limit (it has
+    nothing to limit there) and says so; naming it is an error."""
+    import json
+
+    from jointlimit.cli import main
+
+    argv = ["compare", "--model", str(_path("dm_control_humanoid")), "--joints", "shoulders"]
+    argv += ["--seeds", "1", "--steps", "60", "--scenarios", "random_torques", "--no-render"]
+    assert main([*argv, "--out", str(tmp_path / "a")]) == 0
+    assert "left out (nothing to limit on these joints): mujoco" in capsys.readouterr().out
+    rows = json.loads((tmp_path / "a" / "summary.json").read_text())
+    rows = rows if isinstance(rows, list) else rows["rows"]
+    assert {r["limiter"] for r in rows} >= {"none", "cone"} and "mujoco" not in {
+        r["limiter"] for r in rows
+    }
+    assert main([*argv, "--limiters", "none,mujoco", "--out", str(tmp_path / "b")]) == 2
+    err = capsys.readouterr().err
+    assert "mujoco limiter" in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "b" / "summary.json").exists()

@@ -17,7 +17,7 @@ from .report import (
 )
 from .runner import run_many
 from .scenarios import DEFAULT_SCENARIOS
-from .setups import LIMITERS, arm_model_path, build_setup
+from .setups import LIMITERS, LimiterNotApplicable, arm_model_path, build_setup
 
 __all__ = ["compare", "DEFAULT_STEPS"]
 
@@ -36,12 +36,16 @@ def compare(
     joints="all",
     som=None,
     render: bool = True,
+    skip_inapplicable: bool = False,
     progress: Callable[[int, int], None] | None = None,
 ) -> dict:
     """Run the comparison and write its files into ``out``.
 
     ``joints`` are the governed joints of every setup (as ``build_setup`` takes them:
     ball joints, composite joints ``"a+b"``, ``"shoulders"``, ``"all"``).
+    ``skip_inapplicable`` leaves out a limiter that has nothing to limit on those joints
+    (``mujoco`` on composite joints), as a default list of limiters should; otherwise
+    such a limiter is an error. The names left out are in the result's ``"skipped"``.
 
     Returns:
         ``{"summary": rows, "table": text, "seconds": s, "files": [...]}``.
@@ -50,7 +54,14 @@ def compare(
         raise ValueError(f"seeds must be at least 1; got {seeds}")
     model = arm_model_path() if model is None else Path(model)
     t0 = time.perf_counter()
-    setups = [build_setup(name, model, som=som, joints=joints) for name in limiters]
+    setups, skipped = [], []
+    for name in limiters:
+        try:
+            setups.append(build_setup(name, model, som=som, joints=joints))
+        except LimiterNotApplicable:
+            if not skip_inapplicable:
+                raise
+            skipped.append(name)
     total = len(setups) * len(scenarios) * seeds
     done = [0]
 
@@ -89,6 +100,7 @@ def compare(
         files.append("worst_poses.png")
     return {
         "summary": summary,
+        "skipped": skipped,
         "table": text_table(summary),
         "seconds": time.perf_counter() - t0,
         "files": files,
