@@ -570,3 +570,18 @@ def test_cone_nearest_runs_on_jax_numpy():
         args = (cone.axis_array, cone.twist == "free", cone.half_angle)
         got = np.asarray(cone_nearest(jnp.asarray(q, jnp.float32), *args, xp=jnp))
         np.testing.assert_allclose(got, cone_nearest(q, *args), atol=2e-5)
+
+
+def test_an_overflowing_axis_is_scaled_not_lost():
+    """(1e308, 1e308, 1e308) has no float norm; the cone and the swing-twist limit take
+    its direction, and the recorded-map fit stores it unit length."""
+    from jointlimit import SwingTwistLimit
+
+    huge = (1e308, 1e308, 1e308)
+    expected = np.ones(3) / np.sqrt(3.0)
+    np.testing.assert_allclose(SwingCone(30.0, axis=huge).axis, expected, rtol=0, atol=1e-15)
+    np.testing.assert_allclose(
+        SwingTwistLimit((30.0, 20.0), (-10.0, 10.0), axis=huge).axis, expected, atol=1e-15
+    )
+    with pytest.raises(ValueError, match="non-zero"):
+        SwingCone(30.0, axis=(0.0, 0.0, 0.0))

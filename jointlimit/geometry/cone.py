@@ -190,10 +190,7 @@ class SwingCone:
         if not np.isfinite(h) or not 0.0 < h <= 180.0:
             raise ValueError(f"half_angle_deg must be in (0, 180]; got {self.half_angle_deg!r}")
         object.__setattr__(self, "half_angle_deg", h)
-        a = np.asarray(self.axis, dtype=np.float64)
-        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
-            raise ValueError(f"axis must be a finite non-zero 3-vector; got {self.axis!r}")
-        a = a / np.linalg.norm(a)
+        a = quat.unit_vector(self.axis, name="axis")  # overflow-safe; GeometryError
         object.__setattr__(self, "axis", tuple(float(x) for x in a))
         if self.twist not in TWIST_MODES:
             raise ValueError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")

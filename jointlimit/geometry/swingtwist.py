@@ -92,10 +92,10 @@ def swing_frame(axis, swing_axis=None) -> tuple[np.ndarray, np.ndarray, np.ndarr
     ``e1`` is ``swing_axis`` made perpendicular to ``axis`` (default ``+x``, or ``+y``
     when ``|axis . x| > 0.9``), ``e2 = axis x e1``.
     """
-    a = np.asarray(axis, dtype=np.float64)
-    if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
-        raise SwingTwistError(f"axis must be a finite non-zero 3-vector; got {axis!r}")
-    a = a / np.linalg.norm(a)
+    try:
+        a = quat.unit_vector(axis, name="axis")  # overflow-safe
+    except quat.GeometryError as exc:
+        raise SwingTwistError(str(exc)) from None
     if swing_axis is None:
         e = np.array([1.0, 0.0, 0.0]) if abs(a[0]) <= 0.9 else np.array([0.0, 1.0, 0.0])
     else:

@@ -103,15 +103,10 @@ def fit_recorded_map(
     elif not isinstance(config, SOMConfig):
         raise TypeError(f"config must be a SOMConfig, a dict or None; got {type(config).__name__}")
     if limb_axis is not None:
-        limb_axis = np.asarray(limb_axis, dtype=np.float64)
-        if (
-            limb_axis.shape != (3,)
-            or not np.all(np.isfinite(limb_axis))
-            or np.linalg.norm(limb_axis) < 1e-9
-        ):
-            raise RecordingTrainingError(
-                f"limb_axis must be 3 finite numbers, not all zero; got {limb_axis}"
-            )
+        try:  # stored unit length (overflow-safe), so every later reader accepts it
+            limb_axis = quat.unit_vector(limb_axis, name="limb_axis")
+        except quat.GeometryError as exc:
+            raise RecordingTrainingError(str(exc)) from None
     if config.rows < 2 or config.cols < 2:
         raise RecordingTrainingError(
             f"a {config.rows}x{config.cols} grid is no map; give each side at least 2 nodes"
