@@ -349,18 +349,39 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
         s = min(1.0, b_max / (c_damp * mu * dt), a_max / (k_spring * mu * dt * dt))
         k_spring, c_damp = s * k_spring, s * c_damp
 
+    # The same bound at the current state (a slide that runs out lengthens the lever),
+    # and the pull bounded by the spring stretched twice the reach plus its damping at
+    # SPEED_CAP: neither binds on the shipped arm.
+    full = np.zeros((model.nv, model.nv))
+    unit = np.eye(model.nv)[:, own]
+    pull_max = 2.0 * k_spring * reach + c_damp * reach * SPEED_CAP / dt
+
+    def bounded(force):
+        mujoco.mj_fullM(model, data, full)
+        if _damps_implicitly(model):
+            full[np.diag_indices(model.nv)] += dt * model.dof_damping
+        jm = jacp[:, own]
+        mu = float(np.linalg.eigvalsh(jm @ np.linalg.solve(full, unit)[own] @ jm.T)[-1])
+        s = 1.0
+        if mu > 0:
+            s = min(1.0, b_max / (c_damp * mu * dt), a_max / (k_spring * mu * dt * dt))
+        norm = float(np.linalg.norm(force))
+        if s * norm > pull_max:
+            s = pull_max / norm
+        return force if s >= 1.0 else s * force
+
     def drive(k, q, omega):
         mujoco.mj_jacBody(model, data, jacp, None, hand)
         if own.all() and not carried:  # every dof turns the arm, from a fixed torso
             v = jacp @ data.qvel
             force = k_spring * (targets[k] - data.xpos[hand]) - c_damp * v
-            return jacp.T @ force
+            return jacp.T @ bounded(force)
         v = jacp[:, own] @ data.qvel[own]
         target = targets[k]
         if carried:
             target = data.xpos[parent] + data.xmat[parent].reshape(3, 3) @ local[k]
         force = k_spring * (target - data.xpos[hand]) - c_damp * v
-        return np.where(own, jacp.T @ force, 0.0)
+        return np.where(own, jacp.T @ bounded(force), 0.0)
 
     drive.hand_body = hand
     drive.targets = targets
