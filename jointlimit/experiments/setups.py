@@ -391,7 +391,14 @@ def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
       links); where it is over, all factors are lowered by the same ratio;
     * and, as before, ``kd dt / dof_M0 <= 1`` on each joint's lightest dof.
 
-    The arm's twist dof has ``b = 0.47``, ``a = 0.02``: its factor stays exactly 1.
+    The factors are set at the reset pose (the same for every limiter: they are read from
+    the original model); :meth:`Setup.drive_limit` checks the coupled bound again at each
+    step's inertia and lowers the torques while it is over, and
+    :func:`~jointlimit.experiments.scenarios.scaled_drive` bounds each joint's torque
+    (``TORQUE_CAP`` times its factor) and brakes a joint turning faster than
+    ``SPEED_CAP`` radians a step. The arm's shoulder has ``b = 0.48``, ``a = 0.02`` at
+    most, at every state its scenarios reach: its factor stays exactly 1, and none of
+    the bounds changes its runs.
     """
     if not _REFERENCE:
         arm = mujoco.MjModel.from_xml_path(str(arm_model_path()))
