@@ -39,6 +39,7 @@ from .files import (
     remove_pending,
 )
 from .geometry.cone import TWIST_MODES, SwingCone
+from .geometry.swingtwist import MIN_SWING_DEG
 from .som.datasets import test_set, training_swings, uniform_cap_swings
 from .som.evaluate import evaluate
 from .som.limiter import SOM_MODES, SOMLimiter
@@ -360,7 +361,7 @@ def _degree_pair(what: str, lo: float, hi: float):
 def _add_swingtwist_options(p, *, fit: bool) -> None:
     p.add_argument(
         "--swing",
-        type=_degree_pair("--swing", 0.0, 180.0),
+        type=_degree_pair("--swing", MIN_SWING_DEG, 180.0),
         default=None,
         metavar="DEG,DEG",
         help="swingtwist: half-angles about the two swing axes (default: the cone's)",
@@ -392,8 +393,10 @@ def _check_swingtwist_options(args, *, fit_allowed: bool) -> None:
         raise UserError(f"{', '.join(given)}: only with --limiter swingtwist")
     if fit_allowed and limiter is not None and not is_st:
         raise UserError(f"poses --limiter takes swingtwist only; got {limiter!r}")
-    if args.swing is not None and not all(v > 0.0 for v in args.swing):
-        raise UserError(f"--swing half-angles must be in (0, 180]; got {args.swing}")
+    if args.swing is not None and not all(v >= MIN_SWING_DEG for v in args.swing):
+        raise UserError(
+            f"--swing half-angles must be in [{MIN_SWING_DEG:g}, 180]; got {args.swing}"
+        )
     if args.twist_range is not None and args.twist_range[0] > args.twist_range[1]:
         raise UserError(f"--twist-range must have LO <= HI; got {args.twist_range}")
     if getattr(args, "fit", False) and (args.swing or args.twist_range):

@@ -464,3 +464,19 @@ def test_joint_limits_batch_on_the_python_engine():
         lim.violation(jl.joints[0].to_map(bad)),
         atol=1e-6,
     )
+
+
+def test_swing_half_angles_below_the_floor_are_refused_and_the_floor_works():
+    """1e-300 degrees overflowed in the projection; the floor is refused below, and at
+    the floor every correction is finite and valid."""
+    from jointlimit.geometry.swingtwist import MIN_SWING_DEG, SwingTwistError, SwingTwistLimit
+
+    for bad in ((1e-300, 1e-300), (1e-200, 30.0), (MIN_SWING_DEG / 2, 10.0)):
+        with pytest.raises(SwingTwistError, match="half-angles"):
+            SwingTwistLimit(bad, (-10.0, 10.0))
+    lim = SwingTwistLimit((MIN_SWING_DEG, MIN_SWING_DEG), (-10.0, 10.0))
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(64, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    c = lim.correct(q)
+    assert np.all(np.isfinite(c)) and lim.is_valid(c).all()

@@ -80,6 +80,9 @@ GOLDEN_STEPS = 40
 _GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
 # Relative slack of the membership test (rounding of points on the rim).
 _SLACK = 1e-10
+# The narrowest swing half-angle accepted: below it the ellipse's axes ratio and the
+# rim search lose their meaning in float64 (1e-300 overflowed), and no joint is that stiff.
+MIN_SWING_DEG = 0.01
 
 
 class SwingTwistError(Error, ValueError):
@@ -468,8 +471,10 @@ class SwingTwistLimit:
 
     def __post_init__(self):
         sw = _pair(self.swing_deg, "swing_deg")
-        if not all(0.0 < v <= 180.0 for v in sw):
-            raise SwingTwistError(f"swing_deg half-angles must be in (0, 180]; got {sw}")
+        if not all(MIN_SWING_DEG <= v <= 180.0 for v in sw):
+            raise SwingTwistError(
+                f"swing_deg half-angles must be in [{MIN_SWING_DEG:g}, 180]; got {sw}"
+            )
         tw = _pair(self.twist_deg, "twist_deg")
         if not -180.0 <= tw[0] <= tw[1] <= 180.0:
             raise SwingTwistError(f"twist_deg must satisfy -180 <= lo <= hi <= 180; got {tw}")
@@ -682,7 +687,7 @@ def fit_swingtwist(
     e1r = math.cos(psi) * e1 + math.sin(psi) * e2
     pad = 1e-9  # keep the orientations that defined the bounds inside them
     return SwingTwistLimit(
-        (min(math.degrees(sa) + pad, 180.0), min(math.degrees(sb) + pad, 180.0)),
+        tuple(min(max(math.degrees(s) + pad, MIN_SWING_DEG), 180.0) for s in (sa, sb)),
         (max(math.degrees(lo) - pad, -180.0), min(math.degrees(hi) + pad, 180.0)),
         tuple(a),
         tuple(e1r),
