@@ -13,7 +13,7 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
   bisect, the exact candidate pruning of the bisection, twist zero and free) with
   :func:`output.answer_one` and :func:`output._combine` (every method and variant);
   for a map with a learned boundary, :mod:`jointlimit.som.boundary`'s plain-float
-  ``piece_holds`` / ``near_pieces`` / ``correct_outside`` compiled as they are;
+  ``piece_holds`` / ``near_pieces`` / ``correct_to_boundary`` compiled as they are;
 * :func:`jointlimit.geometry.frames.clip_velocity_floats`.
 
 The geometry's plain-float functions (the sign rule, swing-twist, the frame change, the
@@ -303,6 +303,7 @@ for _fn in (
     som_boundary.near_pieces,
     som_boundary._project_piece,
     som_boundary.correct_outside,
+    som_boundary.correct_to_boundary,
     st_geometry.twist_best,
     st_geometry.rim_pq,
     st_geometry.interior_candidate,
@@ -696,7 +697,7 @@ def _bnd_correct(
     """The boundary branch of :func:`_som_correct` (SOMLimiter._correct_one and
     _outside_one): the hint's piece, its grid neighbours' and its nearest nodes' first
     (any piece that holds the input decides), then every piece;
-    an invalid input goes to som.boundary.correct_outside (mode bisect) or the answer."""
+    an invalid input goes to som.boundary.correct_to_boundary (mode bisect) or the answer."""
     tab = wt[:, W_B:]
     k = wt.shape[0]
     if 0 <= hint < k:
@@ -728,11 +729,8 @@ def _bnd_correct(
         y0, y1, y2, y3 = -y0, -y1, -y2, -y3
     piece = win
     if mode == MODE_BISECT:
-        d0, d1, d2, d3 = y0 - xw, y1 - xx, y2 - xy, y3 - xz
-        chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
-        m = som_boundary.near_pieces(tab, xw, xx, xy, xz, chord, cand)
-        y0, y1, y2, y3, piece = som_boundary.correct_outside(
-            tab, cand, m, xw, xx, xy, xz, y0, y1, y2, y3
+        y0, y1, y2, y3, piece = som_boundary.correct_to_boundary(
+            tab, cand, xw, xx, xy, xz, y0, y1, y2, y3
         )
         if piece < 0:
             piece = win

@@ -47,6 +47,7 @@ __all__ = [
     "holding_piece",
     "near_pieces",
     "correct_outside",
+    "correct_to_boundary",
 ]
 
 #: Most facets a piece keeps (the nearest ones to its node when its hull has more).
@@ -283,16 +284,17 @@ def holding_piece(tab, cand, m, x0, x1, x2, x3):
     return -1
 
 
-def near_pieces(tab, x0, x1, x2, x3, radius, out):
-    """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``, or
-    of the nearest node's chord if that is farther (every piece that can hold a point
-    that near, and the nearest node's piece, which :func:`correct_outside` falls back
-    on); return how many."""
-    top = -2.0
-    for j in range(tab.shape[0]):
-        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        top = max(top, d)
-    radius = max(radius, math.sqrt(max(2.0 - 2.0 * top, 0.0)))
+def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
+    """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``
+    (every piece that can hold a point that near); with ``nearest``, the radius grows to
+    the nearest node's chord if that is farther (so that its piece, which
+    :func:`correct_outside` falls back on, is among them); return how many."""
+    if nearest:
+        top = -2.0
+        for j in range(tab.shape[0]):
+            d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+            top = max(top, d)
+        radius = max(radius, math.sqrt(max(2.0 - 2.0 * top, 0.0)))
     m = 0
     for j in range(tab.shape[0]):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
@@ -391,6 +393,18 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
                 best, piece = d, j
                 b0, b1, b2, b3 = p0, p1, p2, p3
     return b0, b1, b2, b3, piece
+
+
+def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
+    """:func:`correct_outside` with its candidates found by :func:`near_pieces` into the
+    int array ``out (K,)``: the pieces within chord ``|x - y|`` of ``x``, and where none
+    of them holds ``y``, those reaching the nearest node's piece as well."""
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+    m = near_pieces(tab, x0, x1, x2, x3, chord, False, out)
+    if holding_piece(tab, out, m, y0, y1, y2, y3) < 0:
+        m = near_pieces(tab, x0, x1, x2, x3, chord, True, out)
+    return correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:

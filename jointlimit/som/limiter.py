@@ -463,17 +463,12 @@ class SOMLimiter:
 
     def _outside_one(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The nearest accepted orientation to the canonical ``x`` that no piece holds
-        (:func:`~jointlimit.som.boundary.correct_outside`, candidates found as
-        :func:`~jointlimit.som.boundary.near_pieces` finds them, a superset by 1e-12)."""
+        (:func:`~jointlimit.som.boundary.correct_to_boundary`)."""
         tab = self._tab
         y = target if x @ target >= 0.0 else -target
-        d = y - x
-        chord = math.sqrt(float(d @ d))
-        cx = np.sqrt(np.maximum(2.0 - 2.0 * (tab[:, :4] @ x), 0.0))
-        chord = max(chord, float(cx.min()))
-        cand = np.nonzero(cx <= tab[:, bnd.T_CHORD] + chord + 1e-9 + 1e-12)[0]
-        p0, p1, p2, p3, _ = bnd.correct_outside(
-            tab, cand, len(cand), x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3]
+        out = np.empty(len(tab), dtype=np.int64)
+        p0, p1, p2, p3, _ = bnd.correct_to_boundary(
+            tab, out, x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3]
         )
         return np.array([p0, p1, p2, p3])
 
