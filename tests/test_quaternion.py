@@ -602,3 +602,11 @@ def test_array_bodies_on_jax_numpy_match_numpy():
         (quat.swing_twist(aj, axis, xp=jnp)[1], quat.swing_twist(a, axis)[1]),
     ]:
         np.testing.assert_allclose(np.asarray(got), want, atol=2e-5)
+
+
+def test_a_zero_quaternion_is_not_unit():
+    """The overflow-safe norm gives NaN for an all-zero row; as_unit must refuse it."""
+    with pytest.raises(ValueError, match="unit quaternions"):
+        quat.as_unit(np.zeros(4))
+    with pytest.raises(ValueError, match="1 have"):
+        quat.as_unit([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])

@@ -112,9 +112,10 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
     """
     arr = as_quat(q, name=name)
     err = np.abs(_unit_rows(arr)[1][..., 0] - 1.0)  # inf for a huge one: not unit
-    if np.any(err > tol):
-        worst = float(np.max(err))
-        n = int(np.count_nonzero(err > tol))
+    bad = ~(err <= tol)  # NaN (an all-zero quaternion) counts as not unit
+    if np.any(bad):
+        worst = float(np.max(np.where(np.isnan(err), np.inf, err)))
+        n = int(np.count_nonzero(bad))
         raise GeometryError(
             f"{name} must hold unit quaternions: {n} have | |q| - 1 | up to {worst:.3g} "
             f"(tolerance {tol:g}); call jointlimit.geometry.quaternion.normalize first"
