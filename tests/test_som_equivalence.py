@@ -21,8 +21,8 @@ import numpy as np
 import pytest
 
 from jointlimit import SwingCone, training_swings
-from jointlimit.som.network import SOMConfig, train, train_many
 from jointlimit.som import network as som
+from jointlimit.som.network import SOMConfig, train, train_many
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from reference_som import reference_train
