@@ -85,6 +85,7 @@ from ..som import boundary as som_boundary
 from ..som.limiter import SOM_MODES
 from ..som.output import EPS as _EPS
 from ..som.output import GEOMETRIC_VARIANTS, METHODS
+from .status import ERR_NONFINITE_OUT, ERR_NONFINITE_Q, ERR_NONFINITE_W, ERR_ZERO_Q
 
 __all__ = [
     "ERROR_CODES",
@@ -98,11 +99,8 @@ __all__ = [
     "KINDS",
 ]
 
-# Error codes returned (encoded as -(8 * joint + code)) by apply_kernel.
-ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
-ERR_ZERO_Q = 2  # zero quaternion in qpos
-ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation
-ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
+# Error codes returned (encoded as -(8 * joint + code)) by apply_kernel: the engines'
+# one table (runtime/status.py), of which the kernels report these four.
 ERROR_CODES = (ERR_NONFINITE_Q, ERR_ZERO_Q, ERR_NONFINITE_OUT, ERR_NONFINITE_W)
 
 #: The limiter kinds (the limiter protocol's ``kind``) these kernels run.
