@@ -9,7 +9,11 @@ from scipy.spatial.transform import Rotation
 
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.hinges import HingeChain
-from tests.scipy_wxyz import rot_from_wxyz, rot_to_wxyz
+
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from scipy_wxyz import rot_from_wxyz, rot_to_wxyz
+except ImportError:  # tests/ imported as a package
+    from tests.scipy_wxyz import rot_from_wxyz, rot_to_wxyz
 
 EXACT_DEG = 1e-9
 ORDERS = ["".join(p) for p in itertools.product("xyz", repeat=3) if p[0] != p[1] != p[2]]
