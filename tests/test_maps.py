@@ -270,3 +270,34 @@ def test_zero_d_and_wrong_shape_entries_are_refused(small_map, tmp_path):
         bad = _with_entry(p, tmp_path / f"{key}.npz", key, _npy(value))
         with pytest.raises(MapFileError, match=message):
             load_map(bad)
+
+
+def _crafted_boundaries(path):
+    """Maps whose boundary does not fit their weights or whose parameters are absurd:
+    (changes, message) pairs."""
+    a = _arrays(path)
+    planes_zeroed = a["boundary"].copy()
+    planes_zeroed[:, 7:] = 0.0  # T_PLANES: every facet a zero vector
+    return [
+        ({"weights": np.tile([100.0, 0.0, 0.0, 0.0], (len(a["weights"]), 1))}, "norms"),
+        ({"weights": np.roll(a["weights"], 1, axis=0)}, "does not belong"),
+        ({"boundary_params": np.array([1e9, 32.0])}, "margin"),
+        ({"boundary_params": np.array([0.4, 1e300])}, "patch"),
+        ({"boundary_params": np.array([0.4, 32.5])}, "patch"),
+        ({"boundary": planes_zeroed}, "unit 4-vectors"),
+    ]
+
+
+def test_a_boundary_must_belong_to_its_weights(small_map, tmp_path):
+    """A crafted map whose weights and boundary disagree (the validity test would use
+    one and the map's answer the other) or whose margin is absurd is refused."""
+    src = tmp_path / "m.npz"
+    save_map(small_map, src)
+    assert small_map.boundary is not None
+    load_map(src)  # as saved: fine
+    for i, (changes, match) in enumerate(_crafted_boundaries(src)):
+        bad = tmp_path / f"bad{i}.npz"
+        bad.write_bytes(src.read_bytes())
+        _rewrite(bad, **changes)
+        with pytest.raises(MapFileError, match=match):
+            load_map(bad)

@@ -40,7 +40,7 @@ import numpy as np
 from ..errors import Error
 from ..files import atomic_output, load_json, read_npz
 from ..version import __version__
-from .boundary import ROW, T_NF, T_PLANES, Boundary
+from .boundary import ROW, T_CENTRE, T_CHORD, T_NF, T_PLANES, T_REACH, Boundary
 from .network import SOM, SOMConfig
 
 __all__ = [
@@ -187,7 +187,7 @@ def _parse(z, err) -> SOM:
         raise err(f"threshold must be empty or one number >= 0; got {thr!r}")
     qe = _float_array(z, "qe_history", err, 1)
     source = _json(z, "source", err)
-    boundary = _boundary(z, err, rows * cols)
+    boundary = _boundary(z, err, w)
     som = SOM(
         weights=w,
         config=config,
@@ -203,10 +203,19 @@ def _parse(z, err) -> SOM:
     return som
 
 
-def _boundary(z, err, k: int) -> Boundary | None:
-    """The optional learned boundary, or None where the file has none."""
+#: Bounds on a stored boundary's parameters: a margin wider than this is no boundary of
+#: the data, and a patch larger than this no patch.
+MAX_MARGIN_DEG = 30.0
+MAX_PATCH = 100_000
+
+
+def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
+    """The optional learned boundary, or None where the file has none. It must belong to
+    ``weights``: one piece per node, centred on that node's direction (up to sign), with
+    unit facets, a reach and chord of real angles, and parameters within bounds."""
     if "boundary" not in z:
         return None
+    k = len(weights)
     t = _float_array(z, "boundary", err, 2)
     if t.shape[0] != k or not T_PLANES <= t.shape[1] <= ROW or (t.shape[1] - T_PLANES) % 4:
         raise err(f"boundary has shape {t.shape}; expected ({k}, {T_PLANES} + 4 n) up to {ROW}")
@@ -220,8 +229,24 @@ def _boundary(z, err, k: int) -> Boundary | None:
     nf = t[:, T_NF]
     if np.any(T_PLANES + 4 * nf > t.shape[1]):
         raise err("boundary facet counts exceed the stored facets")
+    margin, patch = float(prm[0]), float(prm[1])
+    if not 0.0 <= margin <= MAX_MARGIN_DEG or not (4 <= patch <= MAX_PATCH and patch.is_integer()):
+        raise err(
+            f"boundary_params (margin {margin:g} deg, patch {patch:g}) must have a margin in "
+            f"[0, {MAX_MARGIN_DEG:g}] deg and a whole patch in [4, {MAX_PATCH}]"
+        )
+    units = weights / np.linalg.norm(weights, axis=1, keepdims=True)
+    if np.any(np.abs(np.sum(t[:, T_CENTRE : T_CENTRE + 4] * units, axis=1)) < 1.0 - 1e-9):
+        raise err("boundary does not belong to these weights (its pieces' centres differ)")
+    if np.any(np.abs(t[:, T_REACH]) > 1.0) or np.any((t[:, T_CHORD] < 0) | (t[:, T_CHORD] > 2)):
+        raise err("boundary reach or chord out of range (not the cosine and chord of an angle)")
+    planes = table[:, T_PLANES:].reshape(k, -1, 4)
+    used = np.arange(planes.shape[1])[None, :] < nf[:, None]
+    norms = np.linalg.norm(planes, axis=2)
+    if np.any(used & (np.abs(norms - 1.0) > 1e-6)):
+        raise err("boundary facets must be unit 4-vectors")
     try:
-        return Boundary(table, margin_deg=float(prm[0]), patch=int(prm[1]))
+        return Boundary(table, margin_deg=margin, patch=int(patch))
     except ValueError as exc:
         raise err(f"invalid boundary: {exc}") from None
 
