@@ -14,9 +14,12 @@ headline figures: ``cone`` and ``som_geometric`` in compiled-callback mode;
 In the same rounds, ``jointlimit simulate``'s own timing (``runner.run``: ``mj_step``
 plus ``apply`` after a warm-up, the scenario's drive and recording left out of the
 clock) runs the ``--scenario`` for ``none``, ``cone`` and ``som_geometric`` (numba
-engine): ``simulate_us_per_step``, and its ratio to this script's
-``<limiter>/explicit/numba`` figure in ``simulate_vs_step`` (the drives differ, so
-``none``'s ratio says how much of a difference is the physics').
+engine): ``simulate_us_per_step``, and its ratio in ``simulate_vs_step`` to the same
+run replayed here as a plain loop (``simulate_replay_us_per_step``: the generalised
+forces that run applied, recorded once, then ``mj_step`` plus ``apply`` timed as a whole,
+so both figures cover the same states). ``simulate_vs_explicit`` keeps the ratio to this
+script's own ``<limiter>/explicit/numba`` loop, whose drive differs (``none``'s ratio
+there is the physics' share).
 
     python benchmarks/step.py [--steps 20000] [--repeats 3] [--scenario random_torques] [--json]
 """
@@ -70,6 +73,36 @@ def loop(model, limits, steps: int, mode: str, torques) -> float:
     return steps / (time.perf_counter() - t0)
 
 
+def scenario_forces(setup, scenario: str, steps: int) -> np.ndarray:
+    """``(steps, nv)``: the generalised forces ``runner.run`` applies at each step of one
+    seeded run of ``scenario`` (recorded from such a run; the run is deterministic)."""
+    log = []
+    apply_torques = setup.apply_torques
+
+    def recording(data, tau):
+        apply_torques(data, tau)
+        log.append(data.qfrc_applied.copy())
+
+    setup.apply_torques = recording
+    try:
+        run(setup, scenario, seed=0, steps=steps)
+    finally:
+        del setup.apply_torques
+    return np.array(log)
+
+
+def replay(model, limits, forces: np.ndarray) -> float:
+    """Steps/s of ``mj_step`` (plus ``apply``) under recorded forces, timed as a whole."""
+    data = mujoco.MjData(model)
+    t0 = time.perf_counter()
+    for f in forces:
+        data.qfrc_applied[:] = f
+        mujoco.mj_step(model, data)
+        if limits is not None:
+            limits.apply(data)
+    return len(forces) / (time.perf_counter() - t0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=20000)
@@ -107,17 +140,24 @@ def main() -> None:
         if have_numba
         else {}
     )
+    forces = {n: scenario_forces(setup, args.scenario, args.steps) for n, setup in sims.items()}
+    for n, setup in sims.items():  # warm-up
+        replay(setup.model, setup.limits, forces[n][:500])
     samples: dict[str, list[float]] = {key: [] for key in cases}
     sim_samples: dict[str, list[float]] = {n: [] for n in sims}
+    replay_samples: dict[str, list[float]] = {n: [] for n in sims}
     for _ in range(args.repeats):
         for key, (limits, mode) in cases.items():
             samples[key].append(loop(model, limits, args.steps, mode, torques))
         for n, setup in sims.items():
             r = run(setup, args.scenario, seed=0, steps=args.steps)
             sim_samples[n].append(metrics(r)["us_per_step"])
+            replay_samples[n].append(1e6 / replay(setup.model, setup.limits, forces[n]))
     results = {key: statistics.median(v) for key, v in samples.items()}
     simulate = {n: statistics.median(v) for n, v in sim_samples.items()}
-    vs_step = {
+    replayed = {n: statistics.median(v) for n, v in replay_samples.items()}
+    vs_step = {n: v / replayed[n] for n, v in simulate.items()}
+    vs_explicit = {
         n: v / (1e6 / results["none" if n == "none" else f"{n}/explicit/numba"])
         for n, v in simulate.items()
     }
@@ -138,7 +178,9 @@ def main() -> None:
         "compile_seconds": compile_seconds,
         "simulate_scenario": args.scenario,
         "simulate_us_per_step": simulate,
+        "simulate_replay_us_per_step": replayed,
         "simulate_vs_step": vs_step,
+        "simulate_vs_explicit": vs_explicit,
         # one composite joint's correction beside a ball joint's (benchmarks/composite.py)
         "composite_vs_ball": correction_costs(repeats=args.repeats) if have_numba else None,
         "machine": machine(),
@@ -159,7 +201,8 @@ def main() -> None:
     if simulate:
         lines.append(f"simulate's us_per_step ({args.scenario}, numba), same rounds:")
         lines += [
-            f"  {n:32s} {v:7.2f} us/step   {vs_step[n]:5.2f} x this script's explicit figure"
+            f"  {n:32s} {v:7.2f} us/step   {vs_step[n]:5.2f} x its run replayed "
+            f"({replayed[n]:.2f} us/step), {vs_explicit[n]:5.2f} x this script's explicit loop"
             for n, v in simulate.items()
         ]
     emit(result, args.json, lines)

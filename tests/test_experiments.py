@@ -844,3 +844,38 @@ sys.exit(main(["simulate", "--steps", "20", "--render", r"{tmp_path}/w.png"]))
     assert proc.stderr.count("\n") == 1 and "--render: MuJoCo cannot render" in proc.stderr
     assert "GLFW" not in proc.stderr.replace("MUJOCO_GL=glfw", "")
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("limiter", ["none", "cone", "som_geometric"])
+def test_the_timed_replay_steps_through_the_runs_own_states(limiter, monkeypatch):
+    """us_per_step times a replay of the run's recorded forces from its start; that is
+    only the run's cost if the replay reproduces the run's states exactly, and leaves the
+    run's correction count alone."""
+    from jointlimit.experiments import runner as runner_mod
+
+    seen = {}
+    timed_replay = runner_mod._timed_replay
+
+    def checking(m, limits, forces):
+        seen["count"] = None if limits is None else limits.corrections
+        d = mujoco.MjData(m)
+        mujoco.mj_forward(m, d)
+        states = []
+        for f in forces:
+            d.qfrc_applied[:] = f
+            mujoco.mj_step(m, d)
+            if limits is not None:
+                limits.apply(d)
+            states.append(d.qpos.copy())
+        if limits is not None:
+            limits.corrections = seen["count"]
+        seen["states"] = np.array(states)
+        return timed_replay(m, limits, forces)
+
+    monkeypatch.setattr(runner_mod, "_timed_replay", checking)
+    setup = build_setup(limiter, arm_model_path())
+    r = run(setup, "random_torques", seed=1, steps=300)
+    np.testing.assert_array_equal(seen["states"], r.qpos)
+    if setup.limits is not None:
+        assert setup.limits.corrections == seen["count"]
+    assert r.seconds > 0

@@ -22,7 +22,8 @@ truth:
 ``us_per_step``
     wall-clock microseconds of ``mj_step`` plus correction, measured after a warm-up
     (:data:`WARMUP_STEPS` steps on a scratch ``MjData``, which load the compiled
-    kernels and fill the caches), so that it is the steady per-step cost that
+    kernels and fill the caches), over the run's own states replayed in a plain loop
+    (its recorded forces from its start), so that it is the steady per-step cost that
     ``benchmarks/step.py`` measures too;
 ``setup_s``
     seconds of that warm-up (the one-time kernel load or compile included), reported
@@ -182,8 +183,7 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
     pre = np.empty((steps, nj, 4))
     post = np.empty((steps, nj, 4))
     qpos = np.empty((steps, m.nq))
-    seconds = 0.0
-    clock = time.perf_counter
+    forces = np.empty((steps, m.nv))  # what the drive applied, for the timed replay
     for k in range(steps):
         tau = drive(k, setup.joint_quats(d), setup.joint_vels(d))
         if whole:
@@ -191,16 +191,12 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
         else:
             limit = setup.drive_limit(d)  # (1 on the arm: its drives are as written)
             setup.apply_torques(d, tau if limit >= 1.0 else limit * tau)
+        forces[k] = d.qfrc_applied
         reached = d.time + m.opt.timestep  # MuJoCo resets the time of a diverged state
-        t0 = clock()
         mujoco.mj_step(m, d)
-        t1 = clock()
-        pre[k] = setup.joint_quats(d)  # (recording, not timed)
+        pre[k] = setup.joint_quats(d)
         if limits is not None:
-            t2 = clock()
             limits.apply(d)
-            t1 += clock() - t2
-        seconds += t1 - t0
         post[k] = setup.joint_quats(d) if limits is not None else pre[k]
         qpos[k] = d.qpos
         if any(d.warning[w].number for w in _DIVERGED) or not np.all(np.isfinite(d.qpos)):
@@ -212,9 +208,33 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
             )
         if progress is not None and k % 500 == 499:
             progress()
+    seconds = _timed_replay(m, limits, forces)
     return Run(
         scenario, setup.name, seed, m.opt.timestep, pre, post, qpos, seconds, setup, setup_seconds
     )
+
+
+def _timed_replay(m: mujoco.MjModel, limits, forces: np.ndarray) -> float:
+    """Seconds of ``mj_step`` plus the correction over the run's own states: the run's
+    recorded forces replayed from its start (the run is deterministic) in a plain loop,
+    as a user's loop would step. Timing the run itself would count against each step
+    the scenario's Python drive and the recording between steps (clock calls, and the
+    caches they evict): 0.7-2 us a step on the arm. The limits' correction count is
+    left as the run made it."""
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    before = None if limits is None else limits.corrections
+    t0 = time.perf_counter()
+    try:
+        for f in forces:
+            d.qfrc_applied[:] = f
+            mujoco.mj_step(m, d)
+            if limits is not None:
+                limits.apply(d)
+    finally:
+        if limits is not None:
+            limits.corrections = before
+    return time.perf_counter() - t0
 
 
 def _warm_up(m: mujoco.MjModel, limits) -> float:
