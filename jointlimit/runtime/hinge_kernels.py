@@ -29,7 +29,7 @@ from numba.extending import register_jitable
 
 from ..geometry import frames, hinges
 from . import composite, kernels
-from .kernels import F_A, F_AXIS, F_P, HEADER, I_FREE, I_IDENT, I_KIND, KIND_CONE, NF, NI
+from .kernels import F_A, F_P, HEADER, I_IDENT, NF, NI
 
 __all__ = [
     "CF",
@@ -125,28 +125,10 @@ def _limit(q, ctx):
         mw, mx, my, mz = q
     else:
         mw, mx, my, mz = frames.to_map_floats(p, a, q)
-    if ipar[ib + I_KIND] == KIND_CONE:
-        changed, ow, ox, oy, oz = kernels._cone_project(
-            mw,
-            mx,
-            my,
-            mz,
-            fpar[fb + F_AXIS],
-            fpar[fb + F_AXIS + 1],
-            fpar[fb + F_AXIS + 2],
-            ipar[ib + I_FREE],
-            fpar[fb + kernels.F_HALF],
-            fpar[fb + kernels.F_COS],
-            fpar[fb + kernels.F_SIN],
-            fpar[fb + kernels.F_TOL],
-        )
-    elif ipar[ib + I_KIND] == kernels.KIND_ST:
-        changed, ow, ox, oy, oz = kernels._swingtwist_project(mw, mx, my, mz, fpar, fb)
-    else:
-        changed, ow, ox, oy, oz, hint = kernels._som_limit(
-            mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hints[j]
-        )
-        hints[j] = hint
+    changed, ow, ox, oy, oz, hint = kernels.limit_in_map(
+        mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hints[j]
+    )
+    hints[j] = hint
     if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
         return False, q
     o = (ow, ox, oy, oz)

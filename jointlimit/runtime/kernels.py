@@ -868,28 +868,10 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
             mw, mx, my, mz = w, x, y, z
         else:
             mw, mx, my, mz = frames.to_map_floats((p0, p1, p2, p3), (a0, a1, a2, a3), (w, x, y, z))
-        if ipar[ib + I_KIND] == KIND_CONE:
-            changed, ow, ox, oy, oz = _cone_project(
-                mw,
-                mx,
-                my,
-                mz,
-                fpar[fb + F_AXIS],
-                fpar[fb + F_AXIS + 1],
-                fpar[fb + F_AXIS + 2],
-                ipar[ib + I_FREE],
-                fpar[fb + F_HALF],
-                fpar[fb + F_COS],
-                fpar[fb + F_SIN],
-                fpar[fb + F_TOL],
-            )
-        elif ipar[ib + I_KIND] == KIND_ST:
-            changed, ow, ox, oy, oz = _swingtwist_project(mw, mx, my, mz, fpar, fb)
-        else:
-            changed, ow, ox, oy, oz, hint = _som_limit(
-                mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, state[r, sb + S_HINT]
-            )
-            state[r, sb + S_HINT] = hint
+        changed, ow, ox, oy, oz, hint = limit_in_map(
+            mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, state[r, sb + S_HINT]
+        )
+        state[r, sb + S_HINT] = hint
         if not changed or (ow == mw and ox == mx and oy == my and oz == mz):
             continue
         code = _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip)
@@ -898,6 +880,34 @@ def _correct(qpos, qvel, r, fpar, ipar, wts, nbs, state, scratch):
         state[r, sb + S_MOVED] = 1
         moved += 1
     return moved
+
+
+@numba.njit(cache=True)
+def limit_in_map(mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hint):
+    """Joint ``ib``/``fb``'s limiter on one unit quaternion of its map frame, whatever its
+    kind: ``(changed, w, x, y, z, hint)`` (the hint is a map's node hint, passed through
+    for the other kinds). The one dispatch that ball joints and composite joints share."""
+    kind = ipar[ib + I_KIND]
+    if kind == KIND_CONE:
+        changed, ow, ox, oy, oz = _cone_project(
+            mw,
+            mx,
+            my,
+            mz,
+            fpar[fb + F_AXIS],
+            fpar[fb + F_AXIS + 1],
+            fpar[fb + F_AXIS + 2],
+            ipar[ib + I_FREE],
+            fpar[fb + F_HALF],
+            fpar[fb + F_COS],
+            fpar[fb + F_SIN],
+            fpar[fb + F_TOL],
+        )
+        return changed, ow, ox, oy, oz, hint
+    if kind == KIND_ST:
+        changed, ow, ox, oy, oz = _swingtwist_project(mw, mx, my, mz, fpar, fb)
+        return changed, ow, ox, oy, oz, hint
+    return _som_limit(mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hint)
 
 
 @numba.njit(cache=True)
