@@ -61,9 +61,11 @@ neighbours' are tried first, then every piece (the same decision either way). ``
 rows, and writes nothing unless every simulation passed its checks.
 
 The kernels compile lazily on the first call and numba caches the machine code on disk
-(``cache=True``: in the package's ``__pycache__``, or numba's user-wide cache directory
-when that is not writable), so only the first process pays the ~10 s: later ones load
-the kernels in ~0.2 s.
+(``cache=True``: in ``__pycache__/numba-<key>`` beside this module, or under
+``NUMBA_CACHE_DIR`` / numba's user-wide cache directory when that is not writable), so
+only the first process pays the ~10 s: later ones load the kernels in ~0.2 s. The key
+(:mod:`jointlimit.runtime.jitcache`) hashes this module and every package module it
+imports, so an edit to a plain-float formula compiled here recompiles the kernels.
 """
 
 from __future__ import annotations
@@ -85,7 +87,10 @@ from ..som import boundary as som_boundary
 from ..som.limiter import SOM_MODES
 from ..som.output import EPS as _EPS
 from ..som.output import GEOMETRIC_VARIANTS, METHODS
+from . import jitcache
 from .status import ERR_NONFINITE_OUT, ERR_NONFINITE_Q, ERR_NONFINITE_W, ERR_ZERO_Q
+
+jitcache.install()  # before the first cache=True below: stamps keyed on every source
 
 __all__ = [
     "ERROR_CODES",
