@@ -315,6 +315,117 @@ def _nearest(nax, n, d, q, lo, hi, near, out):
     return best
 
 
+def _dot3(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _turn(axis, frm, to, near):
+    """The angle about unit ``axis`` turning ``frm``'s part across the axis onto
+    ``to``'s; ``near`` where ``frm`` lies along the axis (every angle does)."""
+    da, db = _dot3(axis, frm), _dot3(axis, to)
+    f = (frm[0] - da * axis[0], frm[1] - da * axis[1], frm[2] - da * axis[2])
+    g = (to[0] - db * axis[0], to[1] - db * axis[1], to[2] - db * axis[2])
+    c = _dot3(f, g)
+    s = _dot3(
+        axis, (f[1] * g[2] - f[2] * g[1], f[2] * g[0] - f[0] * g[2], f[0] * g[1] - f[1] * g[0])
+    )
+    if c * c + s * s < _TINY:
+        return near
+    return math.atan2(s, c)
+
+
+def _aim(a0, a1, w, u, lo0, hi0, lo1, hi1, near0, near1):
+    """``(found, t0, t1)``: angles within ``[lo, hi]`` with ``Rot(a0, t0) Rot(a1, t1) w
+    = u`` (unit vectors; Paden and Kahan's second subproblem), of the up to two
+    solutions the one nearest ``(near0, near1)``.
+
+    The turned vector ``z = Rot(a1, t1) w = Rot(a0, -t0) u`` keeps its component along
+    ``a1`` (``w``'s) and along ``a0`` (``u``'s): ``z = alpha a0 + beta a1 + gamma a0 x
+    a1`` with ``alpha, beta`` from those two and ``gamma`` (two signs) from ``|z| = 1``.
+    Not found: the axes are parallel, ``u`` is out of reach, or no solution is in range.
+    """
+    c = _dot3(a0, a1)
+    s2 = 1.0 - c * c
+    if s2 < 1e-12:
+        return False, math.nan, math.nan
+    pa, pb = _dot3(a0, u), _dot3(a1, w)
+    al, be = (pa - c * pb) / s2, (pb - c * pa) / s2
+    g2 = (1.0 - al * al - be * be - 2.0 * al * be * c) / s2
+    if g2 < -1e-12:
+        return False, math.nan, math.nan
+    gm = math.sqrt(max(g2, 0.0))
+    x = (
+        a0[1] * a1[2] - a0[2] * a1[1],
+        a0[2] * a1[0] - a0[0] * a1[2],
+        a0[0] * a1[1] - a0[1] * a1[0],
+    )
+    found, b0, b1, best = False, math.nan, math.nan, math.inf
+    for sign in (1.0, -1.0):
+        g = sign * gm
+        z = (
+            al * a0[0] + be * a1[0] + g * x[0],
+            al * a0[1] + be * a1[1] + g * x[1],
+            al * a0[2] + be * a1[2] + g * x[2],
+        )
+        t0 = _rep(_turn(a0, z, u, near0), lo0, hi0, near0)
+        t1 = _rep(_turn(a1, w, z, near1), lo1, hi1, near1)
+        if t0 == t0 and t1 == t1:
+            e0, e1 = _wrap(t0 - near0), _wrap(t1 - near1)
+            dist = e0 * e0 + e1 * e1
+            if dist < best:
+                found, b0, b1, best = True, t0, t1, dist
+    return found, b0, b1
+
+
+def _point(nax, n, d, limb, u, lo, hi, near, out):
+    """Angles (into ``out``) within ``[lo, hi]`` turning the last body's ``limb`` axis
+    onto the first frame's unit direction ``u`` exactly, nearest ``near``; False (``out``
+    untouched) where none was found.
+
+    Two hinges: :func:`_aim`. Three: one angle kept at ``near`` and the other two from
+    :func:`_aim` (a fixed middle hinge ``C`` turns the last axis into ``C n_2``), for
+    each of the three, the answer nearest ``near`` (the chain's redundant direction is
+    not searched further).
+    """
+    w = _rot(d, limb)
+    n0 = (nax[0, 0], nax[0, 1], nax[0, 2])
+    n1 = (nax[1, 0], nax[1, 1], nax[1, 2])
+    if n == 2:
+        found, t0, t1 = _aim(n0, n1, w, u, lo[0], hi[0], lo[1], hi[1], near[0], near[1])
+        if found:
+            out[0], out[1] = t0, t1
+        return found
+    n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
+    best, any_found = math.inf, False
+    for k in range(3):
+        tk = min(max(near[k], lo[k]), hi[k])
+        c, s = math.cos(0.5 * tk), math.sin(0.5 * tk)
+        if k == 0:  # Rot(n1) Rot(n2) w = Rot(n0, -t0) u
+            v = _rot((c, -s * n0[0], -s * n0[1], -s * n0[2]), u)
+            found, ta, tb = _aim(n1, n2, w, v, lo[1], hi[1], lo[2], hi[2], near[1], near[2])
+            t = (tk, ta, tb)
+        elif k == 1:  # Rot(n0) Rot(C n2) (C w) = u
+            h = (c, s * n1[0], s * n1[1], s * n1[2])
+            found, ta, tb = _aim(
+                n0, _rot(h, n2), _rot(h, w), u, lo[0], hi[0], lo[2], hi[2], near[0], near[2]
+            )
+            t = (ta, tk, tb)
+        else:  # Rot(n0) Rot(n1) (Rot(n2, t2) w) = u
+            v = _rot((c, s * n2[0], s * n2[1], s * n2[2]), w)
+            found, ta, tb = _aim(n0, n1, v, u, lo[0], hi[0], lo[1], hi[1], near[0], near[1])
+            t = (ta, tb, tk)
+        if not found:
+            continue
+        dist = 0.0
+        for j in range(3):
+            e = _wrap(t[j] - near[j])
+            dist += e * e
+        if dist < best:
+            best, any_found = dist, True
+            out[0], out[1], out[2] = t
+    return any_found
+
+
 def _rates(nax, n, d, t, out):
     """Angular velocity (child frame) per unit rate of each hinge at angles ``t``:
     ``out[:, k]`` (a 3 x n array)."""
@@ -457,6 +568,34 @@ class HingeChain:
         (the module docstring says how).
         """
         return self._solve(q, near, self.lower, self.upper)
+
+    def point(self, direction, limb, *, near=None) -> np.ndarray:
+        """Angles ``(..., n)`` within the ranges that turn ``limb`` (a unit 3-vector in the
+        last body's frame) onto ``direction (..., 3)`` (in the first frame) exactly, the
+        one nearest ``near`` (default zeros) of those found; rows where none is found
+        are NaN. For a limiter that leaves twist free this is the whole back-mapping
+        (closed forms, no iteration; see :func:`_point` for three hinges)."""
+        u = np.asarray(direction, dtype=np.float64)
+        la = np.asarray(limb, dtype=np.float64)
+        if u.ndim < 1 or u.shape[-1] != 3 or not np.all(np.isfinite(u)):
+            raise ValueError(f"direction must be finite with trailing axis 3; got {u.shape}")
+        if la.shape != (3,) or not np.all(np.isfinite(la)) or np.linalg.norm(la) < 1e-9:
+            raise ValueError(f"limb must be a finite non-zero 3-vector; got {la.tolist()}")
+        nu = np.linalg.norm(u, axis=-1, keepdims=True)
+        if np.any(nu < 1e-9):
+            raise ValueError("direction must be non-zero")
+        u, la = u / nu, la / np.linalg.norm(la)
+        lead = u.shape[:-1]
+        near = np.zeros(lead + (self.size,)) if near is None else self._angles(near, "near")
+        flat_u = u.reshape(-1, 3)
+        flat_near = np.broadcast_to(near, lead + (self.size,)).reshape(-1, self.size)
+        out = np.full((len(flat_u), self.size), np.nan)
+        lo, hi = np.ascontiguousarray(self.lower), np.ascontiguousarray(self.upper)
+        limb_t = tuple(float(v) for v in la)
+        for i in range(len(flat_u)):
+            row = np.array(flat_near[i])
+            _point(self._nax, self.size, self._d, limb_t, tuple(flat_u[i]), lo, hi, row, out[i])
+        return out.reshape(lead + (self.size,))
 
     def _solve(self, q, near, lo, hi) -> np.ndarray:
         q = quat.as_unit(q)

@@ -392,6 +392,9 @@ class JointLimits:
         self._clip_velocity = bool(value)
         if self._kernel_params is not None:
             self._kernel_params[1][1] = int(self._clip_velocity)
+        groups = getattr(self, "_groups_engine", None)  # composite joints' compiled engine
+        if groups is not None:
+            groups.set_clip(self._clip_velocity)
 
     @property
     def joint_names(self) -> list[str]:
@@ -428,15 +431,14 @@ class JointLimits:
             known = self._checked.get(data) if type(data) is mujoco.MjData else None
             checked = (data, *known) if known is not None else self._admit(data)
             self._arrays = checked
-        pending = self._composite.prepare(self, data) if self.composites else None
-        if self._kernel_params is not None:
+        if self.composites:  # ball joints and groups, checked before anything is written
+            moved = self._composite.apply(self, data, checked)
+        elif self._kernel_params is not None:
             moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
             if moved < 0:
                 self._raise_kernel_error(data, -moved)
         else:
             moved = self._apply_python(data)
-        if pending:
-            moved += self._composite.commit(pending, data)
         self.corrections += moved
         if forward and moved:
             mujoco.mj_forward(self.model, data)

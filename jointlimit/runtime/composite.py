@@ -331,6 +331,23 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
     if not moved:
         return 0, q
     row = np.empty(n)
+    if free and _finite4(out):
+        # step 0: only the limb's direction matters; where the hinges turn it onto the
+        # corrected direction within their ranges (closed form), that is the answer
+        # (three hinges first try the corrected orientation itself, as step 1 would)
+        for k in range(n):
+            row[k] = t0[k]
+        if n == 3 and hinges._nearest(nax, n, d, out, lo, hi, row, new) >= hinges._EXACT:
+            q = hinges._compose(nax, n, d, new)
+            moved, _ = limit(q, ctx)
+            if not moved:
+                return 1, q
+        u = quat.rotate_floats(out, limb)
+        if hinges._point(nax, n, d, limb, u, lo, hi, t0, new):
+            q = hinges._compose(nax, n, d, new)
+            moved, _ = limit(q, ctx)
+            if not moved:
+                return 1, q
     for k in range(n):
         new[k] = t0[k]
     for _ in range(ROUNDS):
@@ -548,7 +565,9 @@ def _engine(limits):
         if not all(kernels.supported(cj.limiter) for cj in limits.composites):
             return None  # a limiter the kernels do not implement: the Python path
 
-        eng = limits._groups_engine = CompiledGroups(limits.composites, limits.clip_velocity)
+        m = limits.model
+        eng = CompiledGroups(limits.composites, limits.clip_velocity, m.nq, m.nv)
+        limits._groups_engine = eng
     return eng
 
 
@@ -566,20 +585,33 @@ def _compiled_error(limits, eng, code: int, where: str) -> JointLimitError:
     return JointLimitError(f"joint {limits.composites[group].name!r} {what} ({at})")
 
 
-def prepare(limits, data):
-    """Every group's correction of one ``MjData``, checked; nothing written."""
-    eng = _engine(limits)
-    if eng is not None and not limits.joints:  # nothing else to write: one call
-        n = eng.apply_data(data, limits.clip_velocity)
+def apply(limits, data, checked) -> int:
+    """:meth:`JointLimits.apply`'s corrections of ball joints and groups (``checked``:
+    the admitted ``(data, qpos address, qvel address)``): every joint checked before
+    anything is written; the number of joints moved."""
+    eng = getattr(limits, "_groups_engine", None) or _engine(limits)
+    if eng is not None:  # one compiled call for the groups and the ball joints
+        ball = limits._descriptor_addr if limits.joints else 0
+        n = eng.apply_all_ptrs(ball, eng.descriptor_addr, checked[1], checked[2])
         if n < 0:
-            raise _compiled_error(limits, eng, -n, f"t={data.time:g}; nothing was written")
-        return int(n)
-    if eng is not None:
-        qpos, qvel = data.qpos.reshape(1, -1), data.qvel.reshape(1, -1)
-        code = eng.correct(qpos, qvel, limits.clip_velocity)
-        if code:
-            raise _compiled_error(limits, eng, code, f"t={data.time:g}; nothing was written")
-        return (eng, qpos, qvel)
+            if -n > eng.GROUP_ERROR:
+                where = f"t={data.time:g}; nothing was written"
+                raise _compiled_error(limits, eng, -n - eng.GROUP_ERROR, where)
+            limits._raise_kernel_error(data, -n)
+        return n
+    writes = prepare(limits, data)
+    if limits._kernel_params is not None:
+        moved = limits._kernels.apply_ptrs(limits._descriptor_addr, checked[1], checked[2])
+        if moved < 0:
+            limits._raise_kernel_error(data, -moved)
+    else:
+        moved = limits._apply_python(data)
+    return moved + commit(writes, data)
+
+
+def prepare(limits, data):
+    """Every group's correction of one ``MjData`` by the Python path, checked; nothing
+    written."""
     writes = []
     for cj in limits.composites:
         out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, data.time)
@@ -590,12 +622,6 @@ def prepare(limits, data):
 
 def commit(writes, data) -> int:
     """Write :func:`prepare`'s corrections; return how many groups moved."""
-    if isinstance(writes, int):  # written already (the compiled engine, no ball joints)
-        return writes
-    if isinstance(writes, tuple):  # the compiled engine's
-        eng, qpos, qvel = writes
-        eng.write(qpos, qvel)
-        return int(eng.moved.sum())
     for cj, angles, rates in writes:
         data.qpos[cj.qadr] = angles
         if rates is not None:

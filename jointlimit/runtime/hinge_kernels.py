@@ -29,13 +29,15 @@ from numba.extending import register_jitable
 
 from ..geometry import frames, hinges
 from . import composite, kernels
-from .kernels import F_A, F_P, HEADER, I_IDENT, NF, NI
+from .kernels import F_A, F_P, HEADER, I_IDENT, NF, NI, as_pointer
 
 __all__ = [
     "CF",
     "CI",
     "CompiledGroups",
-    "apply_rows",
+    "GROUP_ERROR",
+    "apply_all_ptrs",
+    "descriptor",
     "ERR_NONFINITE_ANGLES",
     "correct_groups",
     "new_hints",
@@ -60,6 +62,10 @@ for _fn in (
     hinges._distance2,
     hinges._nearest,
     hinges._rates,
+    hinges._dot3,
+    hinges._turn,
+    hinges._aim,
+    hinges._point,
     composite._finite4,
     composite.correct_angles,
     composite.clip_rates,
@@ -213,27 +219,121 @@ def write_groups(qpos, qvel, ci, moved, out_q, out_v):
                         qvel[s, ci[ib + C_VADR + k]] = out_v[s, g, k]
 
 
-@numba.njit(cache=False)  # calls correct_groups
-def apply_rows(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
-    """:func:`correct_groups`, then (all passed) :func:`write_groups`, in one call:
-    the number of groups moved, or minus the encoded error (nothing written)."""
+# ------------------------------------------------------- calls by address (descriptor)
+# As kernels.descriptor: the addresses and sizes of one JointLimits' group arrays, so
+# that a call passes four integers (numba checks the type of every array argument at
+# each call, ~0.1-0.2 us apiece: twelve of them cost more than the correction).
+(
+    G_CF, G_NCF, G_CI, G_NCI, G_FPAR, G_NF, G_IPAR, G_NI, G_WTS, G_NW, G_NBS,
+    G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV,
+) = range(18)  # fmt: skip
+GD = 18
+#: :func:`apply_all_ptrs` returns ``-(GROUP_ERROR + code)`` for a group's failure (a
+#: ball joint's failure is the ball kernel's own negative code, above it).
+GROUP_ERROR = 1 << 40
+
+
+def descriptor(params, hints, moved, out_q, out_v, nq: int, nv: int) -> np.ndarray:
+    """The descriptor of :func:`pack`'s ``params`` and one simulation's buffers (rows of
+    :class:`CompiledGroups`)."""
+    cf, ci, fpar, ipar, wts, nbs = params
+    for a in (cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
+        if not a.flags.c_contiguous:
+            raise ValueError("kernel arrays must be C-contiguous")
+    d = np.zeros(GD, dtype=np.int64)
+    d[[G_CF, G_NCF, G_CI, G_NCI]] = cf.ctypes.data, cf.size, ci.ctypes.data, ci.size
+    d[[G_FPAR, G_NF, G_IPAR, G_NI]] = fpar.ctypes.data, fpar.size, ipar.ctypes.data, ipar.size
+    d[[G_WTS, G_NW, G_NBS]] = wts.ctypes.data, len(wts), nbs.ctypes.data
+    d[[G_HINTS, G_MOVED, G_OUTQ, G_OUTV]] = (
+        hints.ctypes.data,
+        moved.ctypes.data,
+        out_q.ctypes.data,
+        out_v.ctypes.data,
+    )
+    d[[G_NG, G_NQ, G_NV]] = ci[0], nq, nv
+    return d
+
+
+@numba.njit(cache=False, inline="always")
+def groups_at(g):
+    """``(cf, ci, fpar, ipar, wts, nbs)`` of a group descriptor, over the same memory."""
+    cf = numba.carray(as_pointer(g[G_CF], numba.float64), g[G_NCF])
+    ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
+    fpar = numba.carray(as_pointer(g[G_FPAR], numba.float64), g[G_NF])
+    ipar = numba.carray(as_pointer(g[G_IPAR], numba.int64), g[G_NI])
+    wts = numba.carray(as_pointer(g[G_WTS], numba.float64), (g[G_NW], kernels.WROW))
+    nbs = numba.carray(as_pointer(g[G_NBS], numba.int64), (g[G_NW], kernels.NB_BALL + kernels.BALL))
+    return cf, ci, fpar, ipar, wts, nbs
+
+
+@numba.njit(cache=False, inline="always")
+def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
+    """Groups checked and corrected (nothing written), then the ball joints of the
+    kernels' descriptor ``ball`` (its address; 0: none) checked, corrected and written,
+    then the groups written: the number of joints moved, a ball joint's negative code,
+    or ``-(GROUP_ERROR + code)`` (nothing written either way)."""
+    cf, ci, fpar, ipar, wts, nbs = groups_at(g)
     code = correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v)
     if code:
-        return -code
+        return -(GROUP_ERROR + code)
+    n = 0
+    if ball != 0:
+        desc = numba.carray(as_pointer(ball, numba.int64), kernels.ND)
+        bf, bi, bw, bn = kernels.params_at(desc)
+        state = numba.carray(
+            as_pointer(desc[kernels.D_STATE], numba.int64), (1, desc[kernels.D_NS])
+        )
+        scratch = numba.carray(
+            as_pointer(desc[kernels.D_SCRATCH], numba.float64), (1, desc[kernels.D_NSC])
+        )
+        n = kernels.apply_kernel(qpos, qvel, bf, bi, bw, bn, state, scratch)
+        if n < 0:
+            return n
     write_groups(qpos, qvel, ci, moved, out_q, out_v)
-    return moved.sum()
+    for k in range(moved.shape[1]):
+        n += moved[0, k]
+    return n
+
+
+@numba.njit(cache=False)  # calls correct_groups
+def apply_all_ptrs(ball_addr, gdesc_addr, qpos_addr, qvel_addr):
+    """:func:`apply_all` on the arrays of the descriptors at these addresses and the
+    ``qpos``/``qvel`` at those (an ``MjData``'s)."""
+    g = numba.carray(as_pointer(gdesc_addr, numba.int64), GD)
+    ng = g[G_NG]
+    hints = numba.carray(as_pointer(g[G_HINTS], numba.int64), (1, ng))
+    moved = numba.carray(as_pointer(g[G_MOVED], numba.int64), (1, ng))
+    out_q = numba.carray(as_pointer(g[G_OUTQ], numba.float64), (1, ng, 3))
+    out_v = numba.carray(as_pointer(g[G_OUTV], numba.float64), (1, ng, 3))
+    qpos = numba.carray(as_pointer(qpos_addr, numba.float64), (1, g[G_NQ]))
+    qvel = numba.carray(as_pointer(qvel_addr, numba.float64), (1, g[G_NV]))
+    return apply_all(qpos, qvel, ball_addr, g, hints, moved, out_q, out_v)
 
 
 class CompiledGroups:
     """The compiled engine of one JointLimits' composite joints: parameters, per-row
     map-node hints and output buffers."""
 
-    def __init__(self, composites, clip_velocity: bool):
+    def __init__(self, composites, clip_velocity: bool, nq: int, nv: int):
         self.composites = list(composites)
         self.params = pack(self.composites, clip_velocity)
         self._rows = 0
-        self._data = None  # the last MjData of apply_data, and its (1, n) views
-        self._views = None
+        # one simulation's buffers, for apply_all_ptrs and the compiled callback
+        self.row = (
+            new_hints(self.params[1], 1),
+            np.zeros((1, len(self.composites)), dtype=np.int64),
+            np.zeros((1, len(self.composites), 3)),
+            np.zeros((1, len(self.composites), 3)),
+        )
+        self.descriptor = descriptor(self.params, *self.row, nq, nv)
+        self.descriptor_addr = int(self.descriptor.ctypes.data)
+
+    # the compiled entry and its error base, at hand for composite.apply
+    apply_all_ptrs = staticmethod(apply_all_ptrs)
+    GROUP_ERROR = GROUP_ERROR
+
+    def set_clip(self, clip: bool) -> None:
+        self.params[1][1] = int(clip)
 
     def _buffers(self, nsim: int):
         if self._rows != nsim:
@@ -247,18 +347,13 @@ class CompiledGroups:
 
     def correct(self, qpos2, qvel2, clip: bool) -> int:
         """:func:`correct_groups` on ``(nsim, nq)`` / ``(nsim, nv)`` rows; the error code."""
-        self.params[1][1] = int(clip)
-        return correct_groups(qpos2, qvel2, *self.params, *self._buffers(len(qpos2)))
-
-    def apply_data(self, data, clip: bool) -> int:
-        """:func:`apply_rows` on one ``MjData`` (its arrays never move: their 2-D views
-        are kept): the number of groups moved, or minus the encoded error."""
-        if data is not self._data:
-            self._data = data
-            self._views = (data.qpos.reshape(1, -1), data.qvel.reshape(1, -1))
-        qpos2, qvel2 = self._views
-        self.params[1][1] = int(clip)
-        return apply_rows(qpos2, qvel2, *self.params, *self._buffers(1))
+        ci = self.params[1]
+        keep = ci[1]  # the limits' own setting, which apply_all_ptrs reads
+        ci[1] = int(clip)
+        try:
+            return correct_groups(qpos2, qvel2, *self.params, *self._buffers(len(qpos2)))
+        finally:
+            ci[1] = keep
 
     def write(self, qpos2, qvel2) -> None:
         write_groups(qpos2, qvel2, self.params[1], self.moved, self.out_q, self.out_v)
