@@ -1,10 +1,11 @@
-"""Joint limits inside MJX (MuJoCo in JAX): the cone and the maps as pure JAX functions.
+"""Joint limits inside MJX (MuJoCo in JAX): the cone, the swing-twist limit and the maps
+as pure JAX functions.
 
 Batched simulators on accelerators (MJX, and MuJoCo Warp through it) carry MuJoCo's one
 total-angle ball limit; this subpackage gives them the library's limiters instead:
 
 * :func:`limit_params` reads a :class:`jointlimit.JointLimits` into a pytree of arrays
-  (map weights, thresholds, joint frames) with the addresses as static data;
+  (map weights, thresholds, swing-twist ranges, joint frames) with the addresses as static data;
 * :func:`limit` ``(params, qpos, qvel) -> (qpos, qvel, info)`` corrects like the numba
   engine's ``apply_batch`` (same formulas, tested equal), ``jit``- and ``vmap``-safe;
 * :func:`limited_step` composes ``mjx.step`` with the limit for batched ``mjx.Data``

@@ -1,4 +1,5 @@
-"""The cone and the maps as pure JAX functions of a simulation's ``qpos`` and ``qvel``.
+"""The cone, the swing-twist limit and the maps as pure JAX functions of a simulation's
+``qpos`` and ``qvel``.
 
 :func:`limit_params` reads a :class:`jointlimit.JointLimits` once (its joints' frames,
 the limiters' ``engine_params()``, the joints' addresses) into a :class:`LimitParams`
@@ -10,6 +11,13 @@ does with the numba engine, in static shapes, by the library's own formulas:
   arithmetic, so it runs on arrays of components), flipped into the input's hemisphere;
 * the cone's :func:`~jointlimit.geometry.cone.cone_nearest` (``xp=jax.numpy``; twist
   ``"zero"`` and ``"free"``) with the tolerance of ``cone_project_floats``;
+* the swing-twist limit's exact nearest point (:mod:`jointlimit.geometry.swingtwist`):
+  a twist end with the swing inside the ellipse in closed form, or a rim point by the
+  same grid of ``RIM_GRID`` rim samples, the same ranking of its local maxima and the same
+  ``GOLDEN_STEPS`` golden-section steps (a ``lax.fori_loop``) as ``nearest_floats``, the
+  twist in closed form; the geometry module's formulas on numbers (``rim_pq``,
+  ``twist_best``, ``interior_candidate``, ``compose_local``, ``inside_local``) run here
+  unchanged, with ``jax.numpy`` in place of NumPy (:func:`_on_jax`);
 * a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free
   (:func:`~jointlimit.geometry.quaternion.swing_twist`), for every output method (the
   answer is :func:`jointlimit.som.output._combine`); the bisection is a fixed-step
@@ -20,6 +28,14 @@ does with the numba engine, in static shapes, by the library's own formulas:
 Not run: a map judged by a learned boundary (:mod:`jointlimit.som.boundary`);
 :func:`limit_params` refuses it with a clear error (``SOMLimiter(..., boundary=False)``
 judges the same map by its threshold), and limiters of other kinds.
+
+Swing-twist precision: the golden section locates a maximum of a smooth function from
+its values, so its last steps compare values that differ by less than their rounding,
+in any engine. XLA on CPU fuses a multiply and an add into one rounding (FMA) where the
+numba engine rounds twice, so in float64 the two engines take the same steps until
+those last ones and their rim points agree to about 1e-9 (not bit for bit; measured in
+``tests/test_mjx.py``); in float32 a maximum located from values is only good to about
+the square root of float32's epsilon (~2e-4 in the rim parameter).
 
 Valid joints come back bit for bit. There is no exception inside a jitted function: a
 world whose governed joint holds a non-finite or zero quaternion, or whose correction is
@@ -50,6 +66,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 
 import jax
 import jax.numpy as jnp
@@ -58,6 +75,7 @@ import numpy as np
 from ..errors import Error
 from ..geometry import frames
 from ..geometry import quaternion as quat
+from ..geometry import swingtwist as st_geometry
 from ..geometry.cone import SwingCone, cone_nearest
 from ..som.limiter import _BISECT_STEPS, SOM_MODES, SOMLimiter
 from ..som.output import GEOMETRIC_VARIANTS, METHODS, OutputSpec, _combine, grid_neighbours
@@ -91,9 +109,12 @@ class JointParams:
     limiter's limb axis), ``half`` (cone half-angle, radians), ``tol`` (cone tolerance,
     degrees), ``thr2`` (map threshold squared), ``weights`` ``(K, 4)``, ``neighbours``
     ``(K, 8)`` grid neighbours (``-1`` past the edge), ``ball`` ``(K, C)`` each node's
-    ``C`` nearest nodes, ``radius`` ``(K,)`` the distance of the nearest node left out.
-    Static: ``name``, ``qadr``, ``vadr``, ``kind`` (``"cone"``/``"map"``), ``twist``,
-    ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``.
+    ``C`` nearest nodes, ``radius`` ``(K,)`` the distance of the nearest node left out,
+    ``basis`` ``(3, 3)`` the swing-twist rows ``e1, e2, axis``, ``st`` ``(8,)`` its
+    half-angles ``a, b``, twist range ``lo, hi`` (radians) and ``cos, sin`` of ``lo / 2``
+    and ``hi / 2`` (computed once in float64, as the numba engine has them).
+    Static: ``name``, ``qadr``, ``vadr``, ``kind`` (``"cone"``/``"swingtwist"``/``"map"``),
+    ``twist``, ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``.
     """
 
     p: jax.Array
@@ -108,6 +129,8 @@ class JointParams:
     neighbours: jax.Array
     ball: jax.Array
     radius: jax.Array
+    basis: jax.Array
+    st: jax.Array
     name: str = ""
     qadr: int = 0
     vadr: int = 0
@@ -132,6 +155,8 @@ _JOINT_DATA = (
     "neighbours",
     "ball",
     "radius",
+    "basis",
+    "st",
 )
 _JOINT_META = ("name", "qadr", "vadr", "kind", "twist", "mode", "spec", "holds_twist", "steps")
 jax.tree_util.register_dataclass(JointParams, data_fields=_JOINT_DATA, meta_fields=_JOINT_META)
@@ -171,6 +196,20 @@ def _engine_parts(lim) -> dict:
             "half": float(c.half_angle),
             "tol": float(c.tol_deg),
             "twist": "free" if c.free_twist else "zero",
+        }
+    if kind == "swingtwist" and ep is not None:
+        c = ep()
+        lo, hi = float(c.twist_lo), float(c.twist_hi)
+        st = (float(c.swing_a), float(c.swing_b), lo, hi)
+        # the ends' half-angle cosines and sines as nearest_floats computes them
+        ends = (math.cos(0.5 * lo), math.sin(0.5 * lo), math.cos(0.5 * hi), math.sin(0.5 * hi))
+        return {
+            "kind": "swingtwist",
+            "axis": np.asarray(c.axis, dtype=np.float64),
+            "basis": np.asarray(c.basis, dtype=np.float64),
+            "st": np.asarray(st + ends, dtype=np.float64),
+            "tol": float(c.tol_deg),
+            "twist": "free",
         }
     if kind == "som" and ep is not None:
         s = ep()
@@ -227,8 +266,9 @@ def _engine_parts(lim) -> dict:
             "steps": _BISECT_STEPS,
         }
     raise MJXLimitError(
-        "the JAX limiter runs cone and map limiters (SwingCone, SOMLimiter: kind 'cone' "
-        f"or 'som'); got {type(lim).__name__} with kind {kind!r}"
+        "the JAX limiter runs cone, swing-twist and map limiters (SwingCone, "
+        "SwingTwistLimit, SOMLimiter: kind 'cone', 'swingtwist' or 'som'); got "
+        f"{type(lim).__name__} with kind {kind!r}"
     )
 
 
@@ -277,7 +317,8 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
     ``jax_enable_x64``); :func:`limit` computes in the dtype of ``qpos``.
 
     Raises:
-        MJXLimitError: a limiter other than SwingCone/SOMLimiter, a bad ``candidates``.
+        MJXLimitError: a limiter other than SwingCone/SwingTwistLimit/SOMLimiter, a bad
+            ``candidates``.
     """
     joints = getattr(limits, "joints", None)
     model = getattr(limits, "model", None)
@@ -318,6 +359,8 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
                 neighbours=jnp.asarray(nb, dtype=jnp.int32),
                 ball=jnp.asarray(ball, dtype=jnp.int32),
                 radius=f(radius),
+                basis=f(parts.get("basis", np.zeros((3, 3)))),
+                st=f(parts.get("st", np.zeros(8))),
                 name=jl.joint,
                 qadr=int(model.jnt_qposadr[jid]),
                 vadr=int(model.jnt_dofadr[jid]),
@@ -425,6 +468,180 @@ def _cone(q, jp: JointParams):
     rw, rx, ry, rz = _mul(_conj(q), o)
     viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
     moved = ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
+    return moved, o, jnp.ones_like(moved)
+
+
+# --------------------------------------------------------------- the swing-twist limit
+def _on_jax(fn):
+    """``fn`` (a formula of :mod:`jointlimit.geometry.swingtwist` on numbers) with
+    ``jax.numpy`` in place of NumPy: the same code object, so the same operations in the
+    same order, over JAX arrays. (Those formulas are plain arithmetic and NumPy ufuncs on
+    numbers, so that numba compiles them for one quaternion and NumPy runs them on
+    arrays; JAX traces them the same way.)"""
+    env = dict(fn.__globals__)
+    env["np"] = jnp
+    out = types.FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, fn.__closure__)
+    out.__doc__ = fn.__doc__
+    return out
+
+
+_rim_pq = _on_jax(st_geometry.rim_pq)
+_twist_best = _on_jax(st_geometry.twist_best)
+_interior = _on_jax(st_geometry.interior_candidate)
+_compose_local = _on_jax(st_geometry.compose_local)
+_inside_local = _on_jax(st_geometry.inside_local)
+
+
+def _st_nearest(w, x, y, z, jp: JointParams):
+    """swingtwist.nearest_floats on limb-frame components ``(M,)``, in static shapes:
+    both twist-end candidates, the rim grid for both signs of ``q``, its best
+    ``RIM_REFINE`` local maxima ranked as ``nearest_floats`` ranks them (value, then the
+    sign, then the grid index, all descending), each refined by the same golden-section
+    steps; candidates taken in the same order with the same strict comparison."""
+    a, b = jp.st[0], jp.st[1]
+    clo, slo, chi, shi = jp.st[4], jp.st[5], jp.st[6], jp.st[7]
+    dt = w.dtype
+    best = jnp.full(w.shape, -2.0, dt)
+    one, zero = jnp.ones_like(w), jnp.zeros_like(w)
+    out = (one, zero, zero, zero)
+    # (i) twist at an end, swing inside the cone
+    for c, s in ((clo, slo), (chi, shi)):
+        v, sw, sx, sy = _interior(w, x, y, z, c, s, a, b)
+        cand = (sw * c, sx * c + sy * s, sy * c - sx * s, sw * s)
+        take = v > best
+        best = jnp.where(take, v, best)
+        out = _where(take, cand, out)
+    # (ii) the rim: grid values for both signs, local maxima, the best ones refined
+    n = st_geometry.RIM_GRID
+    step = 2.0 * math.pi / n
+    tg = jnp.arange(n, dtype=dt) * step
+    col = (w[:, None], x[:, None], y[:, None], z[:, None])
+    p, q, _, _, _, _ = _rim_pq(tg[None, :], a, b, *col)
+    vals = jnp.concatenate(
+        [_twist_best(p, q, clo, slo, chi, shi)[0], _twist_best(-p, -q, clo, slo, chi, shi)[0]],
+        axis=-1,
+    )  # (M, 2n): sign si, grid index k at si * n + k
+    rows = vals.reshape(-1, 2, n)
+    peak = (rows >= jnp.roll(rows, 1, axis=-1)) & (rows >= jnp.roll(rows, -1, axis=-1))
+    ranked = jnp.where(peak.reshape(vals.shape), vals, -jnp.inf)
+    # top_k puts the lower index first among equals; reversed, that is the higher (si, k)
+    r = st_geometry.RIM_REFINE
+    top_v, top_j = jax.lax.top_k(ranked[:, ::-1], r)
+    idx = 2 * n - 1 - top_j  # (M, r)
+    real = jnp.isfinite(top_v)
+    sg = 1.0 - 2.0 * (idx // n).astype(dt)
+    k = idx % n
+    lo_t = (k - 1).astype(dt) * step
+    hi_t = (k + 1).astype(dt) * step
+    col = (w[:, None], x[:, None], y[:, None], z[:, None])
+
+    def f(t):
+        p, q, _, _, _, _ = _rim_pq(t, a, b, *col)
+        return _twist_best(sg * p, sg * q, clo, slo, chi, shi)[0]
+
+    gold = st_geometry._GOLD
+    t1 = hi_t - gold * (hi_t - lo_t)
+    t2 = lo_t + gold * (hi_t - lo_t)
+
+    def body(_, s):
+        lo_t, hi_t, t1, t2, f1, f2 = s
+        left = f1 >= f2
+        hi_t = jnp.where(left, t2, hi_t)
+        lo_t = jnp.where(left, lo_t, t1)
+        t_new = jnp.where(left, hi_t - gold * (hi_t - lo_t), lo_t + gold * (hi_t - lo_t))
+        f_new = f(t_new)
+        return (
+            lo_t,
+            hi_t,
+            jnp.where(left, t_new, t2),
+            jnp.where(left, t1, t_new),
+            jnp.where(left, f_new, f2),
+            jnp.where(left, f1, f_new),
+        )
+
+    s0 = (lo_t, hi_t, t1, t2, f(t1), f(t2))
+    _, _, t1, t2, f1, f2 = jax.lax.fori_loop(0, st_geometry.GOLDEN_STEPS, body, s0)
+    t = jnp.where(f1 >= f2, t1, t2)
+    if jnp.finfo(dt).eps > 1e-10:
+        t = _refine_rim(t, sg, a, b, col, (clo, slo, chi, shi))
+    p, q, ch, sh, cg, sgm = _rim_pq(t, a, b, *col)
+    v, fi = _twist_best(sg * p, sg * q, clo, slo, chi, shi)
+    u = jnp.arctan2(sg * q, sg * p)
+    low_end = sg * (p * clo + q * slo) >= sg * (p * chi + q * shi)
+    cu = jnp.where(fi > 0.5, jnp.cos(u), jnp.where(low_end, clo, chi))
+    su = jnp.where(fi > 0.5, jnp.sin(u), jnp.where(low_end, slo, shi))
+    cands = _compose_local(ch, sh, cg, sgm, cu, su)
+    for j in range(r):
+        take = real[:, j] & (v[:, j] > best)
+        best = jnp.where(take, v[:, j], best)
+        out = _where(take, tuple(c[:, j] for c in cands), out)
+    return out
+
+
+#: Half-width (radians of the rim parameter) searched by the float32 refinement, and
+#: its halvings: float32's golden section lands within ~2e-4 of the maximum.
+_REFINE_HALF = 2e-3
+_REFINE_STEPS = 24
+
+
+def _refine_rim(t, sg, a, b, col, ends):
+    """The rim maximum near ``t`` (float32 only) by bisection on the sign of the
+    derivative of ``twist_best`` along the rim: values locate a maximum only to about
+    ``sqrt(eps)`` (~2e-4 in float32), a derivative's sign to about ``eps``. Where the
+    derivative does not change sign across ``t +- _REFINE_HALF``, ``t`` is kept."""
+    clo, slo, chi, shi = ends
+    w, x, y, z = col
+
+    def slope(t):
+        s1, s2 = a * jnp.cos(t), b * jnp.sin(t)
+        d1, d2 = -a * jnp.sin(t), b * jnp.cos(t)
+        th = jnp.sqrt(s1 * s1 + s2 * s2)
+        dth = (s1 * d1 + s2 * d2) / th
+        cg, sg_ = s1 / th, s2 / th
+        dcg, dsg = (d1 - cg * dth) / th, (d2 - sg_ * dth) / th
+        ch, sh = jnp.cos(0.5 * th), jnp.sin(0.5 * th)
+        dch, dsh = -0.5 * sh * dth, 0.5 * ch * dth
+        p = sg * (ch * w + sh * (cg * x + sg_ * y))
+        q = sg * (ch * z + sh * (sg_ * x - cg * y))
+        dp = sg * (dch * w + dsh * (cg * x + sg_ * y) + sh * (dcg * x + dsg * y))
+        dq = sg * (dch * z + dsh * (sg_ * x - cg * y) + sh * (dsg * x - dcg * y))
+        _, fi = _twist_best(p, q, clo, slo, chi, shi)
+        elo, ehi = p * clo + q * slo, p * chi + q * shi
+        d_end = jnp.where(elo >= ehi, dp * clo + dq * slo, dp * chi + dq * shi)
+        return jnp.where(fi > 0.5, p * dp + q * dq, d_end)  # the sign of dF/dt
+
+    lo, hi = t - _REFINE_HALF, t + _REFINE_HALF
+    ok = (slope(lo) > 0.0) & (slope(hi) < 0.0)
+
+    def body(_, lohi):
+        lo, hi = lohi
+        mid = 0.5 * (lo + hi)
+        up = slope(mid) > 0.0
+        return jnp.where(up, mid, lo), jnp.where(up, hi, mid)
+
+    lo, hi = jax.lax.fori_loop(0, _REFINE_STEPS, body, (lo, hi))
+    return jnp.where(ok, 0.5 * (lo + hi), t)
+
+
+def _swingtwist(q, jp: JointParams):
+    """swingtwist.project_floats: ``(moved, out, exact)``."""
+    e1, e2, ax = jp.basis[0], jp.basis[1], jp.basis[2]
+    w = q[0]
+    x = q[1] * e1[0] + q[2] * e1[1] + q[3] * e1[2]
+    y = q[1] * e2[0] + q[2] * e2[1] + q[3] * e2[2]
+    z = q[1] * ax[0] + q[2] * ax[1] + q[3] * ax[2]
+    a, b, lo, hi = jp.st[0], jp.st[1], jp.st[2], jp.st[3]
+    inside = _inside_local(w, x, y, z, a, b, lo, hi) > 0.5
+    pw, px, py, pz = _st_nearest(w, x, y, z, jp)
+    ow = pw
+    ox = px * e1[0] + py * e2[0] + pz * ax[0]
+    oy = px * e1[1] + py * e2[1] + pz * ax[1]
+    oz = px * e1[2] + py * e2[2] + pz * ax[2]
+    o = (ow, ox, oy, oz)
+    o = _where(_dot(o, q) < 0.0, _neg(o), o)
+    rw, rx, ry, rz = _mul(_conj(q), o)
+    viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
+    moved = ~inside & ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
     return moved, o, jnp.ones_like(moved)
 
 
@@ -596,6 +813,8 @@ def limit(params: LimitParams, qpos, qvel):
         qm = frames.to_map_floats(p, a, q)  # plain arithmetic: it runs on columns
         if jp.kind == "cone":
             moved, o, sure = _cone(qm, _cast(jp, dt))
+        elif jp.kind == "swingtwist":
+            moved, o, sure = _swingtwist(qm, _cast(jp, dt))
         else:
             moved, o, sure = _map(qm, _cast(jp, dt), params.exact)
         same = (o[0] == qm[0]) & (o[1] == qm[1]) & (o[2] == qm[2]) & (o[3] == qm[3])

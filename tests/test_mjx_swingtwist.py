@@ -1,0 +1,307 @@
+"""jointlimit.mjx: the swing-twist limit against the numba engine; per-world limits and
+``forward=True`` in the limited MJX step.
+
+The reference is ``JointLimits(..., engine="numba").apply_batch`` on the same states.
+Three swing-twist joints (an ellipse with an asymmetric twist range in a turned frame,
+a narrow ellipse with a zero-width twist range and its own swing axes, and a circle with
+the whole twist range, which is ``SwingCone(twist="free")``) share one compilation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import importlib.util
+import io
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("mujoco.mjx") is None, reason="mujoco-mjx is not installed"
+)
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+from jointlimit.geometry import quaternion as quat  # noqa: E402
+from jointlimit.geometry.cone import SwingCone  # noqa: E402
+from jointlimit.geometry.swingtwist import SwingTwistLimit  # noqa: E402
+from jointlimit.runtime.attach import JointLimits  # noqa: E402
+from jointlimit.som.maps import models_dir  # noqa: E402
+
+LIMITS = {
+    "b0": SwingTwistLimit((40.0, 25.0), (-30.0, 50.0)),
+    "b1": SwingTwistLimit((15.0, 60.0), (0.0, 0.0), axis=(1.0, 1.0, 0.0), swing_axis=(0, 0, 1)),
+    "b2": SwingTwistLimit((35.0, 35.0), (-180.0, 180.0), axis=(0.0, -1.0, 0.0)),
+}
+
+
+def _chain_xml(n: int) -> str:
+    """A slide joint (so that the balls' addresses are not 0), then ``n`` ball joints."""
+    body = ""
+    for i in reversed(range(n)):
+        body = (
+            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
+            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
+        )
+    return (
+        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
+        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
+    )
+
+
+@pytest.fixture(scope="module")
+def chain():
+    model = mujoco.MjModel.from_xml_string(_chain_xml(len(LIMITS)))
+    rng = np.random.default_rng(11)
+    neutral = {"b0": quat.normalize(rng.normal(size=4) + [2, 0, 0, 0]), "b2": quat.identity()}
+    limb = {"b0": LIMITS["b0"].axis, "b1": LIMITS["b1"].axis, "b2": LIMITS["b2"].axis}
+    limits = JointLimits(model, LIMITS, limb_axis=limb, neutral=neutral, engine="numba")
+    return model, limits
+
+
+def _states(limits, n: int, seed: int):
+    """Per joint: a quarter inside (swings and twists at 80% of the ranges), a quarter
+    beyond (half of it only by the twist), half uniformly random orientations; both
+    hemispheres."""
+    rng = np.random.default_rng(seed)
+    m = limits.model
+    qpos = rng.normal(size=(n, m.nq))
+    qvel = rng.normal(size=(n, m.nv))
+    for i, jl in enumerate(limits.joints):
+        lim = jl.limiter
+        a, b = np.deg2rad(lim.swing_deg)
+        lo, hi = np.deg2rad(lim.twist_deg)
+        k = n // 4
+        g = rng.uniform(0, 2 * np.pi, 2 * k)
+        h = k // 2  # of those beyond: half only by their twist
+        r = np.concatenate([rng.uniform(0, 0.8, k + h), rng.uniform(1.0, 1.0 + 0.5 / a, k - h)])
+        ph = rng.uniform(lo, hi, 2 * k) * np.where(np.arange(2 * k) < k, 0.8, 1.0)
+        ph[k:] += rng.choice([-1.0, 1.0], k) * rng.uniform(0.05, 0.5, k)
+        from jointlimit.geometry.swingtwist import from_swing_twist_angles
+
+        inner = from_swing_twist_angles(
+            r * a * np.cos(g), r * b * np.sin(g), ph, lim.axis, lim.swing_axis
+        )
+        other = quat.normalize(rng.normal(size=(n - 2 * k, 4)))
+        q = np.concatenate([jl.from_map(inner), other])
+        q *= rng.choice([-1.0, 1.0], size=(n, 1))
+        qpos[:, 1 + 4 * i : 5 + 4 * i] = q
+    return qpos, qvel
+
+
+def _numba(limits, qpos, qvel):
+    qn, vn = qpos.copy(), qvel.copy()
+    moved = limits.apply_batch(qn, vn)
+    return qn, vn, moved
+
+
+@pytest.fixture
+def x64():
+    before = jax.config.jax_enable_x64
+    jax.config.update("jax_enable_x64", True)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_x64", before)
+
+
+def _rim_free(limits, qn, moved):
+    """Where the engine's answer has its swing strictly inside the ellipse (a twist
+    end: the closed form, no search)."""
+    out = np.zeros_like(moved)
+    for i, jl in enumerate(limits.joints):
+        lim = jl.limiter
+        s1, s2, _ = lim.angles(jl.to_map(qn[:, 1 + 4 * i : 5 + 4 * i]))
+        e = (s1 / lim.swing_deg[0]) ** 2 + (s2 / lim.swing_deg[1]) ** 2
+        out[:, i] = moved[:, i] & (e < 1.0 - 1e-6)
+    return out
+
+
+def test_swingtwist_float64_equals_numba_engine(chain, x64):
+    from jointlimit.mjx import limit, limit_params
+
+    _, limits = chain
+    qpos, qvel = _states(limits, 400, seed=1)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    qj, vj = np.asarray(qj), np.asarray(vj)
+    assert qj.dtype == np.float64
+    np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+    assert moved.any(axis=0).all() and (~moved).any(axis=0).all()
+    assert not np.asarray(info["failed"]).any()
+    # valid joints and everything else bit for bit
+    np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
+    for i in range(len(LIMITS)):
+        keep = ~moved[:, i]
+        np.testing.assert_array_equal(
+            qj[keep, 1 + 4 * i : 5 + 4 * i], qpos[keep, 1 + 4 * i : 5 + 4 * i]
+        )
+        np.testing.assert_array_equal(
+            vj[keep, 1 + 3 * i : 4 + 3 * i], qvel[keep, 1 + 3 * i : 4 + 3 * i]
+        )
+    # a twist end with the swing inside: closed form, equal to rounding
+    ends = _rim_free(limits, qn, moved)
+    assert ends.sum() > 20
+    for i in range(len(LIMITS)):
+        sel = ends[:, i]
+        np.testing.assert_allclose(
+            qj[sel, 1 + 4 * i : 5 + 4 * i], qn[sel, 1 + 4 * i : 5 + 4 * i], atol=1e-12
+        )
+    # a rim point: the golden section's last steps compare values below their rounding,
+    # and XLA fuses multiply-adds that numba rounds twice, so the two engines' rim points
+    # agree to ~1e-8 (measured 3.5e-8 at most), and are equally near the input
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=2e-7)
+    np.testing.assert_allclose(vj, vn, rtol=0, atol=2e-6)
+    for i, jl in enumerate(limits.joints):
+        qa = 1 + 4 * i
+        q0 = quat.normalize(qpos[:, qa : qa + 4])
+        dj = quat.geodesic_angle(q0, qj[:, qa : qa + 4])
+        dn = quat.geodesic_angle(q0, qn[:, qa : qa + 4])
+        np.testing.assert_allclose(dj, dn, rtol=0, atol=1e-12)
+        assert jl.limiter.is_valid(jl.to_map(quat.normalize(qj[:, qa : qa + 4]))).all()
+        # the corrections' size as info reports it
+        ang = np.asarray(info["correction_deg"])[:, i]
+        np.testing.assert_allclose(ang, np.where(moved[:, i], np.rad2deg(dn), 0.0), atol=1e-8)
+
+
+def test_swingtwist_float32_equals_numba_engine(chain):
+    from jointlimit.mjx import limit, limit_params
+
+    _, limits = chain
+    qpos, qvel = _states(limits, 400, seed=2)
+    qpos = qpos.astype(np.float32).astype(np.float64)
+    qvel = qvel.astype(np.float32).astype(np.float64)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
+    assert qj.dtype == jnp.float32
+    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    jmoved = np.asarray(info["moved"])
+    assert not (jmoved & ~moved).any()
+    ang = np.stack(
+        [
+            np.rad2deg(
+                quat.geodesic_angle(qpos[:, 1 + 4 * i : 5 + 4 * i], qn[:, 1 + 4 * i : 5 + 4 * i])
+            )
+            for i in range(len(LIMITS))
+        ],
+        axis=-1,
+    )
+    assert jmoved[ang > 1e-3].all()
+    # float32's golden section alone is good to ~2e-4 on the rim: the refinement by the
+    # derivative's sign brings the rim points to float32 rounding
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-5)
+    for i in range(len(LIMITS)):
+        keep = ~jmoved[:, i]
+        np.testing.assert_array_equal(
+            qj[keep, 1 + 4 * i : 5 + 4 * i], qpos[keep, 1 + 4 * i : 5 + 4 * i]
+        )
+        np.testing.assert_array_equal(
+            vj[keep, 1 + 3 * i : 4 + 3 * i], qvel[keep, 1 + 3 * i : 4 + 3 * i]
+        )
+    np.testing.assert_allclose(vj[:, 0], vn[:, 0])  # the slide: not governed
+    assert (jmoved == moved).mean() > 0.99
+
+
+def test_circular_swingtwist_is_the_free_cone(x64):
+    """A circle with the whole twist range is SwingCone(twist="free"): the JAX
+    swing-twist path (a rim search) and the JAX cone (closed form) agree."""
+    from jointlimit.mjx import limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    st = JointLimits(model, SwingTwistLimit((35.0, 35.0)), engine="numba")
+    cone = JointLimits(model, SwingCone(35.0, twist="free"), engine="numba")
+    rng = np.random.default_rng(3)
+    qpos = np.tile(model.qpos0, (200, 1))
+    qpos[:, :4] = quat.normalize(rng.normal(size=(200, 4)))
+    qvel = rng.normal(size=(200, model.nv))
+    qs, vs, i_s = jax.jit(limit)(limit_params(st), qpos, qvel)
+    qc, vc, i_c = jax.jit(limit)(limit_params(cone), qpos, qvel)
+    np.testing.assert_array_equal(np.asarray(i_s["moved"]), np.asarray(i_c["moved"]))
+    assert np.asarray(i_s["moved"]).mean() > 0.5
+    np.testing.assert_allclose(np.asarray(qs), np.asarray(qc), atol=1e-7)
+    np.testing.assert_allclose(np.asarray(vs), np.asarray(vc), atol=1e-6)
+
+
+def test_per_world_swingtwist_limits(x64):
+    """stack_params over swing-twist limits of different ranges, vmapped: each world
+    equals the numba engine with its own limit."""
+    from jointlimit.mjx import limit, limit_params, stack_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    lims = [
+        SwingTwistLimit((20.0, 40.0), (-10.0, 10.0)),
+        SwingTwistLimit((45.0, 30.0), (-90.0, 30.0)),
+        SwingTwistLimit((60.0, 60.0), (-180.0, 180.0)),
+    ]
+    limits = [JointLimits(model, lim, engine="numba") for lim in lims]
+    rng = np.random.default_rng(4)
+    qpos = np.tile(model.qpos0, (3, 5, 1))
+    qpos[:, :, :4] = quat.normalize(rng.normal(size=(3, 5, 4)))
+    qvel = rng.normal(size=(3, 5, model.nv))
+    stacked = stack_params([limit_params(lim) for lim in limits])
+    qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
+    for w, lim in enumerate(limits):
+        qn, vn, moved = _numba(lim, qpos[w], qvel[w])
+        np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)
+        np.testing.assert_allclose(np.asarray(qj)[w], qn, atol=2e-7)
+        np.testing.assert_allclose(np.asarray(vj)[w], vn, atol=2e-6)
+    # the same states under another world's limit come out differently
+    assert not np.allclose(np.asarray(qj)[0], np.asarray(qj)[1])
+
+
+def _batched(mjx, model, qpos, qvel):
+    d0 = mjx.make_data(mjx.put_model(model))
+    n = len(qpos)
+    data = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (n,) + x.shape), d0)
+    return data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
+
+
+def test_limited_step_per_world_and_forward():
+    """One MJX step of three arms, each with its own cone (per_world=True) and
+    forward=True: each world equals the numba engine with its own cone applied to the
+    unlimited step's state, and the derived body orientations are those of the corrected
+    state (MuJoCo's mj_kinematics), not of the uncorrected one."""
+    from jointlimit.mjx import limit_params, limited_step, stack_params, unlimited_step
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    halves = [30.0, 45.0, 60.0]
+    limits = [JointLimits(model, SwingCone(h, twist="free"), engine="numba") for h in halves]
+    jl = limits[0].joints[0]
+    rng = np.random.default_rng(6)
+    axes = np.cross(rng.normal(size=(3, 3)), [0.0, 0.0, 1.0])
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    qpos = np.tile(model.qpos0, (3, 1))
+    qpos[:, :4] = quat.multiply(jl.neutral, quat.from_axis_angle(axes, np.deg2rad(50.0)))
+    qvel = np.zeros((3, model.nv))
+    qvel[:, :3] = 2.0 * axes  # swinging outward: beyond 30 and 45, inside 60 after a step
+    data = _batched(mjx, model, qpos, qvel)
+    stacked = stack_params([limit_params(lim) for lim in limits])
+    free = unlimited_step(model)
+    step = limited_step(model, stacked, per_world=True, forward=True)
+    plain = limited_step(model, limit_params(limits[1]))
+    both = jax.jit(lambda d: (free(d), step(d), plain(d)))
+    pre, (post, info), (shared, info_s) = both(data)
+    moved = np.asarray(info["moved"])[:, 0]
+    assert moved.tolist() == [True, True, False]
+    pre_q = np.asarray(pre.qpos, np.float64)
+    pre_v = np.asarray(pre.qvel, np.float64)
+    for w, lim in enumerate(limits):
+        qn, vn, m = _numba(lim, pre_q[w : w + 1], pre_v[w : w + 1])
+        assert bool(m[0, 0]) == moved[w]
+        np.testing.assert_allclose(np.asarray(post.qpos)[w], qn[0], atol=1e-5)
+        np.testing.assert_allclose(np.asarray(post.qvel)[w], vn[0], atol=1e-4)
+    # shared params (45 degrees everywhere): the middle world as above, the others not
+    np.testing.assert_allclose(np.asarray(shared.qpos)[1], np.asarray(post.qpos)[1], atol=1e-6)
+    assert np.asarray(info_s["moved"])[:, 0].tolist() == [True, True, True]
+    # forward=True: xquat describes the corrected state
+    md = mujoco.MjData(model)
+    for w in range(3):
+        md.qpos[:] = np.asarray(post.qpos, np.float64)[w]
+        mujoco.mj_kinematics(model, md)
+        np.testing.assert_allclose(np.asarray(post.xquat)[w], md.xquat, atol=1e-5)
+        if moved[w]:  # without forward, the step's xquat is another state's
+            assert np.abs(np.asarray(shared.xquat)[w] - md.xquat).max() > 1e-3
