@@ -329,16 +329,26 @@ def _bmu(x, w):
 def _apply(x, w, c, d2, sigma, phi, rows: int, cols: int):
     """The batch update of ``w`` from patterns ``x`` with winners ``c``; new weights and QE."""
     k = rows * cols
-    sums = jax.ops.segment_sum(x, c, num_segments=k).reshape(rows, cols, 4)
-    counts = jax.ops.segment_sum(jnp.ones_like(d2), c, num_segments=k).reshape(rows, cols)
+    sums = jax.ops.segment_sum(x, c, num_segments=k)
+    counts = jax.ops.segment_sum(jnp.ones_like(d2), c, num_segments=k)
+    return _from_sums(sums, counts, w, sigma, phi, rows, cols), jnp.mean(jnp.sqrt(d2))
+
+
+def _from_sums(sums, counts, w, sigma, phi, rows: int, cols: int):
+    """New weights from each node's sum of its patterns ``sums (K, 4)`` and their count
+    ``counts (K,)``: ``sum_p h_{k c(p)} x_p / sum_p h_{k c(p)}`` (a node whose
+    neighbourhood mass underflows keeps ``w``). The sums add over patterns, so they may
+    come from shards of the data (:mod:`jointlimit.som.sharded`)."""
+    k = rows * cols
+    sums = sums.reshape(rows, cols, 4)
+    counts = counts.reshape(rows, cols)
     hr = _neighbourhood_1d(rows, sigma, phi)
     hc = _neighbourhood_1d(cols, sigma, phi)
     num = jnp.einsum("ai,ijd->ajd", hr, sums)
     num = jnp.einsum("bj,ajd->abd", hc, num).reshape(k, 4)
     den = (hr @ counts @ hc.T).reshape(k, 1)
     ok = den > _DEN_EPS
-    w_new = jnp.where(ok, num / jnp.where(ok, den, 1.0), w)
-    return w_new, jnp.mean(jnp.sqrt(d2))
+    return jnp.where(ok, num / jnp.where(ok, den, 1.0), w)
 
 
 def _batch_update(x, w, sigma, phi, rows: int, cols: int):
