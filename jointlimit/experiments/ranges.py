@@ -58,6 +58,7 @@ import numpy as np
 from ..errors import Error
 from ..files import atomic_output, json_ready
 from ..geometry import quaternion as quat
+from ..geometry.search import golden_max
 from ..geometry.swingtwist import (
     _local_angles,
     _to_local,
@@ -258,25 +259,10 @@ class ReferenceRange:
         ranked = np.where(peak, v, -np.inf)
         top = np.argsort(-ranked, axis=1, kind="stable")[:, :_KEEP]
         best = np.max(v, axis=1)
-        g = 0.5 * (math.sqrt(5.0) - 1.0)
         for j in range(top.shape[1]):
             lo = (top[:, j : j + 1] - 1.0) / n
             hi = (top[:, j : j + 1] + 1.0) / n
-            t1, t2 = hi - g * (hi - lo), lo + g * (hi - lo)
-            f1, f2 = f(t1), f(t2)
-            for _ in range(30):
-                left = f1 >= f2
-                hi = np.where(left, t2, hi)
-                lo = np.where(left, lo, t1)
-                tn = np.where(left, hi - g * (hi - lo), lo + g * (hi - lo))
-                fn = f(tn)
-                t1, t2, f1, f2 = (
-                    np.where(left, tn, t2),
-                    np.where(left, t1, tn),
-                    np.where(left, fn, f2),
-                    np.where(left, f1, fn),
-                )
-            best = np.maximum(best, np.maximum(f1, f2)[:, 0])
+            best = np.maximum(best, golden_max(f, lo, hi, 30)[1][:, 0])
         return best
 
     # -- samples -------------------------------------------------------------------------

@@ -58,6 +58,7 @@ import numpy as np
 from ..errors import Error
 from . import quaternion as quat
 from .cone import SwingCone
+from .search import GOLD, golden_max
 
 __all__ = [
     "SwingTwistLimit",
@@ -77,7 +78,7 @@ RIM_GRID = 128
 RIM_REFINE = 3
 #: Golden-section steps (the bracket shrinks by 0.618 each: 2 grid cells to ~1e-9 rad).
 GOLDEN_STEPS = 40
-_GOLD = 0.5 * (math.sqrt(5.0) - 1.0)
+_GOLD = GOLD  # (the scalar search below is compiled by numba: no function argument)
 # Relative slack of the membership test (rounding of points on the rim).
 _SLACK = 1e-10
 # The narrowest swing half-angle accepted: below it the ellipse's axes ratio and the
@@ -394,22 +395,7 @@ def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> 
             p, q, _, _, _, _ = rim_pq(t, a, b, w, x, y, z)
             return twist_best(sg * p, sg * q, clo, slo, chi, shi)[0]
 
-        t1 = hi_t - _GOLD * (hi_t - lo_t)
-        t2 = lo_t + _GOLD * (hi_t - lo_t)
-        f1, f2 = f(t1), f(t2)
-        for _ in range(GOLDEN_STEPS):
-            left = f1 >= f2
-            hi_t = np.where(left, t2, hi_t)
-            lo_t = np.where(left, lo_t, t1)
-            t_new = np.where(left, hi_t - _GOLD * (hi_t - lo_t), lo_t + _GOLD * (hi_t - lo_t))
-            f_new = f(t_new)
-            t1, t2, f1, f2 = (
-                np.where(left, t_new, t2),
-                np.where(left, t1, t_new),
-                np.where(left, f_new, f2),
-                np.where(left, f1, f_new),
-            )
-        t = np.where(f1 >= f2, t1, t2)
+        t, _ = golden_max(f, lo_t, hi_t, GOLDEN_STEPS)
         p, q, ch, sh, cg, sgm = rim_pq(t, a, b, w, x, y, z)
         v, fi = twist_best(sg * p, sg * q, clo, slo, chi, shi)
         u = np.arctan2(sg * q, sg * p)
