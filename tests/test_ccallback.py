@@ -266,3 +266,128 @@ def test_batch_threads_equal_sequential(arm, som):
                 mujoco.mj_step(arm, d)
     np.testing.assert_array_equal(final, np.array([d.qpos for d in datas]))
     assert seq.corrections == moved
+
+
+# --------------------------------------------------------------- composite joints
+# A two-hinge shoulder on oblique axes (gymnasium's and dm_control's humanoids), a
+# three-hinge one on one body (the CMU humerus: z, y, x) and a ball joint, on one torso.
+HINGES_XML = """
+<mujoco>
+  <option timestep="0.002"/>
+  <default>
+    <joint damping="0.3" armature="0.01" limited="true"/>
+    <geom type="capsule" size="0.03" contype="0" conaffinity="0" mass="1"/>
+  </default>
+  <worldbody>
+    <body name="torso" pos="0 0 1">
+      <geom type="box" size="0.1 0.1 0.2"/>
+      <body name="r_upper" pos="0 -0.2 0.15">
+        <joint name="r_sh1" type="hinge" axis="2 1 1" range="-85 60"/>
+        <joint name="r_sh2" type="hinge" axis="0 -1 1" range="-85 60"/>
+        <geom fromto="0 0 0 .16 -.16 -.16"/>
+      </body>
+      <body name="l_upper" pos="0 0.2 0.15" quat="0.9 0.1 0.3 0.2">
+        <joint name="l_rz" type="hinge" axis="0 0 1" range="-90 90"/>
+        <joint name="l_ry" type="hinge" axis="0 1 0" range="-90 90"/>
+        <joint name="l_rx" type="hinge" axis="1 0 0" range="-60 90"/>
+        <geom fromto="0 0 0 0 0 -0.3"/>
+      </body>
+      <body name="neck" pos="0 0 0.25">
+        <joint name="neck" type="ball"/>
+        <geom fromto="0 0 0 0 0 0.2"/>
+      </body>
+    </body>
+  </worldbody>
+  <actuator>
+    <motor joint="r_sh1"/><motor joint="r_sh2"/>
+    <motor joint="l_rz"/><motor joint="l_ry"/><motor joint="l_rx"/>
+  </actuator>
+</mujoco>
+"""
+GROUPS = ["r_sh1+r_sh2", ("l_rz", "l_ry", "l_rx"), "neck"]
+
+
+@pytest.fixture
+def hinged():
+    return mujoco.MjModel.from_xml_string(HINGES_XML)
+
+
+def _drive_hinged(model, limits, steps, compiled, seed=5):
+    rng = np.random.default_rng(seed)
+    torques = rng.uniform(-25.0, 25.0, size=(steps // 40 + 1, model.nv))
+    datas = [mujoco.MjData(model), mujoco.MjData(model)]
+    hist = []
+    with limits.attached(compiled=compiled):
+        for k in range(steps):
+            for d in datas:
+                d.qfrc_applied[:] = torques[k // 40]
+                mujoco.mj_step(model, d)
+                hist.append(np.concatenate([d.qpos, d.qvel]))
+    return np.array(hist)
+
+
+COMPOSITE_LIMITERS = {
+    "cone-free": lambda som: SwingCone(35.0, twist="free"),
+    "cone-zero": lambda som: SwingCone(30.0),
+    "swingtwist": lambda som: jointlimit.SwingTwistLimit(
+        swing_deg=(40.0, 25.0), twist_deg=(-30.0, 50.0)
+    ),
+    "som-bisect-free": lambda som: SOMLimiter(
+        som, OutputSpec("geometric", 2), mode="bisect", twist="free"
+    ),
+}
+
+
+@pytest.mark.parametrize("name", sorted(COMPOSITE_LIMITERS))
+@pytest.mark.parametrize("integrator", ["implicitfast", "RK4"])
+def test_composite_trajectory_equals_python_dispatcher(hinged, som, name, integrator):
+    hinged.opt.integrator = getattr(mujoco.mjtIntegrator, f"mjINT_{integrator.upper()}")
+    runs = {}
+    for compiled in (False, True):
+        limits = JointLimits(hinged, COMPOSITE_LIMITERS[name](som), joints=GROUPS)
+        assert limits.engine == "numba"
+        runs[compiled] = (_drive_hinged(hinged, limits, 400, compiled), limits.corrections)
+    (hp, cp), (hc, cc) = runs[False], runs[True]
+    assert cp == cc and cc > 20
+    np.testing.assert_array_equal(hc, hp)
+
+
+def test_composite_rollout_threads_equal_sequential(hinged):
+    """Two rollout threads at once: the groups' buffers live on each call's stack."""
+    nroll, nstep = 6, 300
+    rng = np.random.default_rng(4)
+    ctrl = rng.uniform(-30.0, 30.0, size=(nroll, nstep, hinged.nu))
+    state0 = np.zeros(mujoco.mj_stateSize(hinged, mujoco.mjtState.mjSTATE_FULLPHYSICS))
+    mujoco.mj_getState(hinged, mujoco.MjData(hinged), state0, mujoco.mjtState.mjSTATE_FULLPHYSICS)
+    init = np.tile(state0, (nroll, 1))
+    limits = JointLimits(hinged, SwingCone(35.0, twist="free"), joints=GROUPS)
+    with limits.attached(compiled=True):
+        with mujoco.rollout.Rollout(nthread=2) as pool:
+            datas = [mujoco.MjData(hinged) for _ in range(2)]
+            par, _ = pool.rollout([hinged] * nroll, datas, init, ctrl)
+        seq, _ = mujoco.rollout.rollout(hinged, mujoco.MjData(hinged), init, ctrl)
+    assert limits.corrections > 0
+    np.testing.assert_array_equal(par, seq)
+
+
+def test_composite_bad_state_is_left_alone_and_raised_at_the_end(hinged):
+    limits = JointLimits(hinged, SwingCone(30.0), joints=GROUPS)
+    d = mujoco.MjData(hinged)
+    with pytest.raises(JointLimitError, match=r"'r_sh1\+r_sh2' has non-finite hinge rates"):
+        with limits.attached(compiled=True):
+            d.qpos[:2] = np.radians(55.0)  # far out: corrected, so the rates are read
+            d.qvel[:2] = np.nan
+            before = (d.qpos.copy(), d.qvel.copy())
+            mujoco.mj_forward(hinged, d)
+            np.testing.assert_array_equal(d.qpos, before[0])
+            np.testing.assert_array_equal(d.qvel, before[1])
+
+
+def test_composite_refusal_without_a_kernel(hinged):
+    class Custom(SwingCone):  # an inherited kind does not count: no kernel
+        pass
+
+    limits = JointLimits(hinged, {"neck": SwingCone(30.0), "r_sh1+r_sh2": Custom(30.0)})
+    with pytest.raises(ValueError, match="compiled limiter for every composite joint"):
+        with limits.attached(compiled=True):
+            pass

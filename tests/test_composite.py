@@ -316,11 +316,15 @@ def test_compiled_engine_reports_non_finite_angles_and_writes_nothing(model):
         limits.apply_batch(qpos)
 
 
-def test_compiled_callback_refuses_composite_joints(model):
+def test_compiled_callback_governs_composite_joints(model):
+    pytest.importorskip("numba")
     limits = JointLimits(model, SwingCone(35.0), joints=[R3])
-    with pytest.raises(ValueError, match="composite joints"):
-        with limits.attached(compiled=True):
-            pass
+    cj = limits.composites[0]
+    d = _random_state(model, np.random.default_rng(9), [cj])
+    with limits.attached(compiled=True):
+        for _ in range(5):
+            mujoco.mj_step(model, d)
+    assert limits.corrections > 0 and cj.violation(d.qpos) < 2.0
 
 
 # A gymnasium-style shoulder (two hinges on oblique axes, -85..60 deg) and, in the same

@@ -116,26 +116,46 @@ def _set_half(cs, k, t):
 
 def _compose(nax, n, d, t):
     """``R(t)`` as 4 floats: the hinge rotations about the first-frame axes, then ``D``."""
-    cs = np.empty((n, 2))
-    for k in range(n):
-        _set_half(cs, k, t[k])
-    return _mul(_product(nax, n, cs), d)
+    q = _factor(nax, 0, math.cos(0.5 * t[0]), math.sin(0.5 * t[0]))
+    for k in range(1, n):
+        q = _mul(q, _factor(nax, k, math.cos(0.5 * t[k]), math.sin(0.5 * t[k])))
+    return _mul(q, d)
+
+
+def _axis(nax, k):
+    return (nax[k, 0], nax[k, 1], nax[k, 2])
+
+
+def _two_matrix(x, y, g):
+    """``M`` with ``<(c_a + s_a x)(c_b + s_b y), g> = u_a^T M u_b`` (unit axes ``x``,
+    ``y``): ``x y = (-x.y, x cross y)``."""
+    gv = (g[1], g[2], g[3])
+    cr = (x[1] * y[2] - x[2] * y[1], x[2] * y[0] - x[0] * y[2], x[0] * y[1] - x[1] * y[0])
+    m11 = -(x[0] * y[0] + x[1] * y[1] + x[2] * y[2]) * g[0] + _dot3(cr, gv)
+    return (g[0], _dot3(y, gv), _dot3(x, gv), m11)
+
+
+def _qdot(a, b):
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
 
 
 def _pair_matrix(nax, n, cs, g, a, b):
     """``M`` (row-major, 4 floats) with ``<prod, g> = u_a^T M u_b`` while the other slot
-    of ``cs`` is fixed."""
-    keep = (cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1])
-    cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1] = 1.0, 0.0, 1.0, 0.0
-    m00 = _inner(nax, n, cs, g)
-    cs[b, 0], cs[b, 1] = 0.0, 1.0
-    m01 = _inner(nax, n, cs, g)
-    cs[a, 0], cs[a, 1] = 0.0, 1.0
-    m11 = _inner(nax, n, cs, g)
-    cs[b, 0], cs[b, 1] = 1.0, 0.0
-    m10 = _inner(nax, n, cs, g)
-    cs[a, 0], cs[a, 1], cs[b, 0], cs[b, 1] = keep
-    return (m00, m01, m10, m11)
+    of ``cs`` is fixed (``a < b``)."""
+    if n == 2:
+        return _two_matrix(_axis(nax, 0), _axis(nax, 1), g)
+    if a == 0 and b == 1:  # <(..)(..) f2, g> = <(..)(..), g f2*>
+        f = _factor(nax, 2, cs[2, 0], cs[2, 1])
+        return _two_matrix(_axis(nax, 0), _axis(nax, 1), _mul(g, (f[0], -f[1], -f[2], -f[3])))
+    if a == 1:  # <f0 (..)(..), g> = <(..)(..), f0* g>
+        f = _factor(nax, 0, cs[0, 0], cs[0, 1])
+        return _two_matrix(_axis(nax, 1), _axis(nax, 2), _mul((f[0], -f[1], -f[2], -f[3]), g))
+    # the middle fixed: <e_i f1 e_j, g> with e_0 = 1, e_1 = the outer axes
+    f = _factor(nax, 1, cs[1, 0], cs[1, 1])
+    p0 = (0.0, nax[0, 0], nax[0, 1], nax[0, 2])
+    p2 = (0.0, nax[2, 0], nax[2, 1], nax[2, 2])
+    f2 = _mul(f, p2)
+    return (_qdot(f, g), _qdot(f2, g), _qdot(_mul(p0, f), g), _qdot(_mul(p0, f2), g))
 
 
 def _slot_coefficients(nax, n, cs, g, k):
@@ -428,19 +448,22 @@ def _point(nax, n, d, limb, u, lo, hi, near, out):
 
 def _rates(nax, n, d, t, out):
     """Angular velocity (child frame) per unit rate of each hinge at angles ``t``:
-    ``out[:, k]`` (a 3 x n array)."""
-    q = (1.0, 0.0, 0.0, 0.0)
-    cols = np.empty((n, 3))
-    for k in range(n):
-        v = _rot(q, (nax[k, 0], nax[k, 1], nax[k, 2]))
-        cols[k, 0], cols[k, 1], cols[k, 2] = v
-        c, s = math.cos(0.5 * t[k]), math.sin(0.5 * t[k])
-        q = _mul(q, _factor(nax, k, c, s))
+    ``out[:, k]`` (a 3 x n array): hinge ``k``'s axis turned by the hinges before it,
+    then into the last body's frame."""
+    c0 = _axis(nax, 0)
+    q = _factor(nax, 0, math.cos(0.5 * t[0]), math.sin(0.5 * t[0]))
+    c1 = _rot(q, _axis(nax, 1))
+    q = _mul(q, _factor(nax, 1, math.cos(0.5 * t[1]), math.sin(0.5 * t[1])))
+    c2 = c1
+    if n == 3:
+        c2 = _rot(q, _axis(nax, 2))
+        q = _mul(q, _factor(nax, 2, math.cos(0.5 * t[2]), math.sin(0.5 * t[2])))
     r = _mul(q, d)
     rc = (r[0], -r[1], -r[2], -r[3])
-    for k in range(n):
-        v = _rot(rc, (cols[k, 0], cols[k, 1], cols[k, 2]))
-        out[0, k], out[1, k], out[2, k] = v
+    out[0, 0], out[1, 0], out[2, 0] = _rot(rc, c0)
+    out[0, 1], out[1, 1], out[2, 1] = _rot(rc, c1)
+    if n == 3:
+        out[0, 2], out[1, 2], out[2, 2] = _rot(rc, c2)
 
 
 # ------------------------------------------------------------------------ the class

@@ -684,12 +684,12 @@ class JointLimits:
                 if missed and not failed:
                     raise JointLimitError(missed)
             return
-        if self.composites:
-            raise ValueError(
-                "attached(compiled=True) does not govern composite joints yet "
-                f"({', '.join(cj.name for cj in self.composites)}): use attached() or "
-                "apply() after each step"
-            )
+        if self._kernel_params is not None and self.composites:
+            if self._composite._engine(self) is None:
+                raise ValueError(
+                    "attached(compiled=True) needs a compiled limiter for every composite "
+                    f"joint ({', '.join(cj.name for cj in self.composites)}); use attached()"
+                )
         if self._kernel_params is None:
             raise ValueError(
                 "attached(compiled=True) needs the numba engine (numba installed, "
@@ -734,6 +734,8 @@ class JointLimits:
                 )
 
     def _raise_compiled_error(self, encoded: int, t: float) -> None:
+        if self.composites and encoded > self._composite.GROUP_ERROR:  # a composite joint's
+            raise self._composite.compiled_callback_error(self, encoded, t)
         i, code = status.decode(encoded)
         if code == status.ERR_MODEL_SIZE:  # about the model, not a joint
             raise JointLimitError(

@@ -4,7 +4,10 @@ The Python dispatcher of :mod:`jointlimit.runtime.attach` costs a Python call pe
 which is as long as the step of a small arm. Here the same correction runs as a C
 function (a numba ``cfunc``) installed with ``mujoco.set_mjcb_control``: MuJoCo calls it
 with its ``mjModel*`` and ``mjData*``, and it corrects ``d->qpos`` / ``d->qvel`` in place
-with :func:`jointlimit.runtime.kernels.apply_kernel`, the kernel of the explicit numba engine.
+with :func:`jointlimit.runtime.kernels.apply_kernel`, the kernel of the explicit numba engine,
+and composite joints (groups of hinges) with :mod:`jointlimit.runtime.hinge_kernels`'
+``correct_groups`` / ``write_groups``, as :meth:`JointLimits.apply` does: every group and
+ball joint checked before anything is written.
 
 How it finds things
 -------------------
@@ -67,7 +70,7 @@ from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
 
-from . import kernels
+from . import hinge_kernels, kernels
 from .kernels import address, as_pointer, params_at
 from .status import ERR_MODEL_SIZE
 
@@ -83,6 +86,9 @@ R_COUNT, R_ERR, R_ERR_T = 5, 6, 7  # corrections; first error code and its time 
 R_HINTS = 8  # address of the JointLimits' per-MjData hint table (HINT_ROWS rows)
 # calls for an unregistered mjModel with this row's nq/nv (a copy?), the first one's time
 R_OTHER, R_OTHER_T = 9, 10
+# composite joints: the JointLimits' hinge_kernels.descriptor address (0: none) and its
+# per-MjData hint table (HINT_ROWS rows, one column per group)
+R_GDESC, R_GHINTS = 11, 12
 NR = 16  # (a row per cache line: the rows of two models never share one)
 
 #: Rows of the per-MjData hint tables: an MjData's hints live in the row its address
@@ -270,6 +276,9 @@ def _stack_buffer(ty):
 
 _stack_i64 = _stack_buffer(types.int64)
 _stack_f64 = _stack_buffer(types.float64)
+# and those of up to 32 composite joints (their moved flags, hints, angles and rates)
+_STACK_NG = 32
+_STACK_NG3 = 3 * _STACK_NG
 
 
 @numba.njit(cache=False, inline="always")
@@ -312,6 +321,9 @@ class _Compiled:
         o_step, o_integ = off["timestep"], off["integrator"]
         o_nq, o_nv, wide = off["nq"], off["nv"], off["size_bytes"] == 8
         apply_kernel = kernels.apply_kernel
+        correct_groups_at = hinge_kernels.correct_groups_at
+        write_groups_at = hinge_kernels.write_groups_at
+        group_error, g_ng = hinge_kernels.GROUP_ERROR, hinge_kernels.G_NG
 
         @numba.cfunc(types.void(types.voidptr, types.voidptr), cache=False)
         def control(m, d):
@@ -364,10 +376,43 @@ class _Compiled:
                     state = np.empty((1, ns), dtype=np.int64)
                     scratch = np.empty((1, nsc))
                 state[0, :] = hints[0, :]
+                # composite joints: checked and corrected first (nothing written), as
+                # JointLimits.apply does (hinge_kernels.apply_all)
+                gaddr = reg[r, R_GDESC]
+                ng = 0
+                if gaddr != 0:
+                    ng = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)[g_ng]
+                if ng <= _STACK_NG:
+                    ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+                    gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+                    out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
+                    out_v = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
+                else:
+                    ghints = np.empty((1, ng), dtype=np.int64)
+                    gmoved = np.empty((1, ng), dtype=np.int64)
+                    out_q = np.empty((1, ng, 3))
+                    out_v = np.empty((1, ng, 3))
+                if ng > 0:
+                    gtable = numba.carray(
+                        as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng)
+                    )
+                    grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
+                    ghints[0, :] = grow[0, :]
+                    code = correct_groups_at(gaddr, qpos, qvel, ghints, gmoved, out_q, out_v)
+                    for i in range(ng):
+                        if grow[0, i] != ghints[0, i]:
+                            grow[0, i] = ghints[0, i]
+                    if code:
+                        if reg[r, R_ERR] == 0:
+                            reg[r, R_ERR] = group_error + code
+                            reg[r, R_ERR_T] = _float_to_bits(t)
+                        return
                 moved = apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
                 for i in range(kernels.S_HINT, ns, kernels.SI):
                     if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
                         hints[0, i] = state[0, i]
+                if ng > 0 and moved >= 0:
+                    moved += write_groups_at(gaddr, qpos, qvel, gmoved, out_q, out_v)
                 if moved > 0:
                     _atomic_add(reg, r, R_COUNT, moved)
                 elif moved < 0 and reg[r, R_ERR] == 0:
@@ -423,10 +468,21 @@ class _Compiled:
             raise RuntimeError(f"the compiled callback serves at most {MAX_ATTACHED} models")
         r = free[0]
         hints = np.full((HINT_ROWS, limits._state[0].shape[1]), -1, dtype=np.int64)
-        self.tables[r] = hints  # alive while registered
+        groups = None
+        if limits.composites:
+            from . import composite
+
+            groups = composite._engine(limits)
+            if groups is None:
+                raise RuntimeError("the limits' composite joints have no compiled engine")
+            ghints = np.full((HINT_ROWS, len(limits.composites)), -1, dtype=np.int64)
+        self.tables[r] = (hints, groups, ghints if groups else None)  # alive while registered
         self.registry[r, :] = 0
         self.registry[r, R_DESC] = limits._descriptor_addr
         self.registry[r, R_HINTS] = hints.ctypes.data
+        if groups is not None:
+            self.registry[r, R_GDESC] = groups.descriptor_addr
+            self.registry[r, R_GHINTS] = ghints.ctypes.data
         self.registry[r, R_MODEL] = key  # last: the row goes live with it
         self.limits[r] = limits
         if not self.installed:

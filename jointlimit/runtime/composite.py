@@ -40,11 +40,23 @@ sits in the middle of the box the model's author allowed. Both are overridable p
 group (keys: the tuple or ``"a+b"``) and read from custom numerics
 ``jointlimit:a+b:limb_axis`` / ``:neutral`` like a ball joint's.
 
+Step 0, first, for a limiter that leaves twist free (the cone of ``jointlimit
+simulate``, a twist-free map): only the limb's direction is judged, and two hinges
+reach every direction near a generic pose, so the hinges are turned to put the limb on
+the corrected direction exactly, in closed form (Paden and Kahan's second subproblem;
+three hinges first try the corrected orientation itself, as step 1 would, then keep
+one angle and solve the other two). Where that lands in range and the limiter accepts
+it, steps 1-3 are skipped; where not (out of reach, or out of range), they run as
+above. The direction reached is the limiter's own, so it is never farther from the
+state than what the projection rounds reach.
+
 Engines: the Python path (:meth:`CompositeJoint.correct_one`) and the numba engine
 (:mod:`jointlimit.runtime.hinge_kernels`, where ``JointLimits`` runs numba and the
-limiter has a kernel) share one plain-float copy of steps 1-4 (:func:`correct_angles`,
-:func:`clip_rates`) and agree bit for bit. ``attached()`` (the Python dispatcher) runs
-them; ``attached(compiled=True)`` refuses composite joints.
+limiter has a kernel) share one plain-float copy of steps 0-4 (:func:`correct_angles`,
+:func:`clip_rates`) and agree bit for bit. The numba engine's :meth:`JointLimits.apply`
+is one compiled call by address for groups and ball joints
+(:func:`~jointlimit.runtime.hinge_kernels.apply_all_ptrs`); ``attached()`` (the Python
+dispatcher) and ``attached(compiled=True)`` (the C callback, the same kernels) run them.
 """
 
 from __future__ import annotations
@@ -411,23 +423,31 @@ def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out):
 
 
 def _solve_rates(jac, w, n, damping, out):
-    """``(J^T J + damping) x = J^T w`` into ``out``, by elimination (n <= 3)."""
-    a = np.empty((n, n + 1))
-    for i in range(n):
-        for k in range(n):
-            a[i, k] = jac[0, i] * jac[0, k] + jac[1, i] * jac[1, k] + jac[2, i] * jac[2, k]
-        a[i, i] += damping
-        a[i, n] = jac[0, i] * w[0] + jac[1, i] * w[1] + jac[2, i] * w[2]
-    for col in range(n):  # symmetric positive definite: no pivoting needed
-        for i in range(col + 1, n):
-            f = a[i, col] / a[col, col]
-            for k in range(col, n + 1):
-                a[i, k] -= f * a[col, k]
-    for i in range(n - 1, -1, -1):
-        acc = a[i, n]
-        for k in range(i + 1, n):
-            acc -= a[i, k] * out[k]
-        out[i] = acc / a[i, i]
+    """``(J^T J + damping) x = J^T w`` into ``out``, by elimination written out for
+    ``n`` of 2 or 3 (symmetric positive definite: no pivoting)."""
+    j0 = (jac[0, 0], jac[1, 0], jac[2, 0])
+    j1 = (jac[0, 1], jac[1, 1], jac[2, 1])
+    a00 = hinges._dot3(j0, j0) + damping
+    a01 = hinges._dot3(j0, j1)
+    a11 = hinges._dot3(j1, j1) + damping
+    b0, b1 = hinges._dot3(j0, w), hinges._dot3(j1, w)
+    if n == 2:
+        f = a01 / a00
+        x1 = (b1 - f * b0) / (a11 - f * a01)
+        out[0], out[1] = (b0 - a01 * x1) / a00, x1
+        return
+    j2 = (jac[0, 2], jac[1, 2], jac[2, 2])
+    a02, a12 = hinges._dot3(j0, j2), hinges._dot3(j1, j2)
+    a22 = hinges._dot3(j2, j2) + damping
+    b2 = hinges._dot3(j2, w)
+    f1, f2 = a01 / a00, a02 / a00
+    a11, a12, b1 = a11 - f1 * a01, a12 - f1 * a02, b1 - f1 * b0
+    a22, b2 = a22 - f2 * a02, b2 - f2 * b0
+    f = a12 / a11
+    a22, b2 = a22 - f * a12, b2 - f * b1
+    x2 = b2 / a22
+    x1 = (b1 - a12 * x2) / a11
+    out[0], out[1], out[2] = (b0 - a01 * x1 - a02 * x2) / a00, x1, x2
 
 
 def _valid(cj: CompositeJoint, t: np.ndarray):
@@ -576,6 +596,18 @@ _COMPILED_ERRORS = {
     3: "got a non-finite orientation from its limiter",
     4: "has non-finite hinge rates",
 }
+
+
+#: Above this, the compiled engines' error code is a composite joint's
+#: (:data:`jointlimit.runtime.hinge_kernels.GROUP_ERROR`, kept equal by a test).
+GROUP_ERROR = 1 << 40
+
+
+def compiled_callback_error(limits, encoded: int, t: float) -> JointLimitError:
+    """The error of a composite joint that the compiled callback recorded."""
+    eng = _engine(limits)
+    where = f"t={t:g}, in the compiled callback; that step was left uncorrected"
+    return _compiled_error(limits, eng, encoded - GROUP_ERROR, where)
 
 
 def _compiled_error(limits, eng, code: int, where: str) -> JointLimitError:

@@ -63,6 +63,9 @@ for _fn in (
     hinges._nearest,
     hinges._rates,
     hinges._dot3,
+    hinges._axis,
+    hinges._qdot,
+    hinges._two_matrix,
     hinges._turn,
     hinges._aim,
     hinges._point,
@@ -290,6 +293,27 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
         if n < 0:
             return n
     write_groups(qpos, qvel, ci, moved, out_q, out_v)
+    for k in range(moved.shape[1]):
+        n += moved[0, k]
+    return n
+
+
+@numba.njit(cache=False)  # calls correct_groups
+def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v):
+    """:func:`correct_groups` of one simulation with the parameters of the group
+    descriptor at ``gaddr`` and the caller's buffers (the compiled callback's)."""
+    g = numba.carray(as_pointer(gaddr, numba.int64), GD)
+    cf, ci, fpar, ipar, wts, nbs = groups_at(g)
+    return correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v)
+
+
+@numba.njit(cache=False)
+def write_groups_at(gaddr, qpos, qvel, moved, out_q, out_v):
+    """:func:`write_groups` after :func:`correct_groups_at`: the number of groups moved."""
+    g = numba.carray(as_pointer(gaddr, numba.int64), GD)
+    ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
+    write_groups(qpos, qvel, ci, moved, out_q, out_v)
+    n = 0
     for k in range(moved.shape[1]):
         n += moved[0, k]
     return n
