@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from typing import ClassVar, Literal
+from typing import ClassVar, Literal, get_args
 
 import numpy as np
 
@@ -44,7 +44,7 @@ __all__ = [
 ]
 
 TwistMode = Literal["zero", "free"]
-TWIST_MODES: tuple[str, ...] = ("zero", "free")
+TWIST_MODES: tuple[str, ...] = get_args(TwistMode)  # the choices, written once
 
 
 _RAD2DEG = 180.0 / math.pi  # math.degrees' factor

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import atomic_output, load_json, read_csv, read_npy, read_npz
+from . import series
 from .bvh import (
     BVH,
     BVH_TO_MUJOCO,
@@ -56,26 +57,11 @@ from .bvh import (
     parse_bvh,
     read_bvh,
 )
-from .series import (
-    UNIT_TOLERANCE,
-    BVHFileError,
-    CSVFileError,
-    NPYFileError,
-    PoseFileError,
-    PoseSeries,
-    QposLogError,
-    _checked_quats,
-    _err,
-)
+from .series import *  # noqa: F403 (the series and the format errors: series.__all__)
+from .series import PoseFileError, PoseSeries, _checked_quats, _err
 
 __all__ = [
-    "PoseSeries",
-    "PoseFileError",
-    "NPYFileError",
-    "CSVFileError",
-    "BVHFileError",
-    "QposLogError",
-    "UNIT_TOLERANCE",
+    *series.__all__,  # the series and the format errors, re-exported
     "BVH_TO_MUJOCO",
     "load_poses",
     "save_poses_csv",

@@ -35,7 +35,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from collections.abc import Callable, Sequence
-from typing import Literal
+from typing import Literal, get_args
 
 import jax
 import jax.numpy as jnp
@@ -61,7 +61,7 @@ __all__ = [
 ]
 
 Update = Literal["epoch", "minibatch"]
-UPDATES: tuple[str, ...] = ("epoch", "minibatch")
+UPDATES: tuple[str, ...] = get_args(Update)  # the choices, written once
 
 # A node whose neighbourhood mass underflows below this keeps its weight.
 _DEN_EPS = 1e-30
