@@ -84,6 +84,7 @@ from ..geometry import frames
 from ..geometry import quaternion as quat
 from ..geometry import swingtwist as st_geometry
 from ..som import boundary as som_boundary
+from ..som import correct as som_correct
 from ..som.limiter import SOM_MODES
 from ..som.output import EPS as _EPS
 from ..som.output import GEOMETRIC_VARIANTS, METHODS
@@ -314,6 +315,18 @@ for _fn in (
     st_geometry.inside_local,
     st_geometry.nearest_floats,
     st_geometry.project_floats,
+    som_correct.node_dot,
+    som_correct.node_v,
+    som_correct.node_d2,
+    som_correct.within,
+    som_correct.hinted_valid,
+    som_correct.chord,
+    som_correct.bisect_reach,
+    som_correct.select_near,
+    som_correct.arc_point,
+    som_correct.bisect_arc,
+    som_correct.toward,
+    som_correct.rejoin_twist,
 ):
     register_jitable(_fn)
 
@@ -473,10 +486,8 @@ def _combine(nodes, d, x, method, literal, geom, normalize):
 
 @numba.njit(cache=True, inline="always")
 def _wdot(wt, i, a0, a1, a2, a3):
-    """``w_i . a`` for weight row ``i``, summed as NumPy's matrix-vector product
-    (``w @ x``, OpenBLAS) sums four terms, so that distances agree to the last bit where
-    the BLAS does; any order is correct to rounding."""
-    return (wt[i, 0] * a0 + wt[i, 2] * a2) + (wt[i, 1] * a1 + wt[i, 3] * a3)
+    """som.correct.node_dot: ``w_i . a`` for weight row ``i``."""
+    return som_correct.node_dot(wt, i, a0, a1, a2, a3)
 
 
 @numba.njit(cache=True)
@@ -536,27 +547,6 @@ def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normali
     return _combine(nodes, d, x, method, literal, geom, normalize)
 
 
-@numba.njit(cache=True, inline="always")
-def _within(wt, i, thr2, xw, xx, xy, xz):
-    """Node ``i`` within the threshold of ``x``, computed as the winner scan computes it
-    (so that a hit here means the scan's minimum passes the same test)."""
-    return max(wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz) + 1.0, 0.0) <= thr2
-
-
-@numba.njit(cache=True)
-def _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz):
-    """A node within the threshold among the hint and its grid neighbours, or -1."""
-    if hint < 0 or hint >= wt.shape[0]:
-        return -1
-    if _within(wt, hint, thr2, xw, xx, xy, xz):
-        return hint
-    for i in range(8):
-        c = nb[hint, i]
-        if c >= 0 and _within(wt, c, thr2, xw, xx, xy, xz):
-            return c
-    return -1
-
-
 @numba.njit(cache=True)
 def _som_correct(
     qw,
@@ -606,7 +596,7 @@ def _som_correct(
             hint,
         )
     if mode != MODE_TARGET:
-        h = _hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
+        h = som_correct.hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
         if h >= 0:
             return False, qw, qx, qy, qz, h
     # v[i] = |w_i|^2 - 2 w_i.x serves the winner, the answer and the pruning. Around a
@@ -620,7 +610,7 @@ def _som_correct(
     if 0 <= hint < k and (
         method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
     ):
-        dh = math.sqrt(max(wt[hint, 4] - 2.0 * _wdot(wt, hint, xw, xx, xy, xz) + 1.0, 0.0))
+        dh = math.sqrt(som_correct.node_d2(som_correct.node_v(wt, hint, xw, xx, xy, xz)))
         local = 2.0 * dh < wt[hint, W_R]
     m = 0
     if local:
@@ -628,12 +618,12 @@ def _som_correct(
             i = nb[hint, NB_BALL + jj]
             if i < 0:
                 break
-            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
             cand[m] = i
             m += 1
     else:
         for i in range(k):
-            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
             cand[i] = i
         m = k
     best, win = np.inf, 0
@@ -641,55 +631,27 @@ def _som_correct(
         i = cand[jj]
         if v[i] < best or (v[i] == best and i < win):
             best, win = v[i], i
-    dmin = max(best + 1.0, 0.0)
+    dmin = som_correct.node_d2(best)
     if mode != MODE_TARGET and dmin <= thr2:
         return False, qw, qx, qy, qz, win
     x = np.array([xw, xx, xy, xz])
     target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
-    y = target if np.sum(x * target) >= 0.0 else -target
+    y = som_correct.toward((target[0], target[1], target[2], target[3]), (xw, xx, xy, xz))
     if mode == MODE_BISECT:
-        # A halving asks only whether some node lies within the threshold of a point p on
-        # the arc x -> y. Such a node is within thr + |x - y| of x (triangle inequality),
-        # so just those are scanned (a margin far above rounding keeps the answers exact),
-        # and a scan stops at the first node inside.
-        chord = math.sqrt(max(np.sum((x - y) * (x - y)), 0.0))
-        reach = min(math.sqrt(dmin) + 2.0 * chord, math.sqrt(thr2) + chord + 1e-9)
-        r2 = reach * reach
+        # som.correct: the halvings ask only the nodes within the pruning radius, each
+        # stopping at the first node inside; those lie in the hint's ball when it reaches
+        y0, y1, y2, y3 = y
+        chord = som_correct.chord(xw, xx, xy, xz, y0, y1, y2, y3)
+        reach = som_correct.bisect_reach(dmin, chord, thr2)
         if local and not reach + dh < wt[hint, W_R]:  # the ball is too small: scan all
             for i in range(k):
-                v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+                v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
                 cand[i] = i
             m = k
         near = np.empty(m, dtype=np.int64)
-        mn = 0
-        for jj in range(m):
-            i = cand[jj]
-            if max(v[i] + 1.0, 0.0) <= r2:
-                near[mn] = i
-                mn += 1
-        # the halvings in scalars (no temporary arrays in the loop)
-        x0, x1, x2, x3 = x[0], x[1], x[2], x[3]
-        y0, y1, y2, y3 = y[0], y[1], y[2], y[3]
-        lo, hi = 0.0, 1.0
-        for _ in range(steps):
-            mid = 0.5 * (lo + hi)
-            p0, p1 = (1.0 - mid) * x0 + mid * y0, (1.0 - mid) * x1 + mid * y1
-            p2, p3 = (1.0 - mid) * x2 + mid * y2, (1.0 - mid) * x3 + mid * y3
-            pn = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
-            p0, p1, p2, p3 = p0 / pn, p1 / pn, p2 / pn, p3 / pn
-            inside = False
-            for jj in range(mn):
-                if _within(wt, near[jj], thr2, p0, p1, p2, p3):
-                    inside = True
-                    break
-            if inside:
-                hi = mid
-            else:
-                lo = mid
-        y = (1.0 - hi) * x + hi * y
-        y = y / math.sqrt(np.sum(y * y))
-    if y[0] * qw + y[1] * qx + y[2] * qy + y[3] * qz < 0.0:
-        y = -y
+        mn = som_correct.select_near(v, cand, m, reach * reach, near)
+        y = som_correct.bisect_arc(wt, near, mn, thr2, steps, xw, xx, xy, xz, y0, y1, y2, y3)
+    y = som_correct.toward(y, (qw, qx, qy, qz))
     return True, y[0], y[1], y[2], y[3], win
 
 
@@ -794,10 +756,8 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     )
     if not moved:
         return False, w, x, y, z, hint
-    rw, rx, ry, rz = _mul(ow, ox, oy, oz, tw, tx, ty, tz)
-    if rw * w + rx * x + ry * y + rz * z < 0.0:
-        return True, -rw, -rx, -ry, -rz, hint
-    return True, rw, rx, ry, rz, hint
+    r = som_correct.rejoin_twist((ow, ox, oy, oz), (tw, tx, ty, tz), (w, x, y, z))
+    return True, r[0], r[1], r[2], r[3], hint
 
 
 # ------------------------------------------------------------------------ one step

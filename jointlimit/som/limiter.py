@@ -63,7 +63,6 @@ moves an invalid one to the nearest accepted orientation it finds
 from __future__ import annotations
 
 import dataclasses
-import math
 from typing import TYPE_CHECKING, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
@@ -71,6 +70,7 @@ import numpy as np
 from ..geometry import quaternion as quat
 from ..geometry.cone import TWIST_MODES
 from . import boundary as bnd
+from . import correct as corr
 from .output import (
     GEOMETRIC_VARIANTS,
     METHODS,
@@ -283,6 +283,7 @@ class SOMLimiter:
         self._axis_f = tuple(self.axis.tolist())
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)
+        self._wt = np.column_stack([self._w, self._w2])  # the rows som.correct reads
         self._neighbours = grid_neighbours(som.rows, som.cols)
 
     #: The engine kind (see the module docstring).
@@ -386,13 +387,13 @@ class SOMLimiter:
 
     def _correct_free_one(self, q: np.ndarray) -> np.ndarray:
         """The twist-free correction of one quaternion, swing-twist done in floats."""
-        swing, twist = quat.swing_twist_floats(q.tolist(), self._axis_f)
+        qf = q.tolist()
+        swing, twist = quat.swing_twist_floats(qf, self._axis_f)
         s = np.array(swing)
         out = self._correct_one(s)
         if out is s:
             return q
-        r = np.array(quat.mul_floats(out.tolist(), twist))
-        return r if r @ q >= 0.0 else -r
+        return np.array(corr.rejoin_twist(out.tolist(), twist, qf))
 
     def _correct_whole(self, q, backend: str | None) -> np.ndarray:
         if np.shape(q) == (4,) and backend is None:
@@ -434,32 +435,21 @@ class SOMLimiter:
             y = target if self.mode == "threshold" else self._outside_one(x, target)
             y = y if x @ y >= 0.0 else -y
             return y if y @ q >= 0.0 else -y
-        d2 = np.maximum(self._w2 - 2.0 * (self._w @ x) + 1.0, 0.0)
-        if self.mode != "target":
-            thr2 = self.threshold * self.threshold
-            if float(d2.min()) <= thr2:
-                return q
+        # corr.node_v for every node at once (the same sums, so the same bits)
+        v = self._w2 - 2.0 * (self._w @ x)
+        dmin = float(corr.node_d2(v.min()))
+        thr2 = 0.0 if self.mode == "target" else self.threshold * self.threshold
+        if self.mode != "target" and dmin <= thr2:
+            return q
         target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
-        y = target if x @ target >= 0.0 else -target
+        xf = x.tolist()
+        y = corr.toward(target.tolist(), xf)
         if self.mode == "bisect":
-            # Only nodes within d(x) + 2|x - y| of x can be the winner of a point on the
-            # arc x -> y (triangle inequality), so the halvings scan just those: exact.
-            chord = math.sqrt(max(float((x - y) @ (x - y)), 0.0))
-            reach = math.sqrt(float(d2.min())) + 2.0 * chord
-            near = d2 <= reach * reach
-            w, w2 = self._w[near], self._w2[near]
-            lo, hi = 0.0, 1.0
-            for _ in range(_BISECT_STEPS):
-                mid = 0.5 * (lo + hi)
-                p = (1.0 - mid) * x + mid * y
-                p = p / math.sqrt(p @ p)
-                if float(np.min(w2 - 2.0 * (w @ p))) + 1.0 <= thr2:
-                    hi = mid
-                else:
-                    lo = mid
-            y = (1.0 - hi) * x + hi * y
-            y = y / math.sqrt(y @ y)
-        return y if y @ q >= 0.0 else -y
+            # the halvings ask only the nodes that can decide (corr.bisect_reach)
+            reach = corr.bisect_reach(dmin, corr.chord(*xf, *y), thr2)
+            near = np.flatnonzero(corr.node_d2(v) <= reach * reach)  # corr.select_near
+            y = corr.bisect_arc(self._wt, near, len(near), thr2, _BISECT_STEPS, *xf, *y)
+        return np.array(corr.toward(y, q.tolist()))
 
     def _outside_one(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The nearest accepted orientation to the canonical ``x`` that no piece holds
@@ -471,10 +461,6 @@ class SOMLimiter:
             tab, out, x[0], x[1], x[2], x[3], y[0], y[1], y[2], y[3]
         )
         return np.array([p0, p1, p2, p3])
-
-    def _min_d2(self, x: np.ndarray) -> float:
-        """Squared distance from one unit quaternion to its winner."""
-        return max(float(np.min(self._w2 - 2.0 * (self._w @ x))) + 1.0, 0.0)
 
     def violation(self, q) -> np.ndarray:
         """Degrees the correction moves an invalid ``q``; 0 where valid."""
@@ -490,14 +476,13 @@ class SOMLimiter:
         it finds the same boundary point.
         """
         y = quat.same_hemisphere(target, x)
+        xs, ys = np.moveaxis(x, -1, 0), np.moveaxis(y, -1, 0)  # components: corr.arc_point
         lo = np.zeros(x.shape[:-1])
         hi = np.ones(x.shape[:-1])
         for _ in range(_BISECT_STEPS):
             mid = 0.5 * (lo + hi)
-            p = (1.0 - mid)[..., None] * x + mid[..., None] * y
-            p = p / np.linalg.norm(p, axis=-1, keepdims=True)
+            p = np.stack(corr.arc_point(mid, *xs, *ys), axis=-1)
             inside = nearest_distance(self._w, p) <= thr
             hi = np.where(inside, mid, hi)
             lo = np.where(inside, lo, mid)
-        p = (1.0 - hi)[..., None] * x + hi[..., None] * y
-        return p / np.linalg.norm(p, axis=-1, keepdims=True)
+        return np.stack(corr.arc_point(hi, *xs, *ys), axis=-1)
