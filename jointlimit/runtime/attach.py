@@ -673,16 +673,13 @@ class JointLimits:
                     "block): nest attached(compiled=True) blocks instead"
                 )
             _DISPATCHER.add(self)
-            failed = False
-            try:
-                yield self
-            except BaseException:
-                failed = True
-                raise
-            finally:
+
+            def detach(failed: bool) -> None:
                 missed = _DISPATCHER.remove(self)
                 if missed and not failed:
                     raise JointLimitError(missed)
+
+            yield from _block(self, detach)
             return
         if self._kernel_params is not None and self.composites:
             if self._composite._engine(self) is None:
@@ -711,13 +708,8 @@ class JointLimits:
         cc = ccallback.dispatcher()
         row = cc.add(self)
         self._compiled_row = (cc, row)
-        failed = False
-        try:
-            yield self
-        except BaseException:
-            failed = True
-            raise
-        finally:
+
+        def detach_compiled(failed: bool) -> None:
             self._compiled_row = None
             count, code, t, others, t_other = cc.remove(row)
             self._corrections += count
@@ -732,6 +724,8 @@ class JointLimits:
                     "the limits' own MjModel only; step that one, build a JointLimits on "
                     "the other, or use attached() (which governs a same-layout model)"
                 )
+
+        yield from _block(self, detach_compiled)
 
     def _raise_compiled_error(self, encoded: int, t: float) -> None:
         if self.composites and encoded > self._composite.GROUP_ERROR:  # a composite joint's
@@ -758,6 +752,20 @@ class JointLimits:
         self._corrections = int(value) - (
             self._compiled_row[0].counts(self._compiled_row[1]) if self._compiled_row else 0
         )
+
+
+def _block(value, detach):
+    """The body of an ``attached()`` block: yield ``value``, then always call
+    ``detach(failed)``, ``failed`` telling whether the block raised (its checks then
+    raise nothing over the block's own exception)."""
+    failed = False
+    try:
+        yield value
+    except BaseException:
+        failed = True
+        raise
+    finally:
+        detach(failed)
 
 
 def _compiled_installed() -> bool:
