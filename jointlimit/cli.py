@@ -150,6 +150,8 @@ _SEED_MAX = 2**32 - 1
 BOUNDS = {
     "grid": _int_range(2, 100),  # one node is no map (its weight is not an orientation)
     "patterns": _int_range(1, 200_000),
+    "boundary_samples": _int_range(8, 200_000),
+    "boundary_margin": _finite_float(0, 10),
     "epochs": _int_range(1, 100_000),
     "batch_size": _int_range(1, 200_000),
     "seed": _int_range(0, _SEED_MAX),
@@ -282,6 +284,11 @@ def cmd_train(args) -> int:
     if args.grid is not None:
         fields.update(rows=args.grid, cols=args.grid)
     if args.from_file is not None:
+        if args.boundary_samples is not None or args.boundary_margin is not None:
+            raise UserError(
+                "--boundary-samples, --boundary-margin: only for a cone map (with --from "
+                "the boundary is fitted to the recording and its margin calibrated on it)"
+            )
         return _train_recorded(args, fields)
     fields.setdefault("rows", 25)
     fields.setdefault("cols", 25)
@@ -292,6 +299,8 @@ def cmd_train(args) -> int:
         patterns=args.patterns,
         config=config,
         threshold_quantile=args.threshold_quantile,
+        margin_deg=0.3 if args.boundary_margin is None else args.boundary_margin,
+        boundary_samples=args.boundary_samples,
         progress=ProgressBar("training"),
     )
     seconds = time.perf_counter() - t0
@@ -1017,6 +1026,22 @@ def _add_train(sub) -> None:
         help="grid side (25; with --from: about 8 training frames per node)",
     )
     _opt(p, "--patterns", default=1000, help="training swings (1000)")
+    _opt(
+        p,
+        "--boundary-samples",
+        default=None,
+        metavar="N",
+        help="fit the learned boundary to N swings of the cone instead of the training "
+        "swings (the weights do not change)",
+    )
+    _opt(
+        p,
+        "--boundary-margin",
+        default=None,
+        metavar="DEG",
+        help="how far the learned boundary's facets move outward (0.3 degrees; with "
+        "--from: calibrated on the recording)",
+    )
     _opt(p, "--epochs", default=1000, help="epochs (1000)")
     _opt(p, "--batch-size", default=512, help="batch size (512; used by --update minibatch)")
     p.add_argument(
@@ -1327,8 +1352,7 @@ def _add_ranges(sub) -> None:
         "--grid",
         type=_int_range(2, 100),
         default=None,
-        help="side of the maps (default: about 8 samples a node, at most 16; a 25x25 "
-        "map's learned boundary takes minutes to fit)",
+        help="side of the maps (default: about 8 samples a node, at most 25)",
     )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")

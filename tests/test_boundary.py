@@ -23,7 +23,9 @@ def shipped():
 
 @pytest.fixture(scope="module")
 def data(shipped):
-    return training_swings(SwingCone(), 1000, seed=shipped.source["data_seed"])
+    """The swings the shipped map's boundary was fitted to (``--boundary-samples``)."""
+    n = shipped.source.get("boundary_samples", shipped.source["patterns"])
+    return training_swings(SwingCone(), n, seed=shipped.source["data_seed"])
 
 
 def _holds_reference(table, x):
@@ -45,10 +47,24 @@ def test_shipped_map_carries_its_boundary(shipped, data):
     b = shipped.boundary
     fresh = bnd.fit_boundary(shipped.weights, data, margin_deg=b.margin_deg, patch=b.patch)
     np.testing.assert_allclose(fresh.table, shipped.boundary.table, atol=1e-12)
+    # dense samples and no margin: every facet is a chord inside the 45 deg rim
+    assert b.margin_deg == 0.0 and len(data) == 20000
+    rim = uniform_cap_swings(
+        SwingCone(), 4000, np.deg2rad(45.0), np.deg2rad(45.0), np.random.default_rng(1)
+    )
+    beyond = quat.normalize(rim * [1.0, 1.0002, 1.0002, 1.0])  # about 0.01 deg past it
+    assert not b.holds(beyond).any()
 
 
 def test_every_training_sample_is_held(shipped, data):
-    assert shipped.boundary.holds(data).all()
+    """All but a few at the rim, where a piece's polygon of more than FMAX - 2 vertices
+    is reduced to chords between them (inside the hull)."""
+    held = shipped.boundary.holds(data)
+    assert held.mean() > 0.999
+    swing = np.rad2deg(quat.geodesic_angle(data[~held], quat.identity()))
+    assert np.all(swing > 44.5)
+    b = bnd.fit_boundary(shipped.weights, data[:1000], margin_deg=0.0)
+    assert b.holds(data[:1000]).all()
 
 
 def test_holds_matches_brute_force(shipped):
@@ -233,3 +249,99 @@ def test_an_answer_far_outside_falls_back_on_the_nearest_node(shipped):
     out = lim.correct(x)
     assert shipped.boundary.holds(out).all()
     assert cone.swing_excess_deg(out).max() < 0.6
+
+
+def _plane_set(n, h):
+    return {tuple(v) for v in np.round(np.concatenate([n, h[:, None]], axis=1), 7)}
+
+
+def test_qhull_hulls_equal_the_brute_force_ones():
+    rng = np.random.default_rng(13)
+    for _ in range(4):
+        p3 = rng.normal(size=(60, 3)) * [1.0, 0.6, 0.3]
+        n, h, _, _ = bnd._hull_3d(p3, 1e-10)
+        n_ref, h_ref, _, _ = bnd._hull_3d_triples(p3, 1e-10)
+        assert len(n) >= 4 and _plane_set(n, h) == _plane_set(n_ref, h_ref)
+        p2 = rng.normal(size=(80, 2))
+        n, h, _, _ = bnd._hull_2d(p2, 1e-10)
+        n_ref, h_ref, _, _ = bnd._hull_2d_pairs(p2, 1e-10)
+        assert _plane_set(n, h) == _plane_set(n_ref, h_ref)
+    # degenerate points (coplanar in 3-D, collinear in 2-D) fall back on brute force
+    flat = np.c_[rng.normal(size=(20, 2)), np.zeros(20)]
+    n, h, _, _ = bnd._hull_3d(flat, 1e-10)
+    assert np.all(flat @ n.T - h <= 1e-9)
+
+
+def test_a_reduced_polygon_lies_inside_the_hull():
+    """At most ``most`` edges, each a chord between hull vertices: every point of the
+    reduced polygon is in the hull, and it keeps nearly all of a disc's area."""
+    rng = np.random.default_rng(14)
+    r = np.sqrt(rng.random(3000))
+    t = rng.uniform(0, 2 * np.pi, 3000)
+    p = np.c_[r * np.cos(t), r * np.sin(t)]
+    full_n, full_h, _, _ = bnd._hull_2d(p, 1e-10)
+    n, h, _, _ = bnd._hull_2d(p, 1e-10, most=12)
+    assert len(full_n) > 12 and len(n) == 12
+    probe = rng.uniform(-1, 1, size=(20000, 2))
+    inside = np.all(probe @ n.T - h <= 0, axis=1)
+    assert np.all(np.all(probe[inside] @ full_n.T - full_h <= 1e-12, axis=1))
+    area = 4.0 * inside.mean()
+    assert 0.9 * np.pi < area < np.pi  # a 12-gon inscribed in the unit disc: 3.0
+
+
+def test_dense_boundary_beats_the_training_swings_one_at_the_rim(shipped):
+    """The shipped map's boundary (20000 swings, no margin) against the one of its 1000
+    training swings with the former 0.3 deg margin, on new swings: it holds none past
+    the rim, and rejects far fewer valid ones near it."""
+    cone = SwingCone()
+    old = bnd.fit_boundary(shipped.weights, training_swings(cone, 1000, seed=0), margin_deg=0.3)
+    rng = np.random.default_rng(21)
+    valid = uniform_cap_swings(cone, 4000, 0.0, cone.half_angle, rng)
+    band = uniform_cap_swings(cone, 4000, np.deg2rad(44.5), cone.half_angle, rng)
+    beyond = uniform_cap_swings(cone, 4000, cone.half_angle, np.deg2rad(45.3), rng)
+    new = shipped.boundary
+    assert np.mean(~new.holds(valid)) < 0.01 < 0.02 < np.mean(~old.holds(valid))
+    assert np.mean(~new.holds(band)) < 0.3 < 0.5 < np.mean(~old.holds(band))
+    assert not new.holds(beyond).any() and old.holds(beyond).mean() > 0.03
+
+
+@pytest.fixture(scope="module")
+def ellipse_fit():
+    """A solid range (swing and twist): samples of an elliptical cone with a twist range,
+    nodes drawn from them, boundaries fitted with the cross-validated margin."""
+    from jointlimit.geometry.swingtwist import SwingTwistLimit
+
+    truth = SwingTwistLimit((50.0, 30.0), (-40.0, 30.0))
+    rng = np.random.default_rng(6)
+    q = quat.canonical(quat.normalize(rng.normal(size=(200_000, 4))))
+    q = q[truth.is_valid(q)]
+    train, held = q[:3000], q[3000:5000]
+    w = train[rng.choice(len(train), 144, replace=False)]
+    return truth, train, held, w
+
+
+def test_cross_validated_margin_accepts_its_quantile_of_new_samples(ellipse_fit):
+    truth, train, held, w = ellipse_fit
+    margin = bnd.calibrate_margin(w, train, patch=64)
+    b = bnd.fit_boundary(w, train, patch=64, margin_deg=None)
+    assert b.margin_deg == margin > 0.0
+    assert b.holds(train).all()
+    flagged = np.mean(~b.holds(held))
+    assert flagged < 0.04  # the quantile asks 2%
+    # no margin: the pieces hold fewer new samples; a larger one holds more
+    assert np.mean(~bnd.fit_boundary(w, train, margin_deg=0.0).holds(held)) > 2 * flagged
+    # what it accepts lies near the range: corrections of poses outside end near it
+    rng = np.random.default_rng(7)
+    probe = quat.normalize(rng.normal(size=(40000, 4)))
+    acc = probe[b.holds(probe)]
+    assert np.quantile(truth.violation(acc), 0.95) < 2.0 * margin + 0.5
+
+
+def test_calibration_checks_its_inputs(ellipse_fit):
+    _, train, _, w = ellipse_fit
+    with pytest.raises(ValueError, match="too few"):
+        bnd.fit_boundary(w, train[:4], patch=4, margin_deg=None)
+    with pytest.raises(ValueError, match="patch"):
+        bnd.calibrate_margin(w, train, patch=3)
+    with pytest.raises(ValueError, match="weights"):
+        bnd.calibrate_margin(np.zeros((2, 3)), train)

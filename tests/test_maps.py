@@ -181,15 +181,20 @@ def test_shipped_map_loads():
 
 
 def test_shipped_map_is_reproduced_by_its_command(tmp_path):
-    """The README documents `jointlimit train -o models/default_map.npz`."""
+    """The README documents `jointlimit train --boundary-samples 20000 --boundary-margin 0
+    -o models/default_map.npz`: the weights, threshold and learned boundary come back."""
     from jointlimit.cli import main
 
     out = tmp_path / "again.npz"
-    assert main(["train", "-o", str(out)]) == 0
+    argv = ["train", "--boundary-samples", "20000", "--boundary-margin", "0", "-o", str(out)]
+    assert main(argv) == 0
     fresh, shipped = load_map(out), load_map(maps.default_map_path())
     assert fresh.config == shipped.config and fresh.source == shipped.source
     np.testing.assert_allclose(fresh.weights, shipped.weights, atol=1e-6)
     assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-6)
+    assert fresh.boundary.margin_deg == shipped.boundary.margin_deg == 0.0
+    assert fresh.boundary.patch == shipped.boundary.patch
+    np.testing.assert_allclose(fresh.boundary.table, shipped.boundary.table, atol=1e-9)
 
 
 def test_models_dir_is_the_repository_folder():

@@ -521,11 +521,6 @@ def map_grid(samples: int) -> int:
     return int(min(25, max(4, round((samples / 8) ** 0.5))))
 
 
-#: Grid side of the comparison's maps: smaller than :func:`map_grid`'s 25 for 5000
-#: samples, since fitting the learned boundary of a 25x25 map takes minutes.
-COMPARE_GRID = 16
-
-
 def fit_map(
     samples: np.ndarray, *, axis, seed: int = 0, epochs: int = 1000, grid: int | None = None
 ) -> SOM:
@@ -584,7 +579,7 @@ def compare_ranges(
     For each range: ``samples`` valid orientations train the map and fit the circular
     cone and the swing-twist limit (each holding all of them); ``held_out`` other valid
     ones and ``outside`` ones 1-30° outside measure them. The maps are ``grid`` x ``grid``
-    (None: :func:`map_grid` of the samples, at most :data:`COMPARE_GRID`).
+    (None: :func:`map_grid` of the samples, 25 for 5000).
     ``valid_flagged`` is the share of held-out valid ones a limiter rejects,
     ``outside_flagged`` the share of those 5° or more outside it rejects,
     ``balanced_accuracy`` their mean of hits; the residual is the distance of every
@@ -607,7 +602,7 @@ def compare_ranges(
         out_q, out_d = truth.outside(outside, seed=s + 2)
         cone = fit_cone(train, coverage=1.0, axis=truth.axis)
         st = fit_swingtwist(train, coverage=1.0, axis=truth.axis, swing_axis=truth.swing_axis)
-        side = min(COMPARE_GRID, map_grid(len(train))) if grid is None else grid
+        side = map_grid(len(train)) if grid is None else grid
         som = fit_map(train, axis=truth.axis, seed=seed, epochs=epochs, grid=side)
         lims = {"cone": cone, "swingtwist": st, "map": map_limiter(som)}
         for name, lim in lims.items():
@@ -783,7 +778,7 @@ def make_shoulder_maps(out, *, samples: int = SHOULDER_SAMPLES, seed: int = SHOU
         # the right map's was)
         from ..som.boundary import fit_boundary
 
-        changes["boundary"] = fit_boundary(left_w, Mirrored.mirror(train))
+        changes["boundary"] = fit_boundary(left_w, Mirrored.mirror(train), margin_deg=None)
     left = som.replace(
         weights=left_w,
         source={**src, "joint": "shoulder_left", "side": "left (mirror of the right map)"},

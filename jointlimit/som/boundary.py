@@ -15,7 +15,9 @@ leaves a residual about its radius, because the boundary lies between samples; t
 outermost of ``k`` samples in a patch lies about ``spacing / k`` inside the boundary, and
 the hull's facets join them with straight chords. ``margin_deg`` (rotation degrees) moves
 every facet outward by about that much, so that held-out valid orientations between the
-outermost samples are still accepted.
+outermost samples are still accepted; maps learned from samples of a range calibrate it by
+cross-validation (:func:`calibrate_margin`). The hulls are SciPy's Qhull (brute force over
+pairs and triples of samples where Qhull refuses degenerate points).
 
 Flat data (pure swings, twist zero: a 2-D sheet of the 3-sphere) gives a planar patch; its
 hull is taken in the patch's plane and two facets at the sheet's thickness plus the margin
@@ -42,6 +44,7 @@ from ..geometry import quaternion as quat
 __all__ = [
     "Boundary",
     "fit_boundary",
+    "calibrate_margin",
     "FMAX",
     "piece_holds",
     "holding_piece",
@@ -114,8 +117,53 @@ def _unique_planes(n: np.ndarray, h: np.ndarray, extra: list[np.ndarray]):
     return n[first], h[first], [e[first] for e in extra]
 
 
-def _hull_2d(p: np.ndarray, tol: float):
-    """Edges of the 2-D hull of ``p (n, 2)``: ``(normals (E, 2), offsets, centres, radii)``."""
+def _qhull(p: np.ndarray):
+    """SciPy's Qhull hull of ``p``, or None where Qhull refuses the points (too few, or
+    all in a lower-dimensional flat)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    if len(p) <= p.shape[1]:
+        return None
+    try:
+        return ConvexHull(p)
+    except (QhullError, ValueError):
+        return None
+
+
+def _hull_2d(p: np.ndarray, tol: float, most: int | None = None):
+    """Edges of the 2-D hull of ``p (n, 2)``: ``(normals (E, 2), offsets, centres, radii)``.
+
+    With ``most``, a hull of more vertices is first reduced to ``most`` of them by
+    dropping, one at a time, the vertex whose triangle with its two neighbours is the
+    smallest: the reduced polygon lies inside the hull (its edges are chords of it).
+    """
+    hull = _qhull(p)
+    if hull is None:
+        return _hull_2d_pairs(p, tol)
+    v = list(hull.vertices)  # counter-clockwise
+    if most is not None:
+        q = p[v]
+        while len(v) > max(int(most), 3):
+            a, b, c = np.roll(q, 1, axis=0), q, np.roll(q, -1, axis=0)
+            area = np.abs(
+                (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1])
+                - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+            )
+            k = int(np.argmin(area))
+            del v[k]
+            q = np.delete(q, k, axis=0)
+    q = p[v]
+    d = np.roll(q, -1, axis=0) - q
+    ln = np.linalg.norm(d, axis=1)
+    ok = ln > 1e-12
+    q, d, ln = q[ok], d[ok], ln[ok]
+    nrm = np.stack([d[:, 1], -d[:, 0]], axis=1) / ln[:, None]  # outward (counter-clockwise)
+    n, h, (cen, rad) = _unique_planes(nrm, np.sum(nrm * q, axis=1), [q + 0.5 * d, 0.5 * ln])
+    return n, h, cen, rad
+
+
+def _hull_2d_pairs(p: np.ndarray, tol: float):
+    """:func:`_hull_2d` by brute force over pairs (collinear points, a reference)."""
     n = len(p)
     i, j = np.triu_indices(n, 1)
     d = p[j] - p[i]
@@ -127,7 +175,21 @@ def _hull_2d(p: np.ndarray, tol: float):
 
 
 def _hull_3d(p: np.ndarray, tol: float):
-    """Facets of the 3-D hull of ``p (n, 3)`` by brute force over triples."""
+    """Facets of the 3-D hull of ``p (n, 3)`` (Qhull's triangles; coplanar ones give one
+    facet): ``(normals (F, 3), offsets, centres, radii)``, a facet's centre and radius
+    those of its triangle's vertices."""
+    hull = _qhull(p)
+    if hull is None:
+        return _hull_3d_triples(p, tol)
+    tri = hull.simplices
+    nrm, off = hull.equations[:, :3], -hull.equations[:, 3]
+    cen = (p[tri[:, 0]] + p[tri[:, 1]] + p[tri[:, 2]]) / 3.0
+    rad = np.max(np.stack([np.linalg.norm(p[tri[:, k]] - cen, axis=1) for k in range(3)]), 0)
+    return _facets(p, nrm, off, cen, rad, tol)
+
+
+def _hull_3d_triples(p: np.ndarray, tol: float):
+    """:func:`_hull_3d` by brute force over triples (degenerate points, a reference)."""
     tri = np.array(list(itertools.combinations(range(len(p)), 3)), dtype=np.int64).reshape(-1, 3)
     a, b, c = p[tri[:, 0]], p[tri[:, 1]], p[tri[:, 2]]
     nrm = np.cross(b - a, c - a)
@@ -151,9 +213,7 @@ def _facets(p, nrm, h, cen, rad, tol):
     return n, off, cen, rad
 
 
-def fit_boundary(
-    weights, data, *, patch: int = 64, margin_deg: float | None = 0.3, seed: int = 0
-) -> Boundary:
+def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0.3) -> Boundary:
     """Fit the learned boundary of a map with node ``weights (K, 4)`` to its training
     orientations ``data (N, 4)`` (unit quaternions).
 
@@ -161,10 +221,7 @@ def fit_boundary(
         patch: training samples in each node's patch (its nearest ones; every sample the
             node wins is added).
         margin_deg: how far (rotation degrees) every facet is moved outward; None
-            calibrates it on the data: a boundary fitted without a random tenth of the
-            samples is measured against them, and the margin is the 98th percentile of
-            how far outside they fall (:data:`HOLDOUT`, :data:`MARGIN_QUANTILE`).
-        seed: the random tenth's seed (``margin_deg=None``).
+            calibrates it on the data by cross-validation (:func:`calibrate_margin`).
     """
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
@@ -175,23 +232,45 @@ def fit_boundary(
     if len(x) < patch:
         raise ValueError(f"{len(x)} training orientations are fewer than patch={patch}")
     if margin_deg is None:
-        rng = np.random.default_rng(seed)
-        out = rng.random(len(x)) < HOLDOUT
-        if len(x) - out.sum() < patch or not out.any():
-            raise ValueError(f"{len(x)} orientations are too few to calibrate the margin")
-        probe = _fit_table(w, x[~out], int(patch), 0.0)
-        excess = _excess(probe, x[out])
-        margin_deg = 2.0 * math.degrees(float(np.quantile(excess, MARGIN_QUANTILE)))
-        margin_deg = max(margin_deg, 0.0)
+        margin_deg = _calibrated_margin(w, x, int(patch))
     if not (math.isfinite(margin_deg) and margin_deg >= 0):
         raise ValueError(f"margin_deg must be a finite number >= 0; got {margin_deg!r}")
     table = _fit_table(w, x, int(patch), float(margin_deg))
     return Boundary(table, margin_deg=float(margin_deg), patch=int(patch))
 
 
-#: Share of the samples held out to calibrate the margin, and the quantile taken.
-HOLDOUT = 0.1
+#: Folds of the margin's cross-validation, and the quantile of the held-out excess taken.
+FOLDS = 5
 MARGIN_QUANTILE = 0.98
+
+
+def calibrate_margin(weights, data, *, patch: int = 64) -> float:
+    """The margin (rotation degrees) that accepts :data:`MARGIN_QUANTILE` of new samples
+    of the data's range, by :data:`FOLDS`-fold cross-validation: the data in that many
+    contiguous blocks (a recording's neighbouring frames stay together), each block
+    measured against a boundary fitted with no margin to the others, with patches of
+    ``patch * (FOLDS - 1) / FOLDS`` samples (as wide as the full fit's patches); the
+    margin is the quantile of how far outside the held-out samples fall."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
+        raise ValueError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
+    x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
+    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
+        raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
+    return _calibrated_margin(w, x, int(patch))
+
+
+def _calibrated_margin(w: np.ndarray, x: np.ndarray, patch: int) -> float:
+    fold = (np.arange(len(x)) * FOLDS) // max(len(x), 1)
+    small = max(4, round(patch * (FOLDS - 1) / FOLDS))
+    if np.bincount(fold, minlength=FOLDS).max() > len(x) - small:
+        raise ValueError(f"{len(x)} orientations are too few to calibrate the margin")
+    excess = np.empty(len(x))
+    for f in range(FOLDS):
+        out = fold == f
+        probe = _fit_table(w, x[~out], small, 0.0)
+        excess[out] = _excess(probe, x[out])
+    return max(2.0 * math.degrees(float(np.quantile(excess, MARGIN_QUANTILE))), 0.0)
 
 
 def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -207,6 +286,20 @@ def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
             e = np.maximum(e, np.arcsin(np.clip((x @ planes.T).max(axis=1), -1.0, 1.0)))
         best = np.minimum(best, e)
     return np.maximum(best, 0.0)
+
+
+#: Least half-thickness (chart units) of a flat patch's sheet: pure swings recomputed
+#: from a simulation's state are off the sheet by rounding.
+_SHEET = 1e-9
+
+
+def _edge_facets(gl, n, h, cen, rad, scale):
+    """Which facets have no sample ``gl`` just beyond their middle (the data's edge)."""
+    beyond = gl @ n.T - h  # (L, F)
+    along = gl @ n.T - np.sum(cen * n, axis=1)
+    rel = np.sum(gl * gl, axis=1)[:, None] - 2.0 * (gl @ cen.T) + np.sum(cen * cen, axis=1)
+    near = rel - along * along <= (0.5 * rad) ** 2
+    return ~np.any((beyond > 1e-9 * scale) & near, axis=0)
 
 
 def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> np.ndarray:
@@ -226,23 +319,19 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
         scale = max(float(sv[0]), 1e-12)
         if sv[2] < _FLAT * sv[0]:
             p2 = (g - mid) @ vt[:2].T
-            n2, h, _, _ = _hull_2d(p2, 1e-10 * scale)
+            # at most FMAX - 2 edges (two facets bound the sheet): a reduced polygon
+            n2, h, _, _ = _hull_2d(p2, 1e-10 * scale, most=FMAX - 2)
             n = n2 @ vt[:2]
             t3 = (g - mid) @ vt[2]
             n = np.concatenate([n, vt[2:3], -vt[2:3]])
-            h = np.concatenate([h, [t3.max(), -t3.min()]])
+            h = np.concatenate([h, [max(t3.max(), _SHEET), max(-t3.min(), _SHEET)]])
         else:
             n, h, cen, rad = _hull_3d(g - mid, 1e-10 * scale)
             # keep the facets with no sample just beyond their middle: the data's edge
             cosr = float(np.min(s @ c[j]))
             look = dots >= math.cos(min(3.0 * math.acos(min(cosr, 1.0)), 1.2))
             gl = (x[look] @ basis) / (x[look] @ c[j])[:, None] - mid
-            keep = np.ones(len(n), dtype=bool)
-            for f in range(len(n)):
-                beyond = gl @ n[f] - h[f]
-                lateral = gl - cen[f] - np.outer(gl @ n[f] - cen[f] @ n[f], n[f])
-                near = np.linalg.norm(lateral, axis=1) <= 0.5 * rad[f]
-                keep[f] = not np.any((beyond > 1e-9 * scale) & near)
+            keep = _edge_facets(gl, n, h, cen, rad, scale)
             n, h = n[keep], h[keep]
         h = h + n @ mid
         if len(n) > FMAX:  # keep the facets nearest the node

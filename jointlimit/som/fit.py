@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Callable
 
+import numpy as np
+
 from ..geometry.cone import SwingCone
 from .boundary import fit_boundary
 from .datasets import training_swings
@@ -22,6 +24,7 @@ def fit_cone_map(
     threshold_quantile: float = 1.0,
     patch: int = 64,
     margin_deg: float = 0.3,
+    boundary_samples: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SOM:
     """Train a map on ``patterns`` seeded swings of ``cone`` and calibrate its threshold.
@@ -34,6 +37,11 @@ def fit_cone_map(
         threshold_quantile: quantile of training distances used as validity threshold.
         patch, margin_deg: the learned boundary's patch size and outward margin
             (:func:`~jointlimit.som.boundary.fit_boundary`).
+        boundary_samples: fit the learned boundary to this many swings of the cone (the
+            same seed) instead of the training swings, with patches of
+            ``patch * boundary_samples / patterns`` samples (as wide as on the training
+            swings); the weights and threshold are unchanged. Denser samples put the hull's
+            chords nearer the rim, so that a margin near 0 keeps the boundary inside it.
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     cone = SwingCone() if cone is None else cone
@@ -50,13 +58,25 @@ def fit_cone_map(
         "data_seed": seed,
         "threshold_quantile": threshold_quantile,
     }
+    if boundary_samples is None:
+        # a handful of patterns gives patches of all of them (fewer than 8: no boundary)
+        bdata, bpatch = data, min(patch, patterns)
+    else:
+        if (
+            isinstance(boundary_samples, bool)
+            or not isinstance(boundary_samples, int | np.integer)
+            or boundary_samples < 8
+        ):
+            raise ValueError(f"boundary_samples must be an integer >= 8; got {boundary_samples!r}")
+        bdata = training_swings(cone, int(boundary_samples), seed=seed)
+        bpatch = min(max(4, round(patch * int(boundary_samples) / patterns)), len(bdata))
+        source["boundary_samples"] = int(boundary_samples)
     return som.replace(
         threshold=calibrate_threshold(som, data, threshold_quantile),
         source=source,
-        # a handful of patterns gives patches of all of them (fewer than 8: no boundary)
         boundary=(
-            fit_boundary(som.weights, data, patch=min(patch, patterns), margin_deg=margin_deg)
-            if patterns >= 8
+            fit_boundary(som.weights, bdata, patch=bpatch, margin_deg=margin_deg)
+            if len(bdata) >= 8
             else None
         ),
     )
