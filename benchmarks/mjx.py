@@ -1,12 +1,17 @@
-"""Batched MJX rollouts of the shipped arm: unlimited vs limited (cone, map) steps.
+"""Batched MJX rollouts of the shipped arm: unlimited vs limited (cone, swing-twist, map)
+steps.
 
 ``--worlds`` copies of ``models/arm.xml`` (default 1024) start hanging at rest and are
 driven by seeded random shoulder and elbow torques (a new draw every step, uniform in
-``--torque`` times each motor's control range). Three steps are compared:
+``--torque`` times each motor's control range). These steps are compared
+(``--variants`` picks some):
 
 * ``none``: ``jax.vmap(mjx.step)`` (:func:`jointlimit.mjx.unlimited_step`);
 * ``cone``: the same, then :func:`jointlimit.mjx.limit` with ``SwingCone(45,
   twist="free")`` (:func:`jointlimit.mjx.limited_step`);
+* ``swingtwist``: the same with ``SwingTwistLimit((45, 45), (-90, 90))`` (the cone's
+  swing set, the twist limited to +-90 degrees; its rim search runs only for the worlds
+  outside, gathered in static shapes);
 * ``map``: the same with the default map, ``SOMLimiter(geometric-topological-2,
   mode="bisect", twist="free", boundary=False)`` (judged by its threshold: the JAX
   limiter does not run a learned boundary), its bisection searching each winner's
@@ -16,12 +21,14 @@ Each is jitted as a ``lax.scan`` of ``--steps`` steps; compile time is reported 
 and the timed rollouts run after a warm-up, the variants interleaved round by round
 (``--repeats`` rounds); a variant's ratio is its time over the same round's ``none``,
 median over rounds. The targets (issue 14) are ratios of at most 1.15 (cone) and 1.5
-(map). Violation: a longer rollout (``--violation-steps``) of each variant from the same
-start, reporting the largest swing of the limb beyond the 45 degree cone (from its
-neutral direction) over every world and step, and the share of world-steps more than
-0.5 degrees beyond it; for ``cone`` and ``map``, the share of world-steps corrected.
+(map); the swing-twist limit is held to the cone's. Violation: a longer rollout
+(``--violation-steps``) of each variant from the same start, reporting the largest
+swing of the limb beyond the 45 degree cone (from its neutral direction) over every
+world and step, and the share of world-steps more than 0.5 degrees beyond it; for the
+limited steps, the share of world-steps corrected.
 
-    python benchmarks/mjx.py [--worlds 1024] [--steps 20] [--repeats 5] [--json]
+    python benchmarks/mjx.py [--worlds 1024] [--steps 20] [--repeats 5]
+        [--variants cone,swingtwist,map] [--json]
 
 Prints the JAX devices; on a machine with an accelerator JAX picks it by itself
 (``JAX_PLATFORMS=cuda`` to insist, ``JAX_PLATFORMS=cpu`` to measure the CPU).
@@ -43,6 +50,7 @@ from _common import emit, machine
 
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.cone import SwingCone
+from jointlimit.geometry.swingtwist import SwingTwistLimit
 from jointlimit.mjx import check_versions, limit_params, limited_step, unlimited_step
 from jointlimit.runtime.attach import JointLimits
 from jointlimit.som.limiter import SOMLimiter
@@ -58,7 +66,10 @@ def _mjx():
     return mjx
 
 
-def build(worlds: int, candidates: int):
+VARIANTS = ("cone", "swingtwist", "map")
+
+
+def build(worlds: int, candidates: int, variants=VARIANTS):
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     mjx = _mjx()
     mx = mjx.put_model(model)
@@ -67,10 +78,12 @@ def build(worlds: int, candidates: int):
     som = load_map(default_map_path())
     limiters = {
         "cone": SwingCone(HALF_ANGLE, twist="free"),
+        "swingtwist": SwingTwistLimit((HALF_ANGLE, HALF_ANGLE), (-90.0, 90.0)),
         "map": SOMLimiter(
             som, OutputSpec("geometric", 2), mode="bisect", twist="free", boundary=False
         ),
     }
+    limiters = {k: v for k, v in limiters.items() if k in variants}
     steps = {"none": unlimited_step(mx)}
     params = {}
     for name, lim in limiters.items():
@@ -122,8 +135,12 @@ def main(argv=None) -> int:
     ap.add_argument("--candidates", type=int, default=48)
     ap.add_argument("--torque", type=float, default=0.5, help="share of each control range")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--variants", default=",".join(VARIANTS), help="limited steps to time")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
+    variants = [v for v in args.variants.split(",") if v]
+    if not variants or any(v not in VARIANTS for v in variants):
+        ap.error(f"--variants must name some of {', '.join(VARIANTS)}; got {args.variants!r}")
     for name in ("worlds", "steps", "repeats", "candidates"):
         if getattr(args, name) < 1:
             ap.error(f"--{name.replace('_', '-')} must be >= 1")
@@ -131,7 +148,7 @@ def main(argv=None) -> int:
         ap.error("--violation-steps must be >= 0 and --torque in [0, 1]")
     mujoco_version, mjx_version = check_versions()
     devices = [str(d) for d in jax.devices()]
-    model, data, steps, params = build(args.worlds, args.candidates)
+    model, data, steps, params = build(args.worlds, args.candidates, variants)
     rng = np.random.default_rng(args.seed)
     lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
 
@@ -140,7 +157,7 @@ def main(argv=None) -> int:
         return jnp.asarray(u, dtype=data.qpos.dtype)
 
     fns = {
-        name: rollout_fn(step, name != "none", params.get(name, params["cone"]))
+        name: rollout_fn(step, name != "none", params.get(name, params[variants[0]]))
         for name, step in steps.items()
     }
     u_time = ctrls(args.steps)
@@ -207,7 +224,7 @@ def main(argv=None) -> int:
                 f"of world-steps > 0.5 deg; corrected {100 * viol[name][2]:.1f}%"
             )
         lines.append(line)
-    targets = {"cone": 1.15, "map": 1.5}
+    targets = {k: v for k, v in {"cone": 1.15, "swingtwist": 1.15, "map": 1.5}.items() if k in fns}
     result["targets"] = {
         k: {"ratio_max": v, "met": result["variants"][k]["ratio_to_none"] <= v}
         for k, v in targets.items()

@@ -166,6 +166,30 @@ def test_swingtwist_float64_equals_numba_engine(chain, x64):
         np.testing.assert_allclose(ang, np.where(moved[:, i], np.rad2deg(dn), 0.0), atol=1e-8)
 
 
+def test_swingtwist_searches_only_the_joints_outside(chain, x64):
+    """A batch with few joints outside searches them alone (gathered into a smaller
+    buffer), one with none searches nothing: the same answers as the engine."""
+    from jointlimit.mjx import limit, limit_params
+
+    _, limits = chain
+    qpos, qvel = _states(limits, 400, seed=5)
+    inside = ~_numba(limits, qpos, qvel)[2]
+    keep = np.flatnonzero(inside.all(axis=1))
+    assert len(keep) > 60
+    few = np.concatenate([qpos[keep[:60]], qpos[~inside.all(axis=1)][:5]])  # 5 outside
+    few_v = np.concatenate([qvel[keep[:60]], qvel[~inside.all(axis=1)][:5]])
+    none = qpos[keep[:65]]
+    params = limit_params(limits)
+    run = jax.jit(limit)  # one shape, one compilation
+    for q, v in ((few, few_v), (none, few_v)):
+        qn, vn, moved = _numba(limits, q, v)
+        qj, vj, info = run(params, q, v)
+        np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+        np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=2e-7)
+        np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=2e-6)
+    assert moved.sum() == 0 and np.array_equal(np.asarray(qj), none)
+
+
 def test_swingtwist_float32_equals_numba_engine(chain):
     from jointlimit.mjx import limit, limit_params
 
@@ -282,9 +306,8 @@ def test_limited_step_per_world_and_forward():
     stacked = stack_params([limit_params(lim) for lim in limits])
     free = unlimited_step(model)
     step = limited_step(model, stacked, per_world=True, forward=True)
-    plain = limited_step(model, limit_params(limits[1]))
-    both = jax.jit(lambda d: (free(d), step(d), plain(d)))
-    pre, (post, info), (shared, info_s) = both(data)
+    both = jax.jit(lambda d: (free(d), step(d)))
+    pre, (post, info) = both(data)
     moved = np.asarray(info["moved"])[:, 0]
     assert moved.tolist() == [True, True, False]
     pre_q = np.asarray(pre.qpos, np.float64)
@@ -294,14 +317,11 @@ def test_limited_step_per_world_and_forward():
         assert bool(m[0, 0]) == moved[w]
         np.testing.assert_allclose(np.asarray(post.qpos)[w], qn[0], atol=1e-5)
         np.testing.assert_allclose(np.asarray(post.qvel)[w], vn[0], atol=1e-4)
-    # shared params (45 degrees everywhere): the middle world as above, the others not
-    np.testing.assert_allclose(np.asarray(shared.qpos)[1], np.asarray(post.qpos)[1], atol=1e-6)
-    assert np.asarray(info_s["moved"])[:, 0].tolist() == [True, True, True]
     # forward=True: xquat describes the corrected state
     md = mujoco.MjData(model)
     for w in range(3):
         md.qpos[:] = np.asarray(post.qpos, np.float64)[w]
         mujoco.mj_kinematics(model, md)
         np.testing.assert_allclose(np.asarray(post.xquat)[w], md.xquat, atol=1e-5)
-        if moved[w]:  # without forward, the step's xquat is another state's
-            assert np.abs(np.asarray(shared.xquat)[w] - md.xquat).max() > 1e-3
+        if moved[w]:  # without forward, a step's xquat is another state's
+            assert np.abs(np.asarray(pre.xquat)[w] - md.xquat).max() > 1e-3

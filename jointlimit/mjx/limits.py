@@ -472,6 +472,25 @@ def _cone(q, jp: JointParams):
 
 
 # --------------------------------------------------------------- the swing-twist limit
+def _keep(v):
+    """``v`` computed once: XLA on CPU otherwise fuses a chain of elementwise work into
+    each of its consumers and recomputes it there, broadcasts included (the swing-twist
+    search measured ~20x slower without these barriers)."""
+    return jax.lax.optimization_barrier(v)
+
+
+class _KeptNumpy:
+    """``jax.numpy`` whose transcendental functions keep their results
+    (:func:`_keep`): a cosine of the rim grid ``(1, n)`` is then computed ``n`` times,
+    not once per input and grid point."""
+
+    def __getattr__(self, name):
+        fn = getattr(jnp, name)
+        if name in ("cos", "sin", "arctan2", "sqrt"):
+            return lambda *a: _keep(fn(*a))
+        return fn
+
+
 def _on_jax(fn):
     """``fn`` (a formula of :mod:`jointlimit.geometry.swingtwist` on numbers) with
     ``jax.numpy`` in place of NumPy: the same code object, so the same operations in the
@@ -479,7 +498,7 @@ def _on_jax(fn):
     numbers, so that numba compiles them for one quaternion and NumPy runs them on
     arrays; JAX traces them the same way.)"""
     env = dict(fn.__globals__)
-    env["np"] = jnp
+    env["np"] = _KeptNumpy()
     out = types.FunctionType(fn.__code__, env, fn.__name__, fn.__defaults__, fn.__closure__)
     out.__doc__ = fn.__doc__
     return out
@@ -506,11 +525,11 @@ def _st_nearest(w, x, y, z, jp: JointParams):
     out = (one, zero, zero, zero)
     # (i) twist at an end, swing inside the cone
     for c, s in ((clo, slo), (chi, shi)):
-        v, sw, sx, sy = _interior(w, x, y, z, c, s, a, b)
+        v, sw, sx, sy = _keep(_interior(w, x, y, z, c, s, a, b))
         cand = (sw * c, sx * c + sy * s, sy * c - sx * s, sw * s)
         take = v > best
         best = jnp.where(take, v, best)
-        out = _where(take, cand, out)
+        out = _keep(_where(take, cand, out))
     # (ii) the rim: grid values for both signs, local maxima, the best ones refined
     n = st_geometry.RIM_GRID
     step = 2.0 * math.pi / n
@@ -521,6 +540,7 @@ def _st_nearest(w, x, y, z, jp: JointParams):
         [_twist_best(p, q, clo, slo, chi, shi)[0], _twist_best(-p, -q, clo, slo, chi, shi)[0]],
         axis=-1,
     )  # (M, 2n): sign si, grid index k at si * n + k
+    vals = _keep(vals)
     rows = vals.reshape(-1, 2, n)
     peak = (rows >= jnp.roll(rows, 1, axis=-1)) & (rows >= jnp.roll(rows, -1, axis=-1))
     ranked = jnp.where(peak.reshape(vals.shape), vals, -jnp.inf)
@@ -564,17 +584,18 @@ def _st_nearest(w, x, y, z, jp: JointParams):
     t = jnp.where(f1 >= f2, t1, t2)
     if jnp.finfo(dt).eps > 1e-10:
         t = _refine_rim(t, sg, a, b, col, (clo, slo, chi, shi))
-    p, q, ch, sh, cg, sgm = _rim_pq(t, a, b, *col)
+    p, q, ch, sh, cg, sgm = _keep(_rim_pq(t, a, b, *col))
     v, fi = _twist_best(sg * p, sg * q, clo, slo, chi, shi)
     u = jnp.arctan2(sg * q, sg * p)
     low_end = sg * (p * clo + q * slo) >= sg * (p * chi + q * shi)
     cu = jnp.where(fi > 0.5, jnp.cos(u), jnp.where(low_end, clo, chi))
     su = jnp.where(fi > 0.5, jnp.sin(u), jnp.where(low_end, slo, shi))
-    cands = _compose_local(ch, sh, cg, sgm, cu, su)
+    cands = _keep(_compose_local(ch, sh, cg, sgm, cu, su))
+    v = _keep(v)
     for j in range(r):
         take = real[:, j] & (v[:, j] > best)
         best = jnp.where(take, v[:, j], best)
-        out = _where(take, tuple(c[:, j] for c in cands), out)
+        out = _keep(_where(take, tuple(c[:, j] for c in cands), out))
     return out
 
 
@@ -623,6 +644,34 @@ def _refine_rim(t, sg, a, b, col, ends):
     return jnp.where(ok, 0.5 * (lo + hi), t)
 
 
+#: Inputs searched together: at least this many, or 1/16 of the batch.
+_PACK_MIN = 32
+
+
+def _only_outside(search, cols, inside, jp):
+    """``search(*cols, jp)`` for the inputs outside only, in static shapes: they are
+    gathered (in order) into chunks of ``max(_PACK_MIN, M / 16)`` and a loop searches as
+    many chunks as there are inputs outside (none where all are inside); the last chunk
+    is padded with repeats, whose answers are the same. Each input's answer depends on
+    that input alone. Inside inputs get ``(1, 0, 0, 0)``."""
+    m = cols[0].shape[0]
+    cap = min(m, max(_PACK_MIN, m // 16))
+    unit = (jnp.ones_like(cols[0]),) + tuple(jnp.zeros_like(c) for c in cols[1:])
+    outside = ~inside
+    order = jnp.argsort(jnp.where(outside, 0, 1), stable=True).astype(jnp.int32)
+    chunks = -(-m // cap)
+    order = jnp.concatenate([order, order[: chunks * cap - m]])
+    n_out = jnp.sum(outside, dtype=jnp.int32)
+
+    def body(i, acc):
+        idx = jax.lax.dynamic_slice(order, (i * cap,), (cap,))
+        found = search(*(c[idx] for c in cols), jp)
+        return tuple(a.at[idx].set(f) for a, f in zip(acc, found, strict=True))
+
+    acc = jax.lax.fori_loop(0, (n_out + cap - 1) // cap, body, unit)
+    return _where(inside, unit, acc)
+
+
 def _swingtwist(q, jp: JointParams):
     """swingtwist.project_floats: ``(moved, out, exact)``."""
     e1, e2, ax = jp.basis[0], jp.basis[1], jp.basis[2]
@@ -632,7 +681,7 @@ def _swingtwist(q, jp: JointParams):
     z = q[1] * ax[0] + q[2] * ax[1] + q[3] * ax[2]
     a, b, lo, hi = jp.st[0], jp.st[1], jp.st[2], jp.st[3]
     inside = _inside_local(w, x, y, z, a, b, lo, hi) > 0.5
-    pw, px, py, pz = _st_nearest(w, x, y, z, jp)
+    pw, px, py, pz = _keep(_only_outside(_st_nearest, (w, x, y, z), inside, jp))
     ow = pw
     ox = px * e1[0] + py * e2[0] + pz * ax[0]
     oy = px * e1[1] + py * e2[1] + pz * ax[1]
