@@ -315,10 +315,6 @@ for _fn in (
     st_geometry.inside_local,
     st_geometry.nearest_floats,
     st_geometry.project_floats,
-    som_correct.node_dot,
-    som_correct.node_v,
-    som_correct.node_d2,
-    som_correct.within,
     som_correct.hinted_valid,
     som_correct.chord,
     som_correct.bisect_reach,
@@ -329,6 +325,9 @@ for _fn in (
     som_correct.rejoin_twist,
 ):
     register_jitable(_fn)
+# the map's per-node distance, inlined into the scans (a call per node costs ~3x)
+for _fn in (som_correct.node_dot, som_correct.node_v, som_correct.node_d2, som_correct.within):
+    register_jitable(inline="always")(_fn)
 
 
 @numba.njit(cache=True, inline="always")

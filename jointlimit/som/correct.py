@@ -58,13 +58,15 @@ REACH_MARGIN = 1e-9
 def node_dot(wt, i, a0, a1, a2, a3):
     """``w_i . a`` for row ``i`` of ``wt``, summed as NumPy's matrix-vector product
     (``w @ a``, OpenBLAS) sums four terms; any order is correct to rounding, this one
-    makes a vectorised scan agree to the last bit."""
-    return (wt[i, 0] * a0 + wt[i, 2] * a2) + (wt[i, 1] * a1 + wt[i, 3] * a3)
+    makes a vectorised scan agree to the last bit. (Rows are read as ``wt[i][c]``, so
+    that a list of rows serves too: the Python path's bisection passes one.)"""
+    r = wt[i]
+    return (r[0] * a0 + r[2] * a2) + (r[1] * a1 + r[3] * a3)
 
 
 def node_v(wt, i, a0, a1, a2, a3):
-    """``|w_i|^2 - 2 w_i.a`` (``wt[i, 4]`` holds ``|w_i|^2``)."""
-    return wt[i, 4] - 2.0 * node_dot(wt, i, a0, a1, a2, a3)
+    """``|w_i|^2 - 2 w_i.a`` (``wt[i][4]`` holds ``|w_i|^2``)."""
+    return wt[i][4] - 2.0 * node_dot(wt, i, a0, a1, a2, a3)
 
 
 def node_d2(v):
@@ -81,7 +83,7 @@ def within(wt, i, thr2, a0, a1, a2, a3):
 def hinted_valid(wt, nb, hint, thr2, a0, a1, a2, a3):
     """A node within the threshold among ``hint`` and its grid neighbours (``nb[hint,
     :8]``, -1 past the edge), or -1 (also for no hint: ``hint < 0``)."""
-    if hint < 0 or hint >= wt.shape[0]:
+    if hint < 0 or hint >= len(wt):
         return -1
     if within(wt, hint, thr2, a0, a1, a2, a3):
         return hint

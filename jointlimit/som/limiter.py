@@ -448,7 +448,8 @@ class SOMLimiter:
             # the halvings ask only the nodes that can decide (corr.bisect_reach)
             reach = corr.bisect_reach(dmin, corr.chord(*xf, *y), thr2)
             near = np.flatnonzero(corr.node_d2(v) <= reach * reach)  # corr.select_near
-            y = corr.bisect_arc(self._wt, near, len(near), thr2, _BISECT_STEPS, *xf, *y)
+            rows = self._wt[near].tolist()  # (Python lists index faster than arrays)
+            y = corr.bisect_arc(rows, range(len(rows)), len(rows), thr2, _BISECT_STEPS, *xf, *y)
         return np.array(corr.toward(y, q.tolist()))
 
     def _outside_one(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
