@@ -210,19 +210,25 @@ def _best2(m, lo_a, hi_a, lo_b, hi_b, near_a, near_b):
         tb = min(max(near_b, lo_b), hi_b)
     if ta == ta and tb == tb:
         return ta, tb, math.sqrt(mid + rad)
+    # the edges where t_a sits at a bound, then those where t_b does (M transposed)
+    best_a, best_b, best = _edges(m00, m01, m10, m11, lo_a, hi_a, lo_b, hi_b, near_b)
+    tb_at, ta_at, v = _edges(m00, m10, m01, m11, lo_b, hi_b, lo_a, hi_a, near_a)
+    if v > best:
+        best_a, best_b, best = ta_at, tb_at, v
+    return best_a, best_b, best
+
+
+def _edges(m00, m01, m10, m11, lo_a, hi_a, lo_b, hi_b, near_b):
+    """:func:`_best2`'s best over the edges of the box where ``t_a`` sits at one of its
+    finite bounds: ``(t_a, t_b, value)`` (``value`` -1 where both bounds are
+    infinite)."""
     best_a, best_b, best = math.nan, math.nan, -1.0
-    for bound in (lo_a, hi_a):  # edges where t_a sits at a bound
+    for bound in (lo_a, hi_a):
         if math.isfinite(bound):
             c, s = math.cos(0.5 * bound), math.sin(0.5 * bound)
             t, v = _best1(m00 * c + m10 * s, m01 * c + m11 * s, lo_b, hi_b, near_b)
             if v > best:
                 best_a, best_b, best = bound, t, v
-    for bound in (lo_b, hi_b):  # edges where t_b sits at a bound
-        if math.isfinite(bound):
-            c, s = math.cos(0.5 * bound), math.sin(0.5 * bound)
-            t, v = _best1(m00 * c + m01 * s, m10 * c + m11 * s, lo_a, hi_a, near_a)
-            if v > best:
-                best_a, best_b, best = t, bound, v
     return best_a, best_b, best
 
 

@@ -58,6 +58,7 @@ for _fn in (
     hinges._slot_coefficients,
     hinges._best1,
     hinges._best2,
+    hinges._edges,
     hinges._solve_pair,
     hinges._distance2,
     hinges._nearest,
