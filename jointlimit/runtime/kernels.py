@@ -54,7 +54,10 @@ outside, the winner lies within twice the hint's distance of the hint, so when t
 radius fits inside the hint's list of ``BALL`` nearest nodes only those are scanned
 (exact, by the triangle inequality; so is the bisection's candidate set). With a
 learned boundary the hint is the piece that last held the joint: its piece and its grid
-neighbours' are tried first, then every piece (the same decision either way). ``scratch``
+neighbours' are tried first, then the winner's, then the pieces in the winner's piece
+list (every piece that can come near an orientation that close to the node; every piece
+of the map where the orientation is not that close): the same decision and correction
+either way. ``scratch``
 (float64, ``SF`` per joint) holds the pending writes.
 
 :func:`apply_batch_kernel` gives every simulation its own ``state`` and ``scratch``
@@ -142,10 +145,14 @@ SI = 2
 S_OUT, S_WOUT = 0, 4
 SF = 7
 # weights row: w, x, y, z, squared norm, ball radius (see BALL), then the node's row of
-# the learned boundary's table (som.boundary; zeros for a map without one)
+# the learned boundary's table (som.boundary; zeros for a map without one), then its
+# piece list: a radius and up to PIECES pieces, in index order, -1 padded (see
+# _piece_lists; zeros without a boundary)
 W_R = 5
 W_B = 6
-WROW = W_B + som_boundary.ROW
+W_L = W_B + som_boundary.ROW
+PIECES = 128
+WROW = W_L + 1 + PIECES
 # nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself among them):
 # every node nearer than the row's ball radius (the distance of the nearest node left
 # out) is in the list, so a winner search around a nearby node can stop there, exactly.
@@ -195,7 +202,8 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             k = len(w)
             rows = np.zeros((k, WROW))
             if prm.boundary is not None:
-                rows[:, W_B:] = prm.boundary
+                rows[:, W_B:W_L] = prm.boundary
+                rows[:, W_L], rows[:, W_L + 1 :] = _piece_lists(np.asarray(prm.boundary))
             rows[:, :4] = w
             rows[:, 4] = prm.sq_norms
             ball, rows[:, W_R] = _balls(w)
@@ -278,6 +286,39 @@ def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return ball, radius - 1e-9
 
 
+def _piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(radius (K,), lists (K, PIECES))`` for a learned boundary's table: node ``h``'s
+    list holds, in index order, every piece ``j`` whose ball comes within chord
+    ``radius[h]`` of the node's centre (``|c_j - c_h| <= chord_j + radius[h]``, -1
+    padded), the radius as large as :data:`PIECES` pieces allow (at most 2) less a
+    margin far above rounding. For an orientation ``x`` within chord ``delta`` of
+    ``c_h``, the pieces within chord ``r`` of ``x`` are all in the list when
+    ``delta + r <= radius[h]`` (triangle inequality), so the kernel scans the list
+    instead of the map. Memory linear in the nodes (a block of rows at a time)."""
+    c = np.asarray(tab[:, som_boundary.T_CENTRE : som_boundary.T_CENTRE + 4], dtype=np.float64)
+    chord = np.asarray(tab[:, som_boundary.T_CHORD], dtype=np.float64)
+    k = len(c)
+    lists = np.full((k, PIECES), -1.0)
+    if k <= PIECES:
+        lists[:, :k] = np.arange(k)
+        return np.full(k, 2.0), lists
+    radius = np.empty(k)
+    step = max(1, _BALL_CHUNK // k)
+    for r0 in range(0, k, step):
+        r1 = min(k, r0 + step)
+        d2 = np.zeros((r1 - r0, k))
+        for i in range(4):
+            diff = c[r0:r1, None, i] - c[None, :, i]
+            d2 += diff * diff
+        gap = np.sqrt(d2) - chord[None, :]
+        part = np.partition(gap, PIECES, axis=1)[:, PIECES]  # the first left out
+        radius[r0:r1] = np.minimum(part - 1e-8, 2.0)
+        for h in range(r0, r1):
+            inside = np.nonzero(gap[h - r0] <= radius[h])[0]
+            lists[h, : len(inside)] = inside
+    return radius, lists
+
+
 def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """``(state, scratch)`` for ``nsim`` simulations, a row each; hints start unset
     (-1)."""
@@ -305,8 +346,19 @@ for _fn in (
     som_boundary.piece_holds,
     som_boundary.holding_piece,
     som_boundary.near_pieces,
-    som_boundary._project_piece,
+    som_boundary.can_beat,
+    som_boundary._facet_span,
+    som_boundary._ball_span,
+    som_boundary.chord_span,
+    som_boundary._arc_limit,
+    som_boundary._arc_point,
+    som_boundary.arc_entry,
+    som_boundary._cut,
+    som_boundary.project_piece,
     som_boundary.correct_outside,
+    som_boundary._to_front,
+    som_boundary.correct_from,
+    som_boundary.correct_among,
     som_boundary.correct_to_boundary,
     st_geometry.twist_best,
     st_geometry.rim_pq,
@@ -659,42 +711,97 @@ def _bnd_correct(
     qw, qx, qy, qz, xw, xx, xy, xz, wt, nb, mode, method, n_nodes, literal, geom, normalize, hint
 ):
     """The boundary branch of :func:`_som_correct` (SOMLimiter._correct_one and
-    _outside_one): the hint's piece, its grid neighbours' and its nearest nodes' first
-    (any piece that holds the input decides), then every piece;
-    an invalid input goes to som.boundary.correct_to_boundary (mode bisect) or the answer."""
+    _outside_one), with the same decisions and answers (som.boundary's functions):
+
+    1. the hint's piece and its grid neighbours' (any piece that holds ``x`` decides);
+    2. the winner, within the hint's ball of nearest nodes where the triangle inequality
+       allows (as :func:`_som_correct`), and its piece;
+    3. the pieces near ``x`` (som.boundary.near_pieces with radius NEAR_CHORD, in index
+       order) from the winner's piece list where ``x`` lies far enough inside its
+       radius, else from every piece, testing each that could hold ``x``;
+    4. an invalid input goes to the answer, or (mode bisect) to
+       som.boundary.correct_among over those pieces, the hint tried first."""
     tab = wt[:, W_B:]
     k = wt.shape[0]
-    if 0 <= hint < k:
+    has_hint = 0 <= hint < k
+    if has_hint:
         if som_boundary.piece_holds(tab, hint, xw, xx, xy, xz):
             return False, qw, qx, qy, qz, hint
         for i in range(8):
             c = nb[hint, i]
             if c >= 0 and som_boundary.piece_holds(tab, c, xw, xx, xy, xz):
                 return False, qw, qx, qy, qz, c
-        for i in range(BALL):  # then the hint's nearest nodes' pieces
-            c = nb[hint, NB_BALL + i]
-            if c >= 0 and som_boundary.piece_holds(tab, c, xw, xx, xy, xz):
-                return False, qw, qx, qy, qz, c
-    for j in range(k):
-        if som_boundary.piece_holds(tab, j, xw, xx, xy, xz):
-            return False, qw, qx, qy, qz, j
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
+    local = False
+    if has_hint and (
+        method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
+    ):
+        dh = math.sqrt(max(wt[hint, 4] - 2.0 * _wdot(wt, hint, xw, xx, xy, xz) + 1.0, 0.0))
+        local = 2.0 * dh < wt[hint, W_R]
+    m = 0
+    if local:
+        for jj in range(BALL):
+            i = nb[hint, NB_BALL + jj]
+            if i < 0:
+                break
+            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            cand[m] = i
+            m += 1
+    else:
+        for i in range(k):
+            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
+            cand[i] = i
+        m = k
     best, win = np.inf, 0
-    for i in range(k):
-        v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
-        cand[i] = i
-        if v[i] < best:
+    for jj in range(m):
+        i = cand[jj]
+        if v[i] < best or (v[i] == best and i < win):
             best, win = v[i], i
+    if win != hint and som_boundary.piece_holds(tab, win, xw, xx, xy, xz):
+        return False, qw, qx, qy, qz, win
+    e0, e1, e2, e3 = tab[win, 0] - xw, tab[win, 1] - xx, tab[win, 2] - xy, tab[win, 3] - xz
+    delta = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3)
+    listed = delta + som_boundary.NEAR_CHORD <= wt[win, W_L]
+    near = np.empty(k, dtype=np.int64)
+    n_near = 0
+    for jj in range(PIECES if listed else k):
+        i = int(wt[win, W_L + 1 + jj]) if listed else jj
+        if i < 0:
+            break
+        d = (tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz)
+        if d >= tab[i, som_boundary.T_REACH] and som_boundary.piece_holds(tab, i, xw, xx, xy, xz):
+            return False, qw, qx, qy, qz, i
+        s = tab[i, som_boundary.T_CHORD] + som_boundary.NEAR_CHORD + 1e-9
+        if 2.0 - 2.0 * d <= s * s:
+            near[n_near] = i
+            n_near += 1
     x = np.array([xw, xx, xy, xz])
-    target = _answer(wt, nb, x, v, cand, k, best, method, n_nodes, literal, geom, normalize)
+    target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
     y0, y1, y2, y3 = target[0], target[1], target[2], target[3]
     if xw * y0 + xx * y1 + xy * y2 + xz * y3 < 0.0:
         y0, y1, y2, y3 = -y0, -y1, -y2, -y3
     piece = win
     if mode == MODE_BISECT:
-        y0, y1, y2, y3, piece = som_boundary.correct_to_boundary(
-            tab, cand, xw, xx, xy, xz, y0, y1, y2, y3
+        d0, d1, d2, d3 = y0 - xw, y1 - xx, y2 - xy, y3 - xz
+        radius = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+        if radius <= som_boundary.NEAR_CHORD:
+            radius = som_boundary.NEAR_CHORD
+        elif listed and delta + radius <= wt[win, W_L]:  # the list still covers it
+            n_near = 0
+            for jj in range(PIECES):
+                i = int(wt[win, W_L + 1 + jj])
+                if i < 0:
+                    break
+                d = (tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz)
+                s = tab[i, som_boundary.T_CHORD] + radius + 1e-9
+                if 2.0 - 2.0 * d <= s * s:
+                    near[n_near] = i
+                    n_near += 1
+        else:
+            n_near = som_boundary.near_pieces(tab, xw, xx, xy, xz, radius, False, near)
+        y0, y1, y2, y3, piece = som_boundary.correct_among(
+            tab, near, n_near, radius, hint, xw, xx, xy, xz, y0, y1, y2, y3
         )
         if piece < 0:
             piece = win

@@ -29,6 +29,40 @@ their ball, and neighbouring pieces would otherwise leave gaps inside the range.
 The per-query tests and the correction are plain-float functions over one table (a row per
 node, columns ``T_*``), written so that numba compiles them unchanged
 (:mod:`jointlimit.runtime.kernels`) and the Python path calls them as they are.
+
+The correction
+--------------
+An orientation ``x`` (canonical, unit) that no piece holds goes to the nearest accepted
+point found among two kinds of candidates (:func:`correct_to_boundary`):
+
+* ``x`` projected onto each candidate piece (:func:`project_piece`: the most violated
+  facet's great sphere or the ball's rim in turn, :data:`PROJECT_ROUNDS` rounds at most,
+  kept where the piece then holds it);
+* the first point of the arc from ``x`` toward the map's answer ``y`` that a piece holds,
+  computed exactly, not bisected. On the chord ``p(t) = x + t (y - x)``, ``t`` in
+  ``[0, 1]`` (normalised, it runs along the arc), a facet holds ``p(t)`` where
+  ``a.x + t a.(y - x) <= 0``, a half-line in ``t``; the ball holds it where
+  ``c.p(t) >= reach |p(t)|``, whose sign changes only at the roots of a quadratic in
+  ``t``, which cut ``[0, 1]`` into at most three stretches tested at their middles. A
+  piece's held ``t`` form the first such stretch of the intersection
+  (:func:`chord_span`), the entry is the least start over the pieces, and the rounded
+  point is checked against its piece and nudged into its stretch by the fixed shares
+  :data:`NUDGES` where it falls a rounding outside (:func:`arc_entry`).
+
+The candidates are the pieces whose ball comes within chord ``max(|x - y|,
+NEAR_CHORD)`` of ``x`` (:func:`near_pieces`); a point nearer than the one found lies
+within its chord of ``x``, so where that chord is longer, the pieces up to it are added
+and the search repeated. Where neither kind finds a held point, the arc heads for the
+nearest node whose piece holds it instead. A piece is skipped when it cannot beat the
+nearest point found so far: its ball lies too far (:func:`can_beat`), or one facet's
+great sphere does (``asin(a.x)`` bounds the distance), or its arc stretch would start
+past that distance. These bounds carry slack far above rounding and ties go to the lower
+piece index, so the answer does not depend on the order the candidates are searched in
+(the kernel tries the joint's last piece first).
+
+Every loop has a fixed bound (nodes, :data:`FMAX` facets, three stretches,
+:data:`PROJECT_ROUNDS`, :data:`NUDGES`); the skips only save work, so a vectorised
+version may evaluate every candidate and take the same minimum.
 """
 
 from __future__ import annotations
@@ -49,7 +83,13 @@ __all__ = [
     "piece_holds",
     "holding_piece",
     "near_pieces",
+    "can_beat",
+    "chord_span",
+    "arc_entry",
+    "project_piece",
     "correct_outside",
+    "correct_from",
+    "correct_among",
     "correct_to_boundary",
 ]
 
@@ -59,8 +99,6 @@ FMAX = 24
 # then FMAX facets of 4 floats
 T_CENTRE, T_REACH, T_CHORD, T_NF, T_PLANES = 0, 4, 5, 6, 7
 ROW = T_PLANES + 4 * FMAX
-#: Halvings of the geodesic toward the map's answer (2^-20 of the arc).
-BISECT_STEPS = 20
 #: Rounds of the projection of an input onto one piece (most violated facet first).
 PROJECT_ROUNDS = 12
 _FLAT = 0.02  # a patch whose third principal spread is below this share of the first is flat
@@ -349,7 +387,20 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
 
 
 # ------------------------------------------------------------------ per-query formulas
-# Plain floats and array indexing only: numba compiles these as they are.
+# Plain floats and array indexing only: numba compiles these as they are. The module
+# docstring's "The correction" gives the algorithm.
+
+#: Shares of its stretch that the arc's entry point is moved into its piece, in turn,
+#: until the piece holds the rounded point (the first try is the exact entry).
+NUDGES = (0.0, 1e-12, 1e-9, 1e-6, 0.5)
+# Slack of the pruning bounds, far above rounding and the stored tables' tolerances
+# (centres unit to 1e-9, facets to 1e-6: maps.py): a piece is left out only when it
+# cannot come within this of the nearest point found so far.
+_SLACK_DOT = 1e-8
+_SLACK_SIN = 4e-6
+#: The candidates' least radius (chord; 1 rotation degree): most corrections are
+#: shorter, so the pieces that can hold a nearer point are among them.
+NEAR_CHORD = 2.0 * math.sin(math.radians(1.0) / 4.0)
 
 
 def piece_holds(tab, j, x0, x1, x2, x3):
@@ -377,7 +428,7 @@ def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
     """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``
     (every piece that can hold a point that near); with ``nearest``, the radius grows to
     the nearest node's chord if that is farther (so that its piece, which
-    :func:`correct_outside` falls back on, is among them); return how many."""
+    :func:`correct_to_boundary` falls back on, is among them); return how many."""
     if nearest:
         top = -2.0
         for j in range(tab.shape[0]):
@@ -387,26 +438,186 @@ def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
     m = 0
     for j in range(tab.shape[0]):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        chord = math.sqrt(max(2.0 - 2.0 * d, 0.0))
-        if chord <= tab[j, T_CHORD] + radius + 1e-9:
+        s = tab[j, T_CHORD] + radius + 1e-9  # chord |c - x| <= s, squared (no root)
+        if 2.0 - 2.0 * d <= s * s:
             out[m] = j
             m += 1
     return m
 
 
-def _project_piece(tab, j, x0, x1, x2, x3):
+def can_beat(tab, j, x0, x1, x2, x3, floor):
+    """Piece ``j``'s ball reaches nearer the unit ``x`` than ``x . p = floor`` (exact,
+    with slack; ``floor <= -1``: always): the ball's nearest point to ``x`` lies the ball's
+    angle closer than its centre."""
+    if floor <= -1.0:
+        return True
+    r = tab[j, T_REACH]
+    if r <= -floor:  # the ball's angle and the floor's reach past the far pole
+        return True
+    cx = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+    # cos(ball angle + floor angle)
+    bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * math.sqrt(max(1.0 - floor * floor, 0.0))
+    return cx > bound - _SLACK_DOT
+
+
+def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
+    """The first stretch ``(start, end)`` of ``[lo, hi]`` over which piece ``j`` holds the
+    chord point ``p(t) = x + t d`` (normalised; ``x`` unit, ``d = y - x``);
+    ``start > end`` when there is none.
+
+    A facet holds ``p(t)`` where ``a.x + t a.d <= 0``: a half-line in ``t``. The ball
+    holds it where ``h(t) = c.p(t) - reach |p(t)| >= 0``; ``h`` changes sign only at the
+    roots of the quadratic ``(c.p)^2 - reach^2 |p|^2``, so those cut ``[lo, hi]`` into at
+    most three stretches, each held or not throughout (tested at its middle)."""
+    ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 2.0, lo, hi)
+    if lo > hi:
+        return lo, hi
+    return _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
+
+
+def _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, lo, hi):
+    """:func:`chord_span`'s facets: ``(ok, lo, hi)``, the stretch of ``[lo, hi]`` they
+    hold; ok False (at once) where a facet's ``a . x`` exceeds ``cut``."""
+    for f in range(int(tab[j, T_NF])):
+        o = T_PLANES + 4 * f
+        u = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
+        if u > cut:
+            return False, 1.0, 0.0
+        if lo > hi:
+            if cut > 1.0:  # nothing left to look for
+                break
+            continue
+        w = (tab[j, o] * d0 + tab[j, o + 2] * d2) + (tab[j, o + 1] * d1 + tab[j, o + 3] * d3)
+        # u + t w <= 0; a bound is divided out only where it moves lo or hi
+        if w > 0.0:  # held up to t = -u / w
+            if u > -lo * w:
+                lo, hi = 1.0, 0.0
+            elif -u < hi * w:
+                hi = max(min(hi, -u / w), lo)
+        elif w < 0.0:  # held from t = u / -w
+            if u > -hi * w:
+                lo, hi = 1.0, 0.0
+            elif u > -lo * w:
+                lo = min(max(lo, u / -w), hi)
+        elif u > 0.0:
+            lo, hi = 1.0, 0.0
+    return True, lo, hi
+
+
+def _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
+    """:func:`chord_span`'s ball on the stretch ``[lo, hi]``."""
+    r = tab[j, T_REACH]
+    cx = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+    cd = (tab[j, 0] * d0 + tab[j, 2] * d2) + (tab[j, 1] * d1 + tab[j, 3] * d3)
+    xx = (x0 * x0 + x2 * x2) + (x1 * x1 + x3 * x3)
+    xd = (x0 * d0 + x2 * d2) + (x1 * d1 + x3 * d3)
+    e = (d0 * d0 + d2 * d2) + (d1 * d1 + d3 * d3)
+    # (cx + t cd)^2 - r^2 (xx + 2 t xd + t^2 e) = qa t^2 + 2 qb t + qc
+    qa = cd * cd - r * r * e
+    qb = cx * cd - r * r * xd
+    qc = cx * cx - r * r * xx
+    t1, t2 = hi, hi
+    disc = qb * qb - qa * qc
+    if disc >= 0.0:
+        q = -(qb + math.copysign(math.sqrt(disc), qb))
+        if qa != 0.0:
+            t1 = q / qa
+        if q != 0.0:
+            t2 = qc / q
+        if not lo < t1 < hi:
+            t1 = hi
+        if not lo < t2 < hi:
+            t2 = hi
+        if t2 < t1:
+            t1, t2 = t2, t1
+    a = lo
+    for k in range(3):
+        b = t1 if k == 0 else (t2 if k == 1 else hi)
+        if a <= b:
+            mid = 0.5 * (a + b)
+            n2 = xx + mid * (2.0 * xd + mid * e)
+            if cx + mid * cd >= r * math.sqrt(max(n2, 0.0)):
+                return a, b
+        a = max(a, b)
+    return 1.0, 0.0
+
+
+def arc_entry(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, floor):
+    """The first point of the arc ``x -> y`` (the normalised chord) that one of the pieces
+    ``cand[:m]`` holds, among the points nearer ``x`` than ``x . p = floor``:
+    ``(piece, p0, p1, p2, p3)``, piece -1 if none.
+
+    The first accepted ``t`` is the least start of the pieces' :func:`chord_span`; the
+    rounded point is then checked against its piece (:func:`_arc_point`)."""
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    first = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor)
+    last, pick = first, -1
+    for i in range(m):
+        j = cand[i]
+        if not can_beat(tab, j, x0, x1, x2, x3, floor):
+            continue
+        s, t = chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, first)
+        if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
+            first, last, pick = s, t, j
+    return _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
+
+
+def _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor):
+    """The chord parameter (at most 1) where the arc ``x -> x + d`` gets as far from
+    ``x`` as ``x . p = floor`` (with slack): ``p(t) = (1 + t x.d) x + t d'``, ``d'`` the
+    part of ``d`` across ``x``, so ``tan(angle) = t |d'| / (1 + t x.d)``."""
+    if floor <= 0.0:
+        return 1.0
+    xd = (x0 * d0 + x2 * d2) + (x1 * d1 + x3 * d3)
+    e = (d0 * d0 + d2 * d2) + (d1 * d1 + d3 * d3)
+    across = math.sqrt(max(e - xd * xd, 0.0))
+    tan = math.sqrt(max(1.0 - floor * floor, 0.0)) / floor
+    den = across - tan * xd
+    if den > 0.0 and tan < den:
+        return min((tan / den) * (1.0 + 1e-6) + 1e-12, 1.0)
+    return 1.0
+
+
+def _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3):
+    """The chord point at ``t = first`` normalised, where piece ``pick`` holds it, else
+    moved into the piece's stretch ``[first, last]`` by the shares :data:`NUDGES`:
+    ``(piece, p0, p1, p2, p3)``, piece -1 if none holds (or ``pick`` is -1)."""
+    if pick < 0:
+        return -1, x0, x1, x2, x3
+    # the piece's whole stretch (the search may have cut its end short), so that the
+    # nudges do not depend on the order the pieces were searched in
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    first, last = chord_span(tab, pick, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, 1.0)
+    for share in NUDGES:
+        t = first + share * (last - first)
+        p0, p1 = (1.0 - t) * x0 + t * y0, (1.0 - t) * x1 + t * y1
+        p2, p3 = (1.0 - t) * x2 + t * y2, (1.0 - t) * x3 + t * y3
+        n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
+        p0, p1, p2, p3 = p0 / n, p1 / n, p2 / n, p3 / n
+        if piece_holds(tab, pick, p0, p1, p2, p3):
+            return pick, p0, p1, p2, p3
+    return -1, x0, x1, x2, x3
+
+
+def project_piece(tab, j, x0, x1, x2, x3, floor):
     """Move ``x`` onto piece ``j``: the most violated facet's great sphere, or the ball's
-    rim, in turn, a few rounds: ``(held, p0, p1, p2, p3)``."""
+    rim, in turn, up to :data:`PROJECT_ROUNDS` rounds: ``(held, p0, p1, p2, p3)``. Gives
+    up (held False) as soon as a facet shows that the piece holds no point nearer ``x``
+    than ``x . p = floor`` (the great sphere's distance, ``asin(a . x)``, bounds it)."""
     p0, p1, p2, p3 = x0, x1, x2, x3
     c0, c1, c2, c3 = tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]
     reach = tab[j, T_REACH]
-    for _ in range(PROJECT_ROUNDS):
+    nf = int(tab[j, T_NF])
+    cut = _cut(floor)
+    for rnd in range(PROJECT_ROUNDS):
         moved = False
         worst, fw = 0.0, -1
-        for f in range(int(tab[j, T_NF])):
+        for f in range(nf):
             o = T_PLANES + 4 * f
             v = (tab[j, o] * p0 + tab[j, o + 2] * p2) + (tab[j, o + 1] * p1 + tab[j, o + 3] * p3)
             if v > worst:
+                if rnd == 0 and v > cut:
+                    return False, x0, x1, x2, x3
                 worst, fw = v, f
         if fw >= 0:
             o = T_PLANES + 4 * fw
@@ -432,19 +643,84 @@ def _project_piece(tab, j, x0, x1, x2, x3):
     return piece_holds(tab, j, p0, p1, p2, p3), p0, p1, p2, p3
 
 
+def _cut(floor):
+    """The ``a . x`` above which a unit facet keeps all of its piece at ``x . p <= floor``
+    (the great sphere lies ``asin(a . x)`` from ``x``), with slack; 2 for no floor."""
+    if floor <= 0.0:
+        return 2.0
+    return math.sqrt(max(1.0 - floor * floor, 0.0)) * (1.0 + _SLACK_SIN) + _SLACK_DOT
+
+
 def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     """The accepted orientation nearest the canonical unit ``x`` (which no piece holds)
-    found among: the first accepted point of the geodesic ``x -> y`` (``y`` the map's
-    answer in ``x``'s hemisphere, bisected; a piece's node stands in when no piece holds
-    ``y``) and ``x`` projected onto each of the pieces ``cand[:m]``, which must include
-    every piece within chord ``|x - y|`` of ``x`` (:func:`near_pieces`).
+    among ``x`` projected onto each of the pieces ``cand[:m]`` (:func:`project_piece`)
+    and the first accepted point of the arc ``x -> y`` (as :func:`arc_entry`; ``y`` the
+    map's answer in ``x``'s hemisphere). ``cand[:m]`` must include every piece within
+    chord ``|x - y|`` of ``x`` (:func:`near_pieces`). A piece that cannot hold a point
+    nearer than the nearest found so far (its ball, or one facet, too far) is skipped,
+    exactly, so the answer does not depend on the order of ``cand`` (up to exact ties);
+    nearer pieces first only make it quicker.
 
-    Returns ``(p0, p1, p2, p3, piece)``: the point and a piece holding it (-1 if none).
-    """
-    if holding_piece(tab, cand, m, y0, y1, y2, y3) < 0:
+    Returns ``(p0, p1, p2, p3, piece)``: the point and a piece holding it (-1 and ``x``
+    if none)."""
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    best, piece = -2.0, -1
+    b0, b1, b2, b3 = x0, x1, x2, x3
+    first, last, pick = 1.0, 1.0, -1
+    for i in range(m):
+        j = cand[i]
+        if not can_beat(tab, j, x0, x1, x2, x3, best):
+            continue
+        limit = min(first, _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best))
+        ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, _cut(best), 0.0, limit)
+        if not ok:
+            continue
+        if lo <= hi:
+            s, t = _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
+            if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
+                first, last, pick = s, t, j
+        held, p0, p1, p2, p3 = project_piece(tab, j, x0, x1, x2, x3, best)
+        if held:
+            d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
+            # ties (neighbouring pieces share facets) go to the lower index: any order
+            # of the candidates gives the same answer
+            if d > best or (d == best and j < piece):
+                best, piece = d, j
+                b0, b1, b2, b3 = p0, p1, p2, p3
+    j, p0, p1, p2, p3 = _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
+    if j >= 0:
+        d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
+        if d > best:
+            piece = j
+            b0, b1, b2, b3 = p0, p1, p2, p3
+    return b0, b1, b2, b3, piece
+
+
+def correct_from(tab, out, first, x0, x1, x2, x3, y0, y1, y2, y3):
+    """:func:`correct_to_boundary` trying piece ``first`` first where it is a candidate
+    (-1: none); the answer is the same, only found sooner when that piece is near."""
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    radius = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3), NEAR_CHORD)
+    m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
+    return correct_among(tab, out, m, radius, first, x0, x1, x2, x3, y0, y1, y2, y3)
+
+
+def correct_among(tab, out, m, radius, first, x0, x1, x2, x3, y0, y1, y2, y3):
+    """:func:`correct_from` given its first candidates: ``out[:m]``, the pieces within
+    chord ``radius`` (at least ``max(|x - y|, NEAR_CHORD)``) of ``x`` as
+    :func:`near_pieces` lists them."""
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+    _to_front(out, m, first)
+    b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+    if piece < 0:
+        # neither the arc nor a projection reaches a piece: head for the node nearest x
+        # whose piece holds it, among the pieces reaching the nearest node's
+        m = near_pieces(tab, x0, x1, x2, x3, chord, True, out)
+        _to_front(out, m, first)
         best, pick = -2.0, -1
         for i in range(m):
-            j = cand[i]
+            j = out[i]
             if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
                 d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
                 if d > best:
@@ -452,48 +728,38 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if pick < 0:
             return y0, y1, y2, y3, -1
         y0, y1, y2, y3 = tab[pick, 0], tab[pick, 1], tab[pick, 2], tab[pick, 3]
-    lo, hi = 0.0, 1.0
-    for _ in range(BISECT_STEPS):
-        mid = 0.5 * (lo + hi)
-        p0, p1 = (1.0 - mid) * x0 + mid * y0, (1.0 - mid) * x1 + mid * y1
-        p2, p3 = (1.0 - mid) * x2 + mid * y2, (1.0 - mid) * x3 + mid * y3
-        n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
-        if holding_piece(tab, cand, m, p0 / n, p1 / n, p2 / n, p3 / n) >= 0:
-            hi = mid
-        else:
-            lo = mid
-    b0, b1 = (1.0 - hi) * x0 + hi * y0, (1.0 - hi) * x1 + hi * y1
-    b2, b3 = (1.0 - hi) * x2 + hi * y2, (1.0 - hi) * x3 + hi * y3
-    n = math.sqrt(b0 * b0 + b1 * b1 + b2 * b2 + b3 * b3)
-    b0, b1, b2, b3 = b0 / n, b1 / n, b2 / n, b3 / n
-    piece = holding_piece(tab, cand, m, b0, b1, b2, b3)
+        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+        radius = 0.0  # the nearest-node radius: checked below like any other
+        if piece < 0:
+            return y0, y1, y2, y3, -1
+    # a piece nearer than the point found has its ball within that chord of x: where the
+    # candidates stop short of it, take those up to there as well
     best = (b0 * x0 + b2 * x2) + (b1 * x1 + b3 * x3)
-    # a nearer accepted point lies within chord |x - b| of x: only pieces that near count
-    reach = math.sqrt(max(2.0 - 2.0 * best, 0.0)) + 1e-9
-    for i in range(m):
-        j = cand[i]
-        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        if math.sqrt(max(2.0 - 2.0 * d, 0.0)) > tab[j, T_CHORD] + reach:
-            continue
-        held, p0, p1, p2, p3 = _project_piece(tab, j, x0, x1, x2, x3)
-        if held:
-            d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
-            if d > best:
-                best, piece = d, j
-                b0, b1, b2, b3 = p0, p1, p2, p3
+    reach = math.sqrt(max(2.0 - 2.0 * best, 0.0))
+    if reach > radius:
+        m = near_pieces(tab, x0, x1, x2, x3, max(reach, chord), False, out)
+        _to_front(out, m, first)
+        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
     return b0, b1, b2, b3, piece
 
 
+def _to_front(out, m, first):
+    """Swap piece ``first`` to the front of ``out[:m]`` where it is there."""
+    if first < 0:
+        return
+    for i in range(m):
+        if out[i] == first:
+            out[i], out[0] = out[0], first
+            return
+
+
 def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
-    """:func:`correct_outside` with its candidates found by :func:`near_pieces` into the
-    int array ``out (K,)``: the pieces within chord ``|x - y|`` of ``x``, and where none
-    of them holds ``y``, those reaching the nearest node's piece as well."""
-    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
-    chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
-    m = near_pieces(tab, x0, x1, x2, x3, chord, False, out)
-    if holding_piece(tab, out, m, y0, y1, y2, y3) < 0:
-        m = near_pieces(tab, x0, x1, x2, x3, chord, True, out)
-    return correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+    """The correction of the canonical unit ``x`` that no piece holds, toward the map's
+    answer ``y`` (in ``x``'s hemisphere): :func:`correct_outside` over the pieces within
+    chord ``|x - y|`` of ``x`` (:func:`near_pieces`, into the int array ``out (K,)``);
+    where nothing there holds a point of the arc or a projection, the arc heads for the
+    node nearest ``x`` whose piece holds it instead. ``(p0, p1, p2, p3, piece)``."""
+    return correct_from(tab, out, -1, x0, x1, x2, x3, y0, y1, y2, y3)
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
