@@ -4,7 +4,9 @@ Each case calls ``JointLimits.apply`` (numba engine) on states that the cone cor
 cycling through 64 states restored before every call: the states met just after
 ``mj_step`` in the seeded ``random_torques`` scenario that the cone then corrected (a
 real step's correction, a few degrees). The restore loop alone is timed too and
-subtracted. Cases: the shipped arm's ball shoulder, gymnasium Humanoid-v5's
+subtracted; the runs are short and interleaved across the cases, and the fastest run
+of each is kept (on a shared machine an interrupted run only comes out slower).
+Cases: the shipped arm's ball shoulder, gymnasium Humanoid-v5's
 two-hinge shoulder and the CMU humanoid's three-hinge humerus (each one joint, the cone
 of ``jointlimit simulate``: the map's 45 deg, twist free). ``ratio`` is each composite
 case over the ball joint's (target: <= 1.5). ``benchmarks/step.py`` adds these figures as its
@@ -16,7 +18,6 @@ case over the ball joint's (target: <= 1.5). ``benchmarks/step.py`` adds these f
 from __future__ import annotations
 
 import argparse
-import statistics
 import time
 
 import mujoco
@@ -87,12 +88,16 @@ def correction_costs(calls: int = 20000, repeats: int = 3) -> dict:
     cases = {k: v[:2] for k, v in cases.items()}
     for k, (m, lim) in cases.items():  # compile and warm up
         _time(m, lim, states[k], 500)
+    # short runs interleaved case after case, the fastest of each kept: on a shared
+    # machine a run that another process interrupts only comes out slower
     samples = {k: [] for k in cases}
-    for _ in range(repeats):
+    floor = {k: [] for k in cases}
+    chunk = max(calls // 10, 100)
+    for _ in range(repeats * 10):
         for k, (m, lim) in cases.items():
-            cost = _time(m, lim, states[k], calls) - _time(m, None, states[k], calls)
-            samples[k].append(1e6 * cost)
-    us = {k: statistics.median(v) for k, v in samples.items()}
+            samples[k].append(_time(m, lim, states[k], chunk))
+            floor[k].append(_time(m, None, states[k], chunk))
+    us = {k: 1e6 * (min(samples[k]) - min(floor[k])) for k in cases}
     ball = us["ball (arm shoulder)"]
     return {"us_per_correction": us, "ratio": {k: v / ball for k, v in us.items()}}
 

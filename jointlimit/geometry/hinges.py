@@ -246,13 +246,19 @@ def _distance2(t, near, n):
     return s
 
 
-def _nearest(nax, n, d, q, lo, hi, near, out):
-    """Angles (written to ``out``) whose ``R`` is nearest ``q`` within ``[lo, hi]``.
+#: Floats of scratch space :func:`_nearest` takes (``work``; compiled callers pass
+#: their own: an allocation costs more than a two-hinge solve).
+NEAREST_WORK = 9
+
+
+def _nearest(nax, n, d, q, lo, hi, near, out, work):
+    """Angles (written to ``out``) whose ``R`` is nearest ``q`` within ``[lo, hi]``
+    (``work``: :data:`NEAREST_WORK` floats of scratch).
 
     Returns ``|<R(out), q>|`` (1 where ``q`` is reached exactly).
     """
     g = _mul(q, (d[0], -d[1], -d[2], -d[3]))
-    cs = np.empty((n, 2))
+    cs = work[0 : 2 * n].reshape((n, 2))
     if n == 2:
         cs[0, 0], cs[0, 1], cs[1, 0], cs[1, 1] = 1.0, 0.0, 1.0, 0.0
         ta, tb, v = _solve_pair(nax, n, cs, g, out, 0, 1, lo, hi, near)
@@ -260,7 +266,7 @@ def _nearest(nax, n, d, q, lo, hi, near, out):
         return v
     # three hinges: the middle angle from n0^T G n2 = n0^T Rot(n1, t1) n2
     best = -1.0
-    trial = np.empty(3)
+    trial = work[6:9]
     n0 = (nax[0, 0], nax[0, 1], nax[0, 2])
     n1 = (nax[1, 0], nax[1, 1], nax[1, 2])
     n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
@@ -405,13 +411,14 @@ def _aim(a0, a1, w, u, lo0, hi0, lo1, hi1, near0, near1):
 
 def _point(nax, n, d, limb, u, lo, hi, near, out):
     """Angles (into ``out``) within ``[lo, hi]`` turning the last body's ``limb`` axis
-    onto the first frame's unit direction ``u`` exactly, nearest ``near``; False (``out``
+    onto the first frame's unit direction ``u`` exactly, near ``near``; False (``out``
     untouched) where none was found.
 
-    Two hinges: :func:`_aim`. Three: one angle kept at ``near`` and the other two from
-    :func:`_aim` (a fixed middle hinge ``C`` turns the last axis into ``C n_2``), for
-    each of the three, the answer nearest ``near`` (the chain's redundant direction is
-    not searched further).
+    Two hinges: :func:`_aim`, the solution nearest ``near``. Three reach each direction
+    along a curve of angles: the hinge whose axis lies closest to the limb at ``near``
+    (the one turning it least: at the CMU humerus, the twist) keeps its angle and the
+    other two come from :func:`_aim` (a fixed middle hinge ``C`` turns the last axis into
+    ``C n_2``); where that finds nothing in range, the next closest keeps its angle.
     """
     w = _rot(d, limb)
     n0 = (nax[0, 0], nax[0, 1], nax[0, 2])
@@ -422,34 +429,43 @@ def _point(nax, n, d, limb, u, lo, hi, near, out):
             out[0], out[1] = t0, t1
         return found
     n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
-    best, any_found = math.inf, False
-    for k in range(3):
+    # each hinge's axis and the limb at near, in the first frame
+    f0 = _factor(nax, 0, math.cos(0.5 * near[0]), math.sin(0.5 * near[0]))
+    f01 = _mul(f0, _factor(nax, 1, math.cos(0.5 * near[1]), math.sin(0.5 * near[1])))
+    r = _mul(f01, _factor(nax, 2, math.cos(0.5 * near[2]), math.sin(0.5 * near[2])))
+    v = _rot(r, w)
+    a0 = abs(_dot3(n0, v))
+    a1 = abs(_dot3(_rot(f0, n1), v))
+    a2 = abs(_dot3(_rot(f01, n2), v))
+    first = 0 if a0 >= a1 and a0 >= a2 else (1 if a1 >= a2 else 2)
+    last = 0 if a0 < a1 and a0 < a2 else (1 if a1 < a2 else 2)
+    for step in range(3):
+        k = first if step == 0 else (3 - first - last if step == 1 else last)
+        if step == 1 and k == first:  # (ties)
+            k = (first + 1) % 3
         tk = min(max(near[k], lo[k]), hi[k])
         c, s = math.cos(0.5 * tk), math.sin(0.5 * tk)
         if k == 0:  # Rot(n1) Rot(n2) w = Rot(n0, -t0) u
             v = _rot((c, -s * n0[0], -s * n0[1], -s * n0[2]), u)
             found, ta, tb = _aim(n1, n2, w, v, lo[1], hi[1], lo[2], hi[2], near[1], near[2])
-            t = (tk, ta, tb)
+            if found:
+                out[0], out[1], out[2] = tk, ta, tb
+                return True
         elif k == 1:  # Rot(n0) Rot(C n2) (C w) = u
             h = (c, s * n1[0], s * n1[1], s * n1[2])
             found, ta, tb = _aim(
                 n0, _rot(h, n2), _rot(h, w), u, lo[0], hi[0], lo[2], hi[2], near[0], near[2]
             )
-            t = (ta, tk, tb)
+            if found:
+                out[0], out[1], out[2] = ta, tk, tb
+                return True
         else:  # Rot(n0) Rot(n1) (Rot(n2, t2) w) = u
             v = _rot((c, s * n2[0], s * n2[1], s * n2[2]), w)
             found, ta, tb = _aim(n0, n1, v, u, lo[0], hi[0], lo[1], hi[1], near[0], near[1])
-            t = (ta, tb, tk)
-        if not found:
-            continue
-        dist = 0.0
-        for j in range(3):
-            e = _wrap(t[j] - near[j])
-            dist += e * e
-        if dist < best:
-            best, any_found = dist, True
-            out[0], out[1], out[2] = t
-    return any_found
+            if found:
+                out[0], out[1], out[2] = ta, tb, tk
+                return True
+    return False
 
 
 def _rates(nax, n, d, t, out):
@@ -635,10 +651,11 @@ class HingeChain:
         flat_near = near.reshape(-1, self.size)
         out = np.empty((len(flat_q), self.size))
         lo, hi = np.ascontiguousarray(lo), np.ascontiguousarray(hi)
+        work = np.empty(NEAREST_WORK)
         for i in range(len(flat_q)):
             row = np.array(flat_near[i])
             out[i] = row
-            _nearest(self._nax, self.size, self._d, tuple(flat_q[i]), lo, hi, row, out[i])
+            _nearest(self._nax, self.size, self._d, tuple(flat_q[i]), lo, hi, row, out[i], work)
         return out.reshape(lead + (self.size,))
 
     def rate_jacobian(self, angles) -> np.ndarray:

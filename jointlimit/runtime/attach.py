@@ -356,6 +356,9 @@ class JointLimits:
         self.composites = composite.bind_all(model, groups, limb_axis=limb_axis, neutral=neutral)
         self._corrections = 0  # see the corrections property
         self._compiled_row = None  # (ccallback dispatcher, registry row) while attached
+        # (entry, ball descriptor address, group descriptor address): the compiled call of
+        # composite joints and ball joints together, once composite.apply has built it
+        self._groups_call = None
         self._kernel_params = None  # (fpar, ipar, wts, nbs) when apply() runs the kernel
         self._kernels = _numba_kernels(engine, self.joints)
         if self._kernels is not None:
@@ -431,7 +434,12 @@ class JointLimits:
             known = self._checked.get(data) if type(data) is mujoco.MjData else None
             checked = (data, *known) if known is not None else self._admit(data)
             self._arrays = checked
-        if self.composites:  # ball joints and groups, checked before anything is written
+        call = self._groups_call
+        if call is not None:  # ball joints and groups in one compiled call
+            moved = call[0](call[1], call[2], checked[1], checked[2])
+            if moved < 0:
+                self._composite.raise_apply_error(self, data, moved)
+        elif self.composites:  # ball joints and groups, checked before anything is written
             moved = self._composite.apply(self, data, checked)
         elif self._kernel_params is not None:
             moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])

@@ -279,6 +279,7 @@ _stack_f64 = _stack_buffer(types.float64)
 # and those of up to 32 composite joints (their moved flags, hints, angles and rates)
 _STACK_NG = 32
 _STACK_NG3 = 3 * _STACK_NG
+_STACK_WORK = hinge_kernels.GROUP_WORK
 
 
 @numba.njit(cache=False, inline="always")
@@ -398,7 +399,8 @@ class _Compiled:
                     )
                     grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
                     ghints[0, :] = grow[0, :]
-                    code = correct_groups_at(gaddr, qpos, qvel, ghints, gmoved, out_q, out_v)
+                    gwork = numba.carray(_stack_f64(_STACK_WORK), _STACK_WORK)
+                    code = correct_groups_at(gaddr, qpos, qvel, ghints, gmoved, out_q, out_v, gwork)
                     for i in range(ng):
                         if grow[0, i] != ghints[0, i]:
                             grow[0, i] = ghints[0, i]

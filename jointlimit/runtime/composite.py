@@ -44,11 +44,11 @@ Step 0, first, for a limiter that leaves twist free (the cone of ``jointlimit
 simulate``, a twist-free map): only the limb's direction is judged, and two hinges
 reach every direction near a generic pose, so the hinges are turned to put the limb on
 the corrected direction exactly, in closed form (Paden and Kahan's second subproblem;
-three hinges first try the corrected orientation itself, as step 1 would, then keep
-one angle and solve the other two). Where that lands in range and the limiter accepts
-it, steps 1-3 are skipped; where not (out of reach, or out of range), they run as
-above. The direction reached is the limiter's own, so it is never farther from the
-state than what the projection rounds reach.
+three hinges keep the angle of the hinge whose axis lies closest to the limb, the
+CMU humerus's twist, and solve the other two: :meth:`HingeChain.point`). Where that
+lands in range and the limiter accepts it, steps 1-3 are skipped; where not (out of
+reach, or out of range), they run as above. The direction reached is the limiter's
+own, so it is never farther from the state than what the projection rounds reach.
 
 Engines: the Python path (:meth:`CompositeJoint.correct_one`) and the numba engine
 (:mod:`jointlimit.runtime.hinge_kernels`, where ``JointLimits`` runs numba and the
@@ -293,9 +293,10 @@ class CompositeJoint:
         has_centre = self.centre is not None
         centre = self.centre if has_centre else t0
         limb = tuple(lim.limb_axis.tolist())
+        work = np.empty(WORK)
         status, q = correct_angles(
             c._nax, c.size, c._d, c.lower, c.upper, t0, centre, has_centre, limb,
-            not lim.holds_twist, _python_limit, lim, new,
+            free_code(lim), _python_limit, lim, new, work,
         )  # fmt: skip
         if status == 0:
             return None
@@ -313,7 +314,9 @@ class CompositeJoint:
                 )
             rates = np.empty(c.size)
             ndir = tuple(lim.neutral_direction.tolist())
-            clip_rates(c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates)
+            clip_rates(
+                c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates, work
+            )
         return new + self.ref, rates
 
 
@@ -328,35 +331,60 @@ def _python_limit(q, ctx):
     return True, out
 
 
+# Squared distance (1e-10 rad) below which two unit directions count as one for a cone
+# whose tolerance is at least _TRUSTED_TOL_DEG (1.7e-9 rad).
+_SAME_DIRECTION = 1e-20
+_TRUSTED_TOL_DEG = 1e-7
+
+
+def free_code(limit: JointLimit) -> int:
+    """``free`` of :func:`correct_angles` for a group's :class:`JointLimit`: 0 its
+    limiter holds twist, 1 it leaves twist free, 2 it is a twist-free
+    :class:`~jointlimit.geometry.cone.SwingCone` (exactly that class) with a tolerance
+    of at least 1e-7 deg, which accepts any orientation whose limb direction is its
+    corrected one's to 1e-10 rad."""
+    from ..geometry.cone import SwingCone
+
+    if limit.holds_twist:
+        return 0
+    lim = limit.limiter
+    return 2 if type(lim) is SwingCone and lim.tol_deg >= _TRUSTED_TOL_DEG else 1
+
+
 def _finite4(q) -> bool:
     return (
         math.isfinite(q[0]) and math.isfinite(q[1]) and math.isfinite(q[2]) and math.isfinite(q[3])
     )
 
 
-def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new):
-    """Steps 1-3 of the module docstring for angles ``t0``: ``(status, orientation)``,
-    the corrected angles in ``new``. Status 0: the limiter accepts ``t0`` (``new``
-    untouched); 1: corrected; -1: the limiter returned a non-finite orientation."""
+#: Floats of scratch space :func:`correct_angles` and :func:`clip_rates` take.
+WORK = 3 + hinges.NEAREST_WORK
+
+
+def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new, work):
+    """Steps 0-3 of the module docstring for angles ``t0``: ``(status, orientation)``,
+    the corrected angles in ``new`` (``work``: :data:`WORK` floats of scratch). Status
+    0: the limiter accepts ``t0`` (``new`` untouched); 1: corrected; -1: the limiter
+    returned a non-finite orientation. ``free`` (:func:`free_code`): 0 the limiter
+    holds twist, 1 it leaves twist free, 2 it also accepts whatever has its corrected
+    limb direction (the cone: step 0's answer needs no second look)."""
     q = hinges._compose(nax, n, d, t0)
     moved, out = limit(q, ctx)
     if not moved:
         return 0, q
-    row = np.empty(n)
+    row = work[0:n]
+    nwork = work[3:WORK]
     if free and _finite4(out):
         # step 0: only the limb's direction matters; where the hinges turn it onto the
         # corrected direction within their ranges (closed form), that is the answer
-        # (three hinges first try the corrected orientation itself, as step 1 would)
-        for k in range(n):
-            row[k] = t0[k]
-        if n == 3 and hinges._nearest(nax, n, d, out, lo, hi, row, new) >= hinges._EXACT:
-            q = hinges._compose(nax, n, d, new)
-            moved, _ = limit(q, ctx)
-            if not moved:
-                return 1, q
         u = quat.rotate_floats(out, limb)
         if hinges._point(nax, n, d, limb, u, lo, hi, t0, new):
             q = hinges._compose(nax, n, d, new)
+            if free == 2:
+                v = quat.rotate_floats(q, limb)
+                e = (v[0] - u[0], v[1] - u[1], v[2] - u[2])
+                if hinges._dot3(e, e) < _SAME_DIRECTION:
+                    return 1, q
             moved, _ = limit(q, ctx)
             if not moved:
                 return 1, q
@@ -369,7 +397,7 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
         for _ in range(TWIST_STEPS if free else 1):
             for k in range(n):
                 row[k] = new[k]
-            if hinges._nearest(nax, n, d, target, lo, hi, row, new) >= hinges._EXACT:
+            if hinges._nearest(nax, n, d, target, lo, hi, row, new, nwork) >= hinges._EXACT:
                 break  # reached exactly: its twist is the target's
             if free:  # the twist about the limb that the hinges reach best
                 q = hinges._compose(nax, n, d, new)
@@ -400,10 +428,11 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
     return 1, q
 
 
-def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out):
+def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, work):
     """Step 4 of the module docstring: the hinge rates (into ``out``) after a
-    correction from angles ``t0`` to ``new`` (orientation ``q``)."""
-    jac = np.empty((3, n))
+    correction from angles ``t0`` to ``new`` (orientation ``q``; ``work``: :data:`WORK`
+    floats of scratch)."""
+    jac = work[0 : 3 * n].reshape((3, n))
     hinges._rates(nax, n, d, t0, jac)
     w0, w1, w2 = 0.0, 0.0, 0.0
     for k in range(n):
@@ -624,12 +653,11 @@ def apply(limits, data, checked) -> int:
     eng = getattr(limits, "_groups_engine", None) or _engine(limits)
     if eng is not None:  # one compiled call for the groups and the ball joints
         ball = limits._descriptor_addr if limits.joints else 0
+        # kept for the next calls, which JointLimits.apply makes itself
+        limits._groups_call = (eng.apply_all_ptrs, ball, eng.descriptor_addr)
         n = eng.apply_all_ptrs(ball, eng.descriptor_addr, checked[1], checked[2])
         if n < 0:
-            if -n > eng.GROUP_ERROR:
-                where = f"t={data.time:g}; nothing was written"
-                raise _compiled_error(limits, eng, -n - eng.GROUP_ERROR, where)
-            limits._raise_kernel_error(data, -n)
+            raise_apply_error(limits, data, n)
         return n
     writes = prepare(limits, data)
     if limits._kernel_params is not None:
@@ -639,6 +667,15 @@ def apply(limits, data, checked) -> int:
     else:
         moved = limits._apply_python(data)
     return moved + commit(writes, data)
+
+
+def raise_apply_error(limits, data, n: int) -> None:
+    """Raise the error of a negative :func:`hinge_kernels.apply_all_ptrs` result."""
+    if -n > GROUP_ERROR:
+        eng = _engine(limits)
+        where = f"t={data.time:g}; nothing was written"
+        raise _compiled_error(limits, eng, -n - GROUP_ERROR, where)
+    limits._raise_kernel_error(data, -n)
 
 
 def prepare(limits, data):

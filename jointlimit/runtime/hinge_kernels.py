@@ -84,6 +84,8 @@ CF = 31
 C_N, C_QADR, C_VADR, C_HAS_CENTRE, C_FREE, C_HOLDS = 0, 1, 4, 7, 8, 9
 CI = 10
 CI_HEADER = 2
+#: Floats of scratch space :func:`correct_groups` takes.
+GROUP_WORK = 9 + composite.WORK
 # error codes (encoded as 1 + 8 * (row * ngroups + group) + code)
 ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
 
@@ -110,7 +112,7 @@ def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
         ci[ib + C_QADR : ib + C_QADR + n] = cj.qadr
         ci[ib + C_VADR : ib + C_VADR + n] = cj.vadr
         ci[ib + C_HAS_CENTRE] = int(cj.centre is not None)
-        ci[ib + C_FREE] = int(not lim.holds_twist)
+        ci[ib + C_FREE] = composite.free_code(lim)
         ci[ib + C_HOLDS] = int(lim.holds_twist)
     zeros = [0] * ng
     fpar, ipar, wts, nbs = kernels.pack([cj.limit for cj in composites], zeros, zeros, False)
@@ -150,15 +152,15 @@ def _limit(q, ctx):
 
 
 @numba.njit(cache=False)  # not cacheable: see the module docstring
-def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
+def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work):
     """Check and correct every group of every row of ``qpos (nsim, nq)`` / ``qvel
     (nsim, nv)`` without writing: ``moved (nsim, ngroups)`` (int64) says which moved,
-    ``out_q`` / ``out_v (nsim, ngroups, 3)`` hold their new angles and rates. Returns 0,
+    ``out_q`` / ``out_v (nsim, ngroups, 3)`` hold their new angles and rates; ``work``
+    is :data:`GROUP_WORK` floats of scratch (no allocation here). Returns 0,
     or an encoded error."""
     nsim, ng, clip = qpos.shape[0], ci[0], ci[1]
-    t0 = np.empty(3)
-    new = np.empty(3)
-    rates = np.empty(3)
+    t0, new, rates = work[0:3], work[3:6], work[6:9]
+    cwork = work[9:GROUP_WORK]
     for s in range(nsim):
         for g in range(ng):
             b, ib = g * CF, CI_HEADER + g * CI
@@ -185,10 +187,11 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                 centre,
                 ci[ib + C_HAS_CENTRE] != 0,
                 limb,
-                ci[ib + C_FREE] != 0,
+                ci[ib + C_FREE],
                 _limit,
                 ctx,
                 new,
+                cwork,
             )
             if status == 0:
                 continue
@@ -203,7 +206,18 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                         return 1 + 8 * (s * ng + g) + ERR_NONFINITE_RATES
                 ndir = (cf[b + C_NDIR], cf[b + C_NDIR + 1], cf[b + C_NDIR + 2])
                 composite.clip_rates(
-                    nax, n, d, t0, new, q, rates, limb, ndir, ci[ib + C_HOLDS] != 0, out_v[s, g]
+                    nax,
+                    n,
+                    d,
+                    t0,
+                    new,
+                    q,
+                    rates,
+                    limb,
+                    ndir,
+                    ci[ib + C_HOLDS] != 0,
+                    out_v[s, g],
+                    cwork,
                 )
             moved[s, g] = 1
     return 0
@@ -229,19 +243,19 @@ def write_groups(qpos, qvel, ci, moved, out_q, out_v):
 # each call, ~0.1-0.2 us apiece: twelve of them cost more than the correction).
 (
     G_CF, G_NCF, G_CI, G_NCI, G_FPAR, G_NF, G_IPAR, G_NI, G_WTS, G_NW, G_NBS,
-    G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV,
-) = range(18)  # fmt: skip
-GD = 18
+    G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV, G_WORK,
+) = range(19)  # fmt: skip
+GD = 19
 #: :func:`apply_all_ptrs` returns ``-(GROUP_ERROR + code)`` for a group's failure (a
 #: ball joint's failure is the ball kernel's own negative code, above it).
 GROUP_ERROR = 1 << 40
 
 
-def descriptor(params, hints, moved, out_q, out_v, nq: int, nv: int) -> np.ndarray:
+def descriptor(params, hints, moved, out_q, out_v, work, nq: int, nv: int) -> np.ndarray:
     """The descriptor of :func:`pack`'s ``params`` and one simulation's buffers (rows of
     :class:`CompiledGroups`)."""
     cf, ci, fpar, ipar, wts, nbs = params
-    for a in (cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v):
+    for a in (cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work):
         if not a.flags.c_contiguous:
             raise ValueError("kernel arrays must be C-contiguous")
     d = np.zeros(GD, dtype=np.int64)
@@ -254,7 +268,7 @@ def descriptor(params, hints, moved, out_q, out_v, nq: int, nv: int) -> np.ndarr
         out_q.ctypes.data,
         out_v.ctypes.data,
     )
-    d[[G_NG, G_NQ, G_NV]] = ci[0], nq, nv
+    d[[G_NG, G_NQ, G_NV, G_WORK]] = ci[0], nq, nv, work.ctypes.data
     return d
 
 
@@ -277,7 +291,10 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
     then the groups written: the number of joints moved, a ball joint's negative code,
     or ``-(GROUP_ERROR + code)`` (nothing written either way)."""
     cf, ci, fpar, ipar, wts, nbs = groups_at(g)
-    code = correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v)
+    work = numba.carray(as_pointer(g[G_WORK], numba.float64), GROUP_WORK)
+    code = correct_groups(
+        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work
+    )
     if code:
         return -(GROUP_ERROR + code)
     n = 0
@@ -300,12 +317,14 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
 
 
 @numba.njit(cache=False)  # calls correct_groups
-def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v):
+def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v, work):
     """:func:`correct_groups` of one simulation with the parameters of the group
     descriptor at ``gaddr`` and the caller's buffers (the compiled callback's)."""
     g = numba.carray(as_pointer(gaddr, numba.int64), GD)
     cf, ci, fpar, ipar, wts, nbs = groups_at(g)
-    return correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v)
+    return correct_groups(
+        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work
+    )
 
 
 @numba.njit(cache=False)
@@ -350,7 +369,8 @@ class CompiledGroups:
             np.zeros((1, len(self.composites), 3)),
             np.zeros((1, len(self.composites), 3)),
         )
-        self.descriptor = descriptor(self.params, *self.row, nq, nv)
+        self.work = np.zeros(GROUP_WORK)
+        self.descriptor = descriptor(self.params, *self.row, self.work, nq, nv)
         self.descriptor_addr = int(self.descriptor.ctypes.data)
 
     # the compiled entry and its error base, at hand for composite.apply
@@ -376,7 +396,8 @@ class CompiledGroups:
         keep = ci[1]  # the limits' own setting, which apply_all_ptrs reads
         ci[1] = int(clip)
         try:
-            return correct_groups(qpos2, qvel2, *self.params, *self._buffers(len(qpos2)))
+            bufs = self._buffers(len(qpos2))
+            return correct_groups(qpos2, qvel2, *self.params, *bufs, self.work)
         finally:
             ci[1] = keep
 
