@@ -23,6 +23,7 @@ __all__ = [
     "plot_pose_violation",
     "plot_pose_directions",
     "save_figure",
+    "pyplot",
     "FIGURE_FORMATS",
 ]
 
@@ -48,10 +49,12 @@ def save_figure(fig, path, *, dpi=None) -> None:
         with atomic_output(path, suffixes=tuple(FIGURE_FORMATS)) as f:
             fig.savefig(f, format=fmt, **({} if dpi is None else {"dpi": dpi}))
     finally:
-        _figure().close(fig)
+        pyplot().close(fig)
 
 
-def _figure():
+def pyplot():
+    """matplotlib's ``pyplot``, on the Agg backend unless one was chosen already (loaded
+    on first use: the library imports no matplotlib otherwise)."""
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -79,7 +82,7 @@ def plot_map(
         inputs: ``(M, 4)`` unit quaternions for the arrows.
         title: figure title.
     """
-    plt = _figure()
+    plt = pyplot()
     w = quat.normalize(som.weights)
     grid_xy = azimuthal(cone, w).reshape(som.rows, som.cols, 2)
     dirs = cone.direction(w).reshape(som.rows, som.cols, 3)
@@ -190,7 +193,7 @@ def plot_pose_report(report, poses, out, *, limiter, limb_axis=None, neutral=Non
 
 def plot_pose_violation(report, path) -> None:
     """Violation over time of a :class:`~jointlimit.poses.assess.PoseReport`, as a PNG."""
-    plt = _figure()
+    plt = pyplot()
     t = report.times if report.times is not None else np.arange(len(report.valid))
     fig, ax = plt.subplots(figsize=(9, 3.2))
     ax.plot(t, report.violation_deg, lw=1, color="crimson")
@@ -223,7 +226,7 @@ def plot_pose_directions(
     where not, with the boundary: the cone's rim, or the map's nodes and their hull."""
     from .som.limiter import SOMLimiter, limiter_axis
 
-    plt = _figure()
+    plt = pyplot()
     la = poses.limb_axis if limb_axis is None else np.asarray(limb_axis, dtype=float)
     if la is None:
         la = limiter_axis(limiter)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from ..files import atomic_output, json_ready
+from ..plot import pyplot, save_figure
 from .runner import METRICS, Run
 
 __all__ = [
@@ -123,24 +124,13 @@ def write_tables(out: Path, rows: Sequence[dict], summary: Sequence[dict], meta:
 
 
 # -------------------------------------------------------------------------------- plots
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path) -> None:
-    with atomic_output(path) as f:
-        fig.savefig(f, format="png", dpi=100)
-    _plt().close(fig)
+    save_figure(fig, path, dpi=100)
 
 
 def plot_violation(runs: Sequence[Run], path: Path) -> None:
     """Degrees beyond the cone over time, one panel per scenario, a line per limiter."""
-    plt = _plt()
+    plt = pyplot()
     scenarios = list(dict.fromkeys(r.scenario for r in runs))
     fig, axes = plt.subplots(len(scenarios), 1, figsize=(10, 2.6 * len(scenarios)), squeeze=False)
     for ax, sc in zip(axes[:, 0], scenarios, strict=True):
@@ -160,7 +150,7 @@ def plot_violation(runs: Sequence[Run], path: Path) -> None:
 
 def plot_bars(summary: Sequence[dict], path: Path) -> None:
     """One panel per metric: a bar per limiter and scenario (mean over seeds)."""
-    plt = _plt()
+    plt = pyplot()
     scenarios = list(dict.fromkeys(r["scenario"] for r in summary))
     limiters = list(dict.fromkeys(r["limiter"] for r in summary))
     fig, axes = plt.subplots(2, 4, figsize=(15, 7))
@@ -192,7 +182,7 @@ def plot_paths(runs: Sequence[Run], path: Path, scenario: str) -> None:
 
     Azimuthal-equidistant view: distance from the centre is the swing angle (degrees).
     """
-    plt = _plt()
+    plt = pyplot()
     sel = [r for r in runs if r.scenario == scenario]
     if not sel:
         raise ValueError(f"no runs of scenario {scenario!r}")
@@ -269,7 +259,7 @@ def render_worst(runs: Sequence[Run], path: Path, *, width: int = 360, height: i
     """
     import mujoco
 
-    plt = _plt()
+    plt = pyplot()
     limiters = list(dict.fromkeys(r.limiter for r in runs))
     frames = []
     renderers: dict[int, object] = {}

@@ -34,9 +34,10 @@ import numpy as np
 from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
+from ..plot import pyplot, save_figure
 from ..som.datasets import test_set, training_swings
 from ..som.network import SOM, SOMConfig, train_many
-from ..som.output import OutputSpec, output
+from ..som.output import METHODS, OutputSpec, output
 
 __all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse", "from_points"]
 
@@ -470,25 +471,11 @@ def evaluate_claims(
 
 
 # ------------------------------------------------------------------------------ outputs
+_ALL_METHODS = list(METHODS)  # a curve per interpretation
 _PANELS = {
-    "nodes": (
-        "(a) interpolation nodes",
-        "runner-up nodes",
-        False,
-        ["discrete", "average", "weighted", "geometric"],
-    ),
-    "range": (
-        "(b) cone half-angle (apex = 2x)",
-        "half-angle (degrees)",
-        False,
-        ["discrete", "average", "weighted", "geometric"],
-    ),
-    "patterns": (
-        "(c) training patterns",
-        "patterns",
-        False,
-        ["discrete", "average", "weighted", "geometric"],
-    ),
+    "nodes": ("(a) interpolation nodes", "runner-up nodes", False, _ALL_METHODS),
+    "range": ("(b) cone half-angle (apex = 2x)", "half-angle (degrees)", False, _ALL_METHODS),
+    "patterns": ("(c) training patterns", "patterns", False, _ALL_METHODS),
     "batch": (
         "(d) batch size",
         "batch size",
@@ -498,21 +485,8 @@ _PANELS = {
 }
 
 
-def _plt():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _save(fig, path: Path) -> None:
-    from ..files import atomic_output
-
-    with atomic_output(path) as f:
-        fig.savefig(f, format="png", dpi=80)
-    _plt().close(fig)
+    save_figure(fig, path, dpi=80)
 
 
 def _draw(ax, curves, sweep, series, key="mse", **kw):
@@ -529,7 +503,7 @@ def _draw(ax, curves, sweep, series, key="mse", **kw):
 
 def plot_figure2(curves, path: Path, key: str = "mse") -> None:
     """Four panels laid out like the paper's Figure 2."""
-    plt = _plt()
+    plt = pyplot()
     fig, axes = plt.subplots(2, 2, figsize=(10, 7.5))
     for ax, (sweep, (title, xlabel, logx, series)) in zip(axes.flat, _PANELS.items(), strict=True):
         for s in series:
@@ -552,50 +526,51 @@ def plot_figure2(curves, path: Path, key: str = "mse") -> None:
 
 def plot_interpretations(curves, out: Path) -> list[str]:
     """One PNG per interpretation choice, both readings side by side."""
-    plt = _plt()
+    plt = pyplot()
     files = []
     fig, axes = plt.subplots(1, 3, figsize=(14, 4))
-    for s in ("weighted", "weighted-literal"):
-        _draw(axes[0], curves, "nodes", s, key="mse_raw")
+    _panel(axes[0], curves, "nodes", ("weighted", "weighted-literal"), key="mse_raw")
     axes[0].set_title("eq 7 on the raw output: normalised vs as printed")
-    axes[0].set_yscale("log")
-    for s in ("geometric", "geometric-bounded", "geometric-projection"):
-        _draw(axes[1], curves, "nodes", s)
+    _panel(axes[1], curves, "nodes", ("geometric", "geometric-bounded", "geometric-projection"))
     axes[1].set_title("eq 8: topological / bounded vs as printed")
-    axes[1].set_yscale("log")
     for s in ("average", "weighted", "geometric"):
         _draw(axes[2], curves, "nodes", s, key="mse")
         _draw(axes[2], curves, "nodes", s, key="mse_raw", ls=":")
     axes[2].set_title("output normalised (solid) vs raw (dotted)")
     for ax in axes:
         ax.set_xlabel("runner-up nodes")
-        ax.set_ylabel("MSE")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-    fig.tight_layout()
-    _save(fig, out / "interpretations_nodes.png")
-    files.append("interpretations_nodes.png")
+    files.append(_finish(fig, axes, out / "interpretations_nodes.png"))
 
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    for s in ("discrete", "weighted", "geometric"):
-        _draw(axes[0], curves, "grid", s)
+    _panel(axes[0], curves, "grid", ("discrete", "weighted", "geometric"))
     axes[0].set_title("output grid sweep (side x side nodes)")
     axes[0].set_xlabel("grid side")
-    axes[0].set_yscale("log")
     for s in ("discrete", "geometric", "geometric-bounded"):
         _draw(axes[1], curves, "range", s)
     axes[1].set_title("range: half-angle (bottom) and apex angle (top) readings")
     axes[1].set_xlabel("half-angle (degrees)")
     sec = axes[1].secondary_xaxis("top", functions=(lambda h: 2 * h, lambda a: a / 2))
     sec.set_xlabel("apex angle (degrees)")
+    files.append(_finish(fig, axes, out / "grid_and_range.png"))
+    return files
+
+
+def _panel(ax, curves, sweep, series, key="mse") -> None:
+    """Curves of ``series`` along ``sweep`` on a log scale."""
+    for s in series:
+        _draw(ax, curves, sweep, s, key=key)
+    ax.set_yscale("log")
+
+
+def _finish(fig, axes, path: Path) -> str:
+    """MSE axes with grid and legend, laid out and written to ``path``; its name."""
     for ax in axes:
         ax.set_ylabel("MSE")
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     fig.tight_layout()
-    _save(fig, out / "grid_and_range.png")
-    files.append("grid_and_range.png")
-    return files
+    _save(fig, path)
+    return path.name
 
 
 def write_outputs(result: dict, out: Path) -> list[str]:
