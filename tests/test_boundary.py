@@ -345,3 +345,72 @@ def test_calibration_checks_its_inputs(ellipse_fit):
         bnd.calibrate_margin(w, train, patch=3)
     with pytest.raises(ValueError, match="weights"):
         bnd.calibrate_margin(np.zeros((2, 3)), train)
+
+
+def test_recordings_from_300_training_frames_get_a_boundary(ellipse_fit):
+    from jointlimit.poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map
+    from jointlimit.poses.recordings import PoseSeries
+
+    truth, train, held, _ = ellipse_fit
+    small = {"epochs": 200, "seed": 0}
+    som, report = fit_recorded_map(PoseSeries(quats=train[:375]), config=small, holdout=0.2)
+    assert report["train_frames"] == 300 == BOUNDARY_MIN_FRAMES
+    assert som.boundary is not None and som.boundary.margin_deg > 0.0
+    assert som.boundary.margin_deg == bnd.calibrate_margin(som.weights, train[:300])
+    # against the threshold alone, on new valid poses and poses outside the range
+    rng = np.random.default_rng(3)
+    out = quat.normalize(rng.normal(size=(20000, 4)))
+    out = out[truth.violation(out) > 5.0][:2000]
+    with_b, without = SOMLimiter(som), SOMLimiter(som, boundary=False)
+    hit_b = 0.5 * (with_b.is_valid(held).mean() + (~with_b.is_valid(out)).mean())
+    hit_t = 0.5 * (without.is_valid(held).mean() + (~without.is_valid(out)).mean())
+    assert hit_b > hit_t
+    fewer, _ = fit_recorded_map(PoseSeries(quats=train[:370]), config=small, holdout=0.2)
+    assert fewer.boundary is None
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--boundary-samples", "7"], "boundary-samples"),
+        (["--boundary-margin", "-1"], "boundary-margin"),
+        (["--boundary-margin", "nan"], "boundary-margin"),
+    ],
+)
+def test_train_refuses_bad_boundary_options(argv, message, tmp_path, capsys):
+    from jointlimit.cli import main
+
+    assert main(["train", *argv, "-o", str(tmp_path / "m.npz")]) == 2
+    assert message in capsys.readouterr().err
+
+
+def test_boundary_options_are_for_cone_maps(tmp_path, capsys):
+    from jointlimit.cli import main
+
+    rec = tmp_path / "q.npy"
+    np.save(rec, quat.normalize(np.random.default_rng(0).normal(size=(50, 4))))
+    out = str(tmp_path / "m.npz")
+    assert main(["train", "--from", str(rec), "--boundary-samples", "2000", "-o", out]) == 2
+    assert "only for a cone map" in capsys.readouterr().err
+
+
+def test_fit_cone_map_boundary_samples():
+    from jointlimit.som.fit import fit_cone_map
+    from jointlimit.som.network import SOMConfig
+
+    cfg = SOMConfig(rows=6, cols=6, epochs=50)
+    dense = fit_cone_map(patterns=200, config=cfg, boundary_samples=2000, margin_deg=0.0)
+    plain = fit_cone_map(patterns=200, config=cfg, margin_deg=0.0)
+    np.testing.assert_array_equal(dense.weights, plain.weights)
+    assert dense.threshold == plain.threshold
+    assert dense.source["boundary_samples"] == 2000 and dense.boundary.patch == 640
+    assert plain.boundary.patch == 64
+    # nearer the rim: fewer new valid swings rejected, none beyond it held
+    rng = np.random.default_rng(2)
+    cone = SwingCone()
+    valid = uniform_cap_swings(cone, 3000, 0.0, cone.half_angle, rng)
+    beyond = uniform_cap_swings(cone, 3000, cone.half_angle, np.deg2rad(46.0), rng)
+    assert np.mean(~dense.boundary.holds(valid)) < np.mean(~plain.boundary.holds(valid))
+    assert not dense.boundary.holds(beyond).any() and not plain.boundary.holds(beyond).any()
+    with pytest.raises(ValueError, match="boundary_samples"):
+        fit_cone_map(patterns=200, config=cfg, boundary_samples=True)

@@ -20,6 +20,7 @@ __all__ = [
     "distinct_orientations",
     "RecordingTrainingError",
     "MIN_DISTINCT_ORIENTATIONS",
+    "BOUNDARY_MIN_FRAMES",
 ]
 
 #: Fewest distinct orientations (see :func:`distinct_orientations`) among a recording's
@@ -28,6 +29,14 @@ __all__ = [
 #: the same pose) would give a map whose threshold is zero, calling every other pose
 #: invalid. Eight is twice the nodes of the smallest grid (2x2).
 MIN_DISTINCT_ORIENTATIONS = 8
+
+#: Fewest training frames that get a learned boundary (patches of 64 frames, a margin
+#: cross-validated on them); fewer are judged by the distance threshold alone. Measured on
+#: the ``ranges`` ellipse and sinus (held-out valid poses and poses 1-30° outside): with
+#: 300 or 600 samples the boundary's balanced accuracy is 0.90-0.99 against 0.83-0.95 for
+#: the threshold, and its corrected poses' p95 distance to the range 6-11° against
+#: 10-14°; with 150 the two are alike.
+BOUNDARY_MIN_FRAMES = 300
 
 #: Two orientations closer than about this many degrees count as one (quaternion
 #: components, sign made canonical, are compared to 4 decimals: 1e-4 is 0.011°).
@@ -141,9 +150,9 @@ def fit_recorded_map(
     som = som.replace(
         threshold=calibrate_threshold(som, train_q, threshold_quantile),
         source=source,
-        # the learned boundary: patches of 64 frames, a margin calibrated on held-out ones
+        # the learned boundary: patches of 64 frames, a margin cross-validated on them
         boundary=fit_boundary(som.weights, train_q, margin_deg=None)
-        if len(train_q) >= 640
+        if len(train_q) >= BOUNDARY_MIN_FRAMES
         else None,
     )
     report = {
