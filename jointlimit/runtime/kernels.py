@@ -821,47 +821,20 @@ def _som_limit(w, x, y, z, fpar, ipar, wts, nbs, ib, fb, hint):
     method, n_nodes = ipar[ib + I_METHOD], ipar[ib + I_NNODES]
     literal, geom, normalize = ipar[ib + I_LITERAL], ipar[ib + I_GEOM], ipar[ib + I_NORMALIZE]
     steps, bnd = ipar[ib + I_STEPS], ipar[ib + I_BND]
-    if not ipar[ib + I_FREE]:
-        return _som_correct(
-            w,
-            x,
-            y,
-            z,
-            wt,
-            nb,
-            mode,
-            thr2,
-            method,
-            n_nodes,
-            literal,
-            geom,
-            normalize,
-            hint,
-            steps,
-            bnd,
-        )
-    ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
-    sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
+    free = ipar[ib + I_FREE]
+    sw, sx, sy, sz = w, x, y, z  # what the map judges: q, or its swing with twist free
+    tw, tx, ty, tz = 1.0, 0.0, 0.0, 0.0
+    if free:
+        ax, ay, az = fpar[fb + F_AXIS], fpar[fb + F_AXIS + 1], fpar[fb + F_AXIS + 2]
+        sw, sx, sy, sz, tw, tx, ty, tz = _swing_twist(w, x, y, z, ax, ay, az)
     moved, ow, ox, oy, oz, hint = _som_correct(
-        sw,
-        sx,
-        sy,
-        sz,
-        wt,
-        nb,
-        mode,
-        thr2,
-        method,
-        n_nodes,
-        literal,
-        geom,
-        normalize,
-        hint,
-        steps,
-        bnd,
-    )
+        sw, sx, sy, sz, wt, nb, mode, thr2, method, n_nodes, literal, geom, normalize, hint,
+        steps, bnd,
+    )  # fmt: skip
     if not moved:
         return False, w, x, y, z, hint
+    if not free:
+        return True, ow, ox, oy, oz, hint
     r = som_correct.rejoin_twist((ow, ox, oy, oz), (tw, tx, ty, tz), (w, x, y, z))
     return True, r[0], r[1], r[2], r[3], hint
 
