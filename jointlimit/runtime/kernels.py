@@ -10,7 +10,8 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
   ``q = P q_map A*``) and :meth:`JointLimit.correct_one`'s hemisphere rule;
 * :func:`jointlimit.geometry.cone.cone_project_floats` (both twist modes, ``tol_deg``);
 * :meth:`SOMLimiter._correct_one` / ``_correct_free_one`` (modes target / threshold /
-  bisect, the exact candidate pruning of the bisection, twist zero and free) with
+  bisect, the exact candidate pruning of the bisection, twist zero and free), through
+  :mod:`jointlimit.som.correct`'s plain-float functions compiled as they are, with
   :func:`output.answer_one` and :func:`output._combine` (every method and variant);
   for a map with a learned boundary, :mod:`jointlimit.som.boundary`'s plain-float
   ``piece_holds`` / ``near_pieces`` / ``correct_to_boundary`` compiled as they are;
