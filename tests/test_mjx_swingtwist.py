@@ -37,6 +37,18 @@ LIMITS = {
 }
 
 
+N_STATES = 400
+
+
+def _limit(params, qpos, qvel):
+    from jointlimit.mjx import limit
+
+    return limit(params, qpos, qvel)
+
+
+_LIMIT = jax.jit(_limit)  # one jitted function: tests of the same shapes share a compilation
+
+
 def _chain_xml(n: int) -> str:
     """A slide joint (so that the balls' addresses are not 0), then ``n`` ball joints."""
     body = ""
@@ -120,12 +132,12 @@ def _rim_free(limits, qn, moved):
 
 
 def test_swingtwist_float64_equals_numba_engine(chain, x64):
-    from jointlimit.mjx import limit, limit_params
+    from jointlimit.mjx import limit_params
 
     _, limits = chain
-    qpos, qvel = _states(limits, 400, seed=1)
+    qpos, qvel = _states(limits, N_STATES, seed=1)
     qn, vn, moved = _numba(limits, qpos, qvel)
-    qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    qj, vj, info = _LIMIT(limit_params(limits), qpos, qvel)
     qj, vj = np.asarray(qj), np.asarray(vj)
     assert qj.dtype == np.float64
     np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
@@ -169,19 +181,20 @@ def test_swingtwist_float64_equals_numba_engine(chain, x64):
 def test_swingtwist_searches_only_the_joints_outside(chain, x64):
     """A batch with few joints outside searches them alone (gathered into a smaller
     buffer), one with none searches nothing: the same answers as the engine."""
-    from jointlimit.mjx import limit, limit_params
+    from jointlimit.mjx import limit_params
 
     _, limits = chain
-    qpos, qvel = _states(limits, 400, seed=5)
+    qpos, qvel = _states(limits, N_STATES, seed=5)
     inside = ~_numba(limits, qpos, qvel)[2]
     keep = np.flatnonzero(inside.all(axis=1))
     assert len(keep) > 60
-    few = np.concatenate([qpos[keep[:60]], qpos[~inside.all(axis=1)][:5]])  # 5 outside
-    few_v = np.concatenate([qvel[keep[:60]], qvel[~inside.all(axis=1)][:5]])
-    none = qpos[keep[:65]]
+    rows = np.resize(keep, N_STATES)  # valid states only, repeated
+    none = qpos[rows]
+    few = none.copy()
+    few[::80] = qpos[~inside.all(axis=1)][:5]  # 5 outside, spread over the batch
     params = limit_params(limits)
-    run = jax.jit(limit)  # one shape, one compilation
-    for q, v in ((few, few_v), (none, few_v)):
+    run = _LIMIT  # the shape of the float64 test: its compilation is reused
+    for q, v in ((few, qvel), (none, qvel)):
         qn, vn, moved = _numba(limits, q, v)
         qj, vj, info = run(params, q, v)
         np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
