@@ -33,9 +33,12 @@ Swing-twist precision: the golden section locates a maximum of a smooth function
 its values, so its last steps compare values that differ by less than their rounding,
 in any engine. XLA on CPU fuses a multiply and an add into one rounding (FMA) where the
 numba engine rounds twice, so in float64 the two engines take the same steps until
-those last ones and their rim points agree to about 1e-9 (not bit for bit; measured in
-``tests/test_mjx.py``); in float32 a maximum located from values is only good to about
-the square root of float32's epsilon (~2e-4 in the rim parameter).
+those last ones and their rim points agree to ~1e-8 (measured up to 3.5e-8; not bit for
+bit), equally near the input (``tests/test_mjx_swingtwist.py``). In float32 a maximum
+located from values is only good to about the square root of float32's epsilon (~2e-4
+in the rim parameter), so float32 refines each rim maximum by bisection on the sign of
+the rim derivative (:func:`_refine_rim`). The search runs only for the joints outside,
+gathered into chunks (:func:`_only_outside`): its cost follows how many are outside.
 
 Valid joints come back bit for bit. There is no exception inside a jitted function: a
 world whose governed joint holds a non-finite or zero quaternion, or whose correction is
