@@ -599,6 +599,45 @@ def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normali
     return _combine(nodes, d, x, method, literal, geom, normalize)
 
 
+@numba.njit(cache=True, inline="always")
+def _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand):
+    """The winner of the unit ``x``: ``(m, best, win, local, dh)``, having written
+    ``v[i] = som.correct.node_v`` for the scanned nodes ``cand[:m]`` (``best``: the least
+    ``v``, ``win``: its lowest node). ``v`` serves the winner, the answer and the
+    pruning. Around a hint ``h`` at distance ``dh`` from ``x`` the winner is within ``dh``
+    of ``x``, so within ``2 dh`` of ``h``: where that is inside ``h``'s ball (``local``),
+    the ball's nodes are all the scan needs (exact), for the methods that rank only the
+    winner and its grid neighbours; else every node is scanned."""
+    k = wt.shape[0]
+    local = False
+    dh = 0.0
+    if 0 <= hint < k and (
+        method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
+    ):
+        dh = math.sqrt(som_correct.node_d2(som_correct.node_v(wt, hint, xw, xx, xy, xz)))
+        local = 2.0 * dh < wt[hint, W_R]
+    m = 0
+    if local:
+        for jj in range(BALL):
+            i = nb[hint, NB_BALL + jj]
+            if i < 0:
+                break
+            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
+            cand[m] = i
+            m += 1
+    else:
+        for i in range(k):
+            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
+            cand[i] = i
+        m = k
+    best, win = np.inf, 0
+    for jj in range(m):
+        i = cand[jj]
+        if v[i] < best or (v[i] == best and i < win):
+            best, win = v[i], i
+    return m, best, win, local, dh
+
+
 @numba.njit(cache=True)
 def _som_correct(
     qw,
@@ -651,38 +690,10 @@ def _som_correct(
         h = som_correct.hinted_valid(wt, nb, hint, thr2, xw, xx, xy, xz)
         if h >= 0:
             return False, qw, qx, qy, qz, h
-    # v[i] = |w_i|^2 - 2 w_i.x serves the winner, the answer and the pruning. Around a
-    # hint h at distance dh from x, the winner is within dh of x, so within 2 dh of h:
-    # if that is inside h's ball, the ball's nodes are all the scan needs (exact).
     k = wt.shape[0]
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
-    local = False
-    dh = 0.0
-    if 0 <= hint < k and (
-        method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
-    ):
-        dh = math.sqrt(som_correct.node_d2(som_correct.node_v(wt, hint, xw, xx, xy, xz)))
-        local = 2.0 * dh < wt[hint, W_R]
-    m = 0
-    if local:
-        for jj in range(BALL):
-            i = nb[hint, NB_BALL + jj]
-            if i < 0:
-                break
-            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
-            cand[m] = i
-            m += 1
-    else:
-        for i in range(k):
-            v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
-            cand[i] = i
-        m = k
-    best, win = np.inf, 0
-    for jj in range(m):
-        i = cand[jj]
-        if v[i] < best or (v[i] == best and i < win):
-            best, win = v[i], i
+    m, best, win, local, dh = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
     dmin = som_correct.node_d2(best)
     if mode != MODE_TARGET and dmin <= thr2:
         return False, qw, qx, qy, qz, win
