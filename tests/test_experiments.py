@@ -137,8 +137,12 @@ def test_short_run_is_finite_unit_and_measured(scenario, limiter):
     assert 0.0 <= m["outside_fraction"] <= 1.0
     assert 0.0 <= m["needless_correction_rate"] <= 1.0
     assert m["correction_err_deg_mean"] >= 0.0 and m["us_per_step"] > 0.0
-    # every scenario drives the limb past the rim within the run
-    assert m["steps_outside_before_correction"] > 0.0
+    # every scenario drives the limb past the rim within the run, or up to a map's
+    # boundary where that lies just inside the rim (the shipped map's chords), which then
+    # corrects it
+    assert m["steps_outside_before_correction"] > 0.0 or (
+        limiter.startswith("som") and m["correction_deg_max"] > 0.0 and m["swing_deg_max"] > 44.9
+    )
     if limiter == "cone":
         assert m["violation_deg_max"] <= 1e-6
         assert r.swing_deg("post").max() <= setup.cone.half_angle_deg + 1e-6
