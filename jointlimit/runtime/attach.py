@@ -441,12 +441,8 @@ class JointLimits:
                 self._composite.raise_apply_error(self, data, moved)
         elif self.composites:  # ball joints and groups, checked before anything is written
             moved = self._composite.apply(self, data, checked)
-        elif self._kernel_params is not None:
-            moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
-            if moved < 0:
-                self._raise_kernel_error(data, -moved)
         else:
-            moved = self._apply_python(data)
+            moved = self._apply_balls(data, checked)
         self.corrections += moved
         if forward and moved:
             mujoco.mj_forward(self.model, data)
@@ -504,6 +500,16 @@ class JointLimits:
         if code == status.ERR_NONFINITE_OUT and where.get("values") is None:
             where["values"] = repr(self.joints[i].limiter)
         return JointLimitError(status.message(self.joints[i].joint, code, **where))
+
+    def _apply_balls(self, data: mujoco.MjData, checked) -> int:
+        """Correct the ball joints of ``data`` (``checked``: its admitted arrays) with the
+        numba kernels where these limits run them, else in Python; the count moved."""
+        if self._kernel_params is not None:
+            moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
+            if moved < 0:
+                self._raise_kernel_error(data, -moved)
+            return moved
+        return self._apply_python(data)
 
     def _apply_python(self, data: mujoco.MjData) -> int:
         qpos, qvel = data.qpos, data.qvel
