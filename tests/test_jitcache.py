@@ -40,6 +40,7 @@ def test_kernel_sources_cover_every_compiled_module():
         "geometry/cone.py",
         "geometry/swingtwist.py",
         "som/boundary.py",
+        "som/correct.py",
         "som/limiter.py",
         "som/output.py",
         "runtime/status.py",

@@ -279,9 +279,10 @@ class SourceKeyedLocator(_locator_base()):
 def install(locator: type[SourceKeyedLocator] = SourceKeyedLocator) -> None:
     """Put ``locator`` (:class:`SourceKeyedLocator` by default) first in numba's cache
     locators (once)."""
-    from numba.core.caching import CacheImpl
+    from numba.core import caching
 
     if not (isinstance(locator, type) and issubclass(locator, SourceKeyedLocator)):
         raise TypeError(f"not a SourceKeyedLocator class: {locator!r}")
-    if locator not in CacheImpl._locator_classes:
-        CacheImpl._locator_classes.insert(0, locator)
+    impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # (numba < 0.61)
+    if locator not in impl._locator_classes:
+        impl._locator_classes.insert(0, locator)
