@@ -283,6 +283,6 @@ def install(locator: type[SourceKeyedLocator] = SourceKeyedLocator) -> None:
 
     if not (isinstance(locator, type) and issubclass(locator, SourceKeyedLocator)):
         raise TypeError(f"not a SourceKeyedLocator class: {locator!r}")
-    impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # (numba < 0.61)
+    impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # (older numba)
     if locator not in impl._locator_classes:
         impl._locator_classes.insert(0, locator)
