@@ -69,13 +69,14 @@ for _fn in (
     hinges._two_matrix,
     hinges._turn,
     hinges._aim,
-    hinges._point,
     composite._finite4,
-    composite.correct_angles,
-    composite.clip_rates,
     composite._solve_rates,
 ):
     register_jitable(_fn)
+# inlined where called: a call passing arrays costs their reference counting, more than
+# the two-hinge arithmetic itself
+for _fn in (hinges._point, composite.correct_angles, composite.clip_rates):
+    register_jitable(inline="always")(_fn)
 
 # cf block: first-frame axes (3 x 3), D, lower, upper, reference, centre, limb, ndir
 C_NAX, C_D, C_LO, C_HI, C_REF, C_CENTRE, C_LIMB, C_NDIR = 0, 9, 13, 16, 19, 22, 25, 28
@@ -124,7 +125,7 @@ def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
     return np.full((nsim, int(ci[0])), -1, dtype=np.int64)
 
 
-@numba.njit(cache=False)  # reads kernels' layout constants: never from a stale cache
+@numba.njit(cache=False, inline="always")  # reads kernels' layout: never a stale cache
 def _limit(q, ctx):
     """JointLimit.correct_one for group ``j`` with the ball-joint kernels' limiters:
     ``(moved, orientation)``."""
