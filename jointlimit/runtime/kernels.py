@@ -357,8 +357,6 @@ for _fn in (
     som_boundary._cut,
     som_boundary.project_piece,
     som_boundary.correct_outside,
-    som_boundary._to_front,
-    som_boundary.correct_from,
     som_boundary.correct_among,
     som_boundary.correct_to_boundary,
     st_geometry.twist_best,
@@ -730,9 +728,11 @@ def _bnd_correct(
        allows (as :func:`_som_correct`), and its piece;
     3. the pieces near ``x`` (som.boundary.near_pieces with radius NEAR_CHORD, in index
        order) from the winner's piece list where ``x`` lies far enough inside its
-       radius, else from every piece, testing each that could hold ``x``;
-    4. an invalid input goes to the answer, or (mode bisect) to
-       som.boundary.correct_among over those pieces, the hint tried first."""
+       radius, else from every piece, testing each that could hold ``x`` (mode
+       threshold);
+    4. an invalid input goes to the answer; mode bisect goes to
+       som.boundary.correct_among over those pieces, which returns ``x`` itself where
+       one of them holds it (the test of step 3 made on the way)."""
     tab = wt[:, W_B:]
     k = wt.shape[0]
     has_hint = 0 <= hint < k
@@ -782,7 +782,12 @@ def _bnd_correct(
         if i < 0:
             break
         d = (tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz)
-        if d >= tab[i, som_boundary.T_REACH] and som_boundary.piece_holds(tab, i, xw, xx, xy, xz):
+        # (mode bisect: the correction below finds a piece that holds x on its way)
+        if (
+            mode != MODE_BISECT
+            and d >= tab[i, som_boundary.T_REACH]
+            and som_boundary.piece_holds(tab, i, xw, xx, xy, xz)
+        ):
             return False, qw, qx, qy, qz, i
         s = tab[i, som_boundary.T_CHORD] + som_boundary.NEAR_CHORD + 1e-9
         if 2.0 - 2.0 * d <= s * s:
@@ -813,8 +818,10 @@ def _bnd_correct(
         else:
             n_near = som_boundary.near_pieces(tab, xw, xx, xy, xz, radius, False, near)
         y0, y1, y2, y3, piece = som_boundary.correct_among(
-            tab, near, n_near, radius, hint, xw, xx, xy, xz, y0, y1, y2, y3
+            tab, near, n_near, radius, xw, xx, xy, xz, y0, y1, y2, y3
         )
+        if piece >= 0 and y0 == xw and y1 == xx and y2 == xy and y3 == xz:
+            return False, qw, qx, qy, qz, piece  # a piece holds x
         if piece < 0:
             piece = win
     if y0 * qw + y1 * qx + y2 * qy + y3 * qz < 0.0:

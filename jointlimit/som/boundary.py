@@ -55,10 +55,12 @@ within its chord of ``x``, so where that chord is longer, the pieces up to it ar
 and the search repeated. Where neither kind finds a held point, the arc heads for the
 nearest node whose piece holds it instead. A piece is skipped when it cannot beat the
 nearest point found so far: its ball lies too far (:func:`can_beat`), or one facet's
-great sphere does (``asin(a.x)`` bounds the distance), or its arc stretch would start
-past that distance. These bounds carry slack far above rounding and ties go to the lower
-piece index, so the answer does not depend on the order the candidates are searched in
-(the kernel tries the joint's last piece first).
+great sphere does by more than the share :data:`PRUNE_TOL` of that distance
+(``asin(a.x)`` bounds the distance; neighbouring pieces share facets, so their
+projections coincide to rounding), or its arc stretch would start past that distance.
+The piece with the nearest centre is searched first, then the candidates in index order,
+and ties go to the lower index: the Python path and the kernel search the same pieces in
+the same order and agree bit for bit.
 
 Every loop has a fixed bound (nodes, :data:`FMAX` facets, three stretches,
 :data:`PROJECT_ROUNDS`, :data:`NUDGES`); the skips only save work, so a vectorised
@@ -88,7 +90,6 @@ __all__ = [
     "arc_entry",
     "project_piece",
     "correct_outside",
-    "correct_from",
     "correct_among",
     "correct_to_boundary",
 ]
@@ -329,6 +330,10 @@ def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
 #: Least half-thickness (chart units) of a flat patch's sheet: pure swings recomputed
 #: from a simulation's state are off the sheet by rounding.
 _SHEET = 1e-9
+#: Least margin (rotation degrees) of the two facets across a flat patch's sheet, whatever
+#: the rim's margin: a twist-zero map accepts twist within it (its valid set, a sheet, has
+#: no volume: with no margin across it, every pose of a simulation would count as outside).
+SHEET_MARGIN_DEG = 0.3
 
 
 def _edge_facets(gl, n, h, cen, rad, scale):
@@ -362,7 +367,9 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
             n = n2 @ vt[:2]
             t3 = (g - mid) @ vt[2]
             n = np.concatenate([n, vt[2:3], -vt[2:3]])
-            h = np.concatenate([h, [max(t3.max(), _SHEET), max(-t3.min(), _SHEET)]])
+            across = max(math.tan(math.radians(SHEET_MARGIN_DEG) / 2.0) - m, 0.0)
+            sheet = np.array([max(t3.max(), _SHEET), max(-t3.min(), _SHEET)]) + across
+            h = np.concatenate([h, sheet])
         else:
             n, h, cen, rad = _hull_3d(g - mid, 1e-10 * scale)
             # keep the facets with no sample just beyond their middle: the data's edge
@@ -393,11 +400,14 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
 #: Shares of its stretch that the arc's entry point is moved into its piece, in turn,
 #: until the piece holds the rounded point (the first try is the exact entry).
 NUDGES = (0.0, 1e-12, 1e-9, 1e-6, 0.5)
-# Slack of the pruning bounds, far above rounding and the stored tables' tolerances
-# (centres unit to 1e-9, facets to 1e-6: maps.py): a piece is left out only when it
-# cannot come within this of the nearest point found so far.
+# Slack of the ball's pruning bound, far above rounding and the stored tables' tolerance
+# (centres unit to 1e-9: maps.py): a piece is left out only when its ball cannot come
+# within this of the nearest point found so far.
 _SLACK_DOT = 1e-8
-_SLACK_SIN = 4e-6
+#: A piece whose facet puts it no nearer than this share less than the nearest point
+#: found so far is skipped: neighbouring pieces share facets (the same outermost
+#: samples), and their projections land within rounding of each other.
+PRUNE_TOL = 1e-6
 #: The candidates' least radius (chord; 1 rotation degree): most corrections are
 #: shorter, so the pieces that can hold a nearer point are among them.
 NEAR_CHORD = 2.0 * math.sin(math.radians(1.0) / 4.0)
@@ -477,15 +487,19 @@ def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
 
 def _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, lo, hi):
     """:func:`chord_span`'s facets: ``(ok, lo, hi)``, the stretch of ``[lo, hi]`` they
-    hold; ok False (at once) where a facet's ``a . x`` exceeds ``cut``."""
+    hold; ok False (at once) where a facet's ``a . x`` exceeds ``cut``. A facet with
+    ``|a . x| >= hi |d|`` cannot move the stretch (``|a . d| <= |d|``, ``a`` unit to
+    rounding), so its ``a . d`` is not computed."""
+    reach = hi * math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3) * (1.0 + 1e-6)
     for f in range(int(tab[j, T_NF])):
         o = T_PLANES + 4 * f
         u = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
         if u > cut:
             return False, 1.0, 0.0
-        if lo > hi:
-            if cut > 1.0:  # nothing left to look for
-                break
+        if lo > hi or -u >= reach:
+            continue
+        if u > reach:
+            lo, hi = 1.0, 0.0
             continue
         w = (tab[j, o] * d0 + tab[j, o + 2] * d2) + (tab[j, o + 1] * d1 + tab[j, o + 3] * d3)
         # u + t w <= 0; a bound is divided out only where it moves lo or hi
@@ -530,16 +544,20 @@ def _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
             t2 = hi
         if t2 < t1:
             t1, t2 = t2, t1
-    a = lo
-    for k in range(3):
+    a, start, end = lo, 1.0, 0.0
+    for k in range(3):  # the first held stretch, joined with held ones right after it
         b = t1 if k == 0 else (t2 if k == 1 else hi)
         if a <= b:
             mid = 0.5 * (a + b)
             n2 = xx + mid * (2.0 * xd + mid * e)
             if cx + mid * cd >= r * math.sqrt(max(n2, 0.0)):
-                return a, b
+                if start > end:
+                    start = a
+                end = b
+            elif start <= end:
+                break
         a = max(a, b)
-    return 1.0, 0.0
+    return start, end
 
 
 def arc_entry(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, floor):
@@ -603,7 +621,8 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
     """Move ``x`` onto piece ``j``: the most violated facet's great sphere, or the ball's
     rim, in turn, up to :data:`PROJECT_ROUNDS` rounds: ``(held, p0, p1, p2, p3)``. Gives
     up (held False) as soon as a facet shows that the piece holds no point nearer ``x``
-    than ``x . p = floor`` (the great sphere's distance, ``asin(a . x)``, bounds it)."""
+    than ``x . p = floor`` by more than :data:`PRUNE_TOL` of its distance (the great
+    sphere's distance, ``asin(a . x)``, bounds it: :func:`_cut`)."""
     p0, p1, p2, p3 = x0, x1, x2, x3
     c0, c1, c2, c3 = tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]
     reach = tab[j, T_REACH]
@@ -644,11 +663,12 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
 
 
 def _cut(floor):
-    """The ``a . x`` above which a unit facet keeps all of its piece at ``x . p <= floor``
-    (the great sphere lies ``asin(a . x)`` from ``x``), with slack; 2 for no floor."""
+    """The ``a . x`` above which a unit facet keeps all of its piece farther from ``x``
+    than ``x . p = floor``, less the share :data:`PRUNE_TOL` (the great sphere lies
+    ``asin(a . x)`` from ``x``); 2 for no floor."""
     if floor <= 0.0:
         return 2.0
-    return math.sqrt(max(1.0 - floor * floor, 0.0)) * (1.0 + _SLACK_SIN) + _SLACK_DOT
+    return math.sqrt(max(1.0 - floor * floor, 0.0)) * (1.0 - PRUNE_TOL)
 
 
 def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
@@ -657,18 +677,26 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     and the first accepted point of the arc ``x -> y`` (as :func:`arc_entry`; ``y`` the
     map's answer in ``x``'s hemisphere). ``cand[:m]`` must include every piece within
     chord ``|x - y|`` of ``x`` (:func:`near_pieces`). A piece that cannot hold a point
-    nearer than the nearest found so far (its ball, or one facet, too far) is skipped,
-    exactly, so the answer does not depend on the order of ``cand`` (up to exact ties);
-    nearer pieces first only make it quicker.
+    nearer than the nearest found so far (its ball, or one facet, too far: within
+    :data:`PRUNE_TOL` of its distance) is skipped; the piece with the nearest centre is
+    searched first, then ``cand`` in order, and ties go to the lower index.
 
     Returns ``(p0, p1, p2, p3, piece)``: the point and a piece holding it (-1 and ``x``
-    if none)."""
+    if none); ``x`` itself, bit for bit, where a piece holds it."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     best, piece = -2.0, -1
     b0, b1, b2, b3 = x0, x1, x2, x3
     first, last, pick = 1.0, 1.0, -1
+    top, lead = -2.0, 0
     for i in range(m):
         j = cand[i]
+        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+        if d > top:
+            top, lead = d, i
+    for i in range(-1 if m > 0 else 0, m):  # the nearest centre's piece first
+        if i == lead:
+            continue
+        j = cand[lead if i < 0 else i]
         if not can_beat(tab, j, x0, x1, x2, x3, best):
             continue
         limit = min(first, _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best))
@@ -680,6 +708,8 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
             if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
                 first, last, pick = s, t, j
         held, p0, p1, p2, p3 = project_piece(tab, j, x0, x1, x2, x3, best)
+        if held and p0 == x0 and p1 == x1 and p2 == x2 and p3 == x3:
+            return x0, x1, x2, x3, j  # the piece holds x itself (the kernel asks so)
         if held:
             d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
             # ties (neighbouring pieces share facets) go to the lower index: any order
@@ -696,28 +726,17 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     return b0, b1, b2, b3, piece
 
 
-def correct_from(tab, out, first, x0, x1, x2, x3, y0, y1, y2, y3):
-    """:func:`correct_to_boundary` trying piece ``first`` first where it is a candidate
-    (-1: none); the answer is the same, only found sooner when that piece is near."""
-    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
-    radius = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3), NEAR_CHORD)
-    m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
-    return correct_among(tab, out, m, radius, first, x0, x1, x2, x3, y0, y1, y2, y3)
-
-
-def correct_among(tab, out, m, radius, first, x0, x1, x2, x3, y0, y1, y2, y3):
-    """:func:`correct_from` given its first candidates: ``out[:m]``, the pieces within
-    chord ``radius`` (at least ``max(|x - y|, NEAR_CHORD)``) of ``x`` as
-    :func:`near_pieces` lists them."""
+def correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3):
+    """:func:`correct_to_boundary` given its first candidates: ``out[:m]``, the pieces
+    within chord ``radius`` (``max(|x - y|, NEAR_CHORD)``) of ``x`` as :func:`near_pieces`
+    lists them (the kernel finds them with its own scans)."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
-    _to_front(out, m, first)
     b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
     if piece < 0:
         # neither the arc nor a projection reaches a piece: head for the node nearest x
         # whose piece holds it, among the pieces reaching the nearest node's
         m = near_pieces(tab, x0, x1, x2, x3, chord, True, out)
-        _to_front(out, m, first)
         best, pick = -2.0, -1
         for i in range(m):
             j = out[i]
@@ -738,19 +757,8 @@ def correct_among(tab, out, m, radius, first, x0, x1, x2, x3, y0, y1, y2, y3):
     reach = math.sqrt(max(2.0 - 2.0 * best, 0.0))
     if reach > radius:
         m = near_pieces(tab, x0, x1, x2, x3, max(reach, chord), False, out)
-        _to_front(out, m, first)
         b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
     return b0, b1, b2, b3, piece
-
-
-def _to_front(out, m, first):
-    """Swap piece ``first`` to the front of ``out[:m]`` where it is there."""
-    if first < 0:
-        return
-    for i in range(m):
-        if out[i] == first:
-            out[i], out[0] = out[0], first
-            return
 
 
 def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
@@ -759,7 +767,10 @@ def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
     chord ``|x - y|`` of ``x`` (:func:`near_pieces`, into the int array ``out (K,)``);
     where nothing there holds a point of the arc or a projection, the arc heads for the
     node nearest ``x`` whose piece holds it instead. ``(p0, p1, p2, p3, piece)``."""
-    return correct_from(tab, out, -1, x0, x1, x2, x3, y0, y1, y2, y3)
+    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
+    radius = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3), NEAR_CHORD)
+    m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
+    return correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3)
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
