@@ -2,9 +2,10 @@
 ``forward=True`` in the limited MJX step.
 
 The reference is ``JointLimits(..., engine="numba").apply_batch`` on the same states.
-Three swing-twist joints (an ellipse with an asymmetric twist range in a turned frame,
-a narrow ellipse with a zero-width twist range and its own swing axes, and a circle with
-the whole twist range, which is ``SwingCone(twist="free")``) share one compilation.
+Two swing-twist joints (an ellipse with an asymmetric twist range in a turned frame, a
+narrow ellipse with a zero-width twist range, its own swing axes and the joint's frame)
+share one compilation; a circle with the whole twist range, which is
+``SwingCone(twist="free")``, is checked against the JAX cone on the arm.
 """
 
 from __future__ import annotations
@@ -33,7 +34,6 @@ from jointlimit.som.maps import models_dir  # noqa: E402
 LIMITS = {
     "b0": SwingTwistLimit((40.0, 25.0), (-30.0, 50.0)),
     "b1": SwingTwistLimit((15.0, 60.0), (0.0, 0.0), axis=(1.0, 1.0, 0.0), swing_axis=(0, 0, 1)),
-    "b2": SwingTwistLimit((35.0, 35.0), (-180.0, 180.0), axis=(0.0, -1.0, 0.0)),
 }
 
 
@@ -67,8 +67,8 @@ def _chain_xml(n: int) -> str:
 def chain():
     model = mujoco.MjModel.from_xml_string(_chain_xml(len(LIMITS)))
     rng = np.random.default_rng(11)
-    neutral = {"b0": quat.normalize(rng.normal(size=4) + [2, 0, 0, 0]), "b2": quat.identity()}
-    limb = {"b0": LIMITS["b0"].axis, "b1": LIMITS["b1"].axis, "b2": LIMITS["b2"].axis}
+    neutral = {"b0": quat.normalize(rng.normal(size=4) + [2, 0, 0, 0]), "b1": quat.identity()}
+    limb = {"b0": LIMITS["b0"].axis, "b1": LIMITS["b1"].axis}
     limits = JointLimits(model, LIMITS, limb_axis=limb, neutral=neutral, engine="numba")
     return model, limits
 
