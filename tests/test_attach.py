@@ -221,7 +221,8 @@ def test_random_torques_leave_the_cone_without_a_limiter(arm):
 
 
 def test_explicit_mode_holds_the_map_band_under_large_random_torques(arm, som):
-    """Shipped map, bisect mode, twist free: the swing stays within 45 + 3 deg."""
+    """Shipped map, bisect mode, twist free: the swing stays within 45 + 3 deg (its
+    boundary's chords lie just inside the rim, where it holds the limb)."""
     lim = SOMLimiter(som, mode="bisect", twist="free")
     limits = JointLimits(arm, lim)
     jl = limits.joints[0]
@@ -236,7 +237,7 @@ def test_explicit_mode_holds_the_map_band_under_large_random_torques(arm, som):
         swings.append(float(jl.swing_deg(d.qpos[:4])))
     worst = max(swings)
     assert worst <= 45.0 + 3.0
-    assert worst > 45.0  # the band lies (a little) outside the trained cone
+    assert worst > 44.9  # pushed up to the boundary, a little inside the trained cone
     assert limits.corrections > 50
 
 
