@@ -6,11 +6,13 @@ baseline; the figures are medians of many calls after a warm-up.
 * NumPy path: ``limiter.correct(q)`` on one quaternion.
 * Kernel (numba, ``jointlimit.runtime.kernels``, what ``JointLimits.apply``/``apply_batch`` and
   the compiled callback run): the batch kernel over the test set placed on the arm's
-  shoulder, per joint; ``valid, hinted`` has the map-node hints a previous step on the
-  same states left (a steady simulation), ``valid, no hint`` starts without hints (a
-  scan of the map), ``outside ...`` (split by how far outside the cone) has the hints of
-  states 0.5 degrees away (the next step of a simulation pushing outward; in the
-  simulations most corrections are of the first kind).
+  shoulder, per joint, for the cone and the geometric map with its learned boundary and
+  with its threshold alone (``boundary=False``); ``valid, hinted`` has the map-node
+  hints a previous step on the same states left (a steady simulation), ``valid, no
+  hint`` starts without hints (a scan of the map), ``outside ...`` (split by how far
+  outside the cone) has the hints of states 0.5 degrees away (the next step of a
+  simulation pushing outward; in the simulations most corrections are of the first
+  kind).
 
     python benchmarks/query.py [--calls 2000] [--json]
 """
@@ -138,15 +140,18 @@ def main() -> None:
     compiled = {
         "cone": cone,
         "geometric-2 (bisect)": SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect"),
+        "geometric-2 (threshold only)": SOMLimiter(
+            som, OutputSpec("geometric", 2), mode="bisect", boundary=False
+        ),
     }
     ns = {name: kernel_ns(lim, sets, cone) for name, lim in compiled.items()}
     if all(v is not None for v in ns.values()):
         result["kernel_ns_per_joint"] = ns
         kinds = list(next(iter(ns.values())))
         lines.append("compiled kernel, per joint, median of 5 passes over the set:")
-        lines.append(f"  {'limiter':24s}" + "".join(f"{k:>18s}" for k in kinds))
+        lines.append(f"  {'limiter':30s}" + "".join(f"{k:>18s}" for k in kinds))
         for name, d in ns.items():
-            lines.append(f"  {name:24s}" + "".join(f"{d[k]:15.0f} ns" for k in kinds))
+            lines.append(f"  {name:30s}" + "".join(f"{d[k]:15.0f} ns" for k in kinds))
     emit(result, args.json, lines)
 
 

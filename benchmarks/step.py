@@ -8,7 +8,9 @@ so the arm keeps hitting its limit) in three modes: *explicit* (``apply`` after 
 limiter. Ratios are steps/s relative to it; the runs go in rounds over every case, so
 that a slow spell of the machine hits them alike. The numba kernels and the C callback
 are compiled before timing (``compile_seconds``). ``steps_per_s`` / ``ratios`` give the
-headline figures: ``cone`` and ``som_geometric`` in compiled-callback mode;
+headline figures: ``cone``, ``som_geometric`` (the shipped map with its learned boundary)
+and ``som_geometric_threshold`` (the same map judged by its threshold alone) in
+compiled-callback mode;
 ``us_per_step`` the same rates as microseconds per step.
 
 In the same rounds, ``jointlimit simulate``'s own timing (``runner.run``: ``mj_step``
@@ -52,6 +54,10 @@ def limiters():
     out = {"none": None, "cone": cone}
     for method in ("discrete", "average", "weighted", "geometric"):
         out[f"som_{method}"] = SOMLimiter(som, OutputSpec(method, 2), mode="bisect", twist="free")
+    # the same map judged by its threshold alone, without the learned boundary
+    out["som_geometric_threshold"] = SOMLimiter(
+        som, OutputSpec("geometric", 2), mode="bisect", twist="free", boundary=False
+    )
     return out
 
 
@@ -164,7 +170,8 @@ def main() -> None:
     base = results["none"]
     head = "compiled/numba" if have_numba else "callback/auto"
     headline = {"none": base} | {
-        name: results[f"{name}/{head}"] for name in ("cone", "som_geometric")
+        name: results[f"{name}/{head}"]
+        for name in ("cone", "som_geometric", "som_geometric_threshold")
     }
     result = {
         "steps_per_s": headline,
