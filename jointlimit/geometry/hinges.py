@@ -122,6 +122,14 @@ def _compose(nax, n, d, t):
     return _mul(q, d)
 
 
+def _compose_cs(nax, n, d, cs):
+    """:func:`_compose` from the half-angle cosines and sines (:func:`_halves`)."""
+    q = _factor(nax, 0, cs[0, 0], cs[0, 1])
+    for k in range(1, n):
+        q = _mul(q, _factor(nax, k, cs[k, 0], cs[k, 1]))
+    return _mul(q, d)
+
+
 def _axis(nax, k):
     return (nax[k, 0], nax[k, 1], nax[k, 2])
 
@@ -468,18 +476,26 @@ def _point(nax, n, d, limb, u, lo, hi, near, out):
     return False
 
 
-def _rates(nax, n, d, t, out):
-    """Angular velocity (child frame) per unit rate of each hinge at angles ``t``:
-    ``out[:, k]`` (a 3 x n array): hinge ``k``'s axis turned by the hinges before it,
-    then into the last body's frame."""
+def _halves(t, n, cs):
+    """``cs[k] = (cos t_k/2, sin t_k/2)``."""
+    for k in range(n):
+        cs[k, 0] = math.cos(0.5 * t[k])
+        cs[k, 1] = math.sin(0.5 * t[k])
+
+
+def _rates(nax, n, d, cs, out):
+    """Angular velocity (child frame) per unit rate of each hinge at the angles whose
+    half-angle cosines and sines are ``cs`` (:func:`_halves`): ``out[:, k]`` (a 3 x n
+    array), hinge ``k``'s axis turned by the hinges before it, then into the last
+    body's frame."""
     c0 = _axis(nax, 0)
-    q = _factor(nax, 0, math.cos(0.5 * t[0]), math.sin(0.5 * t[0]))
+    q = _factor(nax, 0, cs[0, 0], cs[0, 1])
     c1 = _rot(q, _axis(nax, 1))
-    q = _mul(q, _factor(nax, 1, math.cos(0.5 * t[1]), math.sin(0.5 * t[1])))
+    q = _mul(q, _factor(nax, 1, cs[1, 0], cs[1, 1]))
     c2 = c1
     if n == 3:
         c2 = _rot(q, _axis(nax, 2))
-        q = _mul(q, _factor(nax, 2, math.cos(0.5 * t[2]), math.sin(0.5 * t[2])))
+        q = _mul(q, _factor(nax, 2, cs[2, 0], cs[2, 1]))
     r = _mul(q, d)
     rc = (r[0], -r[1], -r[2], -r[3])
     out[0, 0], out[1, 0], out[2, 0] = _rot(rc, c0)
@@ -665,5 +681,7 @@ class HingeChain:
         flat = t.reshape(-1, self.size)
         out = np.empty((len(flat), 3, self.size))
         for i in range(len(flat)):
-            _rates(self._nax, self.size, self._d, flat[i], out[i])
+            cs = np.empty((self.size, 2))
+            _halves(flat[i], self.size, cs)
+            _rates(self._nax, self.size, self._d, cs, out[i])
         return out.reshape(t.shape[:-1] + (3, self.size))

@@ -357,8 +357,12 @@ def _finite4(q) -> bool:
     )
 
 
-#: Floats of scratch space :func:`correct_angles` and :func:`clip_rates` take.
-WORK = 3 + hinges.NEAREST_WORK
+#: Floats of scratch space :func:`correct_angles` and :func:`clip_rates` take: a row
+#: of angles, :func:`hinges._nearest`'s, and the half-angle cosines and sines of the
+#: angles before the correction and after it (:data:`_CS0`, :data:`_CSN`).
+_CS0 = 3 + hinges.NEAREST_WORK
+_CSN = _CS0 + 6
+WORK = _CSN + 6
 
 
 def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new, work):
@@ -368,12 +372,14 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
     returned a non-finite orientation. ``free`` (:func:`free_code`): 0 the limiter
     holds twist, 1 it leaves twist free, 2 it also accepts whatever has its corrected
     limb direction (the cone: step 0's answer needs no second look)."""
-    q = hinges._compose(nax, n, d, t0)
+    cs0 = work[_CS0 : _CS0 + 2 * n].reshape((n, 2))  # kept for clip_rates
+    hinges._halves(t0, n, cs0)
+    q = hinges._compose_cs(nax, n, d, cs0)
     moved, out = limit(q, ctx)
     if not moved:
         return 0, q
     row = work[0:n]
-    nwork = work[3:WORK]
+    nwork = work[3:_CS0]
     if free and _finite4(out):
         # step 0: only the limb's direction matters; where the hinges turn it onto the
         # corrected direction within their ranges (closed form), that is the answer
@@ -430,17 +436,19 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
 
 def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, work):
     """Step 4 of the module docstring: the hinge rates (into ``out``) after a
-    correction from angles ``t0`` to ``new`` (orientation ``q``; ``work``: :data:`WORK`
-    floats of scratch)."""
+    correction from angles ``t0`` to ``new`` (orientation ``q``; ``work``: the
+    :data:`WORK` floats :func:`correct_angles` left, which hold ``t0``'s half angles)."""
     jac = work[0 : 3 * n].reshape((3, n))
-    hinges._rates(nax, n, d, t0, jac)
+    hinges._rates(nax, n, d, work[_CS0 : _CS0 + 2 * n].reshape((n, 2)), jac)
     w0, w1, w2 = 0.0, 0.0, 0.0
     for k in range(n):
         w0 += jac[0, k] * rates[k]
         w1 += jac[1, k] * rates[k]
         w2 += jac[2, k] * rates[k]
     w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
-    hinges._rates(nax, n, d, new, jac)
+    csn = work[_CSN : _CSN + 2 * n].reshape((n, 2))
+    hinges._halves(new, n, csn)
+    hinges._rates(nax, n, d, csn, jac)
     # least squares; near gimbal lock, where it would ask for huge rates, damped
     _solve_rates(jac, w, n, _EXACT_DAMPING, out)
     big = (_RATE_BOUND * _RATE_BOUND) * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])

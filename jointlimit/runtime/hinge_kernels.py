@@ -64,6 +64,8 @@ for _fn in (
     hinges._nearest,
     hinges._rates,
     hinges._dot3,
+    hinges._halves,
+    hinges._compose_cs,
     hinges._axis,
     hinges._qdot,
     hinges._two_matrix,
