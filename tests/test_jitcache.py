@@ -117,21 +117,29 @@ def test_cache_folder_and_stamp_follow_the_key(tmp_path):
     assert kernels.apply_ptrs._cache._cache_file._source_stamp == key
 
 
-def test_prune_keeps_the_most_recent(tmp_path):
+def test_prune_keeps_the_most_recent_and_the_recently_used(tmp_path):
+    now = 1e9
     folders = []
-    for i in range(jitcache.KEEP + 3):
+    for i in range(jitcache.KEEP + 4):
         f = jitcache.cache_dir(tmp_path, f"{i:016x}")
         f.mkdir()
-        os.utime(f, (1000 + i, 1000 + i))
+        # the first two were used within the stale time; the others long ago
+        age = jitcache.STALE_SECONDS * (0.5 if i < 2 else 3.0) + (10 - i)
+        os.utime(f, (now - age, now - age))
         folders.append(f)
     other = tmp_path / "kept.nbi"
     other.write_text("")
     current = jitcache.cache_dir(tmp_path, "f" * 16)
     current.mkdir()
-    jitcache._prune(current)
-    left = sorted(p.name for p in tmp_path.iterdir())
-    newest = [f.name for f in folders[-jitcache.KEEP :]]
-    assert left == sorted([*newest, current.name, other.name])
+    os.utime(current, (0, 0))
+    # by time of use: 1, 0 (recent), then the stale ones, 6 first: the KEEP most recent stay
+    by_use = sorted(folders, key=lambda f: f.stat().st_mtime, reverse=True)
+    kept = {f.name for f in by_use[: jitcache.KEEP]} | {folders[0].name, folders[1].name}
+    jitcache._prune(current, now=now)
+    left = {p.name for p in tmp_path.iterdir()}
+    assert left == kept | {current.name, other.name}
+    assert len(left) < len(folders) + 2
+    assert current.stat().st_mtime > now - 1e6  # marked as used (now, not the fake clock)
 
 
 def test_install_checks_its_argument():

@@ -13,7 +13,7 @@ statements, so nothing the kernels can reach is left out). The key also names th
 folder (:func:`cache_dir`: ``__pycache__/numba-<key>`` beside the module, or under
 ``NUMBA_CACHE_DIR`` / numba's user-wide folder where that is not writable), so sources
 that differ (two checkouts, a branch switch) never load each other's kernels; the oldest
-of the folders beyond the :data:`KEEP` most recent are removed.
+of the folders beyond the :data:`KEEP` most recent, unused for a day, are removed.
 
 :func:`install` puts the locator first in numba's list; it must run before the first
 ``@numba.njit(cache=True)`` of the package is decorated (numba picks the locator and
@@ -29,11 +29,13 @@ import os
 import re
 import shutil
 import tempfile
+import time
 from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = [
     "KEEP",
+    "STALE_SECONDS",
     "PACKAGE",
     "PACKAGE_ROOT",
     "SourceKeyedLocator",
@@ -48,6 +50,8 @@ PACKAGE = "jointlimit"
 PACKAGE_ROOT = Path(__file__).resolve().parents[1]
 #: Cache folders of other keys kept beside the current one (the most recently used).
 KEEP = 3
+#: ... and those used within this many seconds (a day).
+STALE_SECONDS = 86400.0
 _PREFIX = "numba-"
 _KEY_CHARS = 16  # of the hex digest in the folder name
 
@@ -191,22 +195,29 @@ def _writable(path: Path) -> bool:
 _pruned: set[Path] = set()
 
 
-def _prune(current: Path) -> None:
-    """Remove the folders of other keys beside ``current`` but the :data:`KEEP` most
-    recently modified (once per folder and process; errors ignored: another process
-    may be pruning too)."""
+def _prune(current: Path, now: float | None = None) -> None:
+    """Mark ``current`` as in use (its modification time), then, once per folder and
+    process, remove the folders of other keys beside it that are beyond the :data:`KEEP`
+    most recently used and unused for :data:`STALE_SECONDS` (a folder another process
+    or checkout still uses is kept). Errors are ignored: another process may be pruning
+    too."""
+    try:
+        os.utime(current)
+    except OSError:
+        return
     parent = current.parent
     if parent in _pruned:
         return
     _pruned.add(parent)
+    now = time.time() if now is None else now
     try:
-        os.utime(current)  # in use: the most recent
         others = [p for p in parent.iterdir() if p.name.startswith(_PREFIX) and p != current]
         others.sort(key=lambda p: p.stat().st_mtime, reverse=True)
+        old = [p for p in others[KEEP:] if now - p.stat().st_mtime > STALE_SECONDS]
     except OSError:
         return
-    for old in others[KEEP:]:
-        shutil.rmtree(old, ignore_errors=True)
+    for p in old:
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def _locator_base():
