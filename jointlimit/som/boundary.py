@@ -465,6 +465,8 @@ def can_beat(tab, j, x0, x1, x2, x3, floor):
     if r <= -floor:  # the ball's angle and the floor's reach past the far pole
         return True
     cx = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+    if cx >= r:  # x inside the ball
+        return True
     # cos(ball angle + floor angle)
     bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * math.sqrt(max(1.0 - floor * floor, 0.0))
     return cx > bound - _SLACK_DOT
@@ -693,14 +695,15 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
         if d > top:
             top, lead = d, i
+    cut, reach = 2.0, 1.0  # _cut(best) and _arc_limit(best), updated with best
     for i in range(-1 if m > 0 else 0, m):  # the nearest centre's piece first
         if i == lead:
             continue
         j = cand[lead if i < 0 else i]
         if not can_beat(tab, j, x0, x1, x2, x3, best):
             continue
-        limit = min(first, _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best))
-        ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, _cut(best), 0.0, limit)
+        limit = min(first, reach)
+        ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, 0.0, limit)
         if not ok:
             continue
         if lo <= hi:
@@ -717,6 +720,8 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
             if d > best or (d == best and j < piece):
                 best, piece = d, j
                 b0, b1, b2, b3 = p0, p1, p2, p3
+                cut = _cut(best)
+                reach = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best)
     j, p0, p1, p2, p3 = _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
     if j >= 0:
         d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
