@@ -380,12 +380,14 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
         return 0, q
     row = work[0:n]
     nwork = work[3:_CS0]
+    csn = work[_CSN : _CSN + 2 * n].reshape((n, 2))  # new's, for clip_rates
     if free and _finite4(out):
         # step 0: only the limb's direction matters; where the hinges turn it onto the
         # corrected direction within their ranges (closed form), that is the answer
         u = quat.rotate_floats(out, limb)
         if hinges._point(nax, n, d, limb, u, lo, hi, t0, new):
-            q = hinges._compose(nax, n, d, new)
+            hinges._halves(new, n, csn)
+            q = hinges._compose_cs(nax, n, d, csn)
             if free == 2:
                 v = quat.rotate_floats(q, limb)
                 e = (v[0] - u[0], v[1] - u[1], v[2] - u[2])
@@ -410,7 +412,8 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
                 oc = (out[0], -out[1], -out[2], -out[3])
                 twist = quat.swing_twist_floats(quat.mul_floats(oc, q), limb)[1]
                 target = quat.mul_floats(out, twist)
-        q = hinges._compose(nax, n, d, new)
+        hinges._halves(new, n, csn)
+        q = hinges._compose_cs(nax, n, d, csn)
         moved, out = limit(q, ctx)
         if not moved:
             return 1, q
@@ -431,13 +434,15 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
                 good, q = mid, qm
         for k in range(n):
             new[k] = new[k] + good * (centre[k] - new[k])
+        hinges._halves(new, n, csn)
     return 1, q
 
 
 def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, work):
     """Step 4 of the module docstring: the hinge rates (into ``out``) after a
     correction from angles ``t0`` to ``new`` (orientation ``q``; ``work``: the
-    :data:`WORK` floats :func:`correct_angles` left, which hold ``t0``'s half angles)."""
+    :data:`WORK` floats :func:`correct_angles` left, which hold the half angles of
+    ``t0`` and of ``new``)."""
     jac = work[0 : 3 * n].reshape((3, n))
     hinges._rates(nax, n, d, work[_CS0 : _CS0 + 2 * n].reshape((n, 2)), jac)
     w0, w1, w2 = 0.0, 0.0, 0.0
@@ -446,9 +451,7 @@ def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, work):
         w1 += jac[1, k] * rates[k]
         w2 += jac[2, k] * rates[k]
     w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
-    csn = work[_CSN : _CSN + 2 * n].reshape((n, 2))
-    hinges._halves(new, n, csn)
-    hinges._rates(nax, n, d, csn, jac)
+    hinges._rates(nax, n, d, work[_CSN : _CSN + 2 * n].reshape((n, 2)), jac)
     # least squares; near gimbal lock, where it would ask for huge rates, damped
     _solve_rates(jac, w, n, _EXACT_DAMPING, out)
     big = (_RATE_BOUND * _RATE_BOUND) * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
