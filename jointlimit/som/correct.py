@@ -36,6 +36,7 @@ import numpy as np
 from ..geometry import quaternion as quat
 
 __all__ = [
+    "REACH_MARGIN",
     "arc_point",
     "bisect_arc",
     "bisect_reach",
