@@ -186,16 +186,13 @@ def test_python_and_numba_engines_agree_bit_for_bit(arm, som, name):
         walk.append(quat.normalize(quat.multiply(walk[-1], s)))
     states = np.concatenate([np.array(walk), _rim_states(rng, n // 2, lim.axis, 0.0, 179.0)])
     states = jl.from_map(states) * rng.choice([-1.0, 1.0], size=(len(states), 1))
+    qpos = rng.normal(size=(len(states), arm.nq))  # the other joints anywhere
+    qpos[:, py._qadr[0] : py._qadr[0] + 4] = states
+    qvel = rng.normal(size=(len(states), arm.nv)) * 3.0
     dp, dn = mujoco.MjData(arm), mujoco.MjData(arm)
-    qa = py._qadr[0]
     moved = 0
-    for q in states:
-        qpos0 = rng.normal(size=arm.nq)
-        qvel0 = rng.normal(size=arm.nv) * 3.0
-        qpos0[qa : qa + 4] = q
-        for d in (dp, dn):
-            d.qpos[:] = qpos0
-            d.qvel[:] = qvel0
+    for qp, qv in zip(qpos, qvel, strict=True):
+        dp.qpos[:], dp.qvel[:], dn.qpos[:], dn.qvel[:] = qp, qv, qp, qv
         mp, mn = py.apply(dp), nb.apply(dn)
         assert mp == mn
         moved += mp
