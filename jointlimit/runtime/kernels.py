@@ -800,25 +800,8 @@ def _bnd_correct(
         y0, y1, y2, y3 = -y0, -y1, -y2, -y3
     piece = win
     if mode == MODE_BISECT:
-        d0, d1, d2, d3 = y0 - xw, y1 - xx, y2 - xy, y3 - xz
-        radius = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
-        if radius <= som_boundary.NEAR_CHORD:
-            radius = som_boundary.NEAR_CHORD
-        elif listed and delta + radius <= wt[win, W_L]:  # the list still covers it
-            n_near = 0
-            for jj in range(PIECES):
-                i = int(wt[win, W_L + 1 + jj])
-                if i < 0:
-                    break
-                d = (tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz)
-                s = tab[i, som_boundary.T_CHORD] + radius + 1e-9
-                if 2.0 - 2.0 * d <= s * s:
-                    near[n_near] = i
-                    n_near += 1
-        else:
-            n_near = som_boundary.near_pieces(tab, xw, xx, xy, xz, radius, False, near)
         y0, y1, y2, y3, piece = som_boundary.correct_among(
-            tab, near, n_near, radius, xw, xx, xy, xz, y0, y1, y2, y3
+            tab, near, n_near, xw, xx, xy, xz, y0, y1, y2, y3
         )
         if piece >= 0 and y0 == xw and y1 == xx and y2 == xy and y3 == xz:
             return False, qw, qx, qy, qz, piece  # a piece holds x

@@ -49,11 +49,12 @@ point found among two kinds of candidates (:func:`correct_to_boundary`):
   point is checked against its piece and nudged into its stretch by the fixed shares
   :data:`NUDGES` where it falls a rounding outside (:func:`arc_entry`).
 
-The candidates are the pieces whose ball comes within chord ``max(|x - y|,
-NEAR_CHORD)`` of ``x`` (:func:`near_pieces`); a point nearer than the one found lies
-within its chord of ``x``, so where that chord is longer, the pieces up to it are added
-and the search repeated. Where neither kind finds a held point, the arc heads for the
-nearest node whose piece holds it instead. A piece is skipped when it cannot beat the
+The candidates are the pieces whose ball comes within chord :data:`NEAR_CHORD` of ``x``
+(:func:`near_pieces`); a point nearer than the one found (and any earlier point of the
+arc) lies within its chord of ``x``, so where that chord is longer, the pieces up to it
+are taken and the search repeated. Where nothing near holds a point, the pieces along
+the whole arc are searched, and where neither kind finds a held point there, the arc
+heads for the nearest node whose piece holds it instead. A piece is skipped when it cannot beat the
 nearest point found so far: its ball lies too far (:func:`can_beat`), or one facet's
 great sphere does by more than the share :data:`PRUNE_TOL` of that distance
 (``asin(a.x)`` bounds the distance; neighbouring pieces share facets, so their
@@ -677,9 +678,10 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     """The accepted orientation nearest the canonical unit ``x`` (which no piece holds)
     among ``x`` projected onto each of the pieces ``cand[:m]`` (:func:`project_piece`)
     and the first accepted point of the arc ``x -> y`` (as :func:`arc_entry`; ``y`` the
-    map's answer in ``x``'s hemisphere). ``cand[:m]`` must include every piece within
-    chord ``|x - y|`` of ``x`` (:func:`near_pieces`). A piece that cannot hold a point
-    nearer than the nearest found so far (its ball, or one facet, too far: within
+    map's answer in ``x``'s hemisphere, its entry among these pieces). The answer is the
+    nearest accepted point wherever ``cand[:m]`` holds every piece within its chord of
+    ``x`` (:func:`correct_among` widens them until they do). A piece that cannot hold a
+    point nearer than the nearest found so far (its ball, or one facet, too far: within
     :data:`PRUNE_TOL` of its distance) is skipped; the piece with the nearest centre is
     searched first, then ``cand`` in order, and ties go to the lower index.
 
@@ -731,13 +733,18 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     return b0, b1, b2, b3, piece
 
 
-def correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3):
+def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
     """:func:`correct_to_boundary` given its first candidates: ``out[:m]``, the pieces
-    within chord ``radius`` (``max(|x - y|, NEAR_CHORD)``) of ``x`` as :func:`near_pieces`
-    lists them (the kernel finds them with its own scans)."""
+    within chord :data:`NEAR_CHORD` of ``x`` as :func:`near_pieces` lists them (the kernel
+    finds them with its own scans)."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
+    radius = NEAR_CHORD
     b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+    if piece < 0 and chord > radius:  # nothing near: the pieces along the whole arc
+        radius = chord
+        m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
+        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
     if piece < 0:
         # neither the arc nor a projection reaches a piece: head for the node nearest x
         # whose piece holds it, among the pieces reaching the nearest node's
@@ -756,12 +763,12 @@ def correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3):
         radius = 0.0  # the nearest-node radius: checked below like any other
         if piece < 0:
             return y0, y1, y2, y3, -1
-    # a piece nearer than the point found has its ball within that chord of x: where the
-    # candidates stop short of it, take those up to there as well
+    # a nearer point lies within the chord of the one found (and an earlier point of the
+    # arc as well): where the candidates stop short of it, take those up to there
     best = (b0 * x0 + b2 * x2) + (b1 * x1 + b3 * x3)
     reach = math.sqrt(max(2.0 - 2.0 * best, 0.0))
     if reach > radius:
-        m = near_pieces(tab, x0, x1, x2, x3, max(reach, chord), False, out)
+        m = near_pieces(tab, x0, x1, x2, x3, reach, False, out)
         b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
     return b0, b1, b2, b3, piece
 
@@ -769,13 +776,13 @@ def correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3):
 def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
     """The correction of the canonical unit ``x`` that no piece holds, toward the map's
     answer ``y`` (in ``x``'s hemisphere): :func:`correct_outside` over the pieces within
-    chord ``|x - y|`` of ``x`` (:func:`near_pieces`, into the int array ``out (K,)``);
-    where nothing there holds a point of the arc or a projection, the arc heads for the
-    node nearest ``x`` whose piece holds it instead. ``(p0, p1, p2, p3, piece)``."""
-    d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
-    radius = max(math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3), NEAR_CHORD)
-    m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
-    return correct_among(tab, out, m, radius, x0, x1, x2, x3, y0, y1, y2, y3)
+    chord :data:`NEAR_CHORD` of ``x`` (:func:`near_pieces`, into the int array
+    ``out (K,)``), then over those within the chord of the point found where that is
+    farther; where nothing near holds a point of the arc or a projection, over the
+    pieces along the whole arc, and where nothing does, the arc heads for the node
+    nearest ``x`` whose piece holds it instead. ``(p0, p1, p2, p3, piece)``."""
+    m = near_pieces(tab, x0, x1, x2, x3, NEAR_CHORD, False, out)
+    return correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
