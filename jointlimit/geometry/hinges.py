@@ -417,10 +417,10 @@ def _aim(a0, a1, w, u, lo0, hi0, lo1, hi1, near0, near1):
     return found, b0, b1
 
 
-def _point(nax, n, d, limb, u, lo, hi, near, out):
+def _point(nax, n, d, limb, u, lo, hi, near, cs, out):
     """Angles (into ``out``) within ``[lo, hi]`` turning the last body's ``limb`` axis
-    onto the first frame's unit direction ``u`` exactly, near ``near``; False (``out``
-    untouched) where none was found.
+    onto the first frame's unit direction ``u`` exactly, near ``near`` (``cs``: its half
+    angles, :func:`_halves`); False (``out`` untouched) where none was found.
 
     Two hinges: :func:`_aim`, the solution nearest ``near``. Three reach each direction
     along a curve of angles: the hinge whose axis lies closest to the limb at ``near``
@@ -438,9 +438,9 @@ def _point(nax, n, d, limb, u, lo, hi, near, out):
         return found
     n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
     # each hinge's axis and the limb at near, in the first frame
-    f0 = _factor(nax, 0, math.cos(0.5 * near[0]), math.sin(0.5 * near[0]))
-    f01 = _mul(f0, _factor(nax, 1, math.cos(0.5 * near[1]), math.sin(0.5 * near[1])))
-    r = _mul(f01, _factor(nax, 2, math.cos(0.5 * near[2]), math.sin(0.5 * near[2])))
+    f0 = _factor(nax, 0, cs[0, 0], cs[0, 1])
+    f01 = _mul(f0, _factor(nax, 1, cs[1, 0], cs[1, 1]))
+    r = _mul(f01, _factor(nax, 2, cs[2, 0], cs[2, 1]))
     v = _rot(r, w)
     a0 = abs(_dot3(n0, v))
     a1 = abs(_dot3(_rot(f0, n1), v))
@@ -452,7 +452,9 @@ def _point(nax, n, d, limb, u, lo, hi, near, out):
         if step == 1 and k == first:  # (ties)
             k = (first + 1) % 3
         tk = min(max(near[k], lo[k]), hi[k])
-        c, s = math.cos(0.5 * tk), math.sin(0.5 * tk)
+        c, s = cs[k, 0], cs[k, 1]
+        if tk != near[k]:
+            c, s = math.cos(0.5 * tk), math.sin(0.5 * tk)
         if k == 0:  # Rot(n1) Rot(n2) w = Rot(n0, -t0) u
             v = _rot((c, -s * n0[0], -s * n0[1], -s * n0[2]), u)
             found, ta, tb = _aim(n1, n2, w, v, lo[1], hi[1], lo[2], hi[2], near[1], near[2])
@@ -653,9 +655,12 @@ class HingeChain:
         out = np.full((len(flat_u), self.size), np.nan)
         lo, hi = np.ascontiguousarray(self.lower), np.ascontiguousarray(self.upper)
         limb_t = tuple(float(v) for v in la)
+        cs = np.empty((self.size, 2))
         for i in range(len(flat_u)):
             row = np.array(flat_near[i])
-            _point(self._nax, self.size, self._d, limb_t, tuple(flat_u[i]), lo, hi, row, out[i])
+            _halves(row, self.size, cs)
+            nax, d = self._nax, self._d
+            _point(nax, self.size, d, limb_t, tuple(flat_u[i]), lo, hi, row, cs, out[i])
         return out.reshape(lead + (self.size,))
 
     def _solve(self, q, near, lo, hi) -> np.ndarray:

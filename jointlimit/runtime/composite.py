@@ -385,7 +385,7 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
         # step 0: only the limb's direction matters; where the hinges turn it onto the
         # corrected direction within their ranges (closed form), that is the answer
         u = quat.rotate_floats(out, limb)
-        if hinges._point(nax, n, d, limb, u, lo, hi, t0, new):
+        if hinges._point(nax, n, d, limb, u, lo, hi, t0, cs0, new):
             hinges._halves(new, n, csn)
             q = hinges._compose_cs(nax, n, d, csn)
             if free == 2:
