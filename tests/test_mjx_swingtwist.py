@@ -161,10 +161,10 @@ def test_swingtwist_float64_equals_numba_engine(chain, x64):
         np.testing.assert_allclose(
             qj[sel, 1 + 4 * i : 5 + 4 * i], qn[sel, 1 + 4 * i : 5 + 4 * i], atol=1e-12
         )
-    # a rim point: the golden section's last steps compare values below their rounding,
-    # and XLA fuses multiply-adds that numba rounds twice, so the two engines' rim points
-    # agree to ~1e-8 (measured 3.5e-8 at most), and are equally near the input
-    np.testing.assert_allclose(qj, qn, rtol=0, atol=2e-7)
+    # a rim point: the golden section alone leaves it ~1e-8 off (its last steps compare
+    # values below their rounding, and XLA fuses multiply-adds that numba rounds twice);
+    # both engines then bisect on the sign of the rim slope, which is good to rounding
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-10)
     np.testing.assert_allclose(vj, vn, rtol=0, atol=2e-6)
     for i, jl in enumerate(limits.joints):
         qa = 1 + 4 * i
@@ -198,7 +198,7 @@ def test_swingtwist_searches_only_the_joints_outside(chain, x64):
         qn, vn, moved = _numba(limits, q, v)
         qj, vj, info = run(params, q, v)
         np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
-        np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=2e-7)
+        np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=2e-6)
     assert moved.sum() == 0 and np.array_equal(np.asarray(qj), none)
 
@@ -282,7 +282,7 @@ def test_per_world_swingtwist_limits(x64):
     for w, lim in enumerate(limits):
         qn, vn, moved = _numba(lim, qpos[w], qvel[w])
         np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)
-        np.testing.assert_allclose(np.asarray(qj)[w], qn, atol=2e-7)
+        np.testing.assert_allclose(np.asarray(qj)[w], qn, rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj)[w], vn, atol=2e-6)
     # the same states under another world's limit come out differently
     assert not np.allclose(np.asarray(qj)[0], np.asarray(qj)[1])

@@ -38,7 +38,9 @@ Nearest valid orientation
     (i) a twist at an end of the range and the swing strictly inside the cone: then the
     swing is the nearest pure swing to ``q * twist(u_end)^-1`` (closed form), or (ii) the
     swing on the rim: a one-parameter search over the rim (a grid, then golden-section
-    refinement of the best local maxima), with the twist in closed form. The best
+    refinement of the best local maxima, then a bisection on the sign of the rim slope,
+    which locates a maximum to rounding where values alone locate it only to about the
+    square root of the epsilon), with the twist in closed form. The best
     candidate of (i) and (ii), over both signs of ``q``, is the answer. Tests check it
     against a constrained optimiser over many starts.
 
@@ -76,9 +78,18 @@ __all__ = [
 RIM_GRID = 128
 #: Local maxima of the rim grid refined by golden section.
 RIM_REFINE = 3
-#: Golden-section steps (the bracket shrinks by 0.618 each: 2 grid cells to ~1e-9 rad).
-GOLDEN_STEPS = 40
+#: Golden-section steps (the bracket shrinks by 0.618 each: 2 grid cells to ~7e-6 rad);
+#: the best maximum is then located to rounding by a bisection on the rim slope.
+GOLDEN_STEPS = 20
 _GOLD = GOLD  # (the scalar search below is compiled by numba: no function argument)
+#: Half-width (rim parameter, radians) of the bracket around the golden section's answer
+#: that the bisection on the rim slope searches, and its halvings: in float64 the golden
+#: bracket is ~7e-6 wide, so 4e-5 / 2**32 ~ 1e-14; in float32 (the JAX limiter) values
+#: locate a maximum only to ~2e-4, so a wider bracket to float32 rounding.
+REFINE_HALF = 2e-5
+REFINE_STEPS = 32
+REFINE_HALF_F32 = 2e-3
+REFINE_STEPS_F32 = 24
 # Relative slack of the membership test (rounding of points on the rim).
 _SLACK = 1e-10
 # The narrowest swing half-angle accepted: below it the ellipse's axes ratio and the
@@ -200,6 +211,40 @@ def rim_pq(t, a, b, w, x, y, z):
     return p, q, ch, sh, cg, sg
 
 
+def rim_slope(t, sg, a, b, w, x, y, z, clo, slo, chi, shi):
+    """A number with the sign of the derivative along the rim (in ``t``) of
+    ``twist_best(sg * P, sg * Q, ...)`` (:func:`rim_pq`'s ``P, Q``; ``sg = +-1`` the sign of
+    ``q``). A maximum located by values is good to about the square root of the epsilon
+    (their differences there fall below rounding); the sign of the derivative stays
+    meaningful to about the epsilon, so a bisection on it locates the maximum to rounding."""
+    ct = np.cos(t)
+    st = np.sin(t)
+    s1 = a * ct
+    s2 = b * st
+    d1 = -a * st
+    d2 = b * ct
+    th = (s1 * s1 + s2 * s2) ** 0.5
+    dth = (s1 * d1 + s2 * d2) / th
+    cg = s1 / th
+    sg_ = s2 / th
+    dcg = (d1 - cg * dth) / th
+    dsg = (d2 - sg_ * dth) / th
+    ch = np.cos(0.5 * th)
+    sh = np.sin(0.5 * th)
+    dch = -0.5 * sh * dth
+    dsh = 0.5 * ch * dth
+    p = sg * (ch * w + sh * (cg * x + sg_ * y))
+    q = sg * (ch * z + sh * (sg_ * x - cg * y))
+    dp = sg * (dch * w + dsh * (cg * x + sg_ * y) + sh * (dcg * x + dsg * y))
+    dq = sg * (dch * z + dsh * (sg_ * x - cg * y) + sh * (dsg * x - dcg * y))
+    fi = twist_best(p, q, clo, slo, chi, shi)[1]
+    # at the ends, the larger one (twist_best's max of the two): the same tie rule
+    low = ((p * clo + q * slo) >= (p * chi + q * shi)) * 1.0
+    d_end = low * (dp * clo + dq * slo) + (1.0 - low) * (dp * chi + dq * shi)
+    # inside, d|(P, Q)| / dt has the sign of P dP + Q dQ
+    return fi * (p * dp + q * dq) + (1.0 - fi) * d_end
+
+
 def interior_candidate(w, x, y, z, c, s, a, b):
     """The nearest swing to ``q * twist(u)^-1`` (``c, s = cos u, sin u``), if it lies
     inside the cone: ``(value, sw, sx, sy)`` with ``value = |<q, swing * twist(u)>|``
@@ -254,6 +299,26 @@ def inside_local(w, x, y, z, a, b, lo, hi):
 
 
 # ------------------------------------------------------------ one quaternion, plain floats
+def refine_rim_floats(t, sg, a, b, w, x, y, z, clo, slo, chi, shi, half, steps):
+    """The rim maximum near ``t`` by bisection on the sign of :func:`rim_slope` over
+    ``t +- half`` (``steps`` halvings); ``t`` itself where the slope does not go from
+    rising to falling across that bracket."""
+    lo_t = t - half
+    hi_t = t + half
+    if not (
+        rim_slope(lo_t, sg, a, b, w, x, y, z, clo, slo, chi, shi) > 0.0
+        and rim_slope(hi_t, sg, a, b, w, x, y, z, clo, slo, chi, shi) < 0.0
+    ):
+        return t
+    for _ in range(steps):
+        mid = 0.5 * (lo_t + hi_t)
+        if rim_slope(mid, sg, a, b, w, x, y, z, clo, slo, chi, shi) > 0.0:
+            lo_t = mid
+        else:
+            hi_t = mid
+    return 0.5 * (lo_t + hi_t)
+
+
 def nearest_floats(w, x, y, z, a, b, lo, hi):
     """Nearest valid limb-frame quaternion to ``(w, x, y, z)`` (unit), as four floats,
     sign not fixed: ``a, b`` the half-angles, ``lo, hi`` the twist range (radians)."""
@@ -282,6 +347,7 @@ def nearest_floats(w, x, y, z, a, b, lo, hi):
             if row[k] >= row[k - 1] and row[k] >= row[(k + 1) % n]:
                 peaks.append((row[k], si, k))
     peaks.sort(reverse=True)
+    rim_v, rim_t, rim_s = -2.0, 0.0, 1.0
     for _, si, k in peaks[:RIM_REFINE]:
         sg = 1.0 - 2.0 * si
         lo_t, hi_t = (k - 1) * step, (k + 1) * step
@@ -302,7 +368,15 @@ def nearest_floats(w, x, y, z, a, b, lo, hi):
                 t2 = lo_t + _GOLD * (hi_t - lo_t)
                 p, q, _, _, _, _ = rim_pq(t2, a, b, w, x, y, z)
                 f2 = twist_best(sg * p, sg * q, clo, slo, chi, shi)[0]
-        t = t1 if f1 >= f2 else t2
+        v = f1 if f1 >= f2 else f2
+        if v > rim_v:
+            rim_v, rim_t, rim_s = v, (t1 if f1 >= f2 else t2), sg
+    # the best rim maximum (the first of equals), located to rounding
+    if rim_v > -2.0:
+        sg = rim_s
+        t = refine_rim_floats(
+            rim_t, sg, a, b, w, x, y, z, clo, slo, chi, shi, REFINE_HALF, REFINE_STEPS
+        )
         p, q, ch, sh, cg, sgm = rim_pq(t, a, b, w, x, y, z)
         v, fi = twist_best(sg * p, sg * q, clo, slo, chi, shi)
         if v > best:
@@ -357,6 +431,21 @@ def project_floats(q, e1, e2, axis, a, b, lo, hi, tol_deg):
 
 
 # ------------------------------------------------------------------ many quaternions, NumPy
+def _refine_rim_array(t, sg, a, b, w, x, y, z, ends):
+    """:func:`refine_rim_floats` over arrays."""
+
+    def slope(t):
+        return rim_slope(t, sg, a, b, w, x, y, z, *ends)
+
+    lo_t, hi_t = t - REFINE_HALF, t + REFINE_HALF
+    ok = (slope(lo_t) > 0.0) & (slope(hi_t) < 0.0)
+    for _ in range(REFINE_STEPS):
+        mid = 0.5 * (lo_t + hi_t)
+        up = slope(mid) > 0.0
+        lo_t, hi_t = np.where(up, mid, lo_t), np.where(up, hi_t, mid)
+    return np.where(ok, 0.5 * (lo_t + hi_t), t)
+
+
 def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> np.ndarray:
     """:func:`nearest_floats` over ``(M, 4)`` limb-frame quaternions."""
     w, x, y, z = (ql[:, i] for i in range(4))
@@ -384,6 +473,9 @@ def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> 
     peak = (vals >= np.roll(vals, 1, axis=-1)) & (vals >= np.roll(vals, -1, axis=-1))
     ranked = np.where(peak, vals, -np.inf).reshape(len(ql), 2 * n)
     top = np.argsort(-ranked, axis=-1, kind="stable")[:, :RIM_REFINE]
+    rim_v = np.full(len(ql), -2.0)
+    rim_t = np.zeros(len(ql))
+    rim_s = np.ones(len(ql))
     for j in range(top.shape[1]):
         idx = top[:, j]
         real = np.isfinite(ranked[np.arange(len(ql)), idx])
@@ -395,17 +487,22 @@ def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> 
             p, q, _, _, _, _ = rim_pq(t, a, b, w, x, y, z)
             return twist_best(sg * p, sg * q, clo, slo, chi, shi)[0]
 
-        t, _ = golden_max(f, lo_t, hi_t, GOLDEN_STEPS)
-        p, q, ch, sh, cg, sgm = rim_pq(t, a, b, w, x, y, z)
-        v, fi = twist_best(sg * p, sg * q, clo, slo, chi, shi)
-        u = np.arctan2(sg * q, sg * p)
-        low_end = sg * (p * clo + q * slo) >= sg * (p * chi + q * shi)
-        cu = np.where(fi > 0.5, np.cos(u), np.where(low_end, clo, chi))
-        su = np.where(fi > 0.5, np.sin(u), np.where(low_end, slo, shi))
-        cand = np.stack(compose_local(ch, sh, cg, sgm, cu, su), axis=-1)
-        take = real & (v > best)
-        best = np.where(take, v, best)
-        out = np.where(take[:, None], cand, out)
+        t, v = golden_max(f, lo_t, hi_t, GOLDEN_STEPS)
+        take = real & (v > rim_v)
+        rim_v = np.where(take, v, rim_v)
+        rim_t = np.where(take, t, rim_t)
+        rim_s = np.where(take, sg, rim_s)
+    sg = rim_s
+    t = _refine_rim_array(rim_t, sg, a, b, w, x, y, z, (clo, slo, chi, shi))
+    p, q, ch, sh, cg, sgm = rim_pq(t, a, b, w, x, y, z)
+    v, fi = twist_best(sg * p, sg * q, clo, slo, chi, shi)
+    u = np.arctan2(sg * q, sg * p)
+    low_end = sg * (p * clo + q * slo) >= sg * (p * chi + q * shi)
+    cu = np.where(fi > 0.5, np.cos(u), np.where(low_end, clo, chi))
+    su = np.where(fi > 0.5, np.sin(u), np.where(low_end, slo, shi))
+    cand = np.stack(compose_local(ch, sh, cg, sgm, cu, su), axis=-1)
+    take = (rim_v > -2.0) & (v > best)
+    out = np.where(take[:, None], cand, out)
     return out
 
 

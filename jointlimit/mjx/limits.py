@@ -14,9 +14,10 @@ does with the numba engine, in static shapes, by the library's own formulas:
 * the swing-twist limit's exact nearest point (:mod:`jointlimit.geometry.swingtwist`):
   a twist end with the swing inside the ellipse in closed form, or a rim point by the
   same grid of ``RIM_GRID`` rim samples, the same ranking of its local maxima and the same
-  ``GOLDEN_STEPS`` golden-section steps (a ``lax.fori_loop``) as ``nearest_floats``, the
-  twist in closed form; the geometry module's formulas on numbers (``rim_pq``,
-  ``twist_best``, ``interior_candidate``, ``compose_local``, ``inside_local``) run here
+  ``GOLDEN_STEPS`` golden-section steps and bisection on the rim slope (``lax.fori_loop``
+  loops) as ``nearest_floats``, the twist in closed form; the geometry module's formulas
+  on numbers (``rim_pq``, ``twist_best``, ``rim_slope``, ``interior_candidate``,
+  ``compose_local``, ``inside_local``) run here
   unchanged, with ``jax.numpy`` in place of NumPy (:func:`_on_jax`);
 * a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free
   (:func:`~jointlimit.geometry.quaternion.swing_twist`), for every output method (the
@@ -31,13 +32,14 @@ judges the same map by its threshold), and limiters of other kinds.
 
 Swing-twist precision: the golden section locates a maximum of a smooth function from
 its values, so its last steps compare values that differ by less than their rounding,
-in any engine. XLA on CPU fuses a multiply and an add into one rounding (FMA) where the
-numba engine rounds twice, so in float64 the two engines take the same steps until
-those last ones and their rim points agree to ~1e-8 (measured up to 3.5e-8; not bit for
-bit), equally near the input (``tests/test_mjx_swingtwist.py``). In float32 a maximum
-located from values is only good to about the square root of float32's epsilon (~2e-4
-in the rim parameter), so float32 refines each rim maximum by bisection on the sign of
-the rim derivative (:func:`_refine_rim`). The search runs only for the joints outside,
+in any engine (XLA on CPU fuses a multiply and an add into one rounding where the numba
+engine rounds twice): alone it puts the rim point within ~1e-8 (float64) or ~2e-4
+(float32) of the maximum. Both engines then bisect on the sign of the rim slope
+(:func:`_refine_rim`, the geometry's ``rim_slope`` formula), which stays meaningful to
+about the epsilon: the two engines' rim points agree to ~1e-13 in float64 and to
+float32 rounding in float32 (``tests/test_mjx_swingtwist.py``), not bit for bit. Where
+two rim maxima are equally high to rounding the engines may pick different ones, equally
+near the input. The search runs only for the joints outside,
 gathered into chunks (:func:`_only_outside`): its cost follows how many are outside.
 
 Valid joints come back bit for bit. There is no exception inside a jitted function: a
@@ -512,6 +514,7 @@ _twist_best = _on_jax(st_geometry.twist_best)
 _interior = _on_jax(st_geometry.interior_candidate)
 _compose_local = _on_jax(st_geometry.compose_local)
 _inside_local = _on_jax(st_geometry.inside_local)
+_rim_slope = _on_jax(st_geometry.rim_slope)
 
 
 def _st_nearest(w, x, y, z, jp: JointParams):
@@ -519,7 +522,8 @@ def _st_nearest(w, x, y, z, jp: JointParams):
     both twist-end candidates, the rim grid for both signs of ``q``, its best
     ``RIM_REFINE`` local maxima ranked as ``nearest_floats`` ranks them (value, then the
     sign, then the grid index, all descending), each refined by the same golden-section
-    steps; candidates taken in the same order with the same strict comparison."""
+    steps, the best of them (the first of equals) then by the same bisection on the rim
+    slope; candidates taken in the same order with the same strict comparison."""
     a, b = jp.st[0], jp.st[1]
     clo, slo, chi, shi = jp.st[4], jp.st[5], jp.st[6], jp.st[7]
     dt = w.dtype
@@ -585,56 +589,42 @@ def _st_nearest(w, x, y, z, jp: JointParams):
     s0 = (lo_t, hi_t, t1, t2, f(t1), f(t2))
     _, _, t1, t2, f1, f2 = jax.lax.fori_loop(0, st_geometry.GOLDEN_STEPS, body, s0)
     t = jnp.where(f1 >= f2, t1, t2)
-    if jnp.finfo(dt).eps > 1e-10:
-        t = _refine_rim(t, sg, a, b, col, (clo, slo, chi, shi))
-    p, q, ch, sh, cg, sgm = _keep(_rim_pq(t, a, b, *col))
+    fv = jnp.where(f1 >= f2, f1, f2)
+    # the best rim maximum (the first of equals), located to rounding
+    rim_v = jnp.full(w.shape, -2.0, dt)
+    rim_t, rim_s = jnp.zeros_like(w), jnp.ones_like(w)
+    for j in range(r):
+        take = real[:, j] & (fv[:, j] > rim_v)
+        rim_v = jnp.where(take, fv[:, j], rim_v)
+        rim_t = jnp.where(take, t[:, j], rim_t)
+        rim_s = jnp.where(take, sg[:, j], rim_s)
+    sg = rim_s
+    t = _refine_rim(rim_t, sg, a, b, (w, x, y, z), (clo, slo, chi, shi))
+    p, q, ch, sh, cg, sgm = _keep(_rim_pq(t, a, b, w, x, y, z))
     v, fi = _twist_best(sg * p, sg * q, clo, slo, chi, shi)
     u = jnp.arctan2(sg * q, sg * p)
     low_end = sg * (p * clo + q * slo) >= sg * (p * chi + q * shi)
     cu = jnp.where(fi > 0.5, jnp.cos(u), jnp.where(low_end, clo, chi))
     su = jnp.where(fi > 0.5, jnp.sin(u), jnp.where(low_end, slo, shi))
-    cands = _keep(_compose_local(ch, sh, cg, sgm, cu, su))
-    v = _keep(v)
-    for j in range(r):
-        take = real[:, j] & (v[:, j] > best)
-        best = jnp.where(take, v[:, j], best)
-        out = _keep(_where(take, tuple(c[:, j] for c in cands), out))
-    return out
-
-
-#: Half-width (radians of the rim parameter) searched by the float32 refinement, and
-#: its halvings: float32's golden section lands within ~2e-4 of the maximum.
-_REFINE_HALF = 2e-3
-_REFINE_STEPS = 24
+    cand = _keep(_compose_local(ch, sh, cg, sgm, cu, su))
+    take = (rim_v > -2.0) & (_keep(v) > best)
+    return _keep(_where(take, cand, out))
 
 
 def _refine_rim(t, sg, a, b, col, ends):
-    """The rim maximum near ``t`` (float32 only) by bisection on the sign of the
-    derivative of ``twist_best`` along the rim: values locate a maximum only to about
-    ``sqrt(eps)`` (~2e-4 in float32), a derivative's sign to about ``eps``. Where the
-    derivative does not change sign across ``t +- _REFINE_HALF``, ``t`` is kept."""
-    clo, slo, chi, shi = ends
-    w, x, y, z = col
+    """swingtwist.refine_rim_floats in static shapes: the rim maximum near ``t`` by
+    bisection on the sign of the rim slope (the geometry's :func:`rim_slope`), a
+    ``lax.fori_loop`` of ``REFINE_STEPS`` halvings over ``t +- REFINE_HALF`` (float64) or
+    their float32 counterparts (float32's golden section is good to ~2e-4 only); ``t``
+    kept where the slope does not change sign across the bracket."""
+    f64 = jnp.finfo(t.dtype).eps < 1e-10
+    half = st_geometry.REFINE_HALF if f64 else st_geometry.REFINE_HALF_F32
+    steps = st_geometry.REFINE_STEPS if f64 else st_geometry.REFINE_STEPS_F32
 
     def slope(t):
-        s1, s2 = a * jnp.cos(t), b * jnp.sin(t)
-        d1, d2 = -a * jnp.sin(t), b * jnp.cos(t)
-        th = jnp.sqrt(s1 * s1 + s2 * s2)
-        dth = (s1 * d1 + s2 * d2) / th
-        cg, sg_ = s1 / th, s2 / th
-        dcg, dsg = (d1 - cg * dth) / th, (d2 - sg_ * dth) / th
-        ch, sh = jnp.cos(0.5 * th), jnp.sin(0.5 * th)
-        dch, dsh = -0.5 * sh * dth, 0.5 * ch * dth
-        p = sg * (ch * w + sh * (cg * x + sg_ * y))
-        q = sg * (ch * z + sh * (sg_ * x - cg * y))
-        dp = sg * (dch * w + dsh * (cg * x + sg_ * y) + sh * (dcg * x + dsg * y))
-        dq = sg * (dch * z + dsh * (sg_ * x - cg * y) + sh * (dsg * x - dcg * y))
-        _, fi = _twist_best(p, q, clo, slo, chi, shi)
-        elo, ehi = p * clo + q * slo, p * chi + q * shi
-        d_end = jnp.where(elo >= ehi, dp * clo + dq * slo, dp * chi + dq * shi)
-        return jnp.where(fi > 0.5, p * dp + q * dq, d_end)  # the sign of dF/dt
+        return _rim_slope(t, sg, a, b, *col, *ends)
 
-    lo, hi = t - _REFINE_HALF, t + _REFINE_HALF
+    lo, hi = t - half, t + half
     ok = (slope(lo) > 0.0) & (slope(hi) < 0.0)
 
     def body(_, lohi):
@@ -643,7 +633,7 @@ def _refine_rim(t, sg, a, b, col, ends):
         up = slope(mid) > 0.0
         return jnp.where(up, mid, lo), jnp.where(up, hi, mid)
 
-    lo, hi = jax.lax.fori_loop(0, _REFINE_STEPS, body, (lo, hi))
+    lo, hi = jax.lax.fori_loop(0, steps, body, (lo, hi))
     return jnp.where(ok, 0.5 * (lo + hi), t)
 
 

@@ -364,6 +364,8 @@ for _fn in (
     st_geometry.interior_candidate,
     st_geometry.compose_local,
     st_geometry.inside_local,
+    st_geometry.rim_slope,
+    st_geometry.refine_rim_floats,
     st_geometry.nearest_floats,
     st_geometry.project_floats,
     som_correct.hinted_valid,
