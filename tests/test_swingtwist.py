@@ -390,7 +390,14 @@ def test_scalar_formulas_compile_with_numba():
 
     from jointlimit.geometry import swingtwist as st
 
-    for f in (st.twist_best, st.rim_pq, st.interior_candidate, st.compose_local):
+    for f in (
+        st.twist_best,
+        st.rim_pq,
+        st.rim_slope,
+        st.refine_rim_floats,
+        st.interior_candidate,
+        st.compose_local,
+    ):
         register_jitable(f)
     nearest = numba.njit(st.nearest_floats)
     inside = numba.njit(st.inside_local)
@@ -480,3 +487,59 @@ def test_swing_half_angles_below_the_floor_are_refused_and_the_floor_works():
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     c = lim.correct(q)
     assert np.all(np.isfinite(c)) and lim.is_valid(c).all()
+
+
+def test_rim_slope_is_the_derivative_along_the_rim():
+    """rim_slope against a central difference of twist_best along the rim: ``P dP + Q dQ``
+    (``|(P, Q)| d|(P, Q)|/dt``) where the unclamped twist is inside the range, else the
+    derivative of the nearer end's value."""
+    from jointlimit.geometry import swingtwist as st
+
+    rng = np.random.default_rng(4)
+    h = 1e-6
+    seen = set()
+    for lim in SHAPES:
+        a, b, lo, hi = lim.params()
+        ends = (math.cos(0.5 * lo), math.sin(0.5 * lo), math.cos(0.5 * hi), math.sin(0.5 * hi))
+        for q in random_quats(60, 5):
+            t = rng.uniform(0, 2 * math.pi)
+            sg = rng.choice([-1.0, 1.0])
+
+            def f(t, q=q, sg=sg, a=a, b=b, ends=ends):
+                p, qq, _, _, _, _ = st.rim_pq(t, a, b, *q)
+                return st.twist_best(sg * p, sg * qq, *ends)
+
+            (fm, im), (f0, i0), (fp, ip) = f(t - h), f(t), f(t + h)
+            p, qq, _, _, _, _ = st.rim_pq(t, a, b, *q)
+            e_lo, e_hi = sg * (p * ends[0] + qq * ends[1]), sg * (p * ends[2] + qq * ends[3])
+            if im != ip or abs(e_lo - e_hi) < 1e-4:
+                continue  # a switch of the twist's case inside the difference
+            fd = (fp - fm) / (2 * h)
+            want = fd * f0 if i0 > 0.5 else fd
+            got = st.rim_slope(t, sg, a, b, *q, *ends)
+            np.testing.assert_allclose(got, want, rtol=1e-5, atol=1e-8)
+            seen.add(i0)
+    assert seen == {0.0, 1.0}  # both cases met
+
+
+def test_rim_point_is_located_to_rounding():
+    """Inputs that differ by a rounding get the same rim point to 1e-12: the bisection on
+    the slope's sign, not the values' comparison, places it (a golden section alone moved
+    it by ~1e-8 along the rim's flat top). The scalar and array paths agree alike."""
+    from jointlimit.geometry import swingtwist as st
+
+    moved = 0
+    for lim in SHAPES:
+        a, b, lo, hi = lim.params()
+        qs = random_quats(80, 6)
+        arr = st._nearest_array(qs, a, b, lo, hi)
+        for q, qa in zip(qs, arr, strict=True):
+            if st.inside_local(*q, a, b, lo, hi) > 0.5:
+                continue
+            p0 = np.array(st.nearest_floats(*q, a, b, lo, hi))
+            p1 = np.array(st.nearest_floats(*(q * (1.0 + 2.0**-52)), a, b, lo, hi))
+            p1 *= np.sign(p1 @ p0)
+            np.testing.assert_allclose(p1, p0, rtol=0, atol=1e-12)
+            np.testing.assert_allclose(qa * np.sign(qa @ p0), p0, rtol=0, atol=1e-12)
+            moved += 1
+    assert moved > 100
