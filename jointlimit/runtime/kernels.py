@@ -14,7 +14,8 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
   :mod:`jointlimit.som.correct`'s plain-float functions compiled as they are, with
   :func:`output.answer_one` and :func:`output._combine` (every method and variant);
   for a map with a learned boundary, :mod:`jointlimit.som.boundary`'s plain-float
-  ``piece_holds`` / ``near_pieces`` / ``correct_to_boundary`` compiled as they are;
+  ``piece_holds`` and ``correct_among`` (``correct_to_boundary`` given the candidates
+  the kernel's own scans list, the same ones in the same order) compiled as they are;
 * :func:`jointlimit.geometry.frames.clip_velocity_floats`.
 
 The geometry's plain-float functions (the sign rule, swing-twist, the frame change, the
