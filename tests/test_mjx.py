@@ -399,3 +399,32 @@ def test_imports_stay_lazy():
         "assert 'mujoco.mjx' not in sys.modules, 'jointlimit.mjx imported mujoco.mjx'\n"
     )
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+_HINGE_PAIR = """
+<mujoco>
+  <worldbody>
+    <body name="upper">
+      <joint name="ball" type="ball"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04"/>
+      <body name="arm" pos="0 0 -0.3">
+        <joint name="a" type="hinge" axis="1 0 0" range="-90 90"/>
+        <joint name="b" type="hinge" axis="0 1 0" range="-90 90"/>
+        <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04"/>
+      </body>
+    </body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_hinge_groups_are_refused_not_dropped():
+    """A hinge group is never left unlimited in silence: limit_params names it."""
+    from jointlimit.mjx import MJXLimitError, limit_params
+
+    model = mujoco.MjModel.from_xml_string(_HINGE_PAIR)
+    for joints in (["a+b"], ["ball", "a+b"]):
+        limits = JointLimits(model, SwingCone(20.0), joints=joints)
+        with pytest.raises(MJXLimitError, match="'a\\+b'.*unlimited|unlimited.*'a\\+b'"):
+            limit_params(limits)
+    assert limit_params(JointLimits(model, SwingCone(20.0), joints=["ball"])) is not None

@@ -28,7 +28,8 @@ does with the numba engine, in static shapes, by the library's own formulas:
 
 Not run: a map judged by a learned boundary (:mod:`jointlimit.som.boundary`);
 :func:`limit_params` refuses it with a clear error (``SOMLimiter(..., boundary=False)``
-judges the same map by its threshold), and limiters of other kinds.
+judges the same map by its threshold), hinge groups (composite joints: refused by name,
+never left unlimited), and limiters of other kinds.
 
 Swing-twist precision: the golden section locates a maximum of a smooth function from
 its values, so its last steps compare values that differ by less than their rounding,
@@ -333,6 +334,15 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
         raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
     if candidates < 1:
         raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
+    groups = getattr(limits, "composites", ())
+    if groups:
+        names = ", ".join(repr(cj.name) for cj in groups)
+        raise MJXLimitError(
+            f"the JAX limiter governs ball joints only; these hinge groups would be left "
+            f"unlimited: {names} (govern them with the numba engine or the compiled callback)"
+        )
+    if not joints:
+        raise MJXLimitError("limits govern no joint")
     import mujoco  # the JointLimits' model is a MuJoCo model: mujoco is there
 
     out = []
