@@ -304,6 +304,7 @@ def test_sigterm_exits_143_and_removes_temporaries(tmp_path):
         ["train", "--seed", str(2**63), "-o", "x.npz"],
         ["train", "--seed", "-1", "-o", "x.npz"],
         ["train", "--patterns", "10000000000", "-o", "x.npz"],
+        ["train", "--patterns", "1", "-o", "x.npz"],
         ["train", "--epochs", "10000000000", "-o", "x.npz"],
         ["train", "--sigma0", "1e308", "-o", "x.npz"],
         ["train", "--from", "r.csv", "--limb-axis", "0,0,0", "-o", "x.npz"],

@@ -306,3 +306,12 @@ def test_a_boundary_must_belong_to_its_weights(small_map, tmp_path):
         _rewrite(bad, **changes)
         with pytest.raises(MapFileError, match=match):
             load_map(bad)
+
+
+@pytest.mark.parametrize("patterns", [0, 1, 7, 8.0, True])
+def test_fit_cone_map_refuses_too_few_patterns(patterns):
+    """One training swing gives a threshold of 0 and no boundary: refused, not saved."""
+    from jointlimit.som.fit import fit_cone_map
+
+    with pytest.raises(ValueError, match="patterns must be an integer >= 8"):
+        fit_cone_map(patterns=patterns)

@@ -44,6 +44,9 @@ def fit_cone_map(
             chords nearer the rim, so that a margin near 0 keeps the boundary inside it.
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
+    if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
+        # one swing gives a threshold of 0 and no boundary: a map that rejects its own answers
+        raise ValueError(f"patterns must be an integer >= 8; got {patterns!r}")
     cone = SwingCone() if cone is None else cone
     config = SOMConfig() if config is None else config
     seed = config.seed if data_seed is None else data_seed
