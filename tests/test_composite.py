@@ -413,3 +413,17 @@ def test_mujoco_limiter_refuses_composite_joints(tmp_path):
         assert isinstance(ei.value, LimiterNotApplicable)  # a default set may skip it
     assert build_setup("mujoco", path, joints="neck").model.jnt_limited[-1]  # a ball: fine
     assert build_setup("none", path, joints="shoulders").limits is None
+
+
+def test_unlimited_hinges_bind_without_warnings():
+    """A group of unlimited hinges: no inf - inf on the way to its neutral orientation."""
+    import warnings
+
+    xml = """<mujoco><worldbody><body name="u">
+      <joint name="a" type="hinge" axis="1 0 0"/><joint name="b" type="hinge" axis="0 1 0"/>
+      <geom type="capsule" fromto="0 0 0 0 0 -.3" size=".04"/></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        jl = JointLimits(model, SwingCone(30.0), joints=["a+b"])
+    assert np.all(np.isfinite(jl.composites[0].limit.neutral))

@@ -531,7 +531,8 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
     if nq is None:
         nq = _custom_numeric(model, f"jointlimit:{label}:neutral", 4)
     if nq is None:
-        nq = chain.compose(np.where(limited, 0.5 * (lower + upper), 0.0))
+        # the middle of each limited hinge's range (an unlimited hinge's is its reference)
+        nq = chain.compose(_mid_range(limited, lower, upper))
     limit = JointLimit(label, limiter, la, nq)
     cj = CompositeJoint(
         hinges=ordered,
@@ -541,10 +542,15 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
         vadr=np.array([model.jnt_dofadr[j] for j in ids]),
         ref=ref,
     )
-    centre = chain.nearest(limit.neutral, near=np.where(limited, 0.5 * (lower + upper), 0.0))
+    centre = chain.nearest(limit.neutral, near=_mid_range(limited, lower, upper))
     if _valid(cj, centre) is not None:
         cj.centre = centre
     return cj
+
+
+def _mid_range(limited, lower, upper):
+    """Each limited hinge's mid-range angle, 0 (its reference) for an unlimited one."""
+    return 0.5 * (np.where(limited, lower, 0.0) + np.where(limited, upper, 0.0))
 
 
 def _per_group(value, names, ordered):
