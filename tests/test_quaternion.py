@@ -610,3 +610,11 @@ def test_a_zero_quaternion_is_not_unit():
         quat.as_unit(np.zeros(4))
     with pytest.raises(ValueError, match="1 have"):
         quat.as_unit([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
+
+
+def test_as_quat_refuses_complex_input():
+    """A complex array is refused, not cast to float64 with its imaginary parts dropped."""
+    with pytest.raises(quat.GeometryError, match="complex"):
+        quat.as_quat(np.array([[1.0 + 1e-3j, 0, 0, 0]]))
+    with pytest.raises(quat.GeometryError, match="complex"):
+        quat.as_unit([[1j, 0, 0, 0]], name="data")

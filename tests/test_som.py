@@ -353,3 +353,12 @@ def test_som_rejects_bad_weights():
         SOM(weights=np.full((4, 4), np.nan), config=cfg)
     with pytest.raises(ValueError, match="threshold"):
         SOM(weights=np.zeros((4, 4)), config=cfg, threshold=-1.0)
+
+
+def test_config_refuses_grids_too_large_to_train():
+    """A grid beyond MAX_NODES is one clear ValueError, not a NumPy MemoryError mid-training."""
+    from jointlimit.som.network import MAX_NODES
+
+    with pytest.raises(ValueError, match="grid has more than"):
+        SOMConfig(rows=65536, cols=65536)
+    assert SOMConfig(rows=2048, cols=MAX_NODES // 2048).rows == 2048

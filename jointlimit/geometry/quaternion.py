@@ -90,6 +90,8 @@ def as_quat(q, *, name: str = "q") -> np.ndarray:
     Raises:
         ValueError: if the trailing axis is not 4 long or any entry is NaN or infinite.
     """
+    if np.iscomplexobj(q):  # float64 conversion would drop the imaginary parts in silence
+        raise GeometryError(f"{name} must hold real numbers; got a complex array")
     try:
         arr = np.asarray(q, dtype=np.float64)
     except (TypeError, ValueError) as exc:

@@ -73,6 +73,10 @@ def _positive_int(value, name: str) -> int:
     return int(value)
 
 
+#: Most nodes a map may have (2048 x 2048): the training tables stay a few GiB at most.
+MAX_NODES = 2048 * 2048
+
+
 @dataclasses.dataclass(frozen=True)
 class SOMConfig:
     """Training settings, defaulting to the paper's Table I.
@@ -105,6 +109,11 @@ class SOMConfig:
     def __post_init__(self):
         for name in ("rows", "cols", "epochs", "batch_size"):
             object.__setattr__(self, name, _positive_int(getattr(self, name), name))
+        if self.rows * self.cols > MAX_NODES:
+            raise ValueError(
+                f"a {self.rows} x {self.cols} grid has more than {MAX_NODES} nodes "
+                "(its weights and winner indices would not fit)"
+            )
         if self.update not in UPDATES:
             raise ValueError(f"update must be one of {UPDATES}; got {self.update!r}")
         for name in ("sigma_final", "phi", "init_scale"):
