@@ -639,7 +639,11 @@ class JointLimits:
                 if bad.any():
                     sims = np.flatnonzero(bad).tolist()
                     raise self._error(i, code, sims=sims, note="nothing was written")
-            normalised.append(quat.normalize(q, name=f"joint {self.joints[i].joint!r}"))
+            # _checked_joint_quat's rule, row by row (the same bits as apply and the
+            # kernels): scaled only where |q|^2 is off 1 by more than 1e-12
+            n2 = q[:, 0] * q[:, 0] + q[:, 1] * q[:, 1] + q[:, 2] * q[:, 2] + q[:, 3] * q[:, 3]
+            far = np.abs(n2 - 1.0) > 1e-12
+            normalised.append(np.where(far[:, None], q / np.sqrt(n2)[:, None], q))
         return normalised
 
     # -- callback mode ---------------------------------------------------------------------

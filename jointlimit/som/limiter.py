@@ -375,6 +375,8 @@ class SOMLimiter:
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        if self._tab is not None and self.mode != "target":
+            return self._correct_rows(q)
         if self.twist == "free":
             q = quat.as_unit(q)
             if q.shape == (4,) and backend is None:
@@ -384,6 +386,31 @@ class SOMLimiter:
             unchanged = np.all(out == swing, axis=-1)[..., None]
             return np.where(unchanged, q, quat.same_hemisphere(quat.multiply(out, twist), q))
         return self._correct_whole(q, backend)
+
+    def _correct_rows(self, q) -> np.ndarray:
+        """The learned boundary's correction of any batch, row by row as one pose takes
+        it (:meth:`_correct_one`, :meth:`_correct_free_one`), so that no answer depends on
+        the batch it came in (nor on the engine: the kernels run the same floats). The
+        accepted rows are found at once (:func:`~jointlimit.som.boundary.holds_batch`,
+        the same arithmetic as the single pose's test) and come back bit for bit; the
+        map's answer is :func:`~jointlimit.som.output.answer_one`'s in float64 (the
+        ``backend`` argument does not apply)."""
+        q = quat.as_unit(q)
+        if q.shape == (4,):
+            return self._correct_free_one(q) if self.twist == "free" else self._correct_one(q)
+        flat = q.reshape(-1, 4)
+        if self.twist == "free":
+            axis = self._axis_f
+            s = np.array([quat.swing_twist_floats(r, axis)[0] for r in flat.tolist()])
+        else:
+            s = flat
+        s = s.reshape(-1, 4)
+        x = quat.canonical(s)
+        out = flat.copy()
+        one = self._correct_free_one if self.twist == "free" else self._correct_one
+        for i in np.flatnonzero(~bnd.holds_batch(self._tab, x)):
+            out[i] = one(flat[i])
+        return out.reshape(q.shape)
 
     def _correct_free_one(self, q: np.ndarray) -> np.ndarray:
         """The twist-free correction of one quaternion, swing-twist done in floats."""
