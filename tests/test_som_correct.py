@@ -170,8 +170,9 @@ def test_python_and_numba_engines_agree_bit_for_bit(arm, som, name):
     from jointlimit.runtime.attach import JointLimits
 
     lim = _limiter(som, name)
-    # the weighted answer (eq 6-7) is summed in another order by output._combine's
-    # NumPy form than by the kernels' loop: the two differ in the last bit there
+    # both engines combine with output.combine_one, but the weighted answer (eq 6-7) uses
+    # the distances' values, which answer_one takes from a BLAS dot and the kernels from
+    # their own loop: the two differ in the last bit there
     exact = not name.startswith("weighted")
     py = JointLimits(arm, lim, joints="shoulder", engine="python")
     nb = JointLimits(arm, lim, joints="shoulder", engine="numba")

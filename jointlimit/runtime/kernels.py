@@ -12,7 +12,8 @@ same order, reading and writing ``data.qpos`` / ``data.qvel`` in place:
 * :meth:`SOMLimiter._correct_one` / ``_correct_free_one`` (modes target / threshold /
   bisect, the exact candidate pruning of the bisection, twist zero and free), through
   :mod:`jointlimit.som.correct`'s plain-float functions compiled as they are, with
-  :func:`output.answer_one` and :func:`output._combine` (every method and variant);
+  :func:`output.answer_one`, whose :func:`output.combine_one` (every method and
+  variant) is compiled as it is;
   for a map with a learned boundary, :mod:`jointlimit.som.boundary`'s plain-float
   ``piece_holds`` and ``correct_among`` (``correct_to_boundary`` given the candidates
   the kernel's own scans list, the same ones in the same order) compiled as they are;
@@ -90,8 +91,8 @@ from ..geometry import quaternion as quat
 from ..geometry import swingtwist as st_geometry
 from ..som import boundary as som_boundary
 from ..som import correct as som_correct
+from ..som import output as som_output
 from ..som.limiter import SOM_MODES
-from ..som.output import EPS as _EPS
 from ..som.output import GEOMETRIC_VARIANTS, METHODS
 from . import jitcache
 from .status import ERR_NONFINITE_OUT, ERR_NONFINITE_Q, ERR_NONFINITE_W, ERR_ZERO_Q
@@ -463,78 +464,7 @@ def _smallest(vals, k):
     return idx
 
 
-@numba.njit(cache=True)
-def _combine(nodes, d, x, method, literal, geom, normalize):
-    """output._combine for one input: ``nodes (n + 1, 4)`` winner first, distances
-    ``d (n + 1,)``, input ``x (4,)``."""
-    n = nodes.shape[0] - 1
-    out = nodes[0].copy()
-    if method == METHOD_DISCRETE or n == 0:
-        pass
-    elif method == METHOD_AVERAGE:  # eq 5
-        for i in range(1, n + 1):
-            out += nodes[i]
-        out /= n + 1
-    elif method == METHOD_WEIGHTED:  # eq 6-7
-        total = 0.0
-        for i in range(n + 1):
-            total += d[i]
-        out[:] = 0.0
-        for i in range(n + 1):
-            if total > _EPS:
-                alpha = (total - d[i]) / total
-                if not literal:
-                    alpha = alpha / n
-            else:  # x sits on every node: answer the winner
-                alpha = 1.0 if i == 0 else 0.0
-            out += alpha * nodes[i]
-    else:  # geometric, eq 8-10, in loops over the 4 components (no temporary arrays;
-        # the sums run in np.sum's order, from 0 upwards)
-        basis = np.zeros((n, 4))
-        v = np.empty(4)
-        for i in range(1, n + 1):
-            ss = 0.0
-            for c in range(4):
-                v[c] = nodes[i, c] - nodes[0, c]
-                ss += v[c] * v[c]
-            spacing = math.sqrt(ss)
-            if geom != GEOM_PROJECTION:
-                for b in range(i - 1):  # Gram-Schmidt against earlier directions
-                    dot = 0.0
-                    for c in range(4):
-                        dot += v[c] * basis[b, c]
-                    for c in range(4):
-                        v[c] = v[c] - dot * basis[b, c]
-            ss = 0.0
-            for c in range(4):
-                ss += v[c] * v[c]
-            length = math.sqrt(ss)
-            if length > _EPS:
-                for c in range(4):
-                    basis[i - 1, c] = v[c] / length
-            t = 0.0
-            for c in range(4):
-                t += (x[c] - nodes[0, c]) * basis[i - 1, c]
-            if geom != GEOM_PROJECTION:
-                t = min(max(t, -0.5 * spacing), 0.5 * spacing)
-            for c in range(4):
-                out[c] = out[c] + t * basis[i - 1, c]
-    if normalize:
-        ss = 0.0
-        for c in range(4):
-            ss += out[c] * out[c]
-        norm = math.sqrt(ss)
-        if norm > _EPS:
-            for c in range(4):
-                out[c] = out[c] / norm
-        else:
-            ss = 0.0
-            for c in range(4):
-                ss += nodes[0, c] * nodes[0, c]
-            w0 = max(math.sqrt(ss), _EPS)
-            for c in range(4):
-                out[c] = nodes[0, c] / w0
-    return out
+_combine = numba.njit(cache=True)(som_output.combine_one)
 
 
 @numba.njit(cache=True, inline="always")

@@ -44,6 +44,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import math
 from typing import Literal
 
 import numpy as np
@@ -57,6 +58,7 @@ __all__ = [
     "nearest_distance",
     "grid_neighbours",
     "answer_one",
+    "combine_one",
     "EPS",
 ]
 
@@ -64,6 +66,9 @@ Method = Literal["discrete", "average", "weighted", "geometric"]
 METHODS: tuple[str, ...] = ("discrete", "average", "weighted", "geometric")
 GEOMETRIC_VARIANTS: tuple[str, ...] = ("topological", "bounded", "projection")
 WEIGHTINGS: tuple[str, ...] = ("normalized", "literal")
+# the indices that :func:`combine_one` takes for a method and a geometric variant
+_M_DISCRETE, _M_AVERAGE, _M_WEIGHTED = (METHODS.index(m) for m in METHODS[:3])
+_G_PROJECTION = GEOMETRIC_VARIANTS.index("projection")
 
 #: Below this a length or a sum of distances counts as zero in the answer's formulas
 #: (the compiled engines use the same value).
@@ -230,6 +235,82 @@ def _combine(xp, nodes, d, x, spec: OutputSpec):
     return out
 
 
+def combine_one(nodes, d, x, method, literal, geom, normalize):
+    """:func:`_combine` for one input, in plain floats and loops (numba compiles it for
+    the kernels; :func:`answer_one` calls it as it is): ``nodes (n + 1, 4)`` winner
+    first, distances ``d (n + 1,)``, input ``x (4,)``; ``method`` and ``geom`` are
+    indices into :data:`METHODS` and :data:`GEOMETRIC_VARIANTS`, ``literal`` the eq 7
+    weighting as printed, ``normalize`` whether to return a unit answer."""
+    n = nodes.shape[0] - 1
+    out = nodes[0].copy()
+    if method == _M_DISCRETE or n == 0:
+        pass
+    elif method == _M_AVERAGE:  # eq 5
+        for i in range(1, n + 1):
+            out += nodes[i]
+        out /= n + 1
+    elif method == _M_WEIGHTED:  # eq 6-7
+        total = 0.0
+        for i in range(n + 1):
+            total += d[i]
+        out[:] = 0.0
+        for i in range(n + 1):
+            if total > _EPS:
+                alpha = (total - d[i]) / total
+                if not literal:
+                    alpha = alpha / n
+            else:  # x sits on every node: answer the winner
+                alpha = 1.0 if i == 0 else 0.0
+            out += alpha * nodes[i]
+    else:  # geometric, eq 8-10, in loops over the 4 components (no temporary arrays;
+        # the sums run in np.sum's order, from 0 upwards)
+        basis = np.zeros((n, 4))
+        v = np.empty(4)
+        for i in range(1, n + 1):
+            ss = 0.0
+            for c in range(4):
+                v[c] = nodes[i, c] - nodes[0, c]
+                ss += v[c] * v[c]
+            spacing = math.sqrt(ss)
+            if geom != _G_PROJECTION:
+                for b in range(i - 1):  # Gram-Schmidt against earlier directions
+                    dot = 0.0
+                    for c in range(4):
+                        dot += v[c] * basis[b, c]
+                    for c in range(4):
+                        v[c] = v[c] - dot * basis[b, c]
+            ss = 0.0
+            for c in range(4):
+                ss += v[c] * v[c]
+            length = math.sqrt(ss)
+            if length > _EPS:
+                for c in range(4):
+                    basis[i - 1, c] = v[c] / length
+            t = 0.0
+            for c in range(4):
+                t += (x[c] - nodes[0, c]) * basis[i - 1, c]
+            if geom != _G_PROJECTION:
+                t = min(max(t, -0.5 * spacing), 0.5 * spacing)
+            for c in range(4):
+                out[c] = out[c] + t * basis[i - 1, c]
+    if normalize:
+        ss = 0.0
+        for c in range(4):
+            ss += out[c] * out[c]
+        norm = math.sqrt(ss)
+        if norm > _EPS:
+            for c in range(4):
+                out[c] = out[c] / norm
+        else:
+            ss = 0.0
+            for c in range(4):
+                ss += nodes[0, c] * nodes[0, c]
+            w0 = max(math.sqrt(ss), _EPS)
+            for c in range(4):
+                out[c] = nodes[0, c] / w0
+    return out
+
+
 def answer_one(w, w2, x, spec: OutputSpec, neighbours=None) -> np.ndarray:
     """:func:`output` for one input ``x (4,)`` (unit, ``w >= 0``): the same selection
     and the same :func:`_combine`, without the batch machinery.
@@ -250,7 +331,15 @@ def answer_one(w, w2, x, spec: OutputSpec, neighbours=None) -> np.ndarray:
         idx = np.concatenate([[c0], np.where(pick < 0, c0, pick)])
     else:
         idx = _smallest(np, d2[None], n + 1)[0]
-    return _combine(np, w[idx][None], np.sqrt(d2[idx])[None], x[None], spec)[0]
+    return combine_one(
+        w[idx],
+        np.sqrt(d2[idx]),
+        x,
+        METHODS.index(spec.method),
+        spec.weighting == "literal",
+        GEOMETRIC_VARIANTS.index(spec.geometric),
+        spec.normalize,
+    )
 
 
 @functools.cache
