@@ -263,12 +263,7 @@ def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0
         margin_deg: how far (rotation degrees) every facet is moved outward; None
             calibrates it on the data by cross-validation (:func:`calibrate_margin`).
     """
-    w = np.asarray(weights, dtype=np.float64)
-    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
-        raise ValueError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
-    x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
-    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
-        raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
+    w, x = _checked(weights, data, patch)
     if len(x) < patch:
         raise ValueError(f"{len(x)} training orientations are fewer than patch={patch}")
     if margin_deg is None:
@@ -277,6 +272,18 @@ def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0
         raise ValueError(f"margin_deg must be a finite number >= 0; got {margin_deg!r}")
     table = _fit_table(w, x, int(patch), float(margin_deg))
     return Boundary(table, margin_deg=float(margin_deg), patch=int(patch))
+
+
+def _checked(weights, data, patch):
+    """``(w, x)``: finite ``(K, 4)`` weights and canonical unit data, with ``patch`` an
+    integer >= 4; one ValueError naming the first that is not."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
+        raise ValueError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
+    x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
+    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
+        raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
+    return w, x
 
 
 #: Folds of the margin's cross-validation, and the quantile of the held-out excess taken.
@@ -291,12 +298,7 @@ def calibrate_margin(weights, data, *, patch: int = 64) -> float:
     measured against a boundary fitted with no margin to the others, with patches of
     ``patch * (FOLDS - 1) / FOLDS`` samples (as wide as the full fit's patches); the
     margin is the quantile of how far outside the held-out samples fall."""
-    w = np.asarray(weights, dtype=np.float64)
-    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
-        raise ValueError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
-    x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
-    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
-        raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
+    w, x = _checked(weights, data, patch)
     return _calibrated_margin(w, x, int(patch))
 
 
@@ -401,6 +403,9 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
 #: Shares of its stretch that the arc's entry point is moved into its piece, in turn,
 #: until the piece holds the rounded point (the first try is the exact entry).
 NUDGES = (0.0, 1e-12, 1e-9, 1e-6, 0.5)
+#: How far inside its piece (facet value and ball dot) the nudges first seek the arc's
+#: entry point: well above the rounding of a twist rejoined and split off (~1e-16).
+INSIDE = 1e-14
 # Slack of the ball's pruning bound, far above rounding and the stored tables' tolerance
 # (centres unit to 1e-9: maps.py): a piece is left out only when its ball cannot come
 # within this of the nearest point found so far.
@@ -609,14 +614,29 @@ def _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3):
     # nudges do not depend on the order the pieces were searched in
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     first, last = chord_span(tab, pick, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, 1.0)
-    for share in NUDGES:
-        t = first + share * (last - first)
-        p0, p1 = (1.0 - t) * x0 + t * y0, (1.0 - t) * x1 + t * y1
-        p2, p3 = (1.0 - t) * x2 + t * y2, (1.0 - t) * x3 + t * y3
-        n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
-        p0, p1, p2, p3 = p0 / n, p1 / n, p2 / n, p3 / n
-        if piece_holds(tab, pick, p0, p1, p2, p3):
-            return pick, p0, p1, p2, p3
+    # first the nudge that holds the point by INSIDE (so that rounding, e.g. a twist
+    # rejoined and split off again, keeps it held), else the first that holds it at all
+    for margin in (INSIDE, 0.0):
+        for share in NUDGES:
+            t = first + share * (last - first)
+            p0, p1 = (1.0 - t) * x0 + t * y0, (1.0 - t) * x1 + t * y1
+            p2, p3 = (1.0 - t) * x2 + t * y2, (1.0 - t) * x3 + t * y3
+            n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
+            p0, p1, p2, p3 = p0 / n, p1 / n, p2 / n, p3 / n
+            if margin == 0.0:
+                if piece_holds(tab, pick, p0, p1, p2, p3):
+                    return pick, p0, p1, p2, p3
+                continue
+            c = (tab[pick, 0] * p0 + tab[pick, 2] * p2) + (tab[pick, 1] * p1 + tab[pick, 3] * p3)
+            held = c >= tab[pick, T_REACH] + margin
+            for f in range(int(tab[pick, T_NF])):
+                o = T_PLANES + 4 * f
+                v = (tab[pick, o] * p0 + tab[pick, o + 2] * p2) + (
+                    tab[pick, o + 1] * p1 + tab[pick, o + 3] * p3
+                )
+                held = held and v <= -margin
+            if held:
+                return pick, p0, p1, p2, p3
     return -1, x0, x1, x2, x3
 
 
