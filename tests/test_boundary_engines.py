@@ -88,3 +88,21 @@ def test_python_and_numba_engines_agree(shipped, poses, twist):
     moved = np.any(out["python"] != poses, axis=1)
     assert moved.sum() > 10
     assert np.array_equal(out["python"][~moved], poses[~moved])
+
+
+@pytest.mark.parametrize("twist", ["zero", "free"])
+def test_corrections_are_accepted(shipped, poses, twist):
+    # four of these arc entries sat ~1e-17 inside a facet: with twist free, the
+    # rejoined pose's swing (split off again) fell outside by a rounding
+    r = quat.normalize(np.random.default_rng(0).normal(size=(1500, 4)))
+    q = np.concatenate([r[[190, 596, 1224, 1473]], poses])
+    lim = SOMLimiter(shipped, twist=twist)
+    out = lim.correct(q)
+    assert np.count_nonzero(~lim.is_valid(q)) > 10
+    assert lim.is_valid(out).all()
+    # accepted answers stay put (the correction of a correction is itself)
+    assert np.array_equal(lim.correct(out), out)
+    if twist == "free":  # the twist is kept
+        t_in = quat.swing_twist(q, lim.axis)[1]
+        t_out = quat.swing_twist(out, lim.axis)[1]
+        assert np.allclose(np.abs(np.sum(t_in * t_out, axis=1)), 1.0, atol=1e-12)
