@@ -283,6 +283,15 @@ _STACK_WORK = hinge_kernels.GROUP_WORK
 
 
 @numba.njit(cache=False, inline="always")
+def _model_int(addr, wide):
+    """The mjModel size field (``nq``, ``nv``) at ``addr``: 8 bytes wide or 4, as the
+    checked layout says."""
+    if wide:
+        return numba.carray(as_pointer(addr, numba.int64), 1)[0]
+    return numba.int64(numba.carray(as_pointer(addr, numba.int32), 1)[0])
+
+
+@numba.njit(cache=False, inline="always")
 def _hash_row(addr):
     """A well-mixed row of the hint table for an address (MjData are allocated at
     regular spacings, which a plain modulus would fold onto few rows)."""
@@ -347,12 +356,7 @@ class _Compiled:
                     reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
                     reg[r, R_T0] = _float_to_bits(t)
                 desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
-                if wide:
-                    nq = numba.carray(as_pointer(maddr + o_nq, numba.int64), 1)[0]
-                    nv = numba.carray(as_pointer(maddr + o_nv, numba.int64), 1)[0]
-                else:
-                    nq = numba.carray(as_pointer(maddr + o_nq, numba.int32), 1)[0]
-                    nv = numba.carray(as_pointer(maddr + o_nv, numba.int32), 1)[0]
+                nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
                 if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
                     if reg[r, R_ERR] == 0:  # never write through the limits' addresses
                         reg[r, R_ERR] = ERR_MODEL_SIZE
@@ -422,12 +426,7 @@ class _Compiled:
                     reg[r, R_ERR_T] = _float_to_bits(t)
                 return
             # no registered model: count it where it has a registered one's sizes
-            if wide:
-                nq = numba.carray(as_pointer(maddr + o_nq, numba.int64), 1)[0]
-                nv = numba.carray(as_pointer(maddr + o_nv, numba.int64), 1)[0]
-            else:
-                nq = numba.carray(as_pointer(maddr + o_nq, numba.int32), 1)[0]
-                nv = numba.carray(as_pointer(maddr + o_nv, numba.int32), 1)[0]
+            nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
             for r in range(MAX_ATTACHED):
                 if reg[r, R_MODEL] == 0:
                     continue
