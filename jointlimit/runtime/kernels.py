@@ -678,31 +678,7 @@ def _bnd_correct(
                 return False, qw, qx, qy, qz, c
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
-    local = False
-    if has_hint and (
-        method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
-    ):
-        dh = math.sqrt(max(wt[hint, 4] - 2.0 * _wdot(wt, hint, xw, xx, xy, xz) + 1.0, 0.0))
-        local = 2.0 * dh < wt[hint, W_R]
-    m = 0
-    if local:
-        for jj in range(BALL):
-            i = nb[hint, NB_BALL + jj]
-            if i < 0:
-                break
-            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
-            cand[m] = i
-            m += 1
-    else:
-        for i in range(k):
-            v[i] = wt[i, 4] - 2.0 * _wdot(wt, i, xw, xx, xy, xz)
-            cand[i] = i
-        m = k
-    best, win = np.inf, 0
-    for jj in range(m):
-        i = cand[jj]
-        if v[i] < best or (v[i] == best and i < win):
-            best, win = v[i], i
+    m, best, win, _, _ = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
     if win != hint and som_boundary.piece_holds(tab, win, xw, xx, xy, xz):
         return False, qw, qx, qy, qz, win
     e0, e1, e2, e3 = tab[win, 0] - xw, tab[win, 1] - xx, tab[win, 2] - xy, tab[win, 3] - xz
