@@ -150,7 +150,8 @@ _SEED_MAX = 2**32 - 1
 BOUNDS = {
     "grid": _int_range(2, 100),  # one node is no map (its weight is not an orientation)
     "patterns": _int_range(8, 200_000),  # fewer: no threshold or boundary worth the name
-    "boundary_samples": _int_range(8, 200_000),
+    # som.fit.MIN_BOUNDARY_SAMPLES (the default patch; som.fit loads JAX, so not imported)
+    "boundary_samples": _int_range(64, 200_000),
     "boundary_margin": _finite_float(0, 10),
     "epochs": _int_range(1, 100_000),
     "batch_size": _int_range(1, 200_000),

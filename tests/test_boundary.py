@@ -373,6 +373,7 @@ def test_recordings_from_300_training_frames_get_a_boundary(ellipse_fit):
     "argv, message",
     [
         (["--boundary-samples", "7"], "boundary-samples"),
+        (["--boundary-samples", "63"], "boundary-samples"),
         (["--boundary-margin", "-1"], "boundary-margin"),
         (["--boundary-margin", "nan"], "boundary-margin"),
     ],
@@ -382,6 +383,18 @@ def test_train_refuses_bad_boundary_options(argv, message, tmp_path, capsys):
 
     assert main(["train", *argv, "-o", str(tmp_path / "m.npz")]) == 2
     assert message in capsys.readouterr().err
+
+
+def test_train_boundary_samples_floor_is_fit_cone_maps():
+    import argparse
+
+    from jointlimit.cli import BOUNDS
+    from jointlimit.som.fit import MIN_BOUNDARY_SAMPLES
+
+    check = BOUNDS["boundary_samples"]
+    assert check(str(MIN_BOUNDARY_SAMPLES)) == MIN_BOUNDARY_SAMPLES
+    with pytest.raises(argparse.ArgumentTypeError):
+        check(str(MIN_BOUNDARY_SAMPLES - 1))
 
 
 def test_boundary_options_are_for_cone_maps(tmp_path, capsys):
@@ -414,3 +427,8 @@ def test_fit_cone_map_boundary_samples():
     assert not dense.boundary.holds(beyond).any() and not plain.boundary.holds(beyond).any()
     with pytest.raises(ValueError, match="boundary_samples"):
         fit_cone_map(patterns=200, config=cfg, boundary_samples=True)
+    # 8 samples gave pieces whose corrections the map rejected
+    for few in (8, 63):
+        with pytest.raises(ValueError, match="boundary_samples must be an integer >= 64"):
+            fit_cone_map(patterns=200, config=cfg, boundary_samples=few)
+    assert fit_cone_map(patterns=200, config=cfg, boundary_samples=64).boundary is not None

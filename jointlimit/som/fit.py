@@ -12,7 +12,12 @@ from .datasets import training_swings
 from .limiter import calibrate_threshold
 from .network import SOM, SOMConfig, train
 
-__all__ = ["fit_cone_map"]
+__all__ = ["MIN_BOUNDARY_SAMPLES", "fit_cone_map"]
+
+#: The fewest swings a boundary of its own is fitted to (``boundary_samples``): the
+#: default patch. Fewer (8 gave patches of 4) left pieces so thin that corrections landed
+#: where the map still rejects them.
+MIN_BOUNDARY_SAMPLES = 64
 
 
 def fit_cone_map(
@@ -37,11 +42,12 @@ def fit_cone_map(
         threshold_quantile: quantile of training distances used as validity threshold.
         patch, margin_deg: the learned boundary's patch size and outward margin
             (:func:`~jointlimit.som.boundary.fit_boundary`).
-        boundary_samples: fit the learned boundary to this many swings of the cone (the
-            same seed) instead of the training swings, with patches of
-            ``patch * boundary_samples / patterns`` samples (as wide as on the training
-            swings); the weights and threshold are unchanged. Denser samples put the hull's
-            chords nearer the rim, so that a margin near 0 keeps the boundary inside it.
+        boundary_samples: fit the learned boundary to this many swings of the cone (at
+            least :data:`MIN_BOUNDARY_SAMPLES`; the same seed) instead of the training
+            swings, with patches of ``patch * boundary_samples / patterns`` samples (as
+            wide as on the training swings); the weights and threshold are unchanged.
+            Denser samples put the hull's chords nearer the rim, so that a margin near 0
+            keeps the boundary inside it.
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
@@ -68,9 +74,12 @@ def fit_cone_map(
         if (
             isinstance(boundary_samples, bool)
             or not isinstance(boundary_samples, int | np.integer)
-            or boundary_samples < 8
+            or boundary_samples < MIN_BOUNDARY_SAMPLES
         ):
-            raise ValueError(f"boundary_samples must be an integer >= 8; got {boundary_samples!r}")
+            raise ValueError(
+                f"boundary_samples must be an integer >= {MIN_BOUNDARY_SAMPLES}; "
+                f"got {boundary_samples!r}"
+            )
         bdata = training_swings(cone, int(boundary_samples), seed=seed)
         bpatch = min(max(4, round(patch * int(boundary_samples) / patterns)), len(bdata))
         source["boundary_samples"] = int(boundary_samples)
