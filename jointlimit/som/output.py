@@ -279,9 +279,7 @@ def combine_one(nodes, d, x, method, literal, geom, normalize):
                         dot += v[c] * basis[b, c]
                     for c in range(4):
                         v[c] = v[c] - dot * basis[b, c]
-            ss = 0.0
-            for c in range(4):
-                ss += v[c] * v[c]
+            ss = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
             length = math.sqrt(ss)
             if length > _EPS:
                 for c in range(4):
@@ -294,17 +292,18 @@ def combine_one(nodes, d, x, method, literal, geom, normalize):
             for c in range(4):
                 out[c] = out[c] + t * basis[i - 1, c]
     if normalize:
-        ss = 0.0
-        for c in range(4):
-            ss += out[c] * out[c]
+        ss = out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3]
         norm = math.sqrt(ss)
         if norm > _EPS:
             for c in range(4):
                 out[c] = out[c] / norm
         else:
-            ss = 0.0
-            for c in range(4):
-                ss += nodes[0, c] * nodes[0, c]
+            ss = (
+                nodes[0, 0] * nodes[0, 0]
+                + nodes[0, 1] * nodes[0, 1]
+                + nodes[0, 2] * nodes[0, 2]
+                + nodes[0, 3] * nodes[0, 3]
+            )
             w0 = max(math.sqrt(ss), _EPS)
             for c in range(4):
                 out[c] = nodes[0, c] / w0
