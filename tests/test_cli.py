@@ -627,3 +627,15 @@ def test_compare_says_when_it_could_not_render(tmp_path, monkeypatch, capsys):
     assert main([*argv, "--limiters", "none", "--out", str(tmp_path / "c")]) == 0
     out = capsys.readouterr()
     assert "(no worst_poses.png: MuJoCo cannot render here" in out.out and out.err == ""
+
+
+def test_every_subpackage_name_is_public_at_the_top():
+    """What each layer exports is importable from ``jointlimit`` itself (a few constants
+    and a helper stay in their layer by name)."""
+    import jointlimit as jl
+    from jointlimit import geometry, poses, runtime, som
+
+    kept_below = {"SOM_MODES", "TWIST_MODES", "orthonormal_basis"}
+    for sub in (geometry, som, runtime, poses):
+        missing = set(sub.__all__) - set(jl.__all__) - kept_below
+        assert not missing, (sub.__name__, sorted(missing))

@@ -18,6 +18,10 @@ from .output import OutputSpec as OutputSpec
 
 _LAZY = {
     "fit_cone_map": ".fit",
+    "Boundary": ".boundary",
+    "calibrate_margin": ".boundary",
+    "fit_boundary": ".boundary",
+    "train_sharded": ".sharded",
     "MapFileError": ".maps",
     "default_map_path": ".maps",
     "load_map": ".maps",
@@ -50,6 +54,10 @@ __all__ = [
     "topographic_error",
     "train",
     "train_many",
+    "train_sharded",
+    "Boundary",
+    "calibrate_margin",
+    "fit_boundary",
     "OutputSpec",
 ]
 
