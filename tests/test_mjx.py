@@ -117,17 +117,6 @@ def _numba(limits, qpos, qvel):
     return qn, vn, moved
 
 
-@pytest.fixture
-def x64():
-    """float64 JAX for one test, restored afterwards."""
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", before)
-
-
 def _limb_off_neutral_deg(limits, qpos):
     """Per simulation and joint, the angle (degrees) of the limb from its neutral
     direction at orientations ``qpos``."""

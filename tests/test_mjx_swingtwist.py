@@ -109,16 +109,6 @@ def _numba(limits, qpos, qvel):
     return qn, vn, moved
 
 
-@pytest.fixture
-def x64():
-    before = jax.config.jax_enable_x64
-    jax.config.update("jax_enable_x64", True)
-    try:
-        yield
-    finally:
-        jax.config.update("jax_enable_x64", before)
-
-
 def _rim_free(limits, qn, moved):
     """Where the engine's answer has its swing strictly inside the ellipse (a twist
     end: the closed form, no search)."""
