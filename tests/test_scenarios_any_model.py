@@ -169,22 +169,29 @@ def test_a_semi_implicit_euler_oscillator_is_stable_exactly_inside_the_region():
     assert not grows(1.0, 1.0)  # the bound the drives keep
 
 
+def _dressing(setup):
+    """``(model, data, drive)``: the assistive_dressing scenario built on ``setup``'s
+    model, its data forwarded once."""
+    m = setup.model
+    d = mujoco.MjData(m)
+    mujoco.mj_forward(m, d)
+    dress = SCENARIOS["assistive_dressing"](
+        setup.geometry.joints,
+        half_angle_deg=45.0,
+        steps=50,
+        dt=m.opt.timestep,
+        rng=np.random.default_rng(0),
+        model=m,
+        data=d,
+    )
+    return m, d, dress
+
+
 def test_the_shipped_arm_keeps_its_drives_exactly():
     for limiter in ("none", "mujoco", "cone"):
         setup = build_setup(limiter, arm_model_path())
         assert np.all(setup.drive_scale == 1.0)
-        m = setup.model
-        d = mujoco.MjData(m)
-        mujoco.mj_forward(m, d)
-        dress = SCENARIOS["assistive_dressing"](
-            setup.geometry.joints,
-            half_angle_deg=45.0,
-            steps=50,
-            dt=m.opt.timestep,
-            rng=np.random.default_rng(0),
-            model=m,
-            data=d,
-        )
+        m, d, dress = _dressing(setup)
         assert dress.spring == (300.0, 30.0)
 
 
@@ -201,18 +208,7 @@ def test_torques_are_bounded_relative_to_inertia():
 def test_dressing_leaves_free_roots_and_slides_alone(chains):
     for seed in SEEDS:
         setup = build_setup("none", chains[seed])
-        m = setup.model
-        d = mujoco.MjData(m)
-        mujoco.mj_forward(m, d)
-        dress = SCENARIOS["assistive_dressing"](
-            setup.geometry.joints,
-            half_angle_deg=45.0,
-            steps=50,
-            dt=m.opt.timestep,
-            rng=np.random.default_rng(0),
-            model=m,
-            data=d,
-        )
+        m, d, dress = _dressing(setup)
         d.qvel[:] = np.random.default_rng(seed).normal(size=m.nv)
         mujoco.mj_forward(m, d)
         f = dress(10, None, None)
