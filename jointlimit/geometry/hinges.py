@@ -254,19 +254,14 @@ def _distance2(t, near, n):
     return s
 
 
-#: Floats of scratch space :func:`_nearest` takes (``work``; compiled callers pass
-#: their own: an allocation costs more than a two-hinge solve).
-NEAREST_WORK = 9
-
-
-def _nearest(nax, n, d, q, lo, hi, near, out, work):
+def _nearest(nax, n, d, q, lo, hi, near, out, cs, trial):
     """Angles (written to ``out``) whose ``R`` is nearest ``q`` within ``[lo, hi]``
-    (``work``: :data:`NEAREST_WORK` floats of scratch).
+    (scratch, passed in: an allocation costs more than a two-hinge solve, and so does a
+    compiled reshape: ``cs`` a ``(3, 2)`` array, ``trial`` 3 floats).
 
     Returns ``|<R(out), q>|`` (1 where ``q`` is reached exactly).
     """
     g = _mul(q, (d[0], -d[1], -d[2], -d[3]))
-    cs = work[0 : 2 * n].reshape((n, 2))
     if n == 2:
         cs[0, 0], cs[0, 1], cs[1, 0], cs[1, 1] = 1.0, 0.0, 1.0, 0.0
         ta, tb, v = _solve_pair(nax, n, cs, g, out, 0, 1, lo, hi, near)
@@ -274,7 +269,6 @@ def _nearest(nax, n, d, q, lo, hi, near, out, work):
         return v
     # three hinges: the middle angle from n0^T G n2 = n0^T Rot(n1, t1) n2
     best = -1.0
-    trial = work[6:9]
     n0 = (nax[0, 0], nax[0, 1], nax[0, 2])
     n1 = (nax[1, 0], nax[1, 1], nax[1, 2])
     n2 = (nax[2, 0], nax[2, 1], nax[2, 2])
@@ -672,11 +666,12 @@ class HingeChain:
         flat_near = near.reshape(-1, self.size)
         out = np.empty((len(flat_q), self.size))
         lo, hi = np.ascontiguousarray(lo), np.ascontiguousarray(hi)
-        work = np.empty(NEAREST_WORK)
+        cs, trial = np.empty((MAX_HINGES, 2)), np.empty(MAX_HINGES)
         for i in range(len(flat_q)):
             row = np.array(flat_near[i])
             out[i] = row
-            _nearest(self._nax, self.size, self._d, tuple(flat_q[i]), lo, hi, row, out[i], work)
+            q_i = tuple(flat_q[i])
+            _nearest(self._nax, self.size, self._d, q_i, lo, hi, row, out[i], cs, trial)
         return out.reshape(lead + (self.size,))
 
     def rate_jacobian(self, angles) -> np.ndarray:

@@ -293,10 +293,10 @@ class CompositeJoint:
         has_centre = self.centre is not None
         centre = self.centre if has_centre else t0
         limb = tuple(lim.limb_axis.tolist())
-        work = np.empty(WORK)
+        work, cs = np.empty(WORK), np.empty(CS_SHAPE)
         status, q = correct_angles(
             c._nax, c.size, c._d, c.lower, c.upper, t0, centre, has_centre, limb,
-            free_code(lim), _python_limit, lim, new, work,
+            free_code(lim), _python_limit, lim, new, work, cs,
         )  # fmt: skip
         if status == 0:
             return None
@@ -314,8 +314,9 @@ class CompositeJoint:
                 )
             rates = np.empty(c.size)
             ndir = tuple(lim.neutral_direction.tolist())
+            jac = np.empty((3, 3))
             clip_rates(
-                c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates, work
+                c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates, cs, jac
             )
         return new + self.ref, rates
 
@@ -357,30 +358,34 @@ def _finite4(q) -> bool:
     )
 
 
-#: Floats of scratch space :func:`correct_angles` and :func:`clip_rates` take: a row
-#: of angles, :func:`hinges._nearest`'s, and the half-angle cosines and sines of the
-#: angles before the correction and after it (:data:`_CS0`, :data:`_CSN`).
-_CS0 = 3 + hinges.NEAREST_WORK
-_CSN = _CS0 + 6
-WORK = _CSN + 6
+#: Scratch space :func:`correct_angles` and :func:`clip_rates` take (passed in, never
+#: allocated or reshaped there: in compiled code either costs more than a two-hinge
+#: solve): ``work``, :data:`WORK` floats (a row of angles, :func:`hinges._nearest`'s
+#: trial), and ``cs``, a :data:`CS_SHAPE` array: ``cs[0]`` the half-angle cosines and
+#: sines of the angles before the correction, ``cs[1]`` after it, ``cs[2]``
+#: :func:`hinges._nearest`'s.
+WORK = 2 * hinges.MAX_HINGES
+CS_SHAPE = (3, hinges.MAX_HINGES, 2)
 
 
-def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new, work):
+def correct_angles(
+    nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit, ctx, new, work, cs
+):
     """Steps 0-3 of the module docstring for angles ``t0``: ``(status, orientation)``,
-    the corrected angles in ``new`` (``work``: :data:`WORK` floats of scratch). Status
+    the corrected angles in ``new`` (scratch ``work``, ``cs``: :data:`WORK`). Status
     0: the limiter accepts ``t0`` (``new`` untouched); 1: corrected; -1: the limiter
     returned a non-finite orientation. ``free`` (:func:`free_code`): 0 the limiter
     holds twist, 1 it leaves twist free, 2 it also accepts whatever has its corrected
     limb direction (the cone: step 0's answer needs no second look)."""
-    cs0 = work[_CS0 : _CS0 + 2 * n].reshape((n, 2))  # kept for clip_rates
+    cs0 = cs[0]  # kept for clip_rates
     hinges._halves(t0, n, cs0)
     q = hinges._compose_cs(nax, n, d, cs0)
     moved, out = limit(q, ctx)
     if not moved:
         return 0, q
     row = work[0:n]
-    nwork = work[3:_CS0]
-    csn = work[_CSN : _CSN + 2 * n].reshape((n, 2))  # new's, for clip_rates
+    trial = work[hinges.MAX_HINGES : 2 * hinges.MAX_HINGES]
+    csn = cs[1]  # new's, for clip_rates
     if free and _finite4(out):
         # step 0: only the limb's direction matters; where the hinges turn it onto the
         # corrected direction within their ranges (closed form), that is the answer
@@ -405,7 +410,7 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
         for _ in range(TWIST_STEPS if free else 1):
             for k in range(n):
                 row[k] = new[k]
-            if hinges._nearest(nax, n, d, target, lo, hi, row, new, nwork) >= hinges._EXACT:
+            if hinges._nearest(nax, n, d, target, lo, hi, row, new, cs[2], trial) >= hinges._EXACT:
                 break  # reached exactly: its twist is the target's
             if free:  # the twist about the limb that the hinges reach best
                 q = hinges._compose(nax, n, d, new)
@@ -438,20 +443,19 @@ def correct_angles(nax, n, d, lo, hi, t0, centre, has_centre, limb, free, limit,
     return 1, q
 
 
-def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, work):
+def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, cs, jac):
     """Step 4 of the module docstring: the hinge rates (into ``out``) after a
-    correction from angles ``t0`` to ``new`` (orientation ``q``; ``work``: the
-    :data:`WORK` floats :func:`correct_angles` left, which hold the half angles of
-    ``t0`` and of ``new``)."""
-    jac = work[0 : 3 * n].reshape((3, n))
-    hinges._rates(nax, n, d, work[_CS0 : _CS0 + 2 * n].reshape((n, 2)), jac)
+    correction from angles ``t0`` to ``new`` (orientation ``q``; ``cs``: what
+    :func:`correct_angles` left there, the half angles of ``t0`` and of ``new``;
+    ``jac``: a ``(3, 3)`` scratch array)."""
+    hinges._rates(nax, n, d, cs[0], jac)
     w0, w1, w2 = 0.0, 0.0, 0.0
     for k in range(n):
         w0 += jac[0, k] * rates[k]
         w1 += jac[1, k] * rates[k]
         w2 += jac[2, k] * rates[k]
     w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
-    hinges._rates(nax, n, d, work[_CSN : _CSN + 2 * n].reshape((n, 2)), jac)
+    hinges._rates(nax, n, d, cs[1], jac)
     # least squares; near gimbal lock, where it would ask for huge rates, damped
     _solve_rates(jac, w, n, _EXACT_DAMPING, out)
     big = (_RATE_BOUND * _RATE_BOUND) * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])

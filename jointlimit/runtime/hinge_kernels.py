@@ -87,8 +87,13 @@ CF = 31
 C_N, C_QADR, C_VADR, C_HAS_CENTRE, C_FREE, C_HOLDS = 0, 1, 4, 7, 8, 9
 CI = 10
 CI_HEADER = 2
+# scratch of correct_groups: angles before, after, rates (3 each), composite.WORK,
+# the half angles (composite.CS_SHAPE) and a 3 x 3 Jacobian
+W_WORK = 9
+W_CS = W_WORK + composite.WORK
+W_JAC = W_CS + 3 * 3 * 2
 #: Floats of scratch space :func:`correct_groups` takes.
-GROUP_WORK = 9 + composite.WORK
+GROUP_WORK = W_JAC + 9
 # error codes (encoded as 1 + 8 * (row * ngroups + group) + code)
 ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
 
@@ -127,6 +132,21 @@ def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
     return np.full((nsim, int(ci[0])), -1, dtype=np.int64)
 
 
+@numba.njit(cache=False, inline="always")
+def _view2(a, start, rows, cols):
+    """``a[start : start + rows * cols]`` as a C-contiguous ``(rows, cols)`` array over
+    the same memory (a compiled reshape calls into numba's runtime: ~50 ns)."""
+    addr = numba.int64(a.ctypes.data) + 8 * start
+    return numba.carray(as_pointer(addr, numba.float64), (rows, cols))
+
+
+@numba.njit(cache=False, inline="always")
+def _view3(a, start, shape):
+    """As :func:`_view2`, three dimensions."""
+    addr = numba.int64(a.ctypes.data) + 8 * start
+    return numba.carray(as_pointer(addr, numba.float64), shape)
+
+
 @numba.njit(cache=False, inline="always")  # reads kernels' layout: never a stale cache
 def _limit(q, ctx):
     """JointLimit.correct_one for group ``j`` with the ball-joint kernels' limiters:
@@ -163,7 +183,9 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
     or an encoded error."""
     nsim, ng, clip = qpos.shape[0], ci[0], ci[1]
     t0, new, rates = work[0:3], work[3:6], work[6:9]
-    cwork = work[9:GROUP_WORK]
+    cwork = work[W_WORK:W_CS]
+    cs = _view3(work, W_CS, (3, 3, 2))
+    jac = _view2(work, W_JAC, 3, 3)
     for s in range(nsim):
         for g in range(ng):
             b, ib = g * CF, CI_HEADER + g * CI
@@ -173,7 +195,7 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                 t0[k] = qpos[s, ci[ib + C_QADR + k]] - cf[b + C_REF + k]
                 if not math.isfinite(t0[k]):
                     return 1 + 8 * (s * ng + g) + ERR_NONFINITE_ANGLES
-            nax = cf[b + C_NAX : b + C_NAX + 9].reshape((3, 3))
+            nax = _view2(cf, b + C_NAX, 3, 3)
             d = (cf[b + C_D], cf[b + C_D + 1], cf[b + C_D + 2], cf[b + C_D + 3])
             lo = cf[b + C_LO : b + C_LO + n]
             hi = cf[b + C_HI : b + C_HI + n]
@@ -195,6 +217,7 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                 ctx,
                 new,
                 cwork,
+                cs,
             )
             if status == 0:
                 continue
@@ -220,7 +243,8 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                     ndir,
                     ci[ib + C_HOLDS] != 0,
                     out_v[s, g],
-                    cwork,
+                    cs,
+                    jac,
                 )
             moved[s, g] = 1
     return 0
