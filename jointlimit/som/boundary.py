@@ -142,9 +142,13 @@ class Boundary:
 
 
 def _tangent_basis(c: np.ndarray) -> np.ndarray:
-    """``(4, 3)`` orthonormal basis of the tangent space at unit ``c``."""
-    u, _, _ = np.linalg.svd(np.eye(4) - np.outer(c, c))
-    return u[:, :3]
+    """``(4, 3)`` orthonormal basis of the tangent space at unit ``c``: the quaternion
+    products ``c i``, ``c j``, ``c k`` (multiplying by a unit quaternion is a rotation of
+    4-space, so they are orthonormal and orthogonal to ``c 1 = c``). A formula, not a
+    factorisation: an SVD of the tangent projector (three equal singular values) returns
+    whichever basis its LAPACK build picks, and the fitted tables then differed between
+    machines."""
+    return quat.multiply(c[None, :], np.eye(4)[1:]).T
 
 
 def _unique_planes(n: np.ndarray, h: np.ndarray, extra: list[np.ndarray]):
