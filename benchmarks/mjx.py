@@ -13,9 +13,10 @@ driven by seeded random shoulder and elbow torques (a new draw every step, unifo
   swing set, the twist limited to +-90 degrees; its rim search runs only for the worlds
   outside, gathered in static shapes);
 * ``map``: the same with the default map, ``SOMLimiter(geometric-topological-2,
-  mode="bisect", twist="free", boundary=False)`` (judged by its threshold: the JAX
-  limiter does not run a learned boundary), its bisection searching each winner's
-  ``--candidates`` nearest nodes.
+  mode="bisect", twist="free")``, judged by its learned boundary (the default): the
+  correction searches the winner's list of pieces for the worlds outside;
+* ``map_threshold``: the same map judged by its threshold (``boundary=False``), its
+  bisection searching each winner's ``--candidates`` nearest nodes.
 
 Each is jitted as a ``lax.scan`` of ``--steps`` steps; compile time is reported apart,
 and the timed rollouts run after a warm-up, the variants interleaved round by round
@@ -28,7 +29,7 @@ world and step, and the share of world-steps more than 0.5 degrees beyond it; fo
 limited steps, the share of world-steps corrected.
 
     python benchmarks/mjx.py [--worlds 1024] [--steps 20] [--repeats 5]
-        [--variants cone,swingtwist,map] [--json]
+        [--variants cone,swingtwist,map,map_threshold] [--json]
 
 Prints the JAX devices; on a machine with an accelerator JAX picks it by itself
 (``JAX_PLATFORMS=cuda`` to insist, ``JAX_PLATFORMS=cpu`` to measure the CPU).
@@ -66,7 +67,7 @@ def _mjx():
     return mjx
 
 
-VARIANTS = ("cone", "swingtwist", "map")
+VARIANTS = ("cone", "swingtwist", "map", "map_threshold")
 
 
 def build(worlds: int, candidates: int, variants=VARIANTS):
@@ -79,7 +80,8 @@ def build(worlds: int, candidates: int, variants=VARIANTS):
     limiters = {
         "cone": SwingCone(HALF_ANGLE, twist="free"),
         "swingtwist": SwingTwistLimit((HALF_ANGLE, HALF_ANGLE), (-90.0, 90.0)),
-        "map": SOMLimiter(
+        "map": SOMLimiter(som, OutputSpec("geometric", 2), mode="bisect", twist="free"),
+        "map_threshold": SOMLimiter(
             som, OutputSpec("geometric", 2), mode="bisect", twist="free", boundary=False
         ),
     }
@@ -215,7 +217,7 @@ def main(argv=None) -> int:
             )
         result["variants"][name] = entry
         line = (
-            f"{name:5s} {sim_steps / med:10.0f} sim-steps/s  x{ratio:.3f} of none  "
+            f"{name:13s} {sim_steps / med:10.0f} sim-steps/s  x{ratio:.3f} of none  "
             f"(compile+first {compile_s[name]:.1f} s)"
         )
         if name in viol:
@@ -224,7 +226,8 @@ def main(argv=None) -> int:
                 f"of world-steps > 0.5 deg; corrected {100 * viol[name][2]:.1f}%"
             )
         lines.append(line)
-    targets = {k: v for k, v in {"cone": 1.15, "swingtwist": 1.15, "map": 1.5}.items() if k in fns}
+    targets = {"cone": 1.15, "swingtwist": 1.15, "map": 1.5, "map_threshold": 1.5}
+    targets = {k: v for k, v in targets.items() if k in fns}
     result["targets"] = {
         k: {"ratio_max": v, "met": result["variants"][k]["ratio_to_none"] <= v}
         for k, v in targets.items()

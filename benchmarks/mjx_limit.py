@@ -1,10 +1,14 @@
-"""The JAX limit by itself: cone against swing-twist, as more of the joints lie outside.
+"""The JAX limit by itself: cone, swing-twist and the default map, as more of the joints
+lie outside.
 
 ``--states`` arm states (float32, jitted :func:`jointlimit.mjx.limit`, median of
 ``--repeats`` calls after a warm-up) whose shoulder is a pure swing within 30 degrees of
-neutral (inside both limits), except a share (0%, 1%, 5%, 100%) of uniformly random
-orientations. The cone corrects in closed form whatever the share; the swing-twist
-limit searches the rim only for the joints outside.
+neutral (inside the cone and the swing-twist limit), except a share (0%, 1%, 5%, 100%)
+of uniformly random orientations. The cone corrects in closed form whatever the share;
+the swing-twist limit searches the rim only for the joints outside; ``map`` is the
+default map (geometric-topological-2, bisect, twist free) judged by its learned
+boundary, which searches the pieces only for the joints its winner's pieces do not
+hold, ``map_threshold`` the same map judged by its threshold.
 
     python benchmarks/mjx_limit.py [--states 1024] [--repeats 15] [--json]
 """
@@ -26,7 +30,9 @@ from jointlimit.geometry.cone import SwingCone
 from jointlimit.geometry.swingtwist import SwingTwistLimit
 from jointlimit.mjx import limit, limit_params
 from jointlimit.runtime.attach import JointLimits
-from jointlimit.som.maps import models_dir
+from jointlimit.som.limiter import SOMLimiter
+from jointlimit.som.maps import default_map_path, load_map, models_dir
+from jointlimit.som.output import OutputSpec
 
 SHARES = (0.0, 0.01, 0.05, 1.0)
 
@@ -42,9 +48,13 @@ def main(argv=None) -> int:
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     n = args.states
     rng = np.random.default_rng(1)
+    som = load_map(default_map_path())
+    spec = OutputSpec("geometric", 2)
     limiters = {
         "cone": SwingCone(45.0, twist="free"),
         "swingtwist": SwingTwistLimit((45.0, 45.0), (-90.0, 90.0)),
+        "map": SOMLimiter(som, spec, mode="bisect", twist="free"),
+        "map_threshold": SOMLimiter(som, spec, mode="bisect", twist="free", boundary=False),
     }
     limits = {k: JointLimits(model, v) for k, v in limiters.items()}
     jl = limits["cone"].joints[0]

@@ -49,8 +49,8 @@ def _chain_xml(n: int) -> str:
 
 
 def _map(som, spec, **kw):
-    """A map limiter judged by its threshold (the JAX limiter does not run a learned
-    boundary)."""
+    """A map limiter judged by its threshold (the learned boundary's cases:
+    tests/test_mjx_boundary.py)."""
     return SOMLimiter(som, spec, boundary=False, **kw)
 
 
@@ -316,10 +316,15 @@ def test_input_errors(chain):
 
     with pytest.raises(MJXLimitError, match="Custom"):
         limit_params(JointLimits(arm, Custom(), engine="python"))
+    # a map judged by its learned boundary (the default map's default) now runs
+    # (its equality with the engine: tests/test_mjx_boundary.py)
     som = load_map(default_map_path())
-    if getattr(som, "boundary", None) is not None:
-        with pytest.raises(MJXLimitError, match="boundary=False"):
-            limit_params(JointLimits(arm, SOMLimiter(som)))
+    assert som.boundary is not None
+    judged = limit_params(JointLimits(arm, SOMLimiter(som))).joints[0]
+    assert judged.judge == "boundary"
+    assert judged.bnd.shape == som.boundary.table.shape
+    assert judged.plist.shape[0] == judged.pradius.shape[0] == len(som.weights)
+    assert limit_params(JointLimits(arm, _map(som, OutputSpec()))).joints[0].judge == "threshold"
 
 
 def test_check_versions():

@@ -21,15 +21,16 @@ does with the numba engine, in static shapes, by the library's own formulas:
   unchanged, with ``jax.numpy`` in place of NumPy (:func:`_on_jax`);
 * a map's correction in mode ``target``, ``threshold`` or ``bisect``, twist zero or free
   (:func:`~jointlimit.geometry.quaternion.swing_twist`), for every output method (the
-  answer is :func:`jointlimit.som.output._combine`); the bisection is a fixed-step
-  ``lax.fori_loop`` of the limiter's halvings;
+  answer is :func:`jointlimit.som.output._combine`), judged by its threshold (the
+  bisection a fixed-step ``lax.fori_loop`` of the limiter's halvings) or by its learned
+  boundary (:mod:`jointlimit.som.boundary`, the default where the map carries one: the
+  acceptance test and the correction to the nearest accepted point in static shapes,
+  :mod:`jointlimit.mjx.boundary`; see "The learned boundary" below);
 * :func:`~jointlimit.geometry.frames.clip_velocity`: a corrected joint loses its
   outward swing rate (and its twist rate where the limiter holds twist at zero).
 
-Not run: a map judged by a learned boundary (:mod:`jointlimit.som.boundary`);
-:func:`limit_params` refuses it with a clear error (``SOMLimiter(..., boundary=False)``
-judges the same map by its threshold), hinge groups (composite joints: refused by name,
-never left unlimited), and limiters of other kinds.
+Not run: hinge groups (composite joints: refused by name, never left unlimited), and
+limiters of other kinds.
 
 Swing-twist precision: the golden section locates a maximum of a smooth function from
 its values, so its last steps compare values that differ by less than their rounding,
@@ -62,6 +63,25 @@ is best passed as one ``(nworld, nq)`` array (:func:`jointlimit.mjx.limited_step
 not vmapped.
 ``info["exact"]`` says where the ball alone sufficed.
 
+The learned boundary
+-------------------
+Every input's winner piece and its grid neighbours' pieces are tested first; an input
+none of them holds is searched with the inputs like it, gathered in chunks
+(:func:`_only_outside`): over the winner's list of pieces (``kernels._piece_lists``,
+the numba engine's: every piece within the list's radius of the winner's centre) where
+the triangle inequality shows that the list holds every piece the answer needed (those
+within the largest radius the correction used), else, with ``exact=True``, over the
+whole table for that chunk in a ``lax.cond``. Mode ``threshold`` sends an input no
+piece holds to the map's answer, mode ``bisect`` to
+:func:`jointlimit.som.boundary.correct_among`'s nearest accepted point, evaluated over
+every candidate at once (:mod:`jointlimit.mjx.boundary` says why that is the same
+point). ``info["exact"]`` is False where ``exact=False`` left an input to a list that
+could not be shown to suffice. Equal to the numba engine to 1e-10 in float64
+(``tests/test_mjx_boundary.py``), except within ~1e-8 of the boundary, where every
+accepted point near the input has ``p . x = 1`` to rounding and the engines (the Python
+path too) break that tie differently: there they agree to the input's distance from the
+boundary. float32 counts a point within ``HOLD_SLACK_F32`` (1e-6) of a piece as held.
+
 Precision: distances are computed as ``|x - w|^2`` (not ``|w|^2 - 2 w.x + |x|^2``),
 which keeps the winner and threshold decisions accurate in float32. In float32 a cone
 violation below 5e-4 degrees counts as valid (rounding alone puts ~1e-5 degrees on a
@@ -83,8 +103,10 @@ from ..geometry import frames
 from ..geometry import quaternion as quat
 from ..geometry import swingtwist as st_geometry
 from ..geometry.cone import SwingCone, cone_nearest
+from ..som import boundary as bnd_table
 from ..som.limiter import _BISECT_STEPS, SOM_MODES, SOMLimiter
 from ..som.output import GEOMETRIC_VARIANTS, METHODS, OutputSpec, _combine, grid_neighbours
+from . import boundary as bd
 
 __all__ = [
     "JointParams",
@@ -137,6 +159,10 @@ class JointParams:
     radius: jax.Array
     basis: jax.Array
     st: jax.Array
+    bnd: jax.Array
+    plist: jax.Array
+    pradius: jax.Array
+    selfheld: jax.Array
     name: str = ""
     qadr: int = 0
     vadr: int = 0
@@ -146,6 +172,7 @@ class JointParams:
     spec: object = None
     holds_twist: bool = True
     steps: int = _BISECT_STEPS
+    judge: str = "threshold"
 
 
 _JOINT_DATA = (
@@ -163,8 +190,23 @@ _JOINT_DATA = (
     "radius",
     "basis",
     "st",
+    "bnd",
+    "plist",
+    "pradius",
+    "selfheld",
 )
-_JOINT_META = ("name", "qadr", "vadr", "kind", "twist", "mode", "spec", "holds_twist", "steps")
+_JOINT_META = (
+    "name",
+    "qadr",
+    "vadr",
+    "kind",
+    "twist",
+    "mode",
+    "spec",
+    "holds_twist",
+    "steps",
+    "judge",
+)
 jax.tree_util.register_dataclass(JointParams, data_fields=_JOINT_DATA, meta_fields=_JOINT_META)
 
 
@@ -219,13 +261,8 @@ def _engine_parts(lim) -> dict:
         }
     if kind == "som" and ep is not None:
         s = ep()
-        if getattr(s, "boundary", None) is not None:
-            raise MJXLimitError(
-                f"{lim!r} judges by the map's learned boundary, which the JAX limiter does "
-                "not run yet; build the limiter with SOMLimiter(..., boundary=False) to "
-                "judge by the threshold"
-            )
-        if s.mode_id != SOM_MODES.index("target") and s.threshold is None:
+        table = getattr(s, "boundary", None)
+        if table is None and s.mode_id != SOM_MODES.index("target") and s.threshold is None:
             raise MJXLimitError(f"{lim!r} has no validity threshold")
         spec = OutputSpec(
             method=METHODS[s.method_id],
@@ -244,6 +281,7 @@ def _engine_parts(lim) -> dict:
             "neighbours": np.asarray(s.neighbours),
             "thr": 0.0 if s.threshold is None else float(s.threshold),
             "steps": int(s.bisect_steps),
+            "table": None if table is None else np.asarray(table, dtype=np.float64),
         }
     if kind is None and ep is None and type(lim) is SwingCone:
         return {
@@ -254,9 +292,8 @@ def _engine_parts(lim) -> dict:
             "twist": lim.twist,
         }
     if kind is None and ep is None and type(lim) is SOMLimiter:
-        if getattr(lim, "boundary", None) is not None:
-            raise MJXLimitError(f"{lim!r} judges by a learned boundary; use boundary=False")
-        if lim.mode != "target" and lim.threshold is None:
+        boundary = getattr(lim, "boundary", None)
+        if boundary is None and lim.mode != "target" and lim.threshold is None:
             raise MJXLimitError(f"{lim!r} has no validity threshold")
         w = np.asarray(lim.som.weights, dtype=np.float64)
         nb = grid_neighbours(lim.som.rows, lim.som.cols)
@@ -270,6 +307,7 @@ def _engine_parts(lim) -> dict:
             "neighbours": nb if nb.shape[0] == len(w) else np.full((len(w), 8), -1),
             "thr": 0.0 if lim.threshold is None else float(lim.threshold),
             "steps": _BISECT_STEPS,
+            "table": None if boundary is None else np.asarray(boundary.table, np.float64),
         }
     raise MJXLimitError(
         "the JAX limiter runs cone, swing-twist and map limiters (SwingCone, "
@@ -359,6 +397,16 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
         else:
             w, nb = np.zeros((0, 4)), np.zeros((0, 8))
             ball, radius, thr = np.zeros((0, 1)), np.zeros(0), 0.0
+        tab = parts.get("table")
+        from ..runtime.kernels import PIECES, _piece_lists  # (numba: loaded only here)
+
+        if tab is not None:
+            pradius, plist = _piece_lists(tab)
+            # the fallback's nodes: the pieces that hold their own centre
+            selfheld = [bnd_table.piece_holds(tab, j, *tab[j, :4]) for j in range(len(tab))]
+        else:
+            tab, pradius = np.zeros((0, bnd_table.ROW)), np.zeros(0)
+            plist, selfheld = np.zeros((0, PIECES)), []
         p, a, limb, ndir = _frame(jl)
         out.append(
             JointParams(
@@ -376,6 +424,10 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
                 radius=f(radius),
                 basis=f(parts.get("basis", np.zeros((3, 3)))),
                 st=f(parts.get("st", np.zeros(8))),
+                bnd=f(tab),
+                plist=jnp.asarray(plist, dtype=jnp.int32),
+                pradius=f(pradius),
+                selfheld=jnp.asarray(np.asarray(selfheld, dtype=bool)),
                 name=jl.joint,
                 qadr=int(model.jnt_qposadr[jid]),
                 vadr=int(model.jnt_dofadr[jid]),
@@ -385,6 +437,7 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
                 spec=parts.get("spec"),
                 holds_twist=bool(getattr(jl.limiter, "holds_twist", parts["twist"] == "zero")),
                 steps=parts.get("steps", _BISECT_STEPS),
+                judge="threshold" if parts.get("table") is None else "boundary",
             )
         )
     return LimitParams(
@@ -651,15 +704,17 @@ def _refine_rim(t, sg, a, b, col, ends):
 _PACK_MIN = 32
 
 
-def _only_outside(search, cols, inside, jp):
+def _only_outside(search, cols, inside, jp, fill=None):
     """``search(*cols, jp)`` for the inputs outside only, in static shapes: they are
     gathered (in order) into chunks of ``max(_PACK_MIN, M / 16)`` and a loop searches as
     many chunks as there are inputs outside (none where all are inside); the last chunk
     is padded with repeats, whose answers are the same. Each input's answer depends on
-    that input alone. Inside inputs get ``(1, 0, 0, 0)``."""
+    that input alone. Inside inputs get ``fill`` (default ``(1, 0, 0, 0)``)."""
     m = cols[0].shape[0]
     cap = min(m, max(_PACK_MIN, m // 16))
-    unit = (jnp.ones_like(cols[0]),) + tuple(jnp.zeros_like(c) for c in cols[1:])
+    if fill is None:
+        fill = (jnp.ones_like(cols[0]),) + tuple(jnp.zeros_like(c) for c in cols[1:4])
+    unit = tuple(fill)
     outside = ~inside
     order = jnp.argsort(jnp.where(outside, 0, 1), stable=True).astype(jnp.int32)
     chunks = -(-m // cap)
@@ -757,7 +812,9 @@ def _map_correct(q, jp: JointParams, exact: bool):
     t = tuple(target[:, i] for i in range(4))
     y = _where(_dot(x, t) >= 0.0, t, _neg(t))
     sure = jnp.ones_like(valid)
-    if jp.mode == "bisect":
+    if jp.judge == "boundary" and jp.mode != "target":
+        valid, y, sure = _boundary_correct(x, y, c0, jp, exact)
+    elif jp.mode == "bisect":
         centre = tuple(c[c0] for c in wc)
         # the arc ends at y / |y| (an answer need not be unit, OutputSpec.normalize)
         yn = jnp.sqrt(_dot(y, y))
@@ -796,6 +853,55 @@ def _map_correct(q, jp: JointParams, exact: bool):
         y = tuple(v / yn for v in y)
     y = _where(_dot(y, q) < 0.0, _neg(y), y)
     return ~valid, y, sure
+
+
+def _boundary_correct(x, y, c0, jp: JointParams, exact: bool):
+    """The boundary branch of the kernels' _som_correct (``_bnd_correct``) for canonical
+    unit ``x`` with winners ``c0`` and the map's answers ``y`` (``x``'s hemisphere):
+    ``(valid, out, sure)``. The winner's piece and its grid neighbours' are tested for
+    every input; the others are searched in chunks (:func:`_only_outside`) over the
+    winner's list of pieces where it is sure to hold every piece needed
+    (:mod:`jointlimit.mjx.boundary`), else (``exact``) over the whole table for the chunk
+    in a ``lax.cond``. Mode ``threshold``: an input no piece holds goes to ``y``; mode
+    ``bisect``: to boundary.correct_among's point."""
+    every = bd.table_pieces(jp.bnd)
+    idx = jnp.concatenate([c0[:, None], jp.neighbours[c0]], axis=-1)
+    xc = tuple(v[:, None] for v in x)
+    quick = jnp.any(bd.holds(bd.gather(every, jnp.maximum(idx, 0)), xc) & (idx >= 0), axis=-1)
+    k = jp.bnd.shape[0]
+
+    def search(x0, x1, x2, x3, y0, y1, y2, y3, win, jp):
+        xs, ys = (x0, x1, x2, x3), (y0, y1, y2, y3)
+        xcol = tuple(v[:, None] for v in xs)
+
+        def run(pc, listed):
+            held = jnp.any(listed & bd.holds(pc, xcol), axis=-1)
+            if jp.mode == "bisect":
+                out, rmax = bd.correct_among(pc, listed, bd.whole(every), jp.selfheld, xs, ys)
+            else:
+                out, rmax = ys, jnp.zeros_like(x0)
+            return held, out, rmax
+
+        def full():
+            held, out, _ = run(bd.whole(every), jnp.ones((1, k), bool))
+            return (held,) + tuple(out) + (jnp.ones_like(held),)
+
+        if k <= jp.plist.shape[-1]:  # the list is the whole table
+            return full()
+        cand = jp.plist[win]
+        held, out, rmax = run(bd.gather(every, jnp.maximum(cand, 0)), cand >= 0)
+        e = tuple(c[win] - v for c, v in zip(every.c, xs, strict=True))
+        delta = jnp.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3])
+        sure = bd.covered(delta, rmax, jp.pradius[win])
+        listed = (held,) + tuple(out) + (sure,)
+        if not exact:
+            return listed
+        return jax.lax.cond(jnp.all(sure), lambda: listed, full)
+
+    true = jnp.ones_like(quick)
+    fill = (true,) + tuple(x) + (true,)
+    res = _only_outside(search, tuple(x) + tuple(y) + (c0,), quick, jp, fill)
+    return res[0], res[1:5], res[5]
 
 
 def _map(q, jp: JointParams, exact: bool):

@@ -1,0 +1,329 @@
+"""jointlimit.mjx with maps judged by their learned boundary, against the numba engine.
+
+The reference is ``JointLimits(model, limits, engine="numba").apply_batch`` on the same
+states. One chain carries four ball joints with the default map (its learned boundary),
+modes threshold and bisect, twist zero and free, each in its own frame, so that one
+compilation per dtype covers every case. The states: pure swings (and, twist free,
+swings with a twist) within 1e-9 of the boundary on either side, 0.1 to 30 degrees
+outside it, far outside, and those of a random-torque rollout of the arm.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+
+import numpy as np
+import pytest
+
+pytestmark = pytest.mark.skipif(
+    importlib.util.find_spec("mujoco.mjx") is None, reason="mujoco-mjx is not installed"
+)
+
+jax = pytest.importorskip("jax")
+import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
+
+from jointlimit.geometry import quaternion as quat  # noqa: E402
+from jointlimit.runtime.attach import JointLimits  # noqa: E402
+from jointlimit.som.boundary import T_NF, T_PLANES, Boundary  # noqa: E402
+from jointlimit.som.limiter import SOMLimiter  # noqa: E402
+from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
+from jointlimit.som.output import OutputSpec  # noqa: E402
+
+CASES = (("threshold", "zero"), ("bisect", "zero"), ("threshold", "free"), ("bisect", "free"))
+SPEC = OutputSpec("geometric", 2)
+
+
+def _chain_xml(n: int) -> str:
+    body = ""
+    for i in reversed(range(n)):
+        body = (
+            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
+            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
+        )
+    return (
+        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
+        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
+    )
+
+
+@pytest.fixture(scope="module")
+def som():
+    s = load_map(default_map_path())
+    assert s.boundary is not None  # the shipped map carries its learned boundary
+    return s
+
+
+def _numba(limits, qpos, qvel):
+    qn, vn = qpos.copy(), qvel.copy()
+    moved = limits.apply_batch(qn, vn)
+    return qn, vn, moved
+
+
+def _boundary_points(som, n, rng):
+    """``(x, p)``: ``n`` pure swings outside the boundary and their corrections (points
+    on the boundary), twist zero, map frame."""
+    lim = SOMLimiter(som, SPEC, mode="bisect")
+    axes = np.cross(rng.normal(size=(4 * n, 3)), [0.0, 0.0, 1.0])
+    x = quat.from_axis_angle(axes, np.deg2rad(rng.uniform(20.0, 200.0, 4 * n)))
+    x = x[~lim.is_valid(x)][:n]
+    return x, lim.correct(x)
+
+
+def _rotate_toward(p, u, angle):
+    """``p`` turned by ``angle`` (radians, quaternion arc) toward the unit tangent ``u``."""
+    return np.cos(angle)[:, None] * p + np.sin(angle)[:, None] * u
+
+
+def _rollout_states(som, worlds, steps, seed):
+    """Pre-limit states of a random-torque rollout of the arm limited by the numba
+    engine (the default map, bisect, twist free): ``(limits, qpos, qvel)``."""
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    lim = SOMLimiter(som, SPEC, mode="bisect", twist="free")
+    limits = JointLimits(model, lim, engine="numba")
+    rng = np.random.default_rng(seed)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    data = [mujoco.MjData(model) for _ in range(worlds)]
+    qs, vs = [], []
+    for s in range(steps):
+        if s % 25 == 0:  # torques held for 25 steps (0.05 s): the arms swing out
+            u = rng.uniform(lo, hi, size=(worlds, model.nu))
+        for d, ui in zip(data, u, strict=True):
+            d.ctrl[:] = ui
+            mujoco.mj_step(model, d)
+        qpos = np.stack([d.qpos.copy() for d in data])
+        qvel = np.stack([d.qvel.copy() for d in data])
+        if s >= 40:
+            qs.append(qpos.copy())
+            vs.append(qvel.copy())
+        limits.apply_batch(qpos, qvel)
+        for d, q, v in zip(data, qpos, qvel, strict=True):
+            d.qpos[:], d.qvel[:] = q, v
+    return limits, np.concatenate(qs), np.concatenate(vs)
+
+
+@pytest.fixture(scope="module")
+def states(som):
+    """Map-frame orientations per kind, shared by the joints: pure swings near the
+    boundary, beyond it, far and inside, and the arm's shoulder in a rollout (with
+    twist)."""
+    rng = np.random.default_rng(11)
+    limits, qpos, _ = _rollout_states(som, worlds=16, steps=120, seed=14)
+    rollout = limits.joints[0].to_map(quat.normalize(qpos[::4, :4]))
+    x, p = _boundary_points(som, 60, rng)
+    out = x - np.sum(x * p, axis=1, keepdims=True) * p  # tangent at p, away from p
+    out /= np.linalg.norm(out, axis=1, keepdims=True)
+    eps = np.full(len(p), 1e-9)
+    return {
+        "just_outside": _rotate_toward(p, out, eps),
+        "just_inside": _rotate_toward(p, out, -eps),
+        # 0.1 to 30 degrees of rotation beyond the boundary point
+        "outside": _rotate_toward(p, out, np.deg2rad(rng.uniform(0.1, 30.0, len(p))) / 2),
+        "far": quat.normalize(rng.normal(size=(60, 4))),
+        "inner": quat.from_axis_angle(
+            np.cross(rng.normal(size=(60, 3)), [0.0, 0.0, 1.0]),
+            np.deg2rad(rng.uniform(0.0, 30.0, 60)),
+        ),
+        "rollout": rollout,
+    }
+
+
+@pytest.fixture(scope="module")
+def chain(som, states):
+    """``(limits, qpos, qvel, kinds)``: four governed joints (:data:`CASES`), each with
+    its own frame, and states of every kind for each."""
+    model = mujoco.MjModel.from_xml_string(_chain_xml(len(CASES)))
+    lims = {f"b{i}": SOMLimiter(som, SPEC, mode=m, twist=t) for i, (m, t) in enumerate(CASES)}
+    rng = np.random.default_rng(12)
+    neutral = {f"b{i}": quat.normalize(rng.normal(size=4) + [3, 0, 0, 0]) for i in range(4)}
+    limits = JointLimits(model, lims, neutral=neutral, engine="numba")
+    kinds = np.concatenate([np.full(len(v), k) for k, v in states.items()])
+    q_map = np.concatenate(list(states.values()))
+    n = len(q_map)
+    qpos = rng.normal(size=(n, model.nq))
+    qvel = rng.normal(size=(n, model.nv))
+    for i, jl in enumerate(limits.joints):
+        q = q_map
+        if CASES[i][1] == "free":  # a twist about the map's axis: the swing decides
+            twist = quat.from_axis_angle(
+                np.broadcast_to(jl.limiter.axis, (n, 3)), rng.uniform(-np.pi, np.pi, n)
+            )
+            q = quat.multiply(q_map, twist)
+        q = jl.from_map(q) * rng.choice([-1.0, 1.0], size=(n, 1))
+        qpos[:, 1 + 4 * i : 5 + 4 * i] = q
+    return limits, qpos, qvel, kinds
+
+
+def _check_valid_bits(qj, vj, qpos, qvel, moved):
+    for i in range(len(CASES)):
+        keep = ~moved[:, i]
+        qa, va = 1 + 4 * i, 1 + 3 * i
+        np.testing.assert_array_equal(qj[keep, qa : qa + 4], qpos[keep, qa : qa + 4])
+        np.testing.assert_array_equal(vj[keep, va : va + 3], qvel[keep, va : va + 3])
+
+
+def test_float64_equals_numba_engine(chain, x64):
+    from jointlimit.mjx import limit, limit_params
+
+    limits, qpos, qvel, kinds = chain
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    params = limit_params(limits)
+    assert all(j.judge == "boundary" for j in params.joints)
+    qj, vj, info = jax.jit(limit)(params, qpos, qvel)
+    qj, vj = np.asarray(qj), np.asarray(vj)
+    assert qj.dtype == np.float64
+    np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+    # the states are what they claim: within 1e-9 on either side, and far out
+    for k in ("just_outside", "outside", "far"):  # (another piece may hold some)
+        assert moved[kinds == k].mean() > 0.6, k
+    assert 0.05 < moved[kinds == "rollout", 3].mean() < 0.95  # (bisect, twist free)
+    assert not moved[kinds == "just_inside"].any()
+    # (joint b1: mode bisect, twist zero, the nearest accepted point)
+    ang = np.rad2deg(quat.geodesic_angle(quat.normalize(qpos[:, 5:9]), qn[:, 5:9]))
+    assert np.median(ang[kinds == "just_outside"]) < 1e-6
+    # Within 1e-9 of the boundary every accepted point near x has p . x = 1 to rounding
+    # (1 - cos of 1e-9 is far below the epsilon), so the nearest of the pieces'
+    # projections is a tie that any engine breaks by rounding (the Python path and the
+    # numba engine too): there the answers agree to the states' distance, not 1e-10.
+    near = np.isin(kinds, ["just_inside", "just_outside"])
+    np.testing.assert_allclose(qj[~near], qn[~near], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(vj[~near], vn[~near], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(qj[near], qn[near], rtol=0, atol=3e-9)
+    np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
+    _check_valid_bits(qj, vj, qpos, qvel, moved)
+    assert not np.asarray(info["failed"]).any()
+    assert np.asarray(info["exact"]).all()
+
+
+def test_float32_equals_numba_engine(chain):
+    from jointlimit.mjx import limit, limit_params
+
+    limits, qpos, qvel, kinds = chain
+    # both engines see the same (float32) numbers
+    qpos = qpos.astype(np.float32).astype(np.float64)
+    qvel = qvel.astype(np.float32).astype(np.float64)
+    qn, vn, moved = _numba(limits, qpos, qvel)
+    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
+    assert qj.dtype == jnp.float32
+    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    jmoved = np.asarray(info["moved"])
+    # what the engine leaves alone, so does JAX (bit for bit); what the engine moves by
+    # more than float32 resolves, JAX moves too
+    assert not (jmoved & ~moved).any()
+    _check_valid_bits(qj, vj, qpos, qvel, jmoved)
+    ang = np.stack(
+        [
+            np.rad2deg(
+                quat.geodesic_angle(qpos[:, 1 + 4 * i : 5 + 4 * i], qn[:, 1 + 4 * i : 5 + 4 * i])
+            )
+            for i in range(len(CASES))
+        ],
+        axis=-1,
+    )
+    bisect = np.array([m == "bisect" for m, _ in CASES])
+    assert jmoved[:, bisect][ang[:, bisect] > 1e-3].all()
+    # mode threshold sends an input outside to the map's answer: within float32's
+    # rounding of the boundary (the states within 1e-9 of it), the engines may decide
+    # differently, and JAX leaves those alone
+    near = np.isin(kinds, ["just_inside", "just_outside"])
+    differ = jmoved != moved
+    assert near[differ.any(axis=1)].all()
+    assert jmoved.sum() > 0.8 * moved.sum()
+    # Corrections of more than 5 degrees (twist-zero joints given a rollout's twist)
+    # agree to 2e-4 only: the alternating projections onto a piece far from the input
+    # take float32's rounding along another path of the same 12 rounds.
+    for i in range(len(CASES)):
+        qa, same = 1 + 4 * i, ~differ[:, i] | bisect[i]
+        big = ang[:, i] > 5.0
+        fine, coarse = same & ~big, same & big
+        np.testing.assert_allclose(qj[fine, qa : qa + 4], qn[fine, qa : qa + 4], atol=1e-5)
+        np.testing.assert_allclose(qj[coarse, qa : qa + 4], qn[coarse, qa : qa + 4], atol=2e-4)
+    np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
+    assert not np.asarray(info["failed"]).any()
+
+
+def _smaller(som, shift):
+    """The default map's boundary with every facet moved ``shift`` (about radians of
+    quaternion arc) toward its node: ``a -> a + shift c``, normalised."""
+    t = np.array(som.boundary.table)
+    for j in range(len(t)):
+        c = t[j, :4]
+        for f in range(int(t[j, T_NF])):
+            a = t[j, T_PLANES + 4 * f : T_PLANES + 4 * f + 4] + shift * c
+            t[j, T_PLANES + 4 * f : T_PLANES + 4 * f + 4] = a / np.linalg.norm(a)
+    return Boundary(t, margin_deg=som.boundary.margin_deg, patch=som.boundary.patch)
+
+
+def test_per_world_boundaries_under_vmap(som, x64):
+    from jointlimit.mjx import limit, limit_params, stack_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = [
+        JointLimits(model, SOMLimiter(som, SPEC, mode="threshold", boundary=b), engine="numba")
+        for b in (None, _smaller(som, 0.02))
+    ]
+    jl = limits[0].joints[0]
+    rng = np.random.default_rng(13)
+    n = 24
+    qpos = np.tile(model.qpos0, (2, n, 1))
+    axes = np.cross(rng.normal(size=(2, n, 3)), [0.0, 0.0, 1.0])
+    swing = quat.from_axis_angle(axes, np.deg2rad(rng.uniform(0.0, 90.0, (2, n))))
+    qpos[..., :4] = jl.from_map(swing)
+    qvel = rng.normal(size=(2, n, model.nv))
+    stacked = stack_params([limit_params(lim) for lim in limits])
+    qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
+    both = []
+    for w, lim in enumerate(limits):
+        qn, vn, moved = _numba(lim, qpos[w], qvel[w])
+        np.testing.assert_allclose(np.asarray(qj)[w], qn, rtol=0, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(vj)[w], vn, rtol=0, atol=1e-10)
+        np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)
+        both.append(lim.joints[0].limiter.is_valid(jl.to_map(qpos[0])))
+    # the two worlds' boundaries differ on some of the same states
+    assert (both[0] != both[1]).any()
+
+
+def test_limited_step_rollout_stays_finite(som):
+    """Limited MJX steps of the arm with the boundary-judged map (float32): finite,
+    no world flagged, and the corrected shoulders accepted by the boundary."""
+    import contextlib
+    import io
+
+    from jointlimit.mjx import limit_params, limited_step
+
+    with contextlib.redirect_stdout(io.StringIO()):
+        from mujoco import mjx
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    lim = SOMLimiter(som, SPEC, mode="bisect", twist="free")
+    limits = JointLimits(model, lim)
+    worlds, steps = 8, 10
+    # start from states the engine corrected, pushed on by the torques that got there
+    _, qpos, qvel = _rollout_states(som, worlds=16, steps=120, seed=15)
+    start = np.nonzero(limits.apply_batch(qpos.copy(), qvel.copy())[:, 0])[0][::7][:worlds]
+    assert len(start) == worlds
+    d0 = mjx.make_data(mjx.put_model(model))
+    data = jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (worlds,) + x.shape), d0)
+    data = data.replace(
+        qpos=jnp.asarray(qpos[start], jnp.float32), qvel=jnp.asarray(qvel[start], jnp.float32)
+    )
+    rng = np.random.default_rng(15)
+    lo, hi = model.actuator_ctrlrange[:, 0], model.actuator_ctrlrange[:, 1]
+    u = rng.uniform(lo, hi, size=(1, worlds, model.nu))
+    ctrls = jnp.asarray(np.broadcast_to(u, (steps, worlds, model.nu)), jnp.float32)
+    step = limited_step(model, limit_params(limits))
+
+    def body(d, u):
+        d, info = step(d, u)
+        return d, (d.qpos, info["moved"][:, 0], info["failed"])
+
+    _, (qs, moved, failed) = jax.jit(lambda d, u: jax.lax.scan(body, d, u))(data, ctrls)
+    qs = np.asarray(qs, np.float64).reshape(steps * worlds, -1)
+    assert np.isfinite(qs).all()
+    assert not np.asarray(failed).any()
+    moved = np.asarray(moved).reshape(-1)
+    assert moved.any()
+    # the corrected shoulders: inside the boundary to float32 rounding (the limiter's
+    # own correction of them moves them by less than 1e-4 degrees)
+    q = quat.normalize(qs[moved, :4])
+    again = lim.correct(limits.joints[0].to_map(q))
+    assert np.rad2deg(quat.geodesic_angle(again, limits.joints[0].to_map(q))).max() < 1e-4
