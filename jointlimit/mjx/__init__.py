@@ -5,7 +5,8 @@ Batched simulators on accelerators (MJX, and MuJoCo Warp through it) carry MuJoC
 total-angle ball limit; this subpackage gives them the library's limiters instead:
 
 * :func:`limit_params` reads a :class:`jointlimit.JointLimits` into a pytree of arrays
-  (map weights, thresholds, swing-twist ranges, joint frames) with the addresses as static data;
+  (map weights, thresholds, learned boundaries, swing-twist ranges, joint frames) with
+  the addresses as static data;
 * :func:`limit` ``(params, qpos, qvel) -> (qpos, qvel, info)`` corrects like the numba
   engine's ``apply_batch`` (same formulas, tested equal), ``jit``- and ``vmap``-safe;
 * :func:`limited_step` composes ``mjx.step`` with the limit for batched ``mjx.Data``

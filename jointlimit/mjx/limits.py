@@ -140,9 +140,14 @@ class JointParams:
     ``C`` nearest nodes, ``radius`` ``(K,)`` the distance of the nearest node left out,
     ``basis`` ``(3, 3)`` the swing-twist rows ``e1, e2, axis``, ``st`` ``(8,)`` its
     half-angles ``a, b``, twist range ``lo, hi`` (radians) and ``cos, sin`` of ``lo / 2``
-    and ``hi / 2`` (computed once in float64, as the numba engine has them).
+    and ``hi / 2`` (computed once in float64, as the numba engine has them); a map judged
+    by its learned boundary: ``bnd`` ``(K, ROW)`` the boundary's table, ``plist``
+    ``(K, 128)`` each node's list of pieces and ``pradius`` ``(K,)`` its radius (the
+    numba engine's ``_piece_lists``), ``selfheld`` ``(K,)`` the pieces that hold their
+    own centre (empty without a boundary).
     Static: ``name``, ``qadr``, ``vadr``, ``kind`` (``"cone"``/``"swingtwist"``/``"map"``),
-    ``twist``, ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``.
+    ``twist``, ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``,
+    ``steps``, ``judge`` (``"threshold"`` or ``"boundary"``).
     """
 
     p: jax.Array
