@@ -272,6 +272,23 @@ def test_shipped_shoulder_maps_load_and_mirror():
     assert shares[0] == pytest.approx(shares[1], abs=0.02)
 
 
+def test_shipped_shoulder_boundaries_refit_from_their_command():
+    """The boundaries of the shipped maps are what their documented command fits to the
+    shipped nodes: the right one over its samples, the left one over their mirror image
+    (the nodes themselves come from training, which this does not repeat)."""
+    from jointlimit.som.boundary import fit_boundary
+
+    right = load_map(models_dir() / "shoulder_right.npz")
+    left = load_map(models_dir() / "shoulder_left.npz")
+    src = right.source
+    assert src["command"].endswith(f"--samples {src['frames']} --seed {src['seed']}")
+    train = Shoulder().sample(src["frames"], seed=src["seed"])
+    for som, data in ((right, train), (left, Mirrored.mirror(train))):
+        fresh = fit_boundary(som.weights, data, margin_deg=None)
+        assert fresh.margin_deg == pytest.approx(som.boundary.margin_deg, abs=1e-9)
+        np.testing.assert_allclose(fresh.table, som.boundary.table, atol=1e-9)
+
+
 def test_make_shoulder_maps_command(tmp_path, capsys):
     rc = main(["ranges", "--make-shoulder-maps", str(tmp_path), "--samples", "300"])
     assert rc == 0
