@@ -3,9 +3,11 @@
 Each case calls ``JointLimits.apply`` (numba engine) on states that the cone corrects,
 cycling through 64 states restored before every call: the states met just after
 ``mj_step`` in the seeded ``random_torques`` scenario that the cone then corrected (a
-real step's correction, a few degrees). The restore loop alone is timed too and
-subtracted; the runs are short and interleaved across the cases, and the fastest run
-of each is kept (on a shared machine an interrupted run only comes out slower).
+real step's correction, a few degrees), in an ``MjData`` with the mass matrix of the
+first (``mj_forward``), which a composite joint's velocity rule solves with. The
+restore loop alone is timed too and subtracted; the runs are short and interleaved
+across the cases, and the fastest run of each is kept (on a shared machine an
+interrupted run only comes out slower).
 Cases: the shipped arm's ball shoulder, gymnasium Humanoid-v5's
 two-hinge shoulder and the CMU humanoid's three-hinge humerus (each one joint, the cone
 of ``jointlimit simulate``: the map's 45 deg, twist free). ``ratio`` is each composite
@@ -60,6 +62,9 @@ def _states(path, joints, n=64):
 def _time(model, limits, states, calls):
     d = mujoco.MjData(model)
     n = len(states)
+    # a mass matrix in d (the composite velocity rule solves with it, as after mj_step)
+    d.qpos[:], d.qvel[:] = states[0]
+    mujoco.mj_forward(model, d)
     t0 = time.perf_counter()
     for k in range(calls):
         qpos, qvel = states[k % n]

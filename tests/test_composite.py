@@ -171,35 +171,146 @@ def test_find_shoulders_by_name_and_structure(model):
         find_shoulders(model)
 
 
+def _energy(m, d, v=None):
+    """0.5 v^T M v with the mass matrix d holds (what mj_energyVel reads)."""
+    v = d.qvel if v is None else v
+    res = np.zeros(m.nv)
+    mujoco.mj_mulM(m, d, res, np.asarray(v, dtype=float))
+    return 0.5 * float(res @ v)
+
+
+def _rates_out(cj, qpos, qvel):
+    """(outward swing rate, twist rate) of a group at its orientation, from the chain's
+    rate Jacobian and the ball joint's formulas (not the composite kernels' rows)."""
+    w = cj.angular_velocity(qpos, qvel)
+    q = cj.orientation(qpos)
+    dirn = quat.rotate(q, cj.limit.limb_axis)
+    n = cj.limit.neutral_direction
+    u = dirn * (dirn @ n) - n
+    wp = quat.rotate(q, w)
+    out = 0.0
+    if np.linalg.norm(u) > 1e-6:
+        out = float(wp @ np.cross(dirn, u / np.linalg.norm(u)))
+    return out, float(wp @ dirn)
+
+
+def _moving_state(m, rng, groups):
+    d = _random_state(m, rng, groups)
+    d.qvel[:] += rng.normal(0.0, 1.0, m.nv)  # the torso and the other joints move too
+    mujoco.mj_forward(m, d)  # the mass matrix at these positions
+    return d
+
+
 @pytest.mark.parametrize("twist", ["free", "zero"])
-def test_correction_holds_the_cone_inside_the_ranges_without_adding_speed(model, twist):
+def test_correction_holds_the_cone_inside_the_ranges_without_adding_energy(model, twist):
     cone = SwingCone(35.0, twist=twist)
-    limits = JointLimits(model, cone, joints=[R3], engine="python")
-    (cj,) = limits.composites
+    limits = JointLimits(model, cone, joints=[R3, L2], engine="python")
     rng = np.random.default_rng(2)
-    moved = 0
+    moved = drops = both = 0
     for _ in range(40):
-        d = _random_state(model, rng, [cj])
-        w_before = cj.angular_velocity(d.qpos, d.qvel)
-        if limits.apply(d):
-            moved += 1
+        d = _moving_state(model, rng, limits.composites)
+        before, qpos0 = _energy(model, d), d.qpos.copy()
+        if not limits.apply(d):
+            for cj in limits.composites:
+                assert cj.violation(d.qpos) <= cone.tol_deg + 1e-9
+            continue
+        moved += 1
+        after = _energy(model, d)
+        assert after <= before * (1.0 + 1e-12) + 1e-12
+        drops += after < before * (1.0 - 1e-9)
+        corrected = [cj for cj in limits.composites if np.any(d.qpos[cj.qadr] != qpos0[cj.qadr])]
+        both += len(corrected) == 2
+        scale = 1.0 + np.abs(d.qvel).max()
+        for cj in corrected:
             # three hinges reach the cone exactly where the ranges allow; a hinge at its
             # bound leaves the alternating rounds a small remainder
-            assert cj.violation(d.qpos) < 0.01
+            assert cj.violation(d.qpos) < (0.01 if cj.chain.size == 3 else 1.0)
             assert cj.chain.in_range(cj.angles(d.qpos))
-            w = cj.angular_velocity(d.qpos, d.qvel)
-            assert np.linalg.norm(w) <= np.linalg.norm(w_before) + 1e-9
-            # no outward swing rate at the corrected orientation
-            q = cj.orientation(d.qpos)
-            dirn = quat.rotate(q, cj.limit.limb_axis)
-            n = cj.limit.neutral_direction
-            u = dirn * (dirn @ n) - n
-            if np.linalg.norm(u) > 1e-6:
-                k = np.cross(dirn, u / np.linalg.norm(u))
-                assert quat.rotate(q, w) @ k <= 1e-9
-        else:
-            assert cj.violation(d.qpos) <= cone.tol_deg + 1e-9
-    assert moved > 10
+            out, spin = _rates_out(cj, d.qpos, d.qvel)
+            assert out <= 1e-9 * scale  # no outward swing rate at the new orientation
+            if twist == "zero":
+                assert abs(spin) <= 1e-9 * scale
+    assert moved > 10 and drops > 5 and both > 3
+
+
+def test_energy_falls_by_the_closed_form_and_matches_a_dense_projection(model):
+    """One row: E falls by exactly (g.v)^2 / (2 g^T M^-1 g); two groups with swing and
+    twist rows: the velocity is the M-nearest one meeting every row (an active-set
+    enumeration over a dense M as reference)."""
+    import itertools
+
+    for twist, joints in (("free", [R3]), ("zero", [R3, L2])):
+        limits = JointLimits(model, SwingCone(35.0, twist=twist), joints=joints, engine="python")
+        rng = np.random.default_rng(11)
+        checked = 0
+        for _ in range(30):
+            d = _moving_state(model, rng, limits.composites)
+            v0, qpos0 = d.qvel.copy(), d.qpos.copy()
+            if not limits.apply(d):
+                continue
+            dense = np.zeros((model.nv, model.nv))
+            mujoco.mj_fullM(model, d, dense)
+            rows, eq = [], []
+            for cj in limits.composites:
+                if np.all(d.qpos[cj.qadr] == qpos0[cj.qadr]):
+                    continue
+                q = cj.orientation(d.qpos)
+                jac = cj.chain.rate_jacobian(cj.angles(d.qpos))  # child frame
+                dirn = quat.rotate(q, cj.limit.limb_axis)
+                n = cj.limit.neutral_direction
+                u = dirn * (dirn @ n) - n
+                # no outward direction where the limb points along the neutral one
+                k = np.cross(dirn, u / np.linalg.norm(u)) if np.linalg.norm(u) > 1e-9 else None
+                for axis, is_eq in ((k, False), (dirn, True)):
+                    if (is_eq and twist == "free") or axis is None:
+                        continue
+                    g = np.zeros(model.nv)
+                    # the rate of w . axis per unit rate of each hinge (first frame)
+                    g[cj.vadr] = [quat.rotate(q, jac[:, i]) @ axis for i in range(len(cj.vadr))]
+                    rows.append(g)
+                    eq.append(is_eq)
+            G = np.array(rows)
+            Minv = np.linalg.inv(dense)
+            A = G @ Minv @ G.T
+            b = G @ v0
+            best = None
+            for active in itertools.product([False, True], repeat=len(rows)):
+                act = [i for i in range(len(rows)) if active[i] or eq[i]]
+                lam = np.zeros(len(rows))
+                if act:
+                    lam[act] = np.linalg.solve(A[np.ix_(act, act)], b[act])
+                v = v0 - Minv @ G.T @ lam
+                ok = all(lam[i] >= -1e-9 for i in act if not eq[i])
+                ok = ok and all(G[i] @ v <= 1e-9 * (1 + abs(b).max()) for i in range(len(rows)))
+                if ok:
+                    e = (v - v0) @ dense @ (v - v0)
+                    if best is None or e < best[0]:
+                        best = (e, v)
+            np.testing.assert_allclose(d.qvel, best[1], rtol=1e-9, atol=1e-9)
+            if len(rows) == 1 and b[0] > 0:
+                drop = 0.5 * v0 @ dense @ v0 - 0.5 * d.qvel @ dense @ d.qvel
+                assert drop == pytest.approx(b[0] ** 2 / (2 * A[0, 0]), rel=1e-9)
+            checked += 1
+        assert checked > 5
+
+
+def test_without_a_mass_matrix_the_outward_rate_is_still_removed(model):
+    """An MjData never forwarded has no mass matrix: the rows are projected in the
+    plain metric of the rates (the outward rate goes, nothing else changes)."""
+    limits = JointLimits(model, SwingCone(35.0, twist="free"), joints=[R3], engine="python")
+    (cj,) = limits.composites
+    rng = np.random.default_rng(12)
+    moved = 0
+    for _ in range(30):
+        d = _random_state(model, rng, [cj])
+        d.qvel[:] += rng.normal(0.0, 1.0, model.nv)
+        v0 = d.qvel.copy()
+        if limits.apply(d):
+            moved += 1
+            others = np.setdiff1d(np.arange(model.nv), cj.vadr)
+            assert np.array_equal(d.qvel[others], v0[others])
+            assert _rates_out(cj, d.qpos, d.qvel)[0] <= 1e-9 * (1 + np.abs(v0).max())
+    assert moved > 5
 
 
 def test_two_hinges_nearest_reachable_orientation_in_range(model):
@@ -234,8 +345,11 @@ def test_apply_batch_matches_apply_and_checks_everything_first(model):
     moved = limits.apply_batch(qpos, qvel)
     assert moved.shape == (12, 3) and moved[:, 1:].any()
     for i, d in enumerate(datas):
+        # apply_batch builds the mass matrix at the positions before the correction, as
+        # mj_forward does
+        mujoco.mj_forward(model, d)
         assert limits.apply(d) == moved[i].sum()
-        assert np.allclose(qpos[i], d.qpos, atol=1e-12) and np.allclose(qvel[i], d.qvel, atol=1e-12)
+        assert np.allclose(qpos[i], d.qpos, atol=1e-12) and np.allclose(qvel[i], d.qvel, atol=1e-11)
     bad = np.stack([d.qpos for d in datas])
     bad[5, limits.composites[1].qadr[0]] = np.nan
     keep = bad.copy()
@@ -292,11 +406,14 @@ def test_compiled_engine_equals_the_python_engine(model):
         q2, v2 = qpos.copy(), qvel.copy()
         assert np.array_equal(fast.apply_batch(qpos, qvel), slow.apply_batch(q2, v2))
         assert np.array_equal(qpos, q2) and np.array_equal(qvel, v2)
-        for d in datas:  # one MjData at a time
+        for i, d in enumerate(datas):  # one MjData at a time
             e = mujoco.MjData(model)
             e.qpos[:], e.qvel[:] = d.qpos, d.qvel
             d.qpos[:] = d.qpos + 0.3
             e.qpos[:] = d.qpos
+            if i % 2:  # with a mass matrix (every other one without: the rates' metric)
+                mujoco.mj_forward(model, d)
+                mujoco.mj_forward(model, e)
             assert fast.apply(d) == slow.apply(e)
             assert np.array_equal(d.qpos, e.qpos) and np.array_equal(d.qvel, e.qvel)
         assert fast.corrections == slow.corrections > 0

@@ -83,6 +83,64 @@ def test_map_and_swingtwist_limiters_run_on_the_shoulders(name, limiter):
     assert r.violation_deg("post").max() < (5.0 if limiter.startswith("som") else 0.1)
 
 
+@pytest.mark.parametrize("twist", ["free", "zero"])
+@pytest.mark.parametrize("name", sorted(HUMANOIDS))
+def test_corrections_add_no_kinetic_energy(name, twist):
+    """Both shoulders pushed out by random torques: before and after every correction
+    the kinetic energy in the MjData's mass matrix (mj_energyVel's) never rises, no
+    outward swing rate (nor, holding twist, twist rate) is left, and the compiled
+    engine gives the Python engine's velocities."""
+    from jointlimit import JointLimits, SwingCone
+    from jointlimit.geometry import quaternion as quat
+
+    m = mujoco.MjModel.from_xml_path(str(_path(name)))
+    cone = SwingCone(25.0, twist=twist)
+    fast = JointLimits(m, cone, joints=["shoulders"], engine="numba")
+    slow = JointLimits(m, cone, joints=["shoulders"], engine="python")
+    d, e = mujoco.MjData(m), mujoco.MjData(m)
+    rng = np.random.default_rng(4)
+    vadr = np.concatenate([cj.vadr for cj in fast.composites])
+    scale = 0.5 * m.dof_M0[vadr].max() / m.opt.timestep  # ~1 rad/s more per step
+    moved = falls = 0
+    for step in range(150):
+        if step % 25 == 0:
+            d.qfrc_applied[vadr] = rng.normal(0.0, scale, len(vadr))
+        mujoco.mj_step(m, d)
+        mujoco.mj_energyVel(m, d)
+        before, qpos0 = d.energy[1], d.qpos.copy()
+        e.qpos[:], e.qvel[:] = d.qpos, d.qvel
+        _copy_mass_matrix(d, e)
+        n = fast.apply(d)
+        assert slow.apply(e) == n
+        np.testing.assert_allclose(e.qvel, d.qvel, rtol=1e-12, atol=1e-12)
+        if not n:
+            continue
+        moved += 1
+        mujoco.mj_energyVel(m, d)
+        assert d.energy[1] <= before * (1.0 + 1e-12) + 1e-12
+        falls += d.energy[1] < before * (1.0 - 1e-9)
+        tol = 1e-9 * (1.0 + np.abs(d.qvel).max())
+        for cj in fast.composites:
+            if np.all(d.qpos[cj.qadr] == qpos0[cj.qadr]):
+                continue  # this group was not corrected
+            q = cj.orientation(d.qpos)
+            w = quat.rotate(q, cj.angular_velocity(d.qpos, d.qvel))
+            dirn = quat.rotate(q, cj.limit.limb_axis)
+            n_dir = cj.limit.neutral_direction
+            u = dirn * (dirn @ n_dir) - n_dir
+            if np.linalg.norm(u) > 1e-9:  # (at the neutral direction nothing is outward)
+                assert w @ np.cross(dirn, u / np.linalg.norm(u)) <= tol
+            if twist == "zero":
+                assert abs(w @ dirn) <= tol
+    assert moved > 20 and falls > 5
+
+
+def _copy_mass_matrix(src, dst):
+    """dst's mass matrix and its factor made src's (the one mj_step left)."""
+    for name in ("M", "qLD", "qLDiagInv"):
+        getattr(dst, name)[:] = getattr(src, name)
+
+
 def test_mujoco_limit_is_refused_on_hinge_shoulders():
     from jointlimit.experiments.setups import LimiterNotApplicable
 

@@ -280,6 +280,8 @@ _stack_f64 = _stack_buffer(types.float64)
 _STACK_NG = 32
 _STACK_NG3 = 3 * _STACK_NG
 _STACK_WORK = hinge_kernels.GROUP_WORK
+_STACK_NG6 = 6 * _STACK_NG
+_STACK_PROJECT = hinge_kernels.PROJECT_STACK
 
 
 @numba.njit(cache=False, inline="always")
@@ -391,12 +393,12 @@ class _Compiled:
                     ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
                     gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
                     out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
-                    out_v = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
+                    out_v = numba.carray(_stack_f64(_STACK_NG6), (1, ng, 2, 3))
                 else:
                     ghints = np.empty((1, ng), dtype=np.int64)
                     gmoved = np.empty((1, ng), dtype=np.int64)
                     out_q = np.empty((1, ng, 3))
-                    out_v = np.empty((1, ng, 3))
+                    out_v = np.empty((1, ng, 2, 3))
                 if ng > 0:
                     gtable = numba.carray(
                         as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng)
@@ -418,7 +420,10 @@ class _Compiled:
                     if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
                         hints[0, i] = state[0, i]
                 if ng > 0 and moved >= 0:
-                    moved += write_groups_at(gaddr, qpos, qvel, gmoved, out_q, out_v)
+                    pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
+                    moved += write_groups_at(
+                        gaddr, maddr, daddr, qpos, qvel, gmoved, out_q, out_v, pwork
+                    )
                 if moved > 0:
                     _atomic_add(reg, r, R_COUNT, moved)
                 elif moved < 0 and reg[r, R_ERR] == 0:

@@ -26,12 +26,53 @@ hinge's body, neutral orientation in the first's). A correction:
    bisects the straight segment in angle space from there to the neutral orientation's
    angles, keeping the accepted end (:data:`BISECT_STEPS`): accepted and in range, not
    necessarily the nearest such state;
-4. velocities as for a ball joint: the hinge rates give the last body's angular velocity
-   ``omega = J rates``; its outward swing rate (and twist rate, for a twist-holding
-   limiter) is removed (:meth:`JointLimit.clip_velocity_one`) and the rates come back by
-   (damped) least squares, which never adds speed (``|J rates'| <= |omega'| <=
-   |omega|``; ``omega`` is the angular velocity before the correction, kept across it
-   as a ball joint's is).
+4. velocities as for a ball joint: ``qvel`` is kept across the position correction (a
+   ball joint keeps its angular velocity, a group its hinge rates), then the outward
+   rate at the corrected orientation is removed, adding no kinetic energy (below).
+
+Velocities (step 4). At the corrected angles the limb's angular velocity (first frame)
+is ``w = sum_i c_i rate_i`` (``c_i``: hinge ``i``'s axis turned by the hinges before
+it), so the ball joint's outward swing rate ``k . w`` (:func:`frames.clip_velocity_floats`:
+``k = d x u``, ``d`` the limb direction, ``u`` the unit tangent away from the neutral
+direction) is ``g . qvel`` with ``g_i = c_i . k`` on the group's dofs and 0 elsewhere,
+and a twist-holding limiter's twist rate ``d . w`` is ``h . qvel`` with ``h_i = c_i . d``
+(:func:`constraint_rows`). The new velocity is the nearest one in the kinetic-energy
+metric ``|x|_M^2 = x^T M x`` (``M`` the joint-space mass matrix) with ``g . v' <= 0``
+(and ``h . v' = 0``) for every group corrected in that step (:func:`project_rates`). For
+one row that is ``v' = v - M^-1 g lambda``, ``lambda = max(g . v, 0) / (g^T M^-1 g)``,
+and the kinetic energy ``E(v) = v^T M v / 2`` falls by exactly ``(g . v)^2 / (2 g^T M^-1
+g)``. In general ``v' = v - M^-1 G^T lambda`` (``G`` the rows) and, with ``A = G M^-1
+G^T`` and ``b = G v``,
+
+    E(v') = E(v) + D(lambda),   D(lambda) = lambda^T A lambda / 2 - b^T lambda,
+
+so any ``lambda`` with ``D(lambda) <= D(0) = 0`` adds no energy. The multipliers come from
+block Gauss-Seidel on ``D`` (a group's swing and twist rows at a time, each block
+minimised exactly over ``lambda_swing >= 0``, ``lambda_twist`` free): every step lowers
+``D`` or leaves it, starting from 0, so ``E(v') <= E(v)`` however many sweeps run (to
+rounding); at convergence (one step for one group, a few sweeps for groups that the
+mass matrix couples) ``lambda`` is the KKT point: ``g . v' <= 0``, ``h . v' = 0``, and
+``v'`` is the nearest such velocity in the energy metric.
+
+Every dof may change, not only the group's: ``M^-1 g`` is the response of the whole tree
+to an impulse on the group's dofs, which is what the joint's own constraint (MuJoCo's
+hinge limits, a torque between two bodies) does: it pushes the torso back as it stops
+the arm. Changing only the group's dofs cannot promise the energy: with ``v`` chosen so
+that the group's momentum ``(M v)_group`` is zero and ``g . v > 0``, any change of the
+group's rates alone raises ``v^T M v``. The projection runs last, on the velocities the
+ball joints of the same limits left, and can change a ball joint's velocity too.
+
+``M`` is the one MuJoCo keeps in ``MjData`` (``M`` and its factor ``qLD``, through
+``mj_solveM``): after ``mj_step`` that of the step's start, in the control callback that
+of the current positions, and what ``mj_energyVel`` measures the energy with, so the
+guarantee holds in that metric exactly. ``apply_batch`` has no ``MjData``: it builds
+``M`` at each corrected row's positions before the correction (``mj_kinematics``,
+``mj_comPos``, ``mj_tendon``, ``mj_makeM``, ``mj_factorM`` on a scratch ``MjData``), as
+``apply`` after ``mj_forward`` would have it. An ``MjData`` that was never stepped or
+forwarded has no mass matrix yet (its factor is zero): there the rows are projected in
+the plain metric of the group's rates (``v' = v - g lambda``, ``lambda = max(g . v, 0) /
+(g . g)``), which removes the outward rate but promises no energy (there is none to
+measure: ``mj_energyVel`` reads 0).
 
 Defaults: the limb axis points from the last hinge to its body's first child body (or
 first geom), as for a ball joint; the neutral orientation is the chain's orientation at
@@ -53,8 +94,8 @@ own, so it is never farther from the state than what the projection rounds reach
 Engines: the Python path (:meth:`CompositeJoint.correct_one`) and the numba engine
 (:mod:`jointlimit.runtime.hinge_kernels`, where ``JointLimits`` runs numba and the
 limiter has a kernel) share one plain-float copy of steps 0-4 (:func:`correct_angles`,
-:func:`clip_rates`) and agree bit for bit. The numba engine's :meth:`JointLimits.apply`
-is one compiled call by address for groups and ball joints
+:func:`constraint_rows`, :func:`project_rates`) and agree bit for bit. The numba
+engine's :meth:`JointLimits.apply` is one compiled call by address for groups and ball joints
 (:func:`~jointlimit.runtime.hinge_kernels.apply_all_ptrs`); ``attached()`` (the Python
 dispatcher) and ``attached(compiled=True)`` (the C callback, the same kernels) run them.
 """
@@ -96,13 +137,11 @@ BISECT_STEPS = 20
 _HINGE = mujoco.mjtJoint.mjJNT_HINGE
 _SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
 _SHOULDER_WORDS = ("shoulder", "humerus")
-# The rates' least squares: plain (a 1e-12 guard) unless the rates come out above
-# _RATE_BOUND |omega| (near gimbal lock), then damped by 1e-3: J's columns are unit
-# vectors, so J^T J is O(1), and the damped rates stay below |omega| / (2 sqrt(1e-3)),
-# 16 |omega|. (Undamped, the CMU humerus spun up to 1e4 rad/s there and diverged.)
-_EXACT_DAMPING = 1e-12
-_DAMPING = 1e-3
-_RATE_BOUND = 16.0
+#: Most block Gauss-Seidel sweeps of :func:`project_rates` (each one lowers the
+#: kinetic energy or leaves it; one group needs one, two shoulders a handful).
+PGS_SWEEPS = 64
+# a sweep that changes no multiplier by more than this (relative) ends the solve
+_PGS_TOL = 1e-14
 
 
 class CompositeJointError(Error, ValueError):
@@ -279,8 +318,10 @@ class CompositeJoint:
         return self.limiter.violation(self.limit.to_map(self.orientation(qpos)))
 
     def correct_one(self, qpos, qvel, clip_velocity: bool, t: float):
-        """The corrected ``(angles + ref, rates)`` of one simulation, or None if the
-        limiter accepts the current orientation. Nothing is written."""
+        """The corrected ``(angles + ref, rows)`` of one simulation, or None if the
+        limiter accepts the current orientation (``rows``: the ``(2, 3)`` velocity rows
+        of :func:`constraint_rows`, None without ``clip_velocity``). Nothing is
+        written."""
         ang = [float(qpos[a]) for a in self.qadr]
         if not all(math.isfinite(v) for v in ang):
             raise JointLimitError(
@@ -305,20 +346,17 @@ class CompositeJoint:
                 f"joint {self.name!r}: limiter {self.limiter!r} returned a "
                 f"non-finite orientation at t={t:g}"
             )
-        rates = None
+        rows = None
         if clip_velocity:
-            r = np.array([float(qvel[v]) for v in self.vadr])
-            if not np.all(np.isfinite(r)):
+            r = [float(qvel[v]) for v in self.vadr]
+            if not all(math.isfinite(v) for v in r):
                 raise JointLimitError(
-                    f"joint {self.name!r} has non-finite hinge rates {r.tolist()} at t={t:g}"
+                    f"joint {self.name!r} has non-finite hinge rates {r} at t={t:g}"
                 )
-            rates = np.empty(c.size)
+            rows = np.zeros((2, 3))
             ndir = tuple(lim.neutral_direction.tolist())
-            jac = np.empty((3, 3))
-            clip_rates(
-                c._nax, c.size, c._d, t0, new, q, r, limb, ndir, lim.holds_twist, rates, cs, jac
-            )
-        return new + self.ref, rates
+            constraint_rows(c._nax, c.size, cs[1], q, limb, ndir, lim.holds_twist, rows)
+        return new + self.ref, rows
 
 
 # ----------------------------------------- one group's correction, in plain floats
@@ -443,55 +481,206 @@ def correct_angles(
     return 1, q
 
 
-def clip_rates(nax, n, d, t0, new, q, rates, limb, ndir, holds, out, cs, jac):
-    """Step 4 of the module docstring: the hinge rates (into ``out``) after a
-    correction from angles ``t0`` to ``new`` (orientation ``q``; ``cs``: what
-    :func:`correct_angles` left there, the half angles of ``t0`` and of ``new``;
-    ``jac``: a ``(3, 3)`` scratch array)."""
-    hinges._rates(nax, n, d, cs[0], jac)
-    w0, w1, w2 = 0.0, 0.0, 0.0
-    for k in range(n):
-        w0 += jac[0, k] * rates[k]
-        w1 += jac[1, k] * rates[k]
-        w2 += jac[2, k] * rates[k]
-    w = frames.clip_velocity_floats(q, (w0, w1, w2), limb, ndir, holds)
-    hinges._rates(nax, n, d, cs[1], jac)
-    # least squares; near gimbal lock, where it would ask for huge rates, damped
-    _solve_rates(jac, w, n, _EXACT_DAMPING, out)
-    big = (_RATE_BOUND * _RATE_BOUND) * (w[0] * w[0] + w[1] * w[1] + w[2] * w[2])
-    norm2 = 0.0
-    for k in range(n):
-        norm2 += out[k] * out[k]
-    if norm2 > big:
-        _solve_rates(jac, w, n, _DAMPING, out)
+def constraint_rows(nax, n, cs, q, limb, ndir, holds, rows):
+    """The velocity rows of step 4 (module docstring) at the corrected angles (``cs``
+    their half angles, ``q`` their orientation), into ``rows`` (2 x 3, zeroed by the
+    caller): ``rows[0, k] = c_k . k`` (the outward swing rate per unit rate of hinge
+    ``k``; all 0 where the limb points along the neutral direction) and, for a
+    twist-holding limiter, ``rows[1, k] = c_k . d`` (the twist rate). ``d``, ``u`` and
+    ``k`` as :func:`frames.clip_velocity_floats` has them."""
+    f = hinges._factor(nax, 0, cs[0, 0], cs[0, 1])
+    c0 = hinges._axis(nax, 0)
+    c1 = quat.rotate_floats(f, hinges._axis(nax, 1))
+    c2 = c1
+    if n == 3:
+        f = quat.mul_floats(f, hinges._factor(nax, 1, cs[1, 0], cs[1, 1]))
+        c2 = quat.rotate_floats(f, hinges._axis(nax, 2))
+    dx, dy, dz = quat.rotate_floats(q, limb)
+    nx, ny, nz = ndir
+    dn = dx * nx + dy * ny + dz * nz
+    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
+    un = math.sqrt(ux * ux + uy * uy + uz * uz)
+    if un > frames._TINY:
+        ux, uy, uz = ux / un, uy / un, uz / un
+        k = (dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux)
+        rows[0, 0], rows[0, 1] = hinges._dot3(c0, k), hinges._dot3(c1, k)
+        if n == 3:
+            rows[0, 2] = hinges._dot3(c2, k)
+    if holds:
+        d = (dx, dy, dz)
+        rows[1, 0], rows[1, 1] = hinges._dot3(c0, d), hinges._dot3(c1, d)
+        if n == 3:
+            rows[1, 2] = hinges._dot3(c2, d)
 
 
-def _solve_rates(jac, w, n, damping, out):
-    """``(J^T J + damping) x = J^T w`` into ``out``, by elimination written out for
-    ``n`` of 2 or 3 (symmetric positive definite: no pivoting)."""
-    j0 = (jac[0, 0], jac[1, 0], jac[2, 0])
-    j1 = (jac[0, 1], jac[1, 1], jac[2, 1])
-    a00 = hinges._dot3(j0, j0) + damping
-    a01 = hinges._dot3(j0, j1)
-    a11 = hinges._dot3(j1, j1) + damping
-    b0, b1 = hinges._dot3(j0, w), hinges._dot3(j1, w)
-    if n == 2:
-        f = a01 / a00
-        x1 = (b1 - f * b0) / (a11 - f * a01)
-        out[0], out[1] = (b0 - a01 * x1) / a00, x1
-        return
-    j2 = (jac[0, 2], jac[1, 2], jac[2, 2])
-    a02, a12 = hinges._dot3(j0, j2), hinges._dot3(j1, j2)
-    a22 = hinges._dot3(j2, j2) + damping
-    b2 = hinges._dot3(j2, w)
-    f1, f2 = a01 / a00, a02 / a00
-    a11, a12, b1 = a11 - f1 * a01, a12 - f1 * a02, b1 - f1 * b0
-    a22, b2 = a22 - f2 * a02, b2 - f2 * b0
-    f = a12 / a11
-    a22, b2 = a22 - f * a12, b2 - f * b1
-    x2 = b2 / a22
-    x1 = (b1 - a12 * x2) / a11
-    out[0], out[1], out[2] = (b0 - a01 * x1 - a02 * x2) / a00, x1, x2
+def project_work(ngroups, nv):
+    """Floats of scratch :func:`project_rates` takes for ``ngroups`` groups and ``nv``
+    dofs."""
+    m = 2 * ngroups
+    return 2 * nv + m * m + 3 * m
+
+
+def project_rates(v, rows, va, moved, ng, solve, ctx, work):
+    """Step 4 of the module docstring for one simulation: ``v`` (its ``qvel``, ``nv``
+    floats) projected in place onto ``rows[g, 0] . v <= 0`` and ``rows[g, 1] . v = 0``
+    (where not all zero) for every group ``g`` with ``moved[g]``, nearest in the metric
+    of the mass matrix. ``rows (ng, 2, 3)``: :func:`constraint_rows`' of each group;
+    ``va (ng, 4)`` int: each group's hinge count and dof addresses; ``solve(ctx, x,
+    y)``: ``x = M^-1 y`` (``x`` all 0 where the mass matrix is not there: then the plain
+    metric of the rates is used); ``work``: :func:`project_work` floats.
+
+    Returns 0 (nothing to remove), the number of sweeps, or minus it where the plain
+    metric was used."""
+    nv = v.shape[0]
+    x, y = work[0:nv], work[nv : 2 * nv]
+    m = 0
+    mmax = 2 * ng
+    a0 = 2 * nv
+    lam, r0, idx = (
+        work[a0 + mmax * mmax : a0 + mmax * mmax + mmax],
+        work[a0 + mmax * mmax + mmax : a0 + mmax * mmax + 2 * mmax],
+        work[a0 + mmax * mmax + 2 * mmax : a0 + mmax * mmax + 3 * mmax],
+    )
+    active = False
+    for g in range(ng):
+        if not moved[g]:
+            continue
+        n = va[g, 0]
+        for kind in range(2):
+            nonzero, r = False, 0.0
+            for i in range(n):
+                c = rows[g, kind, i]
+                nonzero = nonzero or c != 0.0
+                r += c * v[va[g, 1 + i]]
+            if nonzero:
+                idx[m], r0[m], lam[m] = 2.0 * g + kind, r, 0.0
+                if r > 0.0 or (kind == 1 and r != 0.0):
+                    active = True
+                m += 1
+    if not active:
+        return 0
+    # a[j, p] = row_j . M^-1 row_p (j, p < m), row by row of work
+    metric = True
+    for p in range(m):
+        gp = int(idx[p]) // 2
+        for i in range(nv):
+            y[i] = 0.0
+        for i in range(va[gp, 0]):
+            y[va[gp, 1 + i]] = rows[gp, int(idx[p]) % 2, i]
+        solve(ctx, x, y)
+        for j in range(m):
+            gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
+            s = 0.0
+            for i in range(va[gj, 0]):
+                s += rows[gj, kj, i] * x[va[gj, 1 + i]]
+            work[a0 + j * mmax + p] = s
+        app = work[a0 + p * mmax + p]
+        if not (app > 0.0 and math.isfinite(app)):
+            metric = False
+            break
+    if not metric:  # no mass matrix: the rates' own metric (groups share no dof)
+        for j in range(m):
+            gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
+            for p in range(m):
+                gp, kp = int(idx[p]) // 2, int(idx[p]) % 2
+                s = 0.0
+                if gp == gj:
+                    for i in range(va[gj, 0]):
+                        s += rows[gj, kj, i] * rows[gp, kp, i]
+                work[a0 + j * mmax + p] = s
+    scale = 0.0
+    for j in range(m):
+        scale = max(scale, abs(r0[j]))
+    # block Gauss-Seidel on the multipliers, a group's rows at a time, each block
+    # minimised exactly (a swing row's lambda >= 0, a twist row's free)
+    one_block = m == 1 or (m == 2 and int(idx[1]) // 2 == int(idx[0]) // 2)  # exact at once
+    sweeps = 0
+    for _ in range(PGS_SWEEPS):
+        sweeps += 1
+        change = 0.0
+        j = 0
+        while j < m:
+            pair = j + 1 < m and int(idx[j + 1]) // 2 == int(idx[j]) // 2
+            change = max(change, _block_step(work, a0, mmax, m, j, pair, idx, r0, lam))
+            j += 2 if pair else 1
+        if change <= _PGS_TOL * scale or one_block:
+            break
+    # v -= M^-1 (sum_j lambda_j row_j): x already holds M^-1 row_0 for one row
+    for i in range(nv):
+        y[i] = 0.0
+    for j in range(m):
+        gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
+        for i in range(va[gj, 0]):
+            y[va[gj, 1 + i]] += lam[j] * rows[gj, kj, i]
+    if not metric:
+        for i in range(nv):
+            v[i] -= y[i]
+        return -sweeps
+    if m == 1:
+        for i in range(nv):
+            v[i] -= lam[0] * x[i]
+        return sweeps
+    solve(ctx, x, y)
+    for i in range(nv):
+        v[i] -= x[i]
+    return sweeps
+
+
+def _residual(work, a0, mmax, m, j, r0, lam):
+    r = r0[j]
+    for p in range(m):
+        r -= work[a0 + j * mmax + p] * lam[p]
+    return r
+
+
+def _block_step(work, a0, mmax, m, j, pair, idx, r0, lam):
+    """One exact block step of :func:`project_rates`' solve: row ``j`` alone, or rows
+    ``j`` (a swing row, lambda >= 0) and ``j + 1`` (its group's twist row) together.
+    Returns the largest rate change."""
+    ajj = work[a0 + j * mmax + j]
+    rj = _residual(work, a0, mmax, m, j, r0, lam)
+    if not pair:
+        if not ajj > 0.0:
+            return 0.0
+        new = lam[j] + rj / ajj
+        if int(idx[j]) % 2 == 0 and new < 0.0:
+            new = 0.0
+        change = abs(new - lam[j]) * ajj
+        lam[j] = new
+        return change
+    k = j + 1
+    akk, ajk = work[a0 + k * mmax + k], work[a0 + j * mmax + k]
+    rk = _residual(work, a0, mmax, m, k, r0, lam)
+    det = ajj * akk - ajk * ajk
+    dj = dk = 0.0
+    if det > 1e-12 * ajj * akk:  # both rows active, if the swing's lambda stays >= 0
+        dj = (akk * rj - ajk * rk) / det
+        dk = (ajj * rk - ajk * rj) / det
+    if not det > 1e-12 * ajj * akk or lam[j] + dj < 0.0:
+        # the swing row released (or the rows parallel: the twist row alone after the
+        # swing row's own step)
+        dj = -lam[j]
+        if not det > 1e-12 * ajj * akk and ajj > 0.0:
+            dj = max(rj / ajj, -lam[j])
+        dk = (rk - ajk * dj) / akk if akk > 0.0 else 0.0
+    lam[j] += dj
+    lam[k] += dk
+    return max(abs(dj) * ajj, abs(dk) * akk)
+
+
+def _python_solve(ctx, x, y):
+    """``x = M^-1 y`` with ``ctx = (model, data)``'s factor (``mj_solveM``)."""
+    mujoco.mj_solveM(ctx[0], ctx[1], x.reshape(1, -1), y.reshape(1, -1))
+
+
+def dof_table(composites) -> np.ndarray:
+    """``va`` of :func:`project_rates`: ``(ngroups, 4)`` int64, each group's hinge
+    count and dof addresses."""
+    va = np.zeros((len(composites), 4), dtype=np.int64)
+    for g, cj in enumerate(composites):
+        va[g, 0] = cj.chain.size
+        va[g, 1 : 1 + cj.chain.size] = cj.vadr
+    return va
 
 
 def _valid(cj: CompositeJoint, t: np.ndarray):
@@ -629,14 +818,15 @@ def _engine(limits):
     where ``limits`` runs the python engine or a group's limiter has no kernel."""
     eng = getattr(limits, "_groups_engine", None)
     if eng is None and limits.engine == "numba":
-        from . import kernels
-        from .hinge_kernels import CompiledGroups
+        from . import hinge_kernels, kernels
 
         if not all(kernels.supported(cj.limiter) for cj in limits.composites):
             return None  # a limiter the kernels do not implement: the Python path
 
-        m = limits.model
-        eng = CompiledGroups(limits.composites, limits.clip_velocity, m.nq, m.nv)
+        if not hinge_kernels.HAS_SOLVE:
+            return None  # no MuJoCo library to call mj_solveM from compiled code
+        eng = hinge_kernels.CompiledGroups(limits.composites, limits.clip_velocity, limits.model)
+        eng.ball_addr = limits._descriptor_addr if limits.joints else 0
         limits._groups_engine = eng
     return eng
 
@@ -673,10 +863,10 @@ def apply(limits, data, checked) -> int:
     anything is written; the number of joints moved."""
     eng = getattr(limits, "_groups_engine", None) or _engine(limits)
     if eng is not None:  # one compiled call for the groups and the ball joints
-        ball = limits._descriptor_addr if limits.joints else 0
-        # kept for the next calls, which JointLimits.apply makes itself
-        limits._groups_call = (eng.apply_all_ptrs, ball, eng.descriptor_addr)
-        n = eng.apply_all_ptrs(ball, eng.descriptor_addr, checked[1], checked[2])
+        last = eng.last_data  # (read once: a thread may switch it meanwhile)
+        if last[0] is not data:  # (the binding's _address costs more than the call)
+            last = eng.last_data = (data, data._address)
+        n = eng.apply_all_ptrs(eng.ball_addr, eng.descriptor_addr, checked[1], checked[2], last[1])
         if n < 0:
             raise_apply_error(limits, data, n)
         return n
@@ -687,7 +877,7 @@ def apply(limits, data, checked) -> int:
             limits._raise_kernel_error(data, -moved)
     else:
         moved = limits._apply_python(data)
-    return moved + commit(writes, data)
+    return moved + commit(limits, writes, data)
 
 
 def raise_apply_error(limits, data, n: int) -> None:
@@ -703,46 +893,74 @@ def prepare(limits, data):
     """Every group's correction of one ``MjData`` by the Python path, checked; nothing
     written."""
     writes = []
-    for cj in limits.composites:
+    for g, cj in enumerate(limits.composites):
         out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, data.time)
         if out is not None:
-            writes.append((cj, *out))
+            writes.append((g, cj, *out))
     return writes
 
 
-def commit(writes, data) -> int:
-    """Write :func:`prepare`'s corrections; return how many groups moved."""
-    for cj, angles, rates in writes:
+def _project(limits, qvel, writes, model, data) -> None:
+    """:func:`project_rates` of one simulation's ``writes`` (``(group, cj, angles,
+    rows)``) on ``qvel`` with ``data``'s mass matrix."""
+    ng = len(limits.composites)
+    rows = np.zeros((ng, 2, 3))
+    moved = np.zeros(ng, dtype=np.int64)
+    for g, _, _, r in writes:
+        rows[g], moved[g] = r, 1
+    work = np.empty(project_work(ng, model.nv))
+    va = dof_table(limits.composites)
+    project_rates(qvel, rows, va, moved, ng, _python_solve, (model, data), work)
+
+
+def commit(limits, writes, data) -> int:
+    """Write :func:`prepare`'s corrections (angles, then the velocity projection of
+    step 4 with ``data``'s mass matrix); return how many groups moved."""
+    for _, cj, angles, _ in writes:
         data.qpos[cj.qadr] = angles
-        if rates is not None:
-            data.qvel[cj.vadr] = rates
+    if writes and writes[0][3] is not None:
+        _project(limits, data.qvel, writes, limits.model, data)
     return len(writes)
 
 
 def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple:
     """:func:`prepare` for each simulation row: ``(moved (nsim, ngroups), writes)``."""
     eng = _engine(limits)
+    clip = limits.clip_velocity and qvel is not None
     if eng is not None:
-        clip = limits.clip_velocity and qvel is not None
         v = qvel if qvel is not None else np.zeros((len(qpos), limits.model.nv))
         code = eng.correct(qpos, v, clip)
         if code:
             raise _compiled_error(limits, eng, code, "simulation {row}; nothing was written")
-        return eng.moved.astype(bool), (eng, v)
+        moved = eng.moved.astype(bool)
+        writes = [
+            (s, [(g, limits.composites[g], None, eng.out_v[s, g]) for g in np.flatnonzero(row)])
+            for s, row in enumerate(moved)
+            if row.any()
+        ]
+        return moved, (eng, writes, _before(qpos, writes, clip))
     moved = np.zeros((len(qpos), len(limits.composites)), dtype=bool)
     writes = []
-    clip = limits.clip_velocity and qvel is not None
     for s in range(len(qpos)):
         row_v = qvel[s] if qvel is not None else None
-        for i, cj in enumerate(limits.composites):
+        row = []
+        for g, cj in enumerate(limits.composites):
             try:
                 out = cj.correct_one(qpos[s], row_v, clip, math.nan)
             except JointLimitError as exc:
                 raise JointLimitError(f"simulation {s}: {exc} (nothing was written)") from None
             if out is not None:
-                writes.append((s, cj, *out))
-                moved[s, i] = True
-    return moved, writes
+                row.append((g, cj, *out))
+                moved[s, g] = True
+        if row:
+            writes.append((s, row))
+    return moved, (None, writes, _before(qpos, writes, clip))
+
+
+def _before(qpos, writes, clip: bool):
+    """The positions before the correction of the rows whose velocities step 4
+    projects (their mass matrix is built from them), or None."""
+    return {s: qpos[s].copy() for s, _ in writes} if clip else None
 
 
 def commit_batch(limits, pending, moved_balls: np.ndarray, qpos, qvel) -> np.ndarray:
@@ -750,14 +968,29 @@ def commit_batch(limits, pending, moved_balls: np.ndarray, qpos, qvel) -> np.nda
     followed by the groups'."""
     if pending is None:
         return moved_balls
-    moved, writes = pending
-    if isinstance(writes, tuple):  # the compiled engine's
-        eng, v = writes
-        eng.write(qpos, v)
+    moved, (eng, writes, before) = pending
+    if eng is not None:  # the compiled engine's angles
+        eng.write(qpos)
     else:
-        for s, cj, angles, rates in writes:
-            qpos[s, cj.qadr] = angles
-            if rates is not None:
-                qvel[s, cj.vadr] = rates
+        for s, row in writes:
+            for _, cj, angles, _ in row:
+                qpos[s, cj.qadr] = angles
+    if before is not None:
+        m = limits.model
+        scratch = mujoco.MjData(m)
+        for s, row in writes:
+            _mass_matrix(m, scratch, before[s])
+            _project(limits, qvel[s], row, m, scratch)
     limits.corrections += int(moved.sum())
     return np.concatenate([moved_balls, moved], axis=1)
+
+
+def _mass_matrix(model, data, qpos) -> None:
+    """``data``'s mass matrix and its factor at ``qpos`` (what ``mj_forward`` computes
+    of them, without the rest of the step)."""
+    data.qpos[:] = qpos
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_comPos(model, data)
+    mujoco.mj_tendon(model, data)
+    mujoco.mj_makeM(model, data)
+    mujoco.mj_factorM(model, data)

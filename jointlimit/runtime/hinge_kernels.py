@@ -2,7 +2,8 @@
 
 :func:`correct_groups` does for every composite joint of every simulation row what
 :meth:`CompositeJoint.correct_one` does, through the same plain-float functions
-(:func:`composite.correct_angles`, :func:`composite.clip_rates`, the hinge geometry of
+(:func:`composite.correct_angles`, :func:`composite.constraint_rows`,
+:func:`composite.project_rates`, the hinge geometry of
 :mod:`jointlimit.geometry.hinges`), compiled as they are: only the limiter call differs
 (:func:`_limit`: the ball-joint kernels' cone, swing-twist and map corrections on the
 group's frame,
@@ -21,11 +22,14 @@ axes, ``D``, ranges, reference angles, centre, limb axis, neutral direction); ``
 
 from __future__ import annotations
 
+import ctypes
 import math
 
 import numba
 import numpy as np
-from numba.extending import register_jitable
+from numba import types
+from numba.core import cgutils
+from numba.extending import intrinsic, register_jitable
 
 from ..geometry import frames, hinges
 from . import composite, kernels
@@ -72,13 +76,80 @@ for _fn in (
     hinges._turn,
     hinges._aim,
     composite._finite4,
-    composite._solve_rates,
+    composite.project_rates,
+    composite.project_work,
+    composite._residual,
+    composite._block_step,
 ):
     register_jitable(_fn)
 # inlined where called: a call passing arrays costs their reference counting, more than
 # the two-hinge arithmetic itself
-for _fn in (hinges._point, composite.correct_angles, composite.clip_rates):
+for _fn in (hinges._point, composite.correct_angles, composite.constraint_rows):
     register_jitable(inline="always")(_fn)
+
+
+def _mujoco_function(name: str, *argtypes):
+    """``name`` of the MuJoCo library the Python bindings load (the same file, so the
+    same code), as a ctypes function numba can call; None where it is not found."""
+    import glob
+    import os
+
+    import mujoco
+
+    here = os.path.dirname(mujoco.__file__)
+    for pattern in ("libmujoco.so*", "libmujoco*.dylib", "mujoco.dll"):
+        for path in sorted(glob.glob(os.path.join(here, pattern))):
+            try:
+                fn = getattr(ctypes.CDLL(path), name)
+            except (OSError, AttributeError):
+                continue
+            fn.argtypes, fn.restype = list(argtypes), None
+            return fn
+    return None
+
+
+_VP = ctypes.c_void_p
+# mj_solveM(const mjModel* m, mjData* d, mjtNum* x, const mjtNum* y, int n)
+_MJ_SOLVE_M = _mujoco_function("mj_solveM", _VP, _VP, _VP, _VP, ctypes.c_int)
+#: False where the MuJoCo library was not found: composite joints then run the Python
+#: path (which calls ``mujoco.mj_solveM``).
+HAS_SOLVE = _MJ_SOLVE_M is not None
+
+
+@intrinsic
+def _voidptr(typingctx, addr):
+    """An integer address as ``void*``."""
+    sig = types.voidptr(addr)
+
+    def codegen(context, builder, signature, args):
+        return builder.inttoptr(args[0], cgutils.voidptr_t)
+
+    return sig, codegen
+
+
+if HAS_SOLVE:
+
+    @numba.njit(cache=False, inline="always")
+    def _mass_solve(ctx, x, y):
+        """``x = M^-1 y`` by ``mj_solveM`` on the ``(mjModel*, mjData*)`` addresses of
+        ``ctx`` (x all 0 without an ``mjData``: :func:`composite.project_rates` then
+        takes the rates' own metric)."""
+        maddr, daddr = ctx
+        if daddr == 0:
+            for i in range(x.shape[0]):
+                x[i] = 0.0
+            return
+        _MJ_SOLVE_M(
+            _voidptr(maddr), _voidptr(daddr), _voidptr(x.ctypes.data), _voidptr(y.ctypes.data), 1
+        )
+
+else:  # (composite._engine then runs the Python path; this keeps the callback compiling)
+
+    @numba.njit(cache=False, inline="always")
+    def _mass_solve(ctx, x, y):
+        for i in range(x.shape[0]):
+            x[i] = 0.0
+
 
 # cf block: first-frame axes (3 x 3), D, lower, upper, reference, centre, limb, ndir
 C_NAX, C_D, C_LO, C_HI, C_REF, C_CENTRE, C_LIMB, C_NDIR = 0, 9, 13, 16, 19, 22, 25, 28
@@ -87,19 +158,19 @@ CF = 31
 C_N, C_QADR, C_VADR, C_HAS_CENTRE, C_FREE, C_HOLDS = 0, 1, 4, 7, 8, 9
 CI = 10
 CI_HEADER = 2
-# scratch of correct_groups: angles before, after, rates (3 each), composite.WORK,
-# the half angles (composite.CS_SHAPE) and a 3 x 3 Jacobian
+# scratch of correct_groups: angles before, after, rates (3 each), composite.WORK and
+# the half angles (composite.CS_SHAPE)
 W_WORK = 9
 W_CS = W_WORK + composite.WORK
-W_JAC = W_CS + 3 * 3 * 2
 #: Floats of scratch space :func:`correct_groups` takes.
-GROUP_WORK = W_JAC + 9
+GROUP_WORK = W_CS + 3 * 3 * 2
 # error codes (encoded as 1 + 8 * (row * ngroups + group) + code)
 ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
 
 
 def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
-    """``(cf, ci, fpar, ipar, wts, nbs)`` for :func:`correct_groups`."""
+    """``(cf, ci, fpar, ipar, wts, nbs, va)`` for :func:`correct_groups` (``va``: the
+    dof table of :func:`composite.project_rates`)."""
     ng = len(composites)
     cf = np.zeros(ng * CF)
     ci = np.zeros(CI_HEADER + ng * CI, dtype=np.int64)
@@ -124,7 +195,7 @@ def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
         ci[ib + C_HOLDS] = int(lim.holds_twist)
     zeros = [0] * ng
     fpar, ipar, wts, nbs = kernels.pack([cj.limit for cj in composites], zeros, zeros, False)
-    return cf, ci, fpar, ipar, wts, nbs
+    return cf, ci, fpar, ipar, wts, nbs, composite.dof_table(composites)
 
 
 def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
@@ -175,17 +246,17 @@ def _limit(q, ctx):
 
 
 @numba.njit(cache=False)  # not cacheable: see the module docstring
-def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work):
+def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work):
     """Check and correct every group of every row of ``qpos (nsim, nq)`` / ``qvel
     (nsim, nv)`` without writing: ``moved (nsim, ngroups)`` (int64) says which moved,
-    ``out_q`` / ``out_v (nsim, ngroups, 3)`` hold their new angles and rates; ``work``
-    is :data:`GROUP_WORK` floats of scratch (no allocation here). Returns 0,
+    ``out_q (nsim, ngroups, 3)`` holds their new angles and ``out_v (nsim, ngroups, 2,
+    3)`` their velocity rows (:func:`composite.constraint_rows`, with clip_velocity);
+    ``work`` is :data:`GROUP_WORK` floats of scratch (no allocation here). Returns 0,
     or an encoded error."""
     nsim, ng, clip = qpos.shape[0], ci[0], ci[1]
     t0, new, rates = work[0:3], work[3:6], work[6:9]
     cwork = work[W_WORK:W_CS]
     cs = _view3(work, W_CS, (3, 3, 2))
-    jac = _view2(work, W_JAC, 3, 3)
     for s in range(nsim):
         for g in range(ng):
             b, ib = g * CF, CI_HEADER + g * CI
@@ -231,37 +302,45 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q
                     if not math.isfinite(rates[k]):
                         return 1 + 8 * (s * ng + g) + ERR_NONFINITE_RATES
                 ndir = (cf[b + C_NDIR], cf[b + C_NDIR + 1], cf[b + C_NDIR + 2])
-                composite.clip_rates(
-                    nax,
-                    n,
-                    d,
-                    t0,
-                    new,
-                    q,
-                    rates,
-                    limb,
-                    ndir,
-                    ci[ib + C_HOLDS] != 0,
-                    out_v[s, g],
-                    cs,
-                    jac,
-                )
+                rows = out_v[s, g]
+                for k in range(3):
+                    rows[0, k] = 0.0
+                    rows[1, k] = 0.0
+                composite.constraint_rows(nax, n, cs[1], q, limb, ndir, ci[ib + C_HOLDS] != 0, rows)
             moved[s, g] = 1
     return 0
 
 
 @numba.njit(cache=True)
-def write_groups(qpos, qvel, ci, moved, out_q, out_v):
-    """Write what :func:`correct_groups` left in ``out_q`` / ``out_v``."""
-    ng, clip = ci[0], ci[1]
+def write_groups(qpos, ci, moved, out_q):
+    """Write the angles :func:`correct_groups` left in ``out_q``."""
+    ng = ci[0]
     for s in range(qpos.shape[0]):
         for g in range(ng):
             if moved[s, g]:
                 ib = CI_HEADER + g * CI
                 for k in range(ci[ib + C_N]):
                     qpos[s, ci[ib + C_QADR + k]] = out_q[s, g, k]
-                    if clip:
-                        qvel[s, ci[ib + C_VADR + k]] = out_v[s, g, k]
+
+
+@numba.njit(cache=False, inline="always")
+def project_groups(qvel, ci, va, moved, out_v, maddr, daddr, work):
+    """Step 4 of :mod:`composite` on one simulation's ``qvel (1, nv)`` after
+    :func:`write_groups` (with clip_velocity and a group moved), with the mass matrix of
+    the ``mjData`` at ``daddr`` (0: none); ``work``: at least
+    :func:`composite.project_work` floats, else allocated here."""
+    ng = ci[0]
+    if ci[1] == 0:
+        return
+    any_moved = False
+    for g in range(ng):
+        any_moved = any_moved or moved[0, g] != 0
+    if not any_moved:
+        return
+    need = composite.project_work(ng, qvel.shape[1])
+    if work.shape[0] < need:
+        work = np.empty(need)
+    composite.project_rates(qvel[0], out_v[0], va, moved[0], ng, _mass_solve, (maddr, daddr), work)
 
 
 # ------------------------------------------------------- calls by address (descriptor)
@@ -270,19 +349,21 @@ def write_groups(qpos, qvel, ci, moved, out_q, out_v):
 # each call, ~0.1-0.2 us apiece: twelve of them cost more than the correction).
 (
     G_CF, G_NCF, G_CI, G_NCI, G_FPAR, G_NF, G_IPAR, G_NI, G_WTS, G_NW, G_NBS,
-    G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV, G_WORK,
-) = range(19)  # fmt: skip
-GD = 19
+    G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV, G_WORK, G_VA, G_MODEL,
+    G_PWORK, G_NPW,
+) = range(23)  # fmt: skip
+GD = 23
 #: :func:`apply_all_ptrs` returns ``-(GROUP_ERROR + code)`` for a group's failure (a
 #: ball joint's failure is the ball kernel's own negative code, above it).
 GROUP_ERROR = 1 << 40
 
 
-def descriptor(params, hints, moved, out_q, out_v, work, nq: int, nv: int) -> np.ndarray:
-    """The descriptor of :func:`pack`'s ``params`` and one simulation's buffers (rows of
-    :class:`CompiledGroups`)."""
-    cf, ci, fpar, ipar, wts, nbs = params
-    for a in (cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work):
+def descriptor(params, hints, moved, out_q, out_v, work, pwork, model) -> np.ndarray:
+    """The descriptor of :func:`pack`'s ``params``, one simulation's buffers (rows of
+    :class:`CompiledGroups`) and ``model`` (whose ``mjModel*`` step 4 solves with)."""
+    cf, ci, fpar, ipar, wts, nbs, va = params
+    nq, nv = model.nq, model.nv
+    for a in (cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work, pwork):
         if not a.flags.c_contiguous:
             raise ValueError("kernel arrays must be C-contiguous")
     d = np.zeros(GD, dtype=np.int64)
@@ -296,31 +377,40 @@ def descriptor(params, hints, moved, out_q, out_v, work, nq: int, nv: int) -> np
         out_v.ctypes.data,
     )
     d[[G_NG, G_NQ, G_NV, G_WORK]] = ci[0], nq, nv, work.ctypes.data
+    d[[G_VA, G_MODEL, G_PWORK, G_NPW]] = (
+        va.ctypes.data,
+        model._address,
+        pwork.ctypes.data,
+        pwork.size,
+    )
     return d
 
 
 @numba.njit(cache=False, inline="always")
 def groups_at(g):
-    """``(cf, ci, fpar, ipar, wts, nbs)`` of a group descriptor, over the same memory."""
+    """``(cf, ci, fpar, ipar, wts, nbs, va)`` of a group descriptor, over the same
+    memory."""
     cf = numba.carray(as_pointer(g[G_CF], numba.float64), g[G_NCF])
     ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
     fpar = numba.carray(as_pointer(g[G_FPAR], numba.float64), g[G_NF])
     ipar = numba.carray(as_pointer(g[G_IPAR], numba.int64), g[G_NI])
     wts = numba.carray(as_pointer(g[G_WTS], numba.float64), (g[G_NW], kernels.WROW))
     nbs = numba.carray(as_pointer(g[G_NBS], numba.int64), (g[G_NW], kernels.NB_BALL + kernels.BALL))
-    return cf, ci, fpar, ipar, wts, nbs
+    va = numba.carray(as_pointer(g[G_VA], numba.int64), (g[G_NG], 4))
+    return cf, ci, fpar, ipar, wts, nbs, va
 
 
 @numba.njit(cache=False, inline="always")
-def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
+def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v, daddr):
     """Groups checked and corrected (nothing written), then the ball joints of the
     kernels' descriptor ``ball`` (its address; 0: none) checked, corrected and written,
-    then the groups written: the number of joints moved, a ball joint's negative code,
+    then the groups written and the velocities projected (with the mass matrix of the
+    ``mjData`` at ``daddr``): the number of joints moved, a ball joint's negative code,
     or ``-(GROUP_ERROR + code)`` (nothing written either way)."""
-    cf, ci, fpar, ipar, wts, nbs = groups_at(g)
+    cf, ci, fpar, ipar, wts, nbs, va = groups_at(g)
     work = numba.carray(as_pointer(g[G_WORK], numba.float64), GROUP_WORK)
     code = correct_groups(
-        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work
+        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work
     )
     if code:
         return -(GROUP_ERROR + code)
@@ -337,7 +427,9 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v):
         n = kernels.apply_kernel(qpos, qvel, bf, bi, bw, bn, state, scratch)
         if n < 0:
             return n
-    write_groups(qpos, qvel, ci, moved, out_q, out_v)
+    write_groups(qpos, ci, moved, out_q)
+    pwork = numba.carray(as_pointer(g[G_PWORK], numba.float64), g[G_NPW])
+    project_groups(qvel, ci, va, moved, out_v, g[G_MODEL], daddr, pwork)
     for k in range(moved.shape[1]):
         n += moved[0, k]
     return n
@@ -348,57 +440,73 @@ def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v, work):
     """:func:`correct_groups` of one simulation with the parameters of the group
     descriptor at ``gaddr`` and the caller's buffers (the compiled callback's)."""
     g = numba.carray(as_pointer(gaddr, numba.int64), GD)
-    cf, ci, fpar, ipar, wts, nbs = groups_at(g)
+    cf, ci, fpar, ipar, wts, nbs, va = groups_at(g)
     return correct_groups(
-        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, hints, moved, out_q, out_v, work
+        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work
     )
 
 
 @numba.njit(cache=False)
-def write_groups_at(gaddr, qpos, qvel, moved, out_q, out_v):
-    """:func:`write_groups` after :func:`correct_groups_at`: the number of groups moved."""
+def write_groups_at(gaddr, maddr, daddr, qpos, qvel, moved, out_q, out_v, work):
+    """:func:`write_groups` and :func:`project_groups` after :func:`correct_groups_at`
+    (``maddr``, ``daddr``: the callback's ``mjModel*`` and ``mjData*``; ``work``: the
+    caller's scratch, :data:`PROJECT_STACK` floats): the number of groups moved."""
     g = numba.carray(as_pointer(gaddr, numba.int64), GD)
     ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
-    write_groups(qpos, qvel, ci, moved, out_q, out_v)
+    va = numba.carray(as_pointer(g[G_VA], numba.int64), (g[G_NG], 4))
+    write_groups(qpos, ci, moved, out_q)
+    project_groups(qvel, ci, va, moved, out_v, maddr, daddr, work)
     n = 0
     for k in range(moved.shape[1]):
         n += moved[0, k]
     return n
 
 
+#: Floats of step-4 scratch the compiled callback keeps on its stack (models whose
+#: :func:`composite.project_work` is larger allocate it per call).
+PROJECT_STACK = 1024
+
+
 @numba.njit(cache=False)  # calls correct_groups
-def apply_all_ptrs(ball_addr, gdesc_addr, qpos_addr, qvel_addr):
+def apply_all_ptrs(ball_addr, gdesc_addr, qpos_addr, qvel_addr, data_addr):
     """:func:`apply_all` on the arrays of the descriptors at these addresses and the
-    ``qpos``/``qvel`` at those (an ``MjData``'s)."""
+    ``qpos``/``qvel`` at those, with the mass matrix of the ``mjData`` at
+    ``data_addr`` (the one they belong to)."""
     g = numba.carray(as_pointer(gdesc_addr, numba.int64), GD)
     ng = g[G_NG]
     hints = numba.carray(as_pointer(g[G_HINTS], numba.int64), (1, ng))
     moved = numba.carray(as_pointer(g[G_MOVED], numba.int64), (1, ng))
     out_q = numba.carray(as_pointer(g[G_OUTQ], numba.float64), (1, ng, 3))
-    out_v = numba.carray(as_pointer(g[G_OUTV], numba.float64), (1, ng, 3))
+    out_v = numba.carray(as_pointer(g[G_OUTV], numba.float64), (1, ng, 2, 3))
     qpos = numba.carray(as_pointer(qpos_addr, numba.float64), (1, g[G_NQ]))
     qvel = numba.carray(as_pointer(qvel_addr, numba.float64), (1, g[G_NV]))
-    return apply_all(qpos, qvel, ball_addr, g, hints, moved, out_q, out_v)
+    return apply_all(qpos, qvel, ball_addr, g, hints, moved, out_q, out_v, data_addr)
 
 
 class CompiledGroups:
     """The compiled engine of one JointLimits' composite joints: parameters, per-row
     map-node hints and output buffers."""
 
-    def __init__(self, composites, clip_velocity: bool, nq: int, nv: int):
+    def __init__(self, composites, clip_velocity: bool, model):
         self.composites = list(composites)
         self.params = pack(self.composites, clip_velocity)
         self._rows = 0
+        ng = len(self.composites)
         # one simulation's buffers, for apply_all_ptrs and the compiled callback
         self.row = (
             new_hints(self.params[1], 1),
-            np.zeros((1, len(self.composites)), dtype=np.int64),
-            np.zeros((1, len(self.composites), 3)),
-            np.zeros((1, len(self.composites), 3)),
+            np.zeros((1, ng), dtype=np.int64),
+            np.zeros((1, ng, 3)),
+            np.zeros((1, ng, 2, 3)),
         )
         self.work = np.zeros(GROUP_WORK)
-        self.descriptor = descriptor(self.params, *self.row, self.work, nq, nv)
+        self.pwork = np.zeros(composite.project_work(ng, model.nv))
+        self.model = model  # (its address is in the descriptor)
+        self.descriptor = descriptor(self.params, *self.row, self.work, self.pwork, model)
         self.descriptor_addr = int(self.descriptor.ctypes.data)
+        self.ball_addr = 0  # the ball joints' kernel descriptor (set by composite._engine)
+        # the MjData apply_all_ptrs last served and its mjData address (composite.apply)
+        self.last_data = (None, 0)
 
     # the compiled entry and its error base, at hand for composite.apply
     apply_all_ptrs = staticmethod(apply_all_ptrs)
@@ -413,7 +521,7 @@ class CompiledGroups:
             self.hints = new_hints(self.params[1], nsim)
             self.moved = np.zeros((nsim, ng), dtype=np.int64)
             self.out_q = np.zeros((nsim, ng, 3))
-            self.out_v = np.zeros((nsim, ng, 3))
+            self.out_v = np.zeros((nsim, ng, 2, 3))
             self._rows = nsim
         return self.hints, self.moved, self.out_q, self.out_v
 
@@ -428,8 +536,9 @@ class CompiledGroups:
         finally:
             ci[1] = keep
 
-    def write(self, qpos2, qvel2) -> None:
-        write_groups(qpos2, qvel2, self.params[1], self.moved, self.out_q, self.out_v)
+    def write(self, qpos2) -> None:
+        """Write :meth:`correct`'s angles (step 4 runs in :func:`composite.commit_batch`)."""
+        write_groups(qpos2, self.params[1], self.moved, self.out_q)
 
     def decode(self, code: int) -> tuple[int, int, int]:
         """``(row, group, error)`` of :meth:`correct`'s code."""
