@@ -523,3 +523,31 @@ def test_apply_batch_argument_errors_are_project_errors(arm, engine):
         assert "\n" not in str(ei.value)
     with pytest.raises(attach_mod.StateArrayError, match=r"qvel must have shape \(2, 4\)"):
         limits.apply_batch(qpos.copy(), np.zeros((3, arm.nv)))
+
+
+SWAPPED_ARM_XML = """<mujoco><worldbody><body name="torso" pos="0 0 1">
+<geom type="sphere" size="0.1" mass="1"/>
+<body name="pre"><joint name="elbow" type="hinge" axis="0 1 0" range="0 150"/>
+<geom type="sphere" size="0.05" mass="0.5"/>
+<body name="upper"><joint name="shoulder" type="ball"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+</body></body></body></worldbody></mujoco>"""
+
+
+def test_the_dispatcher_reports_a_model_of_the_same_sizes_and_other_joints(arm):
+    """The arm's sizes (nq 5, nv 4) with the hinge first: its qpos cannot be read with the
+    arm's addresses, so it is left alone, and reported when the block ends (as the
+    compiled callback reports a model of its sizes it does not govern)."""
+    other = mujoco.MjModel.from_xml_string(SWAPPED_ARM_XML)
+    assert (other.nq, other.nv) == (arm.nq, arm.nv)
+    limits = JointLimits(arm, SwingCone(45.0, twist="free"))
+    d = mujoco.MjData(other)
+    d.qpos[:] = [1.2, 0.0, 1.0, 0.0, 0.0]  # elbow 1.2 rad; the ball joint half a turn out
+    before = d.qpos.copy()
+    with pytest.raises(
+        JointLimitError, match="but other joints or addresses"
+    ):
+        with limits.attached():
+            mujoco.mj_step(other, d)
+    assert limits.corrections == 0
+    assert abs(d.qpos[0] - before[0]) < 0.1  # the elbow was not overwritten with a quaternion

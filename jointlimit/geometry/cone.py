@@ -186,17 +186,25 @@ class SwingCone:
     kind: ClassVar[str] = "cone"
 
     def __post_init__(self):
-        h = float(self.half_angle_deg)
+        try:
+            h = float(self.half_angle_deg)
+        except (TypeError, ValueError):
+            h = math.nan
         if not np.isfinite(h) or not 0.0 < h <= 180.0:
-            raise ValueError(f"half_angle_deg must be in (0, 180]; got {self.half_angle_deg!r}")
+            raise quat.GeometryError(
+                f"half_angle_deg must be in (0, 180]; got {self.half_angle_deg!r}"
+            )
         object.__setattr__(self, "half_angle_deg", h)
         a = quat.unit_vector(self.axis, name="axis")  # overflow-safe; GeometryError
         object.__setattr__(self, "axis", tuple(float(x) for x in a))
         if self.twist not in TWIST_MODES:
-            raise ValueError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")
-        t = float(self.tol_deg)
+            raise quat.GeometryError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")
+        try:
+            t = float(self.tol_deg)
+        except (TypeError, ValueError):
+            t = math.nan
         if not np.isfinite(t) or t < 0.0:
-            raise ValueError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
+            raise quat.GeometryError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
         object.__setattr__(self, "tol_deg", t)
 
     # -- geometry -----------------------------------------------------------------------

@@ -76,6 +76,8 @@ __all__ = [
     "JointLimit",
     "JointLimits",
     "JointLimitError",
+    "LimitsSetupError",
+    "LimitsSetupTypeError",
     "StateArrayError",
     "StateArrayTypeError",
     "attach",
@@ -90,6 +92,16 @@ __all__ = [
 class JointLimitError(SimulationFailure):
     """A governed joint could not be corrected (non-finite state, failing limiter), or
     an ``MjData`` of another model was handed to the limits."""
+
+
+class LimitsSetupError(Error, ValueError):
+    """Arguments that :class:`JointLimits` cannot govern: an unknown or repeated joint, a
+    joint of the wrong type, an unknown engine, a malformed custom numeric."""
+
+
+class LimitsSetupTypeError(Error, TypeError):
+    """An argument of :class:`JointLimits` of the wrong type (the model, the data, a
+    limiter that does not implement the limiter protocol)."""
 
 
 class StateArrayError(Error, ValueError):
@@ -144,7 +156,7 @@ def _custom_numeric(model, name: str, size: int):
         return None
     adr, n = model.numeric_adr[i], model.numeric_size[i]
     if n != size:
-        raise ValueError(f"custom numeric {name!r} has {n} numbers, expected {size}")
+        raise LimitsSetupError(f"custom numeric {name!r} has {n} numbers, expected {size}")
     return np.array(model.numeric_data[adr : adr + n], dtype=np.float64)
 
 
@@ -186,7 +198,7 @@ class JointLimit:
 
     def __post_init__(self):
         if not isinstance(self.limiter, Limiter):
-            raise TypeError(
+            raise LimitsSetupTypeError(
                 f"joint {self.joint!r}: limiter must implement correct/is_valid/"
                 f"violation; got {type(self.limiter).__name__}"
             )
@@ -292,19 +304,21 @@ class JointLimits:
         engine: str = "auto",
     ):
         if engine not in ENGINES:
-            raise ValueError(f"engine must be one of {ENGINES}; got {engine!r}")
+            raise LimitsSetupError(f"engine must be one of {ENGINES}; got {engine!r}")
         if not isinstance(model, mujoco.MjModel):
-            raise TypeError(f"model must be a mujoco.MjModel; got {type(model).__name__}")
+            raise LimitsSetupTypeError(
+                f"model must be a mujoco.MjModel; got {type(model).__name__}"
+            )
         balls = ball_joints(model)
         if not balls and joints in (None, "all") and not isinstance(limits, Mapping):
-            raise ValueError(
+            raise LimitsSetupError(
                 f"the model has no ball joints to limit; its joints: {_describe_joints(model)}"
                 " (name 2-3 hinges as one composite joint: joints=[('a', 'b')], 'a+b', or "
                 "'shoulders')"
             )
         if isinstance(limits, Mapping):
             if joints is not None:
-                raise ValueError("pass joints= only with a single limiter")
+                raise LimitsSetupError("pass joints= only with a single limiter")
             pairs = list(limits.items())
         else:
             names = (
@@ -317,7 +331,7 @@ class JointLimits:
                 )
             )
             if not names:
-                raise ValueError("no joints selected")
+                raise LimitsSetupError("no joints selected")
             pairs = [(name, limits) for name in names]
         from . import composite  # groups of hinges governed as one orientation
 
@@ -329,11 +343,11 @@ class JointLimits:
         for name, lim in pairs:
             j = joint_id(model, name)
             if j < 0:
-                raise ValueError(
+                raise LimitsSetupError(
                     f"unknown joint {name!r}; the model's joints: {_describe_joints(model)}"
                 )
             if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_BALL:
-                raise ValueError(
+                raise LimitsSetupError(
                     f"joint {name!r} is not a ball joint; ball joints: {', '.join(balls)}"
                 )
             la = _per_joint(limb_axis, name)
@@ -352,7 +366,7 @@ class JointLimits:
             self._qadr.append(int(model.jnt_qposadr[j]))
             self._vadr.append(int(model.jnt_dofadr[j]))
         if len({jl.joint for jl in self.joints}) != len(self.joints):
-            raise ValueError("a joint is named twice")
+            raise LimitsSetupError("a joint is named twice")
         self.composites = composite.bind_all(model, groups, limb_axis=limb_axis, neutral=neutral)
         self._corrections = 0  # see the corrections property
         self._compiled_row = None  # (ccallback dispatcher, registry row) while attached
@@ -455,7 +469,7 @@ class JointLimits:
         (an MjData's arrays never move) and return ``(data, qpos address, qvel
         address)``."""
         if not isinstance(data, mujoco.MjData):
-            raise TypeError(f"data must be a mujoco.MjData; got {type(data).__name__}")
+            raise LimitsSetupTypeError(f"data must be a mujoco.MjData; got {type(data).__name__}")
         m = self.model
         qpos, qvel = data.qpos, data.qvel
         other = getattr(data, "model", None)  # the MjData's own model, where exposed
@@ -701,12 +715,12 @@ class JointLimits:
             return
         if self._kernel_params is not None and self.composites:
             if self._composite._engine(self) is None:
-                raise ValueError(
+                raise LimitsSetupError(
                     "attached(compiled=True) needs a compiled limiter for every composite "
                     f"joint ({', '.join(cj.name for cj in self.composites)}); use attached()"
                 )
         if self._kernel_params is None:
-            raise ValueError(
+            raise LimitsSetupError(
                 "attached(compiled=True) needs the numba engine (numba installed, "
                 "SwingCone/SOMLimiter limiters); this JointLimits runs the python engine"
             )
@@ -862,7 +876,7 @@ def _numba_kernels(engine: str, joints: list[JointLimit]):
     if engine == "auto":
         return None
     names = ", ".join(f"{jl.joint!r} ({type(jl.limiter).__name__})" for jl in unsupported)
-    raise ValueError(
+    raise LimitsSetupError(
         "engine='numba' supports SwingCone and SOMLimiter limiters only (limiters whose "
         f"own class declares a kind in {kernels.KINDS} and has engine_params()); "
         f"unsupported: {names}; use engine='python' or 'auto'"
@@ -994,6 +1008,15 @@ class _Dispatcher:
                     "is ambiguous): build a JointLimits on that model, or step the limits' "
                     "own models",
                 )
+        if not like:  # the limits' sizes but other joints: most likely a mistake, report it
+            for lim in self.limits.values():
+                if (m.nq, m.nv) == (lim.model.nq, lim.model.nv):
+                    self._missed.setdefault(
+                        id(lim.model),
+                        f"a model with the sizes of the model of {lim!r} ({_sizes(m)}) but "
+                        "other joints or addresses was stepped inside attached() and not "
+                        "corrected: build a JointLimits on that model",
+                    )
         if len(self._others) > 256:  # models made and dropped inside a long block
             self._others = {k: v for k, v in self._others.items() if v[0]() is not None}
         self._others[id(m)] = (weakref.ref(m), found)
