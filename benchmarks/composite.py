@@ -11,10 +11,13 @@ interrupted run only comes out slower).
 Cases: the shipped arm's ball shoulder, gymnasium Humanoid-v5's
 two-hinge shoulder and the CMU humanoid's three-hinge humerus (each one joint, the cone
 of ``jointlimit simulate``: the map's 45 deg, twist free). ``ratio`` is each composite
-case over the ball joint's (target: <= 1.5). ``benchmarks/step.py`` adds these figures as its
+case over the ball joint's (target: <= 1.5). ``--split`` adds each case with
+``clip_velocity`` off: what the positions cost, apart from the velocity rule (a
+composite joint's solves with the mass matrix, ``mj_solveM``, which costs more the more
+dofs the model has). ``benchmarks/step.py`` adds these figures as its
 ``composite_vs_ball`` row.
 
-    python benchmarks/composite.py [--calls 20000] [--repeats 3] [--json]
+    python benchmarks/composite.py [--calls 20000] [--repeats 3] [--split] [--json]
 """
 
 from __future__ import annotations
@@ -75,8 +78,9 @@ def _time(model, limits, states, calls):
     return (time.perf_counter() - t0) / calls
 
 
-def correction_costs(calls: int = 20000, repeats: int = 3) -> dict:
-    """Microseconds per correction of each case and the composite/ball ratios."""
+def correction_costs(calls: int = 20000, repeats: int = 3, split: bool = False) -> dict:
+    """Microseconds per correction of each case and the composite/ball ratios (``split``:
+    each case also with ``clip_velocity`` off, the positions' share)."""
     cases = {"ball (arm shoulder)": _states(models_dir() / "arm.xml", "shoulder")}
     for label, name, group in (
         ("2 hinges (Humanoid-v5)", "gymnasium_humanoid", "right_shoulder1+right_shoulder2"),
@@ -98,11 +102,19 @@ def correction_costs(calls: int = 20000, repeats: int = 3) -> dict:
     samples = {k: [] for k in cases}
     floor = {k: [] for k in cases}
     chunk = max(calls // 10, 100)
+    positions = {k: [] for k in cases}
     for _ in range(repeats * 10):
         for k, (m, lim) in cases.items():
             samples[k].append(_time(m, lim, states[k], chunk))
             floor[k].append(_time(m, None, states[k], chunk))
+            if split:
+                lim.clip_velocity = False
+                positions[k].append(_time(m, lim, states[k], chunk))
+                lim.clip_velocity = True
     us = {k: 1e6 * (min(samples[k]) - min(floor[k])) for k in cases}
+    if split:
+        for k in cases:
+            us[f"{k}, positions only"] = 1e6 * (min(positions[k]) - min(floor[k]))
     ball = us["ball (arm shoulder)"]
     return {"us_per_correction": us, "ratio": {k: v / ball for k, v in us.items()}}
 
@@ -114,13 +126,14 @@ def main() -> None:
     ap.add_argument("--calls", type=int, default=20000)
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--split", action="store_true", help="each case also without the velocity rule")
     args = ap.parse_args()
-    res = correction_costs(args.calls, args.repeats)
+    res = correction_costs(args.calls, args.repeats, args.split)
     if args.json:
         print(json.dumps(res, indent=2))
         return
     for k, v in res["us_per_correction"].items():
-        print(f"{k:24s} {v:8.2f} us per correction   x{res['ratio'][k]:.2f} of the ball joint")
+        print(f"{k:40s} {v:8.2f} us per correction   x{res['ratio'][k]:.2f} of the ball joint")
 
 
 if __name__ == "__main__":
