@@ -55,7 +55,9 @@ map; when that fails the full scan runs, and the decision is the same as without
 hint, bit for bit (the threshold test is monotonic in the rounding). For an orientation
 outside, the winner lies within twice the hint's distance of the hint, so when that
 radius fits inside the hint's list of ``BALL`` nearest nodes only those are scanned
-(exact, by the triangle inequality; so is the bisection's candidate set). With a
+(exact, by the triangle inequality; so is the bisection's candidate set); where it
+does not, the same holds around the node of the hint's list nearest the orientation,
+whose own list is scanned when its radius allows. With a
 learned boundary the hint is the piece that last held the joint: its piece and its grid
 neighbours' are tried first, then the winner's, then the pieces in the winner's piece
 list (every piece that can come near an orientation that close to the node; every piece
@@ -358,6 +360,7 @@ for _fn in (
     som_boundary.arc_entry,
     som_boundary._cut,
     som_boundary.project_piece,
+    som_boundary._project_from,
     som_boundary.correct_outside,
     som_boundary.correct_among,
     som_boundary.correct_to_boundary,
@@ -532,25 +535,40 @@ def _answer(wt, nb, x, v, cand, m, vmin, method, n_nodes, literal, geom, normali
 
 @numba.njit(cache=True, inline="always")
 def _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand):
-    """The winner of the unit ``x``: ``(m, best, win, local, dh)``, having written
-    ``v[i] = som.correct.node_v`` for the scanned nodes ``cand[:m]`` (``best``: the least
-    ``v``, ``win``: its lowest node). ``v`` serves the winner, the answer and the
-    pruning. Around a hint ``h`` at distance ``dh`` from ``x`` the winner is within ``dh``
-    of ``x``, so within ``2 dh`` of ``h``: where that is inside ``h``'s ball (``local``),
-    the ball's nodes are all the scan needs (exact), for the methods that rank only the
-    winner and its grid neighbours; else every node is scanned."""
+    """The winner of the unit ``x``: ``(m, best, win, local, dh, centre)``, having
+    written ``v[i] = som.correct.node_v`` for the scanned nodes ``cand[:m]`` (``best``:
+    the least ``v``, ``win``: its lowest node). ``v`` serves the winner, the answer and
+    the pruning. Around a node ``h`` at distance ``dh`` from ``x`` the winner is within
+    ``dh`` of ``x``, so within ``2 dh`` of ``h``: where that is inside ``h``'s ball
+    (``local``), the ball's nodes are all the scan needs (exact), for the methods that
+    rank only the winner and its grid neighbours; else every node is scanned. ``h``
+    (``centre``) is the hint, or else the node of the hint's ball nearest ``x`` where
+    that one's ball is wide enough (a learned boundary's hint, the piece that last held
+    the input, often lies farther from it than its ball allows)."""
     k = wt.shape[0]
     local = False
     dh = 0.0
+    centre = hint
     if 0 <= hint < k and (
         method == METHOD_DISCRETE or (method == METHOD_GEOMETRIC and geom == GEOM_TOPOLOGICAL)
     ):
         dh = math.sqrt(som_correct.node_d2(som_correct.node_v(wt, hint, xw, xx, xy, xz)))
         local = 2.0 * dh < wt[hint, W_R]
+        if not local:
+            vn = np.inf
+            for jj in range(BALL):
+                i = nb[hint, NB_BALL + jj]
+                if i < 0:
+                    break
+                vi = som_correct.node_v(wt, i, xw, xx, xy, xz)
+                if vi < vn:
+                    vn, centre = vi, i
+            dh = math.sqrt(som_correct.node_d2(vn))
+            local = 2.0 * dh < wt[centre, W_R]
     m = 0
     if local:
         for jj in range(BALL):
-            i = nb[hint, NB_BALL + jj]
+            i = nb[centre, NB_BALL + jj]
             if i < 0:
                 break
             v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
@@ -566,7 +584,7 @@ def _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand):
         i = cand[jj]
         if v[i] < best or (v[i] == best and i < win):
             best, win = v[i], i
-    return m, best, win, local, dh
+    return m, best, win, local, dh, centre
 
 
 @numba.njit(cache=True)
@@ -624,7 +642,9 @@ def _som_correct(
     k = wt.shape[0]
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
-    m, best, win, local, dh = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
+    m, best, win, local, dh, centre = _winner_scan(
+        wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand
+    )
     dmin = som_correct.node_d2(best)
     if mode != MODE_TARGET and dmin <= thr2:
         return False, qw, qx, qy, qz, win
@@ -637,7 +657,7 @@ def _som_correct(
         y0, y1, y2, y3 = y
         chord = som_correct.chord(xw, xx, xy, xz, y0, y1, y2, y3)
         reach = som_correct.bisect_reach(dmin, chord, thr2)
-        if local and not reach + dh < wt[hint, W_R]:  # the ball is too small: scan all
+        if local and not reach + dh < wt[centre, W_R]:  # the ball is too small: scan all
             for i in range(k):
                 v[i] = som_correct.node_v(wt, i, xw, xx, xy, xz)
                 cand[i] = i
@@ -678,7 +698,7 @@ def _bnd_correct(
                 return False, qw, qx, qy, qz, c
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
-    m, best, win, _, _ = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
+    m, best, win, _, _, _ = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
     if win != hint and som_boundary.piece_holds(tab, win, xw, xx, xy, xz):
         return False, qw, qx, qy, qz, win
     e0, e1, e2, e3 = tab[win, 0] - xw, tab[win, 1] - xx, tab[win, 2] - xy, tab[win, 3] - xz

@@ -496,23 +496,28 @@ def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
     holds it where ``h(t) = c.p(t) - reach |p(t)| >= 0``; ``h`` changes sign only at the
     roots of the quadratic ``(c.p)^2 - reach^2 |p|^2``, so those cut ``[lo, hi]`` into at
     most three stretches, each held or not throughout (tested at its middle)."""
-    ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 2.0, lo, hi)
+    ok, lo, hi, _, _ = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 2.0, lo, hi)
     if lo > hi:
         return lo, hi
     return _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
 
 
 def _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, lo, hi):
-    """:func:`chord_span`'s facets: ``(ok, lo, hi)``, the stretch of ``[lo, hi]`` they
-    hold; ok False (at once) where a facet's ``a . x`` exceeds ``cut``. A facet with
-    ``|a . x| >= hi |d|`` cannot move the stretch (``|a . d| <= |d|``, ``a`` unit to
-    rounding), so its ``a . d`` is not computed."""
+    """:func:`chord_span`'s facets: ``(ok, lo, hi, worst, fw)``, the stretch of
+    ``[lo, hi]`` they hold, and the largest positive ``a . x`` and its facet (0 and -1
+    where ``x`` violates none: the first round of :func:`project_piece`, which
+    :func:`_project_from` continues); ok False (at once) where a facet's ``a . x``
+    exceeds ``cut``. A facet with ``|a . x| >= hi |d|`` cannot move the stretch
+    (``|a . d| <= |d|``, ``a`` unit to rounding), so its ``a . d`` is not computed."""
     reach = hi * math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3) * (1.0 + 1e-6)
+    worst, fw = 0.0, -1
     for f in range(int(tab[j, T_NF])):
         o = T_PLANES + 4 * f
         u = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
         if u > cut:
-            return False, 1.0, 0.0
+            return False, 1.0, 0.0, worst, fw
+        if u > worst:
+            worst, fw = u, f
         if lo > hi or -u >= reach:
             continue
         if u > reach:
@@ -532,7 +537,7 @@ def _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, lo, hi):
                 lo = min(max(lo, u / -w), hi)
         elif u > 0.0:
             lo, hi = 1.0, 0.0
-    return True, lo, hi
+    return True, lo, hi, worst, fw
 
 
 def _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
@@ -655,21 +660,39 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
     up (held False) as soon as a facet shows that the piece holds no point nearer ``x``
     than ``x . p = floor`` by more than :data:`PRUNE_TOL` of its distance (the great
     sphere's distance, ``asin(a . x)``, bounds it: :func:`_cut`)."""
+    cut = _cut(floor)
+    worst, fw = 0.0, -1
+    for f in range(int(tab[j, T_NF])):
+        o = T_PLANES + 4 * f
+        v = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
+        if v > worst:
+            if v > cut:
+                return False, x0, x1, x2, x3
+            worst, fw = v, f
+    return _project_from(tab, j, x0, x1, x2, x3, worst, fw)
+
+
+def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
+    """:func:`project_piece` after its first round's scan of the facets at ``x``
+    (``worst``, ``fw``: the largest positive facet value and its facet, 0 and -1 where
+    none is violated). A round that moves nothing has found every facet and the ball
+    holding the point (:func:`piece_holds`' own tests, the same sums), so the loop's
+    break answers held without testing again."""
     p0, p1, p2, p3 = x0, x1, x2, x3
     c0, c1, c2, c3 = tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]
     reach = tab[j, T_REACH]
     nf = int(tab[j, T_NF])
-    cut = _cut(floor)
     for rnd in range(PROJECT_ROUNDS):
         moved = False
-        worst, fw = 0.0, -1
-        for f in range(nf):
-            o = T_PLANES + 4 * f
-            v = (tab[j, o] * p0 + tab[j, o + 2] * p2) + (tab[j, o + 1] * p1 + tab[j, o + 3] * p3)
-            if v > worst:
-                if rnd == 0 and v > cut:
-                    return False, x0, x1, x2, x3
-                worst, fw = v, f
+        if rnd > 0:
+            worst, fw = 0.0, -1
+            for f in range(nf):
+                o = T_PLANES + 4 * f
+                v = (tab[j, o] * p0 + tab[j, o + 2] * p2) + (
+                    tab[j, o + 1] * p1 + tab[j, o + 3] * p3
+                )
+                if v > worst:
+                    worst, fw = v, f
         if fw >= 0:
             o = T_PLANES + 4 * fw
             step = worst * (1.0 + 1e-9) + 1e-15
@@ -690,7 +713,7 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
             p2, p3 = ca * c2 + sa * u2 / un, ca * c3 + sa * u3 / un
             moved = True
         if not moved:
-            break
+            return True, p0, p1, p2, p3
     return piece_holds(tab, j, p0, p1, p2, p3), p0, p1, p2, p3
 
 
@@ -734,14 +757,15 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if not can_beat(tab, j, x0, x1, x2, x3, best):
             continue
         limit = min(first, reach)
-        ok, lo, hi = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, 0.0, limit)
+        ok, lo, hi, worst, fw = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, 0.0, limit)
         if not ok:
             continue
         if lo <= hi:
             s, t = _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
             if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
                 first, last, pick = s, t, j
-        held, p0, p1, p2, p3 = project_piece(tab, j, x0, x1, x2, x3, best)
+        # project_piece(tab, j, x, best): its first round's scan is the one just made
+        held, p0, p1, p2, p3 = _project_from(tab, j, x0, x1, x2, x3, worst, fw)
         if held and p0 == x0 and p1 == x1 and p2 == x2 and p3 == x3:
             return x0, x1, x2, x3, j  # the piece holds x itself (the kernel asks so)
         if held:
