@@ -45,7 +45,8 @@ those sets is a mask of the candidates here. The candidates are the winner's lis
 pieces (``kernels._piece_lists``: every piece within its ``radius`` of the winner's
 centre) where the triangle inequality proves that it holds every piece within the
 largest radius used (``|x - c_win| + r <= radius``), else every piece
-(:func:`jointlimit.mjx.limits` runs the whole table in a ``lax.cond`` for the chunk).
+(:mod:`jointlimit.mjx.limits` runs the whole table for those inputs, a few at a
+time).
 Distances are ranked and bounded by ``|p - x|^2`` summed component by component where
 the scalar functions use ``2 - 2 p . x`` (the same order for unit vectors): within
 ~1e-8 of ``x`` (float64; ~3e-4 in float32) ``p . x`` rounds to 1 and ranks nothing,

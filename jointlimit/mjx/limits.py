@@ -71,7 +71,7 @@ none of them holds is searched with the inputs like it, gathered in chunks
 the numba engine's: every piece within the list's radius of the winner's centre) where
 the triangle inequality shows that the list holds every piece the answer needed (those
 within the largest radius the correction used), else, with ``exact=True``, over the
-whole table for that chunk in a ``lax.cond``. Mode ``threshold`` sends an input no
+whole table, for those inputs only, gathered in chunks of 8. Mode ``threshold`` sends an input no
 piece holds to the map's answer, mode ``bisect`` to
 :func:`jointlimit.som.boundary.correct_among`'s nearest accepted point, evaluated over
 every candidate at once (:mod:`jointlimit.mjx.boundary` says why that is the same
@@ -707,16 +707,18 @@ def _refine_rim(t, sg, a, b, col, ends):
 
 #: Inputs searched together: at least this many, or 1/16 of the batch.
 _PACK_MIN = 32
+#: Inputs searched together over a learned boundary's whole table.
+_FULL_CAP = 8
 
 
-def _only_outside(search, cols, inside, jp, fill=None):
+def _only_outside(search, cols, inside, jp, fill=None, cap=None):
     """``search(*cols, jp)`` for the inputs outside only, in static shapes: they are
-    gathered (in order) into chunks of ``max(_PACK_MIN, M / 16)`` and a loop searches as
-    many chunks as there are inputs outside (none where all are inside); the last chunk
-    is padded with repeats, whose answers are the same. Each input's answer depends on
-    that input alone. Inside inputs get ``fill`` (default ``(1, 0, 0, 0)``)."""
+    gathered (in order) into chunks of ``max(_PACK_MIN, M / 16)`` (or ``cap``) and a loop
+    searches as many chunks as there are inputs outside (none where all are inside); the
+    last chunk is padded with repeats, whose answers are the same. Each input's answer
+    depends on that input alone. Inside inputs get ``fill`` (default ``(1, 0, 0, 0)``)."""
     m = cols[0].shape[0]
-    cap = min(m, max(_PACK_MIN, m // 16))
+    cap = min(m, max(_PACK_MIN, m // 16) if cap is None else cap)
     if fill is None:
         fill = (jnp.ones_like(cols[0]),) + tuple(jnp.zeros_like(c) for c in cols[1:4])
     unit = tuple(fill)
@@ -866,42 +868,44 @@ def _boundary_correct(x, y, c0, jp: JointParams, exact: bool):
     ``(valid, out, sure)``. The winner's piece and its grid neighbours' are tested for
     every input; the others are searched in chunks (:func:`_only_outside`) over the
     winner's list of pieces where it is sure to hold every piece needed
-    (:mod:`jointlimit.mjx.boundary`), else (``exact``) over the whole table for the chunk
-    in a ``lax.cond``. Mode ``threshold``: an input no piece holds goes to ``y``; mode
-    ``bisect``: to boundary.correct_among's point."""
+    (:mod:`jointlimit.mjx.boundary`), else (``exact``) over the whole table, those
+    inputs gathered again in chunks of :data:`_FULL_CAP`. Mode ``threshold``: an input no
+    piece holds goes to ``y``; mode ``bisect``: to boundary.correct_among's point."""
     every = bd.table_pieces(jp.bnd)
     idx = jnp.concatenate([c0[:, None], jp.neighbours[c0]], axis=-1)
     xc = tuple(v[:, None] for v in x)
     quick = jnp.any(bd.holds(bd.gather(every, jnp.maximum(idx, 0)), xc) & (idx >= 0), axis=-1)
     k = jp.bnd.shape[0]
 
+    def run(pc, listed, xs, ys):
+        xcol = tuple(v[:, None] for v in xs)
+        held = jnp.any(listed & bd.holds(pc, xcol), axis=-1)
+        if jp.mode == "bisect":
+            out, rmax = bd.correct_among(pc, listed, bd.whole(every), jp.selfheld, xs, ys)
+        else:
+            out, rmax = ys, jnp.zeros_like(xs[0])
+        return held, out, rmax
+
+    def full(x0, x1, x2, x3, y0, y1, y2, y3, win, jp):
+        held, out, _ = run(
+            bd.whole(every), jnp.ones((1, k), bool), (x0, x1, x2, x3), (y0, y1, y2, y3)
+        )
+        return (held,) + tuple(out) + (jnp.ones_like(held),)
+
     def search(x0, x1, x2, x3, y0, y1, y2, y3, win, jp):
         xs, ys = (x0, x1, x2, x3), (y0, y1, y2, y3)
-        xcol = tuple(v[:, None] for v in xs)
-
-        def run(pc, listed):
-            held = jnp.any(listed & bd.holds(pc, xcol), axis=-1)
-            if jp.mode == "bisect":
-                out, rmax = bd.correct_among(pc, listed, bd.whole(every), jp.selfheld, xs, ys)
-            else:
-                out, rmax = ys, jnp.zeros_like(x0)
-            return held, out, rmax
-
-        def full():
-            held, out, _ = run(bd.whole(every), jnp.ones((1, k), bool))
-            return (held,) + tuple(out) + (jnp.ones_like(held),)
-
         if k <= jp.plist.shape[-1]:  # the list is the whole table
-            return full()
+            return full(*xs, *ys, win, jp)
         cand = jp.plist[win]
-        held, out, rmax = run(bd.gather(every, jnp.maximum(cand, 0)), cand >= 0)
+        held, out, rmax = run(bd.gather(every, jnp.maximum(cand, 0)), cand >= 0, xs, ys)
         e = tuple(c[win] - v for c, v in zip(every.c, xs, strict=True))
         delta = jnp.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3])
         sure = bd.covered(delta, rmax, jp.pradius[win])
         listed = (held,) + tuple(out) + (sure,)
         if not exact:
             return listed
-        return jax.lax.cond(jnp.all(sure), lambda: listed, full)
+        # the inputs the list cannot serve: over every piece, a few at a time
+        return _only_outside(full, xs + ys + (win,), sure, jp, listed, cap=_FULL_CAP)
 
     true = jnp.ones_like(quick)
     fill = (true,) + tuple(x) + (true,)
