@@ -23,6 +23,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import signal
 import stat
 import sys
@@ -829,6 +830,11 @@ def cmd_simulate(args) -> int:
         raise UserError(f"--limiter: empty; give {', '.join(SIMULATE_LIMITERS)} or a MAP.npz")
     if name not in SIMULATE_LIMITERS:
         som = _load(name)
+        if som.threshold is None and som.boundary is None:
+            raise UserError(
+                f"--limiter {name}: this map has neither a validity threshold nor a learned "
+                "boundary, so it cannot judge the joints (retrain it with jointlimit train)"
+            )
         name = f"som_{args.method}"
     setup = build_setup(
         name,
@@ -1436,6 +1442,26 @@ def _user_path_error(exc: OSError) -> bool:
     return exc.filename is not None or isinstance(exc, (FileNotFoundError, PermissionError))
 
 
+#: Options whose value is a comma list that may start with a minus sign.
+_SIGNED_LISTS = ("--swing", "--twist-range", "--limb-axis", "--neutral")
+_SIGNED_VALUE = re.compile(r"-[0-9.][0-9.,eE+ -]*")
+
+
+def _join_signed(words: list[str]) -> list[str]:
+    """``--twist-range -20,20`` as ``--twist-range=-20,20``: argparse takes a word that
+    starts with ``-`` and is not a plain number for an option, and would refuse it."""
+    out, i = [], 0
+    while i < len(words):
+        w = str(words[i])
+        if w in _SIGNED_LISTS and i + 1 < len(words) and _SIGNED_VALUE.fullmatch(str(words[i + 1])):
+            out.append(f"{w}={words[i + 1]}")
+            i += 2
+        else:
+            out.append(words[i])
+            i += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
@@ -1444,13 +1470,17 @@ def main(argv: list[str] | None = None) -> int:
         first = words[0] if words and not str(words[0]).startswith("-") else None
         _RUNNING[0] = "jointlimit" + (f" {first}" if first else "")
         try:
-            args = build_parser().parse_args(argv)
+            args = build_parser().parse_args(_join_signed(words))
         except SystemExit as exc:  # --help, --version, or a usage error (printed)
             return exc.code if isinstance(exc.code, int) else 2
         _RUNNING[0] = f"jointlimit {args.command}"
         _headless_gl()
         try:
             return args.func(args)
+        except BrokenPipeError:  # the reader went away (| head): stop quietly
+            with contextlib.suppress(OSError):
+                os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            return 141  # 128 + SIGPIPE, as a shell reports it
         except (Error, OSError) as exc:
             if isinstance(exc, OSError) and not _user_path_error(exc):
                 raise

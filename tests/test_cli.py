@@ -292,7 +292,10 @@ def test_random_sigints_during_train_exit_130_cleanly(tmp_path):
 def test_sigterm_exits_143_and_removes_temporaries(tmp_path):
     r = _interrupted_train(tmp_path, 0.5, signal.SIGTERM)
     assert r["sent"] and r["code"] == 143, r
-    assert r["err"].strip() == "jointlimit train: interrupted (SIGTERM); unfinished outputs removed"
+    # (the suffix where the signal landed once the output was pending: under load the
+    # command may still be starting up 0.5 s after its handlers are in)
+    said = "jointlimit train: interrupted (SIGTERM)"
+    assert r["err"].strip() in (said, said + "; unfinished outputs removed"), r
     assert r["tmp"] == [] and not r["out"].exists()
 
 
@@ -639,3 +642,36 @@ def test_every_subpackage_name_is_public_at_the_top():
     for sub in (geometry, som, runtime, poses):
         missing = set(sub.__all__) - set(jl.__all__) - kept_below
         assert not missing, (sub.__name__, sorted(missing))
+
+
+def test_signed_comma_lists_need_no_equals_sign(capsys):
+    """``--twist-range -20,20`` (a value starting with a minus sign) reads as
+    ``--twist-range=-20,20``; argparse alone takes it for an option and refuses it."""
+    from jointlimit.cli import _join_signed
+
+    assert _join_signed(["simulate", "--twist-range", "-20,20", "--steps", "5"]) == [
+        "simulate",
+        "--twist-range=-20,20",
+        "--steps",
+        "5",
+    ]
+    assert _join_signed(["--limb-axis", "-1,0,0"]) == ["--limb-axis=-1,0,0"]
+    assert _join_signed(["--swing", "--json"]) == ["--swing", "--json"]  # not a value
+    argv = ["simulate", "--limiter", "swingtwist", "--swing", "30,40", "--twist-range", "-20,20"]
+    assert main([*argv, "--steps", "20", "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["steps"] == 20
+    assert main(["simulate", "--limiter", "swingtwist", "--swing", "-30,40", "--steps", "5"]) == 2
+    assert "--swing must be two" in capsys.readouterr().err
+
+
+def test_simulate_refuses_a_map_that_cannot_judge(tmp_path, capsys):
+    """A map with neither a threshold nor a boundary: one line naming the file."""
+    from jointlimit.som.maps import default_map_path, save_map
+
+    som = load_map(default_map_path())
+    bare = save_map(
+        type(som)(weights=som.weights, config=som.config, source=som.source), tmp_path / "b.npz"
+    )
+    assert main(["simulate", "--limiter", str(bare), "--steps", "5"]) == 2
+    err = capsys.readouterr().err
+    assert str(bare) in err and "neither a validity threshold" in err and "Traceback" not in err

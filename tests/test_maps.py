@@ -283,6 +283,11 @@ def _crafted_boundaries(path):
     a = _arrays(path)
     planes_zeroed = a["boundary"].copy()
     planes_zeroed[:, 7:] = 0.0  # T_PLANES: every facet a zero vector
+    walled = a["boundary"].copy()
+    walled[:, 6] = np.maximum(walled[:, 6], 1)  # T_NF
+    walled[:, 7:11] = [1.0, 0.0, 0.0, 0.0]  # a first facet w <= 0: no canonical point
+    pointlike = a["boundary"].copy()
+    pointlike[:, 4:7] = [1.0, 0.0, 0.0]  # T_REACH cos 0, T_CHORD 0, no facets
     return [
         ({"weights": np.tile([100.0, 0.0, 0.0, 0.0], (len(a["weights"]), 1))}, "norms"),
         ({"weights": np.roll(a["weights"], 1, axis=0)}, "does not belong"),
@@ -290,6 +295,10 @@ def _crafted_boundaries(path):
         ({"boundary_params": np.array([0.4, 1e300])}, "patch"),
         ({"boundary_params": np.array([0.4, 32.5])}, "patch"),
         ({"boundary": planes_zeroed}, "unit 4-vectors"),
+        # the same rotations, negated: canonical inputs would all lie outside
+        ({"weights": -a["weights"]}, "canonical"),
+        ({"boundary": walled}, "hold 0 of their"),  # no piece holds anything
+        ({"boundary": pointlike}, "chord out of range"),  # balls of radius 0
     ]
 
 

@@ -67,6 +67,7 @@ from typing import TYPE_CHECKING, ClassVar, Protocol, runtime_checkable
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import TWIST_MODES
 from . import boundary as bnd
@@ -88,6 +89,8 @@ __all__ = [
     "ENGINE_KINDS",
     "EngineLimiter",
     "Limiter",
+    "LimiterError",
+    "LimiterTypeError",
     "SOMLimiter",
     "SOMParams",
     "SOM_MODES",
@@ -95,6 +98,16 @@ __all__ = [
     "holds_twist",
     "limiter_axis",
 ]
+
+
+class LimiterError(Error, ValueError):
+    """Arguments a map limiter cannot work with: an unknown mode or twist, a bad
+    threshold or boundary, a mode that needs a threshold the map lacks."""
+
+
+class LimiterTypeError(Error, TypeError):
+    """An argument of a map limiter of the wrong type (the map, its output spec)."""
+
 
 #: The ``kind`` strings of the limiter protocol (the formulas compiled engines know).
 ENGINE_KINDS: tuple[str, ...] = ("cone", "som", "swingtwist")
@@ -145,7 +158,7 @@ def limiter_axis(limiter) -> np.ndarray:
     except (TypeError, ValueError):
         a = np.zeros(0)
     if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
-        raise ValueError(
+        raise LimiterError(
             f"limiter {type(limiter).__name__}: axis must be a finite non-zero 3-vector; "
             f"got {axis!r}"
         )
@@ -202,7 +215,7 @@ def calibrate_threshold(som: SOM, data, quantile: float = 1.0) -> float:
     With ``quantile=1`` every training pattern counts as valid.
     """
     if not 0.0 < quantile <= 1.0:
-        raise ValueError(f"quantile must be in (0, 1]; got {quantile!r}")
+        raise LimiterError(f"quantile must be in (0, 1]; got {quantile!r}")
     x = quat.canonical(quat.as_unit(data, name="data"))
     return float(np.quantile(nearest_distance(som.weights, x), quantile))
 
@@ -239,28 +252,35 @@ class SOMLimiter:
         from .network import SOM  # a SOM exists, so its module (and JAX) is loaded
 
         if not isinstance(som, SOM):
-            raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
+            raise LimiterTypeError(
+                f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}"
+            )
         self.som = som
         self.spec = OutputSpec() if spec is None else spec
         if not isinstance(self.spec, OutputSpec):
-            raise TypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
+            raise LimiterTypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
         if mode not in SOM_MODES:
-            raise ValueError(f"mode must be one of {SOM_MODES}; got {mode!r}")
+            raise LimiterError(f"mode must be one of {SOM_MODES}; got {mode!r}")
         self.mode = mode
         thr = som.threshold if threshold is None else threshold
+        if thr is not None:
+            try:
+                thr = float(thr)
+            except (TypeError, ValueError):
+                raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}") from None
         if thr is not None and (not np.isfinite(thr) or thr < 0):
-            raise ValueError(f"threshold must be a finite number >= 0; got {thr!r}")
+            raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}")
         if boundary is None:
             boundary = getattr(som, "boundary", None)
         elif boundary is False:
             boundary = None
         elif not isinstance(boundary, bnd.Boundary) or boundary.n_nodes != len(som.weights):
-            raise ValueError(
+            raise LimiterError(
                 f"boundary must be None, False or a Boundary of {len(som.weights)} nodes; "
                 f"got {boundary!r}"
             )
         if thr is None and mode != "target" and boundary is None:
-            raise ValueError(
+            raise LimiterError(
                 f"mode {mode!r} needs a validity threshold or a learned boundary: this map "
                 "has neither; pass threshold=... or use mode='target'"
             )
@@ -269,7 +289,7 @@ class SOMLimiter:
         self.boundary = None if mode == "target" else boundary
         self._tab = None if self.boundary is None else self.boundary.table
         if twist not in TWIST_MODES:
-            raise ValueError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
+            raise LimiterError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
         self.twist = twist
         cone = som.cone
         #: The map's limb axis (the axis its training swings were about).
@@ -364,7 +384,7 @@ class SOMLimiter:
 
     def _need_threshold(self) -> float:
         if self.threshold is None:
-            raise ValueError("this limiter has no validity threshold (map not calibrated)")
+            raise LimiterError("this limiter has no validity threshold (map not calibrated)")
         return self.threshold
 
     # -- the Limiter protocol ----------------------------------------------------------

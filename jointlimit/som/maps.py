@@ -182,6 +182,13 @@ def _parse(z, err) -> SOM:
             f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
             f"unit quaternions has them near 1"
         )
+    if np.any(w[:, 0] < -_CANONICAL_TOL):
+        i = int(np.argmin(w[:, 0]))
+        raise err(
+            f"weights must be canonical quaternions (w >= 0), as the orientations a map "
+            f"learns and judges are; node {i} has w = {w[i, 0]:.3g} (a map of negated "
+            "weights would judge every orientation outside)"
+        )
     thr = _float_array(z, "threshold", err, 1)
     if thr.shape not in ((0,), (1,)) or np.any(thr < 0):
         raise err(f"threshold must be empty or one number >= 0; got {thr!r}")
@@ -203,6 +210,9 @@ def _parse(z, err) -> SOM:
     return som
 
 
+#: How far below 0 a stored weight's ``w`` may lie (float32 rounding of a canonical one).
+_CANONICAL_TOL = 1e-6
+
 #: Bounds on a stored boundary's parameters: a margin wider than this is no boundary of
 #: the data, and a patch larger than this no patch.
 MAX_MARGIN_DEG = 30.0
@@ -211,8 +221,9 @@ MAX_PATCH = 100_000
 
 def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     """The optional learned boundary, or None where the file has none. It must belong to
-    ``weights``: one piece per node, centred on that node's direction (up to sign), with
-    unit facets, a reach and chord of real angles, and parameters within bounds."""
+    ``weights``: one piece per node, centred on that node's direction, with unit facets,
+    a reach and chord of real angles above 0, most pieces holding their own node, and
+    parameters within bounds."""
     if "boundary" not in z:
         return None
     k = len(weights)
@@ -236,15 +247,27 @@ def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
             f"[0, {MAX_MARGIN_DEG:g}] deg and a whole patch in [4, {MAX_PATCH}]"
         )
     units = weights / np.linalg.norm(weights, axis=1, keepdims=True)
-    if np.any(np.abs(np.sum(t[:, T_CENTRE : T_CENTRE + 4] * units, axis=1)) < 1.0 - 1e-9):
+    if np.any(np.sum(t[:, T_CENTRE : T_CENTRE + 4] * units, axis=1) < 1.0 - 1e-9):
         raise err("boundary does not belong to these weights (its pieces' centres differ)")
-    if np.any(np.abs(t[:, T_REACH]) > 1.0) or np.any((t[:, T_CHORD] < 0) | (t[:, T_CHORD] > 2)):
-        raise err("boundary reach or chord out of range (not the cosine and chord of an angle)")
+    if np.any(np.abs(t[:, T_REACH]) > 1.0) or np.any((t[:, T_CHORD] <= 0) | (t[:, T_CHORD] > 2)):
+        raise err(
+            "boundary reach or chord out of range (not the cosine and chord of an angle above 0)"
+        )
     planes = table[:, T_PLANES:].reshape(k, -1, 4)
     used = np.arange(planes.shape[1])[None, :] < nf[:, None]
     norms = np.linalg.norm(planes, axis=2)
     if np.any(used & (np.abs(norms - 1.0) > 1e-6)):
         raise err("boundary facets must be unit 4-vectors")
+    # each fitted piece holds its own node (the patch's samples surround it); a table in
+    # which most do not holds nothing of its data, and its corrections land nowhere
+    c = table[:, T_CENTRE : T_CENTRE + 4]
+    own = np.einsum("kfi,ki->kf", planes, c) <= 1e-9
+    holds = (np.sum(c * c, axis=1) >= table[:, T_REACH] - 1e-12) & np.all(own | ~used, axis=1)
+    if np.mean(holds) < 0.5:
+        raise err(
+            f"boundary pieces hold {int(holds.sum())} of their {k} nodes; a fitted boundary "
+            "holds (nearly) all"
+        )
     try:
         return Boundary(table, margin_deg=margin, patch=int(patch))
     except ValueError as exc:
