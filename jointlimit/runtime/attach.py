@@ -389,7 +389,7 @@ class JointLimits:
         self.clip_velocity = bool(clip_velocity)
         # (data, qpos address, qvel address) of the last checked MjData; no data at first
         # (a sentinel, so that apply(None) is checked too)
-        self._arrays = (_NO_DATA, 0, 0)
+        self._arrays = (_NO_DATA, 0, 0, 0)
         # every MjData checked so far (weakly: a dropped MjData leaves), for callers that
         # alternate between several
         self._checked: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
@@ -450,7 +450,7 @@ class JointLimits:
             self._arrays = checked
         call = self._groups_call
         if call is not None:  # ball joints and groups in one compiled call
-            moved = call[0](call[1], call[2], checked[1], checked[2])
+            moved = call[0](call[1], call[2], checked[1], checked[2], checked[3])
             if moved < 0:
                 self._composite.raise_apply_error(self, data, moved)
         elif self.composites:  # ball joints and groups, checked before anything is written
@@ -467,7 +467,7 @@ class JointLimits:
         model's (or of a model with the same joints) with float64, contiguous, writable
         ``qpos``/``qvel`` of the model's sizes, then keep it with its arrays' addresses
         (an MjData's arrays never move) and return ``(data, qpos address, qvel
-        address)``."""
+        address, MjData address)``."""
         if not isinstance(data, mujoco.MjData):
             raise LimitsSetupTypeError(f"data must be a mujoco.MjData; got {type(data).__name__}")
         m = self.model
@@ -495,7 +495,9 @@ class JointLimits:
                     f"data.{name} is not a writable contiguous float64 array "
                     f"({a.dtype}, strides {a.strides}); it cannot be corrected in place"
                 )
-        addresses = (int(qpos.ctypes.data), int(qvel.ctypes.data))
+        # (the MjData's own address too: the composite joints' velocity rule reads its
+        # mass matrix; the binding's _address costs more than a whole correction)
+        addresses = (int(qpos.ctypes.data), int(qvel.ctypes.data), int(data._address))
         self._checked[data] = addresses  # (the value must not refer to data)
         return (data, *addresses)
 

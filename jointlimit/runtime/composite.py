@@ -863,10 +863,9 @@ def apply(limits, data, checked) -> int:
     anything is written; the number of joints moved."""
     eng = getattr(limits, "_groups_engine", None) or _engine(limits)
     if eng is not None:  # one compiled call for the groups and the ball joints
-        last = eng.last_data  # (read once: a thread may switch it meanwhile)
-        if last[0] is not data:  # (the binding's _address costs more than the call)
-            last = eng.last_data = (data, data._address)
-        n = eng.apply_all_ptrs(eng.ball_addr, eng.descriptor_addr, checked[1], checked[2], last[1])
+        # kept for the next calls, which JointLimits.apply makes itself
+        limits._groups_call = (eng.apply_all_ptrs, eng.ball_addr, eng.descriptor_addr)
+        n = eng.apply_all_ptrs(eng.ball_addr, eng.descriptor_addr, *checked[1:4])
         if n < 0:
             raise_apply_error(limits, data, n)
         return n

@@ -505,8 +505,6 @@ class CompiledGroups:
         self.descriptor = descriptor(self.params, *self.row, self.work, self.pwork, model)
         self.descriptor_addr = int(self.descriptor.ctypes.data)
         self.ball_addr = 0  # the ball joints' kernel descriptor (set by composite._engine)
-        # the MjData apply_all_ptrs last served and its mjData address (composite.apply)
-        self.last_data = (None, 0)
 
     # the compiled entry and its error base, at hand for composite.apply
     apply_all_ptrs = staticmethod(apply_all_ptrs)
