@@ -67,11 +67,13 @@ def som():
 
 
 def _limiter(som, name: str):
-    """A limiter by test id: ``cone-<twist>`` or ``<spec>/<mode>/<twist>``."""
+    """A limiter by test id: ``cone-<twist>`` or ``<spec>/<mode>/<twist>`` (with
+    ``/threshold-only``: the map without its learned boundary)."""
     if name.startswith("cone-"):
         return SwingCone(45.0, twist=name.removeprefix("cone-"))
-    spec, mode, twist = name.split("/")
-    return SOMLimiter(som, SPECS[spec], mode=mode, twist=twist)
+    spec, mode, twist, *rest = name.split("/")
+    boundary = False if rest == ["threshold-only"] else None
+    return SOMLimiter(som, SPECS[spec], mode=mode, twist=twist, boundary=boundary)
 
 
 LIMITERS = ["cone-free", "cone-zero"] + [
@@ -412,6 +414,7 @@ def _near_rim(rng, n: int, model) -> np.ndarray:
     [
         "geometric-topological/bisect/free",
         "geometric-topological/threshold/zero",
+        "geometric-topological/bisect/free/threshold-only",
         "weighted-normalized/bisect/zero",
         "discrete/threshold/free",
     ],
@@ -419,8 +422,8 @@ def _near_rim(rng, n: int, model) -> np.ndarray:
 def test_hints_change_nothing(arm, som, name):
     """The node hints only shortcut the search: with no hints (full scans), with random
     (even out-of-range) hints and with the hints a call on nearby states left (the
-    validity shortcut and the winner search within the hint's ball), every output is
-    the same bit for bit."""
+    validity shortcut and the winner search within the hint's ball, or within the ball
+    of the hint's nearest listed node), every output is the same bit for bit."""
     from jointlimit.runtime import kernels as k
 
     limits = JointLimits(arm, _limiter(som, name), engine="numba")
