@@ -347,7 +347,7 @@ def test_limited_step_rollout_keeps_the_cone():
     import contextlib
     import io
 
-    from jointlimit.mjx import limit_params, limited_step
+    from jointlimit.mjx import MJXLimitError, limit_params, limited_step, stack_params
 
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
@@ -383,6 +383,27 @@ def test_limited_step_rollout_keeps_the_cone():
     assert (deg[~moved] == 0.0).all()
     with pytest.raises(Exception, match="nq=5"):
         limited_step(mujoco.MjModel.from_xml_string(_chain_xml(2)), limit_params(limits))
+    # the arm's sizes (nq 5, nv 4) with the hinge first: the ball joint is elsewhere
+    swapped = mujoco.MjModel.from_xml_string(_SWAPPED_ARM)
+    assert (swapped.nq, swapped.nv) == (model.nq, model.nv)
+    with pytest.raises(MJXLimitError, match="no ball joint there"):
+        limited_step(swapped, limit_params(limits))
+    params = limit_params(limits)
+    with pytest.raises(MJXLimitError, match="leading world axis"):
+        limited_step(model, params, per_world=True)
+    with pytest.raises(MJXLimitError, match="pass per_world=True"):
+        limited_step(model, stack_params([params, params]))
+    with pytest.raises(MJXLimitError, match="item 1 is of type int"):
+        stack_params([params, 3])
+
+
+_SWAPPED_ARM = """<mujoco><worldbody><body name="torso" pos="0 0 1">
+<geom type="sphere" size="0.1" mass="1"/>
+<body name="pre"><joint name="elbow" type="hinge" axis="0 1 0" range="0 150"/>
+<geom type="sphere" size="0.05" mass="0.5"/>
+<body name="upper"><joint name="shoulder" type="ball"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+</body></body></body></worldbody></mujoco>"""
 
 
 def test_imports_stay_lazy():

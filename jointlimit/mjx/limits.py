@@ -465,6 +465,12 @@ def stack_params(params_list) -> LimitParams:
     params_list = list(params_list)
     if not params_list:
         raise MJXLimitError("stack_params needs at least one LimitParams")
+    for i, p in enumerate(params_list):
+        if not isinstance(p, LimitParams):
+            raise MJXLimitError(
+                f"stack_params takes LimitParams (limit_params(...)); item {i} is of type "
+                f"{type(p).__name__}"
+            )
     first = jax.tree_util.tree_structure(params_list[0])
     for i, p in enumerate(params_list[1:], start=1):
         if jax.tree_util.tree_structure(p) != first:

@@ -132,6 +132,37 @@ def unlimited_step(model):
     return step
 
 
+def _check_layout(mx, params: LimitParams) -> None:
+    """Each governed joint is a ball joint of ``mx`` at the addresses the params read
+    (sizes alone let a model with its joints in another order through)."""
+    import numpy as np
+
+    types = np.asarray(mx.jnt_type)
+    qadr, vadr = np.asarray(mx.jnt_qposadr), np.asarray(mx.jnt_dofadr)
+    for jp in params.joints:
+        here = (types == 1) & (qadr == jp.qadr) & (vadr == jp.vadr)  # mjJNT_BALL
+        if not here.any():
+            raise MJXLimitError(
+                f"limiter_params govern ball joint {jp.name!r} at qpos {jp.qadr}, qvel "
+                f"{jp.vadr}; this model has no ball joint there (params of another model?)"
+            )
+
+
+def _check_world_axis(params: LimitParams, per_world: bool) -> None:
+    """``per_world`` params carry a leading world axis on every leaf, others none."""
+    for jp in params.joints:
+        nd = len(getattr(jp.p, "shape", ()))
+        if per_world and nd != 2:
+            raise MJXLimitError(
+                "per_world=True needs params with a leading world axis "
+                "(jointlimit.mjx.stack_params([...]))"
+            )
+        if not per_world and nd != 1:
+            raise MJXLimitError(
+                "these params carry a world axis (stack_params): pass per_world=True"
+            )
+
+
 def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False, forward=False):
     """``step(data, ctrl=None) -> (data, info)``: ``mjx.step`` over batched ``mjx.Data``,
     then :func:`~jointlimit.mjx.limit` on every world's ``qpos``/``qvel``.
@@ -154,7 +185,8 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
 
     Raises:
         MJXUnavailableError: mujoco-mjx missing or not matching mujoco.
-        MJXLimitError: params for another model shape.
+        MJXLimitError: params for another model (sizes, or its ball joints elsewhere), or
+            params with (without) a world axis without (with) ``per_world``.
     """
     import jax
 
@@ -169,6 +201,8 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
             f"limiter_params were made for a model with nq={limiter_params.nq}, "
             f"nv={limiter_params.nv}; this model has nq={mx.nq}, nv={mx.nv}"
         )
+    _check_layout(mx, limiter_params)
+    _check_world_axis(limiter_params, per_world)
     mjx = _mjx()
     physics = jax.vmap(lambda d: mjx.step(mx, d))
     refresh = jax.vmap(lambda d: mjx.forward(mx, d))
