@@ -23,3 +23,13 @@ TWO_BALLS_XML = """
   </worldbody>
 </mujoco>
 """
+
+# The arm's sizes (nq 5, nv 4) with its hinge first and its ball joint after it: a model
+# that a check of sizes alone would take for the arm.
+SWAPPED_ARM_XML = """<mujoco><worldbody><body name="torso" pos="0 0 1">
+<geom type="sphere" size="0.1" mass="1"/>
+<body name="pre"><joint name="elbow" type="hinge" axis="0 1 0" range="0 150"/>
+<geom type="sphere" size="0.05" mass="0.5"/>
+<body name="upper"><joint name="shoulder" type="ball"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+</body></body></body></worldbody></mujoco>"""

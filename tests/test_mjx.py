@@ -30,6 +30,11 @@ from jointlimit.som.limiter import SOMLimiter  # noqa: E402
 from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
 from jointlimit.som.output import OutputSpec  # noqa: E402
 
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from models_for_tests import SWAPPED_ARM_XML
+except ImportError:  # tests/ imported as a package
+    from tests.models_for_tests import SWAPPED_ARM_XML
+
 N_BALLS = 7
 
 
@@ -384,7 +389,7 @@ def test_limited_step_rollout_keeps_the_cone():
     with pytest.raises(Exception, match="nq=5"):
         limited_step(mujoco.MjModel.from_xml_string(_chain_xml(2)), limit_params(limits))
     # the arm's sizes (nq 5, nv 4) with the hinge first: the ball joint is elsewhere
-    swapped = mujoco.MjModel.from_xml_string(_SWAPPED_ARM)
+    swapped = mujoco.MjModel.from_xml_string(SWAPPED_ARM_XML)
     assert (swapped.nq, swapped.nv) == (model.nq, model.nv)
     with pytest.raises(MJXLimitError, match="no ball joint there"):
         limited_step(swapped, limit_params(limits))
@@ -395,15 +400,6 @@ def test_limited_step_rollout_keeps_the_cone():
         limited_step(model, stack_params([params, params]))
     with pytest.raises(MJXLimitError, match="item 1 is of type int"):
         stack_params([params, 3])
-
-
-_SWAPPED_ARM = """<mujoco><worldbody><body name="torso" pos="0 0 1">
-<geom type="sphere" size="0.1" mass="1"/>
-<body name="pre"><joint name="elbow" type="hinge" axis="0 1 0" range="0 150"/>
-<geom type="sphere" size="0.05" mass="0.5"/>
-<body name="upper"><joint name="shoulder" type="ball"/>
-<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
-</body></body></body></worldbody></mujoco>"""
 
 
 def test_imports_stay_lazy():

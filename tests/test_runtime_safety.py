@@ -30,6 +30,11 @@ from jointlimit.runtime import status
 from jointlimit.runtime.attach import JointLimitError, JointLimits
 from jointlimit.som import maps
 
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from models_for_tests import SWAPPED_ARM_XML
+except ImportError:  # tests/ imported as a package
+    from tests.models_for_tests import SWAPPED_ARM_XML
+
 ARM_PATH = maps.models_dir() / "arm.xml"
 
 SMALL_BALL_XML = """
@@ -525,15 +530,6 @@ def test_apply_batch_argument_errors_are_project_errors(arm, engine):
         limits.apply_batch(qpos.copy(), np.zeros((3, arm.nv)))
 
 
-SWAPPED_ARM_XML = """<mujoco><worldbody><body name="torso" pos="0 0 1">
-<geom type="sphere" size="0.1" mass="1"/>
-<body name="pre"><joint name="elbow" type="hinge" axis="0 1 0" range="0 150"/>
-<geom type="sphere" size="0.05" mass="0.5"/>
-<body name="upper"><joint name="shoulder" type="ball"/>
-<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
-</body></body></body></worldbody></mujoco>"""
-
-
 def test_the_dispatcher_reports_a_model_of_the_same_sizes_and_other_joints(arm):
     """The arm's sizes (nq 5, nv 4) with the hinge first: its qpos cannot be read with the
     arm's addresses, so it is left alone, and reported when the block ends (as the
@@ -544,9 +540,7 @@ def test_the_dispatcher_reports_a_model_of_the_same_sizes_and_other_joints(arm):
     d = mujoco.MjData(other)
     d.qpos[:] = [1.2, 0.0, 1.0, 0.0, 0.0]  # elbow 1.2 rad; the ball joint half a turn out
     before = d.qpos.copy()
-    with pytest.raises(
-        JointLimitError, match="but other joints or addresses"
-    ):
+    with pytest.raises(JointLimitError, match="but other joints or addresses"):
         with limits.attached():
             mujoco.mj_step(other, d)
     assert limits.corrections == 0
