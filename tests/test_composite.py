@@ -155,6 +155,24 @@ def test_refusals(model, joints, match):
     assert isinstance(info.value, jointlimit.Error)
 
 
+def test_parallel_hinges_are_refused():
+    """Two hinges about one axis (on one body, or on two with the axis carried along)
+    are one hinge: the group cannot aim the limb."""
+    for inner in ('<joint name="b" type="hinge" axis="-2 0 0"/>', ""):
+        second = "" if inner else '<body name="fore"><joint name="b" type="hinge" axis="0 0 1"/>'
+        xml = f"""<mujoco><worldbody><body name="torso" pos="0 0 1">
+        <geom type="sphere" size="0.1" mass="1"/>
+        <body name="arm"><joint name="a" type="hinge" axis="1 0 0"/>{inner}
+        <geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04" mass="1"/>
+        {second}{'<geom type="sphere" size="0.03" mass="0.5"/></body>' if second else ""}
+        </body></body></worldbody></mujoco>"""
+        if not inner:  # the second body turned so that its z axis is the first's x axis
+            xml = xml.replace('<body name="fore">', '<body name="fore" euler="0 90 0">')
+        m = mujoco.MjModel.from_xml_string(xml)
+        with pytest.raises(CompositeJointError, match="'a' and 'b' turn about parallel axes"):
+            JointLimits(m, SwingCone(40.0), joints=[("a", "b")])
+
+
 def test_find_shoulders_by_name_and_structure(model):
     m = mujoco.MjModel.from_xml_string(
         XML.replace('"r_rz"', '"r_shoulder_rz"')

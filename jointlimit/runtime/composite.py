@@ -696,7 +696,8 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
     Raises:
         CompositeJointError: fewer than 2 or more than 3 names, a repeated name, an
             unknown joint, a joint that is not a hinge, hinges not on one chain (or with
-            another rotational joint between them).
+            another rotational joint between them), two consecutive hinges about
+            parallel axes.
     """
     from .attach import _custom_numeric, _inferred_limb_axis, limiter_axis
 
@@ -712,6 +713,13 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
     chain = HingeChain(
         np.array([model.jnt_axis[j] for j in ids]), between=between, lower=lower, upper=upper
     )
+    nax = chain.first_frame_axes
+    for k in range(1, len(ids)):  # (consecutive axes stay parallel at every angle)
+        if np.linalg.norm(np.cross(nax[k - 1], nax[k])) < 1e-6:
+            raise CompositeJointError(
+                f"hinges {ordered[k - 1]!r} and {ordered[k]!r} turn about parallel axes: "
+                "together they are one hinge, and the group cannot aim the limb"
+            )
     label = group_name(ordered)
     la = _per_group(limb_axis, names, ordered)
     if la is None:
