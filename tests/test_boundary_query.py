@@ -219,18 +219,18 @@ def test_near_pieces_lists_every_piece_that_can_hold_a_near_point(tab):
             assert (gap[out[:m]] <= radius + 1e-8).all()
 
 
-def test_kernel_piece_lists_hold_every_piece_within_their_radius(tab):
+def test_piece_lists_hold_every_piece_within_their_radius(tab):
     kernels = pytest.importorskip("jointlimit.runtime.kernels")
-    radius, lists = kernels._piece_lists(tab)
+    radius, lists = bnd.piece_lists(tab)
     c, chord = tab[:, :4], tab[:, bnd.T_CHORD]
     assert radius.min() > 0.02  # room for an orientation near its node
     for h in range(0, len(tab), 7):
         gap = np.linalg.norm(c - c[h], axis=1) - chord
         listed = lists[h][lists[h] >= 0].astype(int)
         assert list(listed) == list(np.nonzero(gap <= radius[h])[0])
-        assert len(listed) <= kernels.PIECES
+        assert len(listed) <= bnd.PIECES == kernels.PIECES
     small = tab[:50]
-    r, lst = kernels._piece_lists(small)
+    r, lst = bnd.piece_lists(small)
     assert np.all(r == 2.0) and np.array_equal(lst[:, :50], np.tile(np.arange(50.0), (50, 1)))
 
 

@@ -42,7 +42,7 @@ each) and takes the same minimum. :func:`~jointlimit.som.boundary.correct_among`
 runs it over the pieces within chord ``r`` of ``x`` for a few radii in turn (1 degree,
 the arc's chord, the fallback node's radius, the chord of the point found); each of
 those sets is a mask of the candidates here. The candidates are the winner's list of
-pieces (``kernels._piece_lists``: every piece within its ``radius`` of the winner's
+pieces (``som.boundary.piece_lists``: every piece within its ``radius`` of the winner's
 centre) where the triangle inequality proves that it holds every piece within the
 largest radius used (``|x - c_win| + r <= radius``), else every piece
 (:mod:`jointlimit.mjx.limits` runs the whole table for those inputs, a few at a
@@ -409,5 +409,5 @@ def correct_among(pc: Pieces, listed, everyone: Pieces, selfheld, x, y):
 def covered(delta, rmax, radius):
     """The winner's list holds every piece within chord ``rmax`` of ``x`` where
     ``|x - c_win| + rmax <= radius[win]`` (``delta = |x - c_win|``; the triangle
-    inequality, kernels._piece_lists)."""
+    inequality, som.boundary.piece_lists)."""
     return delta + rmax <= radius

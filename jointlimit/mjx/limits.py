@@ -67,7 +67,7 @@ The learned boundary
 -------------------
 Every input's winner piece and its grid neighbours' pieces are tested first; an input
 none of them holds is searched with the inputs like it, gathered in chunks
-(:func:`_only_outside`): over the winner's list of pieces (``kernels._piece_lists``,
+(:func:`_only_outside`): over the winner's list of pieces (``som.boundary.piece_lists``,
 the numba engine's: every piece within the list's radius of the winner's centre) where
 the triangle inequality shows that the list holds every piece the answer needed (those
 within the largest radius the correction used), else, with ``exact=True``, over the
@@ -143,7 +143,7 @@ class JointParams:
     and ``hi / 2`` (computed once in float64, as the numba engine has them); a map judged
     by its learned boundary: ``bnd`` ``(K, ROW)`` the boundary's table, ``plist``
     ``(K, 128)`` each node's list of pieces and ``pradius`` ``(K,)`` its radius (the
-    numba engine's ``_piece_lists``), ``selfheld`` ``(K,)`` the pieces that hold their
+    numba engine's ``som.boundary.piece_lists``), ``selfheld`` ``(K,)`` the pieces that hold their
     own centre (empty without a boundary).
     Static: ``name``, ``qadr``, ``vadr``, ``kind`` (``"cone"``/``"swingtwist"``/``"map"``),
     ``twist``, ``mode``, ``spec`` (the map's :class:`OutputSpec`), ``holds_twist``,
@@ -403,15 +403,13 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
             w, nb = np.zeros((0, 4)), np.zeros((0, 8))
             ball, radius, thr = np.zeros((0, 1)), np.zeros(0), 0.0
         tab = parts.get("table")
-        from ..runtime.kernels import PIECES, _piece_lists  # (numba: loaded only here)
-
         if tab is not None:
-            pradius, plist = _piece_lists(tab)
+            pradius, plist = bnd_table.piece_lists(tab)
             # the fallback's nodes: the pieces that hold their own centre
             selfheld = [bnd_table.piece_holds(tab, j, *tab[j, :4]) for j in range(len(tab))]
         else:
             tab, pradius = np.zeros((0, bnd_table.ROW)), np.zeros(0)
-            plist, selfheld = np.zeros((0, PIECES)), []
+            plist, selfheld = np.zeros((0, bnd_table.PIECES)), []
         p, a, limb, ndir = _frame(jl)
         out.append(
             JointParams(

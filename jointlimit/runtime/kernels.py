@@ -152,11 +152,11 @@ SF = 7
 # weights row: w, x, y, z, squared norm, ball radius (see BALL), then the node's row of
 # the learned boundary's table (som.boundary; zeros for a map without one), then its
 # piece list: a radius and up to PIECES pieces, in index order, -1 padded (see
-# _piece_lists; zeros without a boundary)
+# som.boundary.piece_lists; zeros without a boundary)
 W_R = 5
 W_B = 6
 W_L = W_B + som_boundary.ROW
-PIECES = 128
+PIECES = som_boundary.PIECES
 WROW = W_L + 1 + PIECES
 # nbs row: 8 grid neighbours, then the BALL nearest nodes (the node itself among them):
 # every node nearer than the row's ball radius (the distance of the nearest node left
@@ -208,7 +208,9 @@ def pack(joints, qadr, vadr, clip_velocity: bool) -> tuple[np.ndarray, ...]:
             rows = np.zeros((k, WROW))
             if prm.boundary is not None:
                 rows[:, W_B:W_L] = prm.boundary
-                rows[:, W_L], rows[:, W_L + 1 :] = _piece_lists(np.asarray(prm.boundary))
+                rows[:, W_L], rows[:, W_L + 1 :] = som_boundary.piece_lists(
+                    np.asarray(prm.boundary)
+                )
             rows[:, :4] = w
             rows[:, 4] = prm.sq_norms
             ball, rows[:, W_R] = _balls(w)
@@ -289,39 +291,6 @@ def _balls(w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         ball[r0:r1] = part[:, :BALL]
         radius[r0:r1] = np.take_along_axis(dist, part[:, BALL : BALL + 1], axis=1)[:, 0]
     return ball, radius - 1e-9
-
-
-def _piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(radius (K,), lists (K, PIECES))`` for a learned boundary's table: node ``h``'s
-    list holds, in index order, every piece ``j`` whose ball comes within chord
-    ``radius[h]`` of the node's centre (``|c_j - c_h| <= chord_j + radius[h]``, -1
-    padded), the radius as large as :data:`PIECES` pieces allow (at most 2) less a
-    margin far above rounding. For an orientation ``x`` within chord ``delta`` of
-    ``c_h``, the pieces within chord ``r`` of ``x`` are all in the list when
-    ``delta + r <= radius[h]`` (triangle inequality), so the kernel scans the list
-    instead of the map. Memory linear in the nodes (a block of rows at a time)."""
-    c = np.asarray(tab[:, som_boundary.T_CENTRE : som_boundary.T_CENTRE + 4], dtype=np.float64)
-    chord = np.asarray(tab[:, som_boundary.T_CHORD], dtype=np.float64)
-    k = len(c)
-    lists = np.full((k, PIECES), -1.0)
-    if k <= PIECES:
-        lists[:, :k] = np.arange(k)
-        return np.full(k, 2.0), lists
-    radius = np.empty(k)
-    step = max(1, _BALL_CHUNK // k)
-    for r0 in range(0, k, step):
-        r1 = min(k, r0 + step)
-        d2 = np.zeros((r1 - r0, k))
-        for i in range(4):
-            diff = c[r0:r1, None, i] - c[None, :, i]
-            d2 += diff * diff
-        gap = np.sqrt(d2) - chord[None, :]
-        part = np.partition(gap, PIECES, axis=1)[:, PIECES]  # the first left out
-        radius[r0:r1] = np.minimum(part - 1e-8, 2.0)
-        for h in range(r0, r1):
-            inside = np.nonzero(gap[h - r0] <= radius[h])[0]
-            lists[h, : len(inside)] = inside
-    return radius, lists
 
 
 def new_state(ipar: np.ndarray, nsim: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -93,6 +93,8 @@ __all__ = [
     "correct_outside",
     "correct_among",
     "correct_to_boundary",
+    "piece_lists",
+    "PIECES",
 ]
 
 #: Most facets a piece keeps (the nearest ones to its node when its hull has more).
@@ -836,6 +838,45 @@ def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
     nearest ``x`` whose piece holds it instead. ``(p0, p1, p2, p3, piece)``."""
     m = near_pieces(tab, x0, x1, x2, x3, NEAR_CHORD, False, out)
     return correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+
+
+#: Most pieces in a node's list (:func:`piece_lists`), which the engines scan instead
+#: of the map for an orientation near that node.
+PIECES = 128
+_LIST_CHUNK = 1 << 20  # distances computed at once by piece_lists (8 MiB)
+
+
+def piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(radius (K,), lists (K, PIECES))`` for a learned boundary's table: node ``h``'s
+    list holds, in index order, every piece ``j`` whose ball comes within chord
+    ``radius[h]`` of the node's centre (``|c_j - c_h| <= chord_j + radius[h]``, -1
+    padded), the radius as large as :data:`PIECES` pieces allow (at most 2) less a
+    margin far above rounding. For an orientation ``x`` within chord ``delta`` of
+    ``c_h``, the pieces within chord ``r`` of ``x`` are all in the list when
+    ``delta + r <= radius[h]`` (triangle inequality), so the engines scan the list
+    instead of the map. Memory linear in the nodes (a block of rows at a time)."""
+    c = np.asarray(tab[:, T_CENTRE : T_CENTRE + 4], dtype=np.float64)
+    chord = np.asarray(tab[:, T_CHORD], dtype=np.float64)
+    k = len(c)
+    lists = np.full((k, PIECES), -1.0)
+    if k <= PIECES:
+        lists[:, :k] = np.arange(k)
+        return np.full(k, 2.0), lists
+    radius = np.empty(k)
+    step = max(1, _LIST_CHUNK // k)
+    for r0 in range(0, k, step):
+        r1 = min(k, r0 + step)
+        d2 = np.zeros((r1 - r0, k))
+        for i in range(4):
+            diff = c[r0:r1, None, i] - c[None, :, i]
+            d2 += diff * diff
+        gap = np.sqrt(d2) - chord[None, :]
+        part = np.partition(gap, PIECES, axis=1)[:, PIECES]  # the first left out
+        radius[r0:r1] = np.minimum(part - 1e-8, 2.0)
+        for h in range(r0, r1):
+            inside = np.nonzero(gap[h - r0] <= radius[h])[0]
+            lists[h, : len(inside)] = inside
+    return radius, lists
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
