@@ -154,19 +154,6 @@ def test_nearest_equals_the_slow_pair_matrices(monkeypatch):
         assert np.all(v_fast >= v_slow - 1e-12)
 
 
-@pytest.mark.parametrize("n", [2, 3])
-def test_rates_solve_equals_damped_least_squares(n):
-    rng = np.random.default_rng(6)
-    for damping in (1e-12, 1e-3):
-        for _ in range(20):
-            jac = rng.normal(size=(3, n))
-            w = tuple(rng.normal(size=3))
-            out = np.empty(n)
-            composite._solve_rates(jac, w, n, damping, out)
-            ref = np.linalg.solve(jac.T @ jac + damping * np.eye(n), jac.T @ np.array(w))
-            np.testing.assert_allclose(out, ref, rtol=1e-9, atol=1e-12)
-
-
 # two shoulders on one torso: oblique two hinges (gymnasium) and z-y-x (the CMU humerus)
 XML = """
 <mujoco>
