@@ -297,7 +297,7 @@ def _crafted_boundaries(path):
         ({"boundary": planes_zeroed}, "unit 4-vectors"),
         # the same rotations, negated: canonical inputs would all lie outside
         ({"weights": -a["weights"]}, "canonical"),
-        ({"boundary": walled}, "hold 0 of their"),  # no piece holds anything
+        ({"boundary": walled}, "hold none of their"),  # no piece holds anything
         ({"boundary": pointlike}, "chord out of range"),  # balls of radius 0
     ]
 

@@ -258,16 +258,15 @@ def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     norms = np.linalg.norm(planes, axis=2)
     if np.any(used & (np.abs(norms - 1.0) > 1e-6)):
         raise err("boundary facets must be unit 4-vectors")
-    # each fitted piece holds its own node (the patch's samples surround it); a table in
-    # which most do not holds nothing of its data, and its corrections land nowhere
+    # a fitted piece mostly holds its own node (the patch's samples surround it; on a
+    # small map trained on a recording, some do not); where none does, the table holds
+    # nothing of its data and the correction's last resort (the nearest node that its
+    # piece holds) has nowhere to go
     c = table[:, T_CENTRE : T_CENTRE + 4]
     own = np.einsum("kfi,ki->kf", planes, c) <= 1e-9
     holds = (np.sum(c * c, axis=1) >= table[:, T_REACH] - 1e-12) & np.all(own | ~used, axis=1)
-    if np.mean(holds) < 0.5:
-        raise err(
-            f"boundary pieces hold {int(holds.sum())} of their {k} nodes; a fitted boundary "
-            "holds (nearly) all"
-        )
+    if not holds.any():
+        raise err(f"boundary pieces hold none of their {k} nodes; a fitted boundary holds most")
     try:
         return Boundary(table, margin_deg=margin, patch=int(patch))
     except ValueError as exc:
