@@ -31,26 +31,16 @@ from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: 
 from jointlimit.som.output import OutputSpec  # noqa: E402
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+except ImportError:  # tests/ imported as a package
+    from tests.mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from models_for_tests import SWAPPED_ARM_XML
 except ImportError:  # tests/ imported as a package
     from tests.models_for_tests import SWAPPED_ARM_XML
 
 N_BALLS = 7
-
-
-def _chain_xml(n: int) -> str:
-    """A slide joint (so that the balls' addresses are not 0), then ``n`` ball joints in
-    a chain."""
-    body = ""
-    for i in reversed(range(n)):
-        body = (
-            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
-            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
-        )
-    return (
-        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
-        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
-    )
 
 
 def _map(som, spec, **kw):
@@ -67,7 +57,7 @@ def som():
 @pytest.fixture(scope="module")
 def chain(som):
     """``(model, limits)``: seven governed joints, each with its own limiter and frame."""
-    model = mujoco.MjModel.from_xml_string(_chain_xml(N_BALLS))
+    model = mujoco.MjModel.from_xml_string(ball_chain_xml(N_BALLS))
     geo = OutputSpec()  # geometric, topological, 2 runner-ups
     lims = {
         "b0": SwingCone(45.0),
@@ -116,12 +106,6 @@ def _states(limits, n: int, seed: int, far: bool):
     return qpos, qvel
 
 
-def _numba(limits, qpos, qvel):
-    qn, vn = qpos.copy(), qvel.copy()
-    moved = limits.apply_batch(qn, vn)
-    return qn, vn, moved
-
-
 def _limb_off_neutral_deg(limits, qpos):
     """Per simulation and joint, the angle (degrees) of the limb from its neutral
     direction at orientations ``qpos``."""
@@ -139,7 +123,7 @@ def test_float64_equals_numba_engine(chain, x64):
 
     _, limits = chain
     qpos, qvel = _states(limits, 300, seed=1, far=True)
-    qn, vn, moved = _numba(limits, qpos, qvel)
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
     params = limit_params(limits)
     qj, vj, info = jax.jit(limit)(params, qpos, qvel)
     qj, vj = np.asarray(qj), np.asarray(vj)
@@ -171,17 +155,10 @@ def test_float64_equals_numba_engine(chain, x64):
 
 
 def test_float32_equals_numba_engine(chain):
-    from jointlimit.mjx import limit, limit_params
-
     _, limits = chain
     qpos, qvel = _states(limits, 300, seed=2, far=False)
     # both engines see the same (float32) numbers
-    qpos = qpos.astype(np.float32).astype(np.float64)
-    qvel = qvel.astype(np.float32).astype(np.float64)
-    qn, vn, moved = _numba(limits, qpos, qvel)
-    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
-    assert qj.dtype == jnp.float32
-    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    qpos, qvel, qn, vn, moved, qj, vj, info = float32_answers(limits, qpos, qvel)
     jmoved = np.asarray(info["moved"])
     # What the engine leaves alone, so does JAX; what the engine moves by more than
     # float32 can resolve (the cone's 5e-4 degree floor), JAX moves too.
@@ -222,7 +199,7 @@ def test_pruned_search_falls_back_exactly(som, x64):
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     limits = JointLimits(model, _map(som, OutputSpec(), mode="bisect"), engine="numba")
     qpos, qvel = _states(limits, 120, seed=3, far=True)
-    qn, vn, moved = _numba(limits, qpos, qvel)
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
     small = limit_params(limits, candidates=4)
     qj, vj, info = jax.jit(limit)(small, qpos, qvel)
     assert not np.asarray(info["exact"]).all()
@@ -252,7 +229,7 @@ def test_vmap_and_per_world_params(x64):
     stacked = stack_params([limit_params(lim) for lim in limits])
     qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
     for w, lim in enumerate(limits):
-        qn, vn, moved = _numba(lim, qpos[w : w + 1], qvel[w : w + 1])
+        qn, vn, moved = numba_answers(lim, qpos[w : w + 1], qvel[w : w + 1])
         np.testing.assert_allclose(np.asarray(qj)[w], qn[0], atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj)[w], vn[0], atol=1e-10)
         assert bool(np.asarray(info["moved"])[w, 0]) == bool(moved[0, 0])
@@ -387,7 +364,7 @@ def test_limited_step_rollout_keeps_the_cone():
     assert (deg.max(axis=0) > 0.1).all()
     assert (deg[~moved] == 0.0).all()
     with pytest.raises(Exception, match="nq=5"):
-        limited_step(mujoco.MjModel.from_xml_string(_chain_xml(2)), limit_params(limits))
+        limited_step(mujoco.MjModel.from_xml_string(ball_chain_xml(2)), limit_params(limits))
     # the arm's sizes (nq 5, nv 4) with the hinge first: the ball joint is elsewhere
     swapped = mujoco.MjModel.from_xml_string(SWAPPED_ARM_XML)
     assert (swapped.nq, swapped.nv) == (model.nq, model.nv)

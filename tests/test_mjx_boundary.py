@@ -30,21 +30,13 @@ from jointlimit.som.limiter import SOMLimiter  # noqa: E402
 from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
 from jointlimit.som.output import OutputSpec  # noqa: E402
 
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+except ImportError:  # tests/ imported as a package
+    from tests.mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+
 CASES = (("threshold", "zero"), ("bisect", "zero"), ("threshold", "free"), ("bisect", "free"))
 SPEC = OutputSpec("geometric", 2)
-
-
-def _chain_xml(n: int) -> str:
-    body = ""
-    for i in reversed(range(n)):
-        body = (
-            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
-            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
-        )
-    return (
-        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
-        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
-    )
 
 
 @pytest.fixture(scope="module")
@@ -52,12 +44,6 @@ def som():
     s = load_map(default_map_path())
     assert s.boundary is not None  # the shipped map carries its learned boundary
     return s
-
-
-def _numba(limits, qpos, qvel):
-    qn, vn = qpos.copy(), qvel.copy()
-    moved = limits.apply_batch(qn, vn)
-    return qn, vn, moved
 
 
 def _boundary_points(som, n, rng):
@@ -132,7 +118,7 @@ def states(som):
 def chain(som, states):
     """``(limits, qpos, qvel, kinds)``: four governed joints (:data:`CASES`), each with
     its own frame, and states of every kind for each."""
-    model = mujoco.MjModel.from_xml_string(_chain_xml(len(CASES)))
+    model = mujoco.MjModel.from_xml_string(ball_chain_xml(len(CASES)))
     lims = {f"b{i}": SOMLimiter(som, SPEC, mode=m, twist=t) for i, (m, t) in enumerate(CASES)}
     rng = np.random.default_rng(12)
     neutral = {f"b{i}": quat.normalize(rng.normal(size=4) + [3, 0, 0, 0]) for i in range(4)}
@@ -166,7 +152,7 @@ def test_float64_equals_numba_engine(chain, x64):
     from jointlimit.mjx import limit, limit_params
 
     limits, qpos, qvel, kinds = chain
-    qn, vn, moved = _numba(limits, qpos, qvel)
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
     params = limit_params(limits)
     assert all(j.judge == "boundary" for j in params.joints)
     qj, vj, info = jax.jit(limit)(params, qpos, qvel)
@@ -196,16 +182,9 @@ def test_float64_equals_numba_engine(chain, x64):
 
 
 def test_float32_equals_numba_engine(chain):
-    from jointlimit.mjx import limit, limit_params
-
     limits, qpos, qvel, kinds = chain
     # both engines see the same (float32) numbers
-    qpos = qpos.astype(np.float32).astype(np.float64)
-    qvel = qvel.astype(np.float32).astype(np.float64)
-    qn, vn, moved = _numba(limits, qpos, qvel)
-    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
-    assert qj.dtype == jnp.float32
-    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    qpos, qvel, qn, vn, moved, qj, vj, info = float32_answers(limits, qpos, qvel)
     jmoved = np.asarray(info["moved"])
     # what the engine leaves alone, so does JAX (bit for bit); what the engine moves by
     # more than float32 resolves, JAX moves too
@@ -274,7 +253,7 @@ def test_per_world_boundaries_under_vmap(som, x64):
     qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
     both = []
     for w, lim in enumerate(limits):
-        qn, vn, moved = _numba(lim, qpos[w], qvel[w])
+        qn, vn, moved = numba_answers(lim, qpos[w], qvel[w])
         np.testing.assert_allclose(np.asarray(qj)[w], qn, rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj)[w], vn, rtol=0, atol=1e-10)
         np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)

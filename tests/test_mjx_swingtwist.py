@@ -31,6 +31,11 @@ from jointlimit.geometry.swingtwist import SwingTwistLimit  # noqa: E402
 from jointlimit.runtime.attach import JointLimits  # noqa: E402
 from jointlimit.som.maps import models_dir  # noqa: E402
 
+try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+    from mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+except ImportError:  # tests/ imported as a package
+    from tests.mjx_for_tests import ball_chain_xml, float32_answers, numba_answers
+
 LIMITS = {
     "b0": SwingTwistLimit((40.0, 25.0), (-30.0, 50.0)),
     "b1": SwingTwistLimit((15.0, 60.0), (0.0, 0.0), axis=(1.0, 1.0, 0.0), swing_axis=(0, 0, 1)),
@@ -49,23 +54,9 @@ def _limit(params, qpos, qvel):
 _LIMIT = jax.jit(_limit)  # one jitted function: tests of the same shapes share a compilation
 
 
-def _chain_xml(n: int) -> str:
-    """A slide joint (so that the balls' addresses are not 0), then ``n`` ball joints."""
-    body = ""
-    for i in reversed(range(n)):
-        body = (
-            f'<body name="l{i}" pos="0 0 -0.1"><joint name="b{i}" type="ball"/>'
-            f'<geom type="capsule" size="0.02" fromto="0 0 0 0 0 -0.1" mass="0.1"/>{body}</body>'
-        )
-    return (
-        '<mujoco><worldbody><body name="base"><joint name="slide" type="slide"/>'
-        f'<geom size="0.05" mass="1"/>{body}</body></worldbody></mujoco>'
-    )
-
-
 @pytest.fixture(scope="module")
 def chain():
-    model = mujoco.MjModel.from_xml_string(_chain_xml(len(LIMITS)))
+    model = mujoco.MjModel.from_xml_string(ball_chain_xml(len(LIMITS)))
     rng = np.random.default_rng(11)
     neutral = {"b0": quat.normalize(rng.normal(size=4) + [2, 0, 0, 0]), "b1": quat.identity()}
     limb = {"b0": LIMITS["b0"].axis, "b1": LIMITS["b1"].axis}
@@ -103,12 +94,6 @@ def _states(limits, n: int, seed: int):
     return qpos, qvel
 
 
-def _numba(limits, qpos, qvel):
-    qn, vn = qpos.copy(), qvel.copy()
-    moved = limits.apply_batch(qn, vn)
-    return qn, vn, moved
-
-
 def _rim_free(limits, qn, moved):
     """Where the engine's answer has its swing strictly inside the ellipse (a twist
     end: the closed form, no search)."""
@@ -126,7 +111,7 @@ def test_swingtwist_float64_equals_numba_engine(chain, x64):
 
     _, limits = chain
     qpos, qvel = _states(limits, N_STATES, seed=1)
-    qn, vn, moved = _numba(limits, qpos, qvel)
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
     qj, vj, info = _LIMIT(limit_params(limits), qpos, qvel)
     qj, vj = np.asarray(qj), np.asarray(vj)
     assert qj.dtype == np.float64
@@ -175,7 +160,7 @@ def test_swingtwist_searches_only_the_joints_outside(chain, x64):
 
     _, limits = chain
     qpos, qvel = _states(limits, N_STATES, seed=5)
-    inside = ~_numba(limits, qpos, qvel)[2]
+    inside = ~numba_answers(limits, qpos, qvel)[2]
     keep = np.flatnonzero(inside.all(axis=1))
     assert len(keep) > 60
     rows = np.resize(keep, N_STATES)  # valid states only, repeated
@@ -185,7 +170,7 @@ def test_swingtwist_searches_only_the_joints_outside(chain, x64):
     params = limit_params(limits)
     run = _LIMIT  # the shape of the float64 test: its compilation is reused
     for q, v in ((few, qvel), (none, qvel)):
-        qn, vn, moved = _numba(limits, q, v)
+        qn, vn, moved = numba_answers(limits, q, v)
         qj, vj, info = run(params, q, v)
         np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
         np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
@@ -194,16 +179,9 @@ def test_swingtwist_searches_only_the_joints_outside(chain, x64):
 
 
 def test_swingtwist_float32_equals_numba_engine(chain):
-    from jointlimit.mjx import limit, limit_params
-
     _, limits = chain
     qpos, qvel = _states(limits, 400, seed=2)
-    qpos = qpos.astype(np.float32).astype(np.float64)
-    qvel = qvel.astype(np.float32).astype(np.float64)
-    qn, vn, moved = _numba(limits, qpos, qvel)
-    qj, vj, info = jax.jit(limit)(limit_params(limits), jnp.asarray(qpos), jnp.asarray(qvel))
-    assert qj.dtype == jnp.float32
-    qj, vj = np.asarray(qj, np.float64), np.asarray(vj, np.float64)
+    qpos, qvel, qn, vn, moved, qj, vj, info = float32_answers(limits, qpos, qvel)
     jmoved = np.asarray(info["moved"])
     assert not (jmoved & ~moved).any()
     ang = np.stack(
@@ -270,7 +248,7 @@ def test_per_world_swingtwist_limits(x64):
     stacked = stack_params([limit_params(lim) for lim in limits])
     qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
     for w, lim in enumerate(limits):
-        qn, vn, moved = _numba(lim, qpos[w], qvel[w])
+        qn, vn, moved = numba_answers(lim, qpos[w], qvel[w])
         np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)
         np.testing.assert_allclose(np.asarray(qj)[w], qn, rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj)[w], vn, atol=2e-6)
@@ -316,7 +294,7 @@ def test_limited_step_per_world_and_forward():
     pre_q = np.asarray(pre.qpos, np.float64)
     pre_v = np.asarray(pre.qvel, np.float64)
     for w, lim in enumerate(limits):
-        qn, vn, m = _numba(lim, pre_q[w : w + 1], pre_v[w : w + 1])
+        qn, vn, m = numba_answers(lim, pre_q[w : w + 1], pre_v[w : w + 1])
         assert bool(m[0, 0]) == moved[w]
         np.testing.assert_allclose(np.asarray(post.qpos)[w], qn[0], atol=1e-5)
         np.testing.assert_allclose(np.asarray(post.qvel)[w], vn[0], atol=1e-4)
