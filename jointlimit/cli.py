@@ -460,6 +460,7 @@ def cmd_poses(args) -> int:
             OutputSpec(args.method, args.nodes, geometric=args.variant),
             mode="bisect",
             twist=twist,
+            onto="core",  # the suggested pose inside what the samples support
         )
         name = f"map {Path(args.map).name}"
     elif args.limiter is not None:

@@ -35,8 +35,10 @@ def _chord(x, y, t):
 
 
 def _piece_holds_many(row, p):
-    """Brute force for one piece (matrix products): ball and every facet."""
+    """Brute force for one piece (matrix products): ball and every facet, each point
+    taken in the hemisphere of the piece's centre (``p`` and ``-p`` are one rotation)."""
     nf = int(row[bnd.T_NF])
+    p = p * np.where(p @ row[:4] < 0.0, -1.0, 1.0)[:, None]
     ok = p @ row[:4] >= row[bnd.T_REACH]
     if nf:
         planes = row[bnd.T_PLANES : bnd.T_PLANES + 4 * nf].reshape(nf, 4)
@@ -122,8 +124,8 @@ def _t_of(x, y, p):
 
 def _random_table(rng, k, nf, reach_deg):
     """A table of ``k`` random pieces: centres near the identity, ``nf`` random facets
-    through points near the centre, balls of ``reach_deg`` (quaternion degrees; above 90
-    a ball is wider than a hemisphere)."""
+    through points near the centre, balls of ``reach_deg`` (quaternion degrees, below 90:
+    a ball narrower than a hemisphere, as every fitted piece's)."""
     table = np.zeros((k, bnd.ROW))
     for j in range(k):
         c = quat.normalize(np.array([1.0, *rng.normal(scale=0.3, size=3)]))
@@ -140,11 +142,11 @@ def _random_table(rng, k, nf, reach_deg):
     return table
 
 
-@pytest.mark.parametrize("reach", [20.0, 60.0, 120.0])
+@pytest.mark.parametrize("reach", [20.0, 60.0, 89.0])
 def test_chord_span_is_the_first_held_stretch(reach):
     """Each piece's stretch against brute force on 4001 samples of the chord: held inside,
-    not held before it, its ends where the samples change (balls wider than a hemisphere
-    hold two stretches of some chords)."""
+    not held before it, its ends where the samples change (a chord that crosses the
+    centre's equator can be held on either side)."""
     rng = np.random.default_rng(int(reach))
     table = _random_table(rng, 30, 6, np.full(30, reach))
     t = np.linspace(0.0, 1.0, 4001)

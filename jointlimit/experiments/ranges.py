@@ -538,8 +538,9 @@ def fit_map(
 
 
 def map_limiter(som: SOM):
-    """The limiter the comparison judges a map by."""
-    return SOMLimiter(som, mode="bisect", twist="zero")
+    """The limiter the comparison judges a map by: as ``jointlimit poses`` judges recorded
+    poses, correcting onto the boundary's core."""
+    return SOMLimiter(som, mode="bisect", twist="zero", onto="core")
 
 
 def _row(rng_name, name, lim, truth, held, out_q, out_d) -> dict:

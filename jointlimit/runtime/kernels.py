@@ -317,12 +317,14 @@ for _fn in (
     frames.from_map_floats,
     frames.clip_velocity_floats,
     cone_geometry.cone_project_floats,
+    som_boundary.side,
     som_boundary.piece_holds,
     som_boundary.holding_piece,
     som_boundary.near_pieces,
     som_boundary.can_beat,
     som_boundary._facet_span,
     som_boundary._ball_span,
+    som_boundary._signed_span,
     som_boundary.chord_span,
     som_boundary._arc_limit,
     som_boundary._arc_point,
@@ -670,7 +672,11 @@ def _bnd_correct(
     m, best, win, _, _, _ = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
     if win != hint and som_boundary.piece_holds(tab, win, xw, xx, xy, xz):
         return False, qw, qx, qy, qz, win
-    e0, e1, e2, e3 = tab[win, 0] - xw, tab[win, 1] - xx, tab[win, 2] - xy, tab[win, 3] - xz
+    # chord from the winner's centre to x or -x, whichever is nearer (its piece list holds
+    # the pieces near either sign: som_boundary.piece_lists)
+    sw, _ = som_boundary.side(tab, win, xw, xx, xy, xz)
+    e0, e1 = tab[win, 0] - sw * xw, tab[win, 1] - sw * xx
+    e2, e3 = tab[win, 2] - sw * xy, tab[win, 3] - sw * xz
     delta = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3)
     listed = delta + som_boundary.NEAR_CHORD <= wt[win, W_L]
     near = np.empty(k, dtype=np.int64)
@@ -679,7 +685,7 @@ def _bnd_correct(
         i = int(wt[win, W_L + 1 + jj]) if listed else jj
         if i < 0:
             break
-        d = (tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz)
+        d = abs((tab[i, 0] * xw + tab[i, 2] * xy) + (tab[i, 1] * xx + tab[i, 3] * xz))
         # (mode bisect: the correction below finds a piece that holds x on its way)
         if (
             mode != MODE_BISECT

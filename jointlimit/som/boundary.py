@@ -83,6 +83,7 @@ __all__ = [
     "fit_boundary",
     "calibrate_margin",
     "FMAX",
+    "side",
     "piece_holds",
     "holding_piece",
     "near_pieces",
@@ -105,31 +106,45 @@ T_CENTRE, T_REACH, T_CHORD, T_NF, T_PLANES = 0, 4, 5, 6, 7
 ROW = T_PLANES + 4 * FMAX
 #: Rounds of the projection of an input onto one piece (most violated facet first).
 PROJECT_ROUNDS = 12
+#: Widest ball a piece may have (quaternion radians): narrower than a hemisphere, so that
+#: a piece holds a rotation in one sign only (:func:`side`).
+_BALL_MAX = 0.5 * math.pi - 1e-6
 _FLAT = 0.02  # a patch whose third principal spread is below this share of the first is flat
 
 
 @dataclasses.dataclass(frozen=True)
 class Boundary:
     """A map's learned boundary: ``table (K, ROW)`` (see the module docstring), the margin
-    it was fitted with (rotation degrees) and the patch size."""
+    it was fitted with (rotation degrees) and the patch size.
+
+    ``core`` (optional, the table's shape): the same pieces with :data:`CORE_SHARE` of the
+    margin, where :class:`~jointlimit.som.limiter.SOMLimiter` with ``onto="core"`` puts
+    the poses it corrects. The margin accepts the valid poses that fall between the
+    outermost training samples (a cross-validated quantile of how far outside they fall),
+    so the accepted region reaches past the true range by up to the margin; a pose judged
+    invalid is better corrected onto a region that the samples support, inside it."""
 
     table: np.ndarray
     margin_deg: float = 0.3
     patch: int = 64
+    core: np.ndarray | None = None
 
     def __post_init__(self):
-        t = np.ascontiguousarray(self.table, dtype=np.float64)
-        if t.ndim != 2 or t.shape[1] != ROW:
-            raise ValueError(f"boundary table must have shape (K, {ROW}); got {t.shape}")
-        if not np.all(np.isfinite(t)):
-            raise ValueError("boundary table must be finite")
-        nf = t[:, T_NF]
-        if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
-            raise ValueError(f"boundary facet counts must be whole numbers in [0, {FMAX}]")
-        t.setflags(write=False)
+        t = _checked_table(self.table, "boundary table")
         object.__setattr__(self, "table", t)
+        if self.core is not None:
+            core = _checked_table(self.core, "boundary core")
+            if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
+                raise ValueError("boundary core must have the table's shape and centres")
+            object.__setattr__(self, "core", core)
         if not (math.isfinite(self.margin_deg) and self.margin_deg >= 0):
             raise ValueError(f"margin_deg must be a finite number >= 0; got {self.margin_deg!r}")
+
+    @property
+    def core_table(self) -> np.ndarray:
+        """The table corrections of judged poses go onto: :attr:`core`, or the table
+        itself where the boundary has no core (no margin)."""
+        return self.table if self.core is None else self.core
 
     @property
     def n_nodes(self) -> int:
@@ -141,6 +156,26 @@ class Boundary:
         flat = x.reshape(-1, 4)
         out = holds_batch(self.table, flat)
         return out.reshape(x.shape[:-1])
+
+
+def _checked_table(table, name: str) -> np.ndarray:
+    """A read-only float64 copy of a piece table, or one ValueError naming ``name``."""
+    t = np.ascontiguousarray(table, dtype=np.float64)
+    if t.ndim != 2 or t.shape[1] != ROW:
+        raise ValueError(f"{name} must have shape (K, {ROW}); got {t.shape}")
+    if not np.all(np.isfinite(t)):
+        raise ValueError(f"{name} must be finite")
+    nf = t[:, T_NF]
+    if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
+        raise ValueError(f"{name}: facet counts must be whole numbers in [0, {FMAX}]")
+    if np.any((t[:, T_REACH] <= 0.0) | (t[:, T_REACH] > 1.0)):
+        raise ValueError(
+            f"{name}: balls must be narrower than a hemisphere (reach, a cosine, in (0, 1])"
+        )
+    if t is table:
+        t = t.copy()
+    t.setflags(write=False)
+    return t
 
 
 def _tangent_basis(c: np.ndarray) -> np.ndarray:
@@ -259,7 +294,14 @@ def _facets(p, nrm, h, cen, rad, tol):
     return n, off, cen, rad
 
 
-def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0.3) -> Boundary:
+def fit_boundary(
+    weights,
+    data,
+    *,
+    patch: int = 64,
+    margin_deg: float | None = 0.3,
+    core_share: float | None = None,
+) -> Boundary:
     """Fit the learned boundary of a map with node ``weights (K, 4)`` to its training
     orientations ``data (N, 4)`` (unit quaternions).
 
@@ -268,7 +310,13 @@ def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0
             node wins is added).
         margin_deg: how far (rotation degrees) every facet is moved outward; None
             calibrates it on the data by cross-validation (:func:`calibrate_margin`).
+        core_share: the share of the margin the boundary's core keeps
+            (:attr:`Boundary.core`; default :data:`CORE_SHARE`); no core where the
+            margin is 0 or the share 1.
     """
+    share = CORE_SHARE if core_share is None else core_share
+    if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share <= 1.0:
+        raise ValueError(f"core_share must be a number in [0, 1]; got {core_share!r}")
     w, x = _checked(weights, data, patch)
     if len(x) < patch:
         raise ValueError(f"{len(x)} training orientations are fewer than patch={patch}")
@@ -276,8 +324,12 @@ def fit_boundary(weights, data, *, patch: int = 64, margin_deg: float | None = 0
         margin_deg = _calibrated_margin(w, x, int(patch))
     if not (math.isfinite(margin_deg) and margin_deg >= 0):
         raise ValueError(f"margin_deg must be a finite number >= 0; got {margin_deg!r}")
-    table = _fit_table(w, x, int(patch), float(margin_deg))
-    return Boundary(table, margin_deg=float(margin_deg), patch=int(patch))
+    margin_deg = float(margin_deg)
+    if margin_deg == 0.0 or share == 1.0:
+        table, core = _fit_table(w, x, int(patch), margin_deg), None
+    else:
+        table, core = _fit_tables(w, x, int(patch), (margin_deg, share * margin_deg))
+    return Boundary(table, margin_deg=margin_deg, patch=int(patch), core=core)
 
 
 def _checked(weights, data, patch):
@@ -295,6 +347,14 @@ def _checked(weights, data, patch):
 #: Folds of the margin's cross-validation, and the quantile of the held-out excess taken.
 FOLDS = 5
 MARGIN_QUANTILE = 0.98
+#: The share of the margin that a boundary's core keeps (:attr:`Boundary.core`). Where the
+#: range is irregular, the hull of the patches lies about a sample spacing over the patch
+#: size inside the true boundary and the margin puts the accepted region up to itself
+#: outside it; on the reference ranges of ``jointlimit ranges`` (5000 samples), poses
+#: corrected onto a quarter of the margin lay within 0.15-1.1° (p95) of the true range
+#: at 1.14-1.23 times the exact distance, onto the whole margin 1.1-2.1° at 0.95-1.0
+#: times, onto no margin 0-0.75° at 1.2-1.3 times.
+CORE_SHARE = 0.25
 
 
 def calibrate_margin(weights, data, *, patch: int = 64) -> float:
@@ -327,11 +387,14 @@ def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
     best = np.full(len(x), np.inf)
     for row in table:
         nf = int(row[T_NF])
-        ball = np.arccos(np.clip(x @ row[:4], -1.0, 1.0)) - math.acos(min(row[T_REACH], 1.0))
+        dot = x @ row[:4]
+        sg = np.where(dot < 0.0, -1.0, 1.0)  # side(): x in the centre's hemisphere
+        ball = np.arccos(np.clip(np.abs(dot), -1.0, 1.0)) - math.acos(min(row[T_REACH], 1.0))
         e = np.maximum(ball, 0.0)
         if nf:
             planes = row[T_PLANES : T_PLANES + 4 * nf].reshape(nf, 4)
-            e = np.maximum(e, np.arcsin(np.clip((x @ planes.T).max(axis=1), -1.0, 1.0)))
+            v = sg[:, None] * (x @ planes.T)
+            e = np.maximum(e, np.arcsin(np.clip(v.max(axis=1), -1.0, 1.0)))
         best = np.minimum(best, e)
     return np.maximum(best, 0.0)
 
@@ -356,14 +419,23 @@ def _edge_facets(gl, n, h, cen, rad, scale):
 
 def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> np.ndarray:
     """The table of :class:`Boundary` for canonical unit ``x``."""
-    m = math.tan(math.radians(margin_deg) / 2.0)  # chart units: tan of the quaternion angle
+    return _fit_tables(w, x, patch, (margin_deg,))[0]
+
+
+def _fit_tables(w: np.ndarray, x: np.ndarray, patch: int, margins) -> list[np.ndarray]:
+    """:func:`_fit_table` for each of ``margins`` (rotation degrees), the pieces' hulls
+    found once: the margin moves the facets and widens the balls, nothing else."""
     c = w / np.linalg.norm(w, axis=1, keepdims=True)
-    table = np.zeros((len(c), ROW))
-    win = np.argmax(x @ c.T, axis=1)
+    tables = [np.zeros((len(c), ROW)) for _ in margins]
+    win = np.argmax(np.abs(x @ c.T), axis=1)
+    sheet_margin = math.tan(math.radians(SHEET_MARGIN_DEG) / 2.0)
     for j in range(len(c)):
-        dots = x @ c[j]
+        # the data in the node's hemisphere: x and -x are one rotation, and near 180°
+        # the canonical sign puts neighbouring samples on opposite sides
+        signed = x * np.where(x @ c[j] < 0.0, -1.0, 1.0)[:, None]
+        dots = signed @ c[j]
         idx = np.union1d(np.argpartition(-dots, patch - 1)[:patch], np.nonzero(win == j)[0])
-        s = x[idx]
+        s = signed[idx]
         basis = _tangent_basis(c[j])
         g = (s @ basis) / (s @ c[j])[:, None]
         mid = g.mean(axis=0)
@@ -376,30 +448,36 @@ def _fit_table(w: np.ndarray, x: np.ndarray, patch: int, margin_deg: float) -> n
             n = n2 @ vt[:2]
             t3 = (g - mid) @ vt[2]
             n = np.concatenate([n, vt[2:3], -vt[2:3]])
-            across = max(math.tan(math.radians(SHEET_MARGIN_DEG) / 2.0) - m, 0.0)
-            sheet = np.array([max(t3.max(), _SHEET), max(-t3.min(), _SHEET)]) + across
-            h = np.concatenate([h, sheet])
+            sheet = np.zeros(len(n))
+            sheet[-2:] = 1.0  # the two facets across the sheet
+            h = np.concatenate([h, [max(t3.max(), _SHEET), max(-t3.min(), _SHEET)]])
         else:
             n, h, cen, rad = _hull_3d(g - mid, 1e-10 * scale)
             # keep the facets with no sample just beyond their middle: the data's edge
             cosr = float(np.min(s @ c[j]))
             look = dots >= math.cos(min(3.0 * math.acos(min(cosr, 1.0)), 1.2))
-            gl = (x[look] @ basis) / (x[look] @ c[j])[:, None] - mid
+            gl = (signed[look] @ basis) / (signed[look] @ c[j])[:, None] - mid
             keep = _edge_facets(gl, n, h, cen, rad, scale)
             n, h = n[keep], h[keep]
+            sheet = np.zeros(len(n))
         h = h + n @ mid
-        if len(n) > FMAX:  # keep the facets nearest the node
+        if len(n) > FMAX:  # keep the facets nearest the node (a solid patch's)
             order = np.argsort(h, kind="stable")[:FMAX]
-            n, h = n[order], h[order]
-        a = n @ basis.T - (h + m)[:, None] * c[j]
-        a /= np.linalg.norm(a, axis=1, keepdims=True)
-        angle = math.acos(min(float(np.min(s @ c[j])), 1.0)) + math.radians(margin_deg) / 2.0
-        table[j, T_CENTRE : T_CENTRE + 4] = c[j]
-        table[j, T_REACH] = math.cos(min(angle, math.pi))
-        table[j, T_CHORD] = 2.0 * math.sin(0.5 * min(angle, math.pi))
-        table[j, T_NF] = len(a)
-        table[j, T_PLANES : T_PLANES + 4 * len(a)] = a.reshape(-1)
-    return table
+            n, h, sheet = n[order], h[order], sheet[order]
+        far = math.acos(min(float(np.min(s @ c[j])), 1.0))
+        for table, margin_deg in zip(tables, margins, strict=True):
+            m = math.tan(math.radians(margin_deg) / 2.0)  # chart units: tan of the angle
+            across = sheet * max(sheet_margin - m, 0.0)
+            a = n @ basis.T - (h + across + m)[:, None] * c[j]
+            a /= np.linalg.norm(a, axis=1, keepdims=True)
+            # narrower than a hemisphere: one sign per piece
+            angle = min(far + math.radians(margin_deg) / 2.0, _BALL_MAX)
+            table[j, T_CENTRE : T_CENTRE + 4] = c[j]
+            table[j, T_REACH] = math.cos(angle)
+            table[j, T_CHORD] = 2.0 * math.sin(0.5 * angle)
+            table[j, T_NF] = len(a)
+            table[j, T_PLANES : T_PLANES + 4 * len(a)] = a.reshape(-1)
+    return tables
 
 
 # ------------------------------------------------------------------ per-query formulas
@@ -430,15 +508,28 @@ PRUNE_TOL = 1e-12
 NEAR_CHORD = 2.0 * math.sin(math.radians(1.0) / 4.0)
 
 
-def piece_holds(tab, j, x0, x1, x2, x3):
-    """Piece ``j`` holds the canonical unit ``x``: inside its ball and every facet."""
+def side(tab, j, x0, x1, x2, x3):
+    """``(s, |c . x|)``: the sign ``s`` (1.0 or -1.0) that puts the unit ``x`` in the
+    hemisphere of piece ``j``'s centre ``c``, and ``c . (s x)``. ``x`` and ``-x`` are one
+    rotation, and a piece (its ball narrower than a hemisphere) is tested with the one
+    nearest its centre: the canonical sign (``w >= 0``) of a rotation near 180° can lie on
+    either side of a node there."""
     d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+    if d < 0.0:
+        return -1.0, -d
+    return 1.0, d
+
+
+def piece_holds(tab, j, x0, x1, x2, x3):
+    """Piece ``j`` holds the unit ``x`` (either sign): inside its ball and every facet,
+    ``x`` taken in the hemisphere of the piece's centre (:func:`side`)."""
+    s, d = side(tab, j, x0, x1, x2, x3)
     if d < tab[j, T_REACH]:
         return False
     for f in range(int(tab[j, T_NF])):
         o = T_PLANES + 4 * f
         v = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
-        if v > 0.0:
+        if s * v > 0.0:
             return False
     return True
 
@@ -453,19 +544,20 @@ def holding_piece(tab, cand, m, x0, x1, x2, x3):
 
 def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
     """Write into ``out`` the pieces whose ball comes within chord ``radius`` of ``x``
-    (every piece that can hold a point that near); with ``nearest``, the radius grows to
+    (of ``x`` or ``-x``, whichever is nearer the piece's centre: every piece that can
+    hold a point that near); with ``nearest``, the radius grows to
     the nearest node's chord if that is farther (so that its piece, which
     :func:`correct_to_boundary` falls back on, is among them); return how many."""
     if nearest:
         top = -2.0
         for j in range(tab.shape[0]):
             d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-            top = max(top, d)
+            top = max(top, abs(d))
         radius = max(radius, math.sqrt(max(2.0 - 2.0 * top, 0.0)))
     m = 0
     for j in range(tab.shape[0]):
-        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        s = tab[j, T_CHORD] + radius + 1e-9  # chord |c - x| <= s, squared (no root)
+        d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
+        s = tab[j, T_CHORD] + radius + 1e-9  # chord |c - s x| <= s, squared (no root)
         if 2.0 - 2.0 * d <= s * s:
             out[m] = j
             m += 1
@@ -473,16 +565,16 @@ def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
 
 
 def can_beat(tab, j, x0, x1, x2, x3, floor):
-    """Piece ``j``'s ball reaches nearer the unit ``x`` than ``x . p = floor`` (exact,
-    with slack; ``floor <= -1``: always): the ball's nearest point to ``x`` lies the ball's
-    angle closer than its centre."""
+    """Piece ``j``'s ball reaches nearer the unit ``x`` than ``|x . p| = floor`` (exact,
+    with slack; ``floor <= -1``: always): the ball's nearest point to ``x`` (either sign)
+    lies the ball's angle closer than its centre."""
     if floor <= -1.0:
         return True
     r = tab[j, T_REACH]
     if r <= -floor:  # the ball's angle and the floor's reach past the far pole
         return True
-    cx = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-    if cx >= r:  # x inside the ball
+    cx = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
+    if cx >= r:  # x (in the centre's hemisphere) inside the ball
         return True
     # cos(ball angle + floor angle)
     bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * math.sqrt(max(1.0 - floor * floor, 0.0))
@@ -497,7 +589,29 @@ def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
     A facet holds ``p(t)`` where ``a.x + t a.d <= 0``: a half-line in ``t``. The ball
     holds it where ``h(t) = c.p(t) - reach |p(t)| >= 0``; ``h`` changes sign only at the
     roots of the quadratic ``(c.p)^2 - reach^2 |p|^2``, so those cut ``[lo, hi]`` into at
-    most three stretches, each held or not throughout (tested at its middle)."""
+    most three stretches, each held or not throughout (tested at its middle).
+
+    Each point is judged in the hemisphere of the piece's centre (:func:`side`, as
+    :func:`piece_holds` judges it): ``c . p(t)`` is linear in ``t`` before the
+    normalisation, so the chord crosses the centre's equator at most once, and the
+    stretch is the earlier of the one held as it is and the one held negated (a piece's
+    ball is narrower than a hemisphere, so each lies on its own side)."""
+    cx = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+    cd = (tab[j, 0] * d0 + tab[j, 2] * d2) + (tab[j, 1] * d1 + tab[j, 3] * d3)
+    a, b = cx + lo * cd, cx + hi * cd
+    start, end = 1.0, 0.0
+    if a >= 0.0 or b >= 0.0:
+        start, end = _signed_span(tab, j, 1.0, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
+    if a < 0.0 or b < 0.0:
+        s2, e2 = _signed_span(tab, j, -1.0, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
+        if s2 <= e2 and (start > end or s2 < start):
+            start, end = s2, e2
+    return start, end
+
+
+def _signed_span(tab, j, s, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
+    """:func:`chord_span` of the chord taken with the sign ``s`` (1.0 or -1.0)."""
+    x0, x1, x2, x3, d0, d1, d2, d3 = s * x0, s * x1, s * x2, s * x3, s * d0, s * d1, s * d2, s * d3
     ok, lo, hi, _, _ = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 2.0, lo, hi)
     if lo > hi:
         return lo, hi
@@ -505,7 +619,9 @@ def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
 
 
 def _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, lo, hi):
-    """:func:`chord_span`'s facets: ``(ok, lo, hi, worst, fw)``, the stretch of
+    """:func:`chord_span`'s facets (``x`` already in the hemisphere of the piece's
+    centre, as for :func:`_ball_span` and :func:`_project_from`): ``(ok, lo, hi, worst,
+    fw)``, the stretch of
     ``[lo, hi]`` they hold, and the largest positive ``a . x`` and its facet (0 and -1
     where ``x`` violates none: the first round of :func:`project_piece`, which
     :func:`_project_from` continues); ok False (at once) where a facet's ``a . x``
@@ -643,14 +759,14 @@ def _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3):
                 if piece_holds(tab, pick, p0, p1, p2, p3):
                     return pick, p0, p1, p2, p3
                 continue
-            c = (tab[pick, 0] * p0 + tab[pick, 2] * p2) + (tab[pick, 1] * p1 + tab[pick, 3] * p3)
+            sg, c = side(tab, pick, p0, p1, p2, p3)
             held = c >= tab[pick, T_REACH] + margin
             for f in range(int(tab[pick, T_NF])):
                 o = T_PLANES + 4 * f
                 v = (tab[pick, o] * p0 + tab[pick, o + 2] * p2) + (
                     tab[pick, o + 1] * p1 + tab[pick, o + 3] * p3
                 )
-                held = held and v <= -margin
+                held = held and sg * v <= -margin
             if held:
                 return pick, p0, p1, p2, p3
     return -1, x0, x1, x2, x3
@@ -661,7 +777,10 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
     rim, in turn, up to :data:`PROJECT_ROUNDS` rounds: ``(held, p0, p1, p2, p3)``. Gives
     up (held False) as soon as a facet shows that the piece holds no point nearer ``x``
     than ``x . p = floor`` by more than :data:`PRUNE_TOL` of its distance (the great
-    sphere's distance, ``asin(a . x)``, bounds it: :func:`_cut`)."""
+    sphere's distance, ``asin(a . x)``, bounds it: :func:`_cut`). ``x`` is taken in the
+    hemisphere of the piece's centre (:func:`side`) and the point comes back in ``x``'s."""
+    s, _ = side(tab, j, x0, x1, x2, x3)
+    x0, x1, x2, x3 = s * x0, s * x1, s * x2, s * x3
     cut = _cut(floor)
     worst, fw = 0.0, -1
     for f in range(int(tab[j, T_NF])):
@@ -669,9 +788,10 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
         v = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
         if v > worst:
             if v > cut:
-                return False, x0, x1, x2, x3
+                return False, s * x0, s * x1, s * x2, s * x3
             worst, fw = v, f
-    return _project_from(tab, j, x0, x1, x2, x3, worst, fw)
+    held, p0, p1, p2, p3 = _project_from(tab, j, x0, x1, x2, x3, worst, fw)
+    return held, s * p0, s * p1, s * p2, s * p3
 
 
 def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
@@ -748,7 +868,7 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     top, lead = -2.0, 0
     for i in range(m):
         j = cand[i]
-        d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+        d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
         if d > top:
             top, lead = d, i
     cut, reach = 2.0, 1.0  # _cut(best) and _arc_limit(best), updated with best
@@ -759,15 +879,26 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if not can_beat(tab, j, x0, x1, x2, x3, best):
             continue
         limit = min(first, reach)
-        ok, lo, hi, worst, fw = _facet_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, cut, 0.0, limit)
-        if not ok:
-            continue
-        if lo <= hi:
-            s, t = _ball_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi)
+        # x and the arc in the hemisphere of the piece's centre (side), the point back
+        sg, cz = side(tab, j, x0, x1, x2, x3)
+        z0, z1, z2, z3 = sg * x0, sg * x1, sg * x2, sg * x3
+        e0, e1, e2, e3 = sg * d0, sg * d1, sg * d2, sg * d3
+        ok, lo, hi, worst, fw = _facet_span(tab, j, z0, z1, z2, z3, e0, e1, e2, e3, cut, 0.0, limit)
+        cd = (tab[j, 0] * e0 + tab[j, 2] * e2) + (tab[j, 1] * e1 + tab[j, 3] * e3)
+        if cz + limit * cd < 0.0:
+            # the arc crosses the centre's equator (a long arc): its stretch in both signs
+            s, t = chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, limit)
             if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
                 first, last, pick = s, t, j
+        elif ok and lo <= hi:
+            s, t = _ball_span(tab, j, z0, z1, z2, z3, e0, e1, e2, e3, lo, hi)
+            if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
+                first, last, pick = s, t, j
+        if not ok:
+            continue
         # project_piece(tab, j, x, best): its first round's scan is the one just made
-        held, p0, p1, p2, p3 = _project_from(tab, j, x0, x1, x2, x3, worst, fw)
+        held, p0, p1, p2, p3 = _project_from(tab, j, z0, z1, z2, z3, worst, fw)
+        p0, p1, p2, p3 = sg * p0, sg * p1, sg * p2, sg * p3
         if held and p0 == x0 and p1 == x1 and p2 == x2 and p3 == x3:
             return x0, x1, x2, x3, j  # the piece holds x itself (the kernel asks so)
         if held:
@@ -808,12 +939,13 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
         for i in range(m):
             j = out[i]
             if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
-                d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
+                d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
                 if d > best:
                     best, pick = d, j
         if pick < 0:
             return y0, y1, y2, y3, -1
-        y0, y1, y2, y3 = tab[pick, 0], tab[pick, 1], tab[pick, 2], tab[pick, 3]
+        sg, _ = side(tab, pick, x0, x1, x2, x3)  # the node in x's hemisphere
+        y0, y1, y2, y3 = sg * tab[pick, 0], sg * tab[pick, 1], sg * tab[pick, 2], sg * tab[pick, 3]
         b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
         radius = 0.0  # the nearest-node radius: checked below like any other
         if piece < 0:
@@ -849,7 +981,8 @@ _LIST_CHUNK = 1 << 20  # distances computed at once by piece_lists (8 MiB)
 def piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(radius (K,), lists (K, PIECES))`` for a learned boundary's table: node ``h``'s
     list holds, in index order, every piece ``j`` whose ball comes within chord
-    ``radius[h]`` of the node's centre (``|c_j - c_h| <= chord_j + radius[h]``, -1
+    ``radius[h]`` of the node's centre, or of its negation (``min |c_j -+ c_h| <= chord_j
+    + radius[h]``, -1
     padded), the radius as large as :data:`PIECES` pieces allow (at most 2) less a
     margin far above rounding. For an orientation ``x`` within chord ``delta`` of
     ``c_h``, the pieces within chord ``r`` of ``x`` are all in the list when
@@ -867,10 +1000,13 @@ def piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     for r0 in range(0, k, step):
         r1 = min(k, r0 + step)
         d2 = np.zeros((r1 - r0, k))
+        d2_flip = np.zeros((r1 - r0, k))  # to -c_j: pieces test x in either sign
         for i in range(4):
             diff = c[r0:r1, None, i] - c[None, :, i]
             d2 += diff * diff
-        gap = np.sqrt(d2) - chord[None, :]
+            diff = c[r0:r1, None, i] + c[None, :, i]
+            d2_flip += diff * diff
+        gap = np.sqrt(np.minimum(d2, d2_flip)) - chord[None, :]
         part = np.partition(gap, PIECES, axis=1)[:, PIECES]  # the first left out
         radius[r0:r1] = np.minimum(part - 1e-8, 2.0)
         for h in range(r0, r1):
@@ -880,22 +1016,23 @@ def piece_lists(tab: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
-    """:func:`piece_holds` of any piece for canonical unit ``x (N, 4)``, node by node over
+    """:func:`piece_holds` of any piece for unit ``x (N, 4)``, node by node over
     the inputs, with the same arithmetic (so the answers agree bit for bit)."""
     x0, x1, x2, x3 = (np.ascontiguousarray(x[:, i]) for i in range(4))
     out = np.zeros(len(x), dtype=bool)
     for j in range(len(tab)):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        inside = (~out) & (d >= tab[j, T_REACH])
+        inside = (~out) & (np.abs(d) >= tab[j, T_REACH])
         if not inside.any():
             continue
         ii = np.nonzero(inside)[0]
+        sg = np.where(d[ii] < 0.0, -1.0, 1.0)  # side(): x in the centre's hemisphere
         ok = np.ones(len(ii), dtype=bool)
         for f in range(int(tab[j, T_NF])):
             o = T_PLANES + 4 * f
             v = (tab[j, o] * x0[ii] + tab[j, o + 2] * x2[ii]) + (
                 tab[j, o + 1] * x1[ii] + tab[j, o + 3] * x3[ii]
             )
-            ok &= ~(v > 0.0)
+            ok &= ~(sg * v > 0.0)
         out[ii[ok]] = True
     return out

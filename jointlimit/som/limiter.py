@@ -94,6 +94,7 @@ __all__ = [
     "SOMLimiter",
     "SOMParams",
     "SOM_MODES",
+    "ONTO",
     "calibrate_threshold",
     "holds_twist",
     "limiter_axis",
@@ -113,6 +114,8 @@ class LimiterTypeError(Error, TypeError):
 ENGINE_KINDS: tuple[str, ...] = ("cone", "som", "swingtwist")
 
 SOM_MODES: tuple[str, ...] = ("target", "threshold", "bisect")
+#: Where a map limiter's corrections go (``SOMLimiter(onto=...)``).
+ONTO: tuple[str, ...] = ("accepted", "core")
 
 #: Inputs at least this many at once go through the jitted JAX path by default.
 JAX_MIN_BATCH = 2048
@@ -237,6 +240,14 @@ class SOMLimiter:
         boundary: the learned boundary to judge by (modes ``threshold``/``bisect``):
             None (default) takes the map's own (``som.boundary``) where it has one;
             False keeps the global threshold.
+        onto: where mode ``bisect`` with a learned boundary puts an invalid pose:
+            ``"accepted"`` (default), the nearest accepted orientation, as a simulation
+            needs (a joint held on the edge of what counts as valid); ``"core"``, the
+            nearest orientation of the boundary's core
+            (:attr:`~jointlimit.som.boundary.Boundary.core`, inside the accepted region
+            by most of the margin), for judging recorded poses: the suggested pose is
+            one the training samples support. A core limiter runs in the Python path
+            only (:meth:`engine_params` refuses it).
     """
 
     def __init__(
@@ -248,6 +259,7 @@ class SOMLimiter:
         threshold: float | None = None,
         twist: str = "zero",
         boundary=None,
+        onto: str = "accepted",
     ):
         from .network import SOM  # a SOM exists, so its module (and JAX) is loaded
 
@@ -288,6 +300,13 @@ class SOMLimiter:
         #: The learned boundary judged by (None: the threshold, or mode ``target``).
         self.boundary = None if mode == "target" else boundary
         self._tab = None if self.boundary is None else self.boundary.table
+        if onto not in ONTO:
+            raise LimiterError(f"onto must be one of {ONTO}; got {onto!r}")
+        self.onto = onto
+        # the table corrections go onto (the accepted one, or the boundary's core)
+        self._onto_tab = self._tab
+        if onto == "core" and self.boundary is not None:
+            self._onto_tab = self.boundary.core_table
         if twist not in TWIST_MODES:
             raise LimiterError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
         self.twist = twist
@@ -316,7 +335,17 @@ class SOMLimiter:
         return self.twist == "zero"
 
     def engine_params(self) -> SOMParams:
-        """The map's parameters for an engine (numba, JAX): see :class:`SOMParams`."""
+        """The map's parameters for an engine (numba, JAX): see :class:`SOMParams`.
+
+        Raises:
+            LimiterError: a limiter that corrects onto its boundary's core (``onto``):
+                the engines correct onto the accepted region."""
+        if self._onto_tab is not self._tab:
+            raise LimiterError(
+                "a map limiter with onto='core' runs in the Python path only (it judges "
+                "recorded poses); the engines correct onto the accepted region: use "
+                "onto='accepted'"
+            )
         k = len(self._w)
         grid = self.som.rows * self.som.cols == k
         nb = grid_neighbours(self.som.rows, self.som.cols)
@@ -351,7 +380,8 @@ class SOMLimiter:
     def __repr__(self) -> str:
         return (
             f"SOMLimiter({self.spec.label}, mode={self.mode!r}, twist={self.twist!r}, "
-            f"threshold={self.threshold}, boundary={self.boundary is not None})"
+            f"threshold={self.threshold}, boundary={self.boundary is not None}, "
+            f"onto={self.onto!r})"
         )
 
     def _swing(self, q) -> np.ndarray:
@@ -475,7 +505,8 @@ class SOMLimiter:
         x = q if q[0] > 0.0 else quat.canonical(q)
         if self._tab is not None:
             tab = self._tab
-            cand = np.nonzero(tab[:, :4] @ x >= tab[:, bnd.T_REACH] - 1e-12)[0]
+            # pieces whose ball can hold x in either sign (bnd.side)
+            cand = np.nonzero(np.abs(tab[:, :4] @ x) >= tab[:, bnd.T_REACH] - 1e-12)[0]
             if bnd.holding_piece(tab, cand, len(cand), x[0], x[1], x[2], x[3]) >= 0:
                 return q
             target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
@@ -502,7 +533,7 @@ class SOMLimiter:
     def _outside_one(self, x: np.ndarray, target: np.ndarray) -> np.ndarray:
         """The nearest accepted orientation to the canonical ``x`` that no piece holds
         (:func:`~jointlimit.som.boundary.correct_to_boundary`)."""
-        tab = self._tab
+        tab = self._onto_tab
         y = target if x @ target >= 0.0 else -target
         out = np.empty(len(tab), dtype=np.int64)
         p0, p1, p2, p3, _ = bnd.correct_to_boundary(

@@ -15,6 +15,9 @@ Layout (format version 1), every entry a plain array:
 ``boundary``        optional: ``(rows * cols, C)`` float, the learned boundary's table
                     (:mod:`jointlimit.som.boundary`) cut after its last used facet
 ``boundary_params`` optional, with ``boundary``: ``(2,)`` float ``margin_deg, patch``
+``boundary_core``   optional, with ``boundary``: its core (the same pieces with a share
+                    of the margin, :attr:`~jointlimit.som.boundary.Boundary.core`),
+                    the table's shape
 ==================  =========================================================
 
 A map without the optional entries (as written before they existed) loads with no
@@ -40,7 +43,7 @@ import numpy as np
 from ..errors import Error
 from ..files import atomic_output, load_json, read_npz
 from ..version import __version__
-from .boundary import ROW, T_CENTRE, T_CHORD, T_NF, T_PLANES, T_REACH, Boundary
+from .boundary import FMAX, ROW, T_CENTRE, T_CHORD, T_NF, T_PLANES, T_REACH, Boundary
 from .network import SOM, SOMConfig
 
 __all__ = [
@@ -98,6 +101,8 @@ def save_map(som: SOM, path) -> Path:
         t = som.boundary.table
         used = T_PLANES + 4 * int(t[:, T_NF].max(initial=0))
         arrays["boundary"] = np.array(t[:, :used])
+        if som.boundary.core is not None:
+            arrays["boundary_core"] = np.array(som.boundary.core[:, :used])
         arrays["boundary_params"] = np.array([som.boundary.margin_deg, float(som.boundary.patch)])
     with atomic_output(path) as f:
         np.savez(f, **arrays)
@@ -222,42 +227,65 @@ MAX_PATCH = 100_000
 def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     """The optional learned boundary, or None where the file has none. It must belong to
     ``weights``: one piece per node, centred on that node's direction, with unit facets,
-    a reach and chord of real angles above 0, most pieces holding their own node, and
-    parameters within bounds."""
+    a reach and chord of real angles above 0 and below 90 deg, most pieces holding their
+    own node, and parameters within bounds; its optional core (``boundary_core``) the
+    same, with the table's centres and facet counts."""
     if "boundary" not in z:
+        if "boundary_core" in z:
+            raise err("boundary_core without boundary")
         return None
-    k = len(weights)
-    t = _float_array(z, "boundary", err, 2)
-    if t.shape[0] != k or not T_PLANES <= t.shape[1] <= ROW or (t.shape[1] - T_PLANES) % 4:
-        raise err(f"boundary has shape {t.shape}; expected ({k}, {T_PLANES} + 4 n) up to {ROW}")
+    table = _piece_table(z, "boundary", err, weights)
     if "boundary_params" not in z:
         raise err("boundary without boundary_params")
     prm = _float_array(z, "boundary_params", err, 1)
     if prm.shape != (2,):
         raise err(f"boundary_params must hold 2 numbers; got shape {prm.shape}")
-    table = np.zeros((k, ROW))
-    table[:, : t.shape[1]] = t
-    nf = t[:, T_NF]
-    if np.any(T_PLANES + 4 * nf > t.shape[1]):
-        raise err("boundary facet counts exceed the stored facets")
     margin, patch = float(prm[0]), float(prm[1])
     if not 0.0 <= margin <= MAX_MARGIN_DEG or not (4 <= patch <= MAX_PATCH and patch.is_integer()):
         raise err(
             f"boundary_params (margin {margin:g} deg, patch {patch:g}) must have a margin in "
             f"[0, {MAX_MARGIN_DEG:g}] deg and a whole patch in [4, {MAX_PATCH}]"
         )
+    core = None
+    if "boundary_core" in z:
+        core = _piece_table(z, "boundary_core", err, weights)
+        if not np.array_equal(core[:, T_NF], table[:, T_NF]):
+            raise err("boundary_core does not match boundary (its pieces' facet counts differ)")
+    try:
+        return Boundary(table, margin_deg=margin, patch=int(patch), core=core)
+    except ValueError as exc:
+        raise err(f"invalid boundary: {exc}") from None
+
+
+def _piece_table(z, key: str, err, weights: np.ndarray) -> np.ndarray:
+    """The piece table stored under ``key``, padded to ``ROW`` columns, checked as
+    :func:`_boundary` says."""
+    k = len(weights)
+    t = _float_array(z, key, err, 2)
+    if t.shape[0] != k or not T_PLANES <= t.shape[1] <= ROW or (t.shape[1] - T_PLANES) % 4:
+        raise err(f"{key} has shape {t.shape}; expected ({k}, {T_PLANES} + 4 n) up to {ROW}")
+    table = np.zeros((k, ROW))
+    table[:, : t.shape[1]] = t
+    nf = t[:, T_NF]
+    if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
+        raise err(f"{key} facet counts must be whole numbers in [0, {FMAX}]")
+    if np.any(T_PLANES + 4 * nf > t.shape[1]):
+        raise err(f"{key} facet counts exceed the stored facets")
     units = weights / np.linalg.norm(weights, axis=1, keepdims=True)
     if np.any(np.sum(t[:, T_CENTRE : T_CENTRE + 4] * units, axis=1) < 1.0 - 1e-9):
-        raise err("boundary does not belong to these weights (its pieces' centres differ)")
-    if np.any(np.abs(t[:, T_REACH]) > 1.0) or np.any((t[:, T_CHORD] <= 0) | (t[:, T_CHORD] > 2)):
+        raise err(f"{key} does not belong to these weights (its pieces' centres differ)")
+    if np.any((t[:, T_REACH] <= 0.0) | (t[:, T_REACH] > 1.0)) or np.any(
+        (t[:, T_CHORD] <= 0) | (t[:, T_CHORD] > 2)
+    ):
         raise err(
-            "boundary reach or chord out of range (not the cosine and chord of an angle above 0)"
+            f"{key} reach or chord out of range (not the cosine and chord of an angle "
+            "above 0 and below 90 deg: a piece's ball is narrower than a hemisphere)"
         )
     planes = table[:, T_PLANES:].reshape(k, -1, 4)
     used = np.arange(planes.shape[1])[None, :] < nf[:, None]
     norms = np.linalg.norm(planes, axis=2)
     if np.any(used & (np.abs(norms - 1.0) > 1e-6)):
-        raise err("boundary facets must be unit 4-vectors")
+        raise err(f"{key} facets must be unit 4-vectors")
     # a fitted piece mostly holds its own node (the patch's samples surround it; on a
     # small map trained on a recording, some do not); where none does, the table holds
     # nothing of its data and the correction's last resort (the nearest node that its
@@ -266,11 +294,8 @@ def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     own = np.einsum("kfi,ki->kf", planes, c) <= 1e-9
     holds = (np.sum(c * c, axis=1) >= table[:, T_REACH] - 1e-12) & np.all(own | ~used, axis=1)
     if not holds.any():
-        raise err(f"boundary pieces hold none of their {k} nodes; a fitted boundary holds most")
-    try:
-        return Boundary(table, margin_deg=margin, patch=int(patch))
-    except ValueError as exc:
-        raise err(f"invalid boundary: {exc}") from None
+        raise err(f"{key} pieces hold none of their {k} nodes; a fitted boundary holds most")
+    return table
 
 
 DEFAULT_MAP_NAME = "default_map.npz"
