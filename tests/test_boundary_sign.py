@@ -212,3 +212,37 @@ def test_fit_refuses_a_bad_core_share(cored):
             bnd.fit_boundary(nodes, data, margin_deg=1.0, core_share=share)
     assert bnd.fit_boundary(nodes, data, margin_deg=0.0).core is None
     assert bnd.fit_boundary(nodes, data, margin_deg=1.0, core_share=1.0).core is None
+
+
+def test_engines_agree_near_180_degrees(turned, x64):
+    """The numba engine (kernel scans, piece lists, hints) and the JAX limiter (float64)
+    against the Python path on the turned range, whose poses lie near 180°: held-out
+    valid ones, ones outside, and both signs of each."""
+    mujoco = pytest.importorskip("mujoco")
+    pytest.importorskip("numba")
+    jax = pytest.importorskip("jax")
+    from mjx_for_tests import ball_chain_xml, numba_answers
+
+    from jointlimit.mjx import limit, limit_params
+    from jointlimit.runtime.attach import JointLimits
+
+    truth, rot, _, _, _, nodes_r, _, b_r = turned
+    lim = SOMLimiter(_som(nodes_r, b_r), mode="bisect")
+    model = mujoco.MjModel.from_xml_string(ball_chain_xml(1))
+    limits = JointLimits(model, lim, engine="numba")
+    jl = limits.joints[0]
+    probe = quat.multiply(
+        rot, np.concatenate([truth.sample(200, seed=21), truth.outside(200, seed=22)[0]])
+    )
+    probe = probe * np.random.default_rng(4).choice([-1.0, 1.0], size=(len(probe), 1))
+    qpos = np.zeros((len(probe), model.nq))
+    qpos[:, 1:5] = jl.from_map(probe)
+    qvel = np.zeros((len(probe), model.nv))
+    qn, _, moved = numba_answers(limits, qpos, qvel)
+    assert 100 < moved.sum() < 350
+    py = jl.from_map(lim.correct(jl.to_map(qpos[:, 1:5])))
+    np.testing.assert_allclose(np.abs(np.sum(qn[:, 1:5] * py, axis=1)), 1.0, atol=1e-12)
+    qj, _, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    qj = np.asarray(qj)
+    assert np.array_equal(np.asarray(info["moved"]).ravel(), moved.ravel())
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-10)

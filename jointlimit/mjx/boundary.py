@@ -81,6 +81,7 @@ __all__ = [
     "gather",
     "holds",
     "project",
+    "side",
     "table_pieces",
     "whole",
 ]
@@ -159,12 +160,25 @@ def _slack(dtype) -> float:
     return 0.0 if jnp.finfo(dtype).eps < 1e-10 else HOLD_SLACK_F32
 
 
+def side(pc: Pieces, x):
+    """boundary.side for every piece: the sign (1 or -1) that puts ``x`` in the
+    hemisphere of the piece's centre, and ``|c . x|``."""
+    d = _dot(pc.c, x)
+    return jnp.where(d < 0.0, -1.0, 1.0).astype(d.dtype), jnp.abs(d)
+
+
+def _signed(sg, x):
+    """``x`` (4 arrays) times the signs ``sg`` (broadcast)."""
+    return tuple(sg * v for v in x)
+
+
 def holds(pc: Pieces, p):
     """boundary.piece_holds for every piece of ``pc`` at ``p`` (arrays that broadcast
-    with the pieces' shape); float32 with :data:`HOLD_SLACK_F32`."""
+    with the pieces' shape), ``p`` in the hemisphere of each piece's centre; float32 with
+    :data:`HOLD_SLACK_F32`."""
     s = _slack(pc.reach.dtype)
-    d = _dot(pc.c, p)
-    v = _facets(pc.a, p)
+    sg, d = side(pc, p)
+    v = sg[..., None] * _facets(pc.a, p)
     return (d >= pc.reach - s) & jnp.all(~(v > s), axis=-1)
 
 
@@ -172,9 +186,12 @@ def project(pc: Pieces, x):
     """boundary.project_piece with no floor, for every piece: ``(held, p)``. The
     :data:`~jointlimit.som.boundary.PROJECT_ROUNDS` rounds run in a ``lax.fori_loop``;
     a piece stops where a round moves nothing (the loop's break) or the rim's direction
-    vanishes (held False)."""
+    vanishes (held False). ``x`` is taken in the hemisphere of each piece's centre and
+    the points come back in ``x``'s."""
     shape = jnp.broadcast_shapes(pc.reach.shape, x[0].shape)
-    p0 = tuple(jnp.broadcast_to(v, shape) for v in x)
+    sg, _ = side(pc, x)
+    sg = jnp.broadcast_to(sg, shape)
+    p0 = tuple(jnp.broadcast_to(v, shape) for v in _signed(sg, x))
     c, reach = pc.c, pc.reach
     ca = reach + 1e-12 * (1.0 - reach)
     sa = jnp.sqrt(jnp.maximum(1.0 - ca * ca, 0.0))
@@ -206,7 +223,7 @@ def project(pc: Pieces, x):
     p, _, failed = jax.lax.fori_loop(
         0, bnd.PROJECT_ROUNDS, body, (p0, live0, jnp.zeros(shape, bool))
     )
-    return ~failed & holds(pc, p), p
+    return ~failed & holds(pc, p), _signed(sg, p)
 
 
 def _facet_span(pc: Pieces, x, d):
@@ -263,11 +280,31 @@ def _ball_span(pc: Pieces, x, d, lo, hi):
     return start, end
 
 
-def chord_span(pc: Pieces, x, d):
-    """boundary.chord_span on ``[0, 1]`` for every piece: ``(start, end)``."""
+def _signed_span(pc: Pieces, x, d):
+    """boundary._signed_span on ``[0, 1]`` (the sign already applied)."""
     lo, hi = _facet_span(pc, x, d)
     s, t = _ball_span(pc, x, d, lo, hi)
     return jnp.where(lo > hi, lo, s), jnp.where(lo > hi, hi, t)
+
+
+def chord_span(pc: Pieces, x, d):
+    """boundary.chord_span on ``[0, 1]`` for every piece: ``(start, end)``, the earlier
+    of the stretches held on either side of the centre's equator; the negated chord's
+    only where some input's chord reaches the far side (a ``lax.cond``)."""
+    cx, cd = _dot(pc.c, x), _dot(pc.c, d)
+    b = cx + cd
+    plus = (cx >= 0.0) | (b >= 0.0)
+    minus = (cx < 0.0) | (b < 0.0)
+    s1, t1 = _signed_span(pc, x, d)
+    s1, t1 = jnp.where(plus, s1, 1.0), jnp.where(plus, t1, 0.0)
+
+    def negated():
+        neg = jnp.asarray(-1.0, cx.dtype)
+        return _signed_span(pc, _signed(neg, x), _signed(neg, d))
+
+    s2, t2 = jax.lax.cond(jnp.any(minus), negated, lambda: (jnp.ones_like(s1), jnp.zeros_like(t1)))
+    use = minus & (s2 <= t2) & ((s1 > t1) | (s2 < s1))
+    return jnp.where(use, s2, s1), jnp.where(use, t2, t1)
 
 
 def _arc_point(pc1: Pieces, first, last, x, y):
@@ -282,7 +319,9 @@ def _arc_point(pc1: Pieces, first, last, x, y):
     n = jnp.sqrt(p[0] * p[0] + p[1] * p[1] + p[2] * p[2] + p[3] * p[3])
     p = tuple(v / n for v in p)
     c = _dot(tuple(v[:, None] for v in pc1.c), p)
-    v = _facets(tuple(ai[:, None, :] for ai in pc1.a), p)
+    sg = jnp.where(c < 0.0, -1.0, 1.0).astype(c.dtype)  # each point in its centre's side
+    c = jnp.abs(c)
+    v = sg[..., None] * _facets(tuple(ai[:, None, :] for ai in pc1.a), p)
     reach, live = pc1.reach[:, None], pc1.live[:, None, :]
     if s == 0.0:
         m = bnd.INSIDE
@@ -344,17 +383,19 @@ def correct_among(pc: Pieces, listed, everyone: Pieces, selfheld, x, y):
     xc = tuple(v[:, None] for v in x)
     held, pp = project(pc, xc)
     pd = _sq(pp, xc)
-    cx = _sq(pc.c, xc)
+    cx = _sq(pc.c, _signed(side(pc, xc)[0], xc))  # to x or -x, the nearer
     d = tuple(b - a for a, b in zip(x, y, strict=True))
     chord = jnp.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + d[3] * d[3])
     # the fallback's node: near_pieces(chord, nearest=True) over every piece
-    ce = _sq(everyone.c, xc)  # (M, K)
+    se = side(everyone, xc)[0]  # (M, K)
+    ce = _sq(everyone.c, _signed(se, xc))
     r3 = jnp.maximum(chord, jnp.sqrt(jnp.min(ce, axis=-1)))
     lim3 = everyone.chord + r3[:, None] + 1e-9
     nodes = selfheld[None, :] & (ce <= lim3 * lim3)
     pick = jnp.argmin(jnp.where(nodes, ce, jnp.inf), axis=-1)
     has = jnp.any(nodes, axis=-1)
-    node = tuple(v[0][pick] for v in everyone.c)
+    sp = jnp.take_along_axis(se, pick[:, None], axis=-1)[:, 0]
+    node = tuple(sp * v[0][pick] for v in everyone.c)  # in x's hemisphere
     near1 = jnp.full(chord.shape, bnd.NEAR_CHORD, chord.dtype)
     no = jnp.zeros(chord.shape, bool)
     shape = jnp.broadcast_shapes(cx.shape, pd.shape)

@@ -902,7 +902,10 @@ def _boundary_correct(x, y, c0, jp: JointParams, exact: bool):
             return full(*xs, *ys, win, jp)
         cand = jp.plist[win]
         held, out, rmax = run(bd.gather(every, jnp.maximum(cand, 0)), cand >= 0, xs, ys)
-        e = tuple(c[win] - v for c, v in zip(every.c, xs, strict=True))
+        # chord from the winner's centre to x or -x, the nearer (as the kernel)
+        pw = bd.gather(every, win)
+        sw, _ = bd.side(pw, xs)
+        e = tuple(c - sw * v for c, v in zip(pw.c, xs, strict=True))
         delta = jnp.sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2] + e[3] * e[3])
         sure = bd.covered(delta, rmax, jp.pradius[win])
         listed = (held,) + tuple(out) + (sure,)
