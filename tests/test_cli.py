@@ -179,33 +179,21 @@ def test_bad_options_exit_2(argv, capsys):
 
 
 def test_console_entry_point_runs_as_a_module(small_map):
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "jointlimit",
-            "evaluate",
-            str(small_map),
-            "--method",
-            "cone",
-            "--test-patterns",
-            "100",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
+    cone = [str(small_map), "--method", "cone", "--test-patterns", "100"]
+    good, bad = (
+        subprocess.Popen(  # both at once
+            [sys.executable, "-m", "jointlimit", "evaluate", *args],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        for args in (cone, ["missing.npz"])
     )
-    assert proc.returncode == 0, proc.stderr
-    assert "cone" in proc.stdout
-    proc = subprocess.run(
-        [sys.executable, "-m", "jointlimit", "evaluate", "missing.npz"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-        check=False,
-    )
-    assert proc.returncode == 2 and "Traceback" not in proc.stderr
+    out, err = good.communicate(timeout=120)
+    assert good.returncode == 0, err
+    assert "cone" in out
+    _, err = bad.communicate(timeout=120)
+    assert bad.returncode == 2 and "Traceback" not in err
 
 
 # ------------------------------------------------------------------ signals (subprocess)
@@ -527,29 +515,35 @@ def test_importing_the_package_loads_nothing_costly():
     assert proc.stdout.split("\n")[:2] == ["[]", "ok"]
 
 
-@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGINT])
-def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path, signum):
+def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path):
     """The map is in place and the command has returned; the signal lands while the
-    process ends (an exit function sends it): the status is the signal's, with one line."""
-    code = (
-        "import atexit, os, signal, sys, time; "
-        "signal.signal(signal.SIGINT, signal.default_int_handler); "
-        f"atexit.register(lambda: (os.kill(os.getpid(), {int(signum)}), time.sleep(30))); "
-        "from jointlimit._entry import main; main()"
-    )
-    out = tmp_path / "m.npz"
-    proc = subprocess.run(
-        [sys.executable, "-c", code, "train", *SMALL, "-o", str(out)],
-        capture_output=True,
-        text=True,
-        timeout=180,
-        check=False,
-    )
-    assert proc.returncode == 128 + signum, proc.stderr
-    name = signal.Signals(signum).name
-    assert proc.stderr == f"jointlimit train: interrupted ({name})\n"
-    assert "trained 5x5 map" in proc.stdout
-    load_map(out)
+    process ends (an exit function sends it): the status is the signal's, with one line.
+    (SIGTERM and SIGINT, one process each, run side by side.)"""
+    procs = {}
+    for signum in (signal.SIGTERM, signal.SIGINT):
+        code = (
+            "import atexit, os, signal, sys, time; "
+            "signal.signal(signal.SIGINT, signal.default_int_handler); "
+            f"atexit.register(lambda: (os.kill(os.getpid(), {int(signum)}), time.sleep(30))); "
+            "from jointlimit._entry import main; main()"
+        )
+        out = tmp_path / f"m{int(signum)}.npz"
+        procs[signum] = (
+            subprocess.Popen(
+                [sys.executable, "-c", code, "train", *SMALL, "-o", str(out)],
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            ),
+            out,
+        )
+    for signum, (proc, out) in procs.items():
+        stdout, stderr = proc.communicate(timeout=180)
+        assert proc.returncode == 128 + signum, stderr
+        name = signal.Signals(signum).name
+        assert stderr == f"jointlimit train: interrupted ({name})\n"
+        assert "trained 5x5 map" in stdout
+        load_map(out)
 
 
 # ------------------------------------------------- values and paths refused up front

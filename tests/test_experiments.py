@@ -779,33 +779,84 @@ def test_assistive_dressing_is_the_same_task_for_every_limiter():
 
 
 # ------------------------------------------------------------- headless rendering
-def _fresh_python(code: str, env: dict) -> subprocess.CompletedProcess:
+def _fresh_python(code: str, env: dict) -> subprocess.Popen:
     full = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "DISPLAY")}
     full.pop("WAYLAND_DISPLAY", None)
-    return subprocess.run(
+    return subprocess.Popen(
         [sys.executable, "-c", code],
-        capture_output=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
-        timeout=600,
-        check=False,
         env={**full, **env},
     )
 
 
-@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="EGL rendering is Linux's")
-def test_two_rendered_comparisons_in_one_process(tmp_path):
-    """Two ``compare`` runs with rendering in one fresh process (MUJOCO_GL=egl): both
-    write their worst-pose picture, nothing aborts, and stderr stays empty (no GLFW or
-    matplotlib warnings)."""
-    code = f"""
+#: The fresh processes of the tests below: ``(code, environment)``, ``{tmp}`` a folder
+#: of the test's own.
+_FRESH = {
+    "compare": (
+        """
 import sys
 from jointlimit.cli import main
 for i in range(2):
     argv = ["compare", "--steps", "30", "--seeds", "1", "--scenarios", "random_swings",
-            "--limiters", "none,cone", "--out", r"{tmp_path}/c" + str(i)]
+            "--limiters", "none,cone", "--out", r"{tmp}/c" + str(i)]
     assert main(argv) == 0
-"""
-    proc = _fresh_python(code, {"MUJOCO_GL": "egl"})
+""",
+        {"MUJOCO_GL": "egl"},
+    ),
+    "no_display": (
+        """
+import os
+from jointlimit.cli import main
+rc = main(["simulate", "--steps", "20", "--render", r"{tmp}/w.png"])
+print("GL", os.environ.get("MUJOCO_GL"), rc)
+""",
+        {},
+    ),
+    "glfw": (
+        """
+import sys
+from jointlimit.experiments import runner
+def no_run(*a, **k):
+    raise SystemExit("simulated before checking the renderer")
+runner.run = no_run
+from jointlimit.cli import main
+sys.exit(main(["simulate", "--steps", "20", "--render", r"{tmp}/w.png"]))
+""",
+        {"MUJOCO_GL": "glfw"},
+    ),
+}
+
+
+@pytest.fixture(scope="module")
+def fresh(tmp_path_factory):
+    """``fresh(name) -> (finished process, its folder)`` for :data:`_FRESH`: all of them
+    start together on first use (each is mostly a Python start-up), so that their waits
+    overlap."""
+    runs = {}
+    for name, (code, env) in _FRESH.items():
+        tmp = tmp_path_factory.mktemp(name)
+        runs[name] = (_fresh_python(code.replace("{tmp}", str(tmp)), env), tmp)
+
+    def finished(name):
+        proc, tmp = runs[name]
+        out, err = proc.communicate(timeout=600)
+        return subprocess.CompletedProcess(proc.args, proc.returncode, out, err), tmp
+
+    yield finished
+    for proc, _ in runs.values():  # those a test selection left waiting
+        if proc.poll() is None:
+            proc.kill()
+        proc.communicate()
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="EGL rendering is Linux's")
+def test_two_rendered_comparisons_in_one_process(fresh):
+    """Two ``compare`` runs with rendering in one fresh process (MUJOCO_GL=egl): both
+    write their worst-pose picture, nothing aborts, and stderr stays empty (no GLFW or
+    matplotlib warnings)."""
+    proc, tmp_path = fresh("compare")
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert proc.stderr == ""
     if "worst_poses.png" not in proc.stdout:
@@ -815,35 +866,20 @@ for i in range(2):
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="X11/Wayland are Linux's")
-def test_without_a_display_the_command_line_chooses_egl(tmp_path):
+def test_without_a_display_the_command_line_chooses_egl(fresh):
     """MUJOCO_GL unset and no display: the command line sets egl before MuJoCo loads, so
     rendering works (where EGL does) and GLFW never complains on stderr."""
-    code = f"""
-import os
-from jointlimit.cli import main
-rc = main(["simulate", "--steps", "20", "--render", r"{tmp_path}/w.png"])
-print("GL", os.environ.get("MUJOCO_GL"), rc)
-"""
-    proc = _fresh_python(code, {})
+    proc, _ = fresh("no_display")
     assert "GL egl" in proc.stdout, proc.stderr
     assert "GLFW" not in proc.stderr
     lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
     assert proc.stdout.strip().endswith(" 0") or len(lines) == 1, proc.stderr
 
 
-def test_simulate_render_that_cannot_work_fails_before_simulating(tmp_path):
+def test_simulate_render_that_cannot_work_fails_before_simulating(fresh):
     """A GL backend that cannot render here (GLFW without a display) is found before the
     run: one line, exit 2, no GLFW warning, nothing written."""
-    code = f"""
-import sys
-from jointlimit.experiments import runner
-def no_run(*a, **k):
-    raise SystemExit("simulated before checking the renderer")
-runner.run = no_run
-from jointlimit.cli import main
-sys.exit(main(["simulate", "--steps", "20", "--render", r"{tmp_path}/w.png"]))
-"""
-    proc = _fresh_python(code, {"MUJOCO_GL": "glfw"})
+    proc, tmp_path = fresh("glfw")
     assert proc.returncode == 2, proc.stderr
     assert proc.stderr.count("\n") == 1 and "--render: MuJoCo cannot render" in proc.stderr
     assert "GLFW" not in proc.stderr.replace("MUJOCO_GL=glfw", "")

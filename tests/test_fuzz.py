@@ -11,6 +11,7 @@ status 2 and one line on stderr.
 
 from __future__ import annotations
 
+import concurrent.futures
 import io
 import json
 import os
@@ -338,8 +339,10 @@ def test_command_line_refuses_fuzzed_files_in_one_line(valid, tmp_path):
     npz_as_npy = tmp_path / "log.npy"
     npz_as_npy.write_bytes(valid["log"])
     cases.append(["poses", str(npz_as_npy), "--cone", "30"])
-    for argv in cases:
-        proc = _cli(*argv)
+    # one process per case, three at a time (each is mostly its interpreter's start-up)
+    with concurrent.futures.ThreadPoolExecutor(3) as pool:
+        procs = list(pool.map(lambda argv: _cli(*argv), cases))
+    for argv, proc in zip(cases, procs, strict=True):
         assert proc.returncode == 2, (argv, proc.stderr)
         assert proc.stderr.count("\n") == 1 and "Traceback" not in proc.stderr, proc.stderr
         assert proc.stderr.startswith(f"jointlimit {argv[0]}: error:")

@@ -1,23 +1,44 @@
 """The Figure 2 reproduction: the quick preset end to end, and the claim checks."""
 
+import contextlib
+import io
 import json
 import math
 
 import numpy as np
 import pytest
 
-from jointlimit.experiments.reproduce import FULL, QUICK, evaluate_claims, reproduce, write_outputs
+from jointlimit.experiments import reproduce as reproduce_module
+from jointlimit.experiments.reproduce import FULL, QUICK, evaluate_claims, write_outputs
 
 
 @pytest.fixture(scope="module")
 def quick(tmp_path_factory):
+    """The quick preset, run once through the command line (``reproduce --quick``):
+    what reproduce() returned, the folder, the files write_outputs() wrote there, and
+    what the command printed."""
+    from jointlimit.cli import main
+
     out = tmp_path_factory.mktemp("reproduce")
-    res = reproduce(QUICK)
-    return res, out, write_outputs(res, out)
+    seen = {}
+
+    def kept(fn):
+        def call(*args, **kwargs):
+            seen[fn.__name__] = fn(*args, **kwargs)
+            return seen[fn.__name__]
+
+        return call
+
+    text = io.StringIO()
+    with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(text):
+        mp.setattr(reproduce_module, "reproduce", kept(reproduce_module.reproduce))
+        mp.setattr(reproduce_module, "write_outputs", kept(reproduce_module.write_outputs))
+        assert main(["reproduce", "--quick", "--out", str(out)]) == 0
+    return seen["reproduce"], out, seen["write_outputs"], text.getvalue()
 
 
 def test_quick_preset_writes_every_output(quick):
-    res, out, files = quick
+    res, out, files, _ = quick
     for name in (
         "points.csv",
         "curves.csv",
@@ -33,7 +54,7 @@ def test_quick_preset_writes_every_output(quick):
 
 
 def test_every_point_is_finite_and_covers_the_preset(quick):
-    res, _, _ = quick
+    res, _, _, _ = quick
     assert all(math.isfinite(r["mse"]) and math.isfinite(r["mse_raw"]) for r in res["points"])
     sweeps = {(r["sweep"], r["x"]) for r in res["points"]}
     assert {("nodes", n) for n in QUICK.nodes} <= sweeps
@@ -46,7 +67,7 @@ def test_every_point_is_finite_and_covers_the_preset(quick):
 
 
 def test_claims_json_is_well_formed(quick):
-    _, out, _ = quick
+    _, out, _, _ = quick
     claims = json.loads((out / "claims.json").read_text())
     assert len(claims) == 6
     for c in claims:
@@ -55,7 +76,7 @@ def test_claims_json_is_well_formed(quick):
 
 
 def test_epoch_semantics_make_batch_size_irrelevant(quick):
-    res, _, _ = quick
+    res, _, _, _ = quick
     ys = [c["mse"] for c in res["curves"] if c["series"] == "discrete (epoch)"]
     assert len(ys) == len(QUICK.batch_sizes) and np.ptp(ys) == 0.0
 
@@ -91,19 +112,17 @@ def test_claim_rules_decide_on_the_numbers():
     assert not evaluate_claims(swapped, FULL)[1]["holds"]  # weighted below geometric
 
 
-def test_cli_quick(tmp_path, capsys):
-    from jointlimit.cli import main
-
-    assert main(["reproduce", "--quick", "--seeds", "1", "--out", str(tmp_path)]) == 0
-    text = capsys.readouterr().out
-    assert text.count("(1)") == 1 and "points in" in text
-    assert len(json.loads((tmp_path / "claims.json").read_text())) == 6
+def test_cli_quick(quick):
+    # (the fixture's run is the command's: its printed summary)
+    res, out, _, text = quick
+    assert text.count("(1)") == 1 and f"{len(res['points'])} points in" in text
+    assert len(json.loads((out / "claims.json").read_text())) == 6
 
 
 def test_from_points_rederives_the_same_claims(quick, tmp_path):
     from jointlimit.experiments.reproduce import from_points
 
-    res, out, _ = quick
+    res, out, _, _ = quick
     again = from_points(out / "points.csv")
     by_key = {(c["sweep"], c["x"], c["series"]): c["mse"] for c in res["curves"]}
     for c in again["curves"]:

@@ -69,6 +69,12 @@ def plain_train(x, w, sigmas, phi, *, rows, cols):
     return jax.lax.scan(epoch, w, sigmas)
 
 
+@functools.cache
+def local_search(rows: int, cols: int, radius: int, capacity: int):
+    """The jitted local search step, one compilation per grid shared by the tests."""
+    return jax.jit(som._local_search(rows, cols, radius, capacity))
+
+
 def small(**kw) -> SOMConfig:
     base = dict(rows=10, cols=10, epochs=40)
     base.update(kw)
@@ -188,7 +194,7 @@ def test_local_search_steps_give_full_winners_and_valid_bounds(data):
     cfg = small(rows=rows, cols=cols, epochs=80)
     x = jnp.asarray(som._check_data(data), jnp.float32)
     x64 = np.asarray(x, np.float64)
-    find = jax.jit(som._local_search(rows, cols, radius, som._local_capacity(len(x))))
+    find = local_search(rows, cols, radius, som._local_capacity(len(x)))
     full = jax.jit(som._bmu)
     apply = jax.jit(som._apply, static_argnums=(6, 7))
     w = jnp.asarray(som.initial_weights(cfg))
@@ -221,7 +227,7 @@ def test_every_branch_of_the_fallback_gives_the_full_winners(data):
     x = jnp.asarray(som._check_data(data), jnp.float32)
     w = jnp.asarray(train(data, cfg).weights, jnp.float32)
     capacity = som._local_capacity(len(x))
-    find = jax.jit(som._local_search(rows, cols, som._LOCAL_RADIUS, capacity))
+    find = local_search(rows, cols, som._LOCAL_RADIUS, capacity)
     c_full, d2_full = jax.jit(som._bmu)(x, w)
     # exact bounds from a first search with none
     c0, _, lb0 = find(x, w, jnp.zeros(len(x), jnp.int32), jnp.full(len(x), -1.0))
@@ -294,7 +300,9 @@ def tiny_blocks(monkeypatch):
 
 @pytest.mark.parametrize("search", ["full", "local"])
 def test_full_search_in_blocks_equals_plain_trainer(data, search, tiny_blocks):
-    cfg = small(rows=9, cols=11, epochs=40)
+    # the shape of test_full_search_trainer_equals_plain_trainer_bit_for_bit: plain_train
+    # (no blocks, so the same program) is compiled once
+    cfg = small(rows=9, cols=11, epochs=60)
     init = som.initial_weights(cfg)
     x = jnp.asarray(som._check_data(data), jnp.float32)
     assert len(x) > 128  # more than one block, the last one padded
