@@ -353,21 +353,6 @@ def _dot3(a, b):
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def _turn(axis, frm, to, near):
-    """The angle about unit ``axis`` turning ``frm``'s part across the axis onto
-    ``to``'s; ``near`` where ``frm`` lies along the axis (every angle does)."""
-    da, db = _dot3(axis, frm), _dot3(axis, to)
-    f = (frm[0] - da * axis[0], frm[1] - da * axis[1], frm[2] - da * axis[2])
-    g = (to[0] - db * axis[0], to[1] - db * axis[1], to[2] - db * axis[2])
-    c = _dot3(f, g)
-    s = _dot3(
-        axis, (f[1] * g[2] - f[2] * g[1], f[2] * g[0] - f[0] * g[2], f[0] * g[1] - f[1] * g[0])
-    )
-    if c * c + s * s < _TINY:
-        return near
-    return math.atan2(s, c)
-
-
 def _aim(a0, a1, w, u, lo0, hi0, lo1, hi1, near0, near1):
     """``(found, t0, t1)``: angles within ``[lo, hi]`` with ``Rot(a0, t0) Rot(a1, t1) w
     = u`` (unit vectors; Paden and Kahan's second subproblem), of the up to two
@@ -393,16 +378,28 @@ def _aim(a0, a1, w, u, lo0, hi0, lo1, hi1, near0, near1):
         a0[2] * a1[0] - a0[0] * a1[2],
         a0[0] * a1[1] - a0[1] * a1[0],
     )
+    # The turns, in closed form: t0 turns z's part across a0, beta (a1 - c a0) + gamma x,
+    # onto u's, gu; t1 turns w's part across a1, fw, onto z's, alpha (a0 - c a1) +
+    # gamma x. Each angle's cosine and sine (|f||g| cos, |f||g| sin, f and g the two
+    # parts) come from gu's and fw's coordinates on those two directions; where
+    # |f||g| vanishes every angle does, and the near one is kept.
+    gu = (u[0] - pa * a0[0], u[1] - pa * a0[1], u[2] - pa * a0[2])
+    fw = (w[0] - pb * a1[0], w[1] - pb * a1[1], w[2] - pb * a1[2])
+    p0, q0 = _dot3(gu, a1), _dot3(gu, x)
+    p1, q1 = _dot3(fw, a0), _dot3(fw, x)
+    n0 = p0 * p0 + q0 * q0
+    n1 = p1 * p1 + q1 * q1
     found, b0, b1, best = False, math.nan, math.nan, math.inf
     for sign in (1.0, -1.0):
         g = sign * gm
-        z = (
-            al * a0[0] + be * a1[0] + g * x[0],
-            al * a0[1] + be * a1[1] + g * x[1],
-            al * a0[2] + be * a1[2] + g * x[2],
-        )
-        t0 = _rep(_turn(a0, z, u, near0), lo0, hi0, near0)
-        t1 = _rep(_turn(a1, w, z, near1), lo1, hi1, near1)
+        t0 = near0
+        if (be * be + g * g) * n0 >= _TINY:
+            t0 = math.atan2(be * q0 - g * p0, be * p0 + g * q0)
+        t1 = near1
+        if (al * al + g * g) * n1 >= _TINY:
+            t1 = math.atan2(al * q1 - g * p1, al * p1 + g * q1)
+        t0 = _rep(t0, lo0, hi0, near0)
+        t1 = _rep(t1, lo1, hi1, near1)
         if t0 == t0 and t1 == t1:
             e0, e1 = _wrap(t0 - near0), _wrap(t1 - near1)
             dist = e0 * e0 + e1 * e1

@@ -515,9 +515,10 @@ def constraint_rows(nax, n, cs, q, limb, ndir, holds, rows):
 
 def project_work(ngroups, nv):
     """Floats of scratch :func:`project_rates` takes for ``ngroups`` groups and ``nv``
-    dofs."""
+    dofs: ``M^-1`` of each of the up to ``2 ngroups`` rows, their matrix and
+    multipliers."""
     m = 2 * ngroups
-    return 2 * nv + m * m + 3 * m
+    return m * nv + m * m + 3 * m
 
 
 def project_rates(v, rows, va, moved, ng, solve, ctx, work):
@@ -526,20 +527,22 @@ def project_rates(v, rows, va, moved, ng, solve, ctx, work):
     (where not all zero) for every group ``g`` with ``moved[g]``, nearest in the metric
     of the mass matrix. ``rows (ng, 2, 3)``: :func:`constraint_rows`' of each group;
     ``va (ng, 4)`` int: each group's hinge count and dof addresses; ``solve(ctx, x,
-    y)``: ``x = M^-1 y`` (``x`` all 0 where the mass matrix is not there: then the plain
-    metric of the rates is used); ``work``: :func:`project_work` floats.
+    y)``: ``x = M^-1 y`` (called with ``x`` and ``y`` one array; ``x`` all 0 where the
+    mass matrix is not there: then the plain metric of the rates is used); ``work``:
+    :func:`project_work` floats.
 
-    Returns 0 (nothing to remove), the number of sweeps, or minus it where the plain
-    metric was used."""
+    One solve per row (``M^-1 row_p``, kept), none after the multipliers: ``v' = v -
+    sum_p lambda_p M^-1 row_p``. Returns 0 (nothing to remove), the number of sweeps,
+    or minus it where the plain metric was used."""
     nv = v.shape[0]
-    x, y = work[0:nv], work[nv : 2 * nv]
     m = 0
     mmax = 2 * ng
-    a0 = 2 * nv
+    a0 = mmax * nv  # work: the rows' solves (mmax x nv), then a (mmax x mmax), then
+    b0 = a0 + mmax * mmax  # lam, r0, idx
     lam, r0, idx = (
-        work[a0 + mmax * mmax : a0 + mmax * mmax + mmax],
-        work[a0 + mmax * mmax + mmax : a0 + mmax * mmax + 2 * mmax],
-        work[a0 + mmax * mmax + 2 * mmax : a0 + mmax * mmax + 3 * mmax],
+        work[b0 : b0 + mmax],
+        work[b0 + mmax : b0 + 2 * mmax],
+        work[b0 + 2 * mmax : b0 + 3 * mmax],
     )
     active = False
     for g in range(ng):
@@ -559,15 +562,16 @@ def project_rates(v, rows, va, moved, ng, solve, ctx, work):
                 m += 1
     if not active:
         return 0
-    # a[j, p] = row_j . M^-1 row_p (j, p < m), row by row of work
+    # x_p = M^-1 row_p in work[p nv : (p + 1) nv]; a[j, p] = row_j . x_p
     metric = True
     for p in range(m):
-        gp = int(idx[p]) // 2
+        gp, kp = int(idx[p]) // 2, int(idx[p]) % 2
+        x = work[p * nv : (p + 1) * nv]
         for i in range(nv):
-            y[i] = 0.0
+            x[i] = 0.0
         for i in range(va[gp, 0]):
-            y[va[gp, 1 + i]] = rows[gp, int(idx[p]) % 2, i]
-        solve(ctx, x, y)
+            x[va[gp, 1 + i]] = rows[gp, kp, i]
+        solve(ctx, x, x)
         for j in range(m):
             gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
             s = 0.0
@@ -605,24 +609,18 @@ def project_rates(v, rows, va, moved, ng, solve, ctx, work):
             j += 2 if pair else 1
         if change <= _PGS_TOL * scale or one_block:
             break
-    # v -= M^-1 (sum_j lambda_j row_j): x already holds M^-1 row_0 for one row
-    for i in range(nv):
-        y[i] = 0.0
-    for j in range(m):
-        gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
-        for i in range(va[gj, 0]):
-            y[va[gj, 1 + i]] += lam[j] * rows[gj, kj, i]
-    if not metric:
-        for i in range(nv):
-            v[i] -= y[i]
+    if not metric:  # v -= sum_j lambda_j row_j
+        for j in range(m):
+            gj, kj = int(idx[j]) // 2, int(idx[j]) % 2
+            for i in range(va[gj, 0]):
+                v[va[gj, 1 + i]] -= lam[j] * rows[gj, kj, i]
         return -sweeps
-    if m == 1:
-        for i in range(nv):
-            v[i] -= lam[0] * x[i]
-        return sweeps
-    solve(ctx, x, y)
+    # v -= sum_p lambda_p M^-1 row_p
     for i in range(nv):
-        v[i] -= x[i]
+        s = lam[0] * work[i]
+        for p in range(1, m):
+            s += lam[p] * work[p * nv + i]
+        v[i] -= s
     return sweeps
 
 

@@ -73,10 +73,8 @@ for _fn in (
     hinges._axis,
     hinges._qdot,
     hinges._two_matrix,
-    hinges._turn,
     hinges._aim,
     composite._finite4,
-    composite.project_rates,
     composite.project_work,
     composite._residual,
     composite._block_step,
@@ -84,7 +82,12 @@ for _fn in (
     register_jitable(_fn)
 # inlined where called: a call passing arrays costs their reference counting, more than
 # the two-hinge arithmetic itself
-for _fn in (hinges._point, composite.correct_angles, composite.constraint_rows):
+for _fn in (
+    hinges._point,
+    composite.correct_angles,
+    composite.constraint_rows,
+    composite.project_rates,
+):
     register_jitable(inline="always")(_fn)
 
 
@@ -218,7 +221,12 @@ def _view3(a, start, shape):
     return numba.carray(as_pointer(addr, numba.float64), shape)
 
 
-@numba.njit(cache=False, inline="always")  # reads kernels' layout: never a stale cache
+# kernels.limit_in_map itself, inlined here (its call passes four arrays, which costs
+# more than the cone's arithmetic)
+_limit_in_map = numba.njit(cache=False, inline="always")(kernels.limit_in_map.py_func)
+
+
+@numba.njit(cache=False)  # reads kernels' layout: never a stale cache
 def _limit(q, ctx):
     """JointLimit.correct_one for group ``j`` with the ball-joint kernels' limiters:
     ``(moved, orientation)``."""
@@ -231,7 +239,7 @@ def _limit(q, ctx):
         mw, mx, my, mz = q
     else:
         mw, mx, my, mz = frames.to_map_floats(p, a, q)
-    changed, ow, ox, oy, oz, hint = kernels.limit_in_map(
+    changed, ow, ox, oy, oz, hint = _limit_in_map(
         mw, mx, my, mz, fpar, ipar, wts, nbs, ib, fb, hints[j]
     )
     hints[j] = hint
@@ -245,8 +253,8 @@ def _limit(q, ctx):
     return True, o
 
 
-@numba.njit(cache=False)  # not cacheable: see the module docstring
-def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work):
+@numba.njit(cache=False, inline="always")  # not cacheable: see the module docstring
+def _correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work):
     """Check and correct every group of every row of ``qpos (nsim, nq)`` / ``qvel
     (nsim, nv)`` without writing: ``moved (nsim, ngroups)`` (int64) says which moved,
     ``out_q (nsim, ngroups, 3)`` holds their new angles and ``out_v (nsim, ngroups, 2,
@@ -311,7 +319,15 @@ def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, o
     return 0
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=False)
+def correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work):
+    """:func:`_correct_groups` (the body, inlined where the calls by address run it)."""
+    return _correct_groups(
+        qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work
+    )
+
+
+@numba.njit(cache=True, inline="always")
 def write_groups(qpos, ci, moved, out_q):
     """Write the angles :func:`correct_groups` left in ``out_q``."""
     ng = ci[0]
@@ -409,7 +425,7 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v, daddr):
     or ``-(GROUP_ERROR + code)`` (nothing written either way)."""
     cf, ci, fpar, ipar, wts, nbs, va = groups_at(g)
     work = numba.carray(as_pointer(g[G_WORK], numba.float64), GROUP_WORK)
-    code = correct_groups(
+    code = _correct_groups(
         qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work
     )
     if code:
@@ -441,7 +457,7 @@ def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v, work):
     descriptor at ``gaddr`` and the caller's buffers (the compiled callback's)."""
     g = numba.carray(as_pointer(gaddr, numba.int64), GD)
     cf, ci, fpar, ipar, wts, nbs, va = groups_at(g)
-    return correct_groups(
+    return _correct_groups(
         qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work
     )
 
