@@ -265,6 +265,18 @@ def _model_path(arg) -> Path | None:
     return None if arg is None else _input_file(arg, "model")
 
 
+def _output_spec(args) -> OutputSpec:
+    """The map's answer that ``--method``, ``--nodes``, ``--variant`` and ``--weighting``
+    ask for; a combination :class:`OutputSpec` refuses (``--nodes 9`` with the topological
+    variant, which has 8 grid neighbours) is a :class:`UserError` naming the options."""
+    try:
+        return OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
+    except ValueError as exc:
+        raise UserError(
+            f"--method {args.method} --nodes {args.nodes} --variant {args.variant}: {exc}"
+        ) from None
+
+
 # ------------------------------------------------------------------------------ train
 def cmd_train(args) -> int:
     from .som.fit import fit_cone_map
@@ -457,7 +469,7 @@ def cmd_poses(args) -> int:
         twist = "zero" if (som.source or {}).get("kind") == "recorded" else args.twist
         limiter = SOMLimiter(
             som,
-            OutputSpec(args.method, args.nodes, geometric=args.variant),
+            _output_spec(args),
             mode="bisect",
             twist=twist,
             onto="core",  # the suggested pose inside what the samples support
@@ -543,9 +555,7 @@ def _cone_of(som, args) -> SwingCone:
 
 def _specs(args) -> list[OutputSpec]:
     if args.method != "all":
-        return [
-            OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
-        ]
+        return [_output_spec(args)]
     specs = [OutputSpec("discrete")]
     for n in (1, 2, 4):
         specs += [OutputSpec("average", n), OutputSpec("weighted", n)]
@@ -628,7 +638,7 @@ def cmd_plot(args) -> int:
         if args.arrows
         else None
     )
-    spec = OutputSpec(args.method, args.nodes, geometric=args.variant)
+    spec = _output_spec(args)
     limiter = SOMLimiter(som, spec, mode="target")
     plot_map(
         som,
@@ -654,9 +664,7 @@ def _plot_recorded(som, path: Path, args) -> int:
     if not data:
         raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
     poses = _load_poses(data, args.joint or src.get("joint") or None)
-    limiter = SOMLimiter(
-        som, OutputSpec(args.method, args.nodes, geometric=args.variant), mode="bisect"
-    )
+    limiter = SOMLimiter(som, _output_spec(args), mode="bisect")
     rep = assess(limiter, poses)
     plot_pose_directions(
         rep,
@@ -836,6 +844,12 @@ def cmd_simulate(args) -> int:
                 f"--limiter {name}: this map has neither a validity threshold nor a learned "
                 "boundary, so it cannot judge the joints (retrain it with jointlimit train)"
             )
+        if args.weighting != "normalized":
+            raise UserError(
+                f"--weighting {args.weighting}: a simulated map limiter weighs its nodes "
+                "normalized (evaluate compares the weightings)"
+            )
+        _output_spec(args)  # a combination it refuses, named before the model is built
         name = f"som_{args.method}"
     setup = build_setup(
         name,
@@ -1280,6 +1294,22 @@ def cmd_ranges(args) -> int:
             raise UserError(
                 "--make-shoulder-maps DIR writes only the two maps, into DIR; drop --out"
             )
+        ignored = [
+            flag
+            for flag, given in (
+                ("--grid", args.grid is not None),
+                ("--held-out", args.held_out is not None),
+                ("--outside", args.outside is not None),
+                ("--json", args.json),
+                ("--no-plots", args.no_plots),
+            )
+            if given
+        ]
+        if ignored:  # each would be passed by without a word
+            raise UserError(
+                f"{', '.join(ignored)}: not with --make-shoulder-maps DIR, which trains the "
+                "shoulder map (its grid from --samples) and writes only the two maps"
+            )
         for side in ("right", "left"):  # before the training, not after it
             check_output(args.make_shoulder_maps / f"shoulder_{side}.npz", (".npz",))
         with output_set():
@@ -1291,6 +1321,8 @@ def cmd_ranges(args) -> int:
     if args.out is None:
         args.out = Path(_RANGES_OUT)
     check_output(args.out / "ranges.json")
+    args.held_out = _RANGES_POSES if args.held_out is None else args.held_out
+    args.outside = _RANGES_POSES if args.outside is None else args.outside
     t0 = time.perf_counter()
     rows, fitted = ranges.compare_ranges(
         samples=args.samples,
@@ -1324,6 +1356,7 @@ def cmd_ranges(args) -> int:
 
 
 _RANGES_OUT = "out/ranges"
+_RANGES_POSES = 2000  # held-out and outside poses per range, by default
 
 
 def _add_ranges(sub) -> None:
@@ -1347,13 +1380,13 @@ def _add_ranges(sub) -> None:
     p.add_argument(
         "--held-out",
         type=_int_range(10, 100_000),
-        default=2000,
+        default=None,  # 2000 (_RANGES_POSES); None: not given
         help="held-out valid poses per range (2000)",
     )
     p.add_argument(
         "--outside",
         type=_int_range(10, 100_000),
-        default=2000,
+        default=None,  # 2000 (_RANGES_POSES); None: not given
         help="poses 1-30 degrees outside per range (2000)",
     )
     p.add_argument(

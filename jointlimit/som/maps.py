@@ -85,6 +85,15 @@ def save_map(som: SOM, path) -> Path:
     if not isinstance(som, SOM):
         raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
     path = Path(path)
+    b = som.boundary
+    if b is not None and not (
+        0.0 <= b.margin_deg <= MAX_MARGIN_DEG and 4 <= b.patch <= MAX_PATCH
+    ):  # load_map would refuse the file: say so now, before anything is written
+        raise MapFileError(
+            f"{path}: the map's boundary (margin {b.margin_deg:g} deg, patch {b.patch}) "
+            f"needs a margin in [0, {MAX_MARGIN_DEG:g}] deg and a patch in [4, {MAX_PATCH}] "
+            "to be saved (a wider margin is no boundary of the data)"
+        )
     qe = np.zeros(0) if som.qe_history is None else np.asarray(som.qe_history, np.float64)
     arrays = {
         "format": np.array(FORMAT),
@@ -251,6 +260,10 @@ def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
         core = _piece_table(z, "boundary_core", err, weights)
         if not np.array_equal(core[:, T_NF], table[:, T_NF]):
             raise err("boundary_core does not match boundary (its pieces' facet counts differ)")
+        if np.any(core[:, T_REACH] < table[:, T_REACH] - 1e-12):
+            # a core keeps a share of the margin, so its balls are no wider than the
+            # table's: one wider would put corrections onto poses the map rejects
+            raise err("boundary_core reaches beyond boundary (a core lies inside its boundary)")
     try:
         return Boundary(table, margin_deg=margin, patch=int(patch), core=core)
     except ValueError as exc:

@@ -1,0 +1,169 @@
+"""Odd and bad inputs a user might give: each is refused in one line (exit status 2 for
+the command line) before any work, or passed on where the command offers it."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from jointlimit.cli import _output_spec, build_parser, main
+from jointlimit.som.boundary import T_REACH
+from jointlimit.som.maps import MapFileError, load_map, models_dir, save_map
+
+
+def _one_line_error(capsys, *needles: str) -> str:
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for n in needles:
+        assert n in err, err
+    return err
+
+
+@pytest.fixture
+def poses_file(tmp_path):
+    rng = np.random.default_rng(0)
+    v = rng.normal(size=(200, 3)) * 0.4
+    a = np.linalg.norm(v, axis=1, keepdims=True)
+    q = np.hstack([np.cos(a / 2), v / a * np.sin(a / 2)])
+    path = tmp_path / "p.npy"
+    np.save(path, q)
+    return path
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["poses", "{poses}", "--map", "{map}", "--nodes", "9"],
+        ["evaluate", "{map}", "--nodes", "9"],
+        ["plot", "{map}", "-o", "{tmp}/p.png", "--nodes", "9"],
+        ["simulate", "--limiter", "{map}", "--nodes", "9"],
+    ],
+)
+def test_nodes_beyond_the_topological_variant_are_refused(
+    argv, poses_file, tmp_path, capsys, monkeypatch
+):
+    """The topological variant has 8 grid neighbours: --nodes 9 used to end in a
+    traceback (exit 1) from OutputSpec, after the map and poses were read."""
+    from jointlimit.experiments import runner, setups
+
+    monkeypatch.setattr(runner, "run", lambda *a, **k: pytest.fail("simulated"))
+    monkeypatch.setattr(setups, "build_setup", lambda *a, **k: pytest.fail("built"))
+    subs = {
+        "{poses}": str(poses_file),
+        "{map}": str(models_dir() / "default_map.npz"),
+        "{tmp}": str(tmp_path),
+    }
+    words = [subs.get(a, a.replace("{tmp}", str(tmp_path))) for a in argv]
+    assert main(words) == 2
+    _one_line_error(capsys, "--nodes 9", "at most 8 grid neighbours")
+    assert not (tmp_path / "p.png").exists()
+
+
+@pytest.mark.parametrize("command", ["poses", "plot"])
+def test_weighting_reaches_the_map_limiter(command):
+    """poses and plot offer --weighting; it used to be dropped (the spec kept its
+    default, normalized) without a word."""
+    argv = {
+        "poses": ["poses", "f.npy", "--map", "m.npz"],
+        "plot": ["plot", "m.npz", "-o", "p.png"],
+    }[command]
+    args = build_parser().parse_args([*argv, "--method", "weighted", "--weighting", "literal"])
+    spec = _output_spec(args)
+    assert (spec.method, spec.weighting) == ("weighted", "literal")
+    args = build_parser().parse_args([*argv, "--method", "weighted"])
+    assert _output_spec(args).weighting == "normalized"
+
+
+def test_simulate_refuses_a_weighting_it_would_ignore(capsys, monkeypatch):
+    from jointlimit.experiments import setups
+
+    monkeypatch.setattr(setups, "build_setup", lambda *a, **k: pytest.fail("built"))
+    argv = ["simulate", "--limiter", str(models_dir() / "default_map.npz")]
+    assert main([*argv, "--weighting", "literal"]) == 2
+    _one_line_error(capsys, "--weighting literal")
+
+
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        (["--grid", "5"], "--grid"),
+        (["--held-out", "20"], "--held-out"),
+        (["--outside", "20"], "--outside"),
+        (["--json"], "--json"),
+        (["--no-plots", "--grid", "3"], "--grid, --no-plots"),
+    ],
+)
+def test_make_shoulder_maps_refuses_options_it_would_ignore(
+    extra, named, tmp_path, capsys, monkeypatch
+):
+    """--make-shoulder-maps trains with --samples and --seed only; the comparison's
+    options were passed by (a --grid 5 map came out 25 x 25) and --json printed no JSON."""
+    from jointlimit.experiments import ranges
+
+    monkeypatch.setattr(ranges, "make_shoulder_maps", lambda *a, **k: pytest.fail("trained"))
+    assert main(["ranges", "--make-shoulder-maps", str(tmp_path / "d"), *extra]) == 2
+    _one_line_error(capsys, f"{named}: not with --make-shoulder-maps")
+    assert not (tmp_path / "d").exists()
+
+
+def test_ranges_keeps_its_pose_counts(tmp_path, monkeypatch):
+    """--held-out and --outside default to 2000 each, and take what is given."""
+    from jointlimit.experiments import ranges
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(**kw):
+        seen.append((kw["held_out"], kw["outside"]))
+        raise Stop
+
+    monkeypatch.setattr(ranges, "compare_ranges", fake)
+    for extra, want in (([], (2000, 2000)), (["--held-out", "30", "--outside", "40"], (30, 40))):
+        with pytest.raises(Stop):
+            main(["ranges", "--out", str(tmp_path / "r"), *extra])
+        assert seen[-1] == want
+
+
+def _shoulder():
+    return load_map(models_dir() / "shoulder_right.npz")
+
+
+def test_save_map_refuses_a_boundary_load_map_would_refuse(tmp_path):
+    """fit_boundary takes any finite margin; a map saved with one over 30 degrees used to
+    be written and then refused by load_map."""
+    som = _shoulder()
+    wide = dataclasses.replace(som.boundary, margin_deg=31.0)
+    out = tmp_path / "m.npz"
+    with pytest.raises(MapFileError, match="margin 31 deg"):
+        save_map(som.replace(boundary=wide), out)
+    assert not out.exists()
+    # the same map within bounds saves and loads
+    ok = dataclasses.replace(som.boundary, margin_deg=30.0)
+    save_map(som.replace(boundary=ok), out)
+    assert load_map(out).boundary.margin_deg == 30.0
+
+
+def test_load_map_refuses_a_core_wider_than_its_boundary(tmp_path):
+    """A core whose balls reach beyond the boundary's puts corrections onto poses the
+    map itself rejects: refused at load."""
+    z = dict(np.load(models_dir() / "shoulder_right.npz"))
+    core = z["boundary_core"].copy()
+    core[:, T_REACH] = z["boundary"][:, T_REACH] - 0.05  # wider balls
+    z["boundary_core"] = core
+    np.savez(tmp_path / "bad.npz", **z)
+    with pytest.raises(MapFileError, match="boundary_core reaches beyond boundary"):
+        load_map(tmp_path / "bad.npz")
+    # the shipped map's core lies inside, and its corrections onto the core are accepted
+    from jointlimit import SOMLimiter
+
+    som = _shoulder()
+    assert np.all(som.boundary.core[:, T_REACH] >= som.boundary.table[:, T_REACH])
+    rng = np.random.default_rng(1)
+    q = rng.normal(size=(40, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    lim = SOMLimiter(som, onto="core")
+    assert np.all(lim.is_valid(lim.correct(q)))
