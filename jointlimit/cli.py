@@ -463,10 +463,22 @@ def cmd_poses(args) -> int:
     if args.out is not None:
         for name in _POSE_OUTPUTS:
             check_output(args.out / name)
+    if args.limiter is not None and args.twist is not None:
+        raise UserError(
+            f"--twist {args.twist}: not with --limiter swingtwist, which limits the twist "
+            "to --twist-range"
+        )
     poses = _load_poses(args.file, args.joint)
     if args.map is not None:
         som = _load(args.map)
-        twist = "zero" if (som.source or {}).get("kind") == "recorded" else args.twist
+        twist = args.twist or "free"
+        if (som.source or {}).get("kind") == "recorded":
+            if args.twist == "free":  # it would be passed by without a word
+                raise UserError(
+                    f"--twist free: {args.map} was learned from a recording, twist and "
+                    "all, and judges whole orientations (--twist zero)"
+                )
+            twist = "zero"
         limiter = SOMLimiter(
             som,
             _output_spec(args),
@@ -479,7 +491,7 @@ def cmd_poses(args) -> int:
         limiter = _pose_swingtwist(args, poses)
         name = _swingtwist_name(limiter)
     else:
-        limiter = SwingCone(args.cone, twist=args.twist)
+        limiter = SwingCone(args.cone, twist=args.twist or "free")
         name = f"{args.cone:g}° cone"
     rep = assess(limiter, poses, limb_axis=args.limb_axis, neutral=args.neutral)
     out = {"file": str(args.file), "joint": poses.joint, "limiter": name, **rep.summary}
@@ -1125,7 +1137,7 @@ def _add_poses(sub) -> None:
     p.add_argument(
         "--twist",
         choices=TWIST_MODES,
-        default="free",
+        default=None,  # free, but a recorded map or --limiter swingtwist refuses it given
         help="free: limit the swing only (default); zero: the paper's model",
     )
     p.add_argument("--json", action="store_true")

@@ -167,3 +167,33 @@ def test_load_map_refuses_a_core_wider_than_its_boundary(tmp_path):
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     lim = SOMLimiter(som, onto="core")
     assert np.all(lim.is_valid(lim.correct(q)))
+
+
+def test_poses_twist_is_refused_where_it_would_be_ignored(poses_file, capsys, monkeypatch):
+    """A recorded map judges whole orientations and --limiter swingtwist its own twist
+    range: --twist free used to be passed by there without a word."""
+    import importlib
+
+    assess_module = importlib.import_module("jointlimit.poses.assess")
+    monkeypatch.setattr(assess_module, "assess", lambda *a, **k: pytest.fail("assessed"))
+    recorded = str(models_dir() / "shoulder_right.npz")
+    assert main(["poses", str(poses_file), "--map", recorded, "--twist", "free"]) == 2
+    _one_line_error(capsys, "--twist free", "learned from a recording")
+    for twist in ("free", "zero"):
+        argv = ["poses", str(poses_file), "--limiter", "swingtwist", "--twist", twist]
+        assert main(argv) == 2
+        _one_line_error(capsys, f"--twist {twist}: not with --limiter swingtwist")
+
+
+def test_poses_twist_still_chooses_for_a_cone(poses_file, capsys):
+    """Against a cone, --twist free (the default) limits the swing only, zero the whole
+    orientation: a twisted pose within the cone's swing is valid only under free."""
+    import json
+
+    twisted = np.array([[np.cos(0.5), 0.0, 0.0, np.sin(0.5)]])  # 57 deg about the limb
+    np.save(poses_file, twisted)
+    found = {}
+    for extra in ([], ["--twist", "free"], ["--twist", "zero"]):
+        assert main(["poses", str(poses_file), "--cone", "30", "--json", *extra]) == 0
+        found[tuple(extra)] = json.loads(capsys.readouterr().out)["invalid_fraction"]
+    assert found == {(): 0.0, ("--twist", "free"): 0.0, ("--twist", "zero"): 1.0}
