@@ -260,6 +260,16 @@ def _load_poses(path, joint):
     return load_poses(_input_file(path, "pose"), joint)
 
 
+def _check_joint(path, joint: str | None) -> None:
+    """``--joint`` only where the file can name joints: an ``.npy`` holds one joint's
+    quaternions, and the name would be passed by without a word."""
+    if joint is not None and Path(path).suffix.lower() == ".npy":
+        raise UserError(
+            f"--joint {joint}: {path} is an .npy array of one joint's quaternions, which "
+            "names no joints; drop --joint"
+        )
+
+
 def _model_path(arg) -> Path | None:
     """``--model``, checked to be a regular file (None: the shipped arm)."""
     return None if arg is None else _input_file(arg, "model")
@@ -286,6 +296,8 @@ def cmd_train(args) -> int:
     check_output(args.output, (".npz",))
     if args.from_file is None and args.limb_axis is not None:
         raise UserError("--limb-axis: only with --from (a cone map is trained about its cone)")
+    if args.from_file is None and args.joint is not None:
+        raise UserError("--joint: only with --from (it picks the joint read from the file)")
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
     fields = dict(
         epochs=args.epochs,
@@ -334,6 +346,7 @@ def _train_recorded(args, fields: dict) -> int:
     from .poses.learn import fit_recorded_map
     from .som.maps import save_map
 
+    _check_joint(args.from_file, args.joint)
     poses = _load_poses(args.from_file, args.joint)
     t0 = time.perf_counter()
     som, rep = fit_recorded_map(
@@ -468,6 +481,7 @@ def cmd_poses(args) -> int:
             f"--twist {args.twist}: not with --limiter swingtwist, which limits the twist "
             "to --twist-range"
         )
+    _check_joint(args.file, args.joint)
     poses = _load_poses(args.file, args.joint)
     if args.map is not None:
         som = _load(args.map)
@@ -675,6 +689,7 @@ def _plot_recorded(som, path: Path, args) -> int:
     data = args.data or src.get("file")
     if not data:
         raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
+    _check_joint(data, args.joint)
     poses = _load_poses(data, args.joint or src.get("joint") or None)
     limiter = SOMLimiter(som, _output_spec(args), mode="bisect")
     rep = assess(limiter, poses)

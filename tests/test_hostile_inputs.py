@@ -197,3 +197,26 @@ def test_poses_twist_still_chooses_for_a_cone(poses_file, capsys):
         assert main(["poses", str(poses_file), "--cone", "30", "--json", *extra]) == 0
         found[tuple(extra)] = json.loads(capsys.readouterr().out)["invalid_fraction"]
     assert found == {(): 0.0, ("--twist", "free"): 0.0, ("--twist", "zero"): 1.0}
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["poses", "{poses}", "--cone", "30", "--joint", "knee"], "--joint knee: "),
+        (["train", "--from", "{poses}", "--joint", "knee", "-o", "{tmp}/m.npz"], "drop --joint"),
+        (["train", "--joint", "knee", "-o", "{tmp}/m.npz"], "--joint: only with --from"),
+    ],
+)
+def test_a_joint_name_the_file_cannot_serve_is_refused(
+    argv, message, poses_file, tmp_path, capsys, monkeypatch
+):
+    """An .npy names no joints (the name was passed by), and a cone map reads no file."""
+    from jointlimit.poses import learn
+    from jointlimit.som import fit
+
+    monkeypatch.setattr(learn, "fit_recorded_map", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(fit, "fit_cone_map", lambda *a, **k: pytest.fail("trained"))
+    words = [a.replace("{poses}", str(poses_file)).replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(words) == 2
+    _one_line_error(capsys, message)
+    assert not (tmp_path / "m.npz").exists()
