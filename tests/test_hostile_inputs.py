@@ -220,3 +220,31 @@ def test_a_joint_name_the_file_cannot_serve_is_refused(
     assert main(words) == 2
     _one_line_error(capsys, message)
     assert not (tmp_path / "m.npz").exists()
+
+
+def test_train_writes_no_map_that_load_map_refuses(tmp_path, capsys):
+    """Ten scattered frames on a 20 x 20 grid leave nodes far inside the unit sphere
+    (means of orientations far apart); train used to write that map (exit 0) and every
+    later command refused it. The check is the loader's own."""
+    rng = np.random.default_rng(7)
+    q = rng.normal(size=(10, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    np.save(tmp_path / "scattered.npy", q)
+    out = tmp_path / "m.npz"
+    argv = ["train", "--from", str(tmp_path / "scattered.npy"), "--grid", "20", "--epochs", "20"]
+    assert main([*argv, "-o", str(out)]) == 2
+    _one_line_error(capsys, "weights have norms from", "not saved", "smaller grid")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("scale", [0.4, 1.6])
+def test_save_map_refuses_weights_load_map_refuses(scale, tmp_path):
+    som = _shoulder()
+    w = np.array(som.weights)
+    w[3] *= scale
+    out = tmp_path / "m.npz"
+    with pytest.raises(MapFileError, match="not saved"):
+        save_map(som.replace(weights=w, boundary=None), out)
+    assert not out.exists()
+    save_map(som, out)  # the map as it is saves, and loads with the same weights
+    np.testing.assert_array_equal(load_map(out).weights, som.weights)

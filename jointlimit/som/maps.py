@@ -85,6 +85,13 @@ def save_map(som: SOM, path) -> Path:
     if not isinstance(som, SOM):
         raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
     path = Path(path)
+    _check_norms(
+        np.asarray(som.weights, dtype=np.float64).reshape(-1, 4),
+        lambda m: MapFileError(f"{path}: {m}"),
+        "; not saved, as load_map would refuse it (nodes far inside the sphere lie between "
+        "training orientations far apart: too few or too scattered ones for the grid; "
+        "train a smaller grid)",
+    )
     b = som.boundary
     if b is not None and not (
         0.0 <= b.margin_deg <= MAX_MARGIN_DEG and 4 <= b.patch <= MAX_PATCH
@@ -189,20 +196,7 @@ def _parse(z, err) -> SOM:
         raise err(
             f"weights have shape {w.shape}, expected ({rows * cols}, 4) for a {rows}x{cols} grid"
         )
-    norms = np.linalg.norm(w, axis=-1)
-    lo, hi = _NORM_RANGE
-    if np.any((norms < lo) | (norms > hi)):
-        raise err(
-            f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
-            f"unit quaternions has them near 1"
-        )
-    if np.any(w[:, 0] < -_CANONICAL_TOL):
-        i = int(np.argmin(w[:, 0]))
-        raise err(
-            f"weights must be canonical quaternions (w >= 0), as the orientations a map "
-            f"learns and judges are; node {i} has w = {w[i, 0]:.3g} (a map of negated "
-            "weights would judge every orientation outside)"
-        )
+    _check_weights(w, err)
     thr = _float_array(z, "threshold", err, 1)
     if thr.shape not in ((0,), (1,)) or np.any(thr < 0):
         raise err(f"threshold must be empty or one number >= 0; got {thr!r}")
@@ -226,6 +220,34 @@ def _parse(z, err) -> SOM:
 
 #: How far below 0 a stored weight's ``w`` may lie (float32 rounding of a canonical one).
 _CANONICAL_TOL = 1e-6
+
+
+def _check_norms(w: np.ndarray, err, why: str = "") -> None:
+    """Finite ``(K, 4)`` node weights near the unit sphere, as :func:`load_map` reads
+    them; ``why`` is added to the message."""
+    if not np.all(np.isfinite(w)):
+        raise err(f"weights hold NaN or infinite values{why}")
+    norms = np.linalg.norm(w, axis=-1)
+    lo, hi = _NORM_RANGE
+    if np.any((norms < lo) | (norms > hi)):
+        raise err(
+            f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
+            f"unit quaternions has them near 1{why}"
+        )
+
+
+def _check_weights(w: np.ndarray, err) -> None:
+    """Node weights as :func:`load_map` reads them: near the unit sphere and canonical
+    (``w >= 0``)."""
+    _check_norms(w, err)
+    if np.any(w[:, 0] < -_CANONICAL_TOL):
+        i = int(np.argmin(w[:, 0]))
+        raise err(
+            f"weights must be canonical quaternions (w >= 0), as the orientations a map "
+            f"learns and judges are; node {i} has w = {w[i, 0]:.3g} (a map of negated "
+            "weights would judge every orientation outside)"
+        )
+
 
 #: Bounds on a stored boundary's parameters: a margin wider than this is no boundary of
 #: the data, and a patch larger than this no patch.
