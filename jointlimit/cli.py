@@ -1347,7 +1347,11 @@ def cmd_ranges(args) -> int:
         return 0
     if args.out is None:
         args.out = Path(_RANGES_OUT)
-    check_output(args.out / "ranges.json")
+    names = ["ranges.json", "ranges.md", "ranges.csv", "meta.json"]
+    if not args.no_plots:
+        names += [f"range_{r.name}.png" for r in ranges.reference_ranges()]
+    for name in names:  # each before the run, which would be wasted
+        check_output(args.out / name)
     args.held_out = _RANGES_POSES if args.held_out is None else args.held_out
     args.outside = _RANGES_POSES if args.outside is None else args.outside
     t0 = time.perf_counter()

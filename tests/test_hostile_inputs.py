@@ -248,3 +248,35 @@ def test_save_map_refuses_weights_load_map_refuses(scale, tmp_path):
     assert not out.exists()
     save_map(som, out)  # the map as it is saves, and loads with the same weights
     np.testing.assert_array_equal(load_map(out).weights, som.weights)
+
+
+@pytest.mark.parametrize(
+    "blocked",
+    ["ranges.md", "ranges.csv", "meta.json", "range_sinus.png", "range_shoulder_right.png"],
+)
+def test_ranges_checks_every_output_before_the_run(blocked, tmp_path, capsys, monkeypatch):
+    """A folder where one of the outputs goes used to be found after the whole run
+    (two minutes); each is found before it, and nothing is written."""
+    from jointlimit.experiments import ranges
+
+    monkeypatch.setattr(ranges, "compare_ranges", lambda **k: pytest.fail("ran"))
+    (tmp_path / "r" / blocked).mkdir(parents=True)
+    assert main(["ranges", "--out", str(tmp_path / "r")]) == 2
+    _one_line_error(capsys, f"{blocked}: a folder; not replacing it")
+    assert [p.name for p in (tmp_path / "r").iterdir()] == [blocked]
+
+
+def test_ranges_no_plots_leaves_a_picture_slot_alone(tmp_path, monkeypatch):
+    """With --no-plots no PNG is written, so a folder named like one is no obstacle."""
+    from jointlimit.experiments import ranges
+
+    class Ran(Exception):
+        pass
+
+    def fake(**k):
+        raise Ran
+
+    monkeypatch.setattr(ranges, "compare_ranges", fake)
+    (tmp_path / "r" / "range_sinus.png").mkdir(parents=True)
+    with pytest.raises(Ran):
+        main(["ranges", "--out", str(tmp_path / "r"), "--no-plots"])
