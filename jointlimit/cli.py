@@ -298,6 +298,24 @@ def cmd_train(args) -> int:
         raise UserError("--limb-axis: only with --from (a cone map is trained about its cone)")
     if args.from_file is None and args.joint is not None:
         raise UserError("--joint: only with --from (it picks the joint read from the file)")
+    if args.from_file is not None:
+        cone_only = [
+            flag
+            for flag, v in (
+                ("--half-angle", args.half_angle),
+                ("--twist", args.twist),
+                ("--patterns", args.patterns),
+            )
+            if v is not None
+        ]
+        if cone_only:  # each would be passed by without a word
+            raise UserError(
+                f"{', '.join(cone_only)}: only for a cone map (with --from the map learns "
+                "the recording's own range)"
+            )
+    args.half_angle = _TRAIN_HALF_ANGLE if args.half_angle is None else args.half_angle
+    args.twist = "zero" if args.twist is None else args.twist
+    args.patterns = _TRAIN_PATTERNS if args.patterns is None else args.patterns
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
     fields = dict(
         epochs=args.epochs,
@@ -1055,6 +1073,10 @@ def _map_arg(p) -> None:
     p.add_argument("map", nargs="?", metavar="MAP.npz", help="map file (default: shipped map)")
 
 
+#: ``train``'s cone defaults (the paper's Table I).
+_TRAIN_HALF_ANGLE, _TRAIN_PATTERNS = 45.0, 1000
+
+
 def _add_train(sub) -> None:
     from .som.network import UPDATES
 
@@ -1068,13 +1090,16 @@ def _add_train(sub) -> None:
         description="Train a batch SOM on seeded swings of a cone "
         "(defaults: the paper's Table I) and save it as .npz.",
     )
+    # None: not given (cmd_train applies 45 degrees, zero twist and 1000 patterns to a
+    # cone map, and refuses them given with --from)
+    p.set_defaults(half_angle=None, twist=None)
     _opt(
         p,
         "--grid",
         default=None,
         help="grid side (25; with --from: about 8 training frames per node)",
     )
-    _opt(p, "--patterns", default=1000, help="training swings (1000)")
+    _opt(p, "--patterns", default=None, help=f"training swings ({_TRAIN_PATTERNS})")
     _opt(
         p,
         "--boundary-samples",

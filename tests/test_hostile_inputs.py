@@ -233,7 +233,7 @@ def test_train_writes_no_map_that_load_map_refuses(tmp_path, capsys):
     out = tmp_path / "m.npz"
     argv = ["train", "--from", str(tmp_path / "scattered.npy"), "--grid", "20", "--epochs", "20"]
     assert main([*argv, "-o", str(out)]) == 2
-    _one_line_error(capsys, "weights have norms from", "not saved", "smaller grid")
+    _one_line_error(capsys, "weights have norms from", "not saved", "a smaller grid")
     assert not out.exists()
 
 
@@ -280,3 +280,45 @@ def test_ranges_no_plots_leaves_a_picture_slot_alone(tmp_path, monkeypatch):
     (tmp_path / "r" / "range_sinus.png").mkdir(parents=True)
     with pytest.raises(Ran):
         main(["ranges", "--out", str(tmp_path / "r"), "--no-plots"])
+
+
+@pytest.mark.parametrize(
+    "extra, named",
+    [
+        (["--half-angle", "30"], "--half-angle"),
+        (["--twist", "free"], "--twist"),
+        (["--patterns", "10", "--twist", "zero"], "--twist, --patterns"),
+    ],
+)
+def test_train_from_refuses_cone_options(extra, named, poses_file, tmp_path, capsys, monkeypatch):
+    """With --from the map learns the recording; the cone's options were passed by."""
+    from jointlimit.poses import learn
+
+    monkeypatch.setattr(learn, "fit_recorded_map", lambda *a, **k: pytest.fail("trained"))
+    out = tmp_path / "m.npz"
+    assert main(["train", "--from", str(poses_file), *extra, "-o", str(out)]) == 2
+    _one_line_error(capsys, f"{named}: only for a cone map")
+    assert not out.exists()
+
+
+def test_train_cone_defaults_stay(tmp_path, monkeypatch):
+    """Without --from: 45 degrees, zero twist and 1000 swings unless given."""
+    from jointlimit.som import fit
+
+    seen = []
+
+    class Stop(Exception):
+        pass
+
+    def fake(cone, *, patterns, **k):
+        seen.append((cone.half_angle_deg, cone.twist, patterns))
+        raise Stop
+
+    monkeypatch.setattr(fit, "fit_cone_map", fake)
+    for extra, want in (
+        ([], (45.0, "zero", 1000)),
+        (["--half-angle", "30", "--twist", "free", "--patterns", "50"], (30.0, "free", 50)),
+    ):
+        with pytest.raises(Stop):
+            main(["train", *extra, "-o", str(tmp_path / "m.npz")])
+        assert seen[-1] == want

@@ -88,9 +88,9 @@ def save_map(som: SOM, path) -> Path:
     _check_norms(
         np.asarray(som.weights, dtype=np.float64).reshape(-1, 4),
         lambda m: MapFileError(f"{path}: {m}"),
-        "; not saved, as load_map would refuse it (nodes far inside the sphere lie between "
-        "training orientations far apart: too few or too scattered ones for the grid; "
-        "train a smaller grid)",
+        "; not saved, as load_map would refuse it (training left nodes far inside the "
+        "sphere: too few or too scattered orientations for the grid, or a neighbourhood "
+        "too narrow to move the nodes; train a smaller grid or other settings)",
     )
     b = som.boundary
     if b is not None and not (
