@@ -745,11 +745,27 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     return names
 
 
+#: What ``compare`` and ``assist`` write into their folder (``worst_poses.png`` besides,
+#: where they render).
+_COMPARE_OUTPUTS = (
+    "runs.csv",
+    "summary.csv",
+    "summary.json",
+    "summary.md",
+    "meta.json",
+    "violation_over_time.png",
+    "metrics.png",
+    "limb_paths.png",
+)
+
+
 def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
     """``compare`` into ``args.out``, every file committed together at the end."""
     from .experiments.compare import compare
 
-    check_output(args.out / "summary.csv")
+    names = _COMPARE_OUTPUTS + (() if args.no_render else ("worst_poses.png",))
+    for name in names:  # each before the runs, which would be wasted
+        check_output(args.out / name)
     som = _load(args.map) if args.map else None
     with output_set():
         return compare(

@@ -322,3 +322,18 @@ def test_train_cone_defaults_stay(tmp_path, monkeypatch):
         with pytest.raises(Stop):
             main(["train", *extra, "-o", str(tmp_path / "m.npz")])
         assert seen[-1] == want
+
+
+@pytest.mark.parametrize("blocked", ["runs.csv", "summary.md", "meta.json", "limb_paths.png"])
+@pytest.mark.parametrize("command", ["compare", "assist"])
+def test_comparisons_check_every_output_before_the_runs(
+    command, blocked, tmp_path, capsys, monkeypatch
+):
+    """Only summary.csv was checked before the simulations; a folder in another output's
+    place was found after all of them."""
+    from jointlimit.experiments import compare
+
+    monkeypatch.setattr(compare, "compare", lambda *a, **k: pytest.fail("simulated"))
+    (tmp_path / "c" / blocked).mkdir(parents=True)
+    assert main([command, "--out", str(tmp_path / "c"), "--no-render"]) == 2
+    _one_line_error(capsys, f"{blocked}: a folder; not replacing it")
