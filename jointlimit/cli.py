@@ -1386,6 +1386,12 @@ def cmd_ranges(args) -> int:
             )
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
+    if args.grid is not None and args.grid**2 > args.samples:
+        raise UserError(
+            f"--grid {args.grid}: {args.grid**2} nodes for {args.samples} samples leave nodes "
+            f"with no sample of their own (and train for minutes); give --grid at most "
+            f"{math.isqrt(args.samples)} or more --samples"
+        )
     if args.out is None:
         args.out = Path(_RANGES_OUT)
     names = ["ranges.json", "ranges.md", "ranges.csv", "meta.json"]

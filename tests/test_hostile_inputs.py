@@ -337,3 +337,14 @@ def test_comparisons_check_every_output_before_the_runs(
     (tmp_path / "c" / blocked).mkdir(parents=True)
     assert main([command, "--out", str(tmp_path / "c"), "--no-render"]) == 2
     _one_line_error(capsys, f"{blocked}: a folder; not replacing it")
+
+
+def test_ranges_refuses_more_nodes_than_samples(tmp_path, capsys, monkeypatch):
+    """--samples 400 --grid 100 trained 10,000 nodes on 400 samples (minutes per range)."""
+    from jointlimit.experiments import ranges
+
+    monkeypatch.setattr(ranges, "compare_ranges", lambda **k: pytest.fail("ran"))
+    argv = ["ranges", "--out", str(tmp_path / "r"), "--samples", "400", "--grid", "21"]
+    assert main(argv) == 2
+    _one_line_error(capsys, "--grid 21: 441 nodes for 400 samples", "at most 20")
+    assert not (tmp_path / "r").exists()
