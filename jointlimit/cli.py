@@ -389,6 +389,9 @@ def _train_recorded(args, fields: dict) -> int:
         f"{poses.joint or args.from_file} in {seconds:.2f} s: {held}training quantization "
         f"error {rep['qe_train']:.5f} -> {args.output}"
     )
+    if not rep["boundary"]:
+        why = rep["no_boundary_because"]
+        print(f"no learned boundary ({why}): judged by its distance threshold")
     return 0
 
 
@@ -485,7 +488,9 @@ def _pose_swingtwist(args, poses):
 
 
 def cmd_poses(args) -> int:
+    from .geometry import quaternion as quat
     from .poses.assess import assess
+    from .som.limiter import limiter_axis
 
     _check_swingtwist_options(args, fit_allowed=True)
     chosen = [args.map is not None, args.cone is not None, args.limiter is not None]
@@ -525,7 +530,17 @@ def cmd_poses(args) -> int:
     else:
         limiter = SwingCone(args.cone, twist=args.twist or "free")
         name = f"{args.cone:g}° cone"
-    rep = assess(limiter, poses, limb_axis=args.limb_axis, neutral=args.neutral)
+    limb_axis, neutral = args.limb_axis, args.neutral
+    if args.map is not None and (som.source or {}).get("kind") == "recorded":
+        # it learned the recording's orientations as they are, in the joint's own frame:
+        # it judges them there (a file's neutral would turn them away from what it learned)
+        if limb_axis is not None or neutral is not None:
+            raise UserError(
+                f"--limb-axis/--neutral: {args.map} was learned from a recording and judges "
+                "poses in the joint's own frame, as it learned them"
+            )
+        limb_axis, neutral = limiter_axis(limiter), quat.identity()
+    rep = assess(limiter, poses, limb_axis=limb_axis, neutral=neutral)
     out = {"file": str(args.file), "joint": poses.joint, "limiter": name, **rep.summary}
     if args.out is not None:
         with output_set():

@@ -10,6 +10,7 @@ from ..errors import Error
 from ..geometry import quaternion as quat
 from ..som.boundary import fit_boundary
 from ..som.limiter import calibrate_threshold
+from ..som.maps import MAX_MARGIN_DEG
 from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
 from .recordings import PoseSeries
@@ -147,15 +148,26 @@ def fit_recorded_map(
         "threshold_quantile": threshold_quantile,
         "limb_axis": None if axis is None else [float(v) for v in np.asarray(axis)],
     }
+    # the learned boundary: patches of 64 frames, a margin cross-validated on them
+    boundary, why = None, f"fewer than {BOUNDARY_MIN_FRAMES} training frames"
+    if len(train_q) >= BOUNDARY_MIN_FRAMES:
+        boundary, why = fit_boundary(som.weights, train_q, margin_deg=None), None
+        if boundary.margin_deg > MAX_MARGIN_DEG:
+            # held-out stretches of the recording fall far outside the rest's boundary:
+            # the frames do not cover their range densely enough to locate its edge
+            why = (
+                f"held-out stretches of the recording fall up to {boundary.margin_deg:.1f}° "
+                f"outside the rest (more than {MAX_MARGIN_DEG:g}°): too sparse a cover"
+            )
+            boundary = None
     som = som.replace(
         threshold=calibrate_threshold(som, train_q, threshold_quantile),
         source=source,
-        # the learned boundary: patches of 64 frames, a margin cross-validated on them
-        boundary=fit_boundary(som.weights, train_q, margin_deg=None)
-        if len(train_q) >= BOUNDARY_MIN_FRAMES
-        else None,
+        boundary=boundary,
     )
     report = {
+        "boundary": why is None,
+        "no_boundary_because": why,
         "frames": n,
         "train_frames": n - n_test,
         "holdout_frames": n_test,

@@ -1,0 +1,61 @@
+"""A map learned from a qpos log judges that log in the frame it learned it in, and a
+recording too sparse to locate its edge gets no boundary rather than an unusable one."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from jointlimit.cli import main
+from jointlimit.poses.recordings import load_poses
+from jointlimit.som.maps import MAX_MARGIN_DEG, load_map
+
+pytest.importorskip("mujoco")
+
+
+@pytest.fixture(scope="module")
+def logged(tmp_path_factory):
+    """A simulate log (its shoulder's neutral stored beside the quaternions) and a map
+    trained on it: ``(log, map, train's stdout)``."""
+    tmp = tmp_path_factory.mktemp("logged")
+    log, out = tmp / "l.npz", tmp / "m.npz"
+    assert main(["simulate", "--steps", "3000", "--log", str(log)]) == 0
+    import contextlib
+    import io
+
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["train", "--from", str(log), "-o", str(out), "--epochs", "30"]) == 0
+    return log, out, text.getvalue()
+
+
+def test_a_map_judges_its_own_log_as_it_learned_it(logged, capsys):
+    log, out, _ = logged
+    poses = load_poses(log)
+    assert poses.neutral is not None and not np.allclose(np.abs(poses.neutral[0]), 1.0)
+    capsys.readouterr()
+    assert main(["poses", str(log), "--map", str(out), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    # the training frames (the first 80%) lie inside what it learned: at most the
+    # held-out 20% and the threshold's 1% come out invalid (in the log's neutral frame,
+    # every frame did)
+    assert rep["invalid_fraction"] < 0.25
+
+
+def test_a_frame_override_is_refused_for_a_recorded_map(logged, capsys):
+    log, out, _ = logged
+    capsys.readouterr()
+    assert main(["poses", str(log), "--map", str(out), "--neutral", "1,0,0,0"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "joint's own frame" in err and str(out.name) in err
+
+
+def test_a_sparse_log_gets_the_threshold_instead_of_a_boundary(logged):
+    _, out, text = logged
+    # 3000 steps of random swings: each fifth of the log reaches where the others do
+    # not, so the cross-validated margin comes out far over the largest a map may keep
+    som = load_map(out)
+    assert som.boundary is None and som.threshold > 0
+    assert "no learned boundary" in text and f"more than {MAX_MARGIN_DEG:g}°" in text
