@@ -59,3 +59,18 @@ def test_a_sparse_log_gets_the_threshold_instead_of_a_boundary(logged):
     som = load_map(out)
     assert som.boundary is None and som.threshold > 0
     assert "no learned boundary" in text and f"more than {MAX_MARGIN_DEG:g}°" in text
+
+
+def test_a_model_without_ball_joints_points_to_hinge_groups():
+    mujoco = pytest.importorskip("mujoco")
+    from jointlimit.experiments.models import ModelNotInstalled, humanoid_path
+    from jointlimit.geometry.cone import SwingCone
+    from jointlimit.runtime.attach import JointLimits
+
+    try:
+        path = humanoid_path("gymnasium_humanoid")
+    except ModelNotInstalled:
+        pytest.skip("gymnasium's Humanoid-v5 asset is not installed")
+    model = mujoco.MjModel.from_xml_path(str(path))
+    with pytest.raises(ValueError, match="has no ball joint.*'a\\+b'.*'shoulders'"):
+        JointLimits(model, SwingCone(45.0), joints=["right_shoulder1"])

@@ -347,8 +347,12 @@ class JointLimits:
                     f"unknown joint {name!r}; the model's joints: {_describe_joints(model)}"
                 )
             if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_BALL:
+                have = (
+                    f"ball joints: {', '.join(balls)}" if balls else "the model has no ball joint"
+                )
                 raise LimitsSetupError(
-                    f"joint {name!r} is not a ball joint; ball joints: {', '.join(balls)}"
+                    f"joint {name!r} is not a ball joint; {have} (name a group of 2 or 3 "
+                    "hinges as 'a+b' or a tuple, or 'shoulders' for the model's shoulders)"
                 )
             la = _per_joint(limb_axis, name)
             if la is None:
