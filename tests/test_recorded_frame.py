@@ -1,9 +1,12 @@
 """A map learned from a qpos log judges that log in the frame it learned it in, and a
-recording too sparse to locate its edge gets no boundary rather than an unusable one."""
+recording too sparse to locate its edge gets no boundary rather than an unusable one; a
+model without ball joints points to hinge groups; fit_boundary's parameters are checked
+with the project's own error."""
 
 from __future__ import annotations
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -74,3 +77,38 @@ def test_a_model_without_ball_joints_points_to_hinge_groups():
     model = mujoco.MjModel.from_xml_path(str(path))
     with pytest.raises(ValueError, match="has no ball joint.*'a\\+b'.*'shoulders'"):
         JointLimits(model, SwingCone(45.0), joints=["right_shoulder1"])
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"margin_deg": "1"}, "margin_deg must be a number"),
+        ({"margin_deg": True}, "margin_deg must be a number"),
+        ({"margin_deg": 31.0}, "margin_deg must be a number in [0, 30]"),
+        ({"margin_deg": float("nan")}, "margin_deg must be finite"),
+        ({"core_share": "a"}, "core_share must be a number"),
+        ({"core_share": 2}, "core_share must be a number in [0, 1]"),
+    ],
+)
+def test_fit_boundary_refuses_bad_parameters_with_its_own_error(kwargs, needle):
+    from jointlimit import BoundaryError, Error, fit_boundary
+
+    rng = np.random.default_rng(0)
+    w = rng.normal(size=(9, 4))
+    x = rng.normal(size=(100, 4))
+    with pytest.raises(BoundaryError, match=re.escape(needle)) as info:
+        fit_boundary(w / np.linalg.norm(w, axis=1, keepdims=True), x, **kwargs)
+    assert isinstance(info.value, Error) and isinstance(info.value, ValueError)
+
+
+def test_fit_boundary_takes_numpy_numbers():
+    from jointlimit import fit_boundary
+
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=(9, 4))
+    x = rng.normal(size=(200, 4))
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    a = fit_boundary(w, x, margin_deg=np.float32(0.5), core_share=np.float64(0.5))
+    b = fit_boundary(w, x, margin_deg=float(np.float32(0.5)), core_share=0.5)
+    assert a.margin_deg == b.margin_deg and np.array_equal(a.core, b.core)

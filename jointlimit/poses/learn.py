@@ -8,9 +8,8 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
-from ..som.boundary import fit_boundary
+from ..som.boundary import MAX_MARGIN_DEG, fit_boundary
 from ..som.limiter import calibrate_threshold
-from ..som.maps import MAX_MARGIN_DEG
 from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
 from .recordings import PoseSeries

@@ -19,6 +19,7 @@ from .output import OutputSpec as OutputSpec
 _LAZY = {
     "fit_cone_map": ".fit",
     "Boundary": ".boundary",
+    "BoundaryError": ".boundary",
     "calibrate_margin": ".boundary",
     "fit_boundary": ".boundary",
     "train_sharded": ".sharded",
@@ -56,6 +57,7 @@ __all__ = [
     "train_many",
     "train_sharded",
     "Boundary",
+    "BoundaryError",
     "calibrate_margin",
     "fit_boundary",
     "OutputSpec",

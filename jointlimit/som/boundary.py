@@ -73,13 +73,22 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import numbers
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
+
+
+class BoundaryError(Error, ValueError):
+    """A boundary that cannot be fitted or built: bad weights, data or parameters."""
+
 
 __all__ = [
     "Boundary",
+    "BoundaryError",
+    "MAX_MARGIN_DEG",
     "fit_boundary",
     "calibrate_margin",
     "FMAX",
@@ -135,10 +144,10 @@ class Boundary:
         if self.core is not None:
             core = _checked_table(self.core, "boundary core")
             if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
-                raise ValueError("boundary core must have the table's shape and centres")
+                raise BoundaryError("boundary core must have the table's shape and centres")
             object.__setattr__(self, "core", core)
         if not (math.isfinite(self.margin_deg) and self.margin_deg >= 0):
-            raise ValueError(f"margin_deg must be a finite number >= 0; got {self.margin_deg!r}")
+            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {self.margin_deg!r}")
 
     @property
     def core_table(self) -> np.ndarray:
@@ -162,14 +171,14 @@ def _checked_table(table, name: str) -> np.ndarray:
     """A read-only float64 copy of a piece table, or one ValueError naming ``name``."""
     t = np.ascontiguousarray(table, dtype=np.float64)
     if t.ndim != 2 or t.shape[1] != ROW:
-        raise ValueError(f"{name} must have shape (K, {ROW}); got {t.shape}")
+        raise BoundaryError(f"{name} must have shape (K, {ROW}); got {t.shape}")
     if not np.all(np.isfinite(t)):
-        raise ValueError(f"{name} must be finite")
+        raise BoundaryError(f"{name} must be finite")
     nf = t[:, T_NF]
     if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
-        raise ValueError(f"{name}: facet counts must be whole numbers in [0, {FMAX}]")
+        raise BoundaryError(f"{name}: facet counts must be whole numbers in [0, {FMAX}]")
     if np.any((t[:, T_REACH] <= 0.0) | (t[:, T_REACH] > 1.0)):
-        raise ValueError(
+        raise BoundaryError(
             f"{name}: balls must be narrower than a hemisphere (reach, a cosine, in (0, 1])"
         )
     if t is table:
@@ -314,16 +323,21 @@ def fit_boundary(
             (:attr:`Boundary.core`; default :data:`CORE_SHARE`); no core where the
             margin is 0 or the share 1.
     """
-    share = CORE_SHARE if core_share is None else core_share
-    if isinstance(share, bool) or not isinstance(share, int | float) or not 0.0 <= share <= 1.0:
-        raise ValueError(f"core_share must be a number in [0, 1]; got {core_share!r}")
+    share = CORE_SHARE if core_share is None else _real(core_share, "core_share")
+    if not 0.0 <= share <= 1.0:
+        raise BoundaryError(f"core_share must be a number in [0, 1]; got {core_share!r}")
+    if margin_deg is not None:
+        margin_deg = _real(margin_deg, "margin_deg")
+        if not 0.0 <= margin_deg <= MAX_MARGIN_DEG:
+            raise BoundaryError(
+                f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}] (a wider margin is "
+                f"no boundary of the data); got {margin_deg!r}"
+            )
     w, x = _checked(weights, data, patch)
     if len(x) < patch:
-        raise ValueError(f"{len(x)} training orientations are fewer than patch={patch}")
-    if margin_deg is None:
-        margin_deg = _calibrated_margin(w, x, int(patch))
-    if not (math.isfinite(margin_deg) and margin_deg >= 0):
-        raise ValueError(f"margin_deg must be a finite number >= 0; got {margin_deg!r}")
+        raise BoundaryError(f"{len(x)} training orientations are fewer than patch={patch}")
+    if margin_deg is None:  # (it may come out over MAX_MARGIN_DEG: such a boundary is
+        margin_deg = _calibrated_margin(w, x, int(patch))  # refused when saved)
     margin_deg = float(margin_deg)
     if margin_deg == 0.0 or share == 1.0:
         table, core = _fit_table(w, x, int(patch), margin_deg), None
@@ -332,17 +346,31 @@ def fit_boundary(
     return Boundary(table, margin_deg=margin_deg, patch=int(patch), core=core)
 
 
+def _real(value, name: str) -> float:
+    """``value`` as a finite float: a real number (NumPy's too), not a bool or a string."""
+    if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
+        raise BoundaryError(f"{name} must be a number; got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise BoundaryError(f"{name} must be finite; got {value!r}")
+    return v
+
+
 def _checked(weights, data, patch):
     """``(w, x)``: finite ``(K, 4)`` weights and canonical unit data, with ``patch`` an
     integer >= 4; one ValueError naming the first that is not."""
     w = np.asarray(weights, dtype=np.float64)
     if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
-        raise ValueError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
+        raise BoundaryError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
     x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
     if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
-        raise ValueError(f"patch must be an integer >= 4; got {patch!r}")
+        raise BoundaryError(f"patch must be an integer >= 4; got {patch!r}")
     return w, x
 
+
+#: The widest margin a boundary may be given (rotation degrees): a wider one is no
+#: boundary of the data (maps keep to it when saved and loaded).
+MAX_MARGIN_DEG = 30.0
 
 #: Folds of the margin's cross-validation, and the quantile of the held-out excess taken.
 FOLDS = 5
@@ -372,7 +400,7 @@ def _calibrated_margin(w: np.ndarray, x: np.ndarray, patch: int) -> float:
     fold = (np.arange(len(x)) * FOLDS) // max(len(x), 1)
     small = max(4, round(patch * (FOLDS - 1) / FOLDS))
     if np.bincount(fold, minlength=FOLDS).max() > len(x) - small:
-        raise ValueError(f"{len(x)} orientations are too few to calibrate the margin")
+        raise BoundaryError(f"{len(x)} orientations are too few to calibrate the margin")
     excess = np.empty(len(x))
     for f in range(FOLDS):
         out = fold == f

@@ -43,7 +43,17 @@ import numpy as np
 from ..errors import Error
 from ..files import atomic_output, load_json, read_npz
 from ..version import __version__
-from .boundary import FMAX, ROW, T_CENTRE, T_CHORD, T_NF, T_PLANES, T_REACH, Boundary
+from .boundary import (
+    FMAX,
+    MAX_MARGIN_DEG,
+    ROW,
+    T_CENTRE,
+    T_CHORD,
+    T_NF,
+    T_PLANES,
+    T_REACH,
+    Boundary,
+)
 from .network import SOM, SOMConfig
 
 __all__ = [
@@ -249,9 +259,8 @@ def _check_weights(w: np.ndarray, err) -> None:
         )
 
 
-#: Bounds on a stored boundary's parameters: a margin wider than this is no boundary of
-#: the data, and a patch larger than this no patch.
-MAX_MARGIN_DEG = 30.0
+#: Bounds on a stored boundary's parameters: a margin wider than MAX_MARGIN_DEG
+#: (som.boundary's) is no boundary of the data, and a patch larger than this no patch.
 MAX_PATCH = 100_000
 
 
