@@ -310,3 +310,22 @@ def test_bad_arguments_raise_the_project_error():
     with pytest.raises(ranges.RangeError, match="samples"):
         compare_ranges(samples=-1)
     assert issubclass(ranges.RangeError, jointlimit.Error)
+
+
+def test_a_figure_with_nothing_to_measure_reads_the_same_in_every_output(tmp_path):
+    """A correction ratio over no moved pose: null in the JSON, empty in the CSV, ``-``
+    in the Markdown table (not ``nan`` in two of them)."""
+    import csv
+    import json
+
+    from jointlimit.experiments.ranges import ROW_KEYS, write_ranges
+
+    row = dict.fromkeys(ROW_KEYS, 0.5)
+    row.update(range="r", limiter="cone", correction_ratio_mean=float("nan"))
+    write_ranges(tmp_path, [row], {}, {}, plots=False)
+    assert json.loads((tmp_path / "ranges.json").read_text())[0]["correction_ratio_mean"] is None
+    with open(tmp_path / "ranges.csv", newline="") as f:
+        got = next(csv.DictReader(f))
+    assert got["correction_ratio_mean"] == "" and got["valid_flagged"] == "0.5"
+    last = (tmp_path / "ranges.md").read_text().splitlines()[-1]
+    assert last.endswith("| - |") and "nan" not in last and "0.500" in last

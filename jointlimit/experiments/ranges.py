@@ -629,8 +629,10 @@ _COLUMNS = [
 
 
 def _cell(v) -> str:
+    """A table cell: ``-`` for a figure with nothing to measure (no pose moved: NaN,
+    ``null`` in ``ranges.json``, empty in ``ranges.csv``)."""
     if isinstance(v, float):
-        return "nan" if not math.isfinite(v) else f"{v:.3f}"
+        return "-" if not math.isfinite(v) else f"{v:.3f}"
     return str(v)
 
 
@@ -653,7 +655,7 @@ def write_ranges(out, rows: list[dict], fitted: dict, meta: dict, *, plots: bool
     buf = io.StringIO()
     w = csv.DictWriter(buf, fieldnames=list(ROW_KEYS), lineterminator="\n")
     w.writeheader()
-    w.writerows(rows)
+    w.writerows([{k: ("" if v is None else v) for k, v in r.items()} for r in json_ready(rows)])
     with atomic_output(paths[2], "w") as f:
         f.write(buf.getvalue())
     with atomic_output(paths[3], "w") as f:
