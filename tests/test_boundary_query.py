@@ -46,10 +46,36 @@ def _piece_holds_many(row, p):
     return ok
 
 
-def _held_many(table, p):
+_STACKED = {}
+
+
+def _stacked(table):
+    """``(centres (K, 4), reaches (K,), planes (K FMAX, 4))`` of a table, unused facets
+    zero (``0 <= 0`` holds): :func:`_piece_holds_many`'s tests for every piece at once."""
+    key = id(table)
+    if key not in _STACKED or _STACKED[key][0] is not table:
+        planes = np.zeros((len(table), bnd.FMAX, 4))
+        for k, row in enumerate(table):
+            nf = int(row[bnd.T_NF])
+            planes[k, :nf] = row[bnd.T_PLANES : bnd.T_PLANES + 4 * nf].reshape(nf, 4)
+        planes = planes.reshape(-1, 4)  # (K FMAX, 4), one matrix product for all
+        _STACKED[key] = (table, table[:, :4].copy(), table[:, bnd.T_REACH].copy(), planes)
+    return _STACKED[key][1:]
+
+
+def _held_many(table, p, chunk=256):
+    """Some piece of ``table`` holds each of ``p (n, 4)``: :func:`_piece_holds_many` over
+    every row, evaluated for all rows at once, ``chunk`` points at a time."""
+    centres, reach, planes = _stacked(table)
+    k = len(centres)
     ok = np.zeros(len(p), dtype=bool)
-    for row in table:
-        ok |= _piece_holds_many(row, p)
+    for a in range(0, len(p), chunk):
+        q = p[a : a + chunk]
+        d = q @ centres.T  # (n, K)
+        s = np.where(d < 0.0, -1.0, 1.0)
+        inside = s * d >= reach
+        v = (q @ planes.T).reshape(len(q), k, bnd.FMAX) * s[:, :, None]
+        ok[a : a + chunk] = (inside & np.all(v <= 0.0, axis=2)).any(axis=1)
     return ok
 
 
