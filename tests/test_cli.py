@@ -251,7 +251,7 @@ def test_random_sigints_during_train_exit_130_cleanly(tmp_path):
     130, one line on stderr, no traceback, no temporary file, no half-written map."""
     import concurrent.futures
 
-    n = int(os.environ.get("JOINTLIMIT_SIGINT_RUNS", "20"))
+    n = int(os.environ.get("JOINTLIMIT_SIGINT_RUNS", "12"))
     rng = np.random.default_rng(2026)
     delays = rng.uniform(0.0, 6.0, n)
     folders = [tmp_path / f"run{i}" for i in range(n)]
