@@ -441,3 +441,23 @@ def test_per_step_path_does_not_load_jax():
     )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        ({"threshold": "0.1"}, "threshold must be a finite number"),
+        ({"threshold": True}, "threshold must be a finite number"),
+        ({"onto": np.array(["core"])}, "onto must be one of"),
+        ({"mode": np.array(["bisect"])}, "mode must be one of"),
+        ({"twist": ["free"]}, "twist must be one of"),
+    ],
+)
+def test_options_that_only_look_right_are_refused(kwargs, needle):
+    """A string threshold (float() would read it), a bool, and arrays or lists holding a
+    valid name (``in`` would compare them element by element) are refused by name."""
+    from jointlimit.som.limiter import LimiterError
+    from jointlimit.som.maps import default_map_path, load_map
+
+    with pytest.raises(LimiterError, match=needle):
+        SOMLimiter(load_map(default_map_path()), **kwargs)

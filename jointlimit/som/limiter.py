@@ -271,11 +271,13 @@ class SOMLimiter:
         self.spec = OutputSpec() if spec is None else spec
         if not isinstance(self.spec, OutputSpec):
             raise LimiterTypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
-        if mode not in SOM_MODES:
+        if not isinstance(mode, str) or mode not in SOM_MODES:
             raise LimiterError(f"mode must be one of {SOM_MODES}; got {mode!r}")
         self.mode = mode
         thr = som.threshold if threshold is None else threshold
         if thr is not None:
+            if isinstance(thr, str | bytes | bool | np.bool_):  # float() would take "0.1"
+                raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}")
             try:
                 thr = float(thr)
             except (TypeError, ValueError):
@@ -300,14 +302,14 @@ class SOMLimiter:
         #: The learned boundary judged by (None: the threshold, or mode ``target``).
         self.boundary = None if mode == "target" else boundary
         self._tab = None if self.boundary is None else self.boundary.table
-        if onto not in ONTO:
+        if not isinstance(onto, str) or onto not in ONTO:
             raise LimiterError(f"onto must be one of {ONTO}; got {onto!r}")
         self.onto = onto
         # the table corrections go onto (the accepted one, or the boundary's core)
         self._onto_tab = self._tab
         if onto == "core" and self.boundary is not None:
             self._onto_tab = self.boundary.core_table
-        if twist not in TWIST_MODES:
+        if not isinstance(twist, str) or twist not in TWIST_MODES:
             raise LimiterError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
         self.twist = twist
         cone = som.cone
