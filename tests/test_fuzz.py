@@ -73,6 +73,7 @@ def _small_som() -> SOM:
     rng = np.random.default_rng(0)
     w = rng.normal(size=(9, 4))
     w /= np.linalg.norm(w, axis=1, keepdims=True)
+    w *= np.where(w[:, :1] < 0.0, -1.0, 1.0)  # canonical (w >= 0), as load_map requires
     return SOM(
         weights=w,
         config=SOMConfig(rows=3, cols=3, epochs=4),
@@ -93,10 +94,7 @@ def _bytes_of(writer) -> bytes:
 def valid():
     quats = np.tile([1.0, 0.0, 0.0, 0.0], (5, 1))
     series = PoseSeries(quats, np.arange(5) * 0.01, "Shoulder")
-    try:
-        map_bytes = _bytes_of(lambda d: save_map(_small_som(), d / "m.npz"))
-    except (ValueError, KeyError):  # the map type may refuse a made-up source
-        map_bytes = None
+    map_bytes = _bytes_of(lambda d: save_map(_small_som(), d / "m.npz"))
     buf = io.BytesIO()
     np.save(buf, quats)
     return {
@@ -115,6 +113,14 @@ def valid():
         ),
         "points": b"sweep,x,series,seed,mse,mse_raw\na,1,discrete,0,0.5,0.6\n",
     }
+
+
+def test_the_fuzzed_files_start_from_readable_ones(valid, tmp_path):
+    """Each kind's unfuzzed file reads: the fuzzing starts past the loaders' checks."""
+    for kind, data in valid.items():
+        path = tmp_path / f"ok_{kind}{SUFFIX.get(kind, '.csv')}"
+        path.write_bytes(data)
+        assert _read(kind, path) is not None, kind
 
 
 def _read(kind: str, path: Path):
