@@ -270,6 +270,14 @@ def _check_joint(path, joint: str | None) -> None:
         )
 
 
+def _refuse_given(flags, why: str) -> None:
+    """One :class:`UserError` naming every option of ``flags`` (``(flag, given)`` pairs)
+    that was given, where each would be passed by without a word."""
+    given = [flag for flag, on in flags if on]
+    if given:
+        raise UserError(f"{', '.join(given)}: {why}")
+
+
 def _model_path(arg) -> Path | None:
     """``--model``, checked to be a regular file (None: the shipped arm)."""
     return None if arg is None else _input_file(arg, "model")
@@ -299,20 +307,14 @@ def cmd_train(args) -> int:
     if args.from_file is None and args.joint is not None:
         raise UserError("--joint: only with --from (it picks the joint read from the file)")
     if args.from_file is not None:
-        cone_only = [
-            flag
-            for flag, v in (
-                ("--half-angle", args.half_angle),
-                ("--twist", args.twist),
-                ("--patterns", args.patterns),
-            )
-            if v is not None
-        ]
-        if cone_only:  # each would be passed by without a word
-            raise UserError(
-                f"{', '.join(cone_only)}: only for a cone map (with --from the map learns "
-                "the recording's own range)"
-            )
+        _refuse_given(
+            (
+                ("--half-angle", args.half_angle is not None),
+                ("--twist", args.twist is not None),
+                ("--patterns", args.patterns is not None),
+            ),
+            "only for a cone map (with --from the map learns the recording's own range)",
+        )
     args.half_angle = _TRAIN_HALF_ANGLE if args.half_angle is None else args.half_angle
     args.twist = "zero" if args.twist is None else args.twist
     args.patterns = _TRAIN_PATTERNS if args.patterns is None else args.patterns
@@ -506,10 +508,12 @@ def cmd_poses(args) -> int:
         )
     _check_joint(args.file, args.joint)
     poses = _load_poses(args.file, args.joint)
+    recorded = False  # a map learned from a recording
     if args.map is not None:
         som = _load(args.map)
         twist = args.twist or "free"
-        if (som.source or {}).get("kind") == "recorded":
+        recorded = (som.source or {}).get("kind") == "recorded"
+        if recorded:
             if args.twist == "free":  # it would be passed by without a word
                 raise UserError(
                     f"--twist free: {args.map} was learned from a recording, twist and "
@@ -531,7 +535,7 @@ def cmd_poses(args) -> int:
         limiter = SwingCone(args.cone, twist=args.twist or "free")
         name = f"{args.cone:g}° cone"
     limb_axis, neutral = args.limb_axis, args.neutral
-    if args.map is not None and (som.source or {}).get("kind") == "recorded":
+    if recorded:
         # it learned the recording's orientations as they are, in the joint's own frame:
         # it judges them there (a file's neutral would turn them away from what it learned)
         if limb_axis is not None or neutral is not None:
@@ -760,25 +764,11 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     return names
 
 
-#: What ``compare`` and ``assist`` write into their folder (``worst_poses.png`` besides,
-#: where they render).
-_COMPARE_OUTPUTS = (
-    "runs.csv",
-    "summary.csv",
-    "summary.json",
-    "summary.md",
-    "meta.json",
-    "violation_over_time.png",
-    "metrics.png",
-    "limb_paths.png",
-)
-
-
 def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
     """``compare`` into ``args.out``, every file committed together at the end."""
-    from .experiments.compare import compare
+    from .experiments.compare import OUTPUTS, RENDERED, compare
 
-    names = _COMPARE_OUTPUTS + (() if args.no_render else ("worst_poses.png",))
+    names = OUTPUTS + (() if args.no_render else (RENDERED,))
     for name in names:  # each before the runs, which would be wasted
         check_output(args.out / name)
     som = _load(args.map) if args.map else None
@@ -1377,22 +1367,17 @@ def cmd_ranges(args) -> int:
             raise UserError(
                 "--make-shoulder-maps DIR writes only the two maps, into DIR; drop --out"
             )
-        ignored = [
-            flag
-            for flag, given in (
+        _refuse_given(
+            (
                 ("--grid", args.grid is not None),
                 ("--held-out", args.held_out is not None),
                 ("--outside", args.outside is not None),
                 ("--json", args.json),
                 ("--no-plots", args.no_plots),
-            )
-            if given
-        ]
-        if ignored:  # each would be passed by without a word
-            raise UserError(
-                f"{', '.join(ignored)}: not with --make-shoulder-maps DIR, which trains the "
-                "shoulder map (its grid from --samples) and writes only the two maps"
-            )
+            ),
+            "not with --make-shoulder-maps DIR, which trains the shoulder map (its grid "
+            "from --samples) and writes only the two maps",
+        )
         for side in ("right", "left"):  # before the training, not after it
             check_output(args.make_shoulder_maps / f"shoulder_{side}.npz", (".npz",))
         with output_set():
@@ -1409,10 +1394,7 @@ def cmd_ranges(args) -> int:
         )
     if args.out is None:
         args.out = Path(_RANGES_OUT)
-    names = ["ranges.json", "ranges.md", "ranges.csv", "meta.json"]
-    if not args.no_plots:
-        names += [f"range_{r.name}.png" for r in ranges.reference_ranges()]
-    for name in names:  # each before the run, which would be wasted
+    for name in ranges.output_names(plots=not args.no_plots):  # before the run
         check_output(args.out / name)
     args.held_out = _RANGES_POSES if args.held_out is None else args.held_out
     args.outside = _RANGES_POSES if args.outside is None else args.outside

@@ -25,6 +25,21 @@ __all__ = ["compare", "DEFAULT_STEPS"]
 DEFAULT_STEPS = 2000
 
 
+#: The files :func:`compare` writes into its folder (tables, then plots), and the
+#: rendered picture besides where it renders.
+OUTPUTS = (
+    "runs.csv",
+    "summary.csv",
+    "summary.json",
+    "summary.md",
+    "meta.json",
+    "violation_over_time.png",
+    "metrics.png",
+    "limb_paths.png",
+)
+RENDERED = "worst_poses.png"
+
+
 def compare(
     out: Path,
     *,
@@ -91,13 +106,12 @@ def compare(
         ),
     }
     write_tables(out, rows, summary, meta)
-    files = ["runs.csv", "summary.csv", "summary.json", "summary.md", "meta.json"]
     plot_violation(runs, out / "violation_over_time.png")
     plot_bars(summary, out / "metrics.png")
     plot_paths(runs, out / "limb_paths.png", scenarios[0])
-    files += ["violation_over_time.png", "metrics.png", "limb_paths.png"]
-    if render and render_worst(runs, out / "worst_poses.png"):
-        files.append("worst_poses.png")
+    files = list(OUTPUTS)
+    if render and render_worst(runs, out / RENDERED):
+        files.append(RENDERED)
     return {
         "summary": summary,
         "skipped": skipped,

@@ -643,11 +643,25 @@ def markdown_table(rows: list[dict]) -> str:
     return "\n".join([head, sep, *body]) + "\n"
 
 
+#: The tables :func:`write_ranges` writes, in order (one PNG per range besides).
+TABLES = ("ranges.json", "ranges.md", "ranges.csv", "meta.json")
+
+
+def range_png(name: str) -> str:
+    """The file name of range ``name``'s picture."""
+    return f"range_{name}.png"
+
+
+def output_names(plots: bool = True) -> list[str]:
+    """Every file :func:`write_ranges` writes for the :func:`reference_ranges`."""
+    return list(TABLES) + ([range_png(r.name) for r in reference_ranges()] if plots else [])
+
+
 def write_ranges(out, rows: list[dict], fitted: dict, meta: dict, *, plots: bool = True):
     """Write ``ranges.json``, ``ranges.md``, ``ranges.csv``, ``meta.json`` and one PNG per
     range into ``out``; return the paths."""
     out = Path(out)
-    paths = [out / "ranges.json", out / "ranges.md", out / "ranges.csv", out / "meta.json"]
+    paths = [out / name for name in TABLES]
     with atomic_output(paths[0], "w") as f:
         f.write(json.dumps(json_ready(rows), indent=2, allow_nan=False) + "\n")
     with atomic_output(paths[1], "w") as f:
@@ -662,7 +676,7 @@ def write_ranges(out, rows: list[dict], fitted: dict, meta: dict, *, plots: bool
         f.write(json.dumps(json_ready(meta), indent=2, allow_nan=False) + "\n")
     if plots:
         for name, fit in fitted.items():
-            p = out / f"range_{name}.png"
+            p = out / range_png(name)
             plot_range(fit, p)
             paths.append(p)
     return paths
