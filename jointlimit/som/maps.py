@@ -103,9 +103,8 @@ def save_map(som: SOM, path) -> Path:
         "too narrow to move the nodes; train a smaller grid or other settings)",
     )
     b = som.boundary
-    if b is not None and not (
-        0.0 <= b.margin_deg <= MAX_MARGIN_DEG and 4 <= b.patch <= MAX_PATCH
-    ):  # load_map would refuse the file: say so now, before anything is written
+    if b is not None and not _params_ok(b.margin_deg, float(b.patch)):
+        # load_map would refuse the file: say so now, before anything is written
         raise MapFileError(
             f"{path}: the map's boundary (margin {b.margin_deg:g} deg, patch {b.patch}) "
             f"needs a margin in [0, {MAX_MARGIN_DEG:g}] deg and a patch in [4, {MAX_PATCH}] "
@@ -264,6 +263,12 @@ def _check_weights(w: np.ndarray, err) -> None:
 MAX_PATCH = 100_000
 
 
+def _params_ok(margin: float, patch: float) -> bool:
+    """A stored boundary's margin (degrees) and patch within those bounds, the patch
+    whole: what :func:`load_map` reads and :func:`save_map` writes."""
+    return 0.0 <= margin <= MAX_MARGIN_DEG and 4 <= patch <= MAX_PATCH and patch.is_integer()
+
+
 def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     """The optional learned boundary, or None where the file has none. It must belong to
     ``weights``: one piece per node, centred on that node's direction, with unit facets,
@@ -281,7 +286,7 @@ def _boundary(z, err, weights: np.ndarray) -> Boundary | None:
     if prm.shape != (2,):
         raise err(f"boundary_params must hold 2 numbers; got shape {prm.shape}")
     margin, patch = float(prm[0]), float(prm[1])
-    if not 0.0 <= margin <= MAX_MARGIN_DEG or not (4 <= patch <= MAX_PATCH and patch.is_integer()):
+    if not _params_ok(margin, patch):
         raise err(
             f"boundary_params (margin {margin:g} deg, patch {patch:g}) must have a margin in "
             f"[0, {MAX_MARGIN_DEG:g}] deg and a whole patch in [4, {MAX_PATCH}]"
