@@ -117,6 +117,15 @@ SOM_MODES: tuple[str, ...] = ("target", "threshold", "bisect")
 #: Where a map limiter's corrections go (``SOMLimiter(onto=...)``).
 ONTO: tuple[str, ...] = ("accepted", "core")
 
+
+def _one_of(value, allowed: tuple[str, ...], name: str) -> str:
+    """``value`` where it is one of the names ``allowed`` (a string: an array or list
+    holding one would pass ``in`` element by element), else one LimiterError."""
+    if not isinstance(value, str) or value not in allowed:
+        raise LimiterError(f"{name} must be one of {allowed}; got {value!r}")
+    return value
+
+
 #: Inputs at least this many at once go through the jitted JAX path by default.
 JAX_MIN_BATCH = 2048
 # 16 halvings place the boundary within 2^-16 of the arc (0.001 deg on a 60 deg arc).
@@ -271,9 +280,7 @@ class SOMLimiter:
         self.spec = OutputSpec() if spec is None else spec
         if not isinstance(self.spec, OutputSpec):
             raise LimiterTypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
-        if not isinstance(mode, str) or mode not in SOM_MODES:
-            raise LimiterError(f"mode must be one of {SOM_MODES}; got {mode!r}")
-        self.mode = mode
+        self.mode = _one_of(mode, SOM_MODES, "mode")
         thr = som.threshold if threshold is None else threshold
         if thr is not None:
             if isinstance(thr, str | bytes | bool | np.bool_):  # float() would take "0.1"
@@ -302,16 +309,12 @@ class SOMLimiter:
         #: The learned boundary judged by (None: the threshold, or mode ``target``).
         self.boundary = None if mode == "target" else boundary
         self._tab = None if self.boundary is None else self.boundary.table
-        if not isinstance(onto, str) or onto not in ONTO:
-            raise LimiterError(f"onto must be one of {ONTO}; got {onto!r}")
-        self.onto = onto
+        self.onto = _one_of(onto, ONTO, "onto")
         # the table corrections go onto (the accepted one, or the boundary's core)
         self._onto_tab = self._tab
         if onto == "core" and self.boundary is not None:
             self._onto_tab = self.boundary.core_table
-        if not isinstance(twist, str) or twist not in TWIST_MODES:
-            raise LimiterError(f"twist must be one of {TWIST_MODES}; got {twist!r}")
-        self.twist = twist
+        self.twist = _one_of(twist, TWIST_MODES, "twist")
         cone = som.cone
         #: The map's limb axis (the axis its training swings were about).
         if cone is not None:
