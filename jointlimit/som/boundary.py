@@ -378,10 +378,9 @@ MARGIN_QUANTILE = 0.98
 #: The share of the margin that a boundary's core keeps (:attr:`Boundary.core`). Where the
 #: range is irregular, the hull of the patches lies about a sample spacing over the patch
 #: size inside the true boundary and the margin puts the accepted region up to itself
-#: outside it; on the reference ranges of ``jointlimit ranges`` (5000 samples), poses
-#: corrected onto a quarter of the margin lay within 0.15-1.1° (p95) of the true range
-#: at 1.14-1.23 times the exact distance, onto the whole margin 1.1-2.1° at 0.95-1.0
-#: times, onto no margin 0-0.75° at 1.2-1.3 times.
+#: outside it. Corrected onto the whole margin, poses stay up to the margin outside the
+#: true range; onto no margin, the corrections run longer than the exact distance; a
+#: quarter sits between (``jointlimit ranges`` reports both figures for this share).
 CORE_SHARE = 0.25
 
 
