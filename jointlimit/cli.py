@@ -154,6 +154,9 @@ BOUNDS = {
     # som.fit.MIN_BOUNDARY_SAMPLES (the default patch; som.fit loads JAX, so not imported)
     "boundary_samples": _int_range(64, 200_000),
     "boundary_margin": _finite_float(0, 10),
+    # som.boundary.MIN_MARGIN_QUANTILE (som loads JAX, so not imported)
+    "margin_quantile": _finite_float(0.5, 1),
+    "core_share": _finite_float(0, 1),
     "epochs": _int_range(1, 100_000),
     "batch_size": _int_range(1, 200_000),
     "seed": _int_range(0, _SEED_MAX),
@@ -306,6 +309,14 @@ def cmd_train(args) -> int:
         raise UserError("--limb-axis: only with --from (a cone map is trained about its cone)")
     if args.from_file is None and args.joint is not None:
         raise UserError("--joint: only with --from (it picks the joint read from the file)")
+    if args.from_file is None:
+        _refuse_given(
+            (
+                ("--margin-quantile", args.margin_quantile is not None),
+                ("--core-share", args.core_share is not None),
+            ),
+            "only with --from (a cone map's boundary has the fixed --boundary-margin)",
+        )
     if args.from_file is not None:
         _refuse_given(
             (
@@ -375,6 +386,8 @@ def _train_recorded(args, fields: dict) -> int:
         holdout=args.holdout,
         threshold_quantile=args.threshold_quantile,
         limb_axis=args.limb_axis,
+        margin_quantile=args.margin_quantile,
+        core_share=args.core_share,
         progress=ProgressBar("training"),
     )
     seconds = time.perf_counter() - t0
@@ -1163,6 +1176,7 @@ def _add_train(sub) -> None:
         help="train on recorded orientations (.bvh, .csv, .npy, qpos log .npz) instead of a cone",
     )
     p.add_argument("--joint", default=None, help="the joint to read from FILE")
+    _boundary_fit_options(p, "with --from: ")
     _opt(
         p,
         "--holdout",
@@ -1171,6 +1185,27 @@ def _add_train(sub) -> None:
     )
     _opt(p, "-o", "--output", bound="path", required=True, metavar="MAP.npz")
     p.set_defaults(func=cmd_train)
+
+
+def _boundary_fit_options(p, lead: str) -> None:
+    """``--margin-quantile`` and ``--core-share``: how a learned boundary is calibrated."""
+    _opt(
+        p,
+        "--margin-quantile",
+        default=None,
+        metavar="Q",
+        help=f"{lead}the share of new valid poses the learned boundary's cross-validated "
+        "margin accepts (0.98; higher flags fewer valid poses and lets more outside ones "
+        "through)",
+    )
+    _opt(
+        p,
+        "--core-share",
+        default=None,
+        metavar="S",
+        help=f"{lead}the share of that margin kept by the core that judged poses are "
+        "corrected onto (0.25; lower puts corrections deeper inside, with longer moves)",
+    )
 
 
 def _add_poses(sub) -> None:
@@ -1374,6 +1409,8 @@ def cmd_ranges(args) -> int:
                 ("--outside", args.outside is not None),
                 ("--json", args.json),
                 ("--no-plots", args.no_plots),
+                ("--margin-quantile", args.margin_quantile is not None),
+                ("--core-share", args.core_share is not None),
             ),
             "not with --make-shoulder-maps DIR, which trains the shoulder map (its grid "
             "from --samples) and writes only the two maps",
@@ -1405,6 +1442,8 @@ def cmd_ranges(args) -> int:
         held_out=args.held_out,
         outside=args.outside,
         grid=args.grid,
+        margin_quantile=args.margin_quantile,
+        core_share=args.core_share,
         progress=None if args.json else (lambda n, s: print(f"  {n}: {s:.1f} s", flush=True)),
     )
     meta = {
@@ -1412,6 +1451,8 @@ def cmd_ranges(args) -> int:
         "samples": args.samples,
         "held_out": args.held_out,
         "grid": args.grid,
+        "margin_quantile": args.margin_quantile,
+        "core_share": args.core_share,
         "outside": args.outside,
         "seed": args.seed,
         "seconds": time.perf_counter() - t0,
@@ -1470,6 +1511,7 @@ def _add_ranges(sub) -> None:
         default=None,
         help="side of the maps (default: about 8 samples a node, at most 25)",
     )
+    _boundary_fit_options(p, "the maps' boundaries: ")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     p.add_argument("--no-plots", action="store_true", help="skip the PNGs")
     _opt(

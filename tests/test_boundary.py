@@ -432,3 +432,84 @@ def test_fit_cone_map_boundary_samples():
         with pytest.raises(ValueError, match="boundary_samples must be an integer >= 64"):
             fit_cone_map(patterns=200, config=cfg, boundary_samples=few)
     assert fit_cone_map(patterns=200, config=cfg, boundary_samples=64).boundary is not None
+
+
+def test_margin_quantile_trades_valid_poses_flagged_for_a_wider_margin(ellipse_fit):
+    """The calibrated margin grows with the share of new samples it is asked to accept,
+    and the held-out valid poses it flags fall with it; the default is MARGIN_QUANTILE."""
+    _, train, held, w = ellipse_fit
+    margins, flagged = [], []
+    for q in (0.9, bnd.MARGIN_QUANTILE, 1.0):
+        b = bnd.fit_boundary(w, train, margin_deg=None, margin_quantile=q)
+        assert b.margin_deg == bnd.calibrate_margin(w, train, quantile=q)
+        margins.append(b.margin_deg)
+        flagged.append(np.mean(~b.holds(held)))
+    assert margins[0] < margins[1] < margins[2]
+    assert flagged[0] > flagged[1] >= flagged[2]
+    assert margins[1] == bnd.calibrate_margin(w, train)
+
+
+@pytest.mark.parametrize(
+    "kwargs, message",
+    [
+        ({"margin_quantile": 0.3}, "margin_quantile"),
+        ({"margin_quantile": 1.5}, "margin_quantile"),
+        ({"margin_quantile": "0.9"}, "margin_quantile"),
+        ({"margin_quantile": True}, "margin_quantile"),
+        ({"margin_quantile": float("nan")}, "margin_quantile"),
+        ({"margin_quantile": 0.9, "margin_deg": 1.0}, "margin_deg=None"),
+    ],
+)
+def test_fit_refuses_a_bad_margin_quantile(ellipse_fit, kwargs, message):
+    _, train, _, w = ellipse_fit
+    kwargs = {"margin_deg": None, **kwargs}
+    with pytest.raises(bnd.BoundaryError, match=message):
+        bnd.fit_boundary(w, train, **kwargs)
+
+
+def test_recorded_map_options_are_checked_before_training_and_recorded(ellipse_fit, monkeypatch):
+    from jointlimit.poses import learn
+    from jointlimit.poses.recordings import PoseSeries
+
+    _, train, _, _ = ellipse_fit
+    poses = PoseSeries(quats=train[:400])
+    real_train = learn.train
+
+    def no_training(*a, **k):
+        raise AssertionError("trained before the options were checked")
+
+    monkeypatch.setattr(learn, "train", no_training)
+    for bad in ({"core_share": 1.5}, {"margin_quantile": 0.1}):
+        with pytest.raises(learn.RecordingTrainingError, match=next(iter(bad))):
+            learn.fit_recorded_map(poses, holdout=0.0, **bad)
+    monkeypatch.setattr(learn, "train", real_train)
+    cfg = {"epochs": 50, "seed": 0, "rows": 5, "cols": 5}
+    som, _ = learn.fit_recorded_map(
+        poses, config=cfg, holdout=0.0, margin_quantile=1.0, core_share=0.5
+    )
+    assert som.source["margin_quantile"] == 1.0 and som.source["core_share"] == 0.5
+    b = som.boundary
+    assert b.margin_deg == bnd.calibrate_margin(som.weights, train[:400], quantile=1.0)
+    ref = bnd.fit_boundary(som.weights, train[:400], margin_deg=b.margin_deg, core_share=0.5)
+    np.testing.assert_array_equal(b.core, ref.core)
+
+
+def test_train_takes_the_boundary_fit_options_with_from(ellipse_fit, tmp_path, capsys):
+    from jointlimit.cli import main
+
+    _, train, _, _ = ellipse_fit
+    rec, out = tmp_path / "q.npy", tmp_path / "m.npz"
+    np.save(rec, train[:400])
+    assert main(["train", "--margin-quantile", "0.9", "-o", str(out)]) == 2
+    assert "--margin-quantile: only with --from" in capsys.readouterr().err
+    assert main(["train", "--from", str(rec), "--core-share", "-0.1", "-o", str(out)]) == 2
+    assert "--core-share" in capsys.readouterr().err and not out.exists()
+    argv = ["train", "--from", str(rec), "--holdout", "0", "--epochs", "50", "--grid", "5"]
+    assert main([*argv, "--margin-quantile", "0.99", "--core-share", "0", "-o", str(out)]) == 0
+    som = load_map(out)
+    assert som.source["margin_quantile"] == 0.99 and som.source["core_share"] == 0.0
+    # a core share of 0: the core is the boundary fitted with no margin (to the rounding
+    # of the weights as saved)
+    bare = bnd.fit_boundary(som.weights, train[:400], margin_deg=0.0).table
+    np.testing.assert_allclose(som.boundary.core, bare, rtol=0, atol=1e-9)
+    assert not np.allclose(som.boundary.table, bare, rtol=0, atol=1e-6)

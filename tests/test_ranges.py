@@ -202,6 +202,20 @@ def test_compare_rows_have_the_contract_keys():
     assert by["swingtwist"]["balanced_accuracy"] > by["cone"]["balanced_accuracy"]
 
 
+def test_the_core_share_trades_the_residual_for_the_corrections_length():
+    """Onto the whole accepted region (share 1) the corrections are shorter and stop
+    farther outside the true range than onto the bare hulls (share 0); the valid poses
+    flagged do not change (the accepted region is the same)."""
+    small = dict(samples=300, held_out=100, outside=200, ranges=[EllipseNarrowing()], epochs=100)
+    rows = {share: compare_ranges(**small, core_share=share)[0][2] for share in (0.0, 1.0)}
+    assert all(r["limiter"] == "map" for r in rows.values())
+    assert rows[0.0]["valid_flagged"] == rows[1.0]["valid_flagged"]
+    assert rows[1.0]["correction_ratio_mean"] < rows[0.0]["correction_ratio_mean"]
+    assert rows[1.0]["residual_deg_mean"] > rows[0.0]["residual_deg_mean"]
+    with pytest.raises(ValueError, match="margin_quantile"):
+        compare_ranges(**small, margin_quantile=2.0)
+
+
 def test_ranges_command_writes_json_table_and_pngs(tmp_path, capsys, monkeypatch):
     small = [EllipseNarrowing()]
     monkeypatch.setattr(ranges, "reference_ranges", lambda: small)
@@ -242,6 +256,9 @@ def test_ranges_command_writes_json_table_and_pngs(tmp_path, capsys, monkeypatch
         (["ranges", "--samples", "10"], "--samples"),
         (["ranges", "--seed", "-1"], "--seed"),
         (["ranges", "--held-out", "x"], "--held-out"),
+        (["ranges", "--margin-quantile", "0.2"], "--margin-quantile"),
+        (["ranges", "--core-share", "x"], "--core-share"),
+        (["ranges", "--make-shoulder-maps", "d", "--core-share", "0.5"], "--core-share"),
     ],
 )
 def test_ranges_command_refuses_bad_options(argv, message, capsys):

@@ -70,6 +70,7 @@ from ..geometry.swingtwist import (
 )
 from ..poses.learn import fit_recorded_map
 from ..poses.recordings import PoseSeries
+from ..som.boundary import fit_options
 from ..som.limiter import SOMLimiter
 from ..som.maps import save_map
 from ..som.network import SOM, SOMConfig
@@ -522,10 +523,19 @@ def map_grid(samples: int) -> int:
 
 
 def fit_map(
-    samples: np.ndarray, *, axis, seed: int = 0, epochs: int = 1000, grid: int | None = None
+    samples: np.ndarray,
+    *,
+    axis,
+    seed: int = 0,
+    epochs: int = 1000,
+    grid: int | None = None,
+    margin_quantile: float | None = None,
+    core_share: float | None = None,
 ) -> SOM:
     """A map trained on valid samples through the recorded-map fit (threshold and
-    boundary calibrated on all of them); ``grid`` its side (default :func:`map_grid`)."""
+    boundary calibrated on all of them); ``grid`` its side (default :func:`map_grid`);
+    ``margin_quantile`` and ``core_share`` its boundary's
+    (:func:`~jointlimit.som.boundary.fit_boundary`; None: the defaults)."""
     side = map_grid(len(samples)) if grid is None else _count(grid, "grid")
     poses = PoseSeries(quats=np.asarray(samples), limb_axis=np.asarray(axis, dtype=float))
     som, _ = fit_recorded_map(
@@ -533,6 +543,8 @@ def fit_map(
         config=SOMConfig(rows=side, cols=side, epochs=epochs, seed=seed),
         holdout=0.0,
         limb_axis=axis,
+        margin_quantile=margin_quantile,
+        core_share=core_share,
     )
     return som
 
@@ -573,6 +585,8 @@ def compare_ranges(
     ranges: list[ReferenceRange] | None = None,
     epochs: int = 1000,
     grid: int | None = None,
+    margin_quantile: float | None = None,
+    core_share: float | None = None,
     progress=None,
 ) -> tuple[list[dict], dict]:
     """Rows (:data:`ROW_KEYS`) for each range and limiter, and the fitted objects.
@@ -580,7 +594,9 @@ def compare_ranges(
     For each range: ``samples`` valid orientations train the map and fit the circular
     cone and the swing-twist limit (each holding all of them); ``held_out`` other valid
     ones and ``outside`` ones 1-30° outside measure them. The maps are ``grid`` x ``grid``
-    (None: :func:`map_grid` of the samples, 25 for 5000).
+    (None: :func:`map_grid` of the samples, 25 for 5000), their boundaries fitted with
+    ``margin_quantile`` and ``core_share`` (None: the defaults; the trade-off between
+    valid poses flagged, the residual and the correction's length).
     ``valid_flagged`` is the share of held-out valid ones a limiter rejects,
     ``outside_flagged`` the share of those 5° or more outside it rejects,
     ``balanced_accuracy`` their mean of hits; the residual is the distance of every
@@ -592,6 +608,7 @@ def compare_ranges(
         _count(held_out, "held_out"),
         _count(outside, "outside"),
     )
+    fit_options(core_share=core_share, margin_quantile=margin_quantile)  # before any training
     ranges = reference_ranges() if ranges is None else ranges
     rows: list[dict] = []
     fitted: dict = {}
@@ -604,7 +621,15 @@ def compare_ranges(
         cone = fit_cone(train, coverage=1.0, axis=truth.axis)
         st = fit_swingtwist(train, coverage=1.0, axis=truth.axis, swing_axis=truth.swing_axis)
         side = map_grid(len(train)) if grid is None else grid
-        som = fit_map(train, axis=truth.axis, seed=seed, epochs=epochs, grid=side)
+        som = fit_map(
+            train,
+            axis=truth.axis,
+            seed=seed,
+            epochs=epochs,
+            grid=side,
+            margin_quantile=margin_quantile,
+            core_share=core_share,
+        )
         lims = {"cone": cone, "swingtwist": st, "map": map_limiter(som)}
         for name, lim in lims.items():
             rows.append(_row(truth.name, name, lim, truth, held, out_q, out_d))

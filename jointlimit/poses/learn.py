@@ -8,7 +8,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
-from ..som.boundary import MAX_MARGIN_DEG, fit_boundary
+from ..som.boundary import MAX_MARGIN_DEG, BoundaryError, fit_boundary, fit_options
 from ..som.limiter import calibrate_threshold
 from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
@@ -73,6 +73,8 @@ def fit_recorded_map(
     holdout: float = 0.2,
     threshold_quantile: float = 1.0,
     limb_axis=None,
+    margin_quantile: float | None = None,
+    core_share: float | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[SOM, dict]:
     """Train a map on recorded orientations (swing and twist as recorded, no cone).
@@ -87,9 +89,13 @@ def fit_recorded_map(
             takes the grid from :func:`recorded_grid` unless it names ``rows``/``cols``.
         limb_axis: the limb's direction in the joint's frame (3 finite numbers, not
             zero); default: the recording's own, if any.
+        margin_quantile, core_share: the learned boundary's share of new frames its
+            cross-validated margin accepts, and the share of the margin its core keeps
+            (:func:`~jointlimit.som.boundary.fit_boundary`; None: the defaults).
 
     Raises:
-        RecordingTrainingError: a bad ``holdout`` or ``limb_axis``, a grid side under 2,
+        RecordingTrainingError: a bad ``holdout``, ``limb_axis``, ``margin_quantile``
+            or ``core_share``, a grid side under 2,
             fewer than 2 training frames, or fewer than :data:`MIN_DISTINCT_ORIENTATIONS`
             distinct orientations among them.
 
@@ -111,6 +117,10 @@ def fit_recorded_map(
         config = SOMConfig(**fields)
     elif not isinstance(config, SOMConfig):
         raise TypeError(f"config must be a SOMConfig, a dict or None; got {type(config).__name__}")
+    try:  # checked before the training, which the boundary's fit follows
+        share, quantile = fit_options(core_share=core_share, margin_quantile=margin_quantile)
+    except BoundaryError as exc:
+        raise RecordingTrainingError(str(exc)) from None
     if limb_axis is not None:
         try:  # stored unit length (overflow-safe), so every later reader accepts it
             limb_axis = quat.unit_vector(limb_axis, name="limb_axis")
@@ -150,7 +160,14 @@ def fit_recorded_map(
     # the learned boundary: patches of 64 frames, a margin cross-validated on them
     boundary, why = None, f"fewer than {BOUNDARY_MIN_FRAMES} training frames"
     if len(train_q) >= BOUNDARY_MIN_FRAMES:
-        boundary, why = fit_boundary(som.weights, train_q, margin_deg=None), None
+        boundary = fit_boundary(
+            som.weights,
+            train_q,
+            margin_deg=None,
+            margin_quantile=quantile,
+            core_share=share,
+        )
+        why = None
         if boundary.margin_deg > MAX_MARGIN_DEG:
             # held-out stretches of the recording fall far outside the rest's boundary:
             # the frames do not cover their range densely enough to locate its edge
@@ -159,6 +176,8 @@ def fit_recorded_map(
                 f"outside the rest (more than {MAX_MARGIN_DEG:g}°): too sparse a cover"
             )
             boundary = None
+        else:
+            source.update(margin_quantile=quantile, core_share=share)
     som = som.replace(
         threshold=calibrate_threshold(som, train_q, threshold_quantile),
         source=source,

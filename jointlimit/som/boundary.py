@@ -90,6 +90,7 @@ __all__ = [
     "BoundaryError",
     "MAX_MARGIN_DEG",
     "fit_boundary",
+    "fit_options",
     "calibrate_margin",
     "FMAX",
     "side",
@@ -310,6 +311,7 @@ def fit_boundary(
     patch: int = 64,
     margin_deg: float | None = 0.3,
     core_share: float | None = None,
+    margin_quantile: float | None = None,
 ) -> Boundary:
     """Fit the learned boundary of a map with node ``weights (K, 4)`` to its training
     orientations ``data (N, 4)`` (unit quaternions).
@@ -322,10 +324,13 @@ def fit_boundary(
         core_share: the share of the margin the boundary's core keeps
             (:attr:`Boundary.core`; default :data:`CORE_SHARE`); no core where the
             margin is 0 or the share 1.
+        margin_quantile: with ``margin_deg=None``, the share of new samples of the data's
+            range that the calibrated margin accepts (default :data:`MARGIN_QUANTILE`;
+            :func:`calibrate_margin`).
     """
-    share = CORE_SHARE if core_share is None else _real(core_share, "core_share")
-    if not 0.0 <= share <= 1.0:
-        raise BoundaryError(f"core_share must be a number in [0, 1]; got {core_share!r}")
+    share, quantile = fit_options(core_share=core_share, margin_quantile=margin_quantile)
+    if margin_quantile is not None and margin_deg is not None:
+        raise BoundaryError("margin_quantile calibrates the margin: give it with margin_deg=None")
     if margin_deg is not None:
         margin_deg = _real(margin_deg, "margin_deg")
         if not 0.0 <= margin_deg <= MAX_MARGIN_DEG:
@@ -337,7 +342,7 @@ def fit_boundary(
     if len(x) < patch:
         raise BoundaryError(f"{len(x)} training orientations are fewer than patch={patch}")
     if margin_deg is None:  # (it may come out over MAX_MARGIN_DEG: such a boundary is
-        margin_deg = _calibrated_margin(w, x, int(patch))  # refused when saved)
+        margin_deg = _calibrated_margin(w, x, int(patch), quantile)  # refused when saved)
     margin_deg = float(margin_deg)
     if margin_deg == 0.0 or share == 1.0:
         table, core = _fit_table(w, x, int(patch), margin_deg), None
@@ -372,30 +377,63 @@ def _checked(weights, data, patch):
 #: boundary of the data (maps keep to it when saved and loaded).
 MAX_MARGIN_DEG = 30.0
 
-#: Folds of the margin's cross-validation, and the quantile of the held-out excess taken.
+#: Folds of the margin's cross-validation, and the quantile of the held-out excess taken
+#: (the share of new samples the margin accepts; ``margin_quantile`` chooses another, from
+#: :data:`MIN_MARGIN_QUANTILE` to 1).
 FOLDS = 5
 MARGIN_QUANTILE = 0.98
+#: The least ``margin_quantile``: a boundary that rejects more than half of the range's
+#: new samples is no boundary of the range.
+MIN_MARGIN_QUANTILE = 0.5
 #: The share of the margin that a boundary's core keeps (:attr:`Boundary.core`). Where the
 #: range is irregular, the hull of the patches lies about a sample spacing over the patch
 #: size inside the true boundary and the margin puts the accepted region up to itself
 #: outside it. Corrected onto the whole margin, poses stay up to the margin outside the
 #: true range; onto no margin, the corrections run longer than the exact distance; a
-#: quarter sits between (``jointlimit ranges`` reports both figures for this share).
+#: quarter sits between (``jointlimit ranges --core-share S`` reports both figures for
+#: any share; ``fit_boundary(core_share=...)`` chooses another).
 CORE_SHARE = 0.25
 
 
-def calibrate_margin(weights, data, *, patch: int = 64) -> float:
-    """The margin (rotation degrees) that accepts :data:`MARGIN_QUANTILE` of new samples
+def calibrate_margin(weights, data, *, patch: int = 64, quantile: float | None = None) -> float:
+    """The margin (rotation degrees) that accepts the share ``quantile`` (default
+    :data:`MARGIN_QUANTILE`) of new samples
     of the data's range, by :data:`FOLDS`-fold cross-validation: the data in that many
     contiguous blocks (a recording's neighbouring frames stay together), each block
     measured against a boundary fitted with no margin to the others, with patches of
     ``patch * (FOLDS - 1) / FOLDS`` samples (as wide as the full fit's patches); the
     margin is the quantile of how far outside the held-out samples fall."""
+    q = _quantile(quantile)
     w, x = _checked(weights, data, patch)
-    return _calibrated_margin(w, x, int(patch))
+    return _calibrated_margin(w, x, int(patch), q)
 
 
-def _calibrated_margin(w: np.ndarray, x: np.ndarray, patch: int) -> float:
+def fit_options(*, core_share=None, margin_quantile=None) -> tuple[float, float]:
+    """``(core_share, margin_quantile)`` of :func:`fit_boundary`, None taken as the
+    defaults (:data:`CORE_SHARE`, :data:`MARGIN_QUANTILE`), each checked: a share in
+    ``[0, 1]``, a quantile in ``[MIN_MARGIN_QUANTILE, 1]``. Callers that fit a boundary
+    after a long training check them first with this."""
+    share = CORE_SHARE if core_share is None else _real(core_share, "core_share")
+    if not 0.0 <= share <= 1.0:
+        raise BoundaryError(f"core_share must be a number in [0, 1]; got {core_share!r}")
+    return share, _quantile(margin_quantile)
+
+
+def _quantile(value) -> float:
+    """A margin quantile (None: :data:`MARGIN_QUANTILE`), checked to lie in
+    ``[MIN_MARGIN_QUANTILE, 1]``."""
+    if value is None:
+        return MARGIN_QUANTILE
+    q = _real(value, "margin_quantile")
+    if not MIN_MARGIN_QUANTILE <= q <= 1.0:
+        raise BoundaryError(
+            f"margin_quantile must be a number in [{MIN_MARGIN_QUANTILE:g}, 1] (the share of "
+            f"new samples the margin accepts); got {value!r}"
+        )
+    return q
+
+
+def _calibrated_margin(w: np.ndarray, x: np.ndarray, patch: int, quantile: float) -> float:
     fold = (np.arange(len(x)) * FOLDS) // max(len(x), 1)
     small = max(4, round(patch * (FOLDS - 1) / FOLDS))
     if np.bincount(fold, minlength=FOLDS).max() > len(x) - small:
@@ -405,7 +443,7 @@ def _calibrated_margin(w: np.ndarray, x: np.ndarray, patch: int) -> float:
         out = fold == f
         probe = _fit_table(w, x[~out], small, 0.0)
         excess[out] = _excess(probe, x[out])
-    return max(2.0 * math.degrees(float(np.quantile(excess, MARGIN_QUANTILE))), 0.0)
+    return max(2.0 * math.degrees(float(np.quantile(excess, quantile))), 0.0)
 
 
 def _excess(table: np.ndarray, x: np.ndarray) -> np.ndarray:
