@@ -374,11 +374,22 @@ def cmd_train(args) -> int:
 
 
 def _train_recorded(args, fields: dict) -> int:
-    from .poses.learn import fit_recorded_map
+    from .poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map, training_frames
     from .som.maps import save_map
 
     _check_joint(args.from_file, args.joint)
     poses = _load_poses(args.from_file, args.joint)
+    n_train = training_frames(len(poses), args.holdout)
+    if n_train < BOUNDARY_MIN_FRAMES:  # no boundary: they would go unused
+        _refuse_given(
+            (
+                ("--margin-quantile", args.margin_quantile is not None),
+                ("--core-share", args.core_share is not None),
+            ),
+            f"{args.from_file} leaves {n_train} training frames with --holdout "
+            f"{args.holdout:g}, fewer than the {BOUNDARY_MIN_FRAMES} that get a learned "
+            "boundary (which they calibrate); drop them, or lower --holdout",
+        )
     t0 = time.perf_counter()
     som, rep = fit_recorded_map(
         poses,
@@ -1428,6 +1439,16 @@ def cmd_ranges(args) -> int:
             f"--grid {args.grid}: {args.grid**2} nodes for {args.samples} samples leave nodes "
             f"with no sample of their own (and train for minutes); give --grid at most "
             f"{math.isqrt(args.samples)} or more --samples"
+        )
+    if args.samples < ranges.BOUNDARY_MIN_FRAMES:  # the maps get no boundary
+        _refuse_given(
+            (
+                ("--margin-quantile", args.margin_quantile is not None),
+                ("--core-share", args.core_share is not None),
+            ),
+            f"maps of --samples {args.samples} get no learned boundary (it needs "
+            f"{ranges.BOUNDARY_MIN_FRAMES}), which they calibrate; drop them or give "
+            "more --samples",
         )
     if args.out is None:
         args.out = Path(_RANGES_OUT)

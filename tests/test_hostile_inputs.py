@@ -4,6 +4,7 @@ the command line) before any work, or passed on where the command offers it."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -348,3 +349,84 @@ def test_ranges_refuses_more_nodes_than_samples(tmp_path, capsys, monkeypatch):
     assert main(argv) == 2
     _one_line_error(capsys, "--grid 21: 441 nodes for 400 samples", "at most 20")
     assert not (tmp_path / "r").exists()
+
+
+def _recording(path, frames: int):
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=(frames, 3)) * 0.4
+    a = np.linalg.norm(v, axis=1, keepdims=True)
+    np.save(path, np.hstack([np.cos(a / 2), v / a * np.sin(a / 2)]))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("frames", "holdout", "options", "named"),
+    [
+        (200, "0.2", ["--margin-quantile", "0.9"], "--margin-quantile: "),
+        (500, "0.5", ["--core-share", "0.5"], "250 training frames with --holdout 0.5"),
+        (
+            299,
+            "0",
+            ["--margin-quantile", "1", "--core-share", "0"],
+            "--margin-quantile, --core-share: ",
+        ),
+    ],
+)
+def test_train_from_refuses_boundary_options_a_short_recording_cannot_use(
+    frames, holdout, options, named, tmp_path, capsys, monkeypatch
+):
+    """Under 300 training frames a recorded map gets no learned boundary: --margin-quantile
+    and --core-share, which only calibrate it, were dropped without a word (exit 0)."""
+    from jointlimit.poses import learn
+
+    monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
+    rec, out = _recording(tmp_path / "r.npy", frames), tmp_path / "m.npz"
+    argv = ["train", "--from", str(rec), "--holdout", holdout, *options, "-o", str(out)]
+    assert main(argv) == 2
+    _one_line_error(capsys, named, "fewer than the 300")
+    assert not out.exists()
+
+
+def test_fit_recorded_map_refuses_boundary_options_it_would_not_use(monkeypatch):
+    from jointlimit.poses import learn
+    from jointlimit.poses.recordings import PoseSeries
+
+    rng = np.random.default_rng(2)
+    q = rng.normal(size=(360, 4))
+    poses = PoseSeries(quats=q / np.linalg.norm(q, axis=1, keepdims=True))
+    monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
+    # 360 frames, 60 held out: 300 left, enough; 61 held out: 299, too few
+    assert learn.training_frames(360, 1 / 6) == 300
+    with pytest.raises(learn.RecordingTrainingError, match="core_share: the recording leaves 299"):
+        learn.fit_recorded_map(poses, holdout=61 / 360, core_share=0.5)
+    with pytest.raises(pytest.fail.Exception, match="trained"):  # passed on to training
+        learn.fit_recorded_map(poses, holdout=1 / 6, core_share=0.5)
+    with pytest.raises(pytest.fail.Exception, match="trained"):  # nothing to drop
+        learn.fit_recorded_map(poses, holdout=0.5)
+
+
+def test_ranges_refuses_boundary_options_its_maps_cannot_use(tmp_path, capsys, monkeypatch):
+    """ranges --samples 100 trains maps with no learned boundary: --core-share went unused."""
+    from jointlimit.experiments import ranges
+
+    monkeypatch.setattr(ranges, "compare_ranges", lambda **k: pytest.fail("ran"))
+    argv = ["ranges", "--out", str(tmp_path / "r"), "--samples", "100", "--core-share", "0.2"]
+    assert main(argv) == 2
+    _one_line_error(capsys, "--core-share: maps of --samples 100", "it needs 300")
+    assert not (tmp_path / "r").exists()
+    monkeypatch.undo()
+
+    class Unsampled(ranges.EllipseNarrowing):
+        def sample(self, n, seed=0):
+            raise AssertionError("sampled before the options were checked")
+
+    with pytest.raises(ranges.RangeError, match="margin_quantile: maps of 299 samples"):
+        ranges.compare_ranges(samples=299, ranges=[Unsampled()], margin_quantile=0.9)
+
+
+def test_a_negative_zero_core_share_is_recorded_as_zero():
+    """--core-share -0 passed the [0, 1] check and was saved in the map's source as -0.0."""
+    from jointlimit.som.boundary import fit_options
+
+    share, _ = fit_options(core_share=-0.0)
+    assert share == 0.0 and math.copysign(1.0, share) == 1.0

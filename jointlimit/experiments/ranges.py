@@ -68,7 +68,7 @@ from ..geometry.swingtwist import (
     swing_frame,
     twist_best,
 )
-from ..poses.learn import fit_recorded_map
+from ..poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map
 from ..poses.recordings import PoseSeries
 from ..som.boundary import fit_options
 from ..som.limiter import SOMLimiter
@@ -609,6 +609,16 @@ def compare_ranges(
         _count(outside, "outside"),
     )
     fit_options(core_share=core_share, margin_quantile=margin_quantile)  # before any training
+    given = [
+        k
+        for k, v in (("margin_quantile", margin_quantile), ("core_share", core_share))
+        if v is not None
+    ]
+    if given and samples < BOUNDARY_MIN_FRAMES:
+        raise RangeError(
+            f"{', '.join(given)}: maps of {samples} samples get no learned boundary (it "
+            f"needs {BOUNDARY_MIN_FRAMES}), which they calibrate; drop them or give more samples"
+        )
     ranges = reference_ranges() if ranges is None else ranges
     rows: list[dict] = []
     fitted: dict = {}

@@ -21,6 +21,7 @@ __all__ = [
     "RecordingTrainingError",
     "MIN_DISTINCT_ORIENTATIONS",
     "BOUNDARY_MIN_FRAMES",
+    "training_frames",
 ]
 
 #: Fewest distinct orientations (see :func:`distinct_orientations`) among a recording's
@@ -53,6 +54,12 @@ def distinct_orientations(q: np.ndarray) -> int:
     :data:`DISTINCT_RESOLUTION_DEG` (q and -q are one orientation)."""
     c = np.round(quat.canonical(np.asarray(q, dtype=np.float64)), 4) + 0.0  # -0.0 -> 0.0
     return int(len(np.unique(c, axis=0))) if len(c) else 0
+
+
+def training_frames(frames: int, holdout: float) -> int:
+    """How many of a recording's ``frames`` :func:`fit_recorded_map` trains on with
+    ``holdout`` (the rest, its last frames, are held out)."""
+    return frames - int(round(frames * holdout))
 
 
 def recorded_grid(frames: int, holdout: float) -> int:
@@ -95,7 +102,8 @@ def fit_recorded_map(
 
     Raises:
         RecordingTrainingError: a bad ``holdout``, ``limb_axis``, ``margin_quantile``
-            or ``core_share``, a grid side under 2,
+            or ``core_share``, either of the last two given for fewer than
+            :data:`BOUNDARY_MIN_FRAMES` training frames (no boundary), a grid side under 2,
             fewer than 2 training frames, or fewer than :data:`MIN_DISTINCT_ORIENTATIONS`
             distinct orientations among them.
 
@@ -130,11 +138,22 @@ def fit_recorded_map(
         raise RecordingTrainingError(
             f"a {config.rows}x{config.cols} grid is no map; give each side at least 2 nodes"
         )
-    n_test = int(round(n * holdout))
+    n_test = n - training_frames(n, holdout)
     if n - n_test < 2:
         raise RecordingTrainingError(
             f"{poses.source or 'the recording'}: {n} frame{'s leave' if n != 1 else ' leaves'} "
             f"too few to train on with holdout {holdout:g}"
+        )
+    given = [
+        k
+        for k, v in (("margin_quantile", margin_quantile), ("core_share", core_share))
+        if v is not None
+    ]
+    if given and n - n_test < BOUNDARY_MIN_FRAMES:  # they would go unused without a word
+        raise RecordingTrainingError(
+            f"{', '.join(given)}: {poses.source or 'the recording'} leaves {n - n_test} "
+            f"training frames, fewer than the {BOUNDARY_MIN_FRAMES} that get a learned "
+            "boundary (which they calibrate); drop them, or hold out fewer frames"
         )
     train_q, test_q = poses.quats[: n - n_test], poses.quats[n - n_test :]
     distinct = distinct_orientations(train_q)

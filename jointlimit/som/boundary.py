@@ -416,7 +416,7 @@ def fit_options(*, core_share=None, margin_quantile=None) -> tuple[float, float]
     share = CORE_SHARE if core_share is None else _real(core_share, "core_share")
     if not 0.0 <= share <= 1.0:
         raise BoundaryError(f"core_share must be a number in [0, 1]; got {core_share!r}")
-    return share, _quantile(margin_quantile)
+    return share + 0.0, _quantile(margin_quantile)  # -0.0 -> 0.0 (as the map records it)
 
 
 def _quantile(value) -> float:
