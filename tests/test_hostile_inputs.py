@@ -430,3 +430,40 @@ def test_a_negative_zero_core_share_is_recorded_as_zero():
 
     share, _ = fit_options(core_share=-0.0)
     assert share == 0.0 and math.copysign(1.0, share) == 1.0
+
+
+@pytest.mark.parametrize(
+    ("weights", "message"),
+    [
+        (np.vstack([np.eye(4), np.zeros((1, 4))]), "row 4 cannot be normalised"),
+        (np.full((4, 4), 1e300), "row 0 cannot be normalised"),  # its length overflows
+        (np.full((4, 4), 1e-320), "row 0 cannot be normalised"),  # its length underflows
+        ("abcd", "array of numbers"),
+        ([[1, 0, 0, 0], [1, 0]], "array of numbers"),
+    ],
+)
+def test_boundary_fits_refuse_weights_with_no_direction(weights, message):
+    """Weights of zero, overflowing or underflowing length, or not numbers, ended in
+    NumPy's LinAlgError (SVD did not converge) or a bare ValueError."""
+    from jointlimit.som import boundary as bnd
+
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(200, 4))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    for fit in (bnd.calibrate_margin, bnd.fit_boundary):
+        with pytest.raises(bnd.BoundaryError, match=message):
+            fit(weights, x)
+
+
+def test_boundary_options_past_the_floats_are_refused_as_numbers():
+    """An int too large for a float raised OverflowError from float(); -0.0 was kept."""
+    from jointlimit.som import boundary as bnd
+
+    for name in ("core_share", "margin_quantile"):
+        with pytest.raises(bnd.BoundaryError, match=f"{name} must be finite"):
+            bnd.fit_options(**{name: -(10**400)})
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 4))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    fit = bnd.fit_boundary(x[:16], x, margin_deg=-0.0)
+    assert math.copysign(1.0, fit.margin_deg) == 1.0

@@ -355,18 +355,31 @@ def _real(value, name: str) -> float:
     """``value`` as a finite float: a real number (NumPy's too), not a bool or a string."""
     if isinstance(value, bool | np.bool_) or not isinstance(value, numbers.Real):
         raise BoundaryError(f"{name} must be a number; got {value!r}")
-    v = float(value)
+    try:
+        v = float(value)
+    except OverflowError:  # an int past the floats
+        v = math.inf
     if not math.isfinite(v):
         raise BoundaryError(f"{name} must be finite; got {value!r}")
-    return v
+    return v + 0.0  # -0.0 -> 0.0 (as a map records it)
 
 
 def _checked(weights, data, patch):
     """``(w, x)``: finite ``(K, 4)`` weights and canonical unit data, with ``patch`` an
     integer >= 4; one ValueError naming the first that is not."""
-    w = np.asarray(weights, dtype=np.float64)
+    try:
+        w = np.asarray(weights, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BoundaryError(f"weights must be a finite (K, 4) array of numbers: {exc}") from None
     if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
         raise BoundaryError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
+    with np.errstate(over="ignore", under="ignore"):
+        length = np.linalg.norm(w, axis=1)
+    if not np.all(np.isfinite(length) & (length > 0.0)):  # each is a direction
+        bad = int(np.flatnonzero(~(np.isfinite(length) & (length > 0.0)))[0])
+        raise BoundaryError(
+            f"weights row {bad} cannot be normalised (its length is zero or overflows)"
+        )
     x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
     if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
         raise BoundaryError(f"patch must be an integer >= 4; got {patch!r}")
@@ -416,7 +429,7 @@ def fit_options(*, core_share=None, margin_quantile=None) -> tuple[float, float]
     share = CORE_SHARE if core_share is None else _real(core_share, "core_share")
     if not 0.0 <= share <= 1.0:
         raise BoundaryError(f"core_share must be a number in [0, 1]; got {core_share!r}")
-    return share + 0.0, _quantile(margin_quantile)  # -0.0 -> 0.0 (as the map records it)
+    return share, _quantile(margin_quantile)
 
 
 def _quantile(value) -> float:
