@@ -34,6 +34,7 @@ an env without ``_get_obs`` keeps the observation it returned, and
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import mujoco
 import numpy as np
@@ -50,11 +51,23 @@ except ImportError as exc:  # pragma: no cover - gymnasium is an optional depend
         f"jointlimit.gym needs gymnasium (pip install 'gymnasium[mujoco]'): {exc}"
     ) from exc
 
-__all__ = ["JointLimitWrapper", "WrapperError", "correction_angles", "violations"]
+__all__ = ["JointLimitWrapper", "WrapperError", "StateError", "correction_angles", "violations"]
 
 
 class WrapperError(Error, TypeError):
     """The env is not a MuJoCo env this wrapper can reach."""
+
+
+class StateError(Error, ValueError):
+    """A ``qpos`` handed to :func:`violations` or :func:`correction_angles` that is not
+    one of the limits' model: another length, or a governed joint's entries not finite."""
+
+
+class _Default(str):
+    """The default ``joints`` ("shoulders"), told apart from the same string given."""
+
+
+_SHOULDERS = _Default("shoulders")
 
 
 def _mujoco_parts(env) -> tuple[mujoco.MjModel, mujoco.MjData]:
@@ -94,7 +107,7 @@ class JointLimitWrapper(gymnasium.Wrapper):
         env,
         limiter,
         *,
-        joints="shoulders",
+        joints=_SHOULDERS,
         engine: str = "auto",
         limb_axis=None,
         neutral=None,
@@ -107,7 +120,8 @@ class JointLimitWrapper(gymnasium.Wrapper):
         self.limits = JointLimits(
             model,
             limiter,
-            joints=None if isinstance(limiter, dict) else joints,
+            # with a mapping, joints given (not the default) are refused by JointLimits
+            joints=None if isinstance(limiter, Mapping) and joints is _SHOULDERS else joints,
             limb_axis=limb_axis,
             neutral=neutral,
             clip_velocity=clip_velocity,
@@ -165,11 +179,17 @@ def correction_angles(limits: JointLimits, before, after) -> np.ndarray:
     """Degrees ``(J,)`` each governed joint turned between ``qpos`` ``before`` and
     ``after`` a correction (``limits.joint_names`` order): how far outside the step had
     taken it (exactly its violation for the cone, whose correction is the nearest valid
-    orientation; for a composite joint, the nearest valid one its hinges reach)."""
+    orientation; for a composite joint, the nearest valid one its hinges reach).
+
+    Raises:
+        StateError: ``before`` or ``after`` is not a ``qpos`` of the limits' model, or a
+            governed joint's entries in it are not finite.
+    """
+    before, after = _qpos(limits, before, "before"), _qpos(limits, after, "after")
     out = []
     for qa in limits._qadr:
-        a, b = before[qa : qa + 4], after[qa : qa + 4]
-        dot = abs(float(a @ b)) / math.sqrt(float(a @ a) * float(b @ b))
+        a, b = _unit(before[qa : qa + 4]), _unit(after[qa : qa + 4])
+        dot = abs(float(a @ b))
         out.append(2.0 * math.degrees(math.acos(min(1.0, dot))))
     for cj in limits.composites:
         c = cj.chain
@@ -182,14 +202,48 @@ def correction_angles(limits: JointLimits, before, after) -> np.ndarray:
 
 def violations(limits: JointLimits, qpos) -> np.ndarray:
     """Degrees ``(J,)`` by which each governed joint of ``limits`` is outside its
-    limiter at ``qpos (nq,)`` (``limits.joint_names`` order)."""
-    qpos = np.asarray(qpos, dtype=np.float64)
+    limiter at ``qpos (nq,)`` (``limits.joint_names`` order).
+
+    Raises:
+        StateError: ``qpos`` is not a ``qpos`` of the limits' model, or a governed joint's
+            entries in it are not finite (a diverged state is no orientation).
+    """
+    qpos = _qpos(limits, qpos, "qpos")
     out = []
     for jl, qa in zip(limits.joints, limits._qadr, strict=True):
-        q = qpos[qa : qa + 4]
-        n = math.sqrt(float(q @ q))
-        q = q / n if n > 0 else quat.identity()
+        q = _unit(qpos[qa : qa + 4])
         out.append(float(jl.limiter.violation(jl.to_map(q))))
     for cj in limits.composites:
         out.append(float(cj.violation(qpos)))
     return np.array(out)
+
+
+def _qpos(limits: JointLimits, a, name: str) -> np.ndarray:
+    """``a`` as a float ``(nq,)`` array whose governed entries are finite."""
+    nq = limits.model.nq
+    try:
+        q = np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise StateError(
+            f"{name} must be an array of {nq} numbers (the model's nq): {exc}"
+        ) from None
+    if q.shape != (nq,):
+        raise StateError(f"{name} must have shape ({nq},) (the model's nq); got {q.shape}")
+    idx = [qa + k for qa in limits._qadr for k in range(4)]
+    idx += [int(i) for cj in limits.composites for i in np.atleast_1d(cj.qadr)]
+    bad = [i for i in idx if not math.isfinite(q[i])]
+    if bad:
+        raise StateError(
+            f"{name} is not finite at qpos[{bad[0]}], a governed joint's (a diverged state)"
+        )
+    return q
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    """A ball joint's ``qpos`` as a unit quaternion; a zero one is the identity (as
+    MuJoCo reads it)."""
+    m = float(np.max(np.abs(q)))
+    if m == 0.0:
+        return quat.identity()
+    q = q / m  # (a huge one's squared length would overflow)
+    return q / math.sqrt(float(q @ q))

@@ -467,3 +467,102 @@ def test_boundary_options_past_the_floats_are_refused_as_numbers():
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     fit = bnd.fit_boundary(x[:16], x, margin_deg=-0.0)
     assert math.copysign(1.0, fit.margin_deg) == 1.0
+
+
+def _arm_env():
+    """A bare gymnasium env around the shipped arm (one ball joint, the shoulder)."""
+    gym = pytest.importorskip("gymnasium")
+    import mujoco
+
+    class ArmEnv(gym.Env):
+        observation_space = gym.spaces.Box(-np.inf, np.inf, (5,))
+        action_space = gym.spaces.Box(-1.0, 1.0, (1,))
+
+        def __init__(self):
+            self.model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+            self.data = mujoco.MjData(self.model)
+
+        def reset(self, *, seed=None, options=None):
+            super().reset(seed=seed)
+            mujoco.mj_resetData(self.model, self.data)
+            return self.data.qpos.copy(), {}
+
+        def step(self, action):
+            mujoco.mj_step(self.model, self.data)
+            return self.data.qpos.copy(), 0.0, False, False, {}
+
+    return ArmEnv()
+
+
+def test_gym_state_measures_refuse_a_diverged_or_foreign_qpos():
+    """violations() read a NaN shoulder as the identity (a diverged state measured as
+    inside, 0°); correction_angles() returned 0° for it and divided by zero for a zero
+    quaternion; a qpos of another length or shape ended in IndexError/TypeError."""
+    from jointlimit import SwingCone
+    from jointlimit.gym import JointLimitWrapper, StateError, correction_angles, violations
+
+    env = JointLimitWrapper(_arm_env(), SwingCone(30.0, twist="free"), joints="all")
+    env.reset(seed=0)
+    lim, q = env.limits, env.unwrapped.data.qpos.copy()
+    bad = q.copy()
+    bad[1] = np.nan
+    with pytest.raises(StateError, match=r"qpos is not finite at qpos\[1\]"):
+        violations(lim, bad)
+    with pytest.raises(StateError, match=r"after is not finite at qpos\[1\]"):
+        correction_angles(lim, q, bad)
+    for wrong in (q[:3], np.stack([q, q]), "abc"):
+        with pytest.raises(StateError, match=r"\(5,\)|5 numbers"):
+            violations(lim, wrong)
+    # a zero quaternion is the identity, as MuJoCo reads it: 2 * acos(|w|) of the other
+    zero = q.copy()
+    zero[:4] = 0.0
+    far = q.copy()
+    far[:4] = [0.6, 0.8, 0.0, 0.0]
+    want = 2.0 * math.degrees(math.acos(0.6))
+    np.testing.assert_allclose(correction_angles(lim, zero, far), [want], rtol=1e-12)
+    huge = q.copy()
+    huge[:4] = np.array([0.6, 0.8, 0.0, 0.0]) * 1e300  # its squared length overflows
+    np.testing.assert_allclose(correction_angles(lim, zero, huge), [want], rtol=1e-12)
+
+
+def test_gym_wrapper_passes_joints_on_with_a_mapping():
+    """With a dict of limiters joints= was dropped without a word; with another mapping
+    the default joints were passed on and JointLimits refused them (joints= not given)."""
+    import types
+
+    from jointlimit import SwingCone
+    from jointlimit.gym import JointLimitWrapper
+    from jointlimit.runtime.attach import LimitsSetupError
+
+    cone = SwingCone(30.0, twist="free")
+    with pytest.raises(LimitsSetupError, match="joints= only with a single limiter"):
+        JointLimitWrapper(_arm_env(), {"shoulder": cone}, joints="all")
+    env = JointLimitWrapper(_arm_env(), types.MappingProxyType({"shoulder": cone}))
+    assert env.limits.joint_names == ["shoulder"]
+    assert JointLimitWrapper(_arm_env(), cone, joints="all").limits.joint_names == ["shoulder"]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"joints": 3}, "joints must be joint names"),
+        ({"clip_velocity": "no"}, "clip_velocity must be True or False"),
+        ({"clip_velocity": None}, "clip_velocity must be True or False"),
+    ],
+)
+def test_joint_limits_refuse_arguments_of_the_wrong_type(kwargs, message):
+    """joints=3 ended in "'int' object is not iterable"; clip_velocity='no' was read as
+    True (bool('no')) and clip_velocity=None as False, without a word."""
+    import mujoco
+
+    from jointlimit import SwingCone
+    from jointlimit.runtime.attach import JointLimits, LimitsSetupTypeError
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    with pytest.raises(LimitsSetupTypeError, match=message):
+        JointLimits(model, SwingCone(30.0), engine="python", **kwargs)
+    lim = JointLimits(model, SwingCone(30.0), engine="python")
+    with pytest.raises(LimitsSetupTypeError, match="clip_velocity"):
+        lim.clip_velocity = 0
+    lim.clip_velocity = np.bool_(False)
+    assert lim.clip_velocity is False

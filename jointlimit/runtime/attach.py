@@ -61,7 +61,7 @@ import contextlib
 import dataclasses
 import math
 import weakref
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 
 import mujoco
 import numpy as np
@@ -309,6 +309,10 @@ class JointLimits:
             raise LimitsSetupTypeError(
                 f"model must be a mujoco.MjModel; got {type(model).__name__}"
             )
+        if not isinstance(clip_velocity, bool | np.bool_):  # bool("no") is True
+            raise LimitsSetupTypeError(
+                f"clip_velocity must be True or False; got {clip_velocity!r}"
+            )
         balls = ball_joints(model)
         if not balls and joints in (None, "all") and not isinstance(limits, Mapping):
             raise LimitsSetupError(
@@ -321,6 +325,11 @@ class JointLimits:
                 raise LimitsSetupError("pass joints= only with a single limiter")
             pairs = list(limits.items())
         else:
+            if not (joints is None or isinstance(joints, str | Iterable)):
+                raise LimitsSetupTypeError(
+                    "joints must be joint names (a string, or a list of names and hinge "
+                    f"tuples), 'all' or None; got {type(joints).__name__}"
+                )
             names = (
                 balls
                 if joints in (None, "all")
@@ -410,6 +419,8 @@ class JointLimits:
 
     @clip_velocity.setter
     def clip_velocity(self, value: bool) -> None:
+        if not isinstance(value, bool | np.bool_):  # bool("no") is True
+            raise LimitsSetupTypeError(f"clip_velocity must be True or False; got {value!r}")
         self._clip_velocity = bool(value)
         if self._kernel_params is not None:
             self._kernel_params[1][1] = int(self._clip_velocity)
