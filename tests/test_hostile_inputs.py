@@ -566,3 +566,43 @@ def test_joint_limits_refuse_arguments_of_the_wrong_type(kwargs, message):
         lim.clip_velocity = 0
     lim.clip_velocity = np.bool_(False)
     assert lim.clip_velocity is False
+
+
+def test_mjx_limit_refuses_states_that_are_not_real_numbers():
+    """qpos or qvel of strings or None ended in JAX's TypeError/ValueError; a complex
+    qvel was cast to floats, its imaginary part dropped without a word."""
+    import mujoco
+
+    from jointlimit import SwingCone
+    from jointlimit.mjx import MJXLimitError, limit, limit_params
+    from jointlimit.runtime.attach import JointLimits
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    params = limit_params(JointLimits(model, SwingCone(30.0), engine="python"))
+    q = np.zeros(model.nq)
+    q[:2] = [0.6, 0.8]  # 106° of swing: outside the 30° cone
+    v = np.zeros(model.nv)
+    for qpos, qvel in ((["a"] * model.nq, v), (None, v), (q, ["a"] * model.nv)):
+        with pytest.raises(MJXLimitError, match="must be an array of numbers"):
+            limit(params, qpos, qvel)
+    with pytest.raises(MJXLimitError, match="qvel must hold real numbers; got complex"):
+        limit(params, q, v + 1j)
+
+
+def test_mjx_flags_must_be_bools():
+    """exact='no', per_world='no' and forward='no' were read as True (bool('no'))."""
+    import mujoco
+
+    from jointlimit import SwingCone
+    from jointlimit.mjx import MJXLimitError, limit_params, limited_step
+    from jointlimit.runtime.attach import JointLimits
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, SwingCone(30.0), engine="python")
+    with pytest.raises(MJXLimitError, match="exact must be True or False; got 'no'"):
+        limit_params(limits, exact="no")
+    params = limit_params(limits, exact=np.bool_(True))
+    assert params.exact is True
+    for flag in ("per_world", "forward"):
+        with pytest.raises(MJXLimitError, match=f"{flag} must be True or False; got 'no'"):
+            limited_step(model, params, **{flag: "no"})

@@ -377,6 +377,8 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
         raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
     if candidates < 1:
         raise MJXLimitError(f"candidates must be an integer >= 1; got {candidates!r}")
+    if not isinstance(exact, bool | np.bool_):  # bool("no") is True
+        raise MJXLimitError(f"exact must be True or False; got {exact!r}")
     groups = getattr(limits, "composites", ())
     if groups:
         names = ", ".join(repr(cj.name) for cj in groups)
@@ -954,8 +956,7 @@ def limit(params: LimitParams, qpos, qvel):
     """
     if not isinstance(params, LimitParams):
         raise MJXLimitError(f"params must be a LimitParams; got {type(params).__name__}")
-    qpos = jnp.asarray(qpos)
-    qvel = jnp.asarray(qvel)
+    qpos, qvel = _numbers(qpos, "qpos"), _numbers(qvel, "qvel")
     if qpos.ndim < 1 or qpos.shape[-1] != params.nq:
         raise MJXLimitError(f"qpos must have shape (..., {params.nq}); got {qpos.shape}")
     if qvel.shape != qpos.shape[:-1] + (params.nv,):
@@ -964,6 +965,8 @@ def limit(params: LimitParams, qpos, qvel):
         )
     if not jnp.issubdtype(qpos.dtype, jnp.floating):
         raise MJXLimitError(f"qpos must hold floats; got {qpos.dtype}")
+    if jnp.issubdtype(qvel.dtype, jnp.complexfloating):  # the cast would drop its imaginary part
+        raise MJXLimitError(f"qvel must hold real numbers; got {qvel.dtype}")
     lead = qpos.shape[:-1]
     qp = qpos.reshape(-1, params.nq)
     qv = qvel.reshape(-1, params.nv).astype(qpos.dtype)
@@ -1026,6 +1029,19 @@ def limit(params: LimitParams, qpos, qvel):
         "failed": failed.reshape(lead),
     }
     return new_q.reshape(qpos.shape), new_v.reshape(qvel.shape), info
+
+
+def _numbers(x, name: str):
+    """``x`` as a JAX array, checked (where it is not one already: a traced one is) to
+    hold numbers, not strings or objects."""
+    if not isinstance(x, jax.Array):
+        try:
+            kind = np.asarray(x).dtype.kind
+        except (TypeError, ValueError) as exc:  # ragged
+            raise MJXLimitError(f"{name} must be an array of numbers: {exc}") from None
+        if kind not in "biufc":
+            raise MJXLimitError(f"{name} must be an array of numbers; got {type(x).__name__}")
+    return jnp.asarray(x)
 
 
 def _cast(jp: JointParams, dt) -> JointParams:

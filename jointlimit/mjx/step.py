@@ -12,6 +12,8 @@ import importlib.metadata
 import io
 import re
 
+import numpy as np
+
 from ..errors import Error
 from .limits import LimitParams, MJXLimitError, limit
 
@@ -195,6 +197,9 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
             f"limiter_params must be a LimitParams (jointlimit.mjx.limit_params); "
             f"got {type(limiter_params).__name__}"
         )
+    for name, flag in (("per_world", per_world), ("forward", forward)):
+        if not isinstance(flag, bool | np.bool_):  # bool("no") is True
+            raise MJXLimitError(f"{name} must be True or False; got {flag!r}")
     mx = _device_model(model)
     if (int(mx.nq), int(mx.nv)) != (limiter_params.nq, limiter_params.nv):
         raise MJXLimitError(
