@@ -43,6 +43,7 @@ from __future__ import annotations
 import contextlib
 import contextvars
 import csv
+import errno
 import io
 import json
 import math
@@ -202,6 +203,11 @@ def _open_temp(path: Path, keep_mode: int | None) -> tuple[int, str]:
     raise OutputError(f"{path}: no free temporary name beside it")
 
 
+#: Errors of writing an output's bytes (a full disk or quota, a file over the size
+#: limit, a failing device): the target's fault, reported as an :class:`OutputError`.
+_WRITE_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EIO})
+
+
 def _discard(tmp: str) -> None:
     with contextlib.suppress(OSError):
         os.unlink(tmp)
@@ -240,6 +246,13 @@ def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = No
         else:
             os.replace(tmp, target)
             _PENDING.discard(tmp)
+    except OSError as exc:
+        _discard(tmp)
+        if exc.errno in _WRITE_ERRNOS:
+            raise OutputError(
+                f"{path}: cannot write it ({exc.strerror or exc}); it was not written"
+            ) from None
+        raise
     except BaseException:
         _discard(tmp)
         raise

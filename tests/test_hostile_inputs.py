@@ -606,3 +606,33 @@ def test_mjx_flags_must_be_bools():
     for flag in ("per_world", "forward"):
         with pytest.raises(MJXLimitError, match=f"{flag} must be True or False; got 'no'"):
             limited_step(model, params, **{flag: "no"})
+
+
+@pytest.mark.parametrize("code", ["ENOSPC", "EDQUOT", "EIO"])
+def test_a_full_disk_is_one_error_line_and_no_output(
+    code, poses_file, tmp_path, capsys, monkeypatch
+):
+    """A full disk (ENOSPC while PIL wrote violation.png) ended in a traceback, exit 1;
+    the temporary files were removed, and still are."""
+    import errno
+    import os
+
+    from jointlimit import files
+
+    real = os.fsync
+
+    def fsync(fd):
+        if os.fstat(fd).st_size > 0:  # every output has bytes
+            raise OSError(getattr(errno, code), os.strerror(getattr(errno, code)))
+        return real(fd)
+
+    monkeypatch.setattr(files.os, "fsync", fsync)
+    out = tmp_path / "o"
+    assert main(["poses", str(poses_file), "--cone", "30", "--out", str(out)]) == 2
+    _one_line_error(
+        capsys, f"{out / 'poses.csv'}: cannot write it", os.strerror(getattr(errno, code))
+    )
+    assert list(out.iterdir()) == []
+    with pytest.raises(BrokenPipeError), files.atomic_output(tmp_path / "x.csv", "w"):
+        raise BrokenPipeError(errno.EPIPE, "a write error of another stream")  # passed on
+    assert not (tmp_path / "x.csv").exists()
