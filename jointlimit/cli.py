@@ -317,6 +317,16 @@ def cmd_train(args) -> int:
             ),
             "only with --from (a cone map's boundary has the fixed --boundary-margin)",
         )
+        _refuse_given(
+            (("--holdout", args.holdout is not None),),
+            "only with --from (a cone map is measured on fresh swings, not held-out frames)",
+        )
+    if args.update != "minibatch":
+        _refuse_given(
+            (("--batch-size", args.batch_size is not None),),
+            f"only with --update minibatch (--update {args.update} takes every pattern at once)",
+        )
+    args.holdout = 0.2 if args.holdout is None else args.holdout
     if args.from_file is not None:
         _refuse_given(
             (
@@ -332,12 +342,13 @@ def cmd_train(args) -> int:
     cone = SwingCone(half_angle_deg=args.half_angle, twist=args.twist)
     fields = dict(
         epochs=args.epochs,
-        batch_size=args.batch_size,
         update=args.update,
         seed=args.seed,
         sigma0=args.sigma0,
         phi=args.phi,
     )
+    if args.batch_size is not None:
+        fields.update(batch_size=args.batch_size)
     if args.grid is not None:
         fields.update(rows=args.grid, cols=args.grid)
     if args.from_file is not None:
@@ -1162,7 +1173,8 @@ def _add_train(sub) -> None:
         "--from: calibrated on the recording)",
     )
     _opt(p, "--epochs", default=1000, help="epochs (1000)")
-    _opt(p, "--batch-size", default=512, help="batch size (512; used by --update minibatch)")
+    # None: not given (512, SOMConfig's default)
+    _opt(p, "--batch-size", default=None, help="batch size (512; used by --update minibatch)")
     p.add_argument(
         "--update",
         choices=UPDATES,
@@ -1191,8 +1203,8 @@ def _add_train(sub) -> None:
     _opt(
         p,
         "--holdout",
-        default=0.2,
-        help="fraction of the recording held out, as its last frames (0.2)",
+        default=None,  # 0.2 with --from; None: not given
+        help="with --from: fraction of the recording held out, as its last frames (0.2)",
     )
     _opt(p, "-o", "--output", bound="path", required=True, metavar="MAP.npz")
     p.set_defaults(func=cmd_train)

@@ -636,3 +636,60 @@ def test_a_full_disk_is_one_error_line_and_no_output(
     with pytest.raises(BrokenPipeError), files.atomic_output(tmp_path / "x.csv", "w"):
         raise BrokenPipeError(errno.EPIPE, "a write error of another stream")  # passed on
     assert not (tmp_path / "x.csv").exists()
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["--holdout", "0.5"], "--holdout: only with --from"),
+        (["--batch-size", "64"], "--batch-size: only with --update minibatch"),
+        (["--from", "{poses}", "--batch-size", "64"], "--batch-size: only with --update minibatch"),
+    ],
+)
+def test_train_refuses_options_its_training_would_ignore(
+    argv, named, poses_file, tmp_path, capsys, monkeypatch
+):
+    """A cone map took --holdout (it holds out no frames) and the epoch update took
+    --batch-size (it uses every pattern at once), without a word."""
+    from jointlimit.poses import learn
+    from jointlimit.som import fit
+
+    monkeypatch.setattr(fit, "fit_cone_map", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
+    out = tmp_path / "m.npz"
+    words = [str(poses_file) if a == "{poses}" else a for a in argv]
+    assert main(["train", *words, "-o", str(out)]) == 2
+    _one_line_error(capsys, named)
+    assert not out.exists()
+
+
+def test_train_batch_size_and_holdout_defaults_reach_the_training(
+    poses_file, tmp_path, monkeypatch
+):
+    from jointlimit.poses import learn
+    from jointlimit.som import fit
+
+    class Stop(Exception):
+        pass
+
+    seen = []
+
+    def cone_fit(cone, *, config, **k):
+        seen.append(config.batch_size)
+        raise Stop
+
+    def recorded_fit(poses, *, config, holdout, **k):
+        seen.append((config.get("batch_size"), holdout))
+        raise Stop
+
+    monkeypatch.setattr(fit, "fit_cone_map", cone_fit)
+    monkeypatch.setattr(learn, "fit_recorded_map", recorded_fit)
+    out = str(tmp_path / "m.npz")
+    for extra in ([], ["--update", "minibatch"], ["--update", "minibatch", "--batch-size", "64"]):
+        with pytest.raises(Stop):
+            main(["train", *extra, "-o", out])
+    with pytest.raises(Stop):
+        main(["train", "--from", str(poses_file), "-o", out])
+    with pytest.raises(Stop):
+        main(["train", "--from", str(poses_file), "--holdout", "0", "-o", out])
+    assert seen == [512, 512, 64, (None, 0.2), (None, 0.0)]
