@@ -693,3 +693,56 @@ def test_train_batch_size_and_holdout_defaults_reach_the_training(
     with pytest.raises(Stop):
         main(["train", "--from", str(poses_file), "--holdout", "0", "-o", out])
     assert seen == [512, 512, 64, (None, 0.2), (None, 0.0)]
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"holdout": "0.2"}, "RecordingTrainingError", "holdout must be a number"),
+        ({"holdout": None}, "RecordingTrainingError", "holdout must be a number"),
+        ({"holdout": np.array([0.2, 0.3])}, "RecordingTrainingError", "holdout must be"),
+        ({"threshold_quantile": 2}, "RecordingTrainingError", "threshold_quantile must be"),
+        ({"threshold_quantile": "0.5"}, "RecordingTrainingError", "threshold_quantile must"),
+        ({"config": {"foo": 1}}, "SOMError", "unknown SOM config keys"),
+        ({"config": {"rows": "3"}}, "SOMError", "rows must be a positive integer"),
+        ({"config": [1]}, "RecordingTrainingTypeError", "config must be a SOMConfig"),
+    ],
+)
+def test_fit_recorded_map_refuses_bad_arguments_before_training(
+    kwargs, error, message, monkeypatch
+):
+    """A string or array holdout ended in a bare TypeError/ValueError; threshold_quantile=2
+    was refused only after the whole training; an unknown config key was SOMConfig's
+    TypeError and a bad setting its plain ValueError."""
+    from jointlimit.errors import Error
+    from jointlimit.poses import learn
+    from jointlimit.poses.recordings import PoseSeries
+    from jointlimit.som import network
+
+    rng = np.random.default_rng(4)
+    q = rng.normal(size=(50, 4))
+    poses = PoseSeries(quats=q / np.linalg.norm(q, axis=1, keepdims=True))
+    monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
+    kinds = {**vars(learn), **vars(network)}
+    with pytest.raises(kinds[error], match=message) as info:
+        learn.fit_recorded_map(poses, **kwargs)
+    assert isinstance(info.value, Error)
+    with pytest.raises(learn.RecordingTrainingTypeError, match="PoseSeries"):
+        learn.fit_recorded_map(poses.quats)
+
+
+def test_som_settings_raise_the_projects_errors():
+    """SOMConfig, SOM and train raised plain ValueError/TypeError."""
+    from jointlimit.errors import Error
+    from jointlimit.som.network import SOMConfig, SOMError, SOMTypeError, train
+
+    for bad in ({"rows": 0}, {"update": "online"}, {"phi": float("nan")}, {"seed": 1.5}):
+        with pytest.raises(SOMError) as info:
+            SOMConfig(**bad)
+        assert isinstance(info.value, Error) and isinstance(info.value, ValueError)
+    with pytest.raises(SOMError, match="unknown SOM config keys"):
+        SOMConfig.from_dict({"rows": 2, "colz": 2})
+    with pytest.raises(SOMTypeError, match="config must be a SOMConfig"):
+        train(np.eye(4), {"rows": 2})
+    with pytest.raises(SOMError, match=r"data must have shape \(N, 4\)"):
+        train(np.zeros((0, 4)), SOMConfig(rows=2, cols=2))

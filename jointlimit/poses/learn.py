@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 
 import numpy as np
@@ -19,6 +20,7 @@ __all__ = [
     "recorded_grid",
     "distinct_orientations",
     "RecordingTrainingError",
+    "RecordingTrainingTypeError",
     "MIN_DISTINCT_ORIENTATIONS",
     "BOUNDARY_MIN_FRAMES",
     "training_frames",
@@ -47,6 +49,11 @@ DISTINCT_RESOLUTION_DEG = 0.011
 class RecordingTrainingError(Error, ValueError):
     """A recording, or the training asked of it, that cannot give a map: too few frames
     or distinct orientations, a grid of one node, a bad holdout or limb axis."""
+
+
+class RecordingTrainingTypeError(Error, TypeError):
+    """A recording or training settings of the wrong type (not a PoseSeries, SOMConfig,
+    dict or None)."""
 
 
 def distinct_orientations(q: np.ndarray) -> int:
@@ -101,8 +108,8 @@ def fit_recorded_map(
             (:func:`~jointlimit.som.boundary.fit_boundary`; None: the defaults).
 
     Raises:
-        RecordingTrainingError: a bad ``holdout``, ``limb_axis``, ``margin_quantile``
-            or ``core_share``, either of the last two given for fewer than
+        RecordingTrainingError: a bad ``holdout``, ``threshold_quantile``, ``limb_axis``,
+            ``margin_quantile`` or ``core_share``, either of the last two given for fewer than
             :data:`BOUNDARY_MIN_FRAMES` training frames (no boundary), a grid side under 2,
             fewer than 2 training frames, or fewer than :data:`MIN_DISTINCT_ORIENTATIONS`
             distinct orientations among them.
@@ -113,18 +120,30 @@ def fit_recorded_map(
         would move: those beyond the threshold) and the quantization error.
     """
     if not isinstance(poses, PoseSeries):
-        raise TypeError(f"poses must be a PoseSeries; got {type(poses).__name__}")
-    if not 0.0 <= holdout < 1.0:
-        raise RecordingTrainingError(f"holdout must be in [0, 1); got {holdout!r}")
+        raise RecordingTrainingTypeError(f"poses must be a PoseSeries; got {type(poses).__name__}")
+    real = (numbers.Real, np.floating, np.integer)
+    if isinstance(holdout, bool) or not isinstance(holdout, real) or not 0.0 <= holdout < 1.0:
+        raise RecordingTrainingError(f"holdout must be a number in [0, 1); got {holdout!r}")
+    # checked before the training (calibrate_threshold, which follows it, checks it too)
+    if (
+        isinstance(threshold_quantile, bool)
+        or not isinstance(threshold_quantile, real)
+        or not 0.0 < threshold_quantile <= 1.0
+    ):
+        raise RecordingTrainingError(
+            f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}"
+        )
     n = len(poses)
     if config is None or isinstance(config, dict):
         fields = dict(config or {})
         side = recorded_grid(n, holdout)
         fields.setdefault("rows", fields.get("cols", side))
         fields.setdefault("cols", fields["rows"])
-        config = SOMConfig(**fields)
+        config = SOMConfig.from_dict(fields)  # unknown keys: SOMError, not TypeError
     elif not isinstance(config, SOMConfig):
-        raise TypeError(f"config must be a SOMConfig, a dict or None; got {type(config).__name__}")
+        raise RecordingTrainingTypeError(
+            f"config must be a SOMConfig, a dict or None; got {type(config).__name__}"
+        )
     try:  # checked before the training, which the boundary's fit follows
         share, quantile = fit_options(core_share=core_share, margin_quantile=margin_quantile)
     except BoundaryError as exc:

@@ -41,11 +41,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from .boundary import Boundary
 
 __all__ = [
+    "SOMError",
+    "SOMTypeError",
     "SOMConfig",
     "SOM",
     "UPDATES",
@@ -67,9 +70,18 @@ UPDATES: tuple[str, ...] = get_args(Update)  # the choices, written once
 _DEN_EPS = 1e-30
 
 
+class SOMError(Error, ValueError):
+    """A bad training setting (:class:`SOMConfig`), map (:class:`SOM`) or training
+    argument (:func:`train`, :func:`train_many`): still a ``ValueError``."""
+
+
+class SOMTypeError(Error, TypeError):
+    """An argument of :func:`train` or :func:`train_many` of the wrong type."""
+
+
 def _positive_int(value, name: str) -> int:
     if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
-        raise ValueError(f"{name} must be a positive integer; got {value!r}")
+        raise SOMError(f"{name} must be a positive integer; got {value!r}")
     return int(value)
 
 
@@ -110,24 +122,24 @@ class SOMConfig:
         for name in ("rows", "cols", "epochs", "batch_size"):
             object.__setattr__(self, name, _positive_int(getattr(self, name), name))
         if self.rows * self.cols > MAX_NODES:
-            raise ValueError(
+            raise SOMError(
                 f"a {self.rows} x {self.cols} grid has more than {MAX_NODES} nodes "
                 "(its weights and winner indices would not fit)"
             )
         if self.update not in UPDATES:
-            raise ValueError(f"update must be one of {UPDATES}; got {self.update!r}")
+            raise SOMError(f"update must be one of {UPDATES}; got {self.update!r}")
         for name in ("sigma_final", "phi", "init_scale"):
             v = getattr(self, name)
             if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v <= 0:
-                raise ValueError(f"{name} must be a finite number > 0; got {v!r}")
+                raise SOMError(f"{name} must be a finite number > 0; got {v!r}")
             object.__setattr__(self, name, float(v))
         if self.sigma0 is not None:
             s = self.sigma0
             if not isinstance(s, (int, float, np.floating)) or not np.isfinite(s) or s <= 0:
-                raise ValueError(f"sigma0 must be a finite number > 0 or None; got {s!r}")
+                raise SOMError(f"sigma0 must be a finite number > 0 or None; got {s!r}")
             object.__setattr__(self, "sigma0", float(s))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
-            raise ValueError(f"seed must be an integer; got {self.seed!r}")
+            raise SOMError(f"seed must be an integer; got {self.seed!r}")
         object.__setattr__(self, "seed", int(self.seed))
 
     @property
@@ -146,7 +158,7 @@ class SOMConfig:
         names = {f.name for f in dataclasses.fields(cls)}
         unknown = set(d) - names
         if unknown:
-            raise ValueError(f"unknown SOM config keys {sorted(unknown)}; expected {sorted(names)}")
+            raise SOMError(f"unknown SOM config keys {sorted(unknown)}; expected {sorted(names)}")
         return cls(**d)
 
 
@@ -176,21 +188,21 @@ class SOM:
         if self.boundary is not None and (
             not isinstance(self.boundary, Boundary) or self.boundary.n_nodes != self.config.n_nodes
         ):
-            raise ValueError(f"boundary must be a Boundary of {self.config.n_nodes} nodes")
+            raise SOMError(f"boundary must be a Boundary of {self.config.n_nodes} nodes")
         w = np.asarray(self.weights, dtype=np.float64)
         if w.shape != (self.config.n_nodes, 4):
-            raise ValueError(
+            raise SOMError(
                 f"weights must have shape ({self.config.n_nodes}, 4) for a "
                 f"{self.config.rows}x{self.config.cols} grid; got {w.shape}"
             )
         if not np.all(np.isfinite(w)):
-            raise ValueError("weights must be finite")
+            raise SOMError("weights must be finite")
         w.setflags(write=False)
         object.__setattr__(self, "weights", w)
         if self.threshold is not None:
             t = float(self.threshold)
             if not np.isfinite(t) or t < 0:
-                raise ValueError(f"threshold must be a finite number >= 0; got {self.threshold!r}")
+                raise SOMError(f"threshold must be a finite number >= 0; got {self.threshold!r}")
             object.__setattr__(self, "threshold", t)
 
     def replace(self, **changes) -> SOM:
@@ -255,7 +267,7 @@ def minibatch_order(seed: int, epoch: int, n: int) -> np.ndarray:
 def _check_data(data) -> np.ndarray:
     x = quat.as_unit(data, name="data")
     if x.ndim != 2 or len(x) < 1:
-        raise ValueError(f"data must have shape (N, 4) with N >= 1; got {x.shape}")
+        raise SOMError(f"data must have shape (N, 4) with N >= 1; got {x.shape}")
     return quat.canonical(x)
 
 
@@ -489,7 +501,7 @@ def _train_chunk(
     n_batches = max(n // b, 1)
     local = search == "local"
     if local and update != "epoch":
-        raise ValueError('the local search is for update="epoch" only')
+        raise SOMError('the local search is for update="epoch" only')
     if local:
         find = _local_search(rows, cols, _LOCAL_RADIUS, _local_capacity(n))
 
@@ -594,7 +606,7 @@ def train(
     """
     config = SOMConfig() if config is None else config
     if not isinstance(config, SOMConfig):
-        raise TypeError(f"config must be a SOMConfig; got {type(config).__name__}")
+        raise SOMTypeError(f"config must be a SOMConfig; got {type(config).__name__}")
     x = jnp.asarray(_check_data(data), dtype=jnp.float32)
     k_init, k_shuffle = _keys(config.seed)
     w0 = (
@@ -636,14 +648,14 @@ def train_many(
     """
     config = SOMConfig() if config is None else config
     if not isinstance(config, SOMConfig):
-        raise TypeError(f"config must be a SOMConfig; got {type(config).__name__}")
+        raise SOMTypeError(f"config must be a SOMConfig; got {type(config).__name__}")
     seeds = [int(s) for s in seeds]
     if not seeds:
-        raise ValueError("seeds must name at least one seed")
+        raise SOMError("seeds must name at least one seed")
     arr = np.asarray(data, dtype=np.float64)
     if arr.ndim == 3:
         if arr.shape[0] != len(seeds):
-            raise ValueError(f"data holds {arr.shape[0]} sets but {len(seeds)} seeds were given")
+            raise SOMError(f"data holds {arr.shape[0]} sets but {len(seeds)} seeds were given")
         x = np.stack([_check_data(d) for d in arr])
     else:
         x = np.broadcast_to(_check_data(arr), (len(seeds),) + arr.shape)
@@ -651,7 +663,7 @@ def train_many(
     if init is not None:
         init = np.asarray(init, dtype=np.float64)
         if init.ndim != 3 or len(init) != len(seeds):
-            raise ValueError(
+            raise SOMError(
                 f"init must have shape ({len(seeds)}, {config.n_nodes}, 4); got {init.shape}"
             )
     if vectorize is None:
@@ -673,9 +685,7 @@ def train_many(
 def _check_init(init, config: SOMConfig):
     w = np.asarray(init, dtype=np.float64)
     if w.shape != (config.n_nodes, 4) or not np.all(np.isfinite(w)):
-        raise ValueError(
-            f"init must be finite with shape ({config.n_nodes}, 4); got shape {w.shape}"
-        )
+        raise SOMError(f"init must be finite with shape ({config.n_nodes}, 4); got shape {w.shape}")
     return jnp.asarray(w, dtype=jnp.float32)
 
 
