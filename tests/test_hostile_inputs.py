@@ -746,3 +746,50 @@ def test_som_settings_raise_the_projects_errors():
         train(np.eye(4), {"rows": 2})
     with pytest.raises(SOMError, match=r"data must have shape \(N, 4\)"):
         train(np.zeros((0, 4)), SOMConfig(rows=2, cols=2))
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"seed": "x"}, "seed must be an integer"),
+        ({"seed": -1}, "seed must be an integer"),
+        ({"seed": 2**70}, "seed must be an integer"),
+        ({"ranges": [object()]}, "ranges must hold ReferenceRange objects; got object"),
+        ({"ranges": "abc"}, "ranges must hold ReferenceRange objects; got str"),
+        ({"progress": 3}, "progress must be callable"),
+    ],
+)
+def test_compare_ranges_refuses_bad_arguments_before_any_work(kwargs, message, monkeypatch):
+    """A string, negative or huge seed ended in NumPy's TypeError, ValueError or
+    OverflowError; a range that is none in AttributeError; a progress that cannot be
+    called in TypeError after the first range's training."""
+    from jointlimit.experiments import ranges
+
+    monkeypatch.setattr(ranges, "fit_map", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(ranges.EllipseNarrowing, "sample", lambda *a, **k: pytest.fail("ran"))
+    small = dict(samples=60, held_out=10, outside=10, ranges=[ranges.EllipseNarrowing()])
+    with pytest.raises(ranges.RangeError, match=message):
+        ranges.compare_ranges(**{**small, **kwargs})
+
+
+@pytest.mark.parametrize(
+    ("quats", "axis", "message"),
+    [
+        (np.eye(4)[:, :3], [0, 0, 1], r"shape \(\.\.\., 4\)"),
+        (np.eye(4)[None], [0, 0, 1], r"poses.quats must have shape \(N, 4\)"),
+        (np.eye(4) * 2.0, [0, 0, 1], "poses.quats must hold unit quaternions"),
+        (np.eye(4), "x", "limb_axis"),
+    ],
+)
+def test_recorded_fits_check_the_orientations_and_axis_they_are_given(
+    quats, axis, message, monkeypatch
+):
+    """fit_map of (N, 3) samples ended in IndexError inside the training's canonical
+    sign, and a non-numeric axis in a bare ValueError; fit_recorded_map took a
+    PoseSeries of quaternions it never checked."""
+    from jointlimit.experiments import ranges
+    from jointlimit.poses import learn
+
+    monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(learn.RecordingTrainingError, match=message):
+        ranges.fit_map(np.repeat(quats, 4, axis=-2), axis=axis, epochs=5)

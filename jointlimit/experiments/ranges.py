@@ -537,7 +537,7 @@ def fit_map(
     ``margin_quantile`` and ``core_share`` its boundary's
     (:func:`~jointlimit.som.boundary.fit_boundary`; None: the defaults)."""
     side = map_grid(len(samples)) if grid is None else _count(grid, "grid")
-    poses = PoseSeries(quats=np.asarray(samples), limb_axis=np.asarray(axis, dtype=float))
+    poses = PoseSeries(quats=samples)  # (checked there, as is limb_axis=axis)
     som, _ = fit_recorded_map(
         poses,
         config=SOMConfig(rows=side, cols=side, epochs=epochs, seed=seed),
@@ -608,6 +608,10 @@ def compare_ranges(
         _count(held_out, "held_out"),
         _count(outside, "outside"),
     )
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= seed < 2**32:
+        raise RangeError(f"seed must be an integer in [0, 2**32); got {seed!r}")
+    if progress is not None and not callable(progress):
+        raise RangeError(f"progress must be callable or None; got {type(progress).__name__}")
     fit_options(core_share=core_share, margin_quantile=margin_quantile)  # before any training
     given = [
         k
@@ -619,7 +623,10 @@ def compare_ranges(
             f"{', '.join(given)}: maps of {samples} samples get no learned boundary (it "
             f"needs {BOUNDARY_MIN_FRAMES}), which they calibrate; drop them or give more samples"
         )
-    ranges = reference_ranges() if ranges is None else ranges
+    ranges = reference_ranges() if ranges is None else list(ranges)
+    for r in ranges:
+        if not isinstance(r, ReferenceRange):
+            raise RangeError(f"ranges must hold ReferenceRange objects; got {type(r).__name__}")
     rows: list[dict] = []
     fitted: dict = {}
     for k, truth in enumerate(ranges):

@@ -133,7 +133,14 @@ def fit_recorded_map(
         raise RecordingTrainingError(
             f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}"
         )
-    n = len(poses)
+    try:  # checked here, not first inside the training (an (N, 3) array: IndexError)
+        checked = quat.as_unit(poses.quats, name="poses.quats")
+    except quat.GeometryError as exc:
+        raise RecordingTrainingError(str(exc)) from None
+    if checked.ndim != 2:
+        raise RecordingTrainingError(f"poses.quats must have shape (N, 4); got {checked.shape}")
+    quats = np.asarray(poses.quats)  # (an array as it was: its dtype kept)
+    n = len(quats)
     if config is None or isinstance(config, dict):
         fields = dict(config or {})
         side = recorded_grid(n, holdout)
@@ -174,7 +181,7 @@ def fit_recorded_map(
             f"training frames, fewer than the {BOUNDARY_MIN_FRAMES} that get a learned "
             "boundary (which they calibrate); drop them, or hold out fewer frames"
         )
-    train_q, test_q = poses.quats[: n - n_test], poses.quats[n - n_test :]
+    train_q, test_q = quats[: n - n_test], quats[n - n_test :]
     distinct = distinct_orientations(train_q)
     if distinct < MIN_DISTINCT_ORIENTATIONS:
         raise RecordingTrainingError(
