@@ -281,6 +281,20 @@ def _refuse_given(flags, why: str) -> None:
         raise UserError(f"{', '.join(given)}: {why}")
 
 
+def _refuse_map_answer(args, limiter: str) -> None:
+    """Refuse ``--method``, ``--nodes``, ``--variant`` and ``--weighting`` set away from
+    their defaults where ``limiter`` is no map (nothing would read them)."""
+    _refuse_given(
+        (
+            (f"--method {args.method}", args.method != "geometric"),
+            (f"--nodes {args.nodes}", args.nodes != 2),
+            (f"--variant {args.variant}", args.variant != "topological"),
+            (f"--weighting {args.weighting}", args.weighting != "normalized"),
+        ),
+        f"only with a map, which answers by its nodes; {limiter} is none",
+    )
+
+
 def _model_path(arg) -> Path | None:
     """``--model``, checked to be a regular file (None: the shipped arm)."""
     return None if arg is None else _input_file(arg, "model")
@@ -533,6 +547,8 @@ def cmd_poses(args) -> int:
     chosen = [args.map is not None, args.cone is not None, args.limiter is not None]
     if sum(chosen) != 1:
         raise UserError("give exactly one of --map MAP.npz, --cone DEG or --limiter swingtwist")
+    if args.map is None:
+        _refuse_map_answer(args, "--cone" if args.cone is not None else "--limiter swingtwist")
     if args.out is not None:
         for name in _POSE_OUTPUTS:
             check_output(args.out / name)
@@ -938,6 +954,8 @@ def cmd_simulate(args) -> int:
     name = args.limiter
     if not name.strip():
         raise UserError(f"--limiter: empty; give {', '.join(SIMULATE_LIMITERS)} or a MAP.npz")
+    if name in SIMULATE_LIMITERS:
+        _refuse_map_answer(args, f"--limiter {name}")
     if name not in SIMULATE_LIMITERS:
         som = _load(name)
         if som.threshold is None and som.boundary is None:

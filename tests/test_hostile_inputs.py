@@ -793,3 +793,35 @@ def test_recorded_fits_check_the_orientations_and_axis_they_are_given(
     monkeypatch.setattr(learn, "train", lambda *a, **k: pytest.fail("trained"))
     with pytest.raises(learn.RecordingTrainingError, match=message):
         ranges.fit_map(np.repeat(quats, 4, axis=-2), axis=axis, epochs=5)
+
+
+@pytest.mark.parametrize(
+    ("argv", "named"),
+    [
+        (["poses", "{poses}", "--cone", "30", "--method", "average"], "--method average"),
+        (
+            ["poses", "{poses}", "--limiter", "swingtwist", "--nodes", "3", "--variant", "bounded"],
+            "--nodes 3, --variant bounded",
+        ),
+        (["poses", "{poses}", "--cone", "30", "--weighting", "literal"], "--weighting literal"),
+        (["simulate", "--limiter", "cone", "--method", "discrete"], "--method discrete"),
+        (["simulate", "--limiter", "mujoco", "--nodes", "0"], "--nodes 0"),
+    ],
+)
+def test_map_answer_options_are_refused_where_no_map_answers(
+    argv, named, poses_file, capsys, monkeypatch
+):
+    """poses --cone / --limiter swingtwist and simulate --limiter cone/mujoco/none took
+    --method, --nodes, --variant and --weighting and ignored them."""
+    import importlib
+
+    from jointlimit.experiments import runner, setups
+
+    # the module: jointlimit.poses.assess, as an attribute, is the function
+    assess = importlib.import_module("jointlimit.poses.assess")
+    monkeypatch.setattr(assess, "assess", lambda *a, **k: pytest.fail("assessed"))
+    monkeypatch.setattr(setups, "build_setup", lambda *a, **k: pytest.fail("built"))
+    monkeypatch.setattr(runner, "run", lambda *a, **k: pytest.fail("simulated"))
+    words = [str(poses_file) if a == "{poses}" else a for a in argv]
+    assert main(words) == 2
+    _one_line_error(capsys, f"{named}: only with a map")
