@@ -678,6 +678,21 @@ def _specs(args) -> list[OutputSpec]:
 
 
 def cmd_evaluate(args) -> int:
+    if args.method in ("cone", "all"):  # the cone has no nodes; 'all' takes its own set
+        _refuse_given(
+            (
+                (f"--nodes {args.nodes}", args.nodes != 2),
+                (f"--variant {args.variant}", args.variant != "topological"),
+                (f"--weighting {args.weighting}", args.weighting != "normalized"),
+                (f"--mode {args.mode}", args.method == "cone" and args.mode != "target"),
+            ),
+            f"not with --method {args.method}, "
+            + (
+                "the analytic cone (no map answers)"
+                if args.method == "cone"
+                else "which compares its own set of methods, nodes and variants"
+            ),
+        )
     path = _map_path(args.map)
     som = _load(path)
     cone = _cone_of(som, args)

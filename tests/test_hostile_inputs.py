@@ -825,3 +825,26 @@ def test_map_answer_options_are_refused_where_no_map_answers(
     words = [str(poses_file) if a == "{poses}" else a for a in argv]
     assert main(words) == 2
     _one_line_error(capsys, f"{named}: only with a map")
+
+
+@pytest.mark.parametrize(
+    ("extra", "named"),
+    [
+        (["--method", "cone", "--nodes", "3"], "--nodes 3: not with --method cone"),
+        (["--method", "cone", "--mode", "bisect"], "--mode bisect: not with --method cone"),
+        (
+            ["--method", "all", "--weighting", "literal"],
+            "--weighting literal: not with --method all",
+        ),
+        (["--method", "all", "--variant", "bounded"], "--variant bounded: not with --method all"),
+    ],
+)
+def test_evaluate_refuses_options_its_method_would_ignore(extra, named, capsys, monkeypatch):
+    """--method cone has no nodes, variant, weighting or mode to use, and --method all
+    compares its own fixed set: both took these options and ignored them."""
+    from jointlimit import cli
+
+    monkeypatch.setattr(cli, "test_set", lambda *a, **k: pytest.fail("evaluated"))
+    argv = ["evaluate", str(models_dir() / "default_map.npz"), "--test-patterns", "50"]
+    assert main([*argv, *extra]) == 2
+    _one_line_error(capsys, named)
