@@ -303,7 +303,23 @@ def _model_path(arg) -> Path | None:
 def _output_spec(args) -> OutputSpec:
     """The map's answer that ``--method``, ``--nodes``, ``--variant`` and ``--weighting``
     ask for; a combination :class:`OutputSpec` refuses (``--nodes 9`` with the topological
-    variant, which has 8 grid neighbours) is a :class:`UserError` naming the options."""
+    variant, which has 8 grid neighbours) is a :class:`UserError` naming the options, as
+    is one set away from its default for a method that does not read it."""
+    _refuse_given(
+        (
+            (f"--nodes {args.nodes}", args.method == "discrete" and args.nodes != 2),
+            (
+                f"--variant {args.variant}",
+                args.method != "geometric" and args.variant != "topological",
+            ),
+            (
+                f"--weighting {args.weighting}",
+                args.method != "weighted" and args.weighting != "normalized",
+            ),
+        ),
+        f"not with --method {args.method}, which does not use it (the winner alone answers "
+        "discrete; the variant is geometric's, the weighting weighted's)",
+    )
     try:
         return OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
     except ValueError as exc:
@@ -693,6 +709,7 @@ def cmd_evaluate(args) -> int:
                 else "which compares its own set of methods, nodes and variants"
             ),
         )
+    specs = _specs(args) if args.method != "cone" else []  # refused before any work
     path = _map_path(args.map)
     som = _load(path)
     cone = _cone_of(som, args)
@@ -703,7 +720,7 @@ def cmd_evaluate(args) -> int:
     if args.method != "cone":
         if args.mode != "target" and som.threshold is None:
             raise UserError(f"{path}: map has no calibrated threshold; use --mode target")
-        for spec in _specs(args):
+        for spec in specs:
             lim = SOMLimiter(som, spec, mode=args.mode)
             name = spec.label if args.mode == "target" else f"{spec.label} ({args.mode})"
             rows.append(

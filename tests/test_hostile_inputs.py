@@ -848,3 +848,35 @@ def test_evaluate_refuses_options_its_method_would_ignore(extra, named, capsys, 
     argv = ["evaluate", str(models_dir() / "default_map.npz"), "--test-patterns", "50"]
     assert main([*argv, *extra]) == 2
     _one_line_error(capsys, named)
+
+
+@pytest.mark.parametrize(
+    ("command", "extra", "named"),
+    [
+        ("evaluate", ["--method", "discrete", "--nodes", "4"], "--nodes 4"),
+        ("poses", ["--method", "average", "--variant", "bounded"], "--variant bounded"),
+        ("plot", ["--method", "geometric", "--weighting", "literal"], "--weighting literal"),
+        ("simulate", ["--method", "weighted", "--variant", "projection"], "--variant projection"),
+    ],
+)
+def test_map_answer_options_the_method_does_not_read_are_refused(
+    command, extra, named, poses_file, tmp_path, capsys, monkeypatch
+):
+    """OutputSpec keeps --nodes for discrete (the winner alone answers), --variant for
+    every method but geometric and --weighting for every method but weighted: each was
+    accepted and ignored."""
+    from jointlimit import cli
+    from jointlimit.experiments import setups
+
+    monkeypatch.setattr(cli, "test_set", lambda *a, **k: pytest.fail("evaluated"))
+    monkeypatch.setattr(setups, "build_setup", lambda *a, **k: pytest.fail("built"))
+    m = str(models_dir() / "default_map.npz")
+    argv = {
+        "evaluate": ["evaluate", m],
+        "poses": ["poses", str(poses_file), "--map", m],
+        "plot": ["plot", m, "-o", str(tmp_path / "p.png")],
+        "simulate": ["simulate", "--limiter", m],
+    }[command]
+    assert main([*argv, *extra]) == 2
+    _one_line_error(capsys, f"{named}: not with --method")
+    assert not (tmp_path / "p.png").exists()
