@@ -113,6 +113,12 @@ class JointLimitWrapper(gymnasium.Wrapper):
         neutral=None,
         clip_velocity: bool = True,
     ):
+        if isinstance(env, gymnasium.vector.VectorEnv):
+            raise WrapperError(
+                f"env is a vector env ({type(env).__name__}): wrap each of its envs, e.g. "
+                "gymnasium.vector.SyncVectorEnv([lambda: JointLimitWrapper(gym.make(...), "
+                "limiter)] * n)"
+            )
         if not isinstance(env, gymnasium.Env):
             raise WrapperError(f"env must be a gymnasium.Env; got {type(env).__name__}")
         super().__init__(env)

@@ -880,3 +880,15 @@ def test_map_answer_options_the_method_does_not_read_are_refused(
     assert main([*argv, *extra]) == 2
     _one_line_error(capsys, f"{named}: not with --method")
     assert not (tmp_path / "p.png").exists()
+
+
+def test_gym_wrapper_points_a_vector_env_to_wrapping_each_env():
+    """A vector env was refused as 'not a gymnasium.Env' with no word of what to do."""
+    gym = pytest.importorskip("gymnasium")
+    from jointlimit import SwingCone
+    from jointlimit.gym import JointLimitWrapper, WrapperError
+
+    venv = gym.vector.SyncVectorEnv([lambda: gym.make("CartPole-v1")])
+    with pytest.raises(WrapperError, match=r"vector env \(SyncVectorEnv\): wrap each"):
+        JointLimitWrapper(venv, SwingCone(30.0))
+    venv.close()
