@@ -892,3 +892,23 @@ def test_gym_wrapper_points_a_vector_env_to_wrapping_each_env():
     with pytest.raises(WrapperError, match=r"vector env \(SyncVectorEnv\): wrap each"):
         JointLimitWrapper(venv, SwingCone(30.0))
     venv.close()
+
+
+def test_a_boundary_checks_its_margin_patch_and_table_types():
+    """Boundary(margin_deg='x' or None) ended in math's TypeError, a table of strings in
+    NumPy's ValueError, and a bool margin or a patch of 'x' or 0 was kept as given."""
+    from jointlimit.som import boundary as bnd
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(300, 4))
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    table = bnd.fit_boundary(x[:16], x, margin_deg=1.0).table
+    for margin in ("x", None, True, float("inf"), -1.0):
+        with pytest.raises(bnd.BoundaryError, match="margin_deg must be a finite number"):
+            bnd.Boundary(table, margin_deg=margin)
+    for patch in ("x", 0, 3.0, True):
+        with pytest.raises(bnd.BoundaryError, match="patch must be an integer >= 4"):
+            bnd.Boundary(table, patch=patch)
+    with pytest.raises(bnd.BoundaryError, match="boundary table must be an array of numbers"):
+        bnd.Boundary("abc")
+    assert bnd.Boundary(table, margin_deg=np.float32(1.0), patch=np.int64(64)).patch == 64

@@ -147,8 +147,14 @@ class Boundary:
             if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
                 raise BoundaryError("boundary core must have the table's shape and centres")
             object.__setattr__(self, "core", core)
-        if not (math.isfinite(self.margin_deg) and self.margin_deg >= 0):
-            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {self.margin_deg!r}")
+        margin = self.margin_deg
+        if isinstance(margin, bool | np.bool_) or not isinstance(margin, numbers.Real):
+            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
+        if not (math.isfinite(margin) and margin >= 0):
+            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
+        p = self.patch
+        if isinstance(p, bool | np.bool_) or not isinstance(p, int | np.integer) or p < 4:
+            raise BoundaryError(f"patch must be an integer >= 4; got {p!r}")
 
     @property
     def core_table(self) -> np.ndarray:
@@ -170,7 +176,10 @@ class Boundary:
 
 def _checked_table(table, name: str) -> np.ndarray:
     """A read-only float64 copy of a piece table, or one ValueError naming ``name``."""
-    t = np.ascontiguousarray(table, dtype=np.float64)
+    try:
+        t = np.ascontiguousarray(table, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise BoundaryError(f"{name} must be an array of numbers: {exc}") from None
     if t.ndim != 2 or t.shape[1] != ROW:
         raise BoundaryError(f"{name} must have shape (K, {ROW}); got {t.shape}")
     if not np.all(np.isfinite(t)):
