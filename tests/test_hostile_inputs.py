@@ -912,3 +912,21 @@ def test_a_boundary_checks_its_margin_patch_and_table_types():
     with pytest.raises(bnd.BoundaryError, match="boundary table must be an array of numbers"):
         bnd.Boundary("abc")
     assert bnd.Boundary(table, margin_deg=np.float32(1.0), patch=np.int64(64)).patch == 64
+
+
+def test_analytic_limits_refuse_bools_and_ints_past_the_floats():
+    """SwingCone(10**400) and SwingTwistLimit((10**400, 10), ...) ended in float()'s
+    OverflowError; SwingCone(True) and a swing of (True, 10) were read as 1 degree."""
+    from jointlimit import SwingCone, SwingTwistLimit
+    from jointlimit.geometry.quaternion import GeometryError
+    from jointlimit.geometry.swingtwist import SwingTwistError
+
+    for h in (10**400, True, np.True_):
+        with pytest.raises(GeometryError, match="half_angle_deg must be in"):
+            SwingCone(h)
+    with pytest.raises(SwingTwistError, match="swing_deg must be finite"):
+        SwingTwistLimit((10**400, 10), (-10, 10))
+    with pytest.raises(SwingTwistError, match="twist_deg must be two numbers"):
+        SwingTwistLimit((10, 10), (False, 10))
+    assert SwingTwistLimit(np.array([30, 20]), (-10, 10)).swing_deg == (30.0, 20.0)
+    assert SwingCone(np.float32(30.0)).half_angle_deg == 30.0

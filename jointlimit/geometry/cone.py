@@ -187,8 +187,10 @@ class SwingCone:
 
     def __post_init__(self):
         try:
+            if isinstance(self.half_angle_deg, bool | np.bool_):  # float(True) is 1.0
+                raise TypeError("half_angle_deg")
             h = float(self.half_angle_deg)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # (an int past the floats)
             h = math.nan
         if not np.isfinite(h) or not 0.0 < h <= 180.0:
             raise quat.GeometryError(

@@ -666,9 +666,14 @@ class SwingTwistLimit:
 
 def _pair(v, name: str) -> tuple[float, float]:
     try:
-        lo, hi = (float(x) for x in v)
+        items = list(v)
+        if any(isinstance(x, bool | np.bool_) for x in items):  # float(True) is 1.0
+            raise TypeError(name)
+        lo, hi = (float(x) for x in items)
     except (TypeError, ValueError):
         raise SwingTwistError(f"{name} must be two numbers; got {v!r}") from None
+    except OverflowError:  # an int past the floats
+        raise SwingTwistError(f"{name} must be finite; got {v!r}") from None
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise SwingTwistError(f"{name} must be finite; got {v!r}")
     return lo, hi
