@@ -930,3 +930,22 @@ def test_analytic_limits_refuse_bools_and_ints_past_the_floats():
         SwingTwistLimit((10, 10), (False, 10))
     assert SwingTwistLimit(np.array([30, 20]), (-10, 10)).swing_deg == (30.0, 20.0)
     assert SwingCone(np.float32(30.0)).half_angle_deg == 30.0
+
+
+def test_output_spec_raises_the_projects_error():
+    """OutputSpec refused an unknown method, weighting or variant, or a bad node count,
+    with a plain ValueError."""
+    from jointlimit.errors import Error
+    from jointlimit.som.output import OutputSpec, OutputSpecError
+
+    bad = (
+        {"method": "median"},
+        {"method": "average", "n_nodes": -1},
+        {"method": "weighted", "weighting": "raw"},
+        {"method": "geometric", "geometric": "affine"},
+        {"method": "geometric", "n_nodes": 9},
+    )
+    for kwargs in bad:
+        with pytest.raises(OutputSpecError) as info:
+            OutputSpec(**kwargs)
+        assert isinstance(info.value, Error) and isinstance(info.value, ValueError)

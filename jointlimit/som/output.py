@@ -49,11 +49,14 @@ from typing import Literal
 
 import numpy as np
 
+from ..errors import Error
+
 __all__ = [
     "METHODS",
     "GEOMETRIC_VARIANTS",
     "WEIGHTINGS",
     "OutputSpec",
+    "OutputSpecError",
     "output",
     "nearest_distance",
     "grid_neighbours",
@@ -61,6 +64,12 @@ __all__ = [
     "combine_one",
     "EPS",
 ]
+
+
+class OutputSpecError(Error, ValueError):
+    """A map answer that cannot be given: an unknown method, weighting or variant, a bad
+    node count, or what a variant needs missing (still a ``ValueError``)."""
+
 
 Method = Literal["discrete", "average", "weighted", "geometric"]
 METHODS: tuple[str, ...] = ("discrete", "average", "weighted", "geometric")
@@ -97,19 +106,21 @@ class OutputSpec:
 
     def __post_init__(self):
         if self.method not in METHODS:
-            raise ValueError(f"method must be one of {METHODS}; got {self.method!r}")
+            raise OutputSpecError(f"method must be one of {METHODS}; got {self.method!r}")
         n = self.n_nodes
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 0:
-            raise ValueError(f"n_nodes must be an integer >= 0; got {n!r}")
+            raise OutputSpecError(f"n_nodes must be an integer >= 0; got {n!r}")
         object.__setattr__(self, "n_nodes", int(n))
         if self.weighting not in WEIGHTINGS:
-            raise ValueError(f"weighting must be one of {WEIGHTINGS}; got {self.weighting!r}")
+            raise OutputSpecError(f"weighting must be one of {WEIGHTINGS}; got {self.weighting!r}")
         if self.geometric not in GEOMETRIC_VARIANTS:
-            raise ValueError(
+            raise OutputSpecError(
                 f"geometric must be one of {GEOMETRIC_VARIANTS}; got {self.geometric!r}"
             )
         if self.method == "geometric" and self.geometric == "topological" and self.n_nodes > 8:
-            raise ValueError("the topological variant has at most 8 grid neighbours (n_nodes <= 8)")
+            raise OutputSpecError(
+                "the topological variant has at most 8 grid neighbours (n_nodes <= 8)"
+            )
 
     @property
     def label(self) -> str:
@@ -379,7 +390,7 @@ def output(
     neighbours = None
     if spec.method == "geometric" and spec.geometric == "topological":
         if rows is None or cols is None or rows * cols != len(weights):
-            raise ValueError("the topological variant needs the grid shape (rows, cols)")
+            raise OutputSpecError("the topological variant needs the grid shape (rows, cols)")
         neighbours = grid_neighbours(rows, cols)
     if backend == "numpy":
         out = _answer(np, np.asarray(weights, dtype=np.float64), flat, spec, neighbours)
@@ -394,7 +405,7 @@ def output(
             dtype=np.float64,
         )
     else:
-        raise ValueError(f"backend must be 'numpy' or 'jax'; got {backend!r}")
+        raise OutputSpecError(f"backend must be 'numpy' or 'jax'; got {backend!r}")
     return out.reshape(shape)
 
 
