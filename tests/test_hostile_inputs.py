@@ -949,3 +949,55 @@ def test_output_spec_raises_the_projects_error():
         with pytest.raises(OutputSpecError) as info:
             OutputSpec(**kwargs)
         assert isinstance(info.value, Error) and isinstance(info.value, ValueError)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "error", "message"),
+    [
+        ({"cone": "x"}, "SOMTypeError", "cone must be a SwingCone"),
+        ({"config": {"rows": 3}}, "SOMTypeError", "config must be a SOMConfig"),
+        ({"threshold_quantile": 2}, "SOMError", "threshold_quantile must be a number"),
+        ({"threshold_quantile": "1"}, "SOMError", "threshold_quantile must be a number"),
+        ({"patch": "x"}, "SOMError", "patch must be an integer >= 4"),
+        ({"margin_deg": 40}, "SOMError", r"margin_deg must be a number in \[0, 30\]"),
+        ({"margin_deg": float("nan")}, "SOMError", "margin_deg must be a number"),
+        ({"data_seed": -1}, "SOMError", "data_seed must be an integer >= 0"),
+        ({"patterns": 5}, "SOMError", "patterns must be an integer >= 8"),
+    ],
+)
+def test_fit_cone_map_checks_its_arguments_before_training(kwargs, error, message, monkeypatch):
+    """threshold_quantile=2 and margin_deg=40 were refused only after the training; a
+    string cone or a dict config ended in AttributeError, a string patch or quantile in
+    TypeError, a negative data seed in NumPy's ValueError."""
+    from jointlimit.som import fit, network
+
+    monkeypatch.setattr(fit, "train", lambda *a, **k: pytest.fail("trained"))
+    with pytest.raises(getattr(network, error), match=message):
+        fit.fit_cone_map(**{"patterns": 20, **kwargs})
+
+
+def test_datasets_and_evaluate_raise_the_projects_errors():
+    """training_swings and test_set took a string cone (AttributeError) or seed (NumPy's
+    TypeError), and evaluate raised plain TypeError/ValueError."""
+    from jointlimit import SwingCone
+    from jointlimit.som.datasets import DatasetError, test_set, training_swings
+    from jointlimit.som.evaluate import EvaluationError, EvaluationTypeError, evaluate
+
+    cone = SwingCone(30.0)
+    for make in (training_swings, test_set):
+        with pytest.raises(DatasetError, match="cone must be a SwingCone"):
+            make("cone", 10)
+        with pytest.raises(DatasetError, match="seed must be an integer >= 0"):
+            make(cone, 10, seed="x")
+        with pytest.raises(DatasetError, match="n must be a positive integer"):
+            make(cone, 0)
+    test = test_set(cone, 20)
+    with pytest.raises(EvaluationTypeError, match="test must be"):
+        evaluate(cone, "test")
+
+    class Broken(SwingCone):
+        def correct(self, q):
+            return np.full(np.shape(q), np.nan)
+
+    with pytest.raises(EvaluationError, match="non-finite or misshapen"):
+        evaluate(Broken(30.0), test)

@@ -15,14 +15,19 @@ import dataclasses
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry.cone import SwingCone
 
-__all__ = ["TestSet", "training_swings", "test_set", "uniform_cap_swings"]
+__all__ = ["DatasetError", "TestSet", "training_swings", "test_set", "uniform_cap_swings"]
+
+
+class DatasetError(Error, ValueError):
+    """A bad size or cone for a training or test set (still a ``ValueError``)."""
 
 
 def _check_count(n, name: str) -> int:
     if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 1:
-        raise ValueError(f"{name} must be a positive integer; got {n!r}")
+        raise DatasetError(f"{name} must be a positive integer; got {n!r}")
     return int(n)
 
 
@@ -38,10 +43,18 @@ def uniform_cap_swings(
     return cone.from_polar(theta, azimuth)
 
 
+def _rng(cone, seed) -> np.random.Generator:
+    if not isinstance(cone, SwingCone):
+        raise DatasetError(f"cone must be a SwingCone; got {type(cone).__name__}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise DatasetError(f"seed must be an integer >= 0; got {seed!r}")
+    return np.random.default_rng(seed)
+
+
 def training_swings(cone: SwingCone, n: int = 1000, *, seed: int = 0) -> np.ndarray:
     """``(n, 4)`` valid pure swings, uniform over the cone's solid angle."""
     n = _check_count(n, "n")
-    rng = np.random.default_rng(seed)
+    rng = _rng(cone, seed)
     return uniform_cap_swings(cone, n, 0.0, cone.half_angle, rng)
 
 
@@ -73,7 +86,7 @@ def test_set(cone: SwingCone, n: int = 6000, *, seed: int = 1) -> TestSet:
     The default seed differs from :func:`training_swings`' so the sets are independent.
     """
     n = _check_count(n, "n")
-    rng = np.random.default_rng(seed)
+    rng = _rng(cone, seed)
     n_in = n // 2
     inside = uniform_cap_swings(cone, n_in, 0.0, cone.half_angle, rng)
     outside = uniform_cap_swings(cone, n - n_in, cone.half_angle, np.pi, rng)

@@ -13,11 +13,21 @@ import dataclasses
 
 import numpy as np
 
+from ..errors import Error
 from ..geometry import quaternion as quat
 from .datasets import TestSet
 from .limiter import Limiter, SOMLimiter
 
-__all__ = ["evaluate", "NEEDLESS_DEG", "METRIC_KEYS"]
+__all__ = ["evaluate", "EvaluationError", "EvaluationTypeError", "NEEDLESS_DEG", "METRIC_KEYS"]
+
+
+class EvaluationError(Error, ValueError):
+    """A limiter whose corrections cannot be scored (non-finite, or of another shape)."""
+
+
+class EvaluationTypeError(Error, TypeError):
+    """:func:`evaluate` given something that is no limiter or no test set."""
+
 
 #: A valid input moved by more than this many degrees was corrected needlessly.
 NEEDLESS_DEG = 0.5
@@ -51,15 +61,17 @@ def evaluate(limiter: Limiter, test: TestSet) -> dict:
         output is normalised, ``mse_raw``: the paper's MSE on the unnormalised answer.
     """
     if not isinstance(test, TestSet):
-        raise TypeError(
+        raise EvaluationTypeError(
             f"test must be a jointlimit.som.datasets.TestSet; got {type(test).__name__}"
         )
     if not isinstance(limiter, Limiter):
-        raise TypeError(f"limiter must implement correct/is_valid/violation; got {limiter!r}")
+        raise EvaluationTypeError(
+            f"limiter must implement correct/is_valid/violation; got {limiter!r}"
+        )
     x, ideal, valid = test.inputs, test.ideal, test.valid
     out = np.asarray(limiter.correct(x), dtype=np.float64)
     if out.shape != x.shape or not np.all(np.isfinite(out)):
-        raise ValueError(f"{limiter!r} returned a non-finite or misshapen correction")
+        raise EvaluationError(f"{limiter!r} returned a non-finite or misshapen correction")
     err = np.rad2deg(quat.geodesic_angle(out, ideal))
     moved = np.rad2deg(quat.geodesic_angle(out, x))
     residual = test.cone.swing_excess_deg(quat.normalize(out))

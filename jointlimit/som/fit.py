@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable
 
 import numpy as np
 
 from ..geometry.cone import SwingCone
-from .boundary import fit_boundary
+from .boundary import MAX_MARGIN_DEG, fit_boundary
 from .datasets import training_swings
 from .limiter import calibrate_threshold
-from .network import SOM, SOMConfig, train
+from .network import SOM, SOMConfig, SOMError, SOMTypeError, train
 
 __all__ = ["MIN_BOUNDARY_SAMPLES", "fit_cone_map"]
 
@@ -52,7 +53,8 @@ def fit_cone_map(
     """
     if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
         # one swing gives a threshold of 0 and no boundary: a map that rejects its own answers
-        raise ValueError(f"patterns must be an integer >= 8; got {patterns!r}")
+        raise SOMError(f"patterns must be an integer >= 8; got {patterns!r}")
+    _check_before_training(cone, config, data_seed, threshold_quantile, patch, margin_deg)
     cone = SwingCone() if cone is None else cone
     config = SOMConfig() if config is None else config
     seed = config.seed if data_seed is None else data_seed
@@ -76,7 +78,7 @@ def fit_cone_map(
             or not isinstance(boundary_samples, int | np.integer)
             or boundary_samples < MIN_BOUNDARY_SAMPLES
         ):
-            raise ValueError(
+            raise SOMError(
                 f"boundary_samples must be an integer >= {MIN_BOUNDARY_SAMPLES}; "
                 f"got {boundary_samples!r}"
             )
@@ -92,3 +94,28 @@ def fit_cone_map(
             else None
         ),
     )
+
+
+def _check_before_training(cone, config, data_seed, threshold_quantile, patch, margin_deg):
+    """The arguments of :func:`fit_cone_map` that its calibration and boundary read after
+    the training, checked before it (so that none fails only once the map is trained)."""
+    if cone is not None and not isinstance(cone, SwingCone):
+        raise SOMTypeError(f"cone must be a SwingCone or None; got {type(cone).__name__}")
+    if config is not None and not isinstance(config, SOMConfig):
+        raise SOMTypeError(f"config must be a SOMConfig or None; got {type(config).__name__}")
+    if data_seed is not None and (
+        isinstance(data_seed, bool) or not isinstance(data_seed, int | np.integer) or data_seed < 0
+    ):
+        raise SOMError(f"data_seed must be an integer >= 0 or None; got {data_seed!r}")
+
+    def number(v) -> bool:
+        return not isinstance(v, bool | np.bool_) and isinstance(v, numbers.Real)
+
+    if not number(threshold_quantile) or not 0.0 < threshold_quantile <= 1.0:
+        raise SOMError(f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}")
+    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
+        raise SOMError(f"patch must be an integer >= 4; got {patch!r}")
+    if not number(margin_deg) or not 0.0 <= margin_deg <= MAX_MARGIN_DEG:  # (NaN too)
+        raise SOMError(
+            f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}]; got {margin_deg!r}"
+        )
