@@ -1001,3 +1001,20 @@ def test_datasets_and_evaluate_raise_the_projects_errors():
 
     with pytest.raises(EvaluationError, match="non-finite or misshapen"):
         evaluate(Broken(30.0), test)
+
+
+def test_quaternion_helpers_raise_geometry_errors():
+    """rotate, from_axis_angle and swing_twist raised plain ValueErrors."""
+    from jointlimit.geometry import quaternion as quat
+
+    with pytest.raises(quat.GeometryError, match=r"v must have shape \(\.\.\., 3\)"):
+        quat.rotate(quat.identity(), [1.0, 0.0])
+    for axis, angle, message in (
+        ([1.0, 0.0], 0.5, "axis must have shape"),
+        ([np.nan, 0.0, 1.0], 0.5, "axis and angle must be finite"),
+        ([0.0, 0.0, 0.0], 0.5, "axis must be non-zero"),
+    ):
+        with pytest.raises(quat.GeometryError, match=message):
+            quat.from_axis_angle(axis, angle)
+    with pytest.raises(quat.GeometryError, match="axis must be a unit 3-vector"):
+        quat.swing_twist(quat.identity(), [0.0, 0.0, 2.0])

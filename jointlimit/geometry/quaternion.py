@@ -240,7 +240,7 @@ def rotate(q, v, *, xp=np) -> np.ndarray:
     q = _array(xp, q)
     v = _array(xp, v)
     if v.shape[-1:] != (3,):
-        raise ValueError(f"v must have shape (..., 3); got shape {v.shape}")
+        raise GeometryError(f"v must have shape (..., 3); got shape {v.shape}")
     w = q[..., :1]
     u = q[..., 1:]
     # v' = v + 2 u x (u x v + w v)
@@ -256,12 +256,12 @@ def from_axis_angle(axis, angle) -> np.ndarray:
     axis = np.asarray(axis, dtype=np.float64)
     angle = np.asarray(angle, dtype=np.float64)
     if axis.shape[-1:] != (3,):
-        raise ValueError(f"axis must have shape (..., 3); got shape {axis.shape}")
+        raise GeometryError(f"axis must have shape (..., 3); got shape {axis.shape}")
     if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
-        raise ValueError("axis and angle must be finite")
+        raise GeometryError("axis and angle must be finite")
     n = np.linalg.norm(axis, axis=-1, keepdims=True)
     if np.any(n < _ZERO_NORM):
-        raise ValueError("axis must be non-zero")
+        raise GeometryError("axis must be non-zero")
     half = 0.5 * angle[..., None]
     vec = np.sin(half) * axis / n
     # Broadcast the scalar part too, so one angle works for many axes.
@@ -327,7 +327,7 @@ def swing_twist(q, axis, *, xp=np) -> tuple[np.ndarray, np.ndarray]:
         q = as_unit(q)
         a = np.asarray(axis, dtype=np.float64)
         if a.shape != (3,) or abs(np.linalg.norm(a) - 1.0) > UNIT_TOL:
-            raise ValueError(f"axis must be a unit 3-vector; got {axis!r}")
+            raise GeometryError(f"axis must be a unit 3-vector; got {axis!r}")
     else:
         a = xp.asarray(axis)
     q = canonical(q, xp=xp)
