@@ -1018,3 +1018,21 @@ def test_quaternion_helpers_raise_geometry_errors():
             quat.from_axis_angle(axis, angle)
     with pytest.raises(quat.GeometryError, match="axis must be a unit 3-vector"):
         quat.swing_twist(quat.identity(), [0.0, 0.0, 2.0])
+
+
+def test_hinge_chains_raise_geometry_errors():
+    """HingeChain raised plain ValueErrors, and NumPy's for entries that are no numbers."""
+    from jointlimit import HingeChain
+    from jointlimit.geometry.quaternion import GeometryError
+
+    eye = np.eye(3)
+    for kwargs, message in (
+        ({"axes": eye[:1]}, r"axes must have shape \(2, 3\) or \(3, 3\)"),
+        ({"axes": "abc"}, "axes must be an array of numbers"),
+        ({"axes": np.zeros((2, 3))}, "axes must be finite non-zero 3-vectors"),
+        ({"axes": eye[:2], "between": "x"}, "between must be an array of numbers"),
+        ({"axes": eye[:2], "lower": "ab", "upper": [1, 1]}, "lower must be an array"),
+        ({"axes": eye[:2], "lower": [1, 1], "upper": [0, 0]}, "lower <= upper"),
+    ):
+        with pytest.raises(GeometryError, match=message):
+            HingeChain(**kwargs)

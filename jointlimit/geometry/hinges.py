@@ -498,6 +498,14 @@ def _rates(nax, n, d, cs, out):
 
 
 # ------------------------------------------------------------------------ the class
+def _numbers(value, name: str) -> np.ndarray:
+    """``value`` as a float64 array (a copy), or a GeometryError naming ``name``."""
+    try:
+        return np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise quat.GeometryError(f"{name} must be an array of numbers: {exc}") from None
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class HingeChain:
     """A chain of 2 or 3 hinges composed as one orientation.
@@ -517,29 +525,31 @@ class HingeChain:
     upper: np.ndarray | None = None
 
     def __post_init__(self):
-        ax = np.array(self.axes, dtype=np.float64)
+        ax = _numbers(self.axes, "axes")
         if ax.ndim != 2 or ax.shape[1] != 3 or not 2 <= len(ax) <= MAX_HINGES:
-            raise ValueError(f"axes must have shape (2, 3) or (3, 3); got {np.shape(self.axes)}")
+            raise quat.GeometryError(
+                f"axes must have shape (2, 3) or (3, 3); got {np.shape(self.axes)}"
+            )
         norms = np.linalg.norm(ax, axis=1)
         if not np.all(np.isfinite(ax)) or np.any(norms < 1e-9):
-            raise ValueError(f"axes must be finite non-zero 3-vectors; got {ax.tolist()}")
+            raise quat.GeometryError(f"axes must be finite non-zero 3-vectors; got {ax.tolist()}")
         ax = ax / norms[:, None]
         n = len(ax)
         if self.between is None:
             between = np.tile(quat.identity(), (n - 1, 1))
         else:
-            between = np.array(self.between, dtype=np.float64)
+            between = _numbers(self.between, "between")
             if between.shape != (n - 1, 4):
-                raise ValueError(
+                raise quat.GeometryError(
                     f"between must have shape ({n - 1}, 4) for {n} hinges; got {between.shape}"
                 )
             between = quat.normalize(between, name="between")
-        lo = np.full(n, -np.inf) if self.lower is None else np.array(self.lower, dtype=float)
-        hi = np.full(n, np.inf) if self.upper is None else np.array(self.upper, dtype=float)
+        lo = np.full(n, -np.inf) if self.lower is None else _numbers(self.lower, "lower")
+        hi = np.full(n, np.inf) if self.upper is None else _numbers(self.upper, "upper")
         if lo.shape != (n,) or hi.shape != (n,):
-            raise ValueError(f"lower and upper must have shape ({n},)")
+            raise quat.GeometryError(f"lower and upper must have shape ({n},)")
         if np.any(np.isnan(lo)) or np.any(np.isnan(hi)) or np.any(lo > hi):
-            raise ValueError(f"ranges must satisfy lower <= upper; got {lo}, {hi}")
+            raise quat.GeometryError(f"ranges must satisfy lower <= upper; got {lo}, {hi}")
         for name, value in (("axes", ax), ("between", between), ("lower", lo), ("upper", hi)):
             value.flags.writeable = False
             object.__setattr__(self, name, value)
@@ -579,7 +589,7 @@ class HingeChain:
     def _angles(self, angles, name: str) -> np.ndarray:
         t = np.asarray(angles, dtype=np.float64)
         if t.ndim < 1 or t.shape[-1] != self.size or not np.all(np.isfinite(t)):
-            raise ValueError(
+            raise quat.GeometryError(
                 f"{name} must be finite with trailing axis {self.size}; got shape {t.shape}"
             )
         return t
@@ -632,12 +642,14 @@ class HingeChain:
         u = np.asarray(direction, dtype=np.float64)
         la = np.asarray(limb, dtype=np.float64)
         if u.ndim < 1 or u.shape[-1] != 3 or not np.all(np.isfinite(u)):
-            raise ValueError(f"direction must be finite with trailing axis 3; got {u.shape}")
+            raise quat.GeometryError(
+                f"direction must be finite with trailing axis 3; got {u.shape}"
+            )
         if la.shape != (3,) or not np.all(np.isfinite(la)) or np.linalg.norm(la) < 1e-9:
-            raise ValueError(f"limb must be a finite non-zero 3-vector; got {la.tolist()}")
+            raise quat.GeometryError(f"limb must be a finite non-zero 3-vector; got {la.tolist()}")
         nu = np.linalg.norm(u, axis=-1, keepdims=True)
         if np.any(nu < 1e-9):
-            raise ValueError("direction must be non-zero")
+            raise quat.GeometryError("direction must be non-zero")
         u, la = u / nu, la / np.linalg.norm(la)
         lead = u.shape[:-1]
         near = np.zeros(lead + (self.size,)) if near is None else self._angles(near, "near")
