@@ -341,10 +341,7 @@ def cmd_train(args) -> int:
         raise UserError("--joint: only with --from (it picks the joint read from the file)")
     if args.from_file is None:
         _refuse_given(
-            (
-                ("--margin-quantile", args.margin_quantile is not None),
-                ("--core-share", args.core_share is not None),
-            ),
+            _boundary_fit_given(args),
             "only with --from (a cone map's boundary has the fixed --boundary-margin)",
         )
         _refuse_given(
@@ -421,12 +418,17 @@ def _train_recorded(args, fields: dict) -> int:
     _check_joint(args.from_file, args.joint)
     poses = _load_poses(args.from_file, args.joint)
     n_train = training_frames(len(poses), args.holdout)
+    side = fields.get("rows")
+    if side is not None and side * side > n_train:
+        raise UserError(
+            f"--grid {side}: {side * side} nodes for {n_train} training frames of "
+            f"{args.from_file} leave nodes with no frame of their own (and train for "
+            f"minutes); give --grid at most {max(math.isqrt(n_train), 2)}, or leave it out "
+            "(about 8 frames a node)"
+        )
     if n_train < BOUNDARY_MIN_FRAMES:  # no boundary: they would go unused
         _refuse_given(
-            (
-                ("--margin-quantile", args.margin_quantile is not None),
-                ("--core-share", args.core_share is not None),
-            ),
+            _boundary_fit_given(args),
             f"{args.from_file} leaves {n_train} training frames with --holdout "
             f"{args.holdout:g}, fewer than the {BOUNDARY_MIN_FRAMES} that get a learned "
             "boundary (which they calibrate); drop them, or lower --holdout",
@@ -1260,6 +1262,14 @@ def _add_train(sub) -> None:
     p.set_defaults(func=cmd_train)
 
 
+def _boundary_fit_given(args) -> tuple:
+    """``_refuse_given``'s pairs for the options of :func:`_boundary_fit_options`."""
+    return (
+        ("--margin-quantile", args.margin_quantile is not None),
+        ("--core-share", args.core_share is not None),
+    )
+
+
 def _boundary_fit_options(p, lead: str) -> None:
     """``--margin-quantile`` and ``--core-share``: how a learned boundary is calibrated."""
     _opt(
@@ -1504,10 +1514,7 @@ def cmd_ranges(args) -> int:
         )
     if args.samples < ranges.BOUNDARY_MIN_FRAMES:  # the maps get no boundary
         _refuse_given(
-            (
-                ("--margin-quantile", args.margin_quantile is not None),
-                ("--core-share", args.core_share is not None),
-            ),
+            _boundary_fit_given(args),
             f"maps of --samples {args.samples} get no learned boundary (it needs "
             f"{ranges.BOUNDARY_MIN_FRAMES}), which they calibrate; drop them or give "
             "more --samples",

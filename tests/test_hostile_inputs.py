@@ -224,7 +224,7 @@ def test_a_joint_name_the_file_cannot_serve_is_refused(
 
 
 def test_train_writes_no_map_that_load_map_refuses(tmp_path, capsys):
-    """Ten scattered frames on a 20 x 20 grid leave nodes far inside the unit sphere
+    """Ten scattered frames on a 3 x 3 grid leave nodes far inside the unit sphere
     (means of orientations far apart); train used to write that map (exit 0) and every
     later command refused it. The check is the loader's own."""
     rng = np.random.default_rng(7)
@@ -232,7 +232,8 @@ def test_train_writes_no_map_that_load_map_refuses(tmp_path, capsys):
     q /= np.linalg.norm(q, axis=1, keepdims=True)
     np.save(tmp_path / "scattered.npy", q)
     out = tmp_path / "m.npz"
-    argv = ["train", "--from", str(tmp_path / "scattered.npy"), "--grid", "20", "--epochs", "20"]
+    argv = ["train", "--from", str(tmp_path / "scattered.npy"), "--grid", "3", "--epochs", "20"]
+    argv += ["--holdout", "0"]
     assert main([*argv, "-o", str(out)]) == 2
     _one_line_error(capsys, "weights have norms from", "not saved", "a smaller grid")
     assert not out.exists()
@@ -1036,3 +1037,17 @@ def test_hinge_chains_raise_geometry_errors():
     ):
         with pytest.raises(GeometryError, match=message):
             HingeChain(**kwargs)
+
+
+def test_train_from_refuses_more_nodes_than_training_frames(tmp_path, capsys, monkeypatch):
+    """train --from 200 frames --grid 100 trained 10,000 nodes on 160 frames (minutes)."""
+    from jointlimit.poses import learn
+
+    rec = tmp_path / "q.npy"
+    q = np.random.default_rng(0).normal(size=(200, 4))
+    np.save(rec, q / np.linalg.norm(q, axis=1, keepdims=True))
+    monkeypatch.setattr(learn, "fit_recorded_map", lambda *a, **k: pytest.fail("trained"))
+    out = tmp_path / "m.npz"
+    assert main(["train", "--from", str(rec), "--grid", "13", "-o", str(out)]) == 2
+    _one_line_error(capsys, "--grid 13: 169 nodes for 160 training frames", "at most 12")
+    assert not out.exists()
