@@ -1551,6 +1551,13 @@ def cmd_ranges(args) -> int:
     }
     with output_set():
         files = ranges.write_ranges(args.out, rows, fitted, meta, plots=not args.no_plots)
+    bare = [n for n, f in meta["fits"].items() if f["map_boundary_margin_deg"] is None]
+    if bare:  # (stderr: with --json, stdout holds the rows alone)
+        print(
+            f"note: no learned boundary for {', '.join(bare)} (too few samples, or too "
+            "sparse a cover): judged by the distance threshold",
+            file=sys.stderr,
+        )
     if args.json:
         print(json.dumps(json_ready(rows), indent=2, allow_nan=False))
     else:

@@ -237,7 +237,8 @@ def test_ranges_command_writes_json_table_and_pngs(tmp_path, capsys, monkeypatch
         ]
     )
     assert rc == 0
-    printed = json.loads(capsys.readouterr().out)
+    captured = capsys.readouterr()
+    printed = json.loads(captured.out)
     rows = json.loads((out / "ranges.json").read_text())
     assert rows == printed
     assert [tuple(r) for r in rows] == [ROW_KEYS] * 3
@@ -248,6 +249,9 @@ def test_ranges_command_writes_json_table_and_pngs(tmp_path, capsys, monkeypatch
     assert png[:8] == b"\x89PNG\r\n\x1a\n"
     meta = json.loads((out / "meta.json").read_text())
     assert meta["samples"] == 200 and "ellipse_narrowing" in meta["fits"]
+    # 200 samples are too few for a learned boundary: the meta and stderr say so
+    assert meta["fits"]["ellipse_narrowing"]["map_boundary_margin_deg"] is None
+    assert "no learned boundary for ellipse_narrowing" in captured.err
 
 
 @pytest.mark.parametrize(

@@ -859,5 +859,10 @@ def fit_summary(fitted: dict) -> dict:
             "swingtwist_swing_axis": list(st.swing_axis),
             "map_grid": [f["som"].rows, f["som"].cols],
             "map_threshold": f["som"].threshold,
+            # None: no learned boundary (too few samples, or too sparse a cover), the map
+            # judged by its threshold alone
+            "map_boundary_margin_deg": (
+                None if f["som"].boundary is None else f["som"].boundary.margin_deg
+            ),
         }
     return out
