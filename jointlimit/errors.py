@@ -8,7 +8,7 @@ Each area's error keeps the built-in base it had (``ValueError`` for a bad file,
 
 from __future__ import annotations
 
-__all__ = ["Error", "SimulationFailure"]
+__all__ = ["Error", "ExperimentError", "SimulationFailure"]
 
 
 class Error(Exception):
@@ -20,3 +20,8 @@ class SimulationFailure(Error, RuntimeError):
 
     The command line reports these in one line; subclasses say which.
     """
+
+
+class ExperimentError(Error, ValueError):
+    """A bad argument of an experiment (:mod:`jointlimit.experiments`): an unknown
+    scenario, limiter or humanoid, too few steps or seeds, a scenario with no runs."""

@@ -10,14 +10,16 @@ import re
 import struct
 import subprocess
 import sys
+from pathlib import Path
 
 import mujoco
 import numpy as np
 import pytest
 
 from jointlimit.cli import main
+from jointlimit.errors import ExperimentError
 from jointlimit.experiments.compare import compare
-from jointlimit.experiments.report import summarise, write_tables
+from jointlimit.experiments.report import plot_paths, summarise, write_tables
 from jointlimit.experiments.runner import METRICS, NEEDLESS_DEG, OUTSIDE_TOL_DEG, Run, metrics, run
 from jointlimit.experiments.scenarios import DEFAULT_SCENARIOS, SCENARIOS
 from jointlimit.experiments.setups import LIMITERS, arm_model_path, build_setup
@@ -163,12 +165,16 @@ def test_shortest_run_has_finite_metrics():
 
 
 def test_run_rejects_bad_arguments():
-    with pytest.raises(ValueError, match="unknown scenario"):
+    # the project's own error (a jointlimit.Error), still a ValueError
+    assert issubclass(ExperimentError, ValueError)
+    with pytest.raises(ExperimentError, match="unknown scenario"):
         run(_setup("none"), "nope", steps=10)
-    with pytest.raises(ValueError, match="steps"):
+    with pytest.raises(ExperimentError, match="steps"):
         run(_setup("none"), "held_push", steps=1)
-    with pytest.raises(ValueError, match="unknown limiter"):
+    with pytest.raises(ExperimentError, match="unknown limiter"):
         build_setup("nope", ARM)
+    with pytest.raises(ExperimentError, match="no runs of scenario"):
+        plot_paths([], Path("unused.png"), "held_push")
 
 
 # --------------------------------------------------------------------------- 2. seeding
@@ -620,7 +626,7 @@ def test_compare_end_to_end(tmp_path):
 
 
 def test_compare_rejects_no_seeds(tmp_path):
-    with pytest.raises(ValueError, match="seeds"):
+    with pytest.raises(ExperimentError, match="seeds"):
         compare(tmp_path, seeds=0, steps=10, scenarios=("held_push",), limiters=("none",))
 
 

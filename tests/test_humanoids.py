@@ -41,7 +41,9 @@ def test_shoulders_found(name):
 
 
 def test_unknown_humanoid_is_refused():
-    with pytest.raises(ValueError, match="choose from"):
+    from jointlimit.errors import ExperimentError
+
+    with pytest.raises(ExperimentError, match="choose from"):
         humanoid_path("nao")
 
 

@@ -6,6 +6,7 @@ import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
 
+from ..errors import ExperimentError
 from .report import (
     plot_bars,
     plot_paths,
@@ -66,7 +67,7 @@ def compare(
         ``{"summary": rows, "table": text, "seconds": s, "files": [...]}``.
     """
     if seeds < 1:
-        raise ValueError(f"seeds must be at least 1; got {seeds}")
+        raise ExperimentError(f"seeds must be at least 1; got {seeds}")
     model = arm_model_path() if model is None else Path(model)
     t0 = time.perf_counter()
     setups, skipped = [], []

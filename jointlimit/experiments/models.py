@@ -19,7 +19,7 @@ from __future__ import annotations
 import importlib.util
 from pathlib import Path
 
-from ..errors import Error
+from ..errors import Error, ExperimentError
 
 __all__ = ["HUMANOIDS", "ModelNotInstalled", "humanoid_path", "installed_humanoids"]
 
@@ -43,7 +43,7 @@ def humanoid_path(name: str) -> Path:
         ModelNotInstalled: its package is missing or lacks the file.
     """
     if name not in HUMANOIDS:
-        raise ValueError(f"unknown humanoid {name!r}; choose from {', '.join(HUMANOIDS)}")
+        raise ExperimentError(f"unknown humanoid {name!r}; choose from {', '.join(HUMANOIDS)}")
     package, inner = HUMANOIDS[name]
     spec = importlib.util.find_spec(package)
     if spec is None or not spec.submodule_search_locations:

@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import ExperimentError
 from ..files import atomic_output, json_ready
 from ..plot import pyplot, save_figure
 from .runner import METRICS, Run
@@ -185,7 +186,7 @@ def plot_paths(runs: Sequence[Run], path: Path, scenario: str) -> None:
     plt = pyplot()
     sel = [r for r in runs if r.scenario == scenario]
     if not sel:
-        raise ValueError(f"no runs of scenario {scenario!r}")
+        raise ExperimentError(f"no runs of scenario {scenario!r}")
     cols = min(4, len(sel))
     rows = -(-len(sel) // cols)
     fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols, 3.6 * rows), squeeze=False)

@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
-from ..errors import SimulationFailure
+from ..errors import ExperimentError, SimulationFailure
 from ..geometry import quaternion as quat
 from .scenarios import SCENARIOS, scaled_drive
 from .setups import Setup
@@ -141,7 +141,7 @@ def run(
     """
     factory = SCENARIOS.get_factory(scenario)
     if steps < 2:
-        raise ValueError(f"steps must be at least 2; got {steps}")
+        raise ExperimentError(f"steps must be at least 2; got {steps}")
     with _mujoco_warnings() as heard:
         return _run(setup, scenario, factory, seed, steps, progress, heard)
 

@@ -23,6 +23,7 @@ from collections.abc import Callable, Sequence
 import mujoco
 import numpy as np
 
+from ..errors import ExperimentError
 from ..geometry import quaternion as quat
 from ..geometry.cone import orthonormal_basis
 from ..runtime.attach import JointLimit
@@ -106,7 +107,7 @@ class Registry(dict):
 
     def get_factory(self, name: str):
         if name not in self:
-            raise ValueError(f"unknown scenario {name!r}; choose from {sorted(self)}")
+            raise ExperimentError(f"unknown scenario {name!r}; choose from {sorted(self)}")
         return self[name]
 
 

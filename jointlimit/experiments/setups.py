@@ -30,7 +30,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
-from ..errors import Error
+from ..errors import Error, ExperimentError
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
@@ -225,7 +225,7 @@ def build_setup(
             (MuJoCo has no limit of their own).
     """
     if name not in LIMITERS:
-        raise ValueError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
+        raise ExperimentError(f"unknown limiter {name!r}; choose from {', '.join(LIMITERS)}")
     spec = load_spec(model_path)
     model = _compile(spec, model_path)
     if som is None and (name in SOM_METHODS or half_angle_deg is None):
@@ -324,14 +324,14 @@ def _spec_joint(spec: mujoco.MjSpec, model: mujoco.MjModel, name: str):
     for joint in spec.joints:
         if joint.id == j:
             return joint
-    raise ValueError(f"joint {name!r} not found in the model's spec")
+    raise ModelError(f"joint {name!r} not found in the model's spec")
 
 
 def _body_of(spec: mujoco.MjSpec, joint):
     for body in spec.bodies:
         if any(j.id == joint.id for j in body.joints):
             return body
-    raise ValueError(f"joint {joint.name or joint.id!r} not found in the model's bodies")
+    raise ModelError(f"joint {joint.name or joint.id!r} not found in the model's bodies")
 
 
 class Governed:
