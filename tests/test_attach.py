@@ -29,7 +29,13 @@ import jointlimit
 from jointlimit import SOMLimiter, SwingCone
 from jointlimit.geometry import quaternion as quat
 from jointlimit.runtime import attach as attach_mod
-from jointlimit.runtime.attach import JointLimit, JointLimitError, JointLimits, compiling
+from jointlimit.runtime.attach import (
+    AttachError,
+    JointLimit,
+    JointLimitError,
+    JointLimits,
+    compiling,
+)
 from jointlimit.som import maps
 
 ARM_PATH = maps.models_dir() / "arm.xml"
@@ -372,7 +378,7 @@ def test_a_second_limits_on_the_same_model_is_refused(arm):
     first = JointLimits(arm, SwingCone(45.0))
     second = JointLimits(arm, SwingCone(30.0))
     with first.attached():
-        with pytest.raises(RuntimeError, match="already attached to this model"):
+        with pytest.raises(AttachError, match="already attached to this model"):
             with second.attached():
                 pass  # pragma: no cover
         assert mujoco.get_mjcb_control() is attach_mod._DISPATCHER

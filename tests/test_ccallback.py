@@ -21,7 +21,7 @@ pytest.importorskip("numba")
 import jointlimit  # noqa: E402
 from jointlimit import SOMLimiter, SwingCone  # noqa: E402
 from jointlimit.runtime import ccallback  # noqa: E402
-from jointlimit.runtime.attach import JointLimitError, JointLimits  # noqa: E402
+from jointlimit.runtime.attach import AttachError, JointLimitError, JointLimits  # noqa: E402
 from jointlimit.som import maps  # noqa: E402
 from jointlimit.som.output import OutputSpec  # noqa: E402
 
@@ -130,7 +130,7 @@ def test_two_models_at_once(arm, som):
         for _ in range(300):
             mujoco.mj_step(arm, da)
             mujoco.mj_step(two, db)
-        with pytest.raises(RuntimeError, match="already attached to this model"):
+        with pytest.raises(AttachError, match="already attached to this model"):
             with JointLimits(arm, SwingCone(20.0)).attached(compiled=True):
                 pass
         mujoco.mj_forward(arm, da)  # the callback corrects in forward too
@@ -215,25 +215,25 @@ def test_refusals(arm):
     other = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)(lambda m, d: None)
     mujoco.set_mjcb_control(other)
     try:
-        with pytest.raises(RuntimeError, match="already installed"):
+        with pytest.raises(AttachError, match="already installed"):
             with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
                 pass
     finally:
         mujoco.set_mjcb_control(None)
     mujoco.set_mjcb_control(lambda m, d: None)  # a Python one: no model compiles now
     try:
-        with pytest.raises(RuntimeError, match="already installed"):
+        with pytest.raises(AttachError, match="already installed"):
             with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
                 pass
     finally:
         mujoco.set_mjcb_control(None)
     two = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
     with JointLimits(arm, SwingCone(45.0)).attached():
-        with pytest.raises(RuntimeError, match="Python dispatcher is installed"):
+        with pytest.raises(AttachError, match="Python dispatcher is installed"):
             with JointLimits(two, SwingCone(45.0)).attached(compiled=True):
                 pass
     with JointLimits(arm, SwingCone(45.0)).attached(compiled=True):
-        with pytest.raises(RuntimeError, match="compiled callback is installed"):
+        with pytest.raises(AttachError, match="compiled callback is installed"):
             with JointLimits(two, SwingCone(45.0)).attached():
                 pass
 

@@ -71,8 +71,10 @@ from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, holds_twist, limiter_axis
 from . import status
+from .status import AttachError
 
 __all__ = [
+    "AttachError",
     "JointLimit",
     "JointLimits",
     "JointLimitError",
@@ -717,7 +719,7 @@ class JointLimits:
         """
         if not compiled:
             if _compiled_installed():
-                raise RuntimeError(
+                raise AttachError(
                     "the compiled callback is installed (another attached(compiled=True) "
                     "block): nest attached(compiled=True) blocks instead"
                 )
@@ -742,13 +744,13 @@ class JointLimits:
                 "SwingCone/SOMLimiter limiters); this JointLimits runs the python engine"
             )
         if _DISPATCHER.installed:
-            raise RuntimeError(
+            raise AttachError(
                 "the Python dispatcher is installed (another attached() block): "
                 "use compiled=True for every block, or for none"
             )
         current = mujoco.get_mjcb_control()
         if current is not None and not _compiled_installed():  # before any probe compiles
-            raise RuntimeError(
+            raise AttachError(
                 f"a control callback is already installed ({current!r}); the compiled "
                 "callback cannot chain it: use attached() without compiled=True"
             )
@@ -968,7 +970,7 @@ class _Dispatcher:
         key = id(limits.model)
         if key in self.limits:
             if self.limits[key] is not limits:
-                raise RuntimeError(
+                raise AttachError(
                     "another JointLimits is already attached to this model; "
                     "combine the joints into one JointLimits"
                 )

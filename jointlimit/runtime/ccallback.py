@@ -72,7 +72,7 @@ from numba.extending import intrinsic
 
 from . import hinge_kernels, kernels
 from .kernels import address, as_pointer, params_at
-from .status import ERR_MODEL_SIZE
+from .status import ERR_MODEL_SIZE, AttachError
 
 __all__ = ["MAX_ATTACHED", "available", "layout"]
 
@@ -449,7 +449,7 @@ class _Compiled:
         key = limits.model._address
         rows = [r for r in range(MAX_ATTACHED) if self.limits[r] is not None]
         if any(self.limits[r] is limits for r in rows):
-            raise RuntimeError(
+            raise AttachError(
                 "these limits are already attached with compiled=True: nested "
                 "attached(compiled=True) blocks of the same limits are refused (keep "
                 "the outer block open instead)"
@@ -458,20 +458,20 @@ class _Compiled:
         if (desc[kernels.D_NQ], desc[kernels.D_NV]) != (limits.model.nq, limits.model.nv):
             raise RuntimeError("the limits' kernel descriptor does not match their model")
         if any(self.registry[r, R_MODEL] == key for r in rows):
-            raise RuntimeError(
+            raise AttachError(
                 "another JointLimits is already attached to this model; "
                 "combine the joints into one JointLimits"
             )
         if not self.installed:
             current = mujoco.get_mjcb_control()
             if current is not None:
-                raise RuntimeError(
+                raise AttachError(
                     f"a control callback is already installed ({current!r}); the compiled "
                     "callback cannot chain it: use attached() without compiled=True"
                 )
         free = [r for r in range(MAX_ATTACHED) if self.limits[r] is None]
         if not free:
-            raise RuntimeError(f"the compiled callback serves at most {MAX_ATTACHED} models")
+            raise AttachError(f"the compiled callback serves at most {MAX_ATTACHED} models")
         r = free[0]
         hints = np.full((HINT_ROWS, limits._state[0].shape[1]), -1, dtype=np.int64)
         groups = None

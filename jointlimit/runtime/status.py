@@ -13,7 +13,10 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from ..errors import Error
+
 __all__ = [
+    "AttachError",
     "ERR_HUGE_Q",
     "ERR_MODEL_SIZE",
     "ERR_NONFINITE_OUT",
@@ -24,6 +27,13 @@ __all__ = [
     "decode",
     "message",
 ]
+
+
+class AttachError(Error, RuntimeError):
+    """``JointLimits.attached()`` refused: another block or control callback is installed
+    that it cannot share the step with, the limits (or others on their model) are
+    attached already, or the compiled callback serves its most models."""
+
 
 ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
 ERR_ZERO_Q = 2  # zero quaternion in qpos
