@@ -281,18 +281,34 @@ def _refuse_given(flags, why: str) -> None:
         raise UserError(f"{', '.join(given)}: {why}")
 
 
+def _answer_changed(args) -> dict[str, tuple[str, bool]]:
+    """``--nodes``, ``--variant`` and ``--weighting``, each as ``(flag with its value,
+    set away from its default)``: what a map's answer reads and nothing else does."""
+    return {
+        "nodes": (f"--nodes {args.nodes}", args.nodes != 2),
+        "variant": (f"--variant {args.variant}", args.variant != "topological"),
+        "weighting": (f"--weighting {args.weighting}", args.weighting != "normalized"),
+    }
+
+
 def _refuse_map_answer(args, limiter: str) -> None:
     """Refuse ``--method``, ``--nodes``, ``--variant`` and ``--weighting`` set away from
     their defaults where ``limiter`` is no map (nothing would read them)."""
     _refuse_given(
-        (
-            (f"--method {args.method}", args.method != "geometric"),
-            (f"--nodes {args.nodes}", args.nodes != 2),
-            (f"--variant {args.variant}", args.variant != "topological"),
-            (f"--weighting {args.weighting}", args.weighting != "normalized"),
-        ),
+        ((f"--method {args.method}", args.method != "geometric"), *_answer_changed(args).values()),
         f"only with a map, which answers by its nodes; {limiter} is none",
     )
+
+
+def _refuse_big_grid(side: int | None, n: int, data: str, one: str, fix: str) -> None:
+    """Refuse a ``--grid`` with more nodes than the ``n`` training ``data`` (nodes with
+    no ``one`` of their own, and minutes of training); ``fix`` ends the advice."""
+    if side is not None and side * side > n:
+        raise UserError(
+            f"--grid {side}: {side * side} nodes for {n} {data} leave nodes with no {one} "
+            f"of their own (and train for minutes); give --grid at most "
+            f"{max(math.isqrt(n), 2)}{fix}"
+        )
 
 
 def _model_path(arg) -> Path | None:
@@ -305,18 +321,14 @@ def _output_spec(args) -> OutputSpec:
     ask for; a combination :class:`OutputSpec` refuses (``--nodes 9`` with the topological
     variant, which has 8 grid neighbours) is a :class:`UserError` naming the options, as
     is one set away from its default for a method that does not read it."""
+    changed = _answer_changed(args)
+    unread = {  # the options this method does not read
+        "nodes": args.method == "discrete",
+        "variant": args.method != "geometric",
+        "weighting": args.method != "weighted",
+    }
     _refuse_given(
-        (
-            (f"--nodes {args.nodes}", args.method == "discrete" and args.nodes != 2),
-            (
-                f"--variant {args.variant}",
-                args.method != "geometric" and args.variant != "topological",
-            ),
-            (
-                f"--weighting {args.weighting}",
-                args.method != "weighted" and args.weighting != "normalized",
-            ),
-        ),
+        tuple((flag, on and unread[k]) for k, (flag, on) in changed.items()),
         f"not with --method {args.method}, which does not use it (the winner alone answers "
         "discrete; the variant is geometric's, the weighting weighted's)",
     )
@@ -418,14 +430,13 @@ def _train_recorded(args, fields: dict) -> int:
     _check_joint(args.from_file, args.joint)
     poses = _load_poses(args.from_file, args.joint)
     n_train = training_frames(len(poses), args.holdout)
-    side = fields.get("rows")
-    if side is not None and side * side > n_train:
-        raise UserError(
-            f"--grid {side}: {side * side} nodes for {n_train} training frames of "
-            f"{args.from_file} leave nodes with no frame of their own (and train for "
-            f"minutes); give --grid at most {max(math.isqrt(n_train), 2)}, or leave it out "
-            "(about 8 frames a node)"
-        )
+    _refuse_big_grid(
+        fields.get("rows"),
+        n_train,
+        f"training frames of {args.from_file}",
+        "frame",
+        ", or leave it out (about 8 frames a node)",
+    )
     if n_train < BOUNDARY_MIN_FRAMES:  # no boundary: they would go unused
         _refuse_given(
             _boundary_fit_given(args),
@@ -699,9 +710,7 @@ def cmd_evaluate(args) -> int:
     if args.method in ("cone", "all"):  # the cone has no nodes; 'all' takes its own set
         _refuse_given(
             (
-                (f"--nodes {args.nodes}", args.nodes != 2),
-                (f"--variant {args.variant}", args.variant != "topological"),
-                (f"--weighting {args.weighting}", args.weighting != "normalized"),
+                *_answer_changed(args).values(),
                 (f"--mode {args.mode}", args.method == "cone" and args.mode != "target"),
             ),
             f"not with --method {args.method}, "
@@ -1492,8 +1501,7 @@ def cmd_ranges(args) -> int:
                 ("--outside", args.outside is not None),
                 ("--json", args.json),
                 ("--no-plots", args.no_plots),
-                ("--margin-quantile", args.margin_quantile is not None),
-                ("--core-share", args.core_share is not None),
+                *_boundary_fit_given(args),
             ),
             "not with --make-shoulder-maps DIR, which trains the shoulder map (its grid "
             "from --samples) and writes only the two maps",
@@ -1506,12 +1514,7 @@ def cmd_ranges(args) -> int:
             )
         print(f"wrote {', '.join(str(p) for p in paths)}")
         return 0
-    if args.grid is not None and args.grid**2 > args.samples:
-        raise UserError(
-            f"--grid {args.grid}: {args.grid**2} nodes for {args.samples} samples leave nodes "
-            f"with no sample of their own (and train for minutes); give --grid at most "
-            f"{math.isqrt(args.samples)} or more --samples"
-        )
+    _refuse_big_grid(args.grid, args.samples, "samples", "sample", " or more --samples")
     if args.samples < ranges.BOUNDARY_MIN_FRAMES:  # the maps get no boundary
         _refuse_given(
             _boundary_fit_given(args),
