@@ -341,15 +341,24 @@ def test_comparisons_check_every_output_before_the_runs(
     _one_line_error(capsys, f"{blocked}: a folder; not replacing it")
 
 
-def test_ranges_refuses_more_nodes_than_samples(tmp_path, capsys, monkeypatch):
-    """--samples 400 --grid 100 trained 10,000 nodes on 400 samples (minutes per range)."""
+def _ranges_refused(tmp_path, capsys, monkeypatch, options, *fragments):
+    """``ranges --out DIR *options`` ends in one line holding ``fragments`` and exit 2,
+    before any range is trained and with nothing written."""
     from jointlimit.experiments import ranges
 
     monkeypatch.setattr(ranges, "compare_ranges", lambda **k: pytest.fail("ran"))
-    argv = ["ranges", "--out", str(tmp_path / "r"), "--samples", "400", "--grid", "21"]
-    assert main(argv) == 2
-    _one_line_error(capsys, "--grid 21: 441 nodes for 400 samples", "at most 20")
+    assert main(["ranges", "--out", str(tmp_path / "r"), *options]) == 2
+    _one_line_error(capsys, *fragments)
     assert not (tmp_path / "r").exists()
+    monkeypatch.undo()
+
+
+def test_ranges_refuses_more_nodes_than_samples(tmp_path, capsys, monkeypatch):
+    """--samples 400 --grid 100 trained 10,000 nodes on 400 samples (minutes per range)."""
+    options = ["--samples", "400", "--grid", "21"]
+    _ranges_refused(
+        tmp_path, capsys, monkeypatch, options, "--grid 21: 441 nodes for 400 samples", "at most 20"
+    )
 
 
 def _recording(path, frames: int):
@@ -410,12 +419,9 @@ def test_ranges_refuses_boundary_options_its_maps_cannot_use(tmp_path, capsys, m
     """ranges --samples 100 trains maps with no learned boundary: --core-share went unused."""
     from jointlimit.experiments import ranges
 
-    monkeypatch.setattr(ranges, "compare_ranges", lambda **k: pytest.fail("ran"))
-    argv = ["ranges", "--out", str(tmp_path / "r"), "--samples", "100", "--core-share", "0.2"]
-    assert main(argv) == 2
-    _one_line_error(capsys, "--core-share: maps of --samples 100", "it needs 300")
-    assert not (tmp_path / "r").exists()
-    monkeypatch.undo()
+    options = ["--samples", "100", "--core-share", "0.2"]
+    said = ("--core-share: maps of --samples 100", "it needs 300")
+    _ranges_refused(tmp_path, capsys, monkeypatch, options, *said)
 
     class Unsampled(ranges.EllipseNarrowing):
         def sample(self, n, seed=0):
