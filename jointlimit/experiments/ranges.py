@@ -68,7 +68,7 @@ from ..geometry.swingtwist import (
     swing_frame,
     twist_best,
 )
-from ..poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map
+from ..poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map, unused_boundary_options
 from ..poses.recordings import PoseSeries
 from ..som.boundary import fit_options
 from ..som.limiter import SOMLimiter
@@ -613,12 +613,8 @@ def compare_ranges(
     if progress is not None and not callable(progress):
         raise RangeError(f"progress must be callable or None; got {type(progress).__name__}")
     fit_options(core_share=core_share, margin_quantile=margin_quantile)  # before any training
-    given = [
-        k
-        for k, v in (("margin_quantile", margin_quantile), ("core_share", core_share))
-        if v is not None
-    ]
-    if given and samples < BOUNDARY_MIN_FRAMES:
+    given = unused_boundary_options(samples, margin_quantile, core_share)
+    if given:
         raise RangeError(
             f"{', '.join(given)}: maps of {samples} samples get no learned boundary (it "
             f"needs {BOUNDARY_MIN_FRAMES}), which they calibrate; drop them or give more samples"

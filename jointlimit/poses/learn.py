@@ -24,6 +24,7 @@ __all__ = [
     "MIN_DISTINCT_ORIENTATIONS",
     "BOUNDARY_MIN_FRAMES",
     "training_frames",
+    "unused_boundary_options",
 ]
 
 #: Fewest distinct orientations (see :func:`distinct_orientations`) among a recording's
@@ -67,6 +68,16 @@ def training_frames(frames: int, holdout: float) -> int:
     """How many of a recording's ``frames`` :func:`fit_recorded_map` trains on with
     ``holdout`` (the rest, its last frames, are held out)."""
     return frames - int(round(frames * holdout))
+
+
+def unused_boundary_options(train_frames: int, margin_quantile, core_share) -> list[str]:
+    """The names of ``margin_quantile`` and ``core_share`` that were given (not None)
+    where ``train_frames`` are fewer than :data:`BOUNDARY_MIN_FRAMES`: a map fitted to
+    them gets no learned boundary for them to calibrate."""
+    if train_frames >= BOUNDARY_MIN_FRAMES:
+        return []
+    given = (("margin_quantile", margin_quantile), ("core_share", core_share))
+    return [name for name, value in given if value is not None]
 
 
 def recorded_grid(frames: int, holdout: float) -> int:
@@ -170,12 +181,8 @@ def fit_recorded_map(
             f"{poses.source or 'the recording'}: {n} frame{'s leave' if n != 1 else ' leaves'} "
             f"too few to train on with holdout {holdout:g}"
         )
-    given = [
-        k
-        for k, v in (("margin_quantile", margin_quantile), ("core_share", core_share))
-        if v is not None
-    ]
-    if given and n - n_test < BOUNDARY_MIN_FRAMES:  # they would go unused without a word
+    given = unused_boundary_options(n - n_test, margin_quantile, core_share)
+    if given:  # they would go unused without a word
         raise RecordingTrainingError(
             f"{', '.join(given)}: {poses.source or 'the recording'} leaves {n - n_test} "
             f"training frames, fewer than the {BOUNDARY_MIN_FRAMES} that get a learned "
