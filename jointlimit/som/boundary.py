@@ -152,9 +152,7 @@ class Boundary:
             raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
         if not (math.isfinite(margin) and margin >= 0):
             raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
-        p = self.patch
-        if isinstance(p, bool | np.bool_) or not isinstance(p, int | np.integer) or p < 4:
-            raise BoundaryError(f"patch must be an integer >= 4; got {p!r}")
+        _check_patch(self.patch)
 
     @property
     def core_table(self) -> np.ndarray:
@@ -390,9 +388,14 @@ def _checked(weights, data, patch):
             f"weights row {bad} cannot be normalised (its length is zero or overflows)"
         )
     x = quat.canonical(quat.as_unit(data, name="data")).reshape(-1, 4)
+    _check_patch(patch)
+    return w, x
+
+
+def _check_patch(patch) -> None:
+    """A patch size: an integer (not a bool) of at least 4 samples."""
     if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
         raise BoundaryError(f"patch must be an integer >= 4; got {patch!r}")
-    return w, x
 
 
 #: The widest margin a boundary may be given (rotation degrees): a wider one is no
