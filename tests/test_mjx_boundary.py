@@ -167,14 +167,11 @@ def test_float64_equals_numba_engine(chain, x64):
     # (joint b1: mode bisect, twist zero, the nearest accepted point)
     ang = np.rad2deg(quat.geodesic_angle(quat.normalize(qpos[:, 5:9]), qn[:, 5:9]))
     assert np.median(ang[kinds == "just_outside"]) < 1e-6
-    # Within 1e-9 of the boundary every accepted point near x has p . x = 1 to rounding
-    # (1 - cos of 1e-9 is far below the epsilon), so the nearest of the pieces'
-    # projections is a tie that any engine breaks by rounding (the Python path and the
-    # numba engine too): there the answers agree to the states' distance, not 1e-10.
-    near = np.isin(kinds, ["just_inside", "just_outside"])
-    np.testing.assert_allclose(qj[~near], qn[~near], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(vj[~near], vn[~near], rtol=0, atol=1e-10)
-    np.testing.assert_allclose(qj[near], qn[near], rtol=0, atol=3e-9)
+    # Within 1e-9 of the boundary p . x rounds to 1 for every point the state could
+    # take; both engines rank by the squared chord |p - x|^2, which keeps its relative
+    # precision there, so they agree to 1e-10 at those states as well.
+    np.testing.assert_allclose(qj, qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(vj, vn, rtol=0, atol=1e-10)
     np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
     _check_valid_bits(qj, vj, qpos, qvel, moved)
     assert not np.asarray(info["failed"]).any()
@@ -208,15 +205,30 @@ def test_float32_equals_numba_engine(chain):
     differ = jmoved != moved
     assert near[differ.any(axis=1)].all()
     assert jmoved.sum() > 0.8 * moved.sum()
-    # Corrections of more than 5 degrees (twist-zero joints given a rollout's twist)
-    # agree to 2e-4 only: the alternating projections onto a piece far from the input
-    # take float32's rounding along another path of the same 12 rounds.
-    for i in range(len(CASES)):
+    # Every answer agrees to 1e-5, except, in mode bisect, where two pieces' nearest
+    # points lie equally far from the state to float32's resolution of the distance:
+    # the nearest point of a union of pieces jumps from one to the other there, so a
+    # float32 search may land on either (a few rollout states, corrected by 5 to 120
+    # degrees, the points 2e-5 to 3e-4 apart). There JAX's answer must be as near as the
+    # engine's to that resolution, and accepted to float32's rounding.
+    ties = 0
+    for i, (mode, _) in enumerate(CASES):
         qa, same = 1 + 4 * i, ~differ[:, i] | bisect[i]
-        big = ang[:, i] > 5.0
-        fine, coarse = same & ~big, same & big
-        np.testing.assert_allclose(qj[fine, qa : qa + 4], qn[fine, qa : qa + 4], atol=1e-5)
-        np.testing.assert_allclose(qj[coarse, qa : qa + 4], qn[coarse, qa : qa + 4], atol=2e-4)
+        gap = np.abs(qj[:, qa : qa + 4] - qn[:, qa : qa + 4]).max(axis=1)
+        tie = same & (gap > 1e-5) & (mode == "bisect")
+        np.testing.assert_allclose(
+            qj[same & ~tie, qa : qa + 4], qn[same & ~tie, qa : qa + 4], atol=1e-5
+        )
+        assert tie.sum() <= 0.03 * same.sum()
+        ties += tie.sum()
+        if tie.any():
+            x, pj = quat.normalize(qpos[tie, qa : qa + 4]), quat.normalize(qj[tie, qa : qa + 4])
+            an = quat.geodesic_angle(x, qn[tie, qa : qa + 4])
+            np.testing.assert_allclose(quat.geodesic_angle(x, pj), an, rtol=1e-6, atol=2e-7)
+            jl = limits.joints[i]
+            mj = jl.to_map(pj)
+            assert quat.geodesic_angle(mj, jl.limiter.correct(mj)).max() < 1e-5
+    assert ties > 0  # (the rollout's states still reach such ties: the check above ran)
     np.testing.assert_array_equal(qj[:, 0], qpos[:, 0])
     assert not np.asarray(info["failed"]).any()
 

@@ -47,13 +47,14 @@ centre) where the triangle inequality proves that it holds every piece within th
 largest radius used (``|x - c_win| + r <= radius``), else every piece
 (:mod:`jointlimit.mjx.limits` runs the whole table for those inputs, a few at a
 time).
-Distances are ranked and bounded by ``|p - x|^2`` summed component by component where
-the scalar functions use ``2 - 2 p . x`` (the same order for unit vectors): within
-~1e-8 of ``x`` (float64; ~3e-4 in float32) ``p . x`` rounds to 1 and ranks nothing,
-while the squared chord keeps its relative precision. The differences left are those
-of rounding (XLA may fuse a multiply and an add), of ties that the engine's ``p . x``
-cannot resolve (an input within ~1e-8 of the boundary: every point it could take lies
-that near, so the answers agree to that distance) and of ``PRUNE_TOL``.
+Distances are ranked by ``|p - x|^2`` summed component by component, as the scalar
+functions rank them (``boundary._sq``): within ~1e-8 of ``x`` (float64; ~3e-4 in
+float32) ``p . x`` rounds to 1 and ranks nothing, while the squared chord keeps its
+relative precision, so an input within 1e-9 of the boundary gets the same answer from
+both. The differences left are those of rounding (XLA may fuse a multiply and an add)
+and of ``PRUNE_TOL``; in float32, also those of two pieces whose nearest points lie
+equally far from ``x`` to float32's resolution (the nearest point of a union of pieces
+jumps from one to the other there, so either answer is as near as float32 tells).
 
 float32: the constants that move a point inside its piece (``1e-15``, ``1e-12``,
 :data:`~jointlimit.som.boundary.INSIDE`) lie below float32's rounding, so in float32 a

@@ -54,7 +54,10 @@ The candidates are the pieces whose ball comes within chord :data:`NEAR_CHORD` o
 arc) lies within its chord of ``x``, so where that chord is longer, the pieces up to it
 are taken and the search repeated. Where nothing near holds a point, the pieces along
 the whole arc are searched, and where neither kind finds a held point there, the arc
-heads for the nearest node whose piece holds it instead. A piece is skipped when it cannot beat the
+heads for the nearest node whose piece holds it instead. Points are ranked by their
+squared chord to ``x`` (:func:`_sq`), which stays precise where ``p . x`` rounds to 1
+(within ~1e-8 of ``x``), and the bounds below take the sine of the nearest point's
+angle from that chord (:func:`_chord_floor`). A piece is skipped when it cannot beat the
 nearest point found so far: its ball lies too far (:func:`can_beat`), or one facet's
 great sphere does by more than the share :data:`PRUNE_TOL` of that distance
 (``asin(a.x)`` bounds the distance; neighbouring pieces share facets, so their
@@ -654,10 +657,11 @@ def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
     return m
 
 
-def can_beat(tab, j, x0, x1, x2, x3, floor):
+def can_beat(tab, j, x0, x1, x2, x3, floor, sine):
     """Piece ``j``'s ball reaches nearer the unit ``x`` than ``|x . p| = floor`` (exact,
-    with slack; ``floor <= -1``: always): the ball's nearest point to ``x`` (either sign)
-    lies the ball's angle closer than its centre."""
+    with slack; ``floor <= -1``: always; ``sine``: the sine of that angle,
+    :func:`_sine` or :func:`_chord_floor`): the ball's nearest point to ``x`` (either
+    sign) lies the ball's angle closer than its centre."""
     if floor <= -1.0:
         return True
     r = tab[j, T_REACH]
@@ -667,8 +671,28 @@ def can_beat(tab, j, x0, x1, x2, x3, floor):
     if cx >= r:  # x (in the centre's hemisphere) inside the ball
         return True
     # cos(ball angle + floor angle)
-    bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * math.sqrt(max(1.0 - floor * floor, 0.0))
+    bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * sine
     return cx > bound - _SLACK_DOT
+
+
+def _sine(floor):
+    """The sine of the angle whose cosine is ``floor`` (imprecise where ``floor`` is
+    near 1: :func:`_chord_floor` keeps it there)."""
+    return math.sqrt(max(1.0 - floor * floor, 0.0))
+
+
+def _chord_floor(q):
+    """``(cos, sin)`` of the angle between unit vectors ``|p - x|^2 = q`` apart: ``1 -
+    q / 2`` and ``c sqrt(1 - c^2 / 4)`` (``c`` the chord), the sine precise however near
+    ``p`` lies to ``x``, where ``1 - (p . x)^2`` rounds to 0."""
+    return 1.0 - 0.5 * q, math.sqrt(q * max(1.0 - 0.25 * q, 0.0))
+
+
+def _sq(p0, p1, p2, p3, x0, x1, x2, x3):
+    """``|p - x|^2``, component by component: the rank of ``p . x`` for unit vectors
+    (``2 - 2 p . x``), resolved near ``x``."""
+    e0, e1, e2, e3 = p0 - x0, p1 - x1, p2 - x2, p3 - x3
+    return e0 * e0 + e1 * e1 + e2 * e2 + e3 * e3
 
 
 def chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, lo, hi):
@@ -798,11 +822,12 @@ def arc_entry(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, floor):
     The first accepted ``t`` is the least start of the pieces' :func:`chord_span`; the
     rounded point is then checked against its piece (:func:`_arc_point`)."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
-    first = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor)
+    sine = _sine(floor)
+    first = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor, sine)
     last, pick = first, -1
     for i in range(m):
         j = cand[i]
-        if not can_beat(tab, j, x0, x1, x2, x3, floor):
+        if not can_beat(tab, j, x0, x1, x2, x3, floor, sine):
             continue
         s, t = chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, first)
         if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
@@ -810,16 +835,17 @@ def arc_entry(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, floor):
     return _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
 
 
-def _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor):
+def _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, floor, sine):
     """The chord parameter (at most 1) where the arc ``x -> x + d`` gets as far from
-    ``x`` as ``x . p = floor`` (with slack): ``p(t) = (1 + t x.d) x + t d'``, ``d'`` the
-    part of ``d`` across ``x``, so ``tan(angle) = t |d'| / (1 + t x.d)``."""
+    ``x`` as ``x . p = floor`` (with slack; ``sine``: that angle's): ``p(t) = (1 + t
+    x.d) x + t d'``, ``d'`` the part of ``d`` across ``x``, so ``tan(angle) = t |d'| / (1
+    + t x.d)``."""
     if floor <= 0.0:
         return 1.0
     xd = (x0 * d0 + x2 * d2) + (x1 * d1 + x3 * d3)
     e = (d0 * d0 + d2 * d2) + (d1 * d1 + d3 * d3)
     across = math.sqrt(max(e - xd * xd, 0.0))
-    tan = math.sqrt(max(1.0 - floor * floor, 0.0)) / floor
+    tan = sine / floor
     den = across - tan * xd
     if den > 0.0 and tan < den:
         return min((tan / den) * (1.0 + 1e-6) + 1e-12, 1.0)
@@ -871,7 +897,7 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
     hemisphere of the piece's centre (:func:`side`) and the point comes back in ``x``'s."""
     s, _ = side(tab, j, x0, x1, x2, x3)
     x0, x1, x2, x3 = s * x0, s * x1, s * x2, s * x3
-    cut = _cut(floor)
+    cut = _cut(floor, _sine(floor))
     worst, fw = 0.0, -1
     for f in range(int(tab[j, T_NF])):
         o = T_PLANES + 4 * f
@@ -929,13 +955,13 @@ def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
     return piece_holds(tab, j, p0, p1, p2, p3), p0, p1, p2, p3
 
 
-def _cut(floor):
+def _cut(floor, sine):
     """The ``a . x`` above which a unit facet keeps all of its piece farther from ``x``
-    than ``x . p = floor``, less the share :data:`PRUNE_TOL` (the great sphere lies
-    ``asin(a . x)`` from ``x``); 2 for no floor."""
+    than ``x . p = floor`` (``sine``: that angle's), less the share :data:`PRUNE_TOL`
+    (the great sphere lies ``asin(a . x)`` from ``x``); 2 for no floor."""
     if floor <= 0.0:
         return 2.0
-    return math.sqrt(max(1.0 - floor * floor, 0.0)) * (1.0 - PRUNE_TOL)
+    return sine * (1.0 - PRUNE_TOL)
 
 
 def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
@@ -952,7 +978,9 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     Returns ``(p0, p1, p2, p3, piece)``: the point and a piece holding it (-1 and ``x``
     if none); ``x`` itself, bit for bit, where a piece holds it."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
-    best, piece = -2.0, -1
+    # the nearest found: its squared chord to x (ranks, precise near x), the cosine and
+    # sine of its angle (bound the rest: _chord_floor)
+    bq, best, sb, piece = 5.0, -2.0, 0.0, -1
     b0, b1, b2, b3 = x0, x1, x2, x3
     first, last, pick = 1.0, 1.0, -1
     top, lead = -2.0, 0
@@ -966,7 +994,7 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if i == lead:
             continue
         j = cand[lead if i < 0 else i]
-        if not can_beat(tab, j, x0, x1, x2, x3, best):
+        if not can_beat(tab, j, x0, x1, x2, x3, best, sb):
             continue
         limit = min(first, reach)
         # x and the arc in the hemisphere of the piece's centre (side), the point back
@@ -992,18 +1020,18 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if held and p0 == x0 and p1 == x1 and p2 == x2 and p3 == x3:
             return x0, x1, x2, x3, j  # the piece holds x itself (the kernel asks so)
         if held:
-            d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
+            q = _sq(p0, p1, p2, p3, x0, x1, x2, x3)
             # ties (neighbouring pieces share facets) go to the lower index: any order
             # of the candidates gives the same answer
-            if d > best or (d == best and j < piece):
-                best, piece = d, j
+            if q < bq or (q == bq and j < piece):
+                bq, piece = q, j
+                best, sb = _chord_floor(q)
                 b0, b1, b2, b3 = p0, p1, p2, p3
-                cut = _cut(best)
-                reach = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best)
+                cut = _cut(best, sb)
+                reach = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best, sb)
     j, p0, p1, p2, p3 = _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
     if j >= 0:
-        d = (p0 * x0 + p2 * x2) + (p1 * x1 + p3 * x3)
-        if d > best:
+        if _sq(p0, p1, p2, p3, x0, x1, x2, x3) < bq:
             piece = j
             b0, b1, b2, b3 = p0, p1, p2, p3
     return b0, b1, b2, b3, piece
@@ -1042,8 +1070,7 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
             return y0, y1, y2, y3, -1
     # a nearer point lies within the chord of the one found (and an earlier point of the
     # arc as well): where the candidates stop short of it, take those up to there
-    best = (b0 * x0 + b2 * x2) + (b1 * x1 + b3 * x3)
-    reach = math.sqrt(max(2.0 - 2.0 * best, 0.0))
+    reach = math.sqrt(_sq(b0, b1, b2, b3, x0, x1, x2, x3))
     if reach > radius:
         m = near_pieces(tab, x0, x1, x2, x3, reach, False, out)
         b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
