@@ -293,3 +293,17 @@ def test_kernel_and_python_engines_agree_bit_for_bit(shipped, method):
         slow.apply(db)
         assert np.array_equal(da.qpos, db.qpos)
     assert 50 < moved < 250
+
+
+def test_chord_floor_keeps_the_sine_where_the_dot_product_rounds_to_one():
+    """The corrections bound the pieces left by the sine of the nearest point's angle:
+    from the squared chord it stays precise down to 1e-12 rad, where 1 - (p . x)^2
+    rounds to 0 (the bound would then prune every piece but those holding x)."""
+    for theta in (1e-12, 1e-9, 1e-6, 1e-3, 0.3, 1.5, 3.0):
+        p = np.array([np.cos(theta / 2), np.sin(theta / 2), 0.0, 0.0])  # quaternion arc
+        x = np.array([1.0, 0.0, 0.0, 0.0])
+        q = bnd._sq(*p, *x)
+        c, s = bnd._chord_floor(q)
+        assert c == pytest.approx(np.cos(theta / 2), rel=1e-15, abs=1e-15)
+        assert s == pytest.approx(np.sin(theta / 2), rel=1e-9)
+    assert bnd._sine(float(np.cos(1e-9))) == 0.0  # what the dot product alone gives
