@@ -588,14 +588,17 @@ INSIDE = 1e-14
 # within this of the nearest point found so far.
 _SLACK_DOT = 1e-8
 #: A piece whose facet puts it no nearer than this share less than the nearest point
-#: found so far is skipped. The share is far above the rounding of ``a . x`` and of the
-#: bound (~1e-16), so a neighbouring piece that shares the facet (the same outermost
-#: samples; its projection lands within rounding of the one found) is still skipped,
-#: and far below what any engine compares (1e-10): a skipped piece holds no point
-#: nearer than the one found by more than this share of its distance, so the skip is
-#: exact up to rounding and an engine that evaluates every candidate takes the same
-#: nearest point.
-PRUNE_TOL = 1e-12
+#: found so far is skipped. A projection steps ``1e-9`` of its length past the facet's
+#: great sphere (:func:`_project_from`, so that the point lands inside), so the point
+#: found lies that share farther than the facet it was projected onto; the share here
+#: is above it (and far above the rounding of ``a . x`` and of the bound, ~1e-16), so a
+#: neighbouring piece that shares the facet (the same outermost samples: its projection
+#: would land within rounding of the one found) is skipped: most of the projections of
+#: a simulation's small corrections, which a share below the overshoot left to run. A
+#: skipped piece holds no point nearer than the one found by more than this
+#: share of its distance, so an engine that evaluates every candidate takes the same
+#: nearest point, except at ties that close.
+PRUNE_TOL = 3e-9
 #: The candidates' least radius (chord; 1 rotation degree): most corrections are
 #: shorter, so the pieces that can hold a nearer point are among them.
 NEAR_CHORD = 2.0 * math.sin(math.radians(1.0) / 4.0)
