@@ -194,8 +194,24 @@ def _checked_table(table, name: str) -> np.ndarray:
         )
     if t is table:
         t = t.copy()
+    _nearest_facets_first(t)
     t.setflags(write=False)
     return t
+
+
+def _nearest_facets_first(t: np.ndarray) -> None:
+    """Each piece's facets in place, the nearest its centre first (``a . c`` from 0
+    down, rounded to 1e-9 so that rounding does not reorder near-equal ones; the empty
+    slots stay last). A correction skips a piece at the first facet that keeps it
+    farther than the nearest point found; that is mostly the facet it shares with its
+    neighbour next to the input, one of the nearest its centre, so it is met early.
+    Only the work changes: every test takes every facet, and the projection's ties
+    between facets are ties of value (any order gives the same point to rounding)."""
+    planes = t[:, T_PLANES:].reshape(len(t), FMAX, 4)
+    key = np.round(-np.einsum("kfi,ki->kf", planes, t[:, :4]), 9)
+    key[np.arange(FMAX)[None, :] >= t[:, T_NF, None]] = np.inf
+    order = np.argsort(key, axis=1, kind="stable")
+    t[:, T_PLANES:] = np.take_along_axis(planes, order[:, :, None], axis=1).reshape(len(t), -1)
 
 
 def _tangent_basis(c: np.ndarray) -> np.ndarray:
