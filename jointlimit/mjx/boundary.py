@@ -147,10 +147,9 @@ def _facets(a, p):
 
 
 def _sq(p, x):
-    """``|p - x|^2``, component by component: the rank of ``p . x`` for unit vectors
-    (``2 - 2 p . x``), resolved near ``x`` (where ``p . x`` rounds to 1)."""
-    d = tuple(a - b for a, b in zip(p, x, strict=True))
-    return d[0] * d[0] + d[1] * d[1] + d[2] * d[2] + d[3] * d[3]
+    """``|p - x|^2`` of tuples of 4 arrays: ``boundary._sq``, the scalar code's own
+    ranking, on arrays."""
+    return bnd._sq(*p, *x)
 
 
 def _norm(p):

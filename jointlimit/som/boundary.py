@@ -690,13 +690,14 @@ def can_beat(tab, j, x0, x1, x2, x3, floor, sine):
     if cx >= r:  # x (in the centre's hemisphere) inside the ball
         return True
     # cos(ball angle + floor angle)
-    bound = r * floor - math.sqrt(max(1.0 - r * r, 0.0)) * sine
+    bound = r * floor - _sine(r) * sine
     return cx > bound - _SLACK_DOT
 
 
 def _sine(floor):
     """The sine of the angle whose cosine is ``floor`` (imprecise where ``floor`` is
-    near 1: :func:`_chord_floor` keeps it there)."""
+    near 1: :func:`_chord_floor` keeps it there for the distance to the nearest point
+    found)."""
     return math.sqrt(max(1.0 - floor * floor, 0.0))
 
 
@@ -965,7 +966,7 @@ def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
             if un < 1e-15:
                 return False, x0, x1, x2, x3
             ca = reach + 1e-12 * (1.0 - reach)
-            sa = math.sqrt(max(1.0 - ca * ca, 0.0))
+            sa = _sine(ca)
             p0, p1 = ca * c0 + sa * u0 / un, ca * c1 + sa * u1 / un
             p2, p3 = ca * c2 + sa * u2 / un, ca * c3 + sa * u3 / un
             moved = True
