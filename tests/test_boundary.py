@@ -513,3 +513,19 @@ def test_train_takes_the_boundary_fit_options_with_from(ellipse_fit, tmp_path, c
     bare = bnd.fit_boundary(som.weights, train[:400], margin_deg=0.0).table
     np.testing.assert_allclose(som.boundary.core, bare, rtol=0, atol=1e-9)
     assert not np.allclose(som.boundary.table, bare, rtol=0, atol=1e-6)
+
+
+def test_facet_order_is_the_facets_own(shipped):
+    """A table's facets come out in one order whatever order they are given in: a piece
+    whose facets are shuffled (as a LAPACK build with another sign for a flat patch's
+    sheet normal stores its two sheet facets swapped) reads back as the shipped table."""
+    t = np.array(shipped.boundary.table)
+    rng = np.random.default_rng(0)
+    planes = t[:, bnd.T_PLANES :].reshape(len(t), bnd.FMAX, 4)
+    for k in range(len(t)):
+        nf = int(t[k, bnd.T_NF])
+        planes[k, :nf] = planes[k, rng.permutation(nf)]
+    t[:, bnd.T_PLANES :] = planes.reshape(len(t), -1)
+    assert not np.array_equal(t, shipped.boundary.table)
+    again = bnd.Boundary(t, margin_deg=shipped.boundary.margin_deg, patch=shipped.boundary.patch)
+    np.testing.assert_array_equal(again.table, shipped.boundary.table)

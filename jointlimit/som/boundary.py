@@ -202,15 +202,19 @@ def _checked_table(table, name: str) -> np.ndarray:
 def _nearest_facets_first(t: np.ndarray) -> None:
     """Each piece's facets in place, the nearest its centre first (``a . c`` from 0
     down, rounded to 1e-9 so that rounding does not reorder near-equal ones; the empty
-    slots stay last). A correction skips a piece at the first facet that keeps it
-    farther than the nearest point found; that is mostly the facet it shares with its
-    neighbour next to the input, one of the nearest its centre, so it is met early.
-    Only the work changes: every test takes every facet, and the projection's ties
-    between facets are ties of value (any order gives the same point to rounding)."""
+    slots stay last; equal ones by their components, so that the order is the facets'
+    own and not that of the factorisation that found them: the two facets across a flat
+    patch's sheet are +-v for a singular vector v whose sign each LAPACK build picks). A
+    correction skips a piece at the first facet that keeps it farther than the nearest
+    point found; that is mostly the facet it shares with its neighbour next to the
+    input, one of the nearest its centre, so it is met early. Only the work changes:
+    every test takes every facet, and the projection's ties between facets are ties of
+    value (any order gives the same point to rounding)."""
     planes = t[:, T_PLANES:].reshape(len(t), FMAX, 4)
     key = np.round(-np.einsum("kfi,ki->kf", planes, t[:, :4]), 9)
     key[np.arange(FMAX)[None, :] >= t[:, T_NF, None]] = np.inf
-    order = np.argsort(key, axis=1, kind="stable")
+    comp = np.round(planes, 9)
+    order = np.lexsort((comp[..., 3], comp[..., 2], comp[..., 1], comp[..., 0], key), axis=1)
     t[:, T_PLANES:] = np.take_along_axis(planes, order[:, :, None], axis=1).reshape(len(t), -1)
 
 
