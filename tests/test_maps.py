@@ -7,8 +7,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.cone import SwingCone
 from jointlimit.som import maps
+from jointlimit.som.datasets import uniform_cap_swings
 from jointlimit.som.fit import fit_cone_map
 from jointlimit.som.maps import MapFileError, load_map, save_map
 from jointlimit.som.network import SOMConfig
@@ -182,7 +184,12 @@ def test_shipped_map_loads():
 
 def test_shipped_map_is_reproduced_by_its_command(tmp_path):
     """The README documents `jointlimit train --boundary-samples 20000 --boundary-margin 0
-    -o models/default_map.npz`: the weights, threshold and learned boundary come back."""
+    -o models/default_map.npz`: the map comes back, to the digit on the kind of processor
+    that made the shipped file, and as the same limiter on any other. The training is in
+    float32, whose sums round differently where the processor's vector kernels differ
+    (another BLAS kernel, fused multiply-adds): a few winners then change and some nodes
+    settle up to a few degrees elsewhere (on one such machine 58 of 625 nodes, at most
+    2.1 deg of rotation, with every judgment of 20000 swings the same)."""
     from jointlimit.cli import main
 
     out = tmp_path / "again.npz"
@@ -190,11 +197,17 @@ def test_shipped_map_is_reproduced_by_its_command(tmp_path):
     assert main(argv) == 0
     fresh, shipped = load_map(out), load_map(maps.default_map_path())
     assert fresh.config == shipped.config and fresh.source == shipped.source
-    np.testing.assert_allclose(fresh.weights, shipped.weights, atol=1e-6)
-    assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-6)
     assert fresh.boundary.margin_deg == shipped.boundary.margin_deg == 0.0
     assert fresh.boundary.patch == shipped.boundary.patch
-    np.testing.assert_allclose(fresh.boundary.table, shipped.boundary.table, atol=1e-9)
+    moved = np.rad2deg(quat.geodesic_angle(fresh.weights, shipped.weights))
+    assert moved.max() < 3.0  # rotation degrees
+    assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-3)
+    swings = uniform_cap_swings(SwingCone(), 20000, 0.0, np.deg2rad(60.0), np.random.default_rng(5))
+    same = fresh.boundary.holds(swings) == shipped.boundary.holds(swings)
+    assert same.mean() > 0.999
+    if np.allclose(fresh.weights, shipped.weights, atol=1e-6, rtol=0.0):  # the same arithmetic
+        assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-6)
+        np.testing.assert_allclose(fresh.boundary.table, shipped.boundary.table, atol=1e-9)
 
 
 def test_models_dir_is_the_repository_folder():
