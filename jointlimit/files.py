@@ -137,6 +137,7 @@ def _target(path, create: bool = True) -> Path:
     path = Path(path)
     if str(path) in ("", "."):
         raise OutputError("empty output path")
+    _check_name_lengths(path)
     if path.is_symlink():
         try:
             path = path.resolve(strict=True)
@@ -148,6 +149,8 @@ def _target(path, create: bool = True) -> Path:
         st = None
     except NotADirectoryError:
         raise OutputError(f"{path}: a parent of the output is a file, not a folder") from None
+    except OSError as exc:  # a name too long, a loop of links, no permission to look
+        raise OutputError(f"{path}: cannot be looked up ({exc.strerror or exc})") from None
     if st is not None:
         if not stat.S_ISREG(st.st_mode):
             kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
@@ -167,6 +170,29 @@ def _target(path, create: bool = True) -> Path:
     except OSError as exc:
         raise OutputError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
     return path
+
+
+def _check_name_lengths(path: Path) -> None:
+    """Every name along ``path`` fits the file system's limit on a name's length (that
+    of the nearest folder of it that exists), so that a long run does not fail when it
+    first writes."""
+    folder = path.parent
+
+    def is_dir(p: Path) -> bool:
+        try:
+            return p.is_dir()
+        except OSError:  # (a name too long to look up)
+            return False
+
+    while not is_dir(folder) and folder != folder.parent:
+        folder = folder.parent
+    most = _name_max(folder)
+    for part in path.parts:
+        if len(os.fsencode(part)) > most:
+            raise OutputError(
+                f"{path}: the name {part[:24]}... is {len(os.fsencode(part))} bytes long, "
+                f"over the {most} a file name may have"
+            )
 
 
 def _name_max(folder: Path) -> int:
@@ -465,10 +491,15 @@ def _npy_header(f, error: ErrorFactory, where: str, available: int, max_bytes: i
             raise ValueError(f"unsupported .npy version {version}")
     except Exception as exc:  # noqa: BLE001 - numpy's header parser raises many kinds on junk
         raise error(f"{where}: unreadable .npy header ({_first_line(exc)})") from None
-    if dtype.hasobject or dtype.names is not None or dtype.subdtype is not None:
+    if dtype.hasobject:
         raise error(
-            f"{where}: not a readable .npy array (dtype {dtype} is not a plain number or "
-            "string type; object arrays would need pickle)"
+            f"{where}: not a readable .npy array (an object array, which would need pickle; "
+            "save plain numbers)"
+        )
+    if dtype.names is not None or dtype.subdtype is not None:
+        raise error(
+            f"{where}: not a readable .npy array (dtype {dtype} has named or nested fields; "
+            "save a plain (N, 4) array of numbers)"
         )
     if dtype.itemsize == 0 and dtype.kind != "U":
         raise error(f"{where}: dtype {dtype} has no size")

@@ -639,8 +639,10 @@ def test_other_argument_errors(arm):
         JointLimits("arm.xml", SwingCone(45.0))
     with pytest.raises(ValueError, match="joints= only with a single limiter"):
         JointLimits(arm, {"shoulder": SwingCone(45.0)}, joints="shoulder")
-    with pytest.raises(ValueError, match="named twice"):
+    with pytest.raises(ValueError, match="joint 'shoulder' is named twice"):
         JointLimits(arm, SwingCone(45.0), joints=["shoulder", "shoulder"])
+    with pytest.raises(ValueError, match="no joints selected: the mapping .* is empty"):
+        JointLimits(arm, {})
     with pytest.raises(ValueError, match="limb_axis"):
         JointLimits(arm, SwingCone(45.0), limb_axis=[0.0, 0.0, 0.0])
 

@@ -529,3 +529,81 @@ def test_facet_order_is_the_facets_own(shipped):
     assert not np.array_equal(t, shipped.boundary.table)
     again = bnd.Boundary(t, margin_deg=shipped.boundary.margin_deg, patch=shipped.boundary.patch)
     np.testing.assert_array_equal(again.table, shipped.boundary.table)
+
+
+def _table_with(shipped, change):
+    t = np.array(shipped.boundary.table)
+    change(t)
+    return t
+
+
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (lambda t: t.__setitem__((slice(None), slice(0, 4)), 0.0), "centres must be unit"),
+        (lambda t: t.__setitem__((3, slice(0, 4)), t[3, :4] * 1.001), r"row 3 has length 1\.001"),
+        (lambda t: t.__setitem__((slice(None), slice(bnd.T_PLANES, None)), 0.0), "facets must"),
+        (lambda t: t.__setitem__((slice(None), slice(bnd.T_PLANES, None)), 1e308), "facets must"),
+        (lambda t: t.__setitem__((5, bnd.T_CHORD), 0.9 * t[5, bnd.T_CHORD]), "row 5 has chord"),
+        (lambda t: t.__setitem__((2, bnd.T_REACH), 1.5), "row 2 has reach 1.5"),
+    ],
+)
+def test_a_table_with_wrong_contents_is_refused(shipped, change, message):
+    """Centres and facets must be unit, a ball's chord that of its reach: a table that is
+    finite and of the right shape but holds other numbers gives wrong answers silently
+    (zero facets accept every orientation), so it is refused, naming the row."""
+    with pytest.raises(bnd.BoundaryError, match=message):
+        bnd.Boundary(_table_with(shipped, change))
+
+
+def test_boundary_parameters_are_checked(shipped):
+    t = shipped.boundary.table
+    with pytest.raises(bnd.BoundaryError, match="no pieces"):
+        bnd.Boundary(np.zeros((0, bnd.ROW)))
+    with pytest.raises(bnd.BoundaryError, match="real numbers"):
+        bnd.Boundary(t.astype(complex))
+    for margin in (10**400, -1.0, 31.0, float("nan"), True):
+        with pytest.raises(bnd.BoundaryError, match="margin_deg"):
+            bnd.Boundary(t, margin_deg=margin)
+    for patch in (3, 10**12, 64.0, True):
+        with pytest.raises(bnd.BoundaryError, match="patch"):
+            bnd.Boundary(t, patch=patch)
+    assert bnd.Boundary(t, margin_deg=bnd.MAX_MARGIN_DEG, patch=bnd.MAX_PATCH).n_nodes == len(t)
+
+
+def test_nan_weights_are_named_as_such(shipped, data):
+    w = np.array(shipped.weights)
+    w[7, 2] = np.nan
+    with pytest.raises(bnd.BoundaryError, match="row 7 holds NaN"):
+        bnd.fit_boundary(w, data[:500])
+
+
+def test_a_sparse_cover_is_refused_with_its_margin():
+    """Five tight clusters 60 deg apart, one per cross-validation block: each held-out
+    block falls far outside the others' boundary, so no margin of at most MAX_MARGIN_DEG
+    locates the range's edge; the fit says so (SparseCoverError, with the margin), and a
+    map trained on such a recording keeps no boundary and reports why."""
+    from jointlimit.poses.learn import fit_recorded_map
+    from jointlimit.poses.series import PoseSeries
+    from jointlimit.som.network import SOMConfig
+
+    rng = np.random.default_rng(0)
+    axes = np.array([[1.0, 0, 0], [1.0, 0, 0], [0, 1.0, 0], [0, 1.0, 0], [1.0, 0, 0]])
+    centres = quat.from_axis_angle(axes, np.radians([60.0, -60.0, 60.0, -60.0, 0.0]))
+    blocks = [
+        quat.multiply(
+            quat.from_axis_angle(rng.normal(size=(100, 3)), np.radians(rng.uniform(0, 2, 100))),
+            c,
+        )
+        for c in centres
+    ]
+    x = quat.canonical(np.concatenate(blocks))
+    w = x[rng.choice(len(x), 16, replace=False)]
+    with pytest.raises(bnd.SparseCoverError, match="too sparse a cover") as info:
+        bnd.fit_boundary(w, x, margin_deg=None)
+    assert info.value.margin_deg > bnd.MAX_MARGIN_DEG
+    som, report = fit_recorded_map(
+        PoseSeries(quats=x), config=SOMConfig(rows=4, cols=4, epochs=20), holdout=0.0
+    )
+    assert som.boundary is None and not report["boundary"]
+    assert "too sparse a cover" in report["no_boundary_because"]

@@ -145,6 +145,18 @@ def test_empty_path_and_file_parent_are_one_clear_error(tmp_path):
     assert blocker.read_text() == "I am a file"
 
 
+def test_a_name_over_the_file_system_limit_is_refused_before_writing(tmp_path):
+    """A name longer than the file system allows, anywhere along the path, fails the
+    check made before a long run (not the first write after it), in one line."""
+    long = "b" * 300
+    for target in (tmp_path / long, tmp_path / long / "x.json", tmp_path / "a" / long / "x"):
+        with pytest.raises(OutputError, match="300 bytes long, over the 255"):
+            check_output(target)
+        with pytest.raises(OutputError, match="over the 255"), atomic_output(target) as f:
+            f.write(b"x")
+    assert list(tmp_path.iterdir()) == []
+
+
 def test_suffix_must_match_the_format(tmp_path):
     with (
         pytest.raises(OutputError, match=".npz"),
@@ -276,8 +288,13 @@ def test_npy_huge_declared_shape_is_refused_before_allocation(tmp_path):
     with pytest.raises(FmtError, match="truncated"):
         read_npy(p, err)
     p.write_bytes(_npy_with_header((2,), dtype="|O", body=b"\0" * 16))
-    with pytest.raises(FmtError, match="pickle"):
+    with pytest.raises(FmtError, match="an object array, which would need pickle"):
         read_npy(p, err)
+    structured = tmp_path / "struct.npy"
+    np.save(structured, np.zeros(3, dtype=[("w", "f8"), ("x", "f8"), ("y", "f8"), ("z", "f8")]))
+    with pytest.raises(FmtError, match="named or nested fields") as info:
+        read_npy(structured, err)
+    assert "pickle" not in str(info.value)
 
 
 def test_npy_and_npz_are_told_apart_by_content(tmp_path):

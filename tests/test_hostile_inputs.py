@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from jointlimit.cli import _output_spec, build_parser, main
-from jointlimit.som.boundary import T_REACH
+from jointlimit.som.boundary import T_CHORD, T_REACH
 from jointlimit.som.maps import MapFileError, load_map, models_dir, save_map
 
 
@@ -134,10 +134,17 @@ def _shoulder():
 
 
 def test_save_map_refuses_a_boundary_load_map_would_refuse(tmp_path):
-    """fit_boundary takes any finite margin; a map saved with one over 30 degrees used to
-    be written and then refused by load_map."""
+    """A map saved with a margin over 30 degrees used to be written and then refused by
+    load_map. A Boundary now refuses such a margin itself (and fit_boundary raises
+    SparseCoverError where its calibration gives one); save_map still checks, for a
+    boundary changed behind the constructor's back."""
+    from jointlimit.som import boundary as bnd
+
     som = _shoulder()
-    wide = dataclasses.replace(som.boundary, margin_deg=31.0)
+    with pytest.raises(bnd.BoundaryError, match=r"margin_deg must be a number in \[0, 30\]"):
+        dataclasses.replace(som.boundary, margin_deg=31.0)
+    wide = dataclasses.replace(som.boundary)
+    object.__setattr__(wide, "margin_deg", 31.0)
     out = tmp_path / "m.npz"
     with pytest.raises(MapFileError, match="margin 31 deg"):
         save_map(som.replace(boundary=wide), out)
@@ -154,6 +161,7 @@ def test_load_map_refuses_a_core_wider_than_its_boundary(tmp_path):
     z = dict(np.load(models_dir() / "shoulder_right.npz"))
     core = z["boundary_core"].copy()
     core[:, T_REACH] = z["boundary"][:, T_REACH] - 0.05  # wider balls
+    core[:, T_CHORD] = np.sqrt(2.0 - 2.0 * core[:, T_REACH])  # the chord of that angle
     z["boundary_core"] = core
     np.savez(tmp_path / "bad.npz", **z)
     with pytest.raises(MapFileError, match="boundary_core reaches beyond boundary"):
@@ -911,10 +919,10 @@ def test_a_boundary_checks_its_margin_patch_and_table_types():
     x /= np.linalg.norm(x, axis=1, keepdims=True)
     table = bnd.fit_boundary(x[:16], x, margin_deg=1.0).table
     for margin in ("x", None, True, float("inf"), -1.0):
-        with pytest.raises(bnd.BoundaryError, match="margin_deg must be a finite number"):
+        with pytest.raises(bnd.BoundaryError, match="margin_deg must be"):
             bnd.Boundary(table, margin_deg=margin)
     for patch in ("x", 0, 3.0, True):
-        with pytest.raises(bnd.BoundaryError, match="patch must be an integer >= 4"):
+        with pytest.raises(bnd.BoundaryError, match=r"patch must be an integer in \[4, "):
             bnd.Boundary(table, patch=patch)
     with pytest.raises(bnd.BoundaryError, match="boundary table must be an array of numbers"):
         bnd.Boundary("abc")

@@ -608,7 +608,7 @@ def test_a_zero_quaternion_is_not_unit():
     """The overflow-safe norm gives NaN for an all-zero row; as_unit must refuse it."""
     with pytest.raises(ValueError, match="unit quaternions"):
         quat.as_unit(np.zeros(4))
-    with pytest.raises(ValueError, match="1 have"):
+    with pytest.raises(ValueError, match="1 is zero"):
         quat.as_unit([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
 
 
@@ -618,3 +618,10 @@ def test_as_quat_refuses_complex_input():
         quat.as_quat(np.array([[1.0 + 1e-3j, 0, 0, 0]]))
     with pytest.raises(quat.GeometryError, match="complex"):
         quat.as_unit([[1j, 0, 0, 0]], name="data")
+
+
+def test_as_unit_names_a_zero_quaternion_as_such():
+    with pytest.raises(quat.GeometryError, match="2 are zero, which is no rotation"):
+        quat.as_unit(np.array([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 0, 0, 0]]))
+    with pytest.raises(quat.GeometryError, match=r"up to 1 \(tolerance"):
+        quat.as_unit(np.array([2.0, 0, 0, 0]))

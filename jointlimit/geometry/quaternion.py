@@ -116,7 +116,13 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
     err = np.abs(_unit_rows(arr)[1][..., 0] - 1.0)  # inf for a huge one: not unit
     bad = ~(err <= tol)  # NaN (an all-zero quaternion) counts as not unit
     if np.any(bad):
-        worst = float(np.max(np.where(np.isnan(err), np.inf, err)))
+        if np.any(np.isnan(err)):  # an all-zero quaternion: no rotation at all
+            zeros = int(np.count_nonzero(np.isnan(err)))
+            raise GeometryError(
+                f"{name} must hold unit quaternions: {zeros} {'is' if zeros == 1 else 'are'} "
+                "zero, which is no rotation"
+            )
+        worst = float(np.max(err))
         n = int(np.count_nonzero(bad))
         raise GeometryError(
             f"{name} must hold unit quaternions: {n} have | |q| - 1 | up to {worst:.3g} "

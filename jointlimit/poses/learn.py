@@ -9,7 +9,13 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
-from ..som.boundary import MAX_MARGIN_DEG, BoundaryError, fit_boundary, fit_options
+from ..som.boundary import (
+    MAX_MARGIN_DEG,
+    BoundaryError,
+    SparseCoverError,
+    fit_boundary,
+    fit_options,
+)
 from ..som.limiter import calibrate_threshold
 from ..som.network import SOM, SOMConfig, quantization_error, train
 from ..som.output import nearest_distance
@@ -212,24 +218,23 @@ def fit_recorded_map(
     # the learned boundary: patches of 64 frames, a margin cross-validated on them
     boundary, why = None, f"fewer than {BOUNDARY_MIN_FRAMES} training frames"
     if len(train_q) >= BOUNDARY_MIN_FRAMES:
-        boundary = fit_boundary(
-            som.weights,
-            train_q,
-            margin_deg=None,
-            margin_quantile=quantile,
-            core_share=share,
-        )
-        why = None
-        if boundary.margin_deg > MAX_MARGIN_DEG:
+        try:
+            boundary = fit_boundary(
+                som.weights,
+                train_q,
+                margin_deg=None,
+                margin_quantile=quantile,
+                core_share=share,
+            )
+            why = None
+            source.update(margin_quantile=quantile, core_share=share)
+        except SparseCoverError as exc:
             # held-out stretches of the recording fall far outside the rest's boundary:
             # the frames do not cover their range densely enough to locate its edge
             why = (
-                f"held-out stretches of the recording fall up to {boundary.margin_deg:.1f}° "
+                f"held-out stretches of the recording fall up to {exc.margin_deg:.1f}° "
                 f"outside the rest (more than {MAX_MARGIN_DEG:g}°): too sparse a cover"
             )
-            boundary = None
-        else:
-            source.update(margin_quantile=quantile, core_share=share)
     som = som.replace(
         threshold=calibrate_threshold(som, train_q, threshold_quantile),
         source=source,

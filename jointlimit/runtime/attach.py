@@ -326,6 +326,10 @@ class JointLimits:
             if joints is not None:
                 raise LimitsSetupError("pass joints= only with a single limiter")
             pairs = list(limits.items())
+            if not pairs:
+                raise LimitsSetupError(
+                    "no joints selected: the mapping of joint names to limiters is empty"
+                )
         else:
             if not (joints is None or isinstance(joints, str | Iterable)):
                 raise LimitsSetupTypeError(
@@ -380,8 +384,11 @@ class JointLimits:
             self.joints.append(JointLimit(name, lim, la, nq))
             self._qadr.append(int(model.jnt_qposadr[j]))
             self._vadr.append(int(model.jnt_dofadr[j]))
-        if len({jl.joint for jl in self.joints}) != len(self.joints):
-            raise LimitsSetupError("a joint is named twice")
+        seen: set = set()
+        for jl in self.joints:
+            if jl.joint in seen:
+                raise LimitsSetupError(f"joint {jl.joint!r} is named twice")
+            seen.add(jl.joint)
         self.composites = composite.bind_all(model, groups, limb_axis=limb_axis, neutral=neutral)
         self._corrections = 0  # see the corrections property
         self._compiled_row = None  # (ccallback dispatcher, registry row) while attached

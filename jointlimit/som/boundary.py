@@ -88,10 +88,27 @@ class BoundaryError(Error, ValueError):
     """A boundary that cannot be fitted or built: bad weights, data or parameters."""
 
 
+class SparseCoverError(BoundaryError):
+    """The calibrated margin comes out wider than :data:`MAX_MARGIN_DEG`: held-out blocks
+    of the data fall that far outside the boundary of the rest, so the data do not cover
+    their range densely enough to locate its edge. ``margin_deg`` holds that margin."""
+
+    def __init__(self, margin_deg: float):
+        self.margin_deg = float(margin_deg)
+        super().__init__(
+            f"held-out blocks of the data fall up to {self.margin_deg:.1f}° outside the "
+            f"rest (more than {MAX_MARGIN_DEG:g}°): too sparse a cover to locate the "
+            "range's edge"
+        )
+
+
 __all__ = [
     "Boundary",
     "BoundaryError",
+    "SparseCoverError",
     "MAX_MARGIN_DEG",
+    "MAX_PATCH",
+    "table_problem",
     "fit_boundary",
     "fit_options",
     "calibrate_margin",
@@ -150,11 +167,12 @@ class Boundary:
             if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
                 raise BoundaryError("boundary core must have the table's shape and centres")
             object.__setattr__(self, "core", core)
-        margin = self.margin_deg
-        if isinstance(margin, bool | np.bool_) or not isinstance(margin, numbers.Real):
-            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
-        if not (math.isfinite(margin) and margin >= 0):
-            raise BoundaryError(f"margin_deg must be a finite number >= 0; got {margin!r}")
+        margin = _real(self.margin_deg, "margin_deg")
+        if not 0.0 <= margin <= MAX_MARGIN_DEG:
+            raise BoundaryError(
+                f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}] (a wider margin is "
+                f"no boundary of the data); got {self.margin_deg!r}"
+            )
         _check_patch(self.patch)
 
     @property
@@ -177,6 +195,8 @@ class Boundary:
 
 def _checked_table(table, name: str) -> np.ndarray:
     """A read-only float64 copy of a piece table, or one ValueError naming ``name``."""
+    if np.iscomplexobj(table):
+        raise BoundaryError(f"{name} must be an array of real numbers; got complex ones")
     try:
         t = np.ascontiguousarray(table, dtype=np.float64)
     except (TypeError, ValueError) as exc:
@@ -185,18 +205,61 @@ def _checked_table(table, name: str) -> np.ndarray:
         raise BoundaryError(f"{name} must have shape (K, {ROW}); got {t.shape}")
     if not np.all(np.isfinite(t)):
         raise BoundaryError(f"{name} must be finite")
-    nf = t[:, T_NF]
-    if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
-        raise BoundaryError(f"{name}: facet counts must be whole numbers in [0, {FMAX}]")
-    if np.any((t[:, T_REACH] <= 0.0) | (t[:, T_REACH] > 1.0)):
-        raise BoundaryError(
-            f"{name}: balls must be narrower than a hemisphere (reach, a cosine, in (0, 1])"
-        )
+    problem = table_problem(t)
+    if problem is not None:
+        raise BoundaryError(f"{name}: {problem}")
     if t is table:
         t = t.copy()
     _nearest_facets_first(t)
     t.setflags(write=False)
     return t
+
+
+#: Tolerance of a table's unit vectors (centres, facets) and of its chords against its
+#: reaches: far above the rounding of a fit, far below any real difference.
+_UNIT_TOL = 1e-6
+
+
+def table_problem(t: np.ndarray) -> str | None:
+    """What is wrong with the contents of a finite ``(K, ROW)`` piece table (the first
+    thing found), or None: no pieces; facet counts that are not whole numbers in ``[0,
+    FMAX]``; centres or facets (the first ``nf`` of a row) that are not unit 4-vectors;
+    a ball's reach (the cosine of its angle) outside ``(0, 1]``, its chord not above 0
+    or not ``2 sin(angle / 2)`` of that angle. :class:`Boundary` and the map files check it."""
+    if len(t) == 0:
+        return "has no pieces (no rows)"
+    nf = t[:, T_NF]
+    bad = np.flatnonzero((nf < 0) | (nf > FMAX) | (nf != np.round(nf)))
+    if len(bad):
+        return f"facet counts must be whole numbers in [0, {FMAX}] (row {int(bad[0])})"
+    with np.errstate(over="ignore", invalid="ignore"):  # a huge entry: an infinite length
+        length = np.linalg.norm(t[:, T_CENTRE : T_CENTRE + 4], axis=1)
+        facet_length = np.linalg.norm(t[:, T_PLANES:].reshape(len(t), FMAX, 4), axis=2)
+    bad = np.flatnonzero(~(np.abs(length - 1.0) <= _UNIT_TOL))
+    if len(bad):
+        i = int(bad[0])
+        return f"centres must be unit quaternions (row {i} has length {length[i]:.6g})"
+    reach, chord = t[:, T_REACH], t[:, T_CHORD]
+    bad = np.flatnonzero((reach <= 0.0) | (reach > 1.0) | ~(chord > 0.0))
+    if len(bad):
+        i = int(bad[0])
+        return (
+            "reach or chord out of range: a ball is wider than a point and narrower than a "
+            f"hemisphere (reach, a cosine, in (0, 1], chord above 0; row {i} has reach "
+            f"{reach[i]:.6g} and chord {chord[i]:.6g})"
+        )
+    bad = np.flatnonzero(~(np.abs(chord * chord - (2.0 - 2.0 * reach)) <= _UNIT_TOL))
+    if len(bad):
+        i = int(bad[0])
+        return (
+            f"reach or chord out of range: a ball's chord must be that of its angle, "
+            f"sqrt(2 - 2 reach) (row {i} has chord {chord[i]:.6g} for reach {reach[i]:.6g})"
+        )
+    used = np.arange(FMAX)[None, :] < nf[:, None]
+    bad = np.argwhere(used & ~(np.abs(facet_length - 1.0) <= _UNIT_TOL))
+    if len(bad):
+        return f"facets must be unit 4-vectors (row {int(bad[0, 0])}, facet {int(bad[0, 1])})"
+    return None
 
 
 def _nearest_facets_first(t: np.ndarray) -> None:
@@ -350,7 +413,9 @@ def fit_boundary(
         patch: training samples in each node's patch (its nearest ones; every sample the
             node wins is added).
         margin_deg: how far (rotation degrees) every facet is moved outward; None
-            calibrates it on the data by cross-validation (:func:`calibrate_margin`).
+            calibrates it on the data by cross-validation (:func:`calibrate_margin`),
+            and raises :class:`SparseCoverError` where that comes out wider than
+            :data:`MAX_MARGIN_DEG`.
         core_share: the share of the margin the boundary's core keeps
             (:attr:`Boundary.core`; default :data:`CORE_SHARE`); no core where the
             margin is 0 or the share 1.
@@ -371,8 +436,10 @@ def fit_boundary(
     w, x = _checked(weights, data, patch)
     if len(x) < patch:
         raise BoundaryError(f"{len(x)} training orientations are fewer than patch={patch}")
-    if margin_deg is None:  # (it may come out over MAX_MARGIN_DEG: such a boundary is
-        margin_deg = _calibrated_margin(w, x, int(patch), quantile)  # refused when saved)
+    if margin_deg is None:
+        margin_deg = _calibrated_margin(w, x, int(patch), quantile)
+        if margin_deg > MAX_MARGIN_DEG:
+            raise SparseCoverError(margin_deg)
     margin_deg = float(margin_deg)
     if margin_deg == 0.0 or share == 1.0:
         table, core = _fit_table(w, x, int(patch), margin_deg), None
@@ -401,8 +468,11 @@ def _checked(weights, data, patch):
         w = np.asarray(weights, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise BoundaryError(f"weights must be a finite (K, 4) array of numbers: {exc}") from None
-    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0 or not np.all(np.isfinite(w)):
+    if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0:
         raise BoundaryError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
+    if not np.all(np.isfinite(w)):
+        bad = int(np.flatnonzero(~np.isfinite(w).all(axis=1))[0])
+        raise BoundaryError(f"weights must be finite; row {bad} holds NaN or infinity")
     with np.errstate(over="ignore", under="ignore"):
         length = np.linalg.norm(w, axis=1)
     if not np.all(np.isfinite(length) & (length > 0.0)):  # each is a direction
@@ -415,10 +485,18 @@ def _checked(weights, data, patch):
     return w, x
 
 
+#: The largest patch a boundary records (samples): a larger one is no patch.
+MAX_PATCH = 100_000
+
+
 def _check_patch(patch) -> None:
-    """A patch size: an integer (not a bool) of at least 4 samples."""
-    if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
-        raise BoundaryError(f"patch must be an integer >= 4; got {patch!r}")
+    """A patch size: an integer (not a bool) from 4 to :data:`MAX_PATCH` samples."""
+    if (
+        isinstance(patch, bool)
+        or not isinstance(patch, int | np.integer)
+        or not 4 <= patch <= MAX_PATCH
+    ):
+        raise BoundaryError(f"patch must be an integer in [4, {MAX_PATCH}]; got {patch!r}")
 
 
 #: The widest margin a boundary may be given (rotation degrees): a wider one is no

@@ -46,13 +46,14 @@ from ..version import __version__
 from .boundary import (
     FMAX,
     MAX_MARGIN_DEG,
+    MAX_PATCH,
     ROW,
     T_CENTRE,
-    T_CHORD,
     T_NF,
     T_PLANES,
     T_REACH,
     Boundary,
+    table_problem,
 )
 from .network import SOM, SOMConfig
 
@@ -258,9 +259,8 @@ def _check_weights(w: np.ndarray, err) -> None:
         )
 
 
-#: Bounds on a stored boundary's parameters: a margin wider than MAX_MARGIN_DEG
-#: (som.boundary's) is no boundary of the data, and a patch larger than this no patch.
-MAX_PATCH = 100_000
+# Bounds on a stored boundary's parameters (som.boundary's): a margin wider than
+# MAX_MARGIN_DEG is no boundary of the data, and a patch larger than MAX_PATCH no patch.
 
 
 def _params_ok(margin: float, patch: float) -> bool:
@@ -323,18 +323,11 @@ def _piece_table(z, key: str, err, weights: np.ndarray) -> np.ndarray:
     units = weights / np.linalg.norm(weights, axis=1, keepdims=True)
     if np.any(np.sum(t[:, T_CENTRE : T_CENTRE + 4] * units, axis=1) < 1.0 - 1e-9):
         raise err(f"{key} does not belong to these weights (its pieces' centres differ)")
-    if np.any((t[:, T_REACH] <= 0.0) | (t[:, T_REACH] > 1.0)) or np.any(
-        (t[:, T_CHORD] <= 0) | (t[:, T_CHORD] > 2)
-    ):
-        raise err(
-            f"{key} reach or chord out of range (not the cosine and chord of an angle "
-            "above 0 and below 90 deg: a piece's ball is narrower than a hemisphere)"
-        )
+    problem = table_problem(table)
+    if problem is not None:
+        raise err(f"{key}: {problem}")
     planes = table[:, T_PLANES:].reshape(k, -1, 4)
     used = np.arange(planes.shape[1])[None, :] < nf[:, None]
-    norms = np.linalg.norm(planes, axis=2)
-    if np.any(used & (np.abs(norms - 1.0) > 1e-6)):
-        raise err(f"{key} facets must be unit 4-vectors")
     # a fitted piece mostly holds its own node (the patch's samples surround it; on a
     # small map trained on a recording, some do not); where none does, the table holds
     # nothing of its data and the correction's last resort (the nearest node that its
