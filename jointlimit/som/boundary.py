@@ -167,12 +167,7 @@ class Boundary:
             if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
                 raise BoundaryError("boundary core must have the table's shape and centres")
             object.__setattr__(self, "core", core)
-        margin = _real(self.margin_deg, "margin_deg")
-        if not 0.0 <= margin <= MAX_MARGIN_DEG:
-            raise BoundaryError(
-                f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}] (a wider margin is "
-                f"no boundary of the data); got {self.margin_deg!r}"
-            )
+        _checked_margin(self.margin_deg)
         _check_patch(self.patch)
 
     @property
@@ -427,12 +422,7 @@ def fit_boundary(
     if margin_quantile is not None and margin_deg is not None:
         raise BoundaryError("margin_quantile calibrates the margin: give it with margin_deg=None")
     if margin_deg is not None:
-        margin_deg = _real(margin_deg, "margin_deg")
-        if not 0.0 <= margin_deg <= MAX_MARGIN_DEG:
-            raise BoundaryError(
-                f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}] (a wider margin is "
-                f"no boundary of the data); got {margin_deg!r}"
-            )
+        margin_deg = _checked_margin(margin_deg)
     w, x = _checked(weights, data, patch)
     if len(x) < patch:
         raise BoundaryError(f"{len(x)} training orientations are fewer than patch={patch}")
@@ -459,6 +449,17 @@ def _real(value, name: str) -> float:
     if not math.isfinite(v):
         raise BoundaryError(f"{name} must be finite; got {value!r}")
     return v + 0.0  # -0.0 -> 0.0 (as a map records it)
+
+
+def _checked_margin(value) -> float:
+    """A margin (rotation degrees): a real number in ``[0, MAX_MARGIN_DEG]``."""
+    margin = _real(value, "margin_deg")
+    if not 0.0 <= margin <= MAX_MARGIN_DEG:
+        raise BoundaryError(
+            f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}] (a wider margin is "
+            f"no boundary of the data); got {value!r}"
+        )
+    return margin
 
 
 def _checked(weights, data, patch):

@@ -44,7 +44,6 @@ from ..errors import Error
 from ..files import atomic_output, load_json, read_npz
 from ..version import __version__
 from .boundary import (
-    FMAX,
     MAX_MARGIN_DEG,
     MAX_PATCH,
     ROW,
@@ -315,9 +314,7 @@ def _piece_table(z, key: str, err, weights: np.ndarray) -> np.ndarray:
         raise err(f"{key} has shape {t.shape}; expected ({k}, {T_PLANES} + 4 n) up to {ROW}")
     table = np.zeros((k, ROW))
     table[:, : t.shape[1]] = t
-    nf = t[:, T_NF]
-    if np.any((nf < 0) | (nf > FMAX) | (nf != np.round(nf))):
-        raise err(f"{key} facet counts must be whole numbers in [0, {FMAX}]")
+    nf = t[:, T_NF]  # (whole numbers up to FMAX: table_problem, below)
     if np.any(T_PLANES + 4 * nf > t.shape[1]):
         raise err(f"{key} facet counts exceed the stored facets")
     units = weights / np.linalg.norm(weights, axis=1, keepdims=True)
