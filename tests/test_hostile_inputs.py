@@ -978,15 +978,30 @@ def test_output_spec_raises_the_projects_error():
         ({"margin_deg": float("nan")}, "SOMError", "margin_deg must be a number"),
         ({"data_seed": -1}, "SOMError", "data_seed must be an integer >= 0"),
         ({"patterns": 5}, "SOMError", "patterns must be an integer >= 8"),
+        ({"boundary_samples": "x"}, "SOMError", "boundary_samples must be an integer >= 64"),
+        ({"boundary_samples": 10}, "SOMError", "boundary_samples must be an integer >= 64"),
+        (
+            {"patch": 200_000, "patterns": 300_000},
+            "SOMError",
+            "patch would hold 200000 samples .*more than the 100000",
+        ),
+        (
+            {"patch": 64, "boundary_samples": 40_000_000},
+            "SOMError",
+            "scaled by 40000000 / 20.*more than the 100000",
+        ),
     ],
 )
 def test_fit_cone_map_checks_its_arguments_before_training(kwargs, error, message, monkeypatch):
     """threshold_quantile=2 and margin_deg=40 were refused only after the training; a
     string cone or a dict config ended in AttributeError, a string patch or quantile in
-    TypeError, a negative data seed in NumPy's ValueError."""
+    TypeError, a negative data seed in NumPy's ValueError. A bad boundary_samples, and a
+    boundary patch past MAX_PATCH (given, or scaled up by boundary_samples), were refused
+    only after the training too (and the swings drawn before it)."""
     from jointlimit.som import fit, network
 
     monkeypatch.setattr(fit, "train", lambda *a, **k: pytest.fail("trained"))
+    monkeypatch.setattr(fit, "training_swings", lambda *a, **k: pytest.fail("drew swings"))
     with pytest.raises(getattr(network, error), match=message):
         fit.fit_cone_map(**{"patterns": 20, **kwargs})
 

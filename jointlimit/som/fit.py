@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..geometry.cone import SwingCone
-from .boundary import MAX_MARGIN_DEG, fit_boundary
+from .boundary import MAX_MARGIN_DEG, MAX_PATCH, fit_boundary
 from .datasets import training_swings
 from .limiter import calibrate_threshold
 from .network import SOM, SOMConfig, SOMError, SOMTypeError, train
@@ -55,6 +55,7 @@ def fit_cone_map(
         # one swing gives a threshold of 0 and no boundary: a map that rejects its own answers
         raise SOMError(f"patterns must be an integer >= 8; got {patterns!r}")
     _check_before_training(cone, config, data_seed, threshold_quantile, patch, margin_deg)
+    bpatch = _boundary_patch(patch, patterns, boundary_samples)
     cone = SwingCone() if cone is None else cone
     config = SOMConfig() if config is None else config
     seed = config.seed if data_seed is None else data_seed
@@ -70,20 +71,9 @@ def fit_cone_map(
         "threshold_quantile": threshold_quantile,
     }
     if boundary_samples is None:
-        # a handful of patterns gives patches of all of them (fewer than 8: no boundary)
-        bdata, bpatch = data, min(patch, patterns)
+        bdata = data
     else:
-        if (
-            isinstance(boundary_samples, bool)
-            or not isinstance(boundary_samples, int | np.integer)
-            or boundary_samples < MIN_BOUNDARY_SAMPLES
-        ):
-            raise SOMError(
-                f"boundary_samples must be an integer >= {MIN_BOUNDARY_SAMPLES}; "
-                f"got {boundary_samples!r}"
-            )
         bdata = training_swings(cone, int(boundary_samples), seed=seed)
-        bpatch = min(max(4, round(patch * int(boundary_samples) / patterns)), len(bdata))
         source["boundary_samples"] = int(boundary_samples)
     return som.replace(
         threshold=calibrate_threshold(som, data, threshold_quantile),
@@ -94,6 +84,35 @@ def fit_cone_map(
             else None
         ),
     )
+
+
+def _boundary_patch(patch: int, patterns: int, boundary_samples) -> int:
+    """The patch the boundary is fitted with, ``boundary_samples`` checked: a handful of
+    patterns gives patches of all of them (fewer than 8: no boundary); boundary samples of
+    their own give patches as wide as ``patch`` is on the patterns. Called before the
+    training, so that neither a bad ``boundary_samples`` nor a patch past
+    :data:`~jointlimit.som.boundary.MAX_PATCH` fails only once the map is trained."""
+    if boundary_samples is None:
+        bpatch = min(patch, patterns)
+    else:
+        if (
+            isinstance(boundary_samples, bool)
+            or not isinstance(boundary_samples, int | np.integer)
+            or boundary_samples < MIN_BOUNDARY_SAMPLES
+        ):
+            raise SOMError(
+                f"boundary_samples must be an integer >= {MIN_BOUNDARY_SAMPLES}; "
+                f"got {boundary_samples!r}"
+            )
+        n = int(boundary_samples)
+        bpatch = min(max(4, round(patch * n / patterns)), n)
+    if bpatch > MAX_PATCH:
+        raise SOMError(
+            f"the boundary's patch would hold {bpatch} samples (patch={patch!r}"
+            + ("" if boundary_samples is None else f" scaled by {boundary_samples} / {patterns}")
+            + f"), more than the {MAX_PATCH} a boundary keeps: give a smaller patch"
+        )
+    return int(bpatch)
 
 
 def _check_before_training(cone, config, data_seed, threshold_quantile, patch, margin_deg):
