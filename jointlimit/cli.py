@@ -28,6 +28,7 @@ import signal
 import stat
 import sys
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -731,6 +732,8 @@ def cmd_evaluate(args) -> int:
     if args.method != "cone":
         if args.mode != "target" and som.threshold is None:
             raise UserError(f"{path}: map has no calibrated threshold; use --mode target")
+        if args.method == "all":  # its set, less the outputs that need more nodes
+            specs = [s for s in specs if s.method == "discrete" or s.n_nodes < len(som.weights)]
         for spec in specs:
             lim = SOMLimiter(som, spec, mode=args.mode)
             name = spec.label if args.mode == "target" else f"{spec.label} ({args.mode})"
@@ -1713,6 +1716,29 @@ def _join_signed(words: list[str]) -> list[str]:
     return out
 
 
+#: Longest error or warning line a command prints (characters): a message quoting the
+#: bad input (a file's header, a joint's name) quotes at most this much of it.
+MAX_LINE = 2000
+
+
+def _clipped(text: str) -> str:
+    """``text`` on one line, cut to :data:`MAX_LINE` characters with the count left out."""
+    line = " ".join(text.split())
+    if len(line) <= MAX_LINE:
+        return line
+    return f"{line[:MAX_LINE]}... ({len(line) - MAX_LINE} more characters)"
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    """A warning from a library a command calls (MuJoCo's compiler, NumPy), as one line
+    of the command's own instead of Python's two with the source file and line."""
+    with contextlib.suppress(OSError):
+        print(
+            f"{_RUNNING[0]}: warning: {_clipped(str(message))}",
+            file=sys.stderr if file is None else file,
+        )
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
@@ -1727,7 +1753,9 @@ def main(argv: list[str] | None = None) -> int:
         _RUNNING[0] = f"jointlimit {args.command}"
         _headless_gl()
         try:
-            return args.func(args)
+            with warnings.catch_warnings():
+                warnings.showwarning = _one_line_warning
+                return args.func(args)
         except BrokenPipeError:  # the reader went away (| head): stop quietly
             with contextlib.suppress(OSError):
                 os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
@@ -1735,7 +1763,7 @@ def main(argv: list[str] | None = None) -> int:
         except (Error, OSError) as exc:
             if isinstance(exc, OSError) and not _user_path_error(exc):
                 raise
-            print(f"{_RUNNING[0]}: error: {' '.join(str(exc).split())}", file=sys.stderr)
+            print(f"{_RUNNING[0]}: error: {_clipped(str(exc))}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:  # where the handler could not be installed
             remove_pending()

@@ -656,6 +656,11 @@ def read_csv(
                 continue
             rows.append((line, row))
     except csv.Error as exc:
+        if "field larger than field limit" in str(exc):  # the csv module's own, above ours
+            raise error(
+                f"line {reader.line_num}: a field of more than {max_field} characters, over "
+                f"the {max_field} limit"
+            ) from None
         raise error(
             f"line {reader.line_num}: malformed CSV ({_first_line(exc)}); fields are "
             f"limited to {max_field} characters"

@@ -28,7 +28,11 @@ reward is the env's own, computed before the correction. Vector envs: wrap each 
 The observation is recomputed with the env's ``_get_obs()`` (gymnasium's MuJoCo envs
 have it) and passed through the observation wrappers *between* this wrapper and the env;
 an env without ``_get_obs`` keeps the observation it returned, and
-``info["jointlimit"]["observation_stale"]`` says so on a corrected step.
+``info["jointlimit"]["observation_stale"]`` says so on a corrected step. Those wrappers
+run twice on a corrected step, so they must be functions of the observation alone;
+gymnasium's two that keep state in ``observation()`` (``NormalizeObservation``'s running
+statistics, ``DelayObservation``'s queue) are refused there: wrap them outside this
+wrapper, ``NormalizeObservation(JointLimitWrapper(env, limiter))``.
 """
 
 from __future__ import annotations
@@ -134,6 +138,15 @@ class JointLimitWrapper(gymnasium.Wrapper):
             engine=engine,
         )
         self._observers = _observation_wrappers(env)
+        for w in self._observers:
+            if isinstance(w, _STATEFUL):
+                name = type(w).__name__
+                raise WrapperError(
+                    f"{name} lies between this wrapper and the env: its observation() "
+                    "keeps state, and a corrected step re-runs it on the corrected state "
+                    f"(counting the step twice); wrap it outside: {name}(JointLimitWrapper("
+                    "env, limiter))"
+                )
         self._get_obs = getattr(env.unwrapped, "_get_obs", None)
 
     def step(self, action):
@@ -169,6 +182,10 @@ class JointLimitWrapper(gymnasium.Wrapper):
         for w in self._observers:
             obs = w.observation(obs)
         return obs, report
+
+
+#: Gymnasium's observation wrappers whose ``observation()`` changes their own state.
+_STATEFUL = (gymnasium.wrappers.NormalizeObservation, gymnasium.wrappers.DelayObservation)
 
 
 def _observation_wrappers(env) -> list:
@@ -226,6 +243,11 @@ def violations(limits: JointLimits, qpos) -> np.ndarray:
 
 def _qpos(limits: JointLimits, a, name: str) -> np.ndarray:
     """``a`` as a float ``(nq,)`` array whose governed entries are finite."""
+    if not isinstance(limits, JointLimits):
+        raise WrapperError(
+            f"limits must be a jointlimit JointLimits (a wrapper's .limits); got "
+            f"{type(limits).__name__}"
+        )
     nq = limits.model.nq
     try:
         q = np.asarray(a, dtype=np.float64)

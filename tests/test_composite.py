@@ -562,3 +562,54 @@ def test_unlimited_hinges_bind_without_warnings():
         warnings.simplefilter("error")
         jl = JointLimits(model, SwingCone(30.0), joints=["a+b"])
     assert np.all(np.isfinite(jl.composites[0].limit.neutral))
+
+
+def test_a_chain_of_four_shoulder_hinges_is_refused_not_cut():
+    """find_shoulders took the first three of four shoulder hinges on one chain and left
+    the fourth ungoverned: a limb 86 deg out read as inside."""
+    xml = XML.replace(
+        '<joint name="r_rx" type="hinge" axis="1 0 0" range="-60 90"/>',
+        '<joint name="r_rx" type="hinge" axis="1 0 0" range="-60 90"/>'
+        '<joint name="r_shoulder_twist" type="hinge" axis="1 1 0" range="-60 90"/>',
+    ).replace('name="r_r', 'name="r_shoulder_r')
+    m = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(CompositeJointError, match="more than the 3 a composite joint takes"):
+        find_shoulders(m)
+    with pytest.raises(CompositeJointError, match="more than the 3"):
+        JointLimits(m, SwingCone(45.0), joints="shoulders")
+    # named by hand, the groups are the user's
+    lim = JointLimits(m, SwingCone(45.0), joints=["r_shoulder_rz+r_shoulder_ry+r_shoulder_rx"])
+    assert lim.joint_names == ["r_shoulder_rz+r_shoulder_ry+r_shoulder_rx"]
+
+
+def test_refusals_found_by_a_hostile_run(model):
+    cone = SwingCone(45.0)
+    with pytest.raises(CompositeJointError, match="hinge names must be strings; got 0"):
+        JointLimits(model, cone, joints=[(0, 1)])
+    with pytest.raises(CompositeJointError, match="joint 'l_pitch\\+l_roll' is named twice"):
+        JointLimits(model, cone, joints="l_pitch+l_roll,l_roll+l_pitch")
+    with pytest.raises(TypeError, match="got the class SwingCone"):
+        JointLimits(model, SwingCone, joints=[L2])
+    lim = JointLimits(model, cone, joints=[L2])
+    with pytest.raises(jointlimit.Error, match="trailing axis of the model's nq"):
+        lim.composites[0].violation(np.zeros(1))
+    with pytest.raises(jointlimit.Error, match="qpos must be numbers"):
+        lim.composites[0].violation("ab")
+    m = mujoco.MjModel.from_xml_string(XML)
+    m.jnt_range[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "l_roll")] = [-np.inf, np.inf]
+    with pytest.raises(CompositeJointError, match="'l_roll' is limited but its range"):
+        JointLimits(m, cone, joints=[L2])
+
+
+def test_per_joint_mappings_name_governed_joints(model):
+    """A misspelt key of limb_axis= or neutral= left its joint on the default silently."""
+    cone = SwingCone(45.0)
+    with pytest.raises(ValueError, match="limb_axis names 'r_rz\\+r_ry', which is not"):
+        JointLimits(model, cone, joints=[R3], limb_axis={"r_rz+r_ry": [0, 0, -1]})
+    with pytest.raises(ValueError, match="neutral names 'knobb'"):
+        JointLimits(model, cone, joints=["knob"], neutral={"knobb": [1, 0, 0, 0]})
+    # a group's key in any order of its hinges, string or tuple, is the group's
+    axis = np.array([0.0, 0.6, -0.8])
+    for key in ("r_rx+r_rz+r_ry", ("r_ry", "r_rz", "r_rx")):
+        lim = JointLimits(model, cone, joints=[R3], limb_axis={key: axis})
+        assert np.allclose(lim.composites[0].limit.limb_axis, axis)

@@ -126,3 +126,27 @@ def test_reported_violation_is_the_angle_the_correction_turned():
         assert np.all(turned[outside > 1e-3] > 0.0)
         checked += 1
     assert checked > 5
+
+
+def test_stateful_observation_wrappers_below_are_refused():
+    """NormalizeObservation inside the wrapper counted every corrected step twice in its
+    running statistics (57 updates in 31 calls); it is refused there and works outside."""
+    inner = gym.wrappers.NormalizeObservation(gym.make("Humanoid-v5"))
+    with pytest.raises(WrapperError, match="NormalizeObservation lies between"):
+        JointLimitWrapper(inner, CONE)
+    env = gym.wrappers.NormalizeObservation(_make())
+    env.reset(seed=3)
+    env.action_space.seed(3)
+    corrected = 0
+    for _ in range(30):
+        _, _, _, _, info = env.step(env.action_space.sample())
+        corrected += info["jointlimit"]["corrections"]
+    assert corrected > 0
+    assert env.obs_rms.count == pytest.approx(31.0, abs=1e-3)  # a reset and 30 steps
+
+
+def test_measures_refuse_what_is_not_limits():
+    with pytest.raises(WrapperError, match="limits must be a jointlimit JointLimits"):
+        violations(None, np.zeros(3))
+    with pytest.raises(WrapperError, match="limits must be a jointlimit JointLimits"):
+        jointlimit.gym.correction_angles("x", np.zeros(3), np.zeros(3))

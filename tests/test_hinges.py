@@ -237,7 +237,7 @@ def test_bad_chains_are_refused(kwargs, match):
 
 def test_bad_angles_are_refused():
     chain = HingeChain(_axes("xy"))
-    with pytest.raises(ValueError, match="trailing axis 2"):
+    with pytest.raises(ValueError, match="trailing axis of 2 \\(one per hinge\\)"):
         chain.compose([0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="finite"):
         chain.compose([np.inf, 0.0])

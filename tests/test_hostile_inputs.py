@@ -1080,3 +1080,105 @@ def test_train_from_refuses_more_nodes_than_training_frames(tmp_path, capsys, mo
     assert main(["train", "--from", str(rec), "--grid", "13", "-o", str(out)]) == 2
     _one_line_error(capsys, "--grid 13: 169 nodes for 160 training frames", "at most 12")
     assert not out.exists()
+
+
+@pytest.fixture(scope="module")
+def four_node_map(tmp_path_factory):
+    path = tmp_path_factory.mktemp("tiny") / "g2.npz"
+    args = ["train", "--patterns", "64", "--grid", "2", "--epochs", "20"]
+    assert main([*args, "-o", str(path)]) == 0
+    return path
+
+
+def test_more_runner_ups_than_the_map_has_nodes(four_node_map, capsys):
+    """evaluate --nodes 4 on a 2x2 map ended in a traceback from JAX's top_k (batches of
+    2048 or more: smaller ones took every node in silence); --method all did too."""
+    from jointlimit.som.limiter import LimiterError, SOMLimiter
+    from jointlimit.som.output import OutputSpec, _smallest
+
+    som = load_map(four_node_map)
+    with pytest.raises(LimiterError, match="the map has only 4 nodes; give at most 3"):
+        SOMLimiter(som, OutputSpec("weighted", 4), mode="target")
+    lim = SOMLimiter(som, OutputSpec("weighted", 3), mode="target")
+    x = np.tile([1.0, 0.0, 0.0, 0.0], (3000, 1))  # the JAX path
+    assert np.allclose(lim.correct(x)[:5], lim.correct(x[:5]), atol=1e-6)
+    jnp = pytest.importorskip("jax.numpy")
+    d2 = np.random.default_rng(0).random((6, 4))
+    assert np.array_equal(np.asarray(_smallest(jnp, jnp.asarray(d2), 9)), _smallest(np, d2, 9))
+    m = str(four_node_map)
+    assert main(["evaluate", m, "--method", "weighted", "--nodes", "4"]) == 2
+    assert "give at most 3" in capsys.readouterr().err
+    assert main(["evaluate", m, "--method", "all", "--json"]) == 0
+    import json
+
+    rows = json.loads(capsys.readouterr().out)["results"]
+    labels = {r["limiter"] for r in rows}
+    assert {"cone", "discrete", "weighted-1", "weighted-2"} <= labels
+    assert not any(name.endswith("-4") for name in labels)  # the set, less what needs 5
+
+
+def test_ragged_quaternion_lists_get_one_geometry_error():
+    from jointlimit import SwingCone
+    from jointlimit.geometry.quaternion import GeometryError
+    from jointlimit.geometry.swingtwist import SwingTwistLimit
+    from jointlimit.som.limiter import SOMLimiter
+    from jointlimit.som.maps import default_map_path
+
+    rag = [[1.0, 0.0, 0.0, 0.0], [1.0, 0.0]]
+    for lim in (
+        SwingCone(45.0),
+        SwingTwistLimit((30.0, 40.0), (-10.0, 10.0)),
+        SOMLimiter(load_map(default_map_path())),
+    ):
+        for f in ("correct", "is_valid", "violation"):
+            with pytest.raises(GeometryError, match="must be an array of numbers"):
+                getattr(lim, f)(rag)
+
+
+@pytest.mark.filterwarnings("default")  # as a shell runs the command (the suite errs)
+def test_a_library_warning_is_one_line_of_the_command(tmp_path, capsys):
+    """MuJoCo's compiler warned through Python's warnings: two lines naming a source file
+    of the package before the command's own error."""
+    xml = tmp_path / "parallel.xml"
+    xml.write_text(
+        '<mujoco><worldbody><body name="t" pos="0 0 1"><geom type="box" size=".1 .1 .1"/>'
+        '<body name="u" pos=".2 0 0"><joint name="a" axis="1 0 0" range="-1 1"/>'
+        '<joint name="b" axis="1 0 0" range="-1 1"/><geom type="capsule" '
+        'fromto="0 0 0 0 0 -.3" size=".03"/></body></body></worldbody>'
+        '<actuator><motor joint="a"/><motor joint="b"/></actuator></mujoco>'
+    )
+    rc = main(["simulate", "--model", str(xml), "--joints", "a+b", "--steps", "10"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("jointlimit simulate: error: ")
+    assert err and all(line.startswith("jointlimit simulate: ") for line in err)
+    assert any("warning: Inertia matrix is too close to singular" in line for line in err)
+
+
+def test_evaluate_and_assess_refuse_a_limiter_class():
+    from jointlimit import SwingCone
+    from jointlimit.poses.assess import assess
+    from jointlimit.som.datasets import test_set
+    from jointlimit.som.evaluate import EvaluationTypeError, evaluate
+
+    with pytest.raises(EvaluationTypeError, match="got the class SwingCone"):
+        evaluate(SwingCone, test_set(SwingCone(45.0), 20))
+    with pytest.raises(TypeError, match="got the class SwingCone"):
+        assess(SwingCone, np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)))
+
+
+def test_an_error_quoting_huge_input_is_cut_to_one_readable_line(tmp_path, capsys):
+    """A 12 MB CSV header came back whole in the error line (8 MB); a field over the csv
+    module's own limit got a message that contradicted itself (131072 and 4096)."""
+    from jointlimit.cli import MAX_LINE
+
+    wide = tmp_path / "wide.csv"
+    wide.write_text("t," + ",".join(f"c{i}" for i in range(100_000)) + "\n0,1\n")
+    assert main(["poses", str(wide), "--cone", "45"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("jointlimit poses: error: ")
+    assert len(err[0]) < MAX_LINE + 100 and err[0].endswith("more characters)")
+    long = tmp_path / "long.csv"
+    long.write_text("t," + "x" * 200_000 + "\n0,1\n")
+    assert main(["poses", str(long), "--cone", "45"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.endswith("line 1: a field of more than 4096 characters, over the 4096 limit")

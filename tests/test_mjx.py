@@ -276,6 +276,11 @@ def test_input_errors(chain):
         limit(params, np.zeros((2, model.nq)), np.zeros((3, model.nv)))
     with pytest.raises(MJXLimitError, match="LimitParams"):
         limit({}, np.zeros(model.nq), np.zeros(model.nv))
+    import jax.numpy as jnp
+
+    for half in (jnp.float16, jnp.bfloat16):  # bfloat16 left a corrected joint 0.05° out
+        with pytest.raises(MJXLimitError, match="qpos must hold float32 or float64"):
+            limit(params, jnp.zeros(model.nq, half), np.zeros(model.nv))
     arm = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     with pytest.raises(MJXLimitError, match="structure"):
         stack_params(

@@ -282,7 +282,7 @@ class SwingCone:
         Valid inputs (violation within ``tol_deg``) are returned unchanged, bit for bit.
         A single ``(4,)`` quaternion takes a scalar path (one call per physics step).
         """
-        if np.shape(q) == (4,):
+        if quat.is_single(q):
             return self._project_one(q)
         q = quat.as_unit(q)
         proj = self._nearest(q)

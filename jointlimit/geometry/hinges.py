@@ -588,10 +588,13 @@ class HingeChain:
 
     def _angles(self, angles, name: str) -> np.ndarray:
         t = np.asarray(angles, dtype=np.float64)
-        if t.ndim < 1 or t.shape[-1] != self.size or not np.all(np.isfinite(t)):
+        if t.ndim < 1 or t.shape[-1] != self.size:
             raise quat.GeometryError(
-                f"{name} must be finite with trailing axis {self.size}; got shape {t.shape}"
+                f"{name} must have a trailing axis of {self.size} (one per hinge); got shape "
+                f"{t.shape}"
             )
+        if not np.all(np.isfinite(t)):
+            raise quat.GeometryError(f"{name} must be finite; got NaN or infinity")
         return t
 
     def compose(self, angles) -> np.ndarray:

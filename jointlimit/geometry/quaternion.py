@@ -33,6 +33,7 @@ __all__ = [
     "UNIT_TOL",
     "as_quat",
     "as_unit",
+    "is_single",
     "normalize",
     "unit_vector",
     "canonical",
@@ -90,20 +91,30 @@ def as_quat(q, *, name: str = "q") -> np.ndarray:
     Raises:
         ValueError: if the trailing axis is not 4 long or any entry is NaN or infinite.
     """
-    if np.iscomplexobj(q):  # float64 conversion would drop the imaginary parts in silence
-        raise GeometryError(f"{name} must hold real numbers; got a complex array")
     try:
-        arr = np.asarray(q, dtype=np.float64)
+        complex_ = np.iscomplexobj(q)  # (converts a list: a ragged one fails here)
+        arr = None if complex_ else np.asarray(q, dtype=np.float64)
     except (TypeError, ValueError) as exc:
         raise GeometryError(
             f"{name} must be an array of numbers of shape (..., 4): {exc}"
         ) from None
+    if complex_:  # float64 conversion would drop the imaginary parts in silence
+        raise GeometryError(f"{name} must hold real numbers; got a complex array")
     if arr.ndim == 0 or arr.shape[-1] != 4:
         raise GeometryError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
     if not np.all(np.isfinite(arr)):
         bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=-1)))
         raise GeometryError(f"{name} has {bad} quaternion(s) with NaN or infinite entries")
     return arr
+
+
+def is_single(q) -> bool:
+    """True where ``q`` has the shape ``(4,)``, one quaternion (the scalar paths'); False
+    for a ragged list, which :func:`as_quat` then refuses in its own words."""
+    try:
+        return np.shape(q) == (4,)
+    except ValueError:
+        return False
 
 
 def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:

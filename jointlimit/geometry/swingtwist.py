@@ -646,7 +646,7 @@ class SwingTwistLimit:
         Valid inputs (violation within ``tol_deg``) come back bit for bit. One ``(4,)``
         quaternion takes the plain-float path (:func:`nearest_floats`).
         """
-        if np.shape(q) == (4,):
+        if quat.is_single(q):
             return self._correct_one(q)
         q = quat.as_unit(q)
         flat = q.reshape(-1, 4)

@@ -965,6 +965,11 @@ def limit(params: LimitParams, qpos, qvel):
         )
     if not jnp.issubdtype(qpos.dtype, jnp.floating):
         raise MJXLimitError(f"qpos must hold floats; got {qpos.dtype}")
+    if jnp.finfo(qpos.dtype).bits < 32:  # the limit computes in qpos's dtype
+        raise MJXLimitError(
+            f"qpos must hold float32 or float64; got {qpos.dtype}, whose rounding "
+            "(a few hundredths of a degree and more) leaves corrected joints outside"
+        )
     if jnp.issubdtype(qvel.dtype, jnp.complexfloating):  # the cast would drop its imaginary part
         raise MJXLimitError(f"qvel must hold real numbers; got {qvel.dtype}")
     lead = qpos.shape[:-1]

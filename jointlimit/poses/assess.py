@@ -17,7 +17,7 @@ import numpy as np
 from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
-from ..som.limiter import Limiter, limiter_axis
+from ..som.limiter import Limiter, limiter_axis, limiter_problem
 from .recordings import PoseSeries
 
 __all__ = ["PoseReport", "assess", "longest_run", "AssessError"]
@@ -112,10 +112,9 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
         back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted
         if len(back):
             raise AssessError(f"times must not decrease; frame {int(back[0]) + 2} goes back")
-    if not isinstance(limiter, Limiter):
-        raise TypeError(
-            f"limiter must implement correct/is_valid/violation; got {type(limiter).__name__}"
-        )
+    problem = limiter_problem(limiter)
+    if problem:
+        raise TypeError(problem)
     axis = limiter_axis(limiter)
     frame = JointFrame(
         axis if limb_axis is None else limb_axis,

@@ -69,7 +69,7 @@ import numpy as np
 from ..errors import Error, SimulationFailure
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
-from ..som.limiter import Limiter, holds_twist, limiter_axis
+from ..som.limiter import Limiter, holds_twist, limiter_axis, limiter_problem
 from . import status
 from .status import AttachError
 
@@ -199,11 +199,9 @@ class JointLimit:
     neutral: np.ndarray
 
     def __post_init__(self):
-        if not isinstance(self.limiter, Limiter):
-            raise LimitsSetupTypeError(
-                f"joint {self.joint!r}: limiter must implement correct/is_valid/"
-                f"violation; got {type(self.limiter).__name__}"
-            )
+        problem = limiter_problem(self.limiter)
+        if problem:
+            raise LimitsSetupTypeError(f"joint {self.joint!r}: {problem}")
         try:
             frame = JointFrame(self.limb_axis, self.neutral, limiter_axis(self.limiter))
         except ValueError as exc:  # one project error (also a ValueError) naming the joint
@@ -390,6 +388,9 @@ class JointLimits:
                 raise LimitsSetupError(f"joint {jl.joint!r} is named twice")
             seen.add(jl.joint)
         self.composites = composite.bind_all(model, groups, limb_axis=limb_axis, neutral=neutral)
+        for label, value in (("limb_axis", limb_axis), ("neutral", neutral)):
+            if isinstance(value, Mapping):
+                self._check_keys(label, value)
         self._corrections = 0  # see the corrections property
         self._compiled_row = None  # (ccallback dispatcher, registry row) while attached
         # (entry, ball descriptor address, group descriptor address): the compiled call of
@@ -444,6 +445,21 @@ class JointLimits:
 
     def __repr__(self) -> str:
         return f"JointLimits({', '.join(self.joint_names)})"
+
+    def _check_keys(self, label: str, value: Mapping) -> None:
+        """Every key of a per-joint ``limb_axis``/``neutral`` mapping names a governed
+        joint: a misspelt one would leave its joint on the default silently."""
+        balls = {jl.joint for jl in self.joints}
+        groups = {frozenset(cj.hinges) for cj in self.composites}
+        for key in value:
+            if (isinstance(key, str) and key in balls) or (
+                self._composite.key_hinges(key) in groups
+            ):
+                continue
+            raise LimitsSetupError(
+                f"{label} names {key!r}, which is not a governed joint; governed: "
+                f"{', '.join(self.joint_names)}"
+            )
 
     # -- explicit mode ---------------------------------------------------------------------
     def joint_quat(self, data: mujoco.MjData, name: str) -> np.ndarray:

@@ -113,7 +113,8 @@ from ..errors import Error
 from ..geometry import frames, hinges
 from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
-from .attach import JointLimit, JointLimitError, joint_id
+from ..som.limiter import limiter_problem
+from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, joint_id
 
 __all__ = [
     "CompositeJoint",
@@ -234,7 +235,7 @@ def _body_name(model, b: int) -> str:
 
 def _hinge_ids(model, names: Sequence[str]) -> list[int]:
     """Joint ids of a group, checked, in kinematic order."""
-    label = group_name(names)
+    label = "+".join(n if isinstance(n, str) else repr(n) for n in names)
     if not 2 <= len(names) <= hinges.MAX_HINGES:
         raise CompositeJointError(
             f"composite joint {label!r}: a group takes 2 or 3 hinges; got {len(names)}"
@@ -296,7 +297,17 @@ class CompositeJoint:
 
     def angles(self, qpos) -> np.ndarray:
         """``(..., n)`` hinge angles from the reference, from ``qpos (..., nq)``."""
-        return np.asarray(qpos)[..., self.qadr] - self.ref
+        try:
+            q = np.asarray(qpos, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise JointLimitError(f"joint {self.name!r}: qpos must be numbers: {exc}") from None
+        if q.ndim < 1 or q.shape[-1] <= int(np.max(self.qadr)):
+            raise JointLimitError(
+                f"joint {self.name!r}: qpos must have a trailing axis of the model's nq (its "
+                f"hinges are at qpos[{', '.join(str(int(a)) for a in self.qadr)}]); got shape "
+                f"{q.shape}"
+            )
+        return q[..., self.qadr] - self.ref
 
     def orientation(self, qpos) -> np.ndarray:
         """``(..., 4)`` the chain's orientation from ``qpos (..., nq)``."""
@@ -700,12 +711,21 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
     from .attach import _custom_numeric, _inferred_limb_axis, limiter_axis
 
     names = tuple(names)
+    problem = limiter_problem(limiter)
+    if problem:
+        raise LimitsSetupTypeError(f"composite joint {'+'.join(map(str, names))!r}: {problem}")
     ids = _hinge_ids(model, names)
     ordered = tuple(_joint_name(model, j) for j in ids)
     between = [_link(model, a, b) for a, b in zip(ids[:-1], ids[1:], strict=True)]
     ref = np.array([model.qpos0[model.jnt_qposadr[j]] for j in ids])
     limited = np.array([bool(model.jnt_limited[j]) for j in ids])
     rng = np.array([model.jnt_range[j] for j in ids])
+    for k in range(len(ids)):
+        if limited[k] and not np.all(np.isfinite(rng[k])):
+            raise CompositeJointError(
+                f"composite joint {group_name(ordered)!r}: hinge {ordered[k]!r} is limited "
+                f"but its range {rng[k].tolist()} is not finite"
+            )
     lower = np.where(limited, rng[:, 0] - ref, -np.inf)
     upper = np.where(limited, rng[:, 1] - ref, np.inf)
     chain = HingeChain(
@@ -752,13 +772,23 @@ def _mid_range(limited, lower, upper):
     return 0.5 * (np.where(limited, lower, 0.0) + np.where(limited, upper, 0.0))
 
 
+def key_hinges(key) -> frozenset | None:
+    """The hinges a key of a per-joint mapping (``limb_axis=``, ``neutral=``) names: a
+    ``"a+b"`` string or a sequence of names, in any order (None for another key)."""
+    if isinstance(key, str) and "+" in key:
+        return frozenset(s.strip() for s in key.split("+"))
+    if isinstance(key, (tuple, list)):
+        return frozenset(key)
+    return None
+
+
 def _per_group(value, names, ordered):
     if value is None:
         return None
     if isinstance(value, Mapping):
-        for key in (names, ordered, group_name(names), group_name(ordered)):
-            if key in value:
-                return value[key]
+        for key, v in value.items():
+            if key_hinges(key) == frozenset(ordered):
+                return v
         return None
     return value
 
@@ -776,12 +806,19 @@ def find_shoulders(model: mujoco.MjModel) -> list[tuple[str, ...]]:
         name = _joint_name(model, j).lower()
         if model.jnt_type[j] != _HINGE or not any(w in name for w in _SHOULDER_WORDS):
             continue
-        if found and len(found[-1]) < hinges.MAX_HINGES:
+        if found:
             try:
                 _link(model, found[-1][-1], j)
             except CompositeJointError:
                 pass
             else:
+                if len(found[-1]) == hinges.MAX_HINGES:  # not one orientation's hinges
+                    chain = ", ".join(repr(_joint_name(model, i)) for i in [*found[-1], j])
+                    raise CompositeJointError(
+                        f"shoulder hinges {chain} follow one another on one chain: more "
+                        f"than the {hinges.MAX_HINGES} a composite joint takes; name the "
+                        "groups to govern (a+b+c)"
+                    )
                 found[-1].append(j)
                 continue
         found.append([j])
@@ -811,6 +848,8 @@ def bind_all(model, groups: list, *, limb_axis=None, neutral=None) -> list[Compo
     seen: dict[str, str] = {}
     for cj in out:
         for h in cj.hinges:
+            if h in seen and seen[h] == cj.name:
+                raise CompositeJointError(f"composite joint {cj.name!r} is named twice")
             if h in seen:
                 raise CompositeJointError(
                     f"hinge {h!r} is in two composite joints ({seen[h]!r} and {cj.name!r})"

@@ -16,7 +16,7 @@ import numpy as np
 from ..errors import Error
 from ..geometry import quaternion as quat
 from .datasets import TestSet
-from .limiter import Limiter, SOMLimiter
+from .limiter import Limiter, SOMLimiter, limiter_problem
 
 __all__ = ["evaluate", "EvaluationError", "EvaluationTypeError", "NEEDLESS_DEG", "METRIC_KEYS"]
 
@@ -64,10 +64,9 @@ def evaluate(limiter: Limiter, test: TestSet) -> dict:
         raise EvaluationTypeError(
             f"test must be a jointlimit.som.datasets.TestSet; got {type(test).__name__}"
         )
-    if not isinstance(limiter, Limiter):
-        raise EvaluationTypeError(
-            f"limiter must implement correct/is_valid/violation; got {limiter!r}"
-        )
+    problem = limiter_problem(limiter)
+    if problem:
+        raise EvaluationTypeError(problem)
     x, ideal, valid = test.inputs, test.ideal, test.valid
     out = np.asarray(limiter.correct(x), dtype=np.float64)
     if out.shape != x.shape or not np.all(np.isfinite(out)):

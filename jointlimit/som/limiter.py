@@ -98,6 +98,7 @@ __all__ = [
     "calibrate_threshold",
     "holds_twist",
     "limiter_axis",
+    "limiter_problem",
 ]
 
 
@@ -142,6 +143,17 @@ class Limiter(Protocol):
     def is_valid(self, q) -> np.ndarray: ...
 
     def violation(self, q) -> np.ndarray: ...
+
+
+def limiter_problem(obj) -> str | None:
+    """Why ``obj`` is no :class:`Limiter` (None where it is one): a limiter is an object
+    with ``correct``, ``is_valid`` and ``violation``; a limiter *class* has them too, as
+    unbound functions, and is told apart."""
+    if isinstance(obj, type):
+        return f"limiter must be a limiter object; got the class {obj.__name__} (call it)"
+    if not isinstance(obj, Limiter):
+        return f"limiter must implement correct/is_valid/violation; got {type(obj).__name__}"
+    return None
 
 
 @runtime_checkable
@@ -281,6 +293,13 @@ class SOMLimiter:
         if not isinstance(self.spec, OutputSpec):
             raise LimiterTypeError(f"spec must be an OutputSpec; got {type(self.spec).__name__}")
         self.mode = _one_of(mode, SOM_MODES, "mode")
+        n_used = 0 if self.spec.method == "discrete" else self.spec.n_nodes
+        if n_used + 1 > len(som.weights):
+            raise LimiterError(
+                f"the output {self.spec.label} combines the winner and {n_used} runner-ups, "
+                f"but the map has only {len(som.weights)} nodes; give at most "
+                f"{len(som.weights) - 1} (n_nodes, --nodes)"
+            )
         thr = som.threshold if threshold is None else threshold
         if thr is not None:
             if isinstance(thr, str | bytes | bool | np.bool_):  # float() would take "0.1"
@@ -478,7 +497,7 @@ class SOMLimiter:
         return np.array(corr.rejoin_twist(out.tolist(), twist, qf))
 
     def _correct_whole(self, q, backend: str | None) -> np.ndarray:
-        if np.shape(q) == (4,) and backend is None:
+        if quat.is_single(q) and backend is None:
             return self._correct_one(q)
         q = quat.as_unit(q)
         x = quat.canonical(q)

@@ -172,7 +172,8 @@ def _smallest(xp, d2, k: int):
         return np.take_along_axis(part, order, axis=-1)
     import jax  # only traced code gets here
 
-    return jax.lax.top_k(-d2, k)[1]
+    # as NumPy's branch: asked for more than the row holds, every entry (a static shape)
+    return jax.lax.top_k(-d2, min(k, d2.shape[-1]))[1]
 
 
 def _nodes(xp, w, x, spec: OutputSpec, neighbours):
