@@ -625,3 +625,23 @@ def test_as_unit_names_a_zero_quaternion_as_such():
         quat.as_unit(np.array([[0.0, 0, 0, 0], [1.0, 0, 0, 0], [0.0, 0, 0, 0]]))
     with pytest.raises(quat.GeometryError, match=r"up to 1 \(tolerance"):
         quat.as_unit(np.array([2.0, 0, 0, 0]))
+
+
+@pytest.mark.parametrize(
+    ("fn", "args"),
+    [
+        (quat.canonical, (None,)),
+        (quat.canonical, (np.float64(1.0),)),
+        (quat.conjugate, (np.zeros((3, 3)),)),  # returned (3, 3) in silence
+        (quat.multiply, (np.float64(1.0), [1.0, 0.0, 0.0, 0.0])),
+        (quat.multiply, ([1.0, 0.0, 0.0, 0.0], np.zeros((2, 3)))),
+        (quat.geodesic_angle, ([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0]], [1.0, 0.0, 0.0, 0.0])),
+        (quat.rotate, ("ab", [1.0, 0.0, 0.0])),
+        (quat.same_hemisphere, (np.zeros(3), [1.0, 0.0, 0.0, 0.0])),
+    ],
+)
+def test_helpers_refuse_what_is_not_quaternions(fn, args):
+    """0-d values, None, ragged lists and (..., 3) arrays gave IndexError or NumPy's
+    ValueError, or a wrong-shaped answer."""
+    with pytest.raises(quat.GeometryError, match=r"must (have shape|be an array of numbers)"):
+        fn(*args)

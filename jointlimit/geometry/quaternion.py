@@ -93,15 +93,11 @@ def as_quat(q, *, name: str = "q") -> np.ndarray:
     """
     try:
         complex_ = np.iscomplexobj(q)  # (converts a list: a ragged one fails here)
-        arr = None if complex_ else np.asarray(q, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise GeometryError(
-            f"{name} must be an array of numbers of shape (..., 4): {exc}"
-        ) from None
+    except (TypeError, ValueError):
+        complex_ = False  # _quats says why
     if complex_:  # float64 conversion would drop the imaginary parts in silence
         raise GeometryError(f"{name} must hold real numbers; got a complex array")
-    if arr.ndim == 0 or arr.shape[-1] != 4:
-        raise GeometryError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
+    arr = _quats(np, q, name)
     if not np.all(np.isfinite(arr)):
         bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=-1)))
         raise GeometryError(f"{name} has {bad} quaternion(s) with NaN or infinite entries")
@@ -199,13 +195,28 @@ def _array(xp, a):
     return np.asarray(a, dtype=np.float64) if xp is np else xp.asarray(a)
 
 
+def _quats(xp, a, name: str = "q"):
+    """:func:`_array` of quaternions ``(..., 4)``, or one GeometryError naming the shape
+    (None, a ragged list or a 0-d value too): cheap enough for every call, unlike
+    :func:`as_quat`'s finiteness scan."""
+    try:
+        arr = _array(xp, a)
+    except (TypeError, ValueError) as exc:
+        raise GeometryError(
+            f"{name} must be an array of numbers of shape (..., 4): {exc}"
+        ) from None
+    if arr.ndim == 0 or arr.shape[-1] != 4:
+        raise GeometryError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
+    return arr
+
+
 def canonical(q, *, xp=np) -> np.ndarray:
     """Representative of each rotation with ``w >= 0``.
 
     Where ``w == 0`` exactly the first non-zero of ``x, y, z`` is made positive, so that
     the result is a function of the rotation alone (:func:`flips_floats` for one).
     """
-    q = _array(xp, q)
+    q = _quats(xp, q)
     key = q[..., 0]
     for i in (1, 2, 3):
         key = xp.where(key == 0.0, q[..., i], key)
@@ -214,15 +225,15 @@ def canonical(q, *, xp=np) -> np.ndarray:
 
 def same_hemisphere(q, ref, *, xp=np) -> np.ndarray:
     """``q`` or ``-q``, whichever has a non-negative dot product with ``ref``."""
-    q = _array(xp, q)
-    d = xp.sum(q * _array(xp, ref), axis=-1, keepdims=True)
+    q = _quats(xp, q)
+    d = xp.sum(q * _quats(xp, ref, "ref"), axis=-1, keepdims=True)
     return xp.where(d < 0.0, -q, q)
 
 
 def multiply(a, b, *, xp=np) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``); like ``mju_mulQuat``."""
-    a = _array(xp, a)
-    b = _array(xp, b)
+    a = _quats(xp, a, "a")
+    b = _quats(xp, b, "b")
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
     return xp.stack(
@@ -248,13 +259,13 @@ def cross(a, b, *, xp=np) -> np.ndarray:
 
 def conjugate(q, *, xp=np) -> np.ndarray:
     """``(w, -x, -y, -z)``: the inverse of a unit quaternion."""
-    q = _array(xp, q)
+    q = _quats(xp, q)
     return xp.concatenate([q[..., :1], -q[..., 1:]], axis=-1)
 
 
 def rotate(q, v, *, xp=np) -> np.ndarray:
     """Rotate 3-vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` (``mju_rotVecQuat``)."""
-    q = _array(xp, q)
+    q = _quats(xp, q)
     v = _array(xp, v)
     if v.shape[-1:] != (3,):
         raise GeometryError(f"v must have shape (..., 3); got shape {v.shape}")
@@ -305,8 +316,7 @@ def geodesic_angle(a, b) -> np.ndarray:
     Sign-invariant: ``geodesic_angle(q, -q) == 0``. Uses ``2 atan2(|a* b|_vec, |a . b|)``,
     which stays accurate for tiny angles where ``2 acos(|a . b|)`` does not.
     """
-    a = np.asarray(a, dtype=np.float64)
-    b = np.asarray(b, dtype=np.float64)
+    a, b = _quats(np, a, "a"), _quats(np, b, "b")
     rel = multiply(conjugate(a), b)
     return 2.0 * np.arctan2(np.linalg.norm(rel[..., 1:], axis=-1), np.abs(rel[..., 0]))
 
