@@ -269,7 +269,7 @@ def test_per_world_boundaries_under_vmap(som, x64):
         np.testing.assert_allclose(np.asarray(qj)[w], qn, rtol=0, atol=1e-10)
         np.testing.assert_allclose(np.asarray(vj)[w], vn, rtol=0, atol=1e-10)
         np.testing.assert_array_equal(np.asarray(info["moved"])[w], moved)
-        both.append(lim.joints[0].limiter.is_valid(jl.to_map(qpos[0])))
+        both.append(lim.joints[0].limiter.is_valid(jl.to_map(qpos[0, :, :4])))
     # the two worlds' boundaries differ on some of the same states
     assert (both[0] != both[1]).any()
 
