@@ -382,6 +382,15 @@ def test_limited_step_rollout_keeps_the_cone():
         limited_step(model, stack_params([params, params]))
     with pytest.raises(MJXLimitError, match="item 1 is of type int"):
         stack_params([params, 3])
+    # the step's own arguments, refused at trace time (a raw TypeError or vmap's before)
+    with pytest.raises(MJXLimitError, match="takes a batch of mjx.Data"):
+        step(mjx.put_model(model), ctrls[0])
+    with pytest.raises(MJXLimitError, match="takes a batch of mjx.Data"):
+        step(mujoco.MjData(model))
+    with pytest.raises(MJXLimitError, match="leading world axis"):
+        step(d0)
+    with pytest.raises(MJXLimitError, match="ctrl must have the shape of data.ctrl"):
+        step(data, ctrls[0, :1])
 
 
 def test_imports_stay_lazy():

@@ -116,6 +116,32 @@ def _device_model(model):
     raise MJXLimitError(f"model must be a mujoco.MjModel or mjx.Model; got {type(model).__name__}")
 
 
+def _with_ctrl(mjx, data, ctrl, nq: int):
+    """``data`` (checked: a batch of ``mjx.Data`` with a leading world axis) with ``ctrl``
+    (checked: ``data.ctrl``'s shape) in place, for the step functions. Shapes are static,
+    so under ``jit`` or ``scan`` this runs once, at trace time."""
+    if not isinstance(data, mjx.Data):
+        raise MJXLimitError(
+            f"step takes a batch of mjx.Data (jax.vmap of mjx.make_data or mjx.put_data); "
+            f"got {type(data).__name__}"
+        )
+    if data.qpos.ndim != 2 or data.qpos.shape[-1] != nq:
+        raise MJXLimitError(
+            f"step takes mjx.Data with a leading world axis, qpos (worlds, {nq}); got qpos "
+            f"of shape {tuple(data.qpos.shape)} (batch one world with "
+            "jax.tree.map(lambda x: x[None], data))"
+        )
+    if ctrl is None:
+        return data
+    shape = getattr(ctrl, "shape", None)
+    if shape is None or tuple(shape) != tuple(data.ctrl.shape):
+        raise MJXLimitError(
+            f"ctrl must have the shape of data.ctrl, {tuple(data.ctrl.shape)}; got "
+            f"{type(ctrl).__name__ if shape is None else tuple(shape)}"
+        )
+    return data.replace(ctrl=ctrl)
+
+
 def unlimited_step(model):
     """``step(data, ctrl=None) -> data``: ``mjx.step`` over batched ``mjx.Data`` (a
     leading world axis on every field), the reference :func:`limited_step` is measured
@@ -127,9 +153,7 @@ def unlimited_step(model):
     batched = jax.vmap(lambda d: mjx.step(mx, d))
 
     def step(data, ctrl=None):
-        if ctrl is not None:
-            data = data.replace(ctrl=ctrl)
-        return batched(data)
+        return batched(_with_ctrl(mjx, data, ctrl, int(mx.nq)))
 
     return step
 
@@ -214,9 +238,7 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
     apply = jax.vmap(limit) if per_world else limit
 
     def step(data, ctrl=None):
-        if ctrl is not None:
-            data = data.replace(ctrl=ctrl)
-        data = physics(data)
+        data = physics(_with_ctrl(mjx, data, ctrl, limiter_params.nq))
         qpos, qvel, info = apply(limiter_params, data.qpos, data.qvel)
         data = data.replace(qpos=qpos, qvel=qvel)
         if forward:
