@@ -446,6 +446,17 @@ def test_bvh_bad_offset_and_header(tmp_path):
     assert f"line {line_of(bad_time, 'Frame Time:')}:" in bvh_error(tmp_path, bad_time)
 
 
+def test_bvh_header_words_may_be_apart_by_any_whitespace():
+    """'Frame\\tTime:' (a tab between the words) was refused as no 'Frame Time:'."""
+    from jointlimit.poses.bvh import parse_bvh
+
+    text = bvh_text(bvh_motion())
+    tabbed = text.replace("Frame Time: ", "Frame\t Time:\t").replace("Frames: ", "\tFrames:\t")
+    a, b = parse_bvh(text), parse_bvh(tabbed)
+    assert a.frame_time == b.frame_time == FRAME_TIME
+    assert np.array_equal(a.motion, b.motion)
+
+
 def test_bvh_unknown_joint(bvh_file):
     path, _ = bvh_file
     msg = error_of(path, "Wrist")

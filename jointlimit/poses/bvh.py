@@ -262,7 +262,7 @@ def _is_float(s: str) -> bool:
 
 
 def _header_value(line: str, key: str, path, lineno: int, kind):
-    s = line.strip()
+    s = " ".join(line.split(None, key.count(" ")))  # "Frame\tTime:" is "Frame Time:"
     if not s.startswith(key):
         raise _err(path, f"line {lineno}: expected {key!r}")
     try:
