@@ -241,5 +241,7 @@ def test_bad_angles_are_refused():
         chain.compose([0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="finite"):
         chain.compose([np.inf, 0.0])
+    with pytest.raises(quat.GeometryError, match="must be an array of numbers"):
+        chain.compose([[0.0, 0.0], [0.0]])
     with pytest.raises(ValueError):
         chain.decompose([0.0, 0.0, 0.0, 0.0])

@@ -587,7 +587,10 @@ class HingeChain:
         return bool(abs(n[0] @ n[1]) < 1e-9 and abs(n[1] @ n[2]) < 1e-9)
 
     def _angles(self, angles, name: str) -> np.ndarray:
-        t = np.asarray(angles, dtype=np.float64)
+        try:
+            t = np.asarray(angles, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise quat.GeometryError(f"{name} must be an array of numbers: {exc}") from None
         if t.ndim < 1 or t.shape[-1] != self.size:
             raise quat.GeometryError(
                 f"{name} must have a trailing axis of {self.size} (one per hinge); got shape "
