@@ -858,6 +858,9 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     unknown = [n for n in names if n not in allowed]
     if unknown:
         raise UserError(f"unknown {what} {unknown or arg!r}; choose from {', '.join(allowed)}")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise UserError(f"{what} {', '.join(map(repr, twice))} named twice in {arg!r}")
     return names
 
 
@@ -1400,7 +1403,7 @@ def _add_compare(sub) -> None:
         "shipped arm and map; print the table and write CSV, "
         "JSON, Markdown and PNG files.",
     )
-    p.add_argument("--scenarios", default=None, help="comma-separated (default: all four)")
+    p.add_argument("--scenarios", default=None, help="comma-separated (default: all five)")
     p.add_argument("--joints", type=_joints_arg, default="all", help=JOINTS_HELP)
     p.add_argument(
         "--limiters",

@@ -64,6 +64,7 @@ __all__ = [
     "OutputError",
     "atomic_output",
     "output_set",
+    "retire_output",
     "remove_pending",
     "check_suffix",
     "check_output",
@@ -287,6 +288,7 @@ def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = No
 class _OutputSet:
     def __init__(self):
         self.items: dict[Path, str] = {}
+        self.retired: list[Path] = []
 
     def add(self, tmp: str, target: Path) -> None:
         old = self.items.pop(target, None)
@@ -298,6 +300,7 @@ class _OutputSet:
         for tmp in self.items.values():
             _discard(tmp)
         self.items.clear()
+        self.retired.clear()
 
     def commit(self) -> None:
         done: list[Path] = []
@@ -307,6 +310,9 @@ class _OutputSet:
                     os.replace(tmp, target)
                     _PENDING.discard(tmp)
                     done.append(target)
+                for target in self.retired:
+                    if target not in self.items and (target.is_file() or target.is_symlink()):
+                        target.unlink(missing_ok=True)
         except OSError as exc:
             self.discard()
             raise OutputError(
@@ -314,6 +320,21 @@ class _OutputSet:
                 f"already replaced: {', '.join(map(str, done)) or 'none'}"
             ) from None
         self.items.clear()
+        self.retired.clear()
+
+
+def retire_output(target) -> None:
+    """Remove ``target`` (a file a command writes on some runs only: a picture it could
+    not draw this time), so that an earlier run's copy does not stand beside this run's
+    outputs as if it were one of them: when the :func:`output_set` commits, or now
+    outside one. A directory or other non-file is left alone (the check before the run
+    refuses those)."""
+    target = Path(target)
+    group = _GROUP.get()
+    if group is not None:
+        group.retired.append(target)
+    elif target.is_file() or target.is_symlink():
+        target.unlink(missing_ok=True)
 
 
 @contextlib.contextmanager

@@ -1182,3 +1182,105 @@ def test_an_error_quoting_huge_input_is_cut_to_one_readable_line(tmp_path, capsy
     assert main(["poses", str(long), "--cone", "45"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.endswith("line 1: a field of more than 4096 characters, over the 4096 limit")
+
+
+def test_compare_refuses_a_name_given_twice(tmp_path, capsys):
+    """--limiters cone,cone ran every run twice and reported the copies as 2 seeds."""
+    from jointlimit.errors import ExperimentError
+    from jointlimit.experiments.compare import compare
+
+    for opt, names in (("--limiters", "cone,cone"), ("--scenarios", "held_push,held_push")):
+        assert main(["compare", opt, names, "--seeds", "1", "--out", str(tmp_path / "c")]) == 2
+        assert "named twice" in capsys.readouterr().err
+    assert not (tmp_path / "c").exists()
+    with pytest.raises(ExperimentError, match="limiter 'cone' named twice"):
+        compare(tmp_path / "d", limiters=["cone", "none", "cone"], seeds=1)
+
+
+def test_a_rerun_without_its_picture_removes_the_old_one(tmp_path, capsys):
+    """A rendered run's worst_poses.png stayed beside a --no-render rerun's tables."""
+    out = tmp_path / "c"
+    out.mkdir()
+    (out / "worst_poses.png").write_bytes(b"an earlier run's")
+    (out / "notes.txt").write_text("the user's")
+    args = ["compare", "--seeds", "1", "--steps", "20", "--limiters", "cone", "--scenarios"]
+    assert main([*args, "held_push", "--no-render", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert not (out / "worst_poses.png").exists() and (out / "summary.csv").is_file()
+    assert (out / "notes.txt").read_text() == "the user's"
+
+
+def test_retire_output_commits_with_its_set(tmp_path):
+    from jointlimit.files import atomic_output, output_set, retire_output
+
+    old, kept = tmp_path / "old.png", tmp_path / "dir.png"
+    old.write_text("x")
+    kept.mkdir()
+    with pytest.raises(RuntimeError), output_set():
+        retire_output(old)
+        raise RuntimeError("the run failed")
+    assert old.exists()  # nothing changes on a failed run
+    with output_set():
+        with atomic_output(tmp_path / "new.csv", "w") as f:
+            f.write("a\n")
+        retire_output(old)
+        retire_output(kept)
+        assert old.exists()  # until the set commits
+    assert not old.exists() and kept.is_dir() and (tmp_path / "new.csv").is_file()
+    old.write_text("y")
+    retire_output(old)  # outside a set: at once
+    assert not old.exists()
+
+
+def test_reproduce_from_points_refuses_what_no_run_writes(tmp_path, capsys):
+    """nan, inf, 1e400 and negative MSEs went into the tables (claim (1) 'held' with
+    inf), and a point given twice counted twice."""
+    head = "sweep,x,series,seed,mse,mse_raw,apex_deg\n"
+    good = "nodes,0,discrete,0,0.00125,0.00125,\n"
+    cases = {
+        "inf": (head + "nodes,0,discrete,0,inf,0.00125,\n", "mse must be a finite"),
+        "nan": (head + "nodes,0,discrete,0,0.00125,nan,\n", "mse_raw must be a finite"),
+        "neg": (head + "nodes,0,discrete,0,-1,0.00125,\n", "mse must be a finite"),
+        "dup": (head + good + good, "line 3: the point (nodes, x 0, discrete, seed 0) is also"),
+    }
+    for name, (text, message) in cases.items():
+        path = tmp_path / f"{name}.csv"
+        path.write_text(text)
+        assert main(["reproduce", "--from-points", str(path), "--out", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert message in err and str(path) in err
+
+
+def test_library_refusals_found_by_a_second_hostile_run(tmp_path):
+    import mujoco
+
+    from jointlimit import JointLimits, SwingCone
+    from jointlimit.geometry.quaternion import GeometryError
+    from jointlimit.geometry.swingtwist import fit_swingtwist
+    from jointlimit.runtime.attach import LimitsSetupError, StateArrayError
+    from jointlimit.som.limiter import SOMLimiter
+    from jointlimit.som.maps import default_map_path
+    from jointlimit.som.network import MAX_EPOCHS, SOMConfig, SOMError, SOMTypeError
+    from jointlimit.som.output import OutputSpec
+
+    arm = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    raw = SOMLimiter(load_map(default_map_path()), OutputSpec("average", 8, normalize=False))
+    with pytest.raises(LimitsSetupError, match="normalize=False"):  # wrote |q| = 0.998
+        JointLimits(arm, raw, engine="python")
+    limits = JointLimits(arm, SwingCone(45.0, twist="free"))
+    state = np.zeros((3, arm.nq + arm.nv))
+    state[:, 0] = 1.0
+    with pytest.raises(StateArrayError, match="qpos and qvel share memory"):
+        limits.apply_batch(state[:, : arm.nq], state[:, : arm.nv])
+    # the two halves of one array are separate memory: accepted
+    limits.apply_batch(state[:, : arm.nq], state[:, arm.nq :])
+    with pytest.raises(SOMError, match="seed must fit in 64 bits"):
+        SOMConfig(seed=2**70)  # an OverflowError once the training began
+    with pytest.raises(SOMError, match=f"epochs must be at most {MAX_EPOCHS}"):
+        SOMConfig(epochs=10**12)
+    with pytest.raises(SOMTypeError, match="som must be a jointlimit.som.network.SOM"):
+        save_map("x", tmp_path / "y.npz")
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (10, 1))
+    for floor in (-1.0, 400.0, float("nan"), "1"):
+        with pytest.raises(GeometryError, match="twist_floor_deg must be"):
+            fit_swingtwist(q, twist_floor_deg=floor)

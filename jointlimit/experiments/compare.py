@@ -7,6 +7,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 from ..errors import ExperimentError
+from ..files import retire_output
 from .report import (
     plot_bars,
     plot_paths,
@@ -68,6 +69,10 @@ def compare(
     """
     if seeds < 1:
         raise ExperimentError(f"seeds must be at least 1; got {seeds}")
+    for what, names in (("scenario", scenarios), ("limiter", limiters)):
+        twice = sorted({n for n in names if list(names).count(n) > 1})
+        if twice:  # its runs would count as more seeds of one row
+            raise ExperimentError(f"{what} {', '.join(map(repr, twice))} named twice")
     model = arm_model_path() if model is None else Path(model)
     t0 = time.perf_counter()
     setups, skipped = [], []
@@ -113,6 +118,8 @@ def compare(
     files = list(OUTPUTS)
     if render and render_worst(runs, out / RENDERED):
         files.append(RENDERED)
+    else:  # an earlier run's picture is not this run's
+        retire_output(out / RENDERED)
     return {
         "summary": summary,
         "skipped": skipped,

@@ -56,7 +56,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Error
-from ..files import atomic_output, json_ready
+from ..files import atomic_output, json_ready, retire_output
 from ..geometry import quaternion as quat
 from ..geometry.search import golden_max
 from ..geometry.swingtwist import (
@@ -712,11 +712,13 @@ def write_ranges(out, rows: list[dict], fitted: dict, meta: dict, *, plots: bool
         f.write(buf.getvalue())
     with atomic_output(paths[3], "w") as f:
         f.write(json.dumps(json_ready(meta), indent=2, allow_nan=False) + "\n")
-    if plots:
-        for name, fit in fitted.items():
-            p = out / range_png(name)
+    for name, fit in fitted.items():
+        p = out / range_png(name)
+        if plots:
             plot_range(fit, p)
             paths.append(p)
+        else:  # an earlier run's picture is not this run's
+            retire_output(p)
     return paths
 
 

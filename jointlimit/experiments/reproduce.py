@@ -260,6 +260,7 @@ def from_points(path: Path, seconds: float | None = None) -> dict:
 
     header, lines = read_csv(path, err, required=POINT_COLUMNS)
     rows = []
+    seen: dict[tuple, int] = {}  # a point's key -> its line
     for line, fields in lines:
         if len(fields) != len(header):
             raise err(f"line {line}: {len(fields)} fields, the header has {len(header)}")
@@ -271,6 +272,16 @@ def from_points(path: Path, seconds: float | None = None) -> dict:
             raise err(f"line {line}: x, seed, mse and mse_raw must be numbers") from None
         if not math.isfinite(x):
             raise err(f"line {line}: x must be finite")
+        for name, v in (("mse", mse), ("mse_raw", mse_raw)):
+            if not (math.isfinite(v) and v >= 0.0):  # (NaN too) a mean square error
+                raise err(f"line {line}: {name} must be a finite number >= 0; got {r[name]!r}")
+        key = (r["sweep"], x, r["series"], seed)
+        if key in seen:
+            raise err(
+                f"line {line}: the point ({r['sweep']}, x {r['x']}, {r['series']}, seed "
+                f"{seed}) is also on line {seen[key]}"
+            )
+        seen[key] = line
         rows.append(
             {
                 **r,

@@ -53,6 +53,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import ClassVar
 
 import numpy as np
@@ -727,6 +728,14 @@ def fit_swingtwist(
     ±180° (data twisting across the half-turn gets a range that spans the turn).
     """
     q = _check_fit_input(quats, coverage)
+    if (
+        isinstance(twist_floor_deg, bool)
+        or not isinstance(twist_floor_deg, numbers.Real)
+        or not 0.0 <= float(twist_floor_deg) <= 360.0
+    ):
+        raise quat.GeometryError(
+            f"twist_floor_deg must be a number of degrees in [0, 360]; got {twist_floor_deg!r}"
+        )
     e1, e2, a = swing_frame(axis, swing_axis)
     s1, s2, phi = _local_angles(_to_local(q, e1, e2, a))
     n = len(q)

@@ -69,7 +69,7 @@ import numpy as np
 from ..errors import Error, SimulationFailure
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
-from ..som.limiter import Limiter, holds_twist, limiter_axis, limiter_problem
+from ..som.limiter import Limiter, SOMLimiter, holds_twist, limiter_axis, limiter_problem
 from . import status
 from .status import AttachError
 
@@ -202,6 +202,12 @@ class JointLimit:
         problem = limiter_problem(self.limiter)
         if problem:
             raise LimitsSetupTypeError(f"joint {self.joint!r}: {problem}")
+        if isinstance(self.limiter, SOMLimiter) and not self.limiter.spec.normalize:
+            raise LimitsSetupError(
+                f"joint {self.joint!r}: the map's output {self.limiter.spec.label} has "
+                "normalize=False, whose raw answers are not unit quaternions; a joint's "
+                "orientation must be one (OutputSpec(..., normalize=True))"
+            )
         try:
             frame = JointFrame(self.limb_axis, self.neutral, limiter_axis(self.limiter))
         except ValueError as exc:  # one project error (also a ValueError) naming the joint
@@ -609,13 +615,16 @@ class JointLimits:
         Raises:
             StateArrayTypeError: (a ``TypeError``) not a NumPy array, or not float64.
             StateArrayError: (a ``ValueError``) a wrong shape, a read-only array, rows
-                that are not contiguous or that overlap.
+                that are not contiguous or that overlap, or ``qpos`` and ``qvel`` in one
+                buffer.
             JointLimitError: a governed joint's state is not finite or is a zero
                 quaternion (nothing is written).
         """
         qpos = _state_array(qpos, "qpos", None, self.model.nq)
         if qvel is not None:
             qvel = _state_array(qvel, "qvel", len(qpos), self.model.nv)
+            if np.shares_memory(qpos, qvel):  # a write to one would change the other
+                raise StateArrayError("qpos and qvel share memory; pass separate arrays")
         pending = self._composite.prepare_batch(self, qpos, qvel) if self.composites else None
         if self._kernel_params is not None:
             # the kernel checks every simulation before it writes anything

@@ -298,7 +298,7 @@ class SOMLimiter:
             raise LimiterError(
                 f"the output {self.spec.label} combines the winner and {n_used} runner-ups, "
                 f"but the map has only {len(som.weights)} nodes; give at most "
-                f"{len(som.weights) - 1} (n_nodes, --nodes)"
+                f"{len(som.weights) - 1} runner-ups"
             )
         thr = som.threshold if threshold is None else threshold
         if thr is not None:

@@ -54,7 +54,7 @@ from .boundary import (
     Boundary,
     table_problem,
 )
-from .network import SOM, SOMConfig
+from .network import SOM, SOMConfig, SOMTypeError
 
 __all__ = [
     "save_map",
@@ -93,7 +93,7 @@ class MapFileError(Error, ValueError):
 def save_map(som: SOM, path) -> Path:
     """Write ``som`` to ``path`` (no suffix is added) atomically; return the path."""
     if not isinstance(som, SOM):
-        raise TypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
+        raise SOMTypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
     path = Path(path)
     _check_norms(
         np.asarray(som.weights, dtype=np.float64).reshape(-1, 4),

@@ -87,6 +87,8 @@ def _positive_int(value, name: str) -> int:
 
 #: Most nodes a map may have (2048 x 2048): the training tables stay a few GiB at most.
 MAX_NODES = 2048 * 2048
+#: Most training epochs (the command line's ``--epochs`` bound; Table I trains 1000).
+MAX_EPOCHS = 100_000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +142,13 @@ class SOMConfig:
             object.__setattr__(self, "sigma0", float(s))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise SOMError(f"seed must be an integer; got {self.seed!r}")
+        if not -(2**63) <= int(self.seed) < 2**63:  # JAX's PRNGKey takes a C long
+            raise SOMError(f"seed must fit in 64 bits (|seed| < 2**63); got {self.seed!r}")
+        if self.epochs > MAX_EPOCHS:
+            raise SOMError(
+                f"epochs must be at most {MAX_EPOCHS} (the command line's bound: more only "
+                f"runs for days); got {self.epochs}"
+            )
         object.__setattr__(self, "seed", int(self.seed))
 
     @property
