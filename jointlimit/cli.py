@@ -988,6 +988,8 @@ def cmd_simulate(args) -> int:
 
     if args.scenario not in SCENARIOS:
         raise UserError(f"unknown scenario {args.scenario!r}; choose from {', '.join(SCENARIOS)}")
+    if args.viewer:
+        _check_display()  # before the run, which would be wasted
     if args.log is not None:
         check_output(args.log, (".npz",))
     if args.render is not None:
@@ -1092,9 +1094,13 @@ def cmd_simulate(args) -> int:
     return 0
 
 
-def _replay(model, qpos, dt) -> None:
+def _check_display() -> None:
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         raise UserError("--viewer needs a display (DISPLAY is not set)")
+
+
+def _replay(model, qpos, dt) -> None:
+    _check_display()
     import mujoco
     import mujoco.viewer
 

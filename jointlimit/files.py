@@ -107,6 +107,7 @@ class OutputError(Error, ValueError):
 
 # ------------------------------------------------------------------------------ writing
 _PENDING: set[str] = set()  # temporary files not yet renamed or removed
+_MADE: list[Path] = []  # folders made for outputs not yet committed (_remove_made)
 _GROUP: contextvars.ContextVar[_OutputSet | None] = contextvars.ContextVar(
     "jointlimit_output_set", default=None
 )
@@ -166,10 +167,16 @@ def _target(path, create: bool = True) -> Path:
             break
     if not create:
         return path
+    missing = []  # the folders this creates, deepest first
+    for p in (parent, *parent.parents):
+        if p.exists() or p.is_symlink():
+            break
+        missing.append(p)
     try:
         parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise OutputError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
+    _MADE.extend(missing)
     return path
 
 
@@ -275,6 +282,8 @@ def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = No
             _PENDING.discard(tmp)
     except OSError as exc:
         _discard(tmp)
+        if _GROUP.get() is None:  # (a set's discard does it for the set)
+            _remove_made()
         if exc.errno in _WRITE_ERRNOS:
             raise OutputError(
                 f"{path}: cannot write it ({exc.strerror or exc}); it was not written"
@@ -282,6 +291,8 @@ def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = No
         raise
     except BaseException:
         _discard(tmp)
+        if _GROUP.get() is None:
+            _remove_made()
         raise
 
 
@@ -301,6 +312,7 @@ class _OutputSet:
             _discard(tmp)
         self.items.clear()
         self.retired.clear()
+        _remove_made()
 
     def commit(self) -> None:
         done: list[Path] = []
@@ -321,6 +333,7 @@ class _OutputSet:
             ) from None
         self.items.clear()
         self.retired.clear()
+        _MADE.clear()  # they hold the outputs now
 
 
 def retire_output(target) -> None:
@@ -374,13 +387,24 @@ def _signals_held() -> Iterator[None]:
 
 
 def remove_pending() -> int:
-    """Remove every temporary file this process has open and not yet committed (for a
-    signal handler about to exit); return how many."""
+    """Remove every temporary file this process has open and not yet committed, and the
+    folders it made for them that are left empty (for a signal handler about to exit);
+    return how many files."""
     n = 0
     for tmp in list(_PENDING):
         _discard(tmp)
         n += 1
+    _remove_made()
     return n
+
+
+def _remove_made() -> None:
+    """Remove the folders made for outputs (:data:`_MADE`) that hold nothing: a run that
+    ends before its outputs are committed leaves no empty folder behind."""
+    for folder in sorted(set(_MADE), key=lambda p: len(p.parts), reverse=True):
+        with contextlib.suppress(OSError):  # not empty (or gone): left as it is
+            folder.rmdir()
+    _MADE.clear()
 
 
 def _umask() -> int:

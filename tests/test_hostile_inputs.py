@@ -1284,3 +1284,45 @@ def test_library_refusals_found_by_a_second_hostile_run(tmp_path):
     for floor in (-1.0, 400.0, float("nan"), "1"):
         with pytest.raises(GeometryError, match="twist_floor_deg must be"):
             fit_swingtwist(q, twist_floor_deg=floor)
+
+
+def test_a_run_that_ends_early_leaves_no_empty_folder(tmp_path):
+    """A Ctrl-C (or an error) before the outputs were committed left the --out folders
+    the run had made, empty (5 times in 12 interrupted compares)."""
+    from jointlimit.files import OutputError, atomic_output, output_set, remove_pending
+
+    deep = tmp_path / "a" / "b" / "out.csv"
+    with pytest.raises(RuntimeError), output_set():
+        with atomic_output(deep, "w") as f:
+            f.write("x\n")
+        raise RuntimeError("the run failed")
+    assert not (tmp_path / "a").exists()
+    # a signal lands in the run: its handler removes what is pending, then the process
+    # ends (here the set goes on to commit, and finds its files gone)
+    with pytest.raises(OutputError, match="renaming failed"), output_set():
+        with atomic_output(deep, "w") as f:
+            f.write("x\n")
+        assert deep.parent.is_dir()
+        assert remove_pending() == 1 and not (tmp_path / "a").exists()
+    keep = tmp_path / "mine"
+    keep.mkdir()  # a folder the user made stays, as do committed outputs' folders
+    with output_set():
+        with atomic_output(keep / "out.csv", "w") as f:
+            f.write("x\n")
+        with atomic_output(tmp_path / "c" / "out.csv", "w") as f:
+            f.write("x\n")
+    remove_pending()
+    assert (keep / "out.csv").is_file() and (tmp_path / "c" / "out.csv").is_file()
+    assert keep.is_dir()
+
+
+def test_viewer_without_a_display_is_refused_before_the_run(monkeypatch, capsys):
+    """simulate --viewer with no DISPLAY ran and printed the whole simulation first."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's (DISPLAY)")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    assert main(["simulate", "--steps", "50", "--viewer"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and "--viewer needs a display" in out.err

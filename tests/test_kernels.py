@@ -208,19 +208,15 @@ def test_shared_limiter_and_no_clip(two_balls, som):
 
 
 @pytest.mark.parametrize("method", ["weighted", "average", "geometric"])
-def test_not_normalized_output(arm, som, method):
-    """normalize=False answers are not unit quaternions: compare relative to size."""
+@pytest.mark.parametrize("engine", ["python", "numba"])
+def test_not_normalized_output_is_refused(arm, som, method, engine):
+    """normalize=False answers are not unit quaternions (|q| 0.998 was written into a
+    simulation's qpos): a joint's orientation must be one, in every engine."""
+    from jointlimit.runtime.attach import LimitsSetupError
+
     spec = OutputSpec(method, 2, "literal", normalize=False)
-    py, nb = _pair(arm, SOMLimiter(som, spec, mode="threshold"))
-    rng = np.random.default_rng(9)
-    dp, dn = mujoco.MjData(arm), mujoco.MjData(arm)
-    for qs in _joint_states(rng, py, 60):
-        for d in (dp, dn):
-            d.qpos[:4] = qs[0]
-            d.qvel[:] = 1.0
-        assert py.apply(dp) == nb.apply(dn)
-        np.testing.assert_allclose(dn.qpos, dp.qpos, rtol=1e-12, atol=1e-12)
-        np.testing.assert_allclose(dn.qvel, dp.qvel, rtol=1e-12, atol=1e-12)
+    with pytest.raises(LimitsSetupError, match="normalize=False"):
+        JointLimits(arm, SOMLimiter(som, spec, mode="threshold"), engine=engine)
 
 
 def test_inside_the_cone_untouched(arm):
