@@ -647,7 +647,7 @@ def test_a_full_disk_is_one_error_line_and_no_output(
     _one_line_error(
         capsys, f"{out / 'poses.csv'}: cannot write it", os.strerror(getattr(errno, code))
     )
-    assert list(out.iterdir()) == []
+    assert not out.exists()  # no output, and not the folder made for them either
     with pytest.raises(BrokenPipeError), files.atomic_output(tmp_path / "x.csv", "w"):
         raise BrokenPipeError(errno.EPIPE, "a write error of another stream")  # passed on
     assert not (tmp_path / "x.csv").exists()
