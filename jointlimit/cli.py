@@ -858,10 +858,7 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     unknown = [n for n in names if n not in allowed]
     if unknown:
         raise UserError(f"unknown {what} {unknown or arg!r}; choose from {', '.join(allowed)}")
-    twice = sorted({n for n in names if names.count(n) > 1})
-    if twice:
-        raise UserError(f"{what} {', '.join(map(repr, twice))} named twice in {arg!r}")
-    return names
+    return names  # (a name given twice: compare refuses it)
 
 
 def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:

@@ -711,11 +711,11 @@ def bind(model: mujoco.MjModel, names: Sequence[str], limiter, *, limb_axis=None
     from .attach import _custom_numeric, _inferred_limb_axis, limiter_axis
 
     names = tuple(names)
-    problem = limiter_problem(limiter)
-    if problem:
-        raise LimitsSetupTypeError(f"composite joint {'+'.join(map(str, names))!r}: {problem}")
     ids = _hinge_ids(model, names)
     ordered = tuple(_joint_name(model, j) for j in ids)
+    problem = limiter_problem(limiter)
+    if problem:
+        raise LimitsSetupTypeError(f"composite joint {group_name(ordered)!r}: {problem}")
     between = [_link(model, a, b) for a, b in zip(ids[:-1], ids[1:], strict=True)]
     ref = np.array([model.qpos0[model.jnt_qposadr[j]] for j in ids])
     limited = np.array([bool(model.jnt_limited[j]) for j in ids])
