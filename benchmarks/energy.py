@@ -19,8 +19,8 @@ import argparse
 
 import mujoco
 import numpy as np
-
 from _common import emit
+
 from jointlimit.experiments.models import installed_humanoids
 from jointlimit.experiments.scenarios import SCENARIOS, scaled_drive
 from jointlimit.experiments.setups import build_setup

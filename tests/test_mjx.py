@@ -314,6 +314,51 @@ def test_input_errors(chain):
     assert limit_params(JointLimits(arm, _map(som, OutputSpec()))).joints[0].judge == "threshold"
 
 
+def test_hand_edited_params_are_checked(chain):
+    """A LimitParams edited by hand (dataclasses.replace) with a kind, mode or judge the
+    limit does not know, or a column address past the state, is refused at trace time
+    (JAX clamps an index past the end: another joint's columns would be read)."""
+    import dataclasses
+
+    from jointlimit.mjx import MJXLimitError, limit, limit_params
+    from jointlimit.mjx.limits import params_problem
+
+    model, limits = chain
+    params = limit_params(limits)
+    assert params_problem(params) is None
+    qpos, qvel = np.tile(model.qpos0, (2, 1)), np.zeros((2, model.nv))
+    jp = params.joints[0]
+    two = params.joints[1] if len(params.joints) > 1 else None
+
+    def edited(**kw):
+        joints = (dataclasses.replace(jp, **kw),) + params.joints[1:]
+        return dataclasses.replace(params, joints=joints)
+
+    cases = [
+        (edited(kind="banana"), "kind must be one of cone, swingtwist, map"),
+        (edited(mode="nearest"), "mode must be one of"),
+        (edited(judge="vibes"), "judge must be one of"),
+        (edited(twist="half"), "twist must be one of"),
+        (edited(qadr=model.nq - 3), "qadr .* leaves no room"),
+        (edited(vadr=-1), "vadr -1 leaves no room"),
+        (edited(qadr=1.5), "qadr must be an integer"),
+        (edited(steps=-2), "steps must be a non-negative integer"),
+        (edited(p=jnp.zeros(3)), "p must hold a quaternion"),
+        (dataclasses.replace(params, nq=True), "nq must be a non-negative integer"),
+        (dataclasses.replace(params, joints=[jp]), "joints must be a tuple"),
+        (dataclasses.replace(params, joints=(jp, "x")), r"joints\[1\] must be a JointParams"),
+    ]
+    if two is not None:
+        cases.append((edited(qadr=two.qadr), "share qpos columns"))
+    for bad, message in cases:
+        with pytest.raises(MJXLimitError, match=message):
+            limit(bad, qpos, qvel)
+        if all(isinstance(j, type(jp)) for j in bad.joints):  # (a str leaf: JAX's own error)
+            with pytest.raises(MJXLimitError, match="make them with limit_params"):
+                jax.jit(limit)(bad, qpos, qvel)
+    limit(params, qpos, qvel)  # the untouched ones still run
+
+
 def test_check_versions():
     from jointlimit import Error
     from jointlimit.mjx import MJXUnavailableError, check_versions

@@ -102,7 +102,7 @@ from ..errors import Error
 from ..geometry import frames
 from ..geometry import quaternion as quat
 from ..geometry import swingtwist as st_geometry
-from ..geometry.cone import SwingCone, cone_nearest
+from ..geometry.cone import TWIST_MODES, SwingCone, cone_nearest
 from ..som import boundary as bnd_table
 from ..som.limiter import _BISECT_STEPS, SOM_MODES, SOMLimiter
 from ..som.output import GEOMETRIC_VARIANTS, METHODS, OutputSpec, _combine, grid_neighbours
@@ -956,6 +956,9 @@ def limit(params: LimitParams, qpos, qvel):
     """
     if not isinstance(params, LimitParams):
         raise MJXLimitError(f"params must be a LimitParams; got {type(params).__name__}")
+    problem = params_problem(params)
+    if problem:
+        raise MJXLimitError(f"params: {problem} (make them with limit_params)")
     qpos, qvel = _numbers(qpos, "qpos"), _numbers(qvel, "qvel")
     if qpos.ndim < 1 or qpos.shape[-1] != params.nq:
         raise MJXLimitError(f"qpos must have shape (..., {params.nq}); got {qpos.shape}")
@@ -1034,6 +1037,59 @@ def limit(params: LimitParams, qpos, qvel):
         "failed": failed.reshape(lead),
     }
     return new_q.reshape(qpos.shape), new_v.reshape(qvel.shape), info
+
+
+#: The JointParams kinds :func:`limit` runs.
+KINDS = ("cone", "swingtwist", "map")
+_JUDGES = ("threshold", "boundary")
+
+
+def params_problem(params: LimitParams) -> str | None:
+    """What makes ``params`` unfit for :func:`limit`, or None: :func:`limit_params` makes
+    fit ones, and a copy edited by hand (``dataclasses.replace``) is checked here, at
+    trace time, on its static fields and its leaves' shapes. A kind, mode or judge the
+    limit does not know would run another branch's arithmetic on its arrays, and a
+    column address past ``nq``/``nv`` would be clamped by JAX's indexing: another joint's
+    columns read and written, not an error."""
+    for name in ("nq", "nv"):
+        v = getattr(params, name)
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 0:
+            return f"{name} must be a non-negative integer; got {v!r}"
+    if not isinstance(params.joints, tuple):
+        return f"joints must be a tuple of JointParams; got {type(params.joints).__name__}"
+    seen = {}
+    for k, jp in enumerate(params.joints):
+        if not isinstance(jp, JointParams):
+            return f"joints[{k}] must be a JointParams; got {type(jp).__name__}"
+        label = f"joint {jp.name!r}" if isinstance(jp.name, str) and jp.name else f"joints[{k}]"
+        for field, choices in (
+            ("kind", KINDS),
+            ("twist", TWIST_MODES),
+            ("mode", SOM_MODES),
+            ("judge", _JUDGES),
+        ):
+            v = getattr(jp, field)
+            if not isinstance(v, str) or v not in choices:
+                return f"{label}: {field} must be one of {', '.join(choices)}; got {v!r}"
+        for field, width, total in (("qadr", 4, params.nq), ("vadr", 3, params.nv)):
+            v = getattr(jp, field)
+            if isinstance(v, bool) or not isinstance(v, int | np.integer):
+                return f"{label}: {field} must be an integer; got {v!r}"
+            if not 0 <= v <= total - width:
+                return (
+                    f"{label}: {field} {v} leaves no room for its {width} columns in "
+                    f"{'qpos' if field == 'qadr' else 'qvel'} of {total}"
+                )
+        if jp.qadr in seen:
+            return f"{label} and {seen[jp.qadr]} share qpos columns from {jp.qadr}"
+        seen[jp.qadr] = label
+        if isinstance(jp.steps, bool) or not isinstance(jp.steps, int | np.integer) or jp.steps < 0:
+            return f"{label}: steps must be a non-negative integer; got {jp.steps!r}"
+        for field in ("p", "a"):
+            shape = getattr(getattr(jp, field), "shape", None)
+            if shape is None or len(shape) < 1 or shape[-1] != 4:
+                return f"{label}: {field} must hold a quaternion (4 numbers); got shape {shape}"
+    return None
 
 
 def _numbers(x, name: str):
