@@ -36,6 +36,7 @@ import numpy as np
 from .errors import Error
 from .files import (
     check_output,
+    inputs_guarded,
     json_ready,
     output_set,
     remove_pending,
@@ -823,8 +824,21 @@ def _plot_recorded(som, path: Path, args) -> int:
     data = args.data or src.get("file")
     if not data:
         raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
+    named = args.data is None  # the map's own record of its file
+    if named and not Path(data).exists():
+        raise UserError(
+            f"{path}: the recording it was learned from, {data}, is not there (the path "
+            "is as given to train, from the folder it ran in); pass --data FILE"
+        )
     _check_joint(data, args.joint)
     poses = _load_poses(data, args.joint or src.get("joint") or None)
+    kept = src.get("file_sha256")
+    same_joint = args.joint is None or args.joint == src.get("joint")
+    if named and same_joint and isinstance(kept, str) and poses.digest != kept:
+        raise UserError(
+            f"{path}: {data} no longer holds the frames the map was learned from (another "
+            "file at that path, or the file changed); pass --data FILE to draw it anyway"
+        )
     limiter = SOMLimiter(som, _output_spec(args), mode="bisect")
     rep = assess(limiter, poses)
     plot_pose_directions(
@@ -942,7 +956,8 @@ def cmd_reproduce(args) -> int:
     with output_set():
         files = write_outputs(res, args.out)
     for c in res["claims"]:
-        print(f"  {'holds ' if c['holds'] else 'fails '} {c['claim']}")
+        word = {None: "no data", True: "holds", False: "fails"}[c["holds"]]
+        print(f"  {word:7s} {c['claim']}")
     took = f"in {res['seconds']:.1f} s" if math.isfinite(res["seconds"]) else "re-derived"
     print(f"{len(res['points'])} points {took}; wrote {', '.join(files)} to {args.out}")
     return 0
@@ -1759,7 +1774,7 @@ def main(argv: list[str] | None = None) -> int:
         _RUNNING[0] = f"jointlimit {args.command}"
         _headless_gl()
         try:
-            with warnings.catch_warnings():
+            with warnings.catch_warnings(), inputs_guarded():
                 warnings.showwarning = _one_line_warning
                 return args.func(args)
         except BrokenPipeError:  # the reader went away (| head): stop quietly

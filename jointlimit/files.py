@@ -68,6 +68,8 @@ __all__ = [
     "remove_pending",
     "check_suffix",
     "check_output",
+    "inputs_guarded",
+    "note_input",
     "json_ready",
     "read_text",
     "load_json",
@@ -99,6 +101,40 @@ MAX_MEMBERS = 64
 MAX_CSV_FIELD = 4096
 
 ErrorFactory = Callable[[str], Exception]
+
+#: The files read while :func:`inputs_guarded` holds, ``(st_dev, st_ino) -> name``: an
+#: output that is one of them is refused (a command whose ``--out`` or ``-o`` names its
+#: own input would replace what it read). None outside a guarded block: a library user
+#: may well load a map and save over it.
+_INPUTS: contextvars.ContextVar[dict | None] = contextvars.ContextVar(
+    "jointlimit_inputs", default=None
+)
+
+
+@contextlib.contextmanager
+def inputs_guarded() -> Iterator[None]:
+    """Within the block, every file the readers here open (and those passed to
+    :func:`note_input`) is an input, and :func:`atomic_output` / :func:`check_output`
+    refuse to replace one. The command line runs each command in one."""
+    token = _INPUTS.set({})
+    try:
+        yield
+    finally:
+        _INPUTS.reset(token)
+
+
+def note_input(path, st: os.stat_result | None = None) -> None:
+    """Count ``path`` (read by other means, e.g. MuJoCo's MJCF loader) as an input of
+    the guarded block, if one holds; a path that cannot be looked up is left out."""
+    seen = _INPUTS.get()
+    if seen is None:
+        return
+    if st is None:
+        try:
+            st = os.stat(path)
+        except (OSError, ValueError):
+            return
+    seen.setdefault((st.st_dev, st.st_ino), str(path))
 
 
 class OutputError(Error, ValueError):
@@ -157,6 +193,12 @@ def _target(path, create: bool = True) -> Path:
         if not stat.S_ISREG(st.st_mode):
             kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
             raise OutputError(f"{path}: {kind}; not replacing it")
+        read = (_INPUTS.get() or {}).get((st.st_dev, st.st_ino))
+        if read is not None:
+            same = "" if Path(read) == path else f" (read as {read})"
+            raise OutputError(
+                f"{path}: an input of this command{same}; not replacing it with an output"
+            )
         if not st.st_mode & 0o222 or not os.access(path, os.W_OK):
             raise OutputError(f"{path}: read-only; not replacing it")
     parent = path.parent
@@ -438,6 +480,7 @@ def _regular_size(path: Path, error: ErrorFactory) -> int:
         raise error(f"cannot read ({exc.strerror or exc})") from None
     if not stat.S_ISREG(st.st_mode):
         raise error("not a regular file")
+    note_input(path, st)
     return st.st_size
 
 

@@ -111,7 +111,7 @@ def valid():
                 meta={"limb_axis": {"Shoulder": [0, 0, -1]}, "neutral": {"Shoulder": [1, 0, 0, 0]}},
             )
         ),
-        "points": b"sweep,x,series,seed,mse,mse_raw\na,1,discrete,0,0.5,0.6\n",
+        "points": b"sweep,x,series,seed,mse,mse_raw\nnodes,1,discrete,0,0.5,0.6\n",
     }
 
 

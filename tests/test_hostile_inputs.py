@@ -1326,3 +1326,108 @@ def test_viewer_without_a_display_is_refused_before_the_run(monkeypatch, capsys)
     assert main(["simulate", "--steps", "50", "--viewer"]) == 2
     out = capsys.readouterr()
     assert out.out == "" and "--viewer needs a display" in out.err
+
+
+# ------------------------------------------------ faults a third hostile run found
+
+
+def test_an_output_that_is_an_input_is_refused(tmp_path, capsys, poses_file):
+    """``--out``/``-o`` naming the command's own input replaced what it read (a
+    recording with the poses report, a qpos log with the map, a map with its PNG)."""
+    import shutil
+
+    csv = tmp_path / "same" / "poses.csv"
+    csv.parent.mkdir()
+    q = np.load(poses_file)[:50]
+    rows = [f"{i * 0.01},sh,{w},{x},{y},{z}" for i, (w, x, y, z) in enumerate(q)]
+    csv.write_text("time,joint,w,x,y,z\n" + "\n".join(rows) + "\n")
+    before = csv.read_bytes()
+    assert main(["poses", str(csv), "--cone", "45", "--out", str(csv.parent)]) == 2
+    _one_line_error(capsys, str(csv), "an input of this command")
+    assert csv.read_bytes() == before
+    assert sorted(p.name for p in csv.parent.iterdir()) == ["poses.csv"]  # no half set
+    assert main(["simulate", "--steps", "200", "--log", str(tmp_path / "log.npz")]) == 0
+    capsys.readouterr()
+    rec = tmp_path / "log.npz"  # a qpos log, trained from, then the map's name
+    kept = rec.read_bytes()
+    argv = ["train", "--from", str(rec), "--epochs", "5", "--grid", "3", "-o", str(rec)]
+    assert main(argv) == 2
+    _one_line_error(capsys, "an input of this command")
+    assert rec.read_bytes() == kept
+    m = tmp_path / "m.npz"
+    assert main(["train", "--grid", "3", "--epochs", "3", "--patterns", "50", "-o", str(m)]) == 0
+    capsys.readouterr()
+    png = tmp_path / "m.png"
+    shutil.copy(m, png)
+    assert main(["plot", str(png), "-o", str(png)]) == 2  # read as a map, then replaced
+    _one_line_error(capsys, "an input of this command")
+    assert png.read_bytes() == m.read_bytes()
+    link = tmp_path / "link.png"
+    link.symlink_to(m)
+    assert main(["plot", str(m), "-o", str(link)]) == 2  # the same file by another name
+    _one_line_error(capsys, "an input of this command")
+    hard = tmp_path / "hard.png"
+    hard.hardlink_to(m)
+    assert main(["plot", str(m), "-o", str(hard)]) == 2
+    _one_line_error(capsys, "an input of this command", f"read as {m}")
+    # the library has no such rule: a map may be loaded and saved over
+    save_map(load_map(m), m)
+
+
+def test_plot_draws_the_recording_the_map_was_learned_from(
+    tmp_path, capsys, poses_file, monkeypatch
+):
+    """The recording a map names is a path as given to train: from another folder it
+    named another file, which plot drew without a word."""
+    import shutil
+
+    (tmp_path / "a" / "rec").mkdir(parents=True)
+    (tmp_path / "b" / "rec").mkdir(parents=True)
+    shutil.copy(poses_file, tmp_path / "a" / "rec" / "r.npy")
+    monkeypatch.chdir(tmp_path / "a")
+    assert (
+        main(["train", "--from", "rec/r.npy", "--epochs", "20", "--grid", "4", "-o", "m.npz"]) == 0
+    )
+    assert load_map("m.npz").source["file_sha256"]
+    assert main(["plot", "m.npz", "-o", "ok.png"]) == 0
+    capsys.readouterr()
+    other = np.load(poses_file)[::-1].copy()
+    np.save(tmp_path / "b" / "rec" / "r.npy", other)
+    monkeypatch.chdir(tmp_path / "b")
+    assert main(["plot", "../a/m.npz", "-o", "x.png"]) == 2
+    _one_line_error(capsys, "rec/r.npy no longer holds the frames", "--data")
+    assert not (tmp_path / "b" / "x.png").exists()
+    assert main(["plot", "../a/m.npz", "-o", "x.png", "--data", "rec/r.npy"]) == 0  # asked for
+    capsys.readouterr()
+    monkeypatch.chdir(tmp_path)
+    assert main(["plot", "a/m.npz", "-o", "y.png"]) == 2
+    _one_line_error(capsys, "the recording it was learned from, rec/r.npy, is not there")
+
+
+def test_reproduce_from_points_refuses_names_no_run_writes(tmp_path, capsys):
+    """A sweep or series no run writes was taken in, and claims with no data at all were
+    reported as failing."""
+    from jointlimit.experiments.reproduce import SERIES, from_points
+
+    head = "sweep,x,series,seed,mse,mse_raw,apex_deg\n"
+    for text, message in (
+        (head + "bogus,0,discrete,0,0.1,0.1,\n", "line 2: no sweep 'bogus'"),
+        (head + "nodes,0,bogus,0,0.1,0.1,\n", "line 2: no series 'bogus' in the nodes sweep"),
+        (head + "grid,5,average,0,0.1,0.1,\n", "no series 'average' in the grid sweep"),
+    ):
+        path = tmp_path / "p.csv"
+        path.write_text(text)
+        assert main(["reproduce", "--from-points", str(path), "--out", str(tmp_path / "r")]) == 2
+        _one_line_error(capsys, message, str(path))
+    # a file with one sweep decides only the claims that sweep feeds
+    rows = [f"patterns,{n},discrete,0,{0.01 + 1e-4 * k},0.01," for k, n in enumerate((50, 100))]
+    path = tmp_path / "patterns.csv"
+    path.write_text(head + "\n".join(rows) + "\n")
+    claims = from_points(path)["claims"]
+    assert [c["holds"] for c in claims[:3]] == [None, None, None]  # nodes: none given
+    assert claims[4]["holds"] is not None  # (5): the patterns sweep
+    assert set(SERIES) == {"nodes", "range", "patterns", "batch", "grid"}
+    assert main(["reproduce", "--from-points", str(path), "--out", str(tmp_path / "r2")]) == 0
+    out = capsys.readouterr().out
+    assert "no data (1)" in out
+    assert "| no data |" in (tmp_path / "r2" / "reproduction.md").read_text()

@@ -167,6 +167,10 @@ print(g(1.0), g.stats.cache_hits)
 """
 
 
+#: What ``g.stats.cache_hits`` prints when nothing came from the cache.
+NO_HITS = "Counter()"
+
+
 def _run(tmp_path, mode):
     env = dict(os.environ, PYTHONPATH=str(tmp_path), NUMBA_CACHE_DIR="")
     env.pop("NUMBA_CACHE_DIR")
@@ -191,8 +195,51 @@ def test_edit_to_a_compiled_formula_in_a_fresh_process(tmp_path, mode):
     formula.write_text("def f(x):\n    return x + 1.0\n")
     assert _run(tmp_path, mode)[0] == 2.0
     value, hits = _run(tmp_path, mode)
-    assert value == 2.0 and hits != "[]"  # loaded from the cache (either way)
+    assert value == 2.0 and hits != NO_HITS  # loaded from the cache (either way)
     formula.write_text("def f(x):\n    return x + 2.0\n")
     value, _ = _run(tmp_path, mode)
     # numba's own stamp misses the edit; the source key does not
     assert value == (2.0 if mode == "plain" else 3.0)
+
+
+def _kernel_package(tmp_path):
+    pkg = tmp_path / "jcpkg"
+    pkg.mkdir()
+    (pkg / "__init__.py").write_text("")
+    (pkg / "kern.py").write_text("from jcpkg import formula\n" + textwrap.dedent(_KERNEL))
+    (pkg / "formula.py").write_text("def f(x):\n    return x + 1.0\n")
+    return pkg
+
+
+@pytest.mark.parametrize("damage", ["empty", "garbage"])
+@pytest.mark.parametrize("suffix", [".nbi", ".nbc"])
+def test_a_damaged_cache_entry_is_a_miss_not_an_error(tmp_path, damage, suffix):
+    """Truncated or garbled index and data files (numba unpickles them unguarded) stopped
+    every command with EOFError or UnpicklingError; now the kernel is compiled again and
+    its entry rewritten."""
+    pkg = _kernel_package(tmp_path)
+    assert _run(tmp_path, "keyed") == (2.0, NO_HITS)
+    files = sorted((pkg / "__pycache__").glob(f"numba-*/*{suffix}"))
+    assert files
+    for f in files:
+        f.write_bytes(b"" if damage == "empty" else bytes(range(256)) * 3)
+    assert _run(tmp_path, "keyed") == (2.0, NO_HITS)  # compiled, no error
+    value, hits = _run(tmp_path, "keyed")
+    assert value == 2.0 and hits != NO_HITS  # and cached again
+
+
+def test_no_writable_cache_folder_compiles_in_the_process(tmp_path, monkeypatch):
+    """Where no folder can be written (a read-only install, home and temp), the kernel
+    is compiled and runs uncached, where numba raised 'cannot cache function'."""
+    from numba.core import caching
+
+    _kernel_package(tmp_path)
+    monkeypatch.setattr(jitcache, "_writable", lambda path: False)
+    locator = jitcache.SourceKeyedLocator.for_package("jcpkg", tmp_path / "jcpkg")
+    code = (tmp_path / "jcpkg" / "formula.py").read_text()
+    namespace = {}
+    exec(compile(code, str(tmp_path / "jcpkg" / "formula.py"), "exec"), namespace)
+    found = locator.from_function(namespace["f"], str(tmp_path / "jcpkg" / "formula.py"))
+    assert isinstance(found, locator)  # a locator still, not None (numba's error)
+    jitcache.install()
+    assert getattr(caching.Cache, "_jointlimit_guarded", False)

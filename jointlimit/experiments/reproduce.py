@@ -90,6 +90,17 @@ _METHODS_2 = {
     "weighted-literal": OutputSpec("weighted", 2, weighting="literal"),
 }
 
+#: The series each sweep of :func:`reproduce` writes (what ``points.csv`` may hold).
+SERIES = {
+    "nodes": tuple(_METHODS_2),
+    "range": tuple(_METHODS_2),
+    "patterns": tuple(_METHODS_2),
+    "batch": tuple(
+        f"{m} ({sem})" for m in ("discrete", "geometric") for sem in ("minibatch", "epoch")
+    ),
+    "grid": ("discrete", "geometric", "weighted"),
+}
+
 #: Readings of the paper that change a curve: name -> (series substitutions, MSE key).
 INTERPRETATIONS = {
     "default": ({}, "mse"),
@@ -275,6 +286,13 @@ def from_points(path: Path, seconds: float | None = None) -> dict:
         for name, v in (("mse", mse), ("mse_raw", mse_raw)):
             if not (math.isfinite(v) and v >= 0.0):  # (NaN too) a mean square error
                 raise err(f"line {line}: {name} must be a finite number >= 0; got {r[name]!r}")
+        if r["sweep"] not in SERIES:
+            raise err(f"line {line}: no sweep {r['sweep']!r}; a run writes {', '.join(SERIES)}")
+        if r["series"] not in SERIES[r["sweep"]]:
+            raise err(
+                f"line {line}: no series {r['series']!r} in the {r['sweep']} sweep; a run "
+                f"writes {', '.join(SERIES[r['sweep']])}"
+            )
         key = (r["sweep"], x, r["series"], seed)
         if key in seen:
             raise err(
@@ -478,7 +496,24 @@ def evaluate_claims(
             "numbers": res,
         }
     )
+    for claim in claims:  # a claim whose numbers are missing is not decided either way
+        if any(not math.isfinite(v) for v in _numbers_of(claim["numbers"])):
+            claim["holds"] = None
     return claims
+
+
+def _numbers_of(value) -> list[float]:
+    """Every float in a claim's (nested) numbers; ints and flags are not data."""
+    if isinstance(value, dict):
+        return [v for item in value.values() for v in _numbers_of(item)]
+    if isinstance(value, list | tuple):
+        return [v for item in value for v in _numbers_of(item)]
+    return [value] if isinstance(value, float) else []
+
+
+def verdict(holds) -> str:
+    """A claim's ``holds`` in a table: yes, no, or no data (a sweep it needs is missing)."""
+    return "no data" if holds is None else ("yes" if holds else "no")
 
 
 # ------------------------------------------------------------------------------ outputs
@@ -525,7 +560,7 @@ def plot_figure2(curves, path: Path, key: str = "mse") -> None:
         if logx:
             ax.set_xscale("log", base=2)
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _legend(ax)
     fig.suptitle(
         "Figure 2 reproduced: mean ± s.d. over seeds, 6000-pattern test set"
         if key == "mse"
@@ -573,12 +608,18 @@ def _panel(ax, curves, sweep, series, key="mse") -> None:
     ax.set_yscale("log")
 
 
+def _legend(ax) -> None:
+    """The axes' legend, where it has curves (a points file may lack a sweep)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(fontsize=7)
+
+
 def _finish(fig, axes, path: Path) -> str:
     """MSE axes with grid and legend, laid out and written to ``path``; its name."""
     for ax in axes:
         ax.set_ylabel("MSE")
         ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
+        _legend(ax)
     fig.tight_layout()
     _save(fig, path)
     return path.name
@@ -628,16 +669,14 @@ def matrix_table(matrix: dict[str, list[bool]]) -> str:
     names = list(matrix)
     lines = ["| claim | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for i in range(6):
-        lines.append(
-            f"| ({i + 1}) | " + " | ".join("yes" if matrix[n][i] else "no" for n in names) + " |"
-        )
+        lines.append(f"| ({i + 1}) | " + " | ".join(verdict(matrix[n][i]) for n in names) + " |")
     return "\n".join(lines)
 
 
 def claims_table(claims) -> str:
     lines = ["| claim | holds | rule |", "|---|---|---|"]
     for c in claims:
-        lines.append(f"| {c['claim']} | {'yes' if c['holds'] else 'no'} | {c['rule']} |")
+        lines.append(f"| {c['claim']} | {verdict(c['holds'])} | {c['rule']} |")
     return "\n".join(lines)
 
 

@@ -31,6 +31,7 @@ import mujoco
 import numpy as np
 
 from ..errors import Error, ExperimentError
+from ..files import note_input
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
@@ -79,6 +80,7 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     path = Path(model)
     if not path.is_file():
         raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
+    note_input(path)  # (an output of the command must not replace it)
     try:
         return mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:

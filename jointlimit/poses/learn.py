@@ -208,6 +208,7 @@ def fit_recorded_map(
     source = {
         "kind": "recorded",
         "file": poses.source,
+        "file_sha256": poses.digest,
         "joint": poses.joint,
         "frames": n,
         "train_frames": n - n_test,

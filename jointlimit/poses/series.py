@@ -4,6 +4,7 @@ formats: :class:`PoseFileError` and one subclass per format."""
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 from pathlib import Path
 
 import numpy as np
@@ -52,6 +53,14 @@ class PoseSeries:
 
     def __len__(self) -> int:
         return len(self.quats)
+
+    @property
+    def digest(self) -> str:
+        """SHA-256 (hex) of the orientations as read (float64, little-endian): a map
+        learned from them keeps it, so that the file it names can be told from another
+        one at the same path."""
+        q = np.ascontiguousarray(self.quats, dtype="<f8")
+        return hashlib.sha256(q.tobytes()).hexdigest()
 
     @property
     def frame_time(self) -> float | None:

@@ -23,6 +23,7 @@ reads the stamp then), which importing :mod:`jointlimit.runtime.kernels` does.
 from __future__ import annotations
 
 import ast
+import contextlib
 import functools
 import hashlib
 import os
@@ -279,17 +280,84 @@ class SourceKeyedLocator(_locator_base()):
         if config.CACHE_DIR:
             bases.insert(0, Path(config.CACHE_DIR) / sub)
         bases.append(Path(AppDirs(appname="numba", appauthor=False).user_cache_dir) / sub)
+        with contextlib.suppress(OSError):  # (no usable temporary folder at all)
+            bases.append(Path(tempfile.gettempdir()) / f"jointlimit-numba-{_user()}" / sub)
         for base in bases:
             folder = cache_dir(base, key)
             if _writable(folder):
                 _prune(folder)
                 return cls(py_func, py_file, folder, key)
+        # nowhere to write (a read-only install, home and temp): read what a folder
+        # holds, and compile what it lacks in each process (the save fails, and
+        # install's guard takes that as "not cached"), rather than numba's "cannot
+        # cache" error at the first call
+        folders = [cache_dir(base, key) for base in bases]
+        return cls(py_func, py_file, next((f for f in folders if f.is_dir()), folders[0]), key)
+
+
+def _user() -> str:
+    """A name for this user's temporary cache folder (its uid where there is one)."""
+    getuid = getattr(os, "getuid", None)
+    return str(getuid()) if getuid is not None else "user"
+
+
+def _ours(cache) -> bool:
+    """Whether numba's ``cache`` (a function's) is served by a :class:`SourceKeyedLocator`."""
+    impl = getattr(cache, "_impl", None)
+    return isinstance(getattr(impl, "locator", None), SourceKeyedLocator)
+
+
+def _drop_index(cache) -> None:
+    """Remove the index file of numba's ``cache`` (a function's): the next save starts
+    it anew, and the data files it listed are overwritten in turn."""
+    path = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+    if path is not None:
+        with contextlib.suppress(OSError):
+            os.unlink(path)
+
+
+def _guard(cache_class) -> None:
+    """Make the loads and saves of the package's cached kernels safe (once): numba
+    unpickles its index and data files without a guard, so a truncated or garbled file
+    (a full disk, an interrupted write, a copy gone wrong) stopped every command with
+    ``EOFError`` or ``UnpicklingError``; a folder that cannot be written failed the
+    save. For functions this package's locator serves, a load that fails is a miss
+    (the kernel is compiled, and its entry rewritten), and a save that fails leaves it
+    uncached; other packages' functions keep numba's behaviour."""
+    if getattr(cache_class, "_jointlimit_guarded", False):
+        return
+    load, save = cache_class.load_overload, cache_class.save_overload
+
+    def load_overload(self, sig, target_context):
+        if not _ours(self):
+            return load(self, sig, target_context)
+        try:
+            return load(self, sig, target_context)
+        except Exception:  # any unreadable entry: a miss
+            _drop_index(self)
+            return None
+
+    def save_overload(self, sig, data):
+        if not _ours(self):
+            return save(self, sig, data)
+        for _ in range(2):
+            try:
+                return save(self, sig, data)
+            except OSError:  # a folder that cannot be written: not cached
+                return None
+            except Exception:  # the index it extends is unreadable: start it anew
+                _drop_index(self)
         return None
+
+    cache_class.load_overload = load_overload
+    cache_class.save_overload = save_overload
+    cache_class._jointlimit_guarded = True
 
 
 def install(locator: type[SourceKeyedLocator] = SourceKeyedLocator) -> None:
     """Put ``locator`` (:class:`SourceKeyedLocator` by default) first in numba's cache
-    locators (once)."""
+    locators (once), and guard the loads and saves of the functions it serves
+    (:func:`_guard`)."""
     from numba.core import caching
 
     if not (isinstance(locator, type) and issubclass(locator, SourceKeyedLocator)):
@@ -297,3 +365,4 @@ def install(locator: type[SourceKeyedLocator] = SourceKeyedLocator) -> None:
     impl = getattr(caching, "CacheImpl", None) or caching._CacheImpl  # (older numba)
     if locator not in impl._locator_classes:
         impl._locator_classes.insert(0, locator)
+    _guard(caching.Cache)
