@@ -25,7 +25,6 @@ import math
 import os
 import re
 import signal
-import stat
 import sys
 import time
 import warnings
@@ -36,8 +35,10 @@ import numpy as np
 from .errors import Error
 from .files import (
     check_output,
+    checked_input,
     inputs_guarded,
     json_ready,
+    named,
     output_set,
     remove_pending,
 )
@@ -193,32 +194,10 @@ def _opt(p, *flags, bound: str | None = None, **kw):
 # --------------------------------------------------------------------------- utilities
 # Modules that load JAX (training, saved maps) are imported where they are used, so that
 # the signal handling of `main` is in place while they load.
-_KINDS = (
-    (stat.S_ISDIR, "a folder"),
-    (stat.S_ISCHR, "a character device"),
-    (stat.S_ISBLK, "a block device"),
-    (stat.S_ISFIFO, "a FIFO"),
-    (stat.S_ISSOCK, "a socket"),
-)
-
-
 def _input_file(path, what: str) -> Path:
     """``path`` if it names a regular file (a link to one counts); else a one-line
-    :class:`UserError` saying what is there instead."""
-    if not str(path).strip():
-        raise UserError(f"empty {what} path")
-    p = Path(path)
-    try:
-        mode = os.stat(p).st_mode
-    except FileNotFoundError:
-        link = " (a broken symbolic link)" if p.is_symlink() else ""
-        raise UserError(f"{p}: no such {what} file{link}") from None
-    except OSError as exc:
-        raise UserError(f"{p}: cannot read the {what} file ({exc.strerror or exc})") from None
-    if not stat.S_ISREG(mode):
-        kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
-        raise UserError(f"{p}: is {kind}, not a {what} file")
-    return p
+    :class:`UserError` saying what is there instead (:func:`files.checked_input`)."""
+    return checked_input(path, what, named(UserError))
 
 
 def _load(path) -> object:
@@ -687,12 +666,12 @@ _EVAL_COLUMNS = [
 ]
 
 
-def _cone_of(som, args) -> SwingCone:
+def _cone_of(som, args, path) -> SwingCone:
     cone = som.cone
     if args.half_angle is not None:
         cone = SwingCone(args.half_angle, twist=args.twist or (cone.twist if cone else "zero"))
     elif cone is None:
-        raise UserError("this map does not describe its cone; pass --half-angle")
+        raise UserError(f"{path}: the map does not describe its cone; pass --half-angle")
     elif args.twist is not None:
         cone = SwingCone(cone.half_angle_deg, cone.axis, twist=args.twist)
     return cone
@@ -725,7 +704,7 @@ def cmd_evaluate(args) -> int:
     specs = _specs(args) if args.method != "cone" else []  # refused before any work
     path = _map_path(args.map)
     som = _load(path)
-    cone = _cone_of(som, args)
+    cone = _cone_of(som, args, path)
     test = test_set(cone, args.test_patterns, seed=args.test_seed)
     rows = []
     if args.method in ("cone", "all"):
@@ -782,7 +761,7 @@ def cmd_plot(args) -> int:
             f"{', '.join(given)}: only for a map learned from a recording; {path} is "
             "drawn over its cone"
         )
-    cone = _cone_of(som, args)
+    cone = _cone_of(som, args, path)
     from .plot import plot_map
 
     # Arrows from inputs a little outside the cone (and a few inside) to their corrections.

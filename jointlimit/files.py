@@ -68,6 +68,9 @@ __all__ = [
     "remove_pending",
     "check_suffix",
     "check_output",
+    "checked_input",
+    "named",
+    "path_text",
     "inputs_guarded",
     "note_input",
     "json_ready",
@@ -170,16 +173,15 @@ def check_output(path, suffixes: Sequence[str] | None = None) -> Path:
 
 def _target(path, create: bool = True) -> Path:
     """The regular file to replace for ``path``, after the writer's checks."""
-    if isinstance(path, str) and not path.strip():
-        raise OutputError("empty output path")
-    path = Path(path)
-    if str(path) in ("", "."):
-        raise OutputError("empty output path")
+    path = Path(path_text(path, "output", OutputError))
     _check_name_lengths(path)
     if path.is_symlink():
         try:
             path = path.resolve(strict=True)
         except (OSError, RuntimeError):
+            kind = _kind_at(path)  # /dev/stdout on a pipe: a link into /proc that stats
+            if kind is not None:
+                raise OutputError(f"{path}: a symbolic link to {kind}; not replacing it") from None
             raise OutputError(f"{path}: a symbolic link to nothing; not following it") from None
     try:
         st = os.stat(path)
@@ -191,7 +193,7 @@ def _target(path, create: bool = True) -> Path:
         raise OutputError(f"{path}: cannot be looked up ({exc.strerror or exc})") from None
     if st is not None:
         if not stat.S_ISREG(st.st_mode):
-            kind = "a folder" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+            kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
             raise OutputError(f"{path}: {kind}; not replacing it")
         read = (_INPUTS.get() or {}).get((st.st_dev, st.st_ino))
         if read is not None:
@@ -471,6 +473,68 @@ def json_ready(o):
 
 
 # ------------------------------------------------------------------------------ reading
+#: What a path names where it is not a regular file, by the test of its mode.
+_KINDS = (
+    (stat.S_ISDIR, "a folder"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a FIFO"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def path_text(path, what: str, error: ErrorFactory) -> str:
+    """``path`` (a ``str``, ``bytes`` or ``os.PathLike``) as text, checked to be a
+    usable name: the caller's ``error`` for another type, an empty name or a NUL
+    character (which no file system takes)."""
+    if not isinstance(path, str | bytes | os.PathLike):
+        raise error(f"the {what} must be named by a str or os.PathLike; got {type(path).__name__}")
+    try:
+        text = os.fsdecode(os.fspath(path))
+    except (TypeError, UnicodeError) as exc:
+        raise error(f"the {what} name cannot be read as a path ({exc})") from None
+    if not text.strip():
+        raise error(f"empty {what} path")
+    if "\0" in text:
+        raise error(f"a {what} name cannot hold a NUL character")
+    return text
+
+
+def checked_input(path, what: str, error: Callable[[Path | None, str], Exception]) -> Path:
+    """``path`` if it names a regular file (a link to one counts); else
+    ``error(path, message)`` saying what is there instead: no such file (or a broken
+    link), a folder, a FIFO, a device, a loop of links; ``error(None, message)`` where
+    ``path`` is no file name at all (:func:`path_text`). ``what`` names the file's role
+    ("map", "pose")."""
+    p = Path(path_text(path, f"{what} file", lambda m: error(None, m)))
+    try:
+        mode = os.stat(p).st_mode
+    except FileNotFoundError:
+        link = " (a broken symbolic link)" if p.is_symlink() else ""
+        raise error(p, f"no such {what} file{link}") from None
+    except OSError as exc:  # a loop of links, a name too long, no permission to look
+        raise error(p, f"cannot read the {what} file ({exc.strerror or exc})") from None
+    if not stat.S_ISREG(mode):
+        kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
+        raise error(p, f"is {kind}, not a {what} file")
+    return p
+
+
+def _kind_at(path) -> str | None:
+    """What ``path`` names where it is not a regular file (:data:`_KINDS`), or None."""
+    try:
+        mode = os.stat(path).st_mode
+    except (OSError, ValueError):
+        return None
+    return next((name for test, name in _KINDS if test(mode)), None)
+
+
+def named(cls: type[Exception]) -> Callable[[Path | None, str], Exception]:
+    """The ``error`` of :func:`checked_input` for an exception class: the message
+    after the path, where there is one."""
+    return lambda p, m: cls(m if p is None else f"{p}: {m}")
+
+
 def _regular_size(path: Path, error: ErrorFactory) -> int:
     try:
         st = os.stat(path)

@@ -352,7 +352,7 @@ def test_output_paths_that_cannot_be_written_are_refused_before_work(tmp_path, c
     cases = [
         (["train", *SMALL, "-o", str(blocker / "m.npz")], "not a folder"),
         (["train", *SMALL, "-o", str(tmp_path)], "folder"),
-        (["train", *SMALL, "-o", str(fifo)], "not a regular file"),
+        (["train", *SMALL, "-o", str(fifo)], "a FIFO; not replacing it"),
         (["train", *SMALL, "-o", str(tmp_path / "m.png")], "must end in .npz"),
         (["compare", "--out", str(blocker), "--steps", "20", "--seeds", "1"], "not a folder"),
         (["simulate", "--log", str(tmp_path / "l.npz"), "--render", str(blocker / "r.png")], ""),

@@ -94,7 +94,8 @@ def test_non_regular_targets_are_refused(tmp_path):
     os.mkfifo(fifo)
     folder = tmp_path / "dir"
     folder.mkdir()
-    for target, what in ((fifo, "not a regular file"), (folder, "folder"), ("/dev/null", "not a")):
+    cases = ((fifo, "a FIFO; not"), (folder, "a folder; not"), ("/dev/null", "a character device"))
+    for target, what in cases:
         with pytest.raises(OutputError, match=what), atomic_output(target) as f:
             f.write(b"x")
     assert stat.S_ISFIFO(fifo.stat().st_mode) and folder.is_dir()
@@ -118,7 +119,7 @@ def test_symlink_is_followed_to_its_regular_file(tmp_path):
     to_fifo = tmp_path / "to_fifo"
     os.mkfifo(tmp_path / "fifo")
     to_fifo.symlink_to(tmp_path / "fifo")
-    with pytest.raises(OutputError, match="not a regular file"), atomic_output(to_fifo) as f:
+    with pytest.raises(OutputError, match="a FIFO; not replacing"), atomic_output(to_fifo) as f:
         f.write(b"x")
 
 
@@ -132,9 +133,21 @@ def test_long_names_get_temporary_names_that_fit(tmp_path, length):
 
 
 def test_empty_path_and_file_parent_are_one_clear_error(tmp_path):
-    for empty in ("", " ", "."):
+    for empty in ("", " "):
         with pytest.raises(OutputError, match="empty output path"), atomic_output(empty) as f:
             f.write(b"x")
+    with pytest.raises(OutputError, match=r"^\.: a folder; not replacing it"):  # (was "empty")
+        check_output(".")
+    r, w = os.pipe()  # /dev/stdout on a pipe: a link into /proc that resolves to nothing
+    try:
+        link = tmp_path / "stdout"
+        link.symlink_to(f"/proc/self/fd/{w}")
+        if os.path.exists(link):
+            with pytest.raises(OutputError, match="a symbolic link to a FIFO; not replacing"):
+                check_output(link)
+    finally:
+        os.close(r)
+        os.close(w)
     blocker = tmp_path / "file"
     blocker.write_text("I am a file")
     for target in (blocker / "x.png", blocker / "sub" / "x.png"):

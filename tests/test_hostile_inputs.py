@@ -1431,3 +1431,79 @@ def test_reproduce_from_points_refuses_names_no_run_writes(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "no data (1)" in out
     assert "| no data |" in (tmp_path / "r2" / "reproduction.md").read_text()
+
+
+def test_recording_times_and_lines_in_messages(tmp_path, capsys):
+    """Times near 1e308 reached matplotlib (a traceback from its ticker); a CSV's
+    quaternion errors named the joint's row, not the file's line."""
+    from jointlimit.poses.recordings import MAX_TIME_S, load_poses
+    from jointlimit.poses.series import CSVFileError
+
+    far = tmp_path / "far.csv"
+    far.write_text("time,joint,w,x,y,z\n0,sh,1,0,0,0\n1.7e308,sh,0.5,0.5,0.5,0.5\n")
+    assert main(["poses", str(far), "--cone", "45", "--out", str(tmp_path / "o")]) == 2
+    _one_line_error(capsys, "line 3: time 1.7e+308 s is beyond")
+    assert not (tmp_path / "o").exists()
+    stamp = tmp_path / "stamp.csv"  # Unix time stamps are a clock
+    stamp.write_text("time,joint,w,x,y,z\n1.7e9,sh,1,0,0,0\n1.7e9,sh,1,0,0,0\n")
+    assert load_poses(stamp).times[0] == 1.7e9 < MAX_TIME_S
+    two = "time,joint,w,x,y,z\n0,a,1,0,0,0\n0,b,1,0,0,0\n1,a,1,0,0,0\n1,b,{},0,0,0\n"
+    for value, message in (("nan", "non-finite quaternion at line 5"), ("2", "line 5: quaternion")):
+        path = tmp_path / f"two_{value}.csv"
+        path.write_text(two.format(value))
+        with pytest.raises(CSVFileError, match=message):
+            load_poses(path, "b")
+
+
+def test_library_readers_and_writers_raise_the_projects_errors(tmp_path):
+    """load_map, save_map, load_poses, assess and fit_swingtwist raised TypeError,
+    OSError or ValueError of Python's own on odd arguments, and load_map said 'no such
+    map file' of a folder, a FIFO or a loop of links."""
+    import os
+
+    import jointlimit as jl
+    from jointlimit.poses.assess import AssessTypeError, assess
+    from jointlimit.poses.recordings import load_poses
+    from jointlimit.poses.series import PoseFileError
+
+    som = load_map(models_dir() / "default_map.npz")
+    os.mkfifo(tmp_path / "fifo.npz")
+    (tmp_path / "dir.npz").mkdir()
+    (tmp_path / "loop.npz").symlink_to(tmp_path / "loop.npz")
+    for arg, message in (
+        (123, "must be named by a str or os.PathLike; got int"),
+        (None, "got NoneType"),
+        ("x" * 300 + ".npz", "cannot read the map file"),
+        (tmp_path / "dir.npz", "is a folder, not a map file"),
+        (tmp_path / "fifo.npz", "is a FIFO, not a map file"),
+        (tmp_path / "loop.npz", "cannot read the map file"),
+        ("/dev/zero", "is a character device, not a map file"),
+    ):
+        with pytest.raises(MapFileError, match=message):
+            load_map(arg)
+    assert load_map(os.fsencode(models_dir() / "default_map.npz")).rows == som.rows  # bytes
+    for arg, message in ((None, "got NoneType"), (123, "got int"), ("a\0b.npz", "NUL")):
+        with pytest.raises(MapFileError, match=message):
+            save_map(som, arg)
+    assert list(tmp_path.glob("a*")) == []
+    for arg in (None, 123):
+        with pytest.raises(PoseFileError, match="the pose file must be named"):
+            load_poses(arg)
+    with pytest.raises(PoseFileError, match="is a folder, not a pose file"):
+        load_poses(tmp_path)
+    q = np.array([[1.0, 0.0, 0.0, 0.0]])
+    with pytest.raises(AssessTypeError, match="limiter must implement"):
+        assess(None, q)
+    assert issubclass(AssessTypeError, TypeError) and issubclass(AssessTypeError, jl.Error)
+    for bad in ("a", float("nan"), True):
+        with pytest.raises(jl.Error, match="coverage must be a number in"):
+            jl.fit_swingtwist(q, coverage=bad)
+
+
+def test_evaluate_names_a_map_without_a_cone(tmp_path, capsys, poses_file):
+    out = tmp_path / "rec.npz"
+    argv = ["train", "--from", str(poses_file), "--epochs", "20", "--grid", "4", "-o", str(out)]
+    assert main(argv) == 0
+    capsys.readouterr()
+    assert main(["evaluate", str(out)]) == 2
+    _one_line_error(capsys, f"{out}: the map does not describe its cone")

@@ -507,7 +507,7 @@ def test_csv_time_backwards(tmp_path):
 
 def test_csv_non_unit_quaternion(tmp_path):
     msg = csv_error(tmp_path, CSV_OK.replace("0.2,a,0,0,1,0", "0.2,a,0,0,1.1,0"))
-    assert "row 3" in msg and "1.1" in msg and "'a'" in msg
+    assert "line 4" in msg and "1.1" in msg and "'a'" in msg  # the file's line
     # within the tolerance it is normalised instead
     path = tmp_path / "near.csv"
     near = 1.0 + 0.5 * UNIT_TOLERANCE
@@ -570,7 +570,7 @@ def test_unknown_suffix_and_missing_file(tmp_path):
     assert "unknown pose format" in msg and "'.txt'" in msg
     msg = error_of(tmp_path / "nowhere.csv")
     assert "no such pose file" in msg and "nowhere.csv" in msg
-    assert "no such pose file" in error_of(tmp_path)  # a directory is not a file
+    assert "is a folder, not a pose file" in error_of(tmp_path)
 
 
 @pytest.mark.parametrize("drop", ["qpos", "joints", "qposadr", "time"])

@@ -689,9 +689,9 @@ def _check_fit_input(quats, coverage: float) -> np.ndarray:
     q = q.reshape(-1, 4)
     if len(q) < 1:
         raise SwingTwistError("quats is empty: nothing to fit")
-    c = float(coverage)
-    if not 0.0 < c <= 1.0:
-        raise SwingTwistError(f"coverage must be in (0, 1]; got {coverage!r}")
+    real = not isinstance(coverage, bool) and isinstance(coverage, numbers.Real)
+    if not (real and 0.0 < float(coverage) <= 1.0):  # (NaN too)
+        raise SwingTwistError(f"coverage must be a number in (0, 1]; got {coverage!r}")
     return q
 
 

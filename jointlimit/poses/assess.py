@@ -20,12 +20,16 @@ from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, limiter_axis, limiter_problem
 from .recordings import PoseSeries
 
-__all__ = ["PoseReport", "assess", "longest_run", "AssessError"]
+__all__ = ["PoseReport", "assess", "longest_run", "AssessError", "AssessTypeError"]
 
 
 class AssessError(Error, ValueError):
     """Poses or times that cannot be judged (wrong shape, none, non-finite or decreasing
     times)."""
+
+
+class AssessTypeError(Error, TypeError):
+    """``assess`` was given something that is not a limiter (a ``TypeError``)."""
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -114,7 +118,7 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
             raise AssessError(f"times must not decrease; frame {int(back[0]) + 2} goes back")
     problem = limiter_problem(limiter)
     if problem:
-        raise TypeError(problem)
+        raise AssessTypeError(problem)
     axis = limiter_axis(limiter)
     frame = JointFrame(
         axis if limb_axis is None else limb_axis,

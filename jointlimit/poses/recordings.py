@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..files import atomic_output, load_json, read_csv, read_npy, read_npz
+from ..files import atomic_output, checked_input, load_json, read_csv, read_npy, read_npz
 from . import series
 from .bvh import (
     BVH,
@@ -92,6 +92,9 @@ def _load_npy(path: Path) -> PoseSeries:
 
 # ---------------------------------------------------------------------------------- CSV
 CSV_HEADER = ("time", "joint", "w", "x", "y", "z")
+#: Largest magnitude of a recorded time (seconds): a Unix time stamp fits many times
+#: over; beyond it, differences of times overflow what plots and rates can use.
+MAX_TIME_S = 1e12
 
 
 def _load_csv(path: Path, joint: str | None) -> PoseSeries:
@@ -114,13 +117,20 @@ def _load_csv(path: Path, joint: str | None) -> PoseSeries:
     times = rec[:, 1]
     if not np.all(np.isfinite(times)):
         raise _err(path, "non-finite time")
+    far = np.flatnonzero(np.abs(times) > MAX_TIME_S)
+    if len(far):
+        raise _err(
+            path,
+            f"line {int(rec[far[0], 0])}: time {times[far[0]]:g} s is beyond "
+            f"±{MAX_TIME_S:g} s (about 31,700 years), not a recording's clock",
+        )
     back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted (no overflow)
     if len(back):
         i = int(back[0]) + 1
         raise _err(path, f"line {int(rec[i, 0])}: time goes backwards for joint {name!r}")
     q = rec[:, 2:]
     try:
-        q = _checked_quats(q, path)
+        q = _checked_quats(q, path, "line", numbers=rec[:, 0])
     except PoseFileError as exc:
         raise _err(path, f"joint {name!r}: {str(exc).split(': ', 1)[1]}") from None
     return PoseSeries(q, times, name, source=str(path))
@@ -177,6 +187,9 @@ def _load_qpos_log(path: Path, joint: str | None) -> PoseSeries:
     if times.ndim != 1 or times.dtype.kind not in "fiu" or not np.all(np.isfinite(times)):
         raise err(f"entry 'time' must be a 1-d array of finite numbers; got {times.shape}")
     t = np.asarray(times, dtype=np.float64)
+    if np.any(np.abs(t) > MAX_TIME_S):
+        i = int(np.argmax(np.abs(t) > MAX_TIME_S))
+        raise err(f"entry 'time' at frame {i}: {t[i]:g} s is beyond ±{MAX_TIME_S:g} s")
     back = np.flatnonzero(t[1:] < t[:-1])  # compared, not subtracted (no overflow)
     if len(back):
         i = int(back[0]) + 1
@@ -254,9 +267,7 @@ def load_poses(path, joint: str | None = None) -> PoseSeries:
     Raises:
         PoseFileError: missing file, unknown format or joint, malformed contents.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise _err(path, "no such pose file")
+    path = checked_input(path, "pose", lambda p, m: PoseFileError(m) if p is None else _err(p, m))
     suffix = path.suffix.lower()
     if suffix == ".npy":
         return _load_npy(path)

@@ -97,15 +97,21 @@ def _err(path, msg: str) -> PoseFileError:
     return _FORMAT_ERRORS.get(suffix, PoseFileError)(f"{path}: {msg}")
 
 
-def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
-    """Normalise near-unit quaternions; refuse non-finite or far-from-unit ones."""
+def _checked_quats(q: np.ndarray, path, where: str = "row", numbers=None) -> np.ndarray:
+    """Normalise near-unit quaternions; refuse non-finite or far-from-unit ones, naming
+    the ``where`` of the first (``numbers[i]``, the file's own numbering of row ``i``
+    where given, e.g. a CSV's line numbers; else ``i + 1``)."""
+
+    def at(i) -> int:
+        return int(numbers[i]) if numbers is not None else int(i) + 1
+
     if q.ndim != 2 or q.shape[1] != 4:
         raise _err(path, f"quaternions must have shape (N, 4); got {q.shape}")
     if len(q) == 0:
         raise _err(path, "no poses in the file")
     bad = np.flatnonzero(~np.isfinite(q).all(axis=1))
     if len(bad):
-        raise _err(path, f"non-finite quaternion at {where} {bad[0] + 1}")
+        raise _err(path, f"non-finite quaternion at {where} {at(bad[0])}")
     with np.errstate(over="ignore", invalid="ignore"):  # a huge quaternion: norm inf
         n = np.linalg.norm(q, axis=1)
     off = np.flatnonzero(~(np.abs(n - 1.0) <= UNIT_TOLERANCE))
@@ -113,7 +119,7 @@ def _checked_quats(q: np.ndarray, path, where: str = "row") -> np.ndarray:
         i = off[0]
         raise _err(
             path,
-            f"{where} {i + 1}: quaternion {q[i].tolist()} has norm {n[i]:.6g}, "
+            f"{where} {at(i)}: quaternion {q[i].tolist()} has norm {n[i]:.6g}, "
             f"not unit within {UNIT_TOLERANCE:g}",
         )
     return q / n[:, None]

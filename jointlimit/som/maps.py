@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Error
-from ..files import atomic_output, load_json, read_npz
+from ..files import atomic_output, checked_input, load_json, named, path_text, read_npz
 from ..version import __version__
 from .boundary import (
     MAX_MARGIN_DEG,
@@ -94,7 +94,7 @@ def save_map(som: SOM, path) -> Path:
     """Write ``som`` to ``path`` (no suffix is added) atomically; return the path."""
     if not isinstance(som, SOM):
         raise SOMTypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
-    path = Path(path)
+    path = Path(path_text(path, "map file", MapFileError))
     _check_norms(
         np.asarray(som.weights, dtype=np.float64).reshape(-1, 4),
         lambda m: MapFileError(f"{path}: {m}"),
@@ -163,13 +163,11 @@ def load_map(path) -> SOM:
         MapFileError: the file is missing, not an ``.npz``, needs pickle, lacks an entry,
             or holds values of the wrong type, shape, or range, or that disagree.
     """
-    path = Path(path)
+    path = checked_input(path, "map", named(MapFileError))
 
     def err(msg: str) -> MapFileError:
         return MapFileError(f"{path}: {msg}")
 
-    if not path.is_file():
-        raise err("no such map file")
     z = read_npz(path, err, max_bytes=MAX_ENTRY_BYTES)  # every member must be readable
     missing = [k for k in _REQUIRED if k not in z]
     if missing:
