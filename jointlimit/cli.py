@@ -803,8 +803,8 @@ def _plot_recorded(som, path: Path, args) -> int:
     data = args.data or src.get("file")
     if not data:
         raise UserError(f"{path}: the map does not name its recording; pass --data FILE")
-    named = args.data is None  # the map's own record of its file
-    if named and not Path(data).exists():
+    from_map = args.data is None  # the map's own record of its file
+    if from_map and not Path(data).exists():
         raise UserError(
             f"{path}: the recording it was learned from, {data}, is not there (the path "
             "is as given to train, from the folder it ran in); pass --data FILE"
@@ -813,7 +813,7 @@ def _plot_recorded(som, path: Path, args) -> int:
     poses = _load_poses(data, args.joint or src.get("joint") or None)
     kept = src.get("file_sha256")
     same_joint = args.joint is None or args.joint == src.get("joint")
-    if named and same_joint and isinstance(kept, str) and poses.digest != kept:
+    if from_map and same_joint and isinstance(kept, str) and poses.digest != kept:
         raise UserError(
             f"{path}: {data} no longer holds the frames the map was learned from (another "
             "file at that path, or the file changed); pass --data FILE to draw it anyway"
