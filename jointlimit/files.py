@@ -53,6 +53,11 @@ import secrets
 import signal
 import stat
 import zipfile
+
+try:
+    import fcntl
+except ImportError:  # (not POSIX: sets commit unlocked)
+    fcntl = None
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
@@ -361,7 +366,9 @@ class _OutputSet:
     def commit(self) -> None:
         done: list[Path] = []
         try:
-            with _signals_held():  # a SIGINT/SIGTERM waits until every file is renamed
+            # a SIGINT/SIGTERM waits until every file is renamed; another process's set
+            # into the same folders waits for this one (never a mix of the two runs)
+            with _signals_held(), _folders_locked([*self.items, *self.retired]):
                 for target, tmp in self.items.items():
                     os.replace(tmp, target)
                     _PENDING.discard(tmp)
@@ -413,6 +420,27 @@ def output_set() -> Iterator[None]:
     finally:
         _GROUP.reset(token)
     group.commit()
+
+
+@contextlib.contextmanager
+def _folders_locked(targets) -> Iterator[None]:
+    """Hold an exclusive ``flock`` on the folder of each of ``targets`` (in one order,
+    so that two sets sharing folders cannot wait on each other) for the block: two
+    commands committing their sets into one ``--out`` at once then commit one after
+    the other. Where a folder cannot be locked (no ``fcntl``, a file system without
+    locks) the block runs unlocked, as before."""
+    with contextlib.ExitStack() as stack:
+        for folder in sorted({Path(t).parent for t in targets}, key=str):
+            if fcntl is None:
+                break
+            try:
+                fd = os.open(folder, os.O_RDONLY)
+            except OSError:
+                continue
+            stack.callback(os.close, fd)
+            with contextlib.suppress(OSError):
+                fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
 
 
 @contextlib.contextmanager

@@ -37,6 +37,7 @@ wrapper, ``NormalizeObservation(JointLimitWrapper(env, limiter))``.
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Mapping
 
@@ -138,6 +139,16 @@ class JointLimitWrapper(gymnasium.Wrapper):
             engine=engine,
         )
         self._observers = _observation_wrappers(env)
+        other = _opaque_observer(env)
+        if other is not None:
+            name = type(other).__name__
+            raise WrapperError(
+                f"{name} lies between this wrapper and the env and changes the observation "
+                f"({other.env.observation_space} to {other.observation_space}) outside an "
+                "ObservationWrapper's observation(), so a corrected step's observation "
+                f"cannot be rebuilt through it; wrap it outside: {name}(JointLimitWrapper("
+                "env, limiter))"
+            )
         for w in self._observers:
             if isinstance(w, _STATEFUL):
                 name = type(w).__name__
@@ -186,6 +197,20 @@ class JointLimitWrapper(gymnasium.Wrapper):
 
 #: Gymnasium's observation wrappers whose ``observation()`` changes their own state.
 _STATEFUL = (gymnasium.wrappers.NormalizeObservation, gymnasium.wrappers.DelayObservation)
+
+
+def _opaque_observer(env):
+    """The first wrapper between ``env`` and its innermost env that is not an
+    ``ObservationWrapper`` yet gives another observation space than the env it wraps
+    (``FrameStackObservation``: its stack would be dropped from a corrected step's
+    observation), or None."""
+    while isinstance(env, gymnasium.Wrapper):
+        if not isinstance(env, gymnasium.ObservationWrapper):
+            with contextlib.suppress(Exception):  # a space that cannot be compared
+                if env.observation_space != env.env.observation_space:
+                    return env
+        env = env.env
+    return None
 
 
 def _observation_wrappers(env) -> list:

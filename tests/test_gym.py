@@ -145,6 +145,26 @@ def test_stateful_observation_wrappers_below_are_refused():
     assert env.obs_rms.count == pytest.approx(31.0, abs=1e-3)  # a reset and 30 steps
 
 
+def test_observation_changing_wrappers_that_are_not_observation_wrappers_are_refused():
+    """FrameStackObservation (a plain Wrapper) inside the wrapper: a corrected step's
+    rebuilt observation lost the stack, outside the observation space. It is refused
+    there and works outside."""
+    inner = gym.wrappers.FrameStackObservation(gym.make("Humanoid-v5"), 3)
+    with pytest.raises(WrapperError, match="FrameStackObservation lies between .* changes"):
+        JointLimitWrapper(inner, CONE)
+    env = gym.wrappers.FrameStackObservation(_make(), 3)
+    obs, _ = env.reset(seed=3)
+    env.action_space.seed(3)
+    corrected = 0
+    for _ in range(20):
+        obs, _, _, _, info = env.step(env.action_space.sample())
+        corrected += info["jointlimit"]["corrections"]
+        assert env.observation_space.contains(obs)
+    assert corrected > 0
+    # a wrapper that keeps the space (RecordEpisodeStatistics) is no trouble inside
+    JointLimitWrapper(gym.wrappers.RecordEpisodeStatistics(gym.make("Humanoid-v5")), CONE)
+
+
 def test_measures_refuse_what_is_not_limits():
     with pytest.raises(WrapperError, match="limits must be a jointlimit JointLimits"):
         violations(None, np.zeros(3))

@@ -1507,3 +1507,110 @@ def test_evaluate_names_a_map_without_a_cone(tmp_path, capsys, poses_file):
     capsys.readouterr()
     assert main(["evaluate", str(out)]) == 2
     _one_line_error(capsys, f"{out}: the map does not describe its cone")
+
+
+# ------------------------------------------------ faults a fourth hostile run found
+
+
+def _ball(name: str, x: float) -> str:
+    return (
+        f'<body pos="{x} 0 1"><joint name="{name}" type="ball"/><geom type="capsule" '
+        'fromto="0 0 0 0 0 -0.3" size="0.03" mass="1"/><body pos="0 0 -0.3"><geom '
+        'size="0.03" mass="0.5"/></body></body>'
+    )
+
+
+def test_joint_names_that_look_like_syntax_are_joints():
+    """A ball joint named 'shoulders' or 'a+b' broke the default 'all' (reparsed as a
+    group), and one named 'c,d' could not be selected at all."""
+    import mujoco
+
+    import jointlimit as jl
+    from jointlimit.runtime.attach import JointLimits
+
+    names = ["a+b", "c,d", "sp ace", "shoulders", "all"]
+    xml = "<mujoco><worldbody>" + "".join(_ball(n, i) for i, n in enumerate(names))
+    model = mujoco.MjModel.from_xml_string(xml + "</worldbody></mujoco>")
+    assert JointLimits(model, jl.SwingCone(45.0)).joint_names == names
+    for one in ("c,d", "a+b", "shoulders"):
+        assert JointLimits(model, jl.SwingCone(45.0), joints=one).joint_names == [one]
+    assert JointLimits(model, jl.SwingCone(45.0), joints=["c,d", "a+b"]).joint_names == [
+        "c,d",
+        "a+b",
+    ]
+    with pytest.raises(jl.Error, match="unknown joint 'c'"):  # not a name: split on commas
+        JointLimits(model, jl.SwingCone(45.0), joints="c, a+b")
+
+
+def test_files_the_model_loads_are_inputs_too(tmp_path, capsys):
+    """A texture the MJCF model loads was written over by compare --out and simulate
+    --render (the guard knew only the MJCF file)."""
+    from jointlimit.experiments.setups import _model_files, load_spec
+
+    out = tmp_path / "out"
+    out.mkdir()
+    tex = out / "metrics.png"
+    tex.write_bytes(_png(4, 4))
+    (tmp_path / "part.xml").write_text(
+        "<mujoco><worldbody>" + _ball("b", 0.0) + "</worldbody></mujoco>"
+    )
+    model = tmp_path / "m.xml"
+    model.write_text(
+        '<mujoco><asset><texture name="t" type="2d" file="out/metrics.png"/>'
+        '<material name="m" texture="t"/></asset><worldbody><geom type="plane" '
+        'size="1 1 0.1" material="m"/></worldbody><include file="part.xml"/></mujoco>'
+    )
+    files = _model_files(load_spec(model), model)
+    assert files == [model, tmp_path / "part.xml", tmp_path / "out" / "metrics.png"]
+    before = tex.read_bytes()
+    argv = ["compare", "--model", str(model), "--seeds", "1", "--steps", "50", "--out", str(out)]
+    assert main([*argv, "--scenarios", "random_swings", "--limiters", "none", "--no-render"]) == 2
+    _one_line_error(capsys, "metrics.png: an input of this command")
+    assert tex.read_bytes() == before and sorted(p.name for p in out.iterdir()) == ["metrics.png"]
+
+
+def _png(w: int, h: int) -> bytes:
+    import io
+
+    import matplotlib.pyplot as plt
+
+    buf = io.BytesIO()
+    plt.imsave(buf, np.zeros((h, w, 3)), format="png")
+    return buf.getvalue()
+
+
+def test_output_sets_into_one_folder_commit_one_after_the_other(tmp_path):
+    """Two commands committing into one --out at once could leave a folder mixing both
+    runs' files; a set's commit holds a lock on its folders."""
+    import subprocess
+    import sys
+
+    from jointlimit import files
+
+    probe = (
+        "import fcntl, os, sys\n"
+        "fd = os.open(sys.argv[1], os.O_RDONLY)\n"
+        "try:\n    fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)\nexcept BlockingIOError:\n"
+        "    print('held')\nelse:\n    print('free')\n"
+    )
+
+    def other_process_sees() -> str:
+        run = subprocess.run([sys.executable, "-c", probe, str(tmp_path)], capture_output=True)
+        return run.stdout.decode().strip()
+
+    seen = []
+    real = files.os.replace
+
+    def replace(a, b):
+        seen.append(other_process_sees())
+        real(a, b)
+
+    import unittest.mock
+
+    with unittest.mock.patch.object(files.os, "replace", replace), files.output_set():
+        for name in ("a.txt", "b.txt"):
+            with files.atomic_output(tmp_path / name, "w") as f:
+                f.write(name)
+    assert seen == ["held", "held"]
+    assert other_process_sees() == "free"
+    assert (tmp_path / "b.txt").read_text() == "b.txt"

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import re
 from pathlib import Path
 
 import mujoco
@@ -80,11 +81,48 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     path = Path(model)
     if not path.is_file():
         raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
-    note_input(path)  # (an output of the command must not replace it)
     try:
-        return mujoco.MjSpec.from_file(str(path))
+        spec = mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
         raise ModelError(f"{path}: MuJoCo could not parse the model: {_one_line(exc)}") from None
+    for used in _model_files(spec, path):  # an output of the command must not replace them
+        note_input(used)
+    return spec
+
+
+_INCLUDE = re.compile(r"""<include\s[^>]*?\bfile\s*=\s*["']([^"']+)["']""")
+_MAX_MODEL_FILES = 10000
+
+
+def _model_files(spec: mujoco.MjSpec, path: Path) -> list[Path]:
+    """The files MuJoCo reads for the model at ``path``: the MJCF file, those it
+    includes, and its textures, meshes, height fields and skins (relative names taken
+    from the model's folder and ``texturedir``/``meshdir``, as MuJoCo does)."""
+    files, todo = [path], [path]
+    while todo:  # <include file=...>, relative to the model's folder
+        try:
+            text = todo.pop().read_text(encoding="utf-8", errors="replace")
+        except OSError:
+            continue
+        for name in _INCLUDE.findall(text):
+            inc = Path(name) if Path(name).is_absolute() else path.parent / name
+            if inc not in files and len(files) < _MAX_MODEL_FILES:
+                files.append(inc)
+                todo.append(inc)
+    base = path.parent
+    for items, folder in (
+        (spec.textures, spec.compiler.texturedir),
+        (spec.meshes, spec.compiler.meshdir),
+        (spec.hfields, spec.compiler.meshdir),
+        (spec.skins, spec.compiler.meshdir),
+    ):
+        for item in items:
+            names = [getattr(item, "file", "")] + list(getattr(item, "cubefiles", None) or [])
+            for name in names:
+                if name:
+                    p = Path(name)
+                    files.append(p if p.is_absolute() else base / folder / p)
+    return files
 
 
 def _one_line(exc: Exception) -> str:

@@ -340,15 +340,13 @@ class JointLimits:
                     "joints must be joint names (a string, or a list of names and hinge "
                     f"tuples), 'all' or None; got {type(joints).__name__}"
                 )
-            names = (
-                balls
-                if joints in (None, "all")
-                else (
-                    [s.strip() for s in joints.split(",")]
-                    if isinstance(joints, str)
-                    else list(joints)
-                )
-            )
+            if joints in (None, "all"):
+                names = balls
+            elif isinstance(joints, str):  # one joint's own name may hold commas (MJCF)
+                one = joint_id(model, joints) >= 0
+                names = [joints] if one else [s.strip() for s in joints.split(",")]
+            else:
+                names = list(joints)
             if not names:
                 raise LimitsSetupError("no joints selected")
             pairs = [(name, limits) for name in names]

@@ -168,12 +168,19 @@ def is_group(name) -> bool:
     return isinstance(name, (tuple, list)) or (isinstance(name, str) and "+" in name)
 
 
+_JOINT_OBJ = mujoco.mjtObj.mjOBJ_JOINT
+
+
 def split_names(model: mujoco.MjModel, names) -> list:
     """``names`` with ``"shoulders"`` expanded (:func:`find_shoulders`) and every group
-    (``"a+b"`` or a sequence) as a tuple of stripped hinge names."""
+    (``"a+b"`` or a sequence) as a tuple of stripped hinge names. A string that is a
+    joint's own name is that joint, whatever it holds (MJCF allows a ball joint named
+    ``shoulders`` or ``a+b``)."""
     out = []
     for name in names:
-        if isinstance(name, str) and name.strip() == "shoulders":
+        if isinstance(name, str) and mujoco.mj_name2id(model, _JOINT_OBJ, name) >= 0:
+            out.append(name)
+        elif isinstance(name, str) and name.strip() == "shoulders":
             out.extend(find_shoulders(model))
         elif isinstance(name, str) and "+" in name:
             out.append(tuple(s.strip() for s in name.split("+")))
