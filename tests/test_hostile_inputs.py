@@ -975,7 +975,7 @@ def test_output_spec_raises_the_projects_error():
         ({"threshold_quantile": "1"}, "SOMError", "threshold_quantile must be a number"),
         ({"patch": "x"}, "SOMError", "patch must be an integer >= 4"),
         ({"margin_deg": 40}, "SOMError", r"margin_deg must be a number in \[0, 30\]"),
-        ({"margin_deg": float("nan")}, "SOMError", "margin_deg must be a number"),
+        ({"margin_deg": float("nan")}, "SOMError", "margin_deg must be finite"),
         ({"data_seed": -1}, "SOMError", "data_seed must be an integer >= 0"),
         ({"patterns": 5}, "SOMError", "patterns must be an integer >= 8"),
         ({"boundary_samples": "x"}, "SOMError", "boundary_samples must be an integer >= 64"),

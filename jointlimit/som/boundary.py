@@ -111,6 +111,7 @@ __all__ = [
     "table_problem",
     "fit_boundary",
     "fit_options",
+    "checked_margin",
     "calibrate_margin",
     "FMAX",
     "side",
@@ -167,7 +168,7 @@ class Boundary:
             if core.shape != t.shape or not np.array_equal(core[:, :4], t[:, :4]):
                 raise BoundaryError("boundary core must have the table's shape and centres")
             object.__setattr__(self, "core", core)
-        _checked_margin(self.margin_deg)
+        checked_margin(self.margin_deg)
         _check_patch(self.patch)
 
     @property
@@ -422,7 +423,7 @@ def fit_boundary(
     if margin_quantile is not None and margin_deg is not None:
         raise BoundaryError("margin_quantile calibrates the margin: give it with margin_deg=None")
     if margin_deg is not None:
-        margin_deg = _checked_margin(margin_deg)
+        margin_deg = checked_margin(margin_deg)
     w, x = _checked(weights, data, patch)
     if len(x) < patch:
         raise BoundaryError(f"{len(x)} training orientations are fewer than patch={patch}")
@@ -451,7 +452,7 @@ def _real(value, name: str) -> float:
     return v + 0.0  # -0.0 -> 0.0 (as a map records it)
 
 
-def _checked_margin(value) -> float:
+def checked_margin(value) -> float:
     """A margin (rotation degrees): a real number in ``[0, MAX_MARGIN_DEG]``."""
     margin = _real(value, "margin_deg")
     if not 0.0 <= margin <= MAX_MARGIN_DEG:

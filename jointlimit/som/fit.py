@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..geometry.cone import SwingCone
-from .boundary import MAX_MARGIN_DEG, MAX_PATCH, fit_boundary
+from .boundary import MAX_PATCH, BoundaryError, checked_margin, fit_boundary
 from .datasets import training_swings
 from .limiter import calibrate_threshold
 from .network import SOM, SOMConfig, SOMError, SOMTypeError, train
@@ -134,7 +134,7 @@ def _check_before_training(cone, config, data_seed, threshold_quantile, patch, m
         raise SOMError(f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}")
     if isinstance(patch, bool) or not isinstance(patch, int | np.integer) or patch < 4:
         raise SOMError(f"patch must be an integer >= 4; got {patch!r}")
-    if not number(margin_deg) or not 0.0 <= margin_deg <= MAX_MARGIN_DEG:  # (NaN too)
-        raise SOMError(
-            f"margin_deg must be a number in [0, {MAX_MARGIN_DEG:g}]; got {margin_deg!r}"
-        )
+    try:  # the boundary's own rule, raised as the fit's error
+        checked_margin(margin_deg)
+    except BoundaryError as exc:
+        raise SOMError(str(exc)) from None
