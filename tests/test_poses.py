@@ -1178,3 +1178,29 @@ def test_a_qpos_log_limb_axis_too_long_to_normalise_is_refused(tmp_path):
     path = save_qpos_log(tmp_path / "m.npz", np.arange(5) * 0.1, q, {"ball": 0}, meta=meta)
     with pytest.raises(QposLogError, match="'limb_axis' of joint 'ball' is too long"):
         load_poses(path)
+
+
+def test_bvh_limb_axis_skips_a_child_at_the_joint_and_says_when_there_is_none(tmp_path):
+    """A first child at the joint itself (offset 0) gave no limb axis, and the default
+    was used without a word: the next child away from the joint gives it, and a joint
+    with none warns."""
+    import warnings
+
+    text = bvh_text(bvh_motion(frames=3))
+    # Hips' first child (Shoulder) moved onto the joint: the second (Leg) gives the axis
+    zero = text.replace(f"OFFSET {' '.join(map(str, SHOULDER_OFFSET))}", "OFFSET 0.0 0.0 0.0", 1)
+    path = tmp_path / "zero.bvh"
+    path.write_text(zero)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        hips = load_poses(path, "Hips")
+    leg = np.array([-1.0, -1.0, 0.0]) / np.sqrt(2.0)
+    expected = quat.rotate(BVH_TO_MUJOCO, leg)
+    np.testing.assert_allclose(hips.limb_axis, expected, atol=1e-12)
+    # a leaf whose end site sits at the joint: no axis, and a warning that says so
+    leafless = text.replace("OFFSET 0.0 -4.0 0.0", "OFFSET 0.0 0.0 0.0", 1)
+    path2 = tmp_path / "leaf.bvh"
+    path2.write_text(leafless)
+    with pytest.warns(UserWarning, match="joint 'Leg' has no child or end site away from it"):
+        leg_series = load_poses(path2, "Leg")
+    assert leg_series.limb_axis is None

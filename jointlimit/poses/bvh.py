@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -86,16 +87,18 @@ class BVH:
         return euler_to_quat(angles, axes)
 
     def limb_axis(self, joint: str) -> np.ndarray | None:
-        """Unit direction from ``joint`` toward its first child (or end site), BVH axes."""
+        """Unit direction from ``joint`` toward its first child away from it (a child
+        at the joint itself, offset zero, points nowhere: the next one is taken), else
+        its end site, in BVH axes; None where none lies away from the joint."""
         j = self._joint(joint)
-        if j.children:
-            v = self.joints[self.order[j.children[0]]].offset
-        elif j.end_offset is not None:
-            v = j.end_offset
-        else:
-            return None
-        n = np.linalg.norm(v)
-        return v / n if n > 1e-12 else None
+        offsets = [self.joints[self.order[c]].offset for c in j.children]
+        if j.end_offset is not None:
+            offsets.append(j.end_offset)
+        for v in offsets:
+            n = np.linalg.norm(v)
+            if n > 1e-12:
+                return v / n
+        return None
 
     def _joint(self, name: str) -> _Joint:
         if name not in self.joints:
@@ -298,5 +301,11 @@ def load_bvh(path, joint: str | None) -> PoseSeries:
     q = quat.canonical(bvh_to_mujoco(q_bvh))
     if axis is not None:
         axis = quat.rotate(BVH_TO_MUJOCO, axis)
+    else:  # said, not left to a default in silence
+        warnings.warn(
+            f"{path}: joint {joint!r} has no child or end site away from it to give its "
+            "limb axis; the default axis is used (pass --limb-axis / limb_axis= to set it)",
+            stacklevel=2,
+        )
     times = np.arange(len(q)) * bvh.frame_time
     return PoseSeries(q, times, joint, axis, str(path))
