@@ -1614,3 +1614,57 @@ def test_output_sets_into_one_folder_commit_one_after_the_other(tmp_path):
     assert seen == ["held", "held"]
     assert other_process_sees() == "free"
     assert (tmp_path / "b.txt").read_text() == "b.txt"
+
+
+# ------------------------------------------------ faults a numeric property run found
+
+
+def test_free_twist_is_refused_for_a_map_whose_nodes_carry_twist():
+    """A shoulder map (learned twist and all) with twist='free' corrected 610 of 1016
+    random poses to orientations its own is_valid refused, by up to 19°; simulate
+    --limiter models/shoulder_right.npz built it so."""
+    import jointlimit as jl
+    from jointlimit.experiments.setups import build_setup
+    from jointlimit.som.limiter import LimiterError, max_node_twist_deg
+
+    som = load_map(models_dir() / "shoulder_right.npz")
+    with pytest.raises(LimiterError, match="nodes carry up to 82.0° of twist"):
+        jl.SOMLimiter(som, mode="bisect", twist="free")
+    default = load_map(models_dir() / "default_map.npz")
+    assert max_node_twist_deg(default.weights, (0.0, 0.0, 1.0)) == 0.0
+    jl.SOMLimiter(default, twist="free")  # pure swings: fine
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(400, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    zero = jl.SOMLimiter(som, mode="bisect", twist="zero")
+    assert zero.is_valid(zero.correct(q)).all()
+    setup = build_setup("som_geometric", models_dir() / "arm.xml", som=som)
+    assert setup.limits.joints[0].limiter.twist == "zero"  # chosen for such a map
+    with pytest.raises(LimiterError, match="use twist='zero'"):
+        build_setup("som_geometric", models_dir() / "arm.xml", som=som, twist="free")
+
+
+def test_python_engine_batches_stay_in_float64_at_any_size():
+    """At 2048 rows and more a map's correct took its float32 JAX path, so the Python
+    engine's apply_batch left a threshold-judged map's joints up to 1e-5 from the
+    compiled engine's (and a row's answer depended on the batch it came in)."""
+    import mujoco
+
+    import jointlimit as jl
+    from jointlimit.runtime.attach import JointLimits
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    lim = jl.SOMLimiter(load_map(models_dir() / "default_map.npz"), mode="bisect", boundary=False)
+    rng = np.random.default_rng(1)
+    n = 2500
+    qpos = np.tile(model.qpos0, (n, 1))
+    q = rng.normal(size=(n, 4))
+    qpos[:, 0:4] = q / np.linalg.norm(q, axis=1, keepdims=True)
+    qvel = rng.normal(size=(n, model.nv))
+    out = {}
+    for engine in ("python", "numba"):
+        p, v = qpos.copy(), qvel.copy()
+        JointLimits(model, lim, engine=engine).apply_batch(p, v)
+        out[engine] = (p, v)
+    assert np.abs(out["python"][0] - out["numba"][0]).max() <= 1e-12
+    assert np.abs(out["python"][1] - out["numba"][1]).max() <= 1e-12

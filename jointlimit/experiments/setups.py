@@ -36,7 +36,7 @@ from ..files import note_input
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
-from ..som.limiter import SOMLimiter
+from ..som.limiter import FREE_TWIST_TOL_DEG, SOMLimiter, max_node_twist_deg
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
@@ -312,9 +312,12 @@ def build_setup(
         )
     elif name in SOM_METHODS:
         spec_out = OutputSpec(SOM_METHODS[name], nodes, geometric=variant)
+        som_twist = cone.twist
+        if twist is None and _carries_twist(som):  # learned twist and all: judged whole
+            som_twist = "zero"
         limits = JointLimits(
             model,
-            SOMLimiter(som, spec_out, mode="bisect", twist=cone.twist),
+            SOMLimiter(som, spec_out, mode="bisect", twist=som_twist),
             joints=geometry.joint_names,
             limb_axis=limb_axis,
             neutral=neutral,
@@ -324,6 +327,13 @@ def build_setup(
     return Setup(
         name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
     )
+
+
+def _carries_twist(som: SOM) -> bool:
+    """Whether the map's nodes carry twist about its axis (learned from whole
+    orientations), so that it cannot judge with twist free."""
+    axis = SOMLimiter(som, twist="zero").axis
+    return max_node_twist_deg(som.weights, axis) > FREE_TWIST_TOL_DEG
 
 
 def _with_mujoco_limit(spec: mujoco.MjSpec, geometry: JointLimits, cone: SwingCone, path):

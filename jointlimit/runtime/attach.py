@@ -179,6 +179,23 @@ def _inferred_limb_axis(model, j: int) -> np.ndarray | None:
         return None
 
 
+class _Float64:
+    """A limiter whose batches stay in float64: a map's ``correct`` takes its jitted
+    float32 JAX path for large batches (:data:`~jointlimit.som.limiter.JAX_MIN_BATCH`),
+    which would make a simulation's correction depend on how many rows arrive at once
+    and leave the Python engine 1e-5 from the compiled one."""
+
+    __slots__ = ("limiter",)
+
+    def __init__(self, limiter):
+        self.limiter = limiter
+
+    def correct(self, q):
+        if isinstance(self.limiter, SOMLimiter):
+            return self.limiter.correct(q, backend="numpy")
+        return self.limiter.correct(q)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class JointLimit:
     """One governed ball joint.
@@ -242,7 +259,7 @@ class JointLimit:
 
     def correct(self, q) -> np.ndarray:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
-        return self.frame.correct(self.limiter, q)
+        return self.frame.correct(_Float64(self.limiter), q)
 
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and

@@ -127,6 +127,21 @@ def _one_of(value, allowed: tuple[str, ...], name: str) -> str:
     return value
 
 
+#: Largest twist (degrees) a node may carry about the map's axis for ``twist="free"``:
+#: such a limiter splits off the input's twist and judges its swing against the nodes,
+#: which only pure swings can answer (rounding of a trained swing map: ~1e-13°).
+FREE_TWIST_TOL_DEG = 1e-6
+
+
+def max_node_twist_deg(weights, axis) -> float:
+    """The largest twist (degrees) about ``axis`` that a map's nodes carry: 0 for a map
+    trained on pure swings, tens of degrees for one learned from whole orientations."""
+    w = np.asarray(weights, dtype=np.float64).reshape(-1, 4)
+    a = np.asarray(axis, dtype=np.float64)
+    along = np.abs(w[:, 1:] @ a)
+    return float(np.degrees(2.0 * np.max(np.arctan2(along, np.abs(w[:, 0])), initial=0.0)))
+
+
 #: Inputs at least this many at once go through the jitted JAX path by default.
 JAX_MIN_BATCH = 2048
 # 16 halvings place the boundary within 2^-16 of the arc (0.001 deg on a 60 deg arc).
@@ -344,6 +359,15 @@ class SOMLimiter:
         else:
             self.axis = np.array([0.0, 0.0, 1.0])
         self._axis_f = tuple(self.axis.tolist())
+        if self.twist == "free":
+            carried = max_node_twist_deg(som.weights, self.axis)
+            if carried > FREE_TWIST_TOL_DEG:
+                raise LimiterError(
+                    "twist='free' needs a map of pure swings about its axis (it judges "
+                    f"the swing alone); this map's nodes carry up to {carried:.1f}° of "
+                    "twist (a map learned from whole orientations, twist and all): use "
+                    "twist='zero'"
+                )
         self._w = np.asarray(som.weights, dtype=np.float64)
         self._w2 = np.sum(self._w * self._w, axis=-1)
         self._wt = np.column_stack([self._w, self._w2])  # the rows som.correct reads
