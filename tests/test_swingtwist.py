@@ -543,3 +543,18 @@ def test_rim_point_is_located_to_rounding():
             np.testing.assert_allclose(qa * np.sign(qa @ p0), p0, rtol=0, atol=1e-12)
             moved += 1
     assert moved > 100
+
+
+def test_large_batches_are_corrected_in_chunks_with_the_same_answers(monkeypatch):
+    """The rim search took ~12 KB a row at once (2e5 rows: 2.5 GB); chunks give each row
+    the answer it gets alone."""
+    from jointlimit.geometry import swingtwist as stm
+
+    lim = stm.SwingTwistLimit((60.0, 25.0), (-30.0, 45.0))
+    rng = np.random.default_rng(5)
+    q = rng.normal(size=(257, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    whole = lim.correct(q)
+    monkeypatch.setattr(stm, "NEAREST_CHUNK", 16)
+    np.testing.assert_array_equal(lim.correct(q), whole)
+    assert lim.is_valid(whole).all()

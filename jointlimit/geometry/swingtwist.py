@@ -447,8 +447,25 @@ def _refine_rim_array(t, sg, a, b, w, x, y, z, ends):
     return np.where(ok, 0.5 * (lo_t + hi_t), t)
 
 
+#: Rows of one chunk of :func:`_nearest_array`: its rim grids take ~12 KB a row, so a
+#: million rows at once took ~12 GB; in chunks the peak stays under ~0.2 GB.
+NEAREST_CHUNK = 16384
+
+
 def _nearest_array(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> np.ndarray:
-    """:func:`nearest_floats` over ``(M, 4)`` limb-frame quaternions."""
+    """:func:`nearest_floats` over ``(M, 4)`` limb-frame quaternions, in chunks of
+    :data:`NEAREST_CHUNK` rows (each row's answer is its own)."""
+    if len(ql) <= NEAREST_CHUNK:
+        return _nearest_chunk(ql, a, b, lo, hi)
+    return np.concatenate(
+        [
+            _nearest_chunk(ql[i : i + NEAREST_CHUNK], a, b, lo, hi)
+            for i in range(0, len(ql), NEAREST_CHUNK)
+        ]
+    )
+
+
+def _nearest_chunk(ql: np.ndarray, a: float, b: float, lo: float, hi: float) -> np.ndarray:
     w, x, y, z = (ql[:, i] for i in range(4))
     clo, slo = math.cos(0.5 * lo), math.sin(0.5 * lo)
     chi, shi = math.cos(0.5 * hi), math.sin(0.5 * hi)
