@@ -1668,3 +1668,38 @@ def test_python_engine_batches_stay_in_float64_at_any_size():
         out[engine] = (p, v)
     assert np.abs(out["python"][0] - out["numba"][0]).max() <= 1e-12
     assert np.abs(out["python"][1] - out["numba"][1]).max() <= 1e-12
+
+
+@pytest.mark.parametrize("mode", ["bisect", "threshold"])
+def test_an_answer_past_every_nodes_threshold_ends_at_the_winner(mode):
+    """A threshold-judged map with an averaging output corrected some poses to the
+    average of nodes on a curved rim, past the threshold of every node: not valid by
+    its own is_valid (13 of 1994 random poses, average of 3 nodes)."""
+    import mujoco
+
+    import jointlimit as jl
+    from jointlimit.runtime.attach import JointLimits
+
+    som = load_map(models_dir() / "default_map.npz")
+    lim = jl.SOMLimiter(som, jl.OutputSpec("average", n_nodes=3), mode=mode, boundary=False)
+    q = np.array([-0.2865666043373554, -0.6585674342860005, -0.570060567868455, 0.398998076108152])
+    assert lim.is_valid(lim.correct(q))
+    rng = np.random.default_rng(7)
+    many = rng.normal(size=(1500, 4))
+    many /= np.linalg.norm(many, axis=1, keepdims=True)
+    fixed = lim.correct(many, backend="numpy")
+    assert lim.is_valid(fixed).all()
+    one = np.array([lim.correct(r) for r in many[:200]])  # the scalar path: the same
+    np.testing.assert_allclose(one, fixed[:200], atol=1e-15)
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    out = {}
+    for engine in ("python", "numba"):
+        limits = JointLimits(model, lim, engine=engine)
+        d = mujoco.MjData(model)
+        rows = []
+        for r in many[:300]:
+            d.qpos[0:4] = r
+            limits.apply(d)
+            rows.append(d.qpos[0:4].copy())
+        out[engine] = np.array(rows)
+    np.testing.assert_array_equal(out["python"], out["numba"])

@@ -824,6 +824,15 @@ def _map_correct(q, jp: JointParams, exact: bool):
     target = _combine(jnp, w[idx], d, _columns(x), jp.spec)
     t = tuple(target[:, i] for i in range(4))
     y = _where(_dot(x, t) >= 0.0, t, _neg(t))
+    if jp.judge != "boundary" and jp.mode != "target":
+        # som.correct.answer_end: an answer past every node's threshold ends at the
+        # winner's node (unit, in x's hemisphere)
+        far = jnp.min(_sq_dist(y, wc), axis=-1) > thr2
+        c = tuple(a[c0] for a in wc)
+        n = jnp.sqrt(_dot(c, c))
+        c = tuple(a / n for a in c)
+        c = _where(_dot(x, c) >= 0.0, c, _neg(c))
+        y = _where(far, c, y)
     sure = jnp.ones_like(valid)
     if jp.judge == "boundary" and jp.mode != "target":
         valid, y, sure = _boundary_correct(x, y, c0, jp, exact)

@@ -355,6 +355,8 @@ for _fn in (
     som_correct.bisect_arc,
     som_correct.toward,
     som_correct.rejoin_twist,
+    som_correct.winner_direction,
+    som_correct.answer_end,
 ):
     register_jitable(_fn)
 # the map's per-node distance, inlined into the scans (a call per node costs ~3x)
@@ -625,6 +627,8 @@ def _som_correct(
     x = np.array([xw, xx, xy, xz])
     target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
     y = som_correct.toward((target[0], target[1], target[2], target[3]), (xw, xx, xy, xz))
+    if mode != MODE_TARGET:  # an answer past every node's threshold: the winner's node
+        y = som_correct.answer_end(wt, win, thr2, y[0], y[1], y[2], y[3], xw, xx, xy, xz)
     if mode == MODE_BISECT:
         # som.correct: the halvings ask only the nodes within the pruning radius, each
         # stopping at the first node inside; those lie in the hint's ball when it reaches

@@ -81,6 +81,27 @@ def within(wt, i, thr2, a0, a1, a2, a3):
     return node_d2(node_v(wt, i, a0, a1, a2, a3)) <= thr2
 
 
+def answer_end(wt, win, thr2, y0, y1, y2, y3, x0, x1, x2, x3):
+    """Where a threshold-judged correction of ``x`` ends: the map's answer ``y`` where
+    some node lies within the threshold of it, else the winner node ``win``'s direction
+    (unit, in ``x``'s hemisphere). An interpolated answer (an average of nodes along a
+    curved rim) can fall past the threshold of every node, and a correction ending
+    there would not be valid by the limiter's own test; the winner is within it of
+    itself."""
+    for i in range(len(wt)):
+        if within(wt, i, thr2, y0, y1, y2, y3):
+            return y0, y1, y2, y3
+    return winner_direction(wt, win, x0, x1, x2, x3)
+
+
+def winner_direction(wt, win, x0, x1, x2, x3):
+    """Node ``win``'s weight as a unit quaternion in ``x``'s hemisphere."""
+    r = wt[win]
+    a0, a1, a2, a3 = r[0], r[1], r[2], r[3]
+    n = math.sqrt(a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3)
+    return toward((a0 / n, a1 / n, a2 / n, a3 / n), (x0, x1, x2, x3))
+
+
 def hinted_valid(wt, nb, hint, thr2, a0, a1, a2, a3):
     """A node within the threshold among ``hint`` and its grid neighbours (``nb[hint,
     :8]``, -1 past the edge), or -1 (also for no hint: ``hint < 0``)."""

@@ -540,6 +540,7 @@ class SOMLimiter:
         else:
             thr = self._need_threshold()
             valid = nearest_distance(self._w, x) <= thr
+            target = self._answer_end(x, target, thr)
             if self.mode == "bisect":
                 target = self._bisect(x, target, thr)
             # Valid inputs come back bit for bit.
@@ -570,6 +571,9 @@ class SOMLimiter:
         target = answer_one(self._w, self._w2, x, self.spec, self._neighbours)
         xf = x.tolist()
         y = corr.toward(target.tolist(), xf)
+        if self.mode != "target":  # corr.answer_end, every node at once (the same bits)
+            if not np.any(corr.node_d2(self._w2 - 2.0 * (self._w @ np.array(y))) <= thr2):
+                y = corr.winner_direction(self._wt, int(np.argmin(v)), *xf)
         if self.mode == "bisect":
             # the halvings ask only the nodes that can decide (corr.bisect_reach)
             reach = corr.bisect_reach(dmin, corr.chord(*xf, *y), thr2)
@@ -595,6 +599,20 @@ class SOMLimiter:
         valid = self.is_valid(q)
         moved = np.rad2deg(quat.geodesic_angle(q, self.correct(q)))
         return np.where(valid, 0.0, moved)
+
+    def _answer_end(self, x: np.ndarray, target: np.ndarray, thr: float) -> np.ndarray:
+        """:func:`~jointlimit.som.correct.answer_end` for arrays: each answer that lies
+        past the threshold of every node replaced by its input's winner node (unit)."""
+        y = quat.same_hemisphere(target, x)
+        far = nearest_distance(self._w, quat.canonical(y)) > thr
+        if not np.any(far):
+            return target
+        xf = x[far]
+        win = np.argmin(self._w2[None, :] - 2.0 * (xf @ self._w.T), axis=-1)
+        w = self._w[win] / np.linalg.norm(self._w[win], axis=-1, keepdims=True)
+        out = np.array(target, dtype=np.float64, copy=True)
+        out[far] = quat.same_hemisphere(w, xf)
+        return out
 
     def _bisect(self, x: np.ndarray, target: np.ndarray, thr: float) -> np.ndarray:
         """Point nearest ``x`` on the arc ``x -> target`` within ``thr`` of the map.
