@@ -53,17 +53,17 @@ import secrets
 import signal
 import stat
 import zipfile
-
-try:
-    import fcntl
-except ImportError:  # (not POSIX: sets commit unlocked)
-    fcntl = None
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 
 import numpy as np
 
 from .errors import Error
+
+try:
+    import fcntl
+except ImportError:  # (not POSIX: output sets commit unlocked)
+    fcntl = None
 
 __all__ = [
     "OutputError",
