@@ -862,6 +862,13 @@ def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
     for name in names:  # each before the runs, which would be wasted
         check_output(args.out / name)
     som = _load(args.map) if args.map else None
+    if som is not None and som.cone is None:  # the runs' metrics are against a cone
+        raise UserError(
+            f"--map {args.map}: the map describes no swing cone (it was learned from "
+            "orientations, not trained on a cone), and the comparison measures every "
+            "limiter against the map's cone; judge it with jointlimit poses --map, or give "
+            "a map trained on a cone (jointlimit train --half-angle DEG)"
+        )
     with output_set():
         return compare(
             args.out,
@@ -913,6 +920,19 @@ def _unrendered(args, res) -> str:
 
 def cmd_assist(args) -> int:
     """The assistive-dressing scenario on its own: none, the cone and a map."""
+    if args.model is not None:
+        import mujoco
+
+        from .experiments.setups import load_spec
+
+        path = _model_path(args.model)
+        spec = load_spec(path)
+        if not any(j.type == mujoco.mjtJoint.mjJNT_BALL for j in spec.joints):
+            raise UserError(
+                f"{path}: assist limits the model's ball joints (the shoulder), and it has "
+                "none; for a shoulder built from hinges run jointlimit compare --model "
+                f"{path} --joints HINGE+HINGE (or shoulders) --scenarios assistive_dressing"
+            )
     res = _run_comparison(
         args, scenarios=["assistive_dressing"], limiters=["none", "cone", "som_geometric"]
     )

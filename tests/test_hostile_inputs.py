@@ -1703,3 +1703,50 @@ def test_an_answer_past_every_nodes_threshold_ends_at_the_winner(mode):
             rows.append(d.qpos[0:4].copy())
         out[engine] = np.array(rows)
     np.testing.assert_array_equal(out["python"], out["numba"])
+
+
+# ------------------------------------------------ faults a sixth hostile run found
+
+
+def test_assist_refuses_what_it_cannot_judge(tmp_path, capsys):
+    """A limb of one body (its deepest body on the joint) gave every limiter zeros, read
+    as 'never outside'; a map with no cone was judged against a 45° one; a hinge-only
+    model was pointed at an option assist does not have."""
+    one = tmp_path / "one.xml"
+    one.write_text(
+        '<mujoco><worldbody><body name="a"><joint name="b" type="ball"/><geom '
+        'type="capsule" size="0.03" fromto="0 0 0 0 0 -0.3"/></body></worldbody></mujoco>'
+    )
+    argv = ["--no-render", "--steps", "300", "--seeds", "1"]
+    # its deepest body's origin sits on the joint: the spring pulls its centre of mass
+    assert main(["assist", "--model", str(one), "--out", str(tmp_path / "a"), *argv]) == 0
+    capsys.readouterr()
+    import json
+
+    rows = json.loads((tmp_path / "a" / "summary.json").read_text())
+    rows = rows["rows"] if isinstance(rows, dict) else rows
+    free = next(r for r in rows if r["limiter"] == "none")
+    assert free["violation_deg_max"] > 10.0 and free["outside_fraction"] > 0.2  # it moved
+    point = tmp_path / "point.xml"  # no mass away from the joint at all
+    point.write_text(
+        '<mujoco><worldbody><body name="a"><joint name="b" type="ball"/><geom '
+        'type="sphere" size="0.03"/></body></worldbody></mujoco>'
+    )
+    assert main(["assist", "--model", str(point), "--out", str(tmp_path / "p"), *argv]) == 2
+    _one_line_error(capsys, "joint 'b' moves no mass away from it")
+    assert not (tmp_path / "p").exists()
+    shoulder = models_dir() / "shoulder_right.npz"
+    for command in ("assist", "compare"):
+        out = str(tmp_path / command)
+        assert main([command, "--map", str(shoulder), "--out", out, *argv]) == 2
+        _one_line_error(capsys, "the map describes no swing cone")
+    hinges = tmp_path / "hinges.xml"
+    hinges.write_text(
+        '<mujoco><worldbody><body name="a"><joint name="h1" type="hinge" axis="1 0 0"/>'
+        '<joint name="h2" type="hinge" axis="0 1 0"/><geom type="capsule" size="0.03" '
+        'fromto="0 0 0 0 0 -0.3"/><body name="c" pos="0 0 -0.3"><geom size="0.03"/>'
+        "</body></body></worldbody></mujoco>"
+    )
+    assert main(["assist", "--model", str(hinges), "--out", str(tmp_path / "h"), *argv]) == 2
+    err = _one_line_error(capsys, "assist limits the model's ball joints", "HINGE+HINGE")
+    assert "joints=[" not in err

@@ -265,6 +265,10 @@ def scaled_drive(drive: Drive, scale, dt: float | None = None) -> Drive:
     return scaled
 
 
+#: Least distance (m) from the shoulder joint to the hand that assistive_dressing pulls.
+MIN_REACH = 1e-6
+
+
 def _chain_leaf(model, body: int) -> int:
     """The deepest body below ``body`` (the hand of an arm), first in body order on ties."""
     depth = {body: 0}
@@ -286,7 +290,9 @@ def _chain_leaf(model, body: int) -> int:
 def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     """The robot is a driven spring on the hand: ``F = k (target - hand) - c v`` turned into
     generalised forces by the hand's Jacobian, so it acts on the whole arm (any model).
-    The first governed joint is the shoulder; its deepest descendant body is the hand."""
+    The first governed joint is the shoulder; its deepest descendant body is the hand
+    (the spring pulls its origin, or its centre of mass where the origin sits on the
+    joint)."""
     import mujoco
 
     first = joints[0].joint.split("+")[0]  # a composite joint "a+b": its first hinge
@@ -295,8 +301,21 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     hand = _chain_leaf(model, body)
     mujoco.mj_forward(model, data)
     shoulder = data.xanchor[j].copy()
-    start = data.xpos[hand].copy()
+    # the spring pulls the hand body's origin, or its centre of mass where the origin
+    # sits on the joint (a limb of one body: a point there moves nothing)
+    at_com = not float(np.linalg.norm(data.xpos[hand] - shoulder)) > MIN_REACH
+    points = data.xipos if at_com else data.xpos
+    jac_of = mujoco.mj_jacBodyCom if at_com else mujoco.mj_jacBody
+    start = points[hand].copy()
     reach = float(np.linalg.norm(start - shoulder))
+    if not reach > MIN_REACH:
+        names = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, hand) or f"#{hand}"
+        raise ExperimentError(
+            f"assistive_dressing: joint {first!r} moves no mass away from it (its deepest "
+            f"body, {names!r}, has its origin and centre of mass on the joint), so there "
+            "is no hand for the dressing spring to pull; give the limb a body away from "
+            "the joint, or leave the scenario out (--scenarios)"
+        )
     # Waypoints from the neutral limb direction (in the parent's frame, turned to world):
     # a dressing motion lifts the arm 100 degrees from it, then swings it 110 degrees
     # out and back, past any plausible shoulder cone, and lowers it.
@@ -341,7 +360,7 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
         carried |= bool(model.body_dofnum[b]) or bool(model.body_mocapid[b] >= 0)
         b = int(model.body_parentid[b])
     local = (targets - data.xpos[parent]) @ rot  # the path in the parent's frame
-    mujoco.mj_jacBody(model, data, jacp, None, hand)
+    jac_of(model, data, jacp, None, hand)
     jm = jacp[:, own]
     mu = float(np.linalg.eigvalsh(jm @ mobility(model)[np.ix_(own, own)] @ jm.T)[-1])
     b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
@@ -372,16 +391,16 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
         return force if s >= 1.0 else s * force
 
     def drive(k, q, omega):
-        mujoco.mj_jacBody(model, data, jacp, None, hand)
+        jac_of(model, data, jacp, None, hand)
         if own.all() and not carried:  # every dof turns the arm, from a fixed torso
             v = jacp @ data.qvel
-            force = k_spring * (targets[k] - data.xpos[hand]) - c_damp * v
+            force = k_spring * (targets[k] - points[hand]) - c_damp * v
             return jacp.T @ bounded(force)
         v = jacp[:, own] @ data.qvel[own]
         target = targets[k]
         if carried:
             target = data.xpos[parent] + data.xmat[parent].reshape(3, 3) @ local[k]
-        force = k_spring * (target - data.xpos[hand]) - c_damp * v
+        force = k_spring * (target - points[hand]) - c_damp * v
         return np.where(own, jacp.T @ bounded(force), 0.0)
 
     drive.hand_body = hand
