@@ -198,7 +198,7 @@ def _target(path, create: bool = True) -> Path:
         raise OutputError(f"{path}: cannot be looked up ({exc.strerror or exc})") from None
     if st is not None:
         if not stat.S_ISREG(st.st_mode):
-            kind = next((name for test, name in _KINDS if test(st.st_mode)), "not a regular file")
+            kind = _kind(st.st_mode)
             raise OutputError(f"{path}: {kind}; not replacing it")
         read = (_INPUTS.get() or {}).get((st.st_dev, st.st_ino))
         if read is not None:
@@ -543,9 +543,14 @@ def checked_input(path, what: str, error: Callable[[Path | None, str], Exception
     except OSError as exc:  # a loop of links, a name too long, no permission to look
         raise error(p, f"cannot read the {what} file ({exc.strerror or exc})") from None
     if not stat.S_ISREG(mode):
-        kind = next((name for test, name in _KINDS if test(mode)), "not a regular file")
-        raise error(p, f"is {kind}, not a {what} file")
+        raise error(p, f"is {_kind(mode)}, not a {what} file")
     return p
+
+
+def _kind(mode: int, default: str | None = "not a regular file") -> str | None:
+    """What a file of ``mode`` is where it is not a regular one (:data:`_KINDS`), else
+    ``default``."""
+    return next((name for test, name in _KINDS if test(mode)), default)
 
 
 def _kind_at(path) -> str | None:
@@ -554,7 +559,7 @@ def _kind_at(path) -> str | None:
         mode = os.stat(path).st_mode
     except (OSError, ValueError):
         return None
-    return next((name for test, name in _KINDS if test(mode)), None)
+    return _kind(mode, None)
 
 
 def named(cls: type[Exception]) -> Callable[[Path | None, str], Exception]:
