@@ -38,6 +38,7 @@ __all__ = [
     "from_map_floats",
     "clip_velocity",
     "clip_velocity_floats",
+    "rate_axes_floats",
 ]
 
 #: Below this length the outward direction at the neutral direction is undefined.
@@ -87,20 +88,34 @@ def from_map_floats(p, a, q) -> tuple[float, float, float, float]:
     return quat.mul_floats(quat.mul_floats(p, q), (a[0], -a[1], -a[2], -a[3]))
 
 
-def clip_velocity_floats(q, omega, limb, neutral_dir, holds_twist) -> tuple[float, float, float]:
-    """:func:`clip_velocity` for one joint: ``q`` 4 floats, ``omega``, ``limb`` (the limb
-    axis, child frame) and ``neutral_dir`` (the neutral direction, parent frame) 3 floats
-    each; returns the clipped angular velocity (child frame)."""
+def rate_axes_floats(q, limb, neutral_dir):
+    """``(d, k, outward)`` at orientation ``q`` (4 floats): ``d`` the limb's direction
+    (parent frame; ``limb`` is the limb axis, child frame), ``k`` the unit axis (parent
+    frame) about which a rotation moves ``d`` away from ``neutral_dir``, and ``outward``
+    False (``k`` zero) where ``d`` lies along the neutral direction (no way is outward
+    there). An angular velocity ``w`` (parent frame) swings the limb outward at ``w . k``
+    and twists it at ``w . d``: the rates that :func:`clip_velocity_floats` and the
+    energy-safe rule of :mod:`jointlimit.runtime.composite` bound."""
     dx, dy, dz = quat.rotate_floats(q, limb)
     nx, ny, nz = neutral_dir
-    wx, wy, wz = quat.rotate_floats(q, omega)  # parent frame
     dn = dx * nx + dy * ny + dz * nz
     ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz  # away from neutral, tangent at d
     un = math.sqrt(ux * ux + uy * uy + uz * uz)
     if un > _TINY:
         ux, uy, uz = ux / un, uy / un, uz / un
         # rotating about k moves d along u
-        kx, ky, kz = dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux
+        k = (dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux)
+        return (dx, dy, dz), k, True
+    return (dx, dy, dz), (0.0, 0.0, 0.0), False
+
+
+def clip_velocity_floats(q, omega, limb, neutral_dir, holds_twist) -> tuple[float, float, float]:
+    """:func:`clip_velocity` for one joint: ``q`` 4 floats, ``omega``, ``limb`` (the limb
+    axis, child frame) and ``neutral_dir`` (the neutral direction, parent frame) 3 floats
+    each; returns the clipped angular velocity (child frame)."""
+    (dx, dy, dz), (kx, ky, kz), outward = rate_axes_floats(q, limb, neutral_dir)
+    wx, wy, wz = quat.rotate_floats(q, omega)  # parent frame
+    if outward:
         r = wx * kx + wy * ky + wz * kz
         if r > 0.0:
             wx, wy, wz = wx - r * kx, wy - r * ky, wz - r * kz

@@ -301,7 +301,10 @@ class JointLimits:
             and in ``apply_batch``'s columns; :attr:`composites` holds them.
         limb_axis, neutral: a value for every joint or a mapping per joint name;
             defaults as the module docstring says.
-        clip_velocity: remove outward velocity after a correction (default True).
+        clip_velocity: remove outward velocity after a correction (default True): in
+            :meth:`apply`, the outward rates of every joint corrected are removed in the
+            mass matrix's metric (no kinetic energy added; :mod:`.composite`'s rule), in
+            :meth:`apply_batch` (no ``MjData``) a ball joint's in its own rates.
         engine: how :meth:`apply` runs: ``"python"``, ``"numba"`` (the compiled kernels
             of :mod:`jointlimit.runtime.kernels`, for :class:`SwingCone` and :class:`SOMLimiter`
             only; compiled on the first ``apply``) or ``"auto"`` (default: numba when it
@@ -418,6 +421,9 @@ class JointLimits:
         # composite joints and ball joints together, once composite.apply has built it
         self._groups_call = None
         self._kernel_params = None  # (fpar, ipar, wts, nbs) when apply() runs the kernel
+        # the compiled step 4 of the ball joints (an engine of no groups) where apply()
+        # runs the kernel and can solve with the mass matrix: hinge_kernels.apply_balls_ptrs
+        self._ball_tree = None
         self._kernels = _numba_kernels(engine, self.joints)
         if self._kernels is not None:
             self._kernel_params = self._kernels.pack(
@@ -425,9 +431,21 @@ class JointLimits:
             )
             # per-call state of the kernels (pending writes, map-node hints)
             self._state = self._kernels.new_state(self._kernel_params[1])
-            self._descriptor = self._kernels.descriptor(
-                self._kernel_params, *self._state, model.nq, model.nv
-            )
+            single = self._kernel_params
+            if self.joints:
+                from . import hinge_kernels
+
+                if hinge_kernels.HAS_SOLVE:
+                    # apply()'s kernel corrects positions only: the velocities of what it
+                    # moved are projected after it, in the mass matrix (apply_batch, with
+                    # no MjData, keeps the kernel's joint-local clip)
+                    ipar = single[1].copy()
+                    single = (single[0], ipar, *single[2:])
+                    self._ball_tree = hinge_kernels.CompiledGroups(
+                        [], clip_velocity, model, self._vadr
+                    )
+            self._single_params = single  # (kept alive: the descriptor points into it)
+            self._descriptor = self._kernels.descriptor(single, *self._state, model.nq, model.nv)
             self._descriptor_addr = int(self._descriptor.ctypes.data)
             self._batch_state = None
         self.clip_velocity = bool(clip_velocity)
@@ -455,9 +473,12 @@ class JointLimits:
         self._clip_velocity = bool(value)
         if self._kernel_params is not None:
             self._kernel_params[1][1] = int(self._clip_velocity)
+            if self._ball_tree is not None:  # apply()'s kernel: checks, step 4 projects
+                self._single_params[1][1] = self._kernels.CLIP_CHECK if value else 0
         groups = getattr(self, "_groups_engine", None)  # composite joints' compiled engine
-        if groups is not None:
-            groups.set_clip(self._clip_velocity)
+        for eng in (groups, self._ball_tree):
+            if eng is not None:
+                eng.set_clip(self._clip_velocity)
 
     @property
     def joint_names(self) -> list[str]:
@@ -520,7 +541,8 @@ class JointLimits:
             moved = self._apply_balls(data, checked)
         self.corrections += moved
         if forward and moved:
-            mujoco.mj_forward(self.model, data)
+            # the MjData's own model (a copy may differ in masses, geometry, options)
+            mujoco.mj_forward(getattr(data, "model", None) or self.model, data)
         return moved
 
     def _admit(self, data) -> tuple:
@@ -545,6 +567,8 @@ class JointLimits:
                 if other is not None
                 else f"qpos of {qpos.shape[0]}, qvel of {qvel.shape[0]}"
             )
+            if other is not None and _sizes(other) == _sizes(m):
+                theirs += ", its joints of other kinds or on another tree of bodies"
             raise JointLimitError(
                 f"data is an MjData of another model ({theirs}); these limits govern a "
                 f"model with {_sizes(m)}: make the MjData with mujoco.MjData(model) "
@@ -582,13 +606,28 @@ class JointLimits:
         """Correct the ball joints of ``data`` (``checked``: its admitted arrays) with the
         numba kernels where these limits run them, else in Python; the count moved."""
         if self._kernel_params is not None:
-            moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
+            if self._ball_tree is not None:
+                moved = self._ball_tree.apply_balls_ptrs(
+                    self._descriptor_addr, self._ball_tree.descriptor_addr, *checked[1:4]
+                )
+            else:
+                moved = self._kernels.apply_ptrs(self._descriptor_addr, checked[1], checked[2])
             if moved < 0:
                 self._raise_kernel_error(data, -moved)
             return moved
         return self._apply_python(data)
 
-    def _apply_python(self, data: mujoco.MjData) -> int:
+    def _kernel_moved(self) -> list[int]:
+        """The ball joints the last single-``MjData`` kernel call moved."""
+        state = self._state[0]
+        k = self._kernels
+        return [j for j in range(len(self.joints)) if state[0, j * k.SI + k.S_MOVED]]
+
+    def _apply_python(self, data: mujoco.MjData, project: bool = True):
+        """The Python engine's correction of the ball joints: positions, then (where
+        ``project``) step 4 of :mod:`~jointlimit.runtime.composite` on the joints moved,
+        in ``data``'s mass matrix; the count moved. ``project=False`` returns ``(count,
+        the joints moved)`` and leaves the velocities to the caller's projection."""
         qpos, qvel = data.qpos, data.qvel
         # Check and correct every joint first, then write: an error leaves data untouched.
         writes = []
@@ -599,17 +638,18 @@ class JointLimits:
                 continue
             if not all(math.isfinite(v) for v in out):
                 raise self._error(i, status.ERR_NONFINITE_OUT, t=data.time)
-            w = None
             if self.clip_velocity:
                 w = qvel[va : va + 3].tolist()
                 if not all(math.isfinite(v) for v in w):
                     raise self._error(i, status.ERR_NONFINITE_W, t=data.time, values=w)
-                w = jl.clip_velocity_one(out, w)
-            writes.append((qa, va, out, w))
-        for qa, va, out, w in writes:
-            if w is not None:
-                qvel[va : va + 3] = w
+            writes.append((i, qa, out))
+        for _, qa, out in writes:
             qpos[qa : qa + 4] = out
+        balls = [i for i, _, _ in writes]
+        if not project:
+            return len(writes), balls
+        if balls and self.clip_velocity:
+            self._composite.project_velocities(self, qvel, [], self.model, data, balls, qpos)
         return len(writes)
 
     def apply_batch(self, qpos: np.ndarray, qvel: np.ndarray | None = None) -> np.ndarray:
@@ -884,15 +924,17 @@ def _sizes(model) -> str:
 
 
 def _same_joints(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
-    """True if two models lay out the same joints at the same qpos/qvel addresses (a
-    model and its copy, or one file compiled twice)."""
+    """True if two models lay out the same joints at the same qpos/qvel addresses on
+    the same tree of dofs (a model and its copy, or one file compiled twice): the
+    velocity rule solves with one model's mass-matrix layout and the other's factor."""
     if a._address == b._address:
         return True
     return bool(
-        (a.nq, a.nv, a.njnt) == (b.nq, b.nv, b.njnt)
+        (a.nq, a.nv, a.njnt, a.nM) == (b.nq, b.nv, b.njnt, b.nM)
         and np.array_equal(a.jnt_type, b.jnt_type)
         and np.array_equal(a.jnt_qposadr, b.jnt_qposadr)
         and np.array_equal(a.jnt_dofadr, b.jnt_dofadr)
+        and np.array_equal(a.dof_parentid, b.dof_parentid)
     )
 
 

@@ -282,6 +282,9 @@ _STACK_NG3 = 3 * _STACK_NG
 _STACK_WORK = hinge_kernels.GROUP_WORK
 _STACK_NG6 = 6 * _STACK_NG
 _STACK_PROJECT = hinge_kernels.PROJECT_STACK
+# step 4's entries (groups and ball joints) kept on the stack
+_STACK_TREE = 64
+_STACK_TREE6 = 6 * _STACK_TREE
 
 
 @numba.njit(cache=False, inline="always")
@@ -335,7 +338,7 @@ class _Compiled:
         apply_kernel = kernels.apply_kernel
         correct_groups_at = hinge_kernels.correct_groups_at
         write_groups_at = hinge_kernels.write_groups_at
-        group_error, g_ng = hinge_kernels.GROUP_ERROR, hinge_kernels.G_NG
+        group_error, g_ng, g_nb = hinge_kernels.GROUP_ERROR, hinge_kernels.G_NG, hinge_kernels.G_NB
 
         @numba.cfunc(types.void(types.voidptr, types.voidptr), cache=False)
         def control(m, d):
@@ -385,10 +388,13 @@ class _Compiled:
                 state[0, :] = hints[0, :]
                 # composite joints: checked and corrected first (nothing written), as
                 # JointLimits.apply does (hinge_kernels.apply_all)
+                # (the engine of the composite joints and of step 4: every governed
+                # joint's velocity is projected in the mass matrix after the writes)
                 gaddr = reg[r, R_GDESC]
-                ng = 0
+                ng = nall = 0
                 if gaddr != 0:
-                    ng = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)[g_ng]
+                    gd = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)
+                    ng, nall = gd[g_ng], gd[g_ng] + gd[g_nb]
                 if ng <= _STACK_NG:
                     ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
                     gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
@@ -419,11 +425,18 @@ class _Compiled:
                 for i in range(kernels.S_HINT, ns, kernels.SI):
                     if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
                         hints[0, i] = state[0, i]
-                if ng > 0 and moved >= 0:
+                if gaddr != 0 and moved >= 0:
                     pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
+                    if nall <= _STACK_TREE:
+                        rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))
+                        allmoved = numba.carray(_stack_i64(_STACK_TREE), nall)
+                    else:
+                        rows = np.empty((nall, 2, 3))
+                        allmoved = np.empty(nall, dtype=np.int64)
                     moved += write_groups_at(
-                        gaddr, maddr, daddr, qpos, qvel, gmoved, out_q, out_v, pwork
-                    )
+                        gaddr, reg[r, R_DESC], state, maddr, daddr, qpos, qvel, gmoved,
+                        out_q, out_v, pwork, rows, allmoved,
+                    )  # fmt: skip
                 if moved > 0:
                     _atomic_add(reg, r, R_COUNT, moved)
                 elif moved < 0 and reg[r, R_ERR] == 0:
@@ -482,6 +495,9 @@ class _Compiled:
             if groups is None:
                 raise RuntimeError("the limits' composite joints have no compiled engine")
             ghints = np.full((HINT_ROWS, len(limits.composites)), -1, dtype=np.int64)
+        elif limits._ball_tree is not None:
+            groups = limits._ball_tree  # step 4 of the ball joints (an engine of no groups)
+            ghints = np.full((HINT_ROWS, 0), -1, dtype=np.int64)
         self.tables[r] = (hints, groups, ghints if groups else None)  # alive while registered
         self.registry[r, :] = 0
         self.registry[r, R_DESC] = limits._descriptor_addr

@@ -59,8 +59,16 @@ to an impulse on the group's dofs, which is what the joint's own constraint (MuJ
 hinge limits, a torque between two bodies) does: it pushes the torso back as it stops
 the arm. Changing only the group's dofs cannot promise the energy: with ``v`` chosen so
 that the group's momentum ``(M v)_group`` is zero and ``g . v > 0``, any change of the
-group's rates alone raises ``v^T M v``. The projection runs last, on the velocities the
-ball joints of the same limits left, and can change a ball joint's velocity too.
+group's rates alone raises ``v^T M v``.
+
+Ball joints take the same rule where the mass matrix is there (:meth:`JointLimits.apply`
+on one ``MjData``, both dispatchers): a ball joint's rates are its angular velocity in
+the child frame, and its rows are the outward axis and the limb axis seen from there
+(:func:`ball_rows`). Every joint corrected in a step, groups first and then ball joints,
+is one entry of the same projection. The state batches (``apply_batch``, the JAX path)
+have no ``MjData``: there ball joints keep the joint-local clip
+(:func:`jointlimit.geometry.frames.clip_velocity`), and the groups' projection runs
+after it.
 
 ``M`` is the one MuJoCo keeps in ``MjData`` (``M`` and its factor ``qLD``, through
 ``mj_solveM``): after ``mj_step`` that of the step's start, in the control callback that
@@ -513,22 +521,28 @@ def constraint_rows(nax, n, cs, q, limb, ndir, holds, rows):
     if n == 3:
         f = quat.mul_floats(f, hinges._factor(nax, 1, cs[1, 0], cs[1, 1]))
         c2 = quat.rotate_floats(f, hinges._axis(nax, 2))
-    dx, dy, dz = quat.rotate_floats(q, limb)
-    nx, ny, nz = ndir
-    dn = dx * nx + dy * ny + dz * nz
-    ux, uy, uz = dn * dx - nx, dn * dy - ny, dn * dz - nz
-    un = math.sqrt(ux * ux + uy * uy + uz * uz)
-    if un > frames._TINY:
-        ux, uy, uz = ux / un, uy / un, uz / un
-        k = (dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux)
+    d, k, outward = frames.rate_axes_floats(q, limb, ndir)
+    if outward:
         rows[0, 0], rows[0, 1] = hinges._dot3(c0, k), hinges._dot3(c1, k)
         if n == 3:
             rows[0, 2] = hinges._dot3(c2, k)
     if holds:
-        d = (dx, dy, dz)
         rows[1, 0], rows[1, 1] = hinges._dot3(c0, d), hinges._dot3(c1, d)
         if n == 3:
             rows[1, 2] = hinges._dot3(c2, d)
+
+
+def ball_rows(q, limb, ndir, holds, rows):
+    """:func:`constraint_rows` of a ball joint at its corrected orientation ``q`` (4
+    floats): its rates are the angular velocity in the child frame, ``w_parent = R(q)
+    w``, so the outward swing rate ``k . w_parent`` is ``(R(q)^T k) . w`` and the twist
+    rate ``d . w_parent`` is ``limb . w``. ``rows`` (2 x 3) zeroed by the caller."""
+    _, k, outward = frames.rate_axes_floats(q, limb, ndir)
+    if outward:
+        gx, gy, gz = quat.rotate_floats((q[0], -q[1], -q[2], -q[3]), k)
+        rows[0, 0], rows[0, 1], rows[0, 2] = gx, gy, gz
+    if holds:
+        rows[1, 0], rows[1, 1], rows[1, 2] = limb[0], limb[1], limb[2]
 
 
 def project_work(ngroups, nv):
@@ -692,10 +706,19 @@ def _python_solve(ctx, x, y):
 def dof_table(composites) -> np.ndarray:
     """``va`` of :func:`project_rates`: ``(ngroups, 4)`` int64, each group's hinge
     count and dof addresses."""
-    va = np.zeros((len(composites), 4), dtype=np.int64)
+    return tree_dofs(composites, ())
+
+
+def tree_dofs(composites, ball_vadr) -> np.ndarray:
+    """``va`` of :func:`project_rates` for the groups and then the ball joints (first
+    dof addresses ``ball_vadr``) projected together: ``(ngroups + nballs, 4)`` int64,
+    each entry's dof count and addresses (a ball joint's three rates)."""
+    va = np.zeros((len(composites) + len(ball_vadr), 4), dtype=np.int64)
     for g, cj in enumerate(composites):
         va[g, 0] = cj.chain.size
         va[g, 1 : 1 + cj.chain.size] = cj.vadr
+    for j, a in enumerate(ball_vadr):
+        va[len(composites) + j] = (3, a, a + 1, a + 2)
     return va
 
 
@@ -877,7 +900,9 @@ def _engine(limits):
 
         if not hinge_kernels.HAS_SOLVE:
             return None  # no MuJoCo library to call mj_solveM from compiled code
-        eng = hinge_kernels.CompiledGroups(limits.composites, limits.clip_velocity, limits.model)
+        eng = hinge_kernels.CompiledGroups(
+            limits.composites, limits.clip_velocity, limits.model, limits._vadr
+        )
         eng.ball_addr = limits._descriptor_addr if limits.joints else 0
         limits._groups_engine = eng
     return eng
@@ -926,9 +951,10 @@ def apply(limits, data, checked) -> int:
         moved = limits._kernels.apply_ptrs(limits._descriptor_addr, checked[1], checked[2])
         if moved < 0:
             limits._raise_kernel_error(data, -moved)
+        balls = limits._kernel_moved() if moved and limits._ball_tree is not None else ()
     else:
-        moved = limits._apply_python(data)
-    return moved + commit(limits, writes, data)
+        moved, balls = limits._apply_python(data, project=False)
+    return moved + commit(limits, writes, data, balls)
 
 
 def raise_apply_error(limits, data, n: int) -> None:
@@ -951,26 +977,37 @@ def prepare(limits, data):
     return writes
 
 
-def _project(limits, qvel, writes, model, data) -> None:
+def project_velocities(limits, qvel, writes, model, data, balls=(), qpos=None) -> None:
     """:func:`project_rates` of one simulation's ``writes`` (``(group, cj, angles,
-    rows)``) on ``qvel`` with ``data``'s mass matrix."""
-    ng = len(limits.composites)
-    rows = np.zeros((ng, 2, 3))
-    moved = np.zeros(ng, dtype=np.int64)
+    rows)``) and of the ball joints ``balls`` (indices into ``limits.joints``, at their
+    corrected orientations in ``qpos``), together, on ``qvel`` with ``data``'s mass
+    matrix: the rows and their order are those of the compiled engine
+    (:func:`jointlimit.runtime.hinge_kernels._project_all`), so the two agree bit for
+    bit."""
+    ng, nb = len(limits.composites), (len(limits.joints) if len(balls) else 0)
+    rows = np.zeros((ng + nb, 2, 3))
+    moved = np.zeros(ng + nb, dtype=np.int64)
     for g, _, _, r in writes:
         rows[g], moved[g] = r, 1
-    work = np.empty(project_work(ng, model.nv))
-    va = dof_table(limits.composites)
-    project_rates(qvel, rows, va, moved, ng, _python_solve, (model, data), work)
+    for j in balls:
+        jl, qa = limits.joints[j], limits._qadr[j]
+        q = tuple(float(v) for v in qpos[qa : qa + 4])
+        f = jl.frame
+        ball_rows(q, f.limb_floats, f.neutral_direction_floats, jl.holds_twist, rows[ng + j])
+        moved[ng + j] = 1
+    work = np.empty(project_work(ng + nb, model.nv))
+    va = tree_dofs(limits.composites, limits._vadr[:nb])
+    project_rates(qvel, rows, va, moved, ng + nb, _python_solve, (model, data), work)
 
 
-def commit(limits, writes, data) -> int:
+def commit(limits, writes, data, balls=()) -> int:
     """Write :func:`prepare`'s corrections (angles, then the velocity projection of
-    step 4 with ``data``'s mass matrix); return how many groups moved."""
+    step 4 with ``data``'s mass matrix, the ball joints ``balls`` that moved with the
+    groups); return how many groups moved."""
     for _, cj, angles, _ in writes:
         data.qpos[cj.qadr] = angles
-    if writes and writes[0][3] is not None:
-        _project(limits, data.qvel, writes, limits.model, data)
+    if limits.clip_velocity and (writes or len(balls)):
+        project_velocities(limits, data.qvel, writes, limits.model, data, balls, data.qpos)
     return len(writes)
 
 
@@ -1031,7 +1068,7 @@ def commit_batch(limits, pending, moved_balls: np.ndarray, qpos, qvel) -> np.nda
         scratch = mujoco.MjData(m)
         for s, row in writes:
             _mass_matrix(m, scratch, before[s])
-            _project(limits, qvel[s], row, m, scratch)
+            project_velocities(limits, qvel[s], row, m, scratch)
     limits.corrections += int(moved.sum())
     return np.concatenate([moved_balls, moved], axis=1)
 

@@ -86,6 +86,7 @@ for _fn in (
     hinges._point,
     composite.correct_angles,
     composite.constraint_rows,
+    composite.ball_rows,
     composite.project_rates,
 ):
     register_jitable(inline="always")(_fn)
@@ -340,23 +341,48 @@ def write_groups(qpos, ci, moved, out_q):
 
 
 @numba.njit(cache=False, inline="always")
-def project_groups(qvel, ci, va, moved, out_v, maddr, daddr, work):
-    """Step 4 of :mod:`composite` on one simulation's ``qvel (1, nv)`` after
-    :func:`write_groups` (with clip_velocity and a group moved), with the mass matrix of
-    the ``mjData`` at ``daddr`` (0: none); ``work``: at least
-    :func:`composite.project_work` floats, else allocated here."""
-    ng = ci[0]
+def _project_all(qpos, qvel, ci, gmoved, out_v, bpar, bstate, rows, va, moved, maddr, daddr, work):
+    """Step 4 of :mod:`composite` for one simulation after everything was written: the
+    groups that moved (``gmoved (1, ng)``, their rows in ``out_v (1, ng, 2, 3)``) and the
+    ball joints that the ball kernel moved (``bstate``'s flags; ``bpar = (fpar, ipar)``
+    its parameters, ``ipar[0]`` ball joints, none where it is 0), projected together in
+    the mass matrix of the ``mjData`` at ``daddr`` (0: none). ``rows (ng + nb, 2, 3)``,
+    ``moved (ng + nb)``: scratch; ``va``: :func:`tree_dofs`' table; ``work``: at least
+    :func:`composite.project_work` of ``ng + nb`` floats, else allocated here."""
     if ci[1] == 0:
         return
-    any_moved = False
+    ng = gmoved.shape[1]
+    fpar, ipar = bpar
+    nb = ipar[0]
+    active = False
     for g in range(ng):
-        any_moved = any_moved or moved[0, g] != 0
-    if not any_moved:
+        moved[g] = gmoved[0, g]
+        if moved[g] != 0:
+            active = True
+            for a in range(2):
+                for k in range(3):
+                    rows[g, a, k] = out_v[0, g, a, k]
+    for j in range(nb):
+        b = ng + j
+        moved[b] = bstate[0, j * kernels.SI + kernels.S_MOVED]
+        if moved[b] == 0:
+            continue
+        active = True
+        ib, fb = kernels.HEADER + j * kernels.NI, j * kernels.NF
+        qa = ipar[ib + kernels.I_QADR]
+        q = (qpos[0, qa], qpos[0, qa + 1], qpos[0, qa + 2], qpos[0, qa + 3])
+        limb = (fpar[fb + kernels.F_L], fpar[fb + kernels.F_L + 1], fpar[fb + kernels.F_L + 2])
+        ndir = (fpar[fb + kernels.F_N], fpar[fb + kernels.F_N + 1], fpar[fb + kernels.F_N + 2])
+        for a in range(2):
+            for k in range(3):
+                rows[b, a, k] = 0.0
+        composite.ball_rows(q, limb, ndir, ipar[ib + kernels.I_HOLDS] != 0, rows[b])
+    if not active:
         return
-    need = composite.project_work(ng, qvel.shape[1])
+    need = composite.project_work(ng + nb, qvel.shape[1])
     if work.shape[0] < need:
         work = np.empty(need)
-    composite.project_rates(qvel[0], out_v[0], va, moved[0], ng, _mass_solve, (maddr, daddr), work)
+    composite.project_rates(qvel[0], rows, va, moved, ng + nb, _mass_solve, (maddr, daddr), work)
 
 
 # ------------------------------------------------------- calls by address (descriptor)
@@ -366,20 +392,24 @@ def project_groups(qvel, ci, va, moved, out_v, maddr, daddr, work):
 (
     G_CF, G_NCF, G_CI, G_NCI, G_FPAR, G_NF, G_IPAR, G_NI, G_WTS, G_NW, G_NBS,
     G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV, G_WORK, G_VA, G_MODEL,
-    G_PWORK, G_NPW,
-) = range(23)  # fmt: skip
-GD = 23
+    G_PWORK, G_NPW, G_ROWS, G_ALLMOVED, G_NB, G_NOBALL,
+) = range(27)  # fmt: skip
+GD = 27
 #: :func:`apply_all_ptrs` returns ``-(GROUP_ERROR + code)`` for a group's failure (a
 #: ball joint's failure is the ball kernel's own negative code, above it).
 GROUP_ERROR = 1 << 40
 
 
-def descriptor(params, hints, moved, out_q, out_v, work, pwork, model) -> np.ndarray:
+def descriptor(params, hints, moved, out_q, out_v, work, pwork, model, tree) -> np.ndarray:
     """The descriptor of :func:`pack`'s ``params``, one simulation's buffers (rows of
-    :class:`CompiledGroups`) and ``model`` (whose ``mjModel*`` step 4 solves with)."""
+    :class:`CompiledGroups`), ``model`` (whose ``mjModel*`` step 4 solves with) and
+    ``tree = (rows, moved, noball)``: step 4's rows and flags of the groups and the ball
+    joints together, and a ball ``ipar`` of no joints."""
     cf, ci, fpar, ipar, wts, nbs, va = params
+    rows, allmoved, noball = tree
     nq, nv = model.nq, model.nv
-    for a in (cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work, pwork):
+    arrays = (cf, ci, fpar, ipar, wts, nbs, va, hints, moved, out_q, out_v, work, pwork)
+    for a in (*arrays, rows, allmoved, noball):
         if not a.flags.c_contiguous:
             raise ValueError("kernel arrays must be C-contiguous")
     d = np.zeros(GD, dtype=np.int64)
@@ -399,6 +429,12 @@ def descriptor(params, hints, moved, out_q, out_v, work, pwork, model) -> np.nda
         pwork.ctypes.data,
         pwork.size,
     )
+    d[[G_ROWS, G_ALLMOVED, G_NB, G_NOBALL]] = (
+        rows.ctypes.data,
+        allmoved.ctypes.data,
+        len(rows) - ci[0],
+        noball.ctypes.data,
+    )
     return d
 
 
@@ -412,8 +448,42 @@ def groups_at(g):
     ipar = numba.carray(as_pointer(g[G_IPAR], numba.int64), g[G_NI])
     wts = numba.carray(as_pointer(g[G_WTS], numba.float64), (g[G_NW], kernels.WROW))
     nbs = numba.carray(as_pointer(g[G_NBS], numba.int64), (g[G_NW], kernels.NB_BALL + kernels.BALL))
-    va = numba.carray(as_pointer(g[G_VA], numba.int64), (g[G_NG], 4))
+    va = numba.carray(as_pointer(g[G_VA], numba.int64), (g[G_NG] + g[G_NB], 4))
     return cf, ci, fpar, ipar, wts, nbs, va
+
+
+@numba.njit(cache=False, inline="always")
+def _ball_params(ball, g):
+    """``(fpar, ipar)`` of the ball kernels' descriptor at ``ball`` (0: none, an
+    ``ipar`` of no joints)."""
+    if ball == 0:
+        noball = numba.carray(as_pointer(g[G_NOBALL], numba.int64), 2)
+        return numba.carray(as_pointer(g[G_NOBALL], numba.float64), 0), noball
+    desc = numba.carray(as_pointer(ball, numba.int64), kernels.ND)
+    bf, bi, _, _ = kernels.params_at(desc)
+    return bf, bi
+
+
+@numba.njit(cache=False, inline="always")
+def _tree_buffers(g):
+    """The group descriptor ``g``'s own step-4 rows and flags (one caller at a time)."""
+    nall = g[G_NG] + g[G_NB]
+    rows = numba.carray(as_pointer(g[G_ROWS], numba.float64), (nall, 2, 3))
+    return rows, numba.carray(as_pointer(g[G_ALLMOVED], numba.int64), nall)
+
+
+@numba.njit(cache=False, inline="always")
+def _project_at(g, ball, qpos, qvel, moved, out_v, bstate, maddr, daddr, work, rows, allmoved):
+    """:func:`_project_all` with the group descriptor ``g``'s tables, the ball kernels'
+    descriptor at ``ball`` and the scratch ``rows``/``allmoved`` (``g[G_NG] +
+    g[G_NB]`` entries)."""
+    ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
+    nall = g[G_NG] + g[G_NB]
+    va = numba.carray(as_pointer(g[G_VA], numba.int64), (nall, 4))
+    _project_all(
+        qpos, qvel, ci, moved, out_v, _ball_params(ball, g), bstate, rows, va, allmoved,
+        maddr, daddr, work,
+    )  # fmt: skip
 
 
 @numba.njit(cache=False, inline="always")
@@ -431,6 +501,7 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v, daddr):
     if code:
         return -(GROUP_ERROR + code)
     n = 0
+    state = numba.carray(as_pointer(g[G_NOBALL], numba.int64), (1, 0))
     if ball != 0:
         desc = numba.carray(as_pointer(ball, numba.int64), kernels.ND)
         bf, bi, bw, bn = kernels.params_at(desc)
@@ -445,7 +516,8 @@ def apply_all(qpos, qvel, ball, g, hints, moved, out_q, out_v, daddr):
             return n
     write_groups(qpos, ci, moved, out_q)
     pwork = numba.carray(as_pointer(g[G_PWORK], numba.float64), g[G_NPW])
-    project_groups(qvel, ci, va, moved, out_v, g[G_MODEL], daddr, pwork)
+    rows, allmoved = _tree_buffers(g)
+    _project_at(g, ball, qpos, qvel, moved, out_v, state, g[G_MODEL], daddr, pwork, rows, allmoved)
     for k in range(moved.shape[1]):
         n += moved[0, k]
     return n
@@ -463,18 +535,51 @@ def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v, work):
 
 
 @numba.njit(cache=False)
-def write_groups_at(gaddr, maddr, daddr, qpos, qvel, moved, out_q, out_v, work):
-    """:func:`write_groups` and :func:`project_groups` after :func:`correct_groups_at`
-    (``maddr``, ``daddr``: the callback's ``mjModel*`` and ``mjData*``; ``work``: the
-    caller's scratch, :data:`PROJECT_STACK` floats): the number of groups moved."""
+def write_groups_at(
+    gaddr, ball, bstate, maddr, daddr, qpos, qvel, moved, out_q, out_v, work, rows, allmoved
+):
+    """:func:`write_groups` and step 4 (:func:`_project_all`, with the ball joints of
+    the ball kernels' descriptor at ``ball`` that ``bstate`` marks moved) after
+    :func:`correct_groups_at` and the ball kernel (``maddr``, ``daddr``: the callback's
+    ``mjModel*`` and ``mjData*``; ``work``, ``rows``, ``allmoved``: the caller's
+    scratch, :data:`PROJECT_STACK` floats and the tree's entries): the number of groups
+    moved."""
     g = numba.carray(as_pointer(gaddr, numba.int64), GD)
     ci = numba.carray(as_pointer(g[G_CI], numba.int64), g[G_NCI])
-    va = numba.carray(as_pointer(g[G_VA], numba.int64), (g[G_NG], 4))
     write_groups(qpos, ci, moved, out_q)
-    project_groups(qvel, ci, va, moved, out_v, maddr, daddr, work)
+    _project_at(g, ball, qpos, qvel, moved, out_v, bstate, maddr, daddr, work, rows, allmoved)
     n = 0
     for k in range(moved.shape[1]):
         n += moved[0, k]
+    return n
+
+
+@numba.njit(cache=False)
+def apply_balls_ptrs(ball_addr, gdesc_addr, qpos_addr, qvel_addr, data_addr):
+    """The ball kernel on one ``MjData``'s ``qpos``/``qvel`` (at these addresses; its
+    descriptor at ``ball_addr`` packed with clip_velocity off), then step 4 on the ball
+    joints it moved, with the mass matrix of the ``mjData`` at ``data_addr``
+    (``gdesc_addr``: a group descriptor of no groups, :class:`CompiledGroups`). The
+    number of joints moved, or the ball kernel's negative code (nothing written)."""
+    desc = numba.carray(as_pointer(ball_addr, numba.int64), kernels.ND)
+    fpar, ipar, wts, nbs = kernels.params_at(desc)
+    state = numba.carray(as_pointer(desc[kernels.D_STATE], numba.int64), (1, desc[kernels.D_NS]))
+    scratch = numba.carray(
+        as_pointer(desc[kernels.D_SCRATCH], numba.float64), (1, desc[kernels.D_NSC])
+    )
+    qpos = numba.carray(as_pointer(qpos_addr, numba.float64), (1, desc[kernels.D_NQ]))
+    qvel = numba.carray(as_pointer(qvel_addr, numba.float64), (1, desc[kernels.D_NV]))
+    n = kernels.apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
+    if n > 0:
+        g = numba.carray(as_pointer(gdesc_addr, numba.int64), GD)
+        moved = numba.carray(as_pointer(g[G_MOVED], numba.int64), (1, 0))
+        out_v = numba.carray(as_pointer(g[G_OUTV], numba.float64), (1, 0, 2, 3))
+        pwork = numba.carray(as_pointer(g[G_PWORK], numba.float64), g[G_NPW])
+        rows, allmoved = _tree_buffers(g)
+        _project_at(
+            g, ball_addr, qpos, qvel, moved, out_v, state, g[G_MODEL], data_addr, pwork,
+            rows, allmoved,
+        )  # fmt: skip
     return n
 
 
@@ -503,11 +608,19 @@ class CompiledGroups:
     """The compiled engine of one JointLimits' composite joints: parameters, per-row
     map-node hints and output buffers."""
 
-    def __init__(self, composites, clip_velocity: bool, model):
+    def __init__(self, composites, clip_velocity: bool, model, ball_vadr=()):
         self.composites = list(composites)
-        self.params = pack(self.composites, clip_velocity)
+        params = pack(self.composites, clip_velocity)
+        # step 4's dof table: the groups', then the ball joints' (projected together)
+        self.params = (*params[:-1], composite.tree_dofs(self.composites, ball_vadr))
         self._rows = 0
         ng = len(self.composites)
+        nall = ng + len(ball_vadr)
+        self.tree = (
+            np.zeros((nall, 2, 3)),
+            np.zeros(nall, dtype=np.int64),
+            np.zeros(2, dtype=np.int64),  # a ball ipar of no joints
+        )
         # one simulation's buffers, for apply_all_ptrs and the compiled callback
         self.row = (
             new_hints(self.params[1], 1),
@@ -516,14 +629,18 @@ class CompiledGroups:
             np.zeros((1, ng, 2, 3)),
         )
         self.work = np.zeros(GROUP_WORK)
-        self.pwork = np.zeros(composite.project_work(ng, model.nv))
+        self.pwork = np.zeros(composite.project_work(nall, model.nv))
         self.model = model  # (its address is in the descriptor)
-        self.descriptor = descriptor(self.params, *self.row, self.work, self.pwork, model)
+        self.descriptor = descriptor(
+            self.params, *self.row, self.work, self.pwork, model, self.tree
+        )
         self.descriptor_addr = int(self.descriptor.ctypes.data)
         self.ball_addr = 0  # the ball joints' kernel descriptor (set by composite._engine)
 
-    # the compiled entry and its error base, at hand for composite.apply
+    # the compiled entries and the error base, at hand for composite.apply and
+    # JointLimits.apply
     apply_all_ptrs = staticmethod(apply_all_ptrs)
+    apply_balls_ptrs = staticmethod(apply_balls_ptrs)
     GROUP_ERROR = GROUP_ERROR
 
     def set_clip(self, clip: bool) -> None:

@@ -144,6 +144,11 @@ F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
 F_E1, F_E2, F_SA, F_SB, F_LO, F_HI = 22, 25, 28, 29, 30, 31
 NF = 32
 # state (int64, per simulation): per joint [moved, hint]
+#: ``ipar[1]``: velocities left alone (0), checked and clipped in the joint's own rates
+#: (:func:`frames.clip_velocity_floats`, the batch kernel's), or only checked
+#: (:data:`CLIP_CHECK`: a single ``MjData``'s call, whose caller then projects them in
+#: the mass matrix, :func:`jointlimit.runtime.hinge_kernels.apply_balls_ptrs`).
+CLIP_LOCAL, CLIP_CHECK = 1, 2
 S_MOVED, S_HINT = 0, 1
 SI = 2
 # scratch (float64, per simulation): per joint the pending write [q (4), omega (3)]
@@ -315,6 +320,7 @@ for _fn in (
     quat.swing_twist_floats,
     frames.to_map_floats,
     frames.from_map_floats,
+    frames.rate_axes_floats,
     frames.clip_velocity_floats,
     cone_geometry.cone_project_floats,
     som_boundary.side,
@@ -788,6 +794,7 @@ def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
         vx, vy, vz = qvel[r, va], qvel[r, va + 1], qvel[r, va + 2]
         if not _finite(vx, vy, vz, 0.0):
             return -(8 * j + ERR_NONFINITE_W)
+    if clip == CLIP_LOCAL:
         cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)
         scratch[r, ob + S_WOUT], scratch[r, ob + S_WOUT + 1] = cx, cy
         scratch[r, ob + S_WOUT + 2] = cz
@@ -875,7 +882,7 @@ def _write(qpos, qvel, r, ipar, state, scratch):
         if not state[r, j * SI + S_MOVED]:
             continue
         ib, ob = HEADER + j * NI, j * SF
-        if clip:
+        if clip == CLIP_LOCAL:
             va = ipar[ib + I_VADR]
             for i in range(3):
                 qvel[r, va + i] = scratch[r, ob + S_WOUT + i]
