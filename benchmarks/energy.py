@@ -3,14 +3,15 @@
 For each case it drives a scenario with the cone limiter (``JointLimits.apply`` after
 every ``mj_step``, the numba engine) and, on every step whose correction changed
 ``qvel``, compares the kinetic energy ``v^T M v / 2`` before and after, both in the mass
-matrix the ``MjData`` holds after the step (the metric of a composite joint's velocity
-rule, and what ``mj_energyVel`` measures). Cases: the shipped arm's ball shoulder (the
-ball joint's clip works in the joint's own coordinates) and each installed humanoid's
-composite shoulders (the outward rate removed in the mass matrix's metric over every
-dof). Reported per row: velocity corrections, the share of them that raised the energy
-(beyond a relative 1e-9), the largest relative rise and the mean relative change.
+matrix the ``MjData`` holds after the step (the metric of the velocity rule, and what
+``mj_energyVel`` measures). Cases: the shipped arm's ball shoulder and each installed
+humanoid's composite shoulders; both kinds have the outward rate removed in the mass
+matrix's metric over every dof (``--local`` shows the ball joint's joint-local clip
+instead, what ``apply_batch`` still does with no ``MjData``). Reported per row: velocity
+corrections, the share of them that raised the energy (beyond a relative 1e-9), the
+largest relative rise and the mean relative change.
 
-    python benchmarks/energy.py [--seeds 2] [--steps 3000] [--json]
+    python benchmarks/energy.py [--seeds 2] [--steps 3000] [--local] [--json]
 """
 
 from __future__ import annotations
@@ -30,7 +31,18 @@ from jointlimit.som.maps import models_dir
 REL_TOL = 1e-9
 
 
-def one(path, joints, scenario, seed, steps) -> dict:
+def _correct(limits, d, local: bool) -> bool:
+    """``limits.apply(d)``, or with ``local`` ``apply_batch`` on its one row (no
+    ``MjData``: a ball joint's joint-local clip)."""
+    if not local:
+        return bool(limits.apply(d))
+    qpos, qvel = d.qpos[None].copy(), d.qvel[None].copy()
+    moved = bool(limits.apply_batch(qpos, qvel).any())
+    d.qpos[:], d.qvel[:] = qpos[0], qvel[0]
+    return moved
+
+
+def one(path, joints, scenario, seed, steps, local=False) -> dict:
     setup = build_setup("cone", path, joints=joints)
     m, limits = setup.model, setup.limits
     d = mujoco.MjData(m)
@@ -52,7 +64,7 @@ def one(path, joints, scenario, seed, steps) -> dict:
         mujoco.mj_step(m, d)
         mujoco.mj_fullM(m, d, mass)
         v0 = d.qvel.copy()
-        if limits.apply(d) and np.any(d.qvel != v0):
+        if _correct(limits, d, local) and np.any(d.qvel != v0):
             e0 = 0.5 * v0 @ mass @ v0
             e1 = 0.5 * d.qvel @ mass @ d.qvel
             if e0 > 0.0:
@@ -64,6 +76,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seeds", type=int, default=2)
     ap.add_argument("--steps", type=int, default=3000)
+    ap.add_argument("--local", action="store_true", help="the state-batch rule (apply_batch)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
     cases = [("arm (ball shoulder)", models_dir() / "arm.xml", "all")]
@@ -73,7 +86,7 @@ def main() -> None:
         for scenario in ("random_swings", "random_torques"):
             rel = []
             for seed in range(args.seeds):
-                rel += one(path, joints, scenario, seed, args.steps)["rel"]
+                rel += one(path, joints, scenario, seed, args.steps, args.local)["rel"]
             r = np.asarray(rel) if rel else np.zeros(0)
             row = {
                 "case": label,
@@ -92,7 +105,11 @@ def main() -> None:
             if not args.json:
                 print(lines[-1], flush=True)
     if args.json:
-        emit({"seeds": args.seeds, "steps": args.steps, "rows": rows}, True, lines)
+        emit(
+            {"seeds": args.seeds, "steps": args.steps, "local": args.local, "rows": rows},
+            True,
+            lines,
+        )
 
 
 if __name__ == "__main__":

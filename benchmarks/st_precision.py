@@ -31,16 +31,17 @@ def main() -> None:
     if args.states < 8:
         ap.error("--states must be at least 8")
 
+    import tests.mjx_for_tests as h
     import tests.test_mjx_swingtwist as t  # the joints and states of the equality tests
 
-    model = t.mujoco.MjModel.from_xml_string(t._chain_xml(len(t.LIMITS)))
+    model = t.mujoco.MjModel.from_xml_string(h.ball_chain_xml(len(t.LIMITS)))
     rng = np.random.default_rng(11)  # the fixture's frames
     q = t.quat
     neutral = {"b0": q.normalize(rng.normal(size=4) + [2, 0, 0, 0]), "b1": q.identity()}
     limb = {k: v.axis for k, v in t.LIMITS.items()}
     limits = t.JointLimits(model, t.LIMITS, limb_axis=limb, neutral=neutral, engine="numba")
     qpos, qvel = t._states(limits, args.states, seed=7)
-    qn, vn, moved = t._numba(limits, qpos, qvel)
+    qn, vn, moved = h.numba_answers(limits, qpos, qvel)
     res = {"states": args.states, "moved": int(moved.sum())}
 
     def numba_run():
@@ -63,7 +64,7 @@ def main() -> None:
         jax.config.update("jax_enable_x64", False)
         q32 = qpos.astype(np.float32).astype(np.float64)
         v32 = qvel.astype(np.float32).astype(np.float64)
-        q32n, _, _ = t._numba(limits, q32, v32)
+        q32n, _, _ = h.numba_answers(limits, q32, v32)
         qj, _, _ = jax.jit(limit)(limit_params(limits), jnp.asarray(q32), jnp.asarray(v32))
         d32 = np.abs(np.asarray(qj, np.float64) - q32n).max(axis=1)
         res["max_dev_float32"] = float(d32.max())

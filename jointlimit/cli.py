@@ -1025,6 +1025,13 @@ def cmd_simulate(args) -> int:
                 f"--limiter {name}: this map has neither a validity threshold nor a learned "
                 "boundary, so it cannot judge the joints (retrain it with jointlimit train)"
             )
+        if som.cone is None and args.half_angle is None:  # the run's metrics need a cone
+            raise UserError(
+                f"--limiter {name}: the map describes no swing cone (it was learned from "
+                "orientations, not trained on a cone), and simulate measures the violation "
+                "against a cone; give the cone to measure against (--half-angle DEG), or "
+                "record the run (--log FILE.npz) and judge it with jointlimit poses --map"
+            )
         if args.weighting != "normalized":
             raise UserError(
                 f"--weighting {args.weighting}: a simulated map limiter weighs its nodes "

@@ -17,6 +17,7 @@ from jointlimit.experiments.runner import metrics, run
 from jointlimit.experiments.setups import build_setup
 from jointlimit.geometry import quaternion as quat
 from jointlimit.runtime import hinge_kernels
+from jointlimit.som.maps import models_dir
 
 needs_solve = pytest.mark.skipif(
     not hinge_kernels.HAS_SOLVE, reason="the MuJoCo library was not found for compiled calls"
@@ -355,3 +356,24 @@ def test_a_model_with_the_same_joints_on_another_tree_is_refused(floating):
 
     with pytest.raises(JointLimitError, match="another model"):
         limits.apply(mujoco.MjData(other))
+
+
+def test_small_api_inputs_are_checked(floating):
+    from jointlimit.runtime.attach import JointLimitError, LimitsSetupError, LimitsSetupTypeError
+
+    limits = JointLimits(floating, {"sh": SwingCone(45.0)})
+    d = mujoco.MjData(floating)
+    with pytest.raises(LimitsSetupTypeError, match="forward must be True or False"):
+        limits.apply(d, forward="no")  # bool("no") is True
+    assert limits.apply(d, forward=np.bool_(False)) == 0
+    with pytest.raises(JointLimitError, match="'zz' is not a governed joint"):
+        limits.joint_quat(d, "zz")
+    arm = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    with pytest.raises(JointLimitError, match="another model"):
+        limits.joint_quat(mujoco.MjData(arm), "sh")
+    np.testing.assert_array_equal(limits.joint_quat(d, "sh"), d.qpos[9:13])
+    with pytest.raises(LimitsSetupError, match="corrections must be a count"):
+        limits.corrections = -1
+    with pytest.raises(LimitsSetupTypeError, match="corrections must be an integer"):
+        limits.corrections = 1.5
+    limits.corrections = 0

@@ -185,8 +185,10 @@ def test_find_shoulders_by_name_and_structure(model):
         ("r_shoulder_rz", "r_shoulder_ry", "r_shoulder_rx"),
         ("l_shoulder_pitch", "l_shoulder_roll"),
     ]
-    with pytest.raises(CompositeJointError, match="no shoulder groups"):
+    with pytest.raises(CompositeJointError, match="no shoulder groups") as err:
         find_shoulders(model)
+    # (the model's ball joint is named, with how to govern it)
+    assert "its ball joints (knob) are governed by name or by 'all'" in str(err.value)
 
 
 def _energy(m, d, v=None):

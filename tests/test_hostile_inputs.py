@@ -1740,6 +1740,9 @@ def test_assist_refuses_what_it_cannot_judge(tmp_path, capsys):
         out = str(tmp_path / command)
         assert main([command, "--map", str(shoulder), "--out", out, *argv]) == 2
         _one_line_error(capsys, "the map describes no swing cone")
+    # simulate too measures against a cone: it needs one given for such a map
+    assert main(["simulate", "--limiter", str(shoulder), "--steps", "5"]) == 2
+    _one_line_error(capsys, "the map describes no swing cone", "--half-angle")
     hinges = tmp_path / "hinges.xml"
     hinges.write_text(
         '<mujoco><worldbody><body name="a"><joint name="h1" type="hinge" axis="1 0 0"/>'

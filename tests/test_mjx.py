@@ -475,3 +475,23 @@ def test_hinge_groups_are_refused_not_dropped():
         with pytest.raises(MJXLimitError, match="'a\\+b'.*unlimited|unlimited.*'a\\+b'"):
             limit_params(limits)
     assert limit_params(JointLimits(model, SwingCone(20.0), joints=["ball"])) is not None
+
+
+@pytest.mark.parametrize("kind", ["cone", "swingtwist", "map boundary", "map threshold"])
+def test_an_empty_batch_gives_empty_answers(kind):
+    # (the searched limiters once divided by an empty batch's chunk size)
+    from jointlimit.geometry.swingtwist import SwingTwistLimit
+    from jointlimit.mjx import limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    som = load_map(default_map_path())
+    lim = {
+        "cone": SwingCone(45.0),
+        "swingtwist": SwingTwistLimit((60.0, 25.0), (-30.0, 45.0)),
+        "map boundary": SOMLimiter(som, twist="free"),
+        "map threshold": SOMLimiter(som, twist="free", boundary=False),
+    }[kind]
+    params = limit_params(JointLimits(model, lim))
+    qpos, qvel, info = limit(params, jnp.zeros((0, model.nq)), jnp.zeros((0, model.nv)))
+    assert qpos.shape == (0, model.nq) and qvel.shape == (0, model.nv)
+    assert info["moved"].shape == (0, 1)

@@ -74,19 +74,16 @@ def _assert_sound(r, setup):
     assert not np.array_equal(r.qpos[-1], d.qpos)
 
 
-# The cone's correction sets a ball joint's orientation and removes its outward rate in
-# the joint's own coordinates, not in the inertia's metric: on these chains (a free root
-# or light links coupled to the joint) that adds kinetic energy, 1e4-6e5 J over a run
-# (measured before and after each correction), and a free root spins up. Tried: the
-# constraint-impulse rule v' = v - M^-1 j lambda, lambda = (j.v)_+ / (j M^-1 j) (M^-1
-# through mujoco.mj_solveM, which never adds kinetic energy) in place of the clip: it
-# delays the divergence (random_torques from step 35-76 to 106-124) but seeds 1, 3 and 4
-# still diverge, and without any velocity change at all (positions corrected, velocities
-# left) seeds 3 and 4 diverge as early, so the position jump on these coupled chains is
-# part of it. Not mended yet.
+# The cone's correction sets a ball joint's orientation. Its outward rate used to be
+# removed in the joint's own coordinates, not in the inertia's metric: on these chains (a
+# free root or light links coupled to the joint) that added kinetic energy, 1e4-6e5 J over
+# a run, and seeds 1, 3 and 4 diverged. The rate is now removed in the mass matrix's
+# metric (v' = v - M^-1 j lambda, which never adds kinetic energy;
+# tests/test_ball_velocity.py): seed 1 holds, seeds 3 and 4 still diverge, as they do
+# with no velocity change at all (positions corrected, velocities left), so there the
+# position jump on these coupled chains is the cause. Not mended yet.
 ENERGY_FROM_CORRECTION = pytest.mark.xfail(
-    reason="the cone's correction (its position jump and joint-space velocity clip) "
-    "destabilises coupled chains with free roots and light links",
+    reason="the cone's position jump destabilises coupled chains with free roots and light links",
     strict=False,
 )
 
@@ -96,7 +93,7 @@ ENERGY_FROM_CORRECTION = pytest.mark.xfail(
     [(seed, "none") for seed in SEEDS]
     + [
         pytest.param(seed, "cone", marks=ENERGY_FROM_CORRECTION)
-        if seed in (1, 3, 4)
+        if seed in (3, 4)
         else (seed, "cone")
         for seed in SEEDS
     ],

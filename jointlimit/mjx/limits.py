@@ -728,6 +728,8 @@ def _only_outside(search, cols, inside, jp, fill=None, cap=None):
     if fill is None:
         fill = (jnp.ones_like(cols[0]),) + tuple(jnp.zeros_like(c) for c in cols[1:4])
     unit = tuple(fill)
+    if m == 0:  # no inputs (an empty batch): nothing to search
+        return unit
     outside = ~inside
     order = jnp.argsort(jnp.where(outside, 0, 1), stable=True).astype(jnp.int32)
     chunks = -(-m // cap)

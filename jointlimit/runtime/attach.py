@@ -505,8 +505,20 @@ class JointLimits:
 
     # -- explicit mode ---------------------------------------------------------------------
     def joint_quat(self, data: mujoco.MjData, name: str) -> np.ndarray:
-        """Current orientation of a governed joint (a copy)."""
-        i = self.joint_names.index(name)
+        """Current orientation of a governed joint (a copy).
+
+        Raises:
+            JointLimitError: ``name`` is not a governed joint, or ``data`` is an
+                ``MjData`` of another model.
+        """
+        names = self.joint_names
+        if not isinstance(name, str) or name not in names:
+            raise JointLimitError(
+                f"{name!r} is not a governed joint; these limits govern {', '.join(names)}"
+            )
+        i = names.index(name)
+        if self._arrays[0] is not data:
+            self._admit(data)  # (the one check of an MjData: its model's joints)
         if i >= len(self.joints):  # a composite joint: its hinges' composed orientation
             return self.composites[i - len(self.joints)].orientation(data.qpos)
         return np.array(data.qpos[self._qadr[i] : self._qadr[i] + 4])
@@ -525,6 +537,8 @@ class JointLimits:
                 (nothing is read or written through these limits' addresses), or a
                 joint's state is not finite (nothing is written).
         """
+        if forward is not False and forward is not True and not isinstance(forward, np.bool_):
+            raise LimitsSetupTypeError(f"forward must be True or False; got {forward!r}")
         checked = self._arrays  # (read once: a thread may switch it meanwhile)
         if checked[0] is not data:
             known = self._checked.get(data) if type(data) is mujoco.MjData else None
@@ -887,6 +901,10 @@ class JointLimits:
 
     @corrections.setter
     def corrections(self, value: int) -> None:
+        if isinstance(value, bool) or not isinstance(value, int | np.integer):
+            raise LimitsSetupTypeError(f"corrections must be an integer; got {value!r}")
+        if value < 0:
+            raise LimitsSetupError(f"corrections must be a count (>= 0); got {value}")
         self._corrections = int(value) - (
             self._compiled_row[0].counts(self._compiled_row[1]) if self._compiled_row else 0
         )

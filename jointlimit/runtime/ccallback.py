@@ -425,7 +425,7 @@ class _Compiled:
                 for i in range(kernels.S_HINT, ns, kernels.SI):
                     if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
                         hints[0, i] = state[0, i]
-                if gaddr != 0 and moved >= 0:
+                if gaddr != 0 and moved >= 0 and (ng > 0 or moved > 0):
                     pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
                     if nall <= _STACK_TREE:
                         rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))

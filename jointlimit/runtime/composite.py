@@ -854,9 +854,20 @@ def find_shoulders(model: mujoco.MjModel) -> list[tuple[str, ...]]:
         found.append([j])
     groups = [tuple(_joint_name(model, j) for j in g) for g in found if len(g) >= 2]
     if not groups:
+        balls = [
+            _joint_name(model, j)
+            for j in range(model.njnt)
+            if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_BALL
+        ]
+        hint = (
+            f"; its ball joints ({', '.join(balls)}) are governed by name or by 'all'"
+            if balls
+            else ""
+        )
         raise CompositeJointError(
             "no shoulder groups found (2-3 hinges on one chain named *shoulder* or "
             f"*humerus*); the model's hinges: {', '.join(hinge_joints(model)) or 'none'}"
+            f"{hint}"
         )
     return groups
 
