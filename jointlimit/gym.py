@@ -127,6 +127,17 @@ class JointLimitWrapper(gymnasium.Wrapper):
         if not isinstance(env, gymnasium.Env):
             raise WrapperError(f"env must be a gymnasium.Env; got {type(env).__name__}")
         super().__init__(env)
+        # what a copy or a pickle is rebuilt from (__reduce__)
+        self._options = (
+            limiter,
+            {
+                "joints": joints,
+                "engine": engine,
+                "limb_axis": limb_axis,
+                "neutral": neutral,
+                "clip_velocity": clip_velocity,
+            },
+        )
         model, _ = _mujoco_parts(env)
         self.limits = JointLimits(
             model,
@@ -159,6 +170,13 @@ class JointLimitWrapper(gymnasium.Wrapper):
                     "env, limiter))"
                 )
         self._get_obs = getattr(env.unwrapped, "_get_obs", None)
+
+    def __reduce__(self):
+        """Copied and pickled as it was built: the copy wraps the copy of ``env`` (a
+        MuJoCo env copies as a new env from its constructor's arguments, gymnasium's
+        ``EzPickle``), with limits on that env's own model."""
+        limiter, options = self._options
+        return (_rebuilt_wrapper, (self.env, limiter, options))
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
@@ -300,3 +318,8 @@ def _unit(q: np.ndarray) -> np.ndarray:
         return quat.identity()
     q = q / m  # (a huge one's squared length would overflow)
     return q / math.sqrt(float(q @ q))
+
+
+def _rebuilt_wrapper(env, limiter, options) -> JointLimitWrapper:
+    """:meth:`JointLimitWrapper.__reduce__`'s rebuild."""
+    return JointLimitWrapper(env, limiter, **options)

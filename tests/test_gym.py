@@ -170,3 +170,30 @@ def test_measures_refuse_what_is_not_limits():
         violations(None, np.zeros(3))
     with pytest.raises(WrapperError, match="limits must be a jointlimit JointLimits"):
         jointlimit.gym.correction_angles("x", np.zeros(3), np.zeros(3))
+
+
+def test_a_deep_copy_runs_on_its_own_copy_of_the_env():
+    import copy
+    import pickle
+
+    env = _make()
+    twin = copy.deepcopy(env)  # (RL evaluation code copies envs)
+    assert isinstance(twin, JointLimitWrapper) and twin.limits is not env.limits
+    assert twin.limits.model is twin.unwrapped.model  # the copy's own model
+    assert twin.limits.model is not env.unwrapped.model
+    env.action_space.seed(1)
+    actions = [env.action_space.sample() for _ in range(40)]
+    out = []
+    for e in (env, twin):
+        e.reset(seed=3)
+        total = 0
+        for a in actions:
+            obs, *_, info = e.step(a)
+            total += info["jointlimit"]["corrections"]
+        out.append((obs, total))
+    assert np.array_equal(out[0][0], out[1][0]) and out[0][1] == out[1][1] > 0
+    again = pickle.loads(pickle.dumps(env))
+    assert again.limits.joint_names == env.limits.joint_names
+    limits = pickle.loads(pickle.dumps(env.limits))
+    assert limits.joint_names == env.limits.joint_names
+    assert limits.corrections == env.limits.corrections

@@ -331,6 +331,12 @@ class JointLimits:
     ):
         if engine not in ENGINES:
             raise LimitsSetupError(f"engine must be one of {ENGINES}; got {engine!r}")
+        # what a copy or a pickle is rebuilt from (__reduce__)
+        self._init_args = (
+            model,
+            limits,
+            {"joints": joints, "limb_axis": limb_axis, "neutral": neutral, "engine": engine},
+        )
         if not isinstance(model, mujoco.MjModel):
             raise LimitsSetupTypeError(
                 f"model must be a mujoco.MjModel; got {type(model).__name__}"
@@ -455,6 +461,15 @@ class JointLimits:
         # every MjData checked so far (weakly: a dropped MjData leaves), for callers that
         # alternate between several
         self._checked: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+    def __reduce__(self):
+        """Copied and pickled as what it was built from (the model, the limiters, the
+        options, the current ``clip_velocity``) and its count of corrections: the
+        engines' buffers and hints are rebuilt, and an ``attached()`` block is not
+        carried over. ``copy.deepcopy`` of an env and its limits keeps one model copy."""
+        model, limits, options = self._init_args
+        options = {**options, "clip_velocity": self.clip_velocity}
+        return (_rebuilt_limits, (model, limits, options, self.corrections))
 
     @property
     def engine(self) -> str:
@@ -908,6 +923,13 @@ class JointLimits:
         self._corrections = int(value) - (
             self._compiled_row[0].counts(self._compiled_row[1]) if self._compiled_row else 0
         )
+
+
+def _rebuilt_limits(model, limits, options, corrections) -> JointLimits:
+    """:meth:`JointLimits.__reduce__`'s rebuild."""
+    out = JointLimits(model, limits, **options)
+    out.corrections = corrections
+    return out
 
 
 def _block(value, detach):
