@@ -949,6 +949,13 @@ def cmd_reproduce(args) -> int:
     if args.from_points is not None:
         from .experiments.reproduce import from_points
 
+        given = [o for o, v in (("--quick", args.quick), ("--seeds", args.seeds)) if v]
+        if given:  # (they choose a training run; the points' run has been made)
+            raise UserError(
+                f"{' and '.join(given)} with --from-points: the points are re-derived as "
+                "they were made, without training; drop them"
+            )
+
         res = from_points(_input_file(args.from_points, "points"))
     else:
         res = reproduce(preset, seeds=args.seeds, progress=ProgressBar("reproducing"))

@@ -391,3 +391,20 @@ def test_composite_refusal_without_a_kernel(hinged):
     with pytest.raises(ValueError, match="compiled limiter for every composite joint"):
         with limits.attached(compiled=True):
             pass
+
+
+def test_a_callback_installed_inside_the_block_is_left_in_place(arm):
+    # (the block's end removed whatever control callback was installed, the user's too)
+    def mine(m, d):
+        pass
+
+    limits = JointLimits(arm, SwingCone(45.0))
+    try:
+        with limits.attached(compiled=True):
+            mujoco.set_mjcb_control(mine)
+        assert mujoco.get_mjcb_control() is mine
+    finally:
+        mujoco.set_mjcb_control(None)
+    with limits.attached(compiled=True):  # and the compiled callback installs again
+        assert mujoco.get_mjcb_control() is not None
+    assert mujoco.get_mjcb_control() is None

@@ -24,7 +24,7 @@ def logged(tmp_path_factory):
     trained on it: ``(log, map, train's stdout)``."""
     tmp = tmp_path_factory.mktemp("logged")
     log, out = tmp / "l.npz", tmp / "m.npz"
-    assert main(["simulate", "--steps", "3000", "--log", str(log)]) == 0
+    assert main(["simulate", "--steps", "2000", "--log", str(log)]) == 0
     import contextlib
     import io
 
@@ -57,8 +57,10 @@ def test_a_frame_override_is_refused_for_a_recorded_map(logged, capsys):
 
 def test_a_sparse_log_gets_the_threshold_instead_of_a_boundary(logged):
     _, out, text = logged
-    # 3000 steps of random swings: each fifth of the log reaches where the others do
+    # 2000 steps of random swings: each fifth of the log reaches where the others do
     # not, so the cross-validated margin comes out far over the largest a map may keep
+    # (53° here; 3000 steps cover the range densely enough for a boundary since the
+    # velocity rule removes less energy)
     som = load_map(out)
     assert som.boundary is None and som.threshold > 0
     assert "no learned boundary" in text and f"more than {MAX_MARGIN_DEG:g}°" in text

@@ -129,4 +129,20 @@ def test_from_points_rederives_the_same_claims(quick, tmp_path):
         assert c["mse"] == pytest.approx(by_key[(c["sweep"], c["x"], c["series"])], rel=1e-12)
     assert not math.isfinite(again["seconds"])
     files = write_outputs(again, tmp_path)
-    assert "Re-derived" in (tmp_path / "reproduction.md").read_text() and files
+    text = (tmp_path / "reproduction.md").read_text()
+    assert "Re-derived" in text and files
+    # (the points do not record the run's settings: the report claims none of them)
+    settings = text.split("\n\n")[1]
+    assert "the rest as the run that made the points" in settings
+    assert "1000 epochs" not in settings and "test set," not in settings
+
+
+def test_from_points_refuses_the_training_options(quick, tmp_path, capsys):
+    from jointlimit.cli import main
+
+    _, out, _, _ = quick
+    for extra in (["--quick"], ["--seeds", "3"]):
+        argv = ["reproduce", "--from-points", str(out / "points.csv"), "--out", str(tmp_path)]
+        assert main([*argv, *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"{extra[0]} with --from-points" in err and "Traceback" not in err

@@ -692,11 +692,20 @@ def report_markdown(result: dict) -> str:
         if math.isfinite(secs)
         else "Re-derived from an earlier run's points."
     )
+    settings = (
+        f"Settings: {p['seeds']} seeds per point, {p['epochs']} epochs, "
+        f"{p['default_grid']}x{p['default_grid']} grid, {p['default_patterns']} training "
+        f"patterns, a {p['test_patterns']}-pattern test set, {p['default_half_angle']:g}° "
+        "half-angle where not varied."
+    )
+    if not math.isfinite(secs):  # points.csv records the seeds, not the training's settings
+        settings = (
+            f"Settings: {p['seeds']} seeds per point; the rest as the run that made the "
+            "points (points.csv does not record its epochs, patterns or test set)."
+        )
     return f"""# Reproduction of Figure 2
 
-Settings: {p["seeds"]} seeds per point, {p["epochs"]} epochs, {p["default_grid"]}x\
-{p["default_grid"]} grid, {p["default_patterns"]} training patterns, a {p["test_patterns"]}-\
-pattern test set, {p["default_half_angle"]:g}° half-angle where not varied. {run_time}
+{settings} {run_time}
 
 ![Figure 2](figure2.png)
 

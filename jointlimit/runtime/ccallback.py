@@ -521,7 +521,9 @@ class _Compiled:
         self.limits[r] = None
         self.tables[r] = None
         if all(x is None for x in self.limits) and self.installed:
-            mujoco.set_mjcb_control(None)
+            # (a callback the user installed inside the block stays: only ours goes)
+            if mujoco.get_mjcb_control() is self.cfunc.ctypes:
+                mujoco.set_mjcb_control(None)
             self.installed = False
         t, t_other = (float(x) for x in row[[R_ERR_T, R_OTHER_T]].view(np.float64))
         return int(row[R_COUNT]), int(row[R_ERR]), t, int(row[R_OTHER]), t_other

@@ -534,7 +534,7 @@ def correct_groups_at(gaddr, qpos, qvel, hints, moved, out_q, out_v, work):
     )
 
 
-@numba.njit(cache=False, inline="always")  # (inlined in the callback: no array passing)
+@numba.njit(cache=False)
 def write_groups_at(
     gaddr, ball, bstate, maddr, daddr, qpos, qvel, moved, out_q, out_v, work, rows, allmoved
 ):
