@@ -12,10 +12,10 @@ Cases: the shipped arm's ball shoulder, gymnasium Humanoid-v5's
 two-hinge shoulder and the CMU humanoid's three-hinge humerus (each one joint, the cone
 of ``jointlimit simulate``: the map's 45 deg, twist free). ``ratio`` is each composite
 case over the ball joint's (target: <= 1.5). ``--split`` adds each case with
-``clip_velocity`` off: what the positions cost, apart from the velocity rule (a
-composite joint's solves with the mass matrix, ``mj_solveM``, which costs more the more
-dofs the model has). ``benchmarks/step.py`` adds these figures as its
-``composite_vs_ball`` row.
+``clip_velocity`` off: what the positions cost, apart from the velocity rule (every
+joint kind's solve with the mass matrix, ``mj_solveM``, which costs more the more dofs
+the model has: the arm's 4, Humanoid-v5's 23, the CMU humanoid's 62).
+``benchmarks/step.py`` adds these figures as its ``composite_vs_ball`` row.
 
     python benchmarks/composite.py [--calls 20000] [--repeats 3] [--split] [--json]
 """
