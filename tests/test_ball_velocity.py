@@ -377,3 +377,31 @@ def test_small_api_inputs_are_checked(floating):
     with pytest.raises(LimitsSetupTypeError, match="corrections must be an integer"):
         limits.corrections = 1.5
     limits.corrections = 0
+
+
+_FIRST_APPLY = """\
+import mujoco
+import jointlimit as jl
+from jointlimit.runtime import hinge_kernels
+m = mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))
+d = mujoco.MjData(m)
+jl.JointLimits(m, jl.SwingCone(45.0)).apply(d)
+print(sum(hinge_kernels.apply_balls_ptrs.stats.cache_hits.values()))
+"""
+
+
+@needs_solve
+def test_the_ball_joints_projection_loads_from_the_disk_cache():
+    # (it once called mj_solveM through a ctypes pointer compiled in, which numba does
+    # not cache: every process compiled it again at its first apply, about 9 s)
+    import subprocess
+    import sys
+
+    def hits():
+        out = subprocess.run(
+            [sys.executable, "-c", _FIRST_APPLY], capture_output=True, text=True, check=True
+        )
+        return int(out.stdout.split()[-1])
+
+    hits()  # compiles and saves it, where no earlier run did
+    assert hits() > 0

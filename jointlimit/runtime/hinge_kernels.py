@@ -27,6 +27,7 @@ import math
 
 import numba
 import numpy as np
+from llvmlite import ir
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic, register_jitable
@@ -131,28 +132,41 @@ def _voidptr(typingctx, addr):
     return sig, codegen
 
 
-if HAS_SOLVE:
+#: ``mj_solveM``'s address in this process (0 where the library was not found): kernels
+#: take it as an argument and call it through :func:`_call_solve`, so that no address of
+#: this process is compiled in and the kernels that solve can be cached on disk.
+SOLVE_ADDR = ctypes.cast(_MJ_SOLVE_M, ctypes.c_void_p).value or 0 if HAS_SOLVE else 0
 
-    @numba.njit(cache=False, inline="always")
-    def _mass_solve(ctx, x, y):
-        """``x = M^-1 y`` by ``mj_solveM`` on the ``(mjModel*, mjData*)`` addresses of
-        ``ctx`` (x all 0 without an ``mjData``: :func:`composite.project_rates` then
-        takes the rates' own metric)."""
-        maddr, daddr = ctx
-        if daddr == 0:
-            for i in range(x.shape[0]):
-                x[i] = 0.0
-            return
-        _MJ_SOLVE_M(
-            _voidptr(maddr), _voidptr(daddr), _voidptr(x.ctypes.data), _voidptr(y.ctypes.data), 1
-        )
 
-else:  # (composite._engine then runs the Python path; this keeps the callback compiling)
+@intrinsic
+def _call_solve(typingctx, fn, m, d, x, y):
+    """``fn(m, d, x, y, 1)``: a call of the C function at address ``fn`` (int64) with
+    ``mj_solveM``'s signature (four ``void*`` and an ``int``)."""
+    sig = types.void(fn, m, d, x, y)
 
-    @numba.njit(cache=False, inline="always")
-    def _mass_solve(ctx, x, y):
+    def codegen(context, builder, signature, args):
+        fn_addr, mp, dp, xp, yp = args
+        vp = cgutils.voidptr_t
+        fnty = ir.FunctionType(ir.VoidType(), [vp, vp, vp, vp, ir.IntType(32)])
+        f = builder.inttoptr(fn_addr, fnty.as_pointer())
+        builder.call(f, [mp, dp, xp, yp, ir.Constant(ir.IntType(32), 1)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, inline="always")
+def _mass_solve(ctx, x, y):
+    """``x = M^-1 y`` by ``mj_solveM`` (at address ``ctx[2]``) on the ``(mjModel*,
+    mjData*)`` addresses ``ctx[:2]`` (x all 0 without an ``mjData`` or the function:
+    :func:`composite.project_rates` then takes the rates' own metric)."""
+    maddr, daddr, faddr = ctx
+    if daddr == 0 or faddr == 0:
         for i in range(x.shape[0]):
             x[i] = 0.0
+        return
+    xp, yp = _voidptr(x.ctypes.data), _voidptr(y.ctypes.data)
+    _call_solve(faddr, _voidptr(maddr), _voidptr(daddr), xp, yp)
 
 
 # cf block: first-frame axes (3 x 3), D, lower, upper, reference, centre, limb, ndir
@@ -341,12 +355,15 @@ def write_groups(qpos, ci, moved, out_q):
 
 
 @numba.njit(cache=False, inline="always")
-def _project_all(qpos, qvel, ci, gmoved, out_v, bpar, bstate, rows, va, moved, maddr, daddr, work):
+def _project_all(
+    qpos, qvel, ci, gmoved, out_v, bpar, bstate, rows, va, moved, maddr, daddr, solve_addr, work
+):
     """Step 4 of :mod:`composite` for one simulation after everything was written: the
     groups that moved (``gmoved (1, ng)``, their rows in ``out_v (1, ng, 2, 3)``) and the
     ball joints that the ball kernel moved (``bstate``'s flags; ``bpar = (fpar, ipar)``
     its parameters, ``ipar[0]`` ball joints, none where it is 0), projected together in
-    the mass matrix of the ``mjData`` at ``daddr`` (0: none). ``rows (ng + nb, 2, 3)``,
+    the mass matrix of the ``mjData`` at ``daddr`` (0: none), solved by the function at
+    ``solve_addr`` (:data:`SOLVE_ADDR`). ``rows (ng + nb, 2, 3)``,
     ``moved (ng + nb)``: scratch; ``va``: :func:`tree_dofs`' table; ``work``: at least
     :func:`composite.project_work` of ``ng + nb`` floats, else allocated here."""
     if ci[1] == 0:
@@ -382,7 +399,9 @@ def _project_all(qpos, qvel, ci, gmoved, out_v, bpar, bstate, rows, va, moved, m
     need = composite.project_work(ng + nb, qvel.shape[1])
     if work.shape[0] < need:
         work = np.empty(need)
-    composite.project_rates(qvel[0], rows, va, moved, ng + nb, _mass_solve, (maddr, daddr), work)
+    composite.project_rates(
+        qvel[0], rows, va, moved, ng + nb, _mass_solve, (maddr, daddr, solve_addr), work
+    )
 
 
 # ------------------------------------------------------- calls by address (descriptor)
@@ -392,9 +411,9 @@ def _project_all(qpos, qvel, ci, gmoved, out_v, bpar, bstate, rows, va, moved, m
 (
     G_CF, G_NCF, G_CI, G_NCI, G_FPAR, G_NF, G_IPAR, G_NI, G_WTS, G_NW, G_NBS,
     G_HINTS, G_MOVED, G_OUTQ, G_OUTV, G_NG, G_NQ, G_NV, G_WORK, G_VA, G_MODEL,
-    G_PWORK, G_NPW, G_ROWS, G_ALLMOVED, G_NB, G_NOBALL,
-) = range(27)  # fmt: skip
-GD = 27
+    G_PWORK, G_NPW, G_ROWS, G_ALLMOVED, G_NB, G_NOBALL, G_SOLVE,
+) = range(28)  # fmt: skip
+GD = 28
 #: :func:`apply_all_ptrs` returns ``-(GROUP_ERROR + code)`` for a group's failure (a
 #: ball joint's failure is the ball kernel's own negative code, above it).
 GROUP_ERROR = 1 << 40
@@ -429,11 +448,12 @@ def descriptor(params, hints, moved, out_q, out_v, work, pwork, model, tree) -> 
         pwork.ctypes.data,
         pwork.size,
     )
-    d[[G_ROWS, G_ALLMOVED, G_NB, G_NOBALL]] = (
+    d[[G_ROWS, G_ALLMOVED, G_NB, G_NOBALL, G_SOLVE]] = (
         rows.ctypes.data,
         allmoved.ctypes.data,
         len(rows) - ci[0],
         noball.ctypes.data,
+        SOLVE_ADDR,
     )
     return d
 
@@ -482,7 +502,7 @@ def _project_at(g, ball, qpos, qvel, moved, out_v, bstate, maddr, daddr, work, r
     va = numba.carray(as_pointer(g[G_VA], numba.int64), (nall, 4))
     _project_all(
         qpos, qvel, ci, moved, out_v, _ball_params(ball, g), bstate, rows, va, allmoved,
-        maddr, daddr, work,
+        maddr, daddr, g[G_SOLVE], work,
     )  # fmt: skip
 
 
@@ -554,7 +574,7 @@ def write_groups_at(
     return n
 
 
-@numba.njit(cache=False)
+@numba.njit(cache=True)  # (no address of this process compiled in: cached on disk)
 def apply_balls_ptrs(ball_addr, gdesc_addr, qpos_addr, qvel_addr, data_addr):
     """The ball kernel on one ``MjData``'s ``qpos``/``qvel`` (at these addresses; its
     descriptor at ``ball_addr`` packed with clip_velocity off), then step 4 on the ball
