@@ -532,8 +532,10 @@ class JointLimits:
                 f"{name!r} is not a governed joint; these limits govern {', '.join(names)}"
             )
         i = names.index(name)
-        if self._arrays[0] is not data:
-            self._admit(data)  # (the one check of an MjData: its model's joints)
+        if self._arrays[0] is not data and (
+            type(data) is not mujoco.MjData or self._checked.get(data) is None
+        ):
+            self._admit(data)  # (the one check of an MjData, once: its model's joints)
         if i >= len(self.joints):  # a composite joint: its hinges' composed orientation
             return self.composites[i - len(self.joints)].orientation(data.qpos)
         return np.array(data.qpos[self._qadr[i] : self._qadr[i] + 4])

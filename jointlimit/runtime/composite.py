@@ -703,12 +703,6 @@ def _python_solve(ctx, x, y):
     mujoco.mj_solveM(ctx[0], ctx[1], x.reshape(1, -1), y.reshape(1, -1))
 
 
-def dof_table(composites) -> np.ndarray:
-    """``va`` of :func:`project_rates`: ``(ngroups, 4)`` int64, each group's hinge
-    count and dof addresses."""
-    return tree_dofs(composites, ())
-
-
 def tree_dofs(composites, ball_vadr) -> np.ndarray:
     """``va`` of :func:`project_rates` for the groups and then the ball joints (first
     dof addresses ``ball_vadr``) projected together: ``(ngroups + nballs, 4)`` int64,

@@ -186,9 +186,10 @@ GROUP_WORK = W_CS + 3 * 3 * 2
 ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
 
 
-def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
-    """``(cf, ci, fpar, ipar, wts, nbs, va)`` for :func:`correct_groups` (``va``: the
-    dof table of :func:`composite.project_rates`)."""
+def pack(composites, clip_velocity: bool, ball_vadr=()) -> tuple[np.ndarray, ...]:
+    """``(cf, ci, fpar, ipar, wts, nbs, va)`` for :func:`correct_groups` (``va``: step
+    4's dof table, :func:`composite.tree_dofs`: the groups', then those of the ball
+    joints at ``ball_vadr``, projected together)."""
     ng = len(composites)
     cf = np.zeros(ng * CF)
     ci = np.zeros(CI_HEADER + ng * CI, dtype=np.int64)
@@ -213,7 +214,7 @@ def pack(composites, clip_velocity: bool) -> tuple[np.ndarray, ...]:
         ci[ib + C_HOLDS] = int(lim.holds_twist)
     zeros = [0] * ng
     fpar, ipar, wts, nbs = kernels.pack([cj.limit for cj in composites], zeros, zeros, False)
-    return cf, ci, fpar, ipar, wts, nbs, composite.dof_table(composites)
+    return cf, ci, fpar, ipar, wts, nbs, composite.tree_dofs(composites, ball_vadr)
 
 
 def new_hints(ci: np.ndarray, nsim: int = 1) -> np.ndarray:
@@ -630,9 +631,7 @@ class CompiledGroups:
 
     def __init__(self, composites, clip_velocity: bool, model, ball_vadr=()):
         self.composites = list(composites)
-        params = pack(self.composites, clip_velocity)
-        # step 4's dof table: the groups', then the ball joints' (projected together)
-        self.params = (*params[:-1], composite.tree_dofs(self.composites, ball_vadr))
+        self.params = pack(self.composites, clip_velocity, ball_vadr)
         self._rows = 0
         ng = len(self.composites)
         nall = ng + len(ball_vadr)
