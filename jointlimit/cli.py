@@ -156,6 +156,7 @@ BOUNDS = {
     "patterns": _int_range(8, 200_000),  # fewer: no threshold or boundary worth the name
     # som.fit.MIN_BOUNDARY_SAMPLES (the default patch; som.fit loads JAX, so not imported)
     "boundary_samples": _int_range(64, 200_000),
+    "boundary_patch": _int_range(4, 100_000),  # som.boundary.MAX_PATCH
     "boundary_margin": _finite_float(0, 10),
     # som.boundary.MIN_MARGIN_QUANTILE (som loads JAX, so not imported)
     "margin_quantile": _finite_float(0.5, 1),
@@ -372,12 +373,24 @@ def cmd_train(args) -> int:
     if args.grid is not None:
         fields.update(rows=args.grid, cols=args.grid)
     if args.from_file is not None:
-        if args.boundary_samples is not None or args.boundary_margin is not None:
+        if (
+            args.boundary_samples is not None
+            or args.boundary_margin is not None
+            or args.boundary_patch is not None
+        ):
             raise UserError(
-                "--boundary-samples, --boundary-margin: only for a cone map (with --from "
-                "the boundary is fitted to the recording and its margin calibrated on it)"
+                "--boundary-samples, --boundary-patch, --boundary-margin: only for a cone "
+                "map (with --from the boundary is fitted to the recording and its margin "
+                "calibrated on it)"
             )
         return _train_recorded(args, fields)
+    if args.boundary_patch is not None and args.boundary_samples is None:
+        raise UserError("--boundary-patch needs --boundary-samples (the samples it counts)")
+    if args.boundary_patch is not None and args.boundary_patch > args.boundary_samples:
+        raise UserError(
+            f"--boundary-patch {args.boundary_patch} is more than the "
+            f"--boundary-samples {args.boundary_samples} it takes its patches from"
+        )
     fields.setdefault("rows", 25)
     fields.setdefault("cols", 25)
     config = SOMConfig(**fields)
@@ -389,6 +402,7 @@ def cmd_train(args) -> int:
         threshold_quantile=args.threshold_quantile,
         margin_deg=0.3 if args.boundary_margin is None else args.boundary_margin,
         boundary_samples=args.boundary_samples,
+        boundary_patch=args.boundary_patch,
         progress=ProgressBar("training"),
     )
     seconds = time.perf_counter() - t0
@@ -1261,6 +1275,14 @@ def _add_train(sub) -> None:
         metavar="N",
         help="fit the learned boundary to N swings of the cone instead of the training "
         "swings (the weights do not change)",
+    )
+    _opt(
+        p,
+        "--boundary-patch",
+        default=None,
+        metavar="N",
+        help="with --boundary-samples: samples per boundary piece (default: as wide as "
+        "64 of the training swings)",
     )
     _opt(
         p,

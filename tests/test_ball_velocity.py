@@ -397,11 +397,11 @@ def test_the_ball_joints_projection_loads_from_the_disk_cache():
     import subprocess
     import sys
 
-    def hits():
-        out = subprocess.run(
-            [sys.executable, "-c", _FIRST_APPLY], capture_output=True, text=True, check=True
-        )
-        return int(out.stdout.split()[-1])
-
-    hits()  # compiles and saves it, where no earlier run did
-    assert hits() > 0
+    m = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    d = mujoco.MjData(m)
+    mujoco.mj_step(m, d)
+    JointLimits(m, SwingCone(45.0)).apply(d)  # compiled and saved here if not yet
+    out = subprocess.run(
+        [sys.executable, "-c", _FIRST_APPLY], capture_output=True, text=True, check=True
+    )
+    assert int(out.stdout.split()[-1]) > 0

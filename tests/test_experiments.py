@@ -585,6 +585,22 @@ def test_write_tables(tmp_path):
     assert len(json.loads((out / "summary.json").read_text())) == 1
 
 
+@pytest.mark.parametrize("scenario", ["assistive_dressing", "boundary_sweep"])
+def test_the_shipped_map_slides_along_the_rim_about_as_smoothly_as_the_cone(scenario):
+    """Issue 12's target (smoothness within 1.5x the cone's), on the runs where the limb
+    slides along the rim longest. The shipped map's pieces hold 480 of its 20000 boundary
+    swings; with 1280 (the default) the dressing run measured 1.74x."""
+    model = arm_model_path()
+    smooth = {
+        name: metrics(run(build_setup(name, model), scenario, seed=0, steps=2000))
+        for name in ("cone", "som_geometric")
+    }
+    assert smooth["som_geometric"]["violation_deg_max"] == 0.0
+    assert smooth["som_geometric"]["needless_correction_rate"] == 0.0
+    ratio = smooth["som_geometric"]["smoothness"] / smooth["cone"]["smoothness"]
+    assert ratio <= 1.5, ratio
+
+
 # ---------------------------------------------------------------------------- 6. compare
 def test_compare_end_to_end(tmp_path):
     scenarios, limiters = ("held_push", "boundary_sweep"), ("none", "cone", "som_geometric")

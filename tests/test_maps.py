@@ -13,7 +13,7 @@ from jointlimit.som import maps
 from jointlimit.som.datasets import uniform_cap_swings
 from jointlimit.som.fit import fit_cone_map
 from jointlimit.som.maps import MapFileError, load_map, save_map
-from jointlimit.som.network import SOMConfig
+from jointlimit.som.network import SOMConfig, SOMError
 
 
 @pytest.fixture(scope="module")
@@ -183,22 +183,24 @@ def test_shipped_map_loads():
 
 
 def test_shipped_map_is_reproduced_by_its_command(tmp_path):
-    """The README documents `jointlimit train --boundary-samples 20000 --boundary-margin 0
-    -o models/default_map.npz`: the map comes back, to the digit on the kind of processor
-    that made the shipped file, and as the same limiter on any other. The training is in
-    float32, whose sums round differently where the processor's vector kernels differ
-    (another BLAS kernel, fused multiply-adds): a few winners then change and some nodes
+    """The README documents `jointlimit train --boundary-samples 20000 --boundary-patch 480
+    --boundary-margin 0 -o models/default_map.npz`: the map comes back, to the digit on
+    the kind of processor that made the shipped file, and as the same limiter on any
+    other. The training is in float32, whose sums round differently where the processor's
+    vector kernels differ (another BLAS kernel, fused multiply-adds): a few winners then
+    change and some nodes
     settle up to a few degrees elsewhere (on one such machine 58 of 625 nodes, at most
     2.1 deg of rotation, with every judgment of 20000 swings the same)."""
     from jointlimit.cli import main
 
     out = tmp_path / "again.npz"
-    argv = ["train", "--boundary-samples", "20000", "--boundary-margin", "0", "-o", str(out)]
+    argv = ["train", "--boundary-samples", "20000", "--boundary-patch", "480"]
+    argv += ["--boundary-margin", "0", "-o", str(out)]
     assert main(argv) == 0
     fresh, shipped = load_map(out), load_map(maps.default_map_path())
     assert fresh.config == shipped.config and fresh.source == shipped.source
     assert fresh.boundary.margin_deg == shipped.boundary.margin_deg == 0.0
-    assert fresh.boundary.patch == shipped.boundary.patch
+    assert fresh.boundary.patch == shipped.boundary.patch == 480
     moved = np.rad2deg(quat.geodesic_angle(fresh.weights, shipped.weights))
     assert moved.max() < 3.0  # rotation degrees
     assert fresh.threshold == pytest.approx(shipped.threshold, rel=1e-3)
@@ -337,3 +339,44 @@ def test_fit_cone_map_refuses_too_few_patterns(patterns):
 
     with pytest.raises(ValueError, match="patterns must be an integer >= 8"):
         fit_cone_map(patterns=patterns)
+
+
+def test_boundary_patch_is_checked_before_the_training():
+    with pytest.raises(SOMError, match="boundary_patch needs boundary_samples"):
+        fit_cone_map(boundary_patch=100)
+    for bad in (3, 5001, True, 100.0, "100"):
+        with pytest.raises(SOMError, match="boundary_patch must be an integer from 4"):
+            fit_cone_map(boundary_samples=5000, boundary_patch=bad)
+
+
+def test_boundary_patch_sets_the_pieces_of_the_boundary(monkeypatch):
+    from jointlimit.som import fit
+
+    seen = {}
+
+    def fake_fit(weights, data, *, patch, margin_deg):
+        seen.update(n=len(data), patch=patch)
+        return None
+
+    monkeypatch.setattr(fit, "fit_boundary", fake_fit)
+    small = SOMConfig(rows=4, cols=4, epochs=2)
+    fit.fit_cone_map(patterns=100, config=small, boundary_samples=2000, boundary_patch=37)
+    assert seen == {"n": 2000, "patch": 37}
+    fit.fit_cone_map(patterns=100, config=small, boundary_samples=2000)
+    assert seen == {"n": 2000, "patch": 64 * 2000 // 100}  # the default: scaled
+
+
+def test_train_refuses_a_boundary_patch_it_cannot_use(tmp_path, capsys):
+    from jointlimit.cli import main
+
+    out = tmp_path / "m.npz"
+    cases = [
+        (["--boundary-patch", "480"], "needs --boundary-samples"),
+        (["--boundary-samples", "400", "--boundary-patch", "480"], "more than the"),
+        (["--boundary-samples", "400", "--boundary-patch", "3"], "--boundary-patch"),
+    ]
+    for extra, says in cases:
+        assert main(["train", "--patterns", "100", *extra, "-o", str(out)]) == 2
+        err = capsys.readouterr().err
+        assert says in err and len(err.strip().splitlines()) == 1, err
+        assert not out.exists()

@@ -31,6 +31,7 @@ def fit_cone_map(
     patch: int = 64,
     margin_deg: float = 0.3,
     boundary_samples: int | None = None,
+    boundary_patch: int | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> SOM:
     """Train a map on ``patterns`` seeded swings of ``cone`` and calibrate its threshold.
@@ -49,13 +50,16 @@ def fit_cone_map(
             wide as on the training swings); the weights and threshold are unchanged.
             Denser samples put the hull's chords nearer the rim, so that a margin near 0
             keeps the boundary inside it.
+        boundary_patch: with ``boundary_samples``, the patch in those samples instead of
+            the scaled ``patch`` (4 up to all of them). Narrower pieces follow a round rim
+            more closely (the shipped map: 480 of 20000, see the README).
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
         # one swing gives a threshold of 0 and no boundary: a map that rejects its own answers
         raise SOMError(f"patterns must be an integer >= 8; got {patterns!r}")
     _check_before_training(cone, config, data_seed, threshold_quantile, patch, margin_deg)
-    bpatch = _boundary_patch(patch, patterns, boundary_samples)
+    bpatch = _boundary_patch(patch, patterns, boundary_samples, boundary_patch)
     cone = SwingCone() if cone is None else cone
     config = SOMConfig() if config is None else config
     seed = config.seed if data_seed is None else data_seed
@@ -86,12 +90,18 @@ def fit_cone_map(
     )
 
 
-def _boundary_patch(patch: int, patterns: int, boundary_samples) -> int:
-    """The patch the boundary is fitted with, ``boundary_samples`` checked: a handful of
-    patterns gives patches of all of them (fewer than 8: no boundary); boundary samples of
-    their own give patches as wide as ``patch`` is on the patterns. Called before the
+def _boundary_patch(patch: int, patterns: int, boundary_samples, boundary_patch=None) -> int:
+    """The patch the boundary is fitted with, ``boundary_samples`` and ``boundary_patch``
+    checked: a handful of patterns gives patches of all of them (fewer than 8: no
+    boundary); boundary samples of their own give patches as wide as ``patch`` is on the
+    patterns, or ``boundary_patch`` of them where it is given. Called before the
     training, so that neither a bad ``boundary_samples`` nor a patch past
     :data:`~jointlimit.som.boundary.MAX_PATCH` fails only once the map is trained."""
+    if boundary_patch is not None and boundary_samples is None:
+        raise SOMError(
+            "boundary_patch needs boundary_samples (the training swings' boundary takes "
+            "its patch from patch)"
+        )
     if boundary_samples is None:
         bpatch = min(patch, patterns)
     else:
@@ -105,7 +115,19 @@ def _boundary_patch(patch: int, patterns: int, boundary_samples) -> int:
                 f"got {boundary_samples!r}"
             )
         n = int(boundary_samples)
-        bpatch = min(max(4, round(patch * n / patterns)), n)
+        if boundary_patch is None:
+            bpatch = min(max(4, round(patch * n / patterns)), n)
+        elif (
+            isinstance(boundary_patch, bool)
+            or not isinstance(boundary_patch, int | np.integer)
+            or not 4 <= boundary_patch <= n
+        ):
+            raise SOMError(
+                f"boundary_patch must be an integer from 4 to boundary_samples ({n}); "
+                f"got {boundary_patch!r}"
+            )
+        else:
+            bpatch = int(boundary_patch)
     if bpatch > MAX_PATCH:
         raise SOMError(
             f"the boundary's patch would hold {bpatch} samples (patch={patch!r}"
