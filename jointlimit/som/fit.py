@@ -51,8 +51,9 @@ def fit_cone_map(
             Denser samples put the hull's chords nearer the rim, so that a margin near 0
             keeps the boundary inside it.
         boundary_patch: with ``boundary_samples``, the patch in those samples instead of
-            the scaled ``patch`` (4 up to all of them). Narrower pieces follow a round rim
-            more closely (the shipped map: 480 of 20000, see the README).
+            the scaled ``patch`` (4 up to all of them). The shipped map's pieces hold 480
+            of its 20000: a limb sliding along the rim moves more smoothly on narrower
+            pieces, and fewer steps correct (see the README).
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
