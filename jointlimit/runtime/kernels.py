@@ -143,12 +143,12 @@ F_HALF, F_COS, F_SIN, F_TOL, F_THR2 = 17, 18, 19, 20, 21
 # the swing-twist limit: its swing axes, half-angles and twist range (F_AXIS, F_TOL shared)
 F_E1, F_E2, F_SA, F_SB, F_LO, F_HI = 22, 25, 28, 29, 30, 31
 NF = 32
-# state (int64, per simulation): per joint [moved, hint]
 #: ``ipar[1]``: velocities left alone (0), checked and clipped in the joint's own rates
 #: (:func:`frames.clip_velocity_floats`, the batch kernel's), or only checked
 #: (:data:`CLIP_CHECK`: a single ``MjData``'s call, whose caller then projects them in
 #: the mass matrix, :func:`jointlimit.runtime.hinge_kernels.apply_balls_ptrs`).
 CLIP_LOCAL, CLIP_CHECK = 1, 2
+# state (int64, per simulation): per joint [moved, hint]
 S_MOVED, S_HINT = 0, 1
 SI = 2
 # scratch (float64, per simulation): per joint the pending write [q (4), omega (3)]
