@@ -14,7 +14,9 @@ baseline; the figures are medians of many calls after a warm-up.
   simulation pushing outward; in the simulations most corrections are of the first
   kind).
 
-    python benchmarks/query.py [--calls 2000] [--json]
+``--map FILE`` times another map of a cone (default: the shipped one).
+
+    python benchmarks/query.py [--calls 2000] [--map FILE] [--json]
 """
 
 from __future__ import annotations
@@ -103,10 +105,11 @@ def kernel_ns(limiter, sets, cone, repeats: int = 5) -> dict[str, float] | None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=2000)
+    ap.add_argument("--map", default=None, help="a map of a cone (default: the shipped map)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
-    som = load_map(default_map_path())
+    som = load_map(default_map_path() if args.map is None else args.map)
     cone = som.cone
     test = test_set(cone, 2000, seed=7)
     rng = np.random.default_rng(0)
@@ -130,6 +133,7 @@ def main() -> None:
     result = {
         "per_query_us": us,
         "ratio_to_cone": {k: {n: v / us[k]["cone"] for n, v in d.items()} for k, d in us.items()},
+        "map": str(default_map_path() if args.map is None else args.map),
         "machine": machine(),
     }
     lines = [f"one correct(q) call, NumPy path, median of 5 blocks of {args.calls} calls:"]

@@ -53,7 +53,7 @@ def fit_cone_map(
         boundary_patch: with ``boundary_samples``, the patch in those samples instead of
             the scaled ``patch`` (4 up to all of them). The shipped map's pieces hold 480
             of its 20000: a limb sliding along the rim moves more smoothly on narrower
-            pieces, and fewer steps correct (see the README).
+            pieces, and a correction searches fewer of them (see the README).
         progress: optional ``callback(epochs_done, epochs_total)``.
     """
     if isinstance(patterns, bool) or not isinstance(patterns, int | np.integer) or patterns < 8:
