@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -31,7 +32,7 @@ from _common import emit, machine
 from jointlimit.geometry import quaternion as quat
 from jointlimit.som.datasets import test_set
 from jointlimit.som.limiter import SOMLimiter
-from jointlimit.som.maps import default_map_path, load_map
+from jointlimit.som.maps import MapFileError, default_map_path, load_map
 from jointlimit.som.output import OutputSpec
 
 
@@ -102,6 +103,12 @@ def kernel_ns(limiter, sets, cone, repeats: int = 5) -> dict[str, float] | None:
     return out
 
 
+def _refuse(why: str) -> None:
+    """One line on stderr and exit status 2, as the command line does."""
+    print(f"query.py: error: {why}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--calls", type=int, default=2000)
@@ -109,7 +116,12 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
-    som = load_map(default_map_path() if args.map is None else args.map)
+    try:
+        som = load_map(default_map_path() if args.map is None else args.map)
+    except MapFileError as exc:
+        _refuse(str(exc))
+    if som.cone is None:
+        _refuse(f"{args.map}: not a map of a cone (its test poses are the cone's)")
     cone = som.cone
     test = test_set(cone, 2000, seed=7)
     rng = np.random.default_rng(0)
