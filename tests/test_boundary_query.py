@@ -307,3 +307,35 @@ def test_chord_floor_keeps_the_sine_where_the_dot_product_rounds_to_one():
         assert c == pytest.approx(np.cos(theta / 2), rel=1e-15, abs=1e-15)
         assert s == pytest.approx(np.sin(theta / 2), rel=1e-9)
     assert bnd._sine(float(np.cos(1e-9))) == 0.0  # what the dot product alone gives
+
+
+def test_project_among_settles_on_the_correction_for_any_answer(shipped, tab):
+    """Where project_among settles (no answer needed), its point and piece are
+    correct_to_boundary's, bit for bit, whatever the answer: the map's, a point well
+    inside, or the input's antipode side; where it does not, the engine computes the
+    answer. Small corrections mostly settle, and both kinds occur."""
+    rng = np.random.default_rng(11)
+    x, y = _outside_pairs(shipped, 120, 12, 45.05, 47.0)
+    far, yf = _outside_pairs(shipped, 60, 13, 50.0, 120.0)
+    twist = quat.from_axis_angle(
+        np.broadcast_to(shipped.cone.axis, (40, 3)), rng.uniform(-0.01, 0.01, 40)
+    )
+    tw = quat.canonical(quat.multiply(x[:40], twist))  # off the sheet of pure swings
+    inside = quat.canonical(uniform_cap_swings(SwingCone(), 8, 0.0, np.deg2rad(30), rng))
+    out = np.empty(len(tab), dtype=np.int64)
+    settled = {"near": 0, "far": 0, "twisted": 0}
+    unsettled = 0
+    for group, xs, ys in (("near", x, y), ("far", far, yf), ("twisted", tw, y[:40])):
+        for xi, yi in zip(xs, ys, strict=True):
+            m = bnd.near_pieces(tab, *xi, bnd.NEAR_CHORD, False, out)
+            *p, piece, done = bnd.project_among(tab, out, m, *xi)
+            if not done:
+                unsettled += 1
+                continue
+            settled[group] += 1
+            assert piece >= 0 and bnd.piece_holds(tab, piece, *p)
+            for other in (yi, inside[settled[group] % 8], quat.same_hemisphere(-yi, xi)):
+                ref = bnd.correct_to_boundary(tab, out, *xi, *other)
+                assert tuple(p) + (piece,) == ref
+    assert settled["near"] >= 0.75 * len(x)  # within 2 degrees of the rim: 88% settle
+    assert settled["twisted"] > 0 and unsettled > 0

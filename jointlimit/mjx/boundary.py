@@ -15,7 +15,11 @@ Why evaluating every candidate gives the same answer
 (the nearest centre first) and skips work, but every skip leaves the answer as it is:
 
 * its answer is the nearest (largest ``p . x``) of the held projections, ties to the
-  lower index, and the arc's entry where that is nearer still; the arc's entry is the
+  lower index, and the arc's entry where that is nearer still (it leaves the arc out
+  where every projection it made was exact, each its piece's nearest point: then the
+  arc's entry, held by one of the candidates, is no nearer, beyond the share
+  :data:`~jointlimit.som.boundary.PRUNE_TOL` of a skipped piece; the minimum here
+  takes it in all the same); the arc's entry is the
   piece with the least start of its stretch (:func:`~jointlimit.som.boundary.chord_span`
   on ``[0, 1]``), ties to the lower index, and the point
   :func:`~jointlimit.som.boundary._arc_point` makes of it. Both are a lexicographic

@@ -343,6 +343,7 @@ for _fn in (
     som_boundary._project_from,
     som_boundary.correct_outside,
     som_boundary.correct_among,
+    som_boundary.project_among,
     som_boundary.correct_to_boundary,
     st_geometry.twist_best,
     st_geometry.rim_pq,
@@ -669,7 +670,12 @@ def _bnd_correct(
        threshold);
     4. an invalid input goes to the answer; mode bisect goes to
        som.boundary.correct_among over those pieces, which returns ``x`` itself where
-       one of them holds it (the test of step 3 made on the way)."""
+       one of them holds it (the test of step 3 made on the way). Mode bisect first
+       tries som.boundary.project_among, which needs no answer: where it settles, its
+       point is correct_among's for any answer, so the answer (and, for the methods that
+       rank more nodes than the winner's neighbours, the scan of every node it needs) is
+       computed only where it does not; the winner is then scanned as for the method
+       discrete (the same winner)."""
     tab = wt[:, W_B:]
     k = wt.shape[0]
     has_hint = 0 <= hint < k
@@ -682,7 +688,9 @@ def _bnd_correct(
                 return False, qw, qx, qy, qz, c
     v = np.empty(k)
     cand = np.empty(k, dtype=np.int64)
-    m, best, win, _, _, _ = _winner_scan(wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand)
+    # mode bisect: the answer's scan only where project_among does not settle (below)
+    scan = METHOD_DISCRETE if mode == MODE_BISECT else method
+    m, best, win, _, _, _ = _winner_scan(wt, nb, hint, scan, geom, xw, xx, xy, xz, v, cand)
     if win != hint and som_boundary.piece_holds(tab, win, xw, xx, xy, xz):
         return False, qw, qx, qy, qz, win
     # chord from the winner's centre to x or -x, whichever is nearer (its piece list holds
@@ -710,16 +718,27 @@ def _bnd_correct(
         if 2.0 - 2.0 * d <= s * s:
             near[n_near] = i
             n_near += 1
-    x = np.array([xw, xx, xy, xz])
-    target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
-    y0, y1, y2, y3 = target[0], target[1], target[2], target[3]
-    if xw * y0 + xx * y1 + xy * y2 + xz * y3 < 0.0:
-        y0, y1, y2, y3 = -y0, -y1, -y2, -y3
-    piece = win
+    settled = False
     if mode == MODE_BISECT:
-        y0, y1, y2, y3, piece = som_boundary.correct_among(
-            tab, near, n_near, xw, xx, xy, xz, y0, y1, y2, y3
+        y0, y1, y2, y3, piece, settled = som_boundary.project_among(
+            tab, near, n_near, xw, xx, xy, xz
         )
+    if not settled:
+        if mode == MODE_BISECT and scan != method:  # the nodes the answer ranks
+            m, best, win, _, _, _ = _winner_scan(
+                wt, nb, hint, method, geom, xw, xx, xy, xz, v, cand
+            )
+        x = np.array([xw, xx, xy, xz])
+        target = _answer(wt, nb, x, v, cand, m, best, method, n_nodes, literal, geom, normalize)
+        y0, y1, y2, y3 = target[0], target[1], target[2], target[3]
+        if xw * y0 + xx * y1 + xy * y2 + xz * y3 < 0.0:
+            y0, y1, y2, y3 = -y0, -y1, -y2, -y3
+        piece = win
+        if mode == MODE_BISECT:  # project_among may have overwritten near: the whole scan
+            y0, y1, y2, y3, piece = som_boundary.correct_to_boundary(
+                tab, near, xw, xx, xy, xz, y0, y1, y2, y3
+            )
+    if mode == MODE_BISECT:
         if piece >= 0 and y0 == xw and y1 == xx and y2 == xy and y3 == xz:
             return False, qw, qx, qy, qz, piece  # a piece holds x
         if piece < 0:

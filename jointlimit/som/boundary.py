@@ -49,6 +49,13 @@ point found among two kinds of candidates (:func:`correct_to_boundary`):
   point is checked against its piece and nudged into its stretch by the fixed shares
   :data:`NUDGES` where it falls a rounding outside (:func:`arc_entry`).
 
+The arc is searched only where a projection was not *exact*: a projection that
+reaches a held point in one move (onto one facet's great sphere, or the ball's rim) is
+its piece's nearest point, so where every searched piece's projection is, their nearest
+is the answer, and no point of the arc (held by one of those pieces) is nearer. A
+simulation's small corrections are mostly of that kind, and the engine then needs no map
+answer ``y`` at all (:func:`project_among`).
+
 The candidates are the pieces whose ball comes within chord :data:`NEAR_CHORD` of ``x``
 (:func:`near_pieces`); a point nearer than the one found (and any earlier point of the
 arc) lies within its chord of ``x``, so where that chord is longer, the pieces up to it
@@ -124,6 +131,7 @@ __all__ = [
     "project_piece",
     "correct_outside",
     "correct_among",
+    "project_among",
     "correct_to_boundary",
     "piece_lists",
     "PIECES",
@@ -1010,20 +1018,27 @@ def project_piece(tab, j, x0, x1, x2, x3, floor):
             if v > cut:
                 return False, s * x0, s * x1, s * x2, s * x3
             worst, fw = v, f
-    held, p0, p1, p2, p3 = _project_from(tab, j, x0, x1, x2, x3, worst, fw)
+    held, p0, p1, p2, p3, _ = _project_from(tab, j, x0, x1, x2, x3, worst, fw)
     return held, s * p0, s * p1, s * p2, s * p3
 
 
 def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
     """:func:`project_piece` after its first round's scan of the facets at ``x``
     (``worst``, ``fw``: the largest positive facet value and its facet, 0 and -1 where
-    none is violated). A round that moves nothing has found every facet and the ball
-    holding the point (:func:`piece_holds`' own tests, the same sums), so the loop's
-    break answers held without testing again."""
+    none is violated): ``(held, p0, p1, p2, p3, exact)``. A round that moves nothing has
+    found every facet and the ball holding the point (:func:`piece_holds`' own tests, the
+    same sums), so the loop's break answers held without testing again.
+
+    ``exact``: the point is the piece's nearest to ``x``, because one move (onto one
+    facet's great sphere, or onto the ball's rim) reached a point the piece holds. The
+    piece lies inside that one half-space (or cap), whose nearest point to ``x`` that is,
+    so no point of the piece is nearer. After two moves or more the alternating
+    projections give a held point, not always the nearest."""
     p0, p1, p2, p3 = x0, x1, x2, x3
     c0, c1, c2, c3 = tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]
     reach = tab[j, T_REACH]
     nf = int(tab[j, T_NF])
+    moves = 0
     for rnd in range(PROJECT_ROUNDS):
         moved = False
         if rnd > 0:
@@ -1043,20 +1058,22 @@ def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
             n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
             p0, p1, p2, p3 = p0 / n, p1 / n, p2 / n, p3 / n
             moved = True
+            moves += 1
         d = (c0 * p0 + c2 * p2) + (c1 * p1 + c3 * p3)
         if d < reach:
             u0, u1, u2, u3 = p0 - d * c0, p1 - d * c1, p2 - d * c2, p3 - d * c3
             un = math.sqrt(u0 * u0 + u1 * u1 + u2 * u2 + u3 * u3)
             if un < 1e-15:
-                return False, x0, x1, x2, x3
+                return False, x0, x1, x2, x3, False
             ca = reach + 1e-12 * (1.0 - reach)
             sa = _sine(ca)
             p0, p1 = ca * c0 + sa * u0 / un, ca * c1 + sa * u1 / un
             p2, p3 = ca * c2 + sa * u2 / un, ca * c3 + sa * u3 / un
             moved = True
+            moves += 1
         if not moved:
-            return True, p0, p1, p2, p3
-    return piece_holds(tab, j, p0, p1, p2, p3), p0, p1, p2, p3
+            return True, p0, p1, p2, p3, moves <= 1
+    return piece_holds(tab, j, p0, p1, p2, p3), p0, p1, p2, p3, False
 
 
 def _cut(floor, sine):
@@ -1068,7 +1085,7 @@ def _cut(floor, sine):
     return sine * (1.0 - PRUNE_TOL)
 
 
-def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
+def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, arc):
     """The accepted orientation nearest the canonical unit ``x`` (which no piece holds)
     among ``x`` projected onto each of the pieces ``cand[:m]`` (:func:`project_piece`)
     and the first accepted point of the arc ``x -> y`` (as :func:`arc_entry`; ``y`` the
@@ -1079,8 +1096,18 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
     :data:`PRUNE_TOL` of its distance) is skipped; the piece with the nearest centre is
     searched first, then ``cand`` in order, and ties go to the lower index.
 
-    Returns ``(p0, p1, p2, p3, piece)``: the point and a piece holding it (-1 and ``x``
-    if none); ``x`` itself, bit for bit, where a piece holds it."""
+    The arc's entry is taken only where some projection was not ``exact``
+    (:func:`_project_from`). Where each searched piece's projection is its nearest
+    point, the nearest of them is the nearest point of every searched piece, and a
+    skipped piece holds none nearer by more than :data:`PRUNE_TOL` of its distance; the
+    arc's entry is held by one of these pieces, so it cannot be nearer. ``arc`` (bool)
+    False leaves the arc out (``y`` unused): the projections, and so ``exact``, are the same
+    (the arc's stretches bound no projection), so a caller that has no answer ``y`` yet
+    learns whether it needs one (:func:`project_among`).
+
+    Returns ``(p0, p1, p2, p3, piece, exact)``: the point and a piece holding it (-1 and
+    ``x`` if none), ``x`` itself, bit for bit, where a piece holds it (exact then);
+    ``exact``: every searched piece's projection was exact."""
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     # the nearest found: its squared chord to x (ranks, precise near x), the cosine and
     # sine of its angle (bound the rest: _chord_floor)
@@ -1094,6 +1121,7 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         if d > top:
             top, lead = d, i
     cut, reach = 2.0, 1.0  # _cut(best) and _arc_limit(best), updated with best
+    exact = True
     for i in range(-1 if m > 0 else 0, m):  # the nearest centre's piece first
         if i == lead:
             continue
@@ -1105,24 +1133,28 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
         sg, cz = side(tab, j, x0, x1, x2, x3)
         z0, z1, z2, z3 = sg * x0, sg * x1, sg * x2, sg * x3
         e0, e1, e2, e3 = sg * d0, sg * d1, sg * d2, sg * d3
+        if not arc:  # the facet scan alone (the stretch is empty from the start)
+            limit = -1.0
         ok, lo, hi, worst, fw = _facet_span(tab, j, z0, z1, z2, z3, e0, e1, e2, e3, cut, 0.0, limit)
-        cd = (tab[j, 0] * e0 + tab[j, 2] * e2) + (tab[j, 1] * e1 + tab[j, 3] * e3)
-        if cz + limit * cd < 0.0:
-            # the arc crosses the centre's equator (a long arc): its stretch in both signs
-            s, t = chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, limit)
-            if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
-                first, last, pick = s, t, j
-        elif ok and lo <= hi:
-            s, t = _ball_span(tab, j, z0, z1, z2, z3, e0, e1, e2, e3, lo, hi)
-            if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
-                first, last, pick = s, t, j
+        if arc:
+            cd = (tab[j, 0] * e0 + tab[j, 2] * e2) + (tab[j, 1] * e1 + tab[j, 3] * e3)
+            if cz + limit * cd < 0.0:
+                # the arc crosses the centre's equator (a long arc): its stretch in both signs
+                s, t = chord_span(tab, j, x0, x1, x2, x3, d0, d1, d2, d3, 0.0, limit)
+                if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
+                    first, last, pick = s, t, j
+            elif ok and lo <= hi:
+                s, t = _ball_span(tab, j, z0, z1, z2, z3, e0, e1, e2, e3, lo, hi)
+                if s <= t and (pick < 0 or s < first or (s == first and j < pick)):
+                    first, last, pick = s, t, j
         if not ok:
             continue
         # project_piece(tab, j, x, best): its first round's scan is the one just made
-        held, p0, p1, p2, p3 = _project_from(tab, j, z0, z1, z2, z3, worst, fw)
+        held, p0, p1, p2, p3, one = _project_from(tab, j, z0, z1, z2, z3, worst, fw)
+        exact = exact and held and one
         p0, p1, p2, p3 = sg * p0, sg * p1, sg * p2, sg * p3
         if held and p0 == x0 and p1 == x1 and p2 == x2 and p3 == x3:
-            return x0, x1, x2, x3, j  # the piece holds x itself (the kernel asks so)
+            return x0, x1, x2, x3, j, True  # the piece holds x itself (the kernel asks so)
         if held:
             q = _sq(p0, p1, p2, p3, x0, x1, x2, x3)
             # ties (neighbouring pieces share facets) go to the lower index: any order
@@ -1133,12 +1165,14 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3):
                 b0, b1, b2, b3 = p0, p1, p2, p3
                 cut = _cut(best, sb)
                 reach = _arc_limit(x0, x1, x2, x3, d0, d1, d2, d3, best, sb)
+    if exact and piece >= 0:
+        return b0, b1, b2, b3, piece, True
     j, p0, p1, p2, p3 = _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
     if j >= 0:
         if _sq(p0, p1, p2, p3, x0, x1, x2, x3) < bq:
             piece = j
             b0, b1, b2, b3 = p0, p1, p2, p3
-    return b0, b1, b2, b3, piece
+    return b0, b1, b2, b3, piece, exact
 
 
 def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
@@ -1148,11 +1182,13 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
     d0, d1, d2, d3 = y0 - x0, y1 - x1, y2 - x2, y3 - x3
     chord = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2 + d3 * d3)
     radius = NEAR_CHORD
-    b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+    b0, b1, b2, b3, piece, _ = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True)
     if piece < 0 and chord > radius:  # nothing near: the pieces along the whole arc
         radius = chord
         m = near_pieces(tab, x0, x1, x2, x3, radius, False, out)
-        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+        b0, b1, b2, b3, piece, _ = correct_outside(
+            tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True
+        )
     if piece < 0:
         # neither the arc nor a projection reaches a piece: head for the node nearest x
         # whose piece holds it, among the pieces reaching the nearest node's
@@ -1168,7 +1204,9 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
             return y0, y1, y2, y3, -1
         sg, _ = side(tab, pick, x0, x1, x2, x3)  # the node in x's hemisphere
         y0, y1, y2, y3 = sg * tab[pick, 0], sg * tab[pick, 1], sg * tab[pick, 2], sg * tab[pick, 3]
-        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+        b0, b1, b2, b3, piece, _ = correct_outside(
+            tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True
+        )
         radius = 0.0  # the nearest-node radius: checked below like any other
         if piece < 0:
             return y0, y1, y2, y3, -1
@@ -1177,8 +1215,36 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
     reach = math.sqrt(_sq(b0, b1, b2, b3, x0, x1, x2, x3))
     if reach > radius:
         m = near_pieces(tab, x0, x1, x2, x3, reach, False, out)
-        b0, b1, b2, b3, piece = correct_outside(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3)
+        b0, b1, b2, b3, piece, _ = correct_outside(
+            tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True
+        )
     return b0, b1, b2, b3, piece
+
+
+def project_among(tab, out, m, x0, x1, x2, x3):
+    """:func:`correct_among` where it needs no answer ``y``: ``(p0, p1, p2, p3, piece,
+    settled)``. Its first search (the pieces ``out[:m]`` within chord
+    :data:`NEAR_CHORD` of ``x``), and the wider one up to the chord of the point found
+    where that is farther, run with the arc left out (:func:`correct_outside`);
+    ``settled`` where each found a held point and every projection was exact. Then
+    :func:`correct_among` would have left its arc out too and taken no other branch,
+    so the point is its answer for every ``y``, bit for bit. Where not settled, the
+    caller computes the map's answer and calls :func:`correct_to_boundary` (``out`` may
+    have been overwritten). A physics step's small corrections mostly settle here, so
+    the engine skips the map's answer (its scan of every node for the methods that rank
+    more than the winner's neighbours) and the arc."""
+    b0, b1, b2, b3, piece, exact = correct_outside(
+        tab, out, m, x0, x1, x2, x3, x0, x1, x2, x3, False
+    )
+    if piece < 0 or not exact:
+        return b0, b1, b2, b3, piece, False
+    reach = math.sqrt(_sq(b0, b1, b2, b3, x0, x1, x2, x3))
+    if reach > NEAR_CHORD:  # as correct_among: the pieces up to the point found
+        m = near_pieces(tab, x0, x1, x2, x3, reach, False, out)
+        b0, b1, b2, b3, piece, exact = correct_outside(
+            tab, out, m, x0, x1, x2, x3, x0, x1, x2, x3, False
+        )
+    return b0, b1, b2, b3, piece, piece >= 0 and exact
 
 
 def correct_to_boundary(tab, out, x0, x1, x2, x3, y0, y1, y2, y3):
