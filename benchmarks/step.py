@@ -61,6 +61,10 @@ def limiters():
     return out
 
 
+#: Steps each case runs before it is timed.
+WARMUP = 500
+
+
 def loop(model, limits, steps: int, mode: str, torques) -> float:
     data = mujoco.MjData(model)
     hold = 50
@@ -116,9 +120,14 @@ def main() -> None:
     ap.add_argument("--scenario", default="random_torques", help="simulate's scenario")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if args.steps < 1 or args.repeats < 1:
+        ap.error("--steps and --repeats must be at least 1")
 
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
-    torques = np.random.default_rng(0).uniform(-40, 40, size=(args.steps // 50 + 1, 3))
+    # the drive for the timed runs and the 500-step warm-up, whichever is longer (a
+    # longer array starts with the same rows)
+    rows = max(args.steps, WARMUP) // 50 + 1
+    torques = np.random.default_rng(0).uniform(-40, 40, size=(rows, 3))
     have_numba = _numba_kernels("auto", []) is not None
     engines = ("python", "numba") if have_numba else ("python",)
     compile_seconds = None
@@ -139,7 +148,7 @@ def main() -> None:
     cases = {}
     for key, lim, mode, engine in runs:
         limits = None if lim is None else JointLimits(model, lim, engine=engine)
-        loop(model, limits, 500, mode, torques)  # warm-up
+        loop(model, limits, WARMUP, mode, torques)
         cases[key] = (limits, mode)
     sims = (
         {n: build_setup(n, models_dir() / "arm.xml") for n in ("none", "cone", "som_geometric")}
