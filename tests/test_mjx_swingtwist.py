@@ -268,7 +268,13 @@ def test_limited_step_per_world_and_forward():
     forward=True: each world equals the numba engine with its own cone applied to the
     unlimited step's state, and the derived body orientations are those of the corrected
     state (MuJoCo's mj_kinematics), not of the uncorrected one."""
-    from jointlimit.mjx import limit_params, limited_step, stack_params, unlimited_step
+    from jointlimit.mjx import (
+        MJXLimitError,
+        limit_params,
+        limited_step,
+        stack_params,
+        unlimited_step,
+    )
 
     with contextlib.redirect_stdout(io.StringIO()):
         from mujoco import mjx
@@ -288,6 +294,9 @@ def test_limited_step_per_world_and_forward():
     free = unlimited_step(model)
     step = limited_step(model, stacked, per_world=True, forward=True)
     both = jax.jit(lambda d: (free(d), step(d)))
+    # params stacked for three worlds against data of two: one clear error at trace time
+    with pytest.raises(MJXLimitError, match="stacked for 3 worlds; the data holds 2"):
+        step(_batched(mjx, model, qpos[:2], qvel[:2]))
     pre, (post, info) = both(data)
     moved = np.asarray(info["moved"])[:, 0]
     assert moved.tolist() == [True, True, False]

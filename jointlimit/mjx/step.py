@@ -189,6 +189,23 @@ def _check_world_axis(params: LimitParams, per_world: bool) -> None:
             )
 
 
+def _check_worlds(params: LimitParams, qpos) -> None:
+    """``per_world`` params hold one row per world of the batched ``qpos (W, nq)`` (the
+    shapes are static: checked when the step is traced)."""
+    shape = tuple(getattr(qpos, "shape", ()))
+    if len(shape) != 2:
+        raise MJXLimitError(
+            f"per_world=True needs batched data, qpos of shape (worlds, nq); got {shape}"
+        )
+    for jp in params.joints:
+        rows = int(jp.p.shape[0])
+        if rows != shape[0]:
+            raise MJXLimitError(
+                f"per_world params were stacked for {rows} worlds; the data holds "
+                f"{shape[0]} (jointlimit.mjx.stack_params takes one params per world)"
+            )
+
+
 def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False, forward=False):
     """``step(data, ctrl=None) -> (data, info)``: ``mjx.step`` over batched ``mjx.Data``,
     then :func:`~jointlimit.mjx.limit` on every world's ``qpos``/``qvel``.
@@ -212,7 +229,9 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
     Raises:
         MJXUnavailableError: mujoco-mjx missing or not matching mujoco.
         MJXLimitError: params for another model (sizes, or its ball joints elsewhere), or
-            params with (without) a world axis without (with) ``per_world``.
+            params with (without) a world axis without (with) ``per_world``; ``step``
+            raises it where ``per_world`` params were stacked for another number of
+            worlds than the data holds.
     """
     import jax
 
@@ -238,6 +257,8 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
     apply = jax.vmap(limit) if per_world else limit
 
     def step(data, ctrl=None):
+        if per_world:
+            _check_worlds(limiter_params, getattr(data, "qpos", None))
         data = physics(_with_ctrl(mjx, data, ctrl, limiter_params.nq))
         qpos, qvel, info = apply(limiter_params, data.qpos, data.qvel)
         data = data.replace(qpos=qpos, qvel=qvel)
