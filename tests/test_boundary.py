@@ -57,7 +57,7 @@ def test_shipped_map_carries_its_boundary(shipped, data):
 
 
 def test_every_training_sample_is_held(shipped, data):
-    """All but a few at the rim, where a piece's polygon of more than FMAX - 2 vertices
+    """All but a few at the rim, where a piece's polygon of more than FLAT_EDGES vertices
     is reduced to chords between them (inside the hull)."""
     held = shipped.boundary.holds(data)
     assert held.mean() > 0.999
@@ -607,3 +607,35 @@ def test_a_sparse_cover_is_refused_with_its_margin():
     )
     assert som.boundary is None and not report["boundary"]
     assert "too sparse a cover" in report["no_boundary_because"]
+
+
+def test_solid_pieces_keep_every_edge_facet_where_the_range_is_concave():
+    """The joint sinus (a concave reach with a twist range): some pieces have more edge
+    facets than 24 (the earlier cap). Cut to their 24 nearest facets (the earlier fit:
+    those sides left to the ball), the pieces accept more poses and send corrections
+    of poses 1-10° outside to points farther outside the true range than with every
+    facet kept, against the exact distance (brute force)."""
+    from jointlimit.experiments.ranges import Sinus
+
+    truth = Sinus()
+    rng = np.random.default_rng(8)
+    train = truth.sample(3000, seed=8)
+    out_q, _ = truth.outside(600, seed=10, lo_deg=1.0, hi_deg=10.0)
+    out_q = quat.canonical(out_q)
+    w = train[rng.choice(len(train), 144, replace=False)]
+    full = bnd.fit_boundary(w, train, margin_deg=0.0).table
+    nf = full[:, bnd.T_NF]
+    assert nf.max() > 24
+    cut = full.copy()
+    cut[:, bnd.T_NF] = np.minimum(nf, 24)  # facets are stored nearest the centre first
+    assert not (bnd.holds_batch(full, out_q) & ~bnd.holds_batch(cut, out_q)).any()
+    # the corrections, toward the nearest training sample (a point inside)
+    toward = quat.same_hemisphere(train[np.argmax(np.abs(out_q @ train.T), axis=1)], out_q)
+    scratch = np.empty(len(full), dtype=np.int64)
+    outside = {}
+    for name, t in (("full", full), ("cut", cut)):
+        pairs = zip(out_q, toward, strict=True)
+        fixed = [bnd.correct_to_boundary(t, scratch, *x, *y)[:4] for x, y in pairs]
+        outside[name] = truth.distance(np.array(fixed))
+    assert np.mean(outside["full"] > 0.5) < np.mean(outside["cut"] > 0.5)
+    assert np.quantile(outside["full"], 0.95) < np.quantile(outside["cut"], 0.95)

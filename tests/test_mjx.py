@@ -26,6 +26,7 @@ import mujoco  # noqa: E402
 from jointlimit.geometry import quaternion as quat  # noqa: E402
 from jointlimit.geometry.cone import SwingCone  # noqa: E402
 from jointlimit.runtime.attach import JointLimits  # noqa: E402
+from jointlimit.som.boundary import T_NF, T_PLANES  # noqa: E402
 from jointlimit.som.limiter import SOMLimiter  # noqa: E402
 from jointlimit.som.maps import default_map_path, load_map, models_dir  # noqa: E402
 from jointlimit.som.output import OutputSpec  # noqa: E402
@@ -309,7 +310,11 @@ def test_input_errors(chain):
     assert som.boundary is not None
     judged = limit_params(JointLimits(arm, SOMLimiter(som))).joints[0]
     assert judged.judge == "boundary"
-    assert judged.bnd.shape == som.boundary.table.shape
+    # the table with the facets its pieces use (the rest of FMAX is zero)
+    used = T_PLANES + 4 * int(som.boundary.table[:, T_NF].max())
+    assert judged.bnd.shape == (len(som.weights), used)
+    np.testing.assert_allclose(judged.bnd, som.boundary.table[:, :used], rtol=0, atol=1e-6)
+    assert not som.boundary.table[:, used:].any()
     assert judged.plist.shape[0] == judged.pradius.shape[0] == len(som.weights)
     assert limit_params(JointLimits(arm, _map(som, OutputSpec()))).joints[0].judge == "threshold"
 

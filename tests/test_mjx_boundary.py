@@ -245,23 +245,37 @@ def _smaller(som, shift):
     return Boundary(t, margin_deg=som.boundary.margin_deg, patch=som.boundary.patch)
 
 
+def _fewer_facets(som, most):
+    """The map's boundary with each piece cut to its ``most`` nearest facets (a table
+    that stores fewer facets: the JAX params keep only those)."""
+    t = np.array(som.boundary.table)
+    t[:, T_NF] = np.minimum(t[:, T_NF], most)
+    t[:, T_PLANES + 4 * most :] = 0.0
+    return Boundary(t, margin_deg=som.boundary.margin_deg, patch=som.boundary.patch)
+
+
 def test_per_world_boundaries_under_vmap(som, x64):
+    """Each world its own boundary, one of them storing fewer facets (stack_params pads
+    its table): every world equals the numba engine with its own limiter."""
     from jointlimit.mjx import limit, limit_params, stack_params
 
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     limits = [
         JointLimits(model, SOMLimiter(som, SPEC, mode="threshold", boundary=b), engine="numba")
-        for b in (None, _smaller(som, 0.02))
+        for b in (None, _smaller(som, 0.02), _fewer_facets(som, 12))
     ]
     jl = limits[0].joints[0]
     rng = np.random.default_rng(13)
     n = 24
-    qpos = np.tile(model.qpos0, (2, n, 1))
-    axes = np.cross(rng.normal(size=(2, n, 3)), [0.0, 0.0, 1.0])
-    swing = quat.from_axis_angle(axes, np.deg2rad(rng.uniform(0.0, 90.0, (2, n))))
+    qpos = np.tile(model.qpos0, (3, n, 1))
+    axes = np.cross(rng.normal(size=(3, n, 3)), [0.0, 0.0, 1.0])
+    swing = quat.from_axis_angle(axes, np.deg2rad(rng.uniform(0.0, 90.0, (3, n))))
     qpos[..., :4] = jl.from_map(swing)
-    qvel = rng.normal(size=(2, n, model.nv))
-    stacked = stack_params([limit_params(lim) for lim in limits])
+    qvel = rng.normal(size=(3, n, model.nv))
+    params = [limit_params(lim) for lim in limits]
+    widths = [p.joints[0].bnd.shape[1] for p in params]
+    assert widths[2] == T_PLANES + 4 * 12 < widths[0] == widths[1]
+    stacked = stack_params(params)
     qj, vj, info = jax.jit(jax.vmap(limit))(stacked, qpos, qvel)
     both = []
     for w, lim in enumerate(limits):

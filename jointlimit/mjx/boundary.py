@@ -6,8 +6,8 @@ data-dependent loops and early exits that JAX cannot trace; the functions here a
 second expression, over a whole set of candidate pieces at once (each docstring names
 the function it mirrors; the arithmetic is the same, term for term). Orientations are
 tuples of 4 arrays; a set of pieces (:class:`Pieces`) holds the table's columns gathered
-for each input (``(M, C)``, facets ``(M, C, FMAX)``) or the whole table broadcast to
-every input (``(1, K)``).
+for each input (``(M, C)``, facets ``(M, C, F)``, ``F`` the most any piece uses) or the
+whole table broadcast to every input (``(1, K)``).
 
 Why evaluating every candidate gives the same answer
 ----------------------------------------------------
@@ -94,13 +94,13 @@ __all__ = [
 #: float32's slack of the acceptance test (facet values and the ball's dot product):
 #: a few roundings of a dot product of unit 4-vectors.
 HOLD_SLACK_F32 = 1e-6
-_F = bnd.FMAX
 
 
 class Pieces(NamedTuple):
     """Columns of a boundary table: centres ``c`` (4 arrays), ``reach`` (cos of the
-    ball's angle), ``chord`` (its chord), facets ``a`` (4 arrays, a trailing axis of
-    :data:`~jointlimit.som.boundary.FMAX`) and ``live`` (the facets in use)."""
+    ball's angle), ``chord`` (its chord), facets ``a`` (4 arrays, a trailing axis of the
+    facets the table stores, at most :data:`~jointlimit.som.boundary.FMAX`) and ``live``
+    (the facets in use)."""
 
     c: tuple
     reach: jax.Array
@@ -110,14 +110,17 @@ class Pieces(NamedTuple):
 
 
 def table_pieces(tab) -> Pieces:
-    """The columns of a table ``(K, ROW)``: arrays ``(K,)`` and ``(K, FMAX)``."""
+    """The columns of a table ``(K, T_PLANES + 4 F)`` (``F`` facets a piece, at most
+    :data:`~jointlimit.som.boundary.FMAX`: :func:`~jointlimit.mjx.limit_params` keeps as
+    many as the map's pieces use): arrays ``(K,)`` and ``(K, F)``."""
     o = bnd.T_PLANES
+    nf = (tab.shape[1] - o) // 4
     return Pieces(
         c=tuple(tab[:, bnd.T_CENTRE + i] for i in range(4)),
         reach=tab[:, bnd.T_REACH],
         chord=tab[:, bnd.T_CHORD],
-        a=tuple(tab[:, o + i : o + 4 * _F : 4] for i in range(4)),
-        live=jnp.arange(_F) < tab[:, bnd.T_NF][:, None],
+        a=tuple(tab[:, o + i : o + 4 * nf : 4] for i in range(4)),
+        live=jnp.arange(nf) < tab[:, bnd.T_NF][:, None],
     )
 
 
@@ -145,7 +148,7 @@ def _dot(t, x):
 
 
 def _facets(a, p):
-    """Every facet's value at ``p`` (arrays of the pieces' shape): trailing FMAX axis."""
+    """Every facet's value at ``p`` (arrays of the pieces' shape): a trailing facet axis."""
     q = tuple(v[..., None] for v in p)
     return (a[0] * q[0] + a[2] * q[2]) + (a[1] * q[1] + a[3] * q[3])
 

@@ -141,7 +141,8 @@ class JointParams:
     ``basis`` ``(3, 3)`` the swing-twist rows ``e1, e2, axis``, ``st`` ``(8,)`` its
     half-angles ``a, b``, twist range ``lo, hi`` (radians) and ``cos, sin`` of ``lo / 2``
     and ``hi / 2`` (computed once in float64, as the numba engine has them); a map judged
-    by its learned boundary: ``bnd`` ``(K, ROW)`` the boundary's table, ``plist``
+    by its learned boundary: ``bnd`` ``(K, T_PLANES + 4 F)`` the boundary's table with the
+    facets its pieces use, ``plist``
     ``(K, 128)`` each node's list of pieces and ``pradius`` ``(K,)`` its radius (the
     numba engine's ``som.boundary.piece_lists``), ``selfheld`` ``(K,)`` the pieces that hold their
     own centre (empty without a boundary).
@@ -409,6 +410,7 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
             pradius, plist = bnd_table.piece_lists(tab)
             # the fallback's nodes: the pieces that hold their own centre
             selfheld = [bnd_table.piece_holds(tab, j, *tab[j, :4]) for j in range(len(tab))]
+            tab = _used_facets(tab)
         else:
             tab, pradius = np.zeros((0, bnd_table.ROW)), np.zeros(0)
             plist, selfheld = np.zeros((0, bnd_table.PIECES)), []
@@ -454,6 +456,35 @@ def limit_params(limits, *, candidates: int = DEFAULT_CANDIDATES, exact: bool = 
     )
 
 
+def _used_facets(tab: np.ndarray) -> np.ndarray:
+    """A piece table cut to the facets its pieces use (at least one column of them): the
+    JAX limit evaluates every stored facet of each candidate, and a map of flat pieces
+    uses 24 of :data:`~jointlimit.som.boundary.FMAX`."""
+    nf = max(1, int(tab[:, bnd_table.T_NF].max(initial=0)))
+    return np.ascontiguousarray(tab[:, : bnd_table.T_PLANES + 4 * nf])
+
+
+def _common_facets(params_list: list) -> list:
+    """``params_list`` with each joint's piece table padded (unused facets, zero) to the
+    widest the lists hold for that joint, so that maps whose pieces use different
+    numbers of facets stack."""
+    n = len(params_list[0].joints)
+    if any(len(p.joints) != n for p in params_list):
+        return params_list  # the structure check names it
+    widths = [max(int(np.shape(p.joints[k].bnd)[-1]) for p in params_list) for k in range(n)]
+    out = []
+    for p in params_list:
+        joints = []
+        for k, jp in enumerate(p.joints):
+            extra = widths[k] - int(np.shape(jp.bnd)[-1])
+            if extra and np.ndim(jp.bnd) == 2:
+                wide = jnp.pad(jnp.asarray(jp.bnd), ((0, 0), (0, extra)))
+                jp = dataclasses.replace(jp, bnd=wide)
+            joints.append(jp)
+        out.append(dataclasses.replace(p, joints=tuple(joints)))
+    return out
+
+
 def stack_params(params_list) -> LimitParams:
     """Per-world parameters: the leaves of several :class:`LimitParams` of the same
     structure (same joints and limiter kinds, e.g. cones of different half-angles)
@@ -471,6 +502,7 @@ def stack_params(params_list) -> LimitParams:
                 f"stack_params takes LimitParams (limit_params(...)); item {i} is of type "
                 f"{type(p).__name__}"
             )
+    params_list = _common_facets(params_list)
     first = jax.tree_util.tree_structure(params_list[0])
     for i, p in enumerate(params_list[1:], start=1):
         if jax.tree_util.tree_structure(p) != first:

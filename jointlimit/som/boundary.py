@@ -137,8 +137,15 @@ __all__ = [
     "PIECES",
 ]
 
-#: Most facets a piece keeps (the nearest ones to its node when its hull has more).
-FMAX = 24
+#: Most facets a piece keeps (the nearest ones to its node when its hull has more). A
+#: solid piece of the reference ranges' maps (``jointlimit ranges``) keeps at most 40 edge
+#: facets, so none is cut there: a cut facet leaves its side to the piece's ball, which
+#: reaches past the data's edge (with 24, the sinus's corrections stopped up to 1.4°
+#: outside it at the 95th percentile, against 0.86-1.33° with every facet kept).
+FMAX = 40
+#: Most edges of a flat piece's polygon (two more facets bound its sheet): reduced to
+#: these by :func:`_hull_2d`, which keeps the polygon inside the hull.
+FLAT_EDGES = 22
 # table columns: unit node direction (4), cos of the ball's angle, its chord, facet count,
 # then FMAX facets of 4 floats
 T_CENTRE, T_REACH, T_CHORD, T_NF, T_PLANES = 0, 4, 5, 6, 7
@@ -644,8 +651,8 @@ def _fit_tables(w: np.ndarray, x: np.ndarray, patch: int, margins) -> list[np.nd
         scale = max(float(sv[0]), 1e-12)
         if sv[2] < _FLAT * sv[0]:
             p2 = (g - mid) @ vt[:2].T
-            # at most FMAX - 2 edges (two facets bound the sheet): a reduced polygon
-            n2, h, _, _ = _hull_2d(p2, 1e-10 * scale, most=FMAX - 2)
+            # at most FLAT_EDGES edges (two facets bound the sheet): a reduced polygon
+            n2, h, _, _ = _hull_2d(p2, 1e-10 * scale, most=FLAT_EDGES)
             n = n2 @ vt[:2]
             t3 = (g - mid) @ vt[2]
             n = np.concatenate([n, vt[2:3], -vt[2:3]])
