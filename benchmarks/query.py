@@ -116,12 +116,13 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
 
+    path = default_map_path() if args.map is None else args.map
     try:
-        som = load_map(default_map_path() if args.map is None else args.map)
+        som = load_map(path)
     except MapFileError as exc:
         _refuse(str(exc))
     if som.cone is None:
-        _refuse(f"{args.map}: not a map of a cone (its test poses are the cone's)")
+        _refuse(f"{path}: not a map of a cone (its test poses are the cone's)")
     cone = som.cone
     test = test_set(cone, 2000, seed=7)
     rng = np.random.default_rng(0)
@@ -145,7 +146,7 @@ def main() -> None:
     result = {
         "per_query_us": us,
         "ratio_to_cone": {k: {n: v / us[k]["cone"] for n, v in d.items()} for k, d in us.items()},
-        "map": str(default_map_path() if args.map is None else args.map),
+        "map": str(path),
         "machine": machine(),
     }
     lines = [f"one correct(q) call, NumPy path, median of 5 blocks of {args.calls} calls:"]
