@@ -23,6 +23,7 @@ from jointlimit.experiments.ranges import (
 )
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.swingtwist import SwingTwistLimit
+from jointlimit.som.boundary import FMAX, T_NF
 from jointlimit.som.limiter import SOMLimiter
 from jointlimit.som.maps import load_map, models_dir
 
@@ -278,6 +279,11 @@ def test_shipped_shoulder_maps_load_and_mirror():
     assert left.threshold == right.threshold
     assert right.source["side"] == "right" and "--make-shoulder-maps" in right.source["command"]
     assert (left.boundary is None) == (right.boundary is None)
+    # solid pieces keep more facets than the earlier cap of 24, and none reaches FMAX
+    # (none was cut to its nearest ones)
+    for som in (right, left):
+        nf = som.boundary.table[:, T_NF]
+        assert 24 < nf.max() < FMAX
     shares = []
     for som, side in ((right, "right"), (left, "left")):
         truth = shoulder_range(side)

@@ -137,11 +137,11 @@ __all__ = [
     "PIECES",
 ]
 
-#: Most facets a piece keeps (the nearest ones to its node when its hull has more). A
-#: solid piece of the reference ranges' maps (``jointlimit ranges``) keeps at most 40 edge
-#: facets, so none is cut there: a cut facet leaves its side to the piece's ball, which
-#: reaches past the data's edge (with 24, the sinus's corrections stopped up to 1.4°
-#: outside it at the 95th percentile, against 0.86-1.33° with every facet kept).
+#: Most facets a piece keeps (the nearest ones to its node when its hull has more). Solid
+#: pieces of irregular ranges keep more than 24 edge facets (the shipped shoulder maps' up
+#: to 38, below the cap): a cut facet leaves its side to the piece's ball, which reaches
+#: past the data's edge (with 24, the sinus's residual p95 under ``jointlimit ranges``
+#: was 1.11-1.44° on seeds 0-2, against 0.86-1.33° with every facet kept).
 FMAX = 40
 #: Most edges of a flat piece's polygon (two more facets bound its sheet): reduced to
 #: these by :func:`_hull_2d`, which keeps the polygon inside the hull.
