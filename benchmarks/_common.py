@@ -9,6 +9,14 @@ import statistics
 import time
 
 
+def at_least_one(ap, args, *names: str) -> None:
+    """Refuse, through ``ap.error`` (one line, status 2), the first of the integer options
+    ``names`` (attribute names of ``args``: counts of steps, repeats, worlds) below 1."""
+    for name in names:
+        if getattr(args, name) < 1:
+            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+
+
 def median_time(fn, repeats: int = 3, warmup: int = 1) -> tuple[float, list[float]]:
     """Median wall-clock seconds of ``fn()`` over ``repeats`` runs after ``warmup`` runs."""
     for _ in range(warmup):

@@ -35,7 +35,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import mujoco  # noqa: E402
 import mujoco.batch  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import emit, machine  # noqa: E402
+from _common import at_least_one, emit, machine  # noqa: E402
 
 from jointlimit.geometry.cone import SwingCone  # noqa: E402
 from jointlimit.runtime.attach import JointLimits  # noqa: E402
@@ -76,6 +76,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=7)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "nsim", "steps", "nthread", "repeats")
 
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     rng = np.random.default_rng(0)

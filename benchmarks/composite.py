@@ -27,6 +27,7 @@ import time
 
 import mujoco
 import numpy as np
+from _common import at_least_one
 
 from jointlimit.experiments.models import ModelNotInstalled, humanoid_path
 from jointlimit.experiments.scenarios import SCENARIOS, scaled_drive
@@ -128,6 +129,7 @@ def main() -> None:
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--split", action="store_true", help="each case also without the velocity rule")
     args = ap.parse_args()
+    at_least_one(ap, args, "calls", "repeats")
     res = correction_costs(args.calls, args.repeats, args.split)
     if args.json:
         print(json.dumps(res, indent=2))

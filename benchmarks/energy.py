@@ -20,7 +20,7 @@ import argparse
 
 import mujoco
 import numpy as np
-from _common import emit
+from _common import at_least_one, emit
 
 from jointlimit.experiments.models import installed_humanoids
 from jointlimit.experiments.scenarios import SCENARIOS, scaled_drive
@@ -79,6 +79,7 @@ def main() -> None:
     ap.add_argument("--local", action="store_true", help="the state-batch rule (apply_batch)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "seeds", "steps")
     cases = [("arm (ball shoulder)", models_dir() / "arm.xml", "all")]
     cases += [(f"{n} (hinge shoulders)", p, "shoulders") for n, p in installed_humanoids().items()]
     rows, lines = [], []

@@ -18,6 +18,7 @@ import time
 
 import gymnasium as gym
 import numpy as np
+from _common import at_least_one
 
 from jointlimit import SwingCone
 from jointlimit.gym import JointLimitWrapper
@@ -41,6 +42,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "steps", "repeats")
     plain = gym.make("Humanoid-v5")
     wrapped = JointLimitWrapper(
         gym.make("Humanoid-v5"), SwingCone(45.0, twist="free"), joints="shoulders"

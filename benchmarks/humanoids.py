@@ -16,6 +16,7 @@ import argparse
 import json
 
 import numpy as np
+from _common import at_least_one
 
 from jointlimit.errors import SimulationFailure
 from jointlimit.experiments.models import installed_humanoids
@@ -49,6 +50,7 @@ def main() -> None:
     ap.add_argument("--scenarios", default="random_swings,random_torques")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "seeds", "steps")
     rows = []
     for name, path in installed_humanoids().items():
         for limiter in args.limiters.split(","):

@@ -47,7 +47,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from _common import emit, machine
+from _common import at_least_one, emit, machine
 
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.cone import SwingCone
@@ -143,9 +143,7 @@ def main(argv=None) -> int:
     variants = [v for v in args.variants.split(",") if v]
     if not variants or any(v not in VARIANTS for v in variants):
         ap.error(f"--variants must name some of {', '.join(VARIANTS)}; got {args.variants!r}")
-    for name in ("worlds", "steps", "repeats", "candidates"):
-        if getattr(args, name) < 1:
-            ap.error(f"--{name.replace('_', '-')} must be >= 1")
+    at_least_one(ap, args, "worlds", "steps", "repeats", "candidates")
     if args.violation_steps < 0 or not 0.0 <= args.torque <= 1.0:
         ap.error("--violation-steps must be >= 0 and --torque in [0, 1]")
     mujoco_version, mjx_version = check_versions()

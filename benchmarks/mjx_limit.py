@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from _common import emit, machine
+from _common import at_least_one, emit, machine
 
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.cone import SwingCone
@@ -43,8 +43,7 @@ def main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=15)
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args(argv)
-    if args.states < 1 or args.repeats < 1:
-        ap.error("--states and --repeats must be >= 1")
+    at_least_one(ap, args, "states", "repeats")
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     n = args.states
     rng = np.random.default_rng(1)

@@ -27,7 +27,7 @@ import sys
 import time
 
 import numpy as np
-from _common import emit, machine
+from _common import at_least_one, emit, machine
 
 from jointlimit.geometry import quaternion as quat
 from jointlimit.som.datasets import test_set
@@ -115,6 +115,7 @@ def main() -> None:
     ap.add_argument("--map", default=None, help="a map of a cone (default: the shipped map)")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "calls")
 
     path = default_map_path() if args.map is None else args.map
     try:

@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from _common import emit, machine
+from _common import at_least_one, emit, machine
 from train import PEERS, QE_TOLERANCE, time_jointlimit, time_peer
 
 from jointlimit.geometry.cone import SwingCone
@@ -73,6 +73,7 @@ def main() -> None:
     )
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    at_least_one(ap, args, "epochs", "repeats")
     peer = None if args.peer == "none" else args.peer
     if peer is not None and peer not in PEERS:
         ap.error(f"unknown peer {peer!r}; choose from {PEERS}")

@@ -25,6 +25,7 @@ import tempfile
 import time
 
 import numpy as np
+from _common import at_least_one
 
 
 def child(args) -> None:
@@ -72,9 +73,7 @@ def main(argv=None) -> int:
     ap.add_argument("--variant", default="train", help=argparse.SUPPRESS)
     ap.add_argument("--out", default="", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
-    for name in ("frames", "epochs", "rows", "cols", "devices"):
-        if getattr(args, name) < 1:
-            ap.error(f"--{name} must be >= 1")
+    at_least_one(ap, args, "frames", "epochs", "rows", "cols", "devices")
     if args.child:
         child(args)
         return 0

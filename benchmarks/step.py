@@ -37,7 +37,7 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
-from _common import emit, machine  # noqa: E402
+from _common import at_least_one, emit, machine  # noqa: E402
 from composite import correction_costs  # noqa: E402
 
 from jointlimit.experiments.runner import metrics, run  # noqa: E402
@@ -120,8 +120,7 @@ def main() -> None:
     ap.add_argument("--scenario", default="random_torques", help="simulate's scenario")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
-    if args.steps < 1 or args.repeats < 1:
-        ap.error("--steps and --repeats must be at least 1")
+    at_least_one(ap, args, "steps", "repeats")
 
     model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
     # the drive for the timed runs and the 500-step warm-up, whichever is longer (a
