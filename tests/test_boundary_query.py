@@ -313,7 +313,8 @@ def test_project_among_settles_on_the_correction_for_any_answer(shipped, tab):
     """Where project_among settles (no answer needed), its point and piece are
     correct_to_boundary's, bit for bit, whatever the answer: the map's, a point well
     inside, or the input's antipode side; where it does not, the engine computes the
-    answer. Small corrections mostly settle, and both kinds occur."""
+    answer and calls correct_among with the candidates project_among was given, which
+    it leaves as they were. Small corrections mostly settle, and both kinds occur."""
     rng = np.random.default_rng(11)
     x, y = _outside_pairs(shipped, 120, 12, 45.05, 47.0)
     far, yf = _outside_pairs(shipped, 60, 13, 50.0, 120.0)
@@ -328,9 +329,13 @@ def test_project_among_settles_on_the_correction_for_any_answer(shipped, tab):
     for group, xs, ys in (("near", x, y), ("far", far, yf), ("twisted", tw, y[:40])):
         for xi, yi in zip(xs, ys, strict=True):
             m = bnd.near_pieces(tab, *xi, bnd.NEAR_CHORD, False, out)
+            listed = out[:m].copy()
             *p, piece, done = bnd.project_among(tab, out, m, *xi)
+            np.testing.assert_array_equal(out[:m], listed)
             if not done:
                 unsettled += 1
+                ref = bnd.correct_to_boundary(tab, np.empty_like(out), *xi, *yi)
+                assert bnd.correct_among(tab, out, m, *xi, *yi) == ref
                 continue
             settled[group] += 1
             assert piece >= 0 and bnd.piece_holds(tab, piece, *p)

@@ -734,9 +734,9 @@ def _bnd_correct(
         if xw * y0 + xx * y1 + xy * y2 + xz * y3 < 0.0:
             y0, y1, y2, y3 = -y0, -y1, -y2, -y3
         piece = win
-        if mode == MODE_BISECT:  # project_among may have overwritten near: the whole scan
-            y0, y1, y2, y3, piece = som_boundary.correct_to_boundary(
-                tab, near, xw, xx, xy, xz, y0, y1, y2, y3
+        if mode == MODE_BISECT:  # project_among left near[:n_near] as it was
+            y0, y1, y2, y3, piece = som_boundary.correct_among(
+                tab, near, n_near, xw, xx, xy, xz, y0, y1, y2, y3
             )
     if mode == MODE_BISECT:
         if piece >= 0 and y0 == xw and y1 == xx and y2 == xy and y3 == xz:

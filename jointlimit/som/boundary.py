@@ -1235,9 +1235,10 @@ def project_among(tab, out, m, x0, x1, x2, x3):
     where that is farther, run with the arc left out (:func:`correct_outside`);
     ``settled`` where each found a held point and every projection was exact. Then
     :func:`correct_among` would have left its arc out too and taken no other branch,
-    so the point is its answer for every ``y``, bit for bit. Where not settled, the
-    caller computes the map's answer and calls :func:`correct_to_boundary` (``out`` may
-    have been overwritten). A physics step's small corrections mostly settle here, so
+    so the point is its answer for every ``y``, bit for bit. ``out[:m]`` is left as it
+    was (the wider search lists its pieces in an array of its own), so where not
+    settled, the caller computes the map's answer and calls :func:`correct_among` with
+    the same ``out`` and ``m``. A physics step's small corrections mostly settle here, so
     the engine skips the map's answer (its scan of every node for the methods that rank
     more than the winner's neighbours) and the arc."""
     b0, b1, b2, b3, piece, exact = correct_outside(
@@ -1247,9 +1248,10 @@ def project_among(tab, out, m, x0, x1, x2, x3):
         return b0, b1, b2, b3, piece, False
     reach = math.sqrt(_sq(b0, b1, b2, b3, x0, x1, x2, x3))
     if reach > NEAR_CHORD:  # as correct_among: the pieces up to the point found
-        m = near_pieces(tab, x0, x1, x2, x3, reach, False, out)
+        wide = np.empty_like(out)
+        m = near_pieces(tab, x0, x1, x2, x3, reach, False, wide)
         b0, b1, b2, b3, piece, exact = correct_outside(
-            tab, out, m, x0, x1, x2, x3, x0, x1, x2, x3, False
+            tab, wide, m, x0, x1, x2, x3, x0, x1, x2, x3, False
         )
     return b0, b1, b2, b3, piece, piece >= 0 and exact
 
