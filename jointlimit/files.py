@@ -180,6 +180,7 @@ def _target(path, create: bool = True) -> Path:
     """The regular file to replace for ``path``, after the writer's checks."""
     path = Path(path_text(path, "output", OutputError))
     _check_name_lengths(path)
+    _check_no_parent_past_missing(path)
     if path.is_symlink():
         try:
             path = path.resolve(strict=True)
@@ -227,6 +228,23 @@ def _target(path, create: bool = True) -> Path:
         raise OutputError(f"{path}: cannot create its folder ({exc.strerror or exc})") from None
     _MADE.extend(missing)
     return path
+
+
+def _check_no_parent_past_missing(path: Path) -> None:
+    """Refuse ``..`` after a folder that does not exist (``new/../x``): the system can
+    look the file up only once the writer has made that folder, so the checks above
+    would pass over the file it names (an input of the command, say), and the writer
+    would leave the folder behind."""
+    parts = path.parts
+    for i in range(1, len(parts)):
+        prefix = Path(*parts[:i])
+        if not os.path.lexists(prefix):
+            if ".." in parts[i:]:
+                raise OutputError(
+                    f"{path}: '..' after {prefix}, a folder that does not exist; "
+                    "give the output's path without it"
+                )
+            return
 
 
 def _check_name_lengths(path: Path) -> None:

@@ -1374,6 +1374,30 @@ def test_an_output_that_is_an_input_is_refused(tmp_path, capsys, poses_file):
     save_map(load_map(m), m)
 
 
+def test_an_output_through_a_missing_folder_and_back_is_refused(tmp_path, capsys, poses_file):
+    """``new/../FILE`` named an input past the input check (the system cannot look it
+    up before ``new`` exists), so the input was replaced and ``new`` left behind."""
+    m = tmp_path / "m.npz"
+    assert main(["train", "--grid", "3", "--epochs", "3", "--patterns", "50", "-o", str(m)]) == 0
+    capsys.readouterr()
+    kept = m.read_bytes()
+    back = str(tmp_path / "new" / ".." / "m.npz")
+    assert main(["simulate", "--limiter", str(m), "--steps", "20", "--log", back]) == 2
+    _one_line_error(capsys, "'..' after", "new, a folder that does not exist")
+    assert main(["plot", str(m), "-o", str(tmp_path / "a" / "b" / ".." / "m.png")]) == 2
+    _one_line_error(capsys, "'..' after")
+    out = str(tmp_path / "n2" / ".." / "rep")
+    assert main(["poses", str(poses_file), "--cone", "45", "--out", out]) == 2
+    _one_line_error(capsys, "'..' after")
+    assert m.read_bytes() == kept
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.npz", "p.npy"]  # no folder made
+    # '..' through folders that exist is the system's to resolve, as before
+    (tmp_path / "real").mkdir()
+    ok = tmp_path / "real" / ".." / "m2.png"
+    assert main(["plot", str(m), "-o", str(ok)]) == 0
+    assert (tmp_path / "m2.png").is_file()
+
+
 def test_plot_draws_the_recording_the_map_was_learned_from(
     tmp_path, capsys, poses_file, monkeypatch
 ):
