@@ -4,6 +4,7 @@ the command line) before any work, or passed on where the command offers it."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 import numpy as np
@@ -1777,3 +1778,25 @@ def test_assist_refuses_what_it_cannot_judge(tmp_path, capsys):
     assert main(["assist", "--model", str(hinges), "--out", str(tmp_path / "h"), *argv]) == 2
     err = _one_line_error(capsys, "assist limits the model's ball joints", "HINGE+HINGE")
     assert "joints=[" not in err
+
+
+@pytest.mark.parametrize("dt", ["1e-170", "1e-300"])
+def test_a_tiny_timestep_runs_instead_of_dividing_by_zero(tmp_path, capsys, dt):
+    """The drives' bounds divided by ``kp dt^2``, which a timestep under about 1e-162 s
+    takes to 0 (ZeroDivisionError), and random_swings cast its switch steps past int64
+    before clipping them."""
+    model = tmp_path / "tiny.xml"
+    model.write_text(
+        f'<mujoco><option timestep="{dt}"/><worldbody>{_ball("b", 0.0)}</worldbody></mujoco>'
+    )
+    argv = ["--model", str(model), "--steps", "40"]
+    assert main(["simulate", *argv, "--limiter", "cone", "--json"]) == 0
+    got = json.loads(capsys.readouterr().out)
+    assert all(math.isfinite(v) for v in got.values() if isinstance(v, float))
+    out = tmp_path / "c"
+    assert main(["compare", *argv, "--seeds", "1", "--no-render", "--out", str(out)]) == 0
+    capsys.readouterr()
+    rows = json.loads((out / "summary.json").read_text())
+    rows = rows["rows"] if isinstance(rows, dict) else rows
+    assert {r["scenario"] for r in rows} >= {"random_swings", "assistive_dressing"}
+    assert all(math.isfinite(r[k]) for r in rows for k in ("violation_deg_max", "outside_fraction"))

@@ -18,6 +18,7 @@ model, with or without actuators.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 
 import mujoco
@@ -67,6 +68,12 @@ FEEDBACK_BOUNDS = {
     int(mujoco.mjtIntegrator.mjINT_IMPLICITFAST): (1.0, 1.0),
     int(mujoco.mjtIntegrator.mjINT_RK4): (1.3, 1.69),
 }
+
+
+def over(top: float, den: float) -> float:
+    """``top / den`` for a bound's non-negative denominator: inf where it is 0 (nothing
+    to bound, or a tiny timestep's product below the smallest float)."""
+    return top / den if den > 0.0 else math.inf
 
 
 def _damps_implicitly(model: mujoco.MjModel) -> bool:
@@ -164,7 +171,8 @@ def random_swings(joints, *, half_angle_deg, steps, dt, rng):
     nj = len(joints)
     # A schedule of targets: switch times and target directions per joint.
     durations = rng.uniform(0.3, 0.6, size=int(steps * dt / 0.3) + 2)
-    switch = np.minimum((np.cumsum(durations) / dt).astype(int), steps)
+    # (clipped before the cast: a tiny timestep takes the switch steps past int64)
+    switch = np.minimum(np.cumsum(durations) / dt, steps).astype(int)
     thetas = _outward_angles(half_angle_deg, 15.0, 60.0, (len(switch), nj), rng)
     az = rng.uniform(-np.pi, np.pi, size=(len(switch), nj))
     targets = geo.direction(thetas, az)  # (S, J, 3)
@@ -366,7 +374,7 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
     k_spring, c_damp = 300.0, 30.0
     if mu > 0:
-        s = min(1.0, b_max / (c_damp * mu * dt), a_max / (k_spring * mu * dt * dt))
+        s = min(1.0, over(b_max, c_damp * mu * dt), over(a_max, k_spring * mu * dt * dt))
         k_spring, c_damp = s * k_spring, s * c_damp
 
     # The same bound at the current state (a slide that runs out lengthens the lever),
@@ -384,7 +392,7 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
         mu = float(np.linalg.eigvalsh(jm @ np.linalg.solve(full, unit)[own] @ jm.T)[-1])
         s = 1.0
         if mu > 0:
-            s = min(1.0, b_max / (c_damp * mu * dt), a_max / (k_spring * mu * dt * dt))
+            s = min(1.0, over(b_max, c_damp * mu * dt), over(a_max, k_spring * mu * dt * dt))
         norm = float(np.linalg.norm(force))
         if s * norm > pull_max:
             s = pull_max / norm

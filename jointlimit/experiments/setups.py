@@ -40,7 +40,14 @@ from ..som.limiter import FREE_TWIST_TOL_DEG, SOMLimiter, max_node_twist_deg
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
-from .scenarios import FEEDBACK_BOUNDS, STIFFEST_KD, STIFFEST_KP, _damps_implicitly, mobility
+from .scenarios import (
+    FEEDBACK_BOUNDS,
+    STIFFEST_KD,
+    STIFFEST_KP,
+    _damps_implicitly,
+    mobility,
+    over,
+)
 
 __all__ = [
     "LIMITERS",
@@ -415,7 +422,9 @@ def _feedback_cap(model: mujoco.MjModel, lam: float, s: float) -> float:
     ``kp dt^2 lam`` within :data:`FEEDBACK_BOUNDS` (``lam``: an inverse inertia)."""
     b_max, a_max = FEEDBACK_BOUNDS[int(model.opt.integrator)]
     dt = model.opt.timestep
-    return min(1.0, b_max / (STIFFEST_KD * s * dt * lam), a_max / (STIFFEST_KP * s * dt * dt * lam))
+    return min(
+        1.0, over(b_max, STIFFEST_KD * s * dt * lam), over(a_max, STIFFEST_KP * s * dt * dt * lam)
+    )
 
 
 def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
@@ -471,7 +480,7 @@ def drive_scales(model: mujoco.MjModel, ball_dofs, composites) -> np.ndarray:
         s = _swing_inertia(model, dofs) / ref
         light = float(np.min(model.dof_M0[dofs]))
         kp, kd = STIFFEST_KP * s, STIFFEST_KD * s
-        old = min(1.0, light / (kd * dt), 0.1 * light / (kp * dt * dt))
+        old = min(1.0, over(light, kd * dt), over(0.1 * light, kp * dt * dt))
         lam = float(np.linalg.eigvalsh(w[np.ix_(dofs, dofs)])[-1])
         out[i] = s * min(old, cap(lam, s))
     if len(groups) > 1:
