@@ -856,6 +856,22 @@ def _headless_gl() -> None:
             os.environ["MUJOCO_GL"] = "egl"
 
 
+def _gl_hint() -> str:
+    """What to try for rendering: the headless back ends other than the one set."""
+    gl = (os.environ.get("MUJOCO_GL") or "").strip().lower()
+    others = [b for b in ("egl", "osmesa") if b != gl]
+    return "try " + " or ".join(f"MUJOCO_GL={b}" for b in others)
+
+
+def _gl_refused(exc: RuntimeError) -> str | None:
+    """The line for MuJoCo's refusal of ``MUJOCO_GL`` (raised by ``import mujoco``,
+    whichever command first imports it), or None for another error."""
+    if "MUJOCO_GL" not in str(exc):
+        return None
+    gl = os.environ.get("MUJOCO_GL", "")
+    return f"MuJoCo does not accept MUJOCO_GL={gl!r} ({exc}); unset it, or {_gl_hint()}"
+
+
 def _names(arg: str | None, allowed, what: str) -> list[str]:
     if arg is None:
         return list(allowed)
@@ -1030,7 +1046,7 @@ def cmd_simulate(args) -> int:
 
         problem = render_problem()  # before the run, which would be wasted
         if problem is not None:
-            raise UserError(f"--render: {problem}; try MUJOCO_GL=egl or osmesa")
+            raise UserError(f"--render: {problem}; {_gl_hint()}")
     model = _model_path(args.model) or arm_model_path()
     _check_swingtwist_options(args, fit_allowed=False)
     som = None
@@ -1116,7 +1132,7 @@ def cmd_simulate(args) -> int:
             res["log"] = str(args.log)
         if args.render:
             if not render_worst([r], Path(args.render)):
-                raise UserError("MuJoCo could not render here; set MUJOCO_GL=egl (or osmesa)")
+                raise UserError(f"MuJoCo could not render here; {_gl_hint()}")
             res["render"] = str(args.render)
     if args.json:
         print(json.dumps(json_ready(res), indent=2, allow_nan=False))
@@ -1820,6 +1836,12 @@ def main(argv: list[str] | None = None) -> int:
             if isinstance(exc, OSError) and not _user_path_error(exc):
                 raise
             print(f"{_RUNNING[0]}: error: {_clipped(str(exc))}", file=sys.stderr)
+            return 2
+        except RuntimeError as exc:
+            line = _gl_refused(exc)
+            if line is None:
+                raise
+            print(f"{_RUNNING[0]}: error: {_clipped(line)}", file=sys.stderr)
             return 2
         except KeyboardInterrupt:  # where the handler could not be installed
             remove_pending()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -1800,3 +1801,25 @@ def test_a_tiny_timestep_runs_instead_of_dividing_by_zero(tmp_path, capsys, dt):
     rows = rows["rows"] if isinstance(rows, dict) else rows
     assert {r["scenario"] for r in rows} >= {"random_swings", "assistive_dressing"}
     assert all(math.isfinite(r[k]) for r in rows for k in ("violation_deg_max", "outside_fraction"))
+
+
+def test_a_mujoco_gl_that_mujoco_refuses_is_one_line(tmp_path, monkeypatch):
+    """``import mujoco`` raises RuntimeError for a MUJOCO_GL it does not know, wherever
+    a command first imports it (simulate and compare without --render too): a
+    traceback and status 1. A fresh process, since MuJoCo reads it when imported."""
+    import subprocess
+    import sys
+
+    from jointlimit.cli import _gl_hint
+
+    env = dict(os.environ, MUJOCO_GL="bogus")
+    argv = [sys.executable, "-m", "jointlimit", "simulate", "--steps", "5", "--json"]
+    run = subprocess.run(argv, env=env, cwd=tmp_path, capture_output=True, text=True)
+    assert run.returncode == 2 and run.stdout == ""
+    assert run.stderr.count("\n") == 1 and "Traceback" not in run.stderr, run.stderr
+    assert "MUJOCO_GL='bogus'" in run.stderr
+    # the hint names the back ends other than the one that failed
+    monkeypatch.setenv("MUJOCO_GL", "osmesa")
+    assert _gl_hint() == "try MUJOCO_GL=egl"
+    monkeypatch.delenv("MUJOCO_GL")
+    assert _gl_hint() == "try MUJOCO_GL=egl or MUJOCO_GL=osmesa"
