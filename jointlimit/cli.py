@@ -1811,6 +1811,36 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
         )
 
 
+@contextlib.contextmanager
+def _mujoco_warnings():
+    """MuJoCo's own warnings (``mju_warning``: a NaN in an XML file, an unstable
+    simulation) as the command's one-line warnings for its duration, instead of MuJoCo's
+    print to the terminal and its ``MUJOCO_LOG.TXT`` in the working folder. Where MuJoCo
+    cannot be imported (a MUJOCO_GL it refuses), nothing is installed: a command that
+    needs MuJoCo then fails with its one line."""
+    try:
+        import mujoco
+    except RuntimeError:
+        yield
+        return
+
+    seen: set[str] = set()
+
+    def warn(message: str) -> None:
+        # called from MuJoCo's C code, so printed here, once each, and not through
+        # warnings.warn, which raises there under an "error" filter
+        if message not in seen:
+            seen.add(message)
+            _one_line_warning(f"MuJoCo: {message}", RuntimeWarning, "", 0)
+
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(warn)
+    try:
+        yield
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
@@ -1825,7 +1855,7 @@ def main(argv: list[str] | None = None) -> int:
         _RUNNING[0] = f"jointlimit {args.command}"
         _headless_gl()
         try:
-            with warnings.catch_warnings(), inputs_guarded():
+            with warnings.catch_warnings(), inputs_guarded(), _mujoco_warnings():
                 warnings.showwarning = _one_line_warning
                 return args.func(args)
         except BrokenPipeError:  # the reader went away (| head): stop quietly

@@ -1823,3 +1823,22 @@ def test_a_mujoco_gl_that_mujoco_refuses_is_one_line(tmp_path, monkeypatch):
     assert _gl_hint() == "try MUJOCO_GL=egl"
     monkeypatch.delenv("MUJOCO_GL")
     assert _gl_hint() == "try MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+
+
+def test_mujoco_warnings_are_the_command_s_own_lines(tmp_path, capsys, monkeypatch):
+    """MuJoCo's C warnings (a NaN in the XML) went to the terminal as two lines of its
+    own and into a MUJOCO_LOG.TXT written to the working folder; a command shows them as
+    its one-line warnings, writes no log, and puts MuJoCo's handler back after."""
+    import mujoco
+
+    monkeypatch.chdir(tmp_path)
+    body = _ball("b", 0.0)
+    xml = f'<mujoco><custom><numeric name="n" data="nan 0 1"/></custom><worldbody>{body}'
+    (tmp_path / "nan.xml").write_text(xml + "</worldbody></mujoco>")
+    before = mujoco.get_mju_user_warning()
+    assert main(["simulate", "--model", "nan.xml", "--steps", "5", "--json"]) == 0
+    err = capsys.readouterr().err
+    warned = "jointlimit simulate: warning: MuJoCo: XML contains a 'NaN'"
+    assert err.startswith(warned) and err.count("\n") == 1, err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["nan.xml"]  # no MUJOCO_LOG.TXT
+    assert mujoco.get_mju_user_warning() is before
