@@ -7,6 +7,8 @@ import dataclasses
 import json
 import math
 import os
+import re
+import warnings
 
 import numpy as np
 import pytest
@@ -1842,3 +1844,109 @@ def test_mujoco_warnings_are_the_command_s_own_lines(tmp_path, capsys, monkeypat
     assert err.startswith(warned) and err.count("\n") == 1, err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["nan.xml"]  # no MUJOCO_LOG.TXT
     assert mujoco.get_mju_user_warning() is before
+
+
+def _library_cases():
+    """``(label, call, error class, message fragment)`` a fourth hostile run found: a
+    bare AttributeError, IndexError, numpy or JAX error from inside, or a NaN result."""
+    import mujoco
+
+    import jointlimit as jl
+    from jointlimit.geometry import quaternion as quat
+    from jointlimit.geometry.cone import orthonormal_basis
+    from jointlimit.geometry.quaternion import GeometryError
+    from jointlimit.geometry.swingtwist import SwingTwistError
+    from jointlimit.poses.assess import AssessError
+    from jointlimit.poses.learn import RecordingTrainingError
+    from jointlimit.runtime.attach import LimitsSetupTypeError, StateArrayTypeError
+    from jointlimit.som.limiter import LimiterError, LimiterTypeError
+    from jointlimit.som.network import SOMError, SOMTypeError
+    from jointlimit.som.output import OutputSpecError
+
+    cfg = jl.SOMConfig(rows=3, cols=3, epochs=3, batch_size=16)
+    x = jl.training_swings(jl.SwingCone(45.0), 60)
+    som = jl.train(x, cfg)
+    rng = np.random.default_rng(0)
+    q = rng.normal(size=(80, 4))
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    arm = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    state = np.tile(arm.qpos0, (3, 1))
+    one, many = np.tile([1.0, 0, 0, 0], (3, 1)), np.tile([1.0, 0, 0, 0], (2, 1))
+    with warnings.catch_warnings():  # (NumPy's own note that np.matrix is deprecated)
+        warnings.simplefilter("ignore", PendingDeprecationWarning)
+        mats = [np.asmatrix(state.copy()) for _ in range(2)]
+    return [
+        ("SOM without a config", lambda: jl.SOM(som.weights, None), SOMTypeError, "SOMConfig"),
+        ("qe of 3-D data", lambda: jl.quantization_error(som, x[None]), SOMError, "(N, 4)"),
+        ("qe of 1-D weights", lambda: jl.quantization_error(np.ones(3), x), SOMError, "(K, 4)"),
+        ("qe of no data", lambda: jl.quantization_error(som, x[:0]), SOMError, "N >= 1"),
+        ("te of no data", lambda: jl.topographic_error(som, x[:0]), SOMError, "N >= 1"),
+        ("te of weights", lambda: jl.topographic_error(som.weights, x), SOMTypeError, "SOM"),
+        ("threshold of no data", lambda: jl.calibrate_threshold(som, x[:0]), SOMError, "N >= 1"),
+        ("threshold of no map", lambda: jl.calibrate_threshold(None, x), LimiterTypeError, "SOM"),
+        ("threshold quantile", lambda: jl.calibrate_threshold(som, x, "1"), LimiterError, "number"),
+        ("seeds as a string", lambda: jl.train_many(x, cfg, seeds="ab"), SOMTypeError, "seeds"),
+        ("seeds as floats", lambda: jl.train_many(x, cfg, seeds=[1.5]), SOMTypeError, "integers"),
+        ("progress not callable", lambda: jl.train(x, cfg, progress=3), SOMTypeError, "progress"),
+        ("ball_joints(None)", lambda: jl.ball_joints(None), LimitsSetupTypeError, "MjModel"),
+        ("find_shoulders('x')", lambda: jl.find_shoulders("x"), LimitsSetupTypeError, "MjModel"),
+        ("basis of 2 numbers", lambda: orthonormal_basis((1.0, 0.0)), GeometryError, "3 numbers"),
+        ("basis of zero", lambda: orthonormal_basis((0.0, 0.0, 0.0)), GeometryError, "non-zero"),
+        ("basis of inf", lambda: orthonormal_basis((np.inf, 0, 0)), GeometryError, "finite"),
+        (
+            "a PoseSeries' zero limb axis",
+            lambda: jl.fit_recorded_map(jl.PoseSeries(q, limb_axis=np.zeros(3)), config=cfg),
+            RecordingTrainingError,
+            "poses.limb_axis must be non-zero",
+        ),
+        (
+            "times as a string",
+            lambda: jl.assess(jl.SwingCone(45.0), jl.PoseSeries(q, times="abc")),
+            AssessError,
+            "times must be",
+        ),
+        (
+            "np.matrix state, Python engine",
+            lambda: jl.JointLimits(arm, jl.SwingCone(45.0), engine="python").apply_batch(mats[0]),
+            StateArrayTypeError,
+            "plain NumPy array",
+        ),
+        (
+            "np.matrix state, numba engine",
+            lambda: jl.JointLimits(arm, jl.SwingCone(45.0), engine="numba").apply_batch(mats[1]),
+            StateArrayTypeError,
+            "plain NumPy array",
+        ),
+        ("cross of 2-vectors", lambda: quat.cross(np.ones(2), np.ones(3)), GeometryError, "3)"),
+        ("angle of 3 vs 2", lambda: quat.geodesic_angle(one, many), GeometryError, "broadcast"),
+        ("product of 3 vs 2", lambda: quat.multiply(one, many), GeometryError, "broadcast"),
+        ("hemisphere 3 vs 2", lambda: quat.same_hemisphere(one, many), GeometryError, "broadcast"),
+        ("axis as a string", lambda: quat.from_axis_angle("abc", 1.0), GeometryError, "numbers"),
+        ("slerp at NaN", lambda: quat.slerp(one[0], q[0], np.nan), GeometryError, "finite"),
+        ("slerp at 'a'", lambda: quat.slerp(one[0], q[0], "a"), GeometryError, "numbers"),
+        ("tol_deg 'a'", lambda: jl.SwingTwistLimit(tol_deg="a"), SwingTwistError, "tol_deg"),
+        ("normalize='no'", lambda: jl.OutputSpec(normalize="no"), OutputSpecError, "normalize"),
+        (
+            "fit_swing_axes='no'",
+            lambda: jl.fit_swingtwist(q, fit_swing_axes="no"),
+            GeometryError,
+            "fit_swing_axes",
+        ),
+    ]
+
+
+def test_library_inputs_a_fourth_hostile_run_found():
+    """Each bad call raises the library's own error, naming the problem."""
+    import jointlimit as jl
+
+    for label, call, cls, fragment in _library_cases():
+        with pytest.raises(cls, match=re.escape(fragment)) as info:
+            call()
+        assert isinstance(info.value, jl.Error), label
+    # what still works: a non-unit basis axis is scaled, a unit one used as given
+    from jointlimit.geometry.cone import orthonormal_basis
+
+    e1, e2 = orthonormal_basis((0.0, 0.0, 2.0))
+    np.testing.assert_allclose(np.cross(e1, e2), [0.0, 0.0, 1.0], atol=1e-15)
+    unit, scaled = orthonormal_basis((0.0, 0.0, 1.0)), orthonormal_basis((0, 0, 2))
+    assert unit[0].tolist() == scaled[0].tolist()

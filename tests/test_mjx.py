@@ -290,6 +290,12 @@ def test_input_errors(chain):
                 limit_params(JointLimits(arm, SwingCone(twist="free"))),
             ]
         )
+    # params stacked for worlds outside vmap: a broadcasting TypeError from inside
+    stacked = stack_params([params] * 3)
+    with pytest.raises(MJXLimitError, match="carry a world axis"):
+        limit(stacked, np.zeros((3, model.nq)), np.zeros((3, model.nv)))
+    with pytest.raises(MJXLimitError, match="carry a world axis"):
+        limit(stack_params([params]), np.zeros(model.nq), np.zeros(model.nv))
     assert issubclass(MJXLimitError, Error)
 
     class Custom:  # a Limiter the compiled engines do not know

@@ -43,7 +43,7 @@ def spread_init(data: np.ndarray, n_nodes: int, seed: int) -> np.ndarray:
 
 def run(data, config: SOMConfig, init, search: str):
     """Train through the internal entry point with the winner search forced."""
-    x = jnp.asarray(som._check_data(data), jnp.float32)
+    x = jnp.asarray(som.check_patterns(data), jnp.float32)
     w0 = jnp.asarray(init, jnp.float32)
     keys = som._keys(config.seed)[1]
     return som._run(x, w0, keys, config, None, batched=False, search=search)
@@ -98,7 +98,7 @@ def test_full_search_equals_plain_argmin_bit_for_bit():
 
 def test_full_search_trainer_equals_plain_trainer_bit_for_bit(data):
     cfg = small(rows=9, cols=11, epochs=60)
-    x = jnp.asarray(som._check_data(data), jnp.float32)
+    x = jnp.asarray(som.check_patterns(data), jnp.float32)
     for init in (spread_init(data, cfg.n_nodes, 0), som.initial_weights(cfg)):
         w, qe = run(data, cfg, init, "full")
         w0, qe0 = plain_train(
@@ -192,7 +192,7 @@ def _true_outside_distance(x, w, c, rows, cols, radius):
 def test_local_search_steps_give_full_winners_and_valid_bounds(data):
     rows, cols, radius = 10, 10, som._LOCAL_RADIUS
     cfg = small(rows=rows, cols=cols, epochs=80)
-    x = jnp.asarray(som._check_data(data), jnp.float32)
+    x = jnp.asarray(som.check_patterns(data), jnp.float32)
     x64 = np.asarray(x, np.float64)
     find = local_search(rows, cols, radius, som._local_capacity(len(x)))
     full = jax.jit(som._bmu)
@@ -224,7 +224,7 @@ def test_every_branch_of_the_fallback_gives_the_full_winners(data):
     # full search; all valid: the window alone. Each must agree with the full search.
     rows, cols = 10, 10
     cfg = small(rows=rows, cols=cols, epochs=200)
-    x = jnp.asarray(som._check_data(data), jnp.float32)
+    x = jnp.asarray(som.check_patterns(data), jnp.float32)
     w = jnp.asarray(train(data, cfg).weights, jnp.float32)
     capacity = som._local_capacity(len(x))
     find = local_search(rows, cols, som._LOCAL_RADIUS, capacity)
@@ -304,7 +304,7 @@ def test_full_search_in_blocks_equals_plain_trainer(data, search, tiny_blocks):
     # (no blocks, so the same program) is compiled once
     cfg = small(rows=9, cols=11, epochs=60)
     init = som.initial_weights(cfg)
-    x = jnp.asarray(som._check_data(data), jnp.float32)
+    x = jnp.asarray(som.check_patterns(data), jnp.float32)
     assert len(x) > 128  # more than one block, the last one padded
     w, qe = run(data, cfg, init, search)
     w0, qe0 = plain_train(

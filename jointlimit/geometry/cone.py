@@ -153,9 +153,16 @@ class ConeParams:
 def orthonormal_basis(axis) -> tuple[np.ndarray, np.ndarray]:
     """Two unit vectors ``e1, e2`` with ``(e1, e2, axis)`` right-handed and orthonormal.
 
-    The choice is deterministic, so azimuths measured with it are reproducible.
+    The choice is deterministic, so azimuths measured with it are reproducible. A unit
+    ``axis`` is used as given; another non-zero one is scaled to unit length first.
+
+    Raises:
+        GeometryError: ``axis`` is not 3 finite numbers, or is zero.
     """
+    unit = quat.unit_vector(axis, name="axis")
     a = np.asarray(axis, dtype=np.float64)
+    if not abs(float(a @ a) - 1.0) <= 1e-12:  # (bit for bit where it is already unit)
+        a = unit
     helper = np.array([1.0, 0.0, 0.0]) if abs(a[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     e1 = quat.cross(helper, a)
     e1 /= np.linalg.norm(e1)

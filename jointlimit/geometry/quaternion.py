@@ -210,6 +210,33 @@ def _quats(xp, a, name: str = "q"):
     return arr
 
 
+def _vectors(xp, a, name: str):
+    """:func:`_array` of 3-vectors ``(..., 3)``, or one GeometryError naming the shape."""
+    try:
+        arr = _array(xp, a)
+    except (TypeError, ValueError) as exc:
+        raise GeometryError(
+            f"{name} must be an array of numbers of shape (..., 3): {exc}"
+        ) from None
+    if arr.ndim == 0 or arr.shape[-1] != 3:
+        raise GeometryError(f"{name} must have shape (..., 3); got shape {arr.shape}")
+    return arr
+
+
+def _unpaired(exc: Exception, a, b, na: str, nb: str) -> Exception:
+    """The GeometryError for two arrays whose batch shapes do not broadcast (called
+    where their arithmetic failed, so the check costs nothing on the way that works),
+    or ``exc`` itself where they do and it failed for another reason."""
+    try:
+        np.broadcast_shapes(a.shape[:-1], b.shape[:-1])
+    except ValueError:
+        return GeometryError(
+            f"{na} and {nb} have batch shapes {a.shape[:-1]} and {b.shape[:-1]}, which do "
+            "not broadcast together"
+        )
+    return exc
+
+
 def canonical(q, *, xp=np) -> np.ndarray:
     """Representative of each rotation with ``w >= 0``.
 
@@ -226,7 +253,11 @@ def canonical(q, *, xp=np) -> np.ndarray:
 def same_hemisphere(q, ref, *, xp=np) -> np.ndarray:
     """``q`` or ``-q``, whichever has a non-negative dot product with ``ref``."""
     q = _quats(xp, q)
-    d = xp.sum(q * _quats(xp, ref, "ref"), axis=-1, keepdims=True)
+    ref = _quats(xp, ref, "ref")
+    try:
+        d = xp.sum(q * ref, axis=-1, keepdims=True)
+    except (TypeError, ValueError) as exc:
+        raise _unpaired(exc, q, ref, "q", "ref") from None
     return xp.where(d < 0.0, -q, q)
 
 
@@ -236,25 +267,31 @@ def multiply(a, b, *, xp=np) -> np.ndarray:
     b = _quats(xp, b, "b")
     aw, ax, ay, az = a[..., 0], a[..., 1], a[..., 2], a[..., 3]
     bw, bx, by, bz = b[..., 0], b[..., 1], b[..., 2], b[..., 3]
-    return xp.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+    try:
+        return xp.stack(
+            [
+                aw * bw - ax * bx - ay * by - az * bz,
+                aw * bx + ax * bw + ay * bz - az * by,
+                aw * by - ax * bz + ay * bw + az * bx,
+                aw * bz + ax * by - ay * bx + az * bw,
+            ],
+            axis=-1,
+        )
+    except (TypeError, ValueError) as exc:
+        raise _unpaired(exc, a, b, "a", "b") from None
 
 
 def cross(a, b, *, xp=np) -> np.ndarray:
     """Cross product of 3-vectors over the last axis (``np.cross``, without its
     per-call overhead, which dominates for the few vectors of a physics step)."""
-    a = _array(xp, a)
-    b = _array(xp, b)
+    a = _vectors(xp, a, "a")
+    b = _vectors(xp, b, "b")
     ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
     bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    try:
+        return xp.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    except (TypeError, ValueError) as exc:
+        raise _unpaired(exc, a, b, "a", "b") from None
 
 
 def conjugate(q, *, xp=np) -> np.ndarray:
@@ -281,8 +318,13 @@ def from_axis_angle(axis, angle) -> np.ndarray:
 
     The axis is normalised; a zero axis is an error.
     """
-    axis = np.asarray(axis, dtype=np.float64)
-    angle = np.asarray(angle, dtype=np.float64)
+    try:
+        axis = np.asarray(axis, dtype=np.float64)
+        angle = np.asarray(angle, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise GeometryError(
+            f"axis and angle must be numbers; got {axis!r:.60}, {angle!r:.60}"
+        ) from None
     if axis.shape[-1:] != (3,):
         raise GeometryError(f"axis must have shape (..., 3); got shape {axis.shape}")
     if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
@@ -327,9 +369,14 @@ def slerp(a, b, t) -> np.ndarray:
     Follows the shorter arc (``b`` is flipped into ``a``'s hemisphere). ``t`` broadcasts
     against the leading axes. Nearly equal inputs fall back to normalised lerp.
     """
-    a = np.asarray(a, dtype=np.float64)
+    a = _quats(np, a, "a")
     b = same_hemisphere(b, a)
-    t = np.asarray(t, dtype=np.float64)[..., None]
+    try:
+        t = np.asarray(t, dtype=np.float64)[..., None]
+    except (TypeError, ValueError):
+        raise GeometryError(f"t must be numbers; got {t!r:.60}") from None
+    if not np.all(np.isfinite(t)):
+        raise GeometryError("t must be finite")
     d = np.clip(np.sum(a * b, axis=-1, keepdims=True), -1.0, 1.0)
     theta = np.arccos(d)
     s = np.sin(theta)

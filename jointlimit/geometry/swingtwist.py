@@ -580,7 +580,10 @@ class SwingTwistLimit:
         if not -180.0 <= tw[0] <= tw[1] <= 180.0:
             raise SwingTwistError(f"twist_deg must satisfy -180 <= lo <= hi <= 180; got {tw}")
         e1, _, a = swing_frame(self.axis, self.swing_axis)
-        t = float(self.tol_deg)
+        t = self.tol_deg
+        if isinstance(t, bool | np.bool_) or not isinstance(t, numbers.Real):
+            raise SwingTwistError(f"tol_deg must be a finite number >= 0; got {t!r}")
+        t = float(t)
         if not math.isfinite(t) or t < 0.0:
             raise SwingTwistError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
         object.__setattr__(self, "swing_deg", sw)
@@ -745,6 +748,8 @@ def fit_swingtwist(
     ±180° (data twisting across the half-turn gets a range that spans the turn).
     """
     q = _check_fit_input(quats, coverage)
+    if not isinstance(fit_swing_axes, bool | np.bool_):  # bool("no") is True
+        raise quat.GeometryError(f"fit_swing_axes must be True or False; got {fit_swing_axes!r}")
     if (
         isinstance(twist_floor_deg, bool)
         or not isinstance(twist_floor_deg, numbers.Real)

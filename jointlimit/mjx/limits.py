@@ -995,13 +995,19 @@ def limit(params: LimitParams, qpos, qvel):
         correction: that world was left unchanged).
 
     Raises:
-        MJXLimitError: (at trace time) ``qpos``/``qvel`` of the wrong shape or dtype.
+        MJXLimitError: (at trace time) ``qpos``/``qvel`` of the wrong shape or dtype, or
+            params stacked for several worlds (:func:`stack_params`) outside ``vmap``.
     """
     if not isinstance(params, LimitParams):
         raise MJXLimitError(f"params must be a LimitParams; got {type(params).__name__}")
     problem = params_problem(params)
     if problem:
         raise MJXLimitError(f"params: {problem} (make them with limit_params)")
+    if any(len(jp.p.shape) != 1 for jp in params.joints):  # (under vmap the axis is gone)
+        raise MJXLimitError(
+            "these params carry a world axis (stack_params): map the limit over the worlds, "
+            "jax.vmap(limit)(params, qpos, qvel), or use limited_step(..., per_world=True)"
+        )
     qpos, qvel = _numbers(qpos, "qpos"), _numbers(qvel, "qvel")
     if qpos.ndim < 1 or qpos.shape[-1] != params.nq:
         raise MJXLimitError(f"qpos must have shape (..., {params.nq}); got {qpos.shape}")

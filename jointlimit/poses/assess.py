@@ -110,7 +110,10 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
     if q.ndim != 2 or len(q) == 0:
         raise AssessError(f"poses must have shape (N, 4) with N >= 1; got {q.shape}")
     if times is not None:
-        times = np.asarray(times, dtype=np.float64)
+        try:
+            times = np.asarray(times, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise AssessError(f"times must be {len(q)} finite numbers; got {times!r:.60}") from None
         if times.shape != (len(q),) or not np.all(np.isfinite(times)):
             raise AssessError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
         back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted

@@ -172,9 +172,13 @@ def fit_recorded_map(
         share, quantile = fit_options(core_share=core_share, margin_quantile=margin_quantile)
     except BoundaryError as exc:
         raise RecordingTrainingError(str(exc)) from None
+    if limb_axis is None and poses.limb_axis is not None:
+        limb_axis, axis_name = poses.limb_axis, "poses.limb_axis"
+    else:
+        axis_name = "limb_axis"
     if limb_axis is not None:
         try:  # stored unit length (overflow-safe), so every later reader accepts it
-            limb_axis = quat.unit_vector(limb_axis, name="limb_axis")
+            limb_axis = quat.unit_vector(limb_axis, name=axis_name)
         except quat.GeometryError as exc:
             raise RecordingTrainingError(str(exc)) from None
     if config.rows < 2 or config.cols < 2:
@@ -204,7 +208,7 @@ def fit_recorded_map(
             "describes no range of motion)"
         )
     som = train(train_q, config, progress=progress)
-    axis = limb_axis if limb_axis is not None else poses.limb_axis
+    axis = limb_axis
     source = {
         "kind": "recorded",
         "file": poses.source,

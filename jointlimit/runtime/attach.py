@@ -116,8 +116,15 @@ class StateArrayTypeError(Error, TypeError):
     float64 array (a list, an int or bool array)."""
 
 
+def check_model(model) -> None:
+    """Raise :class:`LimitsSetupTypeError` unless ``model`` is a ``mujoco.MjModel``."""
+    if not isinstance(model, mujoco.MjModel):
+        raise LimitsSetupTypeError(f"model must be a mujoco.MjModel; got {type(model).__name__}")
+
+
 def ball_joints(model: mujoco.MjModel) -> list[str]:
     """Names of the model's ball joints, in joint order (unnamed ones as ``#id``)."""
+    check_model(model)
     return [
         _joint_name(model, j)
         for j in range(model.njnt)
@@ -337,10 +344,7 @@ class JointLimits:
             limits,
             {"joints": joints, "limb_axis": limb_axis, "neutral": neutral, "engine": engine},
         )
-        if not isinstance(model, mujoco.MjModel):
-            raise LimitsSetupTypeError(
-                f"model must be a mujoco.MjModel; got {type(model).__name__}"
-            )
+        check_model(model)
         if not isinstance(clip_velocity, bool | np.bool_):  # bool("no") is True
             raise LimitsSetupTypeError(
                 f"clip_velocity must be True or False; got {clip_velocity!r}"
@@ -988,6 +992,11 @@ def _state_array(a, name: str, nsim: int | None, n: int) -> np.ndarray:
             f"{name} must be a NumPy float64 array of shape {shape}, corrected in place; "
             f"got a {type(a).__name__} (a copy would be corrected and the caller's state "
             "left as it was)"
+        )
+    if type(a) is not np.ndarray:  # np.matrix, masked arrays: * and indexing differ
+        raise StateArrayTypeError(
+            f"{name} must be a plain NumPy array, not a {type(a).__name__}; pass "
+            "np.asarray(x) (a view of the same memory) and it is corrected in place"
         )
     if a.ndim != 2 or a.shape[1] != n or (nsim is not None and a.shape[0] != nsim):
         raise StateArrayError(f"{name} must have shape {shape}; got {a.shape}")

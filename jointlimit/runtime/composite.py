@@ -122,7 +122,7 @@ from ..geometry import frames, hinges
 from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
 from ..som.limiter import limiter_problem
-from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, joint_id
+from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, check_model, joint_id
 
 __all__ = [
     "CompositeJoint",
@@ -825,6 +825,7 @@ def find_shoulders(model: mujoco.MjModel) -> list[tuple[str, ...]]:
     Raises:
         CompositeJointError: no such group in the model.
     """
+    check_model(model)
     found: list[list[int]] = []
     for j in range(model.njnt):
         name = _joint_name(model, j).lower()

@@ -253,9 +253,15 @@ def calibrate_threshold(som: SOM, data, quantile: float = 1.0) -> float:
 
     With ``quantile=1`` every training pattern counts as valid.
     """
+    from .network import SOM, check_patterns
+
+    if not isinstance(som, SOM):
+        raise LimiterTypeError(f"som must be a SOM; got {type(som).__name__}")
+    if isinstance(quantile, bool | np.bool_) or not isinstance(quantile, int | float | np.floating):
+        raise LimiterError(f"quantile must be a number in (0, 1]; got {quantile!r}")
     if not 0.0 < quantile <= 1.0:
         raise LimiterError(f"quantile must be in (0, 1]; got {quantile!r}")
-    x = quat.canonical(quat.as_unit(data, name="data"))
+    x = check_patterns(data)
     return float(np.quantile(nearest_distance(som.weights, x), quantile))
 
 

@@ -34,7 +34,8 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-from collections.abc import Callable, Sequence
+import numbers
+from collections.abc import Callable, Iterable, Sequence
 from typing import Literal, get_args
 
 import jax
@@ -194,6 +195,8 @@ class SOM:
     boundary: Boundary | None = None
 
     def __post_init__(self):
+        if not isinstance(self.config, SOMConfig):
+            raise SOMTypeError(f"config must be a SOMConfig; got {type(self.config).__name__}")
         if self.boundary is not None and (
             not isinstance(self.boundary, Boundary) or self.boundary.n_nodes != self.config.n_nodes
         ):
@@ -273,11 +276,46 @@ def minibatch_order(seed: int, epoch: int, n: int) -> np.ndarray:
     return np.asarray(jax.random.permutation(jax.random.fold_in(key, epoch), n))
 
 
-def _check_data(data) -> np.ndarray:
+def check_patterns(data) -> np.ndarray:
+    """``data`` as ``(N, 4)`` canonical unit quaternions, N >= 1 (:class:`SOMError` else)."""
     x = quat.as_unit(data, name="data")
     if x.ndim != 2 or len(x) < 1:
         raise SOMError(f"data must have shape (N, 4) with N >= 1; got {x.shape}")
     return quat.canonical(x)
+
+
+def _check_progress(progress) -> None:
+    if progress is not None and not callable(progress):
+        raise SOMTypeError(
+            f"progress must be None or a callable(epochs_done, epochs_total); "
+            f"got {type(progress).__name__}"
+        )
+
+
+def _check_seeds(seeds) -> list[int]:
+    if isinstance(seeds, str | bytes) or not isinstance(seeds, Iterable):
+        raise SOMTypeError(f"seeds must be a sequence of integers; got {seeds!r}")
+    out = []
+    for s in seeds:
+        if isinstance(s, bool | np.bool_) or not isinstance(s, numbers.Integral):
+            raise SOMTypeError(f"seeds must be integers; got {s!r}")
+        out.append(int(s))
+    return out
+
+
+def _map_weights(som) -> np.ndarray:
+    """The ``(K, 4)`` node weights of a :class:`SOM`, or of a finite array of them."""
+    if isinstance(som, SOM):
+        return som.weights
+    try:
+        w = np.asarray(som, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise SOMTypeError(
+            f"som must be a SOM or (K, 4) weights; got {type(som).__name__}"
+        ) from None
+    if w.ndim != 2 or w.shape[1] != 4 or len(w) < 1 or not np.all(np.isfinite(w)):
+        raise SOMError(f"weights must be finite with shape (K, 4), K >= 1; got shape {w.shape}")
+    return w
 
 
 # --------------------------------------------------------------------------- jitted core
@@ -616,7 +654,8 @@ def train(
     config = SOMConfig() if config is None else config
     if not isinstance(config, SOMConfig):
         raise SOMTypeError(f"config must be a SOMConfig; got {type(config).__name__}")
-    x = jnp.asarray(_check_data(data), dtype=jnp.float32)
+    _check_progress(progress)
+    x = jnp.asarray(check_patterns(data), dtype=jnp.float32)
     k_init, k_shuffle = _keys(config.seed)
     w0 = (
         _init(k_init, config.n_nodes, config.init_scale)
@@ -658,16 +697,17 @@ def train_many(
     config = SOMConfig() if config is None else config
     if not isinstance(config, SOMConfig):
         raise SOMTypeError(f"config must be a SOMConfig; got {type(config).__name__}")
-    seeds = [int(s) for s in seeds]
+    _check_progress(progress)
+    seeds = _check_seeds(seeds)
     if not seeds:
         raise SOMError("seeds must name at least one seed")
     arr = np.asarray(data, dtype=np.float64)
     if arr.ndim == 3:
         if arr.shape[0] != len(seeds):
             raise SOMError(f"data holds {arr.shape[0]} sets but {len(seeds)} seeds were given")
-        x = np.stack([_check_data(d) for d in arr])
+        x = np.stack([check_patterns(d) for d in arr])
     else:
-        x = np.broadcast_to(_check_data(arr), (len(seeds),) + arr.shape)
+        x = np.broadcast_to(check_patterns(arr), (len(seeds),) + arr.shape)
     configs = [dataclasses.replace(config, seed=s) for s in seeds]
     if init is not None:
         init = np.asarray(init, dtype=np.float64)
@@ -709,8 +749,8 @@ def winners(weights, x, k: int = 1) -> np.ndarray:
 
 def quantization_error(som: SOM | np.ndarray, data) -> float:
     """Mean Euclidean (R^4) distance from each pattern (``w >= 0``) to its winner."""
-    w = som.weights if isinstance(som, SOM) else np.asarray(som, dtype=np.float64)
-    x = quat.canonical(quat.as_unit(data, name="data"))
+    w = _map_weights(som)
+    x = check_patterns(data)
     c = winners(w, x, 1)[:, 0]
     return float(np.mean(np.linalg.norm(x - w[c], axis=-1)))
 
@@ -720,7 +760,9 @@ def topographic_error(som: SOM, data) -> float:
 
     Neighbours are the 8 surrounding grid cells (Chebyshev distance 1).
     """
-    x = quat.canonical(quat.as_unit(data, name="data"))
+    if not isinstance(som, SOM):
+        raise SOMTypeError(f"som must be a SOM; got {type(som).__name__}")
+    x = check_patterns(data)
     if som.config.n_nodes < 2:
         return 0.0
     c = winners(som.weights, x, 2)

@@ -117,6 +117,9 @@ class OutputSpec:
             raise OutputSpecError(
                 f"geometric must be one of {GEOMETRIC_VARIANTS}; got {self.geometric!r}"
             )
+        if not isinstance(self.normalize, bool | np.bool_):  # bool("no") is True
+            raise OutputSpecError(f"normalize must be True or False; got {self.normalize!r}")
+        object.__setattr__(self, "normalize", bool(self.normalize))
         if self.method == "geometric" and self.geometric == "topological" and self.n_nodes > 8:
             raise OutputSpecError(
                 "the topological variant has at most 8 grid neighbours (n_nodes <= 8)"

@@ -152,7 +152,7 @@ def train_sharded(
             "update applies its batches one after another: train it with network.train"
         )
     devs = shard_devices(devices)
-    x = network._check_data(data).astype(np.float32)
+    x = network.check_patterns(data).astype(np.float32)
     n = len(x)
     d = len(devs)
     n_local = -(-n // d)
