@@ -1833,12 +1833,10 @@ def _mujoco_warnings():
             seen.add(message)
             _one_line_warning(f"MuJoCo: {message}", RuntimeWarning, "", 0)
 
-    previous = mujoco.get_mju_user_warning()
-    mujoco.set_mju_user_warning(warn)
-    try:
+    from .runtime.attach import mujoco_hook
+
+    with mujoco_hook(mujoco.get_mju_user_warning, mujoco.set_mju_user_warning, warn):
         yield
-    finally:
-        mujoco.set_mju_user_warning(previous)
 
 
 def main(argv: list[str] | None = None) -> int:

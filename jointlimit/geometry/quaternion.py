@@ -199,27 +199,23 @@ def _quats(xp, a, name: str = "q"):
     """:func:`_array` of quaternions ``(..., 4)``, or one GeometryError naming the shape
     (None, a ragged list or a 0-d value too): cheap enough for every call, unlike
     :func:`as_quat`'s finiteness scan."""
-    try:
-        arr = _array(xp, a)
-    except (TypeError, ValueError) as exc:
-        raise GeometryError(
-            f"{name} must be an array of numbers of shape (..., 4): {exc}"
-        ) from None
-    if arr.ndim == 0 or arr.shape[-1] != 4:
-        raise GeometryError(f"{name} must have shape (..., 4) (w, x, y, z); got shape {arr.shape}")
-    return arr
+    return _last_axis(xp, a, name, 4, " (w, x, y, z)")
 
 
 def _vectors(xp, a, name: str):
-    """:func:`_array` of 3-vectors ``(..., 3)``, or one GeometryError naming the shape."""
+    """:func:`_array` of 3-vectors ``(..., 3)``, checked as :func:`_quats` checks."""
+    return _last_axis(xp, a, name, 3, "")
+
+
+def _last_axis(xp, a, name: str, size: int, what: str):
     try:
         arr = _array(xp, a)
     except (TypeError, ValueError) as exc:
         raise GeometryError(
-            f"{name} must be an array of numbers of shape (..., 3): {exc}"
+            f"{name} must be an array of numbers of shape (..., {size}): {exc}"
         ) from None
-    if arr.ndim == 0 or arr.shape[-1] != 3:
-        raise GeometryError(f"{name} must have shape (..., 3); got shape {arr.shape}")
+    if arr.ndim == 0 or arr.shape[-1] != size:
+        raise GeometryError(f"{name} must have shape (..., {size}){what}; got shape {arr.shape}")
     return arr
 
 

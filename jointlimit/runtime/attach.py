@@ -1220,9 +1220,18 @@ def compiling() -> Iterator[None]:
     Python control callback is installed ("engine error: Python exception raised");
     wrap such calls in ``with jointlimit.runtime.attach.compiling():``.
     """
-    current = mujoco.get_mjcb_control()
-    mujoco.set_mjcb_control(None)
+    with mujoco_hook(mujoco.get_mjcb_control, mujoco.set_mjcb_control, None):
+        yield
+
+
+@contextlib.contextmanager
+def mujoco_hook(get, put, value) -> Iterator[None]:
+    """One of MuJoCo's global hooks (``get``/``put``: ``mujoco.get_mjcb_control`` and
+    ``mujoco.set_mjcb_control``, say) set to ``value`` for the block, the one before put
+    back after it."""
+    previous = get()
+    put(value)
     try:
         yield
     finally:
-        mujoco.set_mjcb_control(current)
+        put(previous)
