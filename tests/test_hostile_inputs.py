@@ -1925,6 +1925,8 @@ def _library_cases():
         ("slerp at NaN", lambda: quat.slerp(one[0], q[0], np.nan), GeometryError, "finite"),
         ("slerp at 'a'", lambda: quat.slerp(one[0], q[0], "a"), GeometryError, "numbers"),
         ("tol_deg 'a'", lambda: jl.SwingTwistLimit(tol_deg="a"), SwingTwistError, "tol_deg"),
+        ("a cone of '45'", lambda: jl.SwingCone("45"), GeometryError, "half_angle_deg"),
+        ("a cone's tol '0'", lambda: jl.SwingCone(45.0, tol_deg="0"), GeometryError, "tol_deg"),
         ("normalize='no'", lambda: jl.OutputSpec(normalize="no"), OutputSpecError, "normalize"),
         (
             "fit_swing_axes='no'",

@@ -194,7 +194,8 @@ class SwingCone:
 
     def __post_init__(self):
         try:
-            if isinstance(self.half_angle_deg, bool | np.bool_):  # float(True) is 1.0
+            # float(True) is 1.0 and float("45") 45.0: a number is wanted
+            if isinstance(self.half_angle_deg, bool | np.bool_ | str | bytes):
                 raise TypeError("half_angle_deg")
             h = float(self.half_angle_deg)
         except (TypeError, ValueError, OverflowError):  # (an int past the floats)
@@ -209,6 +210,8 @@ class SwingCone:
         if self.twist not in TWIST_MODES:
             raise quat.GeometryError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")
         try:
+            if isinstance(self.tol_deg, bool | np.bool_ | str | bytes):
+                raise TypeError("tol_deg")
             t = float(self.tol_deg)
         except (TypeError, ValueError):
             t = math.nan
