@@ -1858,7 +1858,11 @@ def _library_cases():
     from jointlimit.geometry.swingtwist import SwingTwistError
     from jointlimit.poses.assess import AssessError
     from jointlimit.poses.learn import RecordingTrainingError
-    from jointlimit.runtime.attach import LimitsSetupTypeError, StateArrayTypeError
+    from jointlimit.runtime.attach import (
+        JointLimit,
+        LimitsSetupTypeError,
+        StateArrayTypeError,
+    )
     from jointlimit.som.limiter import LimiterError, LimiterTypeError
     from jointlimit.som.network import SOMError, SOMTypeError
     from jointlimit.som.output import OutputSpecError
@@ -1926,6 +1930,14 @@ def _library_cases():
         ("slerp at 'a'", lambda: quat.slerp(one[0], q[0], "a"), GeometryError, "numbers"),
         ("tol_deg 'a'", lambda: jl.SwingTwistLimit(tol_deg="a"), SwingTwistError, "tol_deg"),
         ("a cone of '45'", lambda: jl.SwingCone("45"), GeometryError, "half_angle_deg"),
+        (
+            "a joint named by a number",
+            lambda: JointLimit(
+                3, jl.SwingCone(45.0), np.array([0.0, 0, 1]), np.array([1.0, 0, 0, 0])
+            ),
+            LimitsSetupTypeError,
+            "joint must be a joint's name",
+        ),
         ("a cone's tol '0'", lambda: jl.SwingCone(45.0, tol_deg="0"), GeometryError, "tol_deg"),
         ("normalize='no'", lambda: jl.OutputSpec(normalize="no"), OutputSpecError, "normalize"),
         (

@@ -223,6 +223,8 @@ class JointLimit:
     neutral: np.ndarray
 
     def __post_init__(self):
+        if not isinstance(self.joint, str):  # a name, as JointLimits and the engines use it
+            raise LimitsSetupTypeError(f"joint must be a joint's name; got {self.joint!r}")
         problem = limiter_problem(self.limiter)
         if problem:
             raise LimitsSetupTypeError(f"joint {self.joint!r}: {problem}")
