@@ -1003,11 +1003,12 @@ def limit(params: LimitParams, qpos, qvel):
     problem = params_problem(params)
     if problem:
         raise MJXLimitError(f"params: {problem} (make them with limit_params)")
-    if any(len(jp.p.shape) != 1 for jp in params.joints):  # (under vmap the axis is gone)
-        raise MJXLimitError(
-            "these params carry a world axis (stack_params): map the limit over the worlds, "
-            "jax.vmap(limit)(params, qpos, qvel), or use limited_step(..., per_world=True)"
-        )
+    check_world_axis(  # (under vmap the axis is gone)
+        params,
+        False,
+        "map the limit over the worlds, jax.vmap(limit)(params, qpos, qvel), or use "
+        "limited_step(..., per_world=True)",
+    )
     qpos, qvel = _numbers(qpos, "qpos"), _numbers(qvel, "qvel")
     if qpos.ndim < 1 or qpos.shape[-1] != params.nq:
         raise MJXLimitError(f"qpos must have shape (..., {params.nq}); got {qpos.shape}")
@@ -1091,6 +1092,18 @@ def limit(params: LimitParams, qpos, qvel):
 #: The JointParams kinds :func:`limit` runs.
 KINDS = ("cone", "swingtwist", "map")
 _JUDGES = ("threshold", "boundary")
+
+
+def check_world_axis(params: LimitParams, per_world: bool, fix: str, make: str = "") -> None:
+    """``per_world`` params carry a leading world axis (:func:`stack_params`) on every
+    joint's leaves, others none; else :class:`MJXLimitError`, with ``fix`` (how to pass
+    stacked params) or ``make`` (how to stack them) in its message."""
+    for jp in params.joints:
+        nd = len(getattr(jp.p, "shape", ()))
+        if per_world and nd != 2:
+            raise MJXLimitError(f"per_world=True needs params with a leading world axis {make}")
+        if not per_world and nd != 1:
+            raise MJXLimitError(f"these params carry a world axis (stack_params): {fix}")
 
 
 def params_problem(params: LimitParams) -> str | None:

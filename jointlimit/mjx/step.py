@@ -15,7 +15,7 @@ import re
 import numpy as np
 
 from ..errors import Error
-from .limits import LimitParams, MJXLimitError, limit
+from .limits import LimitParams, MJXLimitError, check_world_axis, limit
 
 __all__ = ["MIN_MJX", "MJXUnavailableError", "check_versions", "limited_step", "unlimited_step"]
 
@@ -174,21 +174,6 @@ def _check_layout(mx, params: LimitParams) -> None:
             )
 
 
-def _check_world_axis(params: LimitParams, per_world: bool) -> None:
-    """``per_world`` params carry a leading world axis on every leaf, others none."""
-    for jp in params.joints:
-        nd = len(getattr(jp.p, "shape", ()))
-        if per_world and nd != 2:
-            raise MJXLimitError(
-                "per_world=True needs params with a leading world axis "
-                "(jointlimit.mjx.stack_params([...]))"
-            )
-        if not per_world and nd != 1:
-            raise MJXLimitError(
-                "these params carry a world axis (stack_params): pass per_world=True"
-            )
-
-
 def _check_worlds(params: LimitParams, qpos) -> None:
     """``per_world`` params hold one row per world of the batched ``qpos (W, nq)`` (the
     shapes are static: checked when the step is traced)."""
@@ -250,7 +235,9 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
             f"nv={limiter_params.nv}; this model has nq={mx.nq}, nv={mx.nv}"
         )
     _check_layout(mx, limiter_params)
-    _check_world_axis(limiter_params, per_world)
+    check_world_axis(
+        limiter_params, per_world, "pass per_world=True", "(jointlimit.mjx.stack_params([...]))"
+    )
     mjx = _mjx()
     physics = jax.vmap(lambda d: mjx.step(mx, d))
     refresh = jax.vmap(lambda d: mjx.forward(mx, d))
