@@ -19,6 +19,7 @@ subcommand is added by one ``_add_<name>`` function listed in :data:`COMMANDS`.
 from __future__ import annotations
 
 import argparse
+import codecs
 import contextlib
 import json
 import math
@@ -1839,10 +1840,34 @@ def _mujoco_warnings():
         yield
 
 
+#: What the command line's own characters become on a terminal that cannot show them
+#: (an ASCII locale): the rest become ``?``.
+_PLAIN = {"°": " deg", "µ": "u", "×": "x", "≤": "<=", "≥": ">=", "−": "-", "…": "..."}
+
+
+def _plain_text(exc: UnicodeError):
+    bad = exc.object[exc.start : exc.end]
+    return "".join(_PLAIN.get(c, "?") for c in bad), exc.end
+
+
+def _plain_streams() -> None:
+    """Let stdout and stderr print the degree sign and the like where their encoding
+    has no such character (``LC_ALL=C``): as ``deg`` and the like, not a
+    UnicodeEncodeError after the command's work. Files are written as UTF-8 anyway."""
+    codecs.register_error("jointlimit.plain", _plain_text)
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            "".join(_PLAIN).encode(getattr(stream, "encoding", None) or "utf-8")
+        except (UnicodeError, LookupError):
+            with contextlib.suppress(AttributeError, ValueError, OSError):
+                stream.reconfigure(errors="jointlimit.plain")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
     words = sys.argv[1:] if argv is None else list(argv)
+    _plain_streams()  # before the parser, whose help has degree signs
     with _signals():
         first = words[0] if words and not str(words[0]).startswith("-") else None
         _RUNNING[0] = "jointlimit" + (f" {first}" if first else "")

@@ -1964,3 +1964,44 @@ def test_library_inputs_a_fourth_hostile_run_found():
     np.testing.assert_allclose(np.cross(e1, e2), [0.0, 0.0, 1.0], atol=1e-15)
     unit, scaled = orthonormal_basis((0.0, 0.0, 1.0)), orthonormal_basis((0, 0, 2))
     assert unit[0].tolist() == scaled[0].tolist()
+
+
+def test_an_ascii_terminal_gets_plain_degrees_not_a_traceback(tmp_path):
+    """Under an ASCII locale (``LC_ALL=C``, no UTF-8 mode) every command's text output
+    ended in UnicodeEncodeError on the degree sign (status 1), ``train -o`` after it had
+    written its map. The streams now write such characters as plain text; --json and
+    the files (UTF-8) are as before."""
+    import subprocess
+    import sys
+
+    q = np.random.default_rng(0).normal(size=(50, 4))
+    np.save(tmp_path / "poses.npy", q / np.linalg.norm(q, axis=1, keepdims=True))
+    env = dict(os.environ, LC_ALL="C", PYTHONUTF8="0", PYTHONCOERCECLOCALE="0")
+    env.pop("PYTHONIOENCODING", None)
+    env.pop("LANG", None)
+
+    def run(*argv):
+        cmd = [sys.executable, "-m", "jointlimit", *argv]
+        return subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True)
+
+    probe = run("--version")
+    assert probe.returncode == 0
+    got = run("poses", "poses.npy", "--cone", "45")
+    assert got.returncode == 0, got.stderr.decode("utf-8", "replace")
+    out = got.stdout.decode("ascii")  # nothing but ASCII reached the terminal
+    assert "45 deg cone" in out and "violation max" in out
+    helped = run("simulate", "--help")
+    assert helped.returncode == 0 and helped.stdout.decode("ascii")
+
+
+@pytest.mark.parametrize("swing_axis", ["abc", [1, "x", 0], [1.0, 0.0]])
+def test_a_swing_axis_that_is_not_numbers_is_the_library_s_error(swing_axis):
+    """``swing_axis`` went through ``np.asarray(..., float)`` unchecked: a string gave
+    numpy's bare ValueError, where ``axis=`` gets a SwingTwistError naming it."""
+    import jointlimit as jl
+    from jointlimit.geometry.swingtwist import SwingTwistError
+
+    with pytest.raises(SwingTwistError, match="swing_axis must be 3 numbers"):
+        jl.SwingTwistLimit((30, 20), (-10, 10), swing_axis=swing_axis)
+    with pytest.raises(SwingTwistError, match="swing_axis must be 3 numbers"):
+        jl.fit_swingtwist(np.tile([1.0, 0, 0, 0], (10, 1)), swing_axis=swing_axis)

@@ -115,9 +115,11 @@ def swing_frame(axis, swing_axis=None) -> tuple[np.ndarray, np.ndarray, np.ndarr
     if swing_axis is None:
         e = np.array([1.0, 0.0, 0.0]) if abs(a[0]) <= 0.9 else np.array([0.0, 1.0, 0.0])
     else:
+        try:  # the check only: the axis is used as given (its length cancels below)
+            quat.unit_vector(swing_axis, name="swing_axis")
+        except quat.GeometryError as exc:
+            raise SwingTwistError(str(exc)) from None
         e = np.asarray(swing_axis, dtype=np.float64)
-        if e.shape != (3,) or not np.all(np.isfinite(e)):
-            raise SwingTwistError(f"swing_axis must be a finite 3-vector; got {swing_axis!r}")
     e1 = e - (e @ a) * a
     n = np.linalg.norm(e1)
     if n < 1e-6 * max(np.linalg.norm(e), 1e-300):
