@@ -546,6 +546,16 @@ def _table_with(shipped, change):
         (lambda t: t.__setitem__((slice(None), slice(bnd.T_PLANES, None)), 1e308), "facets must"),
         (lambda t: t.__setitem__((5, bnd.T_CHORD), 0.9 * t[5, bnd.T_CHORD]), "row 5 has chord"),
         (lambda t: t.__setitem__((2, bnd.T_REACH), 1.5), "row 2 has reach 1.5"),
+        # every ball a point (reach 1, the chord consistent with it): a hostile run's
+        # map that loaded and then corrected nothing
+        (
+            lambda t: (
+                (t.__setitem__((slice(None), bnd.T_REACH), 1.0),)
+                + (t.__setitem__((slice(None), bnd.T_CHORD), 1e-300),)
+            ),
+            "row 0 has reach 1 and chord 1e-300",
+        ),
+        (lambda t: t.__setitem__((4, bnd.T_CHORD), 1e-7), "chord at least 1e-06"),
     ],
 )
 def test_a_table_with_wrong_contents_is_refused(shipped, change, message):

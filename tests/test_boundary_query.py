@@ -344,3 +344,65 @@ def test_project_among_settles_on_the_correction_for_any_answer(shipped, tab):
                 assert tuple(p) + (piece,) == ref
     assert settled["near"] >= 0.75 * len(x)  # within 2 degrees of the rim: 88% settle
     assert settled["twisted"] > 0 and unsettled > 0
+
+
+ONE_BALL_XML = (
+    '<mujoco><worldbody><body><joint name="b" type="ball"/><geom size="0.05"/></body>'
+    "</worldbody></mujoco>"
+)
+
+
+def two_cluster_map():
+    """A map learned (as ``train --from`` does, 20 epochs) from two tight clusters of
+    orientations a half-turn apart: nodes left between them own pieces that do not hold
+    their own centre, and so do all the nodes near some of them."""
+    from jointlimit.poses import PoseSeries, fit_recorded_map
+    from jointlimit.som.network import SOMConfig
+
+    rng = np.random.default_rng(0)
+    c = np.concatenate([np.tile([1.0, 0, 0, 0], (300, 1)), np.tile([0.0, 1, 0, 0], (300, 1))])
+    c = quat.normalize(c + rng.normal(size=c.shape) * 0.01)
+    config = SOMConfig(rows=8, cols=8, epochs=20, seed=0)
+    som, _ = fit_recorded_map(PoseSeries(quats=c), config=config, holdout=0.0)
+    assert som.boundary is not None
+    return som
+
+
+@pytest.mark.parametrize("method", ["discrete", "geometric"])
+def test_a_correction_far_from_every_self_holding_node_still_lands_inside(method):
+    """The last fallback heads for the nearest node whose piece holds its centre, but it
+    looked only among the pieces near the nearest node: where none of those holds its
+    own centre (a map with nodes left between its data), the correction gave back its
+    invalid input, and JointLimits left poses up to 100 degrees outside in the state.
+    Now it takes the nearest such node of every piece; the engines agree."""
+    import mujoco
+
+    from jointlimit.runtime.attach import JointLimits
+    from jointlimit.som.output import OutputSpec
+
+    som = two_cluster_map()
+    tab = som.boundary.table
+    own = np.array([bnd.piece_holds(tab, j, *tab[j, :4]) for j in range(len(tab))])
+    assert 0 < (~own).sum() < len(tab)
+    lim = SOMLimiter(som, OutputSpec(method, n_nodes=2), mode="bisect")
+    rng = np.random.default_rng(1)
+    q = np.concatenate([quat.normalize(rng.normal(size=(600, 4))), tab[~own, :4]])
+    # some of these need the wider fallback: nothing near their nearest node holds its centre
+    out = np.empty(len(tab), dtype=np.int64)
+    wider = 0
+    for x in quat.canonical(q):
+        m = bnd.near_pieces(tab, *x, 0.0, True, out)
+        wider += not any(own[out[:m]])
+    assert wider > 0
+    fixed = lim.correct(q)
+    assert lim.is_valid(fixed).all()
+    held = lim.is_valid(q)
+    np.testing.assert_array_equal(fixed[held], q[held])
+    model = mujoco.MjModel.from_xml_string(ONE_BALL_XML)
+    got = {}
+    for engine in ("numba", "python"):
+        qpos, qvel = q.copy(), np.zeros((len(q), 3))
+        JointLimits(model, lim, engine=engine).apply_batch(qpos, qvel)
+        got[engine] = qpos
+    np.testing.assert_array_equal(got["numba"], got["python"])
+    assert lim.is_valid(got["numba"]).all()

@@ -332,3 +332,30 @@ def test_limited_step_rollout_stays_finite(som):
     q = quat.normalize(qs[moved, :4])
     again = lim.correct(limits.joints[0].to_map(q))
     assert np.rad2deg(quat.geodesic_angle(again, limits.joints[0].to_map(q))).max() < 1e-4
+
+
+def test_the_fallback_node_is_sought_among_every_piece(x64):
+    """A map whose nodes near some inputs hold none of their own centres (nodes left
+    between two clusters of data): the last fallback takes the nearest node of every
+    piece that holds its centre, in JAX as in the numba engine, and no state is left
+    outside (tests/test_boundary_query.py builds the map)."""
+    from jointlimit.mjx import limit, limit_params
+
+    try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+        from test_boundary_query import ONE_BALL_XML, two_cluster_map
+    except ImportError:  # tests/ imported as a package
+        from tests.test_boundary_query import ONE_BALL_XML, two_cluster_map
+
+    som = two_cluster_map()
+    lim = SOMLimiter(som, OutputSpec("geometric", n_nodes=2), mode="bisect")
+    limits = JointLimits(mujoco.MjModel.from_xml_string(ONE_BALL_XML), lim, engine="numba")
+    rng = np.random.default_rng(2)
+    qpos = np.concatenate([quat.normalize(rng.normal(size=(200, 4))), som.boundary.table[:, :4]])
+    qvel = rng.normal(size=(len(qpos), 3))
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
+    assert lim.is_valid(qn).all() and moved.any()
+    qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+    np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)
+    assert not np.asarray(info["failed"]).any()

@@ -399,8 +399,14 @@ def correct_among(pc: Pieces, listed, everyone: Pieces, selfheld, x, y):
     r3 = jnp.maximum(chord, jnp.sqrt(jnp.min(ce, axis=-1)))
     lim3 = everyone.chord + r3[:, None] + 1e-9
     nodes = selfheld[None, :] & (ce <= lim3 * lim3)
+    # where none of those holds its centre: the nearest of every piece that does, and
+    # the round's radius grows to it
+    near = jnp.any(nodes, axis=-1)
+    nodes = jnp.where(near[:, None], nodes, selfheld[None, :])
     pick = jnp.argmin(jnp.where(nodes, ce, jnp.inf), axis=-1)
     has = jnp.any(nodes, axis=-1)
+    far = jnp.maximum(chord, jnp.sqrt(jnp.take_along_axis(ce, pick[:, None], axis=-1)[:, 0]))
+    r3 = jnp.where(near, r3, far)
     sp = jnp.take_along_axis(se, pick[:, None], axis=-1)[:, 0]
     node = tuple(sp * v[0][pick] for v in everyone.c)  # in x's hemisphere
     near1 = jnp.full(chord.shape, bnd.NEAR_CHORD, chord.dtype)

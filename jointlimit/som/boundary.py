@@ -155,6 +155,10 @@ PROJECT_ROUNDS = 12
 #: Widest ball a piece may have (quaternion radians): narrower than a hemisphere, so that
 #: a piece holds a rotation in one sign only (:func:`side`).
 _BALL_MAX = 0.5 * math.pi - 1e-6
+#: Least angle (radians) of a piece's ball, and half of it its least chord in a table: a
+#: narrower ball holds no rounded point (a map whose pieces were all points was read,
+#: and then corrected nothing).
+_BALL_MIN = 2e-6
 _FLAT = 0.02  # a patch whose third principal spread is below this share of the first is flat
 
 
@@ -235,8 +239,9 @@ def table_problem(t: np.ndarray) -> str | None:
     """What is wrong with the contents of a finite ``(K, ROW)`` piece table (the first
     thing found), or None: no pieces; facet counts that are not whole numbers in ``[0,
     FMAX]``; centres or facets (the first ``nf`` of a row) that are not unit 4-vectors;
-    a ball's reach (the cosine of its angle) outside ``(0, 1]``, its chord not above 0
-    or not ``2 sin(angle / 2)`` of that angle. :class:`Boundary` and the map files check it."""
+    a ball's reach (the cosine of its angle) outside ``(0, 1]``, its chord below
+    ``_BALL_MIN / 2`` or not ``2 sin(angle / 2)`` of that angle. :class:`Boundary` and
+    the map files check it."""
     if len(t) == 0:
         return "has no pieces (no rows)"
     nf = t[:, T_NF]
@@ -251,13 +256,13 @@ def table_problem(t: np.ndarray) -> str | None:
         i = int(bad[0])
         return f"centres must be unit quaternions (row {i} has length {length[i]:.6g})"
     reach, chord = t[:, T_REACH], t[:, T_CHORD]
-    bad = np.flatnonzero((reach <= 0.0) | (reach > 1.0) | ~(chord > 0.0))
+    bad = np.flatnonzero((reach <= 0.0) | (reach > 1.0) | ~(chord >= 0.5 * _BALL_MIN))
     if len(bad):
         i = int(bad[0])
         return (
             "reach or chord out of range: a ball is wider than a point and narrower than a "
-            f"hemisphere (reach, a cosine, in (0, 1], chord above 0; row {i} has reach "
-            f"{reach[i]:.6g} and chord {chord[i]:.6g})"
+            f"hemisphere (reach, a cosine, in (0, 1], chord at least {0.5 * _BALL_MIN:g}; "
+            f"row {i} has reach {reach[i]:.6g} and chord {chord[i]:.6g})"
         )
     bad = np.flatnonzero(~(np.abs(chord * chord - (2.0 - 2.0 * reach)) <= _UNIT_TOL))
     if len(bad):
@@ -679,7 +684,7 @@ def _fit_tables(w: np.ndarray, x: np.ndarray, patch: int, margins) -> list[np.nd
             a = n @ basis.T - (h + across + m)[:, None] * c[j]
             a /= np.linalg.norm(a, axis=1, keepdims=True)
             # narrower than a hemisphere: one sign per piece
-            angle = min(far + math.radians(margin_deg) / 2.0, _BALL_MAX)
+            angle = min(max(far + math.radians(margin_deg) / 2.0, _BALL_MIN), _BALL_MAX)
             table[j, T_CENTRE : T_CENTRE + 4] = c[j]
             table[j, T_REACH] = math.cos(angle)
             table[j, T_CHORD] = 2.0 * math.sin(0.5 * angle)
@@ -764,7 +769,7 @@ def near_pieces(tab, x0, x1, x2, x3, radius, nearest, out):
         for j in range(tab.shape[0]):
             d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
             top = max(top, abs(d))
-        radius = max(radius, math.sqrt(max(2.0 - 2.0 * top, 0.0)))
+        radius = max(radius, _node_chord(top))
     m = 0
     for j in range(tab.shape[0]):
         d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
@@ -1207,8 +1212,15 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
                 d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
                 if d > best:
                     best, pick = d, j
-        if pick < 0:
-            return y0, y1, y2, y3, -1
+        if pick < 0:  # none of those holds its centre: the nearest of every piece that does
+            for j in range(tab.shape[0]):
+                if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
+                    d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
+                    if d > best:
+                        best, pick = d, j
+            if pick < 0:
+                return y0, y1, y2, y3, -1
+            m = near_pieces(tab, x0, x1, x2, x3, max(chord, _node_chord(best)), False, out)
         sg, _ = side(tab, pick, x0, x1, x2, x3)  # the node in x's hemisphere
         y0, y1, y2, y3 = sg * tab[pick, 0], sg * tab[pick, 1], sg * tab[pick, 2], sg * tab[pick, 3]
         b0, b1, b2, b3, piece, _ = correct_outside(
@@ -1226,6 +1238,12 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
             tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True
         )
     return b0, b1, b2, b3, piece
+
+
+def _node_chord(d):
+    """The chord to a unit centre whose ``|c . x|`` is ``d`` (as :func:`near_pieces`
+    grows its radius to the nearest node's)."""
+    return math.sqrt(max(2.0 - 2.0 * d, 0.0))
 
 
 def project_among(tab, out, m, x0, x1, x2, x3):
