@@ -2005,3 +2005,21 @@ def test_a_swing_axis_that_is_not_numbers_is_the_library_s_error(swing_axis):
         jl.SwingTwistLimit((30, 20), (-10, 10), swing_axis=swing_axis)
     with pytest.raises(SwingTwistError, match="swing_axis must be 3 numbers"):
         jl.fit_swingtwist(np.tile([1.0, 0, 0, 0], (10, 1)), swing_axis=swing_axis)
+
+
+def test_simulate_limits_a_recorded_map_in_the_frame_it_learned(tmp_path, capsys):
+    """``train --from`` a simulate log learns the joint's orientations as recorded (qpos),
+    and ``poses --map`` judges them so; ``simulate --limiter MAP`` judged them in the
+    model's neutral frame instead, so a run it limited had 40% of its frames outside
+    the same map by ``poses``. Now simulate limits such a map in its own frame, and the
+    two commands agree."""
+    rec, m, sim = (str(tmp_path / n) for n in ("rec.npz", "map.npz", "sim.npz"))
+    steps = ["--steps", "1500", "--json"]
+    assert main(["simulate", "--limiter", "cone", "--half-angle", "30", *steps, "--log", rec]) == 0
+    assert main(["train", "--from", rec, "-o", m, "--epochs", "200"]) == 0
+    capsys.readouterr()
+    assert main(["simulate", "--limiter", m, "--half-angle", "30", *steps, "--log", sim]) == 0
+    capsys.readouterr()
+    assert main(["poses", sim, "--map", m, "--json"]) == 0
+    judged = json.loads(capsys.readouterr().out)
+    assert judged["invalid_fraction"] == 0.0, judged

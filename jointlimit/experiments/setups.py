@@ -36,7 +36,7 @@ from ..files import note_input
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
-from ..som.limiter import FREE_TWIST_TOL_DEG, SOMLimiter, max_node_twist_deg
+from ..som.limiter import FREE_TWIST_TOL_DEG, SOMLimiter, limiter_axis, max_node_twist_deg
 from ..som.maps import load_map, models_dir
 from ..som.network import SOM
 from ..som.output import OutputSpec
@@ -322,18 +322,29 @@ def build_setup(
         som_twist = cone.twist
         if twist is None and _carries_twist(som):  # learned twist and all: judged whole
             som_twist = "zero"
+        som_axis, som_neutral = _map_frame(som, limb_axis, neutral)
         limits = JointLimits(
             model,
             SOMLimiter(som, spec_out, mode="bisect", twist=som_twist),
             joints=geometry.joint_names,
-            limb_axis=limb_axis,
-            neutral=neutral,
+            limb_axis=som_axis,
+            neutral=som_neutral,
         )
     elif name == "mujoco":  # ball joints only (composite joints are refused above)
         model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
     return Setup(
         name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
     )
+
+
+def _map_frame(som: SOM, limb_axis, neutral):
+    """``(limb_axis, neutral)`` a map limiter judges the joints in: the run's, but for a
+    map learned from a recording, the joint's orientations as recorded (``simulate
+    --log`` writes qpos) about the map's own limb axis, as ``poses --map`` judges them
+    and ``train --from`` learned them (the metrics keep the run's frames)."""
+    if (som.source or {}).get("kind") != "recorded":
+        return limb_axis, neutral
+    return limiter_axis(SOMLimiter(som, twist="zero")), quat.identity()
 
 
 def _carries_twist(som: SOM) -> bool:
