@@ -340,6 +340,7 @@ for _fn in (
     som_boundary._chord_floor,
     som_boundary._sq,
     som_boundary._node_chord,
+    som_boundary._self_held_node,
     som_boundary.project_piece,
     som_boundary._project_from,
     som_boundary.correct_outside,

@@ -1205,19 +1205,9 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
         # neither the arc nor a projection reaches a piece: head for the node nearest x
         # whose piece holds it, among the pieces reaching the nearest node's
         m = near_pieces(tab, x0, x1, x2, x3, chord, True, out)
-        best, pick = -2.0, -1
-        for i in range(m):
-            j = out[i]
-            if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
-                d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
-                if d > best:
-                    best, pick = d, j
+        best, pick = _self_held_node(tab, out, m, x0, x1, x2, x3)
         if pick < 0:  # none of those holds its centre: the nearest of every piece that does
-            for j in range(tab.shape[0]):
-                if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
-                    d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
-                    if d > best:
-                        best, pick = d, j
+            best, pick = _self_held_node(tab, out, -1, x0, x1, x2, x3)
             if pick < 0:
                 return y0, y1, y2, y3, -1
             m = near_pieces(tab, x0, x1, x2, x3, max(chord, _node_chord(best)), False, out)
@@ -1238,6 +1228,20 @@ def correct_among(tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3):
             tab, out, m, x0, x1, x2, x3, y0, y1, y2, y3, True
         )
     return b0, b1, b2, b3, piece
+
+
+def _self_held_node(tab, out, m, x0, x1, x2, x3):
+    """``(|c . x|, j)`` of the piece nearest ``x`` among ``out[:m]`` (every piece where
+    ``m`` is -1) that holds its own centre ``c``, the lower index on ties; ``(-2, -1)``
+    if none does."""
+    best, pick = -2.0, -1
+    for i in range(tab.shape[0] if m < 0 else m):
+        j = i if m < 0 else out[i]
+        if piece_holds(tab, j, tab[j, 0], tab[j, 1], tab[j, 2], tab[j, 3]):
+            d = abs((tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3))
+            if d > best:
+                best, pick = d, j
+    return best, pick
 
 
 def _node_chord(d):
