@@ -461,3 +461,59 @@ def test_options_that_only_look_right_are_refused(kwargs, needle):
 
     with pytest.raises(LimiterError, match=needle):
         SOMLimiter(load_map(default_map_path()), **kwargs)
+
+
+def few_frame_map():
+    """A map learned from 10 frames (8 trained on, 20 epochs): judged by its threshold alone, with
+    nodes farther inside the unit ball than that threshold, whose own directions it
+    does not accept."""
+    from jointlimit.poses import PoseSeries, fit_recorded_map
+    from jointlimit.som.network import SOMConfig
+
+    q = np.random.default_rng(0).normal(size=(10, 4))
+    q[:, 0] = np.abs(q[:, 0]) + 1.0
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    som, _ = fit_recorded_map(
+        PoseSeries(quats=q), config=SOMConfig(rows=4, cols=4, epochs=20, seed=0), holdout=0.2
+    )
+    assert som.boundary is None
+    return som
+
+
+ONE_BALL = (
+    '<mujoco><worldbody><body><joint name="b" type="ball"/><geom size="0.05"/></body>'
+    "</worldbody></mujoco>"
+)
+
+
+@pytest.mark.parametrize("mode", ["bisect", "threshold"])
+@pytest.mark.parametrize("method", ["discrete", "geometric"])
+def test_a_threshold_correction_falls_back_on_a_node_its_threshold_reaches(mode, method):
+    """An answer past every node's threshold ended at the winner's direction; where the
+    winner lies farther from the unit sphere than the threshold, that direction is not
+    valid either, and correct() gave poses is_valid() rejects (with violation() 0). It
+    now falls back on the nearest node whose direction the threshold reaches, in the
+    Python path (one pose and a batch) and the numba engine alike."""
+    import mujoco
+
+    from jointlimit.runtime.attach import JointLimits
+    from jointlimit.som.output import OutputSpec
+
+    som = few_frame_map()
+    gap = 1.0 - np.linalg.norm(som.weights, axis=1)
+    assert np.any(gap > som.threshold) and np.any(gap <= som.threshold)
+    lim = SOMLimiter(som, OutputSpec(method), mode=mode)
+    x = quat.normalize(np.random.default_rng(11).normal(size=(600, 4)))
+    batch = lim.correct(x)
+    assert lim.is_valid(batch).all()
+    one = np.array([lim.correct(q) for q in x[:150]])
+    np.testing.assert_allclose(one, batch[:150], rtol=0, atol=1e-12)
+    got = {}
+    for engine in ("numba", "python"):
+        qpos, qvel = x.copy(), np.zeros((len(x), 3))
+        JointLimits(mujoco.MjModel.from_xml_string(ONE_BALL), lim, engine=engine).apply_batch(
+            qpos, qvel
+        )
+        got[engine] = qpos
+    np.testing.assert_allclose(got["numba"], got["python"], rtol=0, atol=1e-12)
+    assert lim.is_valid(got["numba"]).all()

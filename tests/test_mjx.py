@@ -506,3 +506,28 @@ def test_an_empty_batch_gives_empty_answers(kind):
     qpos, qvel, info = limit(params, jnp.zeros((0, model.nq)), jnp.zeros((0, model.nv)))
     assert qpos.shape == (0, model.nq) and qvel.shape == (0, model.nv)
     assert info["moved"].shape == (0, 1)
+
+
+@pytest.mark.parametrize("mode", ["bisect", "threshold"])
+def test_the_threshold_fallback_node_is_one_the_threshold_reaches(mode, x64):
+    """A map whose winner can lie farther from the unit sphere than its threshold (10
+    frames, tests/test_limiter.py): the fallback node is the nearest whose direction the
+    threshold reaches, in JAX as in the numba engine, and every state ends valid."""
+    from jointlimit.mjx import limit, limit_params
+
+    try:  # tests/ on sys.path (pytest's default "prepend" import mode)
+        from test_limiter import ONE_BALL, few_frame_map
+    except ImportError:  # tests/ imported as a package
+        from tests.test_limiter import ONE_BALL, few_frame_map
+
+    lim = SOMLimiter(few_frame_map(), OutputSpec("geometric"), mode=mode)
+    limits = JointLimits(mujoco.MjModel.from_xml_string(ONE_BALL), lim, engine="numba")
+    rng = np.random.default_rng(4)
+    qpos = quat.normalize(rng.normal(size=(300, 4)))
+    qvel = rng.normal(size=(300, 3))
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
+    assert moved.any() and lim.is_valid(qn).all()
+    qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
+    np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)

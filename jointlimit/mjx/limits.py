@@ -862,7 +862,13 @@ def _map_correct(q, jp: JointParams, exact: bool):
         # som.correct.answer_end: an answer past every node's threshold ends at the
         # winner's node (unit, in x's hemisphere)
         far = jnp.min(_sq_dist(y, wc), axis=-1) > thr2
-        c = tuple(a[c0] for a in wc)
+        # som.correct.fallback_node: the winner where its direction is within the
+        # threshold of it, else the nearest node whose direction is
+        gap = 1.0 - jnp.sqrt(_dot(wc, wc))
+        reach = gap * gap <= thr2
+        near = jnp.argmin(jnp.where(reach[None, :], d2, jnp.inf), axis=-1)
+        c1 = jnp.where(reach[c0] | ~jnp.any(reach), c0, near)
+        c = tuple(a[c1] for a in wc)
         n = jnp.sqrt(_dot(c, c))
         c = tuple(a / n for a in c)
         c = _where(_dot(x, c) >= 0.0, c, _neg(c))

@@ -365,6 +365,8 @@ for _fn in (
     som_correct.toward,
     som_correct.rejoin_twist,
     som_correct.winner_direction,
+    som_correct.reaches_sphere,
+    som_correct.fallback_node,
     som_correct.answer_end,
 ):
     register_jitable(_fn)

@@ -91,7 +91,30 @@ def answer_end(wt, win, thr2, y0, y1, y2, y3, x0, x1, x2, x3):
     for i in range(len(wt)):
         if within(wt, i, thr2, y0, y1, y2, y3):
             return y0, y1, y2, y3
-    return winner_direction(wt, win, x0, x1, x2, x3)
+    return winner_direction(wt, fallback_node(wt, win, thr2, x0, x1, x2, x3), x0, x1, x2, x3)
+
+
+def reaches_sphere(wt, i, thr2):
+    """Node ``i``'s own direction lies within the threshold of it: its weight is no
+    farther than that from the unit sphere (a map trained briefly or on few patterns
+    has nodes inside the ball by more, which accept no unit quaternion at all)."""
+    gap = 1.0 - math.sqrt(wt[i][4])
+    return gap * gap <= thr2
+
+
+def fallback_node(wt, win, thr2, x0, x1, x2, x3):
+    """The node whose direction a threshold-judged correction falls back on: the winner
+    ``win`` where it reaches the sphere (:func:`reaches_sphere`), else the node nearest
+    ``x`` that does (the lower index on ties; ``win`` if none does)."""
+    if reaches_sphere(wt, win, thr2):
+        return win
+    best, pick = math.inf, win
+    for i in range(len(wt)):
+        if reaches_sphere(wt, i, thr2):
+            v = node_v(wt, i, x0, x1, x2, x3)
+            if v < best:
+                best, pick = v, i
+    return pick
 
 
 def winner_direction(wt, win, x0, x1, x2, x3):

@@ -579,7 +579,8 @@ class SOMLimiter:
         y = corr.toward(target.tolist(), xf)
         if self.mode != "target":  # corr.answer_end, every node at once (the same bits)
             if not np.any(corr.node_d2(self._w2 - 2.0 * (self._w @ np.array(y))) <= thr2):
-                y = corr.winner_direction(self._wt, int(np.argmin(v)), *xf)
+                win = corr.fallback_node(self._wt, int(np.argmin(v)), thr2, *xf)
+                y = corr.winner_direction(self._wt, win, *xf)
         if self.mode == "bisect":
             # the halvings ask only the nodes that can decide (corr.bisect_reach)
             reach = corr.bisect_reach(dmin, corr.chord(*xf, *y), thr2)
@@ -614,7 +615,13 @@ class SOMLimiter:
         if not np.any(far):
             return target
         xf = x[far]
-        win = np.argmin(self._w2[None, :] - 2.0 * (xf @ self._w.T), axis=-1)
+        v = self._w2[None, :] - 2.0 * (xf @ self._w.T)
+        win = np.argmin(v, axis=-1)
+        # corr.fallback_node: the nearest node whose direction its threshold reaches
+        reach = (1.0 - np.sqrt(self._w2)) ** 2 <= thr * thr
+        if np.any(reach) and not np.all(reach[win]):
+            near = np.argmin(np.where(reach[None, :], v, np.inf), axis=-1)
+            win = np.where(reach[win], win, near)
         w = self._w[win] / np.linalg.norm(self._w[win], axis=-1, keepdims=True)
         out = np.array(target, dtype=np.float64, copy=True)
         out[far] = quat.same_hemisphere(w, xf)
