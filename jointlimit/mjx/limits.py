@@ -859,8 +859,8 @@ def _map_correct(q, jp: JointParams, exact: bool):
     t = tuple(target[:, i] for i in range(4))
     y = _where(_dot(x, t) >= 0.0, t, _neg(t))
     if jp.judge != "boundary" and jp.mode != "target":
-        # som.correct.answer_end: an answer past every node's threshold ends at the
-        # winner's node (unit, in x's hemisphere)
+        # som.correct.answer_end: an answer past every node's threshold ends at a
+        # node's direction (unit, in x's hemisphere)
         far = jnp.min(_sq_dist(y, wc), axis=-1) > thr2
         # som.correct.fallback_node: the winner where its direction is within the
         # threshold of it, else the nearest node whose direction is

@@ -83,11 +83,12 @@ def within(wt, i, thr2, a0, a1, a2, a3):
 
 def answer_end(wt, win, thr2, y0, y1, y2, y3, x0, x1, x2, x3):
     """Where a threshold-judged correction of ``x`` ends: the map's answer ``y`` where
-    some node lies within the threshold of it, else the winner node ``win``'s direction
-    (unit, in ``x``'s hemisphere). An interpolated answer (an average of nodes along a
-    curved rim) can fall past the threshold of every node, and a correction ending
-    there would not be valid by the limiter's own test; the winner is within it of
-    itself."""
+    some node lies within the threshold of it, else the direction (unit, in ``x``'s
+    hemisphere) of the winner ``win`` or, where the winner lies farther than the
+    threshold from the unit sphere, of the nearest node that does not
+    (:func:`fallback_node`). An interpolated answer (an average of nodes along a curved
+    rim) can fall past the threshold of every node, and a correction ending there would
+    not be valid by the limiter's own test; that node's direction is within it."""
     for i in range(len(wt)):
         if within(wt, i, thr2, y0, y1, y2, y3):
             return y0, y1, y2, y3
