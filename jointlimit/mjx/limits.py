@@ -863,11 +863,16 @@ def _map_correct(q, jp: JointParams, exact: bool):
         # node's direction (unit, in x's hemisphere)
         far = jnp.min(_sq_dist(y, wc), axis=-1) > thr2
         # som.correct.fallback_node: the winner where its direction is within the
-        # threshold of it, else the nearest node whose direction is
+        # threshold of it, else the nearest node whose direction is (the scan of every
+        # input against every node skipped for maps whose nodes all reach: trained ones)
         gap = 1.0 - jnp.sqrt(_dot(wc, wc))
         reach = gap * gap <= thr2
-        near = jnp.argmin(jnp.where(reach[None, :], d2, jnp.inf), axis=-1)
-        c1 = jnp.where(reach[c0] | ~jnp.any(reach), c0, near)
+
+        def nearest_reaching():
+            near = jnp.argmin(jnp.where(reach[None, :], d2, jnp.inf), axis=-1)
+            return jnp.where(reach[c0] | ~jnp.any(reach), c0, near).astype(c0.dtype)
+
+        c1 = jax.lax.cond(jnp.all(reach), lambda: c0, nearest_reaching)
         c = tuple(a[c1] for a in wc)
         n = jnp.sqrt(_dot(c, c))
         c = tuple(a / n for a in c)
