@@ -322,13 +322,10 @@ def build_setup(
         som_twist = cone.twist
         if twist is None and _carries_twist(som):  # learned twist and all: judged whole
             som_twist = "zero"
-        som_axis, som_neutral = _map_frame(som, limb_axis, neutral)
+        lim = SOMLimiter(som, spec_out, mode="bisect", twist=som_twist)
+        som_axis, som_neutral = _map_frame(lim, limb_axis, neutral)
         limits = JointLimits(
-            model,
-            SOMLimiter(som, spec_out, mode="bisect", twist=som_twist),
-            joints=geometry.joint_names,
-            limb_axis=som_axis,
-            neutral=som_neutral,
+            model, lim, joints=geometry.joint_names, limb_axis=som_axis, neutral=som_neutral
         )
     elif name == "mujoco":  # ball joints only (composite joints are refused above)
         model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
@@ -337,14 +334,14 @@ def build_setup(
     )
 
 
-def _map_frame(som: SOM, limb_axis, neutral):
+def _map_frame(lim: SOMLimiter, limb_axis, neutral):
     """``(limb_axis, neutral)`` a map limiter judges the joints in: the run's, but for a
     map learned from a recording, the joint's orientations as recorded (``simulate
     --log`` writes qpos) about the map's own limb axis, as ``poses --map`` judges them
     and ``train --from`` learned them (the metrics keep the run's frames)."""
-    if (som.source or {}).get("kind") != "recorded":
+    if (lim.som.source or {}).get("kind") != "recorded":
         return limb_axis, neutral
-    return limiter_axis(SOMLimiter(som, twist="zero")), quat.identity()
+    return limiter_axis(lim), quat.identity()
 
 
 def _carries_twist(som: SOM) -> bool:

@@ -208,7 +208,6 @@ def fit_recorded_map(
             "describes no range of motion)"
         )
     som = train(train_q, config, progress=progress)
-    axis = limb_axis
     source = {
         "kind": "recorded",
         "file": poses.source,
@@ -218,7 +217,7 @@ def fit_recorded_map(
         "train_frames": n - n_test,
         "holdout": holdout,
         "threshold_quantile": threshold_quantile,
-        "limb_axis": None if axis is None else [float(v) for v in np.asarray(axis)],
+        "limb_axis": None if limb_axis is None else [float(v) for v in np.asarray(limb_axis)],
     }
     # the learned boundary: patches of 64 frames, a margin cross-validated on them
     boundary, why = None, f"fewer than {BOUNDARY_MIN_FRAMES} training frames"
