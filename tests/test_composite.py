@@ -140,7 +140,7 @@ def test_mapping_of_limiters_with_group_keys(model):
     [
         ([("r_rz",)], "2 or 3 hinges; got 1"),
         ([("r_rz", "r_ry", "r_rx", "r_elbow")], "2 or 3 hinges; got 4"),
-        ([("r_rz", "r_rz")], "names a hinge twice"),
+        ([("r_rz", "r_rz")], "names joint 'r_rz' twice"),
         ([("r_rz", "knob")], "is a ball joint, not a hinge"),
         ([("slider", "l_pitch")], "is a slide joint, not a hinge"),
         ([("r_rz", "nope")], "unknown joint 'nope'"),

@@ -255,15 +255,17 @@ def _hinge_ids(model, names: Sequence[str]) -> list[int]:
         raise CompositeJointError(
             f"composite joint {label!r}: a group takes 2 or 3 hinges; got {len(names)}"
         )
-    if len(set(names)) != len(names):
-        raise CompositeJointError(f"composite joint {label!r} names a hinge twice")
-    ids = []
-    kinds = {v: k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
     for name in names:
         if not isinstance(name, str):
             raise CompositeJointError(
                 f"composite joint {label!r}: hinge names must be strings; got {name!r}"
             )
+    twice = [n for i, n in enumerate(names) if n in names[:i]]
+    if twice:
+        raise CompositeJointError(f"composite joint {label!r} names joint {twice[0]!r} twice")
+    ids = []
+    kinds = {v: k.removeprefix("mjJNT_").lower() for k, v in mujoco.mjtJoint.__members__.items()}
+    for name in names:
         j = joint_id(model, name)
         if j < 0:
             raise CompositeJointError(
