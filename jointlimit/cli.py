@@ -1176,7 +1176,12 @@ class _Parser(argparse.ArgumentParser):
     """An argument parser whose errors are one line on stderr (exit status 2)."""
 
     def error(self, message: str):
-        self.exit(2, f"{self.prog}: error: {' '.join(message.split())} (see --help)\n")
+        prog = self.prog
+        if message.startswith("unrecognized arguments") and _RUNNING[0] != "jointlimit":
+            # argparse leaves words no subcommand took to the top parser: name the
+            # subcommand they were given to, as every other usage error does
+            prog = _RUNNING[0]
+        self.exit(2, f"{prog}: error: {' '.join(message.split())} (see --help)\n")
 
 
 def _block(**kw) -> argparse.ArgumentParser:

@@ -322,6 +322,23 @@ def test_out_of_bound_options_are_one_line_errors(argv, capsys, tmp_path, monkey
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.parametrize(
+    ("argv", "prefix"),
+    [
+        (["compare", "--bogus"], "jointlimit compare: error: unrecognized arguments: --bogus"),
+        (["simulate", "--frob", "2"], "jointlimit simulate: error: unrecognized arguments"),
+        (["banana"], "jointlimit: error: argument COMMAND: invalid choice"),
+        (["--bogus"], "jointlimit: error:"),
+    ],
+)
+def test_usage_errors_name_the_subcommand_they_were_given_to(argv, prefix, capsys):
+    """argparse reports a word no subcommand took from the top parser; the line still
+    names the subcommand, as every other usage error of that subcommand does."""
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(prefix) and err.count("\n") == 1, err
+
+
 def test_bounds_table_is_what_the_parser_applies():
     from jointlimit import cli
 
