@@ -87,8 +87,11 @@ def _mujoco_parts(env) -> tuple[mujoco.MjModel, mujoco.MjData]:
     return model, data
 
 
-class JointLimitWrapper(gymnasium.Wrapper):
+class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs):
     """Apply joint limits to a MuJoCo gymnasium env after every step.
+
+    The wrapper records its arguments in ``env.spec`` (gymnasium's
+    ``RecordConstructorArgs``), so ``gym.make(env.spec)`` builds the same wrapped env.
 
     Args:
         env: the env (any wrappers around a MuJoCo env).
@@ -126,7 +129,16 @@ class JointLimitWrapper(gymnasium.Wrapper):
             )
         if not isinstance(env, gymnasium.Env):
             raise WrapperError(f"env must be a gymnasium.Env; got {type(env).__name__}")
-        super().__init__(env)
+        gymnasium.utils.RecordConstructorArgs.__init__(
+            self,
+            limiter=limiter,
+            joints=joints,
+            engine=engine,
+            limb_axis=limb_axis,
+            neutral=neutral,
+            clip_velocity=clip_velocity,
+        )
+        gymnasium.Wrapper.__init__(self, env)
         # what a copy or a pickle is rebuilt from (__reduce__)
         self._options = (
             limiter,

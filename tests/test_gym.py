@@ -197,3 +197,29 @@ def test_a_deep_copy_runs_on_its_own_copy_of_the_env():
     limits = pickle.loads(pickle.dumps(env.limits))
     assert limits.joint_names == env.limits.joint_names
     assert limits.corrections == env.limits.corrections
+
+
+def test_gym_make_of_the_spec_rebuilds_the_wrapped_env():
+    """gymnasium records each wrapper in ``env.spec``; ``gym.make(env.spec)`` rebuilds
+    the stack from it, which needs the wrapper's arguments recorded."""
+    cone = SwingCone(25.0, twist="free")
+    joints = ["right_shoulder1+right_shoulder2"]
+    env = _make(cone, joints=joints, clip_velocity=False)
+    (spec,) = env.spec.additional_wrappers
+    assert spec.entry_point == "jointlimit.gym:JointLimitWrapper"
+    assert spec.kwargs["limiter"] == cone and spec.kwargs["joints"] == joints
+    again = gym.make(env.spec)
+    assert isinstance(again, JointLimitWrapper) and again.limits is not env.limits
+    assert again.limits.joint_names == env.limits.joint_names
+    assert again.limits.model is again.unwrapped.model
+    env.action_space.seed(2)
+    actions = [env.action_space.sample() for _ in range(30)]
+    out = []
+    for e in (env, again):
+        e.reset(seed=4)
+        for a in actions:
+            obs, *_, info = e.step(a)
+        out.append(obs)
+    assert np.array_equal(out[0], out[1])
+    default = gym.make(_make().spec)  # the default joints stay the default
+    assert default.limits.joint_names == _make().limits.joint_names
