@@ -314,6 +314,13 @@ def test_sigma_schedule_endpoints():
         (dict(sigma_final=-1.0), "sigma_final"),
         (dict(sigma0=0.0), "sigma0"),
         (dict(init_scale=0.0), "init_scale"),
+        # float32 training: the neighbourhood overflowed (a leaked RuntimeWarning), and
+        # weights of 1e-320 were zero
+        (dict(sigma0=1e300), "sigma0 must be from 1e-06 to 1e"),
+        (dict(sigma_final=1e300), "sigma_final must be from"),
+        (dict(phi=1e-308), "phi must be from"),
+        (dict(init_scale=1e-320), "init_scale must be from 1e-30"),
+        (dict(sigma_final=True), "sigma_final"),
         (dict(seed=True), "seed"),
     ],
 )

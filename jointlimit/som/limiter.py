@@ -132,6 +132,11 @@ def _one_of(value, allowed: tuple[str, ...], name: str) -> str:
 #: which only pure swings can answer (rounding of a trained swing map: ~1e-13°).
 FREE_TWIST_TOL_DEG = 1e-6
 
+#: Smallest validity threshold a map limiter judges by (an R^4 distance, about 1e-4°).
+#: Below it a bisected correction, which ends on the threshold's edge, lies past it by
+#: float rounding, so the limiter would judge its own corrections invalid.
+MIN_THRESHOLD = 1e-6
+
 
 def max_node_twist_deg(weights, axis) -> float:
     """The largest twist (degrees) about ``axis`` that a map's nodes carry: 0 for a map
@@ -303,12 +308,18 @@ class SOMLimiter:
         boundary=None,
         onto: str = "accepted",
     ):
-        from .network import SOM  # a SOM exists, so its module (and JAX) is loaded
+        from .network import SOM, check_node_norms  # a SOM exists: its module is loaded
 
         if not isinstance(som, SOM):
             raise LimiterTypeError(
                 f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}"
             )
+        check_node_norms(
+            som.weights,
+            LimiterError,
+            "; a correction toward such a node is no orientation (a zero weight is no "
+            "rotation): train with other settings",
+        )
         self.som = som
         self.spec = OutputSpec() if spec is None else spec
         if not isinstance(self.spec, OutputSpec):
@@ -339,6 +350,12 @@ class SOMLimiter:
             raise LimiterError(
                 f"boundary must be None, False or a Boundary of {len(som.weights)} nodes; "
                 f"got {boundary!r}"
+            )
+        if thr is not None and thr < MIN_THRESHOLD and boundary is None:
+            raise LimiterError(
+                f"threshold {thr:.3g} is below {MIN_THRESHOLD:g}, the smallest a limiter "
+                "judges by: its corrections, which end on the threshold's edge, would lie "
+                "past it by float rounding (a map calibrated on its own nodes?)"
             )
         if thr is None and mode != "target" and boundary is None:
             raise LimiterError(

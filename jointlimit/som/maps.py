@@ -54,7 +54,7 @@ from .boundary import (
     Boundary,
     table_problem,
 )
-from .network import SOM, SOMConfig, SOMTypeError
+from .network import SOM, SOMConfig, SOMTypeError, check_node_norms
 
 __all__ = [
     "save_map",
@@ -79,9 +79,6 @@ _REQUIRED = (
     "threshold",
     "qe_history",
 )
-# Weights of a map trained on unit quaternions lie near the unit sphere (means of nearby
-# unit vectors); far from it the file is not such a map.
-_NORM_RANGE = (0.5, 1.5)
 #: Largest array accepted in a map file (64 MiB: a 1000 x 1000 grid's weights are 32 MB).
 MAX_ENTRY_BYTES = 64 << 20
 
@@ -95,7 +92,7 @@ def save_map(som: SOM, path) -> Path:
     if not isinstance(som, SOM):
         raise SOMTypeError(f"som must be a jointlimit.som.network.SOM; got {type(som).__name__}")
     path = Path(path_text(path, "map file", MapFileError))
-    _check_norms(
+    check_node_norms(
         np.asarray(som.weights, dtype=np.float64).reshape(-1, 4),
         lambda m: MapFileError(f"{path}: {m}"),
         "; not saved, as load_map would refuse it (training left nodes far inside the "
@@ -229,24 +226,10 @@ def _parse(z, err) -> SOM:
 _CANONICAL_TOL = 1e-6
 
 
-def _check_norms(w: np.ndarray, err, why: str = "") -> None:
-    """Finite ``(K, 4)`` node weights near the unit sphere, as :func:`load_map` reads
-    them; ``why`` is added to the message."""
-    if not np.all(np.isfinite(w)):
-        raise err(f"weights hold NaN or infinite values{why}")
-    norms = np.linalg.norm(w, axis=-1)
-    lo, hi = _NORM_RANGE
-    if np.any((norms < lo) | (norms > hi)):
-        raise err(
-            f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
-            f"unit quaternions has them near 1{why}"
-        )
-
-
 def _check_weights(w: np.ndarray, err) -> None:
     """Node weights as :func:`load_map` reads them: near the unit sphere and canonical
     (``w >= 0``)."""
-    _check_norms(w, err)
+    check_node_norms(w, err)
     if np.any(w[:, 0] < -_CANONICAL_TOL):
         i = int(np.argmin(w[:, 0]))
         raise err(

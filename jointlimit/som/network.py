@@ -67,6 +67,16 @@ __all__ = [
 Update = Literal["epoch", "minibatch"]
 UPDATES: tuple[str, ...] = get_args(Update)  # the choices, written once
 
+#: Ranges of the float settings of :class:`SOMConfig`: inside them the float32 training
+#: neither overflows (``phi * sigma^2``, the neighbourhood's width) nor underflows (an
+#: ``init_scale`` of 1e-320 gave weights of zero, which are no rotations).
+_SETTING_RANGES = {
+    "sigma0": (1e-6, 1e6),
+    "sigma_final": (1e-6, 1e6),
+    "phi": (1e-6, 1e6),
+    "init_scale": (1e-30, 1e3),
+}
+
 # A node whose neighbourhood mass underflows below this keeps its weight.
 _DEN_EPS = 1e-30
 
@@ -131,16 +141,25 @@ class SOMConfig:
             )
         if self.update not in UPDATES:
             raise SOMError(f"update must be one of {UPDATES}; got {self.update!r}")
-        for name in ("sigma_final", "phi", "init_scale"):
+        for name in ("sigma_final", "phi", "init_scale", "sigma0"):
             v = getattr(self, name)
-            if not isinstance(v, (int, float, np.floating)) or not np.isfinite(v) or v <= 0:
-                raise SOMError(f"{name} must be a finite number > 0; got {v!r}")
+            if v is None and name == "sigma0":
+                continue
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating)):
+                v = float("nan")  # refused below, with the value given
+            if not np.isfinite(v) or v <= 0:
+                also = " or None" if name == "sigma0" else ""
+                raise SOMError(
+                    f"{name} must be a finite number > 0{also}; got {getattr(self, name)!r}"
+                )
+            lo, hi = _SETTING_RANGES[name]
+            if not lo <= v <= hi:
+                raise SOMError(
+                    f"{name} must be from {lo:g} to {hi:g}; got {v!r} (training runs in "
+                    "float32, where the neighbourhood or the initial weights would "
+                    "overflow or vanish)"
+                )
             object.__setattr__(self, name, float(v))
-        if self.sigma0 is not None:
-            s = self.sigma0
-            if not isinstance(s, (int, float, np.floating)) or not np.isfinite(s) or s <= 0:
-                raise SOMError(f"sigma0 must be a finite number > 0 or None; got {s!r}")
-            object.__setattr__(self, "sigma0", float(s))
         if isinstance(self.seed, bool) or not isinstance(self.seed, (int, np.integer)):
             raise SOMError(f"seed must be an integer; got {self.seed!r}")
         if not -(2**63) <= int(self.seed) < 2**63:  # JAX's PRNGKey takes a C long
@@ -274,6 +293,28 @@ def minibatch_order(seed: int, epoch: int, n: int) -> np.ndarray:
     """The permutation of the ``n`` patterns used in ``epoch`` by ``update="minibatch"``."""
     key = jax.random.split(jax.random.PRNGKey(seed))[1]
     return np.asarray(jax.random.permutation(jax.random.fold_in(key, epoch), n))
+
+
+#: Weights of a map trained on unit quaternions lie near the unit sphere (means of nearby
+#: unit vectors); far from it the weights are no such map, and a correction toward them
+#: (a zero weight is no rotation) no orientation.
+NODE_NORM_RANGE = (0.5, 1.5)
+
+
+def check_node_norms(w: np.ndarray, err, why: str = "") -> None:
+    """Refuse ``(K, 4)`` node weights that are not finite or lie off the unit sphere
+    (norms outside :data:`NODE_NORM_RANGE`) with ``err(message)``; ``why`` is added to
+    the message. :func:`jointlimit.som.maps.load_map` reads maps so, and a limiter
+    builds on such weights only."""
+    if not np.all(np.isfinite(w)):
+        raise err(f"weights hold NaN or infinite values{why}")
+    norms = np.linalg.norm(w, axis=-1)
+    lo, hi = NODE_NORM_RANGE
+    if np.any((norms < lo) | (norms > hi)):
+        raise err(
+            f"weights have norms from {norms.min():.3g} to {norms.max():.3g}; a map of "
+            f"unit quaternions has them near 1{why}"
+        )
 
 
 def check_patterns(data) -> np.ndarray:
