@@ -208,6 +208,8 @@ def _vectors(xp, a, name: str):
 
 
 def _last_axis(xp, a, name: str, size: int, what: str):
+    if getattr(getattr(a, "dtype", None), "kind", "") in ("m", "M"):  # float64 would take them
+        raise GeometryError(f"{name} must be an array of numbers; got dtype {a.dtype}")
     try:
         arr = _array(xp, a)
     except (TypeError, ValueError) as exc:
@@ -325,6 +327,13 @@ def from_axis_angle(axis, angle) -> np.ndarray:
         raise GeometryError(f"axis must have shape (..., 3); got shape {axis.shape}")
     if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
         raise GeometryError("axis and angle must be finite")
+    try:
+        np.broadcast_shapes(axis.shape[:-1], angle.shape)
+    except ValueError:
+        raise GeometryError(
+            f"axis and angle have batch shapes {axis.shape[:-1]} and {angle.shape}, which "
+            "do not broadcast together"
+        ) from None
     n = np.linalg.norm(axis, axis=-1, keepdims=True)
     if np.any(n < _ZERO_NORM):
         raise GeometryError("axis must be non-zero")
@@ -396,7 +405,7 @@ def swing_twist(q, axis, *, xp=np) -> tuple[np.ndarray, np.ndarray]:
     if xp is np:
         q = as_unit(q)
         a = np.asarray(axis, dtype=np.float64)
-        if a.shape != (3,) or abs(np.linalg.norm(a) - 1.0) > UNIT_TOL:
+        if a.shape != (3,) or not abs(np.linalg.norm(a) - 1.0) <= UNIT_TOL:  # NaN too
             raise GeometryError(f"axis must be a unit 3-vector; got {axis!r}")
     else:
         a = xp.asarray(axis)
