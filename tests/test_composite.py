@@ -378,14 +378,20 @@ def test_apply_batch_matches_apply_and_checks_everything_first(model):
     assert np.array_equal(bad, keep, equal_nan=True)
 
 
-def test_non_finite_hinge_angles_are_reported_and_nothing_is_written(model):
-    limits = JointLimits(model, SwingCone(35.0), joints=[R3, L2], engine="python")
+@pytest.mark.parametrize("engine", ["python", "numba"])
+@pytest.mark.parametrize("angle", [np.inf, np.nan, 1e17, -2e9])
+def test_diverged_hinge_angles_are_reported_and_nothing_is_written(model, engine, angle):
+    """Angles past 1e9 rad (float spacing over 1e-7 rad) are a diverged state as NaN is:
+    at 1e20 and beyond the two engines wrote hinge angles up to 2 rad apart."""
+    limits = JointLimits(model, SwingCone(35.0), joints=[R3, L2], engine=engine)
     d = _random_state(model, np.random.default_rng(5), limits.composites)
-    d.qpos[limits.composites[1].qadr[1]] = np.inf
+    d.qpos[limits.composites[1].qadr[1]] = angle
     keep = d.qpos.copy()
-    with pytest.raises(jointlimit.JointLimitError, match="non-finite hinge angles"):
+    with pytest.raises(jointlimit.JointLimitError, match=r"not finite or past ±1e\+09 rad"):
         limits.apply(d)
-    assert np.array_equal(d.qpos, keep)
+    assert np.array_equal(d.qpos, keep, equal_nan=True)
+    d.qpos[limits.composites[1].qadr[1]] = 0.9e9 * np.sign(angle) if np.isfinite(angle) else 0.5
+    assert limits.apply(d) >= 0  # a large angle within the bound is corrected as before
 
 
 def test_dispatcher_corrects_composites_every_step(model):
@@ -445,7 +451,9 @@ def test_compiled_engine_reports_non_finite_angles_and_writes_nothing(model):
     d = _random_state(model, np.random.default_rng(7), limits.composites)
     d.qpos[limits.composites[1].qadr[0]] = np.nan
     keep = d.qpos.copy()
-    with pytest.raises(jointlimit.JointLimitError, match="l_pitch\\+l_roll.*non-finite hinge"):
+    with pytest.raises(
+        jointlimit.JointLimitError, match="l_pitch\\+l_roll. has hinge angles that are not finite"
+    ):
         limits.apply(d)
     assert np.array_equal(d.qpos, keep, equal_nan=True)
     qpos = np.stack([keep, keep])
@@ -615,3 +623,22 @@ def test_per_joint_mappings_name_governed_joints(model):
     for key in ("r_rx+r_rz+r_ry", ("r_ry", "r_rz", "r_rx")):
         lim = JointLimits(model, cone, joints=[R3], limb_axis={key: axis})
         assert np.allclose(lim.composites[0].limit.limb_axis, axis)
+
+
+def test_both_engines_word_a_diverged_batch_row_alike(model):
+    """The Python engine said "simulation 1: ... at t=nan ... (nothing was written)"
+    where the compiled one said "... (simulation 1; nothing was written)"."""
+    said = {}
+    for engine in ("python", "numba"):
+        limits = JointLimits(model, SwingCone(35.0), joints=[R3, L2], engine=engine)
+        d = _random_state(model, np.random.default_rng(5), limits.composites)
+        qpos, qvel = np.tile(d.qpos, (3, 1)), np.tile(d.qvel, (3, 1))
+        qpos[1, limits.composites[0].qadr[0]] = np.nan
+        with pytest.raises(jointlimit.JointLimitError) as info:
+            limits.apply_batch(qpos, qvel)
+        said[engine] = str(info.value)
+    assert said["python"] == said["numba"], said
+    assert (
+        said["python"].endswith("(simulation 1; nothing was written)")
+        and "t=" not in said["python"]
+    )

@@ -143,6 +143,13 @@ ROUNDS = 4
 TWIST_STEPS = 3
 #: Halvings of the last resort (step 3 of the module docstring): 2^-20 of the segment.
 BISECT_STEPS = 20
+#: A composite joint's error codes, which both engines return (the compiled one
+#: encoded: :mod:`jointlimit.runtime.hinge_kernels`); :data:`GROUP_ERRORS` words them.
+ERR_ANGLES, ERR_ORIENTATION, ERR_RATES = 1, 3, 4
+#: Largest hinge angle (radians, less the hinge's ``qpos0``) a correction takes: past
+#: it (about 160 million turns) float spacing exceeds 1e-7 rad and the angle says little
+#: of the orientation, as a simulation that diverged leaves it.
+MAX_HINGE_ANGLE = 1e9
 _HINGE = mujoco.mjtJoint.mjJNT_HINGE
 _SLIDE = mujoco.mjtJoint.mjJNT_SLIDE
 _SHOULDER_WORDS = ("shoulder", "humerus")
@@ -345,19 +352,17 @@ class CompositeJoint:
         """Degrees ``(...)`` by which the chain's orientation is outside the limiter."""
         return self.limiter.violation(self.limit.to_map(self.orientation(qpos)))
 
-    def correct_one(self, qpos, qvel, clip_velocity: bool, t: float):
+    def correct_one(self, qpos, qvel, clip_velocity: bool, where: str):
         """The corrected ``(angles + ref, rows)`` of one simulation, or None if the
         limiter accepts the current orientation (``rows``: the ``(2, 3)`` velocity rows
         of :func:`constraint_rows`, None without ``clip_velocity``). Nothing is
-        written."""
+        written. ``where`` ends an error's message, as the compiled engine's
+        (``"t=0.5; nothing was written"``)."""
         ang = [float(qpos[a]) for a in self.qadr]
-        if not all(math.isfinite(v) for v in ang):
-            raise JointLimitError(
-                f"joint {self.name!r} has non-finite hinge angles {ang} at t={t:g}; "
-                "the simulation diverged before the correction"
-            )
-        c, lim = self.chain, self.limit
         t0 = np.array(ang) - self.ref
+        if not all(abs(v) <= MAX_HINGE_ANGLE for v in t0):  # NaN too
+            raise self._error(ERR_ANGLES, where)
+        c, lim = self.chain, self.limit
         new = np.empty(c.size)
         has_centre = self.centre is not None
         centre = self.centre if has_centre else t0
@@ -370,21 +375,20 @@ class CompositeJoint:
         if status == 0:
             return None
         if status < 0:
-            raise JointLimitError(
-                f"joint {self.name!r}: limiter {self.limiter!r} returned a "
-                f"non-finite orientation at t={t:g}"
-            )
+            raise self._error(ERR_ORIENTATION, where)
         rows = None
         if clip_velocity:
             r = [float(qvel[v]) for v in self.vadr]
             if not all(math.isfinite(v) for v in r):
-                raise JointLimitError(
-                    f"joint {self.name!r} has non-finite hinge rates {r} at t={t:g}"
-                )
+                raise self._error(ERR_RATES, where)
             rows = np.zeros((2, 3))
             ndir = tuple(lim.neutral_direction.tolist())
             constraint_rows(c._nax, c.size, cs[1], q, limb, ndir, lim.holds_twist, rows)
         return new + self.ref, rows
+
+    def _error(self, code: int, where: str) -> JointLimitError:
+        """The error :data:`GROUP_ERRORS` words for ``code``, as both engines raise it."""
+        return JointLimitError(f"joint {self.name!r} {GROUP_ERRORS[code]} ({where})")
 
 
 # ----------------------------------------- one group's correction, in plain floats
@@ -916,13 +920,6 @@ def _engine(limits):
     return eng
 
 
-_COMPILED_ERRORS = {
-    1: "has non-finite hinge angles; the simulation diverged before the correction",
-    3: "got a non-finite orientation from its limiter",
-    4: "has non-finite hinge rates",
-}
-
-
 #: Above this, the compiled engines' error code is a composite joint's
 #: (:data:`jointlimit.runtime.hinge_kernels.GROUP_ERROR`, kept equal by a test).
 GROUP_ERROR = 1 << 40
@@ -937,9 +934,19 @@ def compiled_callback_error(limits, encoded: int, t: float) -> JointLimitError:
 
 def _compiled_error(limits, eng, code: int, where: str) -> JointLimitError:
     row, group, err = eng.decode(code)
-    what = _COMPILED_ERRORS.get(err, f"failed with error code {err}")
+    what = GROUP_ERRORS.get(err, f"failed with error code {err}")
     at = where.format(row=row)
     return JointLimitError(f"joint {limits.composites[group].name!r} {what} ({at})")
+
+
+GROUP_ERRORS = {
+    ERR_ANGLES: (
+        f"has hinge angles that are not finite or past ±{MAX_HINGE_ANGLE:g} rad; the "
+        "simulation diverged before the correction"
+    ),
+    ERR_ORIENTATION: "got a non-finite orientation from its limiter",
+    ERR_RATES: "has non-finite hinge rates",
+}
 
 
 def apply(limits, data, checked) -> int:
@@ -979,7 +986,8 @@ def prepare(limits, data):
     written."""
     writes = []
     for g, cj in enumerate(limits.composites):
-        out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, data.time)
+        where = f"t={data.time:g}; nothing was written"
+        out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, where)
         if out is not None:
             writes.append((g, cj, *out))
     return writes
@@ -1041,10 +1049,7 @@ def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple:
         row_v = qvel[s] if qvel is not None else None
         row = []
         for g, cj in enumerate(limits.composites):
-            try:
-                out = cj.correct_one(qpos[s], row_v, clip, math.nan)
-            except JointLimitError as exc:
-                raise JointLimitError(f"simulation {s}: {exc} (nothing was written)") from None
+            out = cj.correct_one(qpos[s], row_v, clip, f"simulation {s}; nothing was written")
             if out is not None:
                 row.append((g, cj, *out))
                 moved[s, g] = True

@@ -182,8 +182,11 @@ W_WORK = 9
 W_CS = W_WORK + composite.WORK
 #: Floats of scratch space :func:`correct_groups` takes.
 GROUP_WORK = W_CS + 3 * 3 * 2
-# error codes (encoded as 1 + 8 * (row * ngroups + group) + code)
-ERR_NONFINITE_ANGLES, ERR_NONFINITE_OUT, ERR_NONFINITE_RATES = 1, 3, 4
+# error codes (encoded as 1 + 8 * (row * ngroups + group) + code): composite's, whose
+# GROUP_ERRORS word them for both engines
+ERR_NONFINITE_ANGLES = composite.ERR_ANGLES
+ERR_NONFINITE_OUT = composite.ERR_ORIENTATION
+ERR_NONFINITE_RATES = composite.ERR_RATES
 
 
 def pack(composites, clip_velocity: bool, ball_vadr=()) -> tuple[np.ndarray, ...]:
@@ -288,7 +291,7 @@ def _correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, 
             moved[s, g] = 0
             for k in range(n):
                 t0[k] = qpos[s, ci[ib + C_QADR + k]] - cf[b + C_REF + k]
-                if not math.isfinite(t0[k]):
+                if not abs(t0[k]) <= composite.MAX_HINGE_ANGLE:  # NaN too
                     return 1 + 8 * (s * ng + g) + ERR_NONFINITE_ANGLES
             nax = _view2(cf, b + C_NAX, 3, 3)
             d = (cf[b + C_D], cf[b + C_D + 1], cf[b + C_D + 2], cf[b + C_D + 3])
