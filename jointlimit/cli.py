@@ -173,8 +173,8 @@ BOUNDS = {
     "nodes": _int_range(0, 64),
     "half_angle": _finite_float(0, 180, open_lo=True),
     "cone": _finite_float(0, 180, open_lo=True),
-    "sigma0": _finite_float(0, 1000, open_lo=True),
-    "phi": _finite_float(0, 1000, open_lo=True),
+    "sigma0": _finite_float(1e-6, 1000),  # inside SOMConfig's ranges (float32 training)
+    "phi": _finite_float(1e-6, 1000),
     "threshold_quantile": _finite_float(0, 1, open_lo=True),
     "holdout": _finite_float(0, 0.95),
     "limb_axis": _vector(3, "the limb axis"),

@@ -686,3 +686,26 @@ def test_simulate_refuses_a_map_that_cannot_judge(tmp_path, capsys):
     assert main(["simulate", "--limiter", str(bare), "--steps", "5"]) == 2
     err = capsys.readouterr().err
     assert str(bare) in err and "neither a validity threshold" in err and "Traceback" not in err
+
+
+@pytest.mark.parametrize("timestep", ["0", "-0.001", "nan", "inf"])
+@pytest.mark.parametrize("command", ["simulate", "compare"])
+def test_a_model_whose_timestep_no_run_can_use_is_one_line(
+    command, timestep, tmp_path, capsys, monkeypatch
+):
+    """MuJoCo compiles these timesteps; the scenarios then divided by zero or failed in
+    an eigen-solver, with a traceback and status 1."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "m.xml").write_text(
+        f'<mujoco><option timestep="{timestep}"/><worldbody><body name="a">'
+        '<joint name="b" type="ball"/><geom type="capsule" size="0.05" fromto="0 0 0 0 0 -0.3"/>'
+        "</body></worldbody></mujoco>"
+    )
+    extra = ["--steps", "50"] if command == "simulate" else ["--seeds", "1", "--out", "c"]
+    assert main([command, "--model", "m.xml", *extra]) == 2
+    err = capsys.readouterr().err
+    *warned, last = err.splitlines()  # MuJoCo warns of a NaN in the XML: passed on
+    assert last.startswith(f"jointlimit {command}: error: ") and "Traceback" not in err, err
+    assert f"m.xml: the model's timestep is {float(timestep):g}" in last, err
+    assert all(": warning: MuJoCo: XML contains a 'NaN'" in w for w in warned), err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.xml"]

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import errno
+import math
 import re
 from pathlib import Path
 
@@ -140,9 +141,13 @@ def _one_line(exc: Exception) -> str:
 def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
     try:
         with compiling():
-            return spec.compile()
+            model = spec.compile()
     except ValueError as exc:
         raise ModelError(f"{path}: MuJoCo could not compile the model: {_one_line(exc)}") from None
+    dt = float(model.opt.timestep)
+    if not (math.isfinite(dt) and dt > 0.0):  # MuJoCo compiles these; a run cannot use them
+        raise ModelError(f"{path}: the model's timestep is {dt:g}; a simulation needs one > 0")
+    return model
 
 
 @dataclasses.dataclass(eq=False)
