@@ -2023,3 +2023,111 @@ def test_simulate_limits_a_recorded_map_in_the_frame_it_learned(tmp_path, capsys
     assert main(["poses", sim, "--map", m, "--json"]) == 0
     judged = json.loads(capsys.readouterr().out)
     assert judged["invalid_fraction"] == 0.0, judged
+
+
+# ------------------------------------------------ library faults a hostile run found
+def _point_map(weights, threshold):
+    import jointlimit as jl
+
+    w = np.asarray(weights, dtype=np.float64)
+    return jl.SOM(weights=w, config=jl.SOMConfig(rows=1, cols=len(w)), threshold=threshold)
+
+
+def test_a_map_of_zero_weights_is_refused_before_it_writes_no_rotation():
+    """A map whose weights are all zero (``train`` with ``init_scale=1e-320`` makes one)
+    corrected every pose to ``(0, 0, 0, 0)`` in target mode, and ``JointLimits.apply``
+    (both engines) and ``mjx.limit`` wrote that into qpos. A limiter now refuses such
+    weights, as ``load_map`` does."""
+    import jointlimit as jl
+    from jointlimit.som.limiter import LimiterError
+
+    som = _point_map(np.zeros((4, 4)), 0.1)
+    for mode in ("target", "bisect"):
+        with pytest.raises(LimiterError, match="weights have norms from 0 to 0"):
+            jl.SOMLimiter(som, jl.OutputSpec("discrete", n_nodes=0), mode=mode)
+    half = _point_map([[1.0, 0, 0, 0], [0.3, 0, 0, 0]], 0.1)  # a node deep inside
+    with pytest.raises(LimiterError, match="norms from 0.3 to 1"):
+        jl.SOMLimiter(half)
+
+
+@pytest.mark.parametrize("threshold", [0.0, 1e-12, 1e-9])
+def test_a_threshold_too_small_to_hold_its_own_corrections_is_refused(threshold):
+    """With a stored threshold of 0 (``load_map`` reads any >= 0), a bisected correction
+    ends on the threshold's edge and past it by float rounding: ``is_valid`` rejected 17
+    of 200 of the limiter's own corrections. Such thresholds are refused; the smallest
+    accepted one holds every correction."""
+    import jointlimit as jl
+    from jointlimit.som.limiter import MIN_THRESHOLD, LimiterError
+
+    w = np.array([[1.0, 0, 0, 0], [0.9, 0.1, 0, 0]])
+    w /= np.linalg.norm(w, axis=1, keepdims=True)
+    spec = jl.OutputSpec("discrete", n_nodes=1)
+    with pytest.raises(LimiterError, match="is below 1e-06"):
+        jl.SOMLimiter(_point_map(w, threshold), spec, mode="bisect", twist="free")
+    rng = np.random.default_rng(1)
+    q = jl.quaternion.normalize(rng.normal(size=(200, 4)))
+    lim = jl.SOMLimiter(_point_map(w, MIN_THRESHOLD), spec, mode="bisect", twist="free")
+    corrected = lim.correct(q)
+    assert np.mean(~lim.is_valid(q)) > 0.9  # nearly every random pose was outside
+    assert lim.is_valid(corrected).all()
+
+
+def test_geometry_inputs_the_float_conversion_would_take_are_the_library_s_errors():
+    """Each gave NumPy's or Python's own error, or NaN results: a datetime array taken
+    as numbers (``SwingCone.correct`` then failed in ``float()``), axes and angles that
+    do not broadcast, and a NaN swing-twist axis that passed the unit check."""
+    import jointlimit as jl
+    from jointlimit.geometry.quaternion import GeometryError
+
+    stamp = np.array([1, 0, 0, 0], dtype="datetime64[s]")
+    for call in (jl.SwingCone(45.0).correct, jl.SwingCone(45.0).violation, jl.quaternion.as_unit):
+        with pytest.raises(GeometryError, match="got dtype datetime64"):
+            call(stamp)
+    with pytest.raises(GeometryError, match="got dtype timedelta64"):
+        jl.quaternion.as_quat(stamp - stamp)
+    with pytest.raises(GeometryError, match=r"batch shapes \(3,\) and \(2,\)"):
+        jl.quaternion.from_axis_angle(np.eye(3), np.array([1.0, 2.0]))
+    assert jl.quaternion.from_axis_angle(np.eye(3), np.ones((2, 3))).shape == (2, 3, 4)
+    q = jl.quaternion.from_axis_angle([1.0, 0.0, 0.0], 1.0)
+    for axis in ([np.nan, 0.0, 0.0], [np.nan] * 3):
+        with pytest.raises(GeometryError, match="axis must be a unit 3-vector"):
+            jl.quaternion.swing_twist(q, np.array(axis))
+
+
+def test_assess_refuses_times_whose_span_overflows():
+    """Finite times near 1e308 gave a summary with ``longest_invalid_s = inf``."""
+    import jointlimit as jl
+    from jointlimit.poses.assess import AssessError
+
+    q = np.tile(jl.quaternion.from_axis_angle([1.0, 0, 0], np.deg2rad(70.0)), (3, 1))
+    with pytest.raises(AssessError, match=r"within ±1e\+15 s; got -1e\+308"):
+        jl.assess(jl.SwingCone(45.0), q, times=[-1e308, 0.0, 1e308])
+    report = jl.assess(jl.SwingCone(45.0), q, times=[-1e14, 0.0, 1e14])
+    assert report.summary["longest_invalid_s"] == 3e14
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"times": "abc"}, "times must be an array of numbers; got 'abc'"),
+        ({"times": ["1", "2", "3"]}, "times must be an array of numbers"),
+        ({"times": np.arange(2.0)}, r"times must have shape \(3,\); got \(2,\)"),
+        ({"limb_axis": [0, 1]}, r"limb_axis must have shape \(3,\)"),
+        ({"neutral": np.zeros(3)}, r"neutral must have shape \(4,\)"),
+        ({"joint": 3}, "joint must be a string"),
+        ({"quats": np.zeros((3, 3))}, r"quats must have shape \(N, 4\); got \(3, 3\)"),
+        ({"quats": np.zeros(3, dtype="datetime64[s]")}, "quats must be an array of numbers"),
+    ],
+)
+def test_a_pose_series_of_values_that_are_not_its_arrays_is_refused(kwargs, message):
+    """``PoseSeries(q, times="abc")`` was built, and its ``frame_time`` then raised
+    NumPy's own ValueError."""
+    import jointlimit as jl
+    from jointlimit.poses.series import PoseSeriesError
+
+    given = {"quats": np.tile([1.0, 0.0, 0.0, 0.0], (3, 1)), **kwargs}
+    with pytest.raises(PoseSeriesError, match=message) as info:
+        jl.PoseSeries(**given)
+    assert "\n" not in str(info.value)
+    series = jl.PoseSeries(given["quats"] if "quats" not in kwargs else np.eye(4)[:3], [0, 1, 3])
+    assert series.frame_time == 1.5 and series.times.dtype == np.float64

@@ -23,6 +23,11 @@ from .recordings import PoseSeries
 __all__ = ["PoseReport", "assess", "longest_run", "AssessError", "AssessTypeError"]
 
 
+#: Largest time (seconds, either sign) :func:`assess` takes: 30 million years, far past
+#: any recording's clock, and far below where a span of times overflows.
+MAX_TIME_S = 1e15
+
+
 class AssessError(Error, ValueError):
     """Poses or times that cannot be judged (wrong shape, none, non-finite or decreasing
     times)."""
@@ -116,6 +121,12 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
             raise AssessError(f"times must be {len(q)} finite numbers; got {times!r:.60}") from None
         if times.shape != (len(q),) or not np.all(np.isfinite(times)):
             raise AssessError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
+        if np.any(np.abs(times) > MAX_TIME_S):
+            worst = float(times[np.argmax(np.abs(times))])
+            raise AssessError(
+                f"times must lie within ±{MAX_TIME_S:g} s; got {worst:g} (spans of such "
+                "times overflow)"
+            )
         back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted
         if len(back):
             raise AssessError(f"times must not decrease; frame {int(back[0]) + 2} goes back")
@@ -136,8 +147,7 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
     n_bad, _ = longest_run(~valid)
     dt = None
     if times is not None and len(times) > 1:
-        with np.errstate(over="ignore", invalid="ignore"):  # times near 1e308
-            dt = float(np.median(np.diff(times)))
+        dt = float(np.median(np.diff(times)))
     summary = {
         "n_poses": int(len(q)),
         "invalid_fraction": float(np.mean(~valid)),

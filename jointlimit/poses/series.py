@@ -14,6 +14,7 @@ from ..errors import Error
 __all__ = [
     "PoseSeries",
     "PoseFileError",
+    "PoseSeriesError",
     "NPYFileError",
     "CSVFileError",
     "BVHFileError",
@@ -27,6 +28,25 @@ UNIT_TOLERANCE = 1e-3
 
 class PoseFileError(Error, ValueError):
     """A pose file is missing, malformed, or lacks the requested joint."""
+
+
+class PoseSeriesError(Error, ValueError):
+    """A :class:`PoseSeries` built from values that are not arrays of numbers of the
+    right shapes."""
+
+
+def _numbers(v, name: str) -> np.ndarray:
+    """``v`` as float64, where it holds numbers (not dates or text, which float64 takes)."""
+    try:
+        a = np.asarray(v)
+        if a.dtype.kind in "mMUSV":
+            raise TypeError
+        return np.asarray(a, dtype=np.float64)
+    except (TypeError, ValueError):
+        got = " ".join(repr(v).split())  # one line
+        raise PoseSeriesError(
+            f"PoseSeries {name} must be an array of numbers; got {got[:60]}"
+        ) from None
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -50,6 +70,29 @@ class PoseSeries:
     limb_axis: np.ndarray | None = None
     source: str = ""
     neutral: np.ndarray | None = None
+
+    def __post_init__(self):
+        """Arrays of numbers of the right shapes (one :class:`PoseSeriesError` naming
+        the field otherwise); whether the values can be judged (unit quaternions,
+        finite and ordered times) is :func:`~jointlimit.poses.assess`'s and the fits'
+        check, which name the problem in their own words."""
+        q = _numbers(self.quats, "quats")
+        if q.ndim != 2 or q.shape[-1] != 4:
+            raise PoseSeriesError(f"PoseSeries quats must have shape (N, 4); got {q.shape}")
+        object.__setattr__(self, "quats", q)
+        for name, shape in (("times", (len(q),)), ("limb_axis", (3,)), ("neutral", (4,))):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = _numbers(v, name)
+            if a.shape != shape:
+                raise PoseSeriesError(f"PoseSeries {name} must have shape {shape}; got {a.shape}")
+            object.__setattr__(self, name, a)
+        for name in ("joint", "source"):
+            if not isinstance(getattr(self, name), str):
+                raise PoseSeriesError(
+                    f"PoseSeries {name} must be a string; got {getattr(self, name)!r:.60}"
+                )
 
     def __len__(self) -> int:
         return len(self.quats)
