@@ -60,6 +60,8 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import math
+import os
+import warnings
 import weakref
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 
@@ -1019,6 +1021,19 @@ def _state_array(a, name: str, nsim: int | None, n: int) -> np.ndarray:
     return a
 
 
+_NUMBA_REFUSED: list[str] = []  # why numba could not load, once said
+
+
+def _numba_refused(engine: str, why: str) -> None:
+    """No compiled kernels, for ``why``: an error for ``engine="numba"``; for ``"auto"``
+    the Python engine, with one warning a process."""
+    if engine == "numba":
+        raise LimitsSetupError(f"engine='numba': {why}")
+    if not _NUMBA_REFUSED:  # once a process: every JointLimits would say it again
+        _NUMBA_REFUSED.append(why)
+        warnings.warn(f"{why}; limits run in the Python engine", RuntimeWarning, stacklevel=4)
+
+
 def _numba_kernels(engine: str, joints: list[JointLimit]):
     """The :mod:`jointlimit.runtime.kernels` module if ``apply`` should use it, else None."""
     if engine == "python":
@@ -1031,6 +1046,13 @@ def _numba_kernels(engine: str, joints: list[JointLimit]):
         raise ImportError(
             f"engine='numba' needs numba (pip install numba); importing it failed: {exc}"
         ) from exc
+    except ValueError as exc:  # numba refuses its NUMBA_* settings when imported
+        bad = ", ".join(sorted(k for k in os.environ if k.startswith("NUMBA_"))) or "none"
+        why = f"numba refused to load ({exc} NUMBA_* settings: {bad})"
+        return _numba_refused(engine, why)
+    if kernels.numba.config.DISABLE_JIT:  # numba's debugging switch: no compiled code
+        why = "numba compiles nothing under NUMBA_DISABLE_JIT=1"
+        return _numba_refused(engine, why)
     unsupported = [jl for jl in joints if not kernels.supported(jl.limiter)]
     if not unsupported:
         return kernels

@@ -242,7 +242,9 @@ def _view3(a, start, shape):
 
 # kernels.limit_in_map itself, inlined here (its call passes four arrays, which costs
 # more than the cone's arithmetic)
-_limit_in_map = numba.njit(cache=False, inline="always")(kernels.limit_in_map.py_func)
+_limit_in_map = numba.njit(cache=False, inline="always")(
+    getattr(kernels.limit_in_map, "py_func", kernels.limit_in_map)  # NUMBA_DISABLE_JIT: itself
+)
 
 
 @numba.njit(cache=False)  # reads kernels' layout: never a stale cache
