@@ -8,8 +8,11 @@ neighbouring nodes; arrows go from test inputs to the limiter's corrections.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 
+from .errors import Error
 from .files import atomic_output
 from .geometry import quaternion as quat
 from .geometry.cone import SwingCone, orthonormal_basis
@@ -17,6 +20,7 @@ from .som.limiter import Limiter
 from .som.network import SOM
 
 __all__ = [
+    "PlotError",
     "plot_map",
     "azimuthal",
     "plot_pose_report",
@@ -52,11 +56,27 @@ def save_figure(fig, path, *, dpi=None) -> None:
         pyplot().close(fig)
 
 
+class PlotError(Error, ValueError):
+    """matplotlib cannot be loaded as the environment asks (``MPLBACKEND``)."""
+
+
 def pyplot():
     """matplotlib's ``pyplot``, on the Agg backend unless one was chosen already (loaded
-    on first use: the library imports no matplotlib otherwise)."""
-    import matplotlib
+    on first use: the library imports no matplotlib otherwise).
 
+    Raises:
+        PlotError: matplotlib refuses the backend ``MPLBACKEND`` names (it fails on
+            import, before any backend can be chosen here)."""
+    try:
+        import matplotlib
+    except ValueError as exc:
+        backend = os.environ.get("MPLBACKEND")
+        if backend is None:
+            raise
+        raise PlotError(
+            f"MPLBACKEND={backend!r}: matplotlib refuses it ({' '.join(str(exc).split())[:200]}); "
+            "unset it or name a backend such as Agg"
+        ) from None
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 

@@ -706,6 +706,26 @@ def test_cli_simulate_render(tmp_path, capsys):
         assert rc == 2 and "render" in captured.err and not png.exists()
 
 
+def test_simulate_renders_a_model_whose_offscreen_buffer_is_smaller_than_the_picture(
+    tmp_path, capsys
+):
+    """MuJoCo refuses a renderer larger than the model's ``offwidth``/``offheight``;
+    ``--render`` then said "could not render here; try MUJOCO_GL=osmesa", where EGL
+    renders. The picture's buffer now grows to the picture."""
+    if not _can_render():
+        pytest.skip("no GL context on this machine")
+    model = tmp_path / "small.xml"
+    model.write_text(
+        '<mujoco><visual><global offwidth="200" offheight="200"/></visual><worldbody>'
+        '<body name="a"><joint name="b" type="ball"/><geom type="capsule" size="0.05" '
+        'fromto="0 0 0 0 0 -0.3"/></body></worldbody></mujoco>'
+    )
+    png = tmp_path / "r.png"
+    assert main(["simulate", "--model", str(model), "--steps", "50", "--render", str(png)]) == 0
+    capsys.readouterr()
+    _assert_png(png)
+
+
 @pytest.fixture
 def bad_inputs(tmp_path):
     files = {

@@ -727,12 +727,9 @@ def plot_range(fit: dict, path) -> None:
     limb's swing angle, as in ``jointlimit plot``'s azimuthal view): the true reach, the
     fitted cone and swing-twist ellipse, the map's nodes and the swing vectors it accepts
     at some twist; and along ``sigma2 = 0``, the twist ranges against ``sigma1``."""
-    import matplotlib
+    from ..plot import pyplot, save_figure
 
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    from ..plot import save_figure
+    plt = pyplot()
 
     truth: ReferenceRange = fit["truth"]
     st = fit["swingtwist"]

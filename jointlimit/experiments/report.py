@@ -276,6 +276,10 @@ def render_worst(runs: Sequence[Run], path: Path, *, width: int = 360, height: i
                 mujoco.mj_forward(m, d)
                 renderer = renderers.get(id(m))
                 if renderer is None:
+                    # a model's <visual><global offwidth/offheight> may be smaller than
+                    # the picture, which MuJoCo then refuses: the buffer grows to it
+                    g = m.vis.global_
+                    g.offwidth, g.offheight = max(g.offwidth, width), max(g.offheight, height)
                     renderer = renderers[id(m)] = mujoco.Renderer(m, height, width)
                 opt = mujoco.MjvOption()
                 opt.geomgroup[2] = 1  # the cone marker
