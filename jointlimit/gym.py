@@ -131,6 +131,8 @@ class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs
             raise WrapperError(f"env must be a gymnasium.Env; got {type(env).__name__}")
         gymnasium.utils.RecordConstructorArgs.__init__(
             self,
+            _disable_deepcopy=True,  # kept as given: a map limiter is large, and any
+            # mapping of limiters may be passed (a MappingProxyType does not deep-copy)
             limiter=limiter,
             joints=joints,
             engine=engine,

@@ -2100,10 +2100,10 @@ def test_assess_refuses_times_whose_span_overflows():
     from jointlimit.poses.assess import AssessError
 
     q = np.tile(jl.quaternion.from_axis_angle([1.0, 0, 0], np.deg2rad(70.0)), (3, 1))
-    with pytest.raises(AssessError, match=r"within ±1e\+15 s; got -1e\+308"):
+    with pytest.raises(AssessError, match=r"within ±1e\+12 s, as the pose files. do; got -1e\+308"):
         jl.assess(jl.SwingCone(45.0), q, times=[-1e308, 0.0, 1e308])
-    report = jl.assess(jl.SwingCone(45.0), q, times=[-1e14, 0.0, 1e14])
-    assert report.summary["longest_invalid_s"] == 3e14
+    report = jl.assess(jl.SwingCone(45.0), q, times=[-1e11, 0.0, 1e11])
+    assert report.summary["longest_invalid_s"] == 3e11
 
 
 @pytest.mark.parametrize(
@@ -2131,3 +2131,38 @@ def test_a_pose_series_of_values_that_are_not_its_arrays_is_refused(kwargs, mess
     assert "\n" not in str(info.value)
     series = jl.PoseSeries(given["quats"] if "quats" not in kwargs else np.eye(4)[:3], [0, 1, 3])
     assert series.frame_time == 1.5 and series.times.dtype == np.float64
+
+
+def _fresh_process(tmp_path, env_changes, *argv):
+    import subprocess
+    import sys
+
+    env = dict(os.environ, **env_changes)
+    cmd = [sys.executable, "-m", "jointlimit", *argv]
+    return subprocess.run(cmd, env=env, cwd=tmp_path, capture_output=True, text=True)
+
+
+@pytest.mark.parametrize(
+    ("setting", "said"),
+    [
+        ({"NUMBA_DISABLE_JIT": "1"}, "numba compiles nothing under NUMBA_DISABLE_JIT=1"),
+        ({"NUMBA_NUM_THREADS": "0"}, "numba refused to load (Number of threads"),
+    ],
+)
+def test_a_numba_that_cannot_compile_leaves_the_python_engine(setting, said, tmp_path):
+    """Under numba's debugging switch, ``simulate`` ended in AttributeError (status 1);
+    with a thread count numba refuses on import, the error blamed the model file. The
+    limits now run in the Python engine, with one warning."""
+    got = _fresh_process(tmp_path, setting, "simulate", "--steps", "30", "--json")
+    assert got.returncode == 0, got.stderr
+    assert got.stderr.count("\n") == 1 and said in got.stderr, got.stderr
+    assert "Traceback" not in got.stderr and json.loads(got.stdout)["steps"] == 30
+
+
+def test_a_backend_matplotlib_refuses_is_one_line_and_no_output(tmp_path):
+    """``MPLBACKEND=bogus`` made every command that draws end in matplotlib's ValueError
+    (a traceback, status 1)."""
+    got = _fresh_process(tmp_path, {"MPLBACKEND": "bogus"}, "plot", "-o", "m.png")
+    assert got.returncode == 2, got.stderr
+    assert got.stderr.startswith("jointlimit plot: error: MPLBACKEND='bogus': matplotlib refuses")
+    assert got.stderr.count("\n") == 1 and list(tmp_path.iterdir()) == []

@@ -248,6 +248,25 @@ def test_qpos_log_single_joint_needs_no_name(tmp_path):
     np.testing.assert_allclose(s.quats, q, atol=1e-12)
 
 
+@pytest.mark.parametrize(
+    ("names", "adr", "message"),
+    [
+        ([], [], "names no joint"),
+        (["shoulder", "shoulder"], [0, 0], "names joint 'shoulder' 2 times"),
+    ],
+)
+def test_qpos_log_joint_lists_that_name_none_or_one_twice_say_so(names, adr, message, tmp_path):
+    """They were called "several joints ()" and "several joints (shoulder, shoulder)"."""
+    q = random_unit_quats(5, seed=12)
+    path = save_qpos_log(tmp_path / "one.npz", np.arange(5) * 0.1, q, {"ball": 0})
+    entries = dict(np.load(path))
+    entries["joints"] = np.array(names, dtype="<U8")
+    entries["qposadr"] = np.array(adr, dtype=np.int64)
+    np.savez(path, **entries)
+    with pytest.raises(PoseFileError, match=message):
+        load_poses(path)
+
+
 # --------------------------------------------------------------------- round trips: BVH
 def test_change_of_basis_is_plus_90_about_x():
     np.testing.assert_allclose(quat.rotate(BVH_TO_MUJOCO, [0.0, 1.0, 0.0]), [0, 0, 1], atol=1e-15)

@@ -18,14 +18,9 @@ from ..errors import Error
 from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, limiter_axis, limiter_problem
-from .recordings import PoseSeries
+from .recordings import MAX_TIME_S, PoseSeries
 
 __all__ = ["PoseReport", "assess", "longest_run", "AssessError", "AssessTypeError"]
-
-
-#: Largest time (seconds, either sign) :func:`assess` takes: 30 million years, far past
-#: any recording's clock, and far below where a span of times overflows.
-MAX_TIME_S = 1e15
 
 
 class AssessError(Error, ValueError):
@@ -124,8 +119,8 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
         if np.any(np.abs(times) > MAX_TIME_S):
             worst = float(times[np.argmax(np.abs(times))])
             raise AssessError(
-                f"times must lie within ±{MAX_TIME_S:g} s; got {worst:g} (spans of such "
-                "times overflow)"
+                f"times must lie within ±{MAX_TIME_S:g} s, as the pose files' do; got "
+                f"{worst:g} (spans of such times overflow)"
             )
         back = np.flatnonzero(times[1:] < times[:-1])  # compared, not subtracted
         if len(back):

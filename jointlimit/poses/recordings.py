@@ -137,6 +137,11 @@ def _load_csv(path: Path, joint: str | None) -> PoseSeries:
 
 
 def _pick_joint(path, joint: str | None, names: list[str]) -> str:
+    if not names:
+        raise _err(path, "the file names no joint")
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise _err(path, f"the file names joint {twice[0]!r} {names.count(twice[0])} times")
     if joint is None:
         if len(names) == 1:
             return names[0]
