@@ -1856,8 +1856,8 @@ def _library_cases():
     from jointlimit.geometry.cone import orthonormal_basis
     from jointlimit.geometry.quaternion import GeometryError
     from jointlimit.geometry.swingtwist import SwingTwistError
-    from jointlimit.poses.assess import AssessError
     from jointlimit.poses.learn import RecordingTrainingError
+    from jointlimit.poses.series import PoseSeriesError
     from jointlimit.runtime.attach import (
         JointLimit,
         LimitsSetupTypeError,
@@ -1906,8 +1906,8 @@ def _library_cases():
         (
             "times as a string",
             lambda: jl.assess(jl.SwingCone(45.0), jl.PoseSeries(q, times="abc")),
-            AssessError,
-            "times must be",
+            PoseSeriesError,
+            "times must be an array of numbers",
         ),
         (
             "np.matrix state, Python engine",

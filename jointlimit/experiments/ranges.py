@@ -68,7 +68,12 @@ from ..geometry.swingtwist import (
     swing_frame,
     twist_best,
 )
-from ..poses.learn import BOUNDARY_MIN_FRAMES, fit_recorded_map, unused_boundary_options
+from ..poses.learn import (
+    BOUNDARY_MIN_FRAMES,
+    checked_quats,
+    fit_recorded_map,
+    unused_boundary_options,
+)
 from ..poses.recordings import PoseSeries
 from ..som.boundary import fit_options
 from ..som.limiter import SOMLimiter
@@ -537,7 +542,7 @@ def fit_map(
     ``margin_quantile`` and ``core_share`` its boundary's
     (:func:`~jointlimit.som.boundary.fit_boundary`; None: the defaults)."""
     side = map_grid(len(samples)) if grid is None else _count(grid, "grid")
-    poses = PoseSeries(quats=samples)  # (checked there, as is limb_axis=axis)
+    poses = PoseSeries(quats=checked_quats(samples))  # (limb_axis=axis: checked there)
     som, _ = fit_recorded_map(
         poses,
         config=SOMConfig(rows=side, cols=side, epochs=epochs, seed=seed),

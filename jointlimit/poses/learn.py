@@ -25,6 +25,7 @@ __all__ = [
     "fit_recorded_map",
     "recorded_grid",
     "distinct_orientations",
+    "checked_quats",
     "RecordingTrainingError",
     "RecordingTrainingTypeError",
     "MIN_DISTINCT_ORIENTATIONS",
@@ -61,6 +62,19 @@ class RecordingTrainingError(Error, ValueError):
 class RecordingTrainingTypeError(Error, TypeError):
     """A recording or training settings of the wrong type (not a PoseSeries, SOMConfig,
     dict or None)."""
+
+
+def checked_quats(quats) -> np.ndarray:
+    """``quats`` as the ``(N, 4)`` unit quaternions a recorded map is trained on, or one
+    :class:`RecordingTrainingError` naming them ``poses.quats`` (an ``(N, 3)`` array
+    ended in IndexError inside the training)."""
+    try:
+        checked = quat.as_unit(quats, name="poses.quats")
+    except quat.GeometryError as exc:
+        raise RecordingTrainingError(str(exc)) from None
+    if checked.ndim != 2:
+        raise RecordingTrainingError(f"poses.quats must have shape (N, 4); got {checked.shape}")
+    return checked
 
 
 def distinct_orientations(q: np.ndarray) -> int:
@@ -150,12 +164,7 @@ def fit_recorded_map(
         raise RecordingTrainingError(
             f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}"
         )
-    try:  # checked here, not first inside the training (an (N, 3) array: IndexError)
-        checked = quat.as_unit(poses.quats, name="poses.quats")
-    except quat.GeometryError as exc:
-        raise RecordingTrainingError(str(exc)) from None
-    if checked.ndim != 2:
-        raise RecordingTrainingError(f"poses.quats must have shape (N, 4); got {checked.shape}")
+    checked_quats(poses.quats)  # here, not first inside the training
     quats = np.asarray(poses.quats)  # (an array as it was: its dtype kept)
     n = len(quats)
     if config is None or isinstance(config, dict):
