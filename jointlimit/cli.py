@@ -885,8 +885,25 @@ def _names(arg: str | None, allowed, what: str) -> list[str]:
     return names  # (a name given twice: compare refuses it)
 
 
-def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
-    """``compare`` into ``args.out``, every file committed together at the end."""
+@contextlib.contextmanager
+def _no_hand_said(model, advice: str):
+    """A model the assistive-dressing scenario cannot pull (``NoHandError``), named, with
+    what the command can do instead (``advice``; "" for none)."""
+    from .experiments.scenarios import NoHandError
+    from .experiments.setups import arm_model_path
+
+    try:
+        yield
+    except NoHandError as exc:
+        where = _model_path(model) or arm_model_path()
+        raise UserError(f"{where}: {exc}{', ' + advice if advice else ''}") from None
+
+
+def _run_comparison(
+    args, *, scenarios, limiters, defaulted=False, advice="or leave the scenario out (--scenarios)"
+) -> dict:
+    """``compare`` into ``args.out``, every file committed together at the end
+    (``advice``: what to do for a model the dressing scenario cannot pull)."""
     from .experiments.compare import OUTPUTS, RENDERED, compare
 
     names = OUTPUTS + (() if args.no_render else (RENDERED,))
@@ -900,7 +917,7 @@ def _run_comparison(args, *, scenarios, limiters, defaulted=False) -> dict:
             "limiter against the map's cone; judge it with jointlimit poses --map, or give "
             "a map trained on a cone (jointlimit train --half-angle DEG)"
         )
-    with output_set():
+    with output_set(), _no_hand_said(args.model, advice):
         return compare(
             args.out,
             seeds=args.seeds,
@@ -965,7 +982,10 @@ def cmd_assist(args) -> int:
                 f"{path} --joints HINGE+HINGE (or shoulders) --scenarios assistive_dressing"
             )
     res = _run_comparison(
-        args, scenarios=["assistive_dressing"], limiters=["none", "cone", "som_geometric"]
+        args,
+        scenarios=["assistive_dressing"],
+        limiters=["none", "cone", "som_geometric"],
+        advice="",  # the one scenario assist runs
     )
     print(res["table"])
     print(f"wrote {', '.join(res['files'])} to {args.out}{_unrendered(args, res)}")
@@ -1095,7 +1115,8 @@ def cmd_simulate(args) -> int:
             "--log records ball joints; composite joints "
             f"({', '.join(cj.name for cj in setup.composites)}) are not logged yet"
         )
-    r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
+    with _no_hand_said(args.model, "or run another --scenario"):
+        r = run(setup, args.scenario, seed=args.seed, steps=args.steps)
     res = {
         "model": str(model),
         "joints": setup.geometry.joint_names,
@@ -1807,9 +1828,17 @@ def _clipped(text: str) -> str:
     return f"{line[:MAX_LINE]}... ({len(line) - MAX_LINE} more characters)"
 
 
+_WARNED: set[str] = set()  # the warnings said, each once (MuJoCo's prefix aside)
+
+
 def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:
     """A warning from a library a command calls (MuJoCo's compiler, NumPy), as one line
-    of the command's own instead of Python's two with the source file and line."""
+    of the command's own instead of Python's two with the source file and line; once
+    each (MuJoCo's compiler and its runtime may both say the same thing)."""
+    said = str(message).removeprefix("MuJoCo: ")
+    if said in _WARNED:
+        return
+    _WARNED.add(said)
     with contextlib.suppress(OSError):
         print(
             f"{_RUNNING[0]}: warning: {_clipped(str(message))}",
@@ -1872,6 +1901,7 @@ def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
     words = sys.argv[1:] if argv is None else list(argv)
+    _WARNED.clear()  # once each per command
     _plain_streams()  # before the parser, whose help has degree signs
     with _signals():
         first = words[0] if words and not str(words[0]).startswith("-") else None

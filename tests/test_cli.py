@@ -709,3 +709,23 @@ def test_a_model_whose_timestep_no_run_can_use_is_one_line(
     assert f"m.xml: the model's timestep is {float(timestep):g}" in last, err
     assert all(": warning: MuJoCo: XML contains a 'NaN'" in w for w in warned), err
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.xml"]
+
+
+@pytest.mark.filterwarnings("default:Inertia matrix is too close to singular:UserWarning")
+@pytest.mark.parametrize("command", ["simulate", "compare"])
+def test_a_model_whose_mass_matrix_is_singular_is_one_line(command, tmp_path, capsys, monkeypatch):
+    """A hinge and a ball joint in one body, no armature: MuJoCo compiles it (warning
+    that the inertia is near singular), and the drive scales' inverse ended in
+    LinAlgError (a traceback, status 1); MuJoCo's warning was said twice."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "hb.xml").write_text(
+        '<mujoco><worldbody><body name="a"><joint name="h" type="hinge" axis="0 1 0"/>'
+        '<joint name="b" type="ball"/><geom type="capsule" size="0.05" fromto="0 0 0 0 0 -0.3"/>'
+        "</body></worldbody></mujoco>"
+    )
+    extra = ["--steps", "50"] if command == "simulate" else ["--seeds", "1", "--out", "c"]
+    assert main([command, "--model", "hb.xml", *extra]) == 2
+    *warned, last = capsys.readouterr().err.splitlines()
+    assert last.startswith(f"jointlimit {command}: error: hb.xml: the model's mass matrix")
+    assert len(warned) == 1 and "Inertia matrix is too close to singular" in warned[0], warned
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["hb.xml"]

@@ -1761,8 +1761,20 @@ def test_assist_refuses_what_it_cannot_judge(tmp_path, capsys):
         'type="sphere" size="0.03"/></body></worldbody></mujoco>'
     )
     assert main(["assist", "--model", str(point), "--out", str(tmp_path / "p"), *argv]) == 2
-    _one_line_error(capsys, "joint 'b' moves no mass away from it")
+    # the model named; no advice to leave out the one scenario assist runs (it has no
+    # --scenarios), which compare and simulate give
+    err = _one_line_error(capsys, f"{point}: assistive_dressing: joint 'b' moves no mass")
+    assert "--scenario" not in err
     assert not (tmp_path / "p").exists()
+    for command, advice in (
+        (
+            ["compare", "--scenarios", "assistive_dressing", "--out", str(tmp_path / "c")],
+            "--scenarios)",
+        ),
+        (["simulate", "--scenario", "assistive_dressing"], "or run another --scenario"),
+    ):
+        assert main([*command, "--model", str(point), "--steps", "300"]) == 2
+        assert _one_line_error(capsys, str(point)).rstrip().endswith(advice)
     shoulder = models_dir() / "shoulder_right.npz"
     for command in ("assist", "compare"):
         out = str(tmp_path / command)

@@ -85,6 +85,21 @@ def _damps_implicitly(model: mujoco.MjModel) -> bool:
     )
 
 
+#: Largest condition number of a model's mass matrix the scenarios take: past it,
+#: its inverse (their drive scales) is rounding noise.
+MAX_INERTIA_CONDITION = 1e12
+
+
+class NoHandError(ExperimentError):
+    """A model whose limb has no body away from the joint for the assistive-dressing
+    scenario's spring to pull (the command line adds the model and its own advice)."""
+
+
+class SingularInertiaError(ExperimentError):
+    """A model whose mass matrix has no inverse at ``qpos0`` (MuJoCo compiles such
+    models, warning that the inertia matrix is too close to singular)."""
+
+
 def mobility(model: mujoco.MjModel) -> np.ndarray:
     """``(nv, nv)`` the inverse of the inertia that one step of the model's integrator
     meets at ``qpos0``: ``(M + dt D)^-1`` with ``D`` the dofs' damping where the
@@ -98,7 +113,16 @@ def mobility(model: mujoco.MjModel) -> np.ndarray:
     mujoco.mj_fullM(model, d, full)
     if _damps_implicitly(model):
         full[np.diag_indices(model.nv)] += model.opt.timestep * model.dof_damping
-    return np.linalg.inv(full)
+    try:
+        if np.linalg.cond(full) < MAX_INERTIA_CONDITION:
+            return np.linalg.inv(full)
+    except np.linalg.LinAlgError:
+        pass
+    raise SingularInertiaError(
+        "the model's mass matrix at qpos0 is singular (a dof that moves no inertia, such "
+        "as a hinge and a ball joint in one body with no armature): give the bodies "
+        "inertia or the dofs armature"
+    )
 
 
 class Registry(dict):
@@ -318,11 +342,11 @@ def assistive_dressing(joints, *, half_angle_deg, steps, dt, rng, model, data):
     reach = float(np.linalg.norm(start - shoulder))
     if not reach > MIN_REACH:
         names = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, hand) or f"#{hand}"
-        raise ExperimentError(
+        raise NoHandError(
             f"assistive_dressing: joint {first!r} moves no mass away from it (its deepest "
             f"body, {names!r}, has its origin and centre of mass on the joint), so there "
             "is no hand for the dressing spring to pull; give the limb a body away from "
-            "the joint, or leave the scenario out (--scenarios)"
+            "the joint"
         )
     # Waypoints from the neutral limb direction (in the parent's frame, turned to world):
     # a dressing motion lifts the arm 100 degrees from it, then swings it 110 degrees

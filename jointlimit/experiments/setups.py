@@ -45,6 +45,7 @@ from .scenarios import (
     FEEDBACK_BOUNDS,
     STIFFEST_KD,
     STIFFEST_KP,
+    SingularInertiaError,
     _damps_implicitly,
     mobility,
     over,
@@ -334,9 +335,12 @@ def build_setup(
         )
     elif name == "mujoco":  # ball joints only (composite joints are refused above)
         model, offsets = _with_mujoco_limit(spec, geometry, cone, model_path)
-    return Setup(
-        name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
-    )
+    try:
+        return Setup(
+            name=name, model=model, limits=limits, geometry=geometry, offsets=offsets, cone=cone
+        )
+    except SingularInertiaError as exc:  # (the drive scales invert the mass matrix)
+        raise ModelError(f"{model_path}: {exc}") from None
 
 
 def _map_frame(lim: SOMLimiter, limb_axis, neutral):
