@@ -2178,3 +2178,29 @@ def test_a_backend_matplotlib_refuses_is_one_line_and_no_output(tmp_path):
     assert got.returncode == 2, got.stderr
     assert got.stderr.startswith("jointlimit plot: error: MPLBACKEND='bogus': matplotlib refuses")
     assert got.stderr.count("\n") == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_a_run_limited_by_a_map_is_inside_the_same_map_when_judged(tmp_path, capsys):
+    """A correction ends on the map's boundary, and the joint's neutral frame carries it
+    there and back with ~1e-16 of rounding: ``poses --map`` on the run's log called 3.7%
+    of the poses invalid (outside by ~5e-15°), and the same limits corrected 17 of 300
+    logged states again. The boundary now holds points within HOLD_SLACK of it."""
+    m, log = str(tmp_path / "one.npz"), str(tmp_path / "run.npz")
+    train = ["train", "--grid", "6", "--patterns", "500", "--epochs", "50", "--half-angle", "1"]
+    assert main([*train, "-o", m]) == 0
+    assert main(["simulate", "--limiter", m, "--steps", "300", "--log", log, "--json"]) == 0
+    capsys.readouterr()
+    assert main(["poses", log, "--map", m, "--json"]) == 0
+    judged = json.loads(capsys.readouterr().out)
+    assert judged["invalid_fraction"] == 0.0, judged
+    import mujoco
+
+    import jointlimit as jl
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = jl.JointLimits(model, jl.SOMLimiter(load_map(m), twist="free"), joints=["shoulder"])
+    d, again = mujoco.MjData(model), 0
+    for q in np.load(log)["qpos"]:
+        d.qpos[:] = q
+        again += limits.apply(d, forward=False)
+    assert again == 0

@@ -64,7 +64,8 @@ float32: the constants that move a point inside its piece (``1e-15``, ``1e-12``,
 :data:`~jointlimit.som.boundary.INSIDE`) lie below float32's rounding, so in float32 a
 point counts as held within :data:`HOLD_SLACK_F32` of its piece (facet values and the
 ball's dot product), and the arc's entry is sought with that slack (the two passes of
-:func:`~jointlimit.som.boundary._arc_point` become one). float64 keeps the exact tests.
+:func:`~jointlimit.som.boundary._arc_point` become one). float64 keeps the numba
+engine's tests, with its slack :data:`~jointlimit.som.boundary.HOLD_SLACK`.
 """
 
 from __future__ import annotations
@@ -164,7 +165,12 @@ def _norm(p):
 
 
 def _slack(dtype) -> float:
-    return 0.0 if jnp.finfo(dtype).eps < 1e-10 else HOLD_SLACK_F32
+    return bnd.HOLD_SLACK if _exact(dtype) else HOLD_SLACK_F32
+
+
+def _exact(dtype) -> bool:
+    """float64: the numba engine's arithmetic, tests and all."""
+    return jnp.finfo(dtype).eps < 1e-10
 
 
 def side(pc: Pieces, x):
@@ -181,8 +187,8 @@ def _signed(sg, x):
 
 def holds(pc: Pieces, p):
     """boundary.piece_holds for every piece of ``pc`` at ``p`` (arrays that broadcast
-    with the pieces' shape), ``p`` in the hemisphere of each piece's centre; float32 with
-    :data:`HOLD_SLACK_F32`."""
+    with the pieces' shape), ``p`` in the hemisphere of each piece's centre, within
+    :data:`~jointlimit.som.boundary.HOLD_SLACK` (float32: :data:`HOLD_SLACK_F32`)."""
     s = _slack(pc.reach.dtype)
     sg, d = side(pc, p)
     v = sg[..., None] * _facets(pc.a, p)
@@ -330,10 +336,10 @@ def _arc_point(pc1: Pieces, first, last, x, y):
     c = jnp.abs(c)
     v = sg[..., None] * _facets(tuple(ai[:, None, :] for ai in pc1.a), p)
     reach, live = pc1.reach[:, None], pc1.live[:, None, :]
-    if s == 0.0:
+    if _exact(c.dtype):
         m = bnd.INSIDE
         held = (c >= reach + m) & jnp.all(~live | (v <= -m), axis=-1)
-        plain = (c >= reach) & jnp.all(~(v > 0.0), axis=-1)
+        plain = (c >= reach - s) & jnp.all(~(v > s), axis=-1)  # piece_holds
         held = jnp.concatenate([held, plain], axis=-1)
         p = tuple(jnp.concatenate([v, v], axis=-1) for v in p)
     else:

@@ -714,7 +714,7 @@ def _bnd_correct(
         # (mode bisect: the correction below finds a piece that holds x on its way)
         if (
             mode != MODE_BISECT
-            and d >= tab[i, som_boundary.T_REACH]
+            and d >= tab[i, som_boundary.T_REACH] - som_boundary.HOLD_SLACK
             and som_boundary.piece_holds(tab, i, xw, xx, xy, xz)
         ):
             return False, qw, qx, qy, qz, i

@@ -697,6 +697,11 @@ def _fit_tables(w: np.ndarray, x: np.ndarray, patch: int, margins) -> list[np.nd
 # Plain floats and array indexing only: numba compiles these as they are. The module
 # docstring's "The correction" gives the algorithm.
 
+#: Slack of the acceptance test (facet values and the ball's dot product, float64): a
+#: correction that ends on a piece's surface and is then carried through a joint frame
+#: (its neutral orientation and back, about 1e-16 of rounding) is still held, so that
+#: the same limiter judges the simulated joint as it left it. 1e-12 is some 1e-11 rad.
+HOLD_SLACK = 1e-12
 #: Shares of its stretch that the arc's entry point is moved into its piece, in turn,
 #: until the piece holds the rounded point (the first try is the exact entry).
 NUDGES = (0.0, 1e-12, 1e-9, 1e-6, 0.5)
@@ -738,14 +743,15 @@ def side(tab, j, x0, x1, x2, x3):
 
 def piece_holds(tab, j, x0, x1, x2, x3):
     """Piece ``j`` holds the unit ``x`` (either sign): inside its ball and every facet,
-    ``x`` taken in the hemisphere of the piece's centre (:func:`side`)."""
+    ``x`` taken in the hemisphere of the piece's centre (:func:`side`), each within
+    :data:`HOLD_SLACK`."""
     s, d = side(tab, j, x0, x1, x2, x3)
-    if d < tab[j, T_REACH]:
+    if d < tab[j, T_REACH] - HOLD_SLACK:
         return False
     for f in range(int(tab[j, T_NF])):
         o = T_PLANES + 4 * f
         v = (tab[j, o] * x0 + tab[j, o + 2] * x2) + (tab[j, o + 1] * x1 + tab[j, o + 3] * x3)
-        if s * v > 0.0:
+        if s * v > HOLD_SLACK:
             return False
     return True
 
@@ -1340,7 +1346,7 @@ def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
     out = np.zeros(len(x), dtype=bool)
     for j in range(len(tab)):
         d = (tab[j, 0] * x0 + tab[j, 2] * x2) + (tab[j, 1] * x1 + tab[j, 3] * x3)
-        inside = (~out) & (np.abs(d) >= tab[j, T_REACH])
+        inside = (~out) & (np.abs(d) >= tab[j, T_REACH] - HOLD_SLACK)
         if not inside.any():
             continue
         ii = np.nonzero(inside)[0]
@@ -1351,6 +1357,6 @@ def holds_batch(tab: np.ndarray, x: np.ndarray) -> np.ndarray:
             v = (tab[j, o] * x0[ii] + tab[j, o + 2] * x2[ii]) + (
                 tab[j, o + 1] * x1[ii] + tab[j, o + 3] * x3[ii]
             )
-            ok &= ~(sg * v > 0.0)
+            ok &= ~(sg * v > HOLD_SLACK)
         out[ii[ok]] = True
     return out
