@@ -42,6 +42,9 @@ from ..som.output import METHODS, OutputSpec, output
 __all__ = ["Preset", "FULL", "QUICK", "reproduce", "evaluate_claims", "mse", "from_points"]
 
 
+#: Largest mean square error ``from_points`` reads: outputs near the unit sphere lie
+#: within 2 of the ideal (a square error of 4); past this the figure's axes overflow.
+MAX_POINT_MSE = 1e6
 #: Columns ``from_points`` needs in a ``points.csv``.
 POINT_COLUMNS = ("sweep", "x", "series", "seed", "mse", "mse_raw")
 
@@ -284,8 +287,22 @@ def from_points(path: Path, seconds: float | None = None) -> dict:
         if not math.isfinite(x):
             raise err(f"line {line}: x must be finite")
         for name, v in (("mse", mse), ("mse_raw", mse_raw)):
-            if not (math.isfinite(v) and v >= 0.0):  # (NaN too) a mean square error
-                raise err(f"line {line}: {name} must be a finite number >= 0; got {r[name]!r}")
+            if not 0.0 <= v <= MAX_POINT_MSE:  # (NaN too) a mean square error
+                raise err(
+                    f"line {line}: {name} must be a number from 0 to {MAX_POINT_MSE:g} (a "
+                    f"mean square error of quaternions); got {r[name]!r}"
+                )
+        apex = r.get("apex_deg", "")
+        if apex != "":  # the range sweep's apex angle, 2 x
+            try:
+                ok = float(apex) == 2.0 * x
+            except ValueError:
+                ok = False
+            if not ok or r["sweep"] != "range":
+                raise err(
+                    f"line {line}: apex_deg must be twice x in the range sweep, else empty; "
+                    f"got {apex!r}"
+                )
         if r["sweep"] not in SERIES:
             raise err(f"line {line}: no sweep {r['sweep']!r}; a run writes {', '.join(SERIES)}")
         if r["series"] not in SERIES[r["sweep"]]:
