@@ -1087,8 +1087,9 @@ def cmd_simulate(args) -> int:
             raise UserError(
                 f"--limiter {name}: the map describes no swing cone (it was learned from "
                 "orientations, not trained on a cone), and simulate measures the violation "
-                "against a cone; give the cone to measure against (--half-angle DEG), or "
-                "record the run (--log FILE.npz) and judge it with jointlimit poses --map"
+                "against a cone; give the cone to measure against (--half-angle DEG), and to "
+                "judge the run by the map, add --log FILE.npz and run jointlimit poses "
+                f"FILE.npz --map {name}"
             )
         if args.weighting != "normalized":
             raise UserError(

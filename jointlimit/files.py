@@ -160,6 +160,9 @@ _GROUP: contextvars.ContextVar[_OutputSet | None] = contextvars.ContextVar(
 def check_suffix(path, suffixes: Sequence[str]) -> None:
     """Raise :class:`OutputError` unless ``path`` ends in one of ``suffixes``
     (compared without case, e.g. ``(".png", ".pdf")``)."""
+    name = Path(path).name
+    if name.lower() in tuple(s.lower() for s in suffixes):  # ".npz": a suffix, no name
+        raise OutputError(f"{path}: the file name is only its suffix; name the file before it")
     suffix = Path(path).suffix.lower()
     if suffix not in tuple(s.lower() for s in suffixes):
         raise OutputError(

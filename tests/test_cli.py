@@ -589,6 +589,9 @@ def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path):
         (["compare", "--limiters", " , ", "--out", "{tmp}/c"], "no limiter named"),
         (["ranges", "--make-shoulder-maps", "{tmp}/d", "--out", "{tmp}/e"], "drop --out"),
         (["ranges", "--make-shoulder-maps", "{tmp}/afile"], "is a file, not a folder"),
+        # (they said "must end in .npz", which they do)
+        (["train", "-o", "{tmp}/.npz"], ".npz: the file name is only its suffix"),
+        (["plot", "-o", "{tmp}/.PNG"], ".PNG: the file name is only its suffix"),
     ],
 )
 def test_bad_values_and_paths_are_refused_in_one_line(argv, message, tmp_path, capsys, monkeypatch):

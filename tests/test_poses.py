@@ -407,7 +407,10 @@ def test_bvh_truncated_motion(tmp_path):
     text = "\n".join(text.splitlines()[:-2]) + "\n"  # two frames short
     msg = bvh_error(tmp_path, text)
     assert f"{N_FRAMES} frames" in msg and f"has {N_FRAMES - 2}" in msg
-    assert f"line {line_of(text, 'Frames:')}:" in msg
+    assert f"line {line_of(text, 'Frames:')}:" in msg and "truncated?" in msg
+    longer = text.replace(f"Frames: {N_FRAMES}", f"Frames: {N_FRAMES - 4}")
+    msg = bvh_error(tmp_path, longer)  # more frames than declared: not "truncated?"
+    assert f"has {N_FRAMES - 2} (fix its Frames: line)" in msg, msg
 
 
 def test_bvh_row_with_wrong_count(tmp_path):

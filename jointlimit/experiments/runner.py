@@ -204,7 +204,10 @@ def _run(setup, scenario, factory, seed, steps, progress, heard) -> Run:
             said = heard[0].split(". ")[0] if heard else ""  # (its time is MuJoCo's reset)
             raise SimulationError(
                 f"{setup.name}/{scenario} (seed {seed}): the simulation "
-                f"diverged at step {k} (t={reached:.3f} s)" + (f"; MuJoCo: {said}" if said else "")
+                f"diverged at step {k} (t={reached:.3f} s)"
+                + (f"; MuJoCo: {said}" if said else "")
+                + f"; the model's timestep is {m.opt.timestep:g} s (a smaller one, or more "
+                "damping or armature, may keep it stable)"
             )
         if progress is not None and k % 500 == 499:
             progress()

@@ -245,7 +245,7 @@ def parse_bvh(text: str, path="<bvh>") -> BVH:
         raise _err(
             path,
             f"line {motion_line + 1}: the file declares {frames} frames but has {len(rows)} "
-            "(truncated?)",
+            + ("(truncated?)" if len(rows) < frames else "(fix its Frames: line)"),
         )
     motion = np.array(rows)
     if not np.all(np.isfinite(motion)):
