@@ -1242,9 +1242,9 @@ def test_reproduce_from_points_refuses_what_no_run_writes(tmp_path, capsys):
     head = "sweep,x,series,seed,mse,mse_raw,apex_deg\n"
     good = "nodes,0,discrete,0,0.00125,0.00125,\n"
     cases = {
-        "inf": (head + "nodes,0,discrete,0,inf,0.00125,\n", "mse must be a finite"),
-        "nan": (head + "nodes,0,discrete,0,0.00125,nan,\n", "mse_raw must be a finite"),
-        "neg": (head + "nodes,0,discrete,0,-1,0.00125,\n", "mse must be a finite"),
+        "inf": (head + "nodes,0,discrete,0,inf,0.00125,\n", "mse must be a number from 0"),
+        "nan": (head + "nodes,0,discrete,0,0.00125,nan,\n", "mse_raw must be a number from 0"),
+        "neg": (head + "nodes,0,discrete,0,-1,0.00125,\n", "mse must be a number from 0"),
         "dup": (head + good + good, "line 3: the point (nodes, x 0, discrete, seed 0) is also"),
     }
     for name, (text, message) in cases.items():
