@@ -164,8 +164,7 @@ def fit_recorded_map(
         raise RecordingTrainingError(
             f"threshold_quantile must be a number in (0, 1]; got {threshold_quantile!r}"
         )
-    checked_quats(poses.quats)  # here, not first inside the training
-    quats = np.asarray(poses.quats)  # (an array as it was: its dtype kept)
+    quats = checked_quats(poses.quats)  # here, not first inside the training
     n = len(quats)
     if config is None or isinstance(config, dict):
         fields = dict(config or {})

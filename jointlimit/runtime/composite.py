@@ -985,8 +985,8 @@ def prepare(limits, data):
     """Every group's correction of one ``MjData`` by the Python path, checked; nothing
     written."""
     writes = []
+    where = f"t={data.time:g}; nothing was written"
     for g, cj in enumerate(limits.composites):
-        where = f"t={data.time:g}; nothing was written"
         out = cj.correct_one(data.qpos, data.qvel, limits.clip_velocity, where)
         if out is not None:
             writes.append((g, cj, *out))
@@ -1048,8 +1048,9 @@ def prepare_batch(limits, qpos: np.ndarray, qvel) -> tuple:
     for s in range(len(qpos)):
         row_v = qvel[s] if qvel is not None else None
         row = []
+        where = f"simulation {s}; nothing was written"
         for g, cj in enumerate(limits.composites):
-            out = cj.correct_one(qpos[s], row_v, clip, f"simulation {s}; nothing was written")
+            out = cj.correct_one(qpos[s], row_v, clip, where)
             if out is not None:
                 row.append((g, cj, *out))
                 moved[s, g] = True
