@@ -16,6 +16,7 @@ import pytest
 from jointlimit.cli import _output_spec, build_parser, main
 from jointlimit.som.boundary import T_CHORD, T_REACH
 from jointlimit.som.maps import MapFileError, load_map, models_dir, save_map
+from jointlimit.som.network import SOMConfig
 
 
 def _one_line_error(capsys, *needles: str) -> str:
@@ -981,6 +982,11 @@ def test_output_spec_raises_the_projects_error():
         ({"margin_deg": 40}, "SOMError", r"margin_deg must be a number in \[0, 30\]"),
         ({"margin_deg": float("nan")}, "SOMError", "margin_deg must be finite"),
         ({"data_seed": -1}, "SOMError", "data_seed must be an integer >= 0"),
+        (
+            {"config": SOMConfig(rows=3, cols=3, seed=-1)},
+            "SOMError",
+            r"seed defaults to config.seed \(-1\), which must then be >= 0",
+        ),
         ({"patterns": 5}, "SOMError", "patterns must be an integer >= 8"),
         ({"boundary_samples": "x"}, "SOMError", "boundary_samples must be an integer >= 64"),
         ({"boundary_samples": 10}, "SOMError", "boundary_samples must be an integer >= 64"),
@@ -999,7 +1005,8 @@ def test_output_spec_raises_the_projects_error():
 def test_fit_cone_map_checks_its_arguments_before_training(kwargs, error, message, monkeypatch):
     """threshold_quantile=2 and margin_deg=40 were refused only after the training; a
     string cone or a dict config ended in AttributeError, a string patch or quantile in
-    TypeError, a negative data seed in NumPy's ValueError. A bad boundary_samples, and a
+    TypeError, a negative data seed (given, or the config's negative seed it defaults to) in
+    NumPy's ValueError. A bad boundary_samples, and a
     boundary patch past MAX_PATCH (given, or scaled up by boundary_samples), were refused
     only after the training too (and the swings drawn before it)."""
     from jointlimit.som import fit, network

@@ -149,6 +149,12 @@ def _check_before_training(cone, config, data_seed, threshold_quantile, patch, m
         isinstance(data_seed, bool) or not isinstance(data_seed, int | np.integer) or data_seed < 0
     ):
         raise SOMError(f"data_seed must be an integer >= 0 or None; got {data_seed!r}")
+    if data_seed is None and config is not None and config.seed < 0:
+        # the swings' seed defaults to the map's, and NumPy's generators take none below 0
+        raise SOMError(
+            f"the training swings' seed defaults to config.seed ({config.seed}), which must "
+            "then be >= 0; pass data_seed >= 0 to keep a negative map seed"
+        )
 
     def number(v) -> bool:
         return not isinstance(v, bool | np.bool_) and isinstance(v, numbers.Real)
