@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation
 from jointlimit.cli import main
 from jointlimit.geometry import quaternion as quat
 from jointlimit.geometry.cone import SwingCone
-from jointlimit.poses.assess import PoseReport, assess, longest_run
+from jointlimit.poses.assess import PoseReport, assess, longest_run, longest_span
 from jointlimit.poses.learn import fit_recorded_map
 from jointlimit.poses.recordings import (
     BVH_TO_MUJOCO,
@@ -675,6 +675,45 @@ def test_assess_known_violations(twist_deg):
     assert len(rows) == 30 and rows[12]["valid"] is False and rows[3]["valid"] is True
     assert rows[12]["time"] == pytest.approx(0.12)
     assert {f"corrected_{c}" for c in "wxyz"} <= set(rows[0])
+
+
+def _longest_span_brute(mask, times):
+    """Every run of invalid frames, its seconds summed frame by frame (a frame lasts until
+    the next one's time, the last one the median interval)."""
+    dts = [times[k + 1] - times[k] for k in range(len(times) - 1)]
+    dts.append(float(np.median(dts)))
+    best = 0.0
+    for i in range(len(mask)):
+        for j in range(i, len(mask)):
+            if all(mask[i : j + 1]):
+                best = max(best, sum(dts[i : j + 1]))
+    return best
+
+
+def test_longest_invalid_s_is_the_longest_stretch_in_seconds_on_uneven_sampling():
+    """It was ``longest_invalid_frames`` times the median interval: 10 invalid frames
+    spread over 4.5 s while the recording slowed read 0.1 s, and the run with the most
+    frames was taken even where a run with fewer frames lasted longer."""
+    q, _, expect_valid = known_trajectory()
+    # frames 10-19 (invalid) spread 0.5 s apart; the rest 0.01 s apart
+    steps = np.where((np.arange(29) >= 10) & (np.arange(29) < 19), 0.5, 0.01)
+    times = np.concatenate([[0.0], np.cumsum(steps)])
+    rep = assess(CONE, q, times)
+    assert rep.summary["longest_invalid_frames"] == 10
+    assert rep.summary["longest_invalid_s"] == pytest.approx(9 * 0.5 + 0.01)
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        n = int(rng.integers(2, 14))
+        mask = rng.random(n) < 0.6
+        times = np.cumsum(rng.choice([0.0, 0.01, 0.3, 2.0], size=n))
+        assert longest_span(mask, times) == pytest.approx(
+            _longest_span_brute(mask, times), abs=1e-12
+        )
+    # a run of 2 frames lasting 4 s beats a run of 5 frames lasting 0.05 s
+    mask = np.array([True] * 5 + [False] + [True] * 2 + [False])
+    times = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 2.06, 4.06])
+    assert longest_run(mask)[0] == 5
+    assert longest_span(mask, times) == pytest.approx(4.0)
 
 
 def test_assess_without_times():

@@ -20,7 +20,14 @@ from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, limiter_axis, limiter_problem
 from .recordings import MAX_TIME_S, PoseSeries
 
-__all__ = ["PoseReport", "assess", "longest_run", "AssessError", "AssessTypeError"]
+__all__ = [
+    "PoseReport",
+    "assess",
+    "longest_run",
+    "longest_span",
+    "AssessError",
+    "AssessTypeError",
+]
 
 
 class AssessError(Error, ValueError):
@@ -43,8 +50,9 @@ class PoseReport:
         correction_deg: ``(N,)`` rotation angle from each pose to its correction.
         times: ``(N,)`` seconds, or None.
         summary: ``n_poses``, ``invalid_fraction``, ``violation_deg_max``,
-            ``violation_deg_mean``, ``longest_invalid_frames`` and ``longest_invalid_s``
-            (None without times).
+            ``violation_deg_mean``, ``longest_invalid_frames`` (the longest run of
+            invalid frames) and ``longest_invalid_s`` (the longest invalid stretch in
+            seconds, each frame lasting until the next; None without times).
     """
 
     valid: np.ndarray
@@ -87,6 +95,21 @@ def longest_run(mask: np.ndarray) -> tuple[int, int]:
         else:
             cur = 0
     return best, start
+
+
+def longest_span(mask: np.ndarray, times: np.ndarray) -> float:
+    """Seconds of the longest run of True in ``mask``, each frame lasting until the next
+    one's time (the last frame the median interval): on uneven sampling the longest run
+    in seconds need not be the longest in frames. ``times`` ``(N,)``, N >= 2, not
+    decreasing."""
+    times = np.asarray(times, dtype=np.float64)
+    steps = np.diff(times)
+    lasting = np.append(steps, np.median(steps))
+    best = cur = 0.0
+    for bad, dt in zip(np.asarray(mask, dtype=bool), lasting, strict=True):
+        cur = cur + float(dt) if bad else 0.0
+        best = max(best, cur)
+    return best
 
 
 def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None) -> PoseReport:
@@ -140,15 +163,15 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
     corrected = frame.correct(limiter, q)
     moved = np.rad2deg(quat.geodesic_angle(q, corrected))
     n_bad, _ = longest_run(~valid)
-    dt = None
+    seconds = None
     if times is not None and len(times) > 1:
-        dt = float(np.median(np.diff(times)))
+        seconds = longest_span(~valid, times)
     summary = {
         "n_poses": int(len(q)),
         "invalid_fraction": float(np.mean(~valid)),
         "violation_deg_max": float(violation.max()),
         "violation_deg_mean": float(violation.mean()),
         "longest_invalid_frames": int(n_bad),
-        "longest_invalid_s": None if dt is None else n_bad * dt,
+        "longest_invalid_s": seconds,
     }
     return PoseReport(valid, violation, corrected, moved, times, summary)
