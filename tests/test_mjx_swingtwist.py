@@ -315,3 +315,24 @@ def test_limited_step_per_world_and_forward():
         np.testing.assert_allclose(np.asarray(post.xquat)[w], md.xquat, atol=1e-5)
         if moved[w]:  # without forward, a step's xquat is another state's
             assert np.abs(np.asarray(pre.xquat)[w] - md.xquat).max() > 1e-3
+
+
+def test_the_half_turn_from_a_zero_width_twist_range_is_corrected_on_jax(x64):
+    """``(0, 0, 0, +-1)`` with the twist range ``[0, 0]``: the shared interior candidate
+    gave the zero quaternion there, and the pose was taken for valid (as in the NumPy
+    path, tests/test_swingtwist.py). A joint whose frame is the limiter's keeps it exact."""
+    from jointlimit.mjx import limit, limit_params
+
+    xml = """<mujoco><worldbody><body pos="0 0 1"><joint name="j" type="ball"/>
+      <geom type="capsule" fromto="0 0 0 0 0 0.3" size="0.04" mass="1"/></body>
+      </worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    lim = SwingTwistLimit((45.0, 30.0), (0.0, 0.0))
+    limits = JointLimits(model, {"j": lim}, engine="numba")
+    qpos = np.array([[0.0, 0.0, 0.0, 1.0], [0.0, 0.0, 0.0, -1.0]])
+    assert np.array_equal(limits.joints[0].to_map(qpos), qpos)
+    out, _, info = limit(limit_params(limits), jnp.asarray(qpos), jnp.zeros((2, 3)))
+    out = np.asarray(out)
+    assert np.all(np.asarray(info["moved"])) and not np.any(np.asarray(info["failed"]))
+    assert np.all(lim.is_valid(out))
+    np.testing.assert_allclose(np.degrees(quat.geodesic_angle(qpos, out)), 180.0, atol=1e-9)

@@ -558,3 +558,43 @@ def test_large_batches_are_corrected_in_chunks_with_the_same_answers(monkeypatch
     monkeypatch.setattr(stm, "NEAREST_CHUNK", 16)
     np.testing.assert_array_equal(lim.correct(q), whole)
     assert lim.is_valid(whole).all()
+
+
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_a_half_turn_from_a_zero_width_twist_range_is_half_a_turn_outside(sign):
+    """With ``lo == hi == 0``, the half-turn of twist ``(0, 0, 0, 1)`` was called valid
+    (violation 0, left as it was): the nearest swing to ``q * twist(u)^-1`` was the zero
+    quaternion where that product is exactly a half-turn about the limb axis (every swing
+    is then equally near). Its truth: every valid pose is 180 degrees away. (Other widths
+    and twists do not give an exact zero in floats: 1e-7 away it was right.)"""
+    twist = 0.0
+    lim = SwingTwistLimit((45.0, 30.0), (twist, twist))
+    q = np.array([0.0, 0.0, 0.0, sign])  # 180° about +z
+    # brute force: the valid poses are swing * twist(twist)
+    rng = np.random.default_rng(1)
+    s = rng.normal(size=(20000, 4))
+    s[:, 3] = 0.0
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    valid = quat.multiply(s, quat.from_axis_angle([0.0, 0.0, 1.0], math.radians(twist)))
+    assert math.degrees(quat.geodesic_angle(q, valid).min()) == pytest.approx(180.0, abs=0.5)
+    assert not lim.is_valid(q)
+    assert float(lim.violation(q)) == pytest.approx(180.0, abs=1e-9)
+    for out in (lim.correct(q), lim.correct(q[None])[0]):
+        assert lim.is_valid(out) and np.linalg.norm(out) == pytest.approx(1.0)
+        assert math.degrees(quat.geodesic_angle(q, out)) == pytest.approx(180.0, abs=1e-9)
+    # both engines of JointLimits write such a correction
+    pytest.importorskip("numba")
+    import mujoco
+    from models_for_tests import TWO_BALLS_XML
+
+    model = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    for engine in ("python", "numba"):
+        limits = jointlimit.JointLimits(model, {"hip_a": lim}, engine=engine)
+        joint = limits.joints[0]
+        data = mujoco.MjData(model)
+        a = model.jnt_qposadr[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "hip_a")]
+        data.qpos[a : a + 4] = joint.from_map(q)  # q in the limiter's frame
+        assert limits.apply(data) == 1, engine
+        out = joint.to_map(data.qpos[a : a + 4])
+        assert lim.is_valid(out), engine
+        assert math.degrees(quat.geodesic_angle(q, out)) == pytest.approx(180.0, abs=1e-6)

@@ -257,8 +257,12 @@ def interior_candidate(w, x, y, z, c, s, a, b):
     vy = x * s + y * c
     n = (vw * vw + vx * vx + vy * vy) ** 0.5
     sgn = 1.0 - 2.0 * ((vw < 0.0) * 1.0)
-    n = n + (n == 0.0) * 1.0  # a zero vector cannot occur for a unit q; guard anyway
-    sw, sx, sy = sgn * vw / n, sgn * vx / n, sgn * vy / n
+    # zero where q * twist(u)^-1 is a half-turn about the limb axis: every swing is then
+    # as near (value 0, a quarter-turn of quaternion angle, 180 degrees of rotation), and
+    # the identity, inside every cone, stands for them (not the zero quaternion)
+    none = (n == 0.0) * 1.0
+    n = n + none
+    sw, sx, sy = sgn * vw / n + none, sgn * vx / n, sgn * vy / n
     hyp = (sx * sx + sy * sy) ** 0.5
     th = 2.0 * np.arctan2(hyp, sw)
     hz = (hyp == 0.0) * 1.0
