@@ -565,6 +565,13 @@ class SwingTwistLimit:
         swing_axis: the first swing axis ``e1`` (made perpendicular to ``axis``); None for
             the default of :func:`swing_frame`.
         tol_deg: violations up to this many degrees count as valid (and are left alone).
+
+    A half-angle of 180 degrees reaches the half-turn swings, where the decomposition into
+    swing and twist is singular (a half-turn's twist is any angle): a half-turn pose
+    whose swing is outside the ellipse may then lie on the closure of the valid set and
+    still read a violation of about 1e-6 degrees (the square root of the epsilon; the
+    rim's maximum is flat there), where everywhere else the nearest point is exact to
+    rounding.
     """
 
     swing_deg: tuple[float, float] = (45.0, 45.0)
