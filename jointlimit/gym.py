@@ -3,8 +3,10 @@
 :class:`JointLimitWrapper` wraps any MuJoCo gymnasium env (one whose ``env.unwrapped``
 has ``model`` and ``data``: every ``gymnasium.envs.mujoco`` env and most third-party
 ones) and corrects the governed joints in the env's own ``MjData`` after every
-``step`` (and ``reset``), then runs ``mj_forward`` and recomputes the observation, so
-what the agent sees is the corrected state::
+``step`` (and ``reset``), then runs ``mj_forward`` (after a step also
+``mj_rnePostConstraint``, as the env does after ``mj_step``: the body forces that
+Humanoid observes) and recomputes the observation, so what the agent sees is the
+corrected state::
 
     import gymnasium as gym
     from jointlimit import SwingCone
@@ -194,7 +196,7 @@ class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        obs, report = self._limit(obs)
+        obs, report = self._limit(obs, stepped=True)
         info = dict(info)
         info["jointlimit"] = report
         return obs, reward, terminated, truncated, info
@@ -206,10 +208,14 @@ class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs
         info["jointlimit"] = report
         return obs, info
 
-    def _limit(self, obs):
+    def _limit(self, obs, stepped: bool = False):
         model, data = _mujoco_parts(self.env)
         before = data.qpos.copy()
         moved = self.limits.apply(data, forward=True)
+        if moved and stepped:
+            # gymnasium's MuJoCo envs compute cacc, cfrc_int and cfrc_ext (Humanoid's
+            # contact forces in its observation) after mj_step; mj_forward does not
+            mujoco.mj_rnePostConstraint(model, data)
         nj = len(self.limits.joint_names)
         report = {"corrections": int(moved), "violation_deg": 0.0}
         if not moved:

@@ -1,5 +1,6 @@
 """The gymnasium wrapper on Humanoid-v5 with random actions, alone and in a vector env."""
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -36,7 +37,9 @@ def test_random_actions_stay_inside_with_corrections_reported():
             assert report["violation_deg"] > 0.0
             for cj in env.limits.composites:
                 assert cj.chain.in_range(cj.angles(data.qpos), tol=1e-9)
-        # what the agent sees is the corrected state
+        # what the agent sees is the corrected state, body forces included (the env
+        # computes them after mj_step; a stale cfrc_ext was obs[270:348] of Humanoid)
+        mujoco.mj_rnePostConstraint(env.unwrapped.model, data)
         assert np.array_equal(obs, env.unwrapped._get_obs())
         if terminated or truncated:
             env.reset()
