@@ -991,6 +991,47 @@ def test_apply_batch_refuses_a_limiter_that_returns_nan(arm):
     assert np.all(np.isfinite(qvel))
 
 
+class ScaledLimiter(CountingLimiter):
+    """A broken limiter: its cone's answers times ``scale`` (0: the zero quaternion)."""
+
+    def __init__(self, cone, scale):
+        super().__init__(cone)
+        self.scale = scale
+
+    def correct(self, q):
+        out = self.cone.correct(q)
+        return np.where(self.cone.is_valid(q)[..., None], out, self.scale * out)
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-200, 0.3, 3.0, 1e300])
+def test_a_limiter_answer_that_is_no_unit_quaternion_is_refused_and_nothing_written(arm, scale):
+    """A user limiter answering the zero quaternion (or 3 q) had it written into qpos by
+    apply and apply_batch, where a NaN answer was refused. Answers of a length within
+    ANSWER_NORMS (a map's raw normalize=False answer) are still written."""
+    limits = JointLimits(arm, ScaledLimiter(SwingCone(30.0, twist="free"), scale))
+    assert limits.engine == "python"
+    data = mujoco.MjData(arm)
+    data.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # outside
+    before = data.qpos.copy()
+    with pytest.raises(JointLimitError, match="or one of a length outside 0.5-1.5"):
+        limits.apply(data)
+    np.testing.assert_array_equal(data.qpos, before)
+    qpos = np.tile(before, (3, 1))
+    qpos[0, :4] = limits.joints[0].neutral  # inside: left alone
+    with pytest.raises(JointLimitError, match="simulation 1: non-finite orientation"):
+        limits.apply_batch(qpos)
+    np.testing.assert_array_equal(qpos[1:], np.tile(before, (2, 1)))
+    assert limits.corrections == 0
+
+
+def test_a_limiter_answer_of_near_unit_length_is_written_as_given(arm):
+    limits = JointLimits(arm, ScaledLimiter(SwingCone(30.0, twist="free"), 0.999))
+    data = mujoco.MjData(arm)
+    data.qpos[:4] = [0.5, 0.5, 0.5, 0.5]
+    assert limits.apply(data) == 1
+    assert np.linalg.norm(data.qpos[:4]) == pytest.approx(0.999, abs=1e-12)
+
+
 # -------------------------------------------- overflowing frames, overflowing orientations
 def test_an_overflowing_neutral_or_limb_axis_still_limits(arm):
     """Neutral orientations and limb axes with entries near 1e308 give the frame of the

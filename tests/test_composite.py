@@ -642,3 +642,32 @@ def test_both_engines_word_a_diverged_batch_row_alike(model):
         said["python"].endswith("(simulation 1; nothing was written)")
         and "t=" not in said["python"]
     )
+
+
+def test_a_hinge_group_refuses_a_limiter_answer_of_zero_length():
+    """A user limiter on a hinge shoulder answering the zero quaternion: refused, as a
+    NaN answer is, and no hinge is moved (it was turned into hinge angles)."""
+
+    class Zero:
+        def __init__(self):
+            self.cone = SwingCone(20.0, twist="free")
+            self.axis = self.cone.axis
+
+        def correct(self, q):
+            return np.where(self.cone.is_valid(q)[..., None], self.cone.correct(q), 0.0)
+
+        def is_valid(self, q):
+            return self.cone.is_valid(q)
+
+        def violation(self, q):
+            return self.cone.violation(q)
+
+    m = mujoco.MjModel.from_xml_string(OBLIQUE_XML)
+    limits = JointLimits(m, Zero(), joints=[OBLIQUE])
+    d = mujoco.MjData(m)
+    cj = limits.composites[0]
+    d.qpos[cj.qadr] = cj.chain.upper * 0.9  # far outside a 20° cone
+    before = d.qpos.copy()
+    with pytest.raises(jointlimit.JointLimitError, match="or one of a length outside 0.5-1.5"):
+        limits.apply(d)
+    np.testing.assert_array_equal(d.qpos, before)

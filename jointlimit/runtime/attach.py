@@ -205,6 +205,14 @@ class _Float64:
         return self.limiter.correct(q)
 
 
+#: The lengths a limiter's answer may have (a limiter returns unit quaternions; a map's
+#: raw answer, ``OutputSpec(normalize=False)``, is near unit, its nodes' norms checked to
+#: 0.5-1.5). An answer outside them (zero, a scaled quaternion) is refused like a
+#: non-finite one and nothing is written; within them it is written as given (MuJoCo
+#: normalises qpos quaternions in mj_step).
+ANSWER_NORMS = (0.5, 1.5)
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class JointLimit:
     """One governed ball joint.
@@ -269,8 +277,17 @@ class JointLimit:
         return self.frame.swing_deg(q)
 
     def correct(self, q) -> np.ndarray:
-        """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged."""
-        return self.frame.correct(_Float64(self.limiter), q)
+        """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged. An
+        answer of the limiter whose length lies outside :data:`ANSWER_NORMS` comes back as
+        NaN, which every caller refuses as a non-finite answer."""
+        out = self.frame.correct(_Float64(self.limiter), q)
+        with np.errstate(over="ignore", invalid="ignore"):
+            n = np.sqrt(np.einsum("...i,...i->...", out, out))
+        far = ~((n >= ANSWER_NORMS[0]) & (n <= ANSWER_NORMS[1]))
+        if np.any(far):
+            out = np.array(out, dtype=np.float64)
+            out[far] = np.nan
+        return out
 
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and
@@ -286,6 +303,9 @@ class JointLimit:
         o = tuple(out.tolist())
         if o == qm:
             return None
+        n2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] + o[3] * o[3]
+        if not ANSWER_NORMS[0] ** 2 <= n2 <= ANSWER_NORMS[1] ** 2:  # (NaN too)
+            return (math.nan,) * 4  # refused by every caller as a non-finite answer
         o = self.frame.from_map_one(o)
         if o[0] * q[0] + o[1] * q[1] + o[2] * q[2] + o[3] * q[3] < 0.0:
             o = (-o[0], -o[1], -o[2], -o[3])

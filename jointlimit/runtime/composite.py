@@ -944,7 +944,9 @@ GROUP_ERRORS = {
         f"has hinge angles that are not finite or past ±{MAX_HINGE_ANGLE:g} rad; the "
         "simulation diverged before the correction"
     ),
-    ERR_ORIENTATION: "got a non-finite orientation from its limiter",
+    ERR_ORIENTATION: (
+        "got a non-finite orientation from its limiter (or one of a length outside 0.5-1.5)"
+    ),
     ERR_RATES: "has non-finite hinge rates",
 }
 

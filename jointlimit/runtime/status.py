@@ -37,7 +37,7 @@ class AttachError(Error, RuntimeError):
 
 ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
 ERR_ZERO_Q = 2  # zero quaternion in qpos
-ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation
+ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation (or a zero or scaled one)
 ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
 ERR_MODEL_SIZE = 5  # (compiled callback) the model's nq/nv differ from the limits' model
 # (Python checks) a finite quaternion too large to normalise (|q|^2 overflows); the
@@ -48,7 +48,9 @@ ERR_HUGE_Q = 6
 PROBLEMS: dict[int, str] = {
     ERR_NONFINITE_Q: "non-finite orientation",
     ERR_ZERO_Q: "zero quaternion",
-    ERR_NONFINITE_OUT: "non-finite orientation from its limiter",
+    ERR_NONFINITE_OUT: (
+        "non-finite orientation from its limiter (or one of a length outside 0.5-1.5)"
+    ),
     ERR_NONFINITE_W: "non-finite angular velocity",
     ERR_MODEL_SIZE: "model whose sizes (nq, nv) differ from the limits' model",
     ERR_HUGE_Q: "diverged orientation (finite, but too large to normalise)",
