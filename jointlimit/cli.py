@@ -1173,8 +1173,34 @@ def cmd_simulate(args) -> int:
 
 
 def _check_display() -> None:
+    """Refuse ``--viewer`` where no window can open: MuJoCo's viewer ends the process
+    itself (status 1, and a MUJOCO_LOG.TXT) when GLFW cannot start."""
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         raise UserError("--viewer needs a display (DISPLAY is not set)")
+    try:
+        import glfw  # (a dependency of mujoco's viewer)
+    except ImportError:
+        return
+    said: list[str] = []
+    previous = glfw.set_error_callback(lambda code, text: said.append(_decoded(text)))
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # glfw's own warning repeats the callback's text
+            started = glfw.init()
+        if started:
+            glfw.terminate()
+    finally:
+        glfw.set_error_callback(previous)
+    if not started:
+        where = os.environ.get("DISPLAY", "")
+        raise UserError(
+            f"--viewer could not open a window on the display {where!r}"
+            + (f" ({said[0]})" if said else "")
+        )
+
+
+def _decoded(text) -> str:
+    return text.decode(errors="replace") if isinstance(text, bytes) else str(text)
 
 
 def _replay(model, qpos, dt) -> None:

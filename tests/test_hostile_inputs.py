@@ -1339,6 +1339,27 @@ def test_viewer_without_a_display_is_refused_before_the_run(monkeypatch, capsys)
     assert out.out == "" and "--viewer needs a display" in out.err
 
 
+def test_viewer_on_a_display_that_cannot_be_opened_is_one_line(monkeypatch, capsys, tmp_path):
+    """With DISPLAY set to a display no X server serves, MuJoCo's viewer ended the process
+    itself (status 1, GLFW's warning and MuJoCo's error on stderr, a MUJOCO_LOG.TXT in the
+    working folder); now one line and status 2, before the run."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's (DISPLAY)")
+    pytest.importorskip("glfw")
+    monkeypatch.setenv("DISPLAY", ":987654")  # no server there
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.chdir(tmp_path)
+    assert main(["simulate", "--steps", "50", "--viewer"]) == 2
+    out = capsys.readouterr()
+    assert out.out == ""
+    lines = out.err.strip().splitlines()
+    assert len(lines) == 1
+    assert "--viewer could not open a window on the display ':987654'" in lines[0]
+    assert list(tmp_path.iterdir()) == []
+
+
 # ------------------------------------------------ faults a third hostile run found
 
 
