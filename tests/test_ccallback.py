@@ -408,3 +408,35 @@ def test_a_callback_installed_inside_the_block_is_left_in_place(arm):
     with limits.attached(compiled=True):  # and the compiled callback installs again
         assert mujoco.get_mjcb_control() is not None
     assert mujoco.get_mjcb_control() is None
+
+
+_FIRST_BLOCK = """\
+import mujoco
+import jointlimit as jl
+from jointlimit.runtime import ccallback
+m = mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))
+d = mujoco.MjData(m)
+limits = jl.JointLimits(m, jl.SwingCone(30.0))
+d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # outside: the callback corrects it
+with limits.attached(compiled=True):
+    mujoco.mj_step(m, d)
+print(limits.corrections, ccallback._compiled_control().cache_hits)
+"""
+
+
+def test_the_compiled_callback_loads_from_the_disk_cache(arm):
+    """The callback's machine code held the registry's address and MuJoCo's struct
+    offsets as constants (a closure, ``cache=False``): every process compiled it again
+    at its first ``attached(compiled=True)``, 30-40 s. They now come from the process's
+    context array through a linked symbol, and a second process loads the code."""
+    import subprocess
+    import sys
+
+    d = mujoco.MjData(arm)
+    with JointLimits(arm, SwingCone(30.0)).attached(compiled=True):
+        mujoco.mj_step(arm, d)  # compiled and saved here if not yet
+    out = subprocess.run(
+        [sys.executable, "-c", _FIRST_BLOCK], capture_output=True, text=True, check=True
+    )
+    corrections, hits = (int(v) for v in out.stdout.split())
+    assert corrections == 1 and hits > 0

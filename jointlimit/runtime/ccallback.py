@@ -66,6 +66,8 @@ import threading
 import mujoco
 import numba
 import numpy as np
+from llvmlite import binding as llvm_binding
+from llvmlite import ir as llvm_ir
 from numba import types
 from numba.core import cgutils
 from numba.extending import intrinsic
@@ -322,6 +324,171 @@ def _atomic_add(typingctx, arr, i, j, v):
     return sig, codegen
 
 
+# ------------------------------------------------------------- the process's context
+# What the callback reads that differs from process to process, in one int64 array at a
+# fixed address for the process's life. Its address reaches the compiled code as the
+# external symbol _CONTEXT_SYMBOL, which llvmlite's symbol table resolves when numba
+# links the machine code (compiled or loaded from the disk cache); it never is a
+# constant in the code itself.
+C_REGISTRY, C_QPOS, C_QVEL, C_TIME = 0, 1, 2, 3
+C_TIMESTEP, C_INTEGRATOR, C_NQ, C_NV, C_WIDE, C_RK4 = 4, 5, 6, 7, 8, 9
+_NCTX = 16
+_CONTEXT = np.zeros(_NCTX, dtype=np.int64)
+_CONTEXT_SYMBOL = "jointlimit_ccallback_context"
+llvm_binding.add_symbol(_CONTEXT_SYMBOL, _CONTEXT.ctypes.data)
+
+
+@intrinsic
+def _context_address(typingctx):
+    """The address of :data:`_CONTEXT` (the external symbol's, resolved at link time)."""
+    sig = types.int64()
+
+    def codegen(context, builder, signature, args):
+        module = builder.module
+        gv = module.globals.get(_CONTEXT_SYMBOL)
+        if gv is None:
+            gv = llvm_ir.GlobalVariable(module, llvm_ir.IntType(64), name=_CONTEXT_SYMBOL)
+            gv.linkage = "external"
+        return builder.ptrtoint(gv, llvm_ir.IntType(64))
+
+    return sig, codegen
+
+
+def _control(m, d):
+    """The control callback (``mjfGeneric``: ``mjModel*``, ``mjData*``), compiled by
+    :func:`_compiled_control`. Everything it reads that is particular to the process
+    (the registry's address, MuJoCo's struct offsets) comes from :data:`_CONTEXT`, so
+    that its machine code holds no address and numba can cache it on disk."""
+    ctx = numba.carray(as_pointer(_context_address(), numba.int64), _NCTX)
+    reg = numba.carray(as_pointer(ctx[C_REGISTRY], numba.int64), (MAX_ATTACHED, NR))
+    o_qpos, o_qvel, o_time = ctx[C_QPOS], ctx[C_QVEL], ctx[C_TIME]
+    o_step, o_integ = ctx[C_TIMESTEP], ctx[C_INTEGRATOR]
+    o_nq, o_nv, wide, rk4 = ctx[C_NQ], ctx[C_NV], ctx[C_WIDE] != 0, ctx[C_RK4]
+    maddr = address(m)
+    for r in range(MAX_ATTACHED):
+        if reg[r, R_MODEL] != maddr:
+            continue
+        daddr = address(d)
+        t = numba.carray(as_pointer(daddr + o_time, numba.float64), 1)[0]
+        if numba.carray(as_pointer(maddr + o_integ, numba.int32), 1)[0] == rk4:
+            h = numba.carray(as_pointer(maddr + o_step, numba.float64), 1)[0]
+            left = reg[r, R_PENDING]
+            t0 = _bits_to_float(reg[r, R_T0])
+            if reg[r, R_LAST_D] == daddr and left > 0:
+                stage = t0 + h * 0.5 if left > 1 else t0 + h * 1.0
+                if t == stage:
+                    reg[r, R_PENDING] = left - 1
+                    return
+            reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
+            reg[r, R_T0] = _float_to_bits(t)
+        desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+        nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
+        if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
+            if reg[r, R_ERR] == 0:  # never write through the limits' addresses
+                reg[r, R_ERR] = ERR_MODEL_SIZE
+                reg[r, R_ERR_T] = _float_to_bits(t)
+            return
+        fpar, ipar, wts, nbs = params_at(desc)
+        qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
+        qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
+        qpos = numba.carray(as_pointer(qpos_p, numba.float64), (1, desc[kernels.D_NQ]))
+        qvel = numba.carray(as_pointer(qvel_p, numba.float64), (1, desc[kernels.D_NV]))
+        # Pending writes in this call's own arrays: MuJoCo may call from several
+        # threads at once (rollout). The hints are shared: a stale one only costs
+        # a scan of the map.
+        ns = desc[kernels.D_NS]
+        table = numba.carray(as_pointer(reg[r, R_HINTS], numba.int64), (HINT_ROWS, ns))
+        hints = table[_hash_row(daddr) : _hash_row(daddr) + 1]
+        nsc = desc[kernels.D_NSC]
+        if ns <= _STACK_NS and nsc <= _STACK_NSC:  # on this call's stack
+            state = numba.carray(_stack_i64(_STACK_NS), (1, ns))
+            scratch = numba.carray(_stack_f64(_STACK_NSC), (1, nsc))
+        else:
+            state = np.empty((1, ns), dtype=np.int64)
+            scratch = np.empty((1, nsc))
+        state[0, :] = hints[0, :]
+        # composite joints: checked and corrected first (nothing written), as
+        # JointLimits.apply does (hinge_kernels.apply_all)
+        # (the engine of the composite joints and of step 4: every governed
+        # joint's velocity is projected in the mass matrix after the writes)
+        gaddr = reg[r, R_GDESC]
+        ng = nall = 0
+        if gaddr != 0:
+            gd = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)
+            ng, nall = gd[hinge_kernels.G_NG], gd[hinge_kernels.G_NG] + gd[hinge_kernels.G_NB]
+        if ng <= _STACK_NG:
+            ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+            gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+            out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
+            out_v = numba.carray(_stack_f64(_STACK_NG6), (1, ng, 2, 3))
+        else:
+            ghints = np.empty((1, ng), dtype=np.int64)
+            gmoved = np.empty((1, ng), dtype=np.int64)
+            out_q = np.empty((1, ng, 3))
+            out_v = np.empty((1, ng, 2, 3))
+        if ng > 0:
+            gtable = numba.carray(as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng))
+            grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
+            ghints[0, :] = grow[0, :]
+            gwork = numba.carray(_stack_f64(_STACK_WORK), _STACK_WORK)
+            code = hinge_kernels.correct_groups_at(
+                gaddr, qpos, qvel, ghints, gmoved, out_q, out_v, gwork
+            )
+            for i in range(ng):
+                if grow[0, i] != ghints[0, i]:
+                    grow[0, i] = ghints[0, i]
+            if code:
+                if reg[r, R_ERR] == 0:
+                    reg[r, R_ERR] = hinge_kernels.GROUP_ERROR + code
+                    reg[r, R_ERR_T] = _float_to_bits(t)
+                return
+        moved = kernels.apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
+        for i in range(kernels.S_HINT, ns, kernels.SI):
+            if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
+                hints[0, i] = state[0, i]
+        if gaddr != 0 and moved >= 0 and (ng > 0 or moved > 0):
+            pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
+            if nall <= _STACK_TREE:
+                rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))
+                allmoved = numba.carray(_stack_i64(_STACK_TREE), nall)
+            else:
+                rows = np.empty((nall, 2, 3))
+                allmoved = np.empty(nall, dtype=np.int64)
+            moved += hinge_kernels.write_groups_at(
+                gaddr, reg[r, R_DESC], state, maddr, daddr, qpos, qvel, gmoved,
+                out_q, out_v, pwork, rows, allmoved,
+            )  # fmt: skip
+        if moved > 0:
+            _atomic_add(reg, r, R_COUNT, moved)
+        elif moved < 0 and reg[r, R_ERR] == 0:
+            reg[r, R_ERR] = -moved
+            reg[r, R_ERR_T] = _float_to_bits(t)
+        return
+    # no registered model: count it where it has a registered one's sizes
+    nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
+    for r in range(MAX_ATTACHED):
+        if reg[r, R_MODEL] == 0:
+            continue
+        desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+        if nq == desc[kernels.D_NQ] and nv == desc[kernels.D_NV]:
+            if reg[r, R_OTHER] == 0:
+                t = numba.carray(as_pointer(address(d) + o_time, numba.float64), 1)[0]
+                reg[r, R_OTHER_T] = _float_to_bits(t)
+            _atomic_add(reg, r, R_OTHER, 1)
+
+
+_CFUNC = None
+
+
+def _compiled_control():
+    """:func:`_control` as a C function (compiled on first use, or loaded from numba's
+    disk cache: 0.2-0.5 s instead of tens of seconds)."""
+    global _CFUNC
+    if _CFUNC is None:
+        _CFUNC = numba.cfunc(types.void(types.voidptr, types.voidptr), cache=True)(_control)
+    return _CFUNC
+
+
 class _Compiled:
     """The registry and the cfunc (built on first use: numba compiles it, ~seconds)."""
 
@@ -331,131 +498,14 @@ class _Compiled:
         self.limits: list = [None] * MAX_ATTACHED
         self.tables: list = [None] * MAX_ATTACHED
         self.installed = False
-        reg_addr = self.registry.ctypes.data
-        o_qpos, o_qvel, o_time = off["qpos"], off["qvel"], off["time"]
-        o_step, o_integ = off["timestep"], off["integrator"]
-        o_nq, o_nv, wide = off["nq"], off["nv"], off["size_bytes"] == 8
-        apply_kernel = kernels.apply_kernel
-        correct_groups_at = hinge_kernels.correct_groups_at
-        write_groups_at = hinge_kernels.write_groups_at
-        group_error, g_ng, g_nb = hinge_kernels.GROUP_ERROR, hinge_kernels.G_NG, hinge_kernels.G_NB
-
-        @numba.cfunc(types.void(types.voidptr, types.voidptr), cache=False)
-        def control(m, d):
-            reg = numba.carray(as_pointer(reg_addr, numba.int64), (MAX_ATTACHED, NR))
-            maddr = address(m)
-            for r in range(MAX_ATTACHED):
-                if reg[r, R_MODEL] != maddr:
-                    continue
-                daddr = address(d)
-                t = numba.carray(as_pointer(daddr + o_time, numba.float64), 1)[0]
-                if numba.carray(as_pointer(maddr + o_integ, numba.int32), 1)[0] == _RK4:
-                    h = numba.carray(as_pointer(maddr + o_step, numba.float64), 1)[0]
-                    left = reg[r, R_PENDING]
-                    t0 = _bits_to_float(reg[r, R_T0])
-                    if reg[r, R_LAST_D] == daddr and left > 0:
-                        stage = t0 + h * 0.5 if left > 1 else t0 + h * 1.0
-                        if t == stage:
-                            reg[r, R_PENDING] = left - 1
-                            return
-                    reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
-                    reg[r, R_T0] = _float_to_bits(t)
-                desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
-                nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
-                if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
-                    if reg[r, R_ERR] == 0:  # never write through the limits' addresses
-                        reg[r, R_ERR] = ERR_MODEL_SIZE
-                        reg[r, R_ERR_T] = _float_to_bits(t)
-                    return
-                fpar, ipar, wts, nbs = params_at(desc)
-                qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
-                qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
-                qpos = numba.carray(as_pointer(qpos_p, numba.float64), (1, desc[kernels.D_NQ]))
-                qvel = numba.carray(as_pointer(qvel_p, numba.float64), (1, desc[kernels.D_NV]))
-                # Pending writes in this call's own arrays: MuJoCo may call from several
-                # threads at once (rollout). The hints are shared: a stale one only costs
-                # a scan of the map.
-                ns = desc[kernels.D_NS]
-                table = numba.carray(as_pointer(reg[r, R_HINTS], numba.int64), (HINT_ROWS, ns))
-                hints = table[_hash_row(daddr) : _hash_row(daddr) + 1]
-                nsc = desc[kernels.D_NSC]
-                if ns <= _STACK_NS and nsc <= _STACK_NSC:  # on this call's stack
-                    state = numba.carray(_stack_i64(_STACK_NS), (1, ns))
-                    scratch = numba.carray(_stack_f64(_STACK_NSC), (1, nsc))
-                else:
-                    state = np.empty((1, ns), dtype=np.int64)
-                    scratch = np.empty((1, nsc))
-                state[0, :] = hints[0, :]
-                # composite joints: checked and corrected first (nothing written), as
-                # JointLimits.apply does (hinge_kernels.apply_all)
-                # (the engine of the composite joints and of step 4: every governed
-                # joint's velocity is projected in the mass matrix after the writes)
-                gaddr = reg[r, R_GDESC]
-                ng = nall = 0
-                if gaddr != 0:
-                    gd = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)
-                    ng, nall = gd[g_ng], gd[g_ng] + gd[g_nb]
-                if ng <= _STACK_NG:
-                    ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
-                    gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
-                    out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
-                    out_v = numba.carray(_stack_f64(_STACK_NG6), (1, ng, 2, 3))
-                else:
-                    ghints = np.empty((1, ng), dtype=np.int64)
-                    gmoved = np.empty((1, ng), dtype=np.int64)
-                    out_q = np.empty((1, ng, 3))
-                    out_v = np.empty((1, ng, 2, 3))
-                if ng > 0:
-                    gtable = numba.carray(
-                        as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng)
-                    )
-                    grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
-                    ghints[0, :] = grow[0, :]
-                    gwork = numba.carray(_stack_f64(_STACK_WORK), _STACK_WORK)
-                    code = correct_groups_at(gaddr, qpos, qvel, ghints, gmoved, out_q, out_v, gwork)
-                    for i in range(ng):
-                        if grow[0, i] != ghints[0, i]:
-                            grow[0, i] = ghints[0, i]
-                    if code:
-                        if reg[r, R_ERR] == 0:
-                            reg[r, R_ERR] = group_error + code
-                            reg[r, R_ERR_T] = _float_to_bits(t)
-                        return
-                moved = apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
-                for i in range(kernels.S_HINT, ns, kernels.SI):
-                    if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
-                        hints[0, i] = state[0, i]
-                if gaddr != 0 and moved >= 0 and (ng > 0 or moved > 0):
-                    pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
-                    if nall <= _STACK_TREE:
-                        rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))
-                        allmoved = numba.carray(_stack_i64(_STACK_TREE), nall)
-                    else:
-                        rows = np.empty((nall, 2, 3))
-                        allmoved = np.empty(nall, dtype=np.int64)
-                    moved += write_groups_at(
-                        gaddr, reg[r, R_DESC], state, maddr, daddr, qpos, qvel, gmoved,
-                        out_q, out_v, pwork, rows, allmoved,
-                    )  # fmt: skip
-                if moved > 0:
-                    _atomic_add(reg, r, R_COUNT, moved)
-                elif moved < 0 and reg[r, R_ERR] == 0:
-                    reg[r, R_ERR] = -moved
-                    reg[r, R_ERR_T] = _float_to_bits(t)
-                return
-            # no registered model: count it where it has a registered one's sizes
-            nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
-            for r in range(MAX_ATTACHED):
-                if reg[r, R_MODEL] == 0:
-                    continue
-                desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
-                if nq == desc[kernels.D_NQ] and nv == desc[kernels.D_NV]:
-                    if reg[r, R_OTHER] == 0:
-                        t = numba.carray(as_pointer(address(d) + o_time, numba.float64), 1)[0]
-                        reg[r, R_OTHER_T] = _float_to_bits(t)
-                    _atomic_add(reg, r, R_OTHER, 1)
-
-        self.cfunc = control
+        context = np.zeros(_NCTX, dtype=np.int64)
+        context[C_REGISTRY] = self.registry.ctypes.data
+        context[C_QPOS], context[C_QVEL], context[C_TIME] = off["qpos"], off["qvel"], off["time"]
+        context[C_TIMESTEP], context[C_INTEGRATOR] = off["timestep"], off["integrator"]
+        context[C_NQ], context[C_NV] = off["nq"], off["nv"]
+        context[C_WIDE], context[C_RK4] = off["size_bytes"] == 8, _RK4
+        _CONTEXT[:] = context  # (before the callback can run: it is installed by add)
+        self.cfunc = _compiled_control()
 
     def add(self, limits) -> int:
         """Register ``limits``; install the callback if it is the first. Returns the row."""
