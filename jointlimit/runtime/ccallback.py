@@ -490,7 +490,8 @@ def _compiled_control():
 
 
 class _Compiled:
-    """The registry and the cfunc (built on first use: numba compiles it, ~seconds)."""
+    """The registry and the cfunc (built on first use: compiled by numba, 30-40 s, or
+    loaded from its disk cache)."""
 
     def __init__(self):
         off = layout()
