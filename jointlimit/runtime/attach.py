@@ -73,7 +73,7 @@ from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, SOMLimiter, holds_twist, limiter_axis, limiter_problem
 from . import status
-from .status import AttachError
+from .status import ANSWER_NORMS, AttachError
 
 __all__ = [
     "AttachError",
@@ -203,14 +203,6 @@ class _Float64:
         if isinstance(self.limiter, SOMLimiter):
             return self.limiter.correct(q, backend="numpy")
         return self.limiter.correct(q)
-
-
-#: The lengths a limiter's answer may have (a limiter returns unit quaternions; a map's
-#: raw answer, ``OutputSpec(normalize=False)``, is near unit, its nodes' norms checked to
-#: 0.5-1.5). An answer outside them (zero, a scaled quaternion) is refused like a
-#: non-finite one and nothing is written; within them it is written as given (MuJoCo
-#: normalises qpos quaternions in mj_step).
-ANSWER_NORMS = (0.5, 1.5)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

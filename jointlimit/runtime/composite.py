@@ -123,6 +123,7 @@ from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
 from ..som.limiter import limiter_problem
 from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, check_model, joint_id
+from .status import BAD_ANSWER
 
 __all__ = [
     "CompositeJoint",
@@ -944,9 +945,7 @@ GROUP_ERRORS = {
         f"has hinge angles that are not finite or past ±{MAX_HINGE_ANGLE:g} rad; the "
         "simulation diverged before the correction"
     ),
-    ERR_ORIENTATION: (
-        "got a non-finite orientation from its limiter (or one of a length outside 0.5-1.5)"
-    ),
+    ERR_ORIENTATION: f"got a {BAD_ANSWER}",
     ERR_RATES: "has non-finite hinge rates",
 }
 
