@@ -1003,17 +1003,18 @@ class ScaledLimiter(CountingLimiter):
         return np.where(self.cone.is_valid(q)[..., None], out, self.scale * out)
 
 
-@pytest.mark.parametrize("scale", [0.0, 1e-200, 0.3, 3.0, 1e300])
+@pytest.mark.parametrize("scale", [0.0, 1e-200, 0.3, 0.999, 1.0 + 2e-6, 1.4, 3.0, 1e300])
 def test_a_limiter_answer_that_is_no_unit_quaternion_is_refused_and_nothing_written(arm, scale):
     """A user limiter answering the zero quaternion (or 3 q) had it written into qpos by
-    apply and apply_batch, where a NaN answer was refused. Answers of a length within
-    ANSWER_NORMS (a map's raw normalize=False answer) are still written."""
+    apply and apply_batch, where a NaN answer was refused; a scaled answer also turned
+    the velocity clip (1.4 q added speed). Only answers of length 1 within ANSWER_SLACK
+    are written."""
     limits = JointLimits(arm, ScaledLimiter(SwingCone(30.0, twist="free"), scale))
     assert limits.engine == "python"
     data = mujoco.MjData(arm)
     data.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # outside
     before = data.qpos.copy()
-    with pytest.raises(JointLimitError, match="or one of a length outside 0.5-1.5"):
+    with pytest.raises(JointLimitError, match="or one whose length is not 1 within 1e-06"):
         limits.apply(data)
     np.testing.assert_array_equal(data.qpos, before)
     qpos = np.tile(before, (3, 1))
@@ -1024,12 +1025,78 @@ def test_a_limiter_answer_that_is_no_unit_quaternion_is_refused_and_nothing_writ
     assert limits.corrections == 0
 
 
-def test_a_limiter_answer_of_near_unit_length_is_written_as_given(arm):
-    limits = JointLimits(arm, ScaledLimiter(SwingCone(30.0, twist="free"), 0.999))
+def test_a_limiter_answer_of_unit_length_within_the_slack_is_written_as_given(arm):
+    limits = JointLimits(arm, ScaledLimiter(SwingCone(30.0, twist="free"), 1.0 + 5e-7))
     data = mujoco.MjData(arm)
     data.qpos[:4] = [0.5, 0.5, 0.5, 0.5]
     assert limits.apply(data) == 1
-    assert np.linalg.norm(data.qpos[:4]) == pytest.approx(0.999, abs=1e-12)
+    assert np.linalg.norm(data.qpos[:4]) == pytest.approx(1.0 + 5e-7, abs=1e-12)
+
+
+class InPlaceLimiter(CountingLimiter):
+    """Writes its answer into the array it is given and returns that array."""
+
+    def correct(self, q):
+        q[...] = self.cone.correct(q)
+        return q
+
+
+def test_a_limiter_that_answers_in_the_array_it_was_given_corrects_in_every_path(arm):
+    """apply_batch compared the answer with the very array the limiter had overwritten,
+    so it read 'not moved' and left the joint outside; apply corrected it."""
+    cone = SwingCone(20.0, twist="free")
+    limits = JointLimits(arm, InPlaceLimiter(cone))
+    data = mujoco.MjData(arm)
+    data.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], np.deg2rad(80.0))
+    qpos = np.tile(data.qpos, (2, 1))
+    moved = limits.apply_batch(qpos)
+    assert moved.all()
+    assert limits.apply(data) == 1
+    np.testing.assert_allclose(qpos[0], data.qpos, atol=1e-12)
+    assert np.all(cone.is_valid(limits.joints[0].to_map(qpos[:, :4])))
+
+
+@pytest.mark.parametrize(
+    ("answer", "message"),
+    [
+        (lambda out: out[..., :3], r"answered shape \(3,\) for orientations of shape \(4,\)"),
+        (lambda out: np.concatenate([out, out[..., :1]], -1), "answered shape"),
+        (lambda out: None, r"answered shape \(\) for orientations"),
+        (lambda out: "wxyz", "answered a str, not an array of quaternions"),
+    ],
+)
+def test_a_limiter_answer_of_another_shape_or_type_is_the_library_s_error(arm, answer, message):
+    """Malformed answers ended in IndexError, ValueError or AttributeError from apply and
+    apply_batch (a list was taken by one and not the other)."""
+
+    class Odd(CountingLimiter):
+        def correct(self, q):
+            return answer(self.cone.correct(q))
+
+    limits = JointLimits(arm, Odd(SwingCone(20.0, twist="free")))
+    data = mujoco.MjData(arm)
+    data.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], np.deg2rad(80.0))
+    before = data.qpos.copy()
+    with pytest.raises(JointLimitError, match="joint 'shoulder': its limiter's correct"):
+        limits.apply(data)
+    qpos = np.tile(before, (2, 1))
+    with pytest.raises(JointLimitError, match="joint 'shoulder': its limiter's correct"):
+        limits.apply_batch(qpos)
+    np.testing.assert_array_equal(data.qpos, before)
+    np.testing.assert_array_equal(qpos, np.tile(before, (2, 1)))
+
+
+def test_a_limiter_answering_lists_is_taken_by_every_path(arm):
+    class Listed(CountingLimiter):
+        def correct(self, q):
+            return self.cone.correct(q).tolist()
+
+    limits = JointLimits(arm, Listed(SwingCone(20.0, twist="free")))
+    data = mujoco.MjData(arm)
+    data.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], np.deg2rad(80.0))
+    qpos = np.tile(data.qpos, (2, 1))
+    assert limits.apply_batch(qpos).all() and limits.apply(data) == 1
+    np.testing.assert_allclose(qpos[1], data.qpos, atol=1e-12)
 
 
 # -------------------------------------------- overflowing frames, overflowing orientations

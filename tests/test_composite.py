@@ -668,6 +668,6 @@ def test_a_hinge_group_refuses_a_limiter_answer_of_zero_length():
     cj = limits.composites[0]
     d.qpos[cj.qadr] = cj.chain.upper * 0.9  # far outside a 20° cone
     before = d.qpos.copy()
-    with pytest.raises(jointlimit.JointLimitError, match="or one of a length outside 0.5-1.5"):
+    with pytest.raises(jointlimit.JointLimitError, match="whose length is not 1 within 1e-06"):
         limits.apply(d)
     np.testing.assert_array_equal(d.qpos, before)

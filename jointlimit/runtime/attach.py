@@ -73,7 +73,7 @@ from ..geometry import quaternion as quat
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, SOMLimiter, holds_twist, limiter_axis, limiter_problem
 from . import status
-from .status import ANSWER_NORMS, AttachError
+from .status import ANSWER_SLACK, AttachError
 
 __all__ = [
     "AttachError",
@@ -188,21 +188,48 @@ def _inferred_limb_axis(model, j: int) -> np.ndarray | None:
         return None
 
 
-class _Float64:
-    """A limiter whose batches stay in float64: a map's ``correct`` takes its jitted
-    float32 JAX path for large batches (:data:`~jointlimit.som.limiter.JAX_MIN_BATCH`),
+class _Answers:
+    """A limiter's answers, checked: ``correct`` gives the limiter a copy of its input
+    (an answer written into the array it was given stays apart from that input) and
+    returns a float64 array of the input's shape, with NaN for every answer whose length
+    is not 1 within :data:`~jointlimit.runtime.status.ANSWER_SLACK` (each caller refuses
+    a non-finite answer, and nothing is written); an answer of another shape or type is
+    a :class:`JointLimitError`. Batches stay in float64: a map's ``correct`` would take
+    its jitted float32 JAX path for large ones (:data:`~jointlimit.som.limiter.JAX_MIN_BATCH`),
     which would make a simulation's correction depend on how many rows arrive at once
     and leave the Python engine 1e-5 from the compiled one."""
 
-    __slots__ = ("limiter",)
+    __slots__ = ("limiter", "joint")
 
-    def __init__(self, limiter):
+    def __init__(self, limiter, joint: str):
         self.limiter = limiter
+        self.joint = joint
 
     def correct(self, q):
+        given = np.array(q, dtype=np.float64)
         if isinstance(self.limiter, SOMLimiter):
-            return self.limiter.correct(q, backend="numpy")
-        return self.limiter.correct(q)
+            out = self.limiter.correct(given, backend="numpy")
+        else:
+            out = self.limiter.correct(given)
+        try:
+            arr = np.asarray(out, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise JointLimitError(
+                f"joint {self.joint!r}: its limiter's correct() answered a "
+                f"{type(out).__name__}, not an array of quaternions ({exc})"
+            ) from None
+        if arr.shape != given.shape:
+            raise JointLimitError(
+                f"joint {self.joint!r}: its limiter's correct() answered shape "
+                f"{arr.shape} for orientations of shape {given.shape}"
+            )
+        with np.errstate(over="ignore", invalid="ignore"):
+            n = np.sqrt(np.einsum("...i,...i->...", arr, arr))
+        far = ~(np.abs(n - 1.0) <= ANSWER_SLACK)
+        if np.any(far):
+            arr = np.array(arr, dtype=np.float64)
+            arr[far] = np.nan
+        return arr
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -270,16 +297,9 @@ class JointLimit:
 
     def correct(self, q) -> np.ndarray:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged. An
-        answer of the limiter whose length lies outside :data:`ANSWER_NORMS` comes back as
-        NaN, which every caller refuses as a non-finite answer."""
-        out = self.frame.correct(_Float64(self.limiter), q)
-        with np.errstate(over="ignore", invalid="ignore"):
-            n = np.sqrt(np.einsum("...i,...i->...", out, out))
-        far = ~((n >= ANSWER_NORMS[0]) & (n <= ANSWER_NORMS[1]))
-        if np.any(far):
-            out = np.array(out, dtype=np.float64)
-            out[far] = np.nan
-        return out
+        answer of the limiter that is no unit quaternion comes back as NaN, which every
+        caller refuses as a non-finite answer (:class:`_Answers`)."""
+        return self.frame.correct(_Answers(self.limiter, self.joint), q)
 
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and
@@ -291,13 +311,11 @@ class JointLimit:
         """Corrected orientation of one unit quaternion ``q`` (4 floats), or None if the
         limiter leaves it alone. Same formulas as :meth:`correct`."""
         qm = self.frame.to_map_one(q)
-        out = self.limiter.correct(np.array(qm))
-        o = tuple(out.tolist())
+        o = tuple(_Answers(self.limiter, self.joint).correct(qm).tolist())
         if o == qm:
             return None
-        n2 = o[0] * o[0] + o[1] * o[1] + o[2] * o[2] + o[3] * o[3]
-        if not ANSWER_NORMS[0] ** 2 <= n2 <= ANSWER_NORMS[1] ** 2:  # (NaN too)
-            return (math.nan,) * 4  # refused by every caller as a non-finite answer
+        if not math.isfinite(o[0]):  # no unit quaternion: refused by every caller
+            return (math.nan,) * 4
         o = self.frame.from_map_one(o)
         if o[0] * q[0] + o[1] * q[1] + o[2] * q[2] + o[3] * q[3] < 0.0:
             o = (-o[0], -o[1], -o[2], -o[3])

@@ -44,16 +44,15 @@ ERR_MODEL_SIZE = 5  # (compiled callback) the model's nq/nv differ from the limi
 # kernels, which test |q|^2, report it as ERR_NONFINITE_Q and their callers reword it
 ERR_HUGE_Q = 6
 
-#: The lengths a limiter's answer may have (a limiter returns unit quaternions; a map's
-#: raw answer, ``OutputSpec(normalize=False)``, is near unit, its nodes' norms checked to
-#: 0.5-1.5). An answer outside them (zero, a scaled quaternion) is refused like a
-#: non-finite one and nothing is written; within them it is written as given (MuJoCo
-#: normalises qpos quaternions in mj_step).
-ANSWER_NORMS = (0.5, 1.5)
+#: How far from 1 the length of a limiter's answer may be (a limiter returns unit
+#: quaternions; JointLimits refuses a map's raw ``normalize=False`` output up front). An
+#: answer past it (zero, a scaled quaternion) is refused like a non-finite one and
+#: nothing is written; within it, the answer is written as given.
+ANSWER_SLACK = 1e-6
 #: How a refused answer is worded, by ball joints and hinge groups alike.
 BAD_ANSWER = (
-    "non-finite orientation from its limiter (or one of a length outside "
-    f"{ANSWER_NORMS[0]:g}-{ANSWER_NORMS[1]:g})"
+    "non-finite orientation from its limiter (or one whose length is not 1 within "
+    f"{ANSWER_SLACK:g})"
 )
 
 #: What each code means, as the noun phrase of the message.
