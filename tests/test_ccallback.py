@@ -440,3 +440,34 @@ def test_the_compiled_callback_loads_from_the_disk_cache(arm):
     )
     corrections, hits = (int(v) for v in out.stdout.split())
     assert corrections == 1 and hits > 0
+
+
+_RELOAD_IN_BLOCK = """\
+import importlib
+import mujoco, numpy as np
+import jointlimit as jl
+from jointlimit.runtime import ccallback
+m = mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))
+limits = jl.JointLimits(m, jl.SwingCone(30.0))
+d = mujoco.MjData(m)
+d.qvel[:] = 5.0
+with limits.attached(compiled=True):
+    importlib.reload(ccallback)
+    junk = [np.full(16, 0x4141414141, dtype=np.int64) for _ in range(100)]
+    for _ in range(200):
+        mujoco.mj_step(m, d)
+print(limits.corrections, bool(np.all(np.isfinite(d.qpos))))
+"""
+
+
+def test_reloading_the_module_inside_a_compiled_block_keeps_the_callback_s_context():
+    """importlib.reload rebound the context array the installed callback reads: it was
+    freed under it (a segfault once the memory was reused). It is kept through a reload."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _RELOAD_IN_BLOCK], capture_output=True, text=True, check=True
+    )
+    corrections, finite = out.stdout.split()
+    assert int(corrections) > 0 and finite == "True"

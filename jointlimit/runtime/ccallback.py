@@ -333,7 +333,12 @@ def _atomic_add(typingctx, arr, i, j, v):
 C_REGISTRY, C_QPOS, C_QVEL, C_TIME = 0, 1, 2, 3
 C_TIMESTEP, C_INTEGRATOR, C_NQ, C_NV, C_WIDE, C_RK4 = 4, 5, 6, 7, 8, 9
 _NCTX = 16
-_CONTEXT = np.zeros(_NCTX, dtype=np.int64)
+# (kept through importlib.reload, which runs this module again in the same namespace: a
+# callback installed before it goes on reading the array it was linked to, and the
+# registry that array names stays alive with the dispatcher below)
+_CONTEXT = globals().get("_CONTEXT")
+if _CONTEXT is None:
+    _CONTEXT = np.zeros(_NCTX, dtype=np.int64)
 _CONTEXT_SYMBOL = "jointlimit_ccallback_context"
 llvm_binding.add_symbol(_CONTEXT_SYMBOL, _CONTEXT.ctypes.data)
 
@@ -477,7 +482,7 @@ def _control(m, d):
             _atomic_add(reg, r, R_OTHER, 1)
 
 
-_CFUNC = None
+_CFUNC = globals().get("_CFUNC")  # (kept through a reload, as _CONTEXT)
 
 
 def _compiled_control():
@@ -583,7 +588,7 @@ class _Compiled:
         return int(self.registry[r, R_COUNT])
 
 
-_COMPILED: _Compiled | None = None
+_COMPILED: _Compiled | None = globals().get("_COMPILED")  # (kept through a reload)
 
 
 def dispatcher() -> _Compiled:
