@@ -1178,9 +1178,9 @@ def _check_display() -> None:
     if not os.environ.get("DISPLAY") and sys.platform.startswith("linux"):
         raise UserError("--viewer needs a display (DISPLAY is not set)")
     try:
-        import glfw  # (a dependency of mujoco's viewer)
-    except ImportError:
-        return
+        import glfw  # (a dependency of mujoco's viewer, which would fail the same way)
+    except ImportError as exc:  # (pyglfw raises it where the GLFW library cannot load)
+        raise UserError(f"--viewer needs the GLFW library, which could not load ({exc})") from None
     said: list[str] = []
     previous = glfw.set_error_callback(lambda code, text: said.append(_decoded(text)))
     try:

@@ -1339,6 +1339,21 @@ def test_viewer_without_a_display_is_refused_before_the_run(monkeypatch, capsys)
     assert out.out == "" and "--viewer needs a display" in out.err
 
 
+def test_viewer_without_a_loadable_glfw_is_one_line_before_the_run(monkeypatch, capsys):
+    """Where the GLFW library cannot load (pyglfw raises ImportError), the run went on
+    and MuJoCo's viewer ended it with a traceback (status 1)."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's (DISPLAY)")
+    monkeypatch.setenv("DISPLAY", ":987654")
+    monkeypatch.setitem(sys.modules, "glfw", None)  # import glfw raises ImportError
+    assert main(["simulate", "--steps", "50", "--viewer"]) == 2
+    out = capsys.readouterr()
+    assert out.out == "" and out.err.count("\n") == 1
+    assert "--viewer needs the GLFW library, which could not load" in out.err
+
+
 def test_viewer_on_a_display_that_cannot_be_opened_is_one_line(monkeypatch, capsys, tmp_path):
     """With DISPLAY set to a display no X server serves, MuJoCo's viewer ended the process
     itself (status 1, GLFW's warning and MuJoCo's error on stderr, a MUJOCO_LOG.TXT in the

@@ -228,6 +228,28 @@ def test_a_damaged_cache_entry_is_a_miss_not_an_error(tmp_path, damage, suffix):
     assert value == 2.0 and hits != NO_HITS  # and cached again
 
 
+def test_garbled_machine_code_in_a_cache_entry_is_a_miss_not_an_abort(tmp_path):
+    """The data file pickles the machine code as bytes: garbled bytes in its ELF header
+    unpickled without complaint, and LLVM's loader then aborted the process (SIGABRT,
+    'invalid e_shentsize in ELF header'). The digest beside each entry makes it a miss."""
+    pkg = _kernel_package(tmp_path)
+    assert _run(tmp_path, "keyed") == (2.0, NO_HITS)
+    files = sorted((pkg / "__pycache__").glob("numba-*/*.nbc"))
+    assert files and all(Path(str(f) + jitcache.DIGEST_SUFFIX).is_file() for f in files)
+    damaged = 0
+    for f in files:
+        data = bytearray(f.read_bytes())
+        at = data.find(b"\x7fELF")
+        if at >= 0:
+            data[at + 40 : at + 72] = bytes(range(32))  # inside the ELF header
+            f.write_bytes(bytes(data))
+            damaged += 1
+    assert damaged
+    assert _run(tmp_path, "keyed") == (2.0, NO_HITS)  # compiled again, no abort
+    value, hits = _run(tmp_path, "keyed")
+    assert value == 2.0 and hits != NO_HITS  # and cached again
+
+
 def test_no_writable_cache_folder_compiles_in_the_process(tmp_path, monkeypatch):
     """Where no folder can be written (a read-only install, home and temp), the kernel
     is compiled and runs uncached, where numba raised 'cannot cache function'."""

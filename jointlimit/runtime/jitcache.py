@@ -35,6 +35,7 @@ from collections.abc import Iterable
 from pathlib import Path
 
 __all__ = [
+    "DIGEST_SUFFIX",
     "KEEP",
     "STALE_SECONDS",
     "PACKAGE",
@@ -316,14 +317,62 @@ def _drop_index(cache) -> None:
             os.unlink(path)
 
 
+#: Suffix of the SHA-256 beside each data file the package's kernels are cached in.
+DIGEST_SUFFIX = ".sha256"
+
+
+def _data_file(cache, sig, codegen) -> Path | None:
+    """The data file numba's index lists for ``sig`` (None where none is listed)."""
+    files = cache._cache_file
+    name = files._load_index().get(cache._index_key(sig, codegen))
+    return None if name is None else Path(files._data_path(name))
+
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _intact(cache, sig, codegen) -> bool:
+    """Whether the entry for ``sig`` is absent (a miss anyway) or its data file has the
+    digest written beside it when it was saved. The data pickles the machine code as
+    bytes, so a garbled code section unpickles without complaint and LLVM's loader then
+    aborts the process (``LLVM ERROR: invalid e_shentsize``), where no Python handler
+    runs: such an entry must never reach it."""
+    path = _data_file(cache, sig, codegen)
+    if path is None:
+        return True
+    try:
+        return (path.parent / (path.name + DIGEST_SUFFIX)).read_text() == _digest(path)
+    except (OSError, UnicodeDecodeError):
+        return False
+
+
+def _write_digest(cache, sig, codegen) -> None:
+    """Write the digest of the data file just saved for ``sig`` (atomically)."""
+    path = _data_file(cache, sig, codegen)
+    if path is None:
+        return
+    target = path.parent / (path.name + DIGEST_SUFFIX)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=target.name + ".")
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(_digest(path))
+        os.replace(tmp, target)
+    except OSError:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+
+
 def _guard(cache_class) -> None:
     """Make the loads and saves of the package's cached kernels safe (once): numba
     unpickles its index and data files without a guard, so a truncated or garbled file
     (a full disk, an interrupted write, a copy gone wrong) stopped every command with
-    ``EOFError`` or ``UnpicklingError``; a folder that cannot be written failed the
-    save. For functions this package's locator serves, a load that fails is a miss
-    (the kernel is compiled, and its entry rewritten), and a save that fails leaves it
-    uncached; other packages' functions keep numba's behaviour."""
+    ``EOFError`` or ``UnpicklingError``, and garbled machine code aborted the process in
+    LLVM's loader; a folder that cannot be written failed the save. Each data file gets
+    a SHA-256 beside it (:data:`DIGEST_SUFFIX`), checked before a load. For functions
+    this package's locator serves, a load that fails is a miss (the kernel is compiled,
+    and its entry rewritten), and a save that fails leaves it uncached; other packages'
+    functions keep numba's behaviour."""
     if getattr(cache_class, "_jointlimit_guarded", False):
         return
     load, save = cache_class.load_overload, cache_class.save_overload
@@ -332,6 +381,8 @@ def _guard(cache_class) -> None:
         if not _ours(self):
             return load(self, sig, target_context)
         try:
+            if not _intact(self, sig, target_context.codegen()):
+                return None  # a miss: compiled again, and the entry with its digest rewritten
             return load(self, sig, target_context)
         except Exception:  # any unreadable entry: a miss
             _drop_index(self)
@@ -342,7 +393,9 @@ def _guard(cache_class) -> None:
             return save(self, sig, data)
         for _ in range(2):
             try:
-                return save(self, sig, data)
+                saved = save(self, sig, data)
+                _write_digest(self, sig, data.codegen)
+                return saved
             except OSError:  # a folder that cannot be written: not cached
                 return None
             except Exception:  # the index it extends is unreadable: start it anew
