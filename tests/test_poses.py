@@ -714,6 +714,17 @@ def test_longest_invalid_s_is_the_longest_stretch_in_seconds_on_uneven_sampling(
     times = np.array([0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 2.06, 4.06])
     assert longest_run(mask)[0] == 5
     assert longest_span(mask, times) == pytest.approx(4.0)
+    from jointlimit.poses.assess import AssessError
+
+    for bad_mask, bad_times, words in (
+        ([True, False], [0.0], "1-D of one length"),
+        ([True], [0.0], "at least 2"),
+        ([True, True], [1.0, 0.0], "must not decrease"),
+        ([True, True], [0.0, np.nan], "finite"),
+        ([True, True], "ab", "times must be numbers"),
+    ):
+        with pytest.raises(AssessError, match=words):
+            longest_span(np.array(bad_mask), bad_times)
 
 
 def test_assess_without_times():

@@ -102,8 +102,19 @@ def longest_span(mask: np.ndarray, times: np.ndarray) -> float:
     one's time (the last frame the median interval): on uneven sampling the longest run
     in seconds need not be the longest in frames. ``times`` ``(N,)``, N >= 2, not
     decreasing."""
-    times = np.asarray(times, dtype=np.float64)
+    mask = np.asarray(mask)
+    try:
+        times = np.asarray(times, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise AssessError(f"times must be numbers; got {type(times).__name__}") from None
+    if mask.ndim != 1 or times.shape != mask.shape or len(mask) < 2:
+        raise AssessError(
+            f"mask and times must be 1-D of one length, at least 2; got {mask.shape} and "
+            f"{times.shape}"
+        )
     steps = np.diff(times)
+    if not (np.all(np.isfinite(times)) and np.all(steps >= 0.0)):
+        raise AssessError("times must be finite and must not decrease")
     lasting = np.append(steps, np.median(steps))
     best = cur = 0.0
     for bad, dt in zip(np.asarray(mask, dtype=bool), lasting, strict=True):
