@@ -272,6 +272,7 @@ class JointLimit:
         object.__setattr__(self, "limb_axis", frame.limb_axis)
         object.__setattr__(self, "neutral", frame.neutral)
         object.__setattr__(self, "_holds_twist", holds_twist(self.limiter))
+        object.__setattr__(self, "_answers", _Answers(self.limiter, self.joint))
 
     @property
     def holds_twist(self) -> bool:
@@ -299,7 +300,7 @@ class JointLimit:
         """Corrected joint orientations ``(..., 4)``; valid ones come back unchanged. An
         answer of the limiter that is no unit quaternion comes back as NaN, which every
         caller refuses as a non-finite answer (:class:`_Answers`)."""
-        return self.frame.correct(_Answers(self.limiter, self.joint), q)
+        return self.frame.correct(self._answers, q)
 
     def clip_velocity(self, q, omega) -> np.ndarray:
         """Angular velocity ``(..., 3)`` (child frame) without its outward swing rate (and
@@ -311,7 +312,7 @@ class JointLimit:
         """Corrected orientation of one unit quaternion ``q`` (4 floats), or None if the
         limiter leaves it alone. Same formulas as :meth:`correct`."""
         qm = self.frame.to_map_one(q)
-        o = tuple(_Answers(self.limiter, self.joint).correct(qm).tolist())
+        o = tuple(self._answers.correct(qm).tolist())
         if o == qm:
             return None
         if not math.isfinite(o[0]):  # no unit quaternion: refused by every caller
