@@ -5,7 +5,8 @@ states. One chain carries four ball joints with the default map (its learned bou
 modes threshold and bisect, twist zero and free, each in its own frame, so that one
 compilation per dtype covers every case. The states: pure swings (and, twist free,
 swings with a twist) within 1e-9 of the boundary on either side, 0.1 to 30 degrees
-outside it, far outside, and those of a random-torque rollout of the arm.
+outside it, far outside, whole orientations up to 60 degrees from the centre, and those
+of a random-torque rollout of the arm.
 """
 
 from __future__ import annotations
@@ -111,6 +112,12 @@ def states(som):
             np.deg2rad(rng.uniform(0.0, 30.0, 60)),
         ),
         "rollout": rollout,
+        # whole orientations (twist too) up to 60 degrees from the centre: off the
+        # default map's sheet, mostly one facet's move, with the arc toward the map's
+        # answer crossing that facet near the projection's point
+        "twisted": quat.from_axis_angle(
+            rng.normal(size=(200, 3)), np.deg2rad(rng.uniform(0.0, 60.0, 200))
+        ),
     }
 
 

@@ -16,10 +16,12 @@ Why evaluating every candidate gives the same answer
 
 * its answer is the nearest (largest ``p . x``) of the held projections, ties to the
   lower index, and the arc's entry where that is nearer still (it leaves the arc out
-  where every projection it made was exact, each its piece's nearest point: then the
-  arc's entry, held by one of the candidates, is no nearer, beyond the share
-  :data:`~jointlimit.som.boundary.PRUNE_TOL` of a skipped piece; the minimum here
-  takes it in all the same); the arc's entry is the
+  where every projection it made was exact, each its piece's nearest point to the
+  share :data:`~jointlimit.som.boundary.STEP_SHARE`: then the arc's entry, held by one
+  of the candidates, is nearer by less than
+  :data:`~jointlimit.som.boundary.ARC_SHARE`, which both engines require of it, so
+  weighing it here, as here it always is, takes it no more than leaving it out); the
+  arc's entry is the
   piece with the least start of its stretch (:func:`~jointlimit.som.boundary.chord_span`
   on ``[0, 1]``), ties to the lower index, and the point
   :func:`~jointlimit.som.boundary._arc_point` makes of it. Both are a lexicographic
@@ -28,9 +30,9 @@ Why evaluating every candidate gives the same answer
   (:func:`~jointlimit.som.boundary.can_beat`, with slack) holds no point nearer than it:
   its projection (held points lie in the ball) and its stretch of the arc cannot win, so
   taking it into the minimum changes nothing;
-* a piece with a facet whose great sphere lies farther than that point (``a . x`` above
-  ``_cut``, :data:`~jointlimit.som.boundary.PRUNE_TOL` of its distance) holds no point
-  nearer, to that share; the same holds for a stretch that would start past the point
+* a piece with a facet whose move lands farther than that point (``a . x`` above
+  ``_cut``, less :data:`~jointlimit.som.boundary.PRUNE_TOL` of its distance) gives no
+  projection nearer, to that share; the same holds for a stretch that would start past the point
   (``_arc_limit``, with slack): its point is farther than the projection found, which
   the answer keeps;
 * cutting a piece's stretch at the least start found so far only drops stretches that
@@ -218,7 +220,7 @@ def project(pc: Pieces, x):
         has = worst > 0.0
         af = tuple(jnp.take_along_axis(jnp.broadcast_to(ai, v.shape), fw[..., None], -1)[..., 0]
                    for ai in pc.a)  # fmt: skip
-        step = worst * (1.0 + 1e-9) + 1e-15
+        step = worst * (1.0 + bnd.STEP_SHARE) + bnd.STEP_FLOOR
         q = tuple(pi - step * ai for pi, ai in zip(p, af, strict=True))
         n = _norm(q)
         q = tuple(jnp.where(has, qi / n, pi) for qi, pi in zip(q, p, strict=True))
@@ -372,7 +374,7 @@ def correct_outside(pc: Pieces, mask, held, pd, pp, s, t, x, y) -> _Found:
     xa = tuple(v[:, 0] for v in x)
     ya = tuple(v[:, 0] for v in y)
     ha, pa = _arc_point(pc1, _pick(s, ja), _pick(t, ja), xa, ya)
-    take = anya & ha & (_sq(pa, xa) < best)
+    take = anya & ha & (_sq(pa, xa) < best * (1.0 - bnd.ARC_SHARE))
     kept = tuple(jnp.where(anyp, v, w) for v, w in zip(b, xa, strict=True))
     out = tuple(jnp.where(take, u, v) for u, v in zip(pa, kept, strict=True))
     return _Found(anyp | take, out)

@@ -51,8 +51,11 @@ point found among two kinds of candidates (:func:`correct_to_boundary`):
 
 The arc is searched only where a projection was not *exact*: a projection that
 reaches a held point in one move (onto one facet's great sphere, or the ball's rim) is
-its piece's nearest point, so where every searched piece's projection is, their nearest
-is the answer, and no point of the arc (held by one of those pieces) is nearer. A
+its piece's nearest point (to the share :data:`STEP_SHARE` by which a facet's move
+steps past its great sphere), so where every searched piece's projection is, their
+nearest is the answer, and no point of the arc (held by one of those pieces) is nearer
+by more than that share; the arc's entry replaces a projection only where it is nearer
+by more (:data:`ARC_SHARE`), so leaving it out changes nothing. A
 simulation's small corrections are mostly of that kind, and the engine then needs no map
 answer ``y`` at all (:func:`project_among`).
 
@@ -66,9 +69,9 @@ squared chord to ``x`` (:func:`_sq`), which stays precise where ``p . x`` rounds
 (within ~1e-8 of ``x``), and the bounds below take the sine of the nearest point's
 angle from that chord (:func:`_chord_floor`). A piece is skipped when it cannot beat the
 nearest point found so far: its ball lies too far (:func:`can_beat`), or one facet's
-great sphere does by more than the share :data:`PRUNE_TOL` of that distance
-(``asin(a.x)`` bounds the distance; neighbouring pieces share facets, so their
-projections coincide to rounding), or its arc stretch would start past that distance.
+move would land farther, less the share :data:`PRUNE_TOL` of that distance (neighbouring
+pieces share facets, so their projections coincide to rounding: :func:`_cut`), or its
+arc stretch would start past that distance.
 The piece with the nearest centre is searched first, then the candidates in index order,
 and ties go to the lower index: the Python path and the kernel search the same pieces in
 the same order and agree bit for bit.
@@ -712,18 +715,34 @@ INSIDE = 1e-14
 # (centres unit to 1e-9: maps.py): a piece is left out only when its ball cannot come
 # within this of the nearest point found so far.
 _SLACK_DOT = 1e-8
-#: A piece whose facet puts it no nearer than this share less than the nearest point
-#: found so far is skipped. A projection steps ``1e-9`` of its length past the facet's
-#: great sphere (:func:`_project_from`, so that the point lands inside), so the point
-#: found lies that share farther than the facet it was projected onto; the share here
-#: is above it (and far above the rounding of ``a . x`` and of the bound, ~1e-16), so a
-#: neighbouring piece that shares the facet (the same outermost samples: its projection
-#: would land within rounding of the one found) is skipped: most of the projections of
-#: a simulation's small corrections, which a share below the overshoot left to run. A
-#: skipped piece holds no point nearer than the one found by more than this
-#: share of its distance, so an engine that evaluates every candidate takes the same
-#: nearest point, except at ties that close.
-PRUNE_TOL = 3e-9
+#: A facet move steps this share of ``a . x`` (and :data:`STEP_FLOOR`) past the facet's
+#: great sphere (:func:`_project_from`), so that the point lands inside its piece: the
+#: point found lies ``sin = a . x (1 + STEP_SHARE) + STEP_FLOOR`` from ``x`` (to ~1e-14 of
+#: it), not on the great sphere.
+STEP_SHARE = 1e-9
+STEP_FLOOR = 1e-15
+#: A piece with a facet whose move would land no nearer ``x`` than the nearest point found
+#: so far, less this share of its sine, is skipped (:func:`_cut`). The cut allows for the
+#: step past the great sphere above: a neighbouring piece that shares the facet (the same
+#: outermost samples: its move lands within rounding, ~1e-16, of the one found) is
+#: skipped, which most of a simulation's small corrections rely on for their cost, while a
+#: piece whose nearly coplanar facet puts it nearer by more than this share is searched.
+#: So an engine that evaluates every candidate takes the same nearest point, except at
+#: ties of two pieces this close in distance (a cut at the great sphere's own distance
+#: with a share of 3e-9 skipped pieces up to 2e-9 nearer: the JAX limiter, which
+#: searches them all, then took a point up to 5e-6 away in 4.5% of small corrections on
+#: the default map).
+PRUNE_TOL = 1e-12
+#: The arc's entry replaces the nearest projection only where its squared chord to
+#: ``x`` is shorter by more than this share. The entry lies on a facet's great sphere,
+#: a projection :data:`STEP_SHARE` past it, so an entry near a projection's point
+#: would otherwise win by that step alone: the rule that leaves the arc out where
+#: every projection is exact (:func:`correct_outside`) holds only to that share, and
+#: the JAX limiter, which weighs the arc always, took such entries (points 3e-7 to
+#: 5e-6 from the projection, 1e-9 degrees nearer, in 4.5% of small corrections on the
+#: default map). Beyond the share (twice the step's on a squared chord, and the
+#: skipped pieces' :data:`PRUNE_TOL`) the two engines weigh the same points alike.
+ARC_SHARE = 1e-8
 #: The candidates' least radius (chord; 1 rotation degree): most corrections are
 #: shorter, so the pieces that can hold a nearer point are among them.
 NEAR_CHORD = 2.0 * math.sin(math.radians(1.0) / 4.0)
@@ -1021,9 +1040,9 @@ def _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3):
 def project_piece(tab, j, x0, x1, x2, x3, floor):
     """Move ``x`` onto piece ``j``: the most violated facet's great sphere, or the ball's
     rim, in turn, up to :data:`PROJECT_ROUNDS` rounds: ``(held, p0, p1, p2, p3)``. Gives
-    up (held False) as soon as a facet shows that the piece holds no point nearer ``x``
-    than ``x . p = floor`` by more than :data:`PRUNE_TOL` of its distance (the great
-    sphere's distance, ``asin(a . x)``, bounds it: :func:`_cut`). ``x`` is taken in the
+    up (held False) as soon as a facet shows that its move lands no nearer ``x`` than
+    ``x . p = floor``, less :data:`PRUNE_TOL` of that distance (:func:`_cut`). ``x`` is
+    taken in the
     hemisphere of the piece's centre (:func:`side`) and the point comes back in ``x``'s."""
     s, _ = side(tab, j, x0, x1, x2, x3)
     x0, x1, x2, x3 = s * x0, s * x1, s * x2, s * x3
@@ -1070,7 +1089,7 @@ def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
                     worst, fw = v, f
         if fw >= 0:
             o = T_PLANES + 4 * fw
-            step = worst * (1.0 + 1e-9) + 1e-15
+            step = worst * (1.0 + STEP_SHARE) + STEP_FLOOR
             p0, p1 = p0 - step * tab[j, o], p1 - step * tab[j, o + 1]
             p2, p3 = p2 - step * tab[j, o + 2], p3 - step * tab[j, o + 3]
             n = math.sqrt(p0 * p0 + p1 * p1 + p2 * p2 + p3 * p3)
@@ -1096,11 +1115,12 @@ def _project_from(tab, j, x0, x1, x2, x3, worst, fw):
 
 def _cut(floor, sine):
     """The ``a . x`` above which a unit facet keeps all of its piece farther from ``x``
-    than ``x . p = floor`` (``sine``: that angle's), less the share :data:`PRUNE_TOL`
-    (the great sphere lies ``asin(a . x)`` from ``x``); 2 for no floor."""
+    than ``x . p = floor`` (``sine``: that angle's), less the share :data:`PRUNE_TOL`:
+    the facet's move (onto its great sphere and :data:`STEP_SHARE` past it) lands at
+    sine ``a . x (1 + STEP_SHARE) + STEP_FLOOR`` from ``x``; 2 for no floor."""
     if floor <= 0.0:
         return 2.0
-    return sine * (1.0 - PRUNE_TOL)
+    return (sine * (1.0 - PRUNE_TOL) - STEP_FLOOR) / (1.0 + STEP_SHARE)
 
 
 def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, arc):
@@ -1110,15 +1130,18 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, arc):
     map's answer in ``x``'s hemisphere, its entry among these pieces). The answer is the
     nearest accepted point wherever ``cand[:m]`` holds every piece within its chord of
     ``x`` (:func:`correct_among` widens them until they do). A piece that cannot hold a
-    point nearer than the nearest found so far (its ball, or one facet, too far: within
-    :data:`PRUNE_TOL` of its distance) is skipped; the piece with the nearest centre is
+    point nearer than the nearest found so far (its ball too far, or one facet's move
+    landing farther, less :data:`PRUNE_TOL` of its distance) is skipped; the piece with
+    the nearest centre is
     searched first, then ``cand`` in order, and ties go to the lower index.
 
-    The arc's entry is taken only where some projection was not ``exact``
-    (:func:`_project_from`). Where each searched piece's projection is its nearest
-    point, the nearest of them is the nearest point of every searched piece, and a
-    skipped piece holds none nearer by more than :data:`PRUNE_TOL` of its distance; the
-    arc's entry is held by one of these pieces, so it cannot be nearer. ``arc`` (bool)
+    The arc's entry is sought only where some projection was not ``exact``
+    (:func:`_project_from`), and taken only where nearer than the nearest projection by
+    the share :data:`ARC_SHARE`. Where each searched piece's projection is its nearest
+    point (to the step :data:`STEP_SHARE` past its facet), the nearest of them is the
+    nearest point of every searched piece to that share, and a skipped piece holds none
+    nearer by more than that and :data:`PRUNE_TOL`; the arc's entry is held by one of
+    these pieces, so it would not be taken. ``arc`` (bool)
     False leaves the arc out (``y`` unused): the projections, and so ``exact``, are the same
     (the arc's stretches bound no projection), so a caller that has no answer ``y`` yet
     learns whether it needs one (:func:`project_among`).
@@ -1187,7 +1210,7 @@ def correct_outside(tab, cand, m, x0, x1, x2, x3, y0, y1, y2, y3, arc):
         return b0, b1, b2, b3, piece, True
     j, p0, p1, p2, p3 = _arc_point(tab, pick, first, last, x0, x1, x2, x3, y0, y1, y2, y3)
     if j >= 0:
-        if _sq(p0, p1, p2, p3, x0, x1, x2, x3) < bq:
+        if _sq(p0, p1, p2, p3, x0, x1, x2, x3) < bq * (1.0 - ARC_SHARE):
             piece = j
             b0, b1, b2, b3 = p0, p1, p2, p3
     return b0, b1, b2, b3, piece, exact
