@@ -406,3 +406,60 @@ def test_a_correction_far_from_every_self_holding_node_still_lands_inside(method
         got[engine] = qpos
     np.testing.assert_array_equal(got["numba"], got["python"])
     assert lim.is_valid(got["numba"]).all()
+
+
+def _converged_projections(tab, x, rounds=5000):
+    """Slow reference for every piece at once: ``x`` (in each centre's hemisphere) moved
+    onto the most violated facet's great sphere (a step ``1e-9`` past it) or onto the
+    ball's rim, in turn, until no facet and no ball is violated, with no bound on the
+    rounds but ``rounds``: ``(points (K, 4), held (K,))``."""
+    c, reach, planes = _stacked(tab)
+    k = len(tab)
+    planes = planes.reshape(k, bnd.FMAX, 4)
+    p = np.where((c @ x < 0.0)[:, None], -x, x)
+    ca = reach + 1e-12 * (1.0 - reach)
+    for _ in range(rounds):
+        v = np.einsum("kfi,ki->kf", planes, p)
+        f = np.argmax(v, axis=1)
+        worst = v[np.arange(k), f]
+        face = worst > 0.0
+        step = worst * (1.0 + 1e-9) + 1e-15
+        q = p - np.where(face, step, 0.0)[:, None] * planes[np.arange(k), f]
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        d = np.sum(c * q, axis=1)
+        rim = d < reach
+        u = q - d[:, None] * c
+        u /= np.maximum(np.linalg.norm(u, axis=1, keepdims=True), 1e-300)
+        q = np.where(rim[:, None], ca[:, None] * c + np.sqrt(1.0 - ca * ca)[:, None] * u, q)
+        if not (face | rim).any():
+            break
+        p = q
+    held = np.array([_piece_holds_many(tab[j], p[j : j + 1])[0] for j in range(k)])
+    return p, held
+
+
+def test_far_corrections_reach_pieces_that_need_many_projection_rounds():
+    """Far outside a solid piece the alternating moves of a projection can take many
+    rounds (up to about 100 on ``shoulder_right.npz``); with 12 at most, such a piece
+    was left unheld and the correction of orientations 35-60 degrees out landed up to
+    3 degrees farther than that piece's point. Against the slow reference (the same
+    moves, run until nothing is violated), no piece's point is nearer than the
+    correction, for 150 random orientations outside the shoulder map's boundary."""
+    from jointlimit.som.maps import models_dir
+
+    som = load_map(models_dir() / "shoulder_right.npz")
+    lim = SOMLimiter(som, mode="bisect")
+    tab = som.boundary.table
+    rng = np.random.default_rng(5)
+    x = quat.normalize(rng.normal(size=(300, 4)))
+    x = x[~lim.is_valid(x)][:150]
+    worse = []
+    for xi in x:
+        c = lim.correct(xi)
+        assert lim.is_valid(c)
+        got = quat.geodesic_angle(xi, c)
+        p, held = _converged_projections(tab, xi)
+        best = quat.geodesic_angle(np.broadcast_to(xi, p[held].shape), p[held]).min()
+        if got > best + 1e-9:
+            worse.append((np.rad2deg(got), np.rad2deg(best)))
+    assert not worse, worse

@@ -198,11 +198,11 @@ def holds(pc: Pieces, p):
 
 
 def project(pc: Pieces, x):
-    """boundary.project_piece with no floor, for every piece: ``(held, p)``. The
-    :data:`~jointlimit.som.boundary.PROJECT_ROUNDS` rounds run in a ``lax.fori_loop``;
-    a piece stops where a round moves nothing (the loop's break) or the rim's direction
-    vanishes (held False). ``x`` is taken in the hemisphere of each piece's centre and
-    the points come back in ``x``'s."""
+    """boundary.project_piece with no floor, for every piece: ``(held, p)``. The rounds
+    run in a ``lax.while_loop``, at most :data:`~jointlimit.som.boundary.PROJECT_ROUNDS`
+    and no more than the slowest piece needs; a piece stops where a round moves nothing
+    (the loop's break) or the rim's direction vanishes (held False). ``x`` is taken in
+    the hemisphere of each piece's centre and the points come back in ``x``'s."""
     shape = jnp.broadcast_shapes(pc.reach.shape, x[0].shape)
     sg, _ = side(pc, x)
     sg = jnp.broadcast_to(sg, shape)
@@ -212,8 +212,12 @@ def project(pc: Pieces, x):
     sa = jnp.sqrt(jnp.maximum(1.0 - ca * ca, 0.0))
     live0 = jnp.ones(shape, bool)
 
-    def body(_, state):
-        p, live, failed = state
+    def more(state):
+        i, _, live, failed = state
+        return (i < bnd.PROJECT_ROUNDS) & jnp.any(live & ~failed)
+
+    def body(state):
+        i, p, live, failed = state
         v = _facets(pc.a, p)
         worst = jnp.max(v, axis=-1)
         fw = jnp.argmax(v, axis=-1)  # the first of the largest
@@ -233,10 +237,10 @@ def project(pc: Pieces, x):
         q = tuple(jnp.where(inb, ri, qi) for ri, qi in zip(r, q, strict=True))
         go = live & ~failed
         p = tuple(jnp.where(go, qi, pi) for qi, pi in zip(q, p, strict=True))
-        return p, go & (has | inb) & ~gone, failed | (go & gone)
+        return i + 1, p, go & (has | inb) & ~gone, failed | (go & gone)
 
-    p, _, failed = jax.lax.fori_loop(
-        0, bnd.PROJECT_ROUNDS, body, (p0, live0, jnp.zeros(shape, bool))
+    _, p, _, failed = jax.lax.while_loop(
+        more, body, (jnp.int32(0), p0, live0, jnp.zeros(shape, bool))
     )
     return ~failed & holds(pc, p), _signed(sg, p)
 

@@ -153,8 +153,13 @@ FLAT_EDGES = 22
 # then FMAX facets of 4 floats
 T_CENTRE, T_REACH, T_CHORD, T_NF, T_PLANES = 0, 4, 5, 6, 7
 ROW = T_PLANES + 4 * FMAX
-#: Rounds of the projection of an input onto one piece (most violated facet first).
-PROJECT_ROUNDS = 12
+#: Most rounds of the projection of an input onto one piece (most violated facet first;
+#: a round that moves nothing ends it). Near the boundary one or two rounds settle; far
+#: outside a solid piece the alternating moves can take many more (uniformly random
+#: orientations on ``shoulder_right.npz``: 59 of 50 625 projections took 13 to 96
+#: rounds). A bound of 12 left those pieces unheld, and the correction of orientations
+#: 35-60 degrees out then landed up to 3 degrees farther than a held point of theirs.
+PROJECT_ROUNDS = 128
 #: Widest ball a piece may have (quaternion radians): narrower than a hemisphere, so that
 #: a piece holds a rotation in one sign only (:func:`side`).
 _BALL_MAX = 0.5 * math.pi - 1e-6
