@@ -366,3 +366,39 @@ def test_the_fallback_node_is_sought_among_every_piece(x64):
     np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
     np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)
     assert not np.asarray(info["failed"]).any()
+
+
+def _far_shoulder_chain():
+    """One ball joint limited by ``shoulder_right.npz`` (bisect, its learned boundary),
+    and 200 states whose joint is a uniformly random orientation outside it."""
+    som = load_map(models_dir() / "shoulder_right.npz")
+    model = mujoco.MjModel.from_xml_string(ball_chain_xml(1))
+    lim = SOMLimiter(som, mode="bisect")
+    limits = JointLimits(model, lim, engine="numba")
+    rng = np.random.default_rng(7)
+    x = quat.normalize(rng.normal(size=(600, 4)))
+    x = x[~lim.is_valid(x)][:200]
+    qpos = rng.normal(size=(len(x), model.nq))
+    qpos[:, 1:5] = limits.joints[0].from_map(x)
+    return limits, qpos, rng.normal(size=(len(x), model.nv))
+
+
+def test_far_corrections_on_a_solid_map_equal_the_numba_engine_in_float32():
+    """Far outside a solid map's pieces the projections take many rounds: where the
+    engine gave up after 12 and JAX in float32 (holding within its slack) did not, the
+    two answers lay up to 5 degrees apart. The shoulder map, 200 random orientations
+    outside it, to 1e-5."""
+    limits, qpos, qvel = _far_shoulder_chain()
+    qpos, qvel, qn, vn, moved, qj, vj, info = float32_answers(limits, qpos, qvel)
+    assert moved.all() and np.asarray(info["moved"]).all()
+    np.testing.assert_allclose(qj[:, 1:5], qn[:, 1:5], rtol=0, atol=1e-5)
+
+
+def test_far_corrections_on_a_solid_map_equal_the_numba_engine_in_float64(x64):
+    from jointlimit.mjx import limit, limit_params
+
+    limits, qpos, qvel = _far_shoulder_chain()
+    qn, vn, moved = numba_answers(limits, qpos, qvel)
+    qj, vj, _ = jax.jit(limit)(limit_params(limits), qpos, qvel)
+    np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
+    np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)

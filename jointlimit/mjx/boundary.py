@@ -201,7 +201,8 @@ def project(pc: Pieces, x):
     """boundary.project_piece with no floor, for every piece: ``(held, p)``. The rounds
     run in a ``lax.while_loop``, at most :data:`~jointlimit.som.boundary.PROJECT_ROUNDS`
     and no more than the slowest piece needs; a piece stops where a round moves nothing
-    (the loop's break) or the rim's direction vanishes (held False). ``x`` is taken in
+    (the loop's break; in float32, where nothing is violated by more than
+    :data:`HOLD_SLACK_F32`) or the rim's direction vanishes (held False). ``x`` is taken in
     the hemisphere of each piece's centre and the points come back in ``x``'s."""
     shape = jnp.broadcast_shapes(pc.reach.shape, x[0].shape)
     sg, _ = side(pc, x)
@@ -211,6 +212,10 @@ def project(pc: Pieces, x):
     ca = reach + 1e-12 * (1.0 - reach)
     sa = jnp.sqrt(jnp.maximum(1.0 - ca * ca, 0.0))
     live0 = jnp.ones(shape, bool)
+    # float32: a point within the acceptance test's slack is held, and a move there is
+    # rounding (which can keep a point moving round after round); float64 moves while
+    # any facet or the ball is violated, as the numba engine does
+    tol = 0.0 if _exact(reach.dtype) else HOLD_SLACK_F32
 
     def more(state):
         i, _, live, failed = state
@@ -221,7 +226,7 @@ def project(pc: Pieces, x):
         v = _facets(pc.a, p)
         worst = jnp.max(v, axis=-1)
         fw = jnp.argmax(v, axis=-1)  # the first of the largest
-        has = worst > 0.0
+        has = worst > tol
         af = tuple(jnp.take_along_axis(jnp.broadcast_to(ai, v.shape), fw[..., None], -1)[..., 0]
                    for ai in pc.a)  # fmt: skip
         step = worst * (1.0 + bnd.STEP_SHARE) + bnd.STEP_FLOOR
@@ -229,7 +234,7 @@ def project(pc: Pieces, x):
         n = _norm(q)
         q = tuple(jnp.where(has, qi / n, pi) for qi, pi in zip(q, p, strict=True))
         d = _dot(c, q)
-        inb = d < reach
+        inb = d < reach - tol
         u = tuple(qi - d * ci for qi, ci in zip(q, c, strict=True))
         un = _norm(u)
         gone = inb & (un < 1e-15)
