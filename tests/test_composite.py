@@ -394,6 +394,32 @@ def test_diverged_hinge_angles_are_reported_and_nothing_is_written(model, engine
     assert limits.apply(d) >= 0  # a large angle within the bound is corrected as before
 
 
+@pytest.mark.parametrize("engine", ["python", "numba"])
+def test_diverged_hinge_rates_are_refused_and_nothing_is_written(model, engine):
+    """A corrected group's finite but huge hinge rates (past MAX_RATE, 1e100 rad/s) are
+    a diverged state, refused like NaN rates (the velocity rule's products would
+    overflow), in ``apply`` and ``apply_batch``; just under the cap they are corrected to
+    finite rates."""
+    limits = JointLimits(model, SwingCone(35.0), joints=[R3], engine=engine)
+    (cj,) = limits.composites
+    rng = np.random.default_rng(6)
+    d = _random_state(model, rng, limits.composites)
+    while cj.violation(d.qpos) < 1.0:
+        d = _random_state(model, rng, limits.composites)
+    d.qvel[cj.vadr] = [1e101, -1e101, 1e101]
+    keep = (d.qpos.copy(), d.qvel.copy())
+    with pytest.raises(jointlimit.JointLimitError, match="rates, or rates over 1e[+]100 rad/s"):
+        limits.apply(d)
+    assert np.array_equal(d.qpos, keep[0]) and np.array_equal(d.qvel, keep[1])
+    qpos, qvel = d.qpos[None].copy(), d.qvel[None].copy()
+    with pytest.raises(jointlimit.JointLimitError, match="simulation 0"):
+        limits.apply_batch(qpos, qvel)
+    assert np.array_equal(qpos[0], keep[0]) and np.array_equal(qvel[0], keep[1])
+    d.qvel[cj.vadr] = [1e99, -1e99, 1e99]
+    assert limits.apply(d) == 1
+    assert np.isfinite(d.qvel).all()
+
+
 def test_dispatcher_corrects_composites_every_step(model):
     limits = JointLimits(model, SwingCone(25.0, twist="free"), joints=[R3], engine="python")
     (cj,) = limits.composites

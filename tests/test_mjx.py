@@ -261,6 +261,31 @@ def test_bad_states_leave_their_world_alone():
     np.testing.assert_array_equal(np.asarray(vj)[1:], qvel[1:])
 
 
+def test_a_huge_finite_rate_is_flagged_not_turned_into_nan(x64):
+    """A corrected joint's finite but huge angular velocity (3e38 in float32, 1.7e308 and
+    1e101 in float64) came back NaN with ``failed`` False: the clip's products overflow.
+    It is flagged and its world left alone, as the numba engine refuses it (MAX_RATE),
+    and a rate just under the cap is clipped to finite numbers."""
+    from jointlimit.mjx import limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    limits = JointLimits(model, SwingCone(45.0))
+    for dt, rates in ((np.float32, [3e38, 1.0]), (np.float64, [1.7e308, 1e101, 1e99])):
+        jax.config.update("jax_enable_x64", dt is np.float64)
+        n = len(rates)
+        qpos = np.tile(model.qpos0, (n, 1)).astype(dt)
+        qpos[:, :4] = [0.0, 1.0, 0.0, 0.0]  # a half turn: far outside
+        qvel = np.zeros((n, model.nv), dt)
+        qvel[:, :3] = np.array(rates, dt)[:, None] * np.array([1.0, 1.0, -1.0], dt)
+        qj, vj, info = jax.jit(limit)(limit_params(limits), qpos, qvel)
+        flagged = [r > 1e100 for r in rates] if dt is np.float64 else [True, False]
+        assert np.asarray(info["failed"]).tolist() == flagged, dt
+        assert np.isfinite(np.asarray(vj)).all(), dt
+        bad = np.array(flagged)
+        np.testing.assert_array_equal(np.asarray(qj)[bad], qpos[bad])
+        np.testing.assert_array_equal(np.asarray(vj)[bad], qvel[bad])
+
+
 def test_input_errors(chain):
     from jointlimit import Error
     from jointlimit.mjx import MJXLimitError, limit, limit_params, stack_params

@@ -255,6 +255,35 @@ def test_apply_batch_messages_equal_across_engines(arm):
     assert "'shoulder', simulation 2: non-finite angular velocity" in messages["python"]
 
 
+@pytest.mark.parametrize("rate", [1e101, 1.7e308])
+def test_a_diverged_finite_rate_is_refused_not_turned_into_nan(arm, rate):
+    """A corrected joint whose angular velocity is finite but huge (1.7e308) had its
+    outward rate removed by products that overflow: ``apply_batch`` wrote NaN into qvel
+    without a word. Beyond MAX_RATE it is refused like a non-finite rate, in every engine
+    and in ``apply``, and nothing is written."""
+    for engine in ENGINES:
+        limits = JointLimits(arm, SwingCone(45.0), engine=engine)
+        qpos = np.tile(arm.qpos0, (3, 1))
+        qpos[:, :4] = _outside(limits.joints[0])
+        qvel = np.zeros((3, arm.nv))
+        qvel[1, :3] = [rate, rate, -rate]
+        before = (qpos.copy(), qvel.copy())
+        with pytest.raises(JointLimitError, match=r"simulation 1: non-finite angular velocity, "):
+            limits.apply_batch(qpos, qvel)
+        np.testing.assert_array_equal(qpos, before[0])
+        np.testing.assert_array_equal(qvel, before[1])
+        d = mujoco.MjData(arm)
+        d.qpos[:4] = qpos[1, :4]
+        d.qvel[:3] = qvel[1, :3]
+        with pytest.raises(JointLimitError, match="or one over 1e[+]100 rad/s"):
+            limits.apply(d)
+        np.testing.assert_array_equal(d.qvel[:3], qvel[1, :3])
+    # just under the cap the rate is clipped, to finite numbers
+    qvel[1, :3] = [1e99, 1e99, -1e99]
+    limits.apply_batch(qpos, qvel)
+    assert np.isfinite(qvel).all()
+
+
 def test_mujoco_batch_arrays_are_accepted(arm):
     batch = pytest.importorskip("mujoco.batch")
     b = batch.Batch(arm, nsim=4, nthread=1)
@@ -415,7 +444,10 @@ def test_every_kernel_code_has_one_message():
     one = status.message("hip", status.ERR_ZERO_Q, values=[0, 0, 0, 0], t=0.5)
     assert one == "joint 'hip' has a zero quaternion [0, 0, 0, 0] at t=0.5"
     many = status.message("hip", status.ERR_NONFINITE_W, sims=7, note="nothing was written")
-    assert many == "joint 'hip', simulation 7: non-finite angular velocity (nothing was written)"
+    assert many == (
+        "joint 'hip', simulation 7: non-finite angular velocity, or one over 1e+100 rad/s "
+        "(nothing was written)"
+    )
 
 
 # ------------------------------------------------ a copy of the model stepped while attached

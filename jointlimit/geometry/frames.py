@@ -36,6 +36,7 @@ __all__ = [
     "from_map",
     "to_map_floats",
     "from_map_floats",
+    "MAX_RATE",
     "clip_velocity",
     "clip_velocity_floats",
     "rate_axes_floats",
@@ -107,6 +108,13 @@ def rate_axes_floats(q, limb, neutral_dir):
         k = (dy * uz - dz * uy, dz * ux - dx * uz, dx * uy - dy * ux)
         return (dx, dy, dz), k, True
     return (dx, dy, dz), (0.0, 0.0, 0.0), False
+
+
+#: Largest governed rate (an angular velocity component or a hinge rate, rad/s) that
+#: the limiters' velocity rule takes: beyond it the state has diverged, and the rule's
+#: products (rate times rate, in the mass matrix's metric) could overflow into NaN. The
+#: engines refuse such a state like a non-finite one and write nothing.
+MAX_RATE = 1e100
 
 
 def clip_velocity_floats(q, omega, limb, neutral_dir, holds_twist) -> tuple[float, float, float]:

@@ -1076,12 +1076,17 @@ def limit(params: LimitParams, qpos, qvel):
             new_q = new_q.at[:, qa + i].set(jnp.where(moved, o[i], new_q[:, qa + i]))
         if params.clip_velocity:
             om = tuple(qv[:, va + i] for i in range(3))
-            bad = bad | (moved & ~_finite(om))
-            failed = failed | bad
+            # finite and at most MAX_RATE, as the numba engine takes them (NaN fails)
+            cap = min(frames.MAX_RATE, float(jnp.finfo(dt).max))  # float32: finite
+            rates = (jnp.abs(om[0]) <= cap) & (jnp.abs(om[1]) <= cap) & (jnp.abs(om[2]) <= cap)
+            bad = bad | (moved & ~rates)
             jc = _cast(jp, dt)
             cw = frames.clip_velocity(
                 _columns(o), _columns(om), jc.limb, jc.ndir, jp.holds_twist, xp=jnp
             )
+            # float32's range is narrower: a clip that overflows is refused alike
+            bad = bad | (moved & ~jnp.all(jnp.isfinite(cw), axis=-1))
+            failed = failed | bad
             for i in range(3):
                 new_v = new_v.at[:, va + i].set(jnp.where(moved, cw[:, i], new_v[:, va + i]))
         moved_all.append(moved)

@@ -710,7 +710,7 @@ class JointLimits:
                 raise self._error(i, status.ERR_NONFINITE_OUT, t=data.time)
             if self.clip_velocity:
                 w = qvel[va : va + 3].tolist()
-                if not all(math.isfinite(v) for v in w):
+                if not all(abs(v) <= status.MAX_RATE for v in w):  # (NaN fails too)
                     raise self._error(i, status.ERR_NONFINITE_W, t=data.time, values=w)
             writes.append((i, qa, out))
         for _, qa, out in writes:
@@ -769,7 +769,7 @@ class JointLimits:
             w = None
             if qvel is not None and self.clip_velocity:
                 w = np.asarray(qvel[moved, va : va + 3], dtype=np.float64)
-                self._first_bad(i, rows, w, status.ERR_NONFINITE_W)
+                self._first_bad(i, rows, w, status.ERR_NONFINITE_W, bound=status.MAX_RATE)
                 w = jl.clip_velocity(out[moved], w)
             writes.append((qa, va, moved, out[moved], w))
             moved_all[:, i] = moved
@@ -806,10 +806,14 @@ class JointLimits:
         self.corrections += int(moved.sum())
         return moved
 
-    def _first_bad(self, i: int, rows: np.ndarray, values: np.ndarray, code: int) -> None:
-        """Raise the batch kernel's error for the first non-finite row of ``values``,
-        whose rows belong to the simulations ``rows``."""
-        bad = ~np.all(np.isfinite(values), axis=-1)
+    def _first_bad(
+        self, i: int, rows: np.ndarray, values: np.ndarray, code: int, bound: float = np.inf
+    ) -> None:
+        """Raise the batch kernel's error for the first row of ``values`` with a value
+        that is not finite (or beyond ``bound`` in size), whose rows belong to the
+        simulations ``rows``."""
+        with np.errstate(invalid="ignore"):
+            bad = ~np.all(np.isfinite(values) & (np.abs(values) <= bound), axis=-1)
         if bad.any():
             raise self._error(i, code, sims=int(rows[np.argmax(bad)]), note="nothing was written")
 

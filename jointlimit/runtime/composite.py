@@ -123,7 +123,7 @@ from ..geometry import quaternion as quat
 from ..geometry.hinges import HingeChain
 from ..som.limiter import limiter_problem
 from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, check_model, joint_id
-from .status import BAD_ANSWER
+from .status import BAD_ANSWER, MAX_RATE
 
 __all__ = [
     "CompositeJoint",
@@ -380,7 +380,7 @@ class CompositeJoint:
         rows = None
         if clip_velocity:
             r = [float(qvel[v]) for v in self.vadr]
-            if not all(math.isfinite(v) for v in r):
+            if not all(abs(v) <= MAX_RATE for v in r):  # finite, not diverged
                 raise self._error(ERR_RATES, where)
             rows = np.zeros((2, 3))
             ndir = tuple(lim.neutral_direction.tolist())
@@ -946,7 +946,7 @@ GROUP_ERRORS = {
         "simulation diverged before the correction"
     ),
     ERR_ORIENTATION: f"got a {BAD_ANSWER}",
-    ERR_RATES: "has non-finite hinge rates",
+    ERR_RATES: f"has non-finite hinge rates, or rates over {MAX_RATE:g} rad/s",
 }
 
 

@@ -23,7 +23,6 @@ axes, ``D``, ranges, reference angles, centre, limb axis, neutral direction); ``
 from __future__ import annotations
 
 import ctypes
-import math
 
 import numba
 import numpy as np
@@ -35,6 +34,7 @@ from numba.extending import intrinsic, register_jitable
 from ..geometry import frames, hinges
 from . import composite, kernels
 from .kernels import F_A, F_P, HEADER, I_IDENT, NF, NI, as_pointer
+from .status import MAX_RATE
 
 __all__ = [
     "CF",
@@ -328,7 +328,7 @@ def _correct_groups(qpos, qvel, cf, ci, fpar, ipar, wts, nbs, va, hints, moved, 
             if clip:
                 for k in range(n):
                     rates[k] = qvel[s, ci[ib + C_VADR + k]]
-                    if not math.isfinite(rates[k]):
+                    if not abs(rates[k]) <= MAX_RATE:  # finite, not diverged
                         return 1 + 8 * (s * ng + g) + ERR_NONFINITE_RATES
                 ndir = (cf[b + C_NDIR], cf[b + C_NDIR + 1], cf[b + C_NDIR + 2])
                 rows = out_v[s, g]

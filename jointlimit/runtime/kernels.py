@@ -97,7 +97,7 @@ from ..som import output as som_output
 from ..som.limiter import SOM_MODES
 from ..som.output import GEOMETRIC_VARIANTS, METHODS
 from . import jitcache
-from .status import ERR_NONFINITE_OUT, ERR_NONFINITE_Q, ERR_NONFINITE_W, ERR_ZERO_Q
+from .status import ERR_NONFINITE_OUT, ERR_NONFINITE_Q, ERR_NONFINITE_W, ERR_ZERO_Q, MAX_RATE
 
 jitcache.install()  # before the first cache=True below: stamps keyed on every source
 
@@ -815,7 +815,8 @@ def _pending(qvel, r, fpar, ipar, scratch, j, ow, ox, oy, oz, w, x, y, z, clip):
     if clip:
         va = ipar[ib + I_VADR]
         vx, vy, vz = qvel[r, va], qvel[r, va + 1], qvel[r, va + 2]
-        if not _finite(vx, vy, vz, 0.0):
+        # finite and at most MAX_RATE (NaN fails every comparison)
+        if not (abs(vx) <= MAX_RATE and abs(vy) <= MAX_RATE and abs(vz) <= MAX_RATE):
             return -(8 * j + ERR_NONFINITE_W)
     if clip == CLIP_LOCAL:
         cx, cy, cz = _clip_velocity(fpar, fb, ipar[ib + I_HOLDS], ow, ox, oy, oz, vx, vy, vz)

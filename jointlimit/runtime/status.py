@@ -14,6 +14,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 from ..errors import Error
+from ..geometry.frames import MAX_RATE  # the largest governed rate a correction takes
 
 __all__ = [
     "AttachError",
@@ -23,6 +24,7 @@ __all__ = [
     "ERR_NONFINITE_Q",
     "ERR_NONFINITE_W",
     "ERR_ZERO_Q",
+    "MAX_RATE",
     "PROBLEMS",
     "decode",
     "message",
@@ -38,7 +40,7 @@ class AttachError(Error, RuntimeError):
 ERR_NONFINITE_Q = 1  # non-finite joint orientation in qpos
 ERR_ZERO_Q = 2  # zero quaternion in qpos
 ERR_NONFINITE_OUT = 3  # the limiter returned a non-finite orientation (or a zero or scaled one)
-ERR_NONFINITE_W = 4  # non-finite angular velocity (with clip_velocity)
+ERR_NONFINITE_W = 4  # non-finite or diverged angular velocity (with clip_velocity)
 ERR_MODEL_SIZE = 5  # (compiled callback) the model's nq/nv differ from the limits' model
 # (Python checks) a finite quaternion too large to normalise (|q|^2 overflows); the
 # kernels, which test |q|^2, report it as ERR_NONFINITE_Q and their callers reword it
@@ -60,7 +62,7 @@ PROBLEMS: dict[int, str] = {
     ERR_NONFINITE_Q: "non-finite orientation",
     ERR_ZERO_Q: "zero quaternion",
     ERR_NONFINITE_OUT: BAD_ANSWER,
-    ERR_NONFINITE_W: "non-finite angular velocity",
+    ERR_NONFINITE_W: f"non-finite angular velocity, or one over {MAX_RATE:g} rad/s",
     ERR_MODEL_SIZE: "model whose sizes (nq, nv) differ from the limits' model",
     ERR_HUGE_Q: "diverged orientation (finite, but too large to normalise)",
 }
