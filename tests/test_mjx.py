@@ -407,6 +407,15 @@ def test_check_versions():
     with pytest.raises(MJXUnavailableError, match=r"needs mujoco>=3\.18"):
         check_versions("3.18.0", "3.17.2", ["mujoco>=3.18.0", 'warp-lang; extra == "warp"'])
     assert issubclass(MJXUnavailableError, Error) and issubclass(MJXUnavailableError, ImportError)
+    # arguments of the wrong type (were raw TypeError/AttributeError)
+    from jointlimit.mjx import MJXLimitError
+
+    for args, name in (((3.17,), "mjx_version"), (("3.17", 4.0), "mujoco_version")):
+        with pytest.raises(MJXLimitError, match=f"{name} must be a version string"):
+            check_versions(*args)
+    for requires in (5, [None], "mujoco>=3"):
+        with pytest.raises(MJXLimitError, match="requires must be a list of requirement"):
+            check_versions("3.17", "4.0", requires)
 
 
 def test_limited_step_rollout_keeps_the_cone():
@@ -463,11 +472,30 @@ def test_limited_step_rollout_keeps_the_cone():
         limited_step(model, stack_params([params, params]))
     with pytest.raises(MJXLimitError, match="item 1 is of type int"):
         stack_params([params, 3])
+    # not a list: one LimitParams, None, a number (were raw TypeErrors from list())
+    for wrong, name in ((params, "LimitParams"), (None, "NoneType"), (3, "int")):
+        with pytest.raises(MJXLimitError, match=f"takes a list of LimitParams .*got {name}"):
+            stack_params(wrong)
     # the step's own arguments, refused at trace time (a raw TypeError or vmap's before)
     with pytest.raises(MJXLimitError, match="takes a batch of mjx.Data"):
         step(mjx.put_model(model), ctrls[0])
     with pytest.raises(MJXLimitError, match="takes a batch of mjx.Data"):
         step(mujoco.MjData(model))
+    # every field is held to the model's layout (were raw errors from inside mjx.step):
+    # mjx.Data of another model with the same nq and nv, and qpos alone batched
+    other = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint type="slide"/><geom size=".05" mass="1"/>'
+        '<body pos="0 0 -.1"><joint type="ball"/><geom size=".02" mass=".1"/></body></body>'
+        "</worldbody></mujoco>"
+    )
+    assert (other.nq, other.nv) == (model.nq, model.nv)
+    two = jax.vmap(lambda _: mjx.make_data(mjx.put_model(other)))(jnp.arange(2))
+    with pytest.raises(MJXLimitError, match="fields differ|has shape"):
+        step(two)
+    one = mjx.make_data(mjx.put_model(model))
+    half = one.replace(qpos=jnp.broadcast_to(one.qpos, (2, model.nq)))
+    with pytest.raises(MJXLimitError, match=r"data\.\w+ has shape .*, expected \(2,"):
+        step(half)
     with pytest.raises(MJXLimitError, match="leading world axis"):
         step(d0)
     with pytest.raises(MJXLimitError, match="ctrl must have the shape of data.ctrl"):

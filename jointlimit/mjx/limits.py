@@ -491,8 +491,14 @@ def stack_params(params_list) -> LimitParams:
     stacked on a leading world axis, for ``jax.vmap(limit)``.
 
     Raises:
-        MJXLimitError: an empty list, or parameters of different structure.
+        MJXLimitError: not a list or tuple, an empty one, an item that is not
+            LimitParams, or parameters of different structure.
     """
+    if isinstance(params_list, LimitParams) or not isinstance(params_list, (list, tuple)):
+        raise MJXLimitError(
+            "stack_params takes a list of LimitParams (one per world); got "
+            f"{type(params_list).__name__}"
+        )
     params_list = list(params_list)
     if not params_list:
         raise MJXLimitError("stack_params needs at least one LimitParams")

@@ -46,6 +46,14 @@ def _mujoco_floor(requires) -> str | None:
     return None
 
 
+def _items(v) -> list:
+    """``v``'s items, or ``[v]`` where it has none (a number): for the type checks."""
+    try:
+        return list(v)
+    except TypeError:
+        return [v]
+
+
 def check_versions(mjx_version=None, mujoco_version=None, requires=None) -> tuple[str, str]:
     """Check that ``mujoco-mjx`` is installed, at least :data:`MIN_MJX`, and that the
     installed ``mujoco`` satisfies the ``mujoco>=`` floor that ``mujoco-mjx`` declares.
@@ -57,7 +65,17 @@ def check_versions(mjx_version=None, mujoco_version=None, requires=None) -> tupl
 
     Raises:
         MJXUnavailableError: with what to install.
+        MJXLimitError: an argument of the wrong type.
     """
+    for name, v in (("mjx_version", mjx_version), ("mujoco_version", mujoco_version)):
+        if v is not None and not isinstance(v, str):
+            raise MJXLimitError(f"check_versions: {name} must be a version string; got {v!r:.60}")
+    if requires is not None and (
+        isinstance(requires, str) or not all(isinstance(r, str) for r in _items(requires))
+    ):
+        raise MJXLimitError(
+            f"check_versions: requires must be a list of requirement strings; got {requires!r:.60}"
+        )
     hint = "pip install 'jointlimit[mjx]'"
     if mjx_version is None:
         try:
@@ -116,10 +134,22 @@ def _device_model(model):
     raise MJXLimitError(f"model must be a mujoco.MjModel or mjx.Model; got {type(model).__name__}")
 
 
-def _with_ctrl(mjx, data, ctrl, nq: int):
-    """``data`` (checked: a batch of ``mjx.Data`` with a leading world axis) with ``ctrl``
-    (checked: ``data.ctrl``'s shape) in place, for the step functions. Shapes are static,
-    so under ``jit`` or ``scan`` this runs once, at trace time."""
+def _data_layout(mjx, mx):
+    """``(treedef, shapes)`` of one world's ``mjx.Data`` of ``mx`` (abstract: nothing is
+    computed), which :func:`_with_ctrl` holds a batch to."""
+    import jax
+
+    leaves, tree = jax.tree_util.tree_flatten(jax.eval_shape(mjx.make_data, mx))
+    return tree, [tuple(x.shape) for x in leaves]
+
+
+def _with_ctrl(mjx, data, ctrl, nq: int, layout=None):
+    """``data`` (checked: a batch of ``mjx.Data`` with a leading world axis; with
+    ``layout`` (:func:`_data_layout`), every field of the model's own shape) with
+    ``ctrl`` (checked: ``data.ctrl``'s shape) in place, for the step functions. Shapes
+    are static, so under ``jit`` or ``scan`` this runs once, at trace time."""
+    import jax
+
     if not isinstance(data, mjx.Data):
         raise MJXLimitError(
             f"step takes a batch of mjx.Data (jax.vmap of mjx.make_data or mjx.put_data); "
@@ -131,6 +161,23 @@ def _with_ctrl(mjx, data, ctrl, nq: int):
             f"of shape {tuple(data.qpos.shape)} (batch one world with "
             "jax.tree.map(lambda x: x[None], data))"
         )
+    if layout is not None:
+        tree, shapes = layout
+        paths, got = zip(*jax.tree_util.tree_flatten_with_path(data)[0], strict=True)
+        worlds = int(data.qpos.shape[0])
+        if jax.tree_util.tree_structure(data) != tree:
+            raise MJXLimitError(
+                "step takes mjx.Data of the step's model; got mjx.Data whose fields differ "
+                "from it (another model's, or another backend's)"
+            )
+        for path, x, want in zip(paths, got, shapes, strict=True):
+            if tuple(getattr(x, "shape", ())) != (worlds, *want):
+                raise MJXLimitError(
+                    f"step takes mjx.Data of the step's model with a leading world axis on "
+                    f"every field: data{jax.tree_util.keystr(path)} has shape "
+                    f"{tuple(getattr(x, 'shape', ()))}, expected {(worlds, *want)} (mjx.Data "
+                    "of another model, or a field left unbatched)"
+                )
     if ctrl is None:
         return data
     shape = getattr(ctrl, "shape", None)
@@ -151,9 +198,10 @@ def unlimited_step(model):
     mx = _device_model(model)
     mjx = _mjx()
     batched = jax.vmap(lambda d: mjx.step(mx, d))
+    layout = _data_layout(mjx, mx)
 
     def step(data, ctrl=None):
-        return batched(_with_ctrl(mjx, data, ctrl, int(mx.nq)))
+        return batched(_with_ctrl(mjx, data, ctrl, int(mx.nq), layout))
 
     return step
 
@@ -239,6 +287,7 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
         limiter_params, per_world, "pass per_world=True", "(jointlimit.mjx.stack_params([...]))"
     )
     mjx = _mjx()
+    layout = _data_layout(mjx, mx)
     physics = jax.vmap(lambda d: mjx.step(mx, d))
     refresh = jax.vmap(lambda d: mjx.forward(mx, d))
     apply = jax.vmap(limit) if per_world else limit
@@ -246,7 +295,7 @@ def limited_step(model, limiter_params: LimitParams, *, per_world: bool = False,
     def step(data, ctrl=None):
         if per_world:
             _check_worlds(limiter_params, getattr(data, "qpos", None))
-        data = physics(_with_ctrl(mjx, data, ctrl, limiter_params.nq))
+        data = physics(_with_ctrl(mjx, data, ctrl, limiter_params.nq, layout))
         qpos, qvel, info = apply(limiter_params, data.qpos, data.qvel)
         data = data.replace(qpos=qpos, qvel=qvel)
         if forward:
