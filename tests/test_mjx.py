@@ -25,6 +25,7 @@ import mujoco  # noqa: E402
 
 from jointlimit.geometry import quaternion as quat  # noqa: E402
 from jointlimit.geometry.cone import SwingCone  # noqa: E402
+from jointlimit.geometry.swingtwist import SwingTwistLimit  # noqa: E402
 from jointlimit.runtime.attach import JointLimits  # noqa: E402
 from jointlimit.som.boundary import T_NF, T_PLANES  # noqa: E402
 from jointlimit.som.limiter import SOMLimiter  # noqa: E402
@@ -379,7 +380,7 @@ def test_hand_edited_params_are_checked(chain):
         (edited(vadr=-1), "vadr -1 leaves no room"),
         (edited(qadr=1.5), "qadr must be an integer"),
         (edited(steps=-2), "steps must be a non-negative integer"),
-        (edited(p=jnp.zeros(3)), "p must hold a quaternion"),
+        (edited(p=jnp.zeros(3)), r"p must have shape \(4,\); got shape \(3,\)"),
         (dataclasses.replace(params, nq=True), "nq must be a non-negative integer"),
         (dataclasses.replace(params, joints=[jp]), "joints must be a tuple"),
         (dataclasses.replace(params, joints=(jp, "x")), r"joints\[1\] must be a JointParams"),
@@ -393,6 +394,50 @@ def test_hand_edited_params_are_checked(chain):
             with pytest.raises(MJXLimitError, match="make them with limit_params"):
                 jax.jit(limit)(bad, qpos, qvel)
     limit(params, qpos, qvel)  # the untouched ones still run
+
+
+def test_hand_edited_leaves_of_every_kind_are_checked():
+    """Each kind's leaves are held to the shapes limit_params gives them: a swing-twist
+    ``st`` of 4 numbers was taken (JAX clamps the indices past it: another answer), a
+    map's weights of width 3, another kind's params relabelled ``map`` or a map's spec
+    removed ended in raw JAX or Python errors."""
+    import dataclasses
+
+    from jointlimit.mjx import MJXLimitError, limit, limit_params
+
+    model = mujoco.MjModel.from_xml_path(str(models_dir() / "arm.xml"))
+    som = load_map(default_map_path())
+    made = {
+        "cone": limit_params(JointLimits(model, SwingCone(45.0))),
+        "swingtwist": limit_params(JointLimits(model, SwingTwistLimit((30.0, 20.0), (-10, 10)))),
+        "map": limit_params(JointLimits(model, SOMLimiter(som, boundary=False))),
+        "boundary": limit_params(JointLimits(model, SOMLimiter(som))),
+    }
+    qpos, qvel = np.tile(model.qpos0, (2, 1)), np.zeros((2, model.nv))
+
+    def edited(which, **kw):
+        p = made[which]
+        return dataclasses.replace(p, joints=(dataclasses.replace(p.joints[0], **kw),))
+
+    st, bnd = made["swingtwist"].joints[0].st, made["boundary"].joints[0].bnd
+    cases = [
+        (edited("swingtwist", st=st[:4]), r"st must have shape \(8,\); got shape \(4,\)"),
+        (edited("swingtwist", basis=jnp.eye(2)), r"basis must have shape \(3, 3\)"),
+        (edited("cone", half=jnp.zeros(2)), r"half must have shape \(\)"),
+        (edited("map", weights=jnp.zeros((625, 3))), r"weights must have shape \(K, 4\)"),
+        (edited("map", radius=jnp.zeros(624)), r"radius must have shape \(K,\)"),
+        (edited("cone", kind="map"), "spec must be an OutputSpec; got NoneType"),
+        (edited("map", spec=None), "spec must be an OutputSpec; got NoneType"),
+        (edited("boundary", bnd=bnd[:10]), r"bnd must have shape \(K, any\)"),
+        (edited("boundary", limb=jnp.zeros(4)), r"limb must have shape \(3,\)"),
+    ]
+    for bad, message in cases:
+        with pytest.raises(MJXLimitError, match=message):
+            limit(bad, qpos, qvel)
+        with pytest.raises(MJXLimitError, match="make them with limit_params"):
+            jax.jit(limit)(bad, qpos, qvel)
+    for p in made.values():  # the untouched ones still run
+        limit(p, qpos, qvel)
 
 
 def test_check_versions():

@@ -1169,10 +1169,49 @@ def params_problem(params: LimitParams) -> str | None:
         seen[jp.qadr] = label
         if isinstance(jp.steps, bool) or not isinstance(jp.steps, int | np.integer) or jp.steps < 0:
             return f"{label}: steps must be a non-negative integer; got {jp.steps!r}"
-        for field in ("p", "a"):
-            shape = getattr(getattr(jp, field), "shape", None)
-            if shape is None or len(shape) < 1 or shape[-1] != 4:
-                return f"{label}: {field} must hold a quaternion (4 numbers); got shape {shape}"
+        problem = _leaf_problem(jp)
+        if problem:
+            return f"{label}: {problem}"
+    return None
+
+
+def _leaf_problem(jp: JointParams) -> str | None:
+    """The first of ``jp``'s leaves its kind uses whose trailing shape is not the one
+    :func:`limit_params` gives it (``K`` the map's nodes, one size for every leaf), or a
+    map's ``spec`` that is not an :class:`OutputSpec`; None if all are."""
+    want = {"p": (4,), "a": (4,), "limb": (3,), "ndir": (3,), "axis": (3,)}
+    if jp.kind == "cone":
+        want.update(half=(), tol=())
+    elif jp.kind == "swingtwist":
+        want.update(basis=(3, 3), st=(8,))
+    else:
+        if not isinstance(jp.spec, OutputSpec):
+            return f"spec must be an OutputSpec; got {type(jp.spec).__name__}"
+        want.update(thr2=(), weights=("K", 4), neighbours=("K", 8), ball=("K", None))
+        want.update(radius=("K",))
+        if jp.judge == "boundary":
+            want.update(bnd=("K", None), plist=("K", None), pradius=("K",), selfheld=("K",))
+    # one world's leaves, or every leaf with the same leading world axis (stack_params:
+    # check_world_axis then says where such params belong)
+    lead = len(getattr(jp.p, "shape", ())) - 1
+    lead = lead if lead in (0, 1) else 0
+    nodes = None
+    for field, dims in want.items():
+        shape = getattr(getattr(jp, field), "shape", None)
+        ok = shape is not None and len(shape) == lead + len(dims)
+        for d, n in zip(dims, tuple(shape)[lead:] if ok else (), strict=True):
+            if d == "K":
+                nodes = n if nodes is None else nodes
+                ok = ok and n == nodes and n > 0
+            elif d is not None:
+                ok = ok and n == d
+        if not ok:
+            sizes = ", ".join("K" if d == "K" else "any" if d is None else str(d) for d in dims)
+            return (
+                f"{field} must have shape ({sizes}{',' if len(dims) == 1 else ''})"
+                f"{', K the map node count, one for every node leaf' if 'K' in dims else ''}; got "
+                f"shape {shape}"
+            )
     return None
 
 
