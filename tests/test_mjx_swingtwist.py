@@ -336,3 +336,46 @@ def test_the_half_turn_from_a_zero_width_twist_range_is_corrected_on_jax(x64):
     assert np.all(np.asarray(info["moved"])) and not np.any(np.asarray(info["failed"]))
     assert np.all(lim.is_valid(out))
     np.testing.assert_allclose(np.degrees(quat.geodesic_angle(qpos, out)), 180.0, atol=1e-9)
+
+
+def test_float32_leaves_valid_rim_joints_alone():
+    """Joints on the swing-twist limit's rim that the limit holds (the numba engine leaves
+    them alone), rounded to float32, could test a rounding outside in float32, and the
+    float32 rim search then moved them 0.05 degrees, to points outside. Within float32's
+    rounding of the rim a joint counts as inside: every float64-valid rim joint comes
+    back bit for bit, the two found by a search among them included. And a map judged by
+    its threshold leaves a float64-valid joint at its threshold alone alike."""
+    from jointlimit.mjx import limit, limit_params
+    from jointlimit.som.limiter import SOMLimiter
+    from jointlimit.som.maps import default_map_path, load_map
+    from jointlimit.som.output import OutputSpec
+
+    model = mujoco.MjModel.from_xml_string(
+        '<mujoco><worldbody><body><joint name="j" type="ball"/><geom size=".05" mass="1"/>'
+        "</body></worldbody></mujoco>"
+    )
+    lim = SwingTwistLimit((60.0, 25.0), (-30.0, 45.0), axis=(0.0, 0.0, -1.0))
+    limits = JointLimits(model, lim, limb_axis=(0.0, 0.0, -1.0), engine="numba")
+    rng = np.random.default_rng(3)
+    rim = lim.correct(quat.normalize(rng.normal(size=(4000, 4))))
+    found = [  # (a search near the rim found these two float32 numbers)
+        [0.8615167140960693, 0.48853009939193726, -0.0887175053358078, 0.1060965284705162],
+        [0.8266037702560425, 0.4701392352581024, 0.1663941740989685, -0.2607840299606323],
+    ]
+    q = np.concatenate([found, rim]).astype(np.float32)
+    qv = np.zeros((len(q), model.nv), np.float32)
+    moved = limits.apply_batch(q.astype(np.float64), qv.astype(np.float64))[:, 0]
+    assert (~moved).sum() > 1000 and not moved[:2].any()
+    qj, vj, info = jax.jit(limit)(limit_params(limits), q, qv)
+    assert not np.asarray(info["moved"])[~moved, 0].any()
+    np.testing.assert_array_equal(np.asarray(qj)[~moved], q[~moved])
+    # the map: a float64-valid joint within float32's rounding of the threshold
+    som = load_map(default_map_path())
+    mlim = SOMLimiter(som, OutputSpec("weighted", 3), mode="bisect", twist="free", boundary=False)
+    mlimits = JointLimits(model, mlim, limb_axis=(0.0, 0.0, 1.0), engine="numba")
+    qm = np.array([[-0.050767865031957626, -0.19265256822109222, 0.3297804594039917,
+                    0.9227960109710693]], np.float32)  # fmt: skip
+    assert not mlimits.apply_batch(qm.astype(np.float64), np.zeros((1, model.nv)))[0, 0]
+    qj, _, info = jax.jit(limit)(limit_params(mlimits), qm, np.zeros((1, model.nv), np.float32))
+    assert not bool(info["moved"][0, 0])
+    np.testing.assert_array_equal(np.asarray(qj), qm)

@@ -86,6 +86,7 @@ __all__ = [
     "correct_among",
     "correct_outside",
     "covered",
+    "exact_dtype",
     "gather",
     "holds",
     "project",
@@ -167,11 +168,11 @@ def _norm(p):
 
 
 def _slack(dtype) -> float:
-    return bnd.HOLD_SLACK if _exact(dtype) else HOLD_SLACK_F32
+    return bnd.HOLD_SLACK if exact_dtype(dtype) else HOLD_SLACK_F32
 
 
-def _exact(dtype) -> bool:
-    """float64: the numba engine's arithmetic, tests and all."""
+def exact_dtype(dtype) -> bool:
+    """float64 (the numba engine's arithmetic, tests and all), not float32."""
     return jnp.finfo(dtype).eps < 1e-10
 
 
@@ -215,7 +216,7 @@ def project(pc: Pieces, x):
     # float32: a point within the acceptance test's slack is held, and a move there is
     # rounding (which can keep a point moving round after round); float64 moves while
     # any facet or the ball is violated, as the numba engine does
-    tol = 0.0 if _exact(reach.dtype) else HOLD_SLACK_F32
+    tol = 0.0 if exact_dtype(reach.dtype) else HOLD_SLACK_F32
 
     def more(state):
         i, _, live, failed = state
@@ -347,7 +348,7 @@ def _arc_point(pc1: Pieces, first, last, x, y):
     c = jnp.abs(c)
     v = sg[..., None] * _facets(tuple(ai[:, None, :] for ai in pc1.a), p)
     reach, live = pc1.reach[:, None], pc1.live[:, None, :]
-    if _exact(c.dtype):
+    if exact_dtype(c.dtype):
         m = bnd.INSIDE
         held = (c >= reach + m) & jnp.all(~live | (v <= -m), axis=-1)
         plain = (c >= reach - s) & jnp.all(~(v > s), axis=-1)  # piece_holds

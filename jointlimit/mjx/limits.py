@@ -568,12 +568,21 @@ def _ident_like(q):
 
 
 # -------------------------------------------------------------------------- the cone
+#: float32's share of slack on the swing-twist limit's size and twist range (radians)
+#: and on a map's threshold (twice it, on the squared distance) where they decide
+#: whether a joint is valid: a float64-valid joint on the rim, rounded to float32, can
+#: test a rounding outside, and the correction the float32 search then finds lies
+#: hundredths of a degree away (a valid joint moved, to a point outside). 5e-6 rad is
+#: 3e-4 degrees, below :func:`_tol_floor`'s float32 resolution.
+_F32_SHARE = 5e-6
+
+
 def _tol_floor(dtype) -> float:
     """Smallest cone tolerance (degrees) a dtype can resolve: float32's rounding puts
     ~1e-5 degrees of noise on the violation of a valid orientation, so in float32 a
     violation below 5e-4 degrees (a 4e-6 change to a quaternion) counts as valid and
     the orientation comes back unchanged; float64 keeps the limiter's own tolerance."""
-    return 0.0 if jnp.finfo(dtype).eps < 1e-10 else 5e-4
+    return 0.0 if bd.exact_dtype(dtype) else 5e-4
 
 
 def _cone(q, jp: JointParams):
@@ -729,7 +738,7 @@ def _refine_rim(t, sg, a, b, col, ends):
     ``lax.fori_loop`` of ``REFINE_STEPS`` halvings over ``t +- REFINE_HALF`` (float64) or
     their float32 counterparts (float32's golden section is good to ~2e-4 only); ``t``
     kept where the slope does not change sign across the bracket."""
-    f64 = jnp.finfo(t.dtype).eps < 1e-10
+    f64 = bd.exact_dtype(t.dtype)
     half = st_geometry.REFINE_HALF if f64 else st_geometry.REFINE_HALF_F32
     steps = st_geometry.REFINE_STEPS if f64 else st_geometry.REFINE_STEPS_F32
 
@@ -791,7 +800,11 @@ def _swingtwist(q, jp: JointParams):
     y = q[1] * e2[0] + q[2] * e2[1] + q[3] * e2[2]
     z = q[1] * ax[0] + q[2] * ax[1] + q[3] * ax[2]
     a, b, lo, hi = jp.st[0], jp.st[1], jp.st[2], jp.st[3]
-    inside = _inside_local(w, x, y, z, a, b, lo, hi) > 0.5
+    if bd.exact_dtype(w.dtype):
+        inside = _inside_local(w, x, y, z, a, b, lo, hi) > 0.5
+    else:  # float32: within its rounding of the rim counts as inside (_F32_SHARE)
+        s = _F32_SHARE
+        inside = _inside_local(w, x, y, z, a * (1 + s), b * (1 + s), lo - s, hi + s) > 0.5
     pw, px, py, pz = _keep(_only_outside(_st_nearest, (w, x, y, z), inside, jp))
     ow = pw
     ox = px * e1[0] + py * e2[0] + pz * ax[0]
@@ -858,8 +871,10 @@ def _map_correct(q, jp: JointParams, exact: bool):
     c0 = _argmin(d2, dmin)
     if jp.mode == "target":
         valid = jnp.zeros(dmin.shape, dtype=bool)
-    else:
+    elif bd.exact_dtype(dmin.dtype):
         valid = dmin <= thr2
+    else:  # float32: within its rounding of the threshold counts as valid (_F32_SHARE)
+        valid = dmin <= thr2 * (1 + 2 * _F32_SHARE)
     idx, d = _nodes(d2, c0, jp)
     target = _combine(jnp, w[idx], d, _columns(x), jp.spec)
     t = tuple(target[:, i] for i in range(4))
