@@ -49,14 +49,76 @@ def install() -> None:
             return
 
 
+def _standard_fds() -> None:
+    """Descriptors 0, 1 and 2 open, onto ``/dev/null`` where the process started with
+    one closed (``jointlimit ... >&-``): a file the command opens would otherwise take
+    the number, and what is printed would go into it. Python leaves ``sys.stdout`` (or
+    ``sys.stderr``) None then; they get a writer on the new descriptor."""
+    for fd in (0, 1, 2):
+        try:
+            os.fstat(fd)
+        except OSError:
+            try:
+                nul = os.open(os.devnull, os.O_RDWR)  # the lowest free number: fd
+                if nul != fd:
+                    os.dup2(nul, fd)
+                    os.close(nul)
+            except OSError:
+                pass
+    for name, fd in (("stdout", 1), ("stderr", 2)):
+        if getattr(sys, name) is None:
+            try:
+                setattr(sys, name, open(fd, "w", closefd=False))  # noqa: SIM115
+            except OSError:
+                pass
+
+
+class _Stdout:
+    """``sys.stdout`` whose write errors (a full device, an I/O error) are the library's
+    :class:`~jointlimit.errors.OutputStreamError`, which the command line reports in one
+    line, rather than an ``OSError`` from inside a ``print`` (a traceback). A broken pipe
+    stays a ``BrokenPipeError`` (the reader went away: the command stops quietly)."""
+
+    def __init__(self, stream):
+        self._stream = stream
+
+    def _failed(self, exc: OSError):
+        from .errors import OutputStreamError
+
+        return OutputStreamError(f"cannot write to standard output: {exc.strerror or exc}")
+
+    def write(self, text):
+        try:
+            return self._stream.write(text)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def flush(self):
+        try:
+            return self._stream.flush()
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            raise self._failed(exc) from None
+
+    def __getattr__(self, name):
+        return getattr(self._stream, name)
+
+
 def main() -> None:
     """Run the ``jointlimit`` command line with the signals handled from the start, and
     end the process with its exit status."""
+    _standard_fds()
     install()
     import atexit
 
     from .cli import main as cli_main
+    from .errors import OutputStreamError
 
+    if sys.stdout is not None:
+        sys.stdout = _Stdout(sys.stdout)
     rc = cli_main()
     # The process ends here, with the handlers still in place: first what was printed
     # goes out and the exit functions run, then the process exits without the
@@ -65,6 +127,12 @@ def main() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
+        except OutputStreamError as exc:  # the report is lost: say so, as a failure
+            try:
+                os.write(2, f"{_COMMAND[0]}: error: {exc}\n".encode())
+            except OSError:
+                pass
+            rc = 2
         except (OSError, ValueError):  # a closed pipe: nothing more can be said
             pass
     atexit._run_exitfuncs()

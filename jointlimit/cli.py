@@ -1924,6 +1924,13 @@ def _plain_streams() -> None:
                 stream.reconfigure(errors="jointlimit.plain")
 
 
+def _tell(line: str) -> None:
+    """The command's last line on stderr; where stderr cannot take it (a full device, a
+    closed one), the exit status still says what happened."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        print(line, file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run the command line; return its exit status (0 success, 2 user error; SIGINT
     and SIGTERM end the process with 130 and 143)."""
@@ -1937,6 +1944,9 @@ def main(argv: list[str] | None = None) -> int:
             args = build_parser().parse_args(_join_signed(words))
         except SystemExit as exc:  # --help, --version, or a usage error (printed)
             return exc.code if isinstance(exc.code, int) else 2
+        except Error as exc:  # (the help or version could not be printed: stdout full)
+            _tell(f"{_RUNNING[0]}: error: {_clipped(str(exc))}")
+            return 2
         _RUNNING[0] = f"jointlimit {args.command}"
         _headless_gl()
         try:
@@ -1950,17 +1960,17 @@ def main(argv: list[str] | None = None) -> int:
         except (Error, OSError) as exc:
             if isinstance(exc, OSError) and not _user_path_error(exc):
                 raise
-            print(f"{_RUNNING[0]}: error: {_clipped(str(exc))}", file=sys.stderr)
+            _tell(f"{_RUNNING[0]}: error: {_clipped(str(exc))}")
             return 2
         except RuntimeError as exc:
             line = _gl_refused(exc)
             if line is None:
                 raise
-            print(f"{_RUNNING[0]}: error: {_clipped(line)}", file=sys.stderr)
+            _tell(f"{_RUNNING[0]}: error: {_clipped(line)}")
             return 2
         except KeyboardInterrupt:  # where the handler could not be installed
             remove_pending()
-            print(f"{_RUNNING[0]}: interrupted (SIGINT)", file=sys.stderr)
+            _tell(f"{_RUNNING[0]}: interrupted (SIGINT)")
             return 130
 
 

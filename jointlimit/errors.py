@@ -8,7 +8,7 @@ Each area's error keeps the built-in base it had (``ValueError`` for a bad file,
 
 from __future__ import annotations
 
-__all__ = ["Error", "ExperimentError", "SimulationFailure"]
+__all__ = ["Error", "ExperimentError", "OutputStreamError", "SimulationFailure"]
 
 
 class Error(Exception):
@@ -25,3 +25,8 @@ class SimulationFailure(Error, RuntimeError):
 class ExperimentError(Error, ValueError):
     """A bad argument of an experiment (:mod:`jointlimit.experiments`): an unknown
     scenario, limiter or humanoid, too few steps or seeds, a scenario with no runs."""
+
+
+class OutputStreamError(Error, RuntimeError):
+    """The command line's standard output cannot be written (a full device, an I/O
+    error): its report is lost, which the command says on stderr in one line."""

@@ -732,3 +732,49 @@ def test_a_model_whose_mass_matrix_is_singular_is_one_line(command, tmp_path, ca
     assert last.startswith(f"jointlimit {command}: error: hb.xml: the model's mass matrix")
     assert len(warned) == 1 and "Inertia matrix is too close to singular" in warned[0], warned
     assert sorted(p.name for p in tmp_path.iterdir()) == ["hb.xml"]
+
+
+# ------------------------------------------------- standard streams closed or full
+@pytest.mark.parametrize("where", ["stdout closed", "stdout full", "stderr closed", "stderr full"])
+def test_closed_or_full_standard_streams_end_in_the_commands_status_not_a_traceback(where):
+    """With stdout closed every command ended in an AttributeError traceback (status 1,
+    even --version); on a full device the last print raised OSError (a traceback); with
+    stderr closed or full a user error exited 1, its line printed to stdout or not at
+    all. Now the closed descriptor is /dev/null, a lost report is one line on stderr
+    with status 2, and a user error is status 2 whatever stderr is."""
+    if not os.path.exists("/dev/full"):
+        pytest.skip("no /dev/full here")
+    fd = 1 if where.startswith("stdout") else 2
+    full = where.endswith("full")
+
+    def run(*words):
+        def plumb():
+            if full:
+                os.dup2(os.open("/dev/full", os.O_WRONLY), fd)
+            else:
+                os.close(fd)
+
+        return subprocess.run(
+            [sys.executable, "-c", _CONSOLE, *words],
+            stdout=subprocess.PIPE if fd == 2 else None,
+            stderr=subprocess.PIPE if fd == 1 else None,
+            preexec_fn=plumb,
+            timeout=300,
+            check=False,
+        )
+
+    version = run("--version")
+    bad = run("evaluate", "no-such-map.npz")
+    assert bad.returncode == 2
+    if fd == 1:
+        assert version.returncode == (2 if full else 0)
+        assert b"Traceback" not in version.stderr and b"Traceback" not in bad.stderr
+        if full:
+            assert (
+                version.stderr
+                == b"jointlimit: error: cannot write to standard output: No space left on device\n"
+            )
+        assert bad.stderr.count(b"\n") == 1 and b"no-such-map.npz" in bad.stderr
+    else:
+        assert version.returncode == 0 and b"jointlimit" in version.stdout
+        assert bad.stdout == b""  # the error line goes nowhere else
