@@ -22,6 +22,7 @@ from .som.network import SOM
 __all__ = [
     "PlotError",
     "plot_map",
+    "literal_text",
     "azimuthal",
     "plot_pose_report",
     "plot_pose_violation",
@@ -41,6 +42,14 @@ def azimuthal(cone: SwingCone, q) -> np.ndarray:
 
 #: Formats a figure is written in, by the target's suffix.
 FIGURE_FORMATS = {".png": "png", ".pdf": "pdf", ".svg": "svg"}
+
+
+def literal_text(text: str) -> str:
+    """``text`` (a file's or a joint's name in a title) as matplotlib draws it literally:
+    ``$`` escaped (not mathtext), and bytes of a file name that are not UTF-8 shown as
+    ``\\xff`` (a name Python read with escapes, which matplotlib cannot draw)."""
+    text = str(text).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    return text.replace("$", r"\$")
 
 
 def save_figure(fig, path, *, dpi=None) -> None:
@@ -100,7 +109,7 @@ def plot_map(
         cone: the cone to draw and to measure directions against.
         limiter: draws an arrow from each of ``inputs`` to ``limiter.correct(input)``.
         inputs: ``(M, 4)`` unit quaternions for the arrows.
-        title: figure title.
+        title: figure title, drawn as written (no mathtext).
     """
     plt = pyplot()
     w = quat.normalize(som.weights)
@@ -157,7 +166,11 @@ def plot_map(
     ax2.set_title("azimuthal view: distance from centre = swing angle")
     ax2.legend(loc="upper right", fontsize=8)
     ax2.grid(alpha=0.3)
-    fig.suptitle(title or f"{som.rows}x{som.cols} map over a {cone.half_angle_deg:g}° swing cone")
+    fig.suptitle(
+        literal_text(title)
+        if title
+        else f"{som.rows}x{som.cols} map over a {cone.half_angle_deg:g}° swing cone"
+    )
     fig.tight_layout()
     save_figure(fig, path)
 
@@ -277,7 +290,7 @@ def plot_pose_directions(
     ax.grid(alpha=0.3)
     ax.set_xlabel("swing (°)")
     ax.set_ylabel("swing (°)")
-    ax.set_title(title or "limb directions about the neutral direction")
+    ax.set_title(literal_text(title) if title else "limb directions about the neutral direction")
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()
     save_figure(fig, path, dpi=90)

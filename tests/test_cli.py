@@ -13,7 +13,7 @@ import pytest
 
 from jointlimit.cli import main
 from jointlimit.som.evaluate import METRIC_KEYS
-from jointlimit.som.maps import load_map
+from jointlimit.som.maps import load_map, models_dir
 
 SMALL = ["--grid", "5", "--epochs", "30", "--patterns", "300"]
 
@@ -778,3 +778,29 @@ def test_closed_or_full_standard_streams_end_in_the_commands_status_not_a_traceb
     else:
         assert version.returncode == 0 and b"jointlimit" in version.stdout
         assert bad.stdout == b""  # the error line goes nowhere else
+
+
+# ------------------------------------------------------------- names that are odd
+def test_file_names_with_mathtext_or_bytes_that_are_not_utf8(small_map, tmp_path, capsys):
+    """A map named ``m$\\frac{$.npz`` (mathtext matplotlib cannot parse) or with a byte
+    that is not UTF-8 (a legal Linux name) made plot end in a traceback; the title now
+    draws the name as written. MuJoCo cannot open a model by a name that is not UTF-8:
+    simulate/compare/assist said so in a TypeError traceback, now in one line."""
+    import shutil
+
+    odd = os.fsdecode(b"m\xff.npz")
+    for name in ("m$\\frac{$.npz", odd):
+        path = tmp_path / name
+        shutil.copyfile(small_map, path)
+        out = tmp_path / f"{len(name)}.png"
+        assert main(["plot", str(path), "-o", str(out)]) == 0
+        assert out.stat().st_size > 1000
+    from jointlimit.plot import literal_text
+
+    assert literal_text(odd) == "m\\xff.npz" and literal_text("a$b") == "a\\$b"
+    model = tmp_path / os.fsdecode(b"arm\xff.xml")
+    shutil.copyfile(models_dir() / "arm.xml", model)
+    capsys.readouterr()
+    assert main(["simulate", "--model", str(model), "--steps", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "arm\\xff.xml" in err and "not valid UTF-8" in err

@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import errno
 import math
+import os
 import re
 from pathlib import Path
 
@@ -90,6 +91,13 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     path = Path(model)
     if not path.is_file():
         raise FileNotFoundError(errno.ENOENT, "no such model file", str(path))
+    try:  # a name of bytes that are not UTF-8 (legal on Linux) reaches Python escaped
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        shown = os.fsencode(path).decode("utf-8", "backslashreplace")  # arm\xff.xml
+        raise ModelError(
+            f"{shown}: MuJoCo cannot open a file whose name is not valid UTF-8; rename it"
+        ) from None
     try:
         spec = mujoco.MjSpec.from_file(str(path))
     except ValueError as exc:
