@@ -714,6 +714,25 @@ def test_a_model_whose_timestep_no_run_can_use_is_one_line(
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.xml"]
 
 
+@pytest.mark.parametrize(
+    "attribute,value", [("damping", "inf"), ("damping", "nan"), ("damping", "-1e30"),
+                        ("frictionloss", "inf")]
+)  # fmt: skip
+def test_a_model_with_dof_values_no_run_can_use_is_one_line(attribute, value, tmp_path, capsys):
+    """MuJoCo compiles an infinite, NaN or negative damping; the drive's inertia test then
+    refused the model as 'singular mass matrix: give the bodies inertia' (which they
+    have). The dof and the value are named instead."""
+    xml = (models_dir() / "arm.xml").read_text()
+    assert 'damping="1.0"' in xml
+    model = tmp_path / "m.xml"
+    model.write_text(xml.replace('damping="1.0"', f'{attribute}="{value}"', 1))
+    assert main(["simulate", "--model", str(model), "--steps", "10"]) == 2
+    *warned, last = capsys.readouterr().err.splitlines()
+    assert all(": warning: MuJoCo: XML contains a 'NaN'" in w for w in warned)
+    assert f"m.xml: dof 0 (joint 'shoulder') has {attribute} {float(value):g}" in last, last
+    assert "singular" not in last
+
+
 @pytest.mark.filterwarnings("default:Inertia matrix is too close to singular:UserWarning")
 @pytest.mark.parametrize("command", ["simulate", "compare"])
 def test_a_model_whose_mass_matrix_is_singular_is_one_line(command, tmp_path, capsys, monkeypatch):

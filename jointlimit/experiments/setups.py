@@ -156,7 +156,31 @@ def _compile(spec: mujoco.MjSpec, path) -> mujoco.MjModel:
     dt = float(model.opt.timestep)
     if not (math.isfinite(dt) and dt > 0.0):  # MuJoCo compiles these; a run cannot use them
         raise ModelError(f"{path}: the model's timestep is {dt:g}; a simulation needs one > 0")
+    # MuJoCo compiles these too, and a run's first step (or the drive's inertia test)
+    # then fails far from the cause
+    for field, what in _DOF_FIELDS:
+        v = np.asarray(getattr(model, field))
+        bad = np.flatnonzero(~(np.isfinite(v) & (v >= 0.0)))
+        if len(bad):
+            i = int(bad[0])
+            raise ModelError(
+                f"{path}: dof {i} (joint {_dof_joint(model, i)!r}) has {what} {v[i]:g}; "
+                "a simulation needs a finite value >= 0"
+            )
     return model
+
+
+#: Per-dof values a simulation needs finite and non-negative: (MjModel field, words).
+_DOF_FIELDS = (
+    ("dof_damping", "damping"),
+    ("dof_armature", "armature"),
+    ("dof_frictionloss", "frictionloss"),
+)
+
+
+def _dof_joint(model: mujoco.MjModel, dof: int) -> str:
+    jid = int(model.dof_jntid[dof])
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, jid) or f"#{jid}"
 
 
 @dataclasses.dataclass(eq=False)
