@@ -586,7 +586,7 @@ def cmd_poses(args) -> int:
     poses = _load_poses(args.file, args.joint)
     recorded = False  # a map learned from a recording
     if args.map is not None:
-        som = _load(args.map)
+        som = _judging_map(args.map, "--map")
         twist = args.twist or "free"
         recorded = (som.source or {}).get("kind") == "recorded"
         if recorded:
@@ -909,7 +909,7 @@ def _run_comparison(
     names = OUTPUTS + (() if args.no_render else (RENDERED,))
     for name in names:  # each before the runs, which would be wasted
         check_output(args.out / name)
-    som = _load(args.map) if args.map else None
+    som = _judging_map(args.map, "--map") if args.map else None
     if som is not None and som.cone is None:  # the runs' metrics are against a cone
         raise UserError(
             f"--map {args.map}: the map describes no swing cone (it was learned from "
@@ -1077,12 +1077,7 @@ def cmd_simulate(args) -> int:
     if name in SIMULATE_LIMITERS:
         _refuse_map_answer(args, f"--limiter {name}")
     if name not in SIMULATE_LIMITERS:
-        som = _load(name)
-        if som.threshold is None and som.boundary is None:
-            raise UserError(
-                f"--limiter {name}: this map has neither a validity threshold nor a learned "
-                "boundary, so it cannot judge the joints (retrain it with jointlimit train)"
-            )
+        som = _judging_map(name, "--limiter")
         if som.cone is None and args.half_angle is None:  # the run's metrics need a cone
             raise UserError(
                 f"--limiter {name}: the map describes no swing cone (it was learned from "
@@ -1305,6 +1300,18 @@ def _frame_options(limb_help: str, neutral_help: str | None) -> argparse.Argumen
     if neutral_help is not None:
         _opt(p, "--neutral", default=None, metavar="W,X,Y,Z", help=neutral_help)
     return p
+
+
+def _judging_map(path, option: str):
+    """The map at ``path`` (``option`` names it), which must judge joints: a validity
+    threshold or a learned boundary (a map with neither answers only mode target)."""
+    som = _load(path)
+    if som.threshold is None and som.boundary is None:
+        raise UserError(
+            f"{option} {path}: this map has neither a validity threshold nor a learned "
+            "boundary, so it cannot judge the joints (retrain it with jointlimit train)"
+        )
+    return som
 
 
 def _map_arg(p) -> None:

@@ -689,6 +689,19 @@ def test_simulate_refuses_a_map_that_cannot_judge(tmp_path, capsys):
     assert main(["simulate", "--limiter", str(bare), "--steps", "5"]) == 2
     err = capsys.readouterr().err
     assert str(bare) in err and "neither a validity threshold" in err and "Traceback" not in err
+    # poses --map and compare --map alike (they gave the library's words, no file, and
+    # Python arguments: "pass threshold=... or use mode='target'")
+    csv = tmp_path / "p.csv"
+    csv.write_text("time,joint,w,x,y,z\n0,j,1,0,0,0\n0.1,j,0,1,0,0\n")
+    for argv in (
+        ["poses", str(csv), "--map", str(bare)],
+        ["compare", "--map", str(bare), "--seeds", "1", "--steps", "10", "--no-render",
+         "--limiters", "som_geometric", "--out", str(tmp_path / "c")],
+    ):  # fmt: skip
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and f"--map {bare}: this map has neither" in err, err
+        assert "threshold=" not in err
 
 
 @pytest.mark.parametrize("timestep", ["0", "-0.001", "nan", "inf"])
