@@ -836,3 +836,24 @@ def test_file_names_with_mathtext_or_bytes_that_are_not_utf8(small_map, tmp_path
     assert main(["simulate", "--model", str(model), "--steps", "5"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "arm\\xff.xml" in err and "not valid UTF-8" in err
+
+
+def test_a_swingtwist_limiter_on_a_cone_too_narrow_for_it_is_one_line(tmp_path, capsys):
+    """Without --swing the swing-twist limiter takes the run's cone (--half-angle, or the
+    map's), which may be below the 0.01 degrees it needs: the refusal named swing_deg, a
+    Python argument nobody gave; it names the cone and the ways out."""
+    tiny = tmp_path / "tiny.npz"
+    assert main(["train", *SMALL, "--half-angle", "0.001", "-o", str(tiny)]) == 0
+    capsys.readouterr()
+    runs = (
+        ["simulate", "--limiter", "swingtwist", "--half-angle", "0.001", "--steps", "5"],
+        ["compare", "--map", str(tiny), "--limiters", "swingtwist", "--seeds", "1",
+         "--steps", "5", "--no-render", "--out", str(tmp_path / "c")],
+    )  # fmt: skip
+    for argv in runs:
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and "swing_deg" not in err, err
+        assert "from the run's 0.001° cone, below the 0.01° it needs" in err, err
+    assert not (tmp_path / "c").exists()
+    assert main([*runs[0][:5], "--swing", "5,5", "--steps", "5"]) == 0

@@ -344,9 +344,15 @@ def build_setup(
             model, cone, joints=geometry.joint_names, limb_axis=limb_axis, neutral=neutral
         )
     elif name == "swingtwist":
-        from ..geometry.swingtwist import SwingTwistLimit
+        from ..geometry.swingtwist import MIN_SWING_DEG, SwingTwistLimit
 
         h = cone.half_angle_deg
+        if swing_deg is None and h < MIN_SWING_DEG:
+            raise ExperimentError(
+                f"swingtwist takes its swing from the run's {h:g}° cone, below the "
+                f"{MIN_SWING_DEG:g}° it needs: a wider cone (--half-angle, or the map's), or "
+                "a swing of its own (simulate --swing DEG,DEG)"
+            )
         st = SwingTwistLimit(
             (h, h) if swing_deg is None else tuple(swing_deg),
             (-180.0, 180.0) if twist_range_deg is None else tuple(twist_range_deg),
