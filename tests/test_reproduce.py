@@ -180,3 +180,72 @@ def test_from_points_refuses_values_no_run_writes(column, value, message, quick,
     err = capsys.readouterr().err
     assert f"{bad}: line {i + 2}: {message}" in err and err.count("\n") == 1, err
     assert not (tmp_path / "o").exists()
+
+
+def _points_with(quick, tmp_path, edit):
+    """The quick run's points.csv with ``edit(rows)`` applied, written to a new file."""
+    import csv
+
+    _, out, _, _ = quick
+    with open(out / "points.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    rows = edit(rows)
+    path = tmp_path / "edited.csv"
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(
+            f, fieldnames=["sweep", "x", "series", "seed", "mse", "mse_raw", "apex_deg"]
+        )
+        w.writeheader()
+        w.writerows(rows)
+    return path, rows
+
+
+@pytest.mark.parametrize(
+    ("sweep", "x", "words"),
+    [
+        ("nodes", "1e308", "a whole number of runner-up nodes"),
+        ("nodes", "-1", "a whole number of runner-up nodes"),
+        ("nodes", "1.5", "a whole number of runner-up nodes"),
+        ("range", "0", "a half-angle in degrees above 0"),
+        ("range", "200", "a half-angle in degrees above 0 and at most 180"),
+        ("batch", "0", "a whole batch size"),
+        ("grid", "2.5", "a whole grid side"),
+    ],
+)
+def test_from_points_refuses_an_x_no_sweep_writes(sweep, x, words, quick, tmp_path, capsys):
+    """x = 1e308 (or -1) in the nodes sweep was read, and claim (3)'s least-squares slope
+    came out of the overflowed fit (0.0) into claims.json as a verdict."""
+    from jointlimit.cli import main
+
+    def edit(rows):
+        i = next(k for k, r in enumerate(rows) if r["sweep"] == sweep)
+        rows[i]["x"] = x
+        if rows[i]["apex_deg"]:
+            rows[i]["apex_deg"] = str(2 * float(x))
+        edit.line = i + 2
+        return rows
+
+    bad, _ = _points_with(quick, tmp_path, edit)
+    assert main(["reproduce", "--from-points", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"line {edit.line}: x of the {sweep} sweep must be {words}" in err, err
+    assert err.count("\n") == 1 and not (tmp_path / "o").exists()
+
+
+def test_from_points_leaves_a_claim_without_its_points_undecided(quick, tmp_path):
+    """Points of the nodes sweep alone: claim (6) read 'fails' with no batch point at all
+    (claims (4) and (5) said 'no data'); claim (3) failed with no geometric point, and
+    claim (4) then ended in a traceback."""
+    from jointlimit.experiments.reproduce import from_points
+
+    nodes, _ = _points_with(
+        quick, tmp_path, lambda rows: [r for r in rows if r["sweep"] == "nodes"]
+    )
+    claims = from_points(nodes)["claims"]
+    assert [c["holds"] is None for c in claims] == [False, False, False, True, True, True]
+    no_geometric, _ = _points_with(
+        quick, tmp_path, lambda rows: [r for r in rows if r["series"] != "geometric"]
+    )
+    # (claim (4) without geometric points raised a broadcast ValueError: a traceback)
+    claims = from_points(no_geometric)["claims"]
+    assert claims[2]["holds"] is None and claims[3]["holds"] is None

@@ -265,6 +265,17 @@ def reproduce(
     }
 
 
+#: What x a run writes in each sweep: (words, least, most, whole number); the range
+#: sweep's half-angle lies above its least.
+_X_DOMAIN = {
+    "nodes": ("a whole number of runner-up nodes from 0 to 10000", 0.0, 1e4, True),
+    "range": ("a half-angle in degrees above 0 and at most 180", 0.0, 180.0, False),
+    "patterns": ("a whole number of patterns from 1 to 1e9", 1.0, 1e9, True),
+    "batch": ("a whole batch size from 1 to 1e9", 1.0, 1e9, True),
+    "grid": ("a whole grid side from 1 to 10000", 1.0, 1e4, True),
+}
+
+
 def from_points(path: Path, seconds: float | None = None) -> dict:
     """Rebuild a result (curves, claims) from a run's ``points.csv``, without training."""
     from ..files import read_csv
@@ -286,6 +297,14 @@ def from_points(path: Path, seconds: float | None = None) -> dict:
             raise err(f"line {line}: x, seed, mse and mse_raw must be numbers") from None
         if not math.isfinite(x):
             raise err(f"line {line}: x must be finite")
+        domain = _X_DOMAIN.get(r["sweep"])
+        if domain is not None:
+            what, lo, hi, whole = domain
+            above = x > lo if r["sweep"] == "range" else x >= lo  # (a half-angle above 0)
+            if not (above and x <= hi and (x.is_integer() or not whole)):
+                raise err(
+                    f"line {line}: x of the {r['sweep']} sweep must be {what}; got {r['x']!r}"
+                )
         for name, v in (("mse", mse), ("mse_raw", mse_raw)):
             if not 0.0 <= v <= MAX_POINT_MSE:  # (NaN too) a mean square error
                 raise err(
@@ -448,15 +467,19 @@ def evaluate_claims(
                 "slope_average": slopes["average"],
                 "slope_weighted": slopes["weighted"],
                 "geometric_by_nodes": g_by_n,
+                "geometric_at_2": g_by_n.get(2, math.nan),  # (NaN without it: undecided)
                 "geometric_improves_to_2": bool(g_improves),
                 "geometric_flat_after_2": bool(g_flat),
             },
         }
     )
     xr, dr = _curve(c, "range", "discrete", key)
-    _, gr = _curve(c, "range", "geometric", key)
+    xgr, gr = _curve(c, "range", "geometric", key)
     rho = _spearman(xr, dr)
-    gain = (dr - gr) / dr if len(dr) else np.zeros(0)
+    if len(dr) and np.array_equal(xr, xgr):
+        gain = (dr - gr) / dr
+    else:  # no geometric point at some half-angle: the gain is not known (undecided)
+        gain = np.full(max(len(dr), 1), math.nan)
     claims.append(
         {
             "claim": "(4) MSE grows with the range, and interpolation (geometric most) helps more "
@@ -499,6 +522,9 @@ def evaluate_claims(
         res[sem] = {
             "batch_sizes": xb.tolist(),
             "discrete": yb.tolist(),
+            # (NaN without points: the claim is then not decided, below)
+            "smallest_batch_mse": float(small),
+            "half_data_mse": float(at_half),
             "improves": bool(drop > 0.05 * small),
             "levels_off": bool(abs(last - at_half) <= max(0.25 * abs(drop), 0.02 * at_half)),
         }
