@@ -148,40 +148,6 @@ def test_from_points_refuses_the_training_options(quick, tmp_path, capsys):
         assert f"{extra[0]} with --from-points" in err and "Traceback" not in err
 
 
-@pytest.mark.parametrize(
-    ("column", "value", "message"),
-    [
-        ("mse", "1e308", "mse must be a number from 0 to 1e+06"),
-        ("mse_raw", "-1", "mse_raw must be a number from 0"),
-        ("apex_deg", "nan", "apex_deg must be twice x in the range sweep"),
-        ("apex_deg", "abc", "apex_deg must be twice x"),
-        ("apex_deg", "-5", "apex_deg must be twice x"),
-    ],
-)
-def test_from_points_refuses_values_no_run_writes(column, value, message, quick, tmp_path, capsys):
-    """An MSE of 1e308 passed as finite and ended in the figure's arange (a traceback);
-    apex_deg was not read at all, and a NaN or a word in it was copied into the
-    written points.csv."""
-    import csv
-
-    from jointlimit.cli import main
-
-    _, out, _, _ = quick
-    with open(out / "points.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    i = next(k for k, r in enumerate(rows) if r["sweep"] == "range")
-    rows[i][column] = value
-    bad = tmp_path / "bad.csv"
-    with open(bad, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-    assert main(["reproduce", "--from-points", str(bad), "--out", str(tmp_path / "o")]) == 2
-    err = capsys.readouterr().err
-    assert f"{bad}: line {i + 2}: {message}" in err and err.count("\n") == 1, err
-    assert not (tmp_path / "o").exists()
-
-
 def _points_with(quick, tmp_path, edit):
     """The quick run's points.csv with ``edit(rows)`` applied, written to a new file."""
     import csv
@@ -198,6 +164,35 @@ def _points_with(quick, tmp_path, edit):
         w.writeheader()
         w.writerows(rows)
     return path, rows
+
+
+@pytest.mark.parametrize(
+    ("column", "value", "message"),
+    [
+        ("mse", "1e308", "mse must be a number from 0 to 1e+06"),
+        ("mse_raw", "-1", "mse_raw must be a number from 0"),
+        ("apex_deg", "nan", "apex_deg must be twice x in the range sweep"),
+        ("apex_deg", "abc", "apex_deg must be twice x"),
+        ("apex_deg", "-5", "apex_deg must be twice x"),
+    ],
+)
+def test_from_points_refuses_values_no_run_writes(column, value, message, quick, tmp_path, capsys):
+    """An MSE of 1e308 passed as finite and ended in the figure's arange (a traceback);
+    apex_deg was not read at all, and a NaN or a word in it was copied into the
+    written points.csv."""
+    from jointlimit.cli import main
+
+    def edit(rows):
+        edit.i = next(k for k, r in enumerate(rows) if r["sweep"] == "range")
+        rows[edit.i][column] = value
+        return rows
+
+    bad, _ = _points_with(quick, tmp_path, edit)
+    i = edit.i
+    assert main(["reproduce", "--from-points", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert f"{bad}: line {i + 2}: {message}" in err and err.count("\n") == 1, err
+    assert not (tmp_path / "o").exists()
 
 
 @pytest.mark.parametrize(
