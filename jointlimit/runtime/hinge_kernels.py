@@ -13,7 +13,8 @@ passed. The results equal the Python path's bit for bit (tests compare them).
 
 Numba cannot cache these kernels on disk (the limiter is passed to the shared
 correction as a compiled function, which it keeps as a dynamic global), so each process
-compiles them on first use (about 10 s).
+compiles them on first use (about 10 s on an idle machine, 36-52 s seen under load;
+the README says so).
 
 Parameters (:func:`pack`): ``cf`` (float64) a block of :data:`CF` per group (first-frame
 axes, ``D``, ranges, reference angles, centre, limb axis, neutral direction); ``ci``
