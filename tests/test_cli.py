@@ -780,17 +780,13 @@ def test_closed_or_full_standard_streams_end_in_the_commands_status_not_a_traceb
     full = where.endswith("full")
 
     def run(*words):
-        def plumb():
-            if full:
-                os.dup2(os.open("/dev/full", os.O_WRONLY), fd)
-            else:
-                os.close(fd)
-
+        # the shell closes or replaces the descriptor (a preexec_fn would fork this
+        # process, where JAX's threads may run)
+        plumb = f"{fd}>&-" if not full else f"{fd}>/dev/full"
         return subprocess.run(
-            [sys.executable, "-c", _CONSOLE, *words],
+            ["sh", "-c", f'exec "$0" "$@" {plumb}', sys.executable, "-c", _CONSOLE, *words],
             stdout=subprocess.PIPE if fd == 2 else None,
             stderr=subprocess.PIPE if fd == 1 else None,
-            preexec_fn=plumb,
             timeout=300,
             check=False,
         )
