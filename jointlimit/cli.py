@@ -725,8 +725,11 @@ def cmd_evaluate(args) -> int:
     if args.method in ("cone", "all"):
         rows.append({"limiter": "cone", **evaluate(cone, test)})
     if args.method != "cone":
-        if args.mode != "target" and som.threshold is None:
-            raise UserError(f"{path}: map has no calibrated threshold; use --mode target")
+        if args.mode != "target" and som.threshold is None and som.boundary is None:
+            raise UserError(
+                f"{path}: map has neither a calibrated threshold nor a learned boundary; "
+                "use --mode target"
+            )
         if args.method == "all":  # its set, less the outputs that need more nodes
             specs = [s for s in specs if s.method == "discrete" or s.n_nodes < len(som.weights)]
         for spec in specs:

@@ -853,3 +853,23 @@ def test_a_swingtwist_limiter_on_a_cone_too_narrow_for_it_is_one_line(tmp_path, 
         assert "from the run's 0.001° cone, below the 0.01° it needs" in err, err
     assert not (tmp_path / "c").exists()
     assert main([*runs[0][:5], "--swing", "5,5", "--steps", "5"]) == 0
+
+
+def test_evaluate_judges_a_map_with_a_boundary_and_no_threshold(tmp_path, capsys):
+    """evaluate --mode bisect refused a map with a learned boundary but no threshold ("no
+    calibrated threshold"), which poses and simulate judge by its boundary; it judges
+    it alike now, and refuses a map with neither."""
+    import dataclasses
+
+    from jointlimit.som.maps import default_map_path, save_map
+
+    som = load_map(default_map_path())
+    only = save_map(dataclasses.replace(som, threshold=None), tmp_path / "only.npz")
+    argv = ["evaluate", str(only), "--mode", "bisect", "--twist", "free", "--json"]
+    assert main([*argv, "--test-patterns", "300"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["residual_violation_deg_max"] == 0.0 and out["needless_correction_rate"] == 0.0
+    bare = save_map(dataclasses.replace(som, threshold=None, boundary=None), tmp_path / "b.npz")
+    assert main(["evaluate", str(bare), "--mode", "bisect"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "neither a calibrated threshold nor a learned boundary" in err
