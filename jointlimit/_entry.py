@@ -82,26 +82,23 @@ class _Stdout:
     def __init__(self, stream):
         self._stream = stream
 
-    def _failed(self, exc: OSError):
-        from .errors import OutputStreamError
+    def _guarded(self, call, *args):
+        try:
+            return call(*args)
+        except BrokenPipeError:
+            raise
+        except OSError as exc:
+            from .errors import OutputStreamError
 
-        return OutputStreamError(f"cannot write to standard output: {exc.strerror or exc}")
+            raise OutputStreamError(
+                f"cannot write to standard output: {exc.strerror or exc}"
+            ) from None
 
     def write(self, text):
-        try:
-            return self._stream.write(text)
-        except BrokenPipeError:
-            raise
-        except OSError as exc:
-            raise self._failed(exc) from None
+        return self._guarded(self._stream.write, text)
 
     def flush(self):
-        try:
-            return self._stream.flush()
-        except BrokenPipeError:
-            raise
-        except OSError as exc:
-            raise self._failed(exc) from None
+        return self._guarded(self._stream.flush)
 
     def __getattr__(self, name):
         return getattr(self._stream, name)

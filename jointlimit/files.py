@@ -76,6 +76,7 @@ __all__ = [
     "checked_input",
     "named",
     "path_text",
+    "shown_name",
     "inputs_guarded",
     "note_input",
     "json_ready",
@@ -547,6 +548,13 @@ def path_text(path, what: str, error: ErrorFactory) -> str:
     if "\0" in text:
         raise error(f"a {what} name cannot hold a NUL character")
     return text
+
+
+def shown_name(name) -> str:
+    """``name`` (a path or text) as it can be printed or drawn: bytes of a file name that
+    are not UTF-8 (legal on Linux; Python reads them as escapes, which neither MuJoCo
+    nor matplotlib takes) shown as ``\\xff``."""
+    return os.fsencode(os.fspath(name)).decode("utf-8", "backslashreplace")
 
 
 def checked_input(path, what: str, error: Callable[[Path | None, str], Exception]) -> Path:

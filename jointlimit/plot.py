@@ -13,7 +13,7 @@ import os
 import numpy as np
 
 from .errors import Error
-from .files import atomic_output
+from .files import atomic_output, shown_name
 from .geometry import quaternion as quat
 from .geometry.cone import SwingCone, orthonormal_basis
 from .som.limiter import Limiter
@@ -48,8 +48,7 @@ def literal_text(text: str) -> str:
     """``text`` (a file's or a joint's name in a title) as matplotlib draws it literally:
     ``$`` escaped (not mathtext), and bytes of a file name that are not UTF-8 shown as
     ``\\xff`` (a name Python read with escapes, which matplotlib cannot draw)."""
-    text = str(text).encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
-    return text.replace("$", r"\$")
+    return shown_name(str(text)).replace("$", r"\$")
 
 
 def save_figure(fig, path, *, dpi=None) -> None:

@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import errno
 import math
-import os
 import re
 from pathlib import Path
 
@@ -34,7 +33,7 @@ import mujoco
 import numpy as np
 
 from ..errors import Error, ExperimentError
-from ..files import note_input
+from ..files import note_input, shown_name
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
@@ -94,9 +93,9 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
     try:  # a name of bytes that are not UTF-8 (legal on Linux) reaches Python escaped
         str(path).encode("utf-8")
     except UnicodeEncodeError:
-        shown = os.fsencode(path).decode("utf-8", "backslashreplace")  # arm\xff.xml
         raise ModelError(
-            f"{shown}: MuJoCo cannot open a file whose name is not valid UTF-8; rename it"
+            f"{shown_name(path)}: MuJoCo cannot open a file whose name is not valid UTF-8; "
+            "rename it"
         ) from None
     try:
         spec = mujoco.MjSpec.from_file(str(path))

@@ -143,9 +143,9 @@ def _data_layout(mjx, mx):
     return tree, [tuple(x.shape) for x in leaves]
 
 
-def _with_ctrl(mjx, data, ctrl, nq: int, layout=None):
-    """``data`` (checked: a batch of ``mjx.Data`` with a leading world axis; with
-    ``layout`` (:func:`_data_layout`), every field of the model's own shape) with
+def _with_ctrl(mjx, data, ctrl, nq: int, layout):
+    """``data`` (checked: a batch of ``mjx.Data`` with a leading world axis, every field
+    of the model's own shape, ``layout`` (:func:`_data_layout`)) with
     ``ctrl`` (checked: ``data.ctrl``'s shape) in place, for the step functions. Shapes
     are static, so under ``jit`` or ``scan`` this runs once, at trace time."""
     import jax
@@ -161,23 +161,22 @@ def _with_ctrl(mjx, data, ctrl, nq: int, layout=None):
             f"of shape {tuple(data.qpos.shape)} (batch one world with "
             "jax.tree.map(lambda x: x[None], data))"
         )
-    if layout is not None:
-        tree, shapes = layout
-        paths, got = zip(*jax.tree_util.tree_flatten_with_path(data)[0], strict=True)
-        worlds = int(data.qpos.shape[0])
-        if jax.tree_util.tree_structure(data) != tree:
+    tree, shapes = layout
+    fields, got_tree = jax.tree_util.tree_flatten_with_path(data)
+    if got_tree != tree:
+        raise MJXLimitError(
+            "step takes mjx.Data of the step's model; got mjx.Data whose fields differ "
+            "from it (another model's, or another backend's)"
+        )
+    worlds = int(data.qpos.shape[0])
+    for (path, x), want in zip(fields, shapes, strict=True):
+        if tuple(getattr(x, "shape", ())) != (worlds, *want):
             raise MJXLimitError(
-                "step takes mjx.Data of the step's model; got mjx.Data whose fields differ "
-                "from it (another model's, or another backend's)"
+                f"step takes mjx.Data of the step's model with a leading world axis on "
+                f"every field: data{jax.tree_util.keystr(path)} has shape "
+                f"{tuple(getattr(x, 'shape', ()))}, expected {(worlds, *want)} (mjx.Data "
+                "of another model, or a field left unbatched)"
             )
-        for path, x, want in zip(paths, got, shapes, strict=True):
-            if tuple(getattr(x, "shape", ())) != (worlds, *want):
-                raise MJXLimitError(
-                    f"step takes mjx.Data of the step's model with a leading world axis on "
-                    f"every field: data{jax.tree_util.keystr(path)} has shape "
-                    f"{tuple(getattr(x, 'shape', ()))}, expected {(worlds, *want)} (mjx.Data "
-                    "of another model, or a field left unbatched)"
-                )
     if ctrl is None:
         return data
     shape = getattr(ctrl, "shape", None)
