@@ -299,11 +299,13 @@ def _model_path(arg) -> Path | None:
     return None if arg is None else _input_file(arg, "model")
 
 
-def _output_spec(args) -> OutputSpec:
+def _output_spec(args, som=None, path=None) -> OutputSpec:
     """The map's answer that ``--method``, ``--nodes``, ``--variant`` and ``--weighting``
     ask for; a combination :class:`OutputSpec` refuses (``--nodes 9`` with the topological
     variant, which has 8 grid neighbours) is a :class:`UserError` naming the options, as
-    is one set away from its default for a method that does not read it."""
+    is one set away from its default for a method that does not read it, and (given the
+    map ``som`` read from ``path``) more runner-ups than the map has nodes besides the
+    winner."""
     changed = _answer_changed(args)
     unread = {  # the options this method does not read
         "nodes": args.method == "discrete",
@@ -316,11 +318,18 @@ def _output_spec(args) -> OutputSpec:
         "discrete; the variant is geometric's, the weighting weighted's)",
     )
     try:
-        return OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
+        spec = OutputSpec(args.method, args.nodes, weighting=args.weighting, geometric=args.variant)
     except ValueError as exc:
         raise UserError(
             f"--method {args.method} --nodes {args.nodes} --variant {args.variant}: {exc}"
         ) from None
+    n = 0 if som is None else len(som.weights)
+    if som is not None and spec.method != "discrete" and spec.n_nodes >= n:
+        raise UserError(
+            f"--nodes {spec.n_nodes}: {path} has only {n} nodes, the "
+            f"winner and at most {n - 1} runner-ups; give --nodes {n - 1} or fewer"
+        )
+    return spec
 
 
 # ------------------------------------------------------------------------------ train
@@ -598,7 +607,7 @@ def cmd_poses(args) -> int:
             twist = "zero"
         limiter = SOMLimiter(
             som,
-            _output_spec(args),
+            _output_spec(args, som, args.map),
             mode="bisect",
             twist=twist,
             onto="core",  # the suggested pose inside what the samples support
@@ -719,6 +728,8 @@ def cmd_evaluate(args) -> int:
     specs = _specs(args) if args.method != "cone" else []  # refused before any work
     path = _map_path(args.map)
     som = _load(path)
+    if args.method not in ("cone", "all"):
+        _output_spec(args, som, path)  # the runner-ups the map has, before the tests
     cone = _cone_of(som, args, path)
     test = test_set(cone, args.test_patterns, seed=args.test_seed)
     rows = []
@@ -796,7 +807,7 @@ def cmd_plot(args) -> int:
         if args.arrows
         else None
     )
-    spec = _output_spec(args)
+    spec = _output_spec(args, som, path)
     limiter = SOMLimiter(som, spec, mode="target")
     plot_map(
         som,
@@ -836,7 +847,7 @@ def _plot_recorded(som, path: Path, args) -> int:
             f"{path}: {data} no longer holds the frames the map was learned from (another "
             "file at that path, or the file changed); pass --data FILE to draw it anyway"
         )
-    limiter = SOMLimiter(som, _output_spec(args), mode="bisect")
+    limiter = SOMLimiter(som, _output_spec(args, som, path), mode="bisect")
     rep = assess(limiter, poses)
     plot_pose_directions(
         rep,
@@ -879,9 +890,11 @@ def _gl_refused(exc: RuntimeError) -> str | None:
 def _names(arg: str | None, allowed, what: str) -> list[str]:
     if arg is None:
         return list(allowed)
-    names = [s.strip() for s in arg.split(",") if s.strip()]
-    if not names:
+    names = [s.strip() for s in arg.split(",")]
+    if not any(names):
         raise UserError(f"no {what} named in {arg!r}; choose from {', '.join(allowed)}")
+    if not all(names):
+        raise UserError(f"{arg!r}: an empty {what} name between commas")
     unknown = [n for n in names if n not in allowed]
     if unknown:
         raise UserError(f"unknown {what} {unknown or arg!r}; choose from {', '.join(allowed)}")
@@ -912,6 +925,13 @@ def _run_comparison(
     names = OUTPUTS + (() if args.no_render else (RENDERED,))
     for name in names:  # each before the runs, which would be wasted
         check_output(args.out / name)
+    from .experiments.setups import SOM_METHODS
+
+    if args.map and not set(limiters) & set(SOM_METHODS):
+        raise UserError(
+            f"--map {args.map}: no map limiter runs ({', '.join(limiters)}); add one of "
+            f"{', '.join(SOM_METHODS)} to --limiters, or drop --map"
+        )
     som = _judging_map(args.map, "--map") if args.map else None
     if som is not None and som.cone is None:  # the runs' metrics are against a cone
         raise UserError(
@@ -1094,7 +1114,7 @@ def cmd_simulate(args) -> int:
                 f"--weighting {args.weighting}: a simulated map limiter weighs its nodes "
                 "normalized (evaluate compares the weightings)"
             )
-        _output_spec(args)  # a combination it refuses, named before the model is built
+        _output_spec(args, som, name)  # a combination it refuses, before the model is built
         name = f"som_{args.method}"
     setup = build_setup(
         name,

@@ -587,6 +587,12 @@ def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path):
         (["poses", "{tmp}", "--cone", "45"], "is a folder, not a pose file"),
         (["compare", "--scenarios", "", "--out", "{tmp}/c"], "no scenario named in ''"),
         (["compare", "--limiters", " , ", "--out", "{tmp}/c"], "no limiter named"),
+        (["compare", "--scenarios", "held_push,,held_push", "--out", "{tmp}/c"], "empty scenario"),
+        (["compare", "--limiters", "cone, ", "--out", "{tmp}/c"], "an empty limiter name"),
+        (
+            ["compare", "--map", "m.npz", "--limiters", "none,cone", "--out", "{tmp}/c"],
+            "--map m.npz: no map limiter runs (none, cone); add one of som_discrete",
+        ),
         (["ranges", "--make-shoulder-maps", "{tmp}/d", "--out", "{tmp}/e"], "drop --out"),
         (["ranges", "--make-shoulder-maps", "{tmp}/afile"], "is a file, not a folder"),
         # (they said "must end in .npz", which they do)
@@ -873,3 +879,27 @@ def test_evaluate_judges_a_map_with_a_boundary_and_no_threshold(tmp_path, capsys
     assert main(["evaluate", str(bare), "--mode", "bisect"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "neither a calibrated threshold nor a learned boundary" in err
+
+
+@pytest.mark.parametrize(
+    "argv",
+    [
+        ["evaluate", "{map}"],
+        ["simulate", "--limiter", "{map}", "--steps", "5"],
+        ["plot", "{map}", "-o", "{tmp}/p.png"],
+        ["poses", "{tmp}/r.npy", "--map", "{map}", "--out", "{tmp}/o"],
+    ],
+)
+def test_more_runner_ups_than_the_map_has_are_refused_naming_the_map(
+    argv, small_map, tmp_path, capsys
+):
+    """A 5x5 map answers with at most 24 runner-ups: ``--nodes 30`` names the map and the
+    option, before any work and with nothing written."""
+    np.save(tmp_path / "r.npy", np.tile([1.0, 0.0, 0.0, 0.0], (20, 1)))
+    args = [a.replace("{map}", str(small_map)).replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main([*args, "--method", "average", "--nodes", "30"]) == 2
+    err = capsys.readouterr().err
+    assert f"--nodes 30: {small_map} has only 25 nodes" in err, err
+    assert "give --nodes 24 or fewer" in err and err.count("\n") == 1
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npy"]
+    assert main([*args, "--method", "average", "--nodes", "24"]) == 0
