@@ -241,7 +241,7 @@ def test_normalize_and_unit_vector_survive_entries_near_the_float64_limit():
             quat.normalize(bad)
         assert isinstance(ei.value, ValueError)  # existing except clauses still work
     for bad in ([0.0, 0.0, 0.0], [1e-300, 0.0, 0.0], [np.inf, 0.0, 0.0], [1.0, 2.0], "abc"):
-        with pytest.raises(quat.GeometryError, match="v must be"):
+        with pytest.raises(quat.GeometryError, match="v must (be|hold real numbers)"):
             quat.unit_vector(bad)
 
 

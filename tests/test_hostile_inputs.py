@@ -1118,7 +1118,7 @@ def test_more_runner_ups_than_the_map_has_nodes(four_node_map, capsys):
     assert np.array_equal(np.asarray(_smallest(jnp, jnp.asarray(d2), 9)), _smallest(np, d2, 9))
     m = str(four_node_map)
     assert main(["evaluate", m, "--method", "weighted", "--nodes", "4"]) == 2
-    assert "give at most 3" in capsys.readouterr().err
+    assert "give --nodes 3 or fewer" in capsys.readouterr().err
     assert main(["evaluate", m, "--method", "all", "--json"]) == 0
     import json
 
@@ -2056,9 +2056,9 @@ def test_a_swing_axis_that_is_not_numbers_is_the_library_s_error(swing_axis):
     import jointlimit as jl
     from jointlimit.geometry.swingtwist import SwingTwistError
 
-    with pytest.raises(SwingTwistError, match="swing_axis must be 3 numbers"):
+    with pytest.raises(SwingTwistError, match="swing_axis must (be 3|hold real) numbers"):
         jl.SwingTwistLimit((30, 20), (-10, 10), swing_axis=swing_axis)
-    with pytest.raises(SwingTwistError, match="swing_axis must be 3 numbers"):
+    with pytest.raises(SwingTwistError, match="swing_axis must (be 3|hold real) numbers"):
         jl.fit_swingtwist(np.tile([1.0, 0, 0, 0], (10, 1)), swing_axis=swing_axis)
 
 
@@ -2136,9 +2136,9 @@ def test_geometry_inputs_the_float_conversion_would_take_are_the_library_s_error
 
     stamp = np.array([1, 0, 0, 0], dtype="datetime64[s]")
     for call in (jl.SwingCone(45.0).correct, jl.SwingCone(45.0).violation, jl.quaternion.as_unit):
-        with pytest.raises(GeometryError, match="got dtype datetime64"):
+        with pytest.raises(GeometryError, match=r"got time values \(datetime64"):
             call(stamp)
-    with pytest.raises(GeometryError, match="got dtype timedelta64"):
+    with pytest.raises(GeometryError, match=r"got time values \(timedelta64"):
         jl.quaternion.as_quat(stamp - stamp)
     with pytest.raises(GeometryError, match=r"batch shapes \(3,\) and \(2,\)"):
         jl.quaternion.from_axis_angle(np.eye(3), np.array([1.0, 2.0]))

@@ -495,8 +495,120 @@ def test_normalize_rejects_wrong_trailing_shape(shape):
 
 
 def test_as_quat_rejects_non_numbers():
-    with pytest.raises(ValueError, match="array of numbers"):
+    with pytest.raises(ValueError, match="real numbers; got string values"):
         quat.as_quat(["a", "b", "c", "d"])
+    with pytest.raises(ValueError, match="NaN or infinite"):  # (None is read as NaN)
+        quat.as_quat(np.array([None, 1.0, 2.0, 3.0], dtype=object))
+
+
+_NOT_REAL = [
+    # (a bad value at every place that one of the calls reads)
+    np.array([1 + 1j, 1j, 1j, 1j]),  # float64 would drop the imaginary parts
+    np.array(["1.0", "1", "0", "0"]),  # float64 would read the strings
+    np.array([b"1", b"1", b"0", b"0"]),
+    np.array([1.0 + 1j, 1j, 0, 1j], dtype=object),
+    np.array(["1", "1", 0.0, "1"], dtype=object),
+]
+
+
+@pytest.mark.parametrize("bad", _NOT_REAL, ids=lambda a: str(a.dtype))
+@pytest.mark.parametrize(
+    "call",
+    [
+        quat.as_quat,
+        quat.normalize,
+        quat.canonical,
+        quat.conjugate,
+        lambda q: quat.multiply(q, [1.0, 0, 0, 0]),
+        lambda q: quat.multiply([1.0, 0, 0, 0], q),
+        lambda q: quat.cross(q[1:], [0.0, 1.0, 0.0]),
+        lambda q: quat.unit_vector(q[1:]),
+        lambda q: quat.from_axis_angle(q[1:], 1.0),
+        lambda q: quat.from_axis_angle([1.0, 0.0, 0.0], q[0]),
+        lambda q: quat.rotate([1.0, 0, 0, 0], q[1:]),
+        lambda q: quat.slerp(q, [1.0, 0, 0, 0], 0.5),
+    ],
+)
+def test_values_that_are_not_real_numbers_are_refused(bad, call):
+    """Complex, string and byte values (bare or inside an object array) are one
+    GeometryError, never converted in silence nor left to a ComplexWarning."""
+    with pytest.raises(quat.GeometryError, match="must hold real numbers; got"):
+        call(bad)
+
+
+def test_from_axis_angle_normalises_an_axis_whose_plain_norm_overflows():
+    for axis in ([1e200, 0.0, 0.0], [1e308, -1e308, 0.0], [1e154, 1e154, 1e154]):
+        u = np.asarray(axis) / np.max(np.abs(axis))
+        want = quat.from_axis_angle(u, 1.0)
+        np.testing.assert_allclose(quat.from_axis_angle(axis, 1.0), want, rtol=0, atol=1e-15)
+    with pytest.raises(quat.GeometryError, match="axis must be non-zero"):
+        quat.from_axis_angle([1e-200, 0.0, 0.0], 1.0)
+
+
+@pytest.mark.parametrize(
+    ("q", "words"),
+    [
+        ([2.0, 0.0, 0.0, 0.0], r"\| \|q\| - 1 \| up to 1"),
+        ([0.0, 0.0, 0.0, 0.0], "is zero, which is no rotation"),
+        ([np.nan, 0.0, 0.0, 1.0], "NaN or infinite"),
+        ([1e300, 1e300, 0.0, 0.0], r"up to 1.41e\+300"),
+    ],
+)
+def test_rotate_refuses_what_is_no_unit_quaternion(q, words):
+    """The formula of a longer quaternion scales the vector by ``|q|^2``: no rotation."""
+    with pytest.raises(quat.GeometryError, match=words):
+        quat.rotate(np.asarray(q), [1.0, 0.0, 0.0])
+
+
+_ANGLE_AND_SLERP = [
+    lambda q: quat.geodesic_angle(q, [1.0, 0, 0, 0]),
+    lambda q: quat.geodesic_angle([1.0, 0, 0, 0], q),
+    lambda q: quat.slerp(q, [1.0, 0, 0, 0], 0.5),
+    lambda q: quat.slerp([1.0, 0, 0, 0], q, 0.5),
+]
+
+
+@pytest.mark.parametrize("call", _ANGLE_AND_SLERP)
+@pytest.mark.parametrize(
+    ("q", "words"),
+    [([0.0, 0.0, 0.0, 0.0], "zero quaternion, which is no rotation"), ([np.nan, 0, 0, 1], "NaN")],
+)
+def test_geodesic_angle_and_slerp_refuse_what_is_no_rotation(call, q, words):
+    """A zero quaternion once gave the angle 0 (atan2(0, 0)) and slerp a NaN."""
+    with pytest.raises(quat.GeometryError, match=words):
+        call(np.asarray(q))
+
+
+@pytest.mark.parametrize("scale", [2.0, 1e-3, 1e300, -7.0])
+def test_geodesic_angle_and_slerp_take_a_longer_quaternion_as_its_rotation(scale):
+    """A float32 map's weights are unit to about 1e-3 only: they stand for the rotations
+    they scale to, as SciPy's Rotation takes them."""
+    a, b = Rotation.random(50, random_state=3), Rotation.random(50, random_state=4)
+    qa, qb = rot_to_wxyz(a), rot_to_wxyz(b)
+    want = (a.inv() * b).magnitude()
+    np.testing.assert_allclose(quat.geodesic_angle(qa * scale, qb), want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(quat.geodesic_angle(qa, qb * scale), want, rtol=0, atol=1e-12)
+    mid = quat.slerp(qa * scale, qb, 0.3)
+    assert quat.geodesic_angle(mid, quat.slerp(qa, qb, 0.3)).max() <= 1e-12
+    np.testing.assert_allclose(np.linalg.norm(mid, axis=-1), 1.0, rtol=0, atol=1e-15)
+
+
+def test_as_unit_quick_test_agrees_with_the_exact_one_at_the_tolerance():
+    """Around ``1 +- UNIT_TOL`` the one-pass test of ``|q|^2`` never passes what the exact
+    test of ``| |q| - 1 |`` refuses (brute force over norms packed about both edges)."""
+    tol = quat.UNIT_TOL
+    for edge in (1.0 - tol, 1.0 + tol):
+        norms = edge + np.linspace(-4e-15, 4e-15, 801)
+        q = np.zeros((norms.size, 4))
+        q[:, 0] = norms
+        for row, n in zip(q, norms, strict=True):
+            exact = abs(float(np.linalg.norm(row)) - 1.0) <= tol
+            try:
+                quat.as_unit(row)
+                passed = True
+            except quat.GeometryError:
+                passed = False
+            assert passed == exact, n
 
 
 def test_as_quat_names_the_argument():
@@ -643,5 +755,6 @@ def test_as_unit_names_a_zero_quaternion_as_such():
 def test_helpers_refuse_what_is_not_quaternions(fn, args):
     """0-d values, None, ragged lists and (..., 3) arrays gave IndexError or NumPy's
     ValueError, or a wrong-shaped answer."""
-    with pytest.raises(quat.GeometryError, match=r"must (have shape|be an array of numbers)"):
+    match = r"must (have shape|be an array of numbers|hold real numbers)"
+    with pytest.raises(quat.GeometryError, match=match):
         fn(*args)

@@ -253,7 +253,7 @@ class JointFrame:
         out = limiter.correct(qm)
         moved = ~np.all(out == qm, axis=-1)
         if not np.any(moved):
-            return np.asarray(q, dtype=np.float64)
+            return np.array(q, dtype=np.float64)  # a copy: never the caller's own array
         back = quat.same_hemisphere(self.from_map(out), q)
         return np.where(moved[..., None], back, q)
 

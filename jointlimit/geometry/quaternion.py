@@ -59,6 +59,12 @@ __all__ = [
 UNIT_TOL = 1e-6
 #: Below this norm a quaternion (or a vector) is treated as zero.
 _ZERO_NORM = 1e-12
+#: :func:`as_unit`'s quick test of ``|q|^2`` keeps this share inside ``(1 +- tol)^2``, so
+#: that whatever it passes the exact test of ``| |q| - 1 |`` passes too.
+_BAND = 1.0 + 1e-12
+#: Array kinds that float64 conversion would take in silence: complex (imaginary parts
+#: dropped), strings ("1.0" read as 1.0), times and durations, raw bytes.
+_NOT_NUMBERS = {"c": "complex", "U": "string", "S": "bytes", "m": "time", "M": "time", "V": "raw"}
 
 
 class GeometryError(Error, ValueError):
@@ -91,12 +97,6 @@ def as_quat(q, *, name: str = "q") -> np.ndarray:
     Raises:
         ValueError: if the trailing axis is not 4 long or any entry is NaN or infinite.
     """
-    try:
-        complex_ = np.iscomplexobj(q)  # (converts a list: a ragged one fails here)
-    except (TypeError, ValueError):
-        complex_ = False  # _quats says why
-    if complex_:  # float64 conversion would drop the imaginary parts in silence
-        raise GeometryError(f"{name} must hold real numbers; got a complex array")
     arr = _quats(np, q, name)
     if not np.all(np.isfinite(arr)):
         bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=-1)))
@@ -119,6 +119,9 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
     Raises:
         GeometryError: wrong shape, non-finite entries, or ``| |q| - 1 | > tol``.
     """
+    arr = _quats(np, q, name)
+    if _surely_unit(arr, tol):
+        return arr
     arr = as_quat(q, name=name)
     err = np.abs(_unit_rows(arr)[1][..., 0] - 1.0)  # inf for a huge one: not unit
     bad = ~(err <= tol)  # NaN (an all-zero quaternion) counts as not unit
@@ -136,6 +139,26 @@ def as_unit(q, *, name: str = "q", tol: float = UNIT_TOL) -> np.ndarray:
             f"(tolerance {tol:g}); call jointlimit.geometry.quaternion.normalize first"
         )
     return arr
+
+
+def _surely_unit(arr: np.ndarray, tol: float) -> bool:
+    """The common case in one pass: every ``|q|^2`` well inside ``(1 +- tol)^2`` (so
+    finite, and ``| |q| - 1 | <= tol``). False says only "look closer"."""
+    lo, hi = (1.0 - tol) ** 2 * _BAND, (1.0 + tol) ** 2 / _BAND
+    with np.errstate(over="ignore", invalid="ignore"):  # (1e300 squared: looked at closer)
+        if arr.ndim == 1:  # one quaternion (a physics step's): Python floats, no temporaries
+            return lo <= float(arr.dot(arr)) <= hi
+        if not arr.size:
+            return False
+        n2 = np.einsum("...i,...i", arr, arr)
+        return bool(lo <= n2.min() and n2.max() <= hi)  # (NaN fails both)
+
+
+def _rotations(q, name: str) -> np.ndarray:
+    """``q`` as unit quaternions: unit ones as they are, others (non-zero, finite)
+    scaled to the rotations they stand for."""
+    arr = _quats(np, q, name)
+    return arr if _surely_unit(arr, UNIT_TOL) else normalize(arr, name=name)
 
 
 def normalize(q, *, name: str = "q") -> np.ndarray:
@@ -168,7 +191,9 @@ def unit_vector(v, *, name: str = "v", size: int = 3) -> np.ndarray:
             vector (norm below 1e-9), each named by ``name``.
     """
     try:
-        a = np.asarray(v, dtype=np.float64)
+        a = _array(np, v, name)
+    except GeometryError:
+        raise
     except (TypeError, ValueError):
         a = None
     if a is None or a.shape != (size,):
@@ -190,9 +215,23 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     return out
 
 
-def _array(xp, a):
-    """``a`` as an array of ``xp``: float64 for NumPy, the input's own dtype otherwise."""
-    return np.asarray(a, dtype=np.float64) if xp is np else xp.asarray(a)
+def _array(xp, a, name: str = "q"):
+    """``a`` as an array of ``xp``: float64 for NumPy, the input's own dtype otherwise;
+    a complex, string, time or raw NumPy array is one GeometryError naming ``name``."""
+    if xp is not np:
+        return xp.asarray(a)
+    raw = a if isinstance(a, np.ndarray) else np.asarray(a)  # (a ragged list fails here)
+    kind = _NOT_NUMBERS.get(raw.dtype.kind)
+    if kind is None and raw.dtype.kind == "O":  # objects: float64 must take each one
+        kind = next((_NOT_NUMBERS[k] for k in ("c", "U", "S") if _holds(raw, k)), None)
+    if kind is not None:
+        raise GeometryError(f"{name} must hold real numbers; got {kind} values ({raw.dtype})")
+    return raw.astype(np.float64, copy=False)
+
+
+def _holds(raw: np.ndarray, kind: str) -> bool:
+    """True where an object array holds a value of NumPy's dtype kind ``kind``."""
+    return any(np.asarray(x).dtype.kind == kind for x in raw.flat)
 
 
 def _quats(xp, a, name: str = "q"):
@@ -208,10 +247,10 @@ def _vectors(xp, a, name: str):
 
 
 def _last_axis(xp, a, name: str, size: int, what: str):
-    if getattr(getattr(a, "dtype", None), "kind", "") in ("m", "M"):  # float64 would take them
-        raise GeometryError(f"{name} must be an array of numbers; got dtype {a.dtype}")
     try:
-        arr = _array(xp, a)
+        arr = _array(xp, a, name)
+    except GeometryError:
+        raise
     except (TypeError, ValueError) as exc:
         raise GeometryError(
             f"{name} must be an array of numbers of shape (..., {size}): {exc}"
@@ -299,11 +338,13 @@ def conjugate(q, *, xp=np) -> np.ndarray:
 
 
 def rotate(q, v, *, xp=np) -> np.ndarray:
-    """Rotate 3-vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` (``mju_rotVecQuat``)."""
-    q = _quats(xp, q)
-    v = _array(xp, v)
-    if v.shape[-1:] != (3,):
-        raise GeometryError(f"v must have shape (..., 3); got shape {v.shape}")
+    """Rotate 3-vectors ``v (..., 3)`` by unit quaternions ``q (..., 4)`` (``mju_rotVecQuat``).
+
+    With NumPy ``q`` is checked to be unit (:func:`as_unit`): the formula of a longer
+    quaternion is no rotation.
+    """
+    q = as_unit(q) if xp is np else _quats(xp, q)
+    v = _vectors(xp, v, "v")
     w = q[..., :1]
     u = q[..., 1:]
     # v' = v + 2 u x (u x v + w v)
@@ -316,15 +357,13 @@ def from_axis_angle(axis, angle) -> np.ndarray:
 
     The axis is normalised; a zero axis is an error.
     """
+    axis = _vectors(np, axis, "axis")
     try:
-        axis = np.asarray(axis, dtype=np.float64)
-        angle = np.asarray(angle, dtype=np.float64)
+        angle = _array(np, angle, "angle")
+    except GeometryError:
+        raise
     except (TypeError, ValueError):
-        raise GeometryError(
-            f"axis and angle must be numbers; got {axis!r:.60}, {angle!r:.60}"
-        ) from None
-    if axis.shape[-1:] != (3,):
-        raise GeometryError(f"axis must have shape (..., 3); got shape {axis.shape}")
+        raise GeometryError(f"angle must be numbers; got {angle!r:.60}") from None
     if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
         raise GeometryError("axis and angle must be finite")
     try:
@@ -334,11 +373,13 @@ def from_axis_angle(axis, angle) -> np.ndarray:
             f"axis and angle have batch shapes {axis.shape[:-1]} and {angle.shape}, which "
             "do not broadcast together"
         ) from None
-    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    if axis.size and np.any(np.max(np.abs(axis), axis=-1) < _ZERO_NORM / 2.0):
+        raise GeometryError("axis must be non-zero")
+    unit, n = _unit_rows(axis)  # (1e200, 0, 0) is the x axis, not a zero one
     if np.any(n < _ZERO_NORM):
         raise GeometryError("axis must be non-zero")
     half = 0.5 * angle[..., None]
-    vec = np.sin(half) * axis / n
+    vec = np.sin(half) * unit
     # Broadcast the scalar part too, so one angle works for many axes.
     w = np.broadcast_to(np.cos(half), vec.shape[:-1] + (1,))
     return np.concatenate([w, vec], axis=-1)
@@ -361,9 +402,11 @@ def geodesic_angle(a, b) -> np.ndarray:
     """Rotation angle (radians, in ``[0, pi]``) between rotations ``a`` and ``b``.
 
     Sign-invariant: ``geodesic_angle(q, -q) == 0``. Uses ``2 atan2(|a* b|_vec, |a . b|)``,
-    which stays accurate for tiny angles where ``2 acos(|a . b|)`` does not.
+    which stays accurate for tiny angles where ``2 acos(|a . b|)`` does not. A quaternion
+    that is not unit stands for the rotation it scales to (a float32 map's weights, say);
+    a zero one is an error.
     """
-    a, b = _quats(np, a, "a"), _quats(np, b, "b")
+    a, b = _rotations(a, "a"), _rotations(b, "b")
     rel = multiply(conjugate(a), b)
     return 2.0 * np.arctan2(np.linalg.norm(rel[..., 1:], axis=-1), np.abs(rel[..., 0]))
 
@@ -372,10 +415,11 @@ def slerp(a, b, t) -> np.ndarray:
     """Spherical linear interpolation from ``a`` (``t = 0``) to ``b`` (``t = 1``).
 
     Follows the shorter arc (``b`` is flipped into ``a``'s hemisphere). ``t`` broadcasts
-    against the leading axes. Nearly equal inputs fall back to normalised lerp.
+    against the leading axes. Nearly equal inputs fall back to normalised lerp. Inputs
+    that are not unit are scaled to unit first; a zero one is an error.
     """
-    a = _quats(np, a, "a")
-    b = same_hemisphere(b, a)
+    a = _rotations(a, "a")
+    b = same_hemisphere(_rotations(b, "b"), a)
     try:
         t = np.asarray(t, dtype=np.float64)[..., None]
     except (TypeError, ValueError):

@@ -695,7 +695,7 @@ class SwingTwistLimit:
         e1, e2, ax = (tuple(v.tolist()) for v in self.frame)
         a, b, lo, hi = self.params()
         moved, p = project_floats(tuple(q.tolist()), e1, e2, ax, a, b, lo, hi, self.tol_deg)
-        return np.array(p) if moved else q
+        return np.array(p) if moved else q.copy()  # (never the caller's own array)
 
 
 def _pair(v, name: str) -> tuple[float, float]:

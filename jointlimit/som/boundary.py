@@ -221,7 +221,7 @@ def _checked_table(table, name: str) -> np.ndarray:
     if np.iscomplexobj(table):
         raise BoundaryError(f"{name} must be an array of real numbers; got complex ones")
     try:
-        t = np.ascontiguousarray(table, dtype=np.float64)
+        t = np.array(table, dtype=np.float64, order="C")  # always a copy: sorted below
     except (TypeError, ValueError) as exc:
         raise BoundaryError(f"{name} must be an array of numbers: {exc}") from None
     if t.ndim != 2 or t.shape[1] != ROW:
@@ -231,8 +231,6 @@ def _checked_table(table, name: str) -> np.ndarray:
     problem = table_problem(t)
     if problem is not None:
         raise BoundaryError(f"{name}: {problem}")
-    if t is table:
-        t = t.copy()
     _nearest_facets_first(t)
     t.setflags(write=False)
     return t

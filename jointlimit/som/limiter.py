@@ -496,6 +496,12 @@ class SOMLimiter:
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        out = self._correct(q, backend)
+        if isinstance(q, np.ndarray) and np.may_share_memory(out, q):
+            return out.copy()  # a valid pose comes back equal, never as the caller's array
+        return out
+
+    def _correct(self, q, backend: str | None) -> np.ndarray:
         if self._tab is not None and self.mode != "target":
             return self._correct_rows(q)
         if self.twist == "free":

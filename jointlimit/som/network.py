@@ -220,7 +220,12 @@ class SOM:
             not isinstance(self.boundary, Boundary) or self.boundary.n_nodes != self.config.n_nodes
         ):
             raise SOMError(f"boundary must be a Boundary of {self.config.n_nodes} nodes")
-        w = np.asarray(self.weights, dtype=np.float64)
+        if np.iscomplexobj(self.weights):  # float64 would drop the imaginary parts
+            raise SOMError("weights must be real numbers; got complex ones")
+        try:  # always a copy, so that the caller's array keeps its flags and values
+            w = np.array(self.weights, dtype=np.float64)
+        except (TypeError, ValueError) as exc:
+            raise SOMError(f"weights must be an array of numbers: {exc}") from None
         if w.shape != (self.config.n_nodes, 4):
             raise SOMError(
                 f"weights must have shape ({self.config.n_nodes}, 4) for a "
@@ -231,7 +236,13 @@ class SOM:
         w.setflags(write=False)
         object.__setattr__(self, "weights", w)
         if self.threshold is not None:
-            t = float(self.threshold)
+            t = self.threshold
+            if isinstance(t, str | bytes | bool | np.bool_):  # float() would take "0.1"
+                raise SOMError(f"threshold must be a finite number >= 0; got {t!r}")
+            try:
+                t = float(t)
+            except (TypeError, ValueError, OverflowError):
+                raise SOMError(f"threshold must be a finite number >= 0; got {t!r}") from None
             if not np.isfinite(t) or t < 0:
                 raise SOMError(f"threshold must be a finite number >= 0; got {self.threshold!r}")
             object.__setattr__(self, "threshold", t)
