@@ -83,6 +83,7 @@ def _restore_control_callback():
     disp.previous = None
     disp.installed = False
     disp._stages = {}
+    disp._chained = False
     assert leaked is None, f"a control callback was left installed: {leaked!r}"
     assert not stale and not installed, f"the dispatcher still holds {stale!r}"
 
@@ -1194,3 +1195,134 @@ def test_unnamed_ball_joints_are_governed_by_their_hash_id(tmp_path):
         assert r.violation_deg("post").max() < (1e-6 if name == "cone" else 5.0)
     limited = build_setup("mujoco", path, joints="#1").model
     assert limited.jnt_limited.tolist() == [0, 1]  # the unnamed joint got the limit
+
+
+# ----------------------------------------------- the process-wide callback, shared by users
+def _outside_start(d: mujoco.MjData) -> None:
+    d.qpos[:4] = quat.from_axis_angle([1.0, 0.0, 0.0], math.radians(80.0))  # swing 80 deg
+
+
+def test_a_callback_installed_inside_the_block_is_reported_and_left_in_place(arm):
+    # (it took the dispatcher's place: the steps after it went uncorrected, in silence)
+    limits = JointLimits(arm, SwingCone(30.0))
+    other = mujoco.MjModel.from_xml_string(SMALL_BALL_XML)
+    d = mujoco.MjData(arm)
+
+    def mine(m, d_):
+        pass
+
+    try:
+        with pytest.raises(JointLimitError, match="replaced inside attached"):
+            with limits.attached():
+                mujoco.set_mjcb_control(mine)
+                with pytest.raises(AttachError, match="replaced inside an open attached"):
+                    with JointLimits(other, SwingCone(30.0)).attached():
+                        pass
+                _outside_start(d)
+                mujoco.mj_step(arm, d)
+        assert mujoco.get_mjcb_control() is mine
+        assert limits.corrections == 0  # it was indeed not applied
+    finally:
+        mujoco.set_mjcb_control(None)
+    with limits.attached():  # and the dispatcher installs again afterwards
+        assert mujoco.get_mjcb_control() is attach_mod._DISPATCHER
+
+
+def test_a_callback_that_replaces_the_dispatcher_and_calls_it_is_no_fault(arm):
+    limits = JointLimits(arm, SwingCone(30.0))
+    d = mujoco.MjData(arm)
+    calls = []
+    try:
+        with limits.attached():
+            ours = mujoco.get_mjcb_control()
+
+            def wrapper(m, d_):
+                calls.append(d_.time)
+                ours(m, d_)
+
+            mujoco.set_mjcb_control(wrapper)
+            _outside_start(d)
+            mujoco.mj_step(arm, d)
+            mujoco.set_mjcb_control(ours)
+        assert calls and limits.corrections == 1
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+def _step_own_arm(model, cone_deg, steps, start, barrier=None):
+    """Attach a cone to ``model`` and step it under fixed torques; the qpos history."""
+    limits = JointLimits(model, SwingCone(cone_deg))
+    d = mujoco.MjData(model)
+    d.qpos[:4] = start
+    d.qfrc_applied[:3] = [60.0, -25.0, 10.0]
+    hist = []
+    if barrier is not None:
+        barrier.wait()
+    with limits.attached():
+        for _ in range(steps):
+            mujoco.mj_step(model, d)
+            hist.append(d.qpos.copy())
+    return np.array(hist), limits.corrections
+
+
+def test_threads_attaching_and_stepping_their_own_models_equal_serial_runs():
+    """Threads that each open a block on their own model at once once raced in the
+    dispatcher: it recorded itself as the previous callback (RecursionError in every
+    step after) or uninstalled itself under a block still open (about one round in 15
+    of these)."""
+    import sys
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    n, steps = 16, 3
+    rng = np.random.default_rng(11)
+    starts = quat.from_axis_angle(rng.normal(size=(n, 3)), rng.uniform(1.0, 1.5, n))
+    cones = np.linspace(20.0, 45.0, n)  # each start lies outside its cone
+    models = [mujoco.MjModel.from_xml_path(str(ARM_PATH)) for _ in range(n)]
+    serial = [_step_own_arm(models[i], cones[i], steps, starts[i]) for i in range(n)]
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)  # switch threads as often as Python will
+    try:
+        for _ in range(100):
+            barrier = threading.Barrier(n)
+            with ThreadPoolExecutor(n) as pool:
+                runs = list(
+                    pool.map(
+                        lambda i, b=barrier: _step_own_arm(
+                            models[i], cones[i], steps, starts[i], b
+                        ),
+                        range(n),
+                    )
+                )
+            for (h, c), (h0, c0) in zip(runs, serial, strict=True):
+                np.testing.assert_array_equal(h, h0)
+                assert c == c0 > 0
+            assert mujoco.get_mjcb_control() is None
+            assert attach_mod._DISPATCHER.previous is None
+            assert not attach_mod._DISPATCHER.installed
+    finally:
+        sys.setswitchinterval(old)
+
+
+def test_mj_forward_inside_the_block_corrects_qpos_after_the_kinematics(arm):
+    # The documented limit of callback mode: mj_forward computes xquat before the
+    # control callback corrects qpos; apply(forward=True) leaves the two consistent.
+    limits = JointLimits(arm, SwingCone(30.0))
+    body = arm.jnt_bodyid[mujoco.mj_name2id(arm, mujoco.mjtObj.mjOBJ_JOINT, limits.joints[0].joint)]
+    d = mujoco.MjData(arm)
+    _outside_start(d)
+    before = d.qpos[:4].copy()
+    with limits.attached():
+        mujoco.mj_forward(arm, d)
+    assert quat.geodesic_angle(d.qpos[:4], before) > 0.1  # corrected ...
+    parent = d.xquat[arm.body_parentid[body]]
+    pose = quat.multiply(quat.multiply(parent, arm.body_quat[body]), before)
+    assert quat.geodesic_angle(d.xquat[body], pose) < 1e-9  # ... after xquat was computed
+    e = mujoco.MjData(arm)  # apply(forward=True) in place of that mj_forward
+    _outside_start(e)
+    assert limits.apply(e, forward=True) == 1
+    np.testing.assert_allclose(e.qpos, d.qpos, atol=1e-12)
+    pose = quat.multiply(
+        quat.multiply(e.xquat[arm.body_parentid[body]], arm.body_quat[body]), e.qpos[:4]
+    )
+    assert quat.geodesic_angle(e.xquat[body], pose) < 1e-9

@@ -393,21 +393,78 @@ def test_composite_refusal_without_a_kernel(hinged):
             pass
 
 
-def test_a_callback_installed_inside_the_block_is_left_in_place(arm):
-    # (the block's end removed whatever control callback was installed, the user's too)
+def test_a_callback_installed_inside_the_block_is_reported_and_left_in_place(arm):
+    # (the block's end once removed whatever callback was installed, the user's too; then
+    # it kept it, but a block opened meanwhile registered a row nobody served, in silence)
     def mine(m, d):
         pass
 
-    limits = JointLimits(arm, SwingCone(45.0))
+    limits = JointLimits(arm, SwingCone(30.0))
+    two = mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+    d = mujoco.MjData(arm)
     try:
-        with limits.attached(compiled=True):
-            mujoco.set_mjcb_control(mine)
+        with pytest.raises(JointLimitError, match="replaced inside attached"):
+            with limits.attached(compiled=True):
+                mujoco.set_mjcb_control(mine)
+                with pytest.raises(AttachError, match="replaced inside an open"):
+                    with JointLimits(two, SwingCone(30.0)).attached(compiled=True):
+                        pass
+                d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]  # outside, and not corrected
+                mujoco.mj_step(arm, d)
         assert mujoco.get_mjcb_control() is mine
+        assert limits.corrections == 0
     finally:
         mujoco.set_mjcb_control(None)
     with limits.attached(compiled=True):  # and the compiled callback installs again
         assert mujoco.get_mjcb_control() is not None
     assert mujoco.get_mjcb_control() is None
+
+
+def _step_own(model, cone_deg, steps, barrier=None):
+    limits = JointLimits(model, SwingCone(cone_deg))
+    d = mujoco.MjData(model)
+    d.qfrc_applied[: model.nv] = 50.0
+    hist = []
+    if barrier is not None:
+        barrier.wait()
+    with limits.attached(compiled=True):
+        for _ in range(steps):
+            mujoco.mj_step(model, d)
+            hist.append(d.qpos.copy())
+    return np.array(hist), limits.corrections
+
+
+def test_threads_attaching_and_stepping_their_own_models_equal_serial_runs():
+    """Threads that each open a compiled block on their own model at once once took the
+    same registry row (one model's limits then governed another's steps)."""
+    import sys
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    n, steps = 6, 200
+    xml = (maps.models_dir() / "arm.xml").read_text()
+    models = [mujoco.MjModel.from_xml_string(xml) for _ in range(n)]
+    cones = np.linspace(15.0, 40.0, n)
+    serial = [_step_own(models[i], cones[i], steps) for i in range(n)]
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        for _ in range(3):
+            barrier = threading.Barrier(n)
+            with ThreadPoolExecutor(n) as pool:
+                runs = list(
+                    pool.map(
+                        lambda i, b=barrier: _step_own(models[i], cones[i], steps, b), range(n)
+                    )
+                )
+            for (h, c), (h0, c0) in zip(runs, serial, strict=True):
+                np.testing.assert_array_equal(h, h0)
+                assert c == c0 > 0
+            assert mujoco.get_mjcb_control() is None
+            assert not ccallback.dispatcher().installed
+            assert all(x is None for x in ccallback.dispatcher().limits)
+    finally:
+        sys.setswitchinterval(old)
 
 
 _FIRST_BLOCK = """\

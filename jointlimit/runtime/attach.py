@@ -61,6 +61,7 @@ import contextlib
 import dataclasses
 import math
 import os
+import threading
 import warnings
 import weakref
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -865,29 +866,43 @@ class JointLimits:
         is left alone and reported when the block ends. In either mode the correction happens
         inside ``mj_step`` before MuJoCo integrates, so ``data.qpos`` after the step is
         the corrected state moved on by one step; call :meth:`apply` after ``mj_step``
-        where that post-step state must itself be limited.
+        where that post-step state must itself be limited. The callback runs inside
+        ``mj_forward`` too, after MuJoCo's position and velocity stages: an
+        ``mj_forward`` inside the block leaves ``qpos`` corrected but ``xpos``,
+        ``xquat``, sensors and contacts describing the pose before the correction (as
+        that step's forces are); ``apply(data, forward=True)`` in place of that
+        ``mj_forward`` leaves them consistent.
+
+        MuJoCo's control callback is one for the whole process. Install your own one
+        before the first block: the Python dispatcher calls it after correcting. A
+        callback installed inside a block replaces the dispatcher, and unless it calls
+        the one it replaced its steps go uncorrected: the block reports that when it
+        ends, and a block opened meanwhile is refused. Threads may each attach and step
+        their own models at once.
 
         Raises:
             ValueError: ``compiled=True`` without the numba engine.
             RuntimeError: ``compiled=True`` with another control callback installed, or a
                 MuJoCo whose struct layout does not check out; another ``JointLimits``
                 already attached to the same model; a nested ``compiled=True`` block of
-                the same limits.
+                the same limits; the control callback replaced inside an open block.
             JointLimitError: (``compiled=True``, at the end of the block) a step's state
                 failed a check; that step was left uncorrected. (Either mode, at the end
                 of the block) a model like the limits' was stepped and not governed, as
-                above.
+                above, or the control callback was replaced inside the block.
         """
         if not compiled:
-            if _compiled_installed():
-                raise AttachError(
-                    "the compiled callback is installed (another attached(compiled=True) "
-                    "block): nest attached(compiled=True) blocks instead"
-                )
-            _DISPATCHER.add(self)
+            with _ATTACH_LOCK:  # (threads attaching their own models: one at a time)
+                if _compiled_installed():
+                    raise AttachError(
+                        "the compiled callback is installed (another attached(compiled=True) "
+                        "block): nest attached(compiled=True) blocks instead"
+                    )
+                _DISPATCHER.add(self)
 
             def detach(failed: bool) -> None:
-                missed = _DISPATCHER.remove(self)
+                with _ATTACH_LOCK:
+                    missed = _DISPATCHER.remove(self)
                 if missed and not failed:
                     raise JointLimitError(missed)
 
@@ -904,29 +919,33 @@ class JointLimits:
                 "attached(compiled=True) needs the numba engine (numba installed, "
                 "SwingCone/SOMLimiter limiters); this JointLimits runs the python engine"
             )
-        if _DISPATCHER.installed:
-            raise AttachError(
-                "the Python dispatcher is installed (another attached() block): "
-                "use compiled=True for every block, or for none"
-            )
-        current = mujoco.get_mjcb_control()
-        if current is not None and not _compiled_installed():  # before any probe compiles
-            raise AttachError(
-                f"a control callback is already installed ({current!r}); the compiled "
-                "callback cannot chain it: use attached() without compiled=True"
-            )
-        from . import ccallback
+        with _ATTACH_LOCK:
+            if _DISPATCHER.installed:
+                raise AttachError(
+                    "the Python dispatcher is installed (another attached() block): "
+                    "use compiled=True for every block, or for none"
+                )
+            current = mujoco.get_mjcb_control()
+            if current is not None and not _compiled_installed():  # before any probe compiles
+                raise AttachError(
+                    f"a control callback is already installed ({current!r}); the compiled "
+                    "callback cannot chain it: use attached() without compiled=True"
+                )
+            from . import ccallback
 
-        cc = ccallback.dispatcher()
-        row = cc.add(self)
-        self._compiled_row = (cc, row)
+            cc = ccallback.dispatcher()
+            row = cc.add(self)
+            self._compiled_row = (cc, row)
 
         def detach_compiled(failed: bool) -> None:
             self._compiled_row = None
-            count, code, t, others, t_other = cc.remove(row)
+            with _ATTACH_LOCK:
+                count, code, t, others, t_other, replaced = cc.remove(row)
             self._corrections += count
             if code and not failed:
                 self._raise_compiled_error(code, t)
+            if replaced and not failed:
+                raise JointLimitError(_replaced_note(replaced, "attached(compiled=True)"))
             if others and not failed:
                 raise JointLimitError(
                     f"another MjModel with the sizes of the limits' model ({_sizes(self.model)};"
@@ -1159,6 +1178,7 @@ class _Dispatcher:
         self.depth: dict[int, int] = {}  # open attached() blocks per model
         self.previous = None
         self.installed = False
+        self._chained = False  # called by a callback that replaced it (so not replaced)
         self._stages: dict[int, list[float]] = {}
         # id of a model that is none of the attached ones -> (weak reference to it, the
         # limits that govern it or None); cleared whenever the attachments change
@@ -1166,19 +1186,29 @@ class _Dispatcher:
         self._missed: dict[int, str] = {}  # model key -> why a like model went ungoverned
 
     def add(self, limits: JointLimits) -> None:
+        """Open one block of ``limits`` (called under ``_ATTACH_LOCK``)."""
         key = id(limits.model)
+        if key in self.limits and self.limits[key] is not limits:
+            raise AttachError(
+                "another JointLimits is already attached to this model; "
+                "combine the joints into one JointLimits"
+            )
+        replaced = self.replaced()
+        if replaced is not None:  # its steps would go uncorrected, and nobody would know
+            raise AttachError(
+                f"the control callback was replaced inside an open attached() block (it is "
+                f"now {replaced}), so these limits would not be applied: install your own "
+                "callback before the first block (the dispatcher calls it after correcting)"
+            )
         if key in self.limits:
-            if self.limits[key] is not limits:
-                raise AttachError(
-                    "another JointLimits is already attached to this model; "
-                    "combine the joints into one JointLimits"
-                )
             self.depth[key] += 1  # a nested block of the same limits
             return
         if not self.installed:
-            self.previous = mujoco.get_mjcb_control()
+            previous = mujoco.get_mjcb_control()
+            self.previous = None if previous is self else previous  # (never itself)
             mujoco.set_mjcb_control(self)
             self.installed = True
+            self._chained = False
         self.limits[key] = limits
         self.depth[key] = 1
         self._others = {}
@@ -1198,12 +1228,24 @@ class _Dispatcher:
         self._others = {}
         if not self.limits:
             self._missed = {}
+        replaced = self.replaced()
+        if replaced is not None:
+            note = _replaced_note(replaced, "attached()")
+            missed = note if missed is None else f"{note}; and {missed}"
         if not self.limits and self.installed:
             if mujoco.get_mjcb_control() is self:
                 mujoco.set_mjcb_control(self.previous)
-            self.previous = None
+            self.previous = None  # (a callback installed inside the block stays)
             self.installed = False
         return missed
+
+    def replaced(self) -> str | None:
+        """What replaced this dispatcher as MuJoCo's control callback while installed,
+        unless that callback calls this one (as seen in a step); None if nothing did."""
+        if not self.installed or self._chained:
+            return None
+        current = mujoco.get_mjcb_control()
+        return None if current is self else repr(current)
 
     def _governing(self, m) -> JointLimits | None:
         """The limits that govern model ``m``: its own, else those of the one attached
@@ -1241,8 +1283,12 @@ class _Dispatcher:
         return found
 
     def __call__(self, m, d) -> None:
-        limits = self._governing(m)
-        if limits is not None and self._is_step_start(m, d):
+        with _ATTACH_LOCK:  # (the lookups write caches that add and remove clear)
+            limits = self._governing(m)
+            start = limits is not None and self._is_step_start(m, d)
+            if not self._chained and mujoco.get_mjcb_control() is not self:
+                self._chained = True  # another callback took our place and calls us
+        if start:
             try:
                 limits.apply(d)
             except JointLimitError:
@@ -1269,6 +1315,19 @@ class _Dispatcher:
 
 
 _DISPATCHER = _Dispatcher()
+#: Held while a block opens or closes (either dispatcher) and while the Python
+#: dispatcher looks up a step's limits: threads attaching and stepping their own models
+#: at once must not take the same registry row or record the dispatcher as its own
+#: previous callback.
+_ATTACH_LOCK = threading.RLock()
+
+
+def _replaced_note(current: str, block: str) -> str:
+    return (
+        f"MuJoCo's control callback was replaced inside {block} (it is now {current}): "
+        "steps taken after that were not limited; install your own control callback "
+        "before the block (attached() calls it after correcting)"
+    )
 
 
 @contextlib.contextmanager

@@ -531,13 +531,17 @@ class _Compiled:
                 "another JointLimits is already attached to this model; "
                 "combine the joints into one JointLimits"
             )
-        if not self.installed:
-            current = mujoco.get_mjcb_control()
-            if current is not None:
-                raise AttachError(
-                    f"a control callback is already installed ({current!r}); the compiled "
-                    "callback cannot chain it: use attached() without compiled=True"
-                )
+        current = mujoco.get_mjcb_control()
+        if not self.installed and current is not None:
+            raise AttachError(
+                f"a control callback is already installed ({current!r}); the compiled "
+                "callback cannot chain it: use attached() without compiled=True"
+            )
+        if self.installed and current is not self.cfunc.ctypes:  # would run uncorrected
+            raise AttachError(
+                "the control callback was replaced inside an open attached(compiled=True) "
+                f"block (it is now {current!r}), so these limits would not be applied"
+            )
         free = [r for r in range(MAX_ATTACHED) if self.limits[r] is None]
         if not free:
             raise AttachError(f"the compiled callback serves at most {MAX_ATTACHED} models")
@@ -568,21 +572,24 @@ class _Compiled:
             self.installed = True
         return r
 
-    def remove(self, r: int) -> tuple[int, int, float, int, float]:
+    def remove(self, r: int) -> tuple[int, int, float, int, float, str | None]:
         """Unregister row ``r``: ``(corrections, error code, error time, calls for
-        another model of its sizes, the first such call's time)``."""
+        another model of its sizes, the first such call's time, what replaced the
+        callback meanwhile or None)``."""
         self.registry[r, R_MODEL] = 0  # first: the row goes dead with it
         row = self.registry[r].copy()
         self.registry[r, :] = 0
         self.limits[r] = None
         self.tables[r] = None
+        current = mujoco.get_mjcb_control()
+        replaced = None if not self.installed or current is self.cfunc.ctypes else repr(current)
         if all(x is None for x in self.limits) and self.installed:
             # (a callback the user installed inside the block stays: only ours goes)
-            if mujoco.get_mjcb_control() is self.cfunc.ctypes:
+            if replaced is None:
                 mujoco.set_mjcb_control(None)
             self.installed = False
         t, t_other = (float(x) for x in row[[R_ERR_T, R_OTHER_T]].view(np.float64))
-        return int(row[R_COUNT]), int(row[R_ERR]), t, int(row[R_OTHER]), t_other
+        return int(row[R_COUNT]), int(row[R_ERR]), t, int(row[R_OTHER]), t_other, replaced
 
     def counts(self, r: int) -> int:
         return int(self.registry[r, R_COUNT])
