@@ -925,13 +925,6 @@ def _run_comparison(
     names = OUTPUTS + (() if args.no_render else (RENDERED,))
     for name in names:  # each before the runs, which would be wasted
         check_output(args.out / name)
-    from .experiments.setups import SOM_METHODS
-
-    if args.map and not set(limiters) & set(SOM_METHODS):
-        raise UserError(
-            f"--map {args.map}: no map limiter runs ({', '.join(limiters)}); add one of "
-            f"{', '.join(SOM_METHODS)} to --limiters, or drop --map"
-        )
     som = _judging_map(args.map, "--map") if args.map else None
     if som is not None and som.cone is None:  # the runs' metrics are against a cone
         raise UserError(

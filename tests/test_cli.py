@@ -589,10 +589,6 @@ def test_a_signal_after_the_outputs_are_written_still_says_so(tmp_path):
         (["compare", "--limiters", " , ", "--out", "{tmp}/c"], "no limiter named"),
         (["compare", "--scenarios", "held_push,,held_push", "--out", "{tmp}/c"], "empty scenario"),
         (["compare", "--limiters", "cone, ", "--out", "{tmp}/c"], "an empty limiter name"),
-        (
-            ["compare", "--map", "m.npz", "--limiters", "none,cone", "--out", "{tmp}/c"],
-            "--map m.npz: no map limiter runs (none, cone); add one of som_discrete",
-        ),
         (["ranges", "--make-shoulder-maps", "{tmp}/d", "--out", "{tmp}/e"], "drop --out"),
         (["ranges", "--make-shoulder-maps", "{tmp}/afile"], "is a file, not a folder"),
         # (they said "must end in .npz", which they do)
