@@ -43,8 +43,10 @@ ARM_NEUTRAL_DIRECTION = np.array([-0.433, -0.25, -0.866])
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from models_for_tests import TWO_BALLS_XML
+    from threads_for_tests import at_once
 except ImportError:  # tests/ imported as a package
     from tests.models_for_tests import TWO_BALLS_XML
+    from tests.threads_for_tests import at_once
 
 HINGE_ONLY_XML = """
 <mujoco model="hinges">
@@ -1270,38 +1272,22 @@ def test_threads_attaching_and_stepping_their_own_models_equal_serial_runs():
     dispatcher: it recorded itself as the previous callback (RecursionError in every
     step after) or uninstalled itself under a block still open (about one round in 15
     of these)."""
-    import sys
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
     n, steps = 16, 3
     rng = np.random.default_rng(11)
     starts = quat.from_axis_angle(rng.normal(size=(n, 3)), rng.uniform(1.0, 1.5, n))
     cones = np.linspace(20.0, 45.0, n)  # each start lies outside its cone
     models = [mujoco.MjModel.from_xml_path(str(ARM_PATH)) for _ in range(n)]
     serial = [_step_own_arm(models[i], cones[i], steps, starts[i]) for i in range(n)]
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)  # switch threads as often as Python will
-    try:
-        for _ in range(100):
-            barrier = threading.Barrier(n)
-            with ThreadPoolExecutor(n) as pool:
-                runs = list(
-                    pool.map(
-                        lambda i, b=barrier: _step_own_arm(
-                            models[i], cones[i], steps, starts[i], b
-                        ),
-                        range(n),
-                    )
-                )
-            for (h, c), (h0, c0) in zip(runs, serial, strict=True):
-                np.testing.assert_array_equal(h, h0)
-                assert c == c0 > 0
-            assert mujoco.get_mjcb_control() is None
-            assert attach_mod._DISPATCHER.previous is None
-            assert not attach_mod._DISPATCHER.installed
-    finally:
-        sys.setswitchinterval(old)
+
+    def check(runs):
+        for (h, c), (h0, c0) in zip(runs, serial, strict=True):
+            np.testing.assert_array_equal(h, h0)
+            assert c == c0 > 0
+        assert mujoco.get_mjcb_control() is None
+        assert attach_mod._DISPATCHER.previous is None
+        assert not attach_mod._DISPATCHER.installed
+
+    at_once(lambda i, b: _step_own_arm(models[i], cones[i], steps, starts[i], b), n, 100, check)
 
 
 def test_mj_forward_inside_the_block_corrects_qpos_after_the_kinematics(arm):

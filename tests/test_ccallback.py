@@ -27,8 +27,10 @@ from jointlimit.som.output import OutputSpec  # noqa: E402
 
 try:  # tests/ on sys.path (pytest's default "prepend" import mode)
     from models_for_tests import TWO_BALLS_XML
+    from threads_for_tests import at_once
 except ImportError:  # tests/ imported as a package
     from tests.models_for_tests import TWO_BALLS_XML
+    from tests.threads_for_tests import at_once
 
 
 @pytest.fixture(autouse=True)
@@ -437,34 +439,21 @@ def _step_own(model, cone_deg, steps, barrier=None):
 def test_threads_attaching_and_stepping_their_own_models_equal_serial_runs():
     """Threads that each open a compiled block on their own model at once once took the
     same registry row (one model's limits then governed another's steps)."""
-    import sys
-    import threading
-    from concurrent.futures import ThreadPoolExecutor
-
     n, steps = 6, 200
     xml = (maps.models_dir() / "arm.xml").read_text()
     models = [mujoco.MjModel.from_xml_string(xml) for _ in range(n)]
     cones = np.linspace(15.0, 40.0, n)
     serial = [_step_own(models[i], cones[i], steps) for i in range(n)]
-    old = sys.getswitchinterval()
-    sys.setswitchinterval(1e-6)
-    try:
-        for _ in range(3):
-            barrier = threading.Barrier(n)
-            with ThreadPoolExecutor(n) as pool:
-                runs = list(
-                    pool.map(
-                        lambda i, b=barrier: _step_own(models[i], cones[i], steps, b), range(n)
-                    )
-                )
-            for (h, c), (h0, c0) in zip(runs, serial, strict=True):
-                np.testing.assert_array_equal(h, h0)
-                assert c == c0 > 0
-            assert mujoco.get_mjcb_control() is None
-            assert not ccallback.dispatcher().installed
-            assert all(x is None for x in ccallback.dispatcher().limits)
-    finally:
-        sys.setswitchinterval(old)
+
+    def check(runs):
+        for (h, c), (h0, c0) in zip(runs, serial, strict=True):
+            np.testing.assert_array_equal(h, h0)
+            assert c == c0 > 0
+        assert mujoco.get_mjcb_control() is None
+        assert not ccallback.dispatcher().installed
+        assert all(x is None for x in ccallback.dispatcher().limits)
+
+    at_once(lambda i, b: _step_own(models[i], cones[i], steps, b), n, 3, check)
 
 
 _FIRST_BLOCK = """\
