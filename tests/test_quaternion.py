@@ -601,14 +601,17 @@ def test_as_unit_quick_test_agrees_with_the_exact_one_at_the_tolerance():
         norms = edge + np.linspace(-4e-15, 4e-15, 801)
         q = np.zeros((norms.size, 4))
         q[:, 0] = norms
-        for row, n in zip(q, norms, strict=True):
-            exact = abs(float(np.linalg.norm(row)) - 1.0) <= tol
+        q[:, 1:] = np.random.default_rng(0).normal(size=(norms.size, 3)) * 1e-9  # (not only w)
+        exact = np.abs(np.linalg.norm(q, axis=-1) - 1.0) <= tol
+        # one row, a few rows (the Python-float paths) and all 801 (the reductions)
+        batches = [[k] for k in range(norms.size)] + [list(range(k, k + 3)) for k in range(799)]
+        for rows_ in [*batches, list(range(norms.size))]:
             try:
-                quat.as_unit(row)
+                quat.as_unit(q[rows_] if len(rows_) > 1 else q[rows_[0]])
                 passed = True
             except quat.GeometryError:
                 passed = False
-            assert passed == exact, n
+            assert passed == bool(np.all(exact[rows_])), rows_[:3]
 
 
 def test_as_quat_names_the_argument():

@@ -151,6 +151,8 @@ def _surely_unit(arr: np.ndarray, tol: float) -> bool:
         if not arr.size:
             return False
         n2 = np.einsum("...i,...i", arr, arr)
+        if n2.size <= 32:  # a model's few joints: Python floats beat two reductions
+            return all(lo <= x <= hi for x in n2.ravel().tolist())  # (NaN fails)
         return bool(lo <= n2.min() and n2.max() <= hi)  # (NaN fails both)
 
 
