@@ -49,6 +49,7 @@ import numpy as np
 from .errors import Error
 from .geometry import hinges
 from .geometry import quaternion as quat
+from .geometry.arrays import real_array
 from .runtime.attach import JointLimits
 
 try:
@@ -312,12 +313,7 @@ def _qpos(limits: JointLimits, a, name: str) -> np.ndarray:
             f"{type(limits).__name__}"
         )
     nq = limits.model.nq
-    try:
-        q = np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise StateError(
-            f"{name} must be an array of {nq} numbers (the model's nq): {exc}"
-        ) from None
+    q = real_array(a, name, StateError, what=f"an array of {nq} numbers (the model's nq)")
     if q.shape != (nq,):
         raise StateError(f"{name} must have shape ({nq},) (the model's nq); got {q.shape}")
     idx = [qa + k for qa in limits._qadr for k in range(4)]

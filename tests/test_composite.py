@@ -629,7 +629,7 @@ def test_refusals_found_by_a_hostile_run(model):
     lim = JointLimits(model, cone, joints=[L2])
     with pytest.raises(jointlimit.Error, match="trailing axis of the model's nq"):
         lim.composites[0].violation(np.zeros(1))
-    with pytest.raises(jointlimit.Error, match="qpos must be numbers"):
+    with pytest.raises(jointlimit.Error, match="qpos must hold real numbers"):
         lim.composites[0].violation("ab")
     m = mujoco.MjModel.from_xml_string(XML)
     m.jnt_range[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, "l_roll")] = [-np.inf, np.inf]

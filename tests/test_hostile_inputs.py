@@ -458,7 +458,7 @@ def test_a_negative_zero_core_share_is_recorded_as_zero():
         (np.vstack([np.eye(4), np.zeros((1, 4))]), "row 4 cannot be normalised"),
         (np.full((4, 4), 1e300), "row 0 cannot be normalised"),  # its length overflows
         (np.full((4, 4), 1e-320), "row 0 cannot be normalised"),  # its length underflows
-        ("abcd", "array of numbers"),
+        ("abcd", "hold real numbers"),
         ([[1, 0, 0, 0], [1, 0]], "array of numbers"),
     ],
 )
@@ -531,7 +531,7 @@ def test_gym_state_measures_refuse_a_diverged_or_foreign_qpos():
     with pytest.raises(StateError, match=r"after is not finite at qpos\[1\]"):
         correction_angles(lim, q, bad)
     for wrong in (q[:3], np.stack([q, q]), "abc"):
-        with pytest.raises(StateError, match=r"\(5,\)|5 numbers"):
+        with pytest.raises(StateError, match=r"\(5,\)|5 numbers|hold real numbers"):
             violations(lim, wrong)
     # a zero quaternion is the identity, as MuJoCo reads it: 2 * acos(|w|) of the other
     zero = q.copy()
@@ -929,7 +929,7 @@ def test_a_boundary_checks_its_margin_patch_and_table_types():
     for patch in ("x", 0, 3.0, True):
         with pytest.raises(bnd.BoundaryError, match=r"patch must be an integer in \[4, "):
             bnd.Boundary(table, patch=patch)
-    with pytest.raises(bnd.BoundaryError, match="boundary table must be an array of numbers"):
+    with pytest.raises(bnd.BoundaryError, match="boundary table must hold real numbers"):
         bnd.Boundary("abc")
     assert bnd.Boundary(table, margin_deg=np.float32(1.0), patch=np.int64(64)).patch == 64
 
@@ -1069,10 +1069,10 @@ def test_hinge_chains_raise_geometry_errors():
     eye = np.eye(3)
     for kwargs, message in (
         ({"axes": eye[:1]}, r"axes must have shape \(2, 3\) or \(3, 3\)"),
-        ({"axes": "abc"}, "axes must be an array of numbers"),
+        ({"axes": "abc"}, "axes must hold real numbers"),
         ({"axes": np.zeros((2, 3))}, "axes must be finite non-zero 3-vectors"),
-        ({"axes": eye[:2], "between": "x"}, "between must be an array of numbers"),
-        ({"axes": eye[:2], "lower": "ab", "upper": [1, 1]}, "lower must be an array"),
+        ({"axes": eye[:2], "between": "x"}, "between must hold real numbers"),
+        ({"axes": eye[:2], "lower": "ab", "upper": [1, 1]}, "lower must hold real numbers"),
         ({"axes": eye[:2], "lower": [1, 1], "upper": [0, 0]}, "lower <= upper"),
     ):
         with pytest.raises(GeometryError, match=message):
@@ -1962,7 +1962,7 @@ def _library_cases():
             "times as a string",
             lambda: jl.assess(jl.SwingCone(45.0), jl.PoseSeries(q, times="abc")),
             PoseSeriesError,
-            "times must be an array of numbers",
+            "times must hold real numbers",
         ),
         (
             "np.matrix state, Python engine",
@@ -2164,14 +2164,14 @@ def test_assess_refuses_times_whose_span_overflows():
 @pytest.mark.parametrize(
     ("kwargs", "message"),
     [
-        ({"times": "abc"}, "times must be an array of numbers; got 'abc'"),
-        ({"times": ["1", "2", "3"]}, "times must be an array of numbers"),
+        ({"times": "abc"}, "times must hold real numbers; got string"),
+        ({"times": ["1", "2", "3"]}, "times must hold real numbers"),
         ({"times": np.arange(2.0)}, r"times must have shape \(3,\); got \(2,\)"),
         ({"limb_axis": [0, 1]}, r"limb_axis must have shape \(3,\)"),
         ({"neutral": np.zeros(3)}, r"neutral must have shape \(4,\)"),
         ({"joint": 3}, "joint must be a string"),
         ({"quats": np.zeros((3, 3))}, r"quats must have shape \(N, 4\); got \(3, 3\)"),
-        ({"quats": np.zeros(3, dtype="datetime64[s]")}, "quats must be an array of numbers"),
+        ({"quats": np.zeros(3, dtype="datetime64[s]")}, "quats must hold real numbers; got time"),
     ],
 )
 def test_a_pose_series_of_values_that_are_not_its_arrays_is_refused(kwargs, message):

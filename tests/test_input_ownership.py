@@ -115,7 +115,7 @@ def test_a_maps_threshold_must_be_a_number(bad, default_map):
 
 
 def test_a_maps_weights_must_be_real_numbers(default_map):
-    with pytest.raises(jl.Error, match="weights must be real numbers; got complex"):
+    with pytest.raises(jl.Error, match="weights must hold real numbers; got complex"):
         jl.SOM(default_map.weights + 0j, default_map.config)
     with pytest.raises(jl.Error, match="weights must be an array of numbers"):
         jl.SOM(np.full((default_map.config.n_nodes, 4), object()), default_map.config)

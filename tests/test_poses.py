@@ -721,7 +721,7 @@ def test_longest_invalid_s_is_the_longest_stretch_in_seconds_on_uneven_sampling(
         ([True], [0.0], "at least 2"),
         ([True, True], [1.0, 0.0], "must not decrease"),
         ([True, True], [0.0, np.nan], "finite"),
-        ([True, True], "ab", "times must be numbers"),
+        ([True, True], "ab", "times must hold real numbers"),
     ):
         with pytest.raises(AssessError, match=words):
             longest_span(np.array(bad_mask), bad_times)

@@ -32,6 +32,7 @@ from typing import ClassVar, Literal, get_args
 import numpy as np
 
 from . import quaternion as quat
+from .arrays import real_array, real_number
 
 __all__ = [
     "SwingCone",
@@ -209,14 +210,7 @@ class SwingCone:
         object.__setattr__(self, "axis", tuple(float(x) for x in a))
         if self.twist not in TWIST_MODES:
             raise quat.GeometryError(f"twist must be one of {TWIST_MODES}; got {self.twist!r}")
-        try:
-            if isinstance(self.tol_deg, bool | np.bool_ | str | bytes):
-                raise TypeError("tol_deg")
-            t = float(self.tol_deg)
-        except (TypeError, ValueError):
-            t = math.nan
-        if not np.isfinite(t) or t < 0.0:
-            raise quat.GeometryError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
+        t = real_number(self.tol_deg, "tol_deg", quat.GeometryError, minimum=0.0)
         object.__setattr__(self, "tol_deg", t)
 
     # -- geometry -----------------------------------------------------------------------
@@ -274,8 +268,17 @@ class SwingCone:
     def from_polar(self, theta, azimuth) -> np.ndarray:
         """Pure swings (twist 0, ``w >= 0``) taking the limb to polar angle ``theta`` and
         ``azimuth`` (radians, broadcast together) about ``axis``."""
-        theta = np.asarray(theta, dtype=np.float64)
-        azimuth = np.asarray(azimuth, dtype=np.float64)
+        theta = real_array(theta, "theta", quat.GeometryError, what="angles in radians")
+        azimuth = real_array(azimuth, "azimuth", quat.GeometryError, what="angles in radians")
+        if not (np.all(np.isfinite(theta)) and np.all(np.isfinite(azimuth))):
+            raise quat.GeometryError("theta and azimuth must be finite")
+        try:
+            np.broadcast_shapes(theta.shape, azimuth.shape)
+        except ValueError:
+            raise quat.GeometryError(
+                f"theta and azimuth have shapes {theta.shape} and {azimuth.shape}, which do "
+                "not broadcast together"
+            ) from None
         e1, e2 = orthonormal_basis(self.axis_array)
         # The rotation axis is axis x direction / sin(theta) = cos(az) e2 - sin(az) e1,
         # which is defined at every theta, the half-turn included.
@@ -333,7 +336,7 @@ def _unit_floats(q) -> tuple[float, float, float, float]:
     """Four floats of one unit quaternion, with the checks of :func:`quat.as_unit`."""
     try:
         w, x, y, z = (float(v) for v in (q.tolist() if hasattr(q, "tolist") else q))
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         quat.as_unit(q)  # raises the library's message
         raise
     n2 = w * w + x * x + y * y + z * z

@@ -55,6 +55,7 @@ import math
 import numpy as np
 
 from . import quaternion as quat
+from .arrays import real_array
 
 __all__ = ["HingeChain", "MAX_HINGES"]
 
@@ -500,10 +501,7 @@ def _rates(nax, n, d, cs, out):
 # ------------------------------------------------------------------------ the class
 def _numbers(value, name: str) -> np.ndarray:
     """``value`` as a float64 array (a copy), or a GeometryError naming ``name``."""
-    try:
-        return np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise quat.GeometryError(f"{name} must be an array of numbers: {exc}") from None
+    return real_array(value, name, quat.GeometryError, copy=True)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -587,10 +585,7 @@ class HingeChain:
         return bool(abs(n[0] @ n[1]) < 1e-9 and abs(n[1] @ n[2]) < 1e-9)
 
     def _angles(self, angles, name: str) -> np.ndarray:
-        try:
-            t = np.asarray(angles, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise quat.GeometryError(f"{name} must be an array of numbers: {exc}") from None
+        t = real_array(angles, name, quat.GeometryError)
         if t.ndim < 1 or t.shape[-1] != self.size:
             raise quat.GeometryError(
                 f"{name} must have a trailing axis of {self.size} (one per hinge); got shape "

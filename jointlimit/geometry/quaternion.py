@@ -27,6 +27,7 @@ import math
 import numpy as np
 
 from ..errors import Error
+from .arrays import real_array
 
 __all__ = [
     "GeometryError",
@@ -62,9 +63,6 @@ _ZERO_NORM = 1e-12
 #: :func:`as_unit`'s quick test of ``|q|^2`` keeps this share inside ``(1 +- tol)^2``, so
 #: that whatever it passes the exact test of ``| |q| - 1 |`` passes too.
 _BAND = 1.0 + 1e-12
-#: Array kinds that float64 conversion would take in silence: complex (imaginary parts
-#: dropped), strings ("1.0" read as 1.0), times and durations, raw bytes.
-_NOT_NUMBERS = {"c": "complex", "U": "string", "S": "bytes", "m": "time", "M": "time", "V": "raw"}
 
 
 class GeometryError(Error, ValueError):
@@ -192,13 +190,8 @@ def unit_vector(v, *, name: str = "v", size: int = 3) -> np.ndarray:
         GeometryError: not ``size`` numbers, a NaN or infinite entry, or a (near-)zero
             vector (norm below 1e-9), each named by ``name``.
     """
-    try:
-        a = _array(np, v, name)
-    except GeometryError:
-        raise
-    except (TypeError, ValueError):
-        a = None
-    if a is None or a.shape != (size,):
+    a = _array(np, v, name, f"{size} numbers")
+    if a.shape != (size,):
         raise GeometryError(f"{name} must be {size} numbers; got {v!r}")
     if not np.all(np.isfinite(a)):
         raise GeometryError(f"{name} must be finite; got {v!r}")
@@ -217,23 +210,12 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     return out
 
 
-def _array(xp, a, name: str = "q"):
-    """``a`` as an array of ``xp``: float64 for NumPy, the input's own dtype otherwise;
-    a complex, string, time or raw NumPy array is one GeometryError naming ``name``."""
+def _array(xp, a, name: str = "q", what: str = "an array of numbers"):
+    """``a`` as an array of ``xp``: a plain float64 ndarray for NumPy (checked by
+    :func:`~jointlimit.geometry.arrays.real_array`), the input's own dtype otherwise."""
     if xp is not np:
         return xp.asarray(a)
-    raw = a if isinstance(a, np.ndarray) else np.asarray(a)  # (a ragged list fails here)
-    kind = _NOT_NUMBERS.get(raw.dtype.kind)
-    if kind is None and raw.dtype.kind == "O":  # objects: float64 must take each one
-        kind = next((_NOT_NUMBERS[k] for k in ("c", "U", "S") if _holds(raw, k)), None)
-    if kind is not None:
-        raise GeometryError(f"{name} must hold real numbers; got {kind} values ({raw.dtype})")
-    return raw.astype(np.float64, copy=False)
-
-
-def _holds(raw: np.ndarray, kind: str) -> bool:
-    """True where an object array holds a value of NumPy's dtype kind ``kind``."""
-    return any(np.asarray(x).dtype.kind == kind for x in raw.flat)
+    return real_array(a, name, GeometryError, what=what)
 
 
 def _quats(xp, a, name: str = "q"):
@@ -250,10 +232,10 @@ def _vectors(xp, a, name: str):
 
 def _last_axis(xp, a, name: str, size: int, what: str):
     try:
-        arr = _array(xp, a, name)
+        arr = _array(xp, a, name, f"an array of numbers of shape (..., {size})")
     except GeometryError:
         raise
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:  # (another xp's own words)
         raise GeometryError(
             f"{name} must be an array of numbers of shape (..., {size}): {exc}"
         ) from None
@@ -360,12 +342,7 @@ def from_axis_angle(axis, angle) -> np.ndarray:
     The axis is normalised; a zero axis is an error.
     """
     axis = _vectors(np, axis, "axis")
-    try:
-        angle = _array(np, angle, "angle")
-    except GeometryError:
-        raise
-    except (TypeError, ValueError):
-        raise GeometryError(f"angle must be numbers; got {angle!r:.60}") from None
+    angle = _array(np, angle, "angle", "numbers")
     if not (np.all(np.isfinite(axis)) and np.all(np.isfinite(angle))):
         raise GeometryError("axis and angle must be finite")
     try:
@@ -422,12 +399,16 @@ def slerp(a, b, t) -> np.ndarray:
     """
     a = _rotations(a, "a")
     b = same_hemisphere(_rotations(b, "b"), a)
-    try:
-        t = np.asarray(t, dtype=np.float64)[..., None]
-    except (TypeError, ValueError):
-        raise GeometryError(f"t must be numbers; got {t!r:.60}") from None
+    t = _array(np, t, "t", "numbers")[..., None]
     if not np.all(np.isfinite(t)):
         raise GeometryError("t must be finite")
+    try:
+        np.broadcast_shapes(t.shape, a.shape[:-1] + (1,), b.shape[:-1] + (1,))
+    except ValueError:
+        raise GeometryError(
+            f"t of shape {t.shape[:-1]} does not broadcast against the batch shapes "
+            f"{a.shape[:-1]} and {b.shape[:-1]} of a and b"
+        ) from None
     d = np.clip(np.sum(a * b, axis=-1, keepdims=True), -1.0, 1.0)
     theta = np.arccos(d)
     s = np.sin(theta)

@@ -60,6 +60,7 @@ import numpy as np
 
 from ..errors import Error
 from . import quaternion as quat
+from .arrays import real_number
 from .cone import SwingCone
 from .search import GOLD, golden_max
 
@@ -593,12 +594,7 @@ class SwingTwistLimit:
         if not -180.0 <= tw[0] <= tw[1] <= 180.0:
             raise SwingTwistError(f"twist_deg must satisfy -180 <= lo <= hi <= 180; got {tw}")
         e1, _, a = swing_frame(self.axis, self.swing_axis)
-        t = self.tol_deg
-        if isinstance(t, bool | np.bool_) or not isinstance(t, numbers.Real):
-            raise SwingTwistError(f"tol_deg must be a finite number >= 0; got {t!r}")
-        t = float(t)
-        if not math.isfinite(t) or t < 0.0:
-            raise SwingTwistError(f"tol_deg must be a finite number >= 0; got {self.tol_deg!r}")
+        t = real_number(self.tol_deg, "tol_deg", SwingTwistError, minimum=0.0)
         object.__setattr__(self, "swing_deg", sw)
         object.__setattr__(self, "twist_deg", tw)
         object.__setattr__(self, "axis", tuple(float(v) for v in a))

@@ -16,6 +16,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, limiter_axis, limiter_problem
 from .recordings import MAX_TIME_S, PoseSeries
@@ -103,10 +104,7 @@ def longest_span(mask: np.ndarray, times: np.ndarray) -> float:
     in seconds need not be the longest in frames. ``times`` ``(N,)``, N >= 2, not
     decreasing."""
     mask = np.asarray(mask)
-    try:
-        times = np.asarray(times, dtype=np.float64)
-    except (TypeError, ValueError):
-        raise AssessError(f"times must be numbers; got {type(times).__name__}") from None
+    times = real_array(times, "times", AssessError, what="numbers")
     if mask.ndim != 1 or times.shape != mask.shape or len(mask) < 2:
         raise AssessError(
             f"mask and times must be 1-D of one length, at least 2; got {mask.shape} and "
@@ -144,10 +142,7 @@ def assess(limiter: Limiter, poses, times=None, *, limb_axis=None, neutral=None)
     if q.ndim != 2 or len(q) == 0:
         raise AssessError(f"poses must have shape (N, 4) with N >= 1; got {q.shape}")
     if times is not None:
-        try:
-            times = np.asarray(times, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise AssessError(f"times must be {len(q)} finite numbers; got {times!r:.60}") from None
+        times = real_array(times, "times", AssessError, what=f"{len(q)} finite numbers")
         if times.shape != (len(q),) or not np.all(np.isfinite(times)):
             raise AssessError(f"times must be {len(q)} finite numbers; got shape {times.shape}")
         if np.any(np.abs(times) > MAX_TIME_S):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import Error
+from ..geometry.arrays import real_array
 
 __all__ = [
     "PoseSeries",
@@ -36,17 +37,9 @@ class PoseSeriesError(Error, ValueError):
 
 
 def _numbers(v, name: str) -> np.ndarray:
-    """``v`` as float64, where it holds numbers (not dates or text, which float64 takes)."""
-    try:
-        a = np.asarray(v)
-        if a.dtype.kind in "mMUSV":
-            raise TypeError
-        return np.asarray(a, dtype=np.float64)
-    except (TypeError, ValueError):
-        got = " ".join(repr(v).split())  # one line
-        raise PoseSeriesError(
-            f"PoseSeries {name} must be an array of numbers; got {got[:60]}"
-        ) from None
+    """``v`` as float64, where it holds real numbers (not complex values, dates or text,
+    which float64 takes): :func:`~jointlimit.geometry.arrays.real_array`."""
+    return real_array(v, f"PoseSeries {name}", PoseSeriesError)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -120,6 +120,7 @@ import numpy as np
 from ..errors import Error
 from ..geometry import frames, hinges
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array
 from ..geometry.hinges import HingeChain
 from ..som.limiter import limiter_problem
 from .attach import JointLimit, JointLimitError, LimitsSetupTypeError, check_model, joint_id
@@ -322,10 +323,7 @@ class CompositeJoint:
 
     def angles(self, qpos) -> np.ndarray:
         """``(..., n)`` hinge angles from the reference, from ``qpos (..., nq)``."""
-        try:
-            q = np.asarray(qpos, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise JointLimitError(f"joint {self.name!r}: qpos must be numbers: {exc}") from None
+        q = real_array(qpos, f"joint {self.name!r}: qpos", JointLimitError, what="numbers")
         if q.ndim < 1 or q.shape[-1] <= int(np.max(self.qadr)):
             raise JointLimitError(
                 f"joint {self.name!r}: qpos must have a trailing axis of the model's nq (its "

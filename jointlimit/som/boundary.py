@@ -92,6 +92,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array
 
 
 class BoundaryError(Error, ValueError):
@@ -218,12 +219,7 @@ class Boundary:
 
 def _checked_table(table, name: str) -> np.ndarray:
     """A read-only float64 copy of a piece table, or one ValueError naming ``name``."""
-    if np.iscomplexobj(table):
-        raise BoundaryError(f"{name} must be an array of real numbers; got complex ones")
-    try:
-        t = np.array(table, dtype=np.float64, order="C")  # always a copy: sorted below
-    except (TypeError, ValueError) as exc:
-        raise BoundaryError(f"{name} must be an array of numbers: {exc}") from None
+    t = np.ascontiguousarray(real_array(table, name, BoundaryError, copy=True))  # (sorted below)
     if t.ndim != 2 or t.shape[1] != ROW:
         raise BoundaryError(f"{name} must have shape (K, {ROW}); got {t.shape}")
     if not np.all(np.isfinite(t)):
@@ -492,10 +488,7 @@ def checked_margin(value) -> float:
 def _checked(weights, data, patch):
     """``(w, x)``: finite ``(K, 4)`` weights and canonical unit data, with ``patch`` an
     integer >= 4; one ValueError naming the first that is not."""
-    try:
-        w = np.asarray(weights, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise BoundaryError(f"weights must be a finite (K, 4) array of numbers: {exc}") from None
+    w = real_array(weights, "weights", BoundaryError, what="a finite (K, 4) array of numbers")
     if w.ndim != 2 or w.shape[1] != 4 or len(w) == 0:
         raise BoundaryError(f"weights must be a finite (K, 4) array; got shape {w.shape}")
     if not np.all(np.isfinite(w)):

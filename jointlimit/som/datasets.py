@@ -16,6 +16,7 @@ import dataclasses
 import numpy as np
 
 from ..errors import Error
+from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 
 __all__ = ["DatasetError", "TestSet", "training_swings", "test_set", "uniform_cap_swings"]
@@ -75,6 +76,29 @@ class TestSet:
     ideal: np.ndarray
     valid: np.ndarray
     cone: SwingCone
+
+    def __post_init__(self):
+        """Check a hand-built set: unit ``(N, 4)`` inputs and ideals with N >= 1, a bool
+        ``(N,)`` validity (an int 0/1 column would be read bitwise by ``~``), a cone."""
+        if not isinstance(self.cone, SwingCone):
+            raise DatasetError(f"TestSet cone must be a SwingCone; got {type(self.cone).__name__}")
+        inputs = quat.as_unit(self.inputs, name="TestSet inputs")
+        ideal = quat.as_unit(self.ideal, name="TestSet ideal")
+        if inputs.ndim != 2 or len(inputs) == 0 or ideal.shape != inputs.shape:
+            raise DatasetError(
+                "TestSet inputs and ideal must both have shape (N, 4) with N >= 1; got "
+                f"{inputs.shape} and {ideal.shape}"
+            )
+        valid = np.asarray(self.valid)
+        if valid.dtype != np.bool_ or valid.shape != (len(inputs),):
+            raise DatasetError(
+                f"TestSet valid must be a bool array of shape ({len(inputs)},); got "
+                f"{valid.dtype} of shape {valid.shape}"
+            )
+        for name, value in (("inputs", inputs), ("ideal", ideal), ("valid", valid)):
+            value = np.array(value)  # a read-only copy: the set cannot change under a score
+            value.setflags(write=False)
+            object.__setattr__(self, name, value)
 
     def __len__(self) -> int:
         return len(self.inputs)

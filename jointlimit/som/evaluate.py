@@ -15,6 +15,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array
 from .datasets import TestSet
 from .limiter import Limiter, SOMLimiter, limiter_problem
 
@@ -68,7 +69,7 @@ def evaluate(limiter: Limiter, test: TestSet) -> dict:
     if problem:
         raise EvaluationTypeError(problem)
     x, ideal, valid = test.inputs, test.ideal, test.valid
-    out = np.asarray(limiter.correct(x), dtype=np.float64)
+    out = real_array(limiter.correct(x), f"{limiter!r}'s correction", EvaluationError)
     if out.shape != x.shape or not np.all(np.isfinite(out)):
         raise EvaluationError(f"{limiter!r} returned a non-finite or misshapen correction")
     err = np.rad2deg(quat.geodesic_angle(out, ideal))

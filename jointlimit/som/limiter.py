@@ -69,6 +69,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array, real_number
 from ..geometry.cone import TWIST_MODES
 from . import boundary as bnd
 from . import correct as corr
@@ -198,9 +199,9 @@ def limiter_axis(limiter) -> np.ndarray:
     if axis is None:
         return np.array([0.0, 0.0, 1.0])
     try:
-        a = np.array(axis, dtype=np.float64)
-    except (TypeError, ValueError):
-        a = np.zeros(0)
+        a = real_array(axis, "axis", LimiterError, copy=True)
+    except LimiterError:
+        a = np.zeros(0)  # (refused below, with the limiter's name)
     if a.shape != (3,) or not np.all(np.isfinite(a)) or np.linalg.norm(a) < 1e-12:
         raise LimiterError(
             f"limiter {type(limiter).__name__}: axis must be a finite non-zero 3-vector; "
@@ -334,14 +335,7 @@ class SOMLimiter:
             )
         thr = som.threshold if threshold is None else threshold
         if thr is not None:
-            if isinstance(thr, str | bytes | bool | np.bool_):  # float() would take "0.1"
-                raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}")
-            try:
-                thr = float(thr)
-            except (TypeError, ValueError):
-                raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}") from None
-        if thr is not None and (not np.isfinite(thr) or thr < 0):
-            raise LimiterError(f"threshold must be a finite number >= 0; got {thr!r}")
+            thr = real_number(thr, "threshold", LimiterError, minimum=0.0)
         if boundary is None:
             boundary = getattr(som, "boundary", None)
         elif boundary is False:
@@ -377,8 +371,7 @@ class SOMLimiter:
         if cone is not None:
             self.axis = cone.axis_array
         elif som.source and som.source.get("limb_axis") is not None:
-            a = np.asarray(som.source["limb_axis"], dtype=np.float64)
-            self.axis = a / np.linalg.norm(a)
+            self.axis = quat.unit_vector(som.source["limb_axis"], name="limb_axis")
         else:
             self.axis = np.array([0.0, 0.0, 1.0])
         self._axis_f = tuple(self.axis.tolist())

@@ -54,7 +54,7 @@ from .boundary import (
     Boundary,
     table_problem,
 )
-from .network import SOM, SOMConfig, SOMTypeError, check_node_norms
+from .network import SOM, SOMConfig, SOMError, SOMTypeError, check_node_norms
 
 __all__ = [
     "save_map",
@@ -207,19 +207,17 @@ def _parse(z, err) -> SOM:
     qe = _float_array(z, "qe_history", err, 1)
     source = _json(z, "source", err)
     boundary = _boundary(z, err, w)
-    som = SOM(
-        weights=w,
-        config=config,
-        qe_history=qe if qe.size else None,
-        threshold=float(thr[0]) if thr.size else None,
-        source=source or None,
-        boundary=boundary,
-    )
-    try:
-        som.cone  # noqa: B018 - validates a cone description
-    except (KeyError, TypeError, ValueError) as exc:
+    try:  # (SOM checks the source: a cone it describes, a limb axis)
+        return SOM(
+            weights=w,
+            config=config,
+            qe_history=qe if qe.size else None,
+            threshold=float(thr[0]) if thr.size else None,
+            source=source or None,
+            boundary=boundary,
+        )
+    except SOMError as exc:
         raise err(f"invalid source description {source!r}: {exc}") from None
-    return som
 
 
 #: How far below 0 a stored weight's ``w`` may lie (float32 rounding of a canonical one).

@@ -44,6 +44,7 @@ import numpy as np
 
 from ..errors import Error
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array, real_number
 from ..geometry.cone import SwingCone
 from .boundary import Boundary
 
@@ -220,12 +221,8 @@ class SOM:
             not isinstance(self.boundary, Boundary) or self.boundary.n_nodes != self.config.n_nodes
         ):
             raise SOMError(f"boundary must be a Boundary of {self.config.n_nodes} nodes")
-        if np.iscomplexobj(self.weights):  # float64 would drop the imaginary parts
-            raise SOMError("weights must be real numbers; got complex ones")
-        try:  # always a copy, so that the caller's array keeps its flags and values
-            w = np.array(self.weights, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise SOMError(f"weights must be an array of numbers: {exc}") from None
+        # always a copy, so that the caller's array keeps its flags and values
+        w = real_array(self.weights, "weights", SOMError, copy=True)
         if w.shape != (self.config.n_nodes, 4):
             raise SOMError(
                 f"weights must have shape ({self.config.n_nodes}, 4) for a "
@@ -236,16 +233,9 @@ class SOM:
         w.setflags(write=False)
         object.__setattr__(self, "weights", w)
         if self.threshold is not None:
-            t = self.threshold
-            if isinstance(t, str | bytes | bool | np.bool_):  # float() would take "0.1"
-                raise SOMError(f"threshold must be a finite number >= 0; got {t!r}")
-            try:
-                t = float(t)
-            except (TypeError, ValueError, OverflowError):
-                raise SOMError(f"threshold must be a finite number >= 0; got {t!r}") from None
-            if not np.isfinite(t) or t < 0:
-                raise SOMError(f"threshold must be a finite number >= 0; got {self.threshold!r}")
+            t = real_number(self.threshold, "threshold", SOMError, minimum=0.0)
             object.__setattr__(self, "threshold", t)
+        _check_source(self.source)
 
     def replace(self, **changes) -> SOM:
         """A copy with some fields changed (``dataclasses.replace``)."""
@@ -273,6 +263,26 @@ class SOM:
     def grid(self) -> np.ndarray:
         """``(rows, cols, 4)`` view of the weights."""
         return self.weights.reshape(self.rows, self.cols, 4)
+
+
+def _check_source(source) -> None:
+    """A map's ``source`` is None or a dict; what the library reads from it (a cone's
+    ``half_angle_deg``, ``axis`` and ``twist``, a recording's ``limb_axis``) must make a
+    cone or a direction, else one SOMError naming the key."""
+    if source is None:
+        return
+    if not isinstance(source, dict):
+        raise SOMError(f"source must be a dict or None; got {type(source).__name__}")
+    try:
+        if source.get("kind") == "cone":
+            missing = [k for k in ("half_angle_deg", "axis", "twist") if k not in source]
+            if missing:
+                raise SOMError(f"source of kind 'cone' lacks {', '.join(missing)}")
+            SwingCone(source["half_angle_deg"], axis=source["axis"], twist=source["twist"])
+        if source.get("limb_axis") is not None:
+            quat.unit_vector(source["limb_axis"], name="limb_axis")
+    except quat.GeometryError as exc:
+        raise SOMError(f"source: {exc}") from None
 
 
 def grid_positions(rows: int, cols: int) -> np.ndarray:
