@@ -1312,3 +1312,121 @@ def test_mj_forward_inside_the_block_corrects_qpos_after_the_kinematics(arm):
         quat.multiply(e.xquat[arm.body_parentid[body]], arm.body_quat[body]), e.qpos[:4]
     )
     assert quat.geodesic_angle(e.xquat[body], pose) < 1e-9
+
+
+def test_a_c_callback_installed_before_the_block_is_chained(arm):
+    """A ctypes (C) callback was called with the Python wrappers: every step inside
+    the block raised ctypes.ArgumentError. It is called with the structs' addresses."""
+    import ctypes
+
+    seen = []
+    proto = ctypes.CFUNCTYPE(None, ctypes.c_void_p, ctypes.c_void_p)
+    mine = proto(lambda m, d: seen.append((m, d)))
+    limits = JointLimits(arm, SwingCone(30.0))
+    d = mujoco.MjData(arm)
+    mujoco.set_mjcb_control(mine)
+    try:
+        with limits.attached():
+            _outside_start(d)
+            mujoco.mj_step(arm, d)
+        assert seen == [(arm._address, d._address)]
+        assert limits.corrections == 1
+        assert mujoco.get_mjcb_control() is mine
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+LEG_XML = """
+<mujoco model="leg">
+  <worldbody>
+    <body name="thigh"><joint name="hip" type="ball"/>
+      <geom type="capsule" size="0.05" fromto="0 0 0 0 0 -0.4"/>
+      <body name="shin" pos="0 0 -0.4"><joint name="knee" type="hinge" axis="1 0 0"/>
+        <geom type="capsule" size="0.04" fromto="0 0 0 0 0 -0.4"/></body></body>
+  </worldbody>
+</mujoco>
+"""
+
+
+def test_a_model_laid_out_alike_with_other_names_or_frames_is_not_the_limits_model(arm):
+    """A leg (ball hip, hinge knee) has the arm's sizes, joint kinds and addresses: its
+    data was corrected with the arm shoulder's cone and frame, in silence."""
+    leg = mujoco.MjModel.from_xml_string(LEG_XML)
+    assert (leg.nq, leg.nv, list(leg.jnt_type)) == (arm.nq, arm.nv, list(arm.jnt_type))
+    limits = JointLimits(arm, SwingCone(30.0))
+    d = mujoco.MjData(leg)
+    _outside_start(d)
+    with pytest.raises(JointLimitError, match="MjData of another model.*names"):
+        limits.apply(d)
+    with pytest.raises(JointLimitError, match="other joints or addresses was stepped"):
+        with limits.attached():
+            mujoco.mj_step(leg, d)
+    e = mujoco.MjData(leg)  # the same step with no limits at all
+    _outside_start(e)
+    mujoco.mj_step(leg, e)
+    assert limits.corrections == 0 and np.array_equal(d.qpos, e.qpos)
+    # the arm again, with another neutral orientation written into its file
+    spec = mujoco.MjSpec.from_file(str(ARM_PATH))
+    for num in spec.numerics:
+        if num.name.endswith(":neutral"):
+            num.data = [1.0, 0.0, 0.0, 0.0]
+    edited = spec.compile()
+    with pytest.raises(JointLimitError, match="MjData of another model"):
+        limits.apply(mujoco.MjData(edited))
+    limits.apply(mujoco.MjData(mujoco.MjModel.from_xml_path(str(ARM_PATH))))  # (the same file)
+
+
+def test_a_block_that_ends_inside_compiling_leaves_the_callback_before_it(arm):
+    """The block's end saw no dispatcher installed and did nothing; compiling() then put
+    the dispatcher back, with no limits, for good (every later compile failed)."""
+    limits = JointLimits(arm, SwingCone(30.0))
+    block = limits.attached()
+    block.__enter__()
+    with compiling():
+        block.__exit__(None, None, None)  # (a generator holding the block, closed here)
+    assert mujoco.get_mjcb_control() is None
+    assert mujoco.MjModel.from_xml_string(SMALL_BALL_XML).nq == 4
+
+    def prior(m, d):
+        pass
+
+    mujoco.set_mjcb_control(prior)
+    try:
+        block = limits.attached()
+        block.__enter__()
+        with compiling():
+            block.__exit__(None, None, None)
+        assert mujoco.get_mjcb_control() is prior  # what the dispatcher would have restored
+    finally:
+        mujoco.set_mjcb_control(None)
+
+
+_RELOAD_PY_BLOCK = """\
+import importlib, mujoco
+import jointlimit as jl
+from jointlimit.runtime import attach
+m = mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))
+d = mujoco.MjData(m)
+limits = jl.JointLimits(m, jl.SwingCone(30.0))
+with limits.attached():
+    importlib.reload(attach)
+    d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]
+    mujoco.mj_step(m, d)
+inside = limits.corrections
+d.qpos[:4] = [0.5, 0.5, 0.5, 0.5]
+mujoco.mj_step(m, d)
+mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))  # compiles
+print(mujoco.get_mjcb_control(), inside, limits.corrections)
+"""
+
+
+def test_reloading_the_module_inside_a_block_ends_the_block_on_its_dispatcher():
+    """The block's end talked to the reloaded module's new, empty dispatcher: the old
+    one stayed installed, correcting every step, and every later compile failed."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _RELOAD_PY_BLOCK], capture_output=True, text=True, check=True
+    )
+    assert out.stdout.split() == ["None", "1", "1"]

@@ -517,3 +517,62 @@ def test_reloading_the_module_inside_a_compiled_block_keeps_the_callback_s_conte
     )
     corrections, finite = out.stdout.split()
     assert int(corrections) > 0 and finite == "True"
+
+
+def test_compiling_leaves_the_compiled_callback_installed(arm):
+    limits = JointLimits(arm, SwingCone(30.0))
+    with limits.attached(compiled=True):
+        ours = mujoco.get_mjcb_control()
+        with jointlimit.runtime.attach.compiling():
+            assert mujoco.get_mjcb_control() is ours  # (models compile under it)
+            mujoco.MjModel.from_xml_string(TWO_BALLS_XML)
+        assert mujoco.get_mjcb_control() is ours
+    assert mujoco.get_mjcb_control() is None
+
+
+_TOGGLE_WHILE_STEPPING = """\
+import threading, time, mujoco
+import jointlimit as jl
+arm = mujoco.MjModel.from_xml_path(str(jl.default_map_path().parent / "arm.xml"))
+other = mujoco.MjModel.from_xml_string(
+    '<mujoco><worldbody><body><joint type="ball"/><geom size=".1"/></body></worldbody></mujoco>')
+d = mujoco.MjData(arm)
+limits = jl.JointLimits(arm, jl.SwingCone(30.0, twist="free"))
+keep = jl.JointLimits(other, jl.SwingCone(30.0))
+stop = False
+def physics():
+    d.ctrl[:] = [60, 40, 0, 0]
+    while not stop:
+        mujoco.mj_step(arm, d)
+toggles = 0
+with keep.attached(compiled=True):  # (the callback stays installed: MuJoCo reads its pointer
+    th = threading.Thread(target=physics)  # twice a call, so installing it races by itself)
+    th.start()
+    t = time.time()
+    while time.time() - t < 6.0:
+        try:
+            with limits.attached(compiled=True):
+                pass
+        except jl.Error:
+            pass
+        toggles += 1
+    stop = True
+    th.join()
+print(toggles, bool(abs(d.qpos).max() < 10))
+"""
+
+
+def test_a_block_that_ends_while_another_thread_steps_its_model_does_not_crash():
+    """Ending a block zeroed its registry row and freed its hint table while another
+    thread's call was inside that row: a segfault within seconds. The row now counts its
+    calls in flight and an ending block waits for them."""
+    import subprocess
+    import sys
+
+    out = subprocess.run(
+        [sys.executable, "-c", _TOGGLE_WHILE_STEPPING], capture_output=True, text=True,
+        timeout=240,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    toggles, finite = out.stdout.split()
+    assert int(toggles) > 1000 and finite == "True"

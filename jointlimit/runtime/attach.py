@@ -58,6 +58,7 @@ every path words it with :func:`jointlimit.runtime.status.message`.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import math
 import os
@@ -71,6 +72,7 @@ import numpy as np
 
 from ..errors import Error, SimulationFailure
 from ..geometry import quaternion as quat
+from ..geometry.arrays import real_array
 from ..geometry.frames import JointFrame
 from ..som.limiter import Limiter, SOMLimiter, holds_twist, limiter_axis, limiter_problem
 from . import status
@@ -212,13 +214,12 @@ class _Answers:
             out = self.limiter.correct(given, backend="numpy")
         else:
             out = self.limiter.correct(given)
-        try:
-            arr = np.asarray(out, dtype=np.float64)
-        except (TypeError, ValueError) as exc:
-            raise JointLimitError(
-                f"joint {self.joint!r}: its limiter's correct() answered a "
-                f"{type(out).__name__}, not an array of quaternions ({exc})"
-            ) from None
+        arr = real_array(
+            out,
+            f"joint {self.joint!r}: its limiter's correct() answer ({type(out).__name__})",
+            JointLimitError,
+            what="an array of quaternions",
+        )
         if arr.shape != given.shape:
             raise JointLimitError(
                 f"joint {self.joint!r}: its limiter's correct() answered shape "
@@ -639,7 +640,10 @@ class JointLimits:
                 else f"qpos of {qpos.shape[0]}, qvel of {qvel.shape[0]}"
             )
             if other is not None and _sizes(other) == _sizes(m):
-                theirs += ", its joints of other kinds or on another tree of bodies"
+                theirs += (
+                    ", its joints of other kinds, names or jointlimit:* numerics, or on "
+                    "another tree of bodies"
+                )
             raise JointLimitError(
                 f"data is an MjData of another model ({theirs}); these limits govern a "
                 f"model with {_sizes(m)}: make the MjData with mujoco.MjData(model) "
@@ -878,7 +882,11 @@ class JointLimits:
         callback installed inside a block replaces the dispatcher, and unless it calls
         the one it replaced its steps go uncorrected: the block reports that when it
         ends, and a block opened meanwhile is refused. Threads may each attach and step
-        their own models at once.
+        their own models at once; but the first block's start and the last one's end
+        install and remove MuJoCo's callback, which a thread inside ``mj_step`` at that
+        moment can find half-changed (MuJoCo reads it twice per call: a crash in C, or
+        the binding's "py_mjcb_control is null"), so open and close those while no other
+        thread steps.
 
         Raises:
             ValueError: ``compiled=True`` without the numba engine.
@@ -922,7 +930,7 @@ class JointLimits:
         with _ATTACH_LOCK:
             if _DISPATCHER.installed:
                 raise AttachError(
-                    "the Python dispatcher is installed (another attached() block): "
+                    "the Python dispatcher is installed (an attached() block is open): "
                     "use compiled=True for every block, or for none"
                 )
             current = mujoco.get_mjcb_control()
@@ -1039,7 +1047,22 @@ def _same_joints(a: mujoco.MjModel, b: mujoco.MjModel) -> bool:
         and np.array_equal(a.jnt_qposadr, b.jnt_qposadr)
         and np.array_equal(a.jnt_dofadr, b.jnt_dofadr)
         and np.array_equal(a.dof_parentid, b.dof_parentid)
+        and _names_and_frames(a) == _names_and_frames(b)
     )
+
+
+def _names_and_frames(m: mujoco.MjModel) -> tuple:
+    """The joints' names and the ``jointlimit:*`` custom numerics (names and values)
+    of a model: a leg laid out like an arm is not the arm, nor is the arm with another
+    neutral orientation written into its file."""
+    joints = tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_JOINT, i) for i in range(m.njnt))
+    frames = []
+    for i in range(m.nnumeric):
+        name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_NUMERIC, i) or ""
+        if name.startswith("jointlimit:"):
+            adr, size = int(m.numeric_adr[i]), int(m.numeric_size[i])
+            frames.append((name, tuple(m.numeric_data[adr : adr + size].tolist())))
+    return joints, tuple(frames)
 
 
 def _state_array(a, name: str, nsim: int | None, n: int) -> np.ndarray:
@@ -1177,8 +1200,11 @@ class _Dispatcher:
         self.limits: dict[int, JointLimits] = {}
         self.depth: dict[int, int] = {}  # open attached() blocks per model
         self.previous = None
+        self._previous_call = None  # how to call it: C callbacks take the structs' addresses
         self.installed = False
         self._chained = False  # called by a callback that replaced it (so not replaced)
+        self.suspended = 0  # open compiling() blocks, which took it out for a while
+        self.handback = None  # what compiling() puts back where the last block ended inside
         self._stages: dict[int, list[float]] = {}
         # id of a model that is none of the attached ones -> (weak reference to it, the
         # limits that govern it or None); cleared whenever the attachments change
@@ -1206,6 +1232,7 @@ class _Dispatcher:
         if not self.installed:
             previous = mujoco.get_mjcb_control()
             self.previous = None if previous is self else previous  # (never itself)
+            self._previous_call = _caller(self.previous)
             mujoco.set_mjcb_control(self)
             self.installed = True
             self._chained = False
@@ -1235,14 +1262,16 @@ class _Dispatcher:
         if not self.limits and self.installed:
             if mujoco.get_mjcb_control() is self:
                 mujoco.set_mjcb_control(self.previous)
-            self.previous = None  # (a callback installed inside the block stays)
+            elif self.suspended:  # inside compiling(): it puts this back at its end
+                self.handback = self.previous
+            self.previous = self._previous_call = None  # (one installed inside stays)
             self.installed = False
         return missed
 
     def replaced(self) -> str | None:
         """What replaced this dispatcher as MuJoCo's control callback while installed,
         unless that callback calls this one (as seen in a step); None if nothing did."""
-        if not self.installed or self._chained:
+        if not self.installed or self._chained or self.suspended:
             return None
         current = mujoco.get_mjcb_control()
         return None if current is self else repr(current)
@@ -1298,8 +1327,8 @@ class _Dispatcher:
                     f"jointlimit control callback failed at t={d.time:g}: "
                     f"{type(exc).__name__}: {exc}"
                 ) from exc
-        if self.previous is not None:
-            self.previous(m, d)
+        if self._previous_call is not None:
+            self._previous_call(m, d)
 
     def _is_step_start(self, m, d) -> bool:
         if m.opt.integrator != mujoco.mjtIntegrator.mjINT_RK4:
@@ -1314,12 +1343,23 @@ class _Dispatcher:
         return True
 
 
-_DISPATCHER = _Dispatcher()
-#: Held while a block opens or closes (either dispatcher) and while the Python
-#: dispatcher looks up a step's limits: threads attaching and stepping their own models
-#: at once must not take the same registry row or record the dispatcher as its own
-#: previous callback.
-_ATTACH_LOCK = threading.RLock()
+# (both kept through importlib.reload, which runs this module again in the same
+# namespace: the blocks open before it end on the dispatcher they opened on)
+_DISPATCHER: _Dispatcher = globals().get("_DISPATCHER") or _Dispatcher()
+#: Held while a block opens or closes (either dispatcher), while :func:`compiling`
+#: suspends the callback, and while the Python dispatcher looks up a step's limits:
+#: threads attaching and stepping their own models at once must not take the same
+#: registry row or record the dispatcher as its own previous callback.
+_ATTACH_LOCK = globals().get("_ATTACH_LOCK") or threading.RLock()
+
+
+def _caller(callback):
+    """A Python function calling ``callback`` with the models and datas MuJoCo passes
+    the dispatcher: a C function (a ``ctypes`` function pointer, as ``numba.cfunc(...)
+    .ctypes`` is) takes their structs' addresses."""
+    if callback is None or not isinstance(callback, ctypes._CFuncPtr):
+        return callback
+    return lambda m, d: callback(m._address, d._address)
 
 
 def _replaced_note(current: str, block: str) -> str:
@@ -1336,10 +1376,32 @@ def compiling() -> Iterator[None]:
 
     MuJoCo cannot compile a model (``MjModel.from_xml_*``, ``MjSpec.compile``) while a
     Python control callback is installed ("engine error: Python exception raised");
-    wrap such calls in ``with jointlimit.runtime.attach.compiling():``.
+    wrap such calls in ``with jointlimit.runtime.attach.compiling():``. The compiled
+    callback of ``attached(compiled=True)`` is left installed (models compile under
+    it).
+
+    MuJoCo's callback is one for the whole process: while the block suspends the
+    Python dispatcher, no thread's steps are limited, so step no model in another
+    thread meanwhile (or use ``attached(compiled=True)``, which needs no suspending).
+    A block of :meth:`JointLimits.attached` that ends inside leaves the callback the
+    dispatcher would have restored, not the dispatcher.
     """
-    with mujoco_hook(mujoco.get_mjcb_control, mujoco.set_mjcb_control, None):
+    with _ATTACH_LOCK:
+        previous = mujoco.get_mjcb_control()
+        suspend = previous is not None and not _compiled_installed()
+        if suspend:
+            mujoco.set_mjcb_control(None)
+            _DISPATCHER.suspended += 1
+    try:
         yield
+    finally:
+        if suspend:
+            with _ATTACH_LOCK:
+                _DISPATCHER.suspended -= 1
+                if previous is _DISPATCHER and not _DISPATCHER.installed:
+                    previous = _DISPATCHER.handback  # (its last block ended inside)
+                if mujoco.get_mjcb_control() is None:
+                    mujoco.set_mjcb_control(previous)
 
 
 @contextlib.contextmanager

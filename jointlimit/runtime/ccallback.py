@@ -62,6 +62,7 @@ from __future__ import annotations
 
 import ctypes
 import threading
+import time
 
 import mujoco
 import numba
@@ -91,6 +92,7 @@ R_OTHER, R_OTHER_T = 9, 10
 # composite joints: the JointLimits' hinge_kernels.descriptor address (0: none) and its
 # per-MjData hint table (HINT_ROWS rows, one column per group)
 R_GDESC, R_GHINTS = 11, 12
+R_BUSY = 13  # calls in flight for this row (a block ending waits for them)
 NR = 16  # (a row per cache line: the rows of two models never share one)
 
 #: Rows of the per-MjData hint tables: an MjData's hints live in the row its address
@@ -324,6 +326,22 @@ def _atomic_add(typingctx, arr, i, j, v):
     return sig, codegen
 
 
+@intrinsic
+def _atomic_add_seq(typingctx, arr, i, j, v):
+    """``arr[i, j] += v`` atomically and in order with the loads and stores around it
+    (the in-flight count of a registry row)."""
+    sig = types.void(arr, i, j, v)
+
+    def codegen(context, builder, signature, args):
+        aryty = signature.args[0]
+        ary = context.make_array(aryty)(context, builder, args[0])
+        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
+        builder.atomic_rmw("add", ptr, args[3], "seq_cst")
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 # ------------------------------------------------------------- the process's context
 # What the callback reads that differs from process to process, in one int64 array at a
 # fixed address for the process's life. Its address reaches the compiled code as the
@@ -366,120 +384,135 @@ def _control(m, d):
     that its machine code holds no address and numba can cache it on disk."""
     ctx = numba.carray(as_pointer(_context_address(), numba.int64), _NCTX)
     reg = numba.carray(as_pointer(ctx[C_REGISTRY], numba.int64), (MAX_ATTACHED, NR))
-    o_qpos, o_qvel, o_time = ctx[C_QPOS], ctx[C_QVEL], ctx[C_TIME]
-    o_step, o_integ = ctx[C_TIMESTEP], ctx[C_INTEGRATOR]
-    o_nq, o_nv, wide, rk4 = ctx[C_NQ], ctx[C_NV], ctx[C_WIDE] != 0, ctx[C_RK4]
-    maddr = address(m)
+    maddr, daddr = address(m), address(d)
     for r in range(MAX_ATTACHED):
         if reg[r, R_MODEL] != maddr:
             continue
-        daddr = address(d)
-        t = numba.carray(as_pointer(daddr + o_time, numba.float64), 1)[0]
-        if numba.carray(as_pointer(maddr + o_integ, numba.int32), 1)[0] == rk4:
-            h = numba.carray(as_pointer(maddr + o_step, numba.float64), 1)[0]
-            left = reg[r, R_PENDING]
-            t0 = _bits_to_float(reg[r, R_T0])
-            if reg[r, R_LAST_D] == daddr and left > 0:
-                stage = t0 + h * 0.5 if left > 1 else t0 + h * 1.0
-                if t == stage:
-                    reg[r, R_PENDING] = left - 1
-                    return
-            reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
-            reg[r, R_T0] = _float_to_bits(t)
-        desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
-        nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
-        if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
-            if reg[r, R_ERR] == 0:  # never write through the limits' addresses
-                reg[r, R_ERR] = ERR_MODEL_SIZE
-                reg[r, R_ERR_T] = _float_to_bits(t)
-            return
-        fpar, ipar, wts, nbs = params_at(desc)
-        qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
-        qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
-        qpos = numba.carray(as_pointer(qpos_p, numba.float64), (1, desc[kernels.D_NQ]))
-        qvel = numba.carray(as_pointer(qvel_p, numba.float64), (1, desc[kernels.D_NV]))
-        # Pending writes in this call's own arrays: MuJoCo may call from several
-        # threads at once (rollout). The hints are shared: a stale one only costs
-        # a scan of the map.
-        ns = desc[kernels.D_NS]
-        table = numba.carray(as_pointer(reg[r, R_HINTS], numba.int64), (HINT_ROWS, ns))
-        hints = table[_hash_row(daddr) : _hash_row(daddr) + 1]
-        nsc = desc[kernels.D_NSC]
-        if ns <= _STACK_NS and nsc <= _STACK_NSC:  # on this call's stack
-            state = numba.carray(_stack_i64(_STACK_NS), (1, ns))
-            scratch = numba.carray(_stack_f64(_STACK_NSC), (1, nsc))
-        else:
-            state = np.empty((1, ns), dtype=np.int64)
-            scratch = np.empty((1, nsc))
-        state[0, :] = hints[0, :]
-        # composite joints: checked and corrected first (nothing written), as
-        # JointLimits.apply does (hinge_kernels.apply_all)
-        # (the engine of the composite joints and of step 4: every governed
-        # joint's velocity is projected in the mass matrix after the writes)
-        gaddr = reg[r, R_GDESC]
-        ng = nall = 0
-        if gaddr != 0:
-            gd = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)
-            ng, nall = gd[hinge_kernels.G_NG], gd[hinge_kernels.G_NG] + gd[hinge_kernels.G_NB]
-        if ng <= _STACK_NG:
-            ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
-            gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
-            out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
-            out_v = numba.carray(_stack_f64(_STACK_NG6), (1, ng, 2, 3))
-        else:
-            ghints = np.empty((1, ng), dtype=np.int64)
-            gmoved = np.empty((1, ng), dtype=np.int64)
-            out_q = np.empty((1, ng, 3))
-            out_v = np.empty((1, ng, 2, 3))
-        if ng > 0:
-            gtable = numba.carray(as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng))
-            grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
-            ghints[0, :] = grow[0, :]
-            gwork = numba.carray(_stack_f64(_STACK_WORK), _STACK_WORK)
-            code = hinge_kernels.correct_groups_at(
-                gaddr, qpos, qvel, ghints, gmoved, out_q, out_v, gwork
-            )
-            for i in range(ng):
-                if grow[0, i] != ghints[0, i]:
-                    grow[0, i] = ghints[0, i]
-            if code:
-                if reg[r, R_ERR] == 0:
-                    reg[r, R_ERR] = hinge_kernels.GROUP_ERROR + code
-                    reg[r, R_ERR_T] = _float_to_bits(t)
-                return
-        moved = kernels.apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
-        for i in range(kernels.S_HINT, ns, kernels.SI):
-            if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
-                hints[0, i] = state[0, i]
-        if gaddr != 0 and moved >= 0 and (ng > 0 or moved > 0):
-            pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
-            if nall <= _STACK_TREE:
-                rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))
-                allmoved = numba.carray(_stack_i64(_STACK_TREE), nall)
-            else:
-                rows = np.empty((nall, 2, 3))
-                allmoved = np.empty(nall, dtype=np.int64)
-            moved += hinge_kernels.write_groups_at(
-                gaddr, reg[r, R_DESC], state, maddr, daddr, qpos, qvel, gmoved,
-                out_q, out_v, pwork, rows, allmoved,
-            )  # fmt: skip
-        if moved > 0:
-            _atomic_add(reg, r, R_COUNT, moved)
-        elif moved < 0 and reg[r, R_ERR] == 0:
-            reg[r, R_ERR] = -moved
-            reg[r, R_ERR_T] = _float_to_bits(t)
+        # In flight from here: a block that ends clears R_MODEL, then waits for R_BUSY
+        # to drain before it frees what the row points at (another thread may step
+        # the model while it ends).
+        _atomic_add_seq(reg, r, R_BUSY, 1)
+        if reg[r, R_MODEL] == maddr:  # (still live)
+            _serve(ctx, reg, r, maddr, daddr)
+        _atomic_add_seq(reg, r, R_BUSY, -1)
         return
     # no registered model: count it where it has a registered one's sizes
-    nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
+    wide = ctx[C_WIDE] != 0
+    nq, nv = _model_int(maddr + ctx[C_NQ], wide), _model_int(maddr + ctx[C_NV], wide)
     for r in range(MAX_ATTACHED):
         if reg[r, R_MODEL] == 0:
             continue
-        desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
-        if nq == desc[kernels.D_NQ] and nv == desc[kernels.D_NV]:
-            if reg[r, R_OTHER] == 0:
-                t = numba.carray(as_pointer(address(d) + o_time, numba.float64), 1)[0]
-                reg[r, R_OTHER_T] = _float_to_bits(t)
-            _atomic_add(reg, r, R_OTHER, 1)
+        _atomic_add_seq(reg, r, R_BUSY, 1)
+        if reg[r, R_MODEL] != 0:
+            desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+            if nq == desc[kernels.D_NQ] and nv == desc[kernels.D_NV]:
+                if reg[r, R_OTHER] == 0:
+                    t = numba.carray(as_pointer(daddr + ctx[C_TIME], numba.float64), 1)[0]
+                    reg[r, R_OTHER_T] = _float_to_bits(t)
+                _atomic_add(reg, r, R_OTHER, 1)
+        _atomic_add_seq(reg, r, R_BUSY, -1)
+
+
+@numba.njit(cache=False)
+def _serve(ctx, reg, r, maddr, daddr):
+    """One call of :func:`_control` for the model of registry row ``r``."""
+    o_qpos, o_qvel, o_time = ctx[C_QPOS], ctx[C_QVEL], ctx[C_TIME]
+    o_step, o_integ = ctx[C_TIMESTEP], ctx[C_INTEGRATOR]
+    o_nq, o_nv, wide, rk4 = ctx[C_NQ], ctx[C_NV], ctx[C_WIDE] != 0, ctx[C_RK4]
+    t = numba.carray(as_pointer(daddr + o_time, numba.float64), 1)[0]
+    if numba.carray(as_pointer(maddr + o_integ, numba.int32), 1)[0] == rk4:
+        h = numba.carray(as_pointer(maddr + o_step, numba.float64), 1)[0]
+        left = reg[r, R_PENDING]
+        t0 = _bits_to_float(reg[r, R_T0])
+        if reg[r, R_LAST_D] == daddr and left > 0:
+            stage = t0 + h * 0.5 if left > 1 else t0 + h * 1.0
+            if t == stage:
+                reg[r, R_PENDING] = left - 1
+                return
+        reg[r, R_LAST_D], reg[r, R_PENDING] = daddr, 3
+        reg[r, R_T0] = _float_to_bits(t)
+    desc = numba.carray(as_pointer(reg[r, R_DESC], numba.int64), kernels.ND)
+    nq, nv = _model_int(maddr + o_nq, wide), _model_int(maddr + o_nv, wide)
+    if nq != desc[kernels.D_NQ] or nv != desc[kernels.D_NV]:
+        if reg[r, R_ERR] == 0:  # never write through the limits' addresses
+            reg[r, R_ERR] = ERR_MODEL_SIZE
+            reg[r, R_ERR_T] = _float_to_bits(t)
+        return
+    fpar, ipar, wts, nbs = params_at(desc)
+    qpos_p = numba.carray(as_pointer(daddr + o_qpos, numba.int64), 1)[0]
+    qvel_p = numba.carray(as_pointer(daddr + o_qvel, numba.int64), 1)[0]
+    qpos = numba.carray(as_pointer(qpos_p, numba.float64), (1, desc[kernels.D_NQ]))
+    qvel = numba.carray(as_pointer(qvel_p, numba.float64), (1, desc[kernels.D_NV]))
+    # Pending writes in this call's own arrays: MuJoCo may call from several
+    # threads at once (rollout). The hints are shared: a stale one only costs
+    # a scan of the map.
+    ns = desc[kernels.D_NS]
+    table = numba.carray(as_pointer(reg[r, R_HINTS], numba.int64), (HINT_ROWS, ns))
+    hints = table[_hash_row(daddr) : _hash_row(daddr) + 1]
+    nsc = desc[kernels.D_NSC]
+    if ns <= _STACK_NS and nsc <= _STACK_NSC:  # on this call's stack
+        state = numba.carray(_stack_i64(_STACK_NS), (1, ns))
+        scratch = numba.carray(_stack_f64(_STACK_NSC), (1, nsc))
+    else:
+        state = np.empty((1, ns), dtype=np.int64)
+        scratch = np.empty((1, nsc))
+    state[0, :] = hints[0, :]
+    # composite joints: checked and corrected first (nothing written), as
+    # JointLimits.apply does (hinge_kernels.apply_all)
+    # (the engine of the composite joints and of step 4: every governed
+    # joint's velocity is projected in the mass matrix after the writes)
+    gaddr = reg[r, R_GDESC]
+    ng = nall = 0
+    if gaddr != 0:
+        gd = numba.carray(as_pointer(gaddr, numba.int64), hinge_kernels.GD)
+        ng, nall = gd[hinge_kernels.G_NG], gd[hinge_kernels.G_NG] + gd[hinge_kernels.G_NB]
+    if ng <= _STACK_NG:
+        ghints = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+        gmoved = numba.carray(_stack_i64(_STACK_NG), (1, ng))
+        out_q = numba.carray(_stack_f64(_STACK_NG3), (1, ng, 3))
+        out_v = numba.carray(_stack_f64(_STACK_NG6), (1, ng, 2, 3))
+    else:
+        ghints = np.empty((1, ng), dtype=np.int64)
+        gmoved = np.empty((1, ng), dtype=np.int64)
+        out_q = np.empty((1, ng, 3))
+        out_v = np.empty((1, ng, 2, 3))
+    if ng > 0:
+        gtable = numba.carray(as_pointer(reg[r, R_GHINTS], numba.int64), (HINT_ROWS, ng))
+        grow = gtable[_hash_row(daddr) : _hash_row(daddr) + 1]
+        ghints[0, :] = grow[0, :]
+        gwork = numba.carray(_stack_f64(_STACK_WORK), _STACK_WORK)
+        code = hinge_kernels.correct_groups_at(
+            gaddr, qpos, qvel, ghints, gmoved, out_q, out_v, gwork
+        )
+        for i in range(ng):
+            if grow[0, i] != ghints[0, i]:
+                grow[0, i] = ghints[0, i]
+        if code:
+            if reg[r, R_ERR] == 0:
+                reg[r, R_ERR] = hinge_kernels.GROUP_ERROR + code
+                reg[r, R_ERR_T] = _float_to_bits(t)
+            return
+    moved = kernels.apply_kernel(qpos, qvel, fpar, ipar, wts, nbs, state, scratch)
+    for i in range(kernels.S_HINT, ns, kernels.SI):
+        if hints[0, i] != state[0, i]:  # (no write, no cache-line traffic)
+            hints[0, i] = state[0, i]
+    if gaddr != 0 and moved >= 0 and (ng > 0 or moved > 0):
+        pwork = numba.carray(_stack_f64(_STACK_PROJECT), _STACK_PROJECT)
+        if nall <= _STACK_TREE:
+            rows = numba.carray(_stack_f64(_STACK_TREE6), (nall, 2, 3))
+            allmoved = numba.carray(_stack_i64(_STACK_TREE), nall)
+        else:
+            rows = np.empty((nall, 2, 3))
+            allmoved = np.empty(nall, dtype=np.int64)
+        moved += hinge_kernels.write_groups_at(
+            gaddr, reg[r, R_DESC], state, maddr, daddr, qpos, qvel, gmoved,
+            out_q, out_v, pwork, rows, allmoved,
+        )  # fmt: skip
+    if moved > 0:
+        _atomic_add(reg, r, R_COUNT, moved)
+    elif moved < 0 and reg[r, R_ERR] == 0:
+        reg[r, R_ERR] = -moved
+        reg[r, R_ERR_T] = _float_to_bits(t)
 
 
 _CFUNC = globals().get("_CFUNC")  # (kept through a reload, as _CONTEXT)
@@ -503,6 +536,7 @@ class _Compiled:
         self.registry = np.zeros((MAX_ATTACHED, NR), dtype=np.int64)
         self.limits: list = [None] * MAX_ATTACHED
         self.tables: list = [None] * MAX_ATTACHED
+        self._stuck: list = []  # what rows with a call stuck in flight point at
         self.installed = False
         context = np.zeros(_NCTX, dtype=np.int64)
         context[C_REGISTRY] = self.registry.ctypes.data
@@ -577,13 +611,18 @@ class _Compiled:
         another model of its sizes, the first such call's time, what replaced the
         callback meanwhile or None)``."""
         self.registry[r, R_MODEL] = 0  # first: the row goes dead with it
-        row = self.registry[r].copy()
-        self.registry[r, :] = 0
-        self.limits[r] = None
+        if not self._drained(r):  # a call stuck in flight: keep all it may read, for good
+            self._stuck.append((self.limits[r], self.tables[r]))
+            row = self.registry[r].copy()
+            self.limits[r] = _STUCK  # (never reused)
+        else:
+            row = self.registry[r].copy()
+            self.registry[r, :] = 0
+            self.limits[r] = None
         self.tables[r] = None
         current = mujoco.get_mjcb_control()
         replaced = None if not self.installed or current is self.cfunc.ctypes else repr(current)
-        if all(x is None for x in self.limits) and self.installed:
+        if all(x is None or x is _STUCK for x in self.limits) and self.installed:
             # (a callback the user installed inside the block stays: only ours goes)
             if replaced is None:
                 mujoco.set_mjcb_control(None)
@@ -591,9 +630,23 @@ class _Compiled:
         t, t_other = (float(x) for x in row[[R_ERR_T, R_OTHER_T]].view(np.float64))
         return int(row[R_COUNT]), int(row[R_ERR]), t, int(row[R_OTHER]), t_other, replaced
 
+    def _drained(self, r: int, wait_s: float = 5.0) -> bool:
+        """Wait for the calls in flight on row ``r`` (another thread stepping the model
+        while its block ends) to leave; False if some are still there after ``wait_s``."""
+        time.sleep(0)  # (handing the GIL over fences: the cleared row is seen before R_BUSY)
+        deadline = time.monotonic() + wait_s
+        while self.registry[r, R_BUSY] != 0:
+            if time.monotonic() > deadline:
+                return False
+            time.sleep(1e-5)
+        return True
+
     def counts(self, r: int) -> int:
         return int(self.registry[r, R_COUNT])
 
+
+#: Holds a registry row whose last call never left (see :meth:`_Compiled._drained`).
+_STUCK = object()
 
 _COMPILED: _Compiled | None = globals().get("_COMPILED")  # (kept through a reload)
 
