@@ -260,3 +260,12 @@ def test_a_map_s_source_is_checked(som, source, words):
     others ended in KeyError, AttributeError or NumPy's errors."""
     with pytest.raises(jl.Error, match=words):
         som.replace(source=source)
+
+
+@pytest.mark.parametrize("backend", ["bogus", 3, "NUMPY"])
+def test_an_unknown_backend_is_refused_on_every_path(som, backend):
+    """A map with a learned boundary took any backend in silence (its paths never read
+    it); without one, and in target mode, it was refused."""
+    for lim in (jl.SOMLimiter(som), jl.SOMLimiter(som, mode="target")):
+        with pytest.raises(jl.Error, match="backend must be"):
+            lim.correct(ROWS, backend=backend)

@@ -489,6 +489,8 @@ class SOMLimiter:
         return self.distance(q) <= self._need_threshold()
 
     def correct(self, q, *, backend: str | None = None) -> np.ndarray:
+        if backend not in (None, "numpy", "jax"):  # (a boundary's paths never read it)
+            raise LimiterError(f"backend must be None, 'numpy' or 'jax'; got {backend!r}")
         out = self._correct(q, backend)
         if isinstance(q, np.ndarray) and np.may_share_memory(out, q):
             return out.copy()  # a valid pose comes back equal, never as the caller's array
