@@ -311,35 +311,30 @@ def _hash_row(addr):
     return h & (HINT_ROWS - 1)
 
 
-@intrinsic
-def _atomic_add(typingctx, arr, i, j, v):
-    """``arr[i, j] += v`` atomically (MuJoCo's threads may count at once)."""
-    sig = types.void(arr, i, j, v)
+def _atomic_adder(ordering: str):
+    """An intrinsic ``add(arr, i, j, v)``: ``arr[i, j] += v`` atomically, with LLVM's
+    memory ``ordering``."""
 
-    def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
-        builder.atomic_rmw("add", ptr, args[3], "monotonic")
-        return context.get_dummy_value()
+    @intrinsic
+    def add(typingctx, arr, i, j, v):
+        sig = types.void(arr, i, j, v)
 
-    return sig, codegen
+        def codegen(context, builder, signature, args):
+            aryty = signature.args[0]
+            ary = context.make_array(aryty)(context, builder, args[0])
+            ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
+            builder.atomic_rmw("add", ptr, args[3], ordering)
+            return context.get_dummy_value()
+
+        return sig, codegen
+
+    return add
 
 
-@intrinsic
-def _atomic_add_seq(typingctx, arr, i, j, v):
-    """``arr[i, j] += v`` atomically and in order with the loads and stores around it
-    (the in-flight count of a registry row)."""
-    sig = types.void(arr, i, j, v)
-
-    def codegen(context, builder, signature, args):
-        aryty = signature.args[0]
-        ary = context.make_array(aryty)(context, builder, args[0])
-        ptr = cgutils.get_item_pointer(context, builder, aryty, ary, [args[1], args[2]])
-        builder.atomic_rmw("add", ptr, args[3], "seq_cst")
-        return context.get_dummy_value()
-
-    return sig, codegen
+#: ``arr[i, j] += v`` atomically (MuJoCo's threads may count at once).
+_atomic_add = _atomic_adder("monotonic")
+#: The same, and in order with the loads and stores around it (a row's calls in flight).
+_atomic_add_seq = _atomic_adder("seq_cst")
 
 
 # ------------------------------------------------------------- the process's context
