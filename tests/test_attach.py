@@ -82,6 +82,7 @@ def _restore_control_callback():
     installed = disp.installed
     disp.limits.clear()
     disp.depth.clear()
+    disp.threads.clear()
     disp.previous = None
     disp.installed = False
     disp._stages = {}
@@ -1430,3 +1431,32 @@ def test_reloading_the_module_inside_a_block_ends_the_block_on_its_dispatcher():
         [sys.executable, "-c", _RELOAD_PY_BLOCK], capture_output=True, text=True, check=True
     )
     assert out.stdout.split() == ["None", "1", "1"]
+
+
+def test_compiling_is_refused_while_another_thread_has_a_block_open(arm):
+    """A loader thread's compiling() suspended a physics thread's limits in silence
+    (its arm swung to 103 deg past a 30 deg cone, with nothing reported)."""
+    import threading
+
+    limits = JointLimits(arm, SwingCone(30.0))
+    opened, done = threading.Event(), threading.Event()
+
+    def physics():
+        with limits.attached():
+            opened.set()
+            done.wait(30.0)
+
+    th = threading.Thread(target=physics)
+    th.start()
+    try:
+        assert opened.wait(30.0)
+        with pytest.raises(AttachError, match="attached in another thread"):
+            with compiling():
+                pass
+        assert mujoco.get_mjcb_control() is attach_mod._DISPATCHER  # left as it was
+    finally:
+        done.set()
+        th.join()
+    with limits.attached():  # the block's own thread may compile
+        with compiling():
+            assert mujoco.MjModel.from_xml_string(SMALL_BALL_XML).nq == 4

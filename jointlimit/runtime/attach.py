@@ -1199,6 +1199,7 @@ class _Dispatcher:
     def __init__(self):
         self.limits: dict[int, JointLimits] = {}
         self.depth: dict[int, int] = {}  # open attached() blocks per model
+        self.threads: dict[int, int] = {}  # the thread that opened each model's block
         self.previous = None
         self._previous_call = None  # how to call it: C callbacks take the structs' addresses
         self.installed = False
@@ -1238,6 +1239,7 @@ class _Dispatcher:
             self._chained = False
         self.limits[key] = limits
         self.depth[key] = 1
+        self.threads[key] = threading.get_ident()
         self._others = {}
 
     def remove(self, limits: JointLimits) -> str | None:
@@ -1250,6 +1252,7 @@ class _Dispatcher:
         if self.depth[key] > 0:  # an outer block of the same limits is still open
             return None
         del self.limits[key], self.depth[key]
+        self.threads.pop(key, None)
         missed = self._missed.pop(key, None)
         self._stages = {}
         self._others = {}
@@ -1381,14 +1384,25 @@ def compiling() -> Iterator[None]:
     it).
 
     MuJoCo's callback is one for the whole process: while the block suspends the
-    Python dispatcher, no thread's steps are limited, so step no model in another
-    thread meanwhile (or use ``attached(compiled=True)``, which needs no suspending).
+    Python dispatcher, no thread's steps are limited, so it is refused (AttachError)
+    while another thread has an ``attached()`` block open; ``attached(compiled=True)``
+    needs no suspending.
     A block of :meth:`JointLimits.attached` that ends inside leaves the callback the
     dispatcher would have restored, not the dispatcher.
     """
     with _ATTACH_LOCK:
         previous = mujoco.get_mjcb_control()
         suspend = previous is not None and not _compiled_installed()
+        me = threading.get_ident()
+        others = [lim for k, lim in _DISPATCHER.limits.items() if _DISPATCHER.threads[k] != me]
+        if suspend and previous is _DISPATCHER and others:
+            raise AttachError(
+                f"compiling() would suspend the limits of {', '.join(map(repr, others))}, "
+                "attached in another thread, for every step it takes meanwhile (MuJoCo's "
+                "control callback is one for the whole process): compile before attaching, "
+                "in the thread that attached, or use attached(compiled=True), under which "
+                "models compile"
+            )
         if suspend:
             mujoco.set_mjcb_control(None)
             _DISPATCHER.suspended += 1
