@@ -1931,18 +1931,29 @@ _PLAIN = {"°": " deg", "µ": "u", "×": "x", "≤": "<=", "≥": ">=", "−": "
 
 def _plain_text(exc: UnicodeError):
     bad = exc.object[exc.start : exc.end]
-    return "".join(_PLAIN.get(c, "?") for c in bad), exc.end
+    return "".join(_plain_char(c) for c in bad), exc.end
+
+
+def _plain_char(c: str) -> str:
+    if "\udc80" <= c <= "\udcff":  # a byte of a file name that is not UTF-8
+        return f"\\x{ord(c) - 0xDC00:02x}"
+    return _PLAIN.get(c, "?")
 
 
 def _plain_streams() -> None:
     """Let stdout and stderr print the degree sign and the like where their encoding
-    has no such character (``LC_ALL=C``): as ``deg`` and the like, not a
-    UnicodeEncodeError after the command's work. Files are written as UTF-8 anyway."""
+    has no such character (``LC_ALL=C``): as ``deg`` and the like, and a file name that
+    is not UTF-8 (``PYTHONIOENCODING=utf-8`` makes the stream strict) with ``\\xff``
+    for its odd bytes, not a UnicodeEncodeError after the command's work. Files are
+    written as UTF-8 anyway."""
     codecs.register_error("jointlimit.plain", _plain_text)
     for stream in (sys.stdout, sys.stderr):
         try:
             "".join(_PLAIN).encode(getattr(stream, "encoding", None) or "utf-8")
+            strict = getattr(stream, "errors", "strict") == "strict"
         except (UnicodeError, LookupError):
+            strict = True
+        if strict:
             with contextlib.suppress(AttributeError, ValueError, OSError):
                 stream.reconfigure(errors="jointlimit.plain")
 

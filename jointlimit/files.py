@@ -209,7 +209,8 @@ def _target(path, create: bool = True) -> Path:
         if read is not None:
             same = "" if Path(read) == path else f" (read as {read})"
             raise OutputError(
-                f"{path}: an input of this command{same}; not replacing it with an output"
+                f"{path}: an input of this command{same}; not replacing it with an output: "
+                "give another -o or --out"
             )
         if not st.st_mode & 0o222 or not os.access(path, os.W_OK):
             raise OutputError(f"{path}: read-only; not replacing it")
@@ -349,7 +350,13 @@ def atomic_output(path, mode: str = "wb", *, suffixes: Sequence[str] | None = No
         if group is not None:
             group.add(tmp, target)
         else:
-            os.replace(tmp, target)
+            try:
+                os.replace(tmp, target)
+            except OSError as exc:  # (EPERM: an append-only folder, another's sticky file)
+                raise OutputError(
+                    f"{path}: cannot put the finished file in place ({exc.strerror or exc});"
+                    " it was not written"
+                ) from None
             _PENDING.discard(tmp)
     except OSError as exc:
         _discard(tmp)

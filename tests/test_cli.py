@@ -899,3 +899,21 @@ def test_more_runner_ups_than_the_map_has_are_refused_naming_the_map(
     assert "give --nodes 24 or fewer" in err and err.count("\n") == 1
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r.npy"]
     assert main([*args, "--method", "average", "--nodes", "24"]) == 0
+
+
+def test_a_file_name_that_is_not_utf8_prints_on_a_strict_utf8_stdout(tmp_path):
+    """With PYTHONIOENCODING=utf-8 (strict), poses wrote its outputs and then died in
+    its last print (UnicodeEncodeError, exit 1) on a name that is not UTF-8."""
+    import os
+    import subprocess
+    import sys
+
+    name = os.fsdecode(b"x\xff.npy")
+    np.save(tmp_path / name, np.tile([1.0, 0.0, 0.0, 0.0], (10, 1)))
+    env = {**os.environ, "PYTHONIOENCODING": "utf-8"}
+    out = subprocess.run(
+        [sys.executable, "-m", "jointlimit", "poses", name, "--cone", "45", "--out", "o"],
+        cwd=tmp_path, env=env, capture_output=True,
+    )  # fmt: skip
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.startswith(b"x\\xff.npy (poses)")

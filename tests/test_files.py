@@ -391,3 +391,21 @@ def test_csv_long_fields_and_missing_columns_are_refused(tmp_path):
         read_csv(p, err)
     with pytest.raises(FmtError, match="not a regular file"):
         read_csv(tmp_path, err)
+
+
+def test_a_refused_rename_is_the_library_s_error_naming_the_output(tmp_path, monkeypatch):
+    """An append-only folder refuses the final rename (EPERM): the command printed
+    Python's own errno line, naming the temporary file."""
+    import errno
+
+    from jointlimit import files
+
+    def refuse(src, dst):
+        raise PermissionError(errno.EPERM, "Operation not permitted", src, None, dst)
+
+    monkeypatch.setattr(files.os, "replace", refuse)
+    target = tmp_path / "m.txt"
+    with pytest.raises(files.OutputError, match=r"m\.txt: cannot put the finished file in place"):
+        with files.atomic_output(target, "w") as f:
+            f.write("x")
+    assert list(tmp_path.iterdir()) == []  # (the temporary file is gone, nothing written)

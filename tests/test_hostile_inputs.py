@@ -2247,3 +2247,29 @@ def test_a_run_limited_by_a_map_is_inside_the_same_map_when_judged(tmp_path, cap
         d.qpos[:] = q
         again += limits.apply(d, forward=False)
     assert again == 0
+
+
+def test_a_nested_include_is_an_input_and_a_commented_one_is_never_read(tmp_path, capsys):
+    """MuJoCo finds a nested include beside the file that names it; the guard looked
+    beside the top model, so compare --out replaced it (the model no longer loaded).
+    A commented-out include of a FIFO hung the command, one of /dev/zero read until
+    memory ran out."""
+    from jointlimit.experiments.setups import _model_files, load_spec
+
+    sub = tmp_path / "sub"
+    sub.mkdir()
+    (sub / "a.xml").write_text('<mujocoinclude><include file="summary.md"/></mujocoinclude>')
+    (sub / "summary.md").write_text("<mujocoinclude>" + _ball("b", 0.0) + "</mujocoinclude>")
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    model = tmp_path / "m.xml"
+    model.write_text(
+        f'<mujoco><!-- <include file="{fifo}"/> <include file="/dev/zero"/> --><worldbody>'
+        '<include file="sub/a.xml"/></worldbody></mujoco>'
+    )
+    assert _model_files(load_spec(model), model) == [model, sub / "a.xml", sub / "summary.md"]
+    before = (sub / "summary.md").read_bytes()
+    argv = ["compare", "--model", str(model), "--seeds", "1", "--steps", "50", "--out", str(sub)]
+    assert main([*argv, "--scenarios", "random_swings", "--limiters", "none", "--no-render"]) == 2
+    _one_line_error(capsys, "summary.md: an input of this command")
+    assert (sub / "summary.md").read_bytes() == before

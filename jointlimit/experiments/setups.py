@@ -26,14 +26,16 @@ from __future__ import annotations
 import dataclasses
 import errno
 import math
+import os
 import re
+import stat
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
 from ..errors import Error, ExperimentError
-from ..files import note_input, shown_name
+from ..files import MAX_TEXT_BYTES, note_input, shown_name
 from ..geometry import quaternion as quat
 from ..geometry.cone import SwingCone
 from ..runtime.attach import JointLimits, compiling, joint_id
@@ -107,6 +109,7 @@ def load_spec(model: str | Path) -> mujoco.MjSpec:
 
 
 _INCLUDE = re.compile(r"""<include\s[^>]*?\bfile\s*=\s*["']([^"']+)["']""")
+_COMMENT = re.compile(r"<!--.*?-->", re.DOTALL)
 _MAX_MODEL_FILES = 10000
 
 
@@ -115,13 +118,11 @@ def _model_files(spec: mujoco.MjSpec, path: Path) -> list[Path]:
     includes, and its textures, meshes, height fields and skins (relative names taken
     from the model's folder and ``texturedir``/``meshdir``, as MuJoCo does)."""
     files, todo = [path], [path]
-    while todo:  # <include file=...>, relative to the model's folder
-        try:
-            text = todo.pop().read_text(encoding="utf-8", errors="replace")
-        except OSError:
-            continue
-        for name in _INCLUDE.findall(text):
-            inc = Path(name) if Path(name).is_absolute() else path.parent / name
+    while todo:  # <include file=...>, relative to the folder of the file that names it
+        here = todo.pop()
+        text = _xml_text(here)
+        for name in _INCLUDE.findall(_COMMENT.sub("", text)):  # (not those commented out)
+            inc = Path(name) if Path(name).is_absolute() else here.parent / name
             if inc not in files and len(files) < _MAX_MODEL_FILES:
                 files.append(inc)
                 todo.append(inc)
@@ -139,6 +140,19 @@ def _model_files(spec: mujoco.MjSpec, path: Path) -> list[Path]:
                     p = Path(name)
                     files.append(p if p.is_absolute() else base / folder / p)
     return files
+
+
+def _xml_text(path: Path) -> str:
+    """The text of an MJCF file MuJoCo has read, or "" for anything else: a FIFO or a
+    device (reading would block or never end), a file past the size of text files."""
+    try:
+        st = os.stat(path)
+        if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_TEXT_BYTES:
+            return ""
+        with open(path, "rb") as f:
+            return f.read(MAX_TEXT_BYTES).decode("utf-8", errors="replace")
+    except OSError:
+        return ""
 
 
 def _one_line(exc: Exception) -> str:
