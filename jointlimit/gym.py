@@ -170,9 +170,11 @@ class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs
         other = _opaque_observer(env)
         if other is not None:
             name = type(other).__name__
+            spaces = (other.env.observation_space, other.observation_space)
+            change = "" if isinstance(other, _OBSERVING_STEPS) else f" ({spaces[0]} to {spaces[1]})"
             raise WrapperError(
-                f"{name} lies between this wrapper and the env and changes the observation "
-                f"({other.env.observation_space} to {other.observation_space}) outside an "
+                f"{name} lies between this wrapper and the env and changes the observation"
+                f"{change} outside an "
                 "ObservationWrapper's observation(), so a corrected step's observation "
                 f"cannot be rebuilt through it; wrap it outside: {name}(JointLimitWrapper("
                 "env, limiter))"
@@ -236,6 +238,11 @@ class JointLimitWrapper(gymnasium.Wrapper, gymnasium.utils.RecordConstructorArgs
 
 #: Gymnasium's observation wrappers whose ``observation()`` changes their own state.
 _STATEFUL = (gymnasium.wrappers.NormalizeObservation, gymnasium.wrappers.DelayObservation)
+#: Wrappers whose step builds the observation from several of the env's steps while
+#: keeping its space (the maximum of the last two frames), which no space test catches.
+_OBSERVING_STEPS = tuple(
+    w for w in (getattr(gymnasium.wrappers, "MaxAndSkipObservation", None),) if w is not None
+)
 
 
 def _opaque_observer(env):
@@ -244,6 +251,8 @@ def _opaque_observer(env):
     (``FrameStackObservation``: its stack would be dropped from a corrected step's
     observation), or None."""
     while isinstance(env, gymnasium.Wrapper):
+        if isinstance(env, _OBSERVING_STEPS):  # (the same space, another observation)
+            return env
         if not isinstance(env, gymnasium.ObservationWrapper):
             with contextlib.suppress(Exception):  # a space that cannot be compared
                 if env.observation_space != env.env.observation_space:
@@ -273,18 +282,18 @@ def correction_angles(limits: JointLimits, before, after) -> np.ndarray:
             governed joint's entries in it are not finite.
     """
     before, after = _qpos(limits, before, "before"), _qpos(limits, after, "after")
-    out = []
-    for qa in limits._qadr:
-        a, b = _unit(before[qa : qa + 4]), _unit(after[qa : qa + 4])
-        dot = abs(float(a @ b))
-        out.append(2.0 * math.degrees(math.acos(min(1.0, dot))))
+    pairs = [(_unit(before[qa : qa + 4]), _unit(after[qa : qa + 4])) for qa in limits._qadr]
     for cj in limits.composites:
         c = cj.chain
         qa = hinges._compose(c._nax, c.size, c._d, before[cj.qadr] - cj.ref)
         qb = hinges._compose(c._nax, c.size, c._d, after[cj.qadr] - cj.ref)
-        dot = abs(qa[0] * qb[0] + qa[1] * qb[1] + qa[2] * qb[2] + qa[3] * qb[3])
-        out.append(2.0 * math.degrees(math.acos(min(1.0, dot))))
-    return np.array(out)
+        pairs.append((np.array(qa), np.array(qb)))
+    if not pairs:
+        return np.zeros(0)
+    a, b = (np.stack(side) for side in zip(*pairs, strict=True))
+    # (2 atan2(|a* b|_vec, |a . b|): exactly 0 for an unmoved joint, where the 2 acos of
+    # the dot product made 1e-6 degrees of its rounding)
+    return np.degrees(quat.geodesic_angle(a, b))
 
 
 def violations(limits: JointLimits, qpos) -> np.ndarray:

@@ -155,6 +155,11 @@ def test_observation_changing_wrappers_that_are_not_observation_wrappers_are_ref
     inner = gym.wrappers.FrameStackObservation(gym.make("Humanoid-v5"), 3)
     with pytest.raises(WrapperError, match="FrameStackObservation lies between .* changes"):
         JointLimitWrapper(inner, CONE)
+    # the same space, another observation (the maximum of two frames): it was accepted
+    # and its observation replaced by the bare one on a corrected step
+    inner = gym.wrappers.MaxAndSkipObservation(gym.make("Humanoid-v5"), 2)
+    with pytest.raises(WrapperError, match="MaxAndSkipObservation lies between"):
+        JointLimitWrapper(inner, CONE)
     env = gym.wrappers.FrameStackObservation(_make(), 3)
     obs, _ = env.reset(seed=3)
     env.action_space.seed(3)
@@ -226,3 +231,20 @@ def test_gym_make_of_the_spec_rebuilds_the_wrapped_env():
     assert np.array_equal(out[0], out[1])
     default = gym.make(_make().spec)  # the default joints stay the default
     assert default.limits.joint_names == _make().limits.joint_names
+
+
+def test_correction_angles_of_an_unmoved_joint_are_zero():
+    """2 acos of the dot product gave up to 3.8e-6 degrees for a joint whose qpos did
+    not change, above the limiters' 1e-6 tolerance."""
+    from jointlimit.gym import correction_angles
+
+    env = _make()
+    limits = env.limits
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        q = limits.model.qpos0.copy()
+        for adr in limits._qadr:
+            r = rng.normal(size=4)
+            q[adr : adr + 4] = r / np.linalg.norm(r)
+        assert np.max(correction_angles(limits, q, q)) < 1e-12
+    env.close()

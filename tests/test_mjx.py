@@ -629,3 +629,49 @@ def test_the_threshold_fallback_node_is_one_the_threshold_reaches(mode, x64):
     np.testing.assert_array_equal(np.asarray(info["moved"]), moved)
     np.testing.assert_allclose(np.asarray(qj), qn, rtol=0, atol=1e-10)
     np.testing.assert_allclose(np.asarray(vj), vn, rtol=0, atol=1e-10)
+
+
+_ONE_BALL = """<mujoco><worldbody><body><joint name="b" type="ball"/>
+<geom type="capsule" fromto="0 0 0 0 0 -0.3" size="0.04"/></body></worldbody></mujoco>"""
+
+
+@pytest.mark.parametrize("twist", ["zero", "free"])
+def test_gradients_are_finite_where_nothing_is_corrected(twist):
+    """At the cone's centre (the rest pose a rollout starts from) jax.grad of the
+    corrected qpos was NaN, and that of info["correction_deg"] NaN at every valid
+    joint: a square root's infinite slope at 0 times 0."""
+    import jointlimit as jl
+    from jointlimit.mjx import limit, limit_params
+
+    m = mujoco.MjModel.from_xml_string(_ONE_BALL)
+    params = limit_params(jl.JointLimits(m, jl.SwingCone(45.0, twist=twist), joints=["b"]))
+    qv = jnp.zeros(m.nv)
+    for q in ([1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 1.0], [0.9, 0.3, 0.1, 0.2]):
+        qp = jnp.asarray(q) / jnp.linalg.norm(jnp.asarray(q))
+        for out in (lambda x: limit(params, x, qv)[0].sum(),
+                    lambda x: limit(params, x, qv)[2]["correction_deg"].sum()):  # fmt: skip
+            g, j = jax.grad(out)(qp), jax.jacfwd(out)(qp)
+            assert bool(jnp.all(jnp.isfinite(g))), (q, g)
+            if q[3] != 1.0:  # (a half-turn twist: every swing equally near, no derivative)
+                np.testing.assert_allclose(np.asarray(g), np.asarray(j), rtol=1e-5, atol=1e-6)
+
+
+def test_params_of_another_rank_are_the_library_s_error():
+    """A leaf of another rank (params stacked twice, a leaf given as a list or (4, 4))
+    ended in zip()'s own ValueError inside the parameter check."""
+    import dataclasses
+
+    import jointlimit as jl
+    from jointlimit.mjx import MJXLimitError, limit, limit_params, stack_params
+
+    m = mujoco.MjModel.from_xml_string(_ONE_BALL)
+    p = limit_params(jl.JointLimits(m, jl.SwingCone(45.0), joints=["b"]))
+    joint = p.joints[0]
+    for bad in (
+        stack_params([stack_params([p, p])] * 2),
+        jax.tree.map(lambda x: x[None, None], p),
+        dataclasses.replace(p, joints=(dataclasses.replace(joint, p=[1.0, 0, 0, 0]),)),
+        dataclasses.replace(p, joints=(dataclasses.replace(joint, p=jnp.eye(4)),)),
+    ):
+        with pytest.raises(MJXLimitError):
+            limit(bad, jnp.asarray([[1.0, 0, 0, 0]]), jnp.zeros((1, 3)))

@@ -114,13 +114,18 @@ def cone_nearest(q, axis, free: bool, half, *, xp=np):
         # Nearest pure swing: drop the vector part along the axis and renormalise.
         v = qc[..., 1:]
         swing = xp.concatenate([qc[..., :1], v - (v @ a)[..., None] * a], axis=-1)
-        n = xp.linalg.norm(swing, axis=-1, keepdims=True)
-        flat = n < 1e-12  # a half-turn pure twist: every swing is equally near
+        n2 = xp.sum(swing * swing, axis=-1, keepdims=True)
+        flat = n2 < 1e-24  # a half-turn pure twist: every swing is equally near
+        n = xp.sqrt(xp.where(flat, 1.0, n2))  # (a finite gradient there too)
         one = xp.asarray([1.0, 0.0, 0.0, 0.0], dtype=swing.dtype)
-        swing = xp.where(flat, one, swing / xp.where(flat, 1.0, n))
+        swing = xp.where(flat, one, swing / n)
         twist = None
     sv = swing[..., 1:]
-    s = xp.linalg.norm(sv, axis=-1, keepdims=True)
+    # |sv| whose gradient stays finite at no swing (the cone's centre, where a rollout
+    # starts: the plain square root's infinite slope made JAX's gradient NaN)
+    s2 = xp.sum(sv * sv, axis=-1, keepdims=True)
+    some = s2 > 0.0
+    s = xp.where(some, xp.sqrt(xp.where(some, s2, 1.0)), 0.0)
     theta = 2.0 * xp.arctan2(s, swing[..., :1])
     clamp = theta > half
     unit_axis = sv / xp.where(s > 0.0, s, 1.0)

@@ -585,6 +585,16 @@ def _tol_floor(dtype) -> float:
     return 0.0 if bd.exact_dtype(dtype) else 5e-4
 
 
+def _angle_deg(rw, rx, ry, rz):
+    """The rotation angle (degrees) of a relative quaternion, ``2 atan2(|v|, |w|)``,
+    with a gradient that stays finite where ``|v| = 0`` (a joint left as it was: the
+    plain square root's infinite slope times 0 made the whole gradient NaN)."""
+    s2 = rx * rx + ry * ry + rz * rz
+    pos = s2 > 0.0
+    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, s2, 1.0)), 0.0)
+    return 2.0 * jnp.arctan2(n, jnp.abs(rw)) * _RAD2DEG
+
+
 def _cone(q, jp: JointParams):
     """SwingCone.project: ``(moved, out, exact)``, the nearest valid orientation by the
     library's array formula (:func:`~jointlimit.geometry.cone.cone_nearest`), the
@@ -592,7 +602,7 @@ def _cone(q, jp: JointParams):
     out = cone_nearest(_columns(q), jp.axis, jp.twist == "free", jp.half, xp=jnp)
     o = tuple(out[:, i] for i in range(4))
     rw, rx, ry, rz = _mul(_conj(q), o)
-    viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
+    viol = _angle_deg(rw, rx, ry, rz)
     moved = ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
     return moved, o, jnp.ones_like(moved)
 
@@ -813,7 +823,7 @@ def _swingtwist(q, jp: JointParams):
     o = (ow, ox, oy, oz)
     o = _where(_dot(o, q) < 0.0, _neg(o), o)
     rw, rx, ry, rz = _mul(_conj(q), o)
-    viol = 2.0 * jnp.arctan2(jnp.sqrt(rx * rx + ry * ry + rz * rz), jnp.abs(rw)) * _RAD2DEG
+    viol = _angle_deg(rw, rx, ry, rz)
     moved = ~inside & ~(viol <= jnp.maximum(jp.tol, _tol_floor(viol.dtype)))
     return moved, o, jnp.ones_like(moved)
 
@@ -1090,8 +1100,7 @@ def limit(params: LimitParams, qpos, qvel):
         o = _where(_dot(o, q) < 0.0, _neg(o), o)
         bad = bad | (moved & ~_finite(o))
         rel = _mul(_conj(q), o)
-        ang = 2.0 * jnp.arctan2(jnp.sqrt(rel[1] ** 2 + rel[2] ** 2 + rel[3] ** 2), jnp.abs(rel[0]))
-        angle_all.append(jnp.where(moved, ang * _RAD2DEG, 0.0))
+        angle_all.append(jnp.where(moved, _angle_deg(*rel), 0.0))
         failed = failed | bad
         for i in range(4):
             new_q = new_q.at[:, qa + i].set(jnp.where(moved, o[i], new_q[:, qa + i]))
@@ -1214,7 +1223,7 @@ def _leaf_problem(jp: JointParams) -> str | None:
     for field, dims in want.items():
         shape = getattr(getattr(jp, field), "shape", None)
         ok = shape is not None and len(shape) == lead + len(dims)
-        for d, n in zip(dims, tuple(shape)[lead:] if ok else (), strict=True):
+        for d, n in zip(dims, tuple(shape)[lead:], strict=True) if ok else ():
             if d == "K":
                 nodes = n if nodes is None else nodes
                 ok = ok and n == nodes and n > 0
