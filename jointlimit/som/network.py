@@ -244,12 +244,7 @@ class SOM:
     @property
     def cone(self):
         """The :class:`~jointlimit.geometry.cone.SwingCone` the map was trained on, or None."""
-        src = self.source or {}
-        if src.get("kind") != "cone":
-            return None
-        return SwingCone(
-            half_angle_deg=src["half_angle_deg"], axis=tuple(src["axis"]), twist=src["twist"]
-        )
+        return _source_cone(self.source or {})
 
     @property
     def rows(self) -> int:
@@ -273,16 +268,22 @@ def _check_source(source) -> None:
         return
     if not isinstance(source, dict):
         raise SOMError(f"source must be a dict or None; got {type(source).__name__}")
+    missing = [k for k in ("half_angle_deg", "axis", "twist") if k not in source]
+    if source.get("kind") == "cone" and missing:
+        raise SOMError(f"source of kind 'cone' lacks {', '.join(missing)}")
     try:
-        if source.get("kind") == "cone":
-            missing = [k for k in ("half_angle_deg", "axis", "twist") if k not in source]
-            if missing:
-                raise SOMError(f"source of kind 'cone' lacks {', '.join(missing)}")
-            SwingCone(source["half_angle_deg"], axis=source["axis"], twist=source["twist"])
+        _source_cone(source)
         if source.get("limb_axis") is not None:
             quat.unit_vector(source["limb_axis"], name="limb_axis")
     except quat.GeometryError as exc:
         raise SOMError(f"source: {exc}") from None
+
+
+def _source_cone(source: dict) -> SwingCone | None:
+    """The cone a map's ``source`` describes (``kind`` "cone"), or None."""
+    if source.get("kind") != "cone":
+        return None
+    return SwingCone(source["half_angle_deg"], axis=source["axis"], twist=source["twist"])
 
 
 def grid_positions(rows: int, cols: int) -> np.ndarray:
