@@ -123,9 +123,7 @@ def cone_nearest(q, axis, free: bool, half, *, xp=np):
     sv = swing[..., 1:]
     # |sv| whose gradient stays finite at no swing (the cone's centre, where a rollout
     # starts: the plain square root's infinite slope made JAX's gradient NaN)
-    s2 = xp.sum(sv * sv, axis=-1, keepdims=True)
-    some = s2 > 0.0
-    s = xp.where(some, xp.sqrt(xp.where(some, s2, 1.0)), 0.0)
+    s = quat.sqrt_finite_slope(xp.sum(sv * sv, axis=-1, keepdims=True), xp=xp)
     theta = 2.0 * xp.arctan2(s, swing[..., :1])
     clamp = theta > half
     unit_axis = sv / xp.where(s > 0.0, s, 1.0)

@@ -47,6 +47,7 @@ __all__ = [
     "to_axis_angle",
     "geodesic_angle",
     "slerp",
+    "sqrt_finite_slope",
     "swing_twist",
     "identity",
     "flips_floats",
@@ -208,6 +209,14 @@ def identity(shape: tuple[int, ...] = ()) -> np.ndarray:
     out = np.zeros((*shape, 4))
     out[..., 0] = 1.0
     return out
+
+
+def sqrt_finite_slope(x, *, xp=np):
+    """``sqrt(x)`` of squared norms ``x >= 0``, with slope 0 rather than infinity where
+    ``x == 0``: JAX's gradient through a zero norm (an unmoved joint, no swing) is then
+    finite instead of NaN. NumPy's values are ``np.sqrt``'s."""
+    some = x > 0.0
+    return xp.where(some, xp.sqrt(xp.where(some, x, 1.0)), 0.0)
 
 
 def _array(xp, a, name: str = "q", what: str = "an array of numbers"):

@@ -589,9 +589,7 @@ def _angle_deg(rw, rx, ry, rz):
     """The rotation angle (degrees) of a relative quaternion, ``2 atan2(|v|, |w|)``,
     with a gradient that stays finite where ``|v| = 0`` (a joint left as it was: the
     plain square root's infinite slope times 0 made the whole gradient NaN)."""
-    s2 = rx * rx + ry * ry + rz * rz
-    pos = s2 > 0.0
-    n = jnp.where(pos, jnp.sqrt(jnp.where(pos, s2, 1.0)), 0.0)
+    n = quat.sqrt_finite_slope(rx * rx + ry * ry + rz * rz, xp=jnp)
     return 2.0 * jnp.arctan2(n, jnp.abs(rw)) * _RAD2DEG
 
 
